@@ -1,0 +1,30 @@
+# One entry point for install, tests, benchmarks and the demo.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+TORCH := torch==2.13.0
+
+.PHONY: install test bench demo lint clean
+
+install: $(STAMP)
+
+$(STAMP): setup.py setup.cfg
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade 'pip>=24' 'setuptools<80' wheel
+	# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
+	$(PY) -m pip install -q $(TORCH)
+	$(PY) -m pip install -q -e '.[ros,dev]' $(TORCH)
+	touch $(STAMP)
+
+test: install
+	$(PY) -m pytest -q test
+
+bench: install
+	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+lint: install
+	$(PY) -m ruff check dad_ros test bench
+
+clean:
+	rm -rf $(VENV) build install log .pytest_cache

@@ -1,0 +1,62 @@
+"""Build script for the dad_ros ament_python package (colcon and pip alike)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'dad_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'bench']),
+    package_data={PACKAGE: ['py.typed']},
+    data_files=[
+        ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
+        (f'share/{PACKAGE}', ['package.xml']),
+        (f'share/{PACKAGE}/params', glob('params/*.yaml')),
+        (f'share/{PACKAGE}/launch', glob('launch/*.py')),
+        (f'share/{PACKAGE}/models', glob('models/*.md') + glob('models/*.pt') + glob('models/*.ckpt')),
+    ],
+    python_requires='>=3.10',
+    install_requires=[
+        'numpy>=1.24',
+        'torch>=2.2',
+        'faiss-cpu>=1.8',
+        'rosbags>=0.11.9',
+        'opencv-python-headless>=4.8',
+        'Pillow>=10',
+        'PyYAML>=6',
+        'tqdm>=4.60',
+        'matplotlib>=3.7',
+    ],
+    extras_require={
+        'ros': [
+            'ros-jazzy-rclpy[fastrtps]',
+            'ros-jazzy-common-interfaces',
+        ],
+        'dev': [
+            'pytest>=8',
+            'hypothesis>=6.100',
+            'psutil>=5.9',
+            'ruff>=0.5',
+            'colcon-core>=0.21',
+            'colcon-ros>=0.5',
+            'colcon-python-setup-py>=0.2.9',
+            'ros-jazzy-ament-package',
+            'setuptools<80',
+        ],
+    },
+    zip_safe=True,
+    maintainer='dad_ros developers',
+    maintainer_email='dad-ros@example.org',
+    description='Depth-Aware Distillation visual place recognition for ROS 2.',
+    license='GPL-3.0-only',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'dad_ros = dad_ros.cli:main',
+            'vpr_node = dad_ros.ros.vpr_node:main',
+        ],
+    },
+)
