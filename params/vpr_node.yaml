@@ -1,0 +1,77 @@
+# vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).
+# Ranges and descriptions: `ros2 param describe /vpr_node NAME`, or dad_ros/config.py.
+# Read-only ones (paths, topics, device) are fixed once the node runs.
+vpr_node:
+  ros__parameters:
+    # SALAD checkpoint (official flat layout) the encoder is built from
+    base_checkpoint: ''
+    # DAD checkpoint (dad.pt) with the depth embedding; empty: RGB teacher descriptors only
+    dad_checkpoint: ''
+    # descriptor map directory; reopened and extended on restart
+    map_path: '~/.ros/dad_ros/map'
+    # delete every keyframe of the map at start-up
+    reset_map_on_start: false
+    # add keyframes to the map after querying it (false: localise against a fixed map)
+    insert_keyframes: true
+    # RGB image topic
+    rgb_topic: '/camera/color/image_raw'
+    # depth image topic; empty: RGB only (teacher descriptors)
+    depth_topic: '/camera/depth/image_raw'
+    # nav_msgs/Odometry topic for keyframe poses and distance keyframing; empty: no odometry
+    odom_topic: '/odom'
+    # RGB message type: raw (Image), compressed (CompressedImage) or auto (compressed when the
+    # topic ends in /compressed) (auto|raw|compressed)
+    rgb_transport: 'auto'
+    # depth message type: raw (Image 16UC1/32FC1), compressedDepth, or auto (by the
+    # /compressedDepth topic suffix) (auto|raw|compressedDepth)
+    depth_transport: 'auto'
+    # history depth of the sensor-data QoS image subscriptions [1, 1000]
+    qos_depth: 5
+    # largest RGB-depth header stamp difference paired by the synchroniser (s) [0, 1]
+    sync_slop_s: 0.05
+    # messages kept per input while waiting for a partner [1, 1000]
+    sync_queue_size: 10
+    # largest stamp difference between a frame and the odometry message giving its pose (s) [0,
+    # 10]
+    odom_max_age_s: 0.25
+    # frames waiting for the encoder; when full the oldest is dropped (1: latest wins) [1, 1000]
+    buffer_size: 1
+    # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto)
+    device: 'auto'
+    # side of the square encoder input (px, multiple of the patch size) [14, 2044]
+    image_size: 322
+    # torch CPU threads; 0 keeps torch's default [0, 256]
+    num_threads: 0
+    # depth clip and normalisation range (m); the DAD checkpoint's recorded value wins [0.1,
+    # 1000]
+    max_depth_m: 60.0
+    # factor applied to decoded depth in metres (fixes cameras with odd units) [1e-06, 1e+06]
+    depth_scale: 1.0
+    # use the RGB teacher descriptor for frames without valid depth instead of dropping them
+    teacher_without_depth: false
+    # smallest cosine similarity of an accepted candidate [-1, 1]
+    min_score: 0.6
+    # candidates kept per keyframe [1, 100]
+    top_k: 5
+    # keyframes of the running session newer than this before the query are never candidates (s)
+    # [0, 1e+07]
+    exclude_recent_s: 30.0
+    # candidates closer than this in stamp to a better one of the same session are near-
+    # duplicates and dropped (s) [0, 1e+06]
+    suppress_radius_s: 2.0
+    # consecutive keyframes that must agree on a match before it is published (1: off) [1, 100]
+    consistency_frames: 1
+    # stamp tolerance for consecutive matches to agree (s) [0, 1e+06]
+    consistency_tolerance_s: 5.0
+    # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0,
+    # 3600]
+    loop_closure_min_period_s: 1.0
+    # smallest stamp interval between keyframes (s) [0, 3600]
+    keyframe_min_interval_s: 0.5
+    # smallest travelled distance between keyframes when poses are known (m); 0: time only [0,
+    # 10000]
+    keyframe_min_distance_m: 0.0
+    # frame id of markers and candidate poses when odometry gives none
+    map_frame: 'map'
+    # interval of /diagnostics messages (s) [0.1, 60]
+    diagnostics_period_s: 1.0

@@ -1,0 +1,178 @@
+"""NodeConfig: the node's settings validated without ROS, and the shipped params YAML."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, load_params_yaml
+from dad_ros.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS_YAML = ROOT / 'params' / 'vpr_node.yaml'
+
+FIXED_NAMES = ('base_checkpoint', 'dad_checkpoint', 'map_path', 'rgb_topic', 'depth_topic',
+               'odom_topic', 'device', 'image_size', 'min_score', 'top_k', 'exclude_recent_s',
+               'keyframe_min_interval_s', 'keyframe_min_distance_m')
+
+
+def test_fixed_parameter_names_exist() -> None:
+    for name in FIXED_NAMES:
+        assert name in SPECS
+
+
+def test_dataclass_fields_match_parameter_table() -> None:
+    fields = {f.name: f.default for f in dataclasses.fields(NodeConfig) if f.name != 'extra'}
+    assert list(fields) == [spec.name for spec in PARAMETERS]
+    for spec in PARAMETERS:
+        assert fields[spec.name] == spec.default, spec.name
+        assert type(fields[spec.name]) is spec.kind
+        assert spec.description
+
+
+def test_shipped_yaml_has_every_parameter_with_its_default() -> None:
+    data = yaml.safe_load(PARAMS_YAML.read_text())
+    params = data[NODE_NAME]['ros__parameters']
+    assert list(params) == [spec.name for spec in PARAMETERS]
+    config = NodeConfig.from_yaml(PARAMS_YAML)
+    assert config == NodeConfig()
+    for spec in PARAMETERS:
+        # rclpy refuses an int for a double parameter: floats must be written as floats.
+        assert type(params[spec.name]) is spec.kind, spec.name
+
+
+@pytest.mark.parametrize('spec', [s for s in PARAMETERS if s.low is not None],
+                         ids=lambda s: s.name)
+def test_out_of_range_values_are_rejected(spec) -> None:
+    below = spec.low - (1 if spec.kind is int else 1e-3 * max(1.0, abs(spec.low)))
+    above = spec.high + (1 if spec.kind is int else 1e-3 * max(1.0, abs(spec.high)))
+    for value in (below, above):
+        with pytest.raises(ConfigError, match=f'{spec.name} .* out of range'):
+            NodeConfig.from_mapping({spec.name: spec.kind(value)})
+    assert getattr(NodeConfig.from_mapping({spec.name: spec.low}), spec.name) == spec.low
+    assert getattr(NodeConfig.from_mapping({spec.name: spec.high}), spec.name) == spec.high
+
+
+@pytest.mark.parametrize('spec', [s for s in PARAMETERS if s.choices], ids=lambda s: s.name)
+def test_choices_are_enforced(spec) -> None:
+    for choice in spec.choices:
+        assert getattr(NodeConfig.from_mapping({spec.name: choice}), spec.name) == choice
+    with pytest.raises(ConfigError, match=f'{spec.name} .* not one of'):
+        NodeConfig.from_mapping({spec.name: 'bogus'})
+
+
+@pytest.mark.parametrize(('name', 'value'), [
+    ('top_k', 2.5), ('top_k', True), ('min_score', 'high'), ('insert_keyframes', 1),
+    ('rgb_topic', 3), ('min_score', float('nan')),
+])
+def test_wrong_types_are_rejected(name, value) -> None:
+    with pytest.raises(ConfigError, match=name):
+        NodeConfig.from_mapping({name: value})
+
+
+def test_int_is_accepted_for_float_parameters() -> None:
+    config = NodeConfig.from_mapping({'min_score': 1, 'exclude_recent_s': 10})
+    assert config.min_score == 1.0 and isinstance(config.min_score, float)
+    assert config.exclude_recent_s == 10.0
+
+
+def test_unknown_parameter_names_a_hint() -> None:
+    with pytest.raises(ConfigError, match=r'unknown parameter top_kk .*top_k'):
+        NodeConfig.from_mapping({'top_kk': 3})
+    config = NodeConfig.from_mapping({'top_kk': 3}, strict=False)
+    assert config.extra == {'top_kk': 3}
+
+
+def test_ros_parameters_go_to_extra() -> None:
+    config = NodeConfig.from_mapping({'use_sim_time': True, 'top_k': 3})
+    assert config.top_k == 3
+    assert config.extra == {'use_sim_time': True}
+
+
+def test_dad_without_depth_needs_teacher_fallback() -> None:
+    with pytest.raises(ConfigError, match='depth_topic is empty'):
+        NodeConfig(dad_checkpoint='dad.pt', depth_topic='')
+    config = NodeConfig(dad_checkpoint='dad.pt', depth_topic='', teacher_without_depth=True)
+    assert not config.use_depth
+    assert NodeConfig(dad_checkpoint='dad.pt').use_depth
+    assert not NodeConfig().use_depth
+
+
+@pytest.mark.parametrize('name', ['rgb_topic', 'map_path'])
+def test_required_strings(name) -> None:
+    with pytest.raises(ConfigError, match=name):
+        NodeConfig.from_mapping({name: ''})
+
+
+def test_replace_validates_again() -> None:
+    config = NodeConfig()
+    assert config.replace(top_k=7).top_k == 7
+    with pytest.raises(ConfigError, match='top_k'):
+        config.replace(top_k=0)
+
+
+@pytest.mark.parametrize(('topic', 'transport', 'expected'), [
+    ('/camera/color/image_raw', 'auto', False),
+    ('/camera/color/image_raw/compressed', 'auto', True),
+    ('/camera/color/image_raw', 'compressed', True),
+    ('/camera/color/image_raw/compressed', 'raw', False),
+])
+def test_rgb_transport(topic, transport, expected) -> None:
+    config = NodeConfig(rgb_topic=topic, rgb_transport=transport)
+    assert config.rgb_compressed is expected
+
+
+def test_depth_transport() -> None:
+    assert NodeConfig(depth_topic='/d/image_raw/compressedDepth').depth_compressed
+    assert not NodeConfig(depth_topic='/d/image_raw').depth_compressed
+    assert NodeConfig(depth_transport='compressedDepth').depth_compressed
+
+
+def test_map_dir_expands_home(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv('HOME', str(tmp_path))
+    assert NodeConfig(map_path='~/m').map_dir == tmp_path / 'm'
+
+
+def test_yaml_wildcard_block_is_overridden_by_node_block(tmp_path) -> None:
+    path = tmp_path / 'p.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    top_k: 3\n    use_sim_time: true\n'
+                    'vpr_node:\n  ros__parameters:\n    top_k: 4\n    min_score: 0.9\n')
+    values = load_params_yaml(path)
+    assert values == {'top_k': 4, 'use_sim_time': True, 'min_score': 0.9}
+    config = NodeConfig.from_yaml(path)
+    assert (config.top_k, config.min_score) == (4, 0.9)
+
+
+@pytest.mark.parametrize(('text', 'match'), [
+    ('other:\n  ros__parameters: {}\n', 'no vpr_node: ros__parameters'),
+    ('vpr_node:\n  top_k: 3\n', 'no ros__parameters'),
+    ('- 1\n- 2\n', 'not a mapping'),
+    ('vpr_node: [unclosed\n', 'cannot read'),
+])
+def test_bad_yaml_files(tmp_path, text, match) -> None:
+    path = tmp_path / 'p.yaml'
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        NodeConfig.from_yaml(path)
+
+
+def test_missing_yaml_file(tmp_path) -> None:
+    with pytest.raises(ConfigError, match='does not exist'):
+        NodeConfig.from_yaml(tmp_path / 'nope.yaml')
+
+
+@given(st.dictionaries(st.sampled_from([s.name for s in PARAMETERS if s.kind is float]),
+                       st.floats(allow_nan=False, allow_infinity=False, width=64)))
+def test_float_parameters_accept_exactly_their_range(values) -> None:
+    in_range = all(SPECS[n].low <= v <= SPECS[n].high for n, v in values.items())
+    if in_range:
+        config = NodeConfig.from_mapping(values)
+        assert all(getattr(config, n) == v for n, v in values.items())
+    else:
+        with pytest.raises(ConfigError, match='out of range'):
+            NodeConfig.from_mapping(values)
