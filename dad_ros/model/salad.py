@@ -1,0 +1,125 @@
+"""SALAD aggregation: optimal-transport assignment of patch features to clusters.
+
+Follows the published model (Izquierdo & Civera, CVPR 2024) layer for layer and key for key:
+`dust_bin`, `token_features.{0,2}`, `cluster_features.{0,3}`, `score.{0,3}`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dad_ros.errors import ModelConfigError
+
+#: Sinkhorn iterations and entropic regularisation of the released model.
+SINKHORN_ITERS = 3
+SINKHORN_REG = 1.0
+
+
+def log_sinkhorn_dustbin(scores: Tensor, dustbin: Tensor | float, iters: int = SINKHORN_ITERS,
+                         reg: float = SINKHORN_REG) -> Tensor:
+    """Log-domain Sinkhorn over clusters plus one dustbin row.
+
+    Cluster rows carry mass 1, the dustbin row n - m and each patch column 1 (all over
+    m + n); the result is scaled by m + n so every column of exp(output) sums to one.
+    The marginals are built in float32 whatever the score dtype, as the reference does.
+
+    Args:
+        scores: [B, m, n] cluster-by-patch scores.
+        dustbin: Scalar score of the dustbin row.
+        iters: Alternating row/column updates.
+        reg: Entropic regularisation (scores are divided by it).
+
+    Returns:
+        [B, m + 1, n] log transport plan, dustbin last.
+
+    Raises:
+        ModelConfigError: n <= m (the dustbin would need non-positive mass).
+
+    """
+    b, m, n = scores.shape
+    if n <= m:
+        msg = (f'SALAD needs more patches than clusters, got {n} patches for {m} clusters; '
+               'use a larger image size')
+        raise ModelConfigError(msg)
+    dust = torch.as_tensor(dustbin, dtype=scores.dtype, device=scores.device)
+    z = torch.cat([scores, dust.expand(b, 1, n)], dim=1) / reg
+    norm = -torch.tensor(math.log(m + n), dtype=torch.float32, device=scores.device)
+    log_a = norm.expand(m + 1).clone()
+    log_a[-1] = log_a[-1] + math.log(n - m)
+    log_b = norm.expand(n)
+    log_a, log_b = log_a.expand(b, -1), log_b.expand(b, -1)
+    u = torch.zeros_like(log_a, dtype=torch.promote_types(log_a.dtype, z.dtype))
+    v = torch.zeros_like(log_b, dtype=u.dtype)
+    for _ in range(iters):
+        u = log_a - torch.logsumexp(z + v[:, None, :], dim=2)
+        v = log_b - torch.logsumexp(z + u[:, :, None], dim=1)
+    return z + u[:, :, None] + v[:, None, :] - norm
+
+
+class Salad(nn.Module):
+    """SALAD aggregator: [B, D, h, w] patch map + [B, D] CLS -> [B, g + m*l] unit descriptor."""
+
+    def __init__(self, num_channels: int, num_clusters: int = 64, cluster_dim: int = 128,
+                 token_dim: int = 256, hidden: int = 512, dropout: float = 0.3) -> None:
+        super().__init__()
+        self.num_clusters = num_clusters
+        self.cluster_dim = cluster_dim
+        self.token_dim = token_dim
+        # Parameter first, then modules: the released state dict starts with dust_bin.
+        self.dust_bin = nn.Parameter(torch.tensor(1.0))
+        self.token_features = nn.Sequential(
+            nn.Linear(num_channels, hidden), nn.ReLU(), nn.Linear(hidden, token_dim))
+        drop: nn.Module = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.cluster_features = nn.Sequential(
+            nn.Conv2d(num_channels, hidden, 1), drop, nn.ReLU(), nn.Conv2d(hidden, cluster_dim, 1))
+        drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.score = nn.Sequential(
+            nn.Conv2d(num_channels, hidden, 1), drop, nn.ReLU(),
+            nn.Conv2d(hidden, num_clusters, 1))
+
+    @property
+    def descriptor_dim(self) -> int:
+        """Descriptor length g + m * l."""
+        return self.token_dim + self.num_clusters * self.cluster_dim
+
+    def assignment(self, features: Tensor) -> Tensor:
+        """Soft assignment of patches to clusters, dustbin dropped.
+
+        Args:
+            features: [B, D, h, w].
+
+        Returns:
+            [B, m, n]; each column sums to 1 minus that patch's dustbin share.
+
+        """
+        scores = self.score(features).flatten(2)
+        return log_sinkhorn_dustbin(scores, self.dust_bin).exp()[:, :-1, :]
+
+    def forward(self, features: Tensor, token: Tensor) -> Tensor:
+        """Aggregate.
+
+        Args:
+            features: [B, D, h, w] patch features after the ViT's final norm.
+            token: [B, D] CLS token after the final norm.
+
+        Returns:
+            [B, g + m*l] L2-normalised; the token block first, then entry (c, k) of the
+            [l, m] cluster matrix at g + c*m + k (cluster index fastest).
+
+        """
+        if features.shape[2] * features.shape[3] <= self.num_clusters:
+            n = features.shape[2] * features.shape[3]
+            msg = (f'SALAD needs more patches than clusters, got {n} patches for '
+                   f'{self.num_clusters} clusters; use a larger image size')
+            raise ModelConfigError(msg)
+        local = self.cluster_features(features).flatten(2)  # [B, l, n]
+        assign = self.assignment(features)  # [B, m, n]
+        glob = self.token_features(token)  # [B, g]
+        clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
+        clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
+        desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
+        return F.normalize(desc, p=2, dim=-1)
