@@ -1,0 +1,231 @@
+"""The WildCross protocol on hand-made poses and descriptors with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dad_ros.errors import ConfigError
+from dad_ros.eval.wildcross import (
+    Protocol,
+    average_inter,
+    average_intra,
+    environment_of,
+    group_environments,
+    inter_pairs,
+    inter_sequence,
+    intra_sequence,
+    parse_env_overrides,
+    round2,
+    subsample,
+)
+
+SMALL = Protocol(stride=1, time_window=50.0, threshold=5.0, min_database=0, num_recalls=5)
+
+
+def far_line(n: int) -> np.ndarray:
+    """Positions 100 m apart along x: nothing is near anything."""
+    return np.stack([np.arange(n) * 100.0, np.zeros(n), np.zeros(n)], 1)
+
+
+def scalar_desc(values: list[float]) -> np.ndarray:
+    """1-D descriptors: the descriptor distance is |a - b|, so rankings are easy to write."""
+    return np.asarray(values, dtype=np.float32)[:, None]
+
+
+def test_subsample_takes_every_stride_from_zero() -> None:
+    assert subsample(12, 5).tolist() == [0, 5, 10]
+    assert subsample(3, 1).tolist() == [0, 1, 2]
+
+
+def test_intra_off_by_one_frame_inside_window_is_in_database() -> None:
+    # Stamps 0, 10, ..., 60. Query 6 (t=60, window 50): frames 0 and 1 are at least 50 s
+    # older; the reference adds the first frame newer than t_q - 50 = 10 s, frame 2 (t=20,
+    # only 40 s old). So the database is {0, 1, 2}.
+    stamps = np.arange(7) * 10.0
+    pos = far_line(7)
+    pos[2] = pos[6] + [1.0, 0, 0]  # only frame 2 (inside the window) is near the query
+    desc = scalar_desc([5, 6, 0.1, 7, 8, 9, 0.0])
+    res = intra_sequence(pos, stamps, desc, SMALL)
+    assert res.queries == 1
+    assert res.query_index.tolist() == [6]
+    assert res.top1.tolist() == [2]
+    assert res.at(1) == 100.0
+    # Move the near frame one step later (frame 3): it is outside the database, no revisit.
+    pos = far_line(7)
+    pos[3] = pos[6] + [1.0, 0, 0]
+    res = intra_sequence(pos, stamps, desc, SMALL)
+    assert res.queries == 0
+    assert res.summary() == {'R@1': None, 'R@5': None, 'queries': 0}
+
+
+def test_intra_queries_need_time_since_start() -> None:
+    stamps = np.arange(7) * 10.0
+    pos = np.zeros((7, 3))  # everything at one spot
+    desc = scalar_desc(list(range(7)))
+    res = intra_sequence(pos, stamps, desc, SMALL)
+    # t - t0 >= 50 for frames 5 (t=50) and 6 (t=60).
+    assert res.query_index.tolist() == [5, 6]
+    assert res.removed == 5
+
+
+def test_intra_database_size_must_exceed_minimum() -> None:
+    stamps = np.arange(7) * 10.0
+    pos = np.zeros((7, 3))
+    desc = scalar_desc(list(range(7)))
+    # query 5: database = frames 0..1 (2 frames); query 6: frames 0..2 (3 frames)
+    res = intra_sequence(pos, stamps, desc, Protocol(1, 50.0, 5.0, min_database=2,
+                                                     num_recalls=5))
+    assert res.query_index.tolist() == [6]
+    res = intra_sequence(pos, stamps, desc, Protocol(1, 50.0, 5.0, min_database=3,
+                                                     num_recalls=5))
+    assert res.queries == 0
+
+
+def test_intra_revisit_is_strict_but_hit_is_inclusive() -> None:
+    stamps = np.arange(7) * 10.0
+    # Query 6 has database {0, 1, 2}.
+    pos = far_line(7)
+    pos[0] = pos[6] + [5.0, 0, 0]  # exactly at the threshold: not a revisit on its own
+    res = intra_sequence(pos, stamps, scalar_desc([0, 1, 2, 3, 4, 5, 0]), SMALL)
+    assert 6 not in res.query_index.tolist()
+    pos[1] = pos[6] + [4.0, 0, 0]  # strictly closer: now a revisit
+    res = intra_sequence(pos, stamps, scalar_desc([0, 9, 9, 9, 9, 9, 0]), SMALL)
+    assert res.query_index.tolist()[-1] == 6
+    # top-1 is frame 0 at exactly 5 m: counts as correct
+    assert res.top1.tolist()[-1] == 0 and bool(res.top1_correct[-1])
+
+
+def test_intra_recall_at_k_known_answer() -> None:
+    # Database places are frames 0..9 (t = 0..9 s, 100 m apart, descriptors 0, 10, ..., 90).
+    # Queries 10..13 (t = 105..108 s, window 100 s) revisit places 0..3 and find their true
+    # place at rank 1, 2, 3 and never (within the top 5).
+    stamps = np.concatenate([np.arange(10) * 1.0, 105 + np.arange(4) * 1.0])
+    pos = far_line(14)
+    desc = np.zeros((14, 1), dtype=np.float32)
+    desc[:10, 0] = np.arange(10) * 10.0
+    # offset from the true place's descriptor: +1 -> rank 1; +6 -> (p+10) closer -> rank 2;
+    # +14 -> (p+10) and (p+20) closer -> rank 3; far away -> miss.
+    offsets = {10: 1.0, 11: 6.0, 12: 14.0, 13: 1000.0}
+    for q, off in offsets.items():
+        pos[q] = pos[q - 10] + [1.0, 0, 0]
+        desc[q, 0] = desc[q - 10, 0] + off
+    proto = Protocol(1, 100.0, 5.0, min_database=0, num_recalls=5)
+    res = intra_sequence(pos, stamps, desc, proto)
+    assert res.query_index.tolist() == [10, 11, 12, 13]
+    assert [res.at(k) for k in range(1, 6)] == [25.0, 50.0, 75.0, 75.0, 75.0]
+    assert res.summary() == {'R@1': 25.0, 'R@5': 75.0, 'queries': 4}
+
+
+def test_intra_gap_longer_than_window_puts_query_in_its_own_database() -> None:
+    # The reference picks the first frame newer than t_q - window; after a recording gap that
+    # frame is the query itself, which then retrieves itself. Kept for identical numbers.
+    stamps = np.array([0.0, 1.0, 2.0, 500.0])
+    pos = far_line(4)
+    desc = scalar_desc([0, 1, 2, 3])
+    res = intra_sequence(pos, stamps, desc, Protocol(1, 100.0, 5.0, 0, 5))
+    assert res.query_index.tolist() == [3]
+    assert res.top1.tolist() == [3] and res.at(1) == 100.0
+
+
+def test_inter_removes_queries_without_positive_and_counts_inclusive() -> None:
+    db_pos = far_line(5)
+    db_desc = scalar_desc([0, 1, 2, 3, 4])
+    q_pos = np.array([[0.0, 0, 0], [105.0, 0, 0], [50.0, 0, 0], [200.0, 5.0, 0]])
+    q_desc = scalar_desc([0.1, 3.0, 2.0, 2.2])
+    res = inter_sequence(q_pos, q_desc, db_pos, db_desc, SMALL)
+    # query 2 (50 m from everything) is removed; query 3 is exactly 5 m from db 2: kept.
+    assert res.query_index.tolist() == [0, 1, 3]
+    assert res.removed == 1
+    # q0 -> db0 correct; q1 -> db3, then db2/db4, then db1 (rank 4); q3 -> db2 correct.
+    assert res.top1.tolist() == [0, 3, 2]
+    assert res.top1_correct.tolist() == [True, False, True]
+    assert res.at(1) == round2(200 / 3)
+    assert res.at(5) == 100.0
+
+
+def test_inter_with_fewer_database_frames_than_k() -> None:
+    res = inter_sequence(np.zeros((1, 3)), scalar_desc([0]), np.zeros((2, 3)) + [1, 0, 0],
+                         scalar_desc([5, 6]), Protocol())
+    assert res.at(1) == 100.0 and res.queries == 1
+
+
+def test_inter_rejects_mismatched_widths() -> None:
+    with pytest.raises(ConfigError, match='width'):
+        inter_sequence(np.zeros((1, 3)), np.zeros((1, 2)), np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+def test_intra_rejects_unsorted_stamps() -> None:
+    with pytest.raises(ConfigError, match='time order'):
+        intra_sequence(np.zeros((3, 3)), np.array([0.0, 2.0, 1.0]), np.zeros((3, 2)))
+
+
+def test_rounding_and_averages_follow_reference() -> None:
+    assert round2(100 / 3) == 33.33
+    assert round2(float('nan')) is None
+    per_seq = {'V-01': {'R@1': 33.33, 'R@5': 50.0, 'queries': 3},
+               'V-02': {'R@1': 66.67, 'R@5': 100.0, 'queries': 300},
+               'K-01': {'R@1': None, 'R@5': None, 'queries': 0}}
+    # unweighted by query count; a sequence without queries is left out
+    assert average_intra(per_seq) == {'R@1': 50.0, 'R@5': 75.0}
+    pairs = {'V-01/V-02': {'R@1': 57.0, 'R@5': 60.0}, 'V-02/V-01': {'R@1': 57.98, 'R@5': 68.98},
+             'K-01/K-02': {'R@1': 41.27, 'R@5': 50.14}}
+    envs = {'V-01/V-02': 'Venman', 'V-02/V-01': 'Venman', 'K-01/K-02': 'Karawatha'}
+    out = average_inter(pairs, envs)
+    assert out['Venman'] == {'R@1': 57.49, 'R@5': 64.49}
+    # The DAD paper's baseline: (57.49 + 41.27) / 2 = 49.38, (64.49 + 50.14) / 2 -> 57.32
+    assert out['average'] == {'R@1': 49.38, 'R@5': 57.32}
+
+
+def test_environment_names() -> None:
+    assert environment_of('V-03') == 'Venman'
+    assert environment_of('K-01') == 'Karawatha'
+    assert environment_of('forestA-2') == 'forestA'
+    assert environment_of('plain') == 'plain'
+    over = parse_env_overrides(['Mine=a,b', 'Other=c'])
+    assert over == {'a': 'Mine', 'b': 'Mine', 'c': 'Other'}
+    assert group_environments(['a', 'V-01', 'b', 'V-02'], over) == {
+        'Mine': ['a', 'b'], 'Venman': ['V-01', 'V-02']}
+    pairs = inter_pairs(['V-01', 'V-02', 'K-01', 'K-02', 'K-03'])
+    assert len(pairs) == 2 + 6
+    assert ('V-01', 'V-02', 'Venman') in pairs and ('V-01', 'V-01', 'Venman') not in pairs
+    assert not any(q[0] == 'V' and d[0] == 'K' for q, d, _ in pairs)
+    with pytest.raises(ConfigError, match='NAME=SEQ'):
+        parse_env_overrides(['nothing'])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 100_000))
+def test_descriptors_equal_to_positions_give_perfect_recall(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 60
+    walk = np.cumsum(rng.normal(size=(n, 3)) * [4.0, 4.0, 0.2], axis=0)
+    stamps = np.sort(rng.uniform(0, 300, size=n))
+    proto = Protocol(1, 100.0, 10.0, min_database=3, num_recalls=5)
+    res = intra_sequence(walk, stamps, walk.astype(np.float32), proto)
+    if res.queries:
+        assert res.at(1) == 100.0
+    other = walk + rng.normal(size=walk.shape) * 3.0
+    res = inter_sequence(other, other.astype(np.float32), walk, walk.astype(np.float32), proto)
+    assert res.queries > 0 and res.at(1) == 100.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 100_000))
+def test_recalls_are_monotone_percentages(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 80
+    pos = np.cumsum(rng.normal(size=(n, 3)) * 3.0, axis=0)
+    desc = rng.normal(size=(n, 6)).astype(np.float32)
+    stamps = np.arange(n) * 5.0
+    res = intra_sequence(pos, stamps, desc, Protocol(1, 100.0, 8.0, 5, 10), block=7)
+    ref = intra_sequence(pos, stamps, desc, Protocol(1, 100.0, 8.0, 5, 10), block=512)
+    np.testing.assert_array_equal(res.recalls, ref.recalls)
+    if res.queries:
+        assert np.all(np.diff(res.recalls) >= 0)
+        assert 0 <= res.recalls[0] and res.recalls[-1] <= 100
+        assert math.isclose(res.recalls[0], 100 * res.top1_correct.mean())

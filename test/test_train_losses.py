@@ -1,0 +1,145 @@
+"""Loss values on hand-made descriptors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from dad_ros.errors import ConfigError
+from dad_ros.train.losses import (
+    alignment_loss,
+    dad_loss,
+    descriptor_distance,
+    multi_similarity_loss,
+    multi_similarity_mine,
+    triplet_loss,
+    wildcross_ms_loss,
+    wildcross_pair_masks,
+)
+
+
+def unit(deg: float) -> list[float]:
+    """A 2-D unit vector at `deg` degrees."""
+    r = math.radians(deg)
+    return [math.cos(r), math.sin(r)]
+
+
+def test_triplet_euclidean_hand_values() -> None:
+    a = torch.tensor([unit(0)])
+    p = torch.tensor([unit(60)])  # chord = 1
+    n = torch.tensor([unit(90)])  # chord = sqrt(2)
+    loss = triplet_loss(a, p, n, margin=0.5)
+    assert loss.item() == pytest.approx(1.0 - math.sqrt(2) + 0.5, abs=1e-6)
+    # Far enough negative: hinge is zero.
+    n_far = torch.tensor([unit(180)])
+    assert triplet_loss(a, p, n_far, margin=0.5).item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_triplet_cosine_and_multiple_negatives() -> None:
+    a = torch.tensor([unit(0), unit(0)])
+    p = torch.tensor([unit(0), unit(90)])  # d_ap = 0 and 1
+    n = torch.tensor([[unit(90), unit(180)], [unit(90), unit(60)]])  # d_an = 1, 2 | 1, 0.5
+    loss = triplet_loss(a, p, n, margin=0.2, distance='cosine')
+    hinges = [max(0, 0 - 1 + 0.2), max(0, 0 - 2 + 0.2), max(0, 1 - 1 + 0.2), max(0, 1 - 0.5 + 0.2)]
+    assert loss.item() == pytest.approx(sum(hinges) / 4, abs=1e-6)
+
+
+def test_triplet_normalises_inputs() -> None:
+    a = torch.tensor([[3.0, 0.0]])
+    p = torch.tensor([[0.0, 7.0]])
+    n = torch.tensor([[0.0, -2.0]])
+    # On unit vectors both distances are sqrt(2), so only the margin remains.
+    assert triplet_loss(a, p, n, margin=0.1).item() == pytest.approx(0.1, abs=1e-6)
+
+
+def test_unknown_distance_is_rejected() -> None:
+    x = torch.ones(1, 2)
+    with pytest.raises(ConfigError, match='unknown distance'):
+        descriptor_distance(x, x, 'manhattan')
+
+
+def test_alignment_loss_values_and_no_teacher_grad() -> None:
+    s = torch.tensor([unit(0), unit(90)], requires_grad=True)
+    t = torch.tensor([unit(0), unit(0)], requires_grad=True)
+    loss = alignment_loss(s, t)
+    assert loss.item() == pytest.approx((0 + 1) / 2, abs=1e-6)
+    loss.backward()
+    assert t.grad is None
+    assert s.grad is not None and s.grad.abs().sum() > 0
+
+
+def test_dad_loss_combines_terms_with_lambda() -> None:
+    a = torch.tensor([unit(0)])
+    p = torch.tensor([unit(60)])
+    n = torch.tensor([unit(90)])
+    student = torch.cat([a, p, n])
+    teacher = torch.tensor([unit(90), unit(60), unit(90)])  # cos = 0, 1, 1
+    parts = dad_loss(a, p, n, student, teacher, margin=0.5, lambda_align=0.05)
+    trip = 1.0 - math.sqrt(2) + 0.5
+    align = (1.0 + 0 + 0) / 3
+    assert parts.triplet.item() == pytest.approx(trip, abs=1e-6)
+    assert parts.alignment.item() == pytest.approx(align, abs=1e-6)
+    assert parts.total.item() == pytest.approx(trip + 0.05 * align, abs=1e-6)
+
+
+def test_wildcross_pairs_leave_near_different_places_unused() -> None:
+    labels = torch.tensor([0, 0, 1, 2])
+    positions = torch.tensor([[0.0, 0, 0], [1, 0, 0], [30, 0, 0], [100, 0, 0]])
+    pos, neg = wildcross_pair_masks(labels, positions, 50.0)
+    assert pos.tolist() == [[False, True, False, False], [True, False, False, False],
+                            [False] * 4, [False] * 4]
+    # 0-2 are different places but 30 m apart: neither positive nor negative.
+    assert not neg[0, 2] and not neg[2, 0]
+    assert neg[0, 3] and neg[2, 3] and neg[3, 1]
+    assert not neg.diagonal().any()
+
+
+def test_ms_miner_keeps_only_informative_pairs() -> None:
+    sim = torch.tensor([[1.0, 0.9, 0.5, 0.85, 0.2],
+                        [0.9, 1.0, 0.0, 0.0, 0.0],
+                        [0.5, 0.0, 1.0, 0.0, 0.0],
+                        [0.85, 0.0, 0.0, 1.0, 0.0],
+                        [0.2, 0.0, 0.0, 0.0, 1.0]])
+    pos = torch.zeros(5, 5, dtype=torch.bool)
+    neg = torch.zeros(5, 5, dtype=torch.bool)
+    pos[0, 1] = pos[0, 2] = True   # positives of anchor 0: 0.9, 0.5 (hardest 0.5)
+    neg[0, 3] = neg[0, 4] = True   # negatives: 0.85, 0.2 (hardest 0.85)
+    mp, mn = multi_similarity_mine(sim, pos, neg, epsilon=0.1)
+    # positive kept if s - 0.1 < 0.85: 0.9 -> 0.8 yes, 0.5 yes
+    assert mp[0].tolist() == [False, True, True, False, False]
+    # negative kept if s + 0.1 > 0.5: 0.85 yes, 0.2 no
+    assert mn[0].tolist() == [False, False, False, True, False]
+    # Anchors with no negatives mine nothing.
+    assert not mp[1:].any() and not mn[1:].any()
+
+
+def test_ms_loss_hand_value_and_empty_anchors() -> None:
+    sim = torch.tensor([[1.0, 0.8, 0.3], [0.8, 1.0, 0.1], [0.3, 0.1, 1.0]])
+    pos = torch.tensor([[False, True, False], [False] * 3, [False] * 3])
+    neg = torch.tensor([[False, False, True], [False] * 3, [False] * 3])
+    loss = multi_similarity_loss(sim, pos, neg, alpha=1.0, beta=50.0, base=0.0)
+    expected = (math.log(1 + math.exp(-0.8)) + math.log(1 + math.exp(50 * 0.3)) / 50) / 3
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_ms_loss_is_stable_for_large_beta() -> None:
+    sim = torch.tensor([[1.0, 0.99], [0.99, 1.0]])
+    neg = torch.tensor([[False, True], [True, False]])
+    none = torch.zeros(2, 2, dtype=torch.bool)
+    loss = multi_similarity_loss(sim, none, neg, beta=5000.0)
+    assert torch.isfinite(loss)
+    assert loss.item() == pytest.approx(0.99, abs=1e-3)
+
+
+def test_wildcross_ms_loss_backpropagates() -> None:
+    torch.manual_seed(0)
+    z = torch.randn(8, 16, requires_grad=True)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    positions = torch.tensor([[100.0 * (i // 2), 0, 0] for i in range(8)])
+    loss, active = wildcross_ms_loss(z, labels, positions)
+    loss.backward()
+    assert loss.item() > 0
+    assert 0 < active <= 1
+    assert z.grad is not None and z.grad.abs().sum() > 0
