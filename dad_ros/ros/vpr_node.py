@@ -1,0 +1,544 @@
+"""vpr_node: synchronised RGB-D in, loop-closure candidates out (the thin rclpy adapter).
+
+Callbacks only pair messages, pick keyframes by stamp and travelled distance, and put them into
+a bounded latest-wins buffer. A worker thread owns the model and the map: it decodes, encodes,
+queries, publishes, then inserts. Everything that decides anything lives in ROS-free modules
+(`dad_ros.config`, `dad_ros.recognizer`, `dad_ros.data`); this file only speaks ROS.
+
+Run: `vpr_node --ros-args --params-file params/vpr_node.yaml` (or `ros2 run dad_ros vpr_node`,
+or `python -m dad_ros.ros.vpr_node`).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
+from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer, Query
+from dad_ros.ros import messages
+from dad_ros.ros.worker import FrameBuffer, Worker
+
+#: Seconds between two warnings about bad messages on the same topic.
+WARN_THROTTLE_S = 5.0
+
+RecognizerFactory = Callable[[NodeConfig], PlaceRecognizer]
+
+
+def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """Build the rclpy descriptor of one parameter: description, range, read-only flag."""
+    descriptor = ParameterDescriptor(name=spec.name, description=spec.description,
+                                     read_only=spec.read_only)
+    if spec.low is not None and spec.high is not None:
+        if spec.kind is float:
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
+                                   step=0.0)]
+        elif spec.kind is int:
+            descriptor.integer_range = [
+                IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    if spec.choices:
+        descriptor.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    return descriptor
+
+
+class Throttle:
+    """At most one message per key (topic) every `period` seconds, counting the suppressed."""
+
+    def __init__(self, period: float = WARN_THROTTLE_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.period = period
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, key: str) -> int | None:
+        """Return the number suppressed since the last pass, or None to stay quiet."""
+        now = self._clock()
+        last = self._last.get(key)
+        if last is not None and now - last < self.period:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._suppressed.pop(key, 0)
+
+
+class OdometryCache:
+    """Recent odometry poses, looked up by the stamp nearest a frame's stamp."""
+
+    def __init__(self, size: int = 512) -> None:
+        self._items: deque[tuple[float, Any, str]] = deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, stamp: float, pose: Any, frame_id: str) -> None:
+        """Store one pose (a dad_ros.data Pose) and the frame it is expressed in."""
+        with self._lock:
+            self._items.append((stamp, pose, frame_id))
+
+    def nearest(self, stamp: float, max_age: float) -> tuple[Any, str] | None:
+        """Return the pose closest in time to `stamp` if within `max_age` seconds."""
+        with self._lock:
+            if not self._items:
+                return None
+            best = min(self._items, key=lambda item: abs(item[0] - stamp))
+        if abs(best[0] - stamp) > max_age:
+            return None
+        return best[1], best[2]
+
+    def clear(self) -> None:
+        """Forget every pose (a bag loop restarted time)."""
+        with self._lock:
+            self._items.clear()
+
+
+class Stats:
+    """Counters the callbacks and the worker update and /diagnostics reports."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.frames = 0
+        self.keyframes_offered = 0
+        self.keyframes = 0
+        self.dropped = 0
+        self.bad = 0
+        self.candidates = 0
+        self.loop_closures = 0
+        self.map_size = 0
+        self.last_score = float('nan')
+        self.latency = deque(maxlen=50)
+        self.encode = deque(maxlen=50)
+        self.teacher_frames = 0
+        self.errors = 0
+
+    def snapshot(self) -> dict[str, Any]:
+        """Return a consistent copy of every counter."""
+        with self.lock:
+            values = {k: v for k, v in vars(self).items() if k != 'lock'}
+            values['latency'] = list(self.latency)
+            values['encode'] = list(self.encode)
+        return values
+
+
+class VprNode(Node):
+    """The rclpy side of dad_ros place recognition; see the module docstring."""
+
+    def __init__(self, recognizer_factory: RecognizerFactory | None = None,
+                 **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.config = self._declare_parameters()
+        self._factory = recognizer_factory or PlaceRecognizer.from_config
+        self.recognizer: PlaceRecognizer | None = None
+        self.stats = Stats()
+        self.policy = KeyframePolicy(self.config.keyframe_min_interval_s,
+                                     self.config.keyframe_min_distance_m)
+        self.odometry = OdometryCache()
+        self._throttle = Throttle()
+        self._last_loop_stamp: float | None = None
+        self._last_frame_stamp: float | None = None
+        self._marker_id = 0
+        self._diag_last = (time.monotonic(), 0, 0, 0, 0)
+
+        # The worker builds the recognizer in its own thread and start-up waits for it, so a
+        # missing checkpoint or an incompatible map fails here with the real error.
+        self.buffer: FrameBuffer[tuple[Any, Any, Any]] = FrameBuffer(self.config.buffer_size)
+        self.worker: Worker[tuple[Any, Any, Any]] = Worker(
+            self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
+        self.worker.start_and_wait()
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_loop = self.create_publisher(Float64MultiArray, '~/loop_closure', reliable)
+        self.pub_candidates = self.create_publisher(Float64MultiArray, '~/candidates', reliable)
+        self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
+        self.pub_markers = self.create_publisher(MarkerArray, '~/markers', reliable)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
+
+        self._inputs = MutuallyExclusiveCallbackGroup()
+        self._services = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, '~/save_map', self._save_map, callback_group=self._services)
+        self.create_service(Trigger, '~/reset_map', self._reset_map,
+                            callback_group=self._services)
+        self._subscribe()
+        self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        kind = 'student (RGB-D)' if self.config.use_depth else 'teacher (RGB)'
+        self.get_logger().info(
+            f'ready: {kind} descriptors, map {self.config.map_dir} with '
+            f'{self.stats.map_size} keyframes, rgb {self.config.rgb_topic}'
+            + (f', depth {self.config.depth_topic}' if self.config.use_depth else '')
+            + (f', odom {self.config.odom_topic}' if self.config.odom_topic else ''))
+
+    # Parameters ---------------------------------------------------------------------------
+
+    def _declare_parameters(self) -> NodeConfig:
+        values: dict[str, Any] = {}
+        for spec in PARAMETERS:
+            try:
+                param = self.declare_parameter(spec.name, spec.default, parameter_descriptor(spec))
+            except (InvalidParameterValueException, InvalidParameterTypeException,
+                    ParameterException) as err:
+                detail = ' '.join(str(err).split())
+                raise ConfigError(f'parameter {spec.name}: {detail}') from None
+            values[spec.name] = param.value
+        return NodeConfig.from_mapping(values)
+
+    def _check_parameters(self, params: Sequence[rclpy.Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in params if p.name in SPECS}
+        try:
+            self.config.replace(**changes)
+        except (ConfigError, TypeError) as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: Sequence[rclpy.Parameter]) -> None:
+        changes = {p.name: p.value for p in params if p.name in SPECS}
+        if not changes:
+            return
+        self.config = self.config.replace(**changes)
+        self.policy.min_interval_s = self.config.keyframe_min_interval_s
+        self.policy.min_distance_m = self.config.keyframe_min_distance_m
+        self.get_logger().info('parameters changed: ' + ', '.join(
+            f'{k}={v!r}' for k, v in changes.items()))
+
+    # Inputs -------------------------------------------------------------------------------
+
+    def _subscribe(self) -> None:
+        from dad_ros.data.sync import ApproximateTimeSynchronizer
+
+        config = self.config
+        qos = QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
+                         reliability=qos_profile_sensor_data.reliability,
+                         durability=qos_profile_sensor_data.durability)
+        rgb_type = CompressedImage if config.rgb_compressed else Image
+        if config.use_depth:
+            depth_type = CompressedImage if config.depth_compressed else Image
+            self.sync = ApproximateTimeSynchronizer(2, config.sync_queue_size,
+                                                    config.sync_slop_s)
+            self.sync.registerCallback(self._on_frame)
+            self.create_subscription(rgb_type, config.rgb_topic,
+                                     lambda m: self._add_to_sync(m, 0), qos,
+                                     callback_group=self._inputs)
+            self.create_subscription(depth_type, config.depth_topic,
+                                     lambda m: self._add_to_sync(m, 1), qos,
+                                     callback_group=self._inputs)
+        else:
+            self.sync = None
+            self.create_subscription(rgb_type, config.rgb_topic,
+                                     lambda m: self._on_frame(m, None), qos,
+                                     callback_group=self._inputs)
+        if config.odom_topic:
+            self.create_subscription(Odometry, config.odom_topic, self._on_odometry, qos,
+                                     callback_group=self._inputs)
+
+    def _add_to_sync(self, msg: Any, index: int) -> None:
+        self.sync.add(msg, index)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        from dad_ros.data import Pose
+
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
+        self.odometry.add(messages.stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
+
+    def _on_frame(self, rgb: Any, depth: Any) -> None:
+        """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
+        stamp = messages.stamp_to_sec(rgb.header.stamp)
+        with self.stats.lock:
+            self.stats.frames += 1
+        if self._last_frame_stamp is not None and stamp < self._last_frame_stamp - 1.0:
+            # Time jumped back (a replayed bag looped): start keyframing afresh.
+            self.policy.reset()
+            self.odometry.clear()
+            self._last_loop_stamp = None
+        self._last_frame_stamp = stamp
+        located = (self.odometry.nearest(stamp, self.config.odom_max_age_s)
+                   if self.config.odom_topic else None)
+        pose = located[0] if located else None
+        if not self.policy.accept(stamp, None if pose is None else pose.position):
+            return
+        dropped = self.buffer.put((rgb, depth, located))
+        with self.stats.lock:
+            self.stats.keyframes_offered += 1
+            self.stats.dropped = self.buffer.dropped
+        if dropped:
+            self._warn('frames', 'the encoder is slower than the keyframe rate: '
+                       f'{self.buffer.dropped} keyframes dropped so far')
+
+    def _warn(self, key: str, text: str) -> None:
+        suppressed = self._throttle(key)
+        if suppressed is None:
+            return
+        more = f' ({suppressed} similar warnings suppressed)' if suppressed else ''
+        self.get_logger().warning(text + more)
+
+    # Worker thread ------------------------------------------------------------------------
+
+    def _setup(self) -> None:
+        self.recognizer = self._factory(self.config)
+        self.stats.map_size = self.recognizer.map_size
+
+    def _teardown(self) -> None:
+        if self.recognizer is not None:
+            self.recognizer.close()
+
+    def _worker_error(self, err: BaseException) -> None:
+        with self.stats.lock:
+            self.stats.errors += 1
+        if isinstance(err, DadRosError):
+            self.get_logger().error(f'keyframe dropped: {err}')
+        else:
+            self.get_logger().error(f'keyframe dropped: unexpected {type(err).__name__}: {err}')
+
+    def _decode(self, rgb_msg: Any, depth_msg: Any, located: Any) -> Any:
+        from dad_ros.data import Frame
+        from dad_ros.data.images import image_to_depth, image_to_rgb
+
+        config = self.config
+        rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
+        depth = None
+        if depth_msg is not None:
+            try:
+                depth = image_to_depth(depth_msg, topic=config.depth_topic)
+            except ImageFormatError:
+                if not config.teacher_without_depth:
+                    raise
+                depth = None
+            if depth is not None:
+                if depth.shape != rgb.shape[:2]:
+                    msg = (f'{config.depth_topic}: depth is {depth.shape[1]}x{depth.shape[0]} '
+                           f'but RGB on {config.rgb_topic} is {rgb.shape[1]}x{rgb.shape[0]}; '
+                           'register depth to the colour camera')
+                    raise ImageFormatError(msg)
+                if config.depth_scale != 1.0:
+                    depth = depth * np.float32(config.depth_scale)
+                if not np.any(np.isfinite(depth) & (depth > 0)):
+                    if not config.teacher_without_depth:
+                        raise ImageFormatError(f'{config.depth_topic}: every depth pixel is '
+                                               'invalid (0, NaN or negative)')
+                    depth = None
+        pose, pose_frame = located if located else (None, '')
+        stamp = messages.stamp_to_sec(rgb_msg.header.stamp)
+        frame = Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose,
+                      frame_id=rgb_msg.header.frame_id)
+        return frame, pose_frame
+
+    def _handle(self, item: tuple[Any, Any, Any]) -> None:
+        started = time.perf_counter()
+        recognizer = self.recognizer
+        assert recognizer is not None
+        if recognizer.config is not self.config:
+            recognizer.update(self.config)
+        try:
+            frame, pose_frame = self._decode(*item)
+        except ImageFormatError as err:
+            with self.stats.lock:
+                self.stats.bad += 1
+            topic = str(err).split(':', 1)[0]
+            self._warn(f'bad:{topic}', f'bad message skipped: {err}')
+            return
+        query = recognizer.query(frame)
+        self._publish(query, pose_frame or self.config.map_frame)
+        keyframe_id = recognizer.commit(query)
+        latency = time.perf_counter() - started
+        with self.stats.lock:
+            self.stats.keyframes += 1
+            self.stats.map_size = recognizer.map_size
+            self.stats.latency.append(latency)
+            self.stats.encode.append(query.timings.get('encode', float('nan')))
+            if query.kind == 'teacher' and self.config.use_depth:
+                self.stats.teacher_frames += 1
+        if keyframe_id is None and self.config.insert_keyframes:
+            self.get_logger().debug(f'keyframe at {frame.stamp:.3f} not stored')
+
+    def _publish(self, query: Query, frame_id: str) -> None:
+        if not query.candidates:
+            return
+        try:
+            self.pub_candidates.publish(messages.candidates_message(query.candidates))
+            best = query.candidates[0]
+            with self.stats.lock:
+                self.stats.candidates += len(query.candidates)
+                self.stats.last_score = float(best.score)
+            last = self._last_loop_stamp
+            if (last is None or query.stamp - last >= self.config.loop_closure_min_period_s
+                    or query.stamp < last):
+                self.pub_loop.publish(messages.loop_closure_message(query.stamp,
+                                                                    best.match_stamp))
+                self._last_loop_stamp = query.stamp
+                with self.stats.lock:
+                    self.stats.loop_closures += 1
+            poses = [query.match_poses[c.match_id] for c in query.candidates
+                     if query.match_poses.get(c.match_id) is not None]
+            if poses:
+                self.pub_poses.publish(messages.candidate_poses_message(query.stamp, frame_id,
+                                                                        poses))
+            if query.pose is not None and poses:
+                lines = [(query.match_poses[c.match_id].position, float(c.score))
+                         for c in query.candidates
+                         if query.match_poses.get(c.match_id) is not None]
+                self._marker_id += 1
+                self.pub_markers.publish(messages.markers_message(
+                    query.stamp, frame_id, self._marker_id, query.pose.position, lines))
+        except Exception as err:  # noqa: BLE001 - shutting down: the insert must still happen
+            if rclpy.ok(context=self.context):
+                raise
+            self.get_logger().debug(f'publish skipped during shutdown: {err}')
+
+    # Services -----------------------------------------------------------------------------
+
+    def _save_map(self, request: Trigger.Request, response: Trigger.Response,
+                  ) -> Trigger.Response:
+        del request
+        try:
+            response.message = self.worker.call(lambda: self.recognizer.save_map(), timeout=60)
+            response.success = True
+        except Exception as err:  # noqa: BLE001 - reported to the caller
+            response.success = False
+            response.message = f'save failed: {err}'
+        return response
+
+    def _reset_map(self, request: Trigger.Request, response: Trigger.Response,
+                   ) -> Trigger.Response:
+        del request
+
+        def reset() -> str:
+            removed = self.recognizer.reset_map()
+            self.policy.reset()
+            with self.stats.lock:
+                self.stats.map_size = self.recognizer.map_size
+            return f'removed {removed} keyframes'
+
+        try:
+            response.message = self.worker.call(reset, timeout=60)
+            response.success = True
+            self.get_logger().info(f'map reset: {response.message}')
+        except Exception as err:  # noqa: BLE001 - reported to the caller
+            response.success = False
+            response.message = f'reset failed: {err}'
+        return response
+
+    # Diagnostics --------------------------------------------------------------------------
+
+    def _publish_diagnostics(self) -> None:
+        s = self.stats.snapshot()
+        now = time.monotonic()
+        t0, frames0, keys0, bad0, drop0 = self._diag_last
+        dt = max(now - t0, 1e-6)
+        self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'])
+        latency = float(np.mean(s['latency']) * 1000) if s['latency'] else float('nan')
+        encode = float(np.mean(s['encode']) * 1000) if s['encode'] else float('nan')
+        values = {
+            'input_rate_hz': (s['frames'] - frames0) / dt,
+            'keyframe_rate_hz': (s['keyframes'] - keys0) / dt,
+            'latency_ms': latency,
+            'encode_ms': encode,
+            'frames': s['frames'],
+            'keyframes': s['keyframes'],
+            'dropped_keyframes': s['dropped'],
+            'bad_messages': s['bad'],
+            'errors': s['errors'],
+            'map_size': s['map_size'],
+            'candidates': s['candidates'],
+            'loop_closures': s['loop_closures'],
+            'last_score': s['last_score'],
+            'teacher_fallbacks': s['teacher_frames'],
+            'worker_busy': self.worker.busy,
+        }
+        if not self.worker.is_alive():
+            level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
+        elif s['bad'] > bad0 or s['dropped'] > drop0:
+            level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
+        else:
+            level, text = DiagnosticStatus.OK, 'running'
+        try:
+            self.pub_diag.publish(messages.diagnostics_message(
+                self.get_clock().now().to_msg(), f'{self.get_name()}: place recognition',
+                level, text, values, hardware_id=self.config.device))
+        except Exception:  # noqa: BLE001 - context going down
+            if rclpy.ok(context=self.context):
+                raise
+
+    # Shutdown -----------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Finish the keyframe in progress and close the map (it is durable after each add)."""
+        self.worker.stop(timeout=60)
+
+
+USAGE = """usage: vpr_node [--help] --ros-args --params-file PARAMS.yaml [-p NAME:=VALUE ...]
+
+Loop-closure candidates for SLAM from RGB-D place recognition (dad_ros).
+Parameters (name, default, description):
+"""
+
+
+def _print_help() -> None:
+    lines = [USAGE]
+    for spec in PARAMETERS:
+        rng = f' [{spec.low:g}, {spec.high:g}]' if spec.low is not None else ''
+        ro = ' (read-only)' if spec.read_only else ''
+        lines.append(f'  {spec.name} = {spec.default!r}{rng}{ro}\n      {spec.description}')
+    print('\n'.join(lines))
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Start the node, spin until SIGINT/SIGTERM, close the map; exit code 2 on a bad setup."""
+    argv = list(sys.argv if args is None else args)
+    user_args = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
+    if '-h' in user_args or '--help' in user_args:
+        _print_help()
+        return 0
+    rclpy.init(args=argv)
+    try:
+        node = VprNode()
+    except DadRosError as err:
+        print(f'vpr_node: error: {err}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    node.get_logger().info('stopped; map closed')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
