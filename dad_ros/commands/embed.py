@@ -1,0 +1,211 @@
+"""`dad_ros embed`: SALAD (teacher) or DAD (student) descriptors for image files."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dad_ros.errors import ConfigError, ImageFormatError
+
+if TYPE_CHECKING:
+    import numpy as np
+
+HELP = 'compute L2-normalised place descriptors for images (teacher, or student with depth)'
+DESCRIPTION = (
+    'Compute one descriptor per image and save them as a float32 N x D .npy array (row i for '
+    'IMAGE i, unit L2 norm). Without --dad the descriptors come from the SALAD teacher; with '
+    '--dad and one --depth file per image they come from the DAD student. Depth files are '
+    '16-bit PNG in millimetres (0 = invalid) or .npy float metres (NaN/inf/<=0 invalid). '
+    'Nothing is written unless every image succeeds.'
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's flags."""
+    parser.add_argument('images', nargs='+', metavar='IMAGE', type=Path,
+                        help='RGB image files (any format Pillow reads)')
+    parser.add_argument('--checkpoint', required=True, type=Path, metavar='SALAD.ckpt',
+                        help='SALAD weights in the official flat layout (dino_salad.ckpt or a '
+                        'file written by dad_ros)')
+    parser.add_argument('--dad', type=Path, metavar='DAD.pt', default=None,
+                        help='DAD checkpoint: embed with the depth-aware student')
+    parser.add_argument('--depth', nargs='+', type=Path, metavar='DEPTH', default=None,
+                        help='one depth file per image (needs --dad): 16-bit PNG millimetres '
+                        'or .npy metres')
+    parser.add_argument('--out', required=True, type=Path, metavar='OUT.npy',
+                        help='output .npy file (written atomically)')
+    parser.add_argument('--image-size', nargs='+', type=int, default=None, metavar='PX',
+                        help='network input size: one value for a square or HEIGHT WIDTH, '
+                        'multiples of 14 (default: the --dad checkpoint\'s, else 322)')
+    parser.add_argument('--resize', choices=('pil', 'tensor'), default=None,
+                        help="resize mode: 'pil' = SALAD eval (Pillow bilinear on uint8), "
+                        "'tensor' = WildCross eval (antialiased float resize) (default: the "
+                        "--dad checkpoint's, else pil)")
+    parser.add_argument('--max-depth', type=float, default=None, metavar='M',
+                        help="depth range in metres for 'metric' depth scaling (default: the "
+                        "--dad checkpoint's, else 60)")
+    parser.add_argument('--depth-norm', choices=('metric', 'relative'), default=None,
+                        help="depth scaling: 'metric' (clip to --max-depth) or 'relative' "
+                        "(per-image min-max) (default: the --dad checkpoint's, else metric)")
+    parser.add_argument('--batch-size', type=int, default=8, metavar='N',
+                        help='images per forward pass')
+    parser.add_argument('--device', choices=('cpu', 'cuda', 'auto'), default='auto',
+                        help='where to run the model (auto = cuda when available)')
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Decode an image file to uint8 [H, W, 3] RGB with Pillow, as SALAD's eval loader does."""
+    import numpy as np
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            image.load()
+            return np.asarray(image.convert('RGB'))
+    except FileNotFoundError:
+        msg = f'image {path} does not exist'
+        raise ImageFormatError(msg) from None
+    except (UnidentifiedImageError, OSError, ValueError) as err:
+        msg = f'cannot decode image {path}: {err}'
+        raise ImageFormatError(msg) from None
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """Read a depth file to float32 [H, W] metres, NaN where invalid."""
+    import cv2
+    import numpy as np
+
+    if not path.is_file():
+        msg = f'depth file {path} does not exist'
+        raise ImageFormatError(msg)
+    if path.suffix.lower() == '.npy':
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as err:
+            msg = f'cannot read depth array {path}: {err}'
+            raise ImageFormatError(msg) from None
+        if depth.dtype.kind != 'f' or depth.ndim != 2:
+            msg = f'depth array {path} must be 2-D float metres, got {depth.dtype} {depth.shape}'
+            raise ImageFormatError(msg)
+        return depth.astype(np.float32)
+    if path.suffix.lower() != '.png':
+        msg = f'depth file {path} must be a 16-bit .png (millimetres) or a .npy (metres)'
+        raise ImageFormatError(msg)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        msg = f'cannot decode depth PNG {path}'
+        raise ImageFormatError(msg)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        msg = f'depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} ' \
+              f'with shape {list(raw.shape)}'
+        raise ImageFormatError(msg)
+    depth = raw.astype(np.float32) / 1000.0
+    depth[raw == 0] = np.nan
+    return depth
+
+
+def resolve_device(name: str) -> Any:
+    """Map cpu|cuda|auto to a torch.device, refusing cuda where there is none."""
+    import torch
+
+    if name == 'auto':
+        name = 'cuda' if torch.cuda.is_available() else 'cpu'
+    if name == 'cuda' and not torch.cuda.is_available():
+        msg = 'device cuda was requested but no CUDA GPU is available'
+        raise ConfigError(msg)
+    return torch.device(name)
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    if args.depth is not None and args.dad is None:
+        msg = '--depth needs --dad (depth is only used by the DAD student)'
+        raise ConfigError(msg)
+    if args.dad is not None:
+        if args.depth is None:
+            msg = '--dad needs one --depth file per image'
+            raise ConfigError(msg)
+        if len(args.depth) != len(args.images):
+            msg = f'got {len(args.depth)} depth files for {len(args.images)} images'
+            raise ConfigError(msg)
+    if args.batch_size < 1:
+        msg = f'--batch-size must be at least 1, got {args.batch_size}'
+        raise ConfigError(msg)
+    if args.image_size is not None and len(args.image_size) > 2:
+        msg = f'--image-size takes one or two values, got {len(args.image_size)}'
+        raise ConfigError(msg)
+    if not args.out.parent.is_dir():
+        msg = f'output directory {args.out.parent} does not exist'
+        raise ConfigError(msg)
+    missing = [str(p) for p in [*args.images, *(args.depth or [])] if not p.is_file()]
+    if missing:
+        msg = f'input file(s) not found: {", ".join(missing[:5])}'
+        raise ImageFormatError(msg)
+
+
+def save_atomic(array: np.ndarray, path: Path) -> None:
+    """np.save into a temporary sibling, then rename over `path`."""
+    import numpy as np
+
+    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
+    try:
+        with open(tmp, 'wb') as handle:
+            np.save(handle, array)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,
+                preprocessor: Any, batch_size: int, device: Any) -> np.ndarray:
+    """Descriptors [N, D] float32 for image files (and depth files for the student)."""
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    rows = []
+    with tqdm(total=len(images), unit='img', desc='embed', disable=len(images) <= batch_size,
+              leave=False) as bar, torch.inference_mode():
+        for start in range(0, len(images), batch_size):
+            chunk = images[start:start + batch_size]
+            rgbs = [read_rgb(p) for p in chunk]
+            maps = None if depths is None else [read_depth(p)
+                                               for p in depths[start:start + batch_size]]
+            try:
+                rgb, depth = preprocessor.batch(rgbs, maps)
+            except ImageFormatError as err:
+                msg = f'{err} (batch starting at {chunk[0]})'
+                raise ImageFormatError(msg) from None
+            rgb = rgb.to(device)
+            desc = model(rgb, None if depth is None else depth.to(device))
+            rows.append(desc.float().cpu().numpy())
+            bar.update(len(chunk))
+    return np.concatenate(rows).astype(np.float32, copy=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Embed the images and write OUT.npy."""
+    _check_inputs(args)
+    from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
+
+    device = resolve_device(args.device)
+    model = load_salad(args.checkpoint, device=device)
+    base = Preprocessor()
+    if args.dad is not None:
+        base = preprocessor_from_config(load_dad(model, args.dad))
+    size = args.image_size if args.image_size is not None else base.image_size
+    preprocessor = Preprocessor(
+        image_size=size,
+        resize=args.resize or base.resize,
+        max_depth=args.max_depth if args.max_depth is not None else base.max_depth,
+        depth_norm=args.depth_norm or base.depth_norm,
+        patch_size=model.config.patch_size,
+        num_clusters=model.config.num_clusters,
+    )
+    desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device)
+    save_atomic(desc, args.out)
+    kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'
+    print(f'wrote {desc.shape[0]} x {desc.shape[1]} {kind} descriptors to {args.out}')
+    return 0
