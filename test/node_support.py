@@ -1,0 +1,133 @@
+"""Helpers shared by the node tests: isolated ROS graphs, tiny checkpoints, revisit frames."""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGE_SIZE = 126  # 9 x 9 patches of 14 px: more than the tiny model's 8 SALAD clusters
+_DOMAINS = itertools.count()
+
+
+def new_domain_id() -> int:
+    """A ROS_DOMAIN_ID no other test of this run uses (and unlikely to clash across runs)."""
+    return 20 + (os.getpid() * 7 + next(_DOMAINS)) % 180
+
+
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment for a child process on the test's own loopback-only ROS graph."""
+    env = dict(os.environ)
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               OMP_NUM_THREADS='1', PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
+    return env
+
+
+@contextlib.contextmanager
+def ros_context(domain_id: int | None = None) -> Iterator[Any]:
+    """An rclpy context of its own, on a private domain, shut down afterwards."""
+    import rclpy
+
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=new_domain_id() if domain_id is None else domain_id)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@contextlib.contextmanager
+def spinning(context: Any, *nodes: Any) -> Iterator[Any]:
+    """Spin nodes in a background MultiThreadedExecutor while the test body runs."""
+    from rclpy.executors import MultiThreadedExecutor
+
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    for node in nodes:
+        executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield executor
+    finally:
+        executor.shutdown(timeout_sec=5)
+        thread.join(timeout=5)
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.02) -> bool:
+    """Poll until `predicate()` is true or `timeout` seconds pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return predicate()
+
+
+def tiny_checkpoints(directory: Path, dad: bool = True) -> tuple[Path, Path | None]:
+    """Save a seeded tiny SALAD checkpoint (and a DAD checkpoint for it) in `directory`."""
+    import torch
+
+    from dad_ros.model import build_model, save_dad, save_salad
+
+    directory.mkdir(parents=True, exist_ok=True)
+    model = build_model('tiny', seed=0)
+    base = save_salad(model, directory / 'tiny_salad.ckpt')
+    if not dad:
+        return base, None
+    with torch.no_grad():
+        model.alpha.fill_(0.5)
+    config = {'preprocess': {'image_size': [IMAGE_SIZE, IMAGE_SIZE], 'resize': 'pil',
+                             'max_depth': 30.0, 'depth_norm': 'metric'}}
+    return base, save_dad(model, directory / 'dad.pt', config)
+
+
+def revisit_frames(n_new: int = 6, n_revisit: int = 3, size: tuple[int, int] = (96, 128),
+                   period: float = 1.0, seed: int = 0) -> list[Any]:
+    """Frames along a path of distinct places, then a revisit of the first places.
+
+    Each place has its own random texture and depth layout; the revisit shows the same place
+    with mild noise and a brightness change, so a working encoder scores it far above the
+    others. Poses advance 5 m per place; revisits repeat the poses of the places they show.
+    """
+    from dad_ros.data import Frame, Pose
+
+    rng = np.random.default_rng(seed)
+    h, w = size
+    places = []
+    for _ in range(n_new):
+        coarse = rng.integers(0, 256, size=(h // 16, w // 16, 3), dtype=np.uint8)
+        rgb = np.kron(coarse, np.ones((16, 16, 1), dtype=np.uint8))
+        depth = np.kron(rng.uniform(1.0, 20.0, size=(h // 16, w // 16)),
+                        np.ones((16, 16))).astype(np.float32)
+        places.append((rgb, depth))
+    frames = []
+    order = list(range(n_new)) + list(range(n_revisit))
+    for i, place in enumerate(order):
+        rgb, depth = places[place]
+        if i >= n_new:
+            noise = rng.integers(-6, 7, size=rgb.shape)
+            rgb = np.clip(rgb.astype(np.int16) * 0.95 + noise, 0, 255).astype(np.uint8)
+        pose = Pose(np.array([5.0 * place, 0.0, 0.0]), np.array([0.0, 0.0, 0.0, 1.0]))
+        frames.append(Frame(stamp=100.0 + period * i, rgb=rgb, depth=depth, pose=pose,
+                            frame_id='camera', index=i))
+    return frames
+
+
+def write_bag(path: Path, frames: list[Any], **kwargs: Any) -> Path:
+    """Write frames (RGB, depth, odometry) into a rosbag2 with the data layer's writer."""
+    from dad_ros.data import BagWriter
+
+    with BagWriter(path, **kwargs) as writer:
+        for frame in frames:
+            writer.write_frame(frame, depth_offset=0.002)
+    return path
