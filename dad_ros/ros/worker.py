@@ -85,7 +85,7 @@ class Worker(threading.Thread, Generic[T]):
         self._teardown = teardown
         self._on_error = on_error
         self._calls: deque[tuple[Callable[[], Any], Future[Any]]] = deque()
-        self._stop = threading.Event()
+        self._stopping = threading.Event()
         self._ready: Future[None] = Future()
         self.busy = False
 
@@ -97,7 +97,7 @@ class Worker(threading.Thread, Generic[T]):
     def call(self, fn: Callable[[], Any], timeout: float | None = None) -> Any:
         """Run `fn` on the worker thread between items and return its result (or raise)."""
         future: Future[Any] = Future()
-        if not self.is_alive() or self._stop.is_set():
+        if not self.is_alive() or self._stopping.is_set():
             raise RuntimeError('the worker thread is not running')
         self._calls.append((fn, future))
         self._buffer.wake()
@@ -105,7 +105,7 @@ class Worker(threading.Thread, Generic[T]):
 
     def stop(self, timeout: float | None = None) -> None:
         """Finish the item in progress, run `teardown` and join the thread."""
-        self._stop.set()
+        self._stopping.set()
         self._buffer.close()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout)
@@ -127,7 +127,7 @@ class Worker(threading.Thread, Generic[T]):
             return
         self._ready.set_result(None)
         try:
-            while not self._stop.is_set():
+            while not self._stopping.is_set():
                 self._run_calls()
                 item = self._buffer.get(timeout=0.1)
                 if item is None:

@@ -1,0 +1,96 @@
+"""Output message layouts: LIO-SAM's pair, the labelled candidate matrix, poses, markers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dad_ros.data import Pose
+
+pytestmark = pytest.mark.ros
+
+
+@dataclass
+class Cand:
+    query_stamp: float
+    match_stamp: float
+    score: float
+    query_id: int
+    match_id: int
+    match_session: int
+    rank: int
+
+
+def test_loop_closure_is_exactly_two_seconds_values() -> None:
+    from dad_ros.ros.messages import loop_closure_message
+
+    msg = loop_closure_message(1_700_000_123.456789, 1_700_000_001.25)
+    assert list(msg.data) == [1_700_000_123.456789, 1_700_000_001.25]
+    assert len(msg.layout.dim) == 0  # LIO-SAM ignores the layout; keep it empty
+
+
+def test_candidates_matrix_has_labelled_layout_and_round_trips() -> None:
+    from dad_ros.ros.messages import CANDIDATE_FIELDS, candidates_message, parse_candidates
+
+    cands = [Cand(10.5, 2.25, 0.91, 7, 3, 1, 1), Cand(10.5, 4.0, 0.85, 7, 5, 0, 2)]
+    msg = candidates_message(cands)
+    rows, cols = msg.layout.dim
+    assert (rows.label, rows.size, rows.stride) == ('candidates', 2, 2 * len(CANDIDATE_FIELDS))
+    assert cols.label.split(',') == list(CANDIDATE_FIELDS)
+    assert (cols.size, cols.stride) == (len(CANDIDATE_FIELDS), len(CANDIDATE_FIELDS))
+    assert msg.layout.data_offset == 0
+    parsed = parse_candidates(msg)
+    assert parsed[0] == {'query_stamp': 10.5, 'match_stamp': 2.25, 'score': 0.91,
+                         'query_id': 7, 'match_id': 3, 'match_session': 1, 'rank': 1}
+    assert parsed[1]['match_id'] == 5
+    empty = candidates_message([])
+    assert empty.layout.dim[0].size == 0 and len(empty.data) == 0
+
+
+@given(st.floats(0, 4e9, allow_nan=False))
+def test_stamp_round_trip_to_the_nanosecond(seconds) -> None:
+    from dad_ros.ros.messages import sec_to_stamp, stamp_to_sec
+
+    stamp = sec_to_stamp(seconds)
+    assert 0 <= stamp.nanosec < 1_000_000_000
+    assert abs(stamp_to_sec(stamp) - seconds) <= 1e-9 + abs(seconds) * 1e-15
+
+
+def test_pose_array_and_markers() -> None:
+    from visualization_msgs.msg import Marker
+
+    from dad_ros.ros.messages import candidate_poses_message, markers_message
+
+    poses = [Pose(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 0.0, 1.0])),
+             Pose(np.array([4.0, 5.0, 6.0]), np.array([0.0, 0.0, 1.0, 0.0]))]
+    msg = candidate_poses_message(12.5, 'odom', poses)
+    assert msg.header.frame_id == 'odom'
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 500_000_000)
+    assert [p.position.y for p in msg.poses] == [2.0, 5.0]
+    assert msg.poses[1].orientation.z == 1.0
+    markers = markers_message(12.5, 'odom', 4, np.array([0.0, 0.0, 0.0]),
+                              [(poses[0].position, 0.9), (poses[1].position, 0.7)])
+    lines, text = markers.markers
+    assert lines.type == Marker.LINE_LIST and lines.id == 4 and len(lines.points) == 4
+    assert (lines.points[1].x, lines.points[3].z) == (1.0, 6.0)
+    assert len(lines.colors) == 4
+    assert text.type == Marker.TEXT_VIEW_FACING and text.text == '0.90'
+
+
+def test_diagnostics_message() -> None:
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from dad_ros.ros.messages import diagnostics_message
+
+    msg = diagnostics_message(Time(sec=3), 'vpr_node: place recognition', DiagnosticStatus.WARN,
+                              'drops', {'map_size': 12, 'latency_ms': 1.23456,
+                                        'last_score': float('nan')})
+    status = msg.status[0]
+    assert status.level == DiagnosticStatus.WARN and status.message == 'drops'
+    assert {kv.key: kv.value for kv in status.values} == {
+        'map_size': '12', 'latency_ms': '1.235', 'last_score': 'nan'}
