@@ -1,0 +1,62 @@
+"""The data layer: frames from live messages, bags, WildCross folders and a synthetic forest.
+
+ROS-free: everything works on message fields. Light names are imported here; the readers and
+the forest load on first use so `import dad_ros.data` stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from dad_ros.data.frame import Frame, Pose
+from dad_ros.data.images import (
+    depth_to_image,
+    fill_image,
+    image_to_depth,
+    image_to_rgb,
+    rgb_to_image,
+)
+from dad_ros.data.stream import FrameStream, ReadStats
+from dad_ros.data.sync import ApproximateTimeSynchronizer
+
+_LAZY = {
+    'open_frames': 'dad_ros.data.source',
+    'read_bag': 'dad_ros.data.bag',
+    'BagReader': 'dad_ros.data.bag',
+    'read_sequence': 'dad_ros.data.sequence',
+    'write_sequence': 'dad_ros.data.sequence',
+    'SequenceReader': 'dad_ros.data.sequence',
+    'BagWriter': 'dad_ros.data.bagwrite',
+    'Forest': 'dad_ros.data.synth',
+    'generate_traversal': 'dad_ros.data.synth',
+}
+
+__all__ = [
+    'ApproximateTimeSynchronizer',
+    'BagReader',
+    'BagWriter',
+    'Forest',
+    'Frame',
+    'FrameStream',
+    'Pose',
+    'ReadStats',
+    'SequenceReader',
+    'depth_to_image',
+    'fill_image',
+    'generate_traversal',
+    'image_to_depth',
+    'image_to_rgb',
+    'open_frames',
+    'read_bag',
+    'read_sequence',
+    'rgb_to_image',
+    'write_sequence',
+]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+    return getattr(importlib.import_module(module), name)

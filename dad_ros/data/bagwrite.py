@@ -1,0 +1,223 @@
+"""Write frames into real bags with rosbags' Writer: rosbag2 (sqlite3, mcap) or ROS 1.
+
+The synthetic forest, the tests and tools that need a bag use this; messages are built with
+rosbags' typestore classes (no ROS install needed) and serialised for the chosen format.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from dad_ros.data import images
+from dad_ros.data.frame import Frame, Pose, split_stamp
+from dad_ros.errors import BagDataError, ConfigError
+
+STORAGES = ('sqlite3', 'mcap', 'ros1')
+RGB_ENCODINGS = ('rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8', 'jpeg', 'png')
+DEPTH_ENCODINGS = ('32FC1', '16UC1', 'compressedDepth', 'compressedDepth32')
+POSE_MSG_TYPES = {
+    'odometry': 'nav_msgs/msg/Odometry',
+    'pose': 'geometry_msgs/msg/PoseStamped',
+    'pose_cov': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+}
+
+
+@functools.lru_cache(maxsize=2)
+def typestore(ros1: bool = False) -> Any:
+    """Return the rosbags typestore for ROS 2 Jazzy (or ROS 1 Noetic for .bag files)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_JAZZY)
+
+
+class MessageFactory:
+    """Builds rosbags message objects of one typestore from plain values."""
+
+    def __init__(self, store: Any) -> None:
+        self.store = store
+        self.types = store.types
+        self._ros1 = 'seq' in self.types['std_msgs/msg/Header'].__dataclass_fields__
+
+    def header(self, stamp: float, frame_id: str) -> Any:
+        """std_msgs/Header at `stamp` seconds."""
+        sec, nanosec = split_stamp(stamp)
+        time = self.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
+        if self._ros1:
+            return self.types['std_msgs/msg/Header'](seq=0, stamp=time, frame_id=frame_id)
+        return self.types['std_msgs/msg/Header'](stamp=time, frame_id=frame_id)
+
+    def image(self, fields: dict[str, Any], stamp: float, frame_id: str) -> Any:
+        """sensor_msgs/Image (fields from images.image_fields)."""
+        return self.types['sensor_msgs/msg/Image'](header=self.header(stamp, frame_id), **fields)
+
+    def compressed(self, fields: dict[str, Any], stamp: float, frame_id: str) -> Any:
+        """sensor_msgs/CompressedImage (fields from images.compressed*_fields)."""
+        cls = self.types['sensor_msgs/msg/CompressedImage']
+        return cls(header=self.header(stamp, frame_id), **fields)
+
+    def _pose(self, pose: Pose) -> Any:
+        t = self.types
+        p, q = pose.position, pose.orientation
+        return t['geometry_msgs/msg/Pose'](
+            position=t['geometry_msgs/msg/Point'](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=t['geometry_msgs/msg/Quaternion'](
+                x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+        )
+
+    def pose_message(self, kind: str, pose: Pose, stamp: float, frame_id: str,
+                     child_frame_id: str = 'base_link') -> Any:
+        """Build an Odometry, PoseStamped or PoseWithCovarianceStamped message."""
+        t = self.types
+        header = self.header(stamp, frame_id)
+        if kind == 'pose':
+            return t['geometry_msgs/msg/PoseStamped'](header=header, pose=self._pose(pose))
+        with_cov = t['geometry_msgs/msg/PoseWithCovariance'](
+            pose=self._pose(pose), covariance=np.zeros(36, dtype=np.float64))
+        if kind == 'pose_cov':
+            return t['geometry_msgs/msg/PoseWithCovarianceStamped'](header=header, pose=with_cov)
+        vec = t['geometry_msgs/msg/Vector3']
+        twist = t['geometry_msgs/msg/TwistWithCovariance'](
+            twist=t['geometry_msgs/msg/Twist'](linear=vec(x=0.0, y=0.0, z=0.0),
+                                               angular=vec(x=0.0, y=0.0, z=0.0)),
+            covariance=np.zeros(36, dtype=np.float64))
+        return t['nav_msgs/msg/Odometry'](header=header, child_frame_id=child_frame_id,
+                                          pose=with_cov, twist=twist)
+
+
+class BagWriter:
+    """Write RGB, depth and pose messages to a new bag.
+
+    Args:
+        path: bag directory (rosbag2) or `.bag` file (ros1); must not exist yet.
+        storage: 'sqlite3', 'mcap' or 'ros1'.
+        rgb_topic, depth_topic, pose_topic: topic names (depth/pose may be None to omit).
+        rgb_encoding: an Image colour encoding, or 'jpeg'/'png' for CompressedImage.
+        depth_encoding: '32FC1' or '16UC1' Image, or 'compressedDepth' (16UC1 png) /
+            'compressedDepth32' (quantised 32FC1 png) CompressedImage.
+        pose_type: 'odometry', 'pose' or 'pose_cov'.
+        world_frame: header frame of the poses.
+
+    """
+
+    def __init__(self, path: str | Path, *, storage: str = 'sqlite3',
+                 rgb_topic: str = '/camera/color/image_raw',
+                 depth_topic: str | None = '/camera/depth/image_raw',
+                 pose_topic: str | None = '/odom', rgb_encoding: str = 'rgb8',
+                 depth_encoding: str = '32FC1', pose_type: str = 'odometry',
+                 world_frame: str = 'world', child_frame: str = 'base_link') -> None:
+        if storage not in STORAGES:
+            raise ConfigError(f'unknown bag storage {storage!r} (choose from {STORAGES})')
+        if rgb_encoding not in RGB_ENCODINGS:
+            raise ConfigError(f'unknown RGB encoding {rgb_encoding!r} ({RGB_ENCODINGS})')
+        if depth_encoding not in DEPTH_ENCODINGS:
+            raise ConfigError(f'unknown depth encoding {depth_encoding!r} ({DEPTH_ENCODINGS})')
+        if pose_type not in POSE_MSG_TYPES:
+            raise ConfigError(f'unknown pose type {pose_type!r} ({tuple(POSE_MSG_TYPES)})')
+        self.path = Path(path)
+        if self.path.exists():
+            raise BagDataError(f'{self.path} exists already; bags are never overwritten')
+        self.storage = storage
+        self.rgb_encoding = rgb_encoding
+        self.depth_encoding = depth_encoding
+        self.pose_type = pose_type
+        self.world_frame = world_frame
+        self.child_frame = child_frame
+        self.topics = {'rgb': rgb_topic, 'depth': depth_topic, 'pose': pose_topic}
+        self.factory = MessageFactory(typestore(ros1=storage == 'ros1'))
+        self.counts = {'rgb': 0, 'depth': 0, 'pose': 0}
+        self._writer: Any = None
+        self._conns: dict[str, Any] = {}
+
+    def __enter__(self) -> BagWriter:
+        self.open()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Create the bag and its connections."""
+        if self.storage == 'ros1':
+            from rosbags.rosbag1 import Writer as Ros1Writer
+
+            self._writer = Ros1Writer(self.path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+
+            plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
+            self._writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self._writer.open()
+        compressed = self.rgb_encoding in ('jpeg', 'png')
+        self._add('rgb', 'sensor_msgs/msg/CompressedImage' if compressed
+                  else 'sensor_msgs/msg/Image')
+        if self.topics['depth']:
+            self._add('depth', 'sensor_msgs/msg/CompressedImage'
+                      if self.depth_encoding.startswith('compressed') else 'sensor_msgs/msg/Image')
+        if self.topics['pose']:
+            self._add('pose', POSE_MSG_TYPES[self.pose_type])
+
+    def _add(self, key: str, msgtype: str) -> None:
+        self._conns[key] = self._writer.add_connection(self.topics[key], msgtype,
+                                                       typestore=self.factory.store)
+
+    def close(self) -> None:
+        """Finish the bag (writes metadata / index)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def _write(self, key: str, msg: Any, stamp: float) -> None:
+        conn = self._conns[key]
+        store = self.factory.store
+        if self.storage == 'ros1':
+            raw = store.serialize_ros1(msg, conn.msgtype)
+        else:
+            raw = store.serialize_cdr(msg, conn.msgtype)
+        sec, nanosec = split_stamp(stamp)
+        self._writer.write(conn, sec * 1_000_000_000 + nanosec, raw)
+        self.counts[key] += 1
+
+    def write_rgb(self, stamp: float, rgb: np.ndarray, frame_id: str = '') -> None:
+        """One colour message at `stamp` (also used as the bag receive time)."""
+        if self.rgb_encoding in ('jpeg', 'png'):
+            fields = images.compressed_fields(rgb, self.rgb_encoding)
+            msg = self.factory.compressed(fields, stamp, frame_id)
+        else:
+            fields = images.image_fields(images.rgb_to_pixels(rgb, self.rgb_encoding),
+                                         self.rgb_encoding)
+            msg = self.factory.image(fields, stamp, frame_id)
+        self._write('rgb', msg, stamp)
+
+    def write_depth(self, stamp: float, depth: np.ndarray, frame_id: str = '') -> None:
+        """One depth message (metres in, NaN invalid)."""
+        if self.depth_encoding == 'compressedDepth':
+            fields = images.compressed_depth_fields(depth, '16UC1')
+            msg = self.factory.compressed(fields, stamp, frame_id)
+        elif self.depth_encoding == 'compressedDepth32':
+            fields = images.compressed_depth_fields(depth, '32FC1')
+            msg = self.factory.compressed(fields, stamp, frame_id)
+        else:
+            fields = images.image_fields(images.depth_to_pixels(depth, self.depth_encoding),
+                                         self.depth_encoding)
+            msg = self.factory.image(fields, stamp, frame_id)
+        self._write('depth', msg, stamp)
+
+    def write_pose(self, stamp: float, pose: Pose) -> None:
+        """One pose message in the world frame."""
+        msg = self.factory.pose_message(self.pose_type, pose, stamp, self.world_frame,
+                                        self.child_frame)
+        self._write('pose', msg, stamp)
+
+    def write_frame(self, frame: Frame, depth_offset: float = 0.0) -> None:
+        """RGB, depth (stamped `depth_offset` s later) and, if present, the pose of a frame."""
+        self.write_rgb(frame.stamp, frame.rgb, frame.frame_id)
+        if frame.depth is not None and self.topics['depth']:
+            self.write_depth(frame.stamp + depth_offset, frame.depth, frame.frame_id)
+        if frame.pose is not None and self.topics['pose']:
+            self.write_pose(frame.stamp, frame.pose)

@@ -1,0 +1,474 @@
+"""sensor_msgs Image / CompressedImage <-> numpy, in both directions, without cv_bridge.
+
+Only message *fields* are read or written, so rosbags' dataclasses and rclpy messages go
+through the same code. Conventions (REP 118, image_transport):
+
+- colour comes out as uint8 [H, W, 3] RGB;
+- depth comes out as float32 [H, W] metres, NaN where there is no measurement
+  (16UC1/mono16 are millimetres with 0 = invalid; 32FC1 is metres, NaN/inf/<=0 invalid);
+- a message with a `format` field and no `encoding` field is a CompressedImage: jpeg/png in
+  image_transport's `"<enc>; jpeg compressed bgr8"` form or bare `jpeg`/`png`, and
+  `"<enc>; compressedDepth png"` (12-byte `<iff` header + PNG) for depth.
+"""
+
+from __future__ import annotations
+
+import array
+import struct
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dad_ros.errors import ImageFormatError
+
+#: encoding -> (little-endian numpy dtype, channels)
+ENCODINGS: dict[str, tuple[str, int]] = {
+    'rgb8': ('<u1', 3),
+    'bgr8': ('<u1', 3),
+    'rgba8': ('<u1', 4),
+    'bgra8': ('<u1', 4),
+    'mono8': ('<u1', 1),
+    'mono16': ('<u2', 1),
+    '8UC1': ('<u1', 1),
+    '8UC3': ('<u1', 3),
+    '16UC1': ('<u2', 1),
+    '32FC1': ('<f4', 1),
+}
+COLOR_ENCODINGS = ('rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8', 'mono16', '8UC1', '8UC3')
+DEPTH_ENCODINGS = ('16UC1', '32FC1', 'mono16')
+
+#: compressedDepth header: int32 format (0 = inverse depth), float32 quantisation A, B.
+DEPTH_HEADER = struct.Struct('<iff')
+#: image_transport compressedDepth defaults.
+DEPTH_MAX = 10.0
+DEPTH_QUANTIZATION = 100.0
+#: Largest depth a 16-bit millimetre image can hold.
+MAX_MM_DEPTH = 65.535
+
+Fields = dict[str, Any]
+
+
+def _where(topic: str | None) -> str:
+    return f' on topic {topic}' if topic else ''
+
+
+def _canonical(encoding: str) -> str | None:
+    if encoding in ENCODINGS:
+        return encoding
+    upper = encoding.upper()  # '16uc1' and friends
+    if upper in ENCODINGS:
+        return upper
+    lower = encoding.lower()
+    if lower in ENCODINGS:
+        return lower
+    return None
+
+
+def _buffer(data: Any) -> np.ndarray:
+    """View as flat uint8 the a message's data field (numpy, bytes, array.array or list)."""
+    if isinstance(data, np.ndarray):
+        return data.reshape(-1).view(np.uint8) if data.dtype != np.uint8 else data.reshape(-1)
+    try:
+        return np.frombuffer(data, dtype=np.uint8)
+    except TypeError:
+        return np.asarray(data, dtype=np.uint8).reshape(-1)
+
+
+def is_compressed(msg: Any) -> bool:
+    """Whether a message is a CompressedImage (decided by its fields, not its class)."""
+    return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
+
+
+def image_to_array(msg: Any, topic: str | None = None) -> np.ndarray:
+    """Pixels of a sensor_msgs/Image in its own encoding's layout, native byte order.
+
+    Row padding (`step`) and `is_bigendian` are honoured; the result is a fresh contiguous array
+    ([H, W] for one channel, [H, W, C] otherwise) that does not alias the message buffer.
+
+    Raises:
+        ImageFormatError: unsupported encoding, or sizes that disagree with the data length.
+
+    """
+    raw_encoding = str(msg.encoding)
+    encoding = _canonical(raw_encoding)
+    if encoding is None:
+        msg_ = (f'unsupported image encoding {raw_encoding!r}{_where(topic)} '
+                f'(supported: {", ".join(ENCODINGS)})')
+        raise ImageFormatError(msg_)
+    dtype_str, channels = ENCODINGS[encoding]
+    dtype = np.dtype(dtype_str)
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    buf = _buffer(msg.data)
+    row_bytes = width * channels * dtype.itemsize
+    shape = f'{width}x{height} {raw_encoding} (step {step}, {buf.size} data bytes){_where(topic)}'
+    if height <= 0 or width <= 0:
+        raise ImageFormatError(f'empty image: {shape}')
+    if step < row_bytes:
+        msg_ = f'image step {step} is shorter than a row of {row_bytes} bytes: {shape}'
+        raise ImageFormatError(msg_)
+    if buf.size != step * height:
+        msg_ = f'image data has {buf.size} bytes, expected step*height = {step * height}: {shape}'
+        raise ImageFormatError(msg_)
+    rows = buf.reshape(height, step)[:, :row_bytes]
+    if bool(msg.is_bigendian) and dtype.itemsize > 1:
+        dtype = dtype.newbyteorder('>')
+    pixels = np.ascontiguousarray(rows).view(dtype).astype(dtype.newbyteorder('='), copy=True)
+    if channels == 1:
+        return pixels.reshape(height, width)
+    return pixels.reshape(height, width, channels)
+
+
+def _parse_format(fmt: str) -> tuple[str, str, bool]:
+    """(original encoding or '', codec, is compressedDepth) from a CompressedImage format."""
+    text = fmt.strip()
+    original = text.split(';', 1)[0].strip() if ';' in text else ''
+    lower = text.lower()
+    depth = 'compresseddepth' in lower
+    if 'rvl' in lower:
+        codec = 'rvl'
+    elif 'png' in lower:
+        codec = 'png'
+    elif 'jpeg' in lower or 'jpg' in lower:
+        codec = 'jpeg'
+    else:  # image_transport treats an empty or unknown format as its default codec
+        codec = 'png' if depth else 'jpeg'
+    return original, codec, depth
+
+
+def _imdecode(payload: np.ndarray, what: str) -> np.ndarray:
+    import cv2
+
+    if payload.size == 0:
+        raise ImageFormatError(f'empty compressed payload: {what}')
+    image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageFormatError(f'could not decode compressed image: {what}')
+    return image
+
+
+def _gray_to_rgb(gray: np.ndarray) -> np.ndarray:
+    if gray.dtype == np.uint16:
+        gray = (gray >> 8).astype(np.uint8)
+    return np.repeat(gray[:, :, None], 3, axis=2)
+
+
+def image_to_rgb(msg: Any, topic: str | None = None) -> np.ndarray:
+    """uint8 [H, W, 3] RGB from an Image or CompressedImage message.
+
+    Raises:
+        ImageFormatError: a depth encoding, an unsupported encoding, or undecodable data.
+
+    """
+    if is_compressed(msg):
+        fmt = str(msg.format)
+        original, codec, depth = _parse_format(fmt)
+        what = f'format {fmt!r}{_where(topic)}'
+        if depth:
+            raise ImageFormatError(f'expected a colour image, got compressedDepth: {what}')
+        image = _imdecode(_buffer(msg.data), what)
+        if image.ndim == 2:
+            return _gray_to_rgb(image)
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)
+        # OpenCV decodes to BGR(A); image_transport encodes colour as bgr8 whatever the source.
+        return np.ascontiguousarray(image[:, :, 2::-1])
+    pixels = image_to_array(msg, topic)
+    encoding = _canonical(str(msg.encoding))
+    if encoding == 'rgb8':
+        return pixels
+    if encoding in ('bgr8', '8UC3'):
+        return np.ascontiguousarray(pixels[:, :, ::-1])
+    if encoding == 'rgba8':
+        return np.ascontiguousarray(pixels[:, :, :3])
+    if encoding == 'bgra8':
+        return np.ascontiguousarray(pixels[:, :, 2::-1])
+    if encoding in ('mono8', '8UC1', 'mono16'):
+        return _gray_to_rgb(pixels)
+    msg_ = (f'expected a colour image, got depth encoding {msg.encoding!r} '
+            f'({msg.width}x{msg.height}){_where(topic)}')
+    raise ImageFormatError(msg_)
+
+
+def _mm_to_metres(mm: np.ndarray) -> np.ndarray:
+    depth = mm.astype(np.float32) / np.float32(1000.0)
+    depth[mm == 0] = np.nan
+    return depth
+
+
+def _clean_metres(depth: np.ndarray) -> np.ndarray:
+    depth = depth.astype(np.float32, copy=True)
+    with np.errstate(invalid='ignore'):
+        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    return depth
+
+
+def image_to_depth(msg: Any, topic: str | None = None) -> np.ndarray:
+    """float32 [H, W] metres, NaN invalid, from a depth Image or compressed depth message.
+
+    Raises:
+        ImageFormatError: a colour encoding, an unsupported encoding, or undecodable data.
+
+    """
+    if is_compressed(msg):
+        return _compressed_to_depth(msg, topic)
+    encoding = _canonical(str(msg.encoding))
+    pixels = image_to_array(msg, topic)
+    if encoding in ('16UC1', 'mono16'):
+        return _mm_to_metres(pixels)
+    if encoding == '32FC1':
+        return _clean_metres(pixels)
+    msg_ = (f'expected a depth image (16UC1 mm or 32FC1 m), got {msg.encoding!r} '
+            f'({msg.width}x{msg.height}){_where(topic)}')
+    raise ImageFormatError(msg_)
+
+
+def _compressed_to_depth(msg: Any, topic: str | None) -> np.ndarray:
+    fmt = str(msg.format)
+    original, codec, depth = _parse_format(fmt)
+    what = f'format {fmt!r}{_where(topic)}'
+    buf = _buffer(msg.data)
+    if not depth:
+        image = _imdecode(buf, what)
+        if image.ndim != 2 or image.dtype != np.uint16:
+            raise ImageFormatError(f'compressed depth must be a 16-bit one-channel PNG: {what}')
+        return _mm_to_metres(image)
+    if codec == 'rvl':
+        raise ImageFormatError(f'compressedDepth rvl is not supported, use png: {what}')
+    if buf.size < DEPTH_HEADER.size:
+        msg_ = f'compressedDepth data of {buf.size} bytes is shorter than its header: {what}'
+        raise ImageFormatError(msg_)
+    _, quant_a, quant_b = DEPTH_HEADER.unpack(buf[:DEPTH_HEADER.size].tobytes())
+    image = _imdecode(buf[DEPTH_HEADER.size:], what)
+    if image.ndim != 2 or image.dtype != np.uint16:
+        raise ImageFormatError(f'compressedDepth payload is not a 16-bit one-channel PNG: {what}')
+    encoding = _canonical(original) if original else '16UC1'
+    if encoding in ('16UC1', 'mono16'):
+        return _mm_to_metres(image)
+    if encoding == '32FC1':
+        q = image.astype(np.float32)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            metres = np.float32(quant_a) / (q - np.float32(quant_b))
+        metres[image == 0] = np.nan
+        return _clean_metres(metres)
+    raise ImageFormatError(f'compressedDepth of unsupported encoding {original!r}: {what}')
+
+
+# ----------------------------------------------------------------------------- numpy -> message
+
+
+def _check_array(array_: np.ndarray, encoding: str) -> tuple[np.dtype, int]:
+    dtype_str, channels = ENCODINGS[encoding]
+    dtype = np.dtype(dtype_str).newbyteorder('=')
+    expected = (2,) if channels == 1 else (3,)
+    if array_.ndim not in expected or (channels > 1 and array_.shape[2] != channels):
+        shape = 'HxW' if channels == 1 else f'HxWx{channels}'
+        msg = f'{encoding} needs a {shape} array, got shape {array_.shape}'
+        raise ImageFormatError(msg)
+    if array_.dtype != dtype:
+        msg = f'{encoding} needs dtype {dtype.name}, got {array_.dtype.name}'
+        raise ImageFormatError(msg)
+    return dtype, channels
+
+
+def image_fields(pixels: np.ndarray, encoding: str, *, big_endian: bool | None = None,
+                 step: int | None = None) -> Fields:
+    """sensor_msgs/Image fields (no header) for pixels already in `encoding`'s layout.
+
+    Args:
+        pixels: [H, W] or [H, W, C] array with the encoding's dtype.
+        encoding: one of ENCODINGS.
+        big_endian: byte order of `data` (default: this machine's, as cv_bridge does).
+        step: row length in bytes, >= W*C*itemsize; extra bytes are zero padding.
+
+    Returns:
+        height, width, encoding, is_bigendian, step, data (uint8 numpy array).
+
+    """
+    canonical = _canonical(encoding)
+    if canonical is None:
+        raise ImageFormatError(f'unsupported image encoding {encoding!r}')
+    dtype, channels = _check_array(pixels, canonical)
+    height, width = pixels.shape[:2]
+    if big_endian is None:
+        big_endian = sys.byteorder == 'big'
+    ordered = pixels.astype(dtype.newbyteorder('>' if big_endian else '<'), copy=False)
+    rows = np.ascontiguousarray(ordered).view(np.uint8).reshape(height, -1)
+    row_bytes = rows.shape[1]
+    if step is None:
+        step = row_bytes
+    if step < row_bytes:
+        raise ImageFormatError(f'step {step} is shorter than a {row_bytes}-byte row')
+    if step > row_bytes:
+        padded = np.zeros((height, step), dtype=np.uint8)
+        padded[:, :row_bytes] = rows
+        rows = padded
+    return {
+        'height': int(height),
+        'width': int(width),
+        'encoding': canonical,
+        'is_bigendian': int(bool(big_endian)),
+        'step': int(step),
+        'data': rows.reshape(-1),
+    }
+
+
+def rgb_to_pixels(rgb: np.ndarray, encoding: str = 'rgb8') -> np.ndarray:
+    """Convert uint8 [H, W, 3] RGB to the pixel layout of a colour encoding."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        msg = f'RGB input must be a uint8 HxWx3 array, got {rgb.dtype.name} {rgb.shape}'
+        raise ImageFormatError(msg)
+    canonical = _canonical(encoding)
+    if canonical == 'rgb8':
+        return rgb
+    if canonical in ('bgr8', '8UC3'):
+        return np.ascontiguousarray(rgb[:, :, ::-1])
+    alpha = np.full(rgb.shape[:2] + (1,), 255, dtype=np.uint8)
+    if canonical == 'rgba8':
+        return np.concatenate([rgb, alpha], axis=2)
+    if canonical == 'bgra8':
+        return np.concatenate([rgb[:, :, ::-1], alpha], axis=2)
+    if canonical in ('mono8', '8UC1', 'mono16'):
+        import cv2
+
+        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+        return gray.astype(np.uint16) * 257 if canonical == 'mono16' else gray
+    raise ImageFormatError(f'{encoding!r} is not a colour encoding ({", ".join(COLOR_ENCODINGS)})')
+
+
+def metres_to_mm(depth: np.ndarray) -> np.ndarray:
+    """uint16 millimetres from float metres: NaN, <= 0 and beyond 65.535 m become 0 (invalid)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    with np.errstate(invalid='ignore'):
+        valid = np.isfinite(depth) & (depth > 0) & (depth <= MAX_MM_DEPTH)
+    mm = np.zeros(depth.shape, dtype=np.uint16)
+    mm[valid] = np.rint(depth[valid] * 1000.0).astype(np.uint16)
+    return mm
+
+
+def depth_to_pixels(depth: np.ndarray, encoding: str = '32FC1') -> np.ndarray:
+    """Convert float32 metres (NaN invalid) to the pixel layout of a depth encoding."""
+    if depth.ndim != 2:
+        raise ImageFormatError(f'depth input must be an HxW array, got shape {depth.shape}')
+    canonical = _canonical(encoding)
+    if canonical == '32FC1':
+        return _clean_metres(depth)
+    if canonical in ('16UC1', 'mono16'):
+        return metres_to_mm(depth)
+    raise ImageFormatError(f'{encoding!r} is not a depth encoding ({", ".join(DEPTH_ENCODINGS)})')
+
+
+def _finish(fields: Fields, factory: Callable[..., Any] | None, header: Any) -> Any:
+    if factory is None:
+        if header is not None:
+            fields['header'] = header
+        return fields
+    return factory(header=header, **fields)
+
+
+def rgb_to_image(rgb: np.ndarray, encoding: str = 'rgb8', *,
+                 factory: Callable[..., Any] | None = None, header: Any = None,
+                 big_endian: bool | None = None, step: int | None = None) -> Any:
+    """Build an Image message (via `factory`, e.g. a rosbags class) or field dict from RGB."""
+    fields = image_fields(rgb_to_pixels(rgb, encoding), encoding, big_endian=big_endian,
+                          step=step)
+    return _finish(fields, factory, header)
+
+
+def depth_to_image(depth: np.ndarray, encoding: str = '32FC1', *,
+                   factory: Callable[..., Any] | None = None, header: Any = None,
+                   big_endian: bool | None = None, step: int | None = None) -> Any:
+    """Build an Image message (via `factory`) or field dict from metres, NaN invalid."""
+    fields = image_fields(depth_to_pixels(depth, encoding), encoding, big_endian=big_endian,
+                          step=step)
+    return _finish(fields, factory, header)
+
+
+def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90,
+                      encoding: str = 'rgb8') -> Fields:
+    """CompressedImage fields (format, data) the way image_transport's `compressed` writes them.
+
+    Colour is encoded as bgr8 (OpenCV order) whatever `encoding` names; the format string
+    records the original encoding so subscribers know to convert back.
+    """
+    import cv2
+
+    codec = codec.lower()
+    if codec not in ('jpeg', 'png'):
+        raise ImageFormatError(f'unsupported compression codec {codec!r} (jpeg, png)')
+    if rgb.ndim == 2 and rgb.dtype == np.uint8:
+        image, pixfmt, encoding = rgb, 'mono8', 'mono8'
+    else:
+        image, pixfmt = rgb_to_pixels(rgb, 'bgr8'), 'bgr8'
+    if codec == 'jpeg':
+        ok, payload = cv2.imencode('.jpg', image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    else:
+        ok, payload = cv2.imencode('.png', image)
+    if not ok:
+        raise ImageFormatError(f'OpenCV could not encode a {image.shape} image as {codec}')
+    return {'format': f'{encoding}; {codec} compressed {pixfmt}', 'data': payload.reshape(-1)}
+
+
+def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
+                            depth_max: float = DEPTH_MAX,
+                            quantization: float = DEPTH_QUANTIZATION,
+                            png_level: int = 3) -> Fields:
+    """CompressedImage fields in image_transport's `compressedDepth png` form.
+
+    16UC1 stores millimetres (depths beyond `depth_max` are dropped, as the publisher does);
+    32FC1 stores inverse depth q = A/d + B with A = z0(z0+1), B = 1 - A/depth_max, q = 0 for
+    invalid or out-of-range depth. q is clipped to 65535 (very close depths).
+    """
+    import cv2
+
+    canonical = _canonical(encoding)
+    if depth.ndim != 2:
+        raise ImageFormatError(f'depth input must be an HxW array, got shape {depth.shape}')
+    depth = _clean_metres(depth)
+    if canonical in ('16UC1', 'mono16'):
+        mm = metres_to_mm(depth)
+        mm[mm > depth_max * 1000.0] = 0
+        image, quant_a, quant_b = mm, 0.0, 0.0
+    elif canonical == '32FC1':
+        quant_a = quantization * (quantization + 1.0)
+        quant_b = 1.0 - quant_a / depth_max
+        with np.errstate(invalid='ignore', divide='ignore'):
+            valid = np.isfinite(depth) & (depth < depth_max)
+            q = np.where(valid, quant_a / depth + quant_b, 0.0)
+        image = np.clip(q, 0, 65535).astype(np.uint16)
+    else:
+        raise ImageFormatError(f'compressedDepth needs 16UC1 or 32FC1, got {encoding!r}')
+    ok, payload = cv2.imencode('.png', image, [cv2.IMWRITE_PNG_COMPRESSION, int(png_level)])
+    if not ok:
+        raise ImageFormatError(f'OpenCV could not encode a {image.shape} depth PNG')
+    header = DEPTH_HEADER.pack(0, quant_a, quant_b)
+    data = np.concatenate([np.frombuffer(header, dtype=np.uint8), payload.reshape(-1)])
+    return {'format': f'{canonical}; compressedDepth png', 'data': data}
+
+
+def _set_data(msg: Any, data: np.ndarray) -> None:
+    if isinstance(getattr(msg, 'data', None), np.ndarray):
+        msg.data = np.ascontiguousarray(data, dtype=np.uint8)
+    else:  # rclpy messages keep uint8[] as array.array('B'); bytes go in without a slow check
+        msg.data = array.array('B', np.ascontiguousarray(data, dtype=np.uint8).tobytes())
+
+
+def fill_image(msg: Any, pixels: np.ndarray, encoding: str, **kwargs: Any) -> Any:
+    """Set the image fields of any Image-like message object in place and return it.
+
+    `pixels` is in the encoding's layout (see image_fields); the header is left alone. Works for
+    rclpy messages (data becomes array.array('B')) and rosbags dataclasses (numpy data).
+    """
+    fields = image_fields(pixels, encoding, **kwargs)
+    for name in ('height', 'width', 'encoding', 'is_bigendian', 'step'):
+        setattr(msg, name, fields[name])
+    _set_data(msg, fields['data'])
+    return msg
+
+
+def fill_compressed(msg: Any, fields: Fields) -> Any:
+    """Set `format` and `data` of any CompressedImage-like message from *_fields output."""
+    msg.format = fields['format']
+    _set_data(msg, fields['data'])
+    return msg

@@ -1,0 +1,186 @@
+"""The approximate time synchroniser: properties over jitter, drops, duplicates, reordering."""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dad_ros.data.sync import ApproximateTimeSynchronizer
+
+
+def stamped(t: float, tag: str = '') -> SimpleNamespace:
+    ns = round(t * 1e9)
+    stamp = SimpleNamespace(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return SimpleNamespace(header=SimpleNamespace(stamp=stamp), t=round(t, 9), tag=tag)
+
+
+def collect(sync: ApproximateTimeSynchronizer) -> list[tuple]:
+    out: list[tuple] = []
+    sync.registerCallback(lambda *msgs: out.append(tuple(m.t for m in msgs)))
+    return out
+
+
+def test_pairs_nearest_and_waits_for_a_possibly_closer_message() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.03)
+    out = collect(sync)
+    sync.add(stamped(1.00), 0)
+    sync.add(stamped(1.025), 1)
+    assert out == []  # rgb 1.03 could still come and be closer to depth 1.025
+    sync.add(stamped(1.03), 0)
+    assert out == []  # 1.00 was dropped in favour of 1.03; a closer depth may still come
+    sync.add(stamped(1.06), 0)
+    assert out == []
+    sync.add(stamped(1.058), 1)
+    assert out == [(1.03, 1.025)]
+    assert sync.stats.unmatched[0] == 1
+    sync.flush()
+    assert out == [(1.03, 1.025), (1.06, 1.058)]
+
+
+def test_output_never_goes_back_in_time() -> None:
+    # message_filters emits (1.31, 1.30) and then (1.00, 1.01); we drop the late, older set
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.05)
+    out = collect(sync)
+    for t, i in [(1.00, 0), (1.30, 1), (1.31, 0), (1.40, 0)]:
+        sync.add(stamped(t), i)
+    sync.add(stamped(1.01), 1)  # late: its partner 1.00 was already given up
+    sync.flush()
+    assert out == [(1.31, 1.30)]
+    assert sync.stats.unmatched == [1, 1]
+    sync.add(stamped(1.2), 1)  # older than the emitted depth 1.30
+    assert sync.stats.stale[1] == 1
+
+
+def test_slop_is_inclusive_and_three_inputs() -> None:
+    sync = ApproximateTimeSynchronizer(3, queue_size=5, slop=0.5)
+    out = collect(sync)
+    sync.add(stamped(2.0), 0)
+    sync.add(stamped(2.5), 1)
+    sync.add(stamped(2.25), 2)
+    sync.flush()
+    assert out == [(2.0, 2.5, 2.25)]
+
+
+def test_duplicates_overwrite_and_overflow_drops_oldest() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=2, slop=0.01)
+    out: list = []
+    sync.registerCallback(lambda a, b: out.append((a.tag, b.tag)))
+    sync.add(stamped(1.0, 'old'), 0)
+    sync.add(stamped(1.0, 'new'), 0)
+    assert sync.stats.duplicates[0] == 1
+    sync.add(stamped(1.0, 'd'), 1)
+    assert out == [('new', 'd')]
+    for t in (2.0, 2.1, 2.2):  # nothing on input 0: the queue of input 1 overflows
+        sync.add(stamped(t, str(t)), 1)
+    assert sync.stats.overflow[1] == 1 and sync.queued() == [0, 2]
+    sync.add(stamped(2.1, 'r'), 0)
+    sync.flush()
+    assert out[-1] == ('r', '2.1')
+
+
+def test_message_filters_style_inputs_and_headerless() -> None:
+    class Filter:
+        def __init__(self) -> None:
+            self.cbs = []
+
+        def registerCallback(self, cb, *args):  # noqa: N802
+            self.cbs.append((cb, args))
+
+        def signal(self, msg):
+            for cb, args in self.cbs:
+                cb(msg, *args)
+
+    a, b = Filter(), Filter()
+    sync = ApproximateTimeSynchronizer([a, b], queue_size=3, slop=0.1)
+    got = []
+    sync.registerCallback(lambda x, y, extra: got.append((x.t, y.t, extra)), 'arg')
+    a.signal(stamped(5.0))
+    b.signal(stamped(5.0))
+    assert got == [(5.0, 5.0, 'arg')]  # identical stamps are final at once
+    sync.add(SimpleNamespace(data=1), 0)
+    assert sync.stats.headerless[0] == 1
+    with pytest.raises(ValueError, match='at least 2 inputs'):
+        ApproximateTimeSynchronizer(1, 3, 0.1)
+
+
+def test_callbacks_run_outside_the_lock() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.01)
+    entered, release = threading.Event(), threading.Event()
+    seen = []
+
+    def slow(x, y):
+        seen.append(x.t)
+        if len(seen) == 1:
+            entered.set()
+            release.wait(5)
+
+    sync.registerCallback(slow)
+    worker = threading.Thread(target=lambda: (sync.add(stamped(1.0), 0),
+                                              sync.add(stamped(1.0), 1)))
+    worker.start()
+    assert entered.wait(5)
+    start = time.monotonic()
+    sync.add(stamped(2.0), 0)  # must not block behind the slow callback
+    sync.add(stamped(2.0), 1)
+    assert time.monotonic() - start < 1.0
+    release.set()
+    worker.join(5)
+    assert seen == [1.0, 2.0]  # the second set was delivered by the busy thread, in order
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(5, 40),
+    period=st.sampled_from([0.033, 0.05, 0.1]),
+    offset=st.floats(-0.008, 0.008),
+    jitter=st.lists(st.floats(-0.003, 0.003), min_size=80, max_size=80),
+    drop_rgb=st.sets(st.integers(0, 39), max_size=6),
+    drop_depth=st.sets(st.integers(0, 39), max_size=6),
+    dup=st.sets(st.integers(0, 39), max_size=4),
+    shuffle_seed=st.integers(0, 2**16),
+    reorder=st.booleans(),
+)
+def test_sync_properties(n, period, offset, jitter, drop_rgb, drop_depth, dup, shuffle_seed,
+                         reorder) -> None:
+    import random
+
+    slop = 0.015
+    rgb = [round(1000 + k * period + jitter[k], 6) for k in range(n)]
+    depth = [round(1000 + k * period + offset + jitter[40 + k], 6) for k in range(n)]
+    arrivals = []
+    for k in range(n):
+        if k not in drop_rgb:
+            arrivals.append((rgb[k] + 0.001, 0, rgb[k]))
+            if k in dup:
+                arrivals.append((rgb[k] + 0.002, 0, rgb[k]))
+        if k not in drop_depth:
+            arrivals.append((depth[k] + 0.004, 1, depth[k]))
+    arrivals.sort()
+    if reorder:  # swap some neighbours: bounded out-of-order delivery across and within topics
+        rng = random.Random(shuffle_seed)
+        for i in range(len(arrivals) - 1):
+            if rng.random() < 0.2:
+                arrivals[i], arrivals[i + 1] = arrivals[i + 1], arrivals[i]
+    sync = ApproximateTimeSynchronizer(2, queue_size=8, slop=slop)
+    out = collect(sync)
+    for _, index, t in arrivals:
+        sync.add(stamped(t), index)
+    sync.flush()
+    # every set is within slop, uses each message once, and is strictly increasing per stream
+    for a, b in out:
+        assert abs(a - b) <= slop + 1e-9
+    for stream in (0, 1):
+        values = [s[stream] for s in out]
+        assert values == sorted(set(values))
+    if not reorder:
+        # in-order delivery recovers exactly the frames both streams kept
+        expected = [(rgb[k], depth[k]) for k in range(n) if k not in drop_rgb | drop_depth]
+        assert out == expected
+    else:
+        assert len(out) >= len([k for k in range(n) if k not in drop_rgb | drop_depth]) - 2 * 8
+    assert sync.queued() == [0, 0] or sum(sync.queued()) <= 2
