@@ -57,10 +57,12 @@ def test_rgb_sum_init_and_zero_init(batch) -> None:
 
 def test_gradient_reaches_depth_embed_through_frozen_blocks(batch) -> None:
     model = build_model('tiny', seed=0)
+    rgb, depth = batch
+    with torch.inference_mode():
+        model.teacher(rgb)  # an inference-mode forward first must not poison the caches
     names = set_trainable(model, 'dad')
     assert set(names) == {'alpha', 'depth_embed.weight', 'depth_embed.bias'}
     model.train()
-    rgb, depth = batch
     target = model.teacher_target(rgb)
     assert not target.requires_grad
     zs = model.student(rgb, depth)

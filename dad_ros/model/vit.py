@@ -108,7 +108,8 @@ class DinoVisionTransformer(nn.Module):
         native = height == width
         if torch.is_grad_enabled() and pe.requires_grad:
             return interpolate_pos_embed(pe, h0, w0, native)
-        key = (h0, w0, native, pe.device, pe.dtype)
+        # Inference tensors must not leak into autograd graphs: they get their own entry.
+        key = (h0, w0, native, pe.device, pe.dtype, torch.is_inference_mode_enabled())
         stamp = (pe._version, pe.data_ptr())
         hit = self._pe_cache.get(key)
         if hit is not None and hit[:2] == stamp:
