@@ -1,0 +1,136 @@
+"""`dad_ros eval`: Baseline, Baseline fine-tuned and DAD side by side, WildCross protocol."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = 'evaluate SALAD, the RGB fine-tuned baseline and DAD with the WildCross protocol'
+DESCRIPTION = (
+    'Embed every --stride-th frame of each bag or sequence with each given model (the baseline '
+    'always; DAD with --dad; the fine-tuned baseline with --rgb-finetuned) and compute '
+    'WildCross intra-sequence (loop closure after --time-window seconds) and inter-sequence '
+    '(every ordered pair of sequences of one environment) Recall@1/5. Environments come from '
+    'the name prefix (V-* Venman, K-* Karawatha, else the part before "-") or --env. Writes '
+    'results.json, table.md, inter-sequence R@1 heatmaps and a grid of queries where the '
+    'models disagree to --out; descriptors are cached so re-running does not re-embed.'
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's flags."""
+    from dad_ros.eval.wildcross import Protocol
+
+    p = Protocol()
+    data = parser.add_argument_group('data')
+    data.add_argument('--bag', dest='bags', action='extend', nargs='+', default=[],
+                      metavar='BAG', help='rosbag2 folder(s) or files, one per sequence')
+    data.add_argument('--sequence', dest='sequences', action='extend', nargs='+', default=[],
+                      metavar='DIR', help='WildCross-layout sequence folder(s)')
+    data.add_argument('--rgb-topic', default=None, metavar='TOPIC',
+                      help='RGB topic in bags (default: auto-detect)')
+    data.add_argument('--depth-topic', default=None, metavar='TOPIC',
+                      help='depth topic in bags (default: auto-detect)')
+    data.add_argument('--pose-topic', default=None, metavar='TOPIC',
+                      help='pose/odometry topic in bags (default: auto-detect)')
+    data.add_argument('--env', action='append', default=[], metavar='NAME=SEQ,SEQ',
+                      help='put sequences into a named environment (repeatable); others use '
+                      'their name prefix')
+    models = parser.add_argument_group('models')
+    models.add_argument('--base', required=True, metavar='SALAD.ckpt',
+                        help='base SALAD checkpoint (the Baseline), or a preset name such as '
+                        'tiny for a seeded random base')
+    models.add_argument('--base-seed', type=int, default=0,
+                        help='seed of the random base when --base is a preset name')
+    models.add_argument('--dad', default=None, metavar='RUN/dad.pt',
+                        help='DAD checkpoint to evaluate as "dad"')
+    models.add_argument('--rgb-finetuned', default=None, metavar='RUN/rgb_finetuned.pt',
+                        help='RGB fine-tuned baseline to evaluate as "rgb_finetuned"')
+    models.add_argument('--allow-base-mismatch', action='store_true',
+                        help='accept checkpoints trained on other base weights')
+    proto = parser.add_argument_group('protocol (defaults: WildCross)')
+    proto.add_argument('--protocol', choices=('intra', 'inter', 'both'), default='both',
+                       help='which evaluation to run')
+    proto.add_argument('--stride', type=int, default=p.stride,
+                       help='use every n-th frame of each sequence')
+    proto.add_argument('--time-window', type=float, default=p.time_window, metavar='S',
+                       help='intra: queries need this many seconds since the start, and the '
+                       'database holds frames at least this much older (plus one)')
+    proto.add_argument('--threshold', type=float, default=p.threshold, metavar='M',
+                       help='metres: revisit test (< M), correct retrieval (<= M), inter '
+                       'positives (<= M)')
+    proto.add_argument('--min-database', type=int, default=p.min_database, metavar='N',
+                       help='intra: a query counts only when its database has more frames')
+    run = parser.add_argument_group('run')
+    run.add_argument('--out', required=True, type=Path, metavar='DIR',
+                     help='output folder for results.json, table.md and figures')
+    run.add_argument('--resize', choices=('tensor', 'pil'), default='tensor',
+                     help="'tensor': WildCross eval (normalise, then antialiased float resize); "
+                     "'pil': SALAD eval (Pillow bilinear on uint8)")
+    run.add_argument('--image-size', type=int, nargs='+', default=[322], metavar='PX',
+                     help='network input size: one value for a square or HEIGHT WIDTH')
+    run.add_argument('--batch-size', type=int, default=32, metavar='N',
+                     help='images per forward pass')
+    run.add_argument('--device', default='auto', help='cpu, cuda, cuda:N or auto')
+    run.add_argument('--cache-dir', type=Path, default=None, metavar='DIR',
+                     help='descriptor cache (default: OUT/cache)')
+    run.add_argument('--examples', type=int, default=8, metavar='N',
+                     help='queries shown in the disagreement grid (0: no grid)')
+    run.add_argument('--no-progress', action='store_true', help='hide the progress bars')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Embed, evaluate, and write the report."""
+    import torch
+    from tqdm import tqdm
+
+    from dad_ros.errors import ConfigError
+    from dad_ros.eval import report
+    from dad_ros.eval.runner import build_models, evaluate, load_sequence
+    from dad_ros.eval.wildcross import Protocol, parse_env_overrides
+
+    sources = list(args.bags) + list(args.sequences)
+    if not sources:
+        msg = 'give the sequences to evaluate with --bag or --sequence'
+        raise ConfigError(msg)
+    if args.batch_size < 1 or len(args.image_size) not in (1, 2):
+        msg = '--batch-size must be >= 1 and --image-size takes one or two numbers'
+        raise ConfigError(msg)
+    device = args.device
+    if device == 'auto':
+        device = 'cuda' if torch.cuda.is_available() else 'cpu'
+    protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
+    env = parse_env_overrides(args.env)
+    models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,
+                          args.image_size, args.resize, device, args.allow_base_mismatch)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    cache = args.cache_dir or out / 'cache'
+    topics = {'rgb': args.rgb_topic, 'depth': args.depth_topic, 'pose': args.pose_topic}
+    bar = None if args.no_progress else (lambda it, d: tqdm(it, desc=d, unit='frame',
+                                                            leave=False))
+    seqs = [load_sequence(s, models, args.stride, cache, topics, args.batch_size, device, bar)
+            for s in sources]
+    names = [s.name for s in seqs]
+    unknown = sorted(set(env) - set(names))
+    if unknown:
+        msg = f'--env names sequences that are not evaluated: {", ".join(unknown)}'
+        raise ConfigError(msg)
+    ev = evaluate(seqs, [m.name for m in models], protocol, args.protocol, env)
+    written = [report.write_results(ev.results, out), report.write_table(ev.results, names, out,
+                                                                         env)]
+    if ev.inter:
+        written += report.write_heatmaps(ev.results, names, out)
+    if args.examples > 0:
+        thumbs = {s.name: s.thumbs for s in seqs}
+        second = 'dad' if args.dad else ('rgb_finetuned' if args.rgb_finetuned else None)
+        if second:
+            grid = report.write_example_grid(ev, thumbs, out, 'baseline', second,
+                                             args.examples)
+            if grid is not None:
+                written.append(grid)
+    print(report.table_markdown(ev.results, names, env))
+    print(f'preprocessing: resize={args.resize}, image size {models[0].preprocess.image_size}')
+    for path in written:
+        print(f'wrote {path}')
+    return 0

@@ -1,0 +1,273 @@
+"""Evaluation runs: build the compared models, embed each sequence once, run the protocol.
+
+Descriptors are cached on disk per model (keyed by the weights' fingerprints and the
+preprocessing) and per sequence (keyed by its files, topics and stride), so re-running an
+evaluation, or adding a model to it, embeds only what is new.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dad_ros.errors import BagDataError, ConfigError
+from dad_ros.eval.wildcross import (
+    Protocol,
+    RecallResult,
+    average_inter,
+    average_intra,
+    inter_pairs,
+    inter_sequence,
+    intra_sequence,
+)
+from dad_ros.train.data import cache_key, source_name, source_signature
+
+#: Model names used in results.json, in table order, with their display names.
+MODEL_NAMES = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
+THUMB_SIDE = 96
+CACHE_VERSION = 1
+
+
+@dataclass
+class ModelSpec:
+    """One compared model and how its inputs are prepared."""
+
+    name: str
+    model: Any
+    preprocess: Any
+    uses_depth: bool
+    key: str
+
+    def embed(self, rgb: Any, depth: Any) -> Any:
+        """[B, 3, H, W] (+ [B, 1, H, W]) -> [B, D] descriptors."""
+        if self.uses_depth:
+            return self.model.student(rgb, depth)
+        return self.model.teacher(rgb)
+
+
+@dataclass
+class SequenceData:
+    """The subsampled frames of one sequence: what the protocol and the figures need."""
+
+    name: str
+    path: str
+    positions: np.ndarray
+    stamps: np.ndarray
+    thumbs: np.ndarray  # [N, h, w, 3] uint8 (memory-mapped)
+    descriptors: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def file_digest(path: str | Path) -> str:
+    """sha256 of a file's bytes (identifies a DAD / fine-tuned checkpoint)."""
+    h = hashlib.sha256()
+    with open(path, 'rb') as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b''):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def build_models(base: str, base_seed: int = 0, dad: str | None = None,
+                 rgb_finetuned: str | None = None, image_size: Sequence[int] = (322, 322),
+                 resize: str = 'tensor', device: str = 'cpu',
+                 allow_base_mismatch: bool = False) -> list[ModelSpec]:
+    """Load the baseline (always) and the DAD / fine-tuned models given.
+
+    Every model shares the evaluation's image size and resize mode; DAD's depth scaling comes
+    from its checkpoint. Raises CheckpointError for a checkpoint trained on other base weights.
+    """
+    import copy
+
+    from dad_ros.model import Preprocessor, load_dad, load_rgb_finetune
+    from dad_ros.train.base import load_base
+
+    base_model = load_base(base, base_seed, 'cpu').eval()
+    mc = base_model.config
+    size = list(image_size) if len(image_size) == 2 else [image_size[0], image_size[0]]
+    common = {'image_size': size, 'resize': resize}
+
+    def prep(extra: Mapping[str, Any] | None = None) -> Any:
+        section = {**(extra or {}), **common}
+        return Preprocessor(**section, patch_size=mc.patch_size, num_clusters=mc.num_clusters)
+
+    fp = base_model.base_fingerprint
+    p0 = prep()
+    specs = [ModelSpec('baseline', base_model.to(device), p0, False,
+                       cache_key([CACHE_VERSION, fp, p0.to_config()]))]
+    if rgb_finetuned:
+        m = copy.deepcopy(base_model).cpu()
+        load_rgb_finetune(m, rgb_finetuned, allow_base_mismatch)
+        p = prep()
+        specs.append(ModelSpec('rgb_finetuned', m.to(device).eval(), p, False,
+                               cache_key([CACHE_VERSION, fp, file_digest(rgb_finetuned),
+                                          p.to_config()])))
+    if dad:
+        m = copy.deepcopy(base_model).cpu()
+        cfg = load_dad(m, dad, allow_base_mismatch)
+        section = dict(cfg.get('preprocess', {}))
+        depth_part = {k: section[k] for k in ('max_depth', 'depth_norm') if k in section}
+        p = prep(depth_part)
+        specs.append(ModelSpec('dad', m.to(device).eval(), p, True,
+                               cache_key([CACHE_VERSION, fp, file_digest(dad), p.to_config()])))
+    return specs
+
+
+def _thumb(rgb: np.ndarray) -> np.ndarray:
+    from PIL import Image
+
+    img = Image.fromarray(rgb)
+    img = img.resize((THUMB_SIDE, THUMB_SIDE), Image.Resampling.BILINEAR)
+    return np.asarray(img)
+
+
+def _save(path: Path, array: np.ndarray) -> None:
+    tmp = path.with_name(f'.{path.stem}.tmp.npy')
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
+def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_root: Path,
+                  topics: Mapping[str, str | None], batch_size: int = 32, device: str = 'cpu',
+                  progress: Callable[[Iterable[Any], str], Iterable[Any]] | None = None
+                  ) -> SequenceData:
+    """Every stride-th frame of a sequence with each model's descriptors (cached).
+
+    Raises:
+        BagDataError: frames without pose, or without depth while DAD is evaluated.
+
+    """
+    import torch
+
+    from dad_ros.data import open_frames
+
+    name = source_name(path)
+    key = cache_key([CACHE_VERSION, source_signature(path), dict(topics), stride])
+    folder = cache_root / f'{name}-{key}'
+    frames_file = folder / 'frames.npz'
+    missing = [m for m in models if not (folder / f'{m.name}-{m.key}.npy').is_file()]
+    if frames_file.is_file() and not missing:
+        meta = np.load(frames_file)
+        seq = SequenceData(name, str(path), meta['positions'], meta['stamps'],
+                           np.load(folder / 'thumbs.npy', mmap_mode='r'))
+        for m in models:
+            seq.descriptors[m.name] = np.load(folder / f'{m.name}-{m.key}.npy')
+        return seq
+    folder.mkdir(parents=True, exist_ok=True)
+    positions: list[np.ndarray] = []
+    stamps: list[float] = []
+    thumbs: list[np.ndarray] = []
+    out: dict[str, list[np.ndarray]] = {m.name: [] for m in missing}
+    batch: list[Any] = []
+    need_depth = any(m.uses_depth for m in missing)
+
+    def flush() -> None:
+        if not batch:
+            return
+        with torch.no_grad():
+            for m in missing:
+                rgb, depth = m.preprocess.batch([f.rgb for f in batch],
+                                                [f.depth for f in batch] if m.uses_depth
+                                                else None)
+                d = None if depth is None else depth.to(device)
+                out[m.name].append(m.embed(rgb.to(device), d).float().cpu().numpy())
+        batch.clear()
+
+    frames = open_frames(path, rgb_topic=topics.get('rgb'), depth_topic=topics.get('depth'),
+                         pose_topic=topics.get('pose'), every=stride)
+    it = progress(frames, f'embedding {name}') if progress else frames
+    for frame in it:
+        if frame.pose is None or not frame.pose.is_finite():
+            msg = (f'{path}: frame at t={frame.stamp:.3f} has no pose; evaluation needs poses '
+                   '(check --pose-topic or camera_poses.csv)')
+            raise BagDataError(msg)
+        if need_depth and frame.depth is None:
+            msg = (f'{path}: frame at t={frame.stamp:.3f} has no depth, which DAD needs '
+                   '(check --depth-topic)')
+            raise BagDataError(msg)
+        positions.append(np.asarray(frame.pose.position, dtype=np.float64))
+        stamps.append(float(frame.stamp))
+        thumbs.append(_thumb(frame.rgb))
+        batch.append(frame)
+        if len(batch) >= batch_size:
+            flush()
+    flush()
+    if not positions:
+        msg = f'{path} yielded no frames (check the topics)'
+        raise BagDataError(msg)
+    for m in missing:
+        _save(folder / f'{m.name}-{m.key}.npy', np.concatenate(out[m.name]))
+    _save(folder / 'thumbs.npy', np.stack(thumbs))
+    tmp = folder / '.frames.tmp.npz'
+    np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
+    os.replace(tmp, frames_file)
+    return load_sequence(path, models, stride, cache_root, topics, batch_size, device)
+
+
+@dataclass
+class Evaluation:
+    """Results of one evaluation: the results.json content plus per-query details."""
+
+    results: dict[str, dict[str, Any]]
+    intra: dict[tuple[str, str], RecallResult]
+    inter: dict[tuple[str, str, str], RecallResult]
+    pair_env: dict[str, str]
+
+
+def evaluate(sequences: Sequence[SequenceData], model_names: Sequence[str],
+             protocol: Protocol, which: str = 'both',
+             env_overrides: Mapping[str, str] | None = None) -> Evaluation:
+    """Run intra and/or inter-sequence evaluation for every model.
+
+    Args:
+        sequences: embedded sequences (names must be unique).
+        model_names: keys of `SequenceData.descriptors` to evaluate.
+        protocol: thresholds.
+        which: 'intra', 'inter' or 'both'.
+        env_overrides: sequence -> environment (from `--env`).
+
+    Returns:
+        results.json content (recalls in percent) and the per-query results.
+
+    """
+    if which not in ('intra', 'inter', 'both'):
+        msg = f"protocol must be intra, inter or both, got {which!r}"
+        raise ConfigError(msg)
+    names = [s.name for s in sequences]
+    if len(set(names)) != len(names):
+        msg = f'sequence names must be unique, got {names}'
+        raise ConfigError(msg)
+    by_name = {s.name: s for s in sequences}
+    results: dict[str, dict[str, Any]] = {'intra': {}, 'inter': {}}
+    intra: dict[tuple[str, str], RecallResult] = {}
+    inter: dict[tuple[str, str, str], RecallResult] = {}
+    pairs = inter_pairs(names, env_overrides)
+    pair_env = {f'{q}/{d}': env for q, d, env in pairs}
+    if which in ('inter', 'both') and not pairs:
+        msg = ('inter-sequence evaluation needs two or more sequences of one environment; '
+               'group them with --env NAME=SEQ,SEQ')
+        raise ConfigError(msg)
+    for model in model_names:
+        if which in ('intra', 'both'):
+            per: dict[str, Any] = {}
+            for s in sequences:
+                res = intra_sequence(s.positions, s.stamps, s.descriptors[model], protocol)
+                intra[(model, s.name)] = res
+                per[s.name] = res.summary()
+            per['average'] = average_intra({k: v for k, v in per.items()})
+            results['intra'][model] = per
+        if which in ('inter', 'both'):
+            per = {}
+            for q, d, _env in pairs:
+                qs, ds = by_name[q], by_name[d]
+                res = inter_sequence(qs.positions, qs.descriptors[model], ds.positions,
+                                     ds.descriptors[model], protocol)
+                inter[(model, q, d)] = res
+                per[f'{q}/{d}'] = res.summary()
+            per.update(average_inter(per, pair_env))
+            results['inter'][model] = per
+    return Evaluation(results, intra, inter, pair_env)

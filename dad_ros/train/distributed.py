@@ -1,0 +1,97 @@
+"""torchrun / DistributedDataParallel plumbing, a no-op in a single process.
+
+`torchrun --nproc_per_node=N -m dad_ros.cli train ...` sets RANK / WORLD_SIZE / LOCAL_RANK;
+everything else (the CLI, the config, the outputs) is the same as a single-process run.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dad_ros.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Dist:
+    """Where a process sits in the job (rank, world size, local rank)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        """Whether more than one process takes part."""
+        return self.world > 1
+
+    @property
+    def main(self) -> bool:
+        """Whether this process writes files and logs."""
+        return self.rank == 0
+
+
+def init(device: str) -> tuple[Dist, torch.device]:
+    """Join the process group torchrun describes (if any) and pick this process's device.
+
+    Args:
+        device: 'auto', 'cpu', 'cuda' or 'cuda:N'.
+
+    Returns:
+        (the process's place, its device).
+
+    """
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank = int(os.environ.get('RANK', '0'))
+    local = int(os.environ.get('LOCAL_RANK', '0'))
+    want = device
+    if want == 'auto':
+        want = 'cuda' if torch.cuda.is_available() else 'cpu'
+    if want.startswith('cuda') and not torch.cuda.is_available():
+        msg = f'device {device!r} asked for, but torch sees no CUDA device; use --device cpu'
+        raise ConfigError(msg)
+    if want not in ('cpu', 'cuda') and not want.startswith('cuda:'):
+        msg = f"device must be cpu, cuda, cuda:N or auto, got {device!r}"
+        raise ConfigError(msg)
+    dev = torch.device(want)
+    if dev.type == 'cuda' and (world > 1 or dev.index is None):
+        dev = torch.device('cuda', local if world > 1 else 0)
+        torch.cuda.set_device(dev)
+    info = Dist(rank, world, local)
+    if info.enabled and not torch.distributed.is_initialized():
+        backend = 'nccl' if dev.type == 'cuda' else 'gloo'
+        torch.distributed.init_process_group(backend=backend)
+    return info, dev
+
+
+def shutdown(info: Dist) -> None:
+    """Leave the process group."""
+    if info.enabled and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+
+
+def shard(n: int, info: Dist) -> np.ndarray:
+    """Return the contiguous part of range(n) this process handles."""
+    return np.array_split(np.arange(n), info.world)[info.rank]
+
+
+def gather_rows(part: torch.Tensor, n: int, info: Dist) -> torch.Tensor:
+    """Concatenate every process's `shard` rows back into [n, ...] (identity alone)."""
+    if not info.enabled:
+        return part
+    sizes = [len(s) for s in np.array_split(np.arange(n), info.world)]
+    pad = max(sizes)
+    buf = torch.zeros((pad, *part.shape[1:]), dtype=part.dtype, device=part.device)
+    buf[: len(part)] = part
+    out = [torch.empty_like(buf) for _ in range(info.world)]
+    torch.distributed.all_gather(out, buf)
+    return torch.cat([o[:s] for o, s in zip(out, sizes, strict=True)])
+
+
+def barrier(info: Dist) -> None:
+    """Wait for every process (no-op alone)."""
+    if info.enabled:
+        torch.distributed.barrier()

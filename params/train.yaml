@@ -1,0 +1,129 @@
+# dad_ros train: default options (identical to the TrainConfig defaults).
+# Use with `dad_ros train --config params/train.yaml ...`; every key is also a flag
+# (--key-name), and flags win. Empty lists/null mean "not set".
+
+
+# --- data
+# rosbag2 folder(s) or files of training traversals
+bags: []
+# WildCross-layout sequence folder(s) of training traversals
+sequences: []
+# held-out bag(s) used as validation queries
+val_bags: []
+# held-out sequence folder(s) used as validation queries
+val_sequences: []
+# without explicit validation inputs: 'last' holds out the last training traversal (when there
+# are two or more), 'none' skips validation
+val_holdout: last
+# RGB image topic in bags (default: auto-detect)
+rgb_topic: null
+# depth image topic in bags (default: auto-detect)
+depth_topic: null
+# pose/odometry topic in bags (default: auto-detect)
+pose_topic: null
+# use every n-th frame of each traversal
+frame_every: 1
+
+# --- model
+# base SALAD checkpoint (official flat layout), or a model preset name (e.g. tiny) for a seeded
+# random base
+base: ''
+# seed of the random base when --base is a preset name
+base_seed: 0
+# what to train: 'dad' (F_d and alpha), 'rgb-finetune' (RGB patch embedding only, triplet loss,
+# no depth) or 'salad' (WildCross's SALAD recipe: last blocks + aggregator, multi-similarity
+# loss)
+mode: dad
+# trainable last ViT blocks in 'salad' mode (a preset base trains every parameter)
+salad_blocks: 2
+# initialisation of F_d: rgb_sum, zero or random
+depth_init: rgb_sum
+
+# --- preprocessing
+# network input size H [W] (default: 224 for 'salad' as WildCross trains SALAD, else 322)
+image_size: null
+# 'tensor' resizes the normalised float image (WildCross evaluation), 'pil' the uint8 image with
+# Pillow (SALAD's own eval)
+resize: tensor
+# depth clip and scale in metres
+max_depth: 60.0
+# depth scaling: 'metric' (d / max_depth) or 'relative' (per-image min-max)
+depth_norm: metric
+
+# --- tuples
+# positives lie within this many metres
+positive_radius: 5.0
+# and travel within this many degrees of the anchor's direction
+positive_heading_deg: 10.0
+# negatives lie farther than this many metres
+negative_radius: 50.0
+# frames this close (metres) are not positives (WildCross: 0, i.e. the anchor itself and
+# coincident frames)
+exclude_radius: 0.0
+# frames of the same traversal within this many seconds of the anchor are not positives (0: off)
+exclude_adjacent_s: 0.0
+# use every n-th frame of a traversal as an anchor (WildCross SALAD: 5)
+anchor_every: 1
+# anchors need this many positives (default: 4 for 'salad' places, else 1)
+min_positives: null
+
+# --- loss
+# triplet margin
+margin: 0.1
+# triplet distance on L2-normalised descriptors
+distance: euclidean
+# weight of the alignment term 1 - cos(z_s, z_t) ('dad')
+lambda_align: 0.05
+# hard negatives per anchor and step
+negatives: 1
+# hard negatives are drawn from this many most similar true negatives (mined in descriptor space
+# each epoch)
+negative_pool: 10
+# multi-similarity alpha ('salad')
+ms_alpha: 1.0
+# multi-similarity beta ('salad')
+ms_beta: 50.0
+# multi-similarity base ('salad')
+ms_base: 0.0
+# multi-similarity miner epsilon ('salad')
+miner_epsilon: 0.1
+# places per batch ('salad')
+places_per_batch: 128
+# images per place ('salad')
+views: 4
+
+# --- training
+# anchors per step ('dad', 'rgb-finetune')
+batch_size: 16
+# training epochs
+epochs: 10
+# AdamW learning rate
+lr: 0.0001
+# AdamW weight decay
+weight_decay: 0.0001
+# linear learning-rate warm-up, in epochs
+warmup_epochs: 1.0
+# epochs after which the learning rate is multiplied by --gamma (WildCross SALAD: 10 20)
+milestones: []
+# learning-rate decay factor at each milestone
+gamma: 0.1
+# compute the teacher descriptors once per frame and reuse them (off: recompute every step, for
+# benchmarking only)
+teacher_cache: true
+# seed of sampling, mining and initialisation
+seed: 0
+
+# --- runtime
+# cpu, cuda, cuda:N or auto
+device: auto
+# mixed precision on GPU: 'auto' (bf16 where supported), bf16, fp16 or off (CPU always runs
+# float32)
+amp: auto
+# recompute ViT blocks in the backward pass on GPU to save memory
+grad_checkpointing: true
+# images per forward pass when embedding all frames
+embed_batch_size: 32
+# torch CPU threads (0: leave the default)
+threads: 0
+# write a step line to log.jsonl every n steps
+log_every: 1
