@@ -119,11 +119,18 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p('top_k', 5, 'candidates kept per keyframe', 1, 100),
     _p('exclude_recent_s', 30.0, 'keyframes of the running session newer than this before '
        'the query are never candidates (s)', 0.0, 1e7),
-    _p('suppress_radius_s', 2.0, 'candidates closer than this in stamp to a better one of the '
-       'same session are near-duplicates and dropped (s)', 0.0, 1e6),
+    _p('exclude_recent_m', 0.0, 'keyframes the robot passed within this travelled distance '
+       'are never candidates (m, needs odometry); 0: off', 0.0, 1e6),
+    _p('exclude_scope', 'session', 'session: the recency rules apply within the running '
+       'session only (older sessions always match); all: the time window applies to every '
+       'session', choices=('session', 'all')),
+    _p('duplicate_window_s', 2.0, 'a match within this time of a better match of the same '
+       'session is a near-duplicate and dropped (s); 0: off', 0.0, 1e6),
+    _p('duplicate_radius_m', 0.0, 'a match whose pose lies within this distance of a better '
+       'match\'s is a near-duplicate (m); 0: off', 0.0, 1e6),
     _p('consistency_frames', 1, 'consecutive keyframes that must agree on a match before it '
        'is published (1: off)', 1, 100),
-    _p('consistency_tolerance_s', 5.0, 'stamp tolerance for consecutive matches to agree (s)',
+    _p('consistency_tolerance_s', 5.0, 'map-time tolerance for consecutive matches to agree (s)',
        0.0, 1e6),
     _p('loop_closure_min_period_s', 1.0, 'smallest interval between ~/loop_closure messages '
        '(LIO-SAM consumes about 1 Hz) (s)', 0.0, 3600.0),
@@ -170,7 +177,10 @@ class NodeConfig:
     min_score: float = 0.6
     top_k: int = 5
     exclude_recent_s: float = 30.0
-    suppress_radius_s: float = 2.0
+    exclude_recent_m: float = 0.0
+    exclude_scope: str = 'session'
+    duplicate_window_s: float = 2.0
+    duplicate_radius_m: float = 0.0
     consistency_frames: int = 1
     consistency_tolerance_s: float = 5.0
     loop_closure_min_period_s: float = 1.0
@@ -225,6 +235,17 @@ class NodeConfig:
     def replace(self, **changes: Any) -> NodeConfig:
         """Return a copy with some values changed, validated again."""
         return dataclasses.replace(self, **changes)
+
+    def selector_config(self) -> Any:
+        """Build the map layer's SelectorConfig from these candidate settings."""
+        from dad_ros.mapping.loop_closure import SelectorConfig
+
+        return SelectorConfig(
+            min_score=self.min_score, top_k=self.top_k, exclude_recent_s=self.exclude_recent_s,
+            exclude_recent_m=self.exclude_recent_m, exclude_scope=self.exclude_scope,
+            duplicate_window_s=self.duplicate_window_s,
+            duplicate_radius_m=self.duplicate_radius_m, consistency=self.consistency_frames,
+            consistency_tolerance_s=self.consistency_tolerance_s)
 
     @property
     def map_dir(self) -> Path:

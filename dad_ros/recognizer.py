@@ -9,7 +9,6 @@ between `query` and `commit`, and `commit` makes the keyframe durable.
 from __future__ import annotations
 
 import hashlib
-import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -181,24 +180,19 @@ class PlaceRecognizer:
             f'{descriptor_map.session}')
         return recognizer
 
-    @staticmethod
-    def _make_selector(config: NodeConfig) -> Any:
+    def _make_selector(self, config: NodeConfig) -> Any:
         from dad_ros.mapping.loop_closure import CandidateSelector
 
-        return CandidateSelector(
-            min_score=config.min_score, top_k=config.top_k,
-            exclude_recent_s=config.exclude_recent_s,
-            suppress_radius_s=config.suppress_radius_s,
-            consistency_frames=config.consistency_frames,
-            consistency_tolerance_s=config.consistency_tolerance_s)
+        return CandidateSelector(config.selector_config(), session=self.map.session)
 
     def update(self, config: NodeConfig) -> None:
-        """Take new thresholds (the node's dynamic parameters)."""
-        old = self.config
-        self.config = config
-        keys = ('min_score', 'top_k', 'exclude_recent_s', 'suppress_radius_s',
-                'consistency_frames', 'consistency_tolerance_s')
-        if any(getattr(old, k) != getattr(config, k) for k in keys):
+        """Take new settings (the node's dynamic parameters)."""
+        old, self.config = self.config, config
+        if config.selector_config() == old.selector_config():
+            return
+        if config.consistency_frames == old.consistency_frames:
+            self.selector.config = config.selector_config()  # keeps the travelled path
+        else:
             self.selector = self._make_selector(config)
 
     # Per keyframe ------------------------------------------------------------------------
@@ -233,16 +227,14 @@ class PlaceRecognizer:
         t0 = time.perf_counter()
         descriptor, kind = self.encode(frame)
         t1 = time.perf_counter()
-        k = max(self.config.top_k * 4, self.config.top_k + 16)
-        matches = self.map.search(descriptor, k) if len(self.map) else []
-        candidates = self.selector.select(
-            query_stamp=frame.stamp, matches=matches, session=self.map.session,
-            query_id=self.map.next_id if hasattr(self.map, 'next_id') else -1)
+        # The query is labelled with the id its insert will get (-1 when nothing is inserted).
+        query_id = self.map.next_id() if self.config.insert_keyframes else -1
+        candidates = self.selector.query(self.map, descriptor, frame.stamp, query_id=query_id,
+                                         query_pose=frame.pose)
         t2 = time.perf_counter()
-        poses = {m.id: m.pose for m in matches}
         return Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
                      descriptor=descriptor, kind=kind, candidates=list(candidates),
-                     match_poses={c.match_id: poses.get(c.match_id) for c in candidates},
+                     match_poses={c.match_id: c.match_pose for c in candidates},
                      timings={'encode': t1 - t0, 'search': t2 - t1})
 
     def commit(self, query: Query) -> int | None:
@@ -252,6 +244,7 @@ class PlaceRecognizer:
         t0 = time.perf_counter()
         query.keyframe_id = self.map.add(query.descriptor, query.stamp, pose=query.pose,
                                          frame_id=query.frame_id)
+        self.selector.observe(query.keyframe_id, query.pose)
         query.timings['insert'] = time.perf_counter() - t0
         return query.keyframe_id
 
@@ -286,7 +279,7 @@ class PlaceRecognizer:
     def reset_map(self) -> int:
         """Delete every keyframe; returns how many were removed."""
         removed = self.map.reset()
-        self.selector = self._make_selector(self.config)
+        self.selector.reset()
         return int(removed) if removed is not None else 0
 
     def close(self) -> None:
@@ -306,8 +299,3 @@ def _existing(path: str, name: str) -> str:
     if not os.path.isfile(full):
         raise CheckpointError(f'{name} {path} does not exist')
     return full
-
-
-def finite(value: float) -> bool:
-    """Whether a float is a real number (helper for callers formatting scores)."""
-    return math.isfinite(value)

@@ -56,12 +56,21 @@ vpr_node:
     # keyframes of the running session newer than this before the query are never candidates (s)
     # [0, 1e+07]
     exclude_recent_s: 30.0
-    # candidates closer than this in stamp to a better one of the same session are near-
-    # duplicates and dropped (s) [0, 1e+06]
-    suppress_radius_s: 2.0
+    # keyframes the robot passed within this travelled distance are never candidates (m, needs
+    # odometry); 0: off [0, 1e+06]
+    exclude_recent_m: 0.0
+    # session: the recency rules apply within the running session only (older sessions always
+    # match); all: the time window applies to every session (session|all)
+    exclude_scope: 'session'
+    # a match within this time of a better match of the same session is a near-duplicate and
+    # dropped (s); 0: off [0, 1e+06]
+    duplicate_window_s: 2.0
+    # a match whose pose lies within this distance of a better match's is a near-duplicate (m);
+    # 0: off [0, 1e+06]
+    duplicate_radius_m: 0.0
     # consecutive keyframes that must agree on a match before it is published (1: off) [1, 100]
     consistency_frames: 1
-    # stamp tolerance for consecutive matches to agree (s) [0, 1e+06]
+    # map-time tolerance for consecutive matches to agree (s) [0, 1e+06]
     consistency_tolerance_s: 5.0
     # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0,
     # 3600]

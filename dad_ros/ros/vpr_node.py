@@ -72,6 +72,15 @@ def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
     return descriptor
 
 
+class BadMessage(Exception):
+    """A message that cannot be used; `topic` says where it came from."""
+
+    def __init__(self, topic: str, problem: str) -> None:
+        super().__init__(f'{topic}: {problem}')
+        self.topic = topic
+        self.problem = problem
+
+
 class Throttle:
     """At most one message per key (topic) every `period` seconds, counting the suppressed."""
 
@@ -182,11 +191,12 @@ class VprNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, '~/markers', reliable)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
 
-        self._inputs = MutuallyExclusiveCallbackGroup()
-        self._services = MutuallyExclusiveCallbackGroup()
-        self.create_service(Trigger, '~/save_map', self._save_map, callback_group=self._services)
+        self._group_inputs = MutuallyExclusiveCallbackGroup()
+        self._group_services = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, '~/save_map', self._save_map,
+                            callback_group=self._group_services)
         self.create_service(Trigger, '~/reset_map', self._reset_map,
-                            callback_group=self._services)
+                            callback_group=self._group_services)
         self._subscribe()
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -245,23 +255,36 @@ class VprNode(Node):
             self.sync = ApproximateTimeSynchronizer(2, config.sync_queue_size,
                                                     config.sync_slop_s)
             self.sync.registerCallback(self._on_frame)
+            self._last_input = time.monotonic()
+            self.create_timer(0.1, self._flush_quiet_sync, callback_group=self._group_inputs)
             self.create_subscription(rgb_type, config.rgb_topic,
                                      lambda m: self._add_to_sync(m, 0), qos,
-                                     callback_group=self._inputs)
+                                     callback_group=self._group_inputs)
             self.create_subscription(depth_type, config.depth_topic,
                                      lambda m: self._add_to_sync(m, 1), qos,
-                                     callback_group=self._inputs)
+                                     callback_group=self._group_inputs)
         else:
             self.sync = None
             self.create_subscription(rgb_type, config.rgb_topic,
                                      lambda m: self._on_frame(m, None), qos,
-                                     callback_group=self._inputs)
+                                     callback_group=self._group_inputs)
         if config.odom_topic:
             self.create_subscription(Odometry, config.odom_topic, self._on_odometry, qos,
-                                     callback_group=self._inputs)
+                                     callback_group=self._group_inputs)
 
     def _add_to_sync(self, msg: Any, index: int) -> None:
+        self._last_input = time.monotonic()
         self.sync.add(msg, index)
+
+    def _flush_quiet_sync(self) -> None:
+        """Release the set the synchroniser holds back once the inputs went quiet.
+
+        It waits for one later message to be sure no closer partner comes; at the end of a
+        bag or when a camera stalls that message never arrives.
+        """
+        quiet = time.monotonic() - self._last_input > max(0.25, 2 * self.config.sync_slop_s)
+        if quiet and all(self.sync.queued()):
+            self.sync.flush()
 
     def _on_odometry(self, msg: Odometry) -> None:
         from dad_ros.data import Pose
@@ -320,37 +343,49 @@ class VprNode(Node):
             self.get_logger().error(f'keyframe dropped: unexpected {type(err).__name__}: {err}')
 
     def _decode(self, rgb_msg: Any, depth_msg: Any, located: Any) -> Any:
+        """Messages -> Frame; a bad message raises BadMessage naming its topic."""
         from dad_ros.data import Frame
-        from dad_ros.data.images import image_to_depth, image_to_rgb
+        from dad_ros.data.images import image_to_rgb
 
         config = self.config
-        rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
+        try:
+            rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
+        except ImageFormatError as err:
+            raise BadMessage(config.rgb_topic, str(err)) from None
         depth = None
         if depth_msg is not None:
-            try:
-                depth = image_to_depth(depth_msg, topic=config.depth_topic)
-            except ImageFormatError:
-                if not config.teacher_without_depth:
-                    raise
-                depth = None
-            if depth is not None:
-                if depth.shape != rgb.shape[:2]:
-                    msg = (f'{config.depth_topic}: depth is {depth.shape[1]}x{depth.shape[0]} '
-                           f'but RGB on {config.rgb_topic} is {rgb.shape[1]}x{rgb.shape[0]}; '
-                           'register depth to the colour camera')
-                    raise ImageFormatError(msg)
-                if config.depth_scale != 1.0:
-                    depth = depth * np.float32(config.depth_scale)
-                if not np.any(np.isfinite(depth) & (depth > 0)):
-                    if not config.teacher_without_depth:
-                        raise ImageFormatError(f'{config.depth_topic}: every depth pixel is '
-                                               'invalid (0, NaN or negative)')
-                    depth = None
+            depth = self._decode_depth(depth_msg, rgb.shape[:2])
         pose, pose_frame = located if located else (None, '')
         stamp = messages.stamp_to_sec(rgb_msg.header.stamp)
         frame = Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose,
                       frame_id=rgb_msg.header.frame_id)
         return frame, pose_frame
+
+    def _decode_depth(self, depth_msg: Any, rgb_shape: tuple[int, ...]) -> np.ndarray | None:
+        """Depth in metres, or None (teacher fallback) when it is unusable and allowed."""
+        from dad_ros.data.images import image_to_depth
+
+        config = self.config
+        topic = config.depth_topic
+        try:
+            depth = image_to_depth(depth_msg, topic=topic)
+        except ImageFormatError as err:
+            problem = str(err)
+        else:
+            problem = ''
+            if depth.shape != tuple(rgb_shape):
+                problem = (f'depth is {depth.shape[1]}x{depth.shape[0]} but RGB on '
+                           f'{config.rgb_topic} is {rgb_shape[1]}x{rgb_shape[0]}; register '
+                           'depth to the colour camera')
+            elif not np.any(np.isfinite(depth) & (depth > 0)):
+                problem = 'every depth pixel is invalid (0, NaN or negative)'
+        if problem:
+            if config.teacher_without_depth:
+                return None
+            raise BadMessage(topic, problem)
+        if config.depth_scale != 1.0:
+            depth = depth * np.float32(config.depth_scale)
+        return depth
 
     def _handle(self, item: tuple[Any, Any, Any]) -> None:
         started = time.perf_counter()
@@ -360,11 +395,10 @@ class VprNode(Node):
             recognizer.update(self.config)
         try:
             frame, pose_frame = self._decode(*item)
-        except ImageFormatError as err:
+        except BadMessage as err:
             with self.stats.lock:
                 self.stats.bad += 1
-            topic = str(err).split(':', 1)[0]
-            self._warn(f'bad:{topic}', f'bad message skipped: {err}')
+            self._warn(f'bad:{err.topic}', f'bad message on {err.topic} skipped: {err.problem}')
             return
         query = recognizer.query(frame)
         self._publish(query, pose_frame or self.config.map_frame)

@@ -1,0 +1,262 @@
+"""vpr_node with the real rclpy: replay a revisiting bag, bad messages, services, parameters.
+
+Each test runs on its own ROS domain over loopback. The node runs in-process (fast, and its
+counters can be read); the crash and start-up tests in test_node_process.py run it as a child.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from node_support import (
+    IMAGE_SIZE,
+    revisit_frames,
+    ros_context,
+    spinning,
+    tiny_checkpoints,
+    wait_for,
+    write_bag,
+)
+
+pytestmark = pytest.mark.ros
+
+MIN_SCORE = 0.997  # see test_recognizer.py: revisits ~0.9986, other places < 0.995
+
+
+@pytest.fixture(scope='module')
+def checkpoints(tmp_path_factory):
+    return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'))
+
+
+def _overrides(checkpoints, tmp_path, **extra):
+    from rclpy.parameter import Parameter
+
+    base, dad = checkpoints
+    values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+                  map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
+                  min_score=MIN_SCORE, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,
+                  keyframe_min_interval_s=0.0, buffer_size=50, odom_topic='/odom',
+                  diagnostics_period_s=0.2, num_threads=1)
+    values.update(extra)
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+class Inbox:
+    """Collects messages per topic from callbacks running on executor threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[str, list] = {}
+
+    def callback(self, key: str):
+        def keep(msg) -> None:
+            with self.lock:
+                self.items.setdefault(key, []).append(msg)
+        return keep
+
+    def __getitem__(self, key: str) -> list:
+        with self.lock:
+            return list(self.items.get(key, []))
+
+
+def _listen(context, inbox: Inbox):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseArray
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+    from visualization_msgs.msg import MarkerArray
+
+    node = Node('listener', context=context)
+    for key, kind in (('loop_closure', Float64MultiArray), ('candidates', Float64MultiArray),
+                      ('candidate_poses', PoseArray), ('markers', MarkerArray)):
+        node.create_subscription(kind, f'/vpr_node/{key}', inbox.callback(key), 50)
+    node.create_subscription(DiagnosticArray, '/diagnostics', inbox.callback('diagnostics'), 50)
+    return node
+
+
+def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path) -> None:
+    from dad_ros.ros.messages import parse_candidates
+    from dad_ros.ros.play import BagPlayer
+    from dad_ros.ros.vpr_node import VprNode
+
+    frames = revisit_frames(n_new=6, n_revisit=3, period=1.0)
+    bag = write_bag(tmp_path / 'bag', frames)
+    inbox = Inbox()
+    with ros_context() as context:
+        node = VprNode(context=context,
+                       parameter_overrides=_overrides(checkpoints, tmp_path))
+        listener = _listen(context, inbox)
+        from rclpy.node import Node
+
+        player = BagPlayer(Node('player', context=context), [bag], rate=5.0)
+        try:
+            with spinning(context, node, listener):
+                assert player.wait_for_subscribers(10.0)
+                time.sleep(0.5)  # let the node's subscriptions match the publishers
+                player.play()
+                assert wait_for(lambda: node.stats.keyframes == len(frames), 20.0), \
+                    node.stats.snapshot()
+                assert wait_for(lambda: len(inbox['loop_closure']) == 3, 5.0)
+                assert wait_for(lambda: any(
+                    kv.key == 'map_size' and kv.value == str(len(frames))
+                    for d in inbox['diagnostics'] for kv in d.status[0].values), 5.0)
+        finally:
+            node.close()
+            node.destroy_node()
+    stats = node.stats.snapshot()
+    assert stats['dropped'] == 0 and stats['bad'] == 0 and stats['map_size'] == 9
+    # LIO-SAM layout: exactly [t_query, t_match], the two RGB header stamps, per revisit.
+    pairs = [list(m.data) for m in inbox['loop_closure']]
+    expected = [[frames[6 + i].stamp, frames[i].stamp] for i in range(3)]
+    assert all(len(p) == 2 for p in pairs)
+    np.testing.assert_allclose(pairs, expected, atol=1e-6)
+    # Candidates only at the revisits, with the labelled layout.
+    rows = [parse_candidates(m) for m in inbox['candidates']]
+    assert [r[0]['query_stamp'] for r in rows] == pytest.approx([f.stamp for f in frames[6:]])
+    assert all(r[0]['rank'] in (0, 1) and r[0]['score'] >= MIN_SCORE for r in rows)
+    poses = inbox['candidate_poses']
+    assert [p.poses[0].position.x for p in poses] == pytest.approx([0.0, 5.0, 10.0])
+    assert poses[0].header.frame_id == 'world'  # the odometry's frame
+    markers = inbox['markers']
+    assert len(markers) == 3 and len(markers[0].markers[0].points) >= 2
+
+
+def _image(encoding='rgb8', width=128, height=96, data=None, stamp=(100, 0), frame='camera'):
+    from sensor_msgs.msg import Image
+
+    msg = Image()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    msg.header.frame_id = frame
+    msg.height, msg.width, msg.encoding = height, width, encoding
+    channels = {'rgb8': 3, '32FC1': 4, 'yuv422': 2}[encoding]
+    msg.step = width * channels
+    if data is None:
+        data = np.random.default_rng(0).integers(0, 255, size=msg.step * height,
+                                                 dtype=np.uint8).tobytes()
+    msg.data = data
+    return msg
+
+
+def _depth(value=5.0, width=128, height=96, stamp=(100, 0)):
+    depth = np.full((height, width), value, dtype=np.float32)
+    return _image('32FC1', width, height, depth.tobytes(), stamp)
+
+
+def test_bad_messages_are_skipped_with_a_warning_naming_the_topic(checkpoints, tmp_path,
+                                                                  capfd) -> None:
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from dad_ros.ros.vpr_node import VprNode
+
+    with ros_context() as context:
+        node = VprNode(context=context, parameter_overrides=_overrides(
+            checkpoints, tmp_path, odom_topic='', sync_slop_s=0.01))
+        from rclpy.node import Node
+
+        pub_node = Node('camera', context=context)
+        rgb_pub = pub_node.create_publisher(Image, '/camera/color/image_raw',
+                                            qos_profile_sensor_data)
+        depth_pub = pub_node.create_publisher(Image, '/camera/depth/image_raw',
+                                              qos_profile_sensor_data)
+        cases = [
+            (_image('yuv422'), _depth()),                              # unknown encoding
+            (_image(), _depth(width=64, height=48)),                   # sizes differ
+            (_image(), _depth(float('nan'))),                          # all-invalid depth
+            (_image(data=b'\x00' * 100), _depth()),                    # truncated data
+            (_image(), _depth(0.0)),                                   # all zero = invalid
+            (_image(), _depth()),                                      # a good one
+        ]
+        try:
+            with spinning(context, node, pub_node):
+                assert wait_for(lambda: rgb_pub.get_subscription_count() > 0
+                                and depth_pub.get_subscription_count() > 0, 10.0)
+                time.sleep(0.3)
+                for i, (rgb, depth) in enumerate(cases):
+                    stamp = (100 + i, 0)
+                    rgb.header.stamp.sec, depth.header.stamp.sec = stamp[0], stamp[0]
+                    rgb_pub.publish(rgb)
+                    depth_pub.publish(depth)
+                    time.sleep(0.15)
+                assert wait_for(lambda: node.stats.keyframes == 1 and node.stats.bad == 5,
+                                15.0), node.stats.snapshot()
+        finally:
+            node.close()
+            node.destroy_node()
+    assert node.stats.map_size == 1
+    err = capfd.readouterr().err
+    warnings = [line for line in err.splitlines() if 'bad message on' in line]
+    # Throttled per topic: the first bad RGB and the first bad depth are reported.
+    assert any('/camera/color/image_raw' in w and 'yuv422' in w for w in warnings), err
+    assert any('/camera/depth/image_raw' in w and '64x48' in w for w in warnings), err
+    assert len(warnings) == 2
+
+
+def test_parameters_out_of_range_and_read_only_are_rejected(checkpoints, tmp_path) -> None:
+    from rclpy.parameter import Parameter
+
+    from dad_ros.errors import ConfigError
+    from dad_ros.ros.vpr_node import VprNode
+
+    with ros_context() as context:
+        with pytest.raises(ConfigError, match='top_k'):
+            VprNode(context=context,
+                    parameter_overrides=_overrides(checkpoints, tmp_path, top_k=0))
+        with pytest.raises(ConfigError, match='device .*not one of'):
+            VprNode(context=context,
+                    parameter_overrides=_overrides(checkpoints, tmp_path, device='tpu'))
+        node = VprNode(context=context, parameter_overrides=_overrides(checkpoints, tmp_path))
+        try:
+            results = node.set_parameters([Parameter('min_score', value=1.5)])
+            assert not results[0].successful
+            results = node.set_parameters([Parameter('map_path', value=str(tmp_path / 'x'))])
+            assert not results[0].successful and 'read-only' in results[0].reason
+            results = node.set_parameters([Parameter('top_k', value=7),
+                                           Parameter('keyframe_min_interval_s', value=2.0)])
+            assert all(r.successful for r in results)
+            assert node.config.top_k == 7 and node.policy.min_interval_s == 2.0
+            assert node.get_parameter('min_score').value == MIN_SCORE
+            described = node.describe_parameter('min_score')
+            assert described.floating_point_range[0].to_value == 1.0
+        finally:
+            node.close()
+            node.destroy_node()
+
+
+def test_save_and_reset_services(checkpoints, tmp_path) -> None:
+    from rclpy.node import Node
+    from std_srvs.srv import Trigger
+
+    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.ros.vpr_node import VprNode
+
+    config_holder = {}
+
+    def factory(config):
+        config_holder['config'] = config
+        rec = PlaceRecognizer.from_config(config)
+        for frame in revisit_frames(n_new=2, n_revisit=0):
+            rec.process(frame)
+        return rec
+
+    with ros_context() as context:
+        node = VprNode(factory, context=context,
+                       parameter_overrides=_overrides(checkpoints, tmp_path))
+        client_node = Node('client', context=context)
+        save = client_node.create_client(Trigger, '/vpr_node/save_map')
+        reset = client_node.create_client(Trigger, '/vpr_node/reset_map')
+        try:
+            with spinning(context, node, client_node):
+                assert save.wait_for_service(timeout_sec=10.0)
+                response = save.call(Trigger.Request(), timeout_sec=10.0)
+                assert response.success and response.message.startswith('2 keyframes')
+                response = reset.call(Trigger.Request(), timeout_sec=10.0)
+                assert response.success and response.message == 'removed 2 keyframes'
+                assert node.stats.map_size == 0
+        finally:
+            node.close()
+            node.destroy_node()
+    assert config_holder['config'].top_k == 3
