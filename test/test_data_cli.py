@@ -1,0 +1,60 @@
+"""`dad_ros synth` and `dad_ros extract` end to end, including their one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dad_ros.cli import main
+from dad_ros.data import open_frames
+
+SYNTH = ['synth', '--frames', '5', '--size', '48x36', '--fps', '5', '--path-length', '60']
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_synth_bags_then_extract(tmp_path, capsys, storage) -> None:
+    out = tmp_path / 'forest'
+    assert main([*SYNTH, '--out', str(out), '--traversals', '2', '--storage', storage,
+                 '--depth-encoding', '16UC1', '--seed', '3']) == 0
+    manifest = json.loads((out / 'synth.json').read_text())
+    assert manifest['seed'] == 3 and set(manifest['traversals']) == {'S-01', 'S-02'}
+    assert manifest['traversals']['S-02']['kind'] == 'reverse'
+    seq = tmp_path / 'S-02-seq'
+    assert main(['extract', '--bag', str(out / 'S-02'), '--out', str(seq), '--every', '2']) == 0
+    text = capsys.readouterr().out
+    assert 'rgb: /camera/color/image_raw' in text and 'wrote 3 frames' in text
+    frames = list(open_frames(seq))
+    assert [f.index for f in frames] == [0, 1, 2]  # re-indexed in the new folder
+    bag_frames = list(open_frames(out / 'S-02', every=2))
+    for a, b in zip(frames, bag_frames, strict=True):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_allclose(a.depth, b.depth, atol=1e-6, equal_nan=True)
+        np.testing.assert_allclose(a.pose.position, b.pose.position)
+
+
+def test_synth_wildcross_and_refusals(tmp_path, capsys) -> None:
+    out = tmp_path / 'wc'
+    assert main([*SYNTH, '--out', str(out), '--traversals', '1', '--format', 'wildcross',
+                 '--prefix', 'V']) == 0
+    frames = list(open_frames(out / 'V-01'))
+    assert len(frames) == 5 and frames[0].depth.dtype == np.float32
+    capsys.readouterr()
+    assert main([*SYNTH, '--out', str(out), '--traversals', '1', '--prefix', 'V']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'already holds V-01' in err
+    assert main(['extract', '--bag', str(tmp_path / 'nope'), '--out', str(tmp_path / 'x')]) == 2
+    assert 'does not exist' in capsys.readouterr().err
+
+
+def test_extract_missing_topic_is_one_line(tmp_path, capsys) -> None:
+    out = tmp_path / 'f'
+    assert main([*SYNTH, '--out', str(out), '--traversals', '1']) == 0
+    capsys.readouterr()
+    code = main(['extract', '--bag', str(out / 'S-01'), '--out', str(tmp_path / 'seq'),
+                 '--pose-topic', '/gps'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1
+    assert "no topic '/gps' for poses; topics: /camera/color/image_raw" in err
+    assert not (tmp_path / 'seq').exists()
