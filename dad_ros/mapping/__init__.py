@@ -1,0 +1,56 @@
+"""Persistent descriptor map, loop-closure candidate selection and retrieval metrics (ROS-free).
+
+Importing this package is cheap: faiss and SQLite load only when a map is opened.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__all__ = [
+    'Candidate',
+    'CandidateSelector',
+    'DescriptorMap',
+    'IndexConfig',
+    'MapCorruptError',
+    'MapError',
+    'MapLockedError',
+    'MapMismatchError',
+    'Match',
+    'Record',
+    'SelectorConfig',
+]
+
+_LAZY = {
+    'DescriptorMap': 'dad_ros.mapping.descriptor_map',
+    'Match': 'dad_ros.mapping.descriptor_map',
+    'Record': 'dad_ros.mapping.descriptor_map',
+    'IndexConfig': 'dad_ros.mapping.index',
+    'Candidate': 'dad_ros.mapping.loop_closure',
+    'CandidateSelector': 'dad_ros.mapping.loop_closure',
+    'SelectorConfig': 'dad_ros.mapping.loop_closure',
+    'MapCorruptError': 'dad_ros.mapping.errors',
+    'MapError': 'dad_ros.mapping.errors',
+    'MapLockedError': 'dad_ros.mapping.errors',
+    'MapMismatchError': 'dad_ros.mapping.errors',
+}
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.descriptor_map import DescriptorMap, Match, Record
+    from dad_ros.mapping.errors import (
+        MapCorruptError,
+        MapError,
+        MapLockedError,
+        MapMismatchError,
+    )
+    from dad_ros.mapping.index import IndexConfig
+    from dad_ros.mapping.loop_closure import Candidate, CandidateSelector, SelectorConfig
+
+
+def __getattr__(name: str) -> Any:
+    """Import the public names on first use (keeps ``dad_ros --help`` fast)."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

@@ -1,0 +1,305 @@
+"""faiss search structures over the stored descriptors.
+
+The index is only an accelerator: the database is the truth and every index can be rebuilt from
+it. Small maps use an exact inner-product scan. Large maps use an approximate index over
+PCA-reduced descriptors (HNSW graph or a flat scan of the reduced codes) whose shortlist is
+ALWAYS re-ranked exactly against the stored float32 descriptors, so reported scores are exact
+cosine similarities and only the shortlist can differ from exact search.
+
+PCA in faiss centres the data, so reduced vectors are compared with L2 distance, which ranks like
+the inner product of the original unit vectors (|x - q|^2 = 2 - 2 x.q).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import faiss
+import numpy as np
+
+from dad_ros.mapping.errors import MapCorruptError, MapError
+from dad_ros.mapping.manifest import fsync_dir
+
+INDEX_NAME = 'index.faiss'
+METHODS = ('hnsw', 'pca-flat')
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How a map searches; none of it changes what is stored.
+
+    Attributes:
+        approximate_above: switch from the exact scan to the approximate index once the map
+            holds this many keyframes (None: always exact).
+        method: approximate structure, 'hnsw' (graph over PCA codes) or 'pca-flat' (exhaustive
+            scan of the PCA codes).
+        pca_dim: reduced dimension of the approximate codes.
+        hnsw_m: HNSW graph degree.
+        ef_construction: HNSW build-time beam width.
+        ef_search: HNSW query-time beam width (raised to the shortlist size when smaller).
+        rerank: shortlist size re-ranked exactly against the stored descriptors.
+        train_size: descriptors sampled to fit the PCA.
+        threads: faiss OpenMP threads (None: leave faiss' default).
+
+    """
+
+    approximate_above: int | None = 10000
+    method: str = 'hnsw'
+    pca_dim: int = 256
+    hnsw_m: int = 32
+    ef_construction: int = 80
+    ef_search: int = 128
+    rerank: int = 100
+    train_size: int = 2048
+    threads: int | None = None
+
+    #: Settings stored in the manifest (``threads`` is a property of the process, not the map).
+    STORED: ClassVar[tuple[str, ...]] = ('approximate_above', 'method', 'pca_dim', 'hnsw_m',
+                                         'ef_construction', 'ef_search', 'rerank', 'train_size')
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the settings worth keeping with the map."""
+        return {name: getattr(self, name) for name in self.STORED}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], threads: int | None = None) -> IndexConfig:
+        """Rebuild settings read from a manifest; unknown keys are ignored (newer writers)."""
+        return cls(**{k: v for k, v in values.items() if k in cls.STORED}, threads=threads)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            msg = f'index method must be one of {METHODS}, not {self.method!r}'
+            raise MapError(msg)
+        for name in ('pca_dim', 'hnsw_m', 'ef_construction', 'ef_search', 'rerank',
+                     'train_size'):
+            if int(getattr(self, name)) < 1:
+                msg = f'index setting {name} must be at least 1, not {getattr(self, name)}'
+                raise MapError(msg)
+        if self.approximate_above is not None and self.approximate_above < 1:
+            msg = f'approximate_above must be positive or None, not {self.approximate_above}'
+            raise MapError(msg)
+
+
+class ExactIndex:
+    """Exhaustive inner-product search over every descriptor kept in memory."""
+
+    kind = 'exact'
+    persistent = False
+
+    def __init__(self, dim: int) -> None:
+        self.dim = dim
+        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+
+    def __len__(self) -> int:
+        return int(self.index.ntotal)
+
+    def add(self, ids: np.ndarray, vecs: np.ndarray) -> None:
+        """Add float32 [n, dim] descriptors under int64 ids."""
+        self.index.add_with_ids(np.ascontiguousarray(vecs, dtype=np.float32),
+                                np.ascontiguousarray(ids, dtype=np.int64))
+
+    def remove(self, ids: np.ndarray) -> None:
+        """Forget these ids."""
+        self.index.remove_ids(np.ascontiguousarray(ids, dtype=np.int64))
+
+    def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top-n (scores [q, n], ids [q, n]); missing slots have id -1."""
+        return self.index.search(np.ascontiguousarray(queries, dtype=np.float32), n)
+
+    def ids(self) -> np.ndarray:
+        """Every id held."""
+        return faiss.vector_to_array(self.index.id_map).astype(np.int64)
+
+    def nbytes(self) -> int:
+        """Approximate memory the index holds."""
+        return len(self) * (4 * self.dim + 8)
+
+
+def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Principal axes of ``sample`` [n, d]: (components [out_dim, d], mean [d]).
+
+    Uses a randomised range finder with one power iteration (Halko et al. 2011) when only a
+    few hundred of thousands of axes are wanted: on 2k x 8448 samples that is a few
+    matrix products instead of a full eigendecomposition (seconds instead of tens of
+    seconds); small problems use an exact SVD.
+    """
+    x = np.asarray(sample, dtype=np.float32)
+    mean = x.mean(axis=0)
+    xc = x - mean
+    n, d = xc.shape
+    out_dim = max(1, min(out_dim, n, d))
+    width = out_dim + 32
+    if width >= min(n, d):
+        _, _, vt = np.linalg.svd(xc.astype(np.float64), full_matrices=False)
+        components = vt[:out_dim]
+    else:
+        rng = np.random.default_rng(seed)
+        basis, _ = np.linalg.qr(xc @ rng.standard_normal((d, width), dtype=np.float32))
+        basis, _ = np.linalg.qr(xc @ (xc.T @ basis))
+        _, _, vt = np.linalg.svd((basis.T @ xc).astype(np.float64), full_matrices=False)
+        components = vt[:out_dim]
+    return np.ascontiguousarray(components, dtype=np.float32), mean.astype(np.float32)
+
+
+class ApproximateIndex:
+    """PCA-reduced codes behind an HNSW graph or a flat scan; gives shortlists, not answers.
+
+    Stored as ``IndexIDMap2(IndexPreTransform(LinearTransform, inner))`` so one faiss file
+    holds projection, codes and ids. Queries are projected with numpy and sent to the inner
+    index directly (faiss' single-vector transform is several times slower).
+    """
+
+    persistent = True
+
+    def __init__(self, index: faiss.Index, dim: int, owner: object = None) -> None:
+        # ``owner`` is the wrapper that owns the C++ object; downcast views do not, so it must
+        # outlive them or faiss frees the index under our feet.
+        self._owner = owner
+        self.index = index
+        self.dim = dim
+        pre = faiss.downcast_index(index.index)
+        self._pre = pre
+        self._inner = faiss.downcast_index(pre.index)
+        transform = faiss.downcast_VectorTransform(pre.chain.at(0))
+        self.reduced_dim = int(self._inner.d)
+        self._matrix = faiss.vector_to_array(transform.A).reshape(self.reduced_dim, dim)
+        self._offset = faiss.vector_to_array(transform.b)
+        self._ids = faiss.vector_to_array(index.id_map).astype(np.int64)
+        self.kind = 'hnsw' if isinstance(self._inner, faiss.IndexHNSW) else 'pca-flat'
+
+    @classmethod
+    def train(cls, config: IndexConfig, dim: int, sample: np.ndarray) -> ApproximateIndex:
+        """Fit the PCA on ``sample`` [n, dim] and return an empty index."""
+        components, mean = fit_pca(sample, config.pca_dim)
+        reduced = len(components)
+        transform = faiss.LinearTransform(dim, reduced, True)
+        faiss.copy_array_to_vector(components.ravel(), transform.A)
+        faiss.copy_array_to_vector(-(components @ mean), transform.b)
+        transform.is_trained = True
+        if config.method == 'hnsw':
+            inner = faiss.IndexHNSWFlat(reduced, config.hnsw_m)
+            inner.hnsw.efConstruction = config.ef_construction
+        else:
+            inner = faiss.IndexFlatL2(reduced)
+        pre = faiss.IndexPreTransform(transform, inner)
+        index = faiss.IndexIDMap2(pre)
+        # Python built these pieces, so Python must keep them alive for the index's lifetime.
+        return cls(index, dim, owner=(transform, inner, pre))
+
+    def matches(self, config: IndexConfig) -> bool:
+        """Tell whether this index was built with the settings ``config`` asks for."""
+        return (self.kind == config.method
+                and self.reduced_dim == max(1, min(config.pca_dim, self.dim))
+                and (self.kind != 'hnsw' or self._inner.hnsw.nb_neighbors(1) == config.hnsw_m))
+
+    def __len__(self) -> int:
+        return int(self.index.ntotal)
+
+    def add(self, ids: np.ndarray, vecs: np.ndarray) -> None:
+        """Add float32 [n, dim] descriptors (reduced on the way in) under int64 ids."""
+        ids = np.ascontiguousarray(ids, dtype=np.int64)
+        self.index.add_with_ids(np.ascontiguousarray(vecs, dtype=np.float32), ids)
+        self._ids = np.concatenate([self._ids, ids])
+
+    @property
+    def removable(self) -> bool:
+        """HNSW graphs cannot drop entries; the map rebuilds them instead."""
+        return self.kind != 'hnsw'
+
+    def remove(self, ids: np.ndarray) -> None:
+        """Forget these ids (flat codes only)."""
+        self.index.remove_ids(np.ascontiguousarray(ids, dtype=np.int64))
+        self._ids = faiss.vector_to_array(self.index.id_map).astype(np.int64)
+
+    def project(self, queries: np.ndarray) -> np.ndarray:
+        """Reduce [q, dim] queries to [q, reduced_dim] codes."""
+        if len(queries) == 1:
+            return (row_dots(self._matrix, queries[0]) + self._offset)[None]
+        return np.ascontiguousarray(queries @ self._matrix.T + self._offset, dtype=np.float32)
+
+    def shortlist(self, queries: np.ndarray, n: int, ef_search: int) -> np.ndarray:
+        """Ids [q, n] of the approximate nearest neighbours (-1 where fewer exist)."""
+        n = max(1, min(n, len(self)))
+        if self.kind == 'hnsw':
+            self._inner.hnsw.efSearch = max(ef_search, n)
+        _, positions = self._inner.search(self.project(queries), n)
+        return np.where(positions >= 0, self._ids[np.maximum(positions, 0)], -1)
+
+    def ids(self) -> np.ndarray:
+        """Every id held."""
+        return self._ids.copy()
+
+    def nbytes(self) -> int:
+        """Approximate memory the index holds (codes, graph links, ids, PCA matrix)."""
+        per = 4 * self.reduced_dim + 8
+        if self.kind == 'hnsw':
+            # Level-0 links (2M ints) plus the few upper levels (about 1/M of the nodes).
+            per += int(4 * self._inner.hnsw.nb_neighbors(0) * 1.1)
+        return len(self) * per + 4 * self.dim * (self.reduced_dim + 1)
+
+    def save(self, path: Path) -> None:
+        """Write atomically: a temporary sibling, fsync, then rename over ``path``."""
+        tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
+        try:
+            faiss.write_index(self.index, str(tmp))
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except (OSError, RuntimeError) as err:
+            tmp.unlink(missing_ok=True)
+            msg = f'cannot write map index {path}: {err}'
+            raise MapError(msg) from None
+        fsync_dir(path.parent)
+
+    @classmethod
+    def load(cls, path: Path, dim: int) -> ApproximateIndex:
+        """Read an index written by ``save``; a damaged file raises MapCorruptError naming it."""
+        try:
+            raw = faiss.read_index(str(path))
+        except RuntimeError as err:
+            first = str(err).strip().splitlines()[-1] if str(err).strip() else 'read error'
+            msg = (f'map index {path} is corrupt or truncated ({first}); rebuild it from the '
+                   f'database with `dad_ros map compact {path.parent}`')
+            raise MapCorruptError(msg) from None
+        index = faiss.downcast_index(raw)
+        ok = isinstance(index, faiss.IndexIDMap2)
+        if ok:
+            pre = faiss.downcast_index(index.index)
+            ok = isinstance(pre, faiss.IndexPreTransform) and pre.chain.size() == 1
+        if ok:
+            ok = isinstance(faiss.downcast_VectorTransform(pre.chain.at(0)),
+                            faiss.LinearTransform)
+        if not ok:
+            msg = f'map index {path} is not a dad_ros approximate index'
+            raise MapCorruptError(msg)
+        if int(index.d) != dim:
+            msg = f'map index {path} holds {index.d}-d vectors but the map is {dim}-d'
+            raise MapCorruptError(msg)
+        return cls(index, dim, owner=raw)
+
+
+def row_dots(rows: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """``rows @ vector`` for one query with faiss' single-threaded SIMD kernel.
+
+    A BLAS matrix-vector product spawns threads; on a busy 2-core robot computer their
+    hand-offs cost milliseconds per call, far more than the arithmetic.
+    """
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    vector = np.ascontiguousarray(vector, dtype=np.float32)
+    out = np.empty(len(rows), dtype=np.float32)
+    if len(rows):
+        faiss.fvec_inner_products_ny(faiss.swig_ptr(out), faiss.swig_ptr(vector),
+                                     faiss.swig_ptr(rows), rows.shape[1], len(rows))
+    return out
+
+
+def set_threads(threads: int | None) -> None:
+    """Limit faiss' OpenMP threads so it does not fight torch for the cores."""
+    if threads is not None:
+        faiss.omp_set_num_threads(int(threads))

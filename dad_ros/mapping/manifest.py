@@ -1,0 +1,163 @@
+"""The map manifest: what a map's descriptors mean (model, dimension, preprocessing).
+
+The manifest is small JSON written atomically (temporary file, fsync, rename), so a reader sees
+either the old or the new version, never a torn one. It is checked before anything else in the
+map is trusted: descriptors from another model are meaningless to compare against.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
+
+FORMAT = 'dad_ros.map'
+VERSION = 1
+MANIFEST_NAME = 'manifest.json'
+
+Fingerprint = str | dict[str, Any] | None
+
+
+def normalize_fingerprint(fingerprint: Fingerprint) -> dict[str, Any] | None:
+    """Bring a fingerprint to one comparable form.
+
+    A plain string names a single model (for example the base weights' sha256); a dict may hold
+    several parts (``{'base': ..., 'dad': ...}``). Keys are sorted so order never matters.
+    """
+    if fingerprint is None:
+        return None
+    if isinstance(fingerprint, str):
+        return {'model': fingerprint}
+    if isinstance(fingerprint, dict):
+        try:
+            return json.loads(json.dumps(fingerprint, sort_keys=True))
+        except (TypeError, ValueError) as err:
+            msg = f'map fingerprint must be JSON-serialisable: {err}'
+            raise MapError(msg) from None
+    msg = f'map fingerprint must be a string or a dict, not {type(fingerprint).__name__}'
+    raise MapError(msg)
+
+
+def fingerprint_text(fingerprint: dict[str, Any] | None) -> str:
+    """One-line canonical text of a normalised fingerprint, for messages and the database."""
+    return json.dumps(fingerprint, sort_keys=True, separators=(',', ':'))
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """What every descriptor in a map was made with."""
+
+    dim: int
+    fingerprint: dict[str, Any] | None = None
+    preprocessing: dict[str, Any] = field(default_factory=dict)
+    created: float = field(default_factory=time.time)
+    index: dict[str, Any] = field(default_factory=dict)
+    format: str = FORMAT
+    version: int = VERSION
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain dict for ``json.dump``."""
+        return {
+            'format': self.format,
+            'version': self.version,
+            'dim': self.dim,
+            'metric': 'inner_product',
+            'fingerprint': self.fingerprint,
+            'preprocessing': self.preprocessing,
+            'created': self.created,
+            'index': self.index,
+        }
+
+    def check(self, dim: int | None, fingerprint: Fingerprint, where: Path) -> None:
+        """Raise MapMismatchError naming both sides when the caller's model is not this map's."""
+        if dim is not None and int(dim) != self.dim:
+            msg = (f'map {where} holds {self.dim}-d descriptors but the model gives {dim}-d; '
+                   'open it with on_mismatch="new" to start a new map')
+            raise MapMismatchError(msg)
+        if fingerprint is None:
+            return
+        wanted = normalize_fingerprint(fingerprint)
+        if wanted != self.fingerprint:
+            msg = (f'map {where} was built with model fingerprint '
+                   f'{fingerprint_text(self.fingerprint)} but the model has '
+                   f'{fingerprint_text(wanted)}; open it with on_mismatch="new" to start a new '
+                   'map')
+            raise MapMismatchError(msg)
+
+
+def read_manifest(path: Path) -> Manifest:
+    """Read and validate ``manifest.json``; every problem names the file."""
+    try:
+        raw = json.loads(path.read_text(encoding='utf-8'))
+    except FileNotFoundError:
+        msg = f'map manifest {path} is missing'
+        raise MapCorruptError(msg) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        msg = f'map manifest {path} is unreadable or corrupt: {err}'
+        raise MapCorruptError(msg) from None
+    if not isinstance(raw, dict) or raw.get('format') != FORMAT:
+        msg = f'{path} is not a dad_ros map manifest (format {FORMAT!r} expected)'
+        raise MapCorruptError(msg)
+    if raw.get('version') != VERSION:
+        msg = (f'map manifest {path} has format version {raw.get("version")!r}; this dad_ros '
+               f'reads version {VERSION}')
+        raise MapCorruptError(msg)
+    dim = raw.get('dim')
+    if not isinstance(dim, int) or dim <= 0:
+        msg = f'map manifest {path} has an invalid dim {dim!r}'
+        raise MapCorruptError(msg)
+    fingerprint = raw.get('fingerprint')
+    if fingerprint is not None and not isinstance(fingerprint, dict):
+        msg = f'map manifest {path} has an invalid fingerprint {fingerprint!r}'
+        raise MapCorruptError(msg)
+    preprocessing = raw.get('preprocessing') or {}
+    if not isinstance(preprocessing, dict):
+        msg = f'map manifest {path} has invalid preprocessing settings {preprocessing!r}'
+        raise MapCorruptError(msg)
+    index = raw.get('index') or {}
+    if not isinstance(index, dict):
+        msg = f'map manifest {path} has invalid index settings {index!r}'
+        raise MapCorruptError(msg)
+    return Manifest(dim=dim, fingerprint=fingerprint, preprocessing=preprocessing,
+                    created=float(raw.get('created', 0.0)), index=index)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` so that ``path`` holds either its old content or all of the new one."""
+    tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
+    try:
+        with open(tmp, 'wb') as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        msg = f'cannot write {path}: {err}'
+        raise MapError(msg) from None
+    fsync_dir(path.parent)
+
+
+def fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (POSIX needs the directory itself synced)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_manifest(path: Path, manifest: Manifest) -> None:
+    """Write the manifest atomically."""
+    text = json.dumps(manifest.to_json(), indent=2, sort_keys=True) + '\n'
+    write_atomic(path, text.encode('utf-8'))
