@@ -23,6 +23,8 @@ depth_topic: null
 pose_topic: null
 # use every n-th frame of each traversal
 frame_every: 1
+# validation: a retrieval within this many metres is correct (WildCross: 25)
+val_threshold: 25.0
 
 # --- model
 # base SALAD checkpoint (official flat layout), or a model preset name (e.g. tiny) for a seeded

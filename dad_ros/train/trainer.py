@@ -50,7 +50,6 @@ CONFIG_NAME = 'config.yaml'
 CURVES_NAME = 'curves.png'
 #: Options a resumed run may change (they do not alter the maths).
 RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size')
-VAL_THRESHOLD = 25.0
 
 
 class _Forward(nn.Module):
@@ -433,7 +432,7 @@ class Trainer:
         s = self.store
         res = inter_sequence(s.positions[self.val_idx], emb[self.val_idx],
                              s.positions[self.train_idx], emb[self.train_idx],
-                             Protocol(threshold=VAL_THRESHOLD))
+                             Protocol(threshold=self.cfg.val_threshold))
         return {'val_R@1': res.at(1), 'val_R@5': res.at(5), 'val_queries': res.queries}
 
     def _log_header(self, start_epoch: int) -> None:
