@@ -385,16 +385,9 @@ class Forest:
             lx, ly = t['lx'][ids] * height, t['ly'][ids] * height
             a = tx[ids] + lx * right[0] + ly * right[1]          # [B, T] lateral centre
             c = tz[ids] + lx * fwd[0] + ly * fwd[1]               # [B, T] forward centre
-            quad_a = 1 + xn * xn                                   # [W]
-            quad_b = a[:, :, None] * xn + c[:, :, None]            # [B, T, W]
-            quad_c = a * a + c * c - r * r                         # [B, T]
-            disc = quad_b * quad_b - quad_a * quad_c[:, :, None]
-            with np.errstate(invalid='ignore'):
-                z = (quad_b - np.sqrt(disc)) / quad_a
-            z = np.where((disc >= 0) & (z > 0.05), z, inf)
-            k = np.argmin(z, axis=1)                               # [B, W]
-            z_t = np.take_along_axis(z, k[:, None, :], axis=1)[:, 0, :]
-            hit = np.isfinite(z_t)
+            z_t, k = _column_hits(a, c, r, xn, cam)                # [B, W] each
+            hit = k >= 0
+            k = np.where(hit, k, 0)
             a_k = np.take_along_axis(a, k, axis=1)
             c_k = np.take_along_axis(c, k, axis=1)
             r_k = r[k]
@@ -450,9 +443,12 @@ class Forest:
             cov_a = self.canopy.sample(wx, wy)
             cov[above] = cov_a
             z_can[above] = np.where(cov_a > 0.5, zr, inf)
-        stack = np.stack([z_trunk, z_shrub, z_ground, z_can])
-        cls = np.argmin(stack, axis=0)
-        z = np.min(stack, axis=0)
+        z = z_trunk.copy()
+        cls = np.zeros((H, W), dtype=np.int8)
+        for label, surface in ((1, z_shrub), (2, z_ground), (3, z_can)):
+            closer = surface < z
+            z[closer] = surface[closer]
+            cls[closer] = label
         sky = ~np.isfinite(z)
         cls[sky] = 4
 
@@ -529,6 +525,56 @@ class Forest:
         with np.errstate(invalid='ignore'):
             depth[~(depth <= self.max_range) | (depth <= 0)] = np.nan
         return out, depth
+
+
+def _column_hits(a: np.ndarray, c: np.ndarray, r: np.ndarray, xn: np.ndarray,
+                 cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest circle hit per (band, column), testing each circle only on the columns it spans.
+
+    Args:
+        a: [B, T] lateral centre of each trunk per row band (camera frame, metres, + = right).
+        c: [B, T] forward centre.
+        r: [T] radius.
+        xn: [W] normalised column coordinates (ray = (xn, 1) * Z).
+        cam: the camera (for fx, cx).
+
+    Returns:
+        z [B, W] forward distance of the nearest hit (inf: none) and k [B, W] the index of the
+        trunk hit (-1: none).
+
+    """
+    n_bands, n_trunks = a.shape
+    width = xn.size
+    dist = np.hypot(a, c)
+    phi = np.arctan2(a, c)
+    with np.errstate(invalid='ignore'):
+        delta = np.where(dist > r, np.arcsin(np.clip(r / np.maximum(dist, 1e-6), 0, 1)), np.pi)
+    lo = np.clip(phi - delta, -1.5, 1.5)
+    hi = np.clip(phi + delta, -1.5, 1.5)
+    u0 = np.clip(np.floor(np.tan(lo) * cam.fx + cam.cx - 0.5), 0, width - 1).astype(np.int64)
+    u1 = np.clip(np.ceil(np.tan(hi) * cam.fx + cam.cx - 0.5), 0, width - 1).astype(np.int64)
+    ahead = (c + r > 0) & (phi + delta > -1.5) & (phi - delta < 1.5)
+    counts = np.where(ahead & (u1 >= u0), u1 - u0 + 1, 0).reshape(-1)
+    z_flat = np.full(n_bands * width, np.inf, dtype=np.float32)
+    k_flat = np.full(n_bands * width, -1, dtype=np.int64)
+    total = int(counts.sum())
+    if total:
+        pair = np.repeat(np.arange(counts.size), counts)
+        start = np.cumsum(counts) - counts
+        col = u0.reshape(-1)[pair] + (np.arange(total) - start[pair])
+        trunk = pair % n_trunks
+        ap, cp, rp, xp = a.reshape(-1)[pair], c.reshape(-1)[pair], r[trunk], xn[col]
+        qa = 1 + xp * xp
+        qb = ap * xp + cp
+        disc = qb * qb - qa * (ap * ap + cp * cp - rp * rp)
+        with np.errstate(invalid='ignore'):
+            z = ((qb - np.sqrt(disc)) / qa).astype(np.float32)
+        ok = (disc >= 0) & (z > 0.05)
+        flat = (pair // n_trunks) * width + col
+        np.minimum.at(z_flat, flat[ok], z[ok])
+        win = ok & (z == z_flat[flat])
+        k_flat[flat[win]] = trunk[win]
+    return z_flat.reshape(n_bands, width), k_flat.reshape(n_bands, width)
 
 
 # --------------------------------------------------------------------------------- traversals
