@@ -467,6 +467,7 @@ class DescriptorMap:
             else:
                 self._index.remove(np.array(keys, dtype=np.int64))
                 self._dirty = True
+                self._save_index()  # removals are rare: keep the file in step at once
             return gone
 
     def reset(self) -> int:
@@ -733,6 +734,7 @@ class DescriptorMap:
     def verify(self) -> list[str]:
         """Deep check that database, index and manifest agree; returns the problems found."""
         with self._mutex:
+            self.save()  # a writable map's unsaved index is not a problem: write it first
             problems = self._store.integrity_problems()
             index_path = self.path / INDEX_NAME
             held = np.sort(self._searchable().ids())

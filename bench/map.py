@@ -1,0 +1,219 @@
+"""Descriptor map speed: insert rate, query latency, memory/disk per keyframe, ANN agreement.
+
+Descriptors are synthetic but shaped like real ones: keyframes lie along smooth routes in a
+low-dimensional latent space (consecutive keyframes are similar, as on a robot trajectory),
+embedded in the full dimension plus isotropic noise, then L2-normalised. Queries are noisy
+copies of stored keyframes (a revisit sees the same place differently). Random unit vectors
+would be a pathological case for any approximate index (no structure to exploit) and are not
+what a VPR model produces.
+
+The exact path is measured in the same run as the baseline, and the approximate path's
+recall@1 agreement is the fraction of queries whose top match equals exact search's top match.
+
+Usage: python bench/map.py [--sizes 1000 10000 100000] [--dim 8448] [--queries 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+CHUNK = 2000
+
+
+class Generator:
+    """Deterministic clustered descriptors, produced chunk by chunk (100k x 8448 is 3.4 GB)."""
+
+    def __init__(self, dim: int, seed: int = 0, latent: int = 64, route: int = 500,
+                 noise: float = 0.5) -> None:
+        rng = np.random.default_rng(seed)
+        self.dim, self.seed, self.route, self.noise = dim, seed, route, noise
+        self.latent = latent
+        self.basis = (rng.standard_normal((latent, dim)) / np.sqrt(latent)).astype(np.float32)
+
+    def chunk(self, start: int, count: int) -> np.ndarray:
+        """Rows [start, start + count) of the stream, float32 unit vectors."""
+        out = np.empty((count, self.dim), dtype=np.float32)
+        rows = np.arange(start, start + count)
+        routes = rows // self.route
+        latent = np.empty((count, self.latent), dtype=np.float32)
+        for r in np.unique(routes):
+            rng = np.random.default_rng([self.seed, int(r)])
+            origin = rng.standard_normal(self.latent)
+            walk = np.cumsum(rng.standard_normal((self.route, self.latent)) * 0.08, axis=0)
+            sel = routes == r
+            latent[sel] = (origin + walk[rows[sel] % self.route]).astype(np.float32)
+        rng = np.random.default_rng([self.seed, 10**6 + start])
+        noise = rng.standard_normal((count, self.dim), dtype=np.float32)
+        out[:] = latent @ self.basis
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        out += noise * (self.noise / np.sqrt(self.dim))
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        return out
+
+    def queries(self, n_total: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """Noisy copies of ``count`` random stored rows: (queries, source row indices)."""
+        rng = np.random.default_rng([self.seed, 7])
+        src = np.sort(rng.choice(n_total, size=count, replace=False))
+        base = np.stack([self.chunk(int(i), 1)[0] for i in src])
+        noise = rng.standard_normal(base.shape, dtype=np.float32)
+        q = base + noise * (0.6 / np.sqrt(self.dim))
+        return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32), src
+
+
+def exact_top1(gen: Generator, n: int, queries: np.ndarray) -> np.ndarray:
+    """Ground-truth top-1 row per query by streaming the whole collection."""
+    best = np.full(len(queries), -np.inf)
+    arg = np.zeros(len(queries), dtype=np.int64)
+    for start in range(0, n, CHUNK):
+        block = gen.chunk(start, min(CHUNK, n - start))
+        scores = queries @ block.T
+        top = scores.argmax(axis=1)
+        val = scores[np.arange(len(queries)), top]
+        better = val > best
+        best[better] = val[better]
+        arg[better] = top[better] + start
+    return arg
+
+
+def latency(fn, queries: np.ndarray) -> tuple[float, float, list]:
+    times, results = [], []
+    for q in queries:
+        t0 = time.perf_counter()
+        results.append(fn(q))
+        times.append((time.perf_counter() - t0) * 1000)
+    times.sort()
+    return statistics.median(times), times[min(len(times) - 1, int(0.99 * len(times)))], results
+
+
+def rss_mb() -> float:
+    import psutil
+
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def disk_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+
+
+def bench_inserts(root: Path, dim: int, gen: Generator, count: int) -> dict[str, float]:
+    from dad_ros.mapping import DescriptorMap
+
+    data = gen.chunk(0, count)
+    rates = {}
+    for sync in ('full', 'normal'):
+        path = root / f'insert-{sync}'
+        with DescriptorMap.open(path, dim=dim, synchronous=sync) as m:
+            t0 = time.perf_counter()
+            for i, vec in enumerate(data):
+                m.add(vec, float(i), pose=(i, 0, 0, 0, 0, 0, 1))
+            rates[f'add() synchronous={sync}'] = count / (time.perf_counter() - t0)
+        shutil.rmtree(path)
+    return rates
+
+
+def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, args) -> dict:
+    from dad_ros.mapping import DescriptorMap, IndexConfig
+
+    path = root / f'map-{n}'
+    exact_cfg = IndexConfig(approximate_above=None, threads=args.threads)
+    approx_cfg = IndexConfig(approximate_above=1, method=args.method, pca_dim=args.pca_dim,
+                             rerank=args.rerank, ef_search=args.ef_search, hnsw_m=args.hnsw_m,
+                             threads=args.threads)
+    t0 = time.perf_counter()
+    with DescriptorMap.open(path, dim=dim, synchronous='normal', index=exact_cfg) as m:
+        for start in range(0, n, CHUNK):
+            block = gen.chunk(start, min(CHUNK, n - start))
+            stamps = np.arange(start, start + len(block), dtype=np.float64)
+            m.add_many(block, stamps)
+    bulk_s = time.perf_counter() - t0
+    queries, src = gen.queries(n, n_queries)
+    truth = exact_top1(gen, n, queries) + 1  # map ids start at 1 in insertion order
+    row = {'n': n, 'bulk_insert_per_s': n / bulk_s}
+
+    before = rss_mb()
+    t0 = time.perf_counter()
+    with DescriptorMap.open(path, readonly=True, index=exact_cfg) as m:
+        row['exact_open_s'] = time.perf_counter() - t0
+        row['exact_rss_mb'] = rss_mb() - before
+        p50, p99, res = latency(lambda q: m.search(q, 1), queries[: min(50, n_queries)])
+        row['exact_p50_ms'], row['exact_p99_ms'] = p50, p99
+        ids = np.array([r[0].id for r in res])
+        row['exact_agree'] = float(np.mean(ids == truth[: len(ids)]))
+    del m
+
+    before = rss_mb()
+    t0 = time.perf_counter()
+    with DescriptorMap.open(path, index=approx_cfg) as m:  # builds and saves the index
+        row['build_s'] = time.perf_counter() - t0
+        row['index_mem_per_kf'] = m.stats()['index']['memory_bytes'] / n
+        m.search(queries[0], 1)
+        p50, p99, res = latency(lambda q: m.search(q, 1), queries)
+        row['approx_p50_ms'], row['approx_p99_ms'] = p50, p99
+        ids = np.array([r[0].id for r in res])
+        row['agree'] = float(np.mean(ids == truth))
+        row['self_hit'] = float(np.mean(ids == src + 1))
+    t0 = time.perf_counter()
+    with DescriptorMap.open(path, index=approx_cfg) as m:
+        row['reopen_s'] = time.perf_counter() - t0
+        row['approx_rss_mb'] = rss_mb() - before
+    row['disk_per_kf'] = disk_bytes(path) / n
+    if not args.keep:
+        shutil.rmtree(path)
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument('--sizes', type=int, nargs='+', default=[1000, 10000, 100000],
+                        help='map sizes (keyframes) to measure')
+    parser.add_argument('--dim', type=int, default=8448, help='descriptor dimension')
+    parser.add_argument('--queries', type=int, default=200, help='queries per size')
+    parser.add_argument('--inserts', type=int, default=300, help='single durable adds timed')
+    parser.add_argument('--method', default='hnsw', choices=('hnsw', 'pca-flat'),
+                        help='approximate index')
+    parser.add_argument('--pca-dim', type=int, default=256, help='PCA dimension')
+    parser.add_argument('--rerank', type=int, default=100, help='exact re-rank shortlist')
+    parser.add_argument('--ef-search', type=int, default=128, help='HNSW efSearch')
+    parser.add_argument('--hnsw-m', type=int, default=32, help='HNSW degree')
+    parser.add_argument('--threads', type=int, default=2, help='faiss threads')
+    parser.add_argument('--dir', default=None, help='scratch directory (default: a temp dir)')
+    parser.add_argument('--keep', action='store_true', help='keep the maps written')
+    args = parser.parse_args()
+    root = Path(tempfile.mkdtemp(prefix='dad_map_bench_', dir=args.dir))
+    gen = Generator(args.dim)
+    print(f'# descriptor map bench: dim {args.dim}, {os.cpu_count()} cpus, faiss threads '
+          f'{args.threads}, approximate = PCA-{args.pca_dim} {args.method} + exact re-rank of '
+          f'{args.rerank}')
+    try:
+        for name, rate in bench_inserts(root, args.dim, gen, args.inserts).items():
+            print(f'insert rate, {name}: {rate:.0f} keyframes/s')
+        header = ('| keyframes | bulk insert/s | exact p50 ms | exact p99 ms | approx p50 ms | '
+                  'approx p99 ms | speed-up | agreement R@1 | build s | reopen s | '
+                  'index B/kf | disk B/kf | RSS exact MB | RSS approx MB |')
+        print(header)
+        print('|' + '---|' * (header.count('|') - 1))
+        for n in args.sizes:
+            r = bench_size(root, n, args.dim, gen, min(args.queries, n), args)
+            print(f"| {n} | {r['bulk_insert_per_s']:.0f} | {r['exact_p50_ms']:.1f} | "
+                  f"{r['exact_p99_ms']:.1f} | {r['approx_p50_ms']:.2f} | "
+                  f"{r['approx_p99_ms']:.2f} | {r['exact_p50_ms'] / r['approx_p50_ms']:.1f}x | "
+                  f"{100 * r['agree']:.1f}% | {r['build_s']:.1f} | {r['reopen_s']:.2f} | "
+                  f"{r['index_mem_per_kf']:.0f} | {r['disk_per_kf']:.0f} | "
+                  f"{r['exact_rss_mb']:.0f} | {r['approx_rss_mb']:.0f} |", flush=True)
+    finally:
+        if not args.keep:
+            shutil.rmtree(root, ignore_errors=True)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
