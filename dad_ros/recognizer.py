@@ -133,24 +133,30 @@ class PlaceRecognizer:
             ConfigError: settings that cannot work together (device, image size).
 
         """
-        import torch
-
         from dad_ros.errors import CheckpointError
-        from dad_ros.mapping import DescriptorMap
-        from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
 
         log = log or (lambda text: None)
         if not config.base_checkpoint:
             raise CheckpointError('base_checkpoint is not set: give the SALAD checkpoint path')
+        # Check the files before the (slow) torch import so a typo fails at once.
+        base_path = _existing(config.base_checkpoint, 'base_checkpoint')
+        dad_path = _existing(config.dad_checkpoint, 'dad_checkpoint') \
+            if config.dad_checkpoint else ''
+
+        import torch
+
+        from dad_ros.mapping import DescriptorMap
+        from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
+
         if config.num_threads > 0:
             torch.set_num_threads(config.num_threads)
         device = resolve_device(config.device)
-        model = load_salad(_existing(config.base_checkpoint, 'base_checkpoint'), device=device)
+        model = load_salad(base_path, device=device)
         model.eval()
         fingerprint: dict[str, Any] = {'base': model.base_fingerprint, 'dad': None}
         patch = model.config.patch_size
         if config.dad_checkpoint:
-            dad_config = load_dad(model, _existing(config.dad_checkpoint, 'dad_checkpoint'))
+            dad_config = load_dad(model, dad_path)
             preprocessor = preprocessor_from_config(dad_config)
             preprocessor.check_clusters(model.config.num_clusters)
             recorded = preprocessor.image_size

@@ -183,7 +183,14 @@ class VprNode(Node):
         self.worker: Worker[tuple[Any, Any, Any]] = Worker(
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
+        try:
+            self._start_ros_side()
+        except BaseException:
+            self.worker.stop(timeout=60)  # closes the map before the error propagates
+            raise
 
+    def _start_ros_side(self) -> None:
+        """Create publishers, services, subscriptions, timers and parameter callbacks."""
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_loop = self.create_publisher(Float64MultiArray, '~/loop_closure', reliable)
         self.pub_candidates = self.create_publisher(Float64MultiArray, '~/candidates', reliable)
@@ -553,25 +560,32 @@ def main(args: Sequence[str] | None = None) -> int:
         _print_help()
         return 0
     rclpy.init(args=argv)
+    node: VprNode | None = None
+    code = 0
+    executor = MultiThreadedExecutor(num_threads=3)
     try:
         node = VprNode()
+        executor.add_node(node)
+        executor.spin()
     except DadRosError as err:
         print(f'vpr_node: error: {err}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(node)
-    try:
-        executor.spin()
+        code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        pass  # SIGINT can land anywhere, even during start-up: stop cleanly all the same
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGTERM shut the context down between start-up and spin (rcl refuses a wait set).
     finally:
-        node.close()
         executor.shutdown()
-        node.destroy_node()
+        if node is not None:
+            node.close()
+            node.destroy_node()
+            # The signal already shut the context down, so /rosout is gone: plain stderr.
+            print(f'[vpr_node] stopped; map closed ({node.stats.keyframes} keyframes this run)',
+                  file=sys.stderr)
         rclpy.try_shutdown()
-    node.get_logger().info('stopped; map closed')
-    return 0
+    return code
 
 
 if __name__ == '__main__':

@@ -1,0 +1,173 @@
+"""vpr_node as a process: one-line start-up errors, kill -9 / SIGTERM keep the map."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from node_support import (
+    IMAGE_SIZE,
+    new_domain_id,
+    revisit_frames,
+    ros_env,
+    tiny_checkpoints,
+    write_bag,
+)
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope='module')
+def checkpoints(tmp_path_factory):
+    return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'))
+
+
+def _params(checkpoints, tmp_path: Path, **extra) -> Path:
+    base, dad = checkpoints
+    values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+                  map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
+                  keyframe_min_interval_s=0.0, buffer_size=50, num_threads=1,
+                  min_score=0.997, exclude_recent_s=2.5)
+    values.update(extra)
+    lines = ['vpr_node:', '  ros__parameters:']
+    for key, value in values.items():
+        text = ('true' if value else 'false') if isinstance(value, bool) else (
+            f"'{value}'" if isinstance(value, str) else repr(value))
+        lines.append(f'    {key}: {text}')
+    path = tmp_path / 'params.yaml'
+    path.write_text('\n'.join(lines) + '\n')
+    return path
+
+
+def _start(params: Path, domain: int, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args', '--params-file',
+         str(params), *extra],
+        env=ros_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_line(proc: subprocess.Popen, needle: str, timeout: float = 60.0) -> list[str]:
+    """Read the child's output until a line contains `needle`; returns the lines read."""
+    import selectors
+
+    lines: list[str] = []
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not sel.select(timeout=0.5):
+            if proc.poll() is not None:
+                break
+            continue
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f'no {needle!r} in output:\n' + ''.join(lines))
+
+
+def _play(bag: Path, domain: int) -> None:
+    result = subprocess.run([sys.executable, '-m', 'dad_ros', 'play', '--bag', str(bag),
+                             '--rate', '4', '--wait-subscribers', '15', '--delay', '0.5',
+                             '--no-progress'], env=ros_env(domain), capture_output=True,
+                            text=True, timeout=120, check=False)
+    assert result.returncode == 0, result.stderr
+
+
+def _map_size(path: Path) -> int:
+    from dad_ros.mapping import DescriptorMap
+
+    with DescriptorMap.open(path, readonly=True) as m:
+        return len(m)
+
+
+def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None:
+    domain = new_domain_id()
+    params = _params(checkpoints, tmp_path)
+    frames = revisit_frames(n_new=5, n_revisit=0, period=1.0)
+    bag = write_bag(tmp_path / 'bag', frames)
+    proc = _start(params, domain, '--log-level', 'vpr_node:=debug')
+    try:
+        _wait_line(proc, 'ready:')
+        _play(bag, domain)
+        time.sleep(1.0)  # let the worker finish the last keyframes
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert _map_size(tmp_path / 'map') == 5
+    # Restart: the map is reopened and extended; a revisit of the first place is recognised.
+    proc = _start(params, domain)
+    try:
+        lines = _wait_line(proc, 'ready:')
+        assert 'with 5 keyframes' in lines[-1]
+        revisit = revisit_frames(n_new=5, n_revisit=1, period=1.0)[-1]
+        _play(write_bag(tmp_path / 'bag2', [revisit]), domain)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert 'stopped; map closed (1 keyframes this run)' in out
+    assert _map_size(tmp_path / 'map') == 6
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_signals_stop_cleanly_and_release_the_map(checkpoints, tmp_path, sig) -> None:
+    domain = new_domain_id()
+    proc = _start(_params(checkpoints, tmp_path), domain)
+    try:
+        _wait_line(proc, 'ready:')
+    finally:
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert 'Traceback' not in out
+    # The lock is released: another writer can open the map right away.
+    from dad_ros.mapping import DescriptorMap
+
+    with DescriptorMap.open(tmp_path / 'map') as m:
+        assert len(m) == 0
+
+
+def _run_once(params: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args',
+                           '--params-file', str(params), *extra],
+                          env=ros_env(new_domain_id()), capture_output=True, text=True,
+                          timeout=120, check=False)
+
+
+@pytest.mark.parametrize(('extra', 'needle'), [
+    (('-p', 'min_score:=2.0'), 'min_score'),
+    (('-p', 'base_checkpoint:=/nonexistent/salad.ckpt'), '/nonexistent/salad.ckpt'),
+])
+def test_bad_setup_fails_with_one_line_and_exit_2(checkpoints, tmp_path, extra, needle) -> None:
+    result = _run_once(_params(checkpoints, tmp_path), *extra)
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith('vpr_node: error:'), result.stderr
+    assert needle in lines[0]
+    assert not (tmp_path / 'map').exists()
+
+
+def test_map_of_another_model_stops_start_up(checkpoints, tmp_path) -> None:
+    from dad_ros.config import NodeConfig
+    from dad_ros.model import build_model, save_salad
+    from dad_ros.recognizer import PlaceRecognizer
+
+    other = save_salad(build_model('tiny', seed=3), tmp_path / 'other.ckpt')
+    params = _params(checkpoints, tmp_path, dad_checkpoint='')
+    PlaceRecognizer.from_config(NodeConfig.from_yaml(params)).close()  # a teacher map
+    before = sorted(os.listdir(tmp_path / 'map'))
+    result = _run_once(params, '-p', f'base_checkpoint:={other}')
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and 'fingerprint' in lines[0], result.stderr
+    assert sorted(os.listdir(tmp_path / 'map')) == before
