@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -14,8 +15,17 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'dad_ros', 'params',
                  'launch', 'models')
 
-pytest.importorskip('colcon_core')
 pytestmark = pytest.mark.ros
+
+
+def test_launch_file_compiles_and_names_the_installed_executable() -> None:
+    path = ROOT / 'launch' / 'vpr.launch.py'
+    text = path.read_text()
+    tree = ast.parse(text, filename=str(path))
+    functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert 'generate_launch_description' in functions
+    assert "executable='vpr_node'" in text and "package='dad_ros'" in text
+    assert "'params', 'vpr_node.yaml'" in text
 
 
 def _copy_package(dest: Path) -> None:
@@ -31,6 +41,7 @@ def _copy_package(dest: Path) -> None:
 @pytest.fixture(scope='module')
 def installed(tmp_path_factory) -> dict[str, str]:
     """Build into a temporary workspace; returns the environment `source setup.bash` gives."""
+    pytest.importorskip('colcon_core')
     ws = tmp_path_factory.mktemp('ws')
     _copy_package(ws / 'src' / 'dad_ros')
     env = {k: v for k, v in os.environ.items() if not k.startswith(('AMENT', 'COLCON'))}
