@@ -11,9 +11,17 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from dad_ros.data.synth import Camera, Forest, camera_pose, plan_traversal, write_traversal
+from dad_ros.data.synth import (
+    Camera,
+    Forest,
+    camera_pose,
+    generate_traversal,
+    plan_traversal,
+    write_traversal,
+)
 
 FRAMES = 60
 
@@ -38,6 +46,41 @@ def naive_trunks(forest: Forest, x: float, y: float, yaw: float, cam: Camera,
     z = np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     z = np.where(z > 0, z, np.inf)
     return z.min(axis=1).reshape(cam.height, cam.width)
+
+
+def thumb(frame, kind: str) -> np.ndarray:
+    """A 16x12 normalised thumbnail: the simplest global descriptor of RGB or of depth."""
+    if kind == 'rgb':
+        x = cv2.resize(frame.rgb, (16, 12), interpolation=cv2.INTER_AREA).astype(np.float32)
+        x = (x - x.mean(axis=(0, 1))) / (x.std(axis=(0, 1)) + 1e-6)
+    else:
+        inv = 1.0 / np.maximum(np.nan_to_num(frame.depth, nan=45.0), 0.5)
+        x = cv2.resize(inv, (16, 12), interpolation=cv2.INTER_AREA)
+        x = (x - x.mean()) / (x.std() + 1e-6)
+    x = x.reshape(-1)
+    return x / np.linalg.norm(x)
+
+
+def difficulty() -> None:
+    """Thumbnail retrieval of traversal 3 (other light, season, fog) against traversal 1."""
+    forest = Forest(0)
+    kw = dict(frames=100, size=(96, 72), fps=1.0, speed=2.0)
+    db = list(generate_traversal(forest, 0, **kw))
+    queries = list(generate_traversal(forest, 2, **kw))
+    pos_db = np.array([f.pose.position[:2] for f in db])
+    pos_q = np.array([f.pose.position[:2] for f in queries])
+    dist = np.linalg.norm(pos_q[:, None] - pos_db[None], axis=2)
+    print('place recognition difficulty: thumbnail descriptors, queries S-03 vs database S-01')
+    print('| descriptor | R@1 within 5 m | R@1 within 25 m |')
+    print('| --- | ---: | ---: |')
+    for kind in ('rgb', 'depth'):
+        d = np.array([thumb(f, kind) for f in db])
+        q = np.array([thumb(f, kind) for f in queries])
+        top = np.argmax(q @ d.T, axis=1)
+        hit = dist[np.arange(len(queries)), top]
+        print(f'| {kind} thumbnail | {100 * (hit <= 5).mean():.0f}% | '
+              f'{100 * (hit <= 25).mean():.0f}% |')
+    print(f'| chance | {100 * (dist <= 5).mean():.0f}% | {100 * (dist <= 25).mean():.0f}% |')
 
 
 def main() -> None:
@@ -74,3 +117,4 @@ def main() -> None:
 
 if __name__ == '__main__':
     main()
+    difficulty()

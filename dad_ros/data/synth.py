@@ -117,6 +117,8 @@ class Appearance:
     fog_distance: float = 120.0
     fog_color: tuple[float, float, float] = (0.72, 0.74, 0.76)
     sky_color: tuple[float, float, float] = (0.62, 0.72, 0.86)
+    exposure: float = 1.0
+    gamma: float = 1.0
 
     @classmethod
     def for_traversal(cls, seed: int, index: int) -> Appearance:
@@ -135,11 +137,13 @@ class Appearance:
             shadow_strength=float(rng.uniform(0.3, 0.75)),
             cast=tuple(float(v) for v in rng.uniform(0.82, 1.18, 3)),
             foliage=tuple(float(v) for v in foliage * rng.uniform(0.85, 1.15, 3)),
-            fog_distance=float(rng.uniform(25.0, 150.0)),
-            fog_color=tuple(float(v) for v in rng.uniform(0.55, 0.85) + rng.uniform(-0.05, 0.05,
-                                                                                       3)),
+            fog_distance=float(np.exp(rng.uniform(np.log(12.0), np.log(100.0)))),
+            fog_color=tuple(float(v) for v in rng.uniform(0.45, 0.8) * (
+                0.7 + 0.3 * foliage / foliage.max()) + rng.uniform(-0.04, 0.04, 3)),
             sky_color=tuple(float(v) for v in np.array([0.62, 0.72, 0.86])
                             * rng.uniform(0.7, 1.2)),
+            exposure=float(rng.uniform(0.6, 1.4)),
+            gamma=float(rng.uniform(0.65, 1.5)),
         )
 
 
@@ -234,7 +238,7 @@ class Forest:
         size = max(cw, ch)
         size = int(math.ceil(size / 64) * 64)
         canopy = tileable_noise(rng, (size, size), (size // 32, size // 32), octaves=3)
-        cover = np.clip((canopy - 0.3) * 5.0, 0.0, 1.0)
+        cover = np.clip((canopy - 0.22) * 5.0, 0.0, 1.0)
         self.canopy = _Raster(cover.astype(np.float32), float(lo[0]), float(lo[1]), cres)
         density = tileable_noise(rng, (size, size), (size // 64, size // 64), octaves=2)
         self._density = _Raster(density, float(lo[0]), float(lo[1]), cres)
@@ -279,7 +283,12 @@ class Forest:
         self.leaf = 0.5 + 0.8 * tileable_noise(rng, (64, 64), (8, 8), octaves=3)
         grass = tileable_noise(rng, (128, 128), (16, 16), octaves=3)
         litter = tileable_noise(rng, (128, 128), (8, 8), octaves=2)
-        self.ground_tile = np.stack([grass, litter], axis=2).astype(np.float32)
+        grass_col = np.array([0.26, 0.33, 0.13]) * (0.6 + 0.8 * grass[:, :, None])
+        litter_col = np.array([0.4, 0.3, 0.19]) * (0.6 + 0.8 * litter[:, :, None])
+        mix = np.clip(litter * 1.4 - 0.2, 0, 1)[:, :, None]
+        self.ground_albedo = (mix * litter_col + (1 - mix) * grass_col).astype(np.float32)
+        self.dirt_albedo = (np.array([0.5, 0.42, 0.32]) * (0.8 + 0.4 * grass[:, :, None])
+                            ).astype(np.float32)
 
     # -- geometry queries -------------------------------------------------------------------------
 
@@ -297,7 +306,11 @@ class Forest:
         return pos, heading
 
     def _shadows(self, look: Appearance) -> _Raster:
-        """Ground shadow factor (1 = lit) for one sun: trunk shadows plus canopy dapple."""
+        """Ground raster for one sun: (path wear 0-1, lit factor 1 = full sun) per cell.
+
+        Lit combines trunk shadows and the canopy's dapple; wear rides along so the ground
+        shading needs one lookup.
+        """
         import cv2
 
         cached = self._shadow_cache.get(look)
@@ -322,11 +335,22 @@ class Forest:
         wy = base.y0 + ys * base.res - shift[1]
         cover = self.canopy.sample(wx, wy)
         lit = np.minimum(lit, 1.0 - 0.8 * look.shadow_strength * cover)
-        raster = _Raster(lit, base.x0, base.y0, base.res)
+        worn = np.clip((self.path_half_width - base.data) / 0.5 + 0.5, 0, 1)
+        raster = _Raster(np.stack([worn, lit], axis=2).astype(np.float32), base.x0, base.y0,
+                         base.res)
         if len(self._shadow_cache) > 8:
             self._shadow_cache.clear()
         self._shadow_cache[look] = raster
         return raster
+
+    def _sunflecks(self, look: Appearance, wx: np.ndarray, wy: np.ndarray,
+                   height: np.ndarray) -> np.ndarray:
+        """Direct-sun factor of points at `height`: the canopy cover their sun ray crosses."""
+        reach = (self.canopy_height - height) / math.tan(max(look.sun_elevation, 0.1))
+        reach = np.minimum(reach, 60.0)
+        cover = self.canopy.sample(wx + math.cos(look.sun_azimuth) * reach,
+                                   wy + math.sin(look.sun_azimuth) * reach)
+        return 1.0 - 0.85 * look.shadow_strength * cover
 
     # -- rendering --------------------------------------------------------------------------------
 
@@ -468,7 +492,10 @@ class Forest:
             u = (np.arctan2(ny, nx) * t['r'][kpix] / 0.025).astype(np.int32) & 63
             v = (hgt / 0.04).astype(np.int32) & 63
             tex = self.bark[t['bark'][kpix], v, u] * t['tint'][kpix]
-            light = light_amb + light_sun * cos_el * lam
+            xp = np.broadcast_to(xn[None, :], (H, W))[m]
+            fleck = self._sunflecks(look, x + zp * (fwd[0] + xp * right[0]),
+                                    y + zp * (fwd[1] + xp * right[1]), hgt)
+            light = light_amb + light_sun * cos_el * lam * fleck
             rgb[m] = self.bark_colors[t['bark'][kpix]] * (tex * light)[:, None]
         # shrubs
         m = cls == 1
@@ -487,17 +514,10 @@ class Forest:
             wy = y + zp * (fwd[1] + xp * right[1])
             gu = (wx / 0.05).astype(np.int32) & 127
             gv = (wy / 0.05).astype(np.int32) & 127
-            tile = self.ground_tile[gv, gu]
-            grass = np.array([0.26, 0.33, 0.13], dtype=f32) * (0.6 + 0.8 * tile[:, :1])
-            litter = np.array([0.4, 0.3, 0.19], dtype=f32) * (0.6 + 0.8 * tile[:, 1:])
-            mix = np.clip(tile[:, 1:] * 1.4 - 0.2, 0, 1)
-            albedo = mix * litter + (1 - mix) * grass
-            dist = self.path_distance.sample(wx, wy)
-            worn = np.clip((self.path_half_width - dist) / 0.5 + 0.5, 0, 1)[:, None]
-            dirt = np.array([0.5, 0.42, 0.32], dtype=f32) * (0.8 + 0.4 * tile[:, :1])
-            albedo = worn * dirt + (1 - worn) * albedo
-            shade = self._shadows(look).sample(wx, wy)
-            light = light_amb + light_sun * sin_el * shade
+            albedo = self.ground_albedo[gv, gu]
+            worn_lit = self._shadows(look).sample(wx, wy)          # [N, 2]: path wear, sun
+            albedo += worn_lit[:, :1] * (self.dirt_albedo[gv, gu] - albedo)
+            light = light_amb + light_sun * sin_el * worn_lit[:, 1]
             rgb[m] = albedo * light[:, None]
         # canopy
         m = cls == 3
@@ -513,8 +533,11 @@ class Forest:
         zf = np.where(sky, self.far * 2, z)
         keep = np.exp(-zf / f32(look.fog_distance))[:, :, None].astype(f32)
         rgb = rgb * keep + np.array(look.fog_color, dtype=f32) * (1 - keep)
-        rgb *= np.array(look.cast, dtype=f32)
-        out = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        rgb *= np.array(look.cast, dtype=f32) * f32(look.exposure * 255.0)
+        out = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+        if look.gamma != 1.0:  # response curve as a lookup table: cheaper than a power per pixel
+            lut = np.arange(256, dtype=np.float64) / 255.0
+            out = np.rint(255.0 * lut ** (1.0 / look.gamma)).astype(np.uint8)[out]
 
         depth = z.astype(f32, copy=True)
         if depth_noise > 0:
@@ -628,7 +651,8 @@ def camera_pose(forest: Forest, trav: Traversal, t: float) -> tuple[float, float
     pos, heading = forest.path_point(s)
     if trav.direction < 0:
         heading = heading + math.pi
-    lateral = 0.35 * math.sin(2 * math.pi * t / 17.0 + p1) + 0.15 * math.sin(
+    bias = 0.0 if trav.index == 0 else float(rng.uniform(-0.7, 0.7))  # each run its own line
+    lateral = bias + 0.35 * math.sin(2 * math.pi * t / 17.0 + p1) + 0.15 * math.sin(
         2 * math.pi * t / 5.3 + p2)
     normal = np.array([-math.sin(heading), math.cos(heading)])
     xy = pos + lateral * normal
