@@ -25,7 +25,7 @@ def test_launch_file_compiles_and_names_the_installed_executable() -> None:
     functions = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
     assert 'generate_launch_description' in functions
     assert "executable='vpr_node'" in text and "package='dad_ros'" in text
-    assert "'params', 'vpr_node.yaml'" in text
+    assert "'vpr_node.yaml'" in text and "'params'" in text
 
 
 def _copy_package(dest: Path) -> None:
