@@ -1,0 +1,90 @@
+"""Record what vpr_node publishes (`~/candidates`, `~/loop_closure`) as JSON lines.
+
+A small listener for demos, bag replays and field debugging: it turns the node's output into a
+file that `dad_ros.mapping.metrics` (or a spreadsheet) can score against ground truth later.
+Run: `python -m dad_ros.ros.candidate_log --out LOG.jsonl [--node /vpr_node] [--duration S]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
+from dad_ros.ros.messages import parse_candidates
+
+
+class CandidateLog(Node):
+    """Subscribe to one vpr_node's outputs and append every message to a JSONL file."""
+
+    def __init__(self, node_name: str, out: IO[str]) -> None:
+        super().__init__('candidate_log')
+        self._out = out
+        self.counts = {'candidates': 0, 'loop_closure': 0}
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        base = node_name.rstrip('/')
+        self.create_subscription(Float64MultiArray, f'{base}/candidates', self._on_candidates,
+                                 qos)
+        self.create_subscription(Float64MultiArray, f'{base}/loop_closure', self._on_loop, qos)
+
+    def _write(self, record: dict[str, Any]) -> None:
+        self._out.write(json.dumps(record) + '\n')
+        self._out.flush()
+
+    def _on_candidates(self, msg: Float64MultiArray) -> None:
+        self.counts['candidates'] += 1
+        self._write({'topic': 'candidates', 'rows': parse_candidates(msg)})
+
+    def _on_loop(self, msg: Float64MultiArray) -> None:
+        self.counts['loop_closure'] += 1
+        query, match = (float(v) for v in msg.data)
+        self._write({'topic': 'loop_closure', 'query_stamp': query, 'match_stamp': match})
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Parse the listener's own flags (ROS arguments are stripped before)."""
+    parser = argparse.ArgumentParser(
+        prog='candidate_log', description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument('--out', type=Path, required=True, help='JSONL file to write')
+    parser.add_argument('--node', default='/vpr_node', help='fully qualified vpr_node name')
+    parser.add_argument('--duration', type=float, default=0.0,
+                        help='stop after this many seconds (0: until SIGINT/SIGTERM)')
+    return parser.parse_args(argv)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """Listen until interrupted or `--duration` passes; print the message counts."""
+    argv = list(sys.argv) if args is None else ['candidate_log', *args]
+    rclpy.init(args=argv)
+    options = parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    options.out.parent.mkdir(parents=True, exist_ok=True)
+    with options.out.open('w', encoding='utf-8') as out:
+        node = CandidateLog(options.node, out)
+        end = time.monotonic() + options.duration if options.duration > 0 else None
+        try:
+            while rclpy.ok() and (end is None or time.monotonic() < end):
+                rclpy.spin_once(node, timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            print(json.dumps(node.counts), flush=True)
+            node.destroy_node()
+            rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
