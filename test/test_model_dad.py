@@ -133,3 +133,12 @@ def test_config_validation_and_presets() -> None:
         ModelConfig(ffn='gelu')
     with pytest.raises(ModelConfigError, match='unknown model config keys: width'):
         ModelConfig.from_dict({'width': 3})
+
+
+def test_depth_embed_shape_is_validated() -> None:
+    from dad_ros.model import DadModel
+
+    model = build_model('tiny', seed=0)
+    with pytest.raises(ModelConfigError, match='depth_embed must be Conv2d'):
+        DadModel(model.backbone, model.aggregator, torch.nn.Conv2d(1, 128, 14, stride=7),
+                 model.config)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dad_ros.errors import ModelConfigError
@@ -75,6 +76,12 @@ class DadModel(nn.Module):
     def __init__(self, backbone: DinoVisionTransformer, aggregator: Salad,
                  depth_embed: nn.Conv2d, config: ModelConfig) -> None:
         super().__init__()
+        k, stride = depth_embed.kernel_size, depth_embed.stride
+        if (depth_embed.in_channels != 1 or depth_embed.out_channels != config.embed_dim
+                or k != stride or k[0] != k[1] or depth_embed.bias is None):
+            msg = (f'depth_embed must be Conv2d(1, {config.embed_dim}, k, stride=k, bias=True), '
+                   f'got {depth_embed}')
+            raise ModelConfigError(msg)
         self.backbone = backbone
         self.aggregator = aggregator
         self.depth_embed = depth_embed
@@ -114,8 +121,17 @@ class DadModel(nn.Module):
             msg = (f'depth batch {tuple(depth.shape)} does not match RGB batch '
                    f'{tuple(rgb_shape)} (same B, H, W needed)')
             raise ModelConfigError(msg)
-        tokens = self.depth_embed(depth.to(self.depth_embed.weight.dtype))
-        return self.alpha * tokens.flatten(2).transpose(1, 2)
+        conv = self.depth_embed
+        k = conv.kernel_size[0]
+        b, _, h, w = depth.shape
+        if h % k or w % k:
+            msg = f'depth size {h}x{w} is not a multiple of the patch size {k}'
+            raise ModelConfigError(msg)
+        # A one-channel conv with stride == kernel is a matmul over patches; as one it is
+        # about twice as fast on CPU, and folding alpha into the small weight saves a pass.
+        patches = depth.to(conv.weight.dtype).reshape(b, h // k, k, w // k, k)
+        patches = patches.permute(0, 1, 3, 2, 4).reshape(b, (h // k) * (w // k), k * k)
+        return F.linear(patches, self.alpha * conv.weight.flatten(1), self.alpha * conv.bias)
 
     def encode(self, rgb: Tensor, depth: Tensor | None = None) -> ModelOutput:
         """Descriptor and backbone outputs; the student when depth is given, else the teacher.
