@@ -62,7 +62,12 @@ class Generator:
         """Noisy copies of ``count`` random stored rows: (queries, source row indices)."""
         rng = np.random.default_rng([self.seed, 7])
         src = np.sort(rng.choice(n_total, size=count, replace=False))
-        base = np.stack([self.chunk(int(i), 1)[0] for i in src])
+        base = np.empty((count, self.dim), dtype=np.float32)
+        for block in np.unique(src // CHUNK):
+            start = int(block) * CHUNK
+            rows = self.chunk(start, min(CHUNK, n_total - start))
+            sel = src // CHUNK == block
+            base[sel] = rows[src[sel] - start]
         noise = rng.standard_normal(base.shape, dtype=np.float32)
         q = base + noise * (0.6 / np.sqrt(self.dim))
         return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32), src
@@ -178,9 +183,9 @@ def main() -> int:
     parser.add_argument('--dim', type=int, default=8448, help='descriptor dimension')
     parser.add_argument('--queries', type=int, default=200, help='queries per size')
     parser.add_argument('--inserts', type=int, default=300, help='single durable adds timed')
-    parser.add_argument('--method', default='hnsw', choices=('hnsw', 'pca-flat'),
+    parser.add_argument('--method', default='pca-sq8', choices=('pca-sq8', 'pca-flat', 'hnsw'),
                         help='approximate index')
-    parser.add_argument('--pca-dim', type=int, default=256, help='PCA dimension')
+    parser.add_argument('--pca-dim', type=int, default=128, help='PCA dimension')
     parser.add_argument('--rerank', type=int, default=100, help='exact re-rank shortlist')
     parser.add_argument('--ef-search', type=int, default=128, help='HNSW efSearch')
     parser.add_argument('--hnsw-m', type=int, default=32, help='HNSW degree')
@@ -209,6 +214,9 @@ def main() -> int:
                   f"{100 * r['agree']:.1f}% | {r['build_s']:.1f} | {r['reopen_s']:.2f} | "
                   f"{r['index_mem_per_kf']:.0f} | {r['disk_per_kf']:.0f} | "
                   f"{r['exact_rss_mb']:.0f} | {r['approx_rss_mb']:.0f} |", flush=True)
+            if r['exact_agree'] < 1.0:
+                print(f"  warning: the exact path agreed with brute force on only "
+                      f"{100 * r['exact_agree']:.1f}% of queries")
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)

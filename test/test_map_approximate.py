@@ -10,7 +10,7 @@ from dad_ros.mapping import DescriptorMap, IndexConfig, MapError
 from dad_ros.mapping.index import INDEX_NAME, fit_pca
 
 
-@pytest.mark.parametrize('method', ['hnsw', 'pca-flat'])
+@pytest.mark.parametrize('method', ['pca-sq8', 'pca-flat', 'hnsw'])
 def test_approximate_top1_agrees_with_exact(tmp_path, method) -> None:
     x = descriptors(600, seed=3)
     q = noisy(x[::6], scale=0.1, seed=4)
@@ -55,7 +55,7 @@ def test_switches_at_threshold_and_back_after_reset(tmp_path) -> None:
         assert m.index_kind == 'exact' and not (path / INDEX_NAME).exists()
 
 
-@pytest.mark.parametrize('method', ['hnsw', 'pca-flat'])
+@pytest.mark.parametrize('method', ['pca-sq8', 'pca-flat', 'hnsw'])
 def test_remove_on_approximate_index(tmp_path, method) -> None:
     x = descriptors(120)
     with DescriptorMap.open(tmp_path / 'map', dim=DIM,

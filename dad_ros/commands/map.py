@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     compact.add_argument('--approximate-above', type=int, default=None,
                          help='switch to the approximate index at this many keyframes '
                          '(default: the map\'s stored setting; 0 = always exact)')
-    compact.add_argument('--method', choices=('hnsw', 'pca-flat'), default=None,
+    compact.add_argument('--method', choices=('pca-sq8', 'pca-flat', 'hnsw'), default=None,
                          help='approximate index structure (default: the stored setting)')
     compact.add_argument('--pca-dim', type=int, default=None,
                          help='PCA dimension of the approximate codes (default: stored)')

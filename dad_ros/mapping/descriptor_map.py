@@ -299,10 +299,15 @@ class DescriptorMap:
         sample_ids = np.sort(rng.choice(ids, size=take, replace=False))
         index = ApproximateIndex.train(self.config, self.manifest.dim,
                                        self._store.vectors(sample_ids.tolist()))
-        count = 0
+        # Project everything first (n x reduced floats, ~50 MB at 100k) and insert in one
+        # shuffled batch: HNSW graphs built in trajectory order are poor.
+        id_parts, code_parts = [], []
         for batch_ids, vecs in self._store.iter_vectors(batch=4096):
-            index.add(batch_ids, vecs)
-            count += len(batch_ids)
+            id_parts.append(batch_ids)
+            code_parts.append(index.project(vecs))
+        count = sum(len(p) for p in id_parts)
+        if count:
+            index.add_codes(np.concatenate(id_parts), np.concatenate(code_parts), shuffle=True)
         if count != len(self._rows):
             msg = (f'map database {self._store.path} has {len(self._rows)} keyframes but '
                    f'{count} descriptors')
@@ -333,7 +338,7 @@ class DescriptorMap:
 
     @property
     def index_kind(self) -> str:
-        """'exact', 'hnsw', 'pca-flat', or 'none' when opened with ``build_index=False``."""
+        """'exact', 'pca-sq8', 'pca-flat', 'hnsw', or 'none' (``build_index=False``)."""
         return 'none' if self._index is None else self._index.kind
 
     def _searchable(self) -> ExactIndex | ApproximateIndex:

@@ -24,7 +24,7 @@ from dad_ros.mapping.errors import MapCorruptError, MapError
 from dad_ros.mapping.manifest import fsync_dir
 
 INDEX_NAME = 'index.faiss'
-METHODS = ('hnsw', 'pca-flat')
+METHODS = ('pca-sq8', 'pca-flat', 'hnsw')
 
 
 @dataclass(frozen=True)
@@ -34,8 +34,8 @@ class IndexConfig:
     Attributes:
         approximate_above: switch from the exact scan to the approximate index once the map
             holds this many keyframes (None: always exact).
-        method: approximate structure, 'hnsw' (graph over PCA codes) or 'pca-flat' (exhaustive
-            scan of the PCA codes).
+        method: approximate structure over PCA codes: 'pca-sq8' (exhaustive scan of 8-bit
+            codes), 'pca-flat' (exhaustive scan of float codes) or 'hnsw' (graph).
         pca_dim: reduced dimension of the approximate codes.
         hnsw_m: HNSW graph degree.
         ef_construction: HNSW build-time beam width.
@@ -47,8 +47,8 @@ class IndexConfig:
     """
 
     approximate_above: int | None = 10000
-    method: str = 'hnsw'
-    pca_dim: int = 256
+    method: str = 'pca-sq8'
+    pca_dim: int = 128
     hnsw_m: int = 32
     ef_construction: int = 80
     ef_search: int = 128
@@ -145,11 +145,17 @@ def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0) -> tuple[np.ndarray
 
 
 class ApproximateIndex:
-    """PCA-reduced codes behind an HNSW graph or a flat scan; gives shortlists, not answers.
+    """PCA-reduced codes scanned exhaustively (8-bit or float) or through an HNSW graph.
 
-    Stored as ``IndexIDMap2(IndexPreTransform(LinearTransform, inner))`` so one faiss file
-    holds projection, codes and ids. Queries are projected with numpy and sent to the inner
-    index directly (faiss' single-vector transform is several times slower).
+    It only proposes a shortlist; the map re-ranks it exactly. Stored as
+    ``IndexIDMap(IndexPreTransform(LinearTransform, inner))`` so one faiss file holds the
+    projection, the codes and the ids. Vectors are projected with numpy/faiss kernels and
+    handed to the inner index directly (faiss' single-vector transform is several times slower).
+
+    Methods: 'pca-sq8' (default: exhaustive scan of 8-bit codes, cheap, order-independent,
+    supports removal), 'pca-flat' (float codes), 'hnsw' (graph; fastest on a shuffled bulk
+    build, but keyframes arriving one by one in trajectory order make a poor graph, see
+    docs/map.md).
     """
 
     persistent = True
@@ -168,11 +174,16 @@ class ApproximateIndex:
         self._matrix = faiss.vector_to_array(transform.A).reshape(self.reduced_dim, dim)
         self._offset = faiss.vector_to_array(transform.b)
         self._ids = faiss.vector_to_array(index.id_map).astype(np.int64)
-        self.kind = 'hnsw' if isinstance(self._inner, faiss.IndexHNSW) else 'pca-flat'
+        if isinstance(self._inner, faiss.IndexHNSW):
+            self.kind = 'hnsw'
+        elif isinstance(self._inner, faiss.IndexScalarQuantizer):
+            self.kind = 'pca-sq8'
+        else:
+            self.kind = 'pca-flat'
 
     @classmethod
     def train(cls, config: IndexConfig, dim: int, sample: np.ndarray) -> ApproximateIndex:
-        """Fit the PCA on ``sample`` [n, dim] and return an empty index."""
+        """Fit the PCA (and the 8-bit ranges) on ``sample`` [n, dim]; return an empty index."""
         components, mean = fit_pca(sample, config.pca_dim)
         reduced = len(components)
         transform = faiss.LinearTransform(dim, reduced, True)
@@ -182,10 +193,14 @@ class ApproximateIndex:
         if config.method == 'hnsw':
             inner = faiss.IndexHNSWFlat(reduced, config.hnsw_m)
             inner.hnsw.efConstruction = config.ef_construction
+        elif config.method == 'pca-sq8':
+            inner = faiss.IndexScalarQuantizer(reduced, faiss.ScalarQuantizer.QT_8bit)
+            codes = (np.asarray(sample, dtype=np.float32) - mean) @ components.T
+            inner.train(np.ascontiguousarray(codes, dtype=np.float32))
         else:
             inner = faiss.IndexFlatL2(reduced)
         pre = faiss.IndexPreTransform(transform, inner)
-        index = faiss.IndexIDMap2(pre)
+        index = faiss.IndexIDMap(pre)
         # Python built these pieces, so Python must keep them alive for the index's lifetime.
         return cls(index, dim, owner=(transform, inner, pre))
 
@@ -198,10 +213,27 @@ class ApproximateIndex:
     def __len__(self) -> int:
         return int(self.index.ntotal)
 
-    def add(self, ids: np.ndarray, vecs: np.ndarray) -> None:
-        """Add float32 [n, dim] descriptors (reduced on the way in) under int64 ids."""
+    def add(self, ids: np.ndarray, vecs: np.ndarray, shuffle: bool = False) -> None:
+        """Add float32 [n, dim] descriptors under int64 ids (one batch: one graph insert).
+
+        ``shuffle`` inserts a bulk build in random order: HNSW built from trajectory-ordered
+        data (neighbours arriving together) has a much worse graph.
+        """
+        self.add_codes(ids, self.project(np.asarray(vecs, dtype=np.float32)), shuffle)
+
+    def add_codes(self, ids: np.ndarray, codes: np.ndarray, shuffle: bool = False) -> None:
+        """Add already projected [n, reduced_dim] codes (see ``add``)."""
         ids = np.ascontiguousarray(ids, dtype=np.int64)
-        self.index.add_with_ids(np.ascontiguousarray(vecs, dtype=np.float32), ids)
+        codes = np.ascontiguousarray(codes, dtype=np.float32)
+        if shuffle and len(ids) > 1:
+            order = np.random.default_rng(len(self)).permutation(len(ids))
+            ids, codes = ids[order], np.ascontiguousarray(codes[order])
+        self._inner.add(codes)
+        id_map = self.index.id_map
+        for key in ids.tolist():
+            id_map.push_back(key)
+        self._pre.ntotal = self._inner.ntotal
+        self.index.ntotal = self._inner.ntotal
         self._ids = np.concatenate([self._ids, ids])
 
     @property
@@ -210,7 +242,7 @@ class ApproximateIndex:
         return self.kind != 'hnsw'
 
     def remove(self, ids: np.ndarray) -> None:
-        """Forget these ids (flat codes only)."""
+        """Forget these ids (scanned codes only)."""
         self.index.remove_ids(np.ascontiguousarray(ids, dtype=np.int64))
         self._ids = faiss.vector_to_array(self.index.id_map).astype(np.int64)
 
@@ -234,7 +266,7 @@ class ApproximateIndex:
 
     def nbytes(self) -> int:
         """Approximate memory the index holds (codes, graph links, ids, PCA matrix)."""
-        per = 4 * self.reduced_dim + 8
+        per = (1 if self.kind == 'pca-sq8' else 4) * self.reduced_dim + 8
         if self.kind == 'hnsw':
             # Level-0 links (2M ints) plus the few upper levels (about 1/M of the nodes).
             per += int(4 * self._inner.hnsw.nb_neighbors(0) * 1.1)
@@ -268,7 +300,7 @@ class ApproximateIndex:
                    f'database with `dad_ros map compact {path.parent}`')
             raise MapCorruptError(msg) from None
         index = faiss.downcast_index(raw)
-        ok = isinstance(index, faiss.IndexIDMap2)
+        ok = isinstance(index, faiss.IndexIDMap)
         if ok:
             pre = faiss.downcast_index(index.index)
             ok = isinstance(pre, faiss.IndexPreTransform) and pre.chain.size() == 1
