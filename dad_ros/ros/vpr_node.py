@@ -144,8 +144,9 @@ class Stats:
         self.loop_closures = 0
         self.map_size = 0
         self.last_score = float('nan')
-        self.latency = deque(maxlen=50)
-        self.encode = deque(maxlen=50)
+        self.latency: deque[float] = deque(maxlen=1000)  # dequeue -> inserted (s)
+        self.encode: deque[float] = deque(maxlen=1000)  # preprocessing + forward (s)
+        self.wait: deque[float] = deque(maxlen=1000)  # time spent in the buffer (s)
         self.teacher_frames = 0
         self.errors = 0
 
@@ -155,6 +156,7 @@ class Stats:
             values = {k: v for k, v in vars(self).items() if k != 'lock'}
             values['latency'] = list(self.latency)
             values['encode'] = list(self.encode)
+            values['wait'] = list(self.wait)
         return values
 
 
@@ -179,8 +181,9 @@ class VprNode(Node):
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
-        self.buffer: FrameBuffer[tuple[Any, Any, Any]] = FrameBuffer(self.config.buffer_size)
-        self.worker: Worker[tuple[Any, Any, Any]] = Worker(
+        self.buffer: FrameBuffer[tuple[Any, Any, Any, float]] = FrameBuffer(
+            self.config.buffer_size)
+        self.worker: Worker[tuple[Any, Any, Any, float]] = Worker(
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
         try:
@@ -316,7 +319,7 @@ class VprNode(Node):
         pose = located[0] if located else None
         if not self.policy.accept(stamp, None if pose is None else pose.position):
             return
-        dropped = self.buffer.put((rgb, depth, located))
+        dropped = self.buffer.put((rgb, depth, located, time.perf_counter()))
         with self.stats.lock:
             self.stats.keyframes_offered += 1
             self.stats.dropped = self.buffer.dropped
@@ -394,14 +397,15 @@ class VprNode(Node):
             depth = depth * np.float32(config.depth_scale)
         return depth
 
-    def _handle(self, item: tuple[Any, Any, Any]) -> None:
+    def _handle(self, item: tuple[Any, Any, Any, float]) -> None:
         started = time.perf_counter()
+        *messages_and_pose, enqueued = item
         recognizer = self.recognizer
         assert recognizer is not None
         if recognizer.config is not self.config:
             recognizer.update(self.config)
         try:
-            frame, pose_frame = self._decode(*item)
+            frame, pose_frame = self._decode(*messages_and_pose)
         except BadMessage as err:
             with self.stats.lock:
                 self.stats.bad += 1
@@ -415,6 +419,7 @@ class VprNode(Node):
             self.stats.keyframes += 1
             self.stats.map_size = recognizer.map_size
             self.stats.latency.append(latency)
+            self.stats.wait.append(started - enqueued)
             self.stats.encode.append(query.timings.get('encode', float('nan')))
             if query.kind == 'teacher' and self.config.use_depth:
                 self.stats.teacher_frames += 1
@@ -496,8 +501,8 @@ class VprNode(Node):
         t0, frames0, keys0, bad0, drop0 = self._diag_last
         dt = max(now - t0, 1e-6)
         self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'])
-        latency = float(np.mean(s['latency']) * 1000) if s['latency'] else float('nan')
-        encode = float(np.mean(s['encode']) * 1000) if s['encode'] else float('nan')
+        latency = float(np.mean(s['latency'][-50:]) * 1000) if s['latency'] else float('nan')
+        encode = float(np.mean(s['encode'][-50:]) * 1000) if s['encode'] else float('nan')
         values = {
             'input_rate_hz': (s['frames'] - frames0) / dt,
             'keyframe_rate_hz': (s['keyframes'] - keys0) / dt,
