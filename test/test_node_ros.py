@@ -260,3 +260,30 @@ def test_save_and_reset_services(checkpoints, tmp_path) -> None:
             node.close()
             node.destroy_node()
     assert config_holder['config'].top_k == 3
+
+
+def test_compressed_rgb_and_compressed_depth_inputs(checkpoints, tmp_path) -> None:
+    from rclpy.node import Node
+
+    from dad_ros.ros.play import BagPlayer
+    from dad_ros.ros.vpr_node import VprNode
+
+    rgb_topic = '/camera/color/image_raw/compressed'
+    depth_topic = '/camera/depth/image_raw/compressedDepth'
+    frames = revisit_frames(n_new=3, n_revisit=0, period=0.5)
+    bag = write_bag(tmp_path / 'bag', frames, rgb_topic=rgb_topic, depth_topic=depth_topic,
+                    rgb_encoding='jpeg', depth_encoding='compressedDepth')
+    with ros_context() as context:
+        node = VprNode(context=context, parameter_overrides=_overrides(
+            checkpoints, tmp_path, rgb_topic=rgb_topic, depth_topic=depth_topic))
+        player = BagPlayer(Node('player', context=context), [bag], rate=5.0)
+        try:
+            with spinning(context, node):
+                assert player.wait_for_subscribers(10.0)
+                time.sleep(0.3)
+                player.play()
+                assert wait_for(lambda: node.stats.keyframes == 3, 15.0), node.stats.snapshot()
+        finally:
+            node.close()
+            node.destroy_node()
+    assert node.stats.bad == 0 and node.stats.map_size == 3
