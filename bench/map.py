@@ -175,6 +175,35 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
     return row
 
 
+def bench_online(root: Path, n: int, online: int, dim: int, gen: Generator, args) -> dict:
+    """The robot case: after the index exists, keyframes arrive one by one in route order."""
+    from dad_ros.mapping import DescriptorMap, IndexConfig
+
+    path = root / f'online-{n}'
+    config = IndexConfig(approximate_above=n, method=args.method, pca_dim=args.pca_dim,
+                         rerank=args.rerank, ef_search=args.ef_search, hnsw_m=args.hnsw_m,
+                         threads=args.threads)
+    total = n + online
+    with DescriptorMap.open(path, dim=dim, synchronous='normal', index=config) as m:
+        for start in range(0, n, CHUNK):
+            block = gen.chunk(start, min(CHUNK, n - start))
+            m.add_many(block, np.arange(start, start + len(block), dtype=np.float64))
+        t0 = time.perf_counter()
+        for start in range(n, total, CHUNK):
+            block = gen.chunk(start, min(CHUNK, total - start))
+            for i, vec in enumerate(block):
+                m.add(vec, float(start + i))
+        rate = online / (time.perf_counter() - t0)
+        queries, src = gen.queries(total, min(args.queries, total))
+        late = src >= n
+        truth = exact_top1(gen, total, queries) + 1
+        ids = np.array([m.search(q, 1)[0].id for q in queries])
+    shutil.rmtree(path)
+    return {'rate': rate, 'agree': float(np.mean(ids == truth)),
+            'agree_online': float(np.mean(ids[late] == truth[late])), 'online_queries':
+            int(late.sum())}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -190,6 +219,9 @@ def main() -> int:
     parser.add_argument('--ef-search', type=int, default=128, help='HNSW efSearch')
     parser.add_argument('--hnsw-m', type=int, default=32, help='HNSW degree')
     parser.add_argument('--threads', type=int, default=2, help='faiss threads')
+    parser.add_argument('--online', type=int, default=0,
+                        help='after a map of the first size, add this many keyframes one by '
+                        'one in route order and measure agreement on them (0: skip)')
     parser.add_argument('--dir', default=None, help='scratch directory (default: a temp dir)')
     parser.add_argument('--keep', action='store_true', help='keep the maps written')
     args = parser.parse_args()
@@ -217,6 +249,13 @@ def main() -> int:
             if r['exact_agree'] < 1.0:
                 print(f"  warning: the exact path agreed with brute force on only "
                       f"{100 * r['exact_agree']:.1f}% of queries")
+        if args.online:
+            n = args.sizes[0]
+            r = bench_online(root, n, args.online, args.dim, gen, args)
+            print(f"online: {args.online} single adds after a {n}-keyframe {args.method} "
+                  f"index: {r['rate']:.0f} adds/s; agreement R@1 {100 * r['agree']:.1f}% "
+                  f"overall, {100 * r['agree_online']:.1f}% on the {r['online_queries']} "
+                  'queries of online keyframes')
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)

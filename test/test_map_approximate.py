@@ -105,3 +105,17 @@ def test_fit_pca_randomised_branch_captures_the_energy() -> None:
 def test_bad_index_settings_are_refused(field, value) -> None:
     with pytest.raises(MapError, match=field if field != 'method' else 'method'):
         IndexConfig(**{field: value})
+
+
+def test_filters_on_the_approximate_path_match_brute_force(tmp_path) -> None:
+    x = descriptors(400, seed=11)
+    with DescriptorMap.open(tmp_path / 'map', dim=DIM,
+                            index=approx_config('pca-sq8', threshold=50, rerank=10)) as m:
+        m.add_many(x, np.arange(400.0))
+        q = x[390]
+        # Its best matches are its own recent neighbours: all filtered out, so the search has
+        # to widen well past the 10-entry shortlist.
+        got = m.search(q, 3, max_stamp=150.0)
+        brute = np.argsort(-(x[:151] @ q))[:3] + 1
+        assert [r.id for r in got] == brute.tolist()
+        assert all(r.stamp <= 150.0 for r in got)

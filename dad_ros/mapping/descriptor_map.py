@@ -454,9 +454,10 @@ class DescriptorMap:
 
     def remove(self, ids: Iterable[int]) -> int:
         """Delete keyframes by id (durable on return); returns how many existed."""
-        keys = sorted({int(k) for k in ids} & set(self._rows))
+        wanted = {int(k) for k in ids}
         with self._mutex:
             self._writable()
+            keys = sorted(wanted & set(self._rows))
             if not keys:
                 return 0
             gone = self._store.delete(keys)
@@ -533,17 +534,24 @@ class DescriptorMap:
         return Match(id=key, score=float(score), stamp=row.stamp, session=row.session,
                      pose=make_pose(row.pose), frame_id=row.frame_id)
 
-    def _ranked(self, queries: np.ndarray, n: int) -> list[list[tuple[int, float]]]:
-        """Exact top-n (id, score) per query, best first."""
+    def _ranked(self, queries: np.ndarray, n: int,
+                allow: Callable[[int], bool] | None = None) -> list[list[tuple[int, float]]]:
+        """Exact top-n (id, score) per query, best first, among ids ``allow`` accepts.
+
+        ``allow`` looks at metadata only, so the approximate path drops ineligible ids before
+        it reads their descriptors for the re-rank.
+        """
         index = self._searchable()
         if isinstance(index, ExactIndex):
             scores, ids = index.search(queries, n)
             return [[(int(k), float(s)) for k, s in zip(row_ids, row_scores, strict=True)
-                     if k >= 0] for row_ids, row_scores in zip(ids, scores, strict=True)]
+                     if k >= 0 and (allow is None or allow(int(k)))]
+                    for row_ids, row_scores in zip(ids, scores, strict=True)]
         short = index.shortlist(queries, max(n, self.config.rerank), self.config.ef_search)
         out = []
         for query, row_ids in zip(queries, short, strict=True):
-            keys = [int(k) for k in row_ids if k >= 0 and int(k) in self._rows]
+            keys = [int(k) for k in row_ids if k >= 0 and int(k) in self._rows
+                    and (allow is None or allow(int(k)))]
             if not keys:
                 out.append([])
                 continue
@@ -575,10 +583,9 @@ class DescriptorMap:
         query = self._vector(descriptor)
         excluded = {int(k) for k in exclude_ids}
 
-        def keep(key: int, score: float) -> bool:
+        def allow(key: int) -> bool:
             row = self._rows[key]
             return not (key in excluded
-                        or (min_score is not None and score < min_score)
                         or (max_stamp is not None and row.stamp > max_stamp)
                         or (session is not None and row.session != session)
                         or (exclude_session is not None and row.session == exclude_session))
@@ -591,16 +598,15 @@ class DescriptorMap:
             n = min(total, max(k, 1) * 4 + len(excluded))
             while True:
                 found: list[Match] = []
-                ranked = self._ranked(query[None], n)[0]
+                ranked = self._ranked(query[None], n, allow)[0]
                 for key, score in ranked:
                     if min_score is not None and score < min_score:
                         break
-                    if keep(key, score):
-                        match = self._match(key, score)
-                        if where is None or where(match):
-                            found.append(match)
-                            if len(found) == k:
-                                return found
+                    match = self._match(key, score)
+                    if where is None or where(match):
+                        found.append(match)
+                        if len(found) == k:
+                            return found
                 exhausted = (n >= total or (min_score is not None and ranked
                                             and ranked[-1][1] < min_score))
                 if exhausted:
