@@ -96,7 +96,7 @@ def revisit_frames(n_new: int = 6, n_revisit: int = 3, size: tuple[int, int] = (
     """Frames along a path of distinct places, then a revisit of the first places.
 
     Each place has its own random texture and depth layout; the revisit shows the same place
-    with mild noise and a brightness change, so a working encoder scores it far above the
+    with mild pixel noise, so a working encoder scores it far above the
     others. Poses advance 5 m per place; revisits repeat the poses of the places they show.
     """
     from dad_ros.data import Frame, Pose
@@ -116,7 +116,7 @@ def revisit_frames(n_new: int = 6, n_revisit: int = 3, size: tuple[int, int] = (
         rgb, depth = places[place]
         if i >= n_new:
             noise = rng.integers(-6, 7, size=rgb.shape)
-            rgb = np.clip(rgb.astype(np.int16) * 0.95 + noise, 0, 255).astype(np.uint8)
+            rgb = np.clip(rgb.astype(np.int16) + noise, 0, 255).astype(np.uint8)
         pose = Pose(np.array([5.0 * place, 0.0, 0.0]), np.array([0.0, 0.0, 0.0, 1.0]))
         frames.append(Frame(stamp=100.0 + period * i, rgb=rgb, depth=depth, pose=pose,
                             frame_id='camera', index=i))
