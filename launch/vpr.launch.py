@@ -10,11 +10,10 @@ node's loop output onto LIO-SAM's input with `loop_topic:=/lio_loop/loop_closure
 import os
 
 from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-
-from launch import LaunchDescription
 
 OVERRIDES = ('base_checkpoint', 'dad_checkpoint', 'map_path', 'rgb_topic', 'depth_topic',
              'odom_topic', 'device')

@@ -19,10 +19,9 @@ pytest.importorskip('launch_ros')
 
 @pytest.mark.launch_test
 def generate_test_description():
+    import launch
     import launch_testing.actions
     from launch.launch_description_sources import PythonLaunchDescriptionSource
-
-    import launch
 
     include = launch.actions.IncludeLaunchDescription(
         PythonLaunchDescriptionSource(str(LAUNCH_FILE)),
