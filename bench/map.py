@@ -215,7 +215,7 @@ def main() -> int:
     parser.add_argument('--method', default='pca-sq8', choices=('pca-sq8', 'pca-flat', 'hnsw'),
                         help='approximate index')
     parser.add_argument('--pca-dim', type=int, default=128, help='PCA dimension')
-    parser.add_argument('--rerank', type=int, default=100, help='exact re-rank shortlist')
+    parser.add_argument('--rerank', type=int, default=64, help='exact re-rank shortlist')
     parser.add_argument('--ef-search', type=int, default=128, help='HNSW efSearch')
     parser.add_argument('--hnsw-m', type=int, default=32, help='HNSW degree')
     parser.add_argument('--threads', type=int, default=2, help='faiss threads')

@@ -35,14 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '(refits the PCA of an approximate index)', formatter_class=fmt)
     compact.add_argument('path', help='map directory')
     compact.add_argument('--approximate-above', type=int, default=None,
-                         help='switch to the approximate index at this many keyframes '
-                         '(default: the map\'s stored setting; 0 = always exact)')
+                         help='switch to the approximate index at this many keyframes; '
+                         '0 = always exact, None keeps the map\'s stored setting')
     compact.add_argument('--method', choices=('pca-sq8', 'pca-flat', 'hnsw'), default=None,
-                         help='approximate index structure (default: the stored setting)')
+                         help='approximate index structure; None keeps the stored setting')
     compact.add_argument('--pca-dim', type=int, default=None,
-                         help='PCA dimension of the approximate codes (default: stored)')
+                         help='PCA dimension of the approximate codes; None keeps the stored '
+                         'setting')
     compact.add_argument('--rerank', type=int, default=None,
-                         help='shortlist re-ranked exactly (default: stored)')
+                         help='shortlist size re-ranked exactly; None keeps the stored setting')
 
 
 def _config(args: argparse.Namespace, stored: dict) -> object:

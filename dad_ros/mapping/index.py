@@ -52,7 +52,7 @@ class IndexConfig:
     hnsw_m: int = 32
     ef_construction: int = 80
     ef_search: int = 128
-    rerank: int = 100
+    rerank: int = 64
     train_size: int = 2048
     threads: int | None = None
 
