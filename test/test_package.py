@@ -1,0 +1,61 @@
+"""The files a real ROS 2 install reads (package.xml, setup.cfg, setup.py) stay consistent."""
+
+from __future__ import annotations
+
+import configparser
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import dad_ros
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIRED_EXEC = {'rclpy', 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'nav_msgs',
+                 'visualization_msgs', 'diagnostic_msgs', 'std_srvs'}
+
+
+def manifest() -> ET.Element:
+    return ET.parse(ROOT / 'package.xml').getroot()
+
+
+def test_package_xml_is_format_3_ament_python_with_the_runtime_dependencies() -> None:
+    root = manifest()
+    assert root.tag == 'package' and root.get('format') == '3'
+    assert root.findtext('name') == 'dad_ros'
+    assert root.findtext('export/build_type') == 'ament_python'
+    exec_depends = {e.text for e in root.findall('exec_depend')}
+    assert REQUIRED_EXEC <= exec_depends, REQUIRED_EXEC - exec_depends
+    for tag in ('description', 'maintainer', 'license'):
+        assert (root.findtext(tag) or '').strip(), tag
+
+
+def test_versions_agree() -> None:
+    setup_py = (ROOT / 'setup.py').read_text(encoding='utf-8')
+    match = re.search(r"version='([^']+)'", setup_py)
+    assert match is not None
+    assert manifest().findtext('version') == match.group(1) == dad_ros.__version__
+
+
+def test_executables_install_where_ros2_run_looks() -> None:
+    config = configparser.ConfigParser()
+    config.read(ROOT / 'setup.cfg')
+    assert config['develop']['script_dir'] == '$base/lib/dad_ros'
+    assert config['install']['install_scripts'] == '$base/lib/dad_ros'
+    setup_py = (ROOT / 'setup.py').read_text(encoding='utf-8')
+    assert "'vpr_node = dad_ros.ros.vpr_node:main'" in setup_py
+    assert "'dad_ros = dad_ros.cli:main'" in setup_py
+
+
+def test_ament_resource_marker_and_installed_data_exist() -> None:
+    assert (ROOT / 'resource' / 'dad_ros').is_file()
+    assert (ROOT / 'params' / 'vpr_node.yaml').is_file()
+    assert (ROOT / 'launch' / 'vpr.launch.py').is_file()
+    setup_py = (ROOT / 'setup.py').read_text(encoding='utf-8')
+    assert 'share/ament_index/resource_index/packages' in setup_py
+
+
+def test_install_pins_torch_before_the_package() -> None:
+    makefile = (ROOT / 'Makefile').read_text(encoding='utf-8')
+    assert 'TORCH := torch==2.13.0' in makefile
+    install = makefile[makefile.index('$(STAMP):'):]
+    assert install.index('install -q $(TORCH)') < install.index("-e '.[ros,dev]'")
