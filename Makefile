@@ -23,6 +23,10 @@ test: install
 bench: install
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
+# The demo: synthetic forests, DAD training, WildCross tables, live vpr_node loop closures.
+demo: install
+	$(PY) scripts/demo.py $(DEMO_ARGS)
+
 lint: install
 	$(PY) -m ruff check dad_ros test bench
 

@@ -1,0 +1,817 @@
+"""`make demo`: synthetic forests -> DAD training -> WildCross evaluation -> live loop closures.
+
+The orchestrator only runs the project's own commands (`dad_ros synth|train|eval|play`,
+`vpr_node`, `candidate_log`) as subprocesses, then scores what they wrote. It imports no ROS
+package itself: the one ROS listener it needs (/diagnostics) runs as a child process of this
+same file (`--listen-diagnostics`).
+
+Run: `.venv/bin/python scripts/demo.py [--out demo_out]`; `--make-base DIR` reproduces the
+bundled base model `models/dad_ros_demo_salad.ckpt` instead (see docs/demo.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE_CKPT = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'
+
+
+# --------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class ForestSpec:
+    """One synthetic forest: its seed, how many traversals, which ones are held out."""
+
+    prefix: str
+    seed: int
+    traversals: int
+    train: tuple[int, ...] = ()
+    held_out: tuple[int, ...] = ()
+
+    def name(self, index: int) -> str:
+        """Bag name of traversal `index` (1-based, as `dad_ros synth` names them)."""
+        return f'{self.prefix}-{index:02d}'
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything the demo decides: WildCross's protocol scaled down to a 600 m synthetic loop.
+
+    WildCross: 25 m true positives, 5 m / 10 deg training positives, 50 m negatives, 600 s
+    intra-sequence window, every 5th frame of sequences several km long. Here: a 600 m loop
+    (about 190 m across), 2 m between frames, a 778 m drive per traversal (so the last 178 m
+    revisit the start), the same 25 / 5 / 10 / 50 thresholds, a 100 s window (200 m of driving)
+    and every frame.
+    """
+
+    size: str = '160x120'
+    fps: float = 1.0
+    speed: float = 2.0
+    frames: int = 390
+    path_length: float = 600.0
+    image_size: int = 126
+    forest_a: ForestSpec = ForestSpec('A', 1, 6, train=(1, 2, 3), held_out=(4, 6))
+    forest_b: ForestSpec = ForestSpec('B', 2, 3, held_out=(1, 3))
+    replay: str = 'B-01'
+    threshold_m: float = 25.0
+    time_window_s: float = 100.0
+    stride: int = 1
+    dad_epochs: int = 6
+    finetune_epochs: int = 6
+    train_seed: int = 0
+    rate: float = 10.0
+    exclude_recent_s: float = 60.0
+    min_score: float = 0.0  # 0: calibrated on a training traversal of forest A (see calibrate)
+    target_precision: float = 0.9
+    top_k: int = 5
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def synth_args(self, forest: ForestSpec, out: Path) -> list[str]:
+        """`dad_ros synth` arguments that write `forest` into `out`."""
+        return ['synth', '--out', str(out), '--seed', str(forest.seed), '--traversals',
+                str(forest.traversals), '--frames', str(self.frames), '--size', self.size,
+                '--fps', str(self.fps), '--speed', str(self.speed), '--path-length',
+                str(self.path_length), '--prefix', forest.prefix]
+
+
+#: `--quick`: the same pipeline on less data, to check it runs (its numbers mean nothing).
+QUICK = Settings(frames=200, path_length=300.0, dad_epochs=1, finetune_epochs=1)
+
+#: The bundled base model is trained on a forest whose seed the demo never uses (the demo: 1, 2).
+#: One forest only: every forest's loop lies around the same origin, so poses of two forests
+#: would make unrelated places look like positives of each other.
+BASE_FOREST = ForestSpec('B101', 101, 6)
+
+
+def base_train_args(data: Path, out: Path) -> list[str]:
+    """`dad_ros train --mode salad` arguments that produce the bundled base model."""
+    bags = [str(data / BASE_FOREST.name(i)) for i in range(1, BASE_FOREST.traversals + 1)]
+    return ['train', '--bag', *bags[:-1], '--val-bag', bags[-1], '--base', 'tiny',
+            '--base-seed', '0', '--mode', 'salad', '--image-size', '126', '--epochs', '14',
+            '--lr', '1e-3', '--milestones', '10', '--seed', '0', '--device', 'cpu',
+            '--threads', '2', '--out', str(out)]
+
+
+def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
+               threads: int) -> list[str]:
+    """`dad_ros train` arguments for DAD or the RGB fine-tuned baseline on forest A."""
+    fa = s.forest_a
+    bags = [str(data / fa.name(i)) for i in fa.train]
+    epochs = s.dad_epochs if mode == 'dad' else s.finetune_epochs
+    return ['train', '--bag', *bags, '--val-bag', str(data / fa.name(fa.held_out[0])),
+            '--base', str(base), '--mode', mode, '--image-size', str(s.image_size),
+            '--epochs', str(epochs), '--seed', str(s.train_seed), '--device', 'cpu',
+            '--threads', str(threads), '--val-threshold', str(s.threshold_m),
+            '--out', str(out), '--no-progress']
+
+
+def eval_args(s: Settings, data_a: Path, data_b: Path, base: Path, dad: Path, ft: Path,
+              out: Path) -> list[str]:
+    """`dad_ros eval` arguments: three models on the held-out traversals of A and of B."""
+    bags = [str(data_a / s.forest_a.name(i)) for i in s.forest_a.held_out]
+    bags += [str(data_b / s.forest_b.name(i)) for i in s.forest_b.held_out]
+    return ['eval', '--bag', *bags, '--base', str(base), '--dad', str(dad), '--rgb-finetuned',
+            str(ft), '--protocol', 'both', '--stride', str(s.stride), '--time-window',
+            str(s.time_window_s), '--threshold', str(s.threshold_m), '--image-size',
+            str(s.image_size), '--device', 'cpu', '--out', str(out)]
+
+
+def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: float) -> dict:
+    """vpr_node parameters for the replay (everything else keeps params/vpr_node.yaml)."""
+    return {'base_checkpoint': str(base), 'dad_checkpoint': str(dad), 'map_path': str(map_dir),
+            'device': 'cpu', 'num_threads': 1, 'image_size': s.image_size,
+            'keyframe_min_interval_s': 0.5, 'min_score': round(float(min_score), 4),
+            'top_k': s.top_k, 'exclude_recent_s': s.exclude_recent_s,
+            'loop_closure_min_period_s': 1.0}
+
+
+def params_yaml(values: Mapping[str, Any], node: str = 'vpr_node') -> str:
+    """A ROS 2 parameter file (`node: ros__parameters: ...`) for `values`."""
+    lines = [f'{node}:', '  ros__parameters:']
+    for key, value in values.items():
+        if isinstance(value, bool):
+            text = 'true' if value else 'false'
+        elif isinstance(value, str):
+            text = "'" + value.replace("'", "''") + "'"
+        else:
+            text = repr(value)
+        lines.append(f'    {key}: {text}')
+    return '\n'.join(lines) + '\n'
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def nearest_rows(stamps: Sequence[float], reference: Sequence[float],
+                 tolerance: float = 0.05) -> list[int]:
+    """Row of `reference` (sorted stamps) nearest each stamp; an error beyond `tolerance` s."""
+    import numpy as np
+
+    ref = np.asarray(reference, dtype=np.float64)
+    if len(ref) == 0:
+        raise ValueError('no ground-truth stamps')
+    out = []
+    for t in stamps:
+        i = int(np.searchsorted(ref, t))
+        best = min((j for j in (i - 1, i) if 0 <= j < len(ref)), key=lambda j: abs(ref[j] - t))
+        if abs(ref[best] - t) > tolerance:
+            msg = f'stamp {t:.3f} has no ground-truth frame within {tolerance} s'
+            raise ValueError(msg)
+        out.append(best)
+    return out
+
+
+@dataclass
+class LoopScore:
+    """How the node's output compares with ground truth at one distance threshold."""
+
+    radius: float
+    keyframes: int
+    revisits: int
+    rank1: Any  # PrecisionRecall of the best candidate per keyframe
+    all_candidates: Any  # PrecisionRecall of every published candidate
+    loop_closures: int
+    loop_closures_correct: int
+
+    def row(self) -> list[str]:
+        """Table cells: radius, revisits, rank-1 P/R, top-k precision, ~/loop_closure P."""
+        lc = (self.loop_closures_correct / self.loop_closures) if self.loop_closures else math.nan
+        fp = self.rank1.false_positives
+        return [f'{self.radius:g} m', str(self.revisits),
+                _pct(self.rank1.precision), _pct(self.rank1.recall),
+                f'{self.rank1.true_positives}/{self.rank1.true_positives + fp}',
+                _pct(self.all_candidates.precision),
+                f'{self.loop_closures_correct}/{self.loop_closures} ({_pct(lc)})']
+
+
+def score_loop_closures(records: Iterable[Mapping[str, Any]], key_ids: Sequence[int],
+                        key_stamps: Sequence[float], key_positions: Any, radius: float,
+                        exclude_recent_s: float) -> LoopScore:
+    """Score candidate_log records against ground-truth keyframe positions.
+
+    Args:
+        records: JSONL records of `dad_ros.ros.candidate_log` (topics candidates/loop_closure).
+        key_ids: every keyframe id of the map [N].
+        key_stamps: their stamps [N] (seconds).
+        key_positions: their ground-truth positions [N, 3].
+        radius: a candidate is correct when query and match lie within this many metres.
+        exclude_recent_s: the node's recency window (revisits are only counted outside it).
+
+    """
+    import numpy as np
+
+    from dad_ros.mapping.loop_closure import Candidate
+    from dad_ros.mapping.metrics import candidate_precision_recall, revisit_queries
+
+    pos = np.asarray(key_positions, dtype=np.float64).reshape(len(key_ids), -1)
+    positions = {int(k): pos[i] for i, k in enumerate(key_ids)}
+    by_stamp = sorted(zip(key_stamps, key_ids, strict=True))
+    stamps_sorted = [t for t, _ in by_stamp]
+    revisits = revisit_queries(list(key_ids), list(key_stamps), pos, radius, exclude_recent_s)
+    every: list[Candidate] = []
+    loops = correct_loops = 0
+    for rec in records:
+        if rec.get('topic') == 'candidates':
+            for r in rec['rows']:
+                every.append(Candidate(
+                    query_id=int(r['query_id']), query_stamp=float(r['query_stamp']),
+                    match_id=int(r['match_id']), match_stamp=float(r['match_stamp']),
+                    match_session=int(r['match_session']), score=float(r['score']),
+                    rank=int(r['rank'])))
+        elif rec.get('topic') == 'loop_closure':
+            q, m = nearest_rows([rec['query_stamp'], rec['match_stamp']], stamps_sorted)
+            loops += 1
+            gap = np.linalg.norm(positions[by_stamp[q][1]] - positions[by_stamp[m][1]])
+            correct_loops += int(gap <= radius)
+    best = [c for c in every if c.rank == 1]
+    return LoopScore(radius, len(key_ids), len(revisits),
+                     candidate_precision_recall(best, positions, radius, revisits),
+                     candidate_precision_recall(every, positions, radius, revisits),
+                     loops, correct_loops)
+
+
+def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
+                        target: float) -> float:
+    """Lowest score threshold whose accepted best matches are at least `target` precise.
+
+    Walks the best match per frame from the highest score down and keeps the threshold of the
+    largest prefix whose precision stays >= target; with no such prefix, the highest score
+    (accept almost nothing) is returned.
+    """
+    import numpy as np
+
+    s = np.asarray(scores, dtype=np.float64)
+    c = np.asarray(correct, dtype=bool)
+    if len(s) == 0:
+        raise ValueError('no scores to calibrate on')
+    order = np.argsort(-s, kind='stable')
+    precision = np.cumsum(c[order]) / np.arange(1, len(s) + 1)
+    ok = np.flatnonzero(precision >= target)
+    if len(ok) == 0:
+        return float(s[order[0]])
+    return float(s[order[ok[-1]]])
+
+
+def _pct(value: float) -> str:
+    return 'n/a' if value is None or (isinstance(value, float) and math.isnan(value)) \
+        else f'{100 * value:.1f}%'
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    """A GitHub-flavoured Markdown table."""
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + ' --- |' * len(header)]
+    lines += ['| ' + ' | '.join(str(c) for c in row) + ' |' for row in rows]
+    return '\n'.join(lines)
+
+
+# --------------------------------------------------------------------------- running
+
+
+class Runner:
+    """Runs the demo's child processes with logs, timings and one environment."""
+
+    def __init__(self, out: Path, domain_id: int, threads: int = 2) -> None:
+        self.out = out
+        self.logs = out / 'logs'
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.timings: dict[str, float] = {}
+        self.env = dict(os.environ)
+        self.env.pop('ROS_LOCALHOST_ONLY', None)
+        self.env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                        OMP_NUM_THREADS=str(threads), PYTHONUNBUFFERED='1',
+                        RCUTILS_COLORIZED_OUTPUT='0')
+
+    def dad_ros(self, args: Sequence[str]) -> list[str]:
+        """Build the argv that runs the dad_ros CLI with this interpreter."""
+        return [sys.executable, '-m', 'dad_ros.cli', *args]
+
+    def run(self, name: str, argv: Sequence[str], quiet: bool = False) -> None:
+        """Run one command to completion; its output is shown (or logged when quiet)."""
+        print(f'$ {" ".join(_short(a) for a in argv)}', flush=True)
+        t0 = time.perf_counter()
+        log = self.logs / f'{name}.log'
+        with log.open('w') as fh:
+            stdout = fh if quiet else None
+            result = subprocess.run(list(argv), env=self.env, cwd=ROOT, stdout=stdout,
+                                    stderr=subprocess.STDOUT if quiet else None, check=False)
+        self.timings[name] = time.perf_counter() - t0
+        if result.returncode != 0:
+            hint = f' (log: {log})' if quiet else ''
+            raise SystemExit(f'demo: step {name!r} failed with exit code '
+                             f'{result.returncode}{hint}')
+
+    def parallel(self, jobs: Mapping[str, Sequence[str]], progress: Any = None) -> None:
+        """Run commands side by side (logged); `progress()` is polled while they run."""
+        t0 = time.perf_counter()
+        procs = {}
+        for name, argv in jobs.items():
+            print(f'$ {" ".join(_short(a) for a in argv)}  > {self.logs / (name + ".log")}',
+                  flush=True)
+            fh = (self.logs / f'{name}.log').open('w')
+            procs[name] = (subprocess.Popen(list(argv), env=self.env, cwd=ROOT, stdout=fh,
+                                            stderr=subprocess.STDOUT), fh)
+        try:
+            while any(p.poll() is None for p, _ in procs.values()):
+                if progress is not None:
+                    progress()
+                time.sleep(1.0)
+            if progress is not None:
+                progress()
+        finally:
+            for p, fh in procs.values():
+                if p.poll() is None:
+                    p.terminate()
+                    p.wait(timeout=30)
+                fh.close()
+        for name, (p, _) in procs.items():
+            self.timings[name] = time.perf_counter() - t0
+            if p.returncode != 0:
+                tail = (self.logs / f'{name}.log').read_text(errors='replace')[-2000:]
+                raise SystemExit(f'demo: step {name!r} failed with exit code {p.returncode}; '
+                                 f'end of {self.logs / (name + ".log")}:\n{tail}')
+
+
+def _short(arg: str) -> str:
+    """Arguments as printed: paths relative to the repository when inside it."""
+    try:
+        return str(Path(arg).resolve().relative_to(ROOT)) if arg.startswith('/') else arg
+    except ValueError:
+        return arg
+
+
+def _epochs_done(run_dirs: Sequence[Path]) -> int:
+    done = 0
+    for d in run_dirs:
+        log = d / 'log.jsonl'
+        if log.is_file():
+            for line in log.read_text().splitlines():
+                if '"type": "epoch"' in line and '"epoch": 0,' not in line:
+                    done += 1
+    return done
+
+
+def _stage(title: str) -> None:
+    print(f'\n=== {title}', flush=True)
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def synthesize(runner: Runner, s: Settings) -> tuple[Path, Path]:
+    """Forest A (training + held-out traversals) and forest B (held out), side by side."""
+    data_a, data_b = runner.out / 'data' / 'forest_a', runner.out / 'data' / 'forest_b'
+    jobs = {}
+    for forest, path in ((s.forest_a, data_a), (s.forest_b, data_b)):
+        if (path / 'synth.json').is_file():
+            print(f'reusing {_short(str(path))} (delete it to regenerate)')
+            continue
+        shutil.rmtree(path, ignore_errors=True)
+        jobs[f'synth_{forest.prefix}'] = runner.dad_ros(s.synth_args(forest, path))
+    if jobs:
+        runner.parallel(jobs)
+    return data_a, data_b
+
+
+def train(runner: Runner, s: Settings, data_a: Path, base: Path) -> tuple[Path, Path]:
+    """DAD and the RGB fine-tuned baseline, one CPU thread each, side by side."""
+    from tqdm import tqdm
+
+    runs = runner.out / 'runs'
+    dad_dir, ft_dir = runs / 'dad', runs / 'rgb_finetune'
+    for d in (dad_dir, ft_dir):
+        shutil.rmtree(d, ignore_errors=True)
+    jobs = {'train_dad': runner.dad_ros(train_args(s, data_a, base, 'dad', dad_dir, 1)),
+            'train_rgb_finetune': runner.dad_ros(
+                train_args(s, data_a, base, 'rgb-finetune', ft_dir, 1))}
+    bars: list[Any] = []
+
+    def progress() -> None:
+        if not bars:  # after the commands are printed
+            bars.append(tqdm(total=s.dad_epochs + s.finetune_epochs,
+                             desc='training epochs (both runs)', unit='epoch'))
+        bars[0].n = _epochs_done([dad_dir, ft_dir])
+        bars[0].refresh()
+
+    try:
+        runner.parallel(jobs, progress)
+    finally:
+        for bar in bars:
+            bar.close()
+    return dad_dir / 'dad.pt', ft_dir / 'rgb_finetuned.pt'
+
+
+def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, dict]:
+    """Pick the node's min_score on training traversal A-01 (never on the replayed forest).
+
+    Embeds every frame with the DAD student, takes each frame's best match among frames more
+    than `exclude_recent_s` older, and keeps the lowest score at which those best matches are
+    `target_precision` correct (within `threshold_m`).
+    """
+    import numpy as np
+    import torch
+
+    from dad_ros.data import open_frames
+    from dad_ros.model import load_dad, load_salad, preprocessor_from_config
+
+    torch.set_num_threads(2)
+    model = load_salad(str(base))
+    pre = preprocessor_from_config(load_dad(model, str(dad)))
+    frames = list(open_frames(data_a / s.forest_a.name(s.forest_a.train[0])))
+    stamps = np.array([f.stamp for f in frames])
+    xyz = np.array([f.pose.position for f in frames])
+    z = []
+    with torch.inference_mode():
+        for i in range(0, len(frames), 64):
+            chunk = frames[i:i + 64]
+            rgb, depth = pre.batch([f.rgb for f in chunk], [f.depth for f in chunk])
+            z.append(model.student(rgb, depth).numpy())
+    desc = np.concatenate(z)
+    scores, correct = [], []
+    for i in range(len(frames)):
+        older = np.flatnonzero(stamps < stamps[i] - s.exclude_recent_s)
+        if len(older) == 0:
+            continue
+        sim = desc[older] @ desc[i]
+        j = older[int(np.argmax(sim))]
+        scores.append(float(sim.max()))
+        correct.append(bool(np.linalg.norm(xyz[j] - xyz[i]) <= s.threshold_m))
+    threshold = calibrate_min_score(scores, correct, s.target_precision)
+    accepted = np.asarray(scores) >= threshold
+    info = {'traversal': s.forest_a.name(s.forest_a.train[0]), 'frames_scored': len(scores),
+            'accepted': int(accepted.sum()),
+            'precision': float(np.mean(np.asarray(correct)[accepted])) if accepted.any()
+            else math.nan, 'min_score': threshold}
+    return threshold, info
+
+
+def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
+           min_score: float) -> dict[str, Any]:
+    """Start vpr_node + listeners, play a held-out traversal, stop with SIGINT, collect."""
+    node_dir = runner.out / 'node'
+    shutil.rmtree(node_dir, ignore_errors=True)
+    node_dir.mkdir(parents=True)
+    params = node_dir / 'params.yaml'
+    params.write_text(params_yaml(node_params(s, base, dad, node_dir / 'map', min_score)))
+    node_log = node_dir / 'vpr_node.log'
+    env = dict(runner.env, OMP_NUM_THREADS='1')
+    children: list[tuple[str, subprocess.Popen, Any]] = []
+
+    def spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen:
+        print(f'$ {" ".join(_short(a) for a in argv)}  > {_short(str(log))}', flush=True)
+        fh = log.open('w')
+        proc = subprocess.Popen(argv, env=env, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
+        children.append((name, proc, fh))
+        return proc
+
+    t0 = time.perf_counter()
+    bag = data_b / s.replay
+    try:
+        node = spawn('vpr_node', [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args',
+                                  '--params-file', str(params)], node_log)
+        _wait_for(node, node_log, 'ready:', 120.0)
+        spawn('candidate_log', [sys.executable, '-m', 'dad_ros.ros.candidate_log', '--out',
+                                str(node_dir / 'candidates.jsonl')],
+              node_dir / 'candidate_log.log')
+        spawn('diagnostics', [sys.executable, str(Path(__file__).resolve()),
+                              '--listen-diagnostics', str(node_dir / 'diagnostics.json')],
+              node_dir / 'diagnostics.log')
+        time.sleep(2.0)  # discovery of the listeners before the first candidate
+        runner.run('play', runner.dad_ros(['play', '--bag', str(bag), '--rate', str(s.rate),
+                                           '--wait-subscribers', '20', '--delay', '1']))
+        _settle(node_dir / 'diagnostics.json', 15.0)
+    finally:
+        for name, proc, fh in reversed(children):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                print(f'demo: {name} ignored SIGINT for 30 s; killing it', file=sys.stderr)
+                proc.kill()
+                proc.wait()
+            fh.close()
+    runner.timings['node_replay'] = time.perf_counter() - t0
+    codes = {name: proc.returncode for name, proc, _ in children}
+    if codes.get('vpr_node') != 0:
+        raise SystemExit(f'demo: vpr_node exited with {codes.get("vpr_node")}; see {node_log}')
+    return {'node_dir': node_dir, 'bag': bag, 'exit_codes': codes, 'params': params}
+
+
+def _wait_for(proc: subprocess.Popen, log: Path, needle: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if needle in log.read_text(errors='replace'):
+            return
+        if proc.poll() is not None:
+            raise SystemExit(f'demo: vpr_node stopped during start-up:\n{log.read_text()}')
+        time.sleep(0.25)
+    raise SystemExit(f'demo: vpr_node not ready after {timeout:.0f} s; see {log}')
+
+
+def _settle(diag: Path, timeout: float) -> None:
+    """Wait until the node's worker is idle and its keyframe count stopped changing."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        time.sleep(1.2)
+        try:
+            values = json.loads(diag.read_text())['values']
+        except (OSError, ValueError, KeyError):
+            continue
+        now = (values.get('keyframes'), values.get('worker_busy'))
+        if now == last and str(now[1]).lower() in ('false', '0'):
+            return
+        last = now
+
+
+def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
+    """Ground truth from the bag itself, keyframes from the node's map, candidates from the log."""
+    import numpy as np
+
+    from dad_ros.data import open_frames
+    from dad_ros.mapping import DescriptorMap
+
+    node_dir = info['node_dir']
+    frames = list(open_frames(info['bag'], depth_topic=''))
+    gt_stamps = np.array([f.stamp for f in frames])
+    gt_xyz = np.array([f.pose.position for f in frames])
+    with DescriptorMap.open(node_dir / 'map', readonly=True) as m:
+        keys = list(m.records())
+    ids = [r.id for r in keys]
+    stamps = [r.stamp for r in keys]
+    rows = nearest_rows(stamps, gt_stamps)
+    positions = gt_xyz[rows]
+    records = [json.loads(line) for line in
+               (node_dir / 'candidates.jsonl').read_text().splitlines() if line.strip()]
+    scores = [score_loop_closures(records, ids, stamps, positions, r, s.exclude_recent_s)
+              for r in (s.threshold_m, 10.0)]
+    diag_path = node_dir / 'diagnostics.json'
+    diag = json.loads(diag_path.read_text())['values'] if diag_path.is_file() else {}
+    plot = node_dir / 'loop_closures.png'
+    _plot_loops(gt_xyz, records, dict(zip(ids, positions, strict=True)), s.threshold_m, plot)
+    return {'frames_in_bag': len(frames), 'keyframes': len(ids), 'scores': scores,
+            'diagnostics': diag, 'records': len(records), 'plot': plot}
+
+
+def _plot_loops(track: Any, records: Sequence[Mapping[str, Any]],
+                positions: Mapping[int, Any], radius: float, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    ax.plot(track[:, 0], track[:, 1], color='0.6', lw=1, label='replayed traversal (ground truth)')
+    ok = bad = 0
+    for rec in records:
+        if rec.get('topic') != 'candidates':
+            continue
+        for r in rec['rows']:
+            if int(r['rank']) != 1:
+                continue
+            q, m = positions.get(int(r['query_id'])), positions.get(int(r['match_id']))
+            if q is None or m is None:
+                continue
+            good = float(np.linalg.norm(np.asarray(q) - np.asarray(m))) <= radius
+            ok, bad = ok + good, bad + (not good)
+            ax.plot([q[0], m[0]], [q[1], m[1]], color='tab:green' if good else 'tab:red',
+                    lw=1.2, alpha=0.8)
+    ax.plot([], [], color='tab:green', label=f'best candidate within {radius:g} m ({ok})')
+    ax.plot([], [], color='tab:red', label=f'best candidate farther ({bad})')
+    ax.set_aspect('equal')
+    ax.set_xlabel('x (m)')
+    ax.set_ylabel('y (m)')
+    ax.set_title('vpr_node loop closures on a held-out traversal')
+    ax.legend(loc='lower left', fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info: Mapping,
+                  scored: Mapping[str, Any], timings: Mapping[str, float], total_s: float) -> Path:
+    """summary.md next to the figures; returns its path."""
+    ev = out / 'eval'
+    table = (ev / 'table.md').read_text() if (ev / 'table.md').is_file() else '(no table)'
+    figures = sorted(p for p in ev.glob('*.png')) + sorted((out / 'runs').glob('*/curves.png'))
+    figures.append(scored['plot'])
+    diag = scored['diagnostics']
+    lines = [
+        '# dad_ros demo results', '',
+        'Synthetic forests (no real data or official weights can be used here); the base model is '
+        'the bundled demo stand-in `models/dad_ros_demo_salad.ckpt`, not `dino_salad.ckpt`.', '',
+        '## Setup (scaled-down WildCross settings)', '',
+        f'- Forest A (seed {s.forest_a.seed}): {s.forest_a.traversals} traversals; training '
+        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.train)}, held out '
+        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.held_out)}.',
+        f'- Forest B (seed {s.forest_b.seed}, never trained on): evaluated '
+        f'{", ".join(s.forest_b.name(i) for i in s.forest_b.held_out)}; {s.replay} replayed '
+        'to the node.',
+        f'- {s.path_length:g} m loop, {s.frames} frames of {s.size} per traversal, '
+        f'{s.speed / s.fps:g} m apart ({s.frames * s.speed / s.fps:.0f} s of driving... '
+        f'{(s.frames - 1) * s.speed / s.fps:.0f} m, so the last '
+        f'{(s.frames - 1) * s.speed / s.fps - s.path_length:.0f} m revisit the start); network '
+        f'input {s.image_size} px.',
+        f'- Protocol: true positive within {s.threshold_m:g} m (WildCross: 25 m), intra window '
+        f'{s.time_window_s:g} s (WildCross: 600 s), stride {s.stride} (WildCross: 5), training '
+        'positives 5 m / 10 deg, negatives beyond 50 m (as WildCross).',
+        f'- Training: DAD {s.dad_epochs} epochs, RGB fine-tuned {s.finetune_epochs} epochs, '
+        f'seed {s.train_seed}, CPU.', '',
+        '## WildCross evaluation (Recall@1 / Recall@5, %)', '', table.strip(), '',
+        '## Live loop closures (vpr_node, DAD student descriptors)', '',
+        f'Replayed `{s.replay}` with `dad_ros play --rate {s.rate:g}`: '
+        f'{scored["frames_in_bag"]} frames in the bag, {diag.get("frames", "?")} RGB-D pairs '
+        f'received, {scored["keyframes"]} keyframes stored, '
+        f'{diag.get("dropped_keyframes", "?")} keyframes dropped, '
+        f'{diag.get("bad_messages", "?")} bad messages, mean latency '
+        f'{_num(diag.get("latency_ms"))} ms (encoder {_num(diag.get("encode_ms"))} ms). '
+        f'min_score {calib["min_score"]:.4f} (calibrated on training traversal '
+        f'{calib["traversal"]}: {calib["accepted"]} of {calib["frames_scored"]} best matches '
+        f'accepted, {_pct(calib["precision"])} of them correct), exclude_recent_s '
+        f'{s.exclude_recent_s:g}, top_k {s.top_k}.', '',
+        markdown_table(['distance', 'revisit keyframes', 'rank-1 precision', 'rank-1 recall',
+                        'rank-1 correct', f'top-{s.top_k} precision', '~/loop_closure correct'],
+                       [sc.row() for sc in scored['scores']]), '',
+        '## Figures', '',
+        *[f'- `{_rel(p, out)}`' for p in figures], '',
+        '## Timings', '',
+        markdown_table(['step', 'seconds'], [[k, f'{v:.1f}'] for k, v in timings.items()]
+                       + [['total', f'{total_s:.1f}']]), '']
+    path = out / 'summary.md'
+    path.write_text('\n'.join(lines))
+    (out / 'summary.json').write_text(json.dumps({
+        'settings': {k: v for k, v in asdict(s).items() if k != 'extra'},
+        'calibration': calib, 'timings': dict(timings), 'total_s': total_s,
+        'loop_closures': [{'radius': sc.radius, 'revisits': sc.revisits,
+                           'rank1': asdict(sc.rank1), 'all': asdict(sc.all_candidates),
+                           'loop_closures': sc.loop_closures,
+                           'loop_closures_correct': sc.loop_closures_correct}
+                          for sc in scored['scores']],
+        'diagnostics': diag, 'frames_in_bag': scored['frames_in_bag'],
+        'keyframes': scored['keyframes']}, indent=2, default=str))
+    return path
+
+
+def _num(value: Any) -> str:
+    try:
+        return f'{float(value):.1f}'
+    except (TypeError, ValueError):
+        return '?'
+
+
+def _rel(path: Path, out: Path) -> str:
+    try:
+        return str(Path(path).relative_to(out))
+    except ValueError:
+        return str(path)
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def listen_diagnostics(out: Path, node: str = 'vpr_node') -> int:
+    """Child process: keep the node's latest /diagnostics values in `out` (JSON, atomic)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init()
+    listener = rclpy.create_node('demo_diagnostics')
+
+    def on_msg(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith(f'{node}:'):
+                record = {'name': status.name, 'message': status.message,
+                          'values': {kv.key: _parse(kv.value) for kv in status.values}}
+                tmp = out.with_suffix('.tmp')
+                tmp.write_text(json.dumps(record))
+                os.replace(tmp, out)
+
+    listener.create_subscription(DiagnosticArray, '/diagnostics', on_msg, 10)
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    try:
+        rclpy.spin(listener)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        listener.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _parse(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def make_base(out: Path) -> int:
+    """Reproduce the bundled base model: synthesize its forests, train, print the fingerprint."""
+    runner = Runner(out, domain_id=0)
+    data = out / 'data'
+    if not (data / 'synth.json').is_file():
+        shutil.rmtree(data, ignore_errors=True)
+        runner.run('synth_base', runner.dad_ros(Settings().synth_args(BASE_FOREST, data)))
+    run_dir = out / 'run'
+    shutil.rmtree(run_dir, ignore_errors=True)
+    runner.run('train_base', runner.dad_ros(base_train_args(data, run_dir)))
+    from dad_ros.model import load_salad
+
+    made = load_salad(str(run_dir / 'salad.ckpt')).base_fingerprint
+    print(f'trained:  {run_dir / "salad.ckpt"}  fingerprint {made}')
+    if BASE_CKPT.is_file():
+        bundled = load_salad(str(BASE_CKPT)).base_fingerprint
+        same = 'identical' if made == bundled else 'DIFFERENT'
+        print(f'bundled:  {_short(str(BASE_CKPT))}  fingerprint {bundled}  ({same})')
+    return 0
+
+
+def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool) -> int:
+    """The whole demo; prints where every figure is and writes summary.md."""
+    t0 = time.perf_counter()
+    if not base.is_file():
+        raise SystemExit(f'demo: base model {base} not found (make-base: scripts/demo.py '
+                         '--make-base DIR)')
+    out.mkdir(parents=True, exist_ok=True)
+    runner = Runner(out, domain_id)
+    print(f'dad_ros demo -> {out}\nbase model: {_short(str(base))} (demo stand-in for '
+          'dino_salad.ckpt)\nsettings: scaled-down WildCross protocol (see summary.md)')
+    _stage('1/5 synthetic forests')
+    data_a, data_b = synthesize(runner, s)
+    _stage('2/5 training DAD and the RGB fine-tuned baseline from the base model')
+    dad, ft = train(runner, s, data_a, base)
+    _stage('3/5 WildCross evaluation on held-out traversals of A and on forest B')
+    runner.run('eval', runner.dad_ros(eval_args(s, data_a, data_b, base, dad, ft,
+                                                out / 'eval')))
+    print((out / 'eval' / 'table.md').read_text())
+    calib: dict[str, Any] = {'min_score': s.min_score, 'traversal': '(fixed)',
+                             'accepted': 0, 'frames_scored': 0, 'precision': math.nan}
+    if s.min_score <= 0:
+        t1 = time.perf_counter()
+        calib = calibrate(s, data_a, base, dad)[1]
+        runner.timings['calibrate'] = time.perf_counter() - t1
+    if skip_node:
+        print('--skip-node: no node replay')
+        return 0
+    _stage(f'4/5 vpr_node live: replaying {s.replay} (forest B, held out)')
+    info = replay(runner, s, data_b, base, dad, calib['min_score'])
+    _stage('5/5 loop closures against ground truth')
+    scored = score_replay(s, info)
+    path = write_summary(out, s, calib, info, scored, runner.timings, time.perf_counter() - t0)
+    print(path.read_text())
+    print(f'summary: {path}')
+    return 0
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Flags of the demo orchestrator."""
+    p = argparse.ArgumentParser(prog='demo.py', description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--out', type=Path, default=ROOT / 'demo_out',
+                   help='output folder (data, runs, eval, node, summary.md)')
+    p.add_argument('--base', type=Path, default=BASE_CKPT,
+                   help='base SALAD checkpoint (the bundled demo stand-in by default)')
+    p.add_argument('--domain-id', type=int, default=None,
+                   help='ROS_DOMAIN_ID of the demo graph (default: derived from the pid)')
+    p.add_argument('--skip-node', action='store_true', help='stop after the evaluation')
+    p.add_argument('--quick', action='store_true',
+                   help='smoke run: a 300 m loop, 200 frames, 1 epoch (numbers mean nothing)')
+    p.add_argument('--make-base', type=Path, metavar='DIR', default=None,
+                   help='instead of the demo, reproduce the bundled base model in DIR')
+    p.add_argument('--listen-diagnostics', type=Path, default=None, help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `make demo`."""
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.listen_diagnostics is not None:
+        return listen_diagnostics(args.listen_diagnostics)
+    if args.make_base is not None:
+        return make_base(args.make_base.resolve())
+    domain = args.domain_id if args.domain_id is not None else 100 + os.getpid() % 100
+    settings = QUICK if args.quick else Settings()
+    return run_demo(args.out.resolve(), settings, args.base.resolve(), domain, args.skip_node)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
