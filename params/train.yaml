@@ -101,6 +101,10 @@ batch_size: 16
 epochs: 10
 # AdamW learning rate
 lr: 0.0001
+# learning rate of alpha ('dad'; default: --lr)
+alpha_lr: null
+# learning rate of F_d ('dad'; default: --lr; its effect on the tokens is scaled by alpha)
+depth_lr: null
 # AdamW weight decay
 weight_decay: 0.0001
 # linear learning-rate warm-up, in epochs

@@ -116,6 +116,10 @@ class TrainConfig:
     batch_size: int = _opt(16, "anchors per step ('dad', 'rgb-finetune')")
     epochs: int = _opt(10, 'training epochs')
     lr: float = _opt(1e-4, 'AdamW learning rate')
+    alpha_lr: float | None = _opt(None, "learning rate of alpha ('dad'; default: --lr)",
+                                  metavar='LR')
+    depth_lr: float | None = _opt(None, "learning rate of F_d ('dad'; default: --lr; its "
+                                  'effect on the tokens is scaled by alpha)', metavar='LR')
     weight_decay: float = _opt(1e-4, 'AdamW weight decay')
     warmup_epochs: float = _opt(1.0, 'linear learning-rate warm-up, in epochs')
     milestones: list[int] = _opt([], 'epochs after which the learning rate is multiplied by '
@@ -169,6 +173,8 @@ class TrainConfig:
              'epochs, batch_size and frame_every must be >= 1'),
             (self.lr > 0 and self.weight_decay >= 0 and self.warmup_epochs >= 0,
              'lr must be > 0, weight_decay and warmup_epochs >= 0'),
+            (all(v is None or v > 0 for v in (self.alpha_lr, self.depth_lr)),
+             'alpha_lr and depth_lr must be > 0 when given'),
             (0 < self.gamma <= 1, f'gamma must be in (0, 1], got {self.gamma}'),
             (self.lambda_align >= 0 and self.margin >= 0,
              'lambda_align and margin must be >= 0'),

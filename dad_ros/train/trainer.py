@@ -18,6 +18,7 @@ import json
 import math
 import os
 import random
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -126,13 +127,14 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.teacher_z = self._teacher_cache() if cfg.mode == 'dad' else None
         self.steps_per_epoch = self._steps_per_epoch()
-        self.optimizer = torch.optim.AdamW(self.trainable, lr=cfg.lr,
+        self.optimizer = torch.optim.AdamW(self._param_groups(), lr=cfg.lr,
                                            weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self._lr_factor)
         self.amp_dtype = self._amp_dtype()
         self.scaler = torch.amp.GradScaler('cuda', enabled=self.amp_dtype == torch.float16)
         self.forward = self._wrap()
         start_epoch, self.step = 0, 0
+        self.best_val: float | None = None
         if state is not None:
             start_epoch, self.step = self._restore(state)
         elif self.dist.main:
@@ -147,8 +149,9 @@ class Trainer:
             means = self._train_epoch(epoch, emb)
             train_s = time.perf_counter() - t0
             emb = self._embed_model()
-            self._log_epoch(epoch + 1, emb, means, train_s, time.perf_counter() - t0)
-            self._save(epoch + 1)
+            record = self._log_epoch(epoch + 1, emb, means, train_s,
+                                     time.perf_counter() - t0)
+            self._save(epoch + 1, record.get('val_R@1'))
         distributed.barrier(self.dist)
         return self.run_dir / CHECKPOINT_NAMES[cfg.mode]
 
@@ -225,6 +228,22 @@ class Trainer:
             msg = f'mode {cfg.mode!r} leaves no trainable parameter'
             raise ConfigError(msg)
         return params
+
+    def _param_groups(self) -> list[dict[str, Any]]:
+        """AdamW groups: in 'dad' mode alpha and F_d get their own learning rates.
+
+        alpha scales every depth token, so a step on F_d moves the tokens alpha times less than
+        the same step on alpha does; with one learning rate F_d hardly learns while alpha is
+        small. Separate rates let F_d learn at a useful speed and keep alpha from running off.
+        """
+        cfg = self.cfg
+        if cfg.mode != 'dad':
+            return [{'params': self.trainable}]
+        alpha = [self.model.alpha] if self.model.alpha.requires_grad else []
+        depth = [p for p in self.model.depth_embed.parameters() if p.requires_grad]
+        groups = [{'params': depth, 'lr': cfg.depth_lr or cfg.lr},
+                  {'params': alpha, 'lr': cfg.alpha_lr or cfg.lr, 'weight_decay': 0.0}]
+        return [g for g in groups if g['params']]
 
     def _steps_per_epoch(self) -> int:
         cfg = self.cfg
@@ -451,9 +470,9 @@ class Trainer:
                          'world_size': self.dist.world})
 
     def _log_epoch(self, epoch: int, emb: np.ndarray, means: dict[str, float], train_s: float,
-                   epoch_s: float) -> None:
+                   epoch_s: float) -> dict[str, Any]:
         if not self.dist.main:
-            return
+            return {}
         record: dict[str, Any] = {'type': 'epoch', 'epoch': epoch, 'step': self.step, **means}
         record['alpha'] = float(self.model.alpha.detach())
         record['lr'] = self.optimizer.param_groups[0]['lr']
@@ -464,6 +483,7 @@ class Trainer:
         record['train_s'] = round(train_s, 3)
         record['epoch_s'] = round(epoch_s, 3)
         self._write_log(record)
+        return record
 
     def _write_log(self, record: dict[str, Any]) -> None:
         if not self.dist.main:
@@ -477,7 +497,7 @@ class Trainer:
         return {**self.cfg.to_dict(), 'preprocess': self.pre.to_config(), 'epoch': epoch,
                 'steps': self.step}
 
-    def _save(self, epoch: int) -> None:
+    def _save(self, epoch: int, val_r1: float | None = None) -> None:
         from dad_ros.model.checkpoint import atomic_save, save_dad, save_rgb_finetune, save_salad
 
         if not self.dist.main:
@@ -491,6 +511,13 @@ class Trainer:
             save_rgb_finetune(self.model, target, self._checkpoint_config(epoch))
         else:
             save_salad(self.model, target)
+        if val_r1 is not None and (self.best_val is None or val_r1 > self.best_val):
+            # The epoch with the best validation R@1 so far (the first one on ties).
+            self.best_val = val_r1
+            best = target.with_name(best_name(cfg.mode))
+            tmp = best.with_name(f'.{best.name}.tmp')
+            shutil.copyfile(target, tmp)
+            os.replace(tmp, best)
         state = {
             'format': RESUME_FORMAT,
             'epoch': epoch,
@@ -505,6 +532,7 @@ class Trainer:
             'numpy_rng': _jsonable_rng(self.rng),
             'python_rng': json.dumps(random.getstate()),
             'base_fingerprint': self.base_fingerprint,
+            'best_val': self.best_val,
             'config': json.loads(json.dumps(cfg.to_dict())),
         }
         atomic_save(state, self.run_dir / RESUME_NAME)
@@ -554,6 +582,7 @@ class Trainer:
         self.rng.bit_generator.state = _rng_from_json(state['numpy_rng'])
         random.setstate(_tuples(json.loads(state['python_rng'])))
         epoch, step = int(state['epoch']), int(state['step'])
+        self.best_val = state.get('best_val')
         if self.dist.main:
             _truncate_log(self.run_dir / LOG_NAME, step, epoch)
             self.cfg.write_yaml(self.run_dir / CONFIG_NAME)
@@ -594,6 +623,12 @@ def _truncate_log(path: Path, step: int, epoch: int) -> None:
     tmp = path.with_name(f'.{path.name}.tmp')
     tmp.write_text(''.join(k + '\n' for k in keep))
     os.replace(tmp, path)
+
+
+def best_name(mode: str) -> str:
+    """File name of the best-validation copy of a mode's checkpoint (e.g. dad_best.pt)."""
+    stem, _, suffix = CHECKPOINT_NAMES[mode].partition('.')
+    return f'{stem}_best.{suffix}'
 
 
 def read_log(path: str | Path) -> list[dict[str, Any]]:
