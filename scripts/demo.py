@@ -64,14 +64,18 @@ class Settings:
     frames: int = 390
     path_length: float = 600.0
     image_size: int = 126
-    forest_a: ForestSpec = ForestSpec('A', 1, 6, train=(1, 2, 3), held_out=(4, 6))
+    forest_a: ForestSpec = ForestSpec('A', 1, 8, train=(1, 2, 3, 5, 7, 8), held_out=(4, 6))
     forest_b: ForestSpec = ForestSpec('B', 2, 3, held_out=(1, 3))
     replay: str = 'B-01'
     threshold_m: float = 25.0
     time_window_s: float = 100.0
     stride: int = 1
-    dad_epochs: int = 6
-    finetune_epochs: int = 6
+    dad_epochs: int = 5
+    finetune_epochs: int = 5
+    dad_lr: float = 1e-2  # F_d and alpha (alpha * F_d needs it; see docs/train_eval.md, Proof)
+    finetune_lr: float = 1e-3
+    exclude_adjacent_s: float = 30.0  # positives come from other traversals
+    anchor_every: int = 2
     train_seed: int = 0
     rate: float = 10.0
     exclude_recent_s: float = 60.0
@@ -101,9 +105,10 @@ def base_train_args(data: Path, out: Path) -> list[str]:
     """`dad_ros train --mode salad` arguments that produce the bundled base model."""
     bags = [str(data / BASE_FOREST.name(i)) for i in range(1, BASE_FOREST.traversals + 1)]
     return ['train', '--bag', *bags[:-1], '--val-bag', bags[-1], '--base', 'tiny',
-            '--base-seed', '0', '--mode', 'salad', '--image-size', '126', '--epochs', '14',
-            '--lr', '1e-3', '--milestones', '10', '--seed', '0', '--device', 'cpu',
-            '--threads', '2', '--out', str(out)]
+            '--base-seed', '0', '--mode', 'salad', '--image-size', '126', '--epochs', '3',
+            '--lr', '1e-3', '--places-per-batch', '32',
+            '--exclude-adjacent-s', '10', '--seed', '0', '--device', 'cpu', '--threads', '2',
+            '--out', str(out)]
 
 
 def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
@@ -111,10 +116,13 @@ def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
     """`dad_ros train` arguments for DAD or the RGB fine-tuned baseline on forest A."""
     fa = s.forest_a
     bags = [str(data / fa.name(i)) for i in fa.train]
-    epochs = s.dad_epochs if mode == 'dad' else s.finetune_epochs
+    epochs, lr = (s.dad_epochs, s.dad_lr) if mode == 'dad' else (s.finetune_epochs,
+                                                                  s.finetune_lr)
     return ['train', '--bag', *bags, '--val-bag', str(data / fa.name(fa.held_out[0])),
             '--base', str(base), '--mode', mode, '--image-size', str(s.image_size),
-            '--epochs', str(epochs), '--seed', str(s.train_seed), '--device', 'cpu',
+            '--epochs', str(epochs), '--lr', str(lr), '--exclude-adjacent-s',
+            str(s.exclude_adjacent_s), '--anchor-every', str(s.anchor_every),
+            '--seed', str(s.train_seed), '--device', 'cpu',
             '--threads', str(threads), '--val-threshold', str(s.threshold_m),
             '--out', str(out), '--no-progress']
 
@@ -559,51 +567,90 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
                (node_dir / 'candidates.jsonl').read_text().splitlines() if line.strip()]
     scores = [score_loop_closures(records, ids, stamps, positions, r, s.exclude_recent_s)
               for r in (s.threshold_m, 10.0)]
+    from dad_ros.mapping.metrics import revisit_queries
+
+    revisits = revisit_queries(ids, stamps, positions, s.threshold_m, s.exclude_recent_s)
     diag_path = node_dir / 'diagnostics.json'
     diag = json.loads(diag_path.read_text())['values'] if diag_path.is_file() else {}
     plot = node_dir / 'loop_closures.png'
-    _plot_loops(gt_xyz, records, dict(zip(ids, positions, strict=True)), s.threshold_m, plot)
+    keys = {k: (t, p) for k, t, p in zip(ids, stamps, positions, strict=True)}
+    _plot_loops(gt_xyz, records, keys, s.threshold_m, revisits, plot)
     return {'frames_in_bag': len(frames), 'keyframes': len(ids), 'scores': scores,
             'diagnostics': diag, 'records': len(records), 'plot': plot}
 
 
 def _plot_loops(track: Any, records: Sequence[Mapping[str, Any]],
-                positions: Mapping[int, Any], radius: float, out: Path) -> None:
+                keys: Mapping[int, tuple[float, Any]], radius: float, revisits: Iterable[int],
+                out: Path) -> None:
+    """Trajectory with the queries that closed a loop, and query time against match time."""
     import matplotlib
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
-    ax.plot(track[:, 0], track[:, 1], color='0.6', lw=1, label='replayed traversal (ground truth)')
-    ok = bad = 0
+    t0 = min(t for t, _ in keys.values()) if keys else 0.0
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.5))
+    ax.plot(track[:, 0], track[:, 1], color='0.7', lw=1, label='replayed traversal')
+    rev = np.array([keys[k][1] for k in revisits if k in keys]).reshape(-1, 3)
+    ax.scatter(rev[:, 0], rev[:, 1], s=30, facecolors='none', edgecolors='tab:blue', lw=0.8,
+               label=f'true revisits ({len(rev)} keyframes)')
+    good: list[tuple[float, float, Any]] = []
+    bad: list[tuple[float, float, Any]] = []
     for rec in records:
         if rec.get('topic') != 'candidates':
             continue
         for r in rec['rows']:
-            if int(r['rank']) != 1:
+            q, m = keys.get(int(r['query_id'])), keys.get(int(r['match_id']))
+            if int(r['rank']) != 1 or q is None or m is None:
                 continue
-            q, m = positions.get(int(r['query_id'])), positions.get(int(r['match_id']))
-            if q is None or m is None:
-                continue
-            good = float(np.linalg.norm(np.asarray(q) - np.asarray(m))) <= radius
-            ok, bad = ok + good, bad + (not good)
-            ax.plot([q[0], m[0]], [q[1], m[1]], color='tab:green' if good else 'tab:red',
-                    lw=1.2, alpha=0.8)
-    ax.plot([], [], color='tab:green', label=f'best candidate within {radius:g} m ({ok})')
-    ax.plot([], [], color='tab:red', label=f'best candidate farther ({bad})')
+            ok = float(np.linalg.norm(np.asarray(q[1]) - np.asarray(m[1]))) <= radius
+            (good if ok else bad).append((q[0] - t0, m[0] - t0, q[1]))
+    for items, colour, label in ((good, 'tab:green', f'best candidate within {radius:g} m'),
+                                 (bad, 'tab:red', 'best candidate farther')):
+        xy = np.array([p for _, _, p in items]).reshape(-1, 3)
+        ax.scatter(xy[:, 0], xy[:, 1], s=12, color=colour, label=f'{label} ({len(items)})')
+        tt = np.array([(a, b) for a, b, _ in items]).reshape(-1, 2)
+        bx.scatter(tt[:, 0], tt[:, 1], s=12, color=colour, label=f'{label} ({len(items)})')
     ax.set_aspect('equal')
-    ax.set_xlabel('x (m)')
-    ax.set_ylabel('y (m)')
-    ax.set_title('vpr_node loop closures on a held-out traversal')
+    ax.set(xlabel='x (m)', ylabel='y (m)', title='where the node closed loops')
     ax.legend(loc='lower left', fontsize=8)
+    bx.set(xlabel='query time (s since start)', ylabel='matched keyframe time (s)',
+           title='which earlier keyframe each query matched')
+    bx.legend(loc='upper left', fontsize=8)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=100)
     plt.close(fig)
 
 
 # --------------------------------------------------------------------------- summary
+
+
+def setup_lines(s: Settings) -> list[str]:
+    """The demo's setup as Markdown bullets (printed at the start and in summary.md)."""
+    return [
+        f'- Forest A (seed {s.forest_a.seed}): {s.forest_a.traversals} traversals; training '
+        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.train)}, held out '
+        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.held_out)}.',
+        f'- Forest B (seed {s.forest_b.seed}, never trained on): evaluated '
+        f'{", ".join(s.forest_b.name(i) for i in s.forest_b.held_out)}; {s.replay} replayed '
+        'to the node.',
+        f'- {s.path_length:g} m loop (about {s.path_length / math.pi:.0f} m across), '
+        f'{s.frames} frames of {s.size} per traversal, '
+        f'{s.speed / s.fps:g} m apart: {(s.frames - 1) / s.fps:.0f} s and '
+        f'{(s.frames - 1) * s.speed / s.fps:.0f} m of driving, so the last '
+        f'{(s.frames - 1) * s.speed / s.fps - s.path_length:.0f} m revisit the start; network '
+        f'input {s.image_size} px.',
+        f'- Protocol: true positive within {s.threshold_m:g} m (WildCross: 25 m), intra window '
+        f'{s.time_window_s:g} s (WildCross: 600 s), stride {s.stride} (WildCross: 5), training '
+        'positives 5 m / 10 deg, negatives beyond 50 m (as WildCross).',
+        f'- Training (from the frozen base): DAD {s.dad_epochs} epochs at lr {s.dad_lr:g} '
+        f'(F_d and alpha), RGB fine-tuned {s.finetune_epochs} epochs at lr {s.finetune_lr:g} '
+        f'(RGB patch embedding); positives only from other traversals (--exclude-adjacent-s '
+        f'{s.exclude_adjacent_s:g}), every {s.anchor_every}nd frame an anchor, seed '
+        f'{s.train_seed}, CPU; validation R@1 on {s.forest_a.name(s.forest_a.held_out[0])} is '
+        'only logged, the last epoch is evaluated.',
+    ]
 
 
 def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info: Mapping,
@@ -611,30 +658,14 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
     """summary.md next to the figures; returns its path."""
     ev = out / 'eval'
     table = (ev / 'table.md').read_text() if (ev / 'table.md').is_file() else '(no table)'
-    figures = sorted(p for p in ev.glob('*.png')) + sorted((out / 'runs').glob('*/curves.png'))
-    figures.append(scored['plot'])
+    figures = _figures(out, scored['plot'])
     diag = scored['diagnostics']
     lines = [
         '# dad_ros demo results', '',
         'Synthetic forests (no real data or official weights can be used here); the base model is '
         'the bundled demo stand-in `models/dad_ros_demo_salad.ckpt`, not `dino_salad.ckpt`.', '',
         '## Setup (scaled-down WildCross settings)', '',
-        f'- Forest A (seed {s.forest_a.seed}): {s.forest_a.traversals} traversals; training '
-        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.train)}, held out '
-        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.held_out)}.',
-        f'- Forest B (seed {s.forest_b.seed}, never trained on): evaluated '
-        f'{", ".join(s.forest_b.name(i) for i in s.forest_b.held_out)}; {s.replay} replayed '
-        'to the node.',
-        f'- {s.path_length:g} m loop, {s.frames} frames of {s.size} per traversal, '
-        f'{s.speed / s.fps:g} m apart ({s.frames * s.speed / s.fps:.0f} s of driving... '
-        f'{(s.frames - 1) * s.speed / s.fps:.0f} m, so the last '
-        f'{(s.frames - 1) * s.speed / s.fps - s.path_length:.0f} m revisit the start); network '
-        f'input {s.image_size} px.',
-        f'- Protocol: true positive within {s.threshold_m:g} m (WildCross: 25 m), intra window '
-        f'{s.time_window_s:g} s (WildCross: 600 s), stride {s.stride} (WildCross: 5), training '
-        'positives 5 m / 10 deg, negatives beyond 50 m (as WildCross).',
-        f'- Training: DAD {s.dad_epochs} epochs, RGB fine-tuned {s.finetune_epochs} epochs, '
-        f'seed {s.train_seed}, CPU.', '',
+        *setup_lines(s), '',
         '## WildCross evaluation (Recall@1 / Recall@5, %)', '', table.strip(), '',
         '## Live loop closures (vpr_node, DAD student descriptors)', '',
         f'Replayed `{s.replay}` with `dad_ros play --rate {s.rate:g}`: '
@@ -668,6 +699,11 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         'diagnostics': diag, 'frames_in_bag': scored['frames_in_bag'],
         'keyframes': scored['keyframes']}, indent=2, default=str))
     return path
+
+
+def _figures(out: Path, loop_plot: Path) -> list[Path]:
+    ev = out / 'eval'
+    return [*sorted(ev.glob('*.png')), *sorted((out / 'runs').glob('*/curves.png')), loop_plot]
 
 
 def _num(value: Any) -> str:
@@ -754,7 +790,8 @@ def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool
     out.mkdir(parents=True, exist_ok=True)
     runner = Runner(out, domain_id)
     print(f'dad_ros demo -> {out}\nbase model: {_short(str(base))} (demo stand-in for '
-          'dino_salad.ckpt)\nsettings: scaled-down WildCross protocol (see summary.md)')
+          'dino_salad.ckpt)\nsettings (scaled-down WildCross):')
+    print('\n'.join(setup_lines(s)))
     _stage('1/5 synthetic forests')
     data_a, data_b = synthesize(runner, s)
     _stage('2/5 training DAD and the RGB fine-tuned baseline from the base model')
@@ -778,7 +815,10 @@ def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool
     scored = score_replay(s, info)
     path = write_summary(out, s, calib, info, scored, runner.timings, time.perf_counter() - t0)
     print(path.read_text())
-    print(f'summary: {path}')
+    print('figures:')
+    for fig in _figures(out, scored['plot']):
+        print(f'  {fig}')
+    print(f'summary: {path}  (and summary.json)')
     return 0
 
 
@@ -801,9 +841,16 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _interrupt(*_: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `make demo`."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.listen_diagnostics is None:
+        # SIGTERM unwinds like Ctrl-C, so the children are stopped and nothing is left running.
+        signal.signal(signal.SIGTERM, _interrupt)
     if args.listen_diagnostics is not None:
         return listen_diagnostics(args.listen_diagnostics)
     if args.make_base is not None:
