@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 HELP = 'train DAD (F_d, alpha), the RGB fine-tuned baseline or SALAD on posed traversals'
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(msg)
         config = config_from_args(args)
         out = train(config, args.out, progress=not args.no_progress)
-    print(f'checkpoint: {out}')
-    print(f'log: {out.parent / "log.jsonl"}  curves: {out.parent / "curves.png"}')
+    if os.environ.get('RANK', '0') == '0':  # under torchrun only rank 0 reports
+        print(f'checkpoint: {out}')
+        print(f'log: {out.parent / "log.jsonl"}  curves: {out.parent / "curves.png"}')
     return 0

@@ -176,12 +176,12 @@ def _build_cache(path: str, kind: str, folder: Path, preprocess: Any,
     if need_depth:
         _save_atomic(folder / 'depth.npy', torch.stack(depths).numpy())
     # meta last: its presence marks a complete cache
-    tmp = folder / '.meta.tmp.npz'
+    tmp = folder / f'.meta.{os.getpid()}.tmp.npz'
     np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
     os.replace(tmp, folder / 'meta.npz')
 
 
 def _save_atomic(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f'.{path.stem}.tmp.npy')
+    tmp = path.with_name(f'.{path.stem}.{os.getpid()}.tmp.npy')
     np.save(tmp, array)
     os.replace(tmp, path)

@@ -191,8 +191,13 @@ class Trainer:
             raise ConfigError(msg)
         cache = self.run_dir / 'cache'
         bar = self._bar_factory()
+        # Under torchrun rank 0 builds the frame caches first; the others then read them.
+        if not self.dist.main:
+            distributed.barrier(self.dist)
         travs = [load_traversal(p, k, cache, self.pre, topics, cfg.frame_every, need_depth, bar)
                  for p, k in train_src + val_src]
+        if self.dist.main:
+            distributed.barrier(self.dist)
         store = FrameStore(travs)
         n_train = int(store.offsets[len(train_src)])
         return store, np.arange(n_train), np.arange(n_train, len(store))

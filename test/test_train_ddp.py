@@ -1,0 +1,52 @@
+"""`dad_ros train` under torchrun: two CPU processes (gloo) train one model with DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from train_eval_data import write_loops
+
+from dad_ros.model import build_model, load_dad
+
+
+def steps_per_epoch(run: Path) -> int:
+    lines = [json.loads(line) for line in (run / 'log.jsonl').read_text().splitlines()]
+    epochs = [r for r in lines if r['type'] == 'epoch' and r['epoch'] == 1]
+    return int(epochs[0]['step'])
+
+
+def train_cmd(seqs: list[Path], out: Path) -> list[str]:
+    return ['-m', 'dad_ros.cli', 'train', '--sequence', *map(str, seqs), '--base', 'tiny',
+            '--image-size', '56', '--epochs', '1', '--out', str(out), '--no-progress',
+            '--threads', '1', '--device', 'cpu', '--val-holdout', 'none']
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_train_the_same_model_as_one(tmp_path: Path) -> None:
+    """The batch is global: two ranks split each batch, DDP averages, the maths is unchanged."""
+    seqs = write_loops(tmp_path / 'data', count=3)
+    env = {**os.environ, 'OMP_NUM_THREADS': '1'}
+    single = subprocess.run([sys.executable, *train_cmd(seqs, tmp_path / 'one')], env=env,
+                            capture_output=True, text=True, timeout=300, check=False)
+    assert single.returncode == 0, single.stderr
+    torchrun = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
+                '--nproc_per_node=2']
+    double = subprocess.run([*torchrun, *train_cmd(seqs, tmp_path / 'two')], env=env,
+                            capture_output=True, text=True, timeout=300, check=False)
+    assert double.returncode == 0, double.stderr[:3000]
+    assert double.stdout.count('checkpoint:') == 1
+    assert steps_per_epoch(tmp_path / 'two') == steps_per_epoch(tmp_path / 'one')
+    one = torch.load(tmp_path / 'one' / 'dad.pt', weights_only=True)
+    two = torch.load(tmp_path / 'two' / 'dad.pt', weights_only=True)
+    assert float(one['alpha']) != pytest.approx(0.01)
+    torch.testing.assert_close(two['alpha'], one['alpha'], rtol=1e-4, atol=1e-6)
+    for key, value in one['depth_embed'].items():
+        torch.testing.assert_close(two['depth_embed'][key], value, rtol=1e-3, atol=1e-5)
+    model = build_model('tiny', seed=0)
+    load_dad(model, tmp_path / 'two' / 'dad.pt')
