@@ -80,7 +80,6 @@ class Settings:
     rate: float = 10.0
     exclude_recent_s: float = 60.0
     min_score: float = 0.0  # 0: calibrated on a training traversal of forest A (see calibrate)
-    target_precision: float = 0.9
     top_k: int = 5
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -253,12 +252,14 @@ def score_loop_closures(records: Iterable[Mapping[str, Any]], key_ids: Sequence[
 
 
 def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
-                        target: float) -> float:
-    """Lowest score threshold whose accepted best matches are at least `target` precise.
+                        revisits: int) -> float:
+    """Score threshold with the best F1 of accepted best matches (ties: the higher threshold).
 
-    Walks the best match per frame from the highest score down and keeps the threshold of the
-    largest prefix whose precision stays >= target; with no such prefix, the highest score
-    (accept almost nothing) is returned.
+    Args:
+        scores: each query frame's best-match score.
+        correct: whether that best match lies within the true-positive distance.
+        revisits: query frames that have a true match at all (the recall denominator).
+
     """
     import numpy as np
 
@@ -267,11 +268,12 @@ def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
     if len(s) == 0:
         raise ValueError('no scores to calibrate on')
     order = np.argsort(-s, kind='stable')
-    precision = np.cumsum(c[order]) / np.arange(1, len(s) + 1)
-    ok = np.flatnonzero(precision >= target)
-    if len(ok) == 0:
-        return float(s[order[0]])
-    return float(s[order[ok[-1]]])
+    tp = np.cumsum(c[order])
+    precision = tp / np.arange(1, len(s) + 1)
+    recall = np.minimum(tp / max(int(revisits), 1), 1.0)
+    f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+    best = int(np.argmax(f1))  # first maximum = highest threshold among ties
+    return float(s[order[best]])
 
 
 def _pct(value: float) -> str:
@@ -426,8 +428,8 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
     """Pick the node's min_score on training traversal A-01 (never on the replayed forest).
 
     Embeds every frame with the DAD student, takes each frame's best match among frames more
-    than `exclude_recent_s` older, and keeps the lowest score at which those best matches are
-    `target_precision` correct (within `threshold_m`).
+    than `exclude_recent_s` older, and keeps the threshold with the best F1 of those matches
+    (correct = within `threshold_m`; recall over the frames that have a true match).
     """
     import numpy as np
     import torch
@@ -449,6 +451,7 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
             z.append(model.student(rgb, depth).numpy())
     desc = np.concatenate(z)
     scores, correct = [], []
+    revisits = 0
     for i in range(len(frames)):
         older = np.flatnonzero(stamps < stamps[i] - s.exclude_recent_s)
         if len(older) == 0:
@@ -457,12 +460,14 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
         j = older[int(np.argmax(sim))]
         scores.append(float(sim.max()))
         correct.append(bool(np.linalg.norm(xyz[j] - xyz[i]) <= s.threshold_m))
-    threshold = calibrate_min_score(scores, correct, s.target_precision)
+        revisits += bool(np.min(np.linalg.norm(xyz[older] - xyz[i], axis=1)) <= s.threshold_m)
+    threshold = calibrate_min_score(scores, correct, revisits)
     accepted = np.asarray(scores) >= threshold
+    hits = int(np.sum(np.asarray(correct)[accepted]))
     info = {'traversal': s.forest_a.name(s.forest_a.train[0]), 'frames_scored': len(scores),
-            'accepted': int(accepted.sum()),
-            'precision': float(np.mean(np.asarray(correct)[accepted])) if accepted.any()
-            else math.nan, 'min_score': threshold}
+            'revisits': revisits, 'accepted': int(accepted.sum()), 'correct': hits,
+            'precision': hits / max(int(accepted.sum()), 1),
+            'recall': hits / max(revisits, 1), 'min_score': threshold}
     return threshold, info
 
 
@@ -674,9 +679,10 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         f'{diag.get("dropped_keyframes", "?")} keyframes dropped, '
         f'{diag.get("bad_messages", "?")} bad messages, mean latency '
         f'{_num(diag.get("latency_ms"))} ms (encoder {_num(diag.get("encode_ms"))} ms). '
-        f'min_score {calib["min_score"]:.4f} (calibrated on training traversal '
-        f'{calib["traversal"]}: {calib["accepted"]} of {calib["frames_scored"]} best matches '
-        f'accepted, {_pct(calib["precision"])} of them correct), exclude_recent_s '
+        f'min_score {calib["min_score"]:.4f} (best F1 on training traversal '
+        f'{calib["traversal"]}: {calib["accepted"]} best matches accepted, '
+        f'{_pct(calib["precision"])} of them correct, recall {_pct(calib["recall"])} of '
+        f'{calib["revisits"]} revisits), exclude_recent_s '
         f'{s.exclude_recent_s:g}, top_k {s.top_k}.', '',
         markdown_table(['distance', 'revisit keyframes', 'rank-1 precision', 'rank-1 recall',
                         'rank-1 correct', f'top-{s.top_k} precision', '~/loop_closure correct'],
@@ -799,9 +805,9 @@ def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool
     _stage('3/5 WildCross evaluation on held-out traversals of A and on forest B')
     runner.run('eval', runner.dad_ros(eval_args(s, data_a, data_b, base, dad, ft,
                                                 out / 'eval')))
-    print((out / 'eval' / 'table.md').read_text())
-    calib: dict[str, Any] = {'min_score': s.min_score, 'traversal': '(fixed)',
-                             'accepted': 0, 'frames_scored': 0, 'precision': math.nan}
+    calib: dict[str, Any] = {'min_score': s.min_score, 'traversal': '(fixed)', 'accepted': 0,
+                             'frames_scored': 0, 'revisits': 0, 'precision': math.nan,
+                             'recall': math.nan}
     if s.min_score <= 0:
         t1 = time.perf_counter()
         calib = calibrate(s, data_a, base, dad)[1]

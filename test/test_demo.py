@@ -57,7 +57,10 @@ def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:
     parsed = [parser.parse_args(c) for c in commands]
     assert parsed[0].seed == s.forest_a.seed and parsed[0].prefix == 'A'
     assert parsed[1].mode == 'dad' and parsed[2].mode == 'rgb-finetune'
-    assert [Path(b).name for b in parsed[1].bags] == ['A-01', 'A-02', 'A-03']
+    assert [Path(b).name for b in parsed[1].bags] == ['A-01', 'A-02', 'A-03', 'A-05', 'A-07',
+                                                     'A-08']
+    assert parsed[1].lr == s.dad_lr and parsed[2].lr == s.finetune_lr
+    assert parsed[1].exclude_adjacent_s == parsed[2].exclude_adjacent_s == 30.0
     assert [Path(b).name for b in parsed[3].bags] == ['A-04', 'A-06', 'B-01', 'B-03']
     assert parsed[3].threshold == 25.0 and parsed[3].time_window == s.time_window_s
     assert parsed[4].mode == 'salad' and parsed[4].base == 'tiny'
@@ -90,15 +93,20 @@ def test_nearest_rows_matches_stamps_and_refuses_strangers(demo) -> None:
         demo.nearest_rows([0.0], [])
 
 
-def test_calibration_keeps_the_largest_precise_prefix(demo) -> None:
+def test_calibration_takes_the_best_f1_threshold(demo) -> None:
     scores = [0.99, 0.98, 0.97, 0.96, 0.95, 0.94]
-    correct = [True, True, True, False, True, False]
-    # prefixes: 1, 1, 1, .75, .8, .67 -> the last prefix with precision >= .8 ends at 0.95
-    assert demo.calibrate_min_score(scores, correct, 0.8) == pytest.approx(0.95)
-    assert demo.calibrate_min_score(scores, correct, 1.0) == pytest.approx(0.97)
-    assert demo.calibrate_min_score([0.5, 0.4], [False, False], 0.9) == pytest.approx(0.5)
+    correct = [True, False, True, True, False, False]
+    # 4 revisits; accepting down to s: TP 1,1,2,3,3,3 -> F1 .4, .33, .57, .75, .67, .6
+    assert demo.calibrate_min_score(scores, correct, 4) == pytest.approx(0.96)
+    # many revisits make recall count: accepting more stays worth it longer
+    assert demo.calibrate_min_score([0.9, 0.8, 0.7], [True, False, True], 20) == \
+        pytest.approx(0.7)
+    assert demo.calibrate_min_score([0.9, 0.8, 0.7], [True, False, True], 1) == \
+        pytest.approx(0.9)
+    # no correct match at all: F1 is 0 everywhere, the highest threshold is kept
+    assert demo.calibrate_min_score([0.5, 0.4], [False, False], 2) == pytest.approx(0.5)
     with pytest.raises(ValueError, match='no scores'):
-        demo.calibrate_min_score([], [], 0.9)
+        demo.calibrate_min_score([], [], 1)
 
 
 def _row(q, m, rank, score=0.9):
