@@ -49,7 +49,8 @@ image_size: null
 resize: tensor
 # depth clip and scale in metres
 max_depth: 60.0
-# depth scaling: 'metric' (d / max_depth) or 'relative' (per-image min-max)
+# depth scaling: 'metric' (d / max_depth), 'inverted' (1 - d / max_depth: near is large, invalid
+# stays 0) or 'relative' (per-image min-max)
 depth_norm: metric
 
 # --- tuples

@@ -149,3 +149,22 @@ def test_config_round_trip() -> None:
     assert Preprocessor.from_config({}, image_size=126).image_size == (126, 126)
     with pytest.raises(ConfigError, match='unknown preprocessing keys: size'):
         Preprocessor.from_config({'size': 3})
+
+
+def test_inverted_depth_makes_near_large_and_keeps_invalid_at_zero() -> None:
+    from dad_ros.model import Preprocessor
+
+    pre = Preprocessor(image_size=(126, 126), depth_norm='inverted', max_depth=60.0,
+                       num_clusters=8)
+    depth = np.full((126, 126), 30.0, dtype=np.float32)
+    depth[:, :10] = 1.5      # a trunk right in front of the camera
+    depth[:, -10:] = np.nan  # sky: no return
+    depth[0, 20] = 90.0      # beyond the range: clipped to the far end
+    out = pre.depth(depth)[0].numpy()
+    assert out[5, 5] == pytest.approx(1 - 1.5 / 60)
+    assert out[5, 60] == pytest.approx(0.5)
+    assert out[0, 20] == pytest.approx(0.0)
+    assert np.all(out[:, -10:] == 0)
+    metric = Preprocessor(image_size=(126, 126), max_depth=60.0, num_clusters=8).depth(depth)
+    valid = np.isfinite(depth)
+    np.testing.assert_allclose(out[valid], 1 - metric[0].numpy()[valid], atol=1e-6)

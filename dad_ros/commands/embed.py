@@ -47,9 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--max-depth', type=float, default=None, metavar='M',
                         help="depth range in metres for 'metric' depth scaling (default: the "
                         "--dad checkpoint's, else 60)")
-    parser.add_argument('--depth-norm', choices=('metric', 'relative'), default=None,
-                        help="depth scaling: 'metric' (clip to --max-depth) or 'relative' "
-                        "(per-image min-max) (default: the --dad checkpoint's, else metric)")
+    parser.add_argument('--depth-norm', choices=('metric', 'inverted', 'relative'), default=None,
+                        help="depth scaling: 'metric' (clip to --max-depth), 'inverted' "
+                        "(1 - metric: near is large) or 'relative' (per-image min-max) "
+                        "(default: the --dad checkpoint's, else metric)")
     parser.add_argument('--batch-size', type=int, default=8, metavar='N',
                         help='images per forward pass')
     parser.add_argument('--device', choices=('cpu', 'cuda', 'auto'), default='auto',

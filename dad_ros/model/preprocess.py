@@ -11,8 +11,10 @@ Two RGB modes reproduce the two published evaluation transforms:
 Depth (metres; NaN, inf and <= 0 invalid) is resized to the same grid with a validity-aware
 bilinear-antialiased average (invalid pixels do not bleed into valid ones; an output pixel is
 valid when at least half of its filter weight fell on valid input), then 'metric': clipped to
-max_depth and divided by it, or 'relative': min-max scaled over the image's valid pixels
-(for relative depth from monocular networks). Invalid pixels become 0.
+max_depth and divided by it, 'inverted': 1 - that (near structure large, the far range and
+invalid pixels near 0, so the closest trunks no longer look like missing depth), or 'relative':
+min-max scaled over the image's valid pixels (for relative depth from monocular networks).
+Invalid pixels become 0.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from dad_ros.errors import ConfigError, ImageFormatError, ModelConfigError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESIZE_MODES = ('pil', 'tensor')
-DEPTH_NORMS = ('metric', 'relative')
+DEPTH_NORMS = ('metric', 'inverted', 'relative')
 #: RGB and depth may differ in resolution but must show the same field of view.
 ASPECT_TOLERANCE = 0.02
 #: Fraction of valid filter weight an output depth pixel needs to count as valid.
@@ -57,7 +59,7 @@ class Preprocessor:
         image_size: Output (height, width) or one side for a square; multiples of the patch.
         resize: 'pil' or 'tensor' (see the module docstring).
         max_depth: Range in metres that depth is clipped to and divided by ('metric').
-        depth_norm: 'metric' or 'relative'.
+        depth_norm: 'metric', 'inverted' or 'relative'.
         patch_size: ViT patch size the output sizes must be multiples of.
         num_clusters: If given, the patch grid must have more patches than this (SALAD).
 
@@ -193,6 +195,8 @@ class Preprocessor:
             d = torch.where(valid, num / den.clamp_min(1e-6), torch.zeros(()))
         if self.depth_norm == 'metric':
             d = d.clamp(max=self.max_depth) / self.max_depth
+        elif self.depth_norm == 'inverted':
+            d = 1.0 - d.clamp(max=self.max_depth) / self.max_depth
         elif valid.any():
             lo, hi = d[valid].min(), d[valid].max()
             d = (d - lo) / (hi - lo) if hi > lo else torch.ones_like(d)

@@ -79,9 +79,10 @@ class TrainConfig:
                        "evaluation), 'pil' the uint8 image with Pillow (SALAD's own eval)",
                        group='preprocessing', choices=('tensor', 'pil'))
     max_depth: float = _opt(60.0, 'depth clip and scale in metres', group='preprocessing')
-    depth_norm: str = _opt('metric', "depth scaling: 'metric' (d / max_depth) or 'relative' "
+    depth_norm: str = _opt('metric', "depth scaling: 'metric' (d / max_depth), 'inverted' "
+                           "(1 - d / max_depth: near is large, invalid stays 0) or 'relative' "
                            '(per-image min-max)', group='preprocessing',
-                           choices=('metric', 'relative'))
+                           choices=('metric', 'inverted', 'relative'))
     # --- tuples
     positive_radius: float = _opt(5.0, 'positives lie within this many metres', group='tuples')
     positive_heading_deg: float = _opt(10.0, 'and travel within this many degrees of the '
