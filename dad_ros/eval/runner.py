@@ -26,7 +26,7 @@ from dad_ros.eval.wildcross import (
     inter_sequence,
     intra_sequence,
 )
-from dad_ros.train.data import cache_key, source_name, source_signature
+from dad_ros.train.data import cache_key, check_frame, source_name, source_signature
 
 #: Model names used in results.json, in table order, with their display names.
 MODEL_NAMES = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
@@ -181,14 +181,7 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
                          pose_topic=topics.get('pose'), every=stride)
     it = progress(frames, f'embedding {name}') if progress else frames
     for frame in it:
-        if frame.pose is None or not frame.pose.is_finite():
-            msg = (f'{path}: frame at t={frame.stamp:.3f} has no pose; evaluation needs poses '
-                   '(check --pose-topic or camera_poses.csv)')
-            raise BagDataError(msg)
-        if need_depth and frame.depth is None:
-            msg = (f'{path}: frame at t={frame.stamp:.3f} has no depth, which DAD needs '
-                   '(check --depth-topic)')
-            raise BagDataError(msg)
+        check_frame(frame, path, need_depth, 'evaluation')
         positions.append(np.asarray(frame.pose.position, dtype=np.float64))
         stamps.append(float(frame.stamp))
         thumbs.append(_thumb(frame.rgb))

@@ -142,6 +142,23 @@ def load_traversal(path: str, kind: str, cache_root: Path, preprocess: Any,
     return Traversal(name, str(path), rgb, depth, meta['positions'], meta['stamps'])
 
 
+def check_frame(frame: Any, path: str, need_depth: bool, purpose: str) -> None:
+    """Refuse a frame that training or evaluation cannot use, naming the source and the fix.
+
+    Raises:
+        BagDataError: the frame has no (finite) pose, or no depth where DAD needs it.
+
+    """
+    if frame.pose is None or not frame.pose.is_finite():
+        msg = (f'{path}: frame at t={frame.stamp:.3f} has no pose; {purpose} needs poses '
+               '(check --pose-topic, or the camera_poses.csv of the sequence)')
+        raise BagDataError(msg)
+    if need_depth and frame.depth is None:
+        msg = (f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD {purpose} needs '
+               'depth (check --depth-topic)')
+        raise BagDataError(msg)
+
+
 def _build_cache(path: str, kind: str, folder: Path, preprocess: Any,
                  topics: dict[str, str | None], every: int, need_depth: bool,
                  progress: Callable[[Iterable[Any], str], Iterable[Any]] | None,
@@ -155,14 +172,7 @@ def _build_cache(path: str, kind: str, folder: Path, preprocess: Any,
     source = frames(path, kind, topics, every)
     it = progress(source, f'reading {source_name(path)}') if progress else source
     for frame in it:
-        if frame.pose is None or not frame.pose.is_finite():
-            msg = (f'{path}: frame at t={frame.stamp:.3f} has no pose; training needs poses '
-                   '(check --pose-topic, or the camera_poses.csv of the sequence)')
-            raise BagDataError(msg)
-        if need_depth and frame.depth is None:
-            msg = (f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD training needs '
-                   'depth (check --depth-topic)')
-            raise BagDataError(msg)
+        check_frame(frame, path, need_depth, 'training')
         rgbs.append(preprocess.rgb(frame.rgb))
         if need_depth:
             depths.append(preprocess.depth(frame.depth))
