@@ -8,7 +8,6 @@ between `query` and `commit`, and `commit` makes the keyframe durable.
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -92,16 +91,11 @@ def resolve_device(device: str) -> str:
 
 def weights_fingerprint(model: Any) -> str:
     """sha256 of the depth embedding and alpha: what a DAD checkpoint adds to the base."""
-    digest = hashlib.sha256()
+    from dad_ros.model.checkpoint import fingerprint
+
     state = {f'depth_embed.{k}': v for k, v in model.depth_embed.state_dict().items()}
     state['alpha'] = model.alpha
-    for name in sorted(state):
-        tensor = state[name].detach().cpu().contiguous()
-        digest.update(name.encode())
-        digest.update(str(tensor.dtype).encode())
-        digest.update(str(tuple(tensor.shape)).encode())
-        digest.update(tensor.numpy().tobytes())
-    return digest.hexdigest()
+    return fingerprint(state)
 
 
 class PlaceRecognizer:
