@@ -52,6 +52,12 @@ from dad_ros.ros.worker import FrameBuffer, Worker
 #: Seconds between two warnings about bad messages on the same topic.
 WARN_THROTTLE_S = 5.0
 
+#: Python's GIL switch interval while the node runs. The worker's torch calls give the GIL back
+#: and take it again around every op, while executor threads run Python callbacks; at the 5 ms
+#: default each small op can wait that long (measured with the tiny model: 6.7 ms encoding alone,
+#: 600 ms inside a node receiving 30 Hz RGB-D; 8.8 ms with 0.2 ms).
+GIL_SWITCH_INTERVAL_S = 2e-4
+
 RecognizerFactory = Callable[[NodeConfig], PlaceRecognizer]
 
 
@@ -166,6 +172,7 @@ class VprNode(Node):
     def __init__(self, recognizer_factory: RecognizerFactory | None = None,
                  **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self.config = self._declare_parameters()
         self._factory = recognizer_factory or PlaceRecognizer.from_config
         self.recognizer: PlaceRecognizer | None = None
