@@ -13,6 +13,7 @@ from __future__ import annotations
 import sqlite3
 import time
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,15 +128,25 @@ class KeyframeStore:
         """Build the error for any SQLite failure; it names the database file."""
         return MapCorruptError(f'map database {self.path} is corrupt or unreadable: {err}')
 
-    def _create(self) -> None:
+    @contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """One write transaction: committed on success, rolled back on any exception."""
         self._db.execute('BEGIN IMMEDIATE')
-        for statement in _SCHEMA.strip().split(';'):
-            if statement.strip():
-                self._db.execute(statement)
-        for key, value in (('schema', str(SCHEMA_VERSION)), ('dim', str(self.dim)),
-                           ('created', repr(time.time()))):
-            self._db.execute('INSERT OR IGNORE INTO meta VALUES (?, ?)', (key, value))
-        self._db.execute('COMMIT')
+        try:
+            yield
+            self._db.execute('COMMIT')
+        except BaseException:
+            self._db.execute('ROLLBACK')
+            raise
+
+    def _create(self) -> None:
+        with self._transaction():
+            for statement in _SCHEMA.strip().split(';'):
+                if statement.strip():
+                    self._db.execute(statement)
+            for key, value in (('schema', str(SCHEMA_VERSION)), ('dim', str(self.dim)),
+                               ('created', repr(time.time()))):
+                self._db.execute('INSERT OR IGNORE INTO meta VALUES (?, ?)', (key, value))
 
     def _check_meta(self) -> None:
         try:
@@ -172,8 +183,7 @@ class KeyframeStore:
         """Insert records in ONE transaction; the ids are valid once this returns."""
         ids: list[int] = []
         try:
-            self._db.execute('BEGIN IMMEDIATE')
-            try:
+            with self._transaction():
                 for vec, stamp, session, frame_id, pose in items:
                     values = (stamp, session, frame_id, *(pose if pose else (None,) * 7))
                     cur = self._db.execute(
@@ -183,10 +193,6 @@ class KeyframeStore:
                     self._db.execute('INSERT INTO descriptors (id, vec) VALUES (?, ?)',
                                      (key, vec.astype('<f4', copy=False).tobytes()))
                     ids.append(key)
-                self._db.execute('COMMIT')
-            except BaseException:
-                self._db.execute('ROLLBACK')
-                raise
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
         return ids
@@ -194,8 +200,7 @@ class KeyframeStore:
     def delete(self, ids: Sequence[int] | None) -> int:
         """Delete the given ids (all when None) in one transaction; returns how many went."""
         try:
-            self._db.execute('BEGIN IMMEDIATE')
-            try:
+            with self._transaction():
                 if ids is None:
                     gone = self._db.execute('DELETE FROM keyframes').rowcount
                     self._db.execute('DELETE FROM descriptors')
@@ -206,10 +211,6 @@ class KeyframeStore:
                         gone += self._db.execute(
                             f'DELETE FROM keyframes WHERE id IN ({marks})', chunk).rowcount
                         self._db.execute(f'DELETE FROM descriptors WHERE id IN ({marks})', chunk)
-                self._db.execute('COMMIT')
-            except BaseException:
-                self._db.execute('ROLLBACK')
-                raise
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
         return int(gone)
