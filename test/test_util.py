@@ -1,0 +1,70 @@
+import os
+import threading
+from pathlib import Path
+
+import pytest
+
+from dad_ros.errors import ConfigError
+from dad_ros.util import atomic_path, atomic_write, resolve_device
+
+
+def test_atomic_write_replaces_whole_file_and_leaves_no_temporaries(tmp_path: Path) -> None:
+    target = tmp_path / 'sub' / 'x.json'
+    atomic_write(target, 'old')
+    atomic_write(target, b'new')
+    assert target.read_bytes() == b'new'
+    assert sorted(p.name for p in target.parent.iterdir()) == ['x.json']
+
+
+def test_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
+    target = tmp_path / 'x.bin'
+    atomic_write(target, b'kept')
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_bytes(b'half')
+        raise RuntimeError('writer died')
+    assert target.read_bytes() == b'kept'
+    assert [p.name for p in tmp_path.iterdir()] == ['x.bin']
+
+
+def test_concurrent_writers_never_share_a_temporary(tmp_path: Path) -> None:
+    target = tmp_path / 'x.txt'
+    seen: list[Path] = []
+    barrier = threading.Barrier(4)
+
+    def write(i: int) -> None:
+        with atomic_path(target) as tmp:
+            seen.append(tmp)
+            barrier.wait()
+            tmp.write_text(str(i) * 1000)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(seen)) == 4
+    text = target.read_text()
+    assert text in {str(i) * 1000 for i in range(4)}
+    assert str(os.getpid()) in seen[0].name
+
+
+def test_resolve_device() -> None:
+    import torch
+
+    assert resolve_device('cpu') == torch.device('cpu')
+    assert resolve_device('auto').type in ('cpu', 'cuda')
+    with pytest.raises(ConfigError, match='cpu, cuda, cuda:N or auto'):
+        resolve_device('tpu')
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match='no CUDA GPU'):
+            resolve_device('cuda:0')
+
+
+def test_writers_that_choose_the_format_by_extension(tmp_path: Path) -> None:
+    import numpy as np
+
+    target = tmp_path / 'a.npy'
+    with atomic_path(target) as tmp:
+        np.save(tmp, np.arange(3))
+    assert np.load(target).tolist() == [0, 1, 2]
+    assert [p.name for p in tmp_path.iterdir()] == ['a.npy']
