@@ -1,0 +1,120 @@
+"""Rigid transforms as 4x4 numpy matrices, quaternions in ROS order (x, y, z, w).
+
+Conventions used across dad_ros: `T_a_b` is the pose of frame b expressed in frame a, so
+`X_a = T_a_b @ X_b`; covariances of a pose `T` are of `delta = (rho, phi)` with
+`T_true = T @ Exp(delta)` (a right perturbation, in b's frame), translation first as REP 103
+orders `PoseWithCovariance`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+Matrix = np.ndarray
+
+
+def quat_to_matrix(q: Sequence[float] | np.ndarray) -> Matrix:
+    """3x3 rotation of a quaternion (x, y, z, w); it is normalised first."""
+    x, y, z, w = (float(v) for v in np.asarray(q, dtype=np.float64).ravel())
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not n > 0 or not math.isfinite(n):
+        raise ValueError(f'quaternion {list(q)} has no rotation (zero or non-finite norm)')
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat(r: Matrix) -> np.ndarray:
+    """Quaternion (x, y, z, w) with w >= 0 of a 3x3 rotation (Shepperd's stable branch)."""
+    m = np.asarray(r, dtype=np.float64)[:3, :3]
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
+    out = np.array(q)
+    out /= np.linalg.norm(out)
+    return -out if out[3] < 0 else out
+
+
+def make_transform(position: Sequence[float] | np.ndarray,
+                   quaternion: Sequence[float] | np.ndarray) -> Matrix:
+    """4x4 transform from a translation and a quaternion (x, y, z, w)."""
+    t = np.eye(4)
+    t[:3, :3] = quat_to_matrix(quaternion)
+    t[:3, 3] = np.asarray(position, dtype=np.float64).ravel()[:3]
+    return t
+
+
+def split_transform(t: Matrix) -> tuple[np.ndarray, np.ndarray]:
+    """(translation xyz, quaternion xyzw with w >= 0) of a 4x4 transform."""
+    t = np.asarray(t, dtype=np.float64)
+    return t[:3, 3].copy(), matrix_to_quat(t[:3, :3])
+
+
+def invert(t: Matrix) -> Matrix:
+    """Inverse of a rigid 4x4 transform (no general matrix inverse)."""
+    t = np.asarray(t, dtype=np.float64)
+    out = np.eye(4)
+    r = t[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ t[:3, 3]
+    return out
+
+
+def rotation_angle_deg(r: Matrix) -> float:
+    """Angle of a rotation (3x3 or the rotation block of a 4x4) in degrees."""
+    m = np.asarray(r, dtype=np.float64)[:3, :3]
+    c = (np.trace(m) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def transform_error(estimate: Matrix, truth: Matrix) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of `estimate` against `truth`."""
+    delta = invert(truth) @ np.asarray(estimate, dtype=np.float64)
+    return float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta)
+
+
+def skew(v: Sequence[float] | np.ndarray) -> Matrix:
+    """The cross-product matrix: `skew(v) @ u == cross(v, u)`."""
+    x, y, z = (float(a) for a in np.asarray(v, dtype=np.float64).ravel())
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def adjoint(t: Matrix) -> Matrix:
+    """6x6 adjoint of T = (R, p) for tangent vectors ordered (translation, rotation).
+
+    A right-perturbation covariance of a pose in frame b moves to frame a as
+    `Ad(T_a_b) @ cov @ Ad(T_a_b).T`.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    r, p = t[:3, :3], t[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = r
+    out[:3, 3:] = skew(p) @ r
+    out[3:, 3:] = r
+    return out
+
+
+#: Pose of the camera optical frame (z forward, x right, y down) in a REP 103 body frame
+#: (x forward, y left, z up) when the two share an origin.
+OPTICAL_IN_BODY = np.array([
+    [0.0, 0.0, 1.0, 0.0],
+    [-1.0, 0.0, 0.0, 0.0],
+    [0.0, -1.0, 0.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+])
