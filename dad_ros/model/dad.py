@@ -149,6 +149,26 @@ class DadModel(nn.Module):
         desc = self.aggregator(feats, cls).float()
         return ModelOutput(desc, cls, feats)
 
+    def head_outputs(self, rgb: Tensor, depth: Tensor | None = None
+                     ) -> tuple[Tensor, Tensor, Tensor]:
+        """Everything up to SALAD's optimal transport: (local, scores, glob) in model dtype.
+
+        `self.aggregator.combine(*head_outputs(rgb, depth))` is the descriptor, bit for bit;
+        the split lets a reduced-precision or exported network run this part (nearly all of
+        the compute) while the transport and normalisations run in float32.
+
+        Args:
+            rgb: [B, 3, H, W] normalised RGB.
+            depth: Optional [B, 1, H, W] scaled depth (the student).
+
+        Returns:
+            local [B, l, n], scores [B, m, n], glob [B, g].
+
+        """
+        extra = None if depth is None else self.depth_tokens(depth, rgb.shape)
+        feats, cls = self.backbone(rgb.to(self.alpha.dtype), extra)
+        return self.aggregator.heads(feats, cls)
+
     def teacher(self, rgb: Tensor) -> Tensor:
         """z_t: [B, 3, H, W] -> [B, g + m*l] float32, unit norm."""
         return self.encode(rgb).descriptor

@@ -96,19 +96,26 @@ class Salad(nn.Module):
             [B, m, n]; each column sums to 1 minus that patch's dustbin share.
 
         """
-        scores = self.score(features).flatten(2)
+        return self.transport(self.score(features).flatten(2))
+
+    def transport(self, scores: Tensor) -> Tensor:
+        """Sinkhorn assignment [B, m, n] from cluster scores, computed in at least float32.
+
+        Reduced-precision scores (bf16, fp16) are widened first: the optimal-transport step
+        exponentiates sums of scores, where 8 mantissa bits would move the assignment.
+        """
+        scores = scores.to(torch.promote_types(scores.dtype, torch.float32))
         return log_sinkhorn_dustbin(scores, self.dust_bin).exp()[:, :-1, :]
 
-    def forward(self, features: Tensor, token: Tensor) -> Tensor:
-        """Aggregate.
+    def heads(self, features: Tensor, token: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The learned part of SALAD: its three MLPs (where the compute is).
 
         Args:
             features: [B, D, h, w] patch features after the ViT's final norm.
             token: [B, D] CLS token after the final norm.
 
         Returns:
-            [B, g + m*l] L2-normalised; the token block first, then entry (c, k) of the
-            [l, m] cluster matrix at g + c*m + k (cluster index fastest).
+            (local [B, l, n], scores [B, m, n], glob [B, g]) in the model's dtype.
 
         """
         if features.shape[2] * features.shape[3] <= self.num_clusters:
@@ -116,10 +123,43 @@ class Salad(nn.Module):
             msg = (f'SALAD needs more patches than clusters, got {n} patches for '
                    f'{self.num_clusters} clusters; use a larger image size')
             raise ModelConfigError(msg)
-        local = self.cluster_features(features).flatten(2)  # [B, l, n]
-        assign = self.assignment(features)  # [B, m, n]
-        glob = self.token_features(token)  # [B, g]
+        local = self.cluster_features(features).flatten(2)
+        scores = self.score(features).flatten(2)
+        return local, scores, self.token_features(token)
+
+    def combine(self, local: Tensor, scores: Tensor, glob: Tensor) -> Tensor:
+        """Optimal transport, aggregation and the normalisations, in at least float32.
+
+        Split from `heads` so an exported or reduced-precision network can compute the heads
+        while this step (a small share of the time, but the numerically delicate one) runs
+        in float32 (float64 stays float64).
+
+        Args:
+            local: [B, l, n] cluster features.
+            scores: [B, m, n] cluster scores.
+            glob: [B, g] global token features.
+
+        Returns:
+            [B, g + m*l] L2-normalised; the token block first, then entry (c, k) of the
+            [l, m] cluster matrix at g + c*m + k (cluster index fastest).
+
+        """
+        assign = self.transport(scores)  # [B, m, n]
+        local, glob = local.to(assign.dtype), glob.to(assign.dtype)
         clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
         clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
         desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
         return F.normalize(desc, p=2, dim=-1)
+
+    def forward(self, features: Tensor, token: Tensor) -> Tensor:
+        """Aggregate: `combine(*heads(features, token))`.
+
+        Args:
+            features: [B, D, h, w] patch features after the ViT's final norm.
+            token: [B, D] CLS token after the final norm.
+
+        Returns:
+            [B, g + m*l] L2-normalised (see `combine`), float32 for reduced-precision inputs.
+
+        """
+        return self.combine(*self.heads(features, token))

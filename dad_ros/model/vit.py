@@ -6,6 +6,9 @@ dicts (and the `backbone.model.*` part of SALAD checkpoints) load with strict ke
 
 from __future__ import annotations
 
+import math
+import warnings
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -18,7 +21,32 @@ from dad_ros.model.layers import LN_EPS, Block, PatchEmbed
 INTERPOLATE_OFFSET = 0.1
 
 
-def interpolate_pos_embed(pos_embed: Tensor, h0: int, w0: int, square_native: bool) -> Tensor:
+def graph_capture() -> bool:
+    """True while torch.jit.trace, torch.export or torch.compile is recording the forward.
+
+    Then sizes are symbolic (tracing even turns them into tensors) and parameters are fake
+    tensors without storage, so the code takes plain integers from the config and skips the
+    position-embedding cache (its check reads `data_ptr()`).
+    """
+    return bool(torch.jit.is_tracing() or torch.compiler.is_compiling())
+
+
+def static_hw(x: Tensor) -> tuple[int, int]:
+    """The spatial size of [..., H, W] as Python ints, also while tracing.
+
+    `torch.jit.trace` hands out sizes as tensors; an exported graph is built for one input
+    size (only the batch stays dynamic), so baking H and W in as constants is intended and
+    the tracer's warning about it is silenced here only.
+    """
+    if not torch.jit.is_tracing():
+        return int(x.shape[-2]), int(x.shape[-1])
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore', torch.jit.TracerWarning)
+        return int(x.shape[-2]), int(x.shape[-1])
+
+
+def interpolate_pos_embed(pos_embed: Tensor, h0: int, w0: int, square_native: bool,
+                          side: int | None = None) -> Tensor:
     """Resample a [1, 1 + M*M, D] position embedding to an h0 x w0 patch grid as DINOv2 does.
 
     DINOv2 passes a *scale factor* ((h0 + 0.1) / M, (w0 + 0.1) / M) to a bicubic
@@ -32,25 +60,28 @@ def interpolate_pos_embed(pos_embed: Tensor, h0: int, w0: int, square_native: bo
         w0: Target grid columns (image width / patch).
         square_native: True when the image is square and h0 * w0 == M * M; then the
             embedding is returned unchanged, as DINOv2 does.
+        side: M, when the caller knows it (the model passes its config's grid, so nothing
+            is derived from a traced shape); else read from pos_embed's shape.
 
     Returns:
         [1, 1 + h0*w0, D] in pos_embed's dtype.
 
     """
-    n_native = pos_embed.shape[1] - 1
-    if square_native and h0 * w0 == n_native:
+    if side is None:
+        n_native = int(pos_embed.shape[1]) - 1
+        side = math.isqrt(n_native)
+        if side * side != n_native:
+            msg = f'position embedding has {n_native} patch slots, not a square grid'
+            raise ModelConfigError(msg)
+    if square_native and h0 * w0 == side * side:
         return pos_embed
-    side = int(round(n_native**0.5))
-    if side * side != n_native:
-        msg = f'position embedding has {n_native} patch slots, not a square grid'
-        raise ModelConfigError(msg)
     dim = pos_embed.shape[-1]
     pe = pos_embed.float()
     grid = pe[:, 1:].reshape(1, side, side, dim).permute(0, 3, 1, 2)
     scale = ((h0 + INTERPOLATE_OFFSET) / side, (w0 + INTERPOLATE_OFFSET) / side)
     grid = F.interpolate(grid, scale_factor=scale, mode='bicubic', align_corners=False,
                          antialias=False)
-    if grid.shape[-2:] != (h0, w0):
+    if not graph_capture() and grid.shape[-2:] != (h0, w0):
         msg = f'position-embedding interpolation gave {tuple(grid.shape[-2:])}, not {(h0, w0)}'
         raise ModelConfigError(msg)
     grid = grid.permute(0, 2, 3, 1).reshape(1, h0 * w0, dim)
@@ -101,13 +132,15 @@ class DinoVisionTransformer(nn.Module):
         """[1, 1 + n, D] embedding for an input size, cached while the parameter is unchanged.
 
         The cache is bypassed whenever autograd could need the graph (grad enabled and
-        pos_embed trainable), so training a position embedding stays correct.
+        pos_embed trainable), so training a position embedding stays correct, and while a
+        graph is being captured (trace, export, compile), so the interpolation is recorded.
         """
         h0, w0 = self.grid_size(height, width)
         pe = self.pos_embed
         native = height == width
-        if torch.is_grad_enabled() and pe.requires_grad:
-            return interpolate_pos_embed(pe, h0, w0, native)
+        side = self.config.pos_grid
+        if graph_capture() or (torch.is_grad_enabled() and pe.requires_grad):
+            return interpolate_pos_embed(pe, h0, w0, native, side)
         # Inference tensors must not leak into autograd graphs: they get their own entry.
         key = (h0, w0, native, pe.device, pe.dtype, torch.is_inference_mode_enabled())
         stamp = (pe._version, pe.data_ptr())
@@ -115,7 +148,7 @@ class DinoVisionTransformer(nn.Module):
         if hit is not None and hit[:2] == stamp:
             return hit[2]
         with torch.no_grad():
-            value = interpolate_pos_embed(pe, h0, w0, native)
+            value = interpolate_pos_embed(pe, h0, w0, native, side)
         self._pe_cache[key] = (*stamp, value)
         return value
 
@@ -131,10 +164,10 @@ class DinoVisionTransformer(nn.Module):
             [B, 1 + n, D].
 
         """
-        if x.dim() != 4 or x.shape[1] != 3:
+        if x.dim() != 4 or (not torch.jit.is_tracing() and x.shape[1] != 3):
             msg = f'expected RGB input [B, 3, H, W], got {tuple(x.shape)}'
             raise ModelConfigError(msg)
-        height, width = x.shape[-2:]
+        height, width = static_hw(x)
         pos = self.position_embedding(height, width)
         tokens = self.patch_embed(x)
         if extra_patch_tokens is not None:
@@ -160,7 +193,7 @@ class DinoVisionTransformer(nn.Module):
             (features [B, D, H/p, W/p], cls [B, D]), both after the final LayerNorm.
 
         """
-        h0, w0 = self.grid_size(*x.shape[-2:])
+        h0, w0 = self.grid_size(*static_hw(x))
         out = self.forward_tokens(self.prepare_tokens(x, extra_patch_tokens))
         cls = out[:, 0]
         feats = out[:, 1:].reshape(out.shape[0], h0, w0, -1).permute(0, 3, 1, 2)
