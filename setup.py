@@ -35,6 +35,10 @@ setup(
             'ros-jazzy-rclpy[fastrtps]',
             'ros-jazzy-common-interfaces',
         ],
+        # The fast CPU backend (dad_ros.model.openvino_backend); the core never imports it.
+        'openvino': [
+            'openvino>=2025.0',
+        ],
         'dev': [
             'pytest>=8',
             'hypothesis>=6.100',

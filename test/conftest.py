@@ -10,6 +10,12 @@ import pytest
 os.environ.setdefault('OMP_NUM_THREADS', '2')
 
 
+@pytest.fixture(autouse=True, scope='session')
+def _private_cache_dir(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """OpenVINO conversions made by tests go to a temporary cache, not the user's."""
+    os.environ['XDG_CACHE_HOME'] = str(tmp_path_factory.mktemp('xdg-cache'))
+
+
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     """Every test starts from the same random state."""

@@ -1,0 +1,225 @@
+"""OpenVINO backend: the exported encoder heads compiled for the CPU, conversions cached.
+
+OpenVINO (the `dad_ros[openvino]` extra) is imported only here, and this module only by
+`Encoder` when the openvino backend is chosen, so the core runs without it. A conversion is
+an IR file pair kept in a cache folder under a name derived from everything the graph
+depends on: the weights (hashed in full, see `weights_key`), the kind (teacher/student),
+the input size and the OpenVINO and torch versions. Different weights or another size never
+find a stale graph; a damaged entry is converted again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import secrets
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dad_ros.errors import ConfigError
+from dad_ros.model.export import export_heads
+
+if TYPE_CHECKING:
+    from dad_ros.model.dad import DadModel
+
+LOG = logging.getLogger(__name__)
+#: Bump when the exported graph or the cache layout changes: old entries are then ignored.
+CACHE_FORMAT = 1
+#: OpenVINO's names for the precisions (INFERENCE_PRECISION_HINT).
+OV_PRECISION = {'fp32': 'f32', 'bf16': 'bf16', 'fp16': 'f16'}
+XML, BIN, META = 'model.xml', 'model.bin', 'meta.json'
+Log = Callable[[str], None]
+
+
+def default_cache_dir() -> Path:
+    """$XDG_CACHE_HOME/dad_ros/openvino, else ~/.cache/dad_ros/openvino."""
+    root = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
+    return Path(root) / 'dad_ros' / 'openvino'
+
+
+def weights_key(model: DadModel, kind: str) -> str:
+    """sha256 over every tensor the kind's graph reads (name, dtype, shape, bytes).
+
+    The whole state is hashed, not only `base_fingerprint`: an RGB fine-tune replaces the
+    patch embedding yet keeps naming the original base, and a graph must never outlive the
+    weights it was built from. The teacher leaves out F_d and alpha (it never reads them),
+    so a new DAD checkpoint does not re-convert the teacher.
+    """
+    from dad_ros.model.checkpoint import fingerprint
+
+    state = model.state_dict()
+    if kind == 'teacher':
+        state = {k: v for k, v in state.items()
+                 if not k.startswith('depth_embed.') and k != 'alpha'}
+    return fingerprint(state)
+
+
+def entry_meta(model: DadModel, kind: str, size: tuple[int, int]) -> dict[str, Any]:
+    """Everything a conversion depends on; its hash names the cache entry."""
+    import openvino
+
+    return {'format': CACHE_FORMAT, 'kind': kind, 'size': list(size),
+            'weights': weights_key(model, kind), 'openvino': openvino.__version__,
+            'torch': torch.__version__}
+
+
+def entry_name(meta: dict[str, Any]) -> str:
+    """Folder name of a cache entry: kind, size and a hash of the whole meta."""
+    digest = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
+    h, w = meta['size']
+    return f'{meta["kind"]}-{h}x{w}-{digest}'
+
+
+def _entry_valid(folder: Path, meta: dict[str, Any]) -> bool:
+    try:
+        stored = json.loads((folder / META).read_text())
+    except (OSError, ValueError):
+        return False
+    return bool(stored == meta and (folder / XML).is_file() and (folder / BIN).is_file())
+
+
+def convert(model: DadModel, kind: str, size: tuple[int, int]) -> Any:
+    """Export the heads and convert them to an openvino.Model with input [?, C, H, W]."""
+    import openvino as ov
+
+    program = export_heads(model, kind, size)
+    ov_model = ov.convert_model(program)
+    shapes = {inp: ov.PartialShape([-1, 3 if i == 0 else 1, *size])
+              for i, inp in enumerate(ov_model.inputs)}
+    ov_model.reshape(shapes)
+    return ov_model
+
+
+def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
+    """Write an entry into a temporary sibling folder, then rename it into place.
+
+    A reader sees no folder or a complete one. If another process stored the same entry
+    first, its copy is kept and ours dropped (they are identical by construction).
+    """
+    import openvino as ov
+
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.with_name(f'.{folder.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp')
+    try:
+        tmp.mkdir()
+        # Full-precision weights: compressing them to fp16 would cost fp32 inference accuracy.
+        ov.save_model(ov_model, tmp / XML, compress_to_fp16=False)
+        (tmp / META).write_text(json.dumps(meta, sort_keys=True, indent=1))
+        if folder.exists():  # a damaged entry (the valid case never gets here)
+            shutil.rmtree(folder, ignore_errors=True)
+        try:
+            os.replace(tmp, folder)
+        except OSError:
+            if not folder.is_dir():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir: Path,
+                    log: Log) -> tuple[Any, Path, bool]:
+    """The openvino.Model for (weights, kind, size): from the cache, else converted and stored.
+
+    Returns:
+        (model, entry folder, whether it came from the cache).
+
+    """
+    import openvino as ov
+
+    meta = entry_meta(model, kind, size)
+    folder = cache_dir / entry_name(meta)
+    if _entry_valid(folder, meta):
+        try:
+            return ov.Core().read_model(folder / XML), folder, True
+        except RuntimeError as err:
+            log(f'openvino cache entry {folder} is unreadable ({str(err).splitlines()[0]}); '
+                'converting again')
+    start = time.perf_counter()
+    ov_model = convert(model, kind, size)
+    try:
+        _store(ov_model, folder, meta)
+    except OSError as err:
+        log(f'cannot store the openvino conversion in {cache_dir} ({err}); it will be '
+            'converted again next start')
+    log(f'openvino: converted the {kind} for {size[0]}x{size[1]} in '
+        f'{time.perf_counter() - start:.1f} s -> {folder}')
+    return ov_model, folder, False
+
+
+class OpenVinoRunner:
+    """Compiled teacher/student graphs per input size, with the float32 transport in torch.
+
+    Args:
+        model: The fp32 CPU model (kept: new sizes are converted from it on demand, and its
+            aggregator runs the float32 `combine`).
+        precision: fp32, bf16 or fp16 (OpenVINO's inference precision hint).
+        num_threads: OpenVINO inference threads; 0 lets OpenVINO choose.
+        cache_dir: Where conversions are kept (default `default_cache_dir()`).
+        log: Receives one line per conversion or cache problem.
+
+    """
+
+    def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
+                 cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None) -> None:
+        import openvino as ov
+
+        if model.alpha.device.type != 'cpu':
+            msg = f'the openvino backend runs on the CPU, the model is on {model.alpha.device}'
+            raise ConfigError(msg)
+        if model.alpha.dtype != torch.float32:
+            msg = f'the openvino backend converts an fp32 model, got {model.alpha.dtype}'
+            raise ConfigError(msg)
+        self.model = model
+        self.precision = precision
+        self.num_threads = num_threads
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self.log = log or LOG.info
+        self._core = ov.Core()
+        self._compiled: dict[tuple[str, int, int], Any] = {}
+        self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
+
+    def compile_config(self) -> dict[str, str]:
+        """Properties passed to compile_model: precision, latency hint, thread count."""
+        config = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
+                  'PERFORMANCE_HINT': 'LATENCY'}
+        if self.num_threads > 0:
+            config['INFERENCE_NUM_THREADS'] = str(self.num_threads)
+        return config
+
+    def prepare(self, kind: str, size: tuple[int, int]) -> Any:
+        """Load or convert, then compile, the graph for kind and size (idempotent)."""
+        key = (kind, int(size[0]), int(size[1]))
+        request = self._compiled.get(key)
+        if request is None:
+            ov_model, folder, cached = load_or_convert(self.model, kind, (key[1], key[2]),
+                                                       self.cache_dir, self.log)
+            compiled = self._core.compile_model(ov_model, 'CPU', self.compile_config())
+            request = compiled.create_infer_request()
+            self._compiled[key] = request
+            self.entries[key] = (folder, cached)
+        return request
+
+    def __call__(self, kind: str, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        """Descriptors [B, D] float32 on the CPU."""
+        request = self.prepare(kind, (rgb.shape[-2], rgb.shape[-1]))
+        inputs = [_host(rgb)] + ([_host(depth)] if kind == 'student' and depth is not None
+                                 else [])
+        request.infer(inputs)
+        outs = [torch.from_numpy(np.array(request.get_output_tensor(i).data, copy=True))
+                for i in range(3)]
+        with torch.inference_mode():
+            return self.model.aggregator.combine(*outs)
+
+
+def _host(x: Tensor) -> np.ndarray:
+    """A C-contiguous float32 numpy view (or copy) of a CPU tensor for OpenVINO."""
+    return np.ascontiguousarray(x.detach().to('cpu', torch.float32).numpy())

@@ -1,0 +1,225 @@
+"""Inference front end: one `Encoder` per loaded model, with a precision and a backend.
+
+Every caller (embed, eval, the node) hands preprocessed batches to `Encoder.teacher` or
+`Encoder.student` and gets float32 unit descriptors on the CPU back, whichever way they
+were computed:
+
+* backend `torch`, precision `fp32`: the model itself under inference mode, bit for bit
+  what `DadModel.teacher` / `.student` return.
+* backend `torch`, `bf16`: a bf16 copy of the weights (so nothing is re-cast per call, as
+  autocast would), the position-embedding table left in fp32, SALAD's optimal transport
+  and the normalisations in fp32 (`Salad.combine`).
+* backend `torch`, `fp16`: fp16 autocast over the fp32 weights (fp16 weights would overflow
+  in the residual stream); the transport again outside autocast in fp32.
+* backend `openvino`: the heads exported and compiled by OpenVINO for the CPU
+  (`openvino_backend.py`), the transport in fp32 torch.
+
+On CUDA, batches go through pinned host memory with non-blocking copies; the only wait is
+reading the descriptors back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import importlib.util
+import logging
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from dad_ros.errors import ConfigError
+from dad_ros.model.dad import DadModel
+from dad_ros.model.export import KINDS
+from dad_ros.model.precision import resolve_precision
+
+LOG = logging.getLogger(__name__)
+#: Values of every `--backend` flag and `backend` parameter.
+BACKENDS = ('torch', 'openvino', 'auto')
+Log = Callable[[str], None]
+
+
+def openvino_available() -> bool:
+    """True when the `openvino` package can be imported (the `dad_ros[openvino]` extra)."""
+    return importlib.util.find_spec('openvino') is not None
+
+
+def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
+    """Torch | openvino | auto -> (backend, reason); auto = OpenVINO on a CPU if installed.
+
+    Raises:
+        ConfigError: an unknown name, openvino without the package, or openvino on a GPU.
+
+    """
+    if name not in BACKENDS:
+        msg = f'backend must be one of {", ".join(BACKENDS)}, got {name!r}'
+        raise ConfigError(msg)
+    if name == 'torch':
+        return 'torch', 'torch was asked for'
+    if device.type != 'cpu':
+        if name == 'openvino':
+            msg = f'the openvino backend runs on the CPU, not on {device}; use backend torch'
+            raise ConfigError(msg)
+        return 'torch', f'auto chose torch: the device is {device}'
+    if not openvino_available():
+        if name == 'openvino':
+            msg = ("backend openvino needs the openvino package: pip install "
+                   "'dad_ros[openvino]' (or use backend torch)")
+            raise ConfigError(msg)
+        return 'torch', 'auto chose torch: openvino is not installed'
+    if name == 'openvino':
+        return 'openvino', 'openvino was asked for'
+    return 'openvino', 'auto chose openvino: CPU device and openvino is installed'
+
+
+def reduced_copy(model: DadModel, dtype: torch.dtype) -> DadModel:
+    """A copy of the model with its weights in `dtype`, the position-embedding table fp32.
+
+    The table is interpolated to the input size (in fp32 anyway) and added once per call,
+    so keeping it exact costs nothing; every other weight is read in `dtype` directly.
+    """
+    low = copy.deepcopy(model)
+    table = low.backbone.pos_embed.detach().clone()
+    low.to(dtype)
+    low.backbone.pos_embed = torch.nn.Parameter(table, requires_grad=False)
+    low.requires_grad_(False)
+    return low.eval()
+
+
+class TorchRunner:
+    """Eager PyTorch at one precision on the model's device."""
+
+    def __init__(self, model: DadModel, dtype: torch.dtype) -> None:
+        self.device = model.alpha.device
+        self.dtype = dtype
+        self.autocast = dtype == torch.float16
+        if dtype == torch.float32 or self.autocast:
+            self.model = model
+        else:
+            self.model = reduced_copy(model, dtype)
+        self._pinned = self.device.type == 'cuda'
+
+    def _to_device(self, x: Tensor) -> Tensor:
+        if x.device == self.device:
+            return x
+        if self._pinned and x.device.type == 'cpu':
+            return x.pin_memory().to(self.device, non_blocking=True)
+        return x.to(self.device)
+
+    def __call__(self, kind: str, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        """Descriptors [B, D] float32 on the CPU."""
+        rgb = self._to_device(rgb)
+        depth = self._to_device(depth) if kind == 'student' and depth is not None else None
+        model = self.model
+        with torch.inference_mode():
+            if self.dtype == torch.float32:
+                desc = model.teacher(rgb) if depth is None else model.student(rgb, depth)
+            else:
+                amp = (torch.autocast(self.device.type, dtype=self.dtype) if self.autocast
+                       else contextlib.nullcontext())
+                with amp:
+                    heads = model.head_outputs(rgb, depth)
+                desc = model.aggregator.combine(*heads)  # fp32, outside autocast
+            return desc.to('cpu', torch.float32)
+
+
+class Encoder:
+    """Teacher and student descriptors from a loaded DadModel, at a precision, on a backend.
+
+    Args:
+        model: The loaded model (fp32, eval mode). It is moved to `device` if one is given;
+            with bf16 on torch the encoder keeps its own bf16 copy, so the caller can drop
+            the fp32 model.
+        precision: fp32 | bf16 | fp16 | auto (see `resolve_precision`).
+        backend: torch | openvino | auto (see `resolve_backend`).
+        device: Where torch runs (None: where the model is). openvino needs the CPU.
+        num_threads: OpenVINO inference threads (0: OpenVINO's choice); torch's thread
+            count is process-wide, set by `dad_ros.util.threads.apply_thread_policy`.
+        cache_dir: OpenVINO conversion cache (default $XDG_CACHE_HOME/dad_ros/openvino).
+        log: Receives the start-up choices and conversion messages (default: logging).
+
+    Not thread-safe: one thread owns an encoder.
+    """
+
+    def __init__(self, model: DadModel, precision: str = 'auto', backend: str = 'auto',
+                 device: str | torch.device | None = None, num_threads: int = 0,
+                 cache_dir: str | os.PathLike[str] | None = None,
+                 log: Log | None = None) -> None:
+        self.log = log or LOG.info
+        if device is not None:
+            from dad_ros.util.device import resolve_device
+
+            target = device if isinstance(device, torch.device) else resolve_device(device)
+            model.to(target)
+        if model.alpha.dtype != torch.float32:
+            msg = f'Encoder takes an fp32 model, got {model.alpha.dtype}'
+            raise ConfigError(msg)
+        model.eval()
+        self.device = model.alpha.device
+        self.descriptor_dim = model.descriptor_dim
+        choice = resolve_precision(precision, self.device)
+        self.backend, backend_reason = resolve_backend(backend, self.device)
+        self.dtype = choice.dtype
+        self.precision = choice.name
+        self.reasons = (choice.reason, backend_reason)
+        self._runner: Any
+        if self.backend == 'openvino':
+            from dad_ros.model.openvino_backend import OpenVinoRunner
+
+            self._runner = OpenVinoRunner(model, self.precision, num_threads, cache_dir,
+                                          self.log)
+        else:
+            self._runner = TorchRunner(model, self.dtype)
+        self.log(self.describe())
+
+    @property
+    def tag(self) -> str:
+        """Short name of the numerics, e.g. 'openvino-bf16' (for cache keys and tables)."""
+        return f'{self.backend}-{self.precision}'
+
+    def describe(self) -> str:
+        """One line saying what runs where, and why."""
+        return (f'encoder: {self.backend} {self.precision} on {self.device} '
+                f'({"; ".join(self.reasons)})')
+
+    def prepare(self, kinds: Sequence[str], image_size: Sequence[int]) -> None:
+        """Do the start-up work now (OpenVINO: convert or load, compile) for kinds and size."""
+        size = _size(image_size)
+        for kind in kinds:
+            _check_kind(kind)
+            if self.backend == 'openvino':
+                self._runner.prepare(kind, size)
+
+    def teacher(self, rgb: Tensor) -> Tensor:
+        """z_t: [B, 3, H, W] normalised RGB -> [B, D] float32 unit descriptors (CPU)."""
+        return self._runner('teacher', rgb, None)
+
+    def student(self, rgb: Tensor, depth: Tensor) -> Tensor:
+        """z_s: RGB [B, 3, H, W] and scaled depth [B, 1, H, W] -> [B, D] float32 (CPU)."""
+        if depth is None:
+            msg = 'the student needs a depth batch'
+            raise ConfigError(msg)
+        return self._runner('student', rgb, depth)
+
+    def __call__(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+        """The student when depth is given, else the teacher (like `DadModel.forward`)."""
+        return self.teacher(rgb) if depth is None else self.student(rgb, depth)
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        msg = f'encoder kind must be one of {KINDS}, got {kind!r}'
+        raise ConfigError(msg)
+
+
+def _size(image_size: Sequence[int]) -> tuple[int, int]:
+    values = [int(v) for v in image_size]
+    if len(values) == 1:
+        values *= 2
+    if len(values) != 2:
+        msg = f'image size takes one or two values, got {list(image_size)}'
+        raise ConfigError(msg)
+    return values[0], values[1]

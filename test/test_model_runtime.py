@@ -1,0 +1,269 @@
+"""Encoder runtime: precisions, backends, `auto` choices, the OpenVINO conversion cache."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import torch
+
+from dad_ros.commands.runtime_args import BACKEND_CHOICES, PRECISION_CHOICES
+from dad_ros.errors import ConfigError
+from dad_ros.model import build_model, runtime
+from dad_ros.model import precision as precision_mod
+from dad_ros.model.precision import PRECISIONS, cpu_flags, resolve_precision
+from dad_ros.model.runtime import BACKENDS, Encoder, resolve_backend
+
+#: Lowest cosine to fp32 accepted for bf16 and OpenVINO-bf16 descriptors. Measured on these
+#: tiny models: >= 0.99999 per descriptor (ViT-B/14 at 322 px in bench/fidelity.py: >= 0.99996);
+#: the bound leaves 10x that distance to 1 as margin.
+BF16_MIN_COSINE = 0.9995
+#: fp32 OpenVINO against fp32 torch (different kernels, same precision): measured >= 0.9999998.
+FP32_MIN_COSINE = 0.99999
+CPU = torch.device('cpu')
+NO_BF16 = frozenset({'avx2', 'avx512f'})
+BF16 = frozenset({'avx512f', 'avx512_bf16', 'amx_bf16'})
+
+
+@pytest.fixture(scope='module')
+def model():
+    m = build_model('tiny', seed=4)
+    with torch.no_grad():
+        m.alpha.fill_(0.5)
+        m.depth_embed.bias.copy_(torch.randn(m.depth_embed.bias.shape,
+                                             generator=torch.Generator().manual_seed(1)) * 0.1)
+    return m
+
+
+@pytest.fixture(scope='module')
+def batch() -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(2)
+    return torch.randn(3, 3, 126, 154, generator=gen), torch.rand(3, 1, 126, 154, generator=gen)
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a.double() * b.double()).sum(-1)
+
+
+def reference(model, batch):
+    rgb, depth = batch
+    with torch.inference_mode():
+        return model.teacher(rgb), model.student(rgb, depth)
+
+
+# --------------------------------------------------------------------------- precision
+
+
+def test_flag_choices_match_the_runtime() -> None:
+    assert PRECISION_CHOICES == PRECISIONS
+    assert BACKEND_CHOICES == BACKENDS
+
+
+def test_cpu_flags_are_read_from_cpuinfo(tmp_path: Path) -> None:
+    info = tmp_path / 'cpuinfo'
+    info.write_text('processor\t: 0\nflags\t\t: fpu avx2 avx512_bf16 amx_bf16\n')
+    assert {'avx2', 'avx512_bf16', 'amx_bf16'} <= cpu_flags(info)
+
+
+@pytest.mark.parametrize(('flags', 'expected'), [(BF16, torch.bfloat16),
+                                                 (NO_BF16, torch.float32)])
+def test_auto_precision_on_cpu_follows_the_bf16_flags(monkeypatch, flags, expected) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: flags)
+    choice = resolve_precision('auto', 'cpu')
+    assert choice.dtype == expected
+    assert choice.reason.startswith(f'auto chose {choice.name}')
+    assert ('reports none of' in choice.reason) == (expected == torch.float32)
+
+
+@pytest.mark.parametrize('bf16', [True, False])
+def test_auto_precision_on_cuda_follows_bf16_support(monkeypatch, bf16: bool) -> None:
+    monkeypatch.setattr(torch.cuda, 'is_bf16_supported', lambda including_emulation=True: bf16)
+    choice = resolve_precision('auto', torch.device('cuda', 0))
+    assert choice.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    assert resolve_precision('fp16', 'cuda').dtype == torch.float16
+
+
+def test_fp16_needs_fast_fp16_and_unknown_names_are_refused(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: BF16 | {'avx512_fp16'})
+    with pytest.raises(ConfigError, match='fp16 needs fast fp16'):
+        resolve_precision('fp16', 'cpu')
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: BF16 | {'amx_fp16'})
+    assert resolve_precision('fp16', 'cpu').dtype == torch.float16
+    with pytest.raises(ConfigError, match='precision must be one of'):
+        resolve_precision('int8', 'cpu')
+
+
+def test_explicit_bf16_without_bf16_units_says_it_is_emulated(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: NO_BF16)
+    choice = resolve_precision('bf16', 'cpu')
+    assert choice.dtype == torch.bfloat16 and 'emulated' in choice.reason
+
+
+# ----------------------------------------------------------------------------- backend
+
+
+@pytest.mark.parametrize(('installed', 'expected'), [(True, 'openvino'), (False, 'torch')])
+def test_auto_backend_is_openvino_on_cpu_when_installed(monkeypatch, installed: bool,
+                                                        expected: str) -> None:
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: installed)
+    name, reason = resolve_backend('auto', CPU)
+    assert name == expected and reason.startswith('auto chose')
+    assert resolve_backend('auto', torch.device('cuda'))[0] == 'torch'
+
+
+def test_openvino_is_refused_without_the_package_or_on_a_gpu(monkeypatch) -> None:
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: False)
+    with pytest.raises(ConfigError, match=r"pip install 'dad_ros\[openvino\]'"):
+        resolve_backend('openvino', CPU)
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    with pytest.raises(ConfigError, match='runs on the CPU'):
+        resolve_backend('openvino', torch.device('cuda'))
+    with pytest.raises(ConfigError, match='backend must be one of'):
+        resolve_backend('onnx', CPU)
+
+
+def test_encoder_without_openvino_and_bf16_falls_back_to_torch_fp32(monkeypatch, model,
+                                                                    batch) -> None:
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: False)
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: NO_BF16)
+    enc = Encoder(model, log=lambda _line: None)
+    assert enc.tag == 'torch-fp32'
+    assert 'openvino is not installed' in enc.describe()
+    assert torch.equal(enc.teacher(batch[0]), reference(model, batch)[0])
+
+
+# ---------------------------------------------------------------------- torch backend
+
+
+def test_fp32_torch_is_bit_exact(model, batch) -> None:
+    enc = Encoder(model, 'fp32', 'torch', log=lambda _line: None)
+    teacher, student = reference(model, batch)
+    assert torch.equal(enc.teacher(batch[0]), teacher)
+    assert torch.equal(enc.student(*batch), student)
+    assert torch.equal(enc(*batch), student)
+    # The heads/combine split the other paths use is the same computation, bit for bit.
+    with torch.inference_mode():
+        assert torch.equal(model.aggregator.combine(*model.head_outputs(*batch)), student)
+
+
+def test_bf16_torch_keeps_bf16_weights_and_fp32_outputs(model, batch) -> None:
+    before = copy.deepcopy(model.state_dict())
+    enc = Encoder(model, 'bf16', 'torch', log=lambda _line: None)
+    net = enc._runner.model
+    assert net.backbone.blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert net.aggregator.score[0].weight.dtype == torch.bfloat16
+    assert net.backbone.pos_embed.dtype == torch.float32
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    assert model.alpha.dtype == torch.float32  # the caller's model is untouched
+    teacher, student = reference(model, batch)
+    got_t, got_s = enc.teacher(batch[0]), enc.student(*batch)
+    for got, ref in ((got_t, teacher), (got_s, student)):
+        assert got.dtype == torch.float32 and got.device.type == 'cpu'
+        torch.testing.assert_close(got.norm(dim=-1), torch.ones(len(got)), atol=1e-6, rtol=0)
+        assert cosine(got, ref).min() >= BF16_MIN_COSINE
+        assert not torch.equal(got, ref)  # it did run in bf16
+
+
+def test_fp16_autocast_runs_where_allowed(monkeypatch, model, batch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'amx_fp16'}))
+    enc = Encoder(model, 'fp16', 'torch', log=lambda _line: None)
+    got = enc.student(*batch)
+    assert got.dtype == torch.float32
+    assert cosine(got, reference(model, batch)[1]).min() >= BF16_MIN_COSINE
+
+
+def test_student_needs_depth_and_an_fp32_model(model, batch) -> None:
+    enc = Encoder(model, 'fp32', 'torch', log=lambda _line: None)
+    with pytest.raises(ConfigError, match='needs a depth batch'):
+        enc.student(batch[0], None)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match='fp32 model'):
+        Encoder(copy.deepcopy(model).double(), 'fp32', 'torch')
+
+
+# ------------------------------------------------------------------- openvino backend
+
+
+@pytest.fixture(scope='module')
+def ov_cache(tmp_path_factory) -> Path:
+    pytest.importorskip('openvino')
+    return tmp_path_factory.mktemp('ov')
+
+
+@pytest.fixture(scope='module')
+def ov_fp32(model, ov_cache):
+    enc = Encoder(model, 'fp32', 'openvino', cache_dir=ov_cache, log=lambda _line: None)
+    enc.prepare(['teacher', 'student'], [126, 154])
+    return enc
+
+
+def test_openvino_agrees_with_torch_and_batch_is_dynamic(model, batch, ov_fp32) -> None:
+    teacher, student = reference(model, batch)
+    assert cosine(ov_fp32.teacher(batch[0]), teacher).min() >= FP32_MIN_COSINE
+    assert cosine(ov_fp32.student(*batch), student).min() >= FP32_MIN_COSINE
+    one = ov_fp32.student(batch[0][1:2], batch[1][1:2])  # batch 1 through the same graph
+    torch.testing.assert_close(one[0], ov_fp32.student(*batch)[1], atol=1e-5, rtol=0)
+    assert len(ov_fp32._runner.entries) == 2
+
+
+def test_openvino_bf16_within_the_measured_bound(model, batch, ov_cache, ov_fp32) -> None:
+    enc = Encoder(model, 'bf16', 'openvino', cache_dir=ov_cache, log=lambda _line: None)
+    teacher, student = reference(model, batch)
+    got_t, got_s = enc.teacher(batch[0]), enc.student(*batch)
+    assert cosine(got_t, teacher).min() >= BF16_MIN_COSINE
+    assert cosine(got_s, student).min() >= BF16_MIN_COSINE
+    torch.testing.assert_close(got_s.norm(dim=-1), torch.ones(3), atol=1e-6, rtol=0)
+    # Same weights and size as ov_fp32: both graphs came from the cache.
+    assert all(cached for _folder, cached in enc._runner.entries.values())
+
+
+def test_openvino_cache_key_follows_weights_kind_and_size(model) -> None:
+    pytest.importorskip('openvino')
+    from dad_ros.model.openvino_backend import entry_meta, entry_name
+
+    def name(m, kind='teacher', size=(126, 154)) -> str:
+        return entry_name(entry_meta(m, kind, size))
+
+    dad = copy.deepcopy(model)
+    with torch.no_grad():
+        dad.alpha.fill_(0.25)
+    # Another DAD checkpoint (alpha, F_d) keeps the teacher's graph, not the student's.
+    assert name(dad) == name(model)
+    assert name(dad, 'student') != name(model, 'student')
+    # An RGB fine-tune changes the patch embedding but keeps base_fingerprint: new graph.
+    tuned = copy.deepcopy(model)
+    with torch.no_grad():
+        tuned.backbone.patch_embed.proj.weight.mul_(1.5)
+    assert tuned.base_fingerprint == model.base_fingerprint
+    assert name(tuned) != name(model)
+    assert name(model, size=(126, 126)) != name(model)
+    assert name(model, 'student') != name(model)
+    assert name(copy.deepcopy(model)) == name(model)
+
+
+def test_openvino_never_reuses_a_stale_conversion(model, batch, ov_cache, ov_fp32) -> None:
+    folder, _ = ov_fp32._runner.entries[('teacher', 126, 154)]
+    dad = copy.deepcopy(model)
+    with torch.no_grad():
+        dad.alpha.fill_(0.25)
+    enc = Encoder(dad, 'fp32', 'openvino', cache_dir=ov_cache, log=lambda _line: None)
+    enc.prepare(['teacher', 'student'], [126, 154])
+    assert enc._runner.entries[('teacher', 126, 154)] == (folder, True)
+    new_student, cached = enc._runner.entries[('student', 126, 154)]
+    assert not cached and new_student != ov_fp32._runner.entries[('student', 126, 154)][0]
+    with torch.inference_mode():
+        expected = dad.student(*batch)
+    assert cosine(enc.student(*batch), expected).min() >= FP32_MIN_COSINE
+    assert cosine(expected, reference(model, batch)[1]).min() < 0.999  # alpha mattered
+
+
+def test_damaged_cache_entry_is_converted_again(model, batch, ov_cache, ov_fp32) -> None:
+    folder, _ = ov_fp32._runner.entries[('teacher', 126, 154)]
+    (folder / 'model.xml').write_text('<net broken')
+    lines: list[str] = []
+    enc = Encoder(model, 'fp32', 'openvino', cache_dir=ov_cache, log=lines.append)
+    got = enc.teacher(batch[0])
+    assert cosine(got, reference(model, batch)[0]).min() >= FP32_MIN_COSINE
+    assert any('unreadable' in line for line in lines)
+    assert enc._runner.entries[('teacher', 126, 154)] == (folder, False)
+    assert (folder / 'model.xml').read_text().startswith('<?xml')
