@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from types import ModuleType
 
 from dad_ros.errors import DadRosError
+from dad_ros.util.threads import apply_thread_policy
 
 #: Subcommands in the order `--help` lists them.
 COMMANDS = ('embed', 'synth', 'extract', 'train', 'eval', 'play', 'map')
@@ -50,10 +51,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one subcommand; errors a user can fix become one line on stderr and exit code 2."""
+    """Run one subcommand; errors a user can fix become one line on stderr and exit code 2.
+
+    The CPU thread policy is applied between parsing and running, before any command
+    imports torch (see `dad_ros.util.threads`).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    threads = getattr(args, 'threads', 0)
     try:
+        apply_thread_policy(threads if isinstance(threads, int) and threads > 0 else 0)
         return int(args._run(args))
     except DadRosError as err:
         print(f'dad_ros {args.command}: error: {err}', file=sys.stderr)
