@@ -128,13 +128,17 @@ def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
 
 def eval_args(s: Settings, data_a: Path, data_b: Path, base: Path, dad: Path, ft: Path,
               out: Path) -> list[str]:
-    """`dad_ros eval` arguments: three models on the held-out traversals of A and of B."""
+    """`dad_ros eval` arguments: three models on the held-out traversals of A and of B.
+
+    fp32 torch explicitly: the demo's recorded figures are the fp32 reference numbers.
+    """
     bags = [str(data_a / s.forest_a.name(i)) for i in s.forest_a.held_out]
     bags += [str(data_b / s.forest_b.name(i)) for i in s.forest_b.held_out]
     return ['eval', '--bag', *bags, '--base', str(base), '--dad', str(dad), '--rgb-finetuned',
             str(ft), '--protocol', 'both', '--stride', str(s.stride), '--time-window',
             str(s.time_window_s), '--threshold', str(s.threshold_m), '--image-size',
-            str(s.image_size), '--device', 'cpu', '--out', str(out)]
+            str(s.image_size), '--device', 'cpu', '--precision', 'fp32', '--backend', 'torch',
+            '--out', str(out)]
 
 
 def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: float) -> dict:

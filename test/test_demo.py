@@ -63,6 +63,7 @@ def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:
     assert parsed[1].exclude_adjacent_s == parsed[2].exclude_adjacent_s == 30.0
     assert [Path(b).name for b in parsed[3].bags] == ['A-04', 'A-06', 'B-01', 'B-03']
     assert parsed[3].threshold == 25.0 and parsed[3].time_window == s.time_window_s
+    assert (parsed[3].precision, parsed[3].backend) == ('fp32', 'torch')  # reference figures
     assert parsed[4].mode == 'salad' and parsed[4].base == 'tiny'
     assert [Path(b).name for b in parsed[4].val_bags] == ['B101-06']
 

@@ -54,8 +54,10 @@ def run(capsys, *argv: object) -> tuple[int, str, str]:
 def test_teacher_descriptors_match_the_model(files, tmp_path: Path, capsys) -> None:
     out = tmp_path / 'teacher.npy'
     code, stdout, _ = run(capsys, '--checkpoint', files['ckpt'], '--image-size', 126,
-                          '--batch-size', 2, '--device', 'cpu', '--out', out, *files['images'])
+                          '--batch-size', 2, '--device', 'cpu', '--precision', 'fp32',
+                          '--backend', 'torch', '--out', out, *files['images'])
     assert code == 0 and 'wrote 3 x 160 teacher' in stdout
+    assert 'encoder: torch fp32 on cpu' in stdout
     desc = np.load(out)
     assert desc.shape == (3, 160) and desc.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-6)
@@ -83,11 +85,31 @@ def test_student_descriptors_with_png_and_npy_depth(files, tmp_path: Path, capsy
     assert np.abs(np.load(teacher) - results['png']).max() > 1e-4
 
 
+@pytest.mark.parametrize(('precision', 'backend', 'min_cosine'), [
+    ('bf16', 'torch', 0.9995), ('fp32', 'openvino', 0.99999), ('auto', 'auto', 0.9995)])
+def test_precision_and_backend_flags(files, tmp_path: Path, capsys, precision: str,
+                                     backend: str, min_cosine: float) -> None:
+    if backend != 'torch':
+        pytest.importorskip('openvino')
+    ref, out = tmp_path / 'fp32.npy', tmp_path / 'other.npy'
+    common = ['--checkpoint', files['ckpt'], '--dad', files['dad'], '--depth', *files['png']]
+    assert run(capsys, *common, '--precision', 'fp32', '--backend', 'torch', '--out', ref,
+               *files['images'])[0] == 0
+    code, stdout, err = run(capsys, *common, '--precision', precision, '--backend', backend,
+                            '--out', out, *files['images'])
+    assert code == 0, err
+    if precision != 'auto':
+        assert f'encoder: {backend} {precision} on cpu' in stdout
+    cosine = (np.load(ref).astype(np.float64) * np.load(out)).sum(1)
+    assert cosine.min() >= min_cosine
+
+
 @pytest.mark.parametrize(('extra', 'match'), [
     (['--image-size', '100'], 'multiples of the patch size 14'),
     (['--image-size', '28'], 'gives 4 patches'),
     (['--depth', 'x.png'], '--depth needs --dad'),
     (['--batch-size', '0'], '--batch-size must be at least 1'),
+    (['--threads', '-1'], '--threads must be >= 0'),
 ])
 def test_bad_options_fail_cleanly(files, tmp_path: Path, capsys, extra, match) -> None:
     out = tmp_path / 'never.npy'

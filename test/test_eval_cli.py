@@ -76,6 +76,25 @@ def test_eval_protocol_choice_and_env_override(setup, tmp_path: Path) -> None:
     assert not list(out.glob('examples_*.png'))
 
 
+def test_precision_and_backend_get_their_own_descriptor_cache(setup, tmp_path: Path,
+                                                              capsys) -> None:
+    loops, dad = setup
+    out = tmp_path / 'ev'
+    results = {}
+    for precision in ('fp32', 'bf16'):
+        assert run_eval(loops, dad, out, '--precision', precision, '--backend', 'torch',
+                        '--protocol', 'inter', '--examples', '0') == 0
+        assert f'encoder: torch {precision} on cpu' in capsys.readouterr().out
+        results[precision] = json.loads((out / 'results.json').read_text())['inter']
+    # One descriptor file per model and precision: bf16 did not reuse the fp32 ones.
+    cached = list((out / 'cache').rglob('*.npy'))
+    assert len([p for p in cached if p.name.startswith('dad-')]) == 3 * 2
+    for model in ('baseline', 'dad'):
+        diff = abs(results['bf16'][model]['average']['R@1']
+                   - results['fp32'][model]['average']['R@1'])
+        assert diff <= 10.0  # a handful of near-ties at most on these 12-frame traversals
+
+
 def test_eval_errors_are_one_line(setup, tmp_path: Path, capsys) -> None:
     loops, dad = setup
     code = main(['eval', '--sequence', str(loops[0]), '--base', 'tiny', '--out',

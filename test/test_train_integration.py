@@ -96,7 +96,8 @@ def test_wildcross_eval_agrees_on_the_held_out_traversal(proof_run: dict[str, Pa
     seqs = [str(root / 'A' / s) for s in ('A-01', 'A-03', HELD_OUT)]
     _cli(['eval', '--sequence', *seqs, '--base', str(proof_run['base']), '--dad',
           str(proof_run['run'] / 'dad.pt'), '--protocol', 'inter', '--threshold', '5',
-          '--stride', '1', '--image-size', '84', '--out', str(out), '--no-progress'])
+          '--stride', '1', '--image-size', '84', '--precision', 'fp32', '--backend', 'torch',
+          '--out', str(out), '--no-progress'])
     inter = json.loads((out / 'results.json').read_text())['inter']
     pairs = [f'{HELD_OUT}/A-01', f'{HELD_OUT}/A-03']
     for model in ('baseline', 'dad'):

@@ -8,6 +8,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dad_ros.commands.runtime_args import (
+    add_runtime_arguments,
+    check_runtime_arguments,
+    encoder_from_args,
+)
 from dad_ros.errors import ConfigError, ImageFormatError
 
 if TYPE_CHECKING:
@@ -55,6 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='images per forward pass')
     parser.add_argument('--device', choices=('cpu', 'cuda', 'auto'), default='auto',
                         help='where to run the model (auto = cuda when available)')
+    add_runtime_arguments(parser)
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -121,6 +127,7 @@ def resolve_device(name: str) -> Any:
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
+    check_runtime_arguments(args)
     if args.depth is not None and args.dad is None:
         msg = '--depth needs --dad (depth is only used by the DAD student)'
         raise ConfigError(msg)
@@ -161,7 +168,10 @@ def save_atomic(array: np.ndarray, path: Path) -> None:
 
 def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,
                 preprocessor: Any, batch_size: int, device: Any) -> np.ndarray:
-    """Descriptors [N, D] float32 for image files (and depth files for the student)."""
+    """Descriptors [N, D] float32 for image files (and depth files for the student).
+
+    `model` is anything called as model(rgb) / model(rgb, depth): a DadModel or an Encoder.
+    """
     import numpy as np
     import torch
     from tqdm import tqdm
@@ -205,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
         patch_size=model.config.patch_size,
         num_clusters=model.config.num_clusters,
     )
-    desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device)
+    encoder = encoder_from_args(model, args)
+    desc = embed_files(args.images, args.depth, encoder, preprocessor, args.batch_size, device)
     save_atomic(desc, args.out)
     kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'
     print(f'wrote {desc.shape[0]} x {desc.shape[1]} {kind} descriptors to {args.out}')

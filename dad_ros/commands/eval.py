@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dad_ros.commands.runtime_args import (
+    add_runtime_arguments,
+    check_runtime_arguments,
+    encoder_from_args,
+)
+
 HELP = 'evaluate SALAD, the RGB fine-tuned baseline and DAD with the WildCross protocol'
 DESCRIPTION = (
     'Embed every --stride-th frame of each bag or sequence with each given model (the baseline '
@@ -72,6 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument('--batch-size', type=int, default=32, metavar='N',
                      help='images per forward pass')
     run.add_argument('--device', default='auto', help='cpu, cuda, cuda:N or auto')
+    add_runtime_arguments(run)
     run.add_argument('--cache-dir', type=Path, default=None, metavar='DIR',
                      help='descriptor cache (default: OUT/cache)')
     run.add_argument('--examples', type=int, default=8, metavar='N',
@@ -93,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if not sources:
         msg = 'give the sequences to evaluate with --bag or --sequence'
         raise ConfigError(msg)
+    check_runtime_arguments(args)
     if args.batch_size < 1 or len(args.image_size) not in (1, 2):
         msg = '--batch-size must be >= 1 and --image-size takes one or two numbers'
         raise ConfigError(msg)
@@ -102,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
     env = parse_env_overrides(args.env)
     models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,
-                          args.image_size, args.resize, device, args.allow_base_mismatch)
+                          args.image_size, args.resize, device, args.allow_base_mismatch,
+                          lambda model: encoder_from_args(model, args))
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     cache = args.cache_dir or out / 'cache'

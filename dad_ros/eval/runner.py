@@ -75,8 +75,14 @@ def file_digest(path: str | Path) -> str:
 def build_models(base: str, base_seed: int = 0, dad: str | None = None,
                  rgb_finetuned: str | None = None, image_size: Sequence[int] = (322, 322),
                  resize: str = 'tensor', device: str = 'cpu',
-                 allow_base_mismatch: bool = False) -> list[ModelSpec]:
+                 allow_base_mismatch: bool = False,
+                 encoder: Callable[[Any], Any] | None = None) -> list[ModelSpec]:
     """Load the baseline (always) and the DAD / fine-tuned models given.
+
+    `encoder` wraps each loaded model (e.g. in a `dad_ros.model.runtime.Encoder` with a
+    precision and backend); its `tag` joins the descriptor cache key, so descriptors
+    computed at another precision are never reused. Without it the models run as they are
+    (fp32 torch).
 
     Every model shares the evaluation's image size and resize mode; DAD's depth scaling comes
     from its checkpoint. Raises CheckpointError for a checkpoint trained on other base weights.
@@ -95,25 +101,35 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
         section = {**(extra or {}), **common}
         return Preprocessor(**section, patch_size=mc.patch_size, num_clusters=mc.num_clusters)
 
+    def wrap(model: Any) -> tuple[Any, list[str]]:
+        if encoder is None:
+            return model, []
+        enc = encoder(model)
+        return enc, [enc.tag]
+
     fp = base_model.base_fingerprint
     p0 = prep()
-    specs = [ModelSpec('baseline', base_model.to(device), p0, False,
-                       cache_key([CACHE_VERSION, fp, p0.to_config()]))]
+    run, tag = wrap(base_model.to(device))
+    specs = [ModelSpec('baseline', run, p0, False,
+                       cache_key([CACHE_VERSION, fp, p0.to_config(), *tag]))]
     if rgb_finetuned:
         m = copy.deepcopy(base_model).cpu()
         load_rgb_finetune(m, rgb_finetuned, allow_base_mismatch)
         p = prep()
-        specs.append(ModelSpec('rgb_finetuned', m.to(device).eval(), p, False,
+        run, tag = wrap(m.to(device).eval())
+        specs.append(ModelSpec('rgb_finetuned', run, p, False,
                                cache_key([CACHE_VERSION, fp, file_digest(rgb_finetuned),
-                                          p.to_config()])))
+                                          p.to_config(), *tag])))
     if dad:
         m = copy.deepcopy(base_model).cpu()
         cfg = load_dad(m, dad, allow_base_mismatch)
         section = dict(cfg.get('preprocess', {}))
         depth_part = {k: section[k] for k in ('max_depth', 'depth_norm') if k in section}
         p = prep(depth_part)
-        specs.append(ModelSpec('dad', m.to(device).eval(), p, True,
-                               cache_key([CACHE_VERSION, fp, file_digest(dad), p.to_config()])))
+        run, tag = wrap(m.to(device).eval())
+        specs.append(ModelSpec('dad', run, p, True,
+                               cache_key([CACHE_VERSION, fp, file_digest(dad), p.to_config(),
+                                          *tag])))
     return specs
 
 

@@ -1,0 +1,49 @@
+"""The inference flags `embed` and `eval` share: --precision, --backend, --threads, --ov-cache.
+
+Declared without importing torch (the parser is built before the thread policy runs); the
+choices are checked against `dad_ros.model.precision.PRECISIONS` and
+`dad_ros.model.runtime.BACKENDS` by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+PRECISION_CHOICES = ('fp32', 'bf16', 'fp16', 'auto')
+BACKEND_CHOICES = ('torch', 'openvino', 'auto')
+
+
+def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
+    """Declare the flags on a parser or argument group."""
+    parser.add_argument('--precision', choices=PRECISION_CHOICES, default='auto',
+                        help='encoder number format: auto = bf16 on CPUs with AVX-512 BF16 or '
+                        'AMX and on GPUs with bf16, else fp32; fp16 only on devices with fast '
+                        'fp16 (reference figures use fp32)')
+    parser.add_argument('--backend', choices=BACKEND_CHOICES, default='auto',
+                        help='encoder runtime: auto = openvino on a CPU when installed, else '
+                        'torch')
+    parser.add_argument('--threads', type=int, default=0, metavar='N',
+                        help='CPU threads for torch and openvino (0: every core, with the '
+                        'passive OpenMP wait policy; see docs/model.md)')
+    parser.add_argument('--ov-cache', type=Path, default=None, metavar='DIR',
+                        help='where openvino conversions are kept (default: '
+                        '$XDG_CACHE_HOME/dad_ros/openvino)')
+
+
+def check_runtime_arguments(args: argparse.Namespace) -> None:
+    """Refuse values argparse cannot (negative thread counts)."""
+    from dad_ros.errors import ConfigError
+
+    if args.threads < 0:
+        msg = f'--threads must be >= 0, got {args.threads}'
+        raise ConfigError(msg)
+
+
+def encoder_from_args(model: Any, args: argparse.Namespace) -> Any:
+    """An `Encoder` for a loaded model with the flags' precision, backend and threads."""
+    from dad_ros.model.runtime import Encoder
+
+    return Encoder(model, precision=args.precision, backend=args.backend,
+                   num_threads=args.threads, cache_dir=args.ov_cache, log=print)
