@@ -1,33 +1,38 @@
-"""Encoder speed: dad_ros teacher/student vs a plain hand-written PyTorch forward, same weights.
+"""Encoder speed and fidelity per precision and backend, against today's fp32 in the same run.
 
-Prints ms per frame (median over repeats, measurements interleaved round-robin with a rotating
-start so load from other processes hits every variant alike) and the ratios the project targets:
-teacher / plain <= 1.05 and student / teacher <= 1.03.
+ViT-B/14 SALAD teacher (random weights) at 322 px on the CPU. Each variant is timed at batch
+1 and 8 (median over repeats; measurements interleaved round-robin with a rotating start, so
+load from other processes hits every variant alike) and compared with torch fp32 on
+synthetic forest frames (min cosine, top-1 agreement of queries from one traversal against
+a database from another). The thread policy (`apply_thread_policy`) is applied before torch
+starts, as the CLI and node do. Targets: the default (auto/auto) path >= 3.5x faster than
+fp32 at batch 1 with top-1 agreement >= 99%; the plain functional forward row checks the
+model adds no overhead over hand-written torch (teacher / plain <= 1.05).
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
+import tempfile
 import time
-
-import torch
-import torch.nn.functional as F
-
-from dad_ros.model import build_model
-from dad_ros.model.salad import log_sinkhorn_dustbin
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 
-def plain_forward(model, x: torch.Tensor, pos: torch.Tensor, depth=None) -> torch.Tensor:
-    """The same computation written directly with torch.nn.functional (the baseline)."""
+def plain_forward(model: Any, x: Any, pos: Any) -> Any:
+    """The fp32 teacher written directly with torch.nn.functional (overhead baseline)."""
+    import torch
+    import torch.nn.functional as F
+
+    from dad_ros.model.salad import log_sinkhorn_dustbin
+
     vit, agg = model.backbone, model.aggregator
     cfg = model.config
     p = vit.patch_embed.proj
     t = F.conv2d(x, p.weight, p.bias, stride=cfg.patch_size).flatten(2).transpose(1, 2)
-    if depth is not None:
-        d = model.depth_embed
-        t = t + model.alpha * F.conv2d(depth, d.weight, d.bias, stride=cfg.patch_size
-                                       ).flatten(2).transpose(1, 2)
     b, n, dim = t.shape
     t = torch.cat([vit.cls_token.expand(b, -1, -1), t], 1) + pos
     heads = cfg.num_heads
@@ -41,14 +46,14 @@ def plain_forward(model, x: torch.Tensor, pos: torch.Tensor, depth=None) -> torc
         h = F.gelu(F.linear(h, blk.mlp.fc1.weight, blk.mlp.fc1.bias))
         t = t + blk.ls2.gamma * F.linear(h, blk.mlp.fc2.weight, blk.mlp.fc2.bias)
     t = F.layer_norm(t, (dim,), vit.norm.weight, vit.norm.bias, 1e-6)
-    cls, feats = t[:, 0], t[:, 1:]  # feats [B, n, D] as per-token rows
+    cls, feats = t[:, 0], t[:, 1:]
 
-    def mlp(z, seq):
+    def mlp(z: Any, seq: Any) -> Any:
         w1, w2 = seq[0].weight.flatten(1), seq[3].weight.flatten(1)
         return F.linear(F.relu(F.linear(z, w1, seq[0].bias)), w2, seq[3].bias)
 
-    local = mlp(feats, agg.cluster_features).transpose(1, 2)  # [B, l, n]
-    scores = mlp(feats, agg.score).transpose(1, 2)  # [B, m, n]
+    local = mlp(feats, agg.cluster_features).transpose(1, 2)
+    scores = mlp(feats, agg.score).transpose(1, 2)
     g = agg.token_features
     glob = F.linear(F.relu(F.linear(cls, g[0].weight, g[0].bias)), g[2].weight, g[2].bias)
     assign = log_sinkhorn_dustbin(scores, agg.dust_bin).exp()[:, :-1]
@@ -56,50 +61,139 @@ def plain_forward(model, x: torch.Tensor, pos: torch.Tensor, depth=None) -> torc
     return F.normalize(torch.cat([F.normalize(glob, dim=-1), v], -1), dim=-1)
 
 
+def build_variants(model: Any, args: argparse.Namespace, cache: str
+                   ) -> tuple[dict[str, Callable[[Any], Any]], dict[str, str]]:
+    """name -> fn(rgb) returning descriptors; plus notes (compile times, the default)."""
+    import torch
+
+    from dad_ros.errors import ConfigError
+    from dad_ros.model.runtime import Encoder
+
+    quiet = {'log': lambda _m: None, 'cache_dir': cache}
+    fns: dict[str, Callable[[Any], Any]] = {}
+    notes: dict[str, str] = {}
+    fp32 = Encoder(model, 'fp32', 'torch', **quiet)
+    fns['torch fp32 (today)'] = fp32.teacher
+    pos = model.backbone.position_embedding(args.image_size, args.image_size)
+
+    def plain(x: Any) -> Any:
+        with torch.inference_mode():
+            return plain_forward(model, x, pos)
+
+    fns['plain F.* forward fp32'] = plain
+
+    def autocast(x: Any) -> Any:
+        with torch.inference_mode():
+            with torch.autocast('cpu', torch.bfloat16):
+                heads = model.head_outputs(x)
+            return model.aggregator.combine(*heads)
+
+    fns['torch bf16 autocast, fp32 weights'] = autocast
+    bf16 = Encoder(model, 'bf16', 'torch', **quiet)
+    fns['torch bf16 weights'] = bf16.teacher
+    if args.compile:
+        for label, enc in (('fp32', fp32), ('bf16 weights', bf16)):
+            net = enc._runner.model
+            compiled = torch.compile(lambda x, net=net: net.aggregator.combine(
+                *net.head_outputs(x)))
+            for bs in args.batch_sizes:  # compile every batch size before timing
+                start = time.perf_counter()
+                with torch.inference_mode():
+                    compiled(torch.zeros(bs, 3, args.image_size, args.image_size))
+                notes[f'torch.compile {label} b{bs}'] = f'{time.perf_counter() - start:.0f} s'
+
+            def run(x: Any, fn: Any = compiled) -> Any:
+                with torch.inference_mode():
+                    return fn(x)
+
+            fns[f'torch.compile {label}'] = run
+    for precision in ('fp32', 'bf16'):
+        try:
+            enc = Encoder(model, precision, 'openvino', num_threads=args.threads, **quiet)
+        except ConfigError as err:
+            notes[f'openvino {precision}'] = str(err)
+            continue
+        start = time.perf_counter()
+        enc.prepare(['teacher'], [args.image_size])
+        notes[f'openvino {precision} start-up'] = f'{time.perf_counter() - start:.1f} s'
+        fns[f'openvino {precision}'] = enc.teacher
+    default = Encoder(model, 'auto', 'auto', **quiet)
+    notes['default (auto/auto)'] = default.describe()
+    row = f'{default.backend} {default.precision}'
+    notes['default row'] = {'torch fp32': 'torch fp32 (today)',
+                            'torch bf16': 'torch bf16 weights'}.get(row, row)
+    return fns, notes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument('--preset', default='vitb14', help='architecture (random weights)')
     parser.add_argument('--image-size', type=int, default=322, help='square input side')
-    parser.add_argument('--batch-sizes', type=int, nargs='+', default=[1, 8],
-                        help='batch sizes to time')
-    parser.add_argument('--repeats', type=int, default=3, help='timed runs per variant')
-    parser.add_argument('--threads', type=int, default=2, help='torch intra-op threads')
+    parser.add_argument('--batch-sizes', type=int, nargs='+', default=[1, 8])
+    parser.add_argument('--repeats', type=int, default=5, help='timed runs per variant')
+    parser.add_argument('--threads', type=int, default=0,
+                        help='thread policy count (0: every core, passive wait)')
+    parser.add_argument('--frames', type=int, default=64,
+                        help='synthetic frames for the fidelity columns (half are queries)')
+    parser.add_argument('--compile', action='store_true', help='also time torch.compile')
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    from dad_ros.util.threads import apply_thread_policy
+
+    policy = apply_thread_policy(args.threads)
+    import numpy as np
+    import torch
+
+    from dad_ros.model import Preprocessor, build_model
+    from dad_ros.model.fidelity import compare
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from fidelity import embed, forest_frames
+
     model = build_model(args.preset, seed=0)
-    with torch.no_grad():
-        model.depth_embed.bias.normal_(0, 0.1)  # make the depth path non-trivial
     s = args.image_size
-    print(f'preset {args.preset}, {s}x{s}, {args.threads} threads, CPU, '
-          f'descriptor {model.descriptor_dim}-d, median of {args.repeats}')
-    print(f'{"batch":>5} {"plain ms/f":>11} {"teacher ms/f":>13} {"student ms/f":>13} '
-          f'{"teacher/plain":>14} {"student/teacher":>16} {"max |diff|":>11}')
-    with torch.inference_mode():
-        pos = model.backbone.position_embedding(s, s)
+    with tempfile.TemporaryDirectory() as cache:
+        fns, notes = build_variants(model, args, cache)
+        pre = Preprocessor(image_size=s, num_clusters=model.config.num_clusters)
+        frames = forest_frames(args.frames, (320, 240), seed=7)
+        descs = {name: [embed(lambda rgb, _d, fn=fn: fn(rgb), part, pre, False)
+                        for part in frames] for name, fn in fns.items()}
+        ref = descs['torch fp32 (today)']
+        fid = {name: compare(ref[0], ref[1], *d) for name, d in descs.items()}
+        times: dict[str, dict[int, float]] = {name: {} for name in fns}
+        names = list(fns)
         for bs in args.batch_sizes:
-            gen = torch.Generator().manual_seed(bs)
-            x = torch.randn(bs, 3, s, s, generator=gen)
-            d = torch.rand(bs, 1, s, s, generator=gen)
-            variants = {
-                'plain': lambda x=x: plain_forward(model, x, pos),
-                'teacher': lambda x=x: model.teacher(x),
-                'student': lambda x=x, d=d: model.student(x, d),
-            }
-            diff = max((plain_forward(model, x, pos) - model.teacher(x)).abs().max().item(),
-                       (plain_forward(model, x, pos, d) - model.student(x, d)).abs().max().item())
-            times: dict[str, list[float]] = {k: [] for k in variants}
-            names = list(variants)
+            x = torch.randn(bs, 3, s, s, generator=torch.Generator().manual_seed(bs))
+            for fn in fns.values():
+                fn(x)  # warm-up at this batch size
+            runs: dict[str, list[float]] = {k: [] for k in names}
             for r in range(args.repeats):
-                for name in names[r % 3:] + names[:r % 3]:  # rotate who runs first
-                    fn = variants[name]
+                for name in names[r % len(names):] + names[:r % len(names)]:
                     start = time.perf_counter()
-                    fn()
-                    times[name].append((time.perf_counter() - start) * 1000 / bs)
-            med = {k: statistics.median(v) for k, v in times.items()}
-            print(f'{bs:>5} {med["plain"]:>11.1f} {med["teacher"]:>13.1f} '
-                  f'{med["student"]:>13.1f} {med["teacher"] / med["plain"]:>14.3f} '
-                  f'{med["student"] / med["teacher"]:>16.3f} {diff:>11.2e}')
+                    fns[name](x)
+                    runs[name].append((time.perf_counter() - start) * 1000 / bs)
+            for name in names:
+                times[name][bs] = statistics.median(runs[name])
+    base = times['torch fp32 (today)']
+    print(f'preset {args.preset}, {s}x{s}, CPU, {policy.reason}, median of {args.repeats}, '
+          f'fidelity on {args.frames} synthetic forest frames')
+    cols = ' | '.join(f'b{bs} ms/frame' for bs in args.batch_sizes)
+    ratios = ' / '.join(f'b{bs}' for bs in args.batch_sizes)
+    print(f'| variant | {cols} | vs fp32 ({ratios}) | min cosine | top-1 unchanged |')
+    print('| --- |' + ' --- |' * (len(args.batch_sizes) + 3))
+    for name in names:
+        cells = ' | '.join(f'{times[name][bs]:.1f}' for bs in args.batch_sizes)
+        rel = ' / '.join(f'{base[bs] / times[name][bs]:.2f}' for bs in args.batch_sizes)
+        mark = ' **default**' if name == notes['default row'] else ''
+        f = fid[name]
+        print(f'| {name}{mark} | {cells} | {rel} | {f.min_cosine:.6f} | '
+              f'{100 * f.top1_agreement:.0f}% of {f.queries} |')
+    for key, value in notes.items():
+        if key != 'default row':
+            print(f'{key}: {value}')
+    dmax = float(np.abs(descs['plain F.* forward fp32'][0] - ref[0]).max())
+    print(f'plain vs teacher max |diff| {dmax:.1e}; teacher / plain at b1 '
+          f'{base[1] / times["plain F.* forward fp32"][1]:.3f}' if 1 in base else '')
 
 
 if __name__ == '__main__':
