@@ -1,9 +1,11 @@
 """Encode time on a shared CPU: each backend and thread setting with 0, 1, 2 busy processes.
 
-Every variant runs in a fresh child process (OpenMP reads its wait policy once, at start),
-encodes batch-1 frames of the ViT-B/14 SALAD teacher at 322 px (random weights) and reports
-the median. Busy processes are plain Python loops, one per core they take. The table gives
-ms/frame per load level and the slowdown against the quiet machine; `policy` is what
+Every variant lives in its own child process (OpenMP reads its wait policy once, at start)
+that encodes batch-1 frames of the ViT-B/14 SALAD teacher at 322 px (random weights) when
+asked. Rounds go over every (load level, variant) cell, rotating the variant order, so load
+from other processes on the machine spreads over all cells; the median over rounds is
+reported. Busy processes are plain Python loops, one per core they take. The table gives
+ms/frame per load level and the slowdown against no busy process; `policy` is what
 `apply_thread_policy(0)` + `Encoder(precision='auto', backend='auto')` do by default.
 """
 
@@ -26,11 +28,13 @@ VARIANTS: dict[str, tuple[str, str, int, dict[str, str], bool]] = {
     'torch bf16 2 threads PASSIVE': ('torch', 'bf16', 2, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
     'openvino bf16 default threads': ('openvino', 'bf16', 0, {}, False),
     'openvino bf16 1 thread': ('openvino', 'bf16', 1, {}, False),
+    'openvino bf16 no pinning': ('openvino', 'bf16', 0, {'OV_PIN': 'NO'}, False),
     'policy (auto/auto)': ('auto', 'auto', 0, {}, True),
 }
 
 
 def child(args: argparse.Namespace) -> None:
+    """Build one variant, then time `n` encodes per line read from stdin ('quit' ends)."""
     backend, precision, threads, _env, policy = VARIANTS[args.child]
     if policy:
         from dad_ros.util.threads import apply_thread_policy
@@ -44,33 +48,62 @@ def child(args: argparse.Namespace) -> None:
     if not policy and backend == 'torch':
         torch.set_num_threads(threads)
     model = build_model(args.preset, seed=0)
+    props = {'ENABLE_CPU_PINNING': False} if os.environ.get('OV_PIN') == 'NO' else None
     enc = Encoder(model, precision, backend, num_threads=threads if backend != 'torch' else 0,
-                  cache_dir=args.cache_dir, log=lambda _m: None)
+                  cache_dir=args.cache_dir, log=lambda _m: None, openvino_properties=props)
     x = torch.randn(1, 3, args.image_size, args.image_size)
     for _ in range(2):
         enc.teacher(x)
-    times = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        enc.teacher(x)
-        times.append((time.perf_counter() - start) * 1000)
-    print(json.dumps({'ms': statistics.median(times), 'tag': enc.tag,
-                      'threads': torch.get_num_threads()}))
+    print(json.dumps({'ready': enc.tag}), flush=True)
+    for line in sys.stdin:
+        if line.strip() == 'quit':
+            break
+        times = []
+        for _ in range(int(line)):
+            start = time.perf_counter()
+            enc.teacher(x)
+            times.append((time.perf_counter() - start) * 1000)
+        print(json.dumps({'ms': statistics.median(times)}), flush=True)
+
+
+class Child:
+    """A long-lived measuring process for one variant (its environment set at start)."""
+
+    def __init__(self, name: str, args: argparse.Namespace) -> None:
+        extra = VARIANTS[name][3]
+        env = {k: v for k, v in os.environ.items()
+               if k not in ('OMP_NUM_THREADS', 'OMP_WAIT_POLICY')}
+        env.update(extra)
+        cmd = [sys.executable, __file__, '--child', name, '--preset', args.preset,
+               '--image-size', str(args.image_size), '--cache-dir', args.cache_dir]
+        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                     text=True)
+        self._read()
+
+    def _read(self) -> dict:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            msg = 'measuring child died'
+            raise RuntimeError(msg)
+        return json.loads(line)
+
+    def measure(self, n: int) -> float:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(f'{n}\n')
+        self.proc.stdin.flush()
+        return float(self._read()['ms'])
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write('quit\n')
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
 def busy(n: int) -> list[subprocess.Popen[bytes]]:
     return [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(n)]
-
-
-def measure(name: str, args: argparse.Namespace) -> float:
-    env = {**os.environ, **VARIANTS[name][3]}
-    env.pop('OMP_NUM_THREADS', None)
-    if 'OMP_WAIT_POLICY' not in VARIANTS[name][3]:
-        env.pop('OMP_WAIT_POLICY', None)
-    cmd = [sys.executable, __file__, '--child', name, '--preset', args.preset, '--image-size',
-           str(args.image_size), '--repeats', str(args.repeats), '--cache-dir', args.cache_dir]
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
-    return float(json.loads(out.stdout.strip().splitlines()[-1])['ms'])
 
 
 def main() -> None:
@@ -78,9 +111,11 @@ def main() -> None:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument('--preset', default='vitb14')
     parser.add_argument('--image-size', type=int, default=322)
-    parser.add_argument('--repeats', type=int, default=5, help='timed encodes per child')
+    parser.add_argument('--rounds', type=int, default=5,
+                        help='rounds over every (load, variant) cell; the median is reported')
+    parser.add_argument('--per-cell', type=int, default=3, help='encodes per cell and round')
     parser.add_argument('--busy', type=int, nargs='+', default=[0, 1, 2],
-                        help='busy processes per round')
+                        help='busy processes per load level')
     parser.add_argument('--variants', nargs='+', default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument('--cache-dir', default=None, help='OpenVINO cache (default: temp)')
     parser.add_argument('--child', default=None, help=argparse.SUPPRESS)
@@ -92,32 +127,41 @@ def main() -> None:
     if args.cache_dir is None:
         tmp = tempfile.TemporaryDirectory()
         args.cache_dir = tmp.name
-    for name in args.variants:  # convert once, untimed, so no round pays for it
-        if VARIANTS[name][0] != 'torch':
-            measure(name, argparse.Namespace(**{**vars(args), 'repeats': 1}))
-    table: dict[str, dict[int, float]] = {name: {} for name in args.variants}
-    for n in args.busy:
-        procs = busy(n)
-        try:
-            time.sleep(0.5)
-            for name in args.variants:
-                table[name][n] = measure(name, args)
-                print(f'  busy {n}: {name}: {table[name][n]:.1f} ms', file=sys.stderr)
-        finally:
-            for p in procs:
-                p.kill()
-                p.wait()
-    print(f'{args.preset} {args.image_size}x{args.image_size}, batch 1, median of '
-          f'{args.repeats}, {os.cpu_count()} cores')
+    children = {}
+    for name in args.variants:  # one at a time: conversions do not race for the cache
+        children[name] = Child(name, args)
+    cells: dict[str, dict[int, list[float]]] = {n: {b: [] for b in args.busy}
+                                                for n in args.variants}
+    names = list(args.variants)
+    try:
+        for r in range(args.rounds):
+            for n in args.busy:
+                procs = busy(n)
+                try:
+                    time.sleep(0.3)
+                    for name in names[r % len(names):] + names[:r % len(names)]:
+                        cells[name][n].append(children[name].measure(args.per_cell))
+                finally:
+                    for p in procs:
+                        p.kill()
+                        p.wait()
+            print(f'  round {r + 1}/{args.rounds} done', file=sys.stderr)
+    finally:
+        for c in children.values():
+            c.close()
+    table = {name: {n: statistics.median(v) for n, v in row.items()}
+             for name, row in cells.items()}
+    print(f'{args.preset} {args.image_size}x{args.image_size}, batch 1, median over '
+          f'{args.rounds} interleaved rounds of {args.per_cell} encodes, {os.cpu_count()} cores')
     head = ' | '.join(f'{n} busy ms' for n in args.busy)
     slow = ' | '.join(f'{n} busy / quiet' for n in args.busy if n)
     print(f'| variant | {head} | {slow} |')
     print('| --- |' + ' --- |' * (len(args.busy) + len([n for n in args.busy if n])))
     for name, row in table.items():
         quiet = row.get(0)
-        cells = ' | '.join(f'{row[n]:.0f}' for n in args.busy)
+        cells_txt = ' | '.join(f'{row[n]:.0f}' for n in args.busy)
         ratios = ' | '.join(f'{row[n] / quiet:.2f}' if quiet else '' for n in args.busy if n)
-        print(f'| {name} | {cells} | {ratios} |')
+        print(f'| {name} | {cells_txt} | {ratios} |')
     if tmp is not None:
         tmp.cleanup()
 

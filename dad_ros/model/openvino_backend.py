@@ -165,11 +165,13 @@ class OpenVinoRunner:
         num_threads: OpenVINO inference threads; 0 lets OpenVINO choose.
         cache_dir: Where conversions are kept (default `default_cache_dir()`).
         log: Receives one line per conversion or cache problem.
+        properties: Extra compile_model properties (they override the defaults).
 
     """
 
     def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
-                 cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None) -> None:
+                 cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None,
+                 properties: dict[str, Any] | None = None) -> None:
         import openvino as ov
 
         if model.alpha.device.type != 'cpu':
@@ -183,17 +185,18 @@ class OpenVinoRunner:
         self.num_threads = num_threads
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.log = log or LOG.info
+        self.properties = dict(properties or {})
         self._core = ov.Core()
         self._compiled: dict[tuple[str, int, int], Any] = {}
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
-    def compile_config(self) -> dict[str, str]:
+    def compile_config(self) -> dict[str, Any]:
         """Properties passed to compile_model: precision, latency hint, thread count."""
-        config = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
-                  'PERFORMANCE_HINT': 'LATENCY'}
+        config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
+                                  'PERFORMANCE_HINT': 'LATENCY'}
         if self.num_threads > 0:
             config['INFERENCE_NUM_THREADS'] = str(self.num_threads)
-        return config
+        return {**config, **self.properties}
 
     def prepare(self, kind: str, size: tuple[int, int]) -> Any:
         """Load or convert, then compile, the graph for kind and size (idempotent)."""

@@ -140,6 +140,7 @@ class Encoder:
             count is process-wide, set by `dad_ros.util.threads.apply_thread_policy`.
         cache_dir: OpenVINO conversion cache (default $XDG_CACHE_HOME/dad_ros/openvino).
         log: Receives the start-up choices and conversion messages (default: logging).
+        openvino_properties: Extra OpenVINO compile properties (e.g. ENABLE_CPU_PINNING).
 
     Not thread-safe: one thread owns an encoder.
     """
@@ -147,7 +148,8 @@ class Encoder:
     def __init__(self, model: DadModel, precision: str = 'auto', backend: str = 'auto',
                  device: str | torch.device | None = None, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None,
-                 log: Log | None = None) -> None:
+                 log: Log | None = None,
+                 openvino_properties: dict[str, Any] | None = None) -> None:
         self.log = log or LOG.info
         if device is not None:
             from dad_ros.util.device import resolve_device
@@ -170,7 +172,7 @@ class Encoder:
             from dad_ros.model.openvino_backend import OpenVinoRunner
 
             self._runner = OpenVinoRunner(model, self.precision, num_threads, cache_dir,
-                                          self.log)
+                                          self.log, openvino_properties)
         else:
             self._runner = TorchRunner(model, self.dtype)
         self.log(self.describe())
