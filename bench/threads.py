@@ -28,7 +28,10 @@ VARIANTS: dict[str, tuple[str, str, int, dict[str, str], bool]] = {
     'torch bf16 2 threads PASSIVE': ('torch', 'bf16', 2, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
     'openvino bf16 default threads': ('openvino', 'bf16', 0, {}, False),
     'openvino bf16 1 thread': ('openvino', 'bf16', 1, {}, False),
-    'openvino bf16 no pinning': ('openvino', 'bf16', 0, {'OV_PIN': 'NO'}, False),
+    'openvino bf16 no pinning': ('openvino', 'bf16', 0, {'OV_PROPS': 'ENABLE_CPU_PINNING=NO'},
+                                 False),
+    'openvino bf16 TBB auto partitioner': ('openvino', 'bf16', 0,
+                                           {'OV_PROPS': 'TBB_PARTITIONER=AUTO'}, False),
     'policy (auto/auto)': ('auto', 'auto', 0, {}, True),
 }
 
@@ -48,7 +51,7 @@ def child(args: argparse.Namespace) -> None:
     if not policy and backend == 'torch':
         torch.set_num_threads(threads)
     model = build_model(args.preset, seed=0)
-    props = {'ENABLE_CPU_PINNING': False} if os.environ.get('OV_PIN') == 'NO' else None
+    props = dict(kv.split('=') for kv in os.environ.get('OV_PROPS', '').split(',') if kv)
     enc = Encoder(model, precision, backend, num_threads=threads if backend != 'torch' else 0,
                   cache_dir=args.cache_dir, log=lambda _m: None, openvino_properties=props)
     x = torch.randn(1, 3, args.image_size, args.image_size)

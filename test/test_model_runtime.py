@@ -103,13 +103,14 @@ def test_explicit_bf16_without_bf16_units_says_it_is_emulated(monkeypatch) -> No
 # ----------------------------------------------------------------------------- backend
 
 
-@pytest.mark.parametrize(('installed', 'expected'), [(True, 'openvino'), (False, 'torch')])
-def test_auto_backend_is_openvino_on_cpu_when_installed(monkeypatch, installed: bool,
-                                                        expected: str) -> None:
+@pytest.mark.parametrize('installed', [True, False])
+def test_auto_backend_is_torch_with_or_without_openvino(monkeypatch, installed: bool) -> None:
     monkeypatch.setattr(runtime, 'openvino_available', lambda: installed)
     name, reason = resolve_backend('auto', CPU)
-    assert name == expected and reason.startswith('auto chose')
+    assert name == 'torch' and reason.startswith('auto chose torch')
     assert resolve_backend('auto', torch.device('cuda'))[0] == 'torch'
+    if installed:
+        assert resolve_backend('openvino', CPU)[0] == 'openvino'
 
 
 def test_openvino_is_refused_without_the_package_or_on_a_gpu(monkeypatch) -> None:
@@ -123,13 +124,12 @@ def test_openvino_is_refused_without_the_package_or_on_a_gpu(monkeypatch) -> Non
         resolve_backend('onnx', CPU)
 
 
-def test_encoder_without_openvino_and_bf16_falls_back_to_torch_fp32(monkeypatch, model,
-                                                                    batch) -> None:
+def test_encoder_without_openvino_and_bf16_is_torch_fp32(monkeypatch, model, batch) -> None:
     monkeypatch.setattr(runtime, 'openvino_available', lambda: False)
     monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: NO_BF16)
     enc = Encoder(model, log=lambda _line: None)
     assert enc.tag == 'torch-fp32'
-    assert 'openvino is not installed' in enc.describe()
+    assert 'auto chose fp32' in enc.describe() and 'auto chose torch' in enc.describe()
     assert torch.equal(enc.teacher(batch[0]), reference(model, batch)[0])
 
 

@@ -22,8 +22,8 @@ def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
                         'AMX and on GPUs with bf16, else fp32; fp16 only on devices with fast '
                         'fp16 (reference figures use fp32)')
     parser.add_argument('--backend', choices=BACKEND_CHOICES, default='auto',
-                        help='encoder runtime: auto = openvino on a CPU when installed, else '
-                        'torch')
+                        help='encoder runtime: auto = torch (it keeps its speed on a shared '
+                        'CPU); openvino needs the dad_ros[openvino] extra and the CPU')
     parser.add_argument('--threads', type=int, default=0, metavar='N',
                         help='CPU threads for torch and openvino (0: every core, with the '
                         'passive OpenMP wait policy; see docs/model.md)')

@@ -48,7 +48,14 @@ def openvino_available() -> bool:
 
 
 def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
-    """Torch | openvino | auto -> (backend, reason); auto = OpenVINO on a CPU if installed.
+    """Torch | openvino | auto -> (backend, reason).
+
+    `auto` is torch everywhere. Measured on a 2-core CPU that other processes share
+    (docs/model.md, bench/threads.py): torch bf16 with the passive OpenMP wait policy lost
+    1.08x with one core busy and 1.65x with both, OpenVINO 1.9x and 3.4x (its TBB threads
+    wait for the thread that lost its core; pinning off or the auto partitioner did not
+    help), and torch was also the faster of the two at every load. OpenVINO stays one flag
+    away for idle CPUs.
 
     Raises:
         ConfigError: an unknown name, openvino without the package, or openvino on a GPU.
@@ -59,20 +66,18 @@ def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
         raise ConfigError(msg)
     if name == 'torch':
         return 'torch', 'torch was asked for'
+    if name == 'auto':
+        return 'torch', ('auto chose torch: it keeps its speed on a shared CPU (OpenVINO '
+                         'is the explicit alternative)' if device.type == 'cpu'
+                         else f'auto chose torch: the device is {device}')
     if device.type != 'cpu':
-        if name == 'openvino':
-            msg = f'the openvino backend runs on the CPU, not on {device}; use backend torch'
-            raise ConfigError(msg)
-        return 'torch', f'auto chose torch: the device is {device}'
+        msg = f'the openvino backend runs on the CPU, not on {device}; use backend torch'
+        raise ConfigError(msg)
     if not openvino_available():
-        if name == 'openvino':
-            msg = ("backend openvino needs the openvino package: pip install "
-                   "'dad_ros[openvino]' (or use backend torch)")
-            raise ConfigError(msg)
-        return 'torch', 'auto chose torch: openvino is not installed'
-    if name == 'openvino':
-        return 'openvino', 'openvino was asked for'
-    return 'openvino', 'auto chose openvino: CPU device and openvino is installed'
+        msg = ("backend openvino needs the openvino package: pip install "
+               "'dad_ros[openvino]' (or use backend torch)")
+        raise ConfigError(msg)
+    return 'openvino', 'openvino was asked for'
 
 
 def reduced_copy(model: DadModel, dtype: torch.dtype) -> DadModel:
@@ -134,7 +139,7 @@ class Encoder:
             with bf16 on torch the encoder keeps its own bf16 copy, so the caller can drop
             the fp32 model.
         precision: fp32 | bf16 | fp16 | auto (see `resolve_precision`).
-        backend: torch | openvino | auto (see `resolve_backend`).
+        backend: torch | openvino | auto (see `resolve_backend`; auto is torch).
         device: Where torch runs (None: where the model is). openvino needs the CPU.
         num_threads: OpenVINO inference threads (0: OpenVINO's choice); torch's thread
             count is process-wide, set by `dad_ros.util.threads.apply_thread_policy`.
