@@ -21,7 +21,7 @@ import torch
 from train_eval_data import write_loops
 
 from dad_ros.cli import main
-from dad_ros.train.trainer import read_log
+from dad_ros.train.rundir import read_log
 
 pytestmark = pytest.mark.slow
 
@@ -77,8 +77,7 @@ def test_dad_beats_the_frozen_base_on_the_held_out_traversal(proof_run: dict[str
 
 
 def test_best_checkpoint_is_the_best_validation_epoch(proof_run: dict[str, Path]) -> None:
-    from dad_ros.model import load_dad
-    from dad_ros.train.base import load_base
+    from dad_ros.model import load_base, load_dad
 
     epochs = [r for r in read_log(proof_run['run'] / 'log.jsonl') if r['type'] == 'epoch']
     trained = epochs[1:]

@@ -14,7 +14,8 @@ from dad_ros.cli import main
 from dad_ros.data import write_sequence
 from dad_ros.errors import BagDataError, CheckpointError, ConfigError
 from dad_ros.train.config import TrainConfig
-from dad_ros.train.trainer import read_log, train
+from dad_ros.train.rundir import read_log
+from dad_ros.train.trainer import train
 
 pytestmark = pytest.mark.slow
 
@@ -33,8 +34,7 @@ def config(loops: list[Path], **changes) -> TrainConfig:
 
 def test_dad_run_writes_checkpoint_log_curves_and_resumes_exactly(loops: list[Path],
                                                                   tmp_path: Path) -> None:
-    from dad_ros.model import load_dad
-    from dad_ros.train.base import load_base
+    from dad_ros.model import load_base, load_dad
 
     full = train(config(loops), tmp_path / 'full', progress=False)
     assert full.name == 'dad.pt'
@@ -90,8 +90,7 @@ def test_teacher_is_never_run_per_step_with_the_cache(loops: list[Path], tmp_pat
 
 def test_rgb_finetune_and_salad_modes_write_loadable_checkpoints(loops: list[Path],
                                                                  tmp_path: Path) -> None:
-    from dad_ros.model import fingerprint, load_rgb_finetune, load_salad
-    from dad_ros.train.base import load_base
+    from dad_ros.model import fingerprint, load_base, load_rgb_finetune, load_salad
 
     ft = train(config(loops, mode='rgb-finetune', epochs=1), tmp_path / 'ft', progress=False)
     assert ft.name == 'rgb_finetuned.pt'

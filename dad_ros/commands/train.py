@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     """Resolve the config, train, and print where the checkpoint is."""
     from dad_ros.errors import ConfigError
     from dad_ros.train.config import TrainConfig, config_from_args
-    from dad_ros.train.trainer import CONFIG_NAME, train
+    from dad_ros.train.rundir import CONFIG_NAME
+    from dad_ros.train.trainer import train
 
     if args.resume is not None:
         if args.out is not None and args.out.resolve() != args.resume.resolve():

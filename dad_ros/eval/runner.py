@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from dad_ros.data.cache import cache_key, check_frame, source_name, source_signature
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.eval.wildcross import (
     Protocol,
@@ -26,7 +27,6 @@ from dad_ros.eval.wildcross import (
     inter_sequence,
     intra_sequence,
 )
-from dad_ros.train.data import cache_key, check_frame, source_name, source_signature
 
 #: Model names used in results.json, in table order, with their display names.
 MODEL_NAMES = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
@@ -83,8 +83,7 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
     """
     import copy
 
-    from dad_ros.model import Preprocessor, load_dad, load_rgb_finetune
-    from dad_ros.train.base import load_base
+    from dad_ros.model import Preprocessor, load_base, load_dad, load_rgb_finetune
 
     base_model = load_base(base, base_seed, 'cpu').eval()
     mc = base_model.config

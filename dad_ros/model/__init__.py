@@ -3,6 +3,7 @@
 Heavy (torch) imports happen when this package is imported, not at `import dad_ros`.
 """
 
+from dad_ros.model.base import load_base
 from dad_ros.model.checkpoint import (
     fingerprint,
     load_dad,
@@ -32,6 +33,7 @@ __all__ = [
     'build_model',
     'fingerprint',
     'interpolate_pos_embed',
+    'load_base',
     'load_dad',
     'load_rgb_finetune',
     'load_salad',

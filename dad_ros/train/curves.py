@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dad_ros.train.rundir import read_log
+from dad_ros.util import atomic_path
+
 
 def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
     """Draw log.jsonl as a PNG (written atomically), like the paper's training-curve figure.
@@ -11,14 +14,10 @@ def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
     Panels: the loss terms per step (triplet and alignment for DAD, MS loss for SALAD), alpha
     per step, and validation R@1 / R@5 per epoch when a validation part exists.
     """
-    import os
-
     import matplotlib
 
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-
-    from dad_ros.train.trainer import read_log
 
     records = read_log(log_path)
     steps = [r for r in records if r.get('type') == 'step']
@@ -53,8 +52,9 @@ def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
         ax.legend()
     fig.tight_layout()
     out = Path(out_path)
-    tmp = out.with_name(f'.{out.stem}.tmp.png')
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=100)
+    finally:
+        plt.close(fig)
     return out

@@ -29,11 +29,12 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from dad_ros.data.cache import FrameStore, cache_key, load_traversal
 from dad_ros.errors import BagDataError, CheckpointError, ConfigError
 from dad_ros.eval.wildcross import Protocol, inter_sequence
 from dad_ros.train import distributed
 from dad_ros.train.config import CHECKPOINT_NAMES, TrainConfig
-from dad_ros.train.data import FrameStore, cache_key, load_traversal
+from dad_ros.train.curves import plot_curves
 from dad_ros.train.losses import dad_loss, triplet_loss, wildcross_ms_loss
 from dad_ros.train.pairs import (
     TupleRule,
@@ -43,12 +44,9 @@ from dad_ros.train.pairs import (
     mine_tuples,
     place_batches,
 )
+from dad_ros.train.rundir import CONFIG_NAME, CURVES_NAME, LOG_NAME, RESUME_NAME, RunLog
 
 RESUME_FORMAT = 'dad_ros.resume/1'
-RESUME_NAME = 'resume.pt'
-LOG_NAME = 'log.jsonl'
-CONFIG_NAME = 'config.yaml'
-CURVES_NAME = 'curves.png'
 #: Options a resumed run may change (they do not alter the maths).
 RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size')
 
@@ -156,7 +154,7 @@ class Trainer:
         return self.run_dir / CHECKPOINT_NAMES[cfg.mode]
 
     def _load_model(self) -> Any:
-        from dad_ros.train.base import load_base
+        from dad_ros.model import load_base
 
         cfg = self.cfg
         model = load_base(cfg.base, cfg.base_seed, 'cpu')
@@ -180,12 +178,11 @@ class Trainer:
         cfg = self.cfg
         need_depth = cfg.mode == 'dad'
         topics = {'rgb': cfg.rgb_topic, 'depth': cfg.depth_topic, 'pose': cfg.pose_topic}
-        train_src = [(p, 'bag') for p in cfg.bags] + [(p, 'sequence') for p in cfg.sequences]
-        val_src = [(p, 'bag') for p in cfg.val_bags] + [(p, 'sequence')
-                                                        for p in cfg.val_sequences]
+        train_src = [*cfg.bags, *cfg.sequences]
+        val_src = [*cfg.val_bags, *cfg.val_sequences]
         if not val_src and cfg.val_holdout == 'last' and len(train_src) > 1:
             val_src = [train_src.pop()]
-        names = [Path(p).resolve() for p, _ in train_src + val_src]
+        names = [Path(p).resolve() for p in train_src + val_src]
         if len(set(names)) != len(names):
             msg = 'a traversal is given twice (or is both a training and a validation input)'
             raise ConfigError(msg)
@@ -194,8 +191,8 @@ class Trainer:
         # Under torchrun rank 0 builds the frame caches first; the others then read them.
         if not self.dist.main:
             distributed.barrier(self.dist)
-        travs = [load_traversal(p, k, cache, self.pre, topics, cfg.frame_every, need_depth, bar)
-                 for p, k in train_src + val_src]
+        travs = [load_traversal(p, cache, self.pre, topics, cfg.frame_every, need_depth, bar)
+                 for p in train_src + val_src]
         if self.dist.main:
             distributed.barrier(self.dist)
         store = FrameStore(travs)
@@ -491,12 +488,7 @@ class Trainer:
         return record
 
     def _write_log(self, record: dict[str, Any]) -> None:
-        if not self.dist.main:
-            return
-        with open(self.run_dir / LOG_NAME, 'a') as fh:
-            fh.write(json.dumps(record) + '\n')
-            fh.flush()
-            os.fsync(fh.fileno())
+        RunLog(self.run_dir / LOG_NAME, self.dist.main).append(record)
 
     def _checkpoint_config(self, epoch: int) -> dict[str, Any]:
         return {**self.cfg.to_dict(), 'preprocess': self.pre.to_config(), 'epoch': epoch,
@@ -542,8 +534,6 @@ class Trainer:
         }
         atomic_save(state, self.run_dir / RESUME_NAME)
         try:
-            from dad_ros.train.curves import plot_curves
-
             plot_curves(self.run_dir / LOG_NAME, self.run_dir / CURVES_NAME)
         finally:
             distributed.barrier(self.dist)
@@ -589,7 +579,7 @@ class Trainer:
         epoch, step = int(state['epoch']), int(state['step'])
         self.best_val = state.get('best_val')
         if self.dist.main:
-            _truncate_log(self.run_dir / LOG_NAME, step, epoch)
+            RunLog(self.run_dir / LOG_NAME).truncate(step, epoch)
             self.cfg.write_yaml(self.run_dir / CONFIG_NAME)
         return epoch, step
 
@@ -610,35 +600,10 @@ def _tuples(obj: Any) -> Any:
     return obj
 
 
-def _truncate_log(path: Path, step: int, epoch: int) -> None:
-    """Drop log lines written after the checkpoint being resumed (an interrupted epoch)."""
-    if not path.is_file():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if rec.get('type') == 'step' and rec.get('step', 0) > step:
-            continue
-        if rec.get('type') == 'epoch' and rec.get('epoch', 0) > epoch:
-            continue
-        keep.append(line)
-    tmp = path.with_name(f'.{path.name}.tmp')
-    tmp.write_text(''.join(k + '\n' for k in keep))
-    os.replace(tmp, path)
-
-
 def best_name(mode: str) -> str:
     """File name of the best-validation copy of a mode's checkpoint (e.g. dad_best.pt)."""
     stem, _, suffix = CHECKPOINT_NAMES[mode].partition('.')
     return f'{stem}_best.{suffix}'
-
-
-def read_log(path: str | Path) -> list[dict[str, Any]]:
-    """Return the records of a run's log.jsonl."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
 def train(config: TrainConfig, run_dir: str | Path, resume: bool = False,

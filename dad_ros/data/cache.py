@@ -1,27 +1,63 @@
-"""Training frames on disk: every traversal preprocessed once into memory-mapped arrays.
+"""Frame caches: every traversal preprocessed once into memory-mapped arrays.
 
 Bags and sequence folders are decoded once per run (and reused on resume); training then reads
 network-ready tensors by index without touching the sources again. Only one traversal is held in
-memory while it is being decoded.
+memory while it is being decoded. Evaluation keys its own descriptor caches with the same
+`source_name` / `source_signature` / `cache_key` and refuses unusable frames with the same
+`check_frame`, so both read a traversal alike.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from dad_ros.data.frame import Frame
+from dad_ros.data.source import BAG_SUFFIXES
 from dad_ros.errors import BagDataError, ConfigError
+from dad_ros.util import atomic_path
+
+if TYPE_CHECKING:
+    from dad_ros.model.preprocess import Preprocessor
 
 #: Bumped whenever the cache layout changes, so stale caches are rebuilt.
 CACHE_VERSION = 1
-BAG_SUFFIXES = ('.mcap', '.db3', '.bag')
+
+Progress = Callable[[Iterable[Any], str], Iterable[Any]]
+Topics = dict[str, str | None]
+
+
+class DepthSource(Protocol):
+    """Where a frame's depth comes from: the recorded image, or (later) a depth model.
+
+    `key` is part of the cache key (a depth model's fingerprint), so caches built from
+    different depth never mix.
+    """
+
+    key: str
+
+    def __call__(self, frame: Frame) -> np.ndarray | None:
+        """Metric depth [H, W] float32 for a frame (NaN: no measurement), or None."""
+        ...
+
+
+class SensorDepth:
+    """The depth image recorded with the frame."""
+
+    key = 'sensor'
+
+    def __call__(self, frame: Frame) -> np.ndarray | None:
+        """The frame's own depth, or None when the source recorded none."""
+        return frame.depth
+
+
+SENSOR_DEPTH = SensorDepth()
 
 
 def source_name(path: str | Path) -> str:
@@ -95,34 +131,44 @@ class FrameStore:
         """RGB [B, 3, h, w] and depth [B, 1, h, w] (None without depth) of global indices."""
         idx = np.asarray(list(indices), dtype=np.int64)
         seq = np.searchsorted(self.offsets, idx, side='right') - 1
-        rgb = np.empty((len(idx), *self.traversals[0].rgb.shape[1:]), dtype=np.float32)
+        first = self.traversals[0]
+        rgb = np.empty((len(idx), *first.rgb.shape[1:]), dtype=np.float32)
         depth = None
-        if self.has_depth:
-            depth = np.empty((len(idx), *self.traversals[0].depth.shape[1:]),  # type: ignore[union-attr]
-                             dtype=np.float32)
+        if self.has_depth and first.depth is not None:
+            depth = np.empty((len(idx), *first.depth.shape[1:]), dtype=np.float32)
         for s in np.unique(seq):
             rows = np.flatnonzero(seq == s)
             local = idx[rows] - self.offsets[s]
             trav = self.traversals[s]
             rgb[rows] = trav.rgb[local]
-            if depth is not None:
-                depth[rows] = trav.depth[local]  # type: ignore[index]
+            if depth is not None and trav.depth is not None:
+                depth[rows] = trav.depth[local]
         return rgb, depth
 
 
-def _frames(path: str, kind: str, topics: dict[str, str | None], every: int) -> Iterator[Any]:
-    from dad_ros.data import open_frames
+def _frames(path: str, topics: Topics, every: int) -> Iterator[Frame]:
+    from dad_ros.data.source import open_frames
 
-    del kind  # open_frames decides bag vs sequence from the path itself
-    return open_frames(path, rgb_topic=topics.get('rgb'), depth_topic=topics.get('depth'),
-                       pose_topic=topics.get('pose'), every=every)
+    return iter(open_frames(path, rgb_topic=topics.get('rgb'), depth_topic=topics.get('depth'),
+                            pose_topic=topics.get('pose'), every=every))
 
 
-def load_traversal(path: str, kind: str, cache_root: Path, preprocess: Any,
-                   topics: dict[str, str | None], every: int, need_depth: bool,
-                   progress: Callable[[Iterable[Any], str], Iterable[Any]] | None = None,
-                   frames: Callable[..., Iterator[Any]] = _frames) -> Traversal:
+def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics: Topics,
+                   every: int, need_depth: bool, progress: Progress | None = None,
+                   frames: Callable[[str, Topics, int], Iterator[Frame]] = _frames,
+                   depth_source: DepthSource = SENSOR_DEPTH) -> Traversal:
     """Decode, check and preprocess one traversal, or reuse its cache.
+
+    Args:
+        path: a bag (folder or file) or a sequence folder; which one is read from the disk.
+        cache_root: folder holding one cache folder per traversal and settings.
+        preprocess: turns a frame's RGB and depth into network input.
+        topics: 'rgb', 'depth', 'pose' topic names for bags (None: auto-detect).
+        every: keep every n-th frame.
+        need_depth: whether depth is cached too (and a frame without it refused).
+        progress: wraps the frame iterator in a progress bar (iterable, description).
+        frames: opens the frames of `path` (tests substitute a counting reader).
+        depth_source: where each frame's depth comes from.
 
     Raises:
         BagDataError: a frame has no pose (no pose topic), no depth where depth is needed,
@@ -130,19 +176,26 @@ def load_traversal(path: str, kind: str, cache_root: Path, preprocess: Any,
 
     """
     name = source_name(path)
-    key = cache_key([CACHE_VERSION, source_signature(path), kind, topics, every,
-                     preprocess.to_config(), need_depth])
+    key = cache_key([CACHE_VERSION, source_signature(path), topics, every,
+                     preprocess.to_config(), depth_source.key if need_depth else None])
     folder = cache_root / f'{name}-{key}'
     meta_path = folder / 'meta.npz'
     if not meta_path.is_file():
-        _build_cache(path, kind, folder, preprocess, topics, every, need_depth, progress, frames)
+        source = frames(path, topics, every)
+        it = progress(source, f'reading {name}') if progress else source
+        _build_cache(path, it, folder, preprocess, need_depth, depth_source)
     meta = np.load(meta_path)
     rgb = np.load(folder / 'rgb.npy', mmap_mode='r')
     depth = np.load(folder / 'depth.npy', mmap_mode='r') if need_depth else None
     return Traversal(name, str(path), rgb, depth, meta['positions'], meta['stamps'])
 
 
-def check_frame(frame: Any, path: str, need_depth: bool, purpose: str) -> None:
+def _no_depth(frame: Frame, path: str, purpose: str) -> BagDataError:
+    return BagDataError(f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD {purpose} '
+                        'needs depth (check --depth-topic)')
+
+
+def check_frame(frame: Frame, path: str, need_depth: bool, purpose: str) -> None:
     """Refuse a frame that training or evaluation cannot use, naming the source and the fix.
 
     Raises:
@@ -154,44 +207,40 @@ def check_frame(frame: Any, path: str, need_depth: bool, purpose: str) -> None:
                '(check --pose-topic, or the camera_poses.csv of the sequence)')
         raise BagDataError(msg)
     if need_depth and frame.depth is None:
-        msg = (f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD {purpose} needs '
-               'depth (check --depth-topic)')
-        raise BagDataError(msg)
+        raise _no_depth(frame, path, purpose)
 
 
-def _build_cache(path: str, kind: str, folder: Path, preprocess: Any,
-                 topics: dict[str, str | None], every: int, need_depth: bool,
-                 progress: Callable[[Iterable[Any], str], Iterable[Any]] | None,
-                 frames: Callable[..., Iterator[Any]]) -> None:
+def _build_cache(path: str, frames: Iterable[Frame], folder: Path, preprocess: Preprocessor,
+                 need_depth: bool, depth_source: DepthSource) -> None:
     import torch
 
     rgbs: list[torch.Tensor] = []
     depths: list[torch.Tensor] = []
     positions: list[np.ndarray] = []
     stamps: list[float] = []
-    source = frames(path, kind, topics, every)
-    it = progress(source, f'reading {source_name(path)}') if progress else source
-    for frame in it:
-        check_frame(frame, path, need_depth, 'training')
+    for frame in frames:
+        check_frame(frame, path, False, 'training')
         rgbs.append(preprocess.rgb(frame.rgb))
         if need_depth:
-            depths.append(preprocess.depth(frame.depth))
+            depth = depth_source(frame)
+            if depth is None:
+                raise _no_depth(frame, path, 'training')
+            depths.append(preprocess.depth(depth))
+        assert frame.pose is not None  # check_frame refused frames without one
         positions.append(np.asarray(frame.pose.position, dtype=np.float64))
         stamps.append(float(frame.stamp))
     if not rgbs:
         msg = f'{path} yielded no frames (check the topics)'
         raise BagDataError(msg)
     folder.mkdir(parents=True, exist_ok=True)
-    _save_atomic(folder / 'rgb.npy', torch.stack(rgbs).numpy())
+    _save(folder / 'rgb.npy', torch.stack(rgbs).numpy())
     if need_depth:
-        _save_atomic(folder / 'depth.npy', torch.stack(depths).numpy())
+        _save(folder / 'depth.npy', torch.stack(depths).numpy())
     # meta last: its presence marks a complete cache
-    tmp = folder / f'.meta.{os.getpid()}.tmp.npz'
-    np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
-    os.replace(tmp, folder / 'meta.npz')
+    with atomic_path(folder / 'meta.npz') as tmp:
+        np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
 
 
-def _save_atomic(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f'.{path.stem}.{os.getpid()}.tmp.npy')
-    np.save(tmp, array)
-    os.replace(tmp, path)
+def _save(path: Path, array: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        np.save(tmp, array)

@@ -1,15 +1,21 @@
-"""The base (teacher) model of a run: an official SALAD file or a seeded random preset."""
+"""The base (teacher) model of a run: an official SALAD file or a seeded random preset.
+
+Training and evaluation both start from it, so it lives with the model rather than with either.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
-from typing import Any
 
 from dad_ros.errors import CheckpointError
+from dad_ros.model.checkpoint import fingerprint, load_salad
+from dad_ros.model.dad import DadModel
+from dad_ros.model.presets import PRESETS, build_model
 
 
 def load_base(spec: str, seed: int = 0, device: str = 'cpu', dropout: float | None = None
-              ) -> Any:
+              ) -> DadModel:
     """Load `spec` as a SALAD checkpoint, or build the preset it names with random weights.
 
     A file wins over a preset of the same name. A preset base is reproducible from its name and
@@ -28,16 +34,15 @@ def load_base(spec: str, seed: int = 0, device: str = 'cpu', dropout: float | No
         CheckpointError: neither a readable checkpoint nor a preset name.
 
     """
-    from dad_ros.model import PRESETS, ModelConfig, build_model, fingerprint, load_salad
-
     path = Path(spec)
     if path.exists():
-        kwargs = {} if dropout is None else {'dropout': dropout}
-        return load_salad(path, device, **kwargs)
+        if dropout is None:
+            return load_salad(path, device)
+        return load_salad(path, device, dropout=dropout)
     if spec in PRESETS:
         config = PRESETS[spec]
         if dropout is not None:
-            config = ModelConfig(**{**config.to_dict(), 'dropout': dropout})
+            config = dataclasses.replace(config, dropout=dropout)
         model = build_model(config, seed=seed)
         model.base_fingerprint = fingerprint(model)
         return model.to(device)
