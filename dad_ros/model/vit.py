@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from dad_ros.errors import ModelConfigError
 from dad_ros.model.config import ModelConfig
@@ -76,6 +77,9 @@ class DinoVisionTransformer(nn.Module):
         )
         self.norm = nn.LayerNorm(dim, eps=LN_EPS)
         self._pe_cache: dict[tuple[object, ...], tuple[int, int, Tensor]] = {}
+        #: Recompute each block in the backward pass instead of keeping its activations
+        #: (training memory for time); only while autograd records, no effect on the outputs.
+        self.grad_checkpointing = False
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -144,8 +148,12 @@ class DinoVisionTransformer(nn.Module):
 
     def forward_tokens(self, tokens: Tensor) -> Tensor:
         """Run the blocks and final norm over prepared tokens [B, 1 + n, D] -> [B, 1 + n, D]."""
+        recompute = self.grad_checkpointing and torch.is_grad_enabled()
         for block in self.blocks:
-            tokens = block(tokens)
+            if recompute:
+                tokens = checkpoint(block, tokens, use_reentrant=False)
+            else:
+                tokens = block(tokens)
         return self.norm(tokens)
 
     def forward(self, x: Tensor, extra_patch_tokens: Tensor | None = None

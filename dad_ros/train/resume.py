@@ -1,0 +1,106 @@
+"""resume.pt: what `--resume` needs to continue with exactly the weights of an unbroken run.
+
+The file holds the trained parameters (not the frozen base: its fingerprint is checked
+instead), the optimiser, scheduler and grad-scaler states and every RNG state. Generator states
+are stored as JSON text, so `torch.load(weights_only=True)` reads the file.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from typing import Any
+
+import torch
+
+from dad_ros.errors import CheckpointError, ConfigError
+from dad_ros.model.checkpoint import atomic_save, read_file
+from dad_ros.train.config import TrainConfig
+from dad_ros.train.rundir import RunDir
+from dad_ros.train.state import TrainState
+
+RESUME_FORMAT = 'dad_ros.resume/1'
+#: Options a resumed run may change (they do not alter the maths).
+RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size')
+
+
+def write_resume(state: TrainState, epoch: int) -> None:
+    """Save the state after `epoch` epochs to the run's resume.pt (atomically)."""
+    payload = {
+        'format': RESUME_FORMAT,
+        'epoch': epoch,
+        'step': state.step,
+        'trainable': {n: p.detach().cpu().clone() for n, p in state.model.named_parameters()
+                      if p.requires_grad},
+        'optimizer': state.optimizer.state_dict(),
+        'scheduler': state.scheduler.state_dict(),
+        'scaler': state.scaler.state_dict(),
+        'torch_rng': torch.get_rng_state(),
+        'cuda_rng': torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        'numpy_rng': json.dumps(state.rng.bit_generator.state),
+        'python_rng': json.dumps(random.getstate()),
+        'base_fingerprint': state.base_fingerprint,
+        'best_val': state.best_val,
+        'config': json.loads(json.dumps(state.cfg.to_dict())),
+    }
+    atomic_save(payload, state.run.resume)
+
+
+def read_resume(run: RunDir, cfg: TrainConfig) -> dict[str, Any]:
+    """Load a run's resume.pt and check that `cfg` changes only resumable options.
+
+    Raises:
+        CheckpointError: no resume file, or not one of ours.
+        ConfigError: an option that changes the maths differs from the saved run's.
+
+    """
+    if not run.resume.is_file():
+        msg = f'{run.root} has no {run.resume.name}: not a training run, or no epoch finished'
+        raise CheckpointError(msg)
+    saved = read_file(run.resume)
+    if not isinstance(saved, dict) or saved.get('format') != RESUME_FORMAT:
+        msg = f'{run.resume} is not a dad_ros resume file'
+        raise CheckpointError(msg)
+    before = TrainConfig.from_mapping(saved['config'], str(run.resume)).to_dict()
+    changed = [k for k, v in cfg.to_dict().items()
+               if v != before[k] and k not in RESUMABLE_CHANGES]
+    if changed:
+        msg = (f'cannot change {", ".join(changed)} when resuming {run.root}; only '
+               f'{", ".join(RESUMABLE_CHANGES)} may differ')
+        raise ConfigError(msg)
+    return saved
+
+
+def restore(state: TrainState, saved: dict[str, Any]) -> int:
+    """Put the saved weights, optimiser and RNG states into `state`; returns the epoch done.
+
+    Raises:
+        CheckpointError: a saved parameter the model lacks or holds in another shape.
+
+    """
+    names = dict(state.model.named_parameters())
+    with torch.no_grad():
+        for n, v in saved['trainable'].items():
+            if n not in names or names[n].shape != v.shape:
+                msg = f'resume file does not match the model (parameter {n})'
+                raise CheckpointError(msg)
+            names[n].copy_(v.to(state.device))
+    state.optimizer.load_state_dict(saved['optimizer'])
+    state.scheduler.load_state_dict(saved['scheduler'])
+    state.scaler.load_state_dict(saved['scaler'])
+    torch.set_rng_state(saved['torch_rng'])
+    if torch.cuda.is_available() and saved['cuda_rng']:
+        torch.cuda.set_rng_state_all(saved['cuda_rng'])
+    state.rng.bit_generator.state = json.loads(saved['numpy_rng'])
+    random.setstate(_tuples(json.loads(saved['python_rng'])))
+    state.step = int(saved['step'])
+    state.best_val = saved.get('best_val')
+    return int(saved['epoch'])
+
+
+def _tuples(obj: Any) -> Any:
+    """JSON lists back to the nested tuples `random.setstate` wants."""
+    if isinstance(obj, list):
+        return tuple(_tuples(o) for o in obj)
+    return obj
+

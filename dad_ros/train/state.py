@@ -1,0 +1,287 @@
+"""A training run's state, built in one place: model, data, tuples, teacher cache, optimiser.
+
+`build_state` makes every part in a fixed order (the RNG is seeded after the data and the
+trainable parameters are set, before the teacher cache and the first batch), so a run is
+reproducible from its config, and every input problem raises before the first step.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from dad_ros.data.cache import FrameStore, cache_key, load_traversal
+from dad_ros.errors import BagDataError, CheckpointError, ConfigError
+from dad_ros.model import DadModel, Preprocessor, load_base, make_depth_embed
+from dad_ros.train import distributed
+from dad_ros.train.config import TrainConfig
+from dad_ros.train.distributed import Dist
+from dad_ros.train.modes import Embed, TrainingMode, get_mode
+from dad_ros.train.pairs import TupleRule, Tuples, mine_tuples
+from dad_ros.train.precision import StepPrecision, resolve_step_precision
+from dad_ros.train.rundir import RunDir
+from dad_ros.util import atomic_path
+
+
+@dataclass(eq=False)
+class FrameEmbedder:
+    """Runs the model over stored frames: batches for steps, every frame for mining."""
+
+    model: DadModel
+    store: FrameStore
+    dist: Dist
+    device: torch.device
+    batch_size: int
+    uses_depth: bool
+    progress: bool
+
+    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+        """RGB (and, where the mode uses it, depth) of global frame indices, on the device."""
+        rgb, depth = self.store.gather(idx)
+        rgb_t = torch.from_numpy(rgb).to(self.device)
+        depth_t = None
+        if self.uses_depth and depth is not None:
+            depth_t = torch.from_numpy(depth).to(self.device)
+        return rgb_t, depth_t
+
+    def __call__(self, fn: Embed, what: str) -> np.ndarray:
+        """Descriptors of every frame (train and validation), sharded over processes."""
+        n = len(self.store)
+        mine = distributed.shard(n, self.dist)
+        bs = self.batch_size
+        parts = []
+        chunks: Iterable[int] = range(0, len(mine), bs)
+        if self.progress and self.dist.main:
+            chunks = tqdm(chunks, desc=what, unit='batch', leave=False)
+        was_training = self.model.training
+        self.model.eval()
+        with torch.no_grad():
+            for s in chunks:
+                rgb, depth = self.inputs(mine[s:s + bs])
+                parts.append(fn(rgb, depth).float())
+        self.model.train(was_training)
+        d = self.model.descriptor_dim
+        local = torch.cat(parts) if parts else torch.zeros(0, d, device=self.device)
+        return distributed.gather_rows(local, n, self.dist).cpu().numpy()
+
+
+@dataclass(eq=False)
+class TrainState:
+    """Everything one run holds; the trainer's loop and the mode's steps read it."""
+
+    cfg: TrainConfig
+    mode: TrainingMode
+    run: RunDir
+    dist: Dist
+    device: torch.device
+    model: DadModel
+    #: What training steps call: the model, wrapped in DistributedDataParallel under torchrun.
+    forward: nn.Module
+    pre: Preprocessor
+    store: FrameStore
+    train_idx: np.ndarray
+    val_idx: np.ndarray
+    tuples: Tuples
+    embed: FrameEmbedder
+    rng: np.random.Generator
+    #: z_t of every frame (modes that cache the teacher), else None.
+    teacher_z: np.ndarray | None
+    steps_per_epoch: int
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    precision: StepPrecision
+    scaler: torch.amp.GradScaler
+    progress: bool
+    step: int = 0
+    best_val: float | None = None
+
+    @property
+    def base_fingerprint(self) -> str:
+        """sha256 of the base weights the run trains on."""
+        return _fingerprint(self.model)
+
+    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+        """Model inputs of global frame indices (see `FrameEmbedder.inputs`)."""
+        return self.embed.inputs(idx)
+
+    def local(self, n: int) -> slice:
+        """This process's rows of an n-row batch (all of them in a single process)."""
+        part = distributed.shard(n, self.dist)
+        return slice(int(part[0]), int(part[-1]) + 1) if len(part) else slice(0, 0)
+
+    def retrieval_descriptors(self) -> np.ndarray:
+        """Every frame's descriptor from the current model in the mode's retrieval path."""
+        what = 'embedding (student)' if self.mode.uses_depth else 'embedding'
+        return self.embed(self.mode.retrieval(self.model), what)
+
+
+def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
+                progress: bool = True, resumed_base: str | None = None) -> TrainState:
+    """Build a run's state from its config; nothing trains yet.
+
+    Args:
+        cfg: the validated options.
+        run: the run directory (caches go to `run.cache`).
+        dist: this process's place in a torchrun job.
+        device: this process's device.
+        progress: show progress bars (main process only).
+        resumed_base: base fingerprint a resumed run was trained on (None: a new run).
+
+    Raises:
+        CheckpointError: an unknown base, or not the base a resumed run was trained on.
+        BagDataError: unusable frames, or no anchor with positives and negatives.
+        ConfigError: a traversal given twice, or nothing to train.
+
+    """
+    mode = get_mode(cfg.mode)
+    model = load_model(cfg, device)
+    fp = _fingerprint(model)
+    if resumed_base is not None and resumed_base != fp:
+        msg = (f'{run.root} was trained on base {resumed_base[:16]}... but --base is '
+               f'{fp[:16]}...; resume with the same base')
+        raise CheckpointError(msg)
+    mc = model.config
+    pre = Preprocessor(**cfg.preprocess(), patch_size=mc.patch_size,
+                       num_clusters=mc.num_clusters)
+    store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress)
+    tuples = mine(cfg, store, train_idx)
+    trainable = mode.trainable(model, cfg)
+    rng = np.random.default_rng(cfg.seed)
+    random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    embed = FrameEmbedder(model, store, dist, device, cfg.embed_batch_size, mode.uses_depth,
+                          progress)
+    teacher_z = None
+    if mode.caches_teacher:
+        teacher_z = teacher_cache(run, model, pre, store, cfg.frame_every, embed, dist)
+    steps = mode.steps_per_epoch(tuples, cfg)
+    optimizer = torch.optim.AdamW(mode.param_groups(model, cfg, trainable), lr=cfg.lr,
+                                  weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_schedule(cfg, steps))
+    precision = resolve_step_precision(cfg.amp, device)
+    model.backbone.grad_checkpointing = cfg.grad_checkpointing and device.type == 'cuda'
+    return TrainState(cfg, mode, run, dist, device, model, wrap(model, dist, device), pre,
+                      store, train_idx, val_idx, tuples, embed, rng, teacher_z, steps,
+                      optimizer, scheduler, precision, precision.grad_scaler(), progress)
+
+
+def _fingerprint(model: DadModel) -> str:
+    fp = model.base_fingerprint
+    if fp is None:
+        msg = 'the base model has no fingerprint (built on the meta device?)'
+        raise CheckpointError(msg)
+    return fp
+
+
+def load_model(cfg: TrainConfig, device: torch.device) -> DadModel:
+    """The base with F_d initialised as --depth-init says (seeded by --seed), in eval mode."""
+    model = load_base(cfg.base, cfg.base_seed, 'cpu')
+    if cfg.depth_init != 'rgb_sum':
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            model.depth_embed = make_depth_embed(model.backbone.patch_embed.proj,
+                                                 cfg.depth_init)
+    return model.to(device).eval()
+
+
+def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
+                need_depth: bool, progress: bool) -> tuple[FrameStore, np.ndarray, np.ndarray]:
+    """Every traversal through the frame cache; training frames first, then validation.
+
+    Returns:
+        (the store, training frame indices, validation frame indices).
+
+    """
+    topics = {'rgb': cfg.rgb_topic, 'depth': cfg.depth_topic, 'pose': cfg.pose_topic}
+    train_src = [*cfg.bags, *cfg.sequences]
+    val_src = [*cfg.val_bags, *cfg.val_sequences]
+    if not val_src and cfg.val_holdout == 'last' and len(train_src) > 1:
+        val_src = [train_src.pop()]
+    names = [Path(p).resolve() for p in train_src + val_src]
+    if len(set(names)) != len(names):
+        msg = 'a traversal is given twice (or is both a training and a validation input)'
+        raise ConfigError(msg)
+    bar = _frame_bar if progress and dist.main else None
+    # Under torchrun rank 0 builds the frame caches first; the others then read them.
+    if not dist.main:
+        distributed.barrier(dist)
+    travs = [load_traversal(p, run.cache, pre, topics, cfg.frame_every, need_depth, bar)
+             for p in train_src + val_src]
+    if dist.main:
+        distributed.barrier(dist)
+    store = FrameStore(travs)
+    n_train = int(store.offsets[len(train_src)])
+    return store, np.arange(n_train), np.arange(n_train, len(store))
+
+
+def _frame_bar(it: Iterable[Any], desc: str) -> Iterable[Any]:
+    return tqdm(it, desc=desc, unit='frame', leave=False)
+
+
+def mine(cfg: TrainConfig, store: FrameStore, train_idx: np.ndarray) -> Tuples:
+    """Anchors of the training frames with their positives (poses only, no descriptors).
+
+    Raises:
+        BagDataError: no anchor has enough positives and a negative (with the data's span).
+
+    """
+    rule = TupleRule(cfg.positive_radius, cfg.positive_heading_deg, cfg.negative_radius,
+                     cfg.exclude_radius, cfg.exclude_adjacent_s)
+    tuples = mine_tuples(store.positions, store.stamps, store.sequence, rule, cfg.anchor_every,
+                         candidates=train_idx, min_positives=cfg.resolved_min_positives())
+    if len(tuples) == 0:
+        span = np.ptp(store.positions[train_idx], axis=0).max()
+        msg = (f'no training anchor has {cfg.resolved_min_positives()} positive(s) within '
+               f'{cfg.positive_radius} m and {cfg.positive_heading_deg} deg plus a negative '
+               f'beyond {cfg.negative_radius} m ({len(train_idx)} frames spanning '
+               f'{span:.1f} m); record revisits, or loosen --positive-radius / '
+               '--negative-radius')
+        raise BagDataError(msg)
+    return tuples
+
+
+def teacher_cache(run: RunDir, model: DadModel, pre: Preprocessor, store: FrameStore,
+                  frame_every: int, embed: FrameEmbedder, dist: Dist) -> np.ndarray:
+    """z_t for every frame, computed once (and kept on disk for resume)."""
+    key = cache_key([_fingerprint(model), pre.to_config(),
+                     [t.path for t in store.traversals], len(store), frame_every])
+    path = run.cache / f'teacher-{key}.npy'
+    if path.is_file():
+        z = np.load(path)
+        if z.shape == (len(store), model.descriptor_dim):
+            return z
+    z = embed(lambda rgb, _d: model.teacher(rgb), 'teacher cache')
+    if dist.main:
+        with atomic_path(path) as tmp:
+            np.save(tmp, z)
+    return z
+
+
+def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> Callable[[int], float]:
+    """Learning-rate factor per step: linear warm-up, then x gamma after each milestone."""
+    warm = cfg.warmup_epochs * steps_per_epoch
+
+    def factor(step: int) -> float:
+        ramp = min(1.0, (step + 1) / warm) if warm > 0 else 1.0
+        epoch = step // steps_per_epoch
+        return ramp * cfg.gamma ** sum(epoch >= m for m in cfg.milestones)
+
+    return factor
+
+
+def wrap(model: DadModel, dist: Dist, device: torch.device) -> nn.Module:
+    """The module training steps call: the model, in DistributedDataParallel under torchrun."""
+    if not dist.enabled:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    ids = [device.index] if device.type == 'cuda' else None
+    return DistributedDataParallel(model, device_ids=ids)
