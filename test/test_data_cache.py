@@ -100,7 +100,7 @@ def test_frame_store_gathers_across_traversals_in_request_order(seq: Path,
     assert len(store) == 13 and store.sequence.tolist() == [0] * 8 + [1] * 5
     rgb, depth = store.gather([9, 0, 12])
     np.testing.assert_array_equal(rgb, np.stack([b.rgb[1], a.rgb[0], b.rgb[4]]))
-    assert depth is not None
+    assert depth is not None and a.depth is not None and b.depth is not None
     np.testing.assert_array_equal(depth, np.stack([b.depth[1], a.depth[0], b.depth[4]]))
     assert store.gather([1])[1] is not None
     assert FrameStore([a, load_traversal(str(other), tmp_path / 'c', prep(), TOPICS, 1,

@@ -93,7 +93,9 @@ def test_gradient_checkpointing_recomputes_blocks_with_the_same_result() -> None
         calls.clear()
         z = model.student(rgb, depth)
         z.square().sum().backward()
-        grads = [model.alpha.grad.clone(), model.depth_embed.weight.grad.clone()]
+        grads = [p.grad.clone() for p in (model.alpha, model.depth_embed.weight)
+                 if p.grad is not None]
+        assert len(grads) == 2
         return z.detach(), grads, len(calls)
 
     z0, g0, n0 = run(False)

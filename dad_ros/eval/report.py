@@ -114,8 +114,10 @@ def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir
     inter = results.get('inter', {})
     paths: list[Path] = []
     mats = {m: inter_matrix(results, m, sequences) for m in MODEL_LABELS if m in inter}
-    jobs = [(f'inter_r1_{m}.png', f'{MODEL_LABELS[m]}: inter-sequence R@1 (%)', mat, 'viridis',
-             (0, 100)) for m, mat in mats.items()]
+    # (file, title, matrix, colour map, colour range)
+    jobs: list[tuple[str, str, np.ndarray, str, tuple[float, float]]] = [
+        (f'inter_r1_{m}.png', f'{MODEL_LABELS[m]}: inter-sequence R@1 (%)', mat, 'viridis',
+         (0, 100)) for m, mat in mats.items()]
     if 'baseline' in mats:
         for m, mat in mats.items():
             if m == 'baseline':

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros.errors import ConfigError
+from dad_ros.util import atomic_write
 
 MODES = ('dad', 'rgb-finetune', 'salad')
 #: Checkpoint file each mode writes into the run directory every epoch.
@@ -232,15 +233,9 @@ class TrainConfig:
 
     def write_yaml(self, path: str | Path) -> Path:
         """Write the config as YAML (atomically)."""
-        import os
-
         import yaml
 
-        path = Path(path)
-        tmp = path.with_name(f'.{path.name}.tmp')
-        tmp.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-        os.replace(tmp, path)
-        return path
+        return atomic_write(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
 
     def replace(self, **changes: Any) -> TrainConfig:
         """Copy with some fields changed (validated by type)."""

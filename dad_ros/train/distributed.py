@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dad_ros.errors import ConfigError
+from dad_ros.util import resolve_device
 
 
 @dataclass(frozen=True)
@@ -43,21 +43,16 @@ def init(device: str) -> tuple[Dist, torch.device]:
     Returns:
         (the process's place, its device).
 
+    Raises:
+        ConfigError: an unknown device name, or CUDA asked for where torch sees none.
+
     """
     world = int(os.environ.get('WORLD_SIZE', '1'))
     rank = int(os.environ.get('RANK', '0'))
     local = int(os.environ.get('LOCAL_RANK', '0'))
-    want = device
-    if want == 'auto':
-        want = 'cuda' if torch.cuda.is_available() else 'cpu'
-    if want.startswith('cuda') and not torch.cuda.is_available():
-        msg = f'device {device!r} asked for, but torch sees no CUDA device; use --device cpu'
-        raise ConfigError(msg)
-    if want not in ('cpu', 'cuda') and not want.startswith('cuda:'):
-        msg = f"device must be cpu, cuda, cuda:N or auto, got {device!r}"
-        raise ConfigError(msg)
-    dev = torch.device(want)
+    dev = resolve_device(device)
     if dev.type == 'cuda' and (world > 1 or dev.index is None):
+        # Under torchrun each process takes the GPU of its local rank, whatever cuda:N says.
         dev = torch.device('cuda', local if world > 1 else 0)
         torch.cuda.set_device(dev)
     info = Dist(rank, world, local)

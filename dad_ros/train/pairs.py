@@ -171,7 +171,7 @@ def mine_tuples(positions: np.ndarray, stamps: np.ndarray, sequence: np.ndarray 
             same = seq[a][:, None] == seq[pool][None, :]
             near_t = np.abs(t[a][:, None] - t[pool][None, :]) < r.exclude_adjacent_s
             ok &= ~(same & near_t)
-        has_neg = (d > r.negative_radius).any(axis=1)
+        has_neg = np.asarray((d > r.negative_radius).any(axis=1))
         for row, anchor in enumerate(a):
             found = pool[ok[row]]
             if len(found) < min_positives or not has_neg[row]:
