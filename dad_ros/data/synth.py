@@ -31,6 +31,7 @@ from dad_ros.errors import ConfigError
 #: Epoch of the first traversal's first frame; traversal i starts i days later.
 EPOCH = 1_700_000_000.0
 KINDS = ('forward', 'reverse', 'partial')
+LAYOUTS = ('forest', 'plantation')
 FRAME_ID = 'camera_color_optical_frame'
 
 
@@ -173,8 +174,16 @@ class Forest:
         seed: fixes the path shape, every tree, shrub, texture and the canopy.
         path_length: length of the loop in metres.
         tree_spacing: mean spacing of the jittered tree grid, metres (clusters and clearings
-            modulate it).
+            modulate it); in a plantation, the row and column spacing of the lattice.
         max_range: depth beyond this (metres) is reported as no return.
+        layout: 'forest' (natural, the default) or 'plantation': trunks of one species on a
+            square lattice with few gaps, so views a whole number of rows apart look alike
+            (the hard case for loop-closure verification).
+        detail: amplitude (0-1.5) of fine, world-anchored surface texture (bark grain unique
+            to each trunk, ground grit, leaves that stick to the surface). 0, the default,
+            renders exactly what earlier versions did; local-feature matching (SIFT) needs
+            detail, because the default tiles are smooth and shrubs and canopy use
+            screen-locked texture coordinates.
 
     """
 
@@ -183,7 +192,11 @@ class Forest:
     far = 60.0
 
     def __init__(self, seed: int = 0, path_length: float = 200.0, tree_spacing: float = 4.0,
-                 max_range: float = 40.0) -> None:
+                 max_range: float = 40.0, *, layout: str = 'forest', detail: float = 0.0) -> None:
+        if layout not in LAYOUTS:
+            raise ConfigError(f'unknown forest layout {layout!r} (choose from {LAYOUTS})')
+        if not 0.0 <= detail <= 1.5:
+            raise ConfigError(f'detail must be within 0-1.5, got {detail}')
         if path_length < 30:
             raise ConfigError(f'path_length must be at least 30 m, got {path_length}')
         if not 1.5 <= tree_spacing <= 20:
@@ -191,11 +204,18 @@ class Forest:
         self.seed = int(seed)
         self.path_length = float(path_length)
         self.max_range = float(max_range)
+        self.layout = layout
+        self.detail = float(detail)
         rng = np.random.default_rng([self.seed, 1])
         self._make_path(rng)
         self._make_rasters(rng)
-        self._make_trees(rng, tree_spacing)
+        if layout == 'plantation':
+            self._make_plantation(rng, tree_spacing)
+        else:
+            self._make_trees(rng, tree_spacing)
         self._make_textures(rng)
+        if self.detail > 0:  # its own stream: the default forest's random draws stay as they were
+            self._make_detail(np.random.default_rng([self.seed, 9]))
         self._shadow_cache: dict[Appearance, _Raster] = {}
 
     # -- construction -----------------------------------------------------------------------------
@@ -273,6 +293,73 @@ class Forest:
         self.shrubs = {'x': sx[skeep].astype(np.float32), 'y': sy[skeep].astype(np.float32),
                        'r': sr[skeep].astype(np.float32), 'h': sh[skeep].astype(np.float32),
                        'phase': rng.uniform(0, 2 * math.pi, int(skeep.sum())).astype(np.float32)}
+
+    def _make_plantation(self, rng: np.random.Generator, spacing: float) -> None:
+        """Trunks of one species on a square lattice (x0 + (i + 0.5) * spacing), few gaps."""
+        x0, y0, x1, y1 = self.bounds
+        self.lattice = (x0 + 0.5 * spacing, y0 + 0.5 * spacing, float(spacing))
+        gx = np.arange(x0, x1, spacing) + 0.5 * spacing
+        gy = np.arange(y0, y1, spacing) + 0.5 * spacing
+        cx, cy = (a.reshape(-1) for a in np.meshgrid(gx, gy))
+        x = cx + rng.normal(0, 0.03, cx.size)
+        y = cy + rng.normal(0, 0.03, cy.size)
+        radius = rng.uniform(0.12, 0.16, x.size)
+        keep = rng.random(x.size) > 0.03
+        keep &= self.path_distance.sample(x, y) > self.path_half_width + radius + 0.3
+        lean_dir = rng.uniform(0, 2 * math.pi, x.size)
+        lean_mag = np.abs(rng.normal(0, 0.01, x.size))
+        self.trunks = {
+            'x': x[keep].astype(np.float32), 'y': y[keep].astype(np.float32),
+            'r': radius[keep].astype(np.float32),
+            'lx': (lean_mag * np.cos(lean_dir))[keep].astype(np.float32),
+            'ly': (lean_mag * np.sin(lean_dir))[keep].astype(np.float32),
+            'bark': np.ones(int(keep.sum()), dtype=np.int64),
+            'tint': rng.uniform(0.95, 1.05, x.size)[keep].astype(np.float32),
+        }
+        # undergrowth is cleared in a plantation: a few low shrubs between the rows
+        sx = cx + 0.5 * spacing + rng.normal(0, spacing / 6, cx.size)
+        sy = cy + 0.5 * spacing + rng.normal(0, spacing / 6, cy.size)
+        sr = rng.uniform(0.2, 0.5, sx.size)
+        sh = rng.uniform(0.2, 0.6, sx.size)
+        skeep = rng.random(sx.size) < 0.08
+        skeep &= self.path_distance.sample(sx, sy) > self.path_half_width + sr + 0.2
+        self.shrubs = {'x': sx[skeep].astype(np.float32), 'y': sy[skeep].astype(np.float32),
+                       'r': sr[skeep].astype(np.float32), 'h': sh[skeep].astype(np.float32),
+                       'phase': rng.uniform(0, 2 * math.pi, int(skeep.sum())).astype(np.float32)}
+
+    def _make_detail(self, rng: np.random.Generator) -> None:
+        """Fine texture tiles and per-trunk texture offsets (only when `detail` > 0).
+
+        Spots with sharp edges (thresholded noise) rather than smooth noise: leaf litter,
+        stones, lichen and knots are what local features lock on to in a real forest. The
+        ground tiles are tens of metres wide, so no pattern repeats within a view.
+        """
+        def spots(shape: tuple[int, int], cells: tuple[int, int]) -> np.ndarray:
+            noise = tileable_noise(rng, shape, cells, octaves=2)
+            return np.clip((noise - 0.5) * 4.0, -1.0, 1.0).astype(np.float32)
+
+        self.ground_fine = spots((1024, 1024), (256, 256))   # 2.5 cm texels: 10 cm spots
+        self.ground_mid = spots((1024, 1024), (256, 256))    # 7.5 cm texels: 30 cm tufts
+        self.ground_coarse = spots((512, 512), (64, 64))     # 10 cm texels: 80 cm patches
+        self.bark_fine = spots((128, 64), (32, 16))           # 1.5 x 2 cm texels: 6-8 cm
+        self.bark_coarse = spots((64, 64), (8, 8))            # 3 x 5 cm texels: 25-40 cm
+        n = self.trunks['x'].size
+        self.trunk_offset = rng.integers(0, 128, (n, 4))
+        self.leaf_fine = spots((128, 128), (32, 32))
+
+    def _fine(self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, cell_m: float,
+              footprint: np.ndarray, strength: float) -> np.ndarray:
+        """Multiplicative detail factor of a tile, faded out where its cells shrink below 2 px.
+
+        A poor man's mip-map: sampling a texture finer than the pixel grid aliases into noise
+        that changes with every viewpoint, which is worse than no texture for matching.
+        """
+        rows, cols = tile.shape
+        n = tile[v.astype(np.int64) % rows, u.astype(np.int64) % cols]
+        px = cell_m / np.maximum(footprint, 1e-6)
+        fade = np.clip(px / 2.0 - 0.5, 0.0, 1.0)
+        gain = np.float32(strength * self.detail)
+        return (1.0 + gain * fade * n).astype(np.float32)
 
     def _make_textures(self, rng: np.random.Generator) -> None:
         # bark: ridges around the trunk (u), long along it (v); 4 types shared by all trees
@@ -431,6 +518,8 @@ class Forest:
         sids = np.nonzero(svis)[0]
         z_s_col = np.full(W, inf, dtype=f32)
         top_col = np.zeros(W, dtype=f32)
+        ang_col = np.zeros(W, dtype=f32)
+        r_col = np.ones(W, dtype=f32)
         if sids.size:
             r = s['r'][sids]
             quad_b = sx[sids][:, None] * xn + sz[sids][:, None]
@@ -446,6 +535,8 @@ class Forest:
             zs = np.where(hit, z_s_col, 0)
             ang = np.arctan2(zs - sz[kk], xn * zs - sx[kk])
             top_col = s['h'][kk] * (0.8 + 0.2 * np.cos(3 * ang + s['phase'][kk]))
+            ang_col = (ang + s['phase'][kk]).astype(f32)
+            r_col = s['r'][kk]
 
         # ---- per pixel depth of every surface -------------------------------------------------
         z_trunk = np.repeat(z_t, band, axis=0)                              # [H, W]
@@ -489,9 +580,20 @@ class Forest:
             zp = z_trunk[m]
             hgt = ch - np.broadcast_to(yn[:, None], (H, W))[m] * zp
             nx, ny = np.repeat(nxw, band, axis=0)[m], np.repeat(nyw, band, axis=0)[m]
-            u = (np.arctan2(ny, nx) * t['r'][kpix] / 0.025).astype(np.int32) & 63
-            v = (hgt / 0.04).astype(np.int32) & 63
+            around = np.arctan2(ny, nx) * t['r'][kpix]
+            if self.detail > 0:
+                off = self.trunk_offset[kpix]
+                u = ((around / 0.025).astype(np.int32) + off[:, 0]) & 63
+                v = ((hgt / 0.04).astype(np.int32) + off[:, 1]) & 63
+            else:
+                u = (around / 0.025).astype(np.int32) & 63
+                v = (hgt / 0.04).astype(np.int32) & 63
             tex = self.bark[t['bark'][kpix], v, u] * t['tint'][kpix]
+            if self.detail > 0:
+                tex *= self._fine(self.bark_fine, around / 0.015 + off[:, 2],
+                                  hgt / 0.02 + off[:, 3], 0.07, zp / cam.fx, 0.4)
+                tex *= self._fine(self.bark_coarse, around / 0.03 + off[:, 3],
+                                  hgt / 0.05 + off[:, 2], 0.3, zp / cam.fx, 0.3)
             xp = np.broadcast_to(xn[None, :], (H, W))[m]
             fleck = self._sunflecks(look, x + zp * (fwd[0] + xp * right[0]),
                                     y + zp * (fwd[1] + xp * right[1]), hgt)
@@ -500,11 +602,19 @@ class Forest:
         # shrubs
         m = cls == 1
         if m.any():
-            u = np.broadcast_to(cols, (H, W))[m] & 63
             hgt = h_shrub[m]
             v = (hgt / 0.05).astype(np.int32) & 63
             light = light_amb + 0.6 * light_sun * sin_el
-            rgb[m] = (foliage * 0.8) * (self.leaf[v, u] * light)[:, None]
+            if self.detail > 0:  # texture fixed to the shrub, not to the screen
+                around = np.broadcast_to(ang_col * r_col, (H, W))[m]
+                u = (around / 0.05).astype(np.int32) & 63
+                leaf = self.leaf[v, u] * self._fine(
+                    self.leaf_fine, around / 0.02, hgt / 0.02, 0.08,
+                    np.broadcast_to(z_s_col, (H, W))[m] / cam.fx, 0.4)
+            else:
+                u = np.broadcast_to(cols, (H, W))[m] & 63
+                leaf = self.leaf[v, u]
+            rgb[m] = (foliage * 0.8) * (leaf * light)[:, None]
         # ground
         m = cls == 2
         if m.any():
@@ -515,6 +625,14 @@ class Forest:
             gu = (wx / 0.05).astype(np.int32) & 127
             gv = (wy / 0.05).astype(np.int32) & 127
             albedo = self.ground_albedo[gv, gu]
+            if self.detail > 0:
+                # pixel footprint on the ground: the mean of across (Z/f) and along (Z^2/f h)
+                foot = zp / cam.fx * np.sqrt(np.maximum(1.0, zp / ch))
+                albedo = albedo * (
+                    self._fine(self.ground_fine, wx / 0.025, wy / 0.025, 0.1, foot, 0.4)
+                    * self._fine(self.ground_mid, wx / 0.075, wy / 0.075, 0.3, foot, 0.35)
+                    * self._fine(self.ground_coarse, wx / 0.1, wy / 0.1, 0.8, foot, 0.25)
+                )[:, None]
             worn_lit = self._shadows(look).sample(wx, wy)          # [N, 2]: path wear, sun
             albedo += worn_lit[:, :1] * (self.dirt_albedo[gv, gu] - albedo)
             light = light_amb + light_sun * sin_el * worn_lit[:, 1]
@@ -522,8 +640,15 @@ class Forest:
         # canopy
         m = cls == 3
         if m.any():
-            u = np.broadcast_to(cols, (H, W))[m] & 63
-            v = np.broadcast_to(rows, (H, W))[m] & 63
+            if self.detail > 0:  # leaves stay where they are on the canopy plane
+                zc = np.minimum(z_canopy_row, self.far * 3)[:, None]
+                cu = np.broadcast_to(x + zc * (fwd[0] + xn * right[0]), (H, W))[m]
+                cv = np.broadcast_to(y + zc * (fwd[1] + xn * right[1]), (H, W))[m]
+                u = (cu / 0.15).astype(np.int32) & 63
+                v = (cv / 0.15).astype(np.int32) & 63
+            else:
+                u = np.broadcast_to(cols, (H, W))[m] & 63
+                v = np.broadcast_to(rows, (H, W))[m] & 63
             light = 0.7 * light_amb + 0.25 * light_sun
             rgb[m] = (foliage * 0.7) * (self.leaf[v, u] * light)[:, None]
         if sky.any():
