@@ -12,9 +12,11 @@ from dad_ros.data.synth import (
     Appearance,
     Camera,
     Forest,
+    camera_pose,
     generate_traversal,
     plan_traversal,
     pose_at,
+    world_origin,
     write_traversal,
 )
 from dad_ros.errors import ConfigError
@@ -135,9 +137,30 @@ def test_traversals_overlap_revisit_and_span_distinct_places() -> None:
     assert len({p.t0 for p in plans}) == 3
 
 
+def test_forests_of_different_seeds_lie_apart_in_the_world_frame() -> None:
+    assert world_origin(0) == (0.0, 0.0)
+    origins = {world_origin(s) for s in range(250)}
+    assert len(origins) == 250  # one grid cell per seed
+    a, b = Forest(1, path_length=120.0), Forest(2, path_length=120.0)
+    tracks = []
+    for forest in (a, b):
+        plan = plan_traversal(forest, 0, 100.0)
+        local = np.array([camera_pose(forest, plan, t)[:2] for t in range(0, 50, 5)])
+        world = np.array([pose_at(forest, plan, plan.t0 + t).position[:2]
+                          for t in range(0, 50, 5)])
+        np.testing.assert_allclose(world - local, np.tile(forest.origin, (len(local), 1)))
+        tracks.append(world)
+    gap = np.linalg.norm(tracks[0][:, None] - tracks[1][None], axis=2).min()
+    assert gap > 1000  # no place of forest 1 is a positive (or even a near miss) of forest 2
+
+
 def test_bad_parameters() -> None:
     with pytest.raises(ConfigError, match='path_length'):
         Forest(0, path_length=5)
+    with pytest.raises(ConfigError, match='path_length'):
+        Forest(0, path_length=20_000)
+    with pytest.raises(ConfigError, match='seed'):
+        world_origin(-1)
     with pytest.raises(ConfigError, match='frames must be'):
         next(generate_traversal(Forest(0, path_length=60), frames=0))
     with pytest.raises(ConfigError, match='unknown traversal kind'):

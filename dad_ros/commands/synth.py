@@ -12,8 +12,10 @@ DESCRIPTION = (
     'on; lighting, colour cast, season and fog change between traversals while the geometry '
     'stays. Each traversal becomes one rosbag2 (RGB rgb8 on /camera/color/image_raw, depth on '
     '/camera/depth/image_raw, nav_msgs/Odometry on /odom, one shared world frame) or one '
-    'WildCross sequence folder, named PREFIX-01, PREFIX-02, ... A synth.json next to them '
-    'records the parameters and camera intrinsics.'
+    'WildCross sequence folder, named PREFIX-01, PREFIX-02, ... Poses lie in one world frame '
+    'shared by all seeds: each forest sits at its own offset (a 5 km grid cell per seed, seed 0 '
+    'at the origin), so traversals of different forests never share places. A synth.json next '
+    'to them records the parameters, the forest origin and the camera intrinsics.'
 )
 
 
@@ -85,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         'format': 'dad_ros.synth/1', 'seed': args.seed, 'frames': args.frames,
         'size': list(args.size), 'fps': args.fps, 'speed': args.speed,
         'path_length': args.path_length, 'tree_spacing': args.tree_spacing,
-        'max_range': args.max_range, 'output': args.format,
+        'max_range': args.max_range, 'origin': list(forest.origin), 'output': args.format,
         'camera': {'fx': camera.fx, 'fy': camera.fx, 'cx': camera.cx, 'cy': camera.cy,
                    'mount_height': camera.mount_height},
         'traversals': {},

@@ -13,6 +13,11 @@ a near-vertical trunk's hit distance is the same down an image column, so trunks
 per column in a few row bands (the bands carry the lean), after culling by the view frustum;
 ground and canopy planes have closed-form depth per row. Depth is metric (optical-axis Z) with a
 maximum range; sky and far pixels have no return (NaN).
+
+Each forest is built and rendered in its own local frame (the loop around (0, 0)), and its
+ground-truth poses are placed in one shared world frame at `world_origin(seed)`: forests of
+different seeds lie kilometres apart, so traversals of several forests can be trained and
+evaluated together without unrelated places looking like positives of each other.
 """
 
 from __future__ import annotations
@@ -30,6 +35,11 @@ from dad_ros.errors import ConfigError
 
 #: Epoch of the first traversal's first frame; traversal i starts i days later.
 EPOCH = 1_700_000_000.0
+#: Forests sit on a world grid of this pitch (metres), one cell per seed (see world_origin).
+WORLD_PITCH = 5000.0
+WORLD_COLUMNS = 100
+#: Longest loop whose forest (path, trees and the camera's view) stays inside its grid cell.
+MAX_PATH_LENGTH = 10_000.0
 KINDS = ('forward', 'reverse', 'partial')
 FRAME_ID = 'camera_color_optical_frame'
 
@@ -135,19 +145,39 @@ class Appearance:
             sun_intensity=float(rng.uniform(0.55, 1.3)),
             ambient=float(rng.uniform(0.2, 0.45)),
             shadow_strength=float(rng.uniform(0.3, 0.75)),
-            cast=tuple(float(v) for v in rng.uniform(0.82, 1.18, 3)),
-            foliage=tuple(float(v) for v in foliage * rng.uniform(0.85, 1.15, 3)),
+            cast=_rgb3(rng.uniform(0.82, 1.18, 3)),
+            foliage=_rgb3(foliage * rng.uniform(0.85, 1.15, 3)),
             fog_distance=float(np.exp(rng.uniform(np.log(12.0), np.log(100.0)))),
-            fog_color=tuple(float(v) for v in rng.uniform(0.45, 0.8) * (
-                0.7 + 0.3 * foliage / foliage.max()) + rng.uniform(-0.04, 0.04, 3)),
-            sky_color=tuple(float(v) for v in np.array([0.62, 0.72, 0.86])
-                            * rng.uniform(0.7, 1.2)),
+            fog_color=_rgb3(rng.uniform(0.45, 0.8) * (0.7 + 0.3 * foliage / foliage.max())
+                            + rng.uniform(-0.04, 0.04, 3)),
+            sky_color=_rgb3(np.array([0.62, 0.72, 0.86]) * rng.uniform(0.7, 1.2)),
             exposure=float(rng.uniform(0.6, 1.4)),
             gamma=float(rng.uniform(0.65, 1.5)),
         )
 
 
+def _rgb3(values: np.ndarray) -> tuple[float, float, float]:
+    r, g, b = (float(v) for v in values)
+    return r, g, b
+
+
 # ------------------------------------------------------------------------------------ forest
+
+
+def world_origin(seed: int) -> tuple[float, float]:
+    """Where forest `seed`'s local (0, 0) lies in the shared world frame (metres).
+
+    Why: every forest's loop is built around its own (0, 0); without an offset the loops of
+    two forests would overlap in the world frame and a trainer would pair unrelated places as
+    positives. Seeds map one-to-one onto the cells of a 5 km grid (100 columns), so distinct
+    seeds never share a cell and seed 0 stays at the origin. A loop of at most 10 km spans
+    less than 2.3 km from its centre, its view included, so neighbouring forests never meet.
+    """
+    if seed < 0:
+        raise ConfigError(f'forest seed must be >= 0, got {seed}')
+    row, col = divmod(int(seed), WORLD_COLUMNS)
+    return col * WORLD_PITCH, row * WORLD_PITCH
+
 
 
 @dataclass
@@ -169,6 +199,9 @@ class _Raster:
 class Forest:
     """A seed-fixed forest around a closed winding path.
 
+    Geometry, `path_point` and `render` work in the forest's local frame (the loop around
+    (0, 0)); `pose_at` gives ground truth in the world frame, shifted by `origin`.
+
     Args:
         seed: fixes the path shape, every tree, shrub, texture and the canopy.
         path_length: length of the loop in metres.
@@ -184,11 +217,13 @@ class Forest:
 
     def __init__(self, seed: int = 0, path_length: float = 200.0, tree_spacing: float = 4.0,
                  max_range: float = 40.0) -> None:
-        if path_length < 30:
-            raise ConfigError(f'path_length must be at least 30 m, got {path_length}')
+        if not 30 <= path_length <= MAX_PATH_LENGTH:
+            raise ConfigError(f'path_length must be within 30-{MAX_PATH_LENGTH:g} m, got '
+                              f'{path_length}')
         if not 1.5 <= tree_spacing <= 20:
             raise ConfigError(f'tree_spacing must be within 1.5-20 m, got {tree_spacing}')
         self.seed = int(seed)
+        self.origin = world_origin(self.seed)
         self.path_length = float(path_length)
         self.max_range = float(max_range)
         rng = np.random.default_rng([self.seed, 1])
@@ -644,7 +679,7 @@ def plan_traversal(forest: Forest, index: int, distance: float, speed: float = 2
 
 
 def camera_pose(forest: Forest, trav: Traversal, t: float) -> tuple[float, float, float]:
-    """(x, y, yaw) of the camera `t` seconds into a traversal, with lateral and heading wobble."""
+    """Local (x, y, yaw) of the camera `t` s into a traversal, with lateral and heading wobble."""
     rng = np.random.default_rng([forest.seed, trav.index, 11])
     p1, p2, p3, p4 = rng.uniform(0, 2 * math.pi, 4)
     s = trav.start + trav.direction * trav.speed * t
@@ -663,10 +698,14 @@ def camera_pose(forest: Forest, trav: Traversal, t: float) -> tuple[float, float
 
 
 def pose_at(forest: Forest, trav: Traversal, stamp: float, camera: Camera | None = None) -> Pose:
-    """Ground-truth camera pose (world frame, x forward / z up body axes) at an absolute stamp."""
+    """Ground-truth camera pose (world frame, x forward / z up body axes) at an absolute stamp.
+
+    The world position is the local one shifted by the forest's `origin`.
+    """
     cam = camera or Camera()
     x, y, yaw = camera_pose(forest, trav, stamp - trav.t0)
-    return Pose(np.array([x, y, cam.mount_height]), yaw_to_quaternion(yaw))
+    ox, oy = forest.origin
+    return Pose(np.array([x + ox, y + oy, cam.mount_height]), yaw_to_quaternion(yaw))
 
 
 def generate_traversal(forest: Forest, index: int = 0, frames: int = 100,
@@ -732,6 +771,7 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
                 bag.write_pose(next_odom, pose_at(forest, trav, next_odom, cam))
                 next_odom += odom_dt
             bag.write_rgb(frame.stamp, frame.rgb, FRAME_ID)
+            assert frame.depth is not None  # the renderer always yields depth
             bag.write_depth(frame.stamp + depth_offset, frame.depth, FRAME_ID)
             count += 1
         end = trav.t0 + (frames - 1) / fps + 0.2
