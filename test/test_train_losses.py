@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from dad_ros.errors import ConfigError
+from dad_ros.train.config import TrainConfig
 from dad_ros.train.losses import (
     alignment_loss,
     dad_loss,
@@ -30,11 +31,12 @@ def test_triplet_euclidean_hand_values() -> None:
     a = torch.tensor([unit(0)])
     p = torch.tensor([unit(60)])  # chord = 1
     n = torch.tensor([unit(90)])  # chord = sqrt(2)
-    loss = triplet_loss(a, p, n, margin=0.5)
+    loss = triplet_loss(a, p, n, margin=0.5, distance='euclidean')
     assert loss.item() == pytest.approx(1.0 - math.sqrt(2) + 0.5, abs=1e-6)
     # Far enough negative: hinge is zero.
     n_far = torch.tensor([unit(180)])
-    assert triplet_loss(a, p, n_far, margin=0.5).item() == pytest.approx(0.0, abs=1e-7)
+    far = triplet_loss(a, p, n_far, margin=0.5, distance='euclidean')
+    assert far.item() == pytest.approx(0.0, abs=1e-7)
 
 
 def test_triplet_cosine_and_multiple_negatives() -> None:
@@ -51,7 +53,8 @@ def test_triplet_normalises_inputs() -> None:
     p = torch.tensor([[0.0, 7.0]])
     n = torch.tensor([[0.0, -2.0]])
     # On unit vectors both distances are sqrt(2), so only the margin remains.
-    assert triplet_loss(a, p, n, margin=0.1).item() == pytest.approx(0.1, abs=1e-6)
+    only_margin = triplet_loss(a, p, n, margin=0.1, distance='euclidean')
+    assert only_margin.item() == pytest.approx(0.1, abs=1e-6)
 
 
 def test_unknown_distance_is_rejected() -> None:
@@ -76,7 +79,8 @@ def test_dad_loss_combines_terms_with_lambda() -> None:
     n = torch.tensor([unit(90)])
     student = torch.cat([a, p, n])
     teacher = torch.tensor([unit(90), unit(60), unit(90)])  # cos = 0, 1, 1
-    parts = dad_loss(a, p, n, student, teacher, margin=0.5, lambda_align=0.05)
+    parts = dad_loss(a, p, n, student, teacher, margin=0.5, lambda_align=0.05,
+                     distance='euclidean')
     trip = 1.0 - math.sqrt(2) + 0.5
     align = (1.0 + 0 + 0) / 3
     assert parts.triplet.item() == pytest.approx(trip, abs=1e-6)
@@ -128,7 +132,7 @@ def test_ms_loss_is_stable_for_large_beta() -> None:
     sim = torch.tensor([[1.0, 0.99], [0.99, 1.0]])
     neg = torch.tensor([[False, True], [True, False]])
     none = torch.zeros(2, 2, dtype=torch.bool)
-    loss = multi_similarity_loss(sim, none, neg, beta=5000.0)
+    loss = multi_similarity_loss(sim, none, neg, alpha=1.0, beta=5000.0, base=0.0)
     assert torch.isfinite(loss)
     assert loss.item() == pytest.approx(0.99, abs=1e-3)
 
@@ -138,7 +142,9 @@ def test_wildcross_ms_loss_backpropagates() -> None:
     z = torch.randn(8, 16, requires_grad=True)
     labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
     positions = torch.tensor([[100.0 * (i // 2), 0, 0] for i in range(8)])
-    loss, active = wildcross_ms_loss(z, labels, positions)
+    cfg = TrainConfig()  # WildCross's recipe: 50 m negatives, epsilon 0.1, MS 1 / 50 / 0
+    loss, active = wildcross_ms_loss(z, labels, positions, cfg.negative_radius,
+                                     cfg.miner_epsilon, cfg.ms_alpha, cfg.ms_beta, cfg.ms_base)
     loss.backward()
     assert loss.item() > 0
     assert 0 < active <= 1

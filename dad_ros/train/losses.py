@@ -1,7 +1,8 @@
 """Training losses: the DAD objective (triplet + alignment) and SALAD's multi-similarity loss.
 
 All inputs are descriptors the model already L2-normalised; the functions normalise again so
-that hand-made test vectors behave the same way.
+that hand-made test vectors behave the same way. Their hyper-parameters (margin, lambda, the
+multi-similarity constants) have no defaults here: `TrainConfig` is their one definition.
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ def descriptor_distance(a: Tensor, b: Tensor, distance: str = 'euclidean') -> Te
     raise ConfigError(msg)
 
 
-def triplet_loss(anchor: Tensor, positive: Tensor, negative: Tensor, margin: float = 0.2,
-                 distance: str = 'euclidean') -> Tensor:
+def triplet_loss(anchor: Tensor, positive: Tensor, negative: Tensor, margin: float,
+                 distance: str) -> Tensor:
     """Mean hinge max(0, d(a, p) - d(a, n) + margin).
 
     Args:
@@ -89,8 +90,8 @@ class DadLossParts:
 
 
 def dad_loss(anchor: Tensor, positive: Tensor, negative: Tensor, student: Tensor,
-             teacher: Tensor, margin: float = 0.2, lambda_align: float = 0.05,
-             distance: str = 'euclidean') -> DadLossParts:
+             teacher: Tensor, margin: float, lambda_align: float, distance: str
+             ) -> DadLossParts:
     """L = triplet(z_s; margin) + lambda * (1 - cos(z_s, z_t)).
 
     Args:
@@ -112,8 +113,8 @@ def dad_loss(anchor: Tensor, positive: Tensor, negative: Tensor, student: Tensor
     return DadLossParts(trip + lambda_align * align, trip, align)
 
 
-def wildcross_pair_masks(labels: Tensor, positions: Tensor,
-                         negative_distance: float = 50.0) -> tuple[Tensor, Tensor]:
+def wildcross_pair_masks(labels: Tensor, positions: Tensor, negative_distance: float
+                         ) -> tuple[Tensor, Tensor]:
     """WildCross's pair definition: positives share a place label, negatives lie > 50 m apart.
 
     Pairs with different labels closer than the negative distance are neither; the diagonal is
@@ -134,8 +135,8 @@ def wildcross_pair_masks(labels: Tensor, positions: Tensor,
     return same & ~eye, far & ~same & ~eye
 
 
-def multi_similarity_mine(sim: Tensor, pos_mask: Tensor, neg_mask: Tensor,
-                          epsilon: float = 0.1) -> tuple[Tensor, Tensor]:
+def multi_similarity_mine(sim: Tensor, pos_mask: Tensor, neg_mask: Tensor, epsilon: float
+                          ) -> tuple[Tensor, Tensor]:
     """Mine multi-similarity pairs: keep the informative ones only.
 
     A negative q of anchor i is kept when S_iq + epsilon > min over positives S_ip; a positive
@@ -160,8 +161,8 @@ def multi_similarity_mine(sim: Tensor, pos_mask: Tensor, neg_mask: Tensor,
     return mined_pos, mined_neg
 
 
-def multi_similarity_loss(sim: Tensor, pos_mask: Tensor, neg_mask: Tensor, alpha: float = 1.0,
-                          beta: float = 50.0, base: float = 0.0) -> Tensor:
+def multi_similarity_loss(sim: Tensor, pos_mask: Tensor, neg_mask: Tensor, alpha: float,
+                          beta: float, base: float) -> Tensor:
     """Multi-similarity loss, mean over all anchors (anchors with no pair contribute 0).
 
     L_i = 1/alpha log(1 + sum_p exp(-alpha (S_ip - base)))
@@ -192,9 +193,8 @@ def _log1p_sum_exp(x: Tensor, mask: Tensor) -> Tensor:
 
 
 def wildcross_ms_loss(descriptors: Tensor, labels: Tensor, positions: Tensor,
-                      negative_distance: float = 50.0, epsilon: float = 0.1,
-                      alpha: float = 1.0, beta: float = 50.0, base: float = 0.0
-                      ) -> tuple[Tensor, float]:
+                      negative_distance: float, epsilon: float, alpha: float, beta: float,
+                      base: float) -> tuple[Tensor, float]:
     """MS loss with the MS miner and WildCross's 50 m negative rule (the `--mode salad` loss).
 
     Args:
