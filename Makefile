@@ -14,7 +14,7 @@ $(STAMP): setup.py setup.cfg
 	$(PY) -m pip install -q --upgrade 'pip>=24' 'setuptools<80' wheel
 	# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[ros,dev]' $(TORCH)
+	$(PY) -m pip install -q -e '.[ros,dev,posegraph]' $(TORCH)
 	touch $(STAMP)
 
 test: install

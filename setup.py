@@ -46,6 +46,10 @@ setup(
             'ros-jazzy-ament-package',
             'setuptools<80',
         ],
+        # The pose-graph evaluation (dad_ros posegraph); imported only there.
+        'posegraph': [
+            'gtsam>=4.2',
+        ],
     },
     zip_safe=True,
     maintainer='dad_ros developers',

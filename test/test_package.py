@@ -58,4 +58,4 @@ def test_install_pins_torch_before_the_package() -> None:
     makefile = (ROOT / 'Makefile').read_text(encoding='utf-8')
     assert 'TORCH := torch==2.13.0' in makefile
     install = makefile[makefile.index('$(STAMP):'):]
-    assert install.index('install -q $(TORCH)') < install.index("-e '.[ros,dev]'")
+    assert install.index('install -q $(TORCH)') < install.index("-e '.[ros,dev,posegraph]'")
