@@ -1,0 +1,126 @@
+"""`dad_ros posegraph`: score published loop closures and feed them to a GTSAM pose graph."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = 'score loop closures against ground truth and measure their effect on a pose graph'
+DESCRIPTION = (
+    'Judge verified edges (~/loop_closure_edges rows, LoopEdge JSON lines) and unverified '
+    'candidates (~/candidates rows, e.g. a candidate_log file) against the ground-truth poses '
+    'of the bags or sequence they came from: precision, recall of revisits, the '
+    'precision-recall curve and the maximum recall at 100% precision. Then optimise odometry '
+    'with simulated drift three ways with GTSAM (odometry only, plus the verified edges, plus '
+    'the candidates as identity transforms) and report the trajectory error. Writes table.md, '
+    'results.json, loops.jsonl, pr_curve.png and trajectories.png to --out.'
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the command's flags."""
+    from dad_ros.eval.loops import EDGE_RANKINGS, ScoringConfig
+    from dad_ros.eval.posegraph import DEFAULT_KERNEL_K, KERNELS, DriftModel, GraphSettings
+
+    s, g, d = ScoringConfig(), GraphSettings(), DriftModel()
+    data = parser.add_argument_group('inputs')
+    data.add_argument('--poses', nargs='+', required=True, type=Path, metavar='PATH',
+                      help='ground truth: bag(s) (merged by time) or one WildCross sequence '
+                      'folder; poses are taken at the RGB stamps')
+    data.add_argument('--pose-topic', default=None, metavar='TOPIC',
+                      help='pose/odometry topic in bags (default: auto-detect)')
+    data.add_argument('--rgb-topic', default=None, metavar='TOPIC',
+                      help='RGB topic whose stamps are the frames (default: auto-detect)')
+    data.add_argument('--map', type=Path, default=None, metavar='DIR',
+                      help='the node\'s descriptor map: its keyframes (ids, stamps, sessions) '
+                      'become the graph nodes and the queries of the recall; without it every '
+                      '--every-th frame is a node')
+    data.add_argument('--every', type=int, default=1, metavar='N',
+                      help='without --map: every N-th frame is a node (loop ends always are)')
+    data.add_argument('--edges', type=Path, default=None, metavar='EDGES.jsonl',
+                      help='verified edges: LoopEdge.to_dict() lines, or candidate_log records '
+                      'of topic loop_closure_edges')
+    data.add_argument('--candidates', type=Path, default=None, metavar='CANDS.jsonl',
+                      help='unverified candidates: ~/candidates rows, or candidate_log records '
+                      'of topic candidates')
+    score = parser.add_argument_group('scoring')
+    score.add_argument('--radius', type=float, default=s.radius_m, metavar='M',
+                       help='same place: a candidate is correct and a node is a revisit within '
+                       'this distance')
+    score.add_argument('--exclude-recent', type=float, default=s.exclude_recent_s, metavar='S',
+                       help="the node's recency window: a revisit needs a match at least this "
+                       'much older (same session)')
+    score.add_argument('--max-edge-error-m', type=float, default=s.max_translation_m,
+                       metavar='M', help='a verified edge is correct within this translation '
+                       'error of the ground-truth relative pose')
+    score.add_argument('--max-edge-error-deg', type=float, default=s.max_rotation_deg,
+                       metavar='DEG', help='...and within this rotation error')
+    score.add_argument('--rank-edges-by', choices=EDGE_RANKINGS, default='inliers',
+                       help="what the edges' precision-recall curve sweeps over")
+    score.add_argument('--stamp-tolerance', type=float, default=s.tolerance_s, metavar='S',
+                       help='a loop stamp matches a ground-truth frame this close')
+    graph = parser.add_argument_group('pose graph')
+    graph.add_argument('--no-graph', action='store_true',
+                       help='score the loops only (no GTSAM, no trajectory outputs)')
+    graph.add_argument('--drift', type=float, default=d.translation_frac, metavar='FRAC',
+                       help='odometry translation noise per axis, as a fraction of each step')
+    graph.add_argument('--heading-drift', type=float, default=d.heading_deg_per_sqrt_m,
+                       metavar='DEG', help='odometry heading random walk, deg per sqrt(m)')
+    graph.add_argument('--tilt-drift', type=float, default=d.tilt_deg_per_sqrt_m,
+                       metavar='DEG', help='odometry roll/pitch random walk, deg per sqrt(m)')
+    graph.add_argument('--seed', type=int, default=g.seed, help='odometry noise seed')
+    graph.add_argument('--kernel', choices=KERNELS, default=g.kernel,
+                       help='robust kernel of the loop factors')
+    graph.add_argument('--kernel-k', type=float, default=DEFAULT_KERNEL_K, metavar='K',
+                       help='kernel width, in whitened residual norm of the 6-D factor')
+    graph.add_argument('--nominal-sigma-m', type=float, default=g.nominal_sigma_m, metavar='M',
+                       help='translation sigma given to an unverified candidate (identity '
+                       'transform)')
+    graph.add_argument('--nominal-sigma-deg', type=float, default=g.nominal_sigma_deg,
+                       metavar='DEG', help='rotation sigma given to an unverified candidate')
+    graph.add_argument('--candidate-ranks', type=int, default=g.candidate_max_rank, metavar='K',
+                       help='candidates of rank <= K become loops (1: what ~/loop_closure '
+                       'publishes)')
+    parser.add_argument('--out', required=True, type=Path, metavar='DIR',
+                        help='output folder')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read the inputs, evaluate, write the report, print a summary."""
+    from dad_ros.errors import ConfigError
+    from dad_ros.eval.errors import LoopDataError
+    from dad_ros.eval.loop_report import graph_nodes, summary_lines, write_report
+    from dad_ros.eval.loops import ScoringConfig, read_candidates, read_edges
+    from dad_ros.eval.posegraph import DriftModel, GraphSettings, require_gtsam
+    from dad_ros.eval.trajectory import load_trajectory, map_keyframes
+
+    if args.edges is None and args.candidates is None:
+        raise ConfigError('give --edges, --candidates or both')
+    try:
+        scoring = ScoringConfig(args.radius, args.exclude_recent, args.max_edge_error_m,
+                                args.max_edge_error_deg, args.stamp_tolerance)
+        settings = GraphSettings(
+            DriftModel(args.drift, args.heading_drift, args.tilt_drift), args.seed, args.kernel,
+            args.kernel_k, args.nominal_sigma_m, args.nominal_sigma_deg, args.candidate_ranks)
+    except LoopDataError as err:
+        raise ConfigError(str(err)) from None
+    if not args.no_graph:
+        require_gtsam()  # before the slow reading
+    edges = read_edges(args.edges) if args.edges is not None else None
+    candidates = read_candidates(args.candidates) if args.candidates is not None else None
+    truth = load_trajectory(args.poses, args.pose_topic, args.rgb_topic)
+    if args.map is not None:
+        nodes = map_keyframes(truth, args.map, scoring.tolerance_s)
+    else:
+        nodes = graph_nodes(truth, args.every, edges, candidates, scoring.tolerance_s)
+    sources = {'poses': [str(p) for p in args.poses], 'map': str(args.map) if args.map else None,
+               'edges': str(args.edges) if args.edges else None,
+               'candidates': str(args.candidates) if args.candidates else None}
+    results = write_report(nodes, args.out, edges=edges, candidates=candidates,
+                           scoring=scoring, settings=settings, rank_edges_by=args.rank_edges_by,
+                           graph=not args.no_graph, sources=sources)
+    for line in summary_lines(results):
+        print(line)
+    print(f'wrote {args.out}/table.md, results.json, loops.jsonl, pr_curve.png'
+          + ('' if args.no_graph else ', trajectories.png'))
+    return 0

@@ -1,0 +1,491 @@
+"""Loop-closure scoring: precision, recall, precision-recall curves, max recall at 100 % precision.
+
+Two kinds of published loops are judged against a ground-truth `Trajectory`:
+
+- unverified **candidates** (`~/candidates` rows: a retrieval match and its cosine score) are
+  correct when the two places lie within `radius_m` metres (25 m in the demo, WildCross's
+  threshold);
+- verified **edges** (`LoopEdge`, `~/loop_closure_edges`) are correct only when their
+  `T_match_query` is within `max_translation_m` and `max_rotation_deg` of the true relative pose
+  `inv(P_match) @ P_query` (base frame), because a back end trusts the transform, not the pair.
+
+Recall's denominator is the set of **revisits**: query nodes that had a true match in the map
+at that time, i.e. some node within `radius_m` metres that was inserted before the query (a
+smaller keyframe id) and lies outside the node's recency window (same session and less than
+`exclude_recent_s` seconds older). This is `dad_ros.mapping.metrics.revisit_queries`, the
+definition the demo uses. Recall = revisits with at least one correct accepted loop / revisits,
+for candidates and edges alike, so the two are comparable.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dad_ros.eval.errors import LoopDataError
+from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
+from dad_ros.mapping.loop_closure import Candidate
+from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
+from dad_ros.util.se3 import transform_error
+from dad_ros.verify.edge import EDGE_FIELDS, LoopEdge
+
+#: JSON-lines record topics (`dad_ros.ros.candidate_log`) that carry candidates and edges.
+CANDIDATE_TOPIC = 'candidates'
+EDGE_TOPIC = 'loop_closure_edges'
+#: What verified edges can be ranked by in the precision-recall curve.
+EDGE_RANKINGS = ('inliers', 'score')
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """What counts as a correct loop and as a revisit.
+
+    Attributes:
+        radius_m: places within this distance are the same place (candidates, revisits).
+        exclude_recent_s: the node's recency window; revisits count only matches outside it.
+        max_translation_m: a verified edge's largest translation error against ground truth.
+        max_rotation_deg: a verified edge's largest rotation error against ground truth.
+        tolerance_s: how far a loop's stamp may lie from its ground-truth node.
+
+    """
+
+    radius_m: float = 25.0
+    exclude_recent_s: float = 30.0
+    max_translation_m: float = 0.5
+    max_rotation_deg: float = 5.0
+    tolerance_s: float = STAMP_TOLERANCE
+
+    def __post_init__(self) -> None:
+        for name in ('radius_m', 'max_translation_m', 'max_rotation_deg', 'tolerance_s'):
+            if not getattr(self, name) > 0:
+                raise LoopDataError(f'{name} must be positive, got {getattr(self, name)}')
+        if not self.exclude_recent_s >= 0:
+            raise LoopDataError(f'exclude_recent_s must be >= 0, got {self.exclude_recent_s}')
+
+
+@dataclass(frozen=True)
+class JudgedLoop:
+    """One published loop and its verdict.
+
+    Attributes:
+        query_row, match_row: the two ground-truth nodes (rows of the Trajectory).
+        query_id, match_id: their ids (map keyframe ids when the nodes come from a map).
+        value: what the loop is ranked by (retrieval score, or an edge's inlier count/score).
+        correct: the verdict under the criterion the loop was judged by.
+        distance_m: ground-truth distance between the two places.
+        translation_error_m, rotation_error_deg: an edge's error against the true relative
+            pose (NaN for candidates, which carry no transform).
+        rank: the candidate's rank among its query's candidates (1 for edges).
+
+    """
+
+    query_row: int
+    match_row: int
+    query_id: int
+    match_id: int
+    value: float
+    correct: bool
+    distance_m: float
+    translation_error_m: float = math.nan
+    rotation_error_deg: float = math.nan
+    rank: int = 1
+
+
+# ------------------------------------------------------------------------------ reading files
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The objects of a JSON-lines file (blank lines skipped).
+
+    Raises:
+        LoopDataError: the file is missing or unreadable, or a line is not a JSON object.
+
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding='utf-8')
+    except (OSError, UnicodeDecodeError) as err:
+        raise LoopDataError(f'cannot read {path}: {getattr(err, "strerror", None) or err}') \
+            from None
+    out = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            item = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise LoopDataError(f'{path}:{number}: not JSON ({err.msg})') from None
+        if not isinstance(item, dict):
+            raise LoopDataError(f'{path}:{number}: expected a JSON object per line')
+        out.append(item)
+    return out
+
+
+def _rows(records: Iterable[Mapping[str, Any]], topic: str) -> Iterable[tuple[int, Any]]:
+    """(record number, row) of bare rows and of `{"topic": topic, "rows": [...]}` records."""
+    for number, rec in enumerate(records, start=1):
+        if 'topic' in rec:
+            if rec['topic'] != topic:
+                continue  # a candidate_log file also holds the other topics
+            rows = rec.get('rows')
+            if not isinstance(rows, list):
+                raise LoopDataError(f'record {number}: topic {topic!r} without a rows list')
+            for row in rows:
+                yield number, row
+        else:
+            yield number, rec
+
+
+def parse_candidates(records: Iterable[Mapping[str, Any]], where: str = 'candidates'
+                     ) -> list[Candidate]:
+    """Candidates from `~/candidates` rows (bare, or inside candidate_log records).
+
+    Raises:
+        LoopDataError: a row lacks a field or holds a non-number (names the record).
+
+    """
+    out = []
+    for number, row in _rows(records, CANDIDATE_TOPIC):
+        try:
+            out.append(Candidate(
+                query_id=int(row['query_id']), query_stamp=float(row['query_stamp']),
+                match_id=int(row['match_id']), match_stamp=float(row['match_stamp']),
+                match_session=int(row.get('match_session', 0)), score=float(row['score']),
+                rank=int(row.get('rank', 1))))
+        except KeyError as err:
+            raise LoopDataError(f'{where}: record {number}: candidate without {err}') from None
+        except (TypeError, ValueError):
+            raise LoopDataError(f'{where}: record {number}: candidate with a non-number '
+                                f'field: {row}') from None
+    return out
+
+
+def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> list[LoopEdge]:
+    """Edges from `LoopEdge.to_dict()` objects or 51-number rows (bare or in records).
+
+    Raises:
+        LoopDataError: a row lacks a field, has the wrong length or an invalid transform.
+
+    """
+    out = []
+    for number, row in _rows(records, EDGE_TOPIC):
+        try:
+            if isinstance(row, Mapping):
+                out.append(LoopEdge.from_dict(row))
+            else:
+                out.append(LoopEdge.from_row(row))
+        except KeyError as err:
+            raise LoopDataError(f'{where}: record {number}: edge without field {err} '
+                                f'(fields: {", ".join(EDGE_FIELDS[:4])}, ...)') from None
+        except (TypeError, ValueError) as err:
+            raise LoopDataError(f'{where}: record {number}: {err}') from None
+    return out
+
+
+def read_candidates(path: str | Path) -> list[Candidate]:
+    """Candidates of a JSON-lines file (see `parse_candidates`)."""
+    return parse_candidates(read_jsonl(path), str(path))
+
+
+def read_edges(path: str | Path) -> list[LoopEdge]:
+    """Verified edges of a JSON-lines file (see `parse_edges`)."""
+    return parse_edges(read_jsonl(path), str(path))
+
+
+# ------------------------------------------------------------------------------------- judging
+
+
+def revisits(truth: Trajectory, config: ScoringConfig) -> set[int]:
+    """Ids of the nodes that had a true match in the map at their time (see module docstring)."""
+    return revisit_queries(truth.ids.tolist(), truth.stamps.tolist(), truth.positions,
+                           config.radius_m, config.exclude_recent_s,
+                           sessions=truth.sessions.tolist())
+
+
+def _ends(truth: Trajectory, query_stamps: Sequence[float], match_stamps: Sequence[float],
+          tolerance: float, what: str) -> tuple[list[int], list[int]]:
+    try:
+        return truth.rows(query_stamps, tolerance), truth.rows(match_stamps, tolerance)
+    except LoopDataError as err:
+        raise LoopDataError(f'{what}: {err}') from None
+
+
+def judge_candidates(candidates: Sequence[Candidate], truth: Trajectory,
+                     config: ScoringConfig) -> list[JudgedLoop]:
+    """Each candidate with its verdict: correct when its places lie within `radius_m`."""
+    q_rows, m_rows = _ends(truth, [c.query_stamp for c in candidates],
+                           [c.match_stamp for c in candidates], config.tolerance_s, 'candidate')
+    out = []
+    for cand, q, m in zip(candidates, q_rows, m_rows, strict=True):
+        gap = float(np.linalg.norm(truth.positions[q] - truth.positions[m]))
+        out.append(JudgedLoop(q, m, int(truth.ids[q]), int(truth.ids[m]), cand.score,
+                              gap <= config.radius_m, gap, rank=cand.rank))
+    return out
+
+
+def judge_edges(edges: Sequence[LoopEdge], truth: Trajectory, config: ScoringConfig,
+                criterion: str = 'pose', rank_by: str = 'inliers') -> list[JudgedLoop]:
+    """Each verified edge with its verdict.
+
+    Args:
+        edges: the published edges.
+        truth: ground-truth nodes.
+        config: thresholds.
+        criterion: 'pose' (transform within max_translation_m / max_rotation_deg of ground
+            truth: what a back end needs) or 'place' (within radius_m, as for candidates).
+        rank_by: 'inliers' or 'score' (the retrieval score the edge carries).
+
+    """
+    if criterion not in ('pose', 'place'):
+        raise LoopDataError(f"criterion must be 'pose' or 'place', not {criterion!r}")
+    if rank_by not in EDGE_RANKINGS:
+        raise LoopDataError(f'rank_by must be one of {EDGE_RANKINGS}, not {rank_by!r}')
+    q_rows, m_rows = _ends(truth, [e.query_stamp for e in edges],
+                           [e.match_stamp for e in edges], config.tolerance_s, 'edge')
+    out = []
+    for edge, q, m in zip(edges, q_rows, m_rows, strict=True):
+        t_err, r_err = transform_error(edge.T_match_query, truth.relative(m, q))
+        gap = float(np.linalg.norm(truth.positions[q] - truth.positions[m]))
+        if criterion == 'pose':
+            ok = t_err <= config.max_translation_m and r_err <= config.max_rotation_deg
+        else:
+            ok = gap <= config.radius_m
+        value = float(edge.inliers) if rank_by == 'inliers' else float(edge.score)
+        out.append(JudgedLoop(q, m, int(truth.ids[q]), int(truth.ids[m]), value, ok, gap,
+                              t_err, r_err))
+    return out
+
+
+# ------------------------------------------------------------------------------------- metrics
+
+
+def operating_point(judged: Sequence[JudgedLoop], revisit_ids: Iterable[int]) -> PrecisionRecall:
+    """Precision of every judged loop and recall of the revisits at the published threshold."""
+    revisit_set = {int(r) for r in revisit_ids}
+    tp = sum(j.correct for j in judged)
+    fp = len(judged) - tp
+    hit = len({j.query_id for j in judged if j.correct} & revisit_set)
+    return PrecisionRecall(
+        precision=tp / len(judged) if judged else math.nan,
+        recall=hit / len(revisit_set) if revisit_set else math.nan,
+        true_positives=tp, false_positives=fp, revisits=len(revisit_set), detected=hit)
+
+
+@dataclass(frozen=True)
+class PRCurve:
+    """Precision and recall as the acceptance threshold sweeps down, one point per threshold.
+
+    Attributes:
+        thresholds: distinct ranking values, descending; point i accepts every loop whose
+            value is >= thresholds[i] (ties are accepted together).
+        precision: correct accepted / accepted.
+        recall: revisits with a correct accepted loop / revisits (NaN without revisits).
+
+    """
+
+    thresholds: np.ndarray
+    precision: np.ndarray
+    recall: np.ndarray
+
+    @property
+    def max_recall_at_full_precision(self) -> float:
+        """Highest recall of a threshold whose accepted loops are all correct (0 if none is)."""
+        if len(self.thresholds) == 0 or np.all(np.isnan(self.recall)):
+            return math.nan
+        perfect = self.precision >= 1.0
+        return float(np.max(self.recall[perfect])) if np.any(perfect) else 0.0
+
+    @property
+    def average_precision(self) -> float:
+        """Precision averaged over the recall gained at each threshold (step integral)."""
+        if len(self.thresholds) == 0 or np.all(np.isnan(self.recall)):
+            return math.nan
+        gained = np.diff(np.concatenate([[0.0], self.recall]))
+        return float(np.sum(gained * self.precision))
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """JSON-ready lists."""
+        return {'thresholds': self.thresholds.tolist(), 'precision': self.precision.tolist(),
+                'recall': self.recall.tolist()}
+
+
+def pr_curve(judged: Sequence[JudgedLoop], revisit_ids: Iterable[int]) -> PRCurve:
+    """The precision-recall curve of judged loops over their ranking value."""
+    revisit_set = {int(r) for r in revisit_ids}
+    values = np.array([j.value for j in judged], dtype=np.float64)
+    order = np.argsort(-values, kind='stable')
+    thresholds, precision, recall = [], [], []
+    hits: set[int] = set()
+    tp = 0
+    for k, i in enumerate(order):
+        loop = judged[int(i)]
+        tp += int(loop.correct)
+        if loop.correct and loop.query_id in revisit_set:
+            hits.add(loop.query_id)
+        last_of_tie = k + 1 == len(order) or values[order[k + 1]] != values[i]
+        if last_of_tie:
+            thresholds.append(float(values[i]))
+            precision.append(tp / (k + 1))
+            recall.append(len(hits) / len(revisit_set) if revisit_set else math.nan)
+    return PRCurve(np.array(thresholds), np.array(precision), np.array(recall))
+
+
+def best_f1_threshold(scores: Sequence[float], correct: Sequence[bool], revisits: int) -> float:
+    """Score threshold with the best F1 of accepted best matches (ties: the higher threshold).
+
+    The demo calibrates the node's `min_score` this way on a training traversal.
+
+    Args:
+        scores: each query frame's best-match score.
+        correct: whether that best match lies within the true-positive distance.
+        revisits: query frames that have a true match at all (the recall denominator).
+
+    Raises:
+        LoopDataError: no scores.
+
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    c = np.asarray(correct, dtype=bool)
+    if len(s) == 0:
+        raise LoopDataError('no scores to calibrate on')
+    if s.shape != c.shape:
+        raise LoopDataError(f'{s.size} scores but {c.size} correctness flags')
+    order = np.argsort(-s, kind='stable')
+    tp = np.cumsum(c[order])
+    precision = tp / np.arange(1, len(s) + 1)
+    recall = np.minimum(tp / max(int(revisits), 1), 1.0)
+    f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
+    best = int(np.argmax(f1))  # first maximum = highest threshold among ties
+    return float(s[order[best]])
+
+
+# ------------------------------------------------------------------------------------- summary
+
+
+@dataclass(frozen=True)
+class LoopSet:
+    """One row of the loop-closure table: a set of loops judged one way."""
+
+    name: str
+    criterion: str
+    judged: tuple[JudgedLoop, ...]
+    point: PrecisionRecall
+    curve: PRCurve
+    ranked_by: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (the curve included)."""
+        p = self.point
+        return {'name': self.name, 'criterion': self.criterion, 'ranked_by': self.ranked_by,
+                'published': len(self.judged), 'correct': p.true_positives,
+                'wrong': p.false_positives, 'precision': _json_float(p.precision),
+                'recall': _json_float(p.recall), 'revisits': p.revisits,
+                'revisits_detected': p.detected,
+                'max_recall_at_100p': _json_float(self.curve.max_recall_at_full_precision),
+                'average_precision': _json_float(self.curve.average_precision),
+                'curve': self.curve.as_dict()}
+
+
+def _json_float(value: float) -> float | None:
+    return None if value is None or math.isnan(value) else float(value)
+
+
+def loop_set(name: str, criterion: str, judged: Sequence[JudgedLoop],
+             revisit_ids: set[int], ranked_by: str) -> LoopSet:
+    """Judge a set of loops once: its operating point and its curve."""
+    return LoopSet(name, criterion, tuple(judged), operating_point(judged, revisit_ids),
+                   pr_curve(judged, revisit_ids), ranked_by)
+
+
+def score_loops(truth: Trajectory, config: ScoringConfig,
+                candidates: Sequence[Candidate] | None = None,
+                edges: Sequence[LoopEdge] | None = None,
+                rank_edges_by: str = 'inliers') -> list[LoopSet]:
+    """Every table row: candidates (rank 1, all ranks) and edges (pose and place criteria).
+
+    Candidates are unverified retrieval results judged by place (within radius_m); the rank-1
+    row is what `~/loop_closure` publishes without verification. Edges are judged by pose (the
+    verdict that matters to a back end) and by place (to compare with candidates on equal
+    terms).
+    """
+    revisit_ids = revisits(truth, config)
+    place = f'place within {config.radius_m:g} m'
+    pose = f'pose within {config.max_translation_m:g} m, {config.max_rotation_deg:g} deg'
+    out = []
+    if candidates is not None:
+        judged = judge_candidates(candidates, truth, config)
+        out.append(loop_set('candidates, rank 1 (unverified)', place,
+                            [j for j in judged if j.rank == 1], revisit_ids, 'score'))
+        if any(j.rank != 1 for j in judged):
+            out.append(loop_set('candidates, all ranks (unverified)', place, judged,
+                                revisit_ids, 'score'))
+    if edges is not None:
+        out.append(loop_set('verified edges', pose,
+                            judge_edges(edges, truth, config, 'pose', rank_edges_by),
+                            revisit_ids, rank_edges_by))
+        out.append(loop_set('verified edges', place,
+                            judge_edges(edges, truth, config, 'place', rank_edges_by),
+                            revisit_ids, rank_edges_by))
+    return out
+
+
+def _pct(value: float) -> str:
+    return 'n/a' if math.isnan(value) else f'{100 * value:.1f}%'
+
+
+def loops_table(sets: Sequence[LoopSet]) -> str:
+    """The loop-closure table as GitHub Markdown."""
+    header = ['loops', 'correct when', 'published', 'correct', 'precision',
+              'recall (revisits)', 'max recall @100% P', 'AP']
+    lines = ['| ' + ' | '.join(header) + ' |', '|' + ' --- |' * len(header)]
+    for s in sets:
+        p = s.point
+        cells = [s.name, s.criterion, str(len(s.judged)), str(p.true_positives),
+                 _pct(p.precision), f'{_pct(p.recall)} ({p.detected}/{p.revisits})',
+                 _pct(s.curve.max_recall_at_full_precision), _pct(s.curve.average_precision)]
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
+def plot_pr_curves(sets: Sequence[LoopSet], out: str | Path, title: str = '') -> Path:
+    """Precision against recall for each loop set, as a PNG (written atomically).
+
+    Each curve is drawn as steps over its thresholds; the marker is the published operating
+    point (everything the node published accepted).
+    """
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from dad_ros.util import atomic_path
+
+    out = Path(out)
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    for k, s in enumerate(sets):
+        colour = f'C{k}'
+        if len(s.curve.thresholds) and not np.all(np.isnan(s.curve.recall)):
+            r = np.concatenate([[0.0], s.curve.recall])
+            p = np.concatenate([[s.curve.precision[0]], s.curve.precision])
+            label = (f'{s.name}, {s.criterion} (by {s.ranked_by}; max R@100P '
+                     f'{_pct(s.curve.max_recall_at_full_precision)})')
+            style = ':' if s.name.startswith('verified') and s.criterion.startswith('place') \
+                else '-'
+            ax.step(r, p, style, where='pre', color=colour, lw=1.5, label=label)
+            ax.plot([s.point.recall], [s.point.precision], 'o', color=colour, ms=5)
+    ax.set(xlabel='recall (revisits with a correct loop)',
+           ylabel='precision (correct / accepted)', xlim=(0, 1.02), ylim=(0, 1.05),
+           title=title or 'loop closures: precision-recall')
+    ax.grid(alpha=0.3)
+    ax.legend(loc='lower left', fontsize=7)
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return out
