@@ -146,12 +146,17 @@ def parse_candidates(records: Iterable[Mapping[str, Any]], where: str = 'candida
                      ) -> list[Candidate]:
     """Candidates from `~/candidates` rows (bare, or inside candidate_log records).
 
+    Bare edge objects (they have covariance fields) in the same file are not candidates and
+    are skipped.
+
     Raises:
         LoopDataError: a row lacks a field or holds a non-number (names the record).
 
     """
     out = []
     for number, row in _rows(records, CANDIDATE_TOPIC):
+        if isinstance(row, Mapping) and 'cov_00' in row:
+            continue
         try:
             out.append(Candidate(
                 query_id=int(row['query_id']), query_stamp=float(row['query_stamp']),
