@@ -165,21 +165,10 @@ def params_yaml(values: Mapping[str, Any], node: str = 'vpr_node') -> str:
 
 def nearest_rows(stamps: Sequence[float], reference: Sequence[float],
                  tolerance: float = 0.05) -> list[int]:
-    """Row of `reference` (sorted stamps) nearest each stamp; an error beyond `tolerance` s."""
-    import numpy as np
+    """Row of `reference` (sorted stamps) nearest each stamp (`dad_ros.eval.trajectory`)."""
+    from dad_ros.eval.trajectory import nearest_rows as rows
 
-    ref = np.asarray(reference, dtype=np.float64)
-    if len(ref) == 0:
-        raise ValueError('no ground-truth stamps')
-    out = []
-    for t in stamps:
-        i = int(np.searchsorted(ref, t))
-        best = min((j for j in (i - 1, i) if 0 <= j < len(ref)), key=lambda j: abs(ref[j] - t))
-        if abs(ref[best] - t) > tolerance:
-            msg = f'stamp {t:.3f} has no ground-truth frame within {tolerance} s'
-            raise ValueError(msg)
-        out.append(best)
-    return out
+    return rows(stamps, reference, tolerance)
 
 
 @dataclass
@@ -253,27 +242,10 @@ def score_loop_closures(records: Iterable[Mapping[str, Any]], key_ids: Sequence[
 
 def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
                         revisits: int) -> float:
-    """Score threshold with the best F1 of accepted best matches (ties: the higher threshold).
+    """Score threshold with the best F1 of accepted best matches (`dad_ros.eval.loops`)."""
+    from dad_ros.eval.loops import best_f1_threshold
 
-    Args:
-        scores: each query frame's best-match score.
-        correct: whether that best match lies within the true-positive distance.
-        revisits: query frames that have a true match at all (the recall denominator).
-
-    """
-    import numpy as np
-
-    s = np.asarray(scores, dtype=np.float64)
-    c = np.asarray(correct, dtype=bool)
-    if len(s) == 0:
-        raise ValueError('no scores to calibrate on')
-    order = np.argsort(-s, kind='stable')
-    tp = np.cumsum(c[order])
-    precision = tp / np.arange(1, len(s) + 1)
-    recall = np.minimum(tp / max(int(revisits), 1), 1.0)
-    f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
-    best = int(np.argmax(f1))  # first maximum = highest threshold among ties
-    return float(s[order[best]])
+    return best_f1_threshold(scores, correct, revisits)
 
 
 def _pct(value: float) -> str:
