@@ -92,6 +92,24 @@ def test_our_covariance_blocks_reach_gtsam_in_its_order(axis) -> None:
     assert wrong != pytest.approx(expected, rel=0.1)
 
 
+def test_the_reversed_measurement_is_the_same_constraint_seen_from_the_query() -> None:
+    """RTAB-Map / LIO-SAM store loops new -> old: inverse transform, adjoint-moved covariance."""
+    rng = np.random.default_rng(4)
+    p_match, p_query = random_pose(rng), random_pose(rng)
+    t = invert(p_match) @ p_query
+    cov = np.diag([0.01, 0.04, 0.09, 1e-4, 4e-4, 9e-4])
+    t_qm, cov_qm = pg.reverse_measurement(t, cov)
+    np.testing.assert_allclose(t_qm, invert(p_query) @ p_match, atol=1e-12)
+    forward = pg.loop_factor(pg.LoopFactor(0, 1, t, cov), 'none')
+    backward = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov_qm), 'none')
+    naive = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov), 'none')  # covariance not moved
+    for _ in range(5):
+        v = values(x0=p_match @ pg.se3_exp(rng.normal(size=6) * 0.05),
+                   x1=p_query @ pg.se3_exp(rng.normal(size=6) * 0.05))
+        assert backward.error(v) == pytest.approx(forward.error(v), rel=1e-9)
+        assert naive.error(v) != pytest.approx(forward.error(v), rel=0.05)
+
+
 def test_kernels_and_their_weights() -> None:
     r = np.array([0.0, 3.0, 30.0])
     np.testing.assert_allclose(pg.kernel_weight('cauchy', 3.0, r), [1.0, 0.5, 1 / 101])

@@ -36,7 +36,7 @@ import numpy as np
 from dad_ros.eval.errors import LoopDataError, MissingDependencyError
 from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
 from dad_ros.mapping.loop_closure import Candidate
-from dad_ros.util.se3 import invert, rotation_angle_deg, skew
+from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, skew
 from dad_ros.verify.edge import LoopEdge
 
 #: Robust kernels for loop factors ('none': plain Gaussian).
@@ -100,6 +100,22 @@ def to_gtsam_order(cov: np.ndarray) -> np.ndarray:
     """A translation-first 6x6 covariance reordered to GTSAM's rotation-first tangent."""
     c = np.asarray(cov, dtype=np.float64)
     return c[np.ix_(_GTSAM_ORDER, _GTSAM_ORDER)]
+
+
+def reverse_measurement(t_match_query: np.ndarray,
+                        covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same loop seen from the query: `(T_query_match, its covariance)`, translation first.
+
+    Back ends that store a loop from the new node to the old one (RTAB-Map's `Link(new, old)`,
+    LIO-SAM's `BetweenFactor(current, previous)`) need `T_query_match = inv(T_match_query)`.
+    With `T_true = T Exp(d)`, `inv(T_true) = inv(T) Exp(-Ad(T) d)`, so the right-perturbation
+    covariance of the inverse is `Ad(T) cov Ad(T)^T` (expressed in the match's frame). A factor
+    `BetweenFactorPose3(X(query), X(match), T_query_match, swap(cov'))` then has exactly the
+    error of ours.
+    """
+    t = np.asarray(t_match_query, dtype=np.float64)
+    ad = adjoint(t)
+    return invert(t), ad @ np.asarray(covariance, dtype=np.float64) @ ad.T
 
 
 # ------------------------------------------------------------------------------------ odometry
