@@ -139,6 +139,10 @@ def test_pr_curve_png_is_written(line, tmp_path) -> None:
     out = lp.plot_pr_curves(sets, tmp_path / 'pr.png')
     assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
+    empty = lp.score_loops(line, CONFIG, candidates=None, edges=[])
+    assert [s.point.true_positives for s in empty] == [0, 0]
+    assert 'n/a' in lp.loops_table(empty)
+    assert lp.plot_pr_curves(empty, tmp_path / 'empty.png').stat().st_size > 0
 
 
 def test_best_f1_threshold() -> None:

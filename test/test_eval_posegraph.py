@@ -224,6 +224,11 @@ def test_bad_graph_inputs(square) -> None:
         pg.DriftModel(translation_frac=-0.1)
     with pytest.raises(LoopDataError, match='nominal sigmas must be positive'):
         pg.GraphSettings(nominal_sigma_m=0.0)
+    flat = LoopEdge(square.stamps[60], square.stamps[0], 60, 0, square.relative(0, 60),
+                    np.zeros((6, 6)), 20, 40, 0.7, 0.02)
+    with pytest.raises(LoopDataError, match=r'edge 60\.000 -> 0\.000: the covariance is not '
+                       'symmetric positive definite'):
+        pg.edge_factors([flat], square)
 
 
 # --------------------------------------------------------------------------------------- CLI

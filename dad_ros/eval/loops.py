@@ -488,7 +488,8 @@ def plot_pr_curves(sets: Sequence[LoopSet], out: str | Path, title: str = '') ->
            ylabel='precision (correct / accepted)', xlim=(0, 1.02), ylim=(0, 1.05),
            title=title or 'loop closures: precision-recall')
     ax.grid(alpha=0.3)
-    ax.legend(loc='lower left', fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc='lower left', fontsize=7)
     fig.tight_layout()
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=110)

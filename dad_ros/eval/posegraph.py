@@ -237,11 +237,24 @@ def edge_factors(edges: Sequence[LoopEdge], truth: Trajectory,
     m_rows = truth.rows([e.match_stamp for e in edges], tolerance)
     out = []
     for k, (edge, q, m) in enumerate(zip(edges, q_rows, m_rows, strict=True)):
+        check_covariance(edge.covariance, f'edge {edge.query_stamp:.3f} -> {edge.match_stamp:.3f}')
         if q == m:
             continue  # an edge from a node to itself constrains nothing
         out.append(LoopFactor(m, q, edge.T_match_query, edge.covariance,
                               None if verdicts is None else bool(verdicts[k])))
     return out
+
+
+def check_covariance(cov: np.ndarray, what: str) -> None:
+    """Refuse a covariance GTSAM cannot use as a noise model (not symmetric positive definite)."""
+    c = np.asarray(cov, dtype=np.float64)
+    try:
+        np.linalg.cholesky(c)
+        symmetric = np.allclose(c, c.T, rtol=1e-6, atol=1e-12)
+    except np.linalg.LinAlgError:
+        symmetric = False
+    if not symmetric:
+        raise LoopDataError(f'{what}: the covariance is not symmetric positive definite')
 
 
 def nominal_covariance(sigma_m: float, sigma_deg: float) -> np.ndarray:
