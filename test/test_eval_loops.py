@@ -133,6 +133,19 @@ def test_score_loops_rows_and_table(line) -> None:
     json.dumps([s.as_dict() for s in sets])  # JSON-ready (no NaN objects)
 
 
+def test_what_loop_closure_published_is_scored_by_place(line) -> None:
+    records = [{'topic': 'loop_closure', 'query_stamp': 10.0, 'match_stamp': 0.0},
+               {'topic': 'loop_closure', 'query_stamp': 11.0, 'match_stamp': 5.0},
+               {'topic': 'candidates', 'rows': []}]
+    published = lp.parse_loop_topic(records)
+    sets = lp.score_loops(line, CONFIG, published=published)
+    assert [s.name for s in sets] == ['~/loop_closure (published)']
+    assert (sets[0].point.true_positives, sets[0].point.false_positives) == (1, 1)
+    assert sets[0].curve.max_recall_at_full_precision == 0.0  # one point, precision 50 %
+    with pytest.raises(LoopDataError, match='record 1: a loop_closure record needs'):
+        lp.parse_loop_topic([{'topic': 'loop_closure', 'query_stamp': 1.0}])
+
+
 def test_pr_curve_png_is_written(line, tmp_path) -> None:
     sets = lp.score_loops(line, CONFIG, [cand(10, 0, 0.9), cand(11, 5, 0.8)],
                           [edge(line, 10, 0, 90)])

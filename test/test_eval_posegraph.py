@@ -255,7 +255,8 @@ def write_inputs(square: Trajectory, tmp_path, wrong: int = 2):
         json.dumps({'topic': 'candidates', 'rows': [{
             'query_stamp': c.query_stamp, 'match_stamp': c.match_stamp, 'score': c.score,
             'query_id': c.query_id, 'match_id': c.match_id, 'match_session': 0, 'rank': 1}]})
-        + '\n' for c in cands))
+        + '\n' + json.dumps({'topic': 'loop_closure', 'query_stamp': c.query_stamp,
+                             'match_stamp': c.match_stamp}) + '\n' for c in cands))
     return tmp_path / 'seq', tmp_path / 'edges.jsonl', tmp_path / 'cands.jsonl'
 
 
@@ -278,6 +279,9 @@ def test_cli_writes_tables_curves_and_plots(square, tmp_path, capsys) -> None:
     assert runs['odometry + verified edges']['ate_aligned_rmse_m'] < 0.3 * odom
     assert runs['odometry + verified edges']['loops_wrong'] == 2
     assert runs['odometry + verified edges']['rejected_by_kernel']['wrong'] == 2
+    by_name = {s['name']: s for s in results['loops']}
+    assert by_name['~/loop_closure (published)']['correct'] == \
+        by_name['candidates, rank 1 (unverified)']['correct']
     edges_row = next(s for s in results['loops'] if s['criterion'].startswith('pose'))
     assert edges_row['wrong'] == 2 and edges_row['revisits'] > 0
     assert results['nodes'] < len(square)  # every 3rd frame plus the loop ends

@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       'of topic loop_closure_edges')
     data.add_argument('--candidates', type=Path, default=None, metavar='CANDS.jsonl',
                       help='unverified candidates: ~/candidates rows, or candidate_log records '
-                      'of topic candidates')
+                      'of topic candidates (its loop_closure records are scored too)')
     score = parser.add_argument_group('scoring')
     score.add_argument('--radius', type=float, default=s.radius_m, metavar='M',
                        help='same place: a candidate is correct and a node is a revisit within '
@@ -90,7 +90,13 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.errors import ConfigError
     from dad_ros.eval.errors import LoopDataError
     from dad_ros.eval.loop_report import graph_nodes, summary_lines, write_report
-    from dad_ros.eval.loops import ScoringConfig, read_candidates, read_edges
+    from dad_ros.eval.loops import (
+        ScoringConfig,
+        parse_candidates,
+        parse_loop_topic,
+        read_edges,
+        read_jsonl,
+    )
     from dad_ros.eval.posegraph import DriftModel, GraphSettings, require_gtsam
     from dad_ros.eval.trajectory import load_trajectory, map_keyframes
 
@@ -107,18 +113,23 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_graph:
         require_gtsam()  # before the slow reading
     edges = read_edges(args.edges) if args.edges is not None else None
-    candidates = read_candidates(args.candidates) if args.candidates is not None else None
+    candidates = published = None
+    if args.candidates is not None:
+        records = read_jsonl(args.candidates)
+        candidates = parse_candidates(records, str(args.candidates))
+        published = parse_loop_topic(records, str(args.candidates))
     truth = load_trajectory(args.poses, args.pose_topic, args.rgb_topic)
     if args.map is not None:
         nodes = map_keyframes(truth, args.map, scoring.tolerance_s)
     else:
-        nodes = graph_nodes(truth, args.every, edges, candidates, scoring.tolerance_s)
+        ends = None if candidates is None else [*candidates, *(published or [])]
+        nodes = graph_nodes(truth, args.every, edges, ends, scoring.tolerance_s)
     sources = {'poses': [str(p) for p in args.poses], 'map': str(args.map) if args.map else None,
                'edges': str(args.edges) if args.edges else None,
                'candidates': str(args.candidates) if args.candidates else None}
     results = write_report(nodes, args.out, edges=edges, candidates=candidates,
                            scoring=scoring, settings=settings, rank_edges_by=args.rank_edges_by,
-                           graph=not args.no_graph, sources=sources)
+                           graph=not args.no_graph, sources=sources, published=published)
     for line in summary_lines(results):
         print(line)
     print(f'wrote {args.out}/table.md, results.json, loops.jsonl, pr_curve.png'

@@ -67,6 +67,7 @@ def write_report(truth: Trajectory, out: str | Path, *,
                  scoring: lp.ScoringConfig | None = None,
                  settings: pg.GraphSettings | None = None,
                  rank_edges_by: str = 'inliers', graph: bool = True,
+                 published: Sequence[Candidate] | None = None,
                  sources: dict[str, Any] | None = None) -> dict[str, Any]:
     """Score the loops, run the three pose graphs and write OUTPUTS into `out`.
 
@@ -75,6 +76,7 @@ def write_report(truth: Trajectory, out: str | Path, *,
         out: output folder (created).
         edges: verified edges, or None when there are none to judge.
         candidates: unverified candidates, or None.
+        published: what `~/loop_closure` published (scored by place; not a graph input).
         scoring: what counts as correct and as a revisit.
         settings: drift, seed, kernel and the candidates' nominal covariance.
         rank_edges_by: 'inliers' or 'score' for the edges' precision-recall curve.
@@ -85,13 +87,13 @@ def write_report(truth: Trajectory, out: str | Path, *,
         The results.json content.
 
     """
-    if edges is None and candidates is None:
+    if edges is None and candidates is None and not published:
         raise LoopDataError('nothing to evaluate: give verified edges, candidates or both')
     scoring = scoring or lp.ScoringConfig()
     settings = settings or pg.GraphSettings()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    sets = lp.score_loops(truth, scoring, candidates, edges, rank_edges_by)
+    sets = lp.score_loops(truth, scoring, candidates, edges, rank_edges_by, published)
     lp.plot_pr_curves(sets, out / 'pr_curve.png')
     records = [_judged_record(s.name, s.criterion, j, truth) for s in sets for j in s.judged]
     atomic_write(out / 'loops.jsonl', ''.join(json.dumps(r) + '\n' for r in records))

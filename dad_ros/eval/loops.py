@@ -38,6 +38,7 @@ from dad_ros.verify.edge import EDGE_FIELDS, LoopEdge
 #: JSON-lines record topics (`dad_ros.ros.candidate_log`) that carry candidates and edges.
 CANDIDATE_TOPIC = 'candidates'
 EDGE_TOPIC = 'loop_closure_edges'
+LOOP_TOPIC = 'loop_closure'
 #: What verified edges can be ranked by in the precision-recall curve.
 EDGE_RANKINGS = ('inliers', 'score')
 
@@ -190,6 +191,28 @@ def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> l
                                 f'(fields: {", ".join(EDGE_FIELDS[:4])}, ...)') from None
         except (TypeError, ValueError) as err:
             raise LoopDataError(f'{where}: record {number}: {err}') from None
+    return out
+
+
+def parse_loop_topic(records: Iterable[Mapping[str, Any]], where: str = 'loops'
+                     ) -> list[Candidate]:
+    """What `~/loop_closure` published (LIO-SAM's `[t_query, t_match]`), from candidate_log.
+
+    Records `{"topic": "loop_closure", "query_stamp": t, "match_stamp": t}`; they carry no ids
+    or score, so each becomes a rank-1 candidate with ids -1 and score 1 (the scorer finds the
+    nodes by stamp; the curve has one point).
+    """
+    out = []
+    for number, rec in enumerate(records, start=1):
+        if rec.get('topic') != LOOP_TOPIC:
+            continue
+        try:
+            out.append(Candidate(query_id=-1, query_stamp=float(rec['query_stamp']),
+                                 match_id=-1, match_stamp=float(rec['match_stamp']),
+                                 match_session=0, score=1.0, rank=1))
+        except (KeyError, TypeError, ValueError):
+            raise LoopDataError(f'{where}: record {number}: a loop_closure record needs '
+                                f'numeric query_stamp and match_stamp') from None
     return out
 
 
@@ -411,13 +434,15 @@ def loop_set(name: str, criterion: str, judged: Sequence[JudgedLoop],
 def score_loops(truth: Trajectory, config: ScoringConfig,
                 candidates: Sequence[Candidate] | None = None,
                 edges: Sequence[LoopEdge] | None = None,
-                rank_edges_by: str = 'inliers') -> list[LoopSet]:
-    """Every table row: candidates (rank 1, all ranks) and edges (pose and place criteria).
+                rank_edges_by: str = 'inliers',
+                published: Sequence[Candidate] | None = None) -> list[LoopSet]:
+    """Every table row: candidates (rank 1, all ranks), `~/loop_closure`, edges (pose, place).
 
     Candidates are unverified retrieval results judged by place (within radius_m); the rank-1
-    row is what `~/loop_closure` publishes without verification. Edges are judged by pose (the
-    verdict that matters to a back end) and by place (to compare with candidates on equal
-    terms).
+    row is what `~/loop_closure` publishes without verification. `published` are the loops the
+    node did publish on `~/loop_closure` (verified or not, as it ran), judged by place. Edges
+    are judged by pose (the verdict that matters to a back end) and by place (to compare with
+    candidates on equal terms).
     """
     revisit_ids = revisits(truth, config)
     place = f'place within {config.radius_m:g} m'
@@ -430,6 +455,9 @@ def score_loops(truth: Trajectory, config: ScoringConfig,
         if any(j.rank != 1 for j in judged):
             out.append(loop_set('candidates, all ranks (unverified)', place, judged,
                                 revisit_ids, 'score'))
+    if published:
+        out.append(loop_set('~/loop_closure (published)', place,
+                            judge_candidates(published, truth, config), revisit_ids, 'none'))
     if edges is not None:
         out.append(loop_set('verified edges', pose,
                             judge_edges(edges, truth, config, 'pose', rank_edges_by),
