@@ -134,9 +134,10 @@ def test_score_loops_rows_and_table(line) -> None:
 
 
 def test_what_loop_closure_published_is_scored_by_place(line) -> None:
-    records = [{'topic': 'loop_closure', 'query_stamp': 10.0, 'match_stamp': 0.0},
-               {'topic': 'loop_closure', 'query_stamp': 11.0, 'match_stamp': 5.0},
-               {'topic': 'candidates', 'rows': []}]
+    records: list[dict[str, object]] = [
+        {'topic': 'loop_closure', 'query_stamp': 10.0, 'match_stamp': 0.0},
+        {'topic': 'loop_closure', 'query_stamp': 11.0, 'match_stamp': 5.0},
+        {'topic': 'candidates', 'rows': []}]
     published = lp.parse_loop_topic(records)
     sets = lp.score_loops(line, CONFIG, published=published)
     assert [s.name for s in sets] == ['~/loop_closure (published)']

@@ -175,7 +175,8 @@ def test_correct_edges_pull_a_drifted_loop_back(square) -> None:
     assert with_edges.ate_rmse_m < 0.5 * odom.ate_rmse_m
     assert with_edges.rotation_rmse_deg < odom.rotation_rmse_deg
     assert runs[1].rejected() == (0, 0)
-    assert runs[1].result.final_error < runs[1].result.initial_error
+    result = runs[1].result
+    assert result is not None and result.final_error < result.initial_error
 
 
 def test_the_robust_kernel_limits_the_harm_of_wrong_edges(square) -> None:
