@@ -31,7 +31,9 @@ WRITER = textwrap.dedent("""
     i = 0
     while True:
         vec = np.random.default_rng(i).standard_normal(dim)
-        key = m.add(vec, float(i), pose=(i, 0, 0, 0, 0, 0, 1))
+        features = np.random.default_rng(10**6 + i).bytes(30000)
+        key = m.add(vec, float(i), pose=(i, 0, 0, 0, 0, 0, 1),
+                    attachments={'features': features, 'n': str(i).encode()})
         print(key, i, flush=True)
         i += 1
 """)
@@ -44,6 +46,7 @@ def _expected(i: int) -> np.ndarray:
 
 @pytest.mark.parametrize('threshold', [10**6, 40])
 def test_sigkill_mid_stream_keeps_every_acknowledged_keyframe(tmp_path, threshold) -> None:
+    """Each acknowledged keyframe comes back with its descriptor AND its attachments."""
     path = tmp_path / 'map'
     acked: dict[int, int] = {}
     for round_ in range(2):
@@ -67,6 +70,12 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_keyframe(tmp_path, threshol
         for key, i in list(acked.items())[:: 7]:
             np.testing.assert_allclose(m.descriptor(key), _expected(i), atol=1e-6)
             assert m.record(key).stamp == float(i)
+        for key, i in acked.items():
+            assert m.attachment(key, 'features') == np.random.default_rng(10**6 + i).bytes(30000)
+            assert m.attachment(key, 'n') == str(i).encode()
+        # A keyframe that was committed but not yet acknowledged has both attachments too:
+        # they share its transaction, so no keyframe exists without them.
+        assert all(m.attachment_names(key) == ['features', 'n'] for key in m.ids())
         last = max(acked)
         assert m.search(_expected(acked[last]), 1)[0].id == last
         assert m.verify() == []

@@ -21,7 +21,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
@@ -46,7 +46,7 @@ from dad_ros.mapping.manifest import (
     read_manifest,
     write_manifest,
 )
-from dad_ros.mapping.store import DB_NAME, KeyframeStore, Row
+from dad_ros.mapping.store import DB_NAME, KeyframeStore, NewKeyframe, Row
 
 LOG = logging.getLogger(__name__)
 LOCK_NAME = 'lock'
@@ -403,7 +403,8 @@ class DescriptorMap:
             msg = f'map {self.path} was opened without a session; it cannot take keyframes'
             raise MapError(msg)
 
-    def add(self, descriptor: Any, stamp: float, pose: Any = None, frame_id: str = '') -> int:
+    def add(self, descriptor: Any, stamp: float, pose: Any = None, frame_id: str = '', *,
+            attachments: Mapping[str, bytes] | None = None) -> int:
         """Store one keyframe; it is committed (durable) when this returns.
 
         Args:
@@ -411,17 +412,24 @@ class DescriptorMap:
             stamp: time in seconds (sensor clock).
             pose: optional Pose-like object or 7 numbers (xyz, quaternion xyzw).
             frame_id: optional frame name of the pose.
+            attachments: named blobs stored with the keyframe in the same transaction (for
+                example its local features); the map never interprets the bytes.
 
         Returns:
             The keyframe id (ids only grow, across sessions and resets).
 
         """
-        return self.add_many([descriptor], [stamp], [pose], [frame_id])[0]
+        return self.add_many([descriptor], [stamp], [pose], [frame_id],
+                             attachments=[attachments])[0]
 
     def add_many(self, descriptors: Any, stamps: Sequence[float],
                  poses: Sequence[Any] | None = None,
-                 frame_ids: Sequence[str] | None = None) -> list[int]:
-        """Store several keyframes in one transaction (all or none); returns their ids."""
+                 frame_ids: Sequence[str] | None = None, *,
+                 attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
+        """Store several keyframes in one transaction (all or none); returns their ids.
+
+        ``attachments`` holds one mapping (or None) per keyframe, as in ``add``.
+        """
         vecs = np.asarray(descriptors, dtype=np.float32)
         if vecs.ndim != 2 or vecs.shape[1] != self.dim:
             msg = (f'descriptors have shape {vecs.shape} but map {self.path} holds '
@@ -430,16 +438,20 @@ class DescriptorMap:
         count = len(vecs)
         poses = list(poses) if poses is not None else [None] * count
         frame_ids = list(frame_ids) if frame_ids is not None else [''] * count
-        if not len(stamps) == len(poses) == len(frame_ids) == count:
-            msg = 'descriptors, stamps, poses and frame ids must have the same length'
+        blobs = list(attachments) if attachments is not None else [None] * count
+        if not len(stamps) == len(poses) == len(frame_ids) == len(blobs) == count:
+            msg = ('descriptors, stamps, poses, frame ids and attachments must have the same '
+                   'length')
             raise MapError(msg)
         vecs = self._unit(vecs)
         clean_stamps = [_stamp(s) for s in stamps]
         clean_poses = [pose_values(p) for p in poses]
+        clean_blobs = [attachment_values(b) for b in blobs]
         with self._mutex:
             self._writable(adding=True)
             ids = self._store.insert(
-                (vecs[i], clean_stamps[i], self.session, str(frame_ids[i]), clean_poses[i])
+                NewKeyframe(vecs[i], clean_stamps[i], self.session, str(frame_ids[i]),
+                            clean_poses[i], clean_blobs[i])
                 for i in range(count))
             for i, key in enumerate(ids):
                 self._rows[key] = Row(key, clean_stamps[i], self.session, str(frame_ids[i]),
@@ -640,6 +652,47 @@ class DescriptorMap:
             vec = self._store.vectors([row.id])[0].copy() if descriptor else None
         return Record(row.id, row.stamp, row.session, row.frame_id, make_pose(row.pose), vec)
 
+    def attachment(self, key: int, name: str) -> bytes | None:
+        """The blob ``name`` stored with keyframe ``key``, exactly as it was added.
+
+        Returns None when the keyframe has no attachment of that name (for example a keyframe
+        added before attachments existed, or by a caller that stored none).
+
+        Raises:
+            KeyError: there is no keyframe ``key``.
+            MapCorruptError: the stored row is damaged (size or CRC-32 mismatch, unreadable
+                pages); the message names the keyframe. Other keyframes stay readable.
+
+        """
+        with self._mutex:
+            self._check_keyframe(key)
+            return self._store.attachment(int(key), str(name))
+
+    def has_attachment(self, key: int, name: str) -> bool:
+        """Tell whether keyframe ``key`` has an attachment ``name`` without reading it.
+
+        Raises:
+            KeyError: there is no keyframe ``key``.
+
+        """
+        with self._mutex:
+            self._check_keyframe(key)
+            return self._store.has_attachment(int(key), str(name))
+
+    def attachment_names(self, key: int | None = None) -> list[str]:
+        """Sorted names of keyframe ``key``'s attachments, or every name in the map (None)."""
+        with self._mutex:
+            if key is not None:
+                self._check_keyframe(key)
+            return self._store.attachment_names(None if key is None else int(key))
+
+    def _check_keyframe(self, key: int) -> None:
+        if self._closed:
+            msg = f'map {self.path} is closed'
+            raise MapError(msg)
+        if int(key) not in self._rows:
+            raise KeyError(f'no keyframe {key} in map {self.path}')
+
     def ids(self) -> list[int]:
         """Every keyframe id, ascending."""
         with self._mutex:
@@ -720,6 +773,8 @@ class DescriptorMap:
                 'keyframes_per_session': {str(k): v for k, v in sorted(per_session.items())},
                 'current_session': self.session,
                 'index': self._index_stats(),
+                'attachments': {name: {'keyframes': use.keyframes, 'bytes': use.bytes}
+                                for name, use in self._store.attachment_usage().items()},
                 'disk_bytes': sum(disk.values()),
                 'files': disk,
                 'next_id': self._store.next_id(),
@@ -830,6 +885,25 @@ def _unlock(fd: int | None) -> None:
         fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def attachment_values(attachments: Mapping[str, bytes] | None) -> dict[str, bytes]:
+    """Check one keyframe's attachments before anything is written; bytes-likes become bytes."""
+    if attachments is None:
+        return {}
+    if not isinstance(attachments, Mapping):
+        msg = f'attachments must be a mapping of names to bytes, not {type(attachments).__name__}'
+        raise MapError(msg)
+    clean = {}
+    for name, data in attachments.items():
+        if not isinstance(name, str) or not name:
+            msg = f'attachment names must be non-empty strings, not {name!r}'
+            raise MapError(msg)
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            msg = f'attachment {name!r} must be bytes, not {type(data).__name__}'
+            raise MapError(msg)
+        clean[name] = bytes(data)
+    return clean
 
 
 def _stamp(value: Any) -> float:

@@ -2,17 +2,24 @@
 
 Records and descriptors live in one SQLite database in WAL mode. Metadata (stamp, session,
 pose, frame id) and descriptors sit in two tables so that scanning metadata never touches the
-large descriptor blobs. Every ``add`` is one committed transaction: with ``synchronous=FULL``
-the WAL is fsynced before ``add`` returns (survives power loss); ``NORMAL`` in WAL mode skips
-that fsync, which still survives a killed process (the data is in the OS page cache) but may
-lose the last commits on a power cut or kernel crash.
+large descriptor blobs; named per-keyframe attachments (opaque bytes, such as the local
+features geometric verification needs) sit in a third, written in the same transaction as
+their keyframe. Every ``add`` is one committed transaction: with ``synchronous=FULL`` the WAL
+is fsynced before ``add`` returns (survives power loss); ``NORMAL`` in WAL mode skips that
+fsync, which still survives a killed process (the data is in the OS page cache) but may lose
+the last commits on a power cut or kernel crash.
+
+Schema versions: 1 had no attachments table; 2 adds it. A writable open upgrades a version-1
+database in one transaction (nothing existing is rewritten); a read-only open reads it as is
+and reports no attachments.
 """
 
 from __future__ import annotations
 
 import sqlite3
 import time
-from collections.abc import Iterable, Iterator, Sequence
+import zlib
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +29,7 @@ import numpy as np
 from dad_ros.mapping.errors import MapCorruptError, MapError
 
 DB_NAME = 'keyframes.sqlite'
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SQLITE_MAGIC = b'SQLite format 3\x00'
 SYNC_MODES = ('full', 'normal')
 
@@ -43,6 +50,24 @@ CREATE TABLE IF NOT EXISTS keyframes (
 CREATE TABLE IF NOT EXISTS descriptors (id INTEGER PRIMARY KEY, vec BLOB NOT NULL);
 """
 
+# Version 2: attachments. ``data`` is the last column so reading size and checksum (info,
+# has_attachment) never follows the blob's overflow pages; the (name, size) index answers
+# ``map info`` and the name list without touching the table at all.
+_ATTACHMENTS_SCHEMA = """
+CREATE TABLE IF NOT EXISTS attachments (
+    keyframe INTEGER NOT NULL,
+    name TEXT NOT NULL,
+    size INTEGER NOT NULL,
+    crc32 INTEGER NOT NULL,
+    data BLOB NOT NULL,
+    PRIMARY KEY (keyframe, name)
+);
+CREATE INDEX IF NOT EXISTS attachments_by_name ON attachments (name, size);
+"""
+
+#: Statements that bring a database of schema version N to N + 1 (run in one transaction).
+MIGRATIONS: dict[int, str] = {1: _ATTACHMENTS_SCHEMA}
+
 _META_COLUMNS = 'id, stamp, session, frame_id, px, py, pz, qx, qy, qz, qw'
 
 
@@ -55,6 +80,26 @@ class Row:
     session: int
     frame_id: str
     pose: tuple[float, ...] | None
+
+
+@dataclass(frozen=True)
+class NewKeyframe:
+    """One keyframe to insert: a unit descriptor, its metadata and its named blobs."""
+
+    vec: np.ndarray
+    stamp: float
+    session: int
+    frame_id: str
+    pose: tuple[float, ...] | None
+    attachments: Mapping[str, bytes]
+
+
+@dataclass(frozen=True)
+class AttachmentUsage:
+    """How many keyframes hold an attachment of one name, and their bytes in total."""
+
+    keyframes: int
+    bytes: int
 
 
 def _row(values: Sequence) -> Row:
@@ -101,6 +146,7 @@ class KeyframeStore:
         self.path = path
         self.dim = dim
         self.readonly = readonly
+        self.schema = SCHEMA_VERSION
         if not create:
             check_sqlite_file(path)
         try:
@@ -139,11 +185,15 @@ class KeyframeStore:
             self._db.execute('ROLLBACK')
             raise
 
+    def _execute_script(self, script: str) -> None:
+        for statement in script.strip().split(';'):
+            if statement.strip():
+                self._db.execute(statement)
+
     def _create(self) -> None:
         with self._transaction():
-            for statement in _SCHEMA.strip().split(';'):
-                if statement.strip():
-                    self._db.execute(statement)
+            self._execute_script(_SCHEMA)
+            self._execute_script(_ATTACHMENTS_SCHEMA)
             for key, value in (('schema', str(SCHEMA_VERSION)), ('dim', str(self.dim)),
                                ('created', repr(time.time()))):
                 self._db.execute('INSERT OR IGNORE INTO meta VALUES (?, ?)', (key, value))
@@ -154,14 +204,41 @@ class KeyframeStore:
         except sqlite3.OperationalError as err:
             msg = f'map database {self.path} lacks the dad_ros tables ({err})'
             raise MapCorruptError(msg) from None
-        if meta.get('schema') != str(SCHEMA_VERSION):
-            msg = (f'map database {self.path} has schema {meta.get("schema")!r}, '
-                   f'expected {SCHEMA_VERSION}')
+        known = [str(v) for v in range(1, SCHEMA_VERSION + 1)]
+        if meta.get('schema') not in known:
+            msg = (f'map database {self.path} has schema {meta.get("schema")!r}; this dad_ros '
+                   f'reads schemas 1 to {SCHEMA_VERSION}')
             raise MapCorruptError(msg)
         if meta.get('dim') != str(self.dim):
             msg = (f'map database {self.path} holds {meta.get("dim")}-d descriptors but its '
                    f'manifest says {self.dim}-d')
             raise MapCorruptError(msg)
+        self.schema = int(meta['schema'])
+        if self.schema < SCHEMA_VERSION and not self.readonly:
+            self._migrate()
+
+    def _migrate(self) -> None:
+        """Upgrade an older database in ONE transaction: on any failure nothing changes.
+
+        Each step only adds tables and indexes; existing rows are never rewritten.
+        """
+        start = self.schema
+        try:
+            with self._transaction():
+                for version in range(start, SCHEMA_VERSION):
+                    self._execute_script(MIGRATIONS[version])
+                self._db.execute("UPDATE meta SET value = ? WHERE key = 'schema'",
+                                 (str(SCHEMA_VERSION),))
+        except sqlite3.DatabaseError as err:
+            msg = (f'cannot upgrade map database {self.path} from schema {start} to '
+                   f'{SCHEMA_VERSION} (nothing was changed): {err}')
+            raise MapCorruptError(msg) from None
+        self.schema = SCHEMA_VERSION
+
+    @property
+    def has_attachments_table(self) -> bool:
+        """False for a version-1 database opened read-only (it cannot be upgraded)."""
+        return self.schema >= 2
 
     def close(self) -> None:
         """Close the connection; WAL content is checkpointed by SQLite when possible."""
@@ -176,22 +253,30 @@ class KeyframeStore:
                                    (time.time(), _pid()))
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
-        return int(cur.lastrowid)
+        return _rowid(cur)
 
-    def insert(self, items: Iterable[tuple[np.ndarray, float, int, str,
-                                         tuple[float, ...] | None]]) -> list[int]:
-        """Insert records in ONE transaction; the ids are valid once this returns."""
+    def insert(self, items: Iterable[NewKeyframe]) -> list[int]:
+        """Insert keyframes with their attachments in ONE transaction (all or none).
+
+        The ids are valid, and every row durable, once this returns.
+        """
         ids: list[int] = []
         try:
             with self._transaction():
-                for vec, stamp, session, frame_id, pose in items:
-                    values = (stamp, session, frame_id, *(pose if pose else (None,) * 7))
+                for item in items:
+                    pose = item.pose if item.pose else (None,) * 7
                     cur = self._db.execute(
                         'INSERT INTO keyframes (stamp, session, frame_id, px, py, pz, qx, qy, '
-                        'qz, qw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)', values)
-                    key = int(cur.lastrowid)
+                        'qz, qw) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)',
+                        (item.stamp, item.session, item.frame_id, *pose))
+                    key = _rowid(cur)
                     self._db.execute('INSERT INTO descriptors (id, vec) VALUES (?, ?)',
-                                     (key, vec.astype('<f4', copy=False).tobytes()))
+                                     (key, item.vec.astype('<f4', copy=False).tobytes()))
+                    for name, data in item.attachments.items():
+                        self._db.execute(
+                            'INSERT INTO attachments (keyframe, name, size, crc32, data) '
+                            'VALUES (?, ?, ?, ?, ?)', (key, name, len(data), zlib.crc32(data),
+                                                       data))
                     ids.append(key)
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
@@ -204,6 +289,7 @@ class KeyframeStore:
                 if ids is None:
                     gone = self._db.execute('DELETE FROM keyframes').rowcount
                     self._db.execute('DELETE FROM descriptors')
+                    self._db.execute('DELETE FROM attachments')
                 else:
                     gone = 0
                     for chunk in _chunks(list(ids), 500):
@@ -211,6 +297,8 @@ class KeyframeStore:
                         gone += self._db.execute(
                             f'DELETE FROM keyframes WHERE id IN ({marks})', chunk).rowcount
                         self._db.execute(f'DELETE FROM descriptors WHERE id IN ({marks})', chunk)
+                        self._db.execute(
+                            f'DELETE FROM attachments WHERE keyframe IN ({marks})', chunk)
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
         return int(gone)
@@ -303,6 +391,88 @@ class KeyframeStore:
             last = int(ids[-1])
             yield ids, vecs
 
+    def attachment(self, key: int, name: str) -> bytes | None:
+        """The blob ``name`` of keyframe ``key``, checked against its size and CRC-32.
+
+        Returns None when the keyframe has no attachment of that name (always on a version-1
+        database opened read-only).
+
+        Raises:
+            MapCorruptError: the row or its pages are damaged; the message names the keyframe.
+
+        """
+        if not self.has_attachments_table:
+            return None
+        where = f'map database {self.path}: attachment {name!r} of keyframe {key}'
+        try:
+            found = self._db.execute('SELECT size, crc32, data FROM attachments '
+                                     'WHERE keyframe = ? AND name = ?',
+                                     (int(key), name)).fetchall()
+        except sqlite3.DatabaseError as err:
+            msg = f'{where} is unreadable: {err}'
+            raise MapCorruptError(msg) from None
+        if not found:
+            return None
+        size, crc, data = found[0]
+        problem = _blob_problem(size, crc, data)
+        if problem:
+            msg = f'{where} is corrupt: {problem}'
+            raise MapCorruptError(msg)
+        return bytes(data)
+
+    def has_attachment(self, key: int, name: str) -> bool:
+        """Tell whether keyframe ``key`` has an attachment ``name`` (reads no blob)."""
+        if not self.has_attachments_table:
+            return False
+        return bool(self._query('SELECT 1 FROM attachments WHERE keyframe = ? AND name = ?',
+                                (int(key), name)))
+
+    def attachment_names(self, key: int | None = None) -> list[str]:
+        """Sorted attachment names of one keyframe, or of the whole map when ``key`` is None."""
+        if not self.has_attachments_table:
+            return []
+        if key is None:
+            rows = self._query('SELECT DISTINCT name FROM attachments ORDER BY name')
+        else:
+            rows = self._query('SELECT name FROM attachments WHERE keyframe = ? ORDER BY name',
+                               (int(key),))
+        return [str(r[0]) for r in rows]
+
+    def attachment_usage(self) -> dict[str, AttachmentUsage]:
+        """Per name: keyframes holding it and their total bytes (from the index, no blobs)."""
+        if not self.has_attachments_table:
+            return {}
+        rows = self._query('SELECT name, count(*), sum(size) FROM attachments GROUP BY name '
+                           'ORDER BY name')
+        return {str(n): AttachmentUsage(int(c), int(b)) for n, c, b in rows}
+
+    def _attachment_problems(self) -> list[str]:
+        """Attachments that point at no keyframe, and blobs whose size or CRC-32 is wrong."""
+        if not self.has_attachments_table:
+            return []
+        problems = []
+        orphans = self._query('SELECT count(*), min(a.keyframe) FROM attachments a '
+                              'LEFT JOIN keyframes k ON k.id = a.keyframe WHERE k.id IS NULL')
+        if orphans[0][0]:
+            problems.append(f'{self.path}: {orphans[0][0]} attachments point at keyframes that '
+                            f'do not exist (first: keyframe {orphans[0][1]})')
+        bad: list[str] = []
+        count = 0
+        try:
+            # One row at a time: a map's attachments can be far larger than memory.
+            for key, name, size, crc, data in self._db.execute(
+                    'SELECT keyframe, name, size, crc32, data FROM attachments'):
+                problem = _blob_problem(size, crc, data)
+                if problem:
+                    count += 1
+                    if len(bad) < 5:
+                        bad.append(f'keyframe {key} {name!r}: {problem}')
+        except sqlite3.DatabaseError as err:
+            raise self.corrupt(err) from None
+        if count:
+            problems.append(f'{self.path}: {count} attachments are corrupt ({"; ".join(bad)})')
+        return problems
+
     def integrity_problems(self) -> list[str]:
         """Full SQLite integrity check plus the dad_ros invariants (slow: reads every page)."""
         problems = [f'{self.path}: {r[0]}' for r in self._query('PRAGMA integrity_check')
@@ -321,7 +491,25 @@ class KeyframeStore:
                           (4 * self.dim,))[0][0]
         if bad:
             problems.append(f'{self.path}: {bad} descriptors do not have {self.dim} floats')
-        return problems
+        return problems + self._attachment_problems()
+
+
+def _blob_problem(size: object, crc: object, data: object) -> str:
+    """What is wrong with a stored attachment ('' when its size and CRC-32 match)."""
+    if not isinstance(data, bytes):
+        return f'the blob is stored as {type(data).__name__}, not bytes'
+    if size != len(data):
+        return f'{len(data)} bytes where {size} were written'
+    if crc != zlib.crc32(data):
+        return 'CRC-32 mismatch (the bytes changed on disk)'
+    return ''
+
+
+def _rowid(cur: sqlite3.Cursor) -> int:
+    if cur.lastrowid is None:  # only for statements that insert nothing
+        msg = 'SQLite reported no row id for an insert'
+        raise MapError(msg)
+    return int(cur.lastrowid)
 
 
 def _chunks(items: list, size: int) -> Iterator[list]:
