@@ -10,7 +10,12 @@ what a VPR model produces.
 The exact path is measured in the same run as the baseline, and the approximate path's
 recall@1 agreement is the fraction of queries whose top match equals exact search's top match.
 
+The attachment section stores a keyframe's local features (an opaque blob of ``--attach-kb``)
+with each keyframe and compares, in the same run, the insert rate and the search latency of a
+map with attachments against one without (search must not read them).
+
 Usage: python bench/map.py [--sizes 1000 10000 100000] [--dim 8448] [--queries 200]
+       [--attach-count 500] [--attach-kb 300]
 """
 
 from __future__ import annotations
@@ -124,6 +129,88 @@ def bench_inserts(root: Path, dim: int, gen: Generator, count: int) -> dict[str,
     return rates
 
 
+def bench_attachments(root: Path, dim: int, gen: Generator, count: int, size: int,
+                      n_queries: int, threads: int) -> dict[str, dict[str, float]]:
+    """Same keyframes with and without a ``size``-byte attachment each, measured in one run.
+
+    The two maps are open side by side and every add and query alternates between them, so a
+    change of load on the shared machine hits both alike. Per variant: single-``add`` rates
+    (full and normal sync), then search p50/p99 with the exact scan and with the approximate
+    index (whose re-rank reads descriptor blobs from SQLite, the path a bigger file could
+    slow down), and the time to read one attachment back.
+    """
+    from dad_ros.mapping import DescriptorMap, IndexConfig
+
+    data = gen.chunk(0, count)
+    rng = np.random.default_rng(3)
+    pool = [rng.bytes(size) for _ in range(16)]  # incompressible, like SIFT descriptors
+    queries, _ = gen.queries(count, min(n_queries, count))
+    exact = IndexConfig(approximate_above=None, threads=threads)
+    approx = IndexConfig(approximate_above=1, threads=threads)
+    variants = ('none', 'attached')
+    rows: dict[str, dict[str, float]] = {v: {} for v in variants}
+    for sync in ('full', 'normal'):
+        maps = {v: DescriptorMap.open(root / f'attach-{v}-{sync}', dim=dim, synchronous=sync,
+                                      index=exact) for v in variants}
+        spent = dict.fromkeys(variants, 0.0)
+        for i, vec in enumerate(data):
+            for v in variants:
+                extra = {'features': pool[i % len(pool)]} if v == 'attached' else None
+                t0 = time.perf_counter()
+                maps[v].add(vec, float(i), attachments=extra)
+                spent[v] += time.perf_counter() - t0
+        for v in variants:
+            maps[v].close()
+            rows[v][f'add_{sync}'] = count / spent[v]
+    paths = {v: root / f'attach-{v}-normal' for v in variants}
+    for v in variants:
+        rows[v]['disk_mb'] = disk_bytes(paths[v]) / 2**20
+    for name, config in (('exact', exact), ('approx', approx)):
+        maps = {v: DescriptorMap.open(paths[v], index=config) for v in variants}
+        times: dict[str, list[float]] = {v: [] for v in variants}
+        for v in variants:
+            maps[v].search(queries[0], 1)
+        for q in queries:
+            for v in variants:
+                t0 = time.perf_counter()
+                maps[v].search(q, 5)
+                times[v].append((time.perf_counter() - t0) * 1000)
+        for v in variants:
+            ordered = sorted(times[v])
+            rows[v][f'{name}_p50'] = statistics.median(ordered)
+            rows[v][f'{name}_p99'] = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+        if name == 'exact':
+            m = maps['attached']
+            keys = np.array(m.ids())[::max(1, count // len(queries))]
+            p50, p99, _ = latency(lambda k, m=m: m.attachment(int(k), 'features'), keys)
+            rows['attached']['read_p50'], rows['attached']['read_p99'] = p50, p99
+        for v in variants:
+            maps[v].close()
+    for sync in ('full', 'normal'):
+        for v in variants:
+            shutil.rmtree(root / f'attach-{v}-{sync}')
+    return rows
+
+
+def print_attachments(rows: dict[str, dict[str, float]], count: int, size: int) -> None:
+    none, att = rows['none'], rows['attached']
+    print(f'\n# attachments: {count} keyframes, one {size // 1000} kB blob each vs none '
+          '(same run)')
+    print('| measure | no attachment | with attachment | ratio |')
+    print('|---|---|---|---|')
+    for key, label, unit in (('add_full', 'add() synchronous=full', '/s'),
+                             ('add_normal', 'add() synchronous=normal', '/s'),
+                             ('exact_p50', 'search k=5 exact p50', ' ms'),
+                             ('exact_p99', 'search k=5 exact p99', ' ms'),
+                             ('approx_p50', 'search k=5 approx p50', ' ms'),
+                             ('approx_p99', 'search k=5 approx p99', ' ms'),
+                             ('disk_mb', 'disk', ' MB')):
+        print(f'| {label} | {none[key]:.2f}{unit} | {att[key]:.2f}{unit} | '
+              f'{att[key] / none[key]:.2f} |')
+    print(f"attachment() read of one {size // 1000} kB blob: p50 {att['read_p50']:.2f} ms, "
+          f"p99 {att['read_p99']:.2f} ms", flush=True)
+
+
 def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, args) -> dict:
     from dad_ros.mapping import DescriptorMap, IndexConfig
 
@@ -207,8 +294,8 @@ def bench_online(root: Path, n: int, online: int, dim: int, gen: Generator, args
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument('--sizes', type=int, nargs='+', default=[1000, 10000, 100000],
-                        help='map sizes (keyframes) to measure')
+    parser.add_argument('--sizes', type=int, nargs='*', default=[1000, 10000, 100000],
+                        help='map sizes (keyframes) to measure (none: skip the size table)')
     parser.add_argument('--dim', type=int, default=8448, help='descriptor dimension')
     parser.add_argument('--queries', type=int, default=200, help='queries per size')
     parser.add_argument('--inserts', type=int, default=300, help='single durable adds timed')
@@ -222,6 +309,10 @@ def main() -> int:
     parser.add_argument('--online', type=int, default=0,
                         help='after a map of the first size, add this many keyframes one by '
                         'one in route order and measure agreement on them (0: skip)')
+    parser.add_argument('--attach-count', type=int, default=500,
+                        help='keyframes of the attachment comparison (0: skip it)')
+    parser.add_argument('--attach-kb', type=int, default=300,
+                        help='attachment size per keyframe in kB (SIFT features: about 300)')
     parser.add_argument('--dir', default=None, help='scratch directory (default: a temp dir)')
     parser.add_argument('--keep', action='store_true', help='keep the maps written')
     args = parser.parse_args()
@@ -233,6 +324,13 @@ def main() -> int:
     try:
         for name, rate in bench_inserts(root, args.dim, gen, args.inserts).items():
             print(f'insert rate, {name}: {rate:.0f} keyframes/s')
+        if args.attach_count:
+            size = args.attach_kb * 1000
+            print_attachments(bench_attachments(root, args.dim, gen, args.attach_count, size,
+                                                args.queries, args.threads),
+                              args.attach_count, size)
+        if not args.sizes:
+            return 0
         header = ('| keyframes | bulk insert/s | exact p50 ms | exact p99 ms | approx p50 ms | '
                   'approx p99 ms | speed-up | agreement R@1 | build s | reopen s | '
                   'index B/kf | disk B/kf | RSS exact MB | RSS approx MB |')
