@@ -114,13 +114,13 @@ def disk_bytes(path: Path) -> int:
 
 
 def bench_inserts(root: Path, dim: int, gen: Generator, count: int) -> dict[str, float]:
-    from dad_ros.mapping import DescriptorMap
+    from dad_ros.mapping import DescriptorMap, MapOptions
 
     data = gen.chunk(0, count)
     rates = {}
     for sync in ('full', 'normal'):
         path = root / f'insert-{sync}'
-        with DescriptorMap.open(path, dim=dim, synchronous=sync) as m:
+        with DescriptorMap.open(path, dim=dim, options=MapOptions(synchronous=sync)) as m:
             t0 = time.perf_counter()
             for i, vec in enumerate(data):
                 m.add(vec, float(i), pose=(i, 0, 0, 0, 0, 0, 1))
@@ -139,7 +139,7 @@ def bench_attachments(root: Path, dim: int, gen: Generator, count: int, size: in
     index (whose re-rank reads descriptor blobs from SQLite, the path a bigger file could
     slow down), and the time to read one attachment back.
     """
-    from dad_ros.mapping import DescriptorMap, IndexConfig
+    from dad_ros.mapping import DescriptorMap, IndexConfig, MapOptions
 
     data = gen.chunk(0, count)
     rng = np.random.default_rng(3)
@@ -150,8 +150,9 @@ def bench_attachments(root: Path, dim: int, gen: Generator, count: int, size: in
     variants = ('none', 'attached')
     rows: dict[str, dict[str, float]] = {v: {} for v in variants}
     for sync in ('full', 'normal'):
-        maps = {v: DescriptorMap.open(root / f'attach-{v}-{sync}', dim=dim, synchronous=sync,
-                                      index=exact) for v in variants}
+        options = MapOptions(index=exact, synchronous=sync)
+        maps = {v: DescriptorMap.open(root / f'attach-{v}-{sync}', dim=dim, options=options)
+                for v in variants}
         spent = dict.fromkeys(variants, 0.0)
         for i, vec in enumerate(data):
             for v in variants:
@@ -166,7 +167,8 @@ def bench_attachments(root: Path, dim: int, gen: Generator, count: int, size: in
     for v in variants:
         rows[v]['disk_mb'] = disk_bytes(paths[v]) / 2**20
     for name, config in (('exact', exact), ('approx', approx)):
-        maps = {v: DescriptorMap.open(paths[v], index=config) for v in variants}
+        maps = {v: DescriptorMap.open(paths[v], options=MapOptions(index=config))
+                for v in variants}
         times: dict[str, list[float]] = {v: [] for v in variants}
         for v in variants:
             maps[v].search(queries[0], 1)
@@ -212,7 +214,7 @@ def print_attachments(rows: dict[str, dict[str, float]], count: int, size: int) 
 
 
 def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, args) -> dict:
-    from dad_ros.mapping import DescriptorMap, IndexConfig
+    from dad_ros.mapping import DescriptorMap, IndexConfig, MapOptions
 
     path = root / f'map-{n}'
     exact_cfg = IndexConfig(approximate_above=None, threads=args.threads)
@@ -220,7 +222,8 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
                              rerank=args.rerank, ef_search=args.ef_search, hnsw_m=args.hnsw_m,
                              threads=args.threads)
     t0 = time.perf_counter()
-    with DescriptorMap.open(path, dim=dim, synchronous='normal', index=exact_cfg) as m:
+    with DescriptorMap.open(path, dim=dim,
+                            options=MapOptions(index=exact_cfg, synchronous='normal')) as m:
         for start in range(0, n, CHUNK):
             block = gen.chunk(start, min(CHUNK, n - start))
             stamps = np.arange(start, start + len(block), dtype=np.float64)
@@ -232,7 +235,8 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
 
     before = rss_mb()
     t0 = time.perf_counter()
-    with DescriptorMap.open(path, readonly=True, index=exact_cfg) as m:
+    with DescriptorMap.open_readonly(path, index=exact_cfg) as m:
+        m.index_kind  # noqa: B018 - a read-only map builds its index on first use
         row['exact_open_s'] = time.perf_counter() - t0
         row['exact_rss_mb'] = rss_mb() - before
         p50, p99, res = latency(lambda q: m.search(q, 1), queries[: min(50, n_queries)])
@@ -243,7 +247,7 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
 
     before = rss_mb()
     t0 = time.perf_counter()
-    with DescriptorMap.open(path, index=approx_cfg) as m:  # builds and saves the index
+    with DescriptorMap.open(path, options=MapOptions(index=approx_cfg)) as m:  # builds, saves
         row['build_s'] = time.perf_counter() - t0
         row['index_mem_per_kf'] = m.stats()['index']['memory_bytes'] / n
         m.search(queries[0], 1)
@@ -253,7 +257,7 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
         row['agree'] = float(np.mean(ids == truth))
         row['self_hit'] = float(np.mean(ids == src + 1))
     t0 = time.perf_counter()
-    with DescriptorMap.open(path, index=approx_cfg) as m:
+    with DescriptorMap.open(path, options=MapOptions(index=approx_cfg)) as m:
         row['reopen_s'] = time.perf_counter() - t0
         row['approx_rss_mb'] = rss_mb() - before
     row['disk_per_kf'] = disk_bytes(path) / n
@@ -264,14 +268,15 @@ def bench_size(root: Path, n: int, dim: int, gen: Generator, n_queries: int, arg
 
 def bench_online(root: Path, n: int, online: int, dim: int, gen: Generator, args) -> dict:
     """The robot case: after the index exists, keyframes arrive one by one in route order."""
-    from dad_ros.mapping import DescriptorMap, IndexConfig
+    from dad_ros.mapping import DescriptorMap, IndexConfig, MapOptions
 
     path = root / f'online-{n}'
     config = IndexConfig(approximate_above=n, method=args.method, pca_dim=args.pca_dim,
                          rerank=args.rerank, ef_search=args.ef_search, hnsw_m=args.hnsw_m,
                          threads=args.threads)
     total = n + online
-    with DescriptorMap.open(path, dim=dim, synchronous='normal', index=config) as m:
+    with DescriptorMap.open(path, dim=dim,
+                            options=MapOptions(index=config, synchronous='normal')) as m:
         for start in range(0, n, CHUNK):
             block = gen.chunk(start, min(CHUNK, n - start))
             m.add_many(block, np.arange(start, start + len(block), dtype=np.float64))

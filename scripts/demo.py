@@ -562,7 +562,7 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     frames = list(open_frames(info['bag'], depth_topic=''))
     gt_stamps = np.array([f.stamp for f in frames])
     gt_xyz = np.array([f.pose.position for f in frames])
-    with DescriptorMap.open(node_dir / 'map', readonly=True) as m:
+    with DescriptorMap.open_readonly(node_dir / 'map') as m:
         keys = list(m.records())
     ids = [r.id for r in keys]
     stamps = [r.stamp for r in keys]

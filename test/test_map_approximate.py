@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_map_helpers import DIM, approx_config, descriptors, noisy
+from test_map_helpers import DIM, approx_options, descriptors, noisy
 
 from dad_ros.mapping import DescriptorMap, IndexConfig, MapError
 from dad_ros.mapping.index import INDEX_NAME, fit_pca
@@ -16,7 +16,7 @@ def test_approximate_top1_agrees_with_exact(tmp_path, method) -> None:
     q = noisy(x[::6], scale=0.1, seed=4)
     exact_top = np.argmax(q @ x.T, axis=1) + 1
     with DescriptorMap.open(tmp_path / 'map', dim=DIM,
-                            index=approx_config(method, threshold=100)) as m:
+                            options=approx_options(method, threshold=100)) as m:
         m.add_many(x, np.arange(600.0))
         assert m.index_kind == method
         results = [m.search(v, 5) for v in q]
@@ -33,7 +33,7 @@ def test_rerank_fixes_pca_order(tmp_path) -> None:
     # direction the PCA drops: only the exact re-rank can tell them apart.
     x = descriptors(300, seed=5)
     with DescriptorMap.open(tmp_path / 'map', dim=DIM,
-                            index=approx_config('pca-flat', threshold=50, pca_dim=2)) as m:
+                            options=approx_options('pca-flat', threshold=50, pca_dim=2)) as m:
         m.add_many(x, np.arange(300.0))
         hits = [m.search(v, 1)[0].id for v in x[::10]]
     assert hits == list(range(1, 301, 10))
@@ -42,7 +42,7 @@ def test_rerank_fixes_pca_order(tmp_path) -> None:
 def test_switches_at_threshold_and_back_after_reset(tmp_path) -> None:
     x = descriptors(80)
     path = tmp_path / 'map'
-    with DescriptorMap.open(path, dim=DIM, index=approx_config(threshold=40)) as m:
+    with DescriptorMap.open(path, dim=DIM, options=approx_options(threshold=40)) as m:
         m.add_many(x[:39], np.arange(39.0))
         assert m.index_kind == 'exact' and not (path / INDEX_NAME).exists()
         m.add(x[39], 39.0)
@@ -59,7 +59,7 @@ def test_switches_at_threshold_and_back_after_reset(tmp_path) -> None:
 def test_remove_on_approximate_index(tmp_path, method) -> None:
     x = descriptors(120)
     with DescriptorMap.open(tmp_path / 'map', dim=DIM,
-                            index=approx_config(method, threshold=30)) as m:
+                            options=approx_options(method, threshold=30)) as m:
         ids = m.add_many(x, np.arange(120.0))
         m.remove(ids[10:20])
         assert m.index_kind == method
@@ -73,11 +73,11 @@ def test_remove_on_approximate_index(tmp_path, method) -> None:
 def test_changed_settings_rebuild_the_index(tmp_path) -> None:
     x = descriptors(100)
     path = tmp_path / 'map'
-    with DescriptorMap.open(path, dim=DIM, index=approx_config(threshold=30)) as m:
+    with DescriptorMap.open(path, dim=DIM, options=approx_options(threshold=30)) as m:
         m.add_many(x, np.arange(100.0))
     with DescriptorMap.open(path, dim=DIM,
-                            index=approx_config('pca-flat', threshold=30, pca_dim=8)) as m:
-        assert m.index_kind == 'pca-flat' and m._index.reduced_dim == 8
+                            options=approx_options('pca-flat', threshold=30, pca_dim=8)) as m:
+        assert m.index_kind == 'pca-flat' and m._search.structure.reduced_dim == 8
         assert m.verify() == []
 
 
@@ -110,7 +110,7 @@ def test_bad_index_settings_are_refused(field, value) -> None:
 def test_filters_on_the_approximate_path_match_brute_force(tmp_path) -> None:
     x = descriptors(400, seed=11)
     with DescriptorMap.open(tmp_path / 'map', dim=DIM,
-                            index=approx_config('pca-sq8', threshold=50, rerank=10)) as m:
+                            options=approx_options('pca-sq8', threshold=50, rerank=10)) as m:
         m.add_many(x, np.arange(400.0))
         q = x[390]
         # Its best matches are its own recent neighbours: all filtered out, so the search has

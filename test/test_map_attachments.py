@@ -53,7 +53,7 @@ def test_attachments_round_trip_and_survive_reopen(path) -> None:
             m.attachment(999, 'features')
         with pytest.raises(KeyError):
             m.has_attachment(999, 'features')
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         assert m.attachment(a, 'features') == blob(0)
         assert m.attachment(ids[0], 'features') == blob(2)
         assert m.attachment(ids[1], 'features') is None
@@ -147,7 +147,7 @@ def test_damaged_blob_names_its_keyframe_and_spares_search(path, page_header) ->
         ids = m.add_many(x, np.arange(8.0), attachments=[{'features': blob(i)}
                                                          for i in range(8)])
     _damage_inside_blob(path, blob(5), page_header)
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         expected = 'unreadable' if page_header else 'CRC-32'
         with pytest.raises(MapCorruptError, match=rf"'features' of keyframe {ids[5]} .*"
                                                   f'{expected}'):
@@ -164,7 +164,7 @@ def test_corrupt_attachment_rows_are_map_corrupt_errors(path) -> None:
         ids = m.add_many(x, np.arange(3.0), attachments=[{'f': blob(i, 500)} for i in range(3)])
     _sql(path, "UPDATE attachments SET data = 'text now' WHERE keyframe = ?", (ids[0],))
     _sql(path, 'UPDATE attachments SET size = 7 WHERE keyframe = ?', (ids[1],))
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         with pytest.raises(MapCorruptError, match=f'keyframe {ids[0]} is corrupt.*str'):
             m.attachment(ids[0], 'f')
         with pytest.raises(MapCorruptError, match=f'keyframe {ids[1]} is corrupt.*500 bytes'):
@@ -196,7 +196,7 @@ def test_old_map_opens_read_only_without_attachments(path) -> None:
     write_v1_map(path, x)
     files = ('manifest.json', DB_NAME)  # SQLite readers may add -wal/-shm files; no content
     before = {name: (path / name).read_bytes() for name in files}
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         assert len(m) == 10 and m.search(x[4], 1)[0].id == 5
         assert m.attachment(5, 'features') is None and not m.has_attachment(5, 'features')
         assert m.attachment_names() == [] and m.attachment_names(5) == []
@@ -219,7 +219,7 @@ def test_old_map_is_upgraded_on_writable_open_keeping_every_row(path) -> None:
         assert after[table][:10] == old[table]
     assert after['sessions'][0] == old['sessions'][0] and len(after['sessions']) == 2
     assert ('schema', '2') in after['meta']
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         assert m.attachment(new, 'features') == blob(10)
         assert [m.has_attachment(k, 'features') for k in m.ids()] == [False] * 10 + [True, False]
         assert m.search(x[2], 1)[0].id == 3 and m.verify() == []
@@ -248,7 +248,7 @@ def test_newer_schema_is_refused(path) -> None:
         m.add(descriptors(1)[0], 0.0)
     _sql(path, "UPDATE meta SET value = '3' WHERE key = 'schema'")
     with pytest.raises(MapCorruptError, match="schema '3'; this dad_ros reads schemas 1 to 2"):
-        DescriptorMap.open(path, readonly=True)
+        DescriptorMap.open_readonly(path)
 
 
 def test_attachments_are_thread_safe(path) -> None:

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from test_map_helpers import DIM, approx_config, descriptors
+from test_map_helpers import DIM, approx_options, descriptors
 
 from dad_ros.cli import main
 from dad_ros.mapping import DescriptorMap
@@ -19,7 +19,7 @@ def built(tmp_path):
     path = tmp_path / 'map'
     x = descriptors(60)
     with DescriptorMap.open(path, dim=DIM, fingerprint={'base': 'abc'},
-                            index=approx_config(threshold=20)) as m:
+                            options=approx_options(threshold=20)) as m:
         m.add_many(x[:30], np.arange(30.0))
     with DescriptorMap.open(path, dim=DIM) as m:
         m.add_many(x[30:], np.arange(30.0))
@@ -46,7 +46,7 @@ def test_verify_ok_then_problem_then_compact_repairs(built, capsys) -> None:
     with DescriptorMap.open(built, dim=DIM) as m:
         m.add(descriptors(1, seed=5)[0], 99.0)
     index.write_bytes(saved)
-    with DescriptorMap.open(built, dim=DIM, index=approx_config(threshold=20)) as m:
+    with DescriptorMap.open(built, dim=DIM, options=approx_options(threshold=20)) as m:
         m.remove([2])
     index.write_bytes(saved)
     assert main(['map', 'verify', str(built)]) == 1

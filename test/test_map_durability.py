@@ -11,9 +11,9 @@ import textwrap
 
 import numpy as np
 import pytest
-from test_map_helpers import DIM, approx_config, descriptors
+from test_map_helpers import DIM, approx_config, approx_options, descriptors
 
-from dad_ros.mapping import DescriptorMap, MapCorruptError, MapError
+from dad_ros.mapping import DescriptorMap, MapCorruptError, MapError, MapOptions
 from dad_ros.mapping.index import INDEX_NAME
 from dad_ros.mapping.manifest import MANIFEST_NAME
 from dad_ros.mapping.store import DB_NAME
@@ -21,12 +21,12 @@ from dad_ros.mapping.store import DB_NAME
 WRITER = textwrap.dedent("""
     import sys
     import numpy as np
-    from dad_ros.mapping import DescriptorMap, IndexConfig
+    from dad_ros.mapping import DescriptorMap, IndexConfig, MapOptions
 
     path, dim, threshold = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     config = IndexConfig(approximate_above=threshold, pca_dim=8, rerank=20, train_size=32,
                          hnsw_m=8)
-    m = DescriptorMap.open(path, dim=dim, index=config)
+    m = DescriptorMap.open(path, dim=dim, options=MapOptions(index=config))
     print('session', m.session, flush=True)
     i = 0
     while True:
@@ -63,7 +63,7 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_keyframe(tmp_path, threshol
         os.kill(child.pid, signal.SIGKILL)  # mid-stream: it is adding as fast as it can
         child.wait(timeout=30)
         child.stdout.close()
-    with DescriptorMap.open(path, dim=DIM, index=approx_config(threshold=threshold,
+    with DescriptorMap.open(path, dim=DIM, options=approx_options(threshold=threshold,
                                                                  pca_dim=8)) as m:
         assert set(acked) <= set(m.ids())
         assert len(m.sessions()) == 3
@@ -85,7 +85,7 @@ def test_sigkill_mid_stream_keeps_every_acknowledged_keyframe(tmp_path, threshol
 
 def _make_map(path, n=30, config=None):
     x = descriptors(n)
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
         m.add_many(x, np.arange(float(n)))
     return x
 
@@ -105,7 +105,7 @@ def test_garbage_database_names_file_and_is_not_touched(tmp_path) -> None:
     with pytest.raises(MapCorruptError, match=str(db)):
         DescriptorMap.open(path, dim=DIM)
     with pytest.raises(MapCorruptError, match='not an SQLite database'):
-        DescriptorMap.open(path, readonly=True)
+        DescriptorMap.open_readonly(path)
     assert _snapshot(path) == {**before, 'lock': before.get('lock', b'')}
 
 
@@ -133,7 +133,7 @@ def test_corrupt_pages_inside_database_are_reported(tmp_path) -> None:
         data[start:start + page] = b'\xff' * page  # wipe whole b-tree/overflow pages
     db.write_bytes(bytes(data))
     with pytest.raises(MapCorruptError, match=str(db)):
-        with DescriptorMap.open(path, readonly=True) as m:
+        with DescriptorMap.open_readonly(path) as m:
             list(m.records(descriptors=True))
 
 
@@ -150,9 +150,9 @@ def test_corrupt_index_names_file_and_compact_repairs_it(tmp_path, damage) -> No
     with pytest.raises(MapCorruptError, match=rf'{index}.*compact'):
         DescriptorMap.open(path, dim=DIM)
     assert _snapshot(path) == before
-    with DescriptorMap.open(path, dim=DIM, rebuild_index=True) as m:
+    with DescriptorMap.rebuild(path) as m:
         assert m.index_kind == 'hnsw' and m.search(x[5], 1)[0].id == 6
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         assert m.verify() == []
 
 
@@ -177,7 +177,7 @@ def test_manifest_and_database_must_agree(tmp_path) -> None:
     DescriptorMap.open(b, dim=16).close()
     (a / MANIFEST_NAME).write_bytes((b / MANIFEST_NAME).read_bytes())
     with pytest.raises(MapCorruptError, match='manifest says 16-d'):
-        DescriptorMap.open(a, readonly=True)
+        DescriptorMap.open_readonly(a)
 
 
 def test_missing_database_with_index_is_an_error(tmp_path) -> None:
@@ -193,26 +193,26 @@ def test_stale_index_is_caught_up_or_rebuilt(tmp_path) -> None:
     path = tmp_path / 'map'
     config = approx_config(threshold=20)
     x = descriptors(90)
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
         m.add_many(x[:60], np.arange(60.0))
     saved = (path / INDEX_NAME).read_bytes()
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
         m.add_many(x[60:], np.arange(60.0, 90.0))
         m.remove([3])
     # Put the old index back: it lacks 30 records and still holds the removed one.
     (path / INDEX_NAME).write_bytes(saved)
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
         assert m.verify() == []
         assert 3 not in {r.id for r in m.search(x[2], 10)}
         assert m.search(x[80], 1)[0].id == 81
     # An index that is only behind (a crash before save) is caught up: appended, not retrained.
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
         behind = (path / INDEX_NAME).read_bytes()
-        projection = m._index._matrix.copy()
+        projection = m._search.structure._matrix.copy()
         m.add_many(x[:5], np.arange(100.0, 105.0))
     (path / INDEX_NAME).write_bytes(behind)
-    with DescriptorMap.open(path, dim=DIM, index=config) as m:
-        np.testing.assert_array_equal(m._index._matrix, projection)
+    with DescriptorMap.open(path, dim=DIM, options=MapOptions(index=config)) as m:
+        np.testing.assert_array_equal(m._search.structure._matrix, projection)
         assert m.verify() == []
         assert m.search(x[4], 1)[0].stamp in (4.0, 104.0)
 
@@ -222,7 +222,7 @@ def test_readonly_open_writes_nothing(tmp_path) -> None:
     _make_map(path, n=60, config=approx_config(threshold=20))
     (path / INDEX_NAME).unlink()
     before = _snapshot(path)
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         assert m.index_kind == 'hnsw' and len(m) == 60
     after = _snapshot(path)
     assert INDEX_NAME not in after
@@ -232,9 +232,12 @@ def test_readonly_open_writes_nothing(tmp_path) -> None:
 def test_unwritable_index_location_raises_map_error(tmp_path) -> None:
     path = tmp_path / 'map'
     _make_map(path, n=10)
+    blocker = tmp_path / 'not-a-dir'
+    blocker.write_bytes(b'a file where the directory should be')  # refused even for root
     with DescriptorMap.open(path, dim=DIM) as m:
-        with pytest.raises(MapError, match='cannot write'):
+        with pytest.raises(MapError, match=f'cannot write map index {blocker}'):
             from dad_ros.mapping.index import ApproximateIndex
             idx = ApproximateIndex.train(approx_config(), DIM, descriptors(40))
-            idx.save(tmp_path / 'missing-dir' / INDEX_NAME)
+            idx.save(blocker / INDEX_NAME)
         assert len(m) == 10
+    assert blocker.read_bytes() == b'a file where the directory should be'

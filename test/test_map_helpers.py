@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dad_ros.mapping import IndexConfig
+from dad_ros.mapping import IndexConfig, MapOptions
 
 DIM = 48
 
@@ -92,3 +92,8 @@ def table_dump(path, *tables: str) -> dict[str, list]:
         return {t: db.execute(f'SELECT * FROM {t} ORDER BY rowid').fetchall() for t in tables}
     finally:
         db.close()
+
+
+def approx_options(method: str = 'hnsw', threshold: int = 50, **kw) -> MapOptions:
+    """Open options with ``approx_config``'s early approximate index."""
+    return MapOptions(index=approx_config(method, threshold, **kw))

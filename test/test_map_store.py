@@ -10,7 +10,7 @@ from test_map_helpers import DIM, descriptors, noisy
 
 from dad_ros.data.frame import Pose
 from dad_ros.errors import MapError
-from dad_ros.mapping import DescriptorMap, MapLockedError, MapMismatchError
+from dad_ros.mapping import DescriptorMap, MapLockedError, MapMismatchError, MapOptions
 
 
 @pytest.fixture
@@ -103,11 +103,12 @@ def test_on_mismatch_new_moves_old_map_aside(path) -> None:
     x = descriptors(3)
     with DescriptorMap.open(path, dim=DIM, fingerprint='old') as m:
         m.add_many(x, [0, 1, 2])
-    with DescriptorMap.open(path, dim=DIM, fingerprint='new', on_mismatch='new') as m:
+    with DescriptorMap.open(path, dim=DIM, fingerprint='new',
+                            options=MapOptions(on_mismatch='new')) as m:
         assert len(m) == 0 and m.fingerprint == {'model': 'new'}
         assert m.replaced is not None and m.replaced.exists()
         old = m.replaced
-    with DescriptorMap.open(old, readonly=True) as m:
+    with DescriptorMap.open_readonly(old) as m:
         assert len(m) == 3 and m.fingerprint == {'model': 'old'}
 
 
@@ -124,7 +125,7 @@ def test_create_needs_dim_and_readonly_needs_map(path) -> None:
     with pytest.raises(MapError, match='give the descriptor dim'):
         DescriptorMap.open(path)
     with pytest.raises(MapError, match='no map at'):
-        DescriptorMap.open(path, readonly=True)
+        DescriptorMap.open_readonly(path)
     assert not path.exists()
 
 
@@ -141,7 +142,7 @@ def test_second_writer_is_locked_out_but_readers_are_not(path) -> None:
         m.add_many(x, range(4))
         with pytest.raises(MapLockedError, match='another process'):
             DescriptorMap.open(path, dim=DIM)
-        with DescriptorMap.open(path, readonly=True) as r:
+        with DescriptorMap.open_readonly(path) as r:
             assert len(r) == 4 and r.session == -1
             with pytest.raises(MapError, match='read-only'):
                 r.add(x[0], 0.0)

@@ -84,7 +84,7 @@ def _play(bag: Path, domain: int) -> None:
 def _map_size(path: Path) -> int:
     from dad_ros.mapping import DescriptorMap
 
-    with DescriptorMap.open(path, readonly=True) as m:
+    with DescriptorMap.open_readonly(path) as m:
         return len(m)
 
 

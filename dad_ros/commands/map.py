@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.index import IndexConfig
 
 HELP = 'inspect, verify, export or compact a descriptor map'
 DESCRIPTION = ('Tools for a dad_ros descriptor map directory (manifest.json, keyframes.sqlite, '
@@ -46,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          help='shortlist size re-ranked exactly; None keeps the stored setting')
 
 
-def _config(args: argparse.Namespace, stored: dict) -> object:
+def _config(args: argparse.Namespace, stored: dict) -> IndexConfig:
     from dad_ros.mapping.index import IndexConfig
 
     values = IndexConfig.from_dict(stored).to_dict()
@@ -65,13 +69,13 @@ def run(args: argparse.Namespace) -> int:
 
     action = args.map_command
     if action == 'info':
-        with DescriptorMap.open(args.path, readonly=True, build_index=False) as dmap:
+        with DescriptorMap.open_readonly(args.path) as dmap:  # builds no search index
             stats = dmap.stats()
         stats.pop('current_session', None)
         print(json.dumps(stats, indent=2, sort_keys=True))
         return 0
     if action == 'verify':
-        with DescriptorMap.open(args.path, readonly=True) as dmap:
+        with DescriptorMap.open_readonly(args.path) as dmap:
             problems = dmap.verify()
             count = len(dmap)
         print(json.dumps({'path': args.path, 'count': count, 'ok': not problems,
@@ -80,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
             print(f'dad_ros map verify: {problem}', file=sys.stderr)
         return 1 if problems else 0
     if action == 'export':
-        with DescriptorMap.open(args.path, readonly=True, build_index=False) as dmap:
+        with DescriptorMap.open_readonly(args.path) as dmap:
             out = dmap.export(args.out)
             count = len(dmap)
         print(f'wrote {count} keyframes to {out}')
@@ -90,8 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
         stored = read_manifest(Path(args.path) / MANIFEST_NAME).index
         config = _config(args, stored)
-        with DescriptorMap.open(args.path, index=config, rebuild_index=True,
-                                start_session=False) as dmap:
+        with DescriptorMap.rebuild(args.path, index=config) as dmap:
             stats = dmap.stats()
         print(f"rebuilt the {stats['index']['kind']} index of {stats['count']} keyframes in "
               f'{args.path}')

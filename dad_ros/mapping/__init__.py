@@ -16,6 +16,7 @@ __all__ = [
     'MapError',
     'MapLockedError',
     'MapMismatchError',
+    'MapOptions',
     'Match',
     'Record',
     'SelectorConfig',
@@ -23,8 +24,9 @@ __all__ = [
 
 _LAZY = {
     'DescriptorMap': 'dad_ros.mapping.descriptor_map',
-    'Match': 'dad_ros.mapping.descriptor_map',
-    'Record': 'dad_ros.mapping.descriptor_map',
+    'MapOptions': 'dad_ros.mapping.descriptor_map',
+    'Match': 'dad_ros.mapping.records',
+    'Record': 'dad_ros.mapping.records',
     'IndexConfig': 'dad_ros.mapping.index',
     'Candidate': 'dad_ros.mapping.loop_closure',
     'CandidateSelector': 'dad_ros.mapping.loop_closure',
@@ -36,7 +38,7 @@ _LAZY = {
 }
 
 if TYPE_CHECKING:
-    from dad_ros.mapping.descriptor_map import DescriptorMap, Match, Record
+    from dad_ros.mapping.descriptor_map import DescriptorMap, MapOptions
     from dad_ros.mapping.errors import (
         MapCorruptError,
         MapError,
@@ -45,6 +47,7 @@ if TYPE_CHECKING:
     )
     from dad_ros.mapping.index import IndexConfig
     from dad_ros.mapping.loop_closure import Candidate, CandidateSelector, SelectorConfig
+    from dad_ros.mapping.records import Match, Record
 
 
 def __getattr__(name: str) -> Any:

@@ -12,7 +12,6 @@ the inner product of the original unit vectors (|x - q|^2 = 2 - 2 x.q).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -21,7 +20,7 @@ import faiss
 import numpy as np
 
 from dad_ros.mapping.errors import MapCorruptError, MapError
-from dad_ros.mapping.manifest import fsync_dir
+from dad_ros.util import atomic_path
 
 INDEX_NAME = 'index.faiss'
 METHODS = ('pca-sq8', 'pca-flat', 'hnsw')
@@ -60,6 +59,14 @@ class IndexConfig:
     STORED: ClassVar[tuple[str, ...]] = ('approximate_above', 'method', 'pca_dim', 'hnsw_m',
                                          'ef_construction', 'ef_search', 'rerank', 'train_size')
 
+    def wants_approximate(self, count: int) -> bool:
+        """Tell whether a map of ``count`` keyframes searches with the approximate index.
+
+        The one place the threshold is read: building, adding, removing, compacting and the
+        statistics all ask here.
+        """
+        return self.approximate_above is not None and count >= self.approximate_above
+
     def to_dict(self) -> dict[str, Any]:
         """Return the settings worth keeping with the map."""
         return {name: getattr(self, name) for name in self.STORED}
@@ -91,7 +98,8 @@ class ExactIndex:
 
     def __init__(self, dim: int) -> None:
         self.dim = dim
-        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+        # faiss' SWIG classes take numpy arrays where its stubs name C++ types: typed as Any.
+        self.index: Any = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
 
     def __len__(self) -> int:
         return int(self.index.ntotal)
@@ -160,16 +168,17 @@ class ApproximateIndex:
 
     persistent = True
 
-    def __init__(self, index: faiss.Index, dim: int, owner: object = None) -> None:
+    def __init__(self, index: Any, dim: int, owner: object = None) -> None:
         # ``owner`` is the wrapper that owns the C++ object; downcast views do not, so it must
-        # outlive them or faiss frees the index under our feet.
+        # outlive them or faiss frees the index under our feet. The downcast views are typed
+        # Any: their class is only known at run time.
         self._owner = owner
         self.index = index
         self.dim = dim
-        pre = faiss.downcast_index(index.index)
+        pre: Any = faiss.downcast_index(index.index)
         self._pre = pre
-        self._inner = faiss.downcast_index(pre.index)
-        transform = faiss.downcast_VectorTransform(pre.chain.at(0))
+        self._inner: Any = faiss.downcast_index(pre.index)
+        transform: Any = faiss.downcast_VectorTransform(pre.chain.at(0))
         self.reduced_dim = int(self._inner.d)
         self._matrix = faiss.vector_to_array(transform.A).reshape(self.reduced_dim, dim)
         self._offset = faiss.vector_to_array(transform.b)
@@ -190,6 +199,7 @@ class ApproximateIndex:
         faiss.copy_array_to_vector(components.ravel(), transform.A)
         faiss.copy_array_to_vector(-(components @ mean), transform.b)
         transform.is_trained = True
+        inner: Any
         if config.method == 'hnsw':
             inner = faiss.IndexHNSWFlat(reduced, config.hnsw_m)
             inner.hnsw.efConstruction = config.ef_construction
@@ -273,21 +283,13 @@ class ApproximateIndex:
         return len(self) * per + 4 * self.dim * (self.reduced_dim + 1)
 
     def save(self, path: Path) -> None:
-        """Write atomically: a temporary sibling, fsync, then rename over ``path``."""
-        tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
+        """Write atomically (``dad_ros.util.atomic_path``): ``path`` is old or new, never half."""
         try:
-            faiss.write_index(self.index, str(tmp))
-            fd = os.open(tmp, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(tmp, path)
+            with atomic_path(path) as tmp:
+                faiss.write_index(self.index, str(tmp))
         except (OSError, RuntimeError) as err:
-            tmp.unlink(missing_ok=True)
             msg = f'cannot write map index {path}: {err}'
             raise MapError(msg) from None
-        fsync_dir(path.parent)
 
     @classmethod
     def load(cls, path: Path, dim: int) -> ApproximateIndex:
@@ -299,7 +301,8 @@ class ApproximateIndex:
             msg = (f'map index {path} is corrupt or truncated ({first}); rebuild it from the '
                    f'database with `dad_ros map compact {path.parent}`')
             raise MapCorruptError(msg) from None
-        index = faiss.downcast_index(raw)
+        index: Any = faiss.downcast_index(raw)
+        pre: Any = None
         ok = isinstance(index, faiss.IndexIDMap)
         if ok:
             pre = faiss.downcast_index(index.index)
@@ -326,8 +329,9 @@ def row_dots(rows: np.ndarray, vector: np.ndarray) -> np.ndarray:
     vector = np.ascontiguousarray(vector, dtype=np.float32)
     out = np.empty(len(rows), dtype=np.float32)
     if len(rows):
-        faiss.fvec_inner_products_ny(faiss.swig_ptr(out), faiss.swig_ptr(vector),
-                                     faiss.swig_ptr(rows), rows.shape[1], len(rows))
+        kernels: Any = faiss  # the SIMD helpers are not in faiss' type stubs
+        kernels.fvec_inner_products_ny(faiss.swig_ptr(out), faiss.swig_ptr(vector),
+                                       faiss.swig_ptr(rows), rows.shape[1], len(rows))
     return out
 
 

@@ -20,7 +20,8 @@ import numpy as np
 from dad_ros.errors import ConfigError
 
 if TYPE_CHECKING:
-    from dad_ros.mapping.descriptor_map import DescriptorMap, Match
+    from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.records import Match
 
 SCOPES = ('session', 'all')
 

@@ -1,26 +1,30 @@
 """The map manifest: what a map's descriptors mean (model, dimension, preprocessing).
 
-The manifest is small JSON written atomically (temporary file, fsync, rename), so a reader sees
-either the old or the new version, never a torn one. It is checked before anything else in the
-map is trusted: descriptors from another model are meaningless to compare against.
+The manifest is small JSON written with ``dad_ros.util.atomic_write`` (temporary file, fsync,
+rename, directory fsync), so a reader sees either the old or the new version, never a torn
+one. It is checked before anything else in the map is trusted: descriptors from another model
+are meaningless to compare against.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
+from dad_ros.util import atomic_write
 
 FORMAT = 'dad_ros.map'
 VERSION = 1
 MANIFEST_NAME = 'manifest.json'
 
 Fingerprint = str | dict[str, Any] | None
+
+#: How the mismatch errors tell a user to start over instead.
+START_OVER = 'open it with MapOptions(on_mismatch="new") to start a new map'
 
 
 def normalize_fingerprint(fingerprint: Fingerprint) -> dict[str, Any] | None:
@@ -73,21 +77,31 @@ class Manifest:
             'index': self.index,
         }
 
-    def check(self, dim: int | None, fingerprint: Fingerprint, where: Path) -> None:
-        """Raise MapMismatchError naming both sides when the caller's model is not this map's."""
+    def check(self, dim: int | None, fingerprint: Fingerprint, where: Path,
+              preprocessing: dict[str, Any] | None = None) -> None:
+        """Raise MapMismatchError naming both sides when the caller's model is not this map's.
+
+        Each of ``dim``, ``fingerprint`` and ``preprocessing`` is only compared when given;
+        preprocessing also not when the map recorded none (maps from before it was stored).
+        """
         if dim is not None and int(dim) != self.dim:
             msg = (f'map {where} holds {self.dim}-d descriptors but the model gives {dim}-d; '
-                   'open it with on_mismatch="new" to start a new map')
+                   f'{START_OVER}')
             raise MapMismatchError(msg)
-        if fingerprint is None:
-            return
-        wanted = normalize_fingerprint(fingerprint)
-        if wanted != self.fingerprint:
-            msg = (f'map {where} was built with model fingerprint '
-                   f'{fingerprint_text(self.fingerprint)} but the model has '
-                   f'{fingerprint_text(wanted)}; open it with on_mismatch="new" to start a new '
-                   'map')
-            raise MapMismatchError(msg)
+        if fingerprint is not None:
+            wanted = normalize_fingerprint(fingerprint)
+            if wanted != self.fingerprint:
+                msg = (f'map {where} was built with model fingerprint '
+                       f'{fingerprint_text(self.fingerprint)} but the model has '
+                       f'{fingerprint_text(wanted)}; {START_OVER}')
+                raise MapMismatchError(msg)
+        if preprocessing and self.preprocessing:
+            settings = json.loads(json.dumps(preprocessing, sort_keys=True))
+            if settings != self.preprocessing:
+                msg = (f'map {where} was built with preprocessing '
+                       f'{json.dumps(self.preprocessing)} but the model uses '
+                       f'{json.dumps(settings)}; {START_OVER}')
+                raise MapMismatchError(msg)
 
 
 def read_manifest(path: Path) -> Manifest:
@@ -127,37 +141,11 @@ def read_manifest(path: Path) -> Manifest:
                     created=float(raw.get('created', 0.0)), index=index)
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` so that ``path`` holds either its old content or all of the new one."""
-    tmp = path.with_name(f'.{path.name}.tmp-{os.getpid()}')
+def write_manifest(path: Path, manifest: Manifest) -> None:
+    """Write the manifest atomically (a reader sees the old or the new one, never a torn one)."""
+    text = json.dumps(manifest.to_json(), indent=2, sort_keys=True) + '\n'
     try:
-        with open(tmp, 'wb') as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
+        atomic_write(path, text)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         msg = f'cannot write {path}: {err}'
         raise MapError(msg) from None
-    fsync_dir(path.parent)
-
-
-def fsync_dir(directory: Path) -> None:
-    """Make a rename in ``directory`` durable (POSIX needs the directory itself synced)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_manifest(path: Path, manifest: Manifest) -> None:
-    """Write the manifest atomically."""
-    text = json.dumps(manifest.to_json(), indent=2, sort_keys=True) + '\n'
-    write_atomic(path, text.encode('utf-8'))

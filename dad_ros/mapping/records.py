@@ -1,0 +1,134 @@
+"""What goes into a map and what comes out: input checks and the result types.
+
+Every check here runs before anything is written, so a bad descriptor, stamp, pose or
+attachment is refused with a one-line MapError and the map is left as it was.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dad_ros.mapping.errors import MapError, MapMismatchError
+
+if TYPE_CHECKING:
+    from dad_ros.data.frame import Pose
+
+
+@dataclass(frozen=True)
+class Match:
+    """One search result; ``score`` is the exact cosine similarity (descriptors are unit)."""
+
+    id: int
+    score: float
+    stamp: float
+    session: int
+    pose: Pose | None = None
+    frame_id: str = ''
+
+
+@dataclass(frozen=True)
+class Record:
+    """One stored keyframe; ``descriptor`` is only filled when asked for."""
+
+    id: int
+    stamp: float
+    session: int
+    frame_id: str
+    pose: Pose | None
+    descriptor: np.ndarray | None = None
+
+
+def make_pose(values: tuple[float, ...] | None) -> Pose | None:
+    """Turn 7 stored floats (xyz, quaternion xyzw) into the data layer's Pose."""
+    if values is None:
+        return None
+    from dad_ros.data.frame import Pose
+
+    return Pose(position=np.array(values[:3], dtype=np.float64),
+                orientation=np.array(values[3:], dtype=np.float64))
+
+
+def pose_values(pose: Any) -> tuple[float, ...] | None:
+    """Accept a Pose-like object (``.position``, ``.orientation``) or 7 numbers."""
+    if pose is None:
+        return None
+    if hasattr(pose, 'position') and hasattr(pose, 'orientation'):
+        flat = np.concatenate([np.asarray(pose.position, dtype=np.float64).ravel(),
+                               np.asarray(pose.orientation, dtype=np.float64).ravel()])
+    else:
+        flat = np.asarray(pose, dtype=np.float64).ravel()
+    if flat.shape != (7,) or not np.all(np.isfinite(flat)):
+        msg = ('keyframe pose must be finite position xyz + quaternion xyzw (7 numbers), '
+               f'got {flat.tolist()}')
+        raise MapError(msg)
+    return tuple(float(v) for v in flat)
+
+
+def stamp_value(value: Any) -> float:
+    """A keyframe stamp as finite seconds."""
+    try:
+        stamp = float(value)
+    except (TypeError, ValueError):
+        msg = f'keyframe stamp must be a number of seconds, not {value!r}'
+        raise MapError(msg) from None
+    if not math.isfinite(stamp):
+        msg = f'keyframe stamp must be finite, not {stamp}'
+        raise MapError(msg)
+    return stamp
+
+
+def attachment_values(attachments: Mapping[str, bytes] | None) -> dict[str, bytes]:
+    """Check one keyframe's attachments before anything is written; bytes-likes become bytes."""
+    if attachments is None:
+        return {}
+    if not isinstance(attachments, Mapping):
+        msg = f'attachments must be a mapping of names to bytes, not {type(attachments).__name__}'
+        raise MapError(msg)
+    clean = {}
+    for name, data in attachments.items():
+        if not isinstance(name, str) or not name:
+            msg = f'attachment names must be non-empty strings, not {name!r}'
+            raise MapError(msg)
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            msg = f'attachment {name!r} must be bytes, not {type(data).__name__}'
+            raise MapError(msg)
+        clean[name] = bytes(data)
+    return clean
+
+
+def unit_rows(vecs: np.ndarray) -> np.ndarray:
+    """L2-normalise float rows [n, dim]; NaN, infinite or all-zero rows are refused."""
+    if not np.all(np.isfinite(vecs)):
+        msg = 'descriptor contains NaN or infinite values'
+        raise MapError(msg)
+    norms = np.linalg.norm(vecs.astype(np.float64), axis=1, keepdims=True)
+    if np.any(norms <= 1e-12):
+        msg = 'descriptor is all zeros and cannot be normalised'
+        raise MapError(msg)
+    return (vecs / norms).astype(np.float32)
+
+
+def descriptor_rows(descriptors: Any, dim: int, where: object) -> np.ndarray:
+    """Unit float32 [n, dim] rows from a [n, dim] array-like; another width is a mismatch."""
+    vecs = np.asarray(descriptors, dtype=np.float32)
+    if vecs.ndim != 2 or vecs.shape[1] != dim:
+        msg = f'descriptors have shape {vecs.shape} but map {where} holds {dim}-d descriptors'
+        raise MapMismatchError(msg)
+    return unit_rows(vecs)
+
+
+def query_vector(descriptor: Any, dim: int, where: object) -> np.ndarray:
+    """One unit float32 [dim] query from a [dim] or [1, dim] array-like."""
+    vec = np.asarray(descriptor, dtype=np.float32)
+    if vec.ndim == 2 and vec.shape[0] == 1:
+        vec = vec[0]
+    if vec.shape != (dim,):
+        msg = (f'descriptor has shape {tuple(np.shape(descriptor))} but map {where} '
+               f'holds {dim}-d descriptors')
+        raise MapMismatchError(msg)
+    return unit_rows(vec[None])[0]

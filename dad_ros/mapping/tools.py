@@ -1,0 +1,99 @@
+"""Offline tools over an open map: export to .npz, statistics, and the deep consistency check.
+
+They back ``dad_ros map export|info|verify`` and the matching ``DescriptorMap`` methods. Each
+takes the map's parts explicitly (database, layout, index), reads only, and is called with the
+map's lock held.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dad_ros.mapping.errors import MapError
+from dad_ros.mapping.layout import MapLayout
+from dad_ros.mapping.lifecycle import SearchIndex
+from dad_ros.mapping.manifest import Manifest
+from dad_ros.mapping.records import Record
+from dad_ros.mapping.store import KeyframeStore, Row
+from dad_ros.util import atomic_path
+
+
+def export_npz(out: str | os.PathLike[str], manifest: Manifest,
+               records: Iterable[Record], count: int) -> Path:
+    """Write ``count`` records (with descriptors) and the manifest to one ``.npz``, atomically.
+
+    Attachments are not exported: they are the producer's business, not part of the map's
+    descriptor record.
+    """
+    vecs = np.empty((count, manifest.dim), dtype=np.float32)
+    poses = np.full((count, 7), np.nan)
+    stamps = np.empty(count)
+    sessions = np.empty(count, dtype=np.int64)
+    keys = np.empty(count, dtype=np.int64)
+    frames = []
+    for i, rec in enumerate(records):
+        keys[i] = rec.id
+        vecs[i] = rec.descriptor
+        stamps[i] = rec.stamp
+        sessions[i] = rec.session
+        frames.append(rec.frame_id)
+        if rec.pose is not None:
+            poses[i] = np.concatenate([rec.pose.position, rec.pose.orientation])
+    target = Path(out)
+    try:
+        with atomic_path(target) as tmp, open(tmp, 'wb') as handle:
+            # A handle, not a name: np.savez would append '.npz' to a name without it.
+            np.savez(handle, ids=keys, descriptors=vecs, stamps=stamps, sessions=sessions,
+                     poses=poses, frame_ids=np.array(frames, dtype=str),
+                     manifest=np.array(json.dumps(manifest.to_json())))
+    except OSError as err:
+        msg = f'cannot write {target}: {err}'
+        raise MapError(msg) from None
+    return target
+
+
+def map_stats(layout: MapLayout, manifest: Manifest, store: KeyframeStore,
+              rows: Iterable[Row], index: dict[str, Any], session: int) -> dict[str, Any]:
+    """Counts, model, index, attachments and sizes as plain JSON-able values."""
+    per_session: dict[int, int] = {}
+    count = 0
+    for row in rows:
+        per_session[row.session] = per_session.get(row.session, 0) + 1
+        count += 1
+    disk = layout.files()
+    return {
+        'path': str(layout.root),
+        'count': count,
+        'dim': manifest.dim,
+        'fingerprint': manifest.fingerprint,
+        'preprocessing': manifest.preprocessing,
+        'sessions': len(store.sessions()),
+        'keyframes_per_session': {str(k): v for k, v in sorted(per_session.items())},
+        'current_session': session,
+        'index': index,
+        'attachments': {name: {'keyframes': use.keyframes, 'bytes': use.bytes}
+                        for name, use in store.attachment_usage().items()},
+        'disk_bytes': sum(disk.values()),
+        'files': disk,
+        'next_id': store.next_id(),
+    }
+
+
+def map_problems(store: KeyframeStore, index: SearchIndex, ids: Sequence[int]) -> list[str]:
+    """Deep check that database, attachments, index and manifest agree (reads every page)."""
+    problems = store.integrity_problems()
+    problems += index.file_problems(ids)
+    rows = sorted(ids)
+    sample = rows[:: max(1, len(rows) // 256)]
+    if sample:
+        vecs = store.vectors(sample)
+        norms = np.linalg.norm(vecs, axis=1)
+        if not np.all(np.isfinite(vecs)) or np.any(np.abs(norms - 1) > 1e-3):
+            problems.append(f'{store.path}: stored descriptors are not finite unit vectors')
+    return problems
