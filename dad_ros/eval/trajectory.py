@@ -221,7 +221,7 @@ def map_keyframes(truth: Trajectory, map_dir: str | Path,
 
     if not Path(map_dir).is_dir():
         raise LoopDataError(f'map {map_dir} does not exist')
-    with DescriptorMap.open(Path(map_dir), readonly=True, build_index=False) as store:
+    with DescriptorMap.open_readonly(Path(map_dir)) as store:
         records = list(store.records())
     if not records:
         raise LoopDataError(f'map {map_dir} holds no keyframes')
