@@ -6,6 +6,8 @@ dicts (and the `backbone.model.*` part of SALAD checkpoints) load with strict ke
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -147,6 +149,33 @@ class DinoVisionTransformer(nn.Module):
         for block in self.blocks:
             tokens = block(tokens)
         return self.norm(tokens)
+
+    def intermediate_layers(self, x: Tensor, indices: Sequence[int]) -> list[Tensor]:
+        """Patch tokens after the given blocks, each through the shared final norm.
+
+        This is DINOv2's `get_intermediate_layers(x, indices, norm=True)` without the class
+        token, the feature set Depth Anything V2's DPT head reads. Blocks after the last
+        index are not run: nothing taken depends on them.
+
+        Args:
+            x: [B, 3, H, W] normalised RGB, H and W multiples of the patch size.
+            indices: 0-based block indices, in the order the features are returned.
+
+        Returns:
+            One [B, (H/p)*(W/p), D] tensor per index, patch tokens in row-major order.
+
+        """
+        bad = [i for i in indices if not 0 <= i < len(self.blocks)]
+        if bad or not indices:
+            msg = f'block indices {list(indices)} are not within 0..{len(self.blocks) - 1}'
+            raise ModelConfigError(msg)
+        tokens = self.prepare_tokens(x)
+        taken: dict[int, Tensor] = {}
+        for i, block in enumerate(self.blocks[:max(indices) + 1]):
+            tokens = block(tokens)
+            if i in indices:
+                taken[i] = tokens
+        return [self.norm(taken[i])[:, 1:] for i in indices]
 
     def forward(self, x: Tensor, extra_patch_tokens: Tensor | None = None
                 ) -> tuple[Tensor, Tensor]:
