@@ -1,0 +1,182 @@
+"""`DepthEstimator`: RGB images in, Depth Anything V2 depth maps out, as the authors compute them.
+
+One object holds the network and every setting that changes its output (kind, max_depth,
+input size, precision), so callers (the CLI today; the node and the training cache later)
+cannot mix them up, and `fingerprint` names that combination for cache keys.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from collections.abc import Iterator, Sequence
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+import torch
+
+from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
+from dad_ros.depth.model import DepthAnythingV2
+from dad_ros.depth.preprocess import as_batch, check_rgb, network_size, prepare, to_image_size
+from dad_ros.errors import ConfigError
+from dad_ros.model.checkpoint import PathLike
+
+#: 'fp32' is the reference; 'bf16' runs under autocast (about 2e-2 relative error, see
+#: docs/depth.md); 'auto' is bf16 on a CUDA GPU that supports it, else fp32.
+PRECISIONS = ('fp32', 'bf16', 'auto')
+FINGERPRINT_FORMAT = 'dad_ros.dav2-depth/1'
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """'fp32' or 'bf16' for a requested precision on a device."""
+    if precision not in PRECISIONS:
+        msg = f'precision must be one of {", ".join(PRECISIONS)}, got {precision!r}'
+        raise ConfigError(msg)
+    if precision == 'auto':
+        cuda = device.type == 'cuda' and torch.cuda.is_bf16_supported()
+        return 'bf16' if cuda else 'fp32'
+    return precision
+
+
+class DepthEstimator:
+    """Depth for uint8 RGB images with a loaded Depth Anything V2 network.
+
+    Args:
+        model: The network (its kind and max_depth decide what the output means).
+        input_size: Short-side size the image is resized to before the network (518 in the
+            authors' code; smaller is faster and coarser).
+        device: A torch device or a name for `dad_ros.util.resolve_device`.
+        precision: 'fp32', 'bf16' or 'auto' (see PRECISIONS).
+        batch_size: Most images per forward pass in `infer_batch`.
+        source: Where the weights came from, for messages and `describe`.
+
+    """
+
+    def __init__(self, model: DepthAnythingV2, input_size: int = 518,
+                 device: str | torch.device = 'cpu', precision: str = 'fp32',
+                 batch_size: int = 4, source: str = '<in memory>') -> None:
+        from dad_ros.util import resolve_device
+
+        self.device = resolve_device(device) if isinstance(device, str) else device
+        self.precision = resolve_precision(precision, self.device)
+        if batch_size < 1:
+            msg = f'batch size must be at least 1, got {batch_size}'
+            raise ConfigError(msg)
+        network_size(1, 1, input_size)  # refuses sizes that give no patch
+        self.input_size = int(input_size)
+        self.batch_size = int(batch_size)
+        self.source = source
+        #: A note for the user from loading (a max_depth unlike the file's), or None.
+        self.warning: str | None = None
+        self.model = model.to(self.device).eval()
+
+    @classmethod
+    def load(cls, checkpoint: PathLike, kind: str | None = None,
+             max_depth: float | None = None, input_size: int = 518,
+             device: str | torch.device = 'cpu', precision: str = 'fp32',
+             batch_size: int = 4) -> DepthEstimator:
+        """Build from a weight file (see `dad_ros.depth.checkpoint.load_dav2_file`).
+
+        A note about a max_depth that differs from the file's is in `warning`.
+        """
+        from dad_ros.util import resolve_device
+
+        target = resolve_device(device) if isinstance(device, str) else device
+        resolve_precision(precision, target)
+        network_size(1, 1, input_size)
+        loaded = load_dav2_file(checkpoint, kind, max_depth)
+        estimator = cls(loaded.model, input_size, target, precision, batch_size,
+                        source=str(checkpoint))
+        estimator.warning = loaded.warning
+        return estimator
+
+    # -------------------------------------------------------------------------- identity
+
+    @property
+    def kind(self) -> str:
+        """'relative' (affine-invariant inverse depth) or 'metric' (metres)."""
+        return self.model.kind
+
+    @property
+    def max_depth(self) -> float | None:
+        """Top of a metric model's output range in metres (None for relative)."""
+        return self.model.max_depth
+
+    @cached_property
+    def weights_fingerprint(self) -> str:
+        """sha256 of the network's weights (keys, dtypes, shapes, bytes)."""
+        return weights_fingerprint(self.model)
+
+    @property
+    def fingerprint(self) -> str:
+        """sha256 naming everything that decides the output: weights, kind, range, size.
+
+        The precision is part of it too when it is not fp32: bf16 depth differs from fp32
+        depth by about 2e-2, so a cache must not hand one out for the other.
+        """
+        record = {'format': FINGERPRINT_FORMAT, 'weights': self.weights_fingerprint,
+                  'kind': self.kind, 'max_depth': self.max_depth,
+                  'input_size': self.input_size}
+        if self.precision != 'fp32':
+            record['precision'] = self.precision
+        return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-clean record of the settings (for sidecar files and checkpoint records)."""
+        return {'model': 'depth_anything_v2', 'encoder': self.model.config.encoder,
+                'kind': self.kind, 'max_depth': self.max_depth, 'input_size': self.input_size,
+                'precision': self.precision, 'checkpoint': self.source,
+                'weights_fingerprint': self.weights_fingerprint,
+                'fingerprint': self.fingerprint}
+
+    # ------------------------------------------------------------------------- inference
+
+    def network_size(self, height: int, width: int) -> tuple[int, int]:
+        """The (height, width) an image of this size is resized to."""
+        return network_size(height, width, self.input_size)
+
+    def prepare(self, rgb: np.ndarray) -> np.ndarray:
+        """Network input for one uint8 RGB image: float32 [3, H', W'], normalised."""
+        return prepare(rgb, self.input_size)
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.precision == 'bf16':
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _run(self, inputs: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+        with torch.inference_mode(), self._autocast():
+            pred = self.model(as_batch(inputs).to(self.device))
+        with torch.inference_mode():
+            out = to_image_size(pred.float(), size)
+        return out.cpu().numpy().astype(np.float32, copy=False)
+
+    def infer(self, rgb: np.ndarray) -> np.ndarray:
+        """Depth of one uint8 [H, W, 3] RGB image: float32 [H, W].
+
+        Relative models give affine-invariant inverse depth (>= 0, larger is nearer);
+        metric models give metres in (0, max_depth).
+        """
+        check_rgb(rgb)
+        return self._run([self.prepare(rgb)], (rgb.shape[0], rgb.shape[1]))[0]
+
+    def infer_batch(self, rgbs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Depth of several images, in order; images of one size share forward passes."""
+        out: list[np.ndarray | None] = [None] * len(rgbs)
+        for indices in self._groups(rgbs):
+            size = (rgbs[indices[0]].shape[0], rgbs[indices[0]].shape[1])
+            maps = self._run([self.prepare(rgbs[i]) for i in indices], size)
+            for i, depth in zip(indices, maps, strict=True):
+                out[i] = depth
+        return [d for d in out if d is not None]
+
+    def _groups(self, rgbs: Sequence[np.ndarray]) -> Iterator[list[int]]:
+        by_size: dict[tuple[int, ...], list[int]] = {}
+        for i, rgb in enumerate(rgbs):
+            check_rgb(rgb)
+            by_size.setdefault(tuple(rgb.shape), []).append(i)
+        for indices in by_size.values():
+            for start in range(0, len(indices), self.batch_size):
+                yield indices[start:start + self.batch_size]
