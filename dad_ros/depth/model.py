@@ -110,14 +110,16 @@ def random_state(name_or_config: str | Dav2Config, seed: int = 0,
                  half_exact: bool = False) -> dict[str, Tensor]:
     """Seeded random weights in the released key layout, scaled so every layer stays active.
 
-    For tests, benchmarks and parity checks: DINOv2's own initialisation leaves the DPT
-    head's output nearly constant, which would hide errors. Weights are normal with std
-    1/sqrt(fan-in), norms 1 + 0.1 N, biases 0.1 N, LayerScale in [0.05, 0.5], position
-    embedding 0.5 N, and the output bias 1 (so most relative outputs are positive). With `half_exact` every value is rounded to float16 (still returned as
-    float32) so the weights can be stored at half the size and reproduced exactly.
+    For tests, benchmarks and parity checks: with DINOv2's own initialisation and PyTorch's
+    defaults, most relative outputs sit at the ReLU's zero, which would hide errors. Weights
+    are normal with std 1/sqrt(fan-in), norms 1 + 0.1 N, biases 0.1 N, LayerScale in
+    [0.05, 0.5], position embedding 0.5 N, and the output bias 1 + 0.1 N (so most relative
+    outputs are positive). With `half_exact` every value is rounded to float16 (still
+    returned as float32) so the weights can be stored at half the size and reproduced
+    exactly.
     """
     config = resolve_config(name_or_config)
-    with torch.device('meta'):
+    with torch.random.fork_rng(devices=[]):  # the throwaway model's init leaves no trace
         shapes = {k: v.shape for k, v in DepthAnythingV2(config).state_dict().items()}
     gen = torch.Generator().manual_seed(seed)
     state: dict[str, Tensor] = {}
