@@ -45,8 +45,8 @@ from dad_ros.depth.model import random_state
 IMAGE_SIZES = [(180, 240), (250, 180), (74, 101), (72, 200), (280, 300), (266, 266)]
 #: The fixture's images: small, so the committed outputs are small (2 x 5 and 2 x 3 are
 #: size-rule ties at 518 and 266; 37 x 37 becomes 518 x 518 at 518).
-FIXTURE_SIZES = [(60, 80), (50, 34), (37, 37), (2, 5), (2, 3)]
-FIXTURE_STRIDE = 23
+FIXTURE_SIZES = [(45, 60), (50, 34), (37, 37), (2, 5), (2, 3)]
+FIXTURE_STRIDE = 29
 METRIC_MAX_DEPTH = 20.0
 
 
@@ -93,14 +93,15 @@ def _stub_torchvision() -> None:
 def load_reference(repo: Path) -> dict[str, tuple[Any, Any, Any]]:
     """(dpt, dinov2, dinov2_layers) modules of the relative and the metric package."""
     _stub_torchvision()
-    found = {}
+    found: dict[str, tuple[Any, Any, Any]] = {}
     for kind, root in (('relative', repo), ('metric', repo / 'metric_depth')):
         if not (root / 'depth_anything_v2' / 'dpt.py').is_file():
             raise SystemExit(f'{root} has no depth_anything_v2/dpt.py')
         sys.path.insert(0, str(root))
         try:
-            found[kind] = tuple(importlib.import_module(f'depth_anything_v2.{name}')
-                                for name in ('dpt', 'dinov2', 'dinov2_layers'))
+            dpt, dinov2, layers = (importlib.import_module(f'depth_anything_v2.{name}')
+                                   for name in ('dpt', 'dinov2', 'dinov2_layers'))
+            found[kind] = (dpt, dinov2, layers)
         finally:
             sys.path.remove(str(root))
             for name in [n for n in sys.modules if n.split('.')[0] == 'depth_anything_v2']:
@@ -189,8 +190,17 @@ def print_row(row: dict[str, Any]) -> None:
 # ---------------------------------------------------------------------------- fixture
 
 
+def reference_label(repo: Path) -> str:
+    """'<repo> @ <commit>' when the checkout is a git work tree, else the path."""
+    import subprocess
+
+    result = subprocess.run(['git', '-C', str(repo), 'rev-parse', 'HEAD'], capture_output=True,
+                            text=True, check=False)
+    return f'{repo} @ {result.stdout.strip()}' if result.returncode == 0 else str(repo)
+
+
 def write_fixture(modules: dict[str, tuple[Any, Any, Any]], sizes: list[int], out: Path,
-                  repo: Path) -> None:
+                  label: str) -> None:
     """The tiny model's weights, the images, and their code's inputs and outputs."""
     config = resolve_config('tiny')
     state = random_state(config, seed=7, half_exact=True)
@@ -212,11 +222,11 @@ def write_fixture(modules: dict[str, tuple[Any, Any, Any]], sizes: list[int], ou
                 arrays[f'output.{kind}.{i}.{size}'] = theirs.infer_image(bgr, size)
     meta = {'format': 'dad_ros.dav2-parity-fixture/1', 'encoder': 'tiny', 'seed': 7,
             'sizes': sizes, 'images': len(images), 'max_depth': METRIC_MAX_DEPTH,
-            'stride': FIXTURE_STRIDE, 'reference': str(repo), 'torch': torch.__version__,
+            'stride': FIXTURE_STRIDE, 'reference': label, 'torch': torch.__version__,
             'opencv': cv2.__version__, 'numpy': np.__version__}
     arrays['meta'] = np.array(json.dumps(meta))
     out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, **arrays)
+    np.savez_compressed(out, **arrays)  # type: ignore[arg-type]
     print(f'wrote {out} ({out.stat().st_size / 1024:.0f} KiB)')
 
 
@@ -231,6 +241,8 @@ def main() -> int:
     parser.add_argument('--threads', type=int, default=1)
     parser.add_argument('--write-fixture', type=Path, default=None)
     parser.add_argument('--json', type=Path, default=None, help='also write the rows here')
+    parser.add_argument('--reference-label', default=None,
+                        help='how the fixture names the reference (default: path @ git commit)')
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     sizes = [int(s) for s in args.sizes.split(',')]
@@ -250,7 +262,8 @@ def main() -> int:
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1))
     if args.write_fixture is not None:
-        write_fixture(modules, sizes, args.write_fixture, args.reference_repo)
+        label = args.reference_label or reference_label(args.reference_repo)
+        write_fixture(modules, sizes, args.write_fixture, label)
     worst = max(r['rel_max'] for r in rows)
     print(f'worst float32 rel error {worst:.2e} (bar 1e-5): {"PASS" if worst <= 1e-5 else "FAIL"}')
     return 0 if worst <= 1e-5 else 1
