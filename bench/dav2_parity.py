@@ -25,6 +25,7 @@ import argparse
 import importlib
 import importlib.util
 import json
+import os
 import sys
 import tempfile
 import types
@@ -232,7 +233,10 @@ def write_fixture(modules: dict[str, tuple[Any, Any, Any]], sizes: list[int], ou
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    parser.add_argument('--reference-repo', type=Path, required=True)
+    parser.add_argument('--reference-repo', type=Path,
+                        default=os.environ.get('DAV2_REFERENCE_REPO') or None,
+                        help='checkout of DepthAnything/Depth-Anything-V2 (default: '
+                        '$DAV2_REFERENCE_REPO; without either the bench is skipped)')
     parser.add_argument('--models', default='tiny,vits,vitb')
     parser.add_argument('--sizes', default='518,266')
     parser.add_argument('--images', type=int, default=None,
@@ -244,6 +248,10 @@ def main() -> int:
     parser.add_argument('--reference-label', default=None,
                         help='how the fixture names the reference (default: path @ git commit)')
     args = parser.parse_args()
+    if args.reference_repo is None:  # `make bench` runs every script without arguments
+        print('skipped: give --reference-repo (or DAV2_REFERENCE_REPO), a checkout of '
+              'DepthAnything/Depth-Anything-V2')
+        return 0
     torch.set_num_threads(args.threads)
     sizes = [int(s) for s in args.sizes.split(',')]
     modules = load_reference(args.reference_repo)
