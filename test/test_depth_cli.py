@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -48,8 +49,14 @@ def estimator(files, kind: str = 'relative', max_depth: float | None = None):
     return DepthEstimator(load_dav2(files['ckpt'], kind, max_depth), SIZE)
 
 
+def imread(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    image = cv2.imread(str(path), flags)
+    assert image is not None, path
+    return image
+
+
 def rgb_of(path: Path) -> np.ndarray:
-    return np.ascontiguousarray(cv2.imread(str(path), cv2.IMREAD_COLOR)[:, :, ::-1])
+    return np.ascontiguousarray(imread(path, cv2.IMREAD_COLOR)[:, :, ::-1])
 
 
 def test_images_write_depth_and_inputs(files, tmp_path: Path, capsys) -> None:
@@ -159,7 +166,7 @@ def test_bag_header_stamps_are_copied_exactly(files, tmp_path: Path, capsys) -> 
     with AnyReader([dst], default_typestore=typestore()) as reader:
         headers: dict[str, list[tuple[int, int, str]]] = {}
         for conn, _, raw in reader.messages():
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg: Any = reader.deserialize(raw, conn.msgtype)
             h = msg.header
             headers.setdefault(conn.topic, []).append((h.stamp.sec, h.stamp.nanosec, h.frame_id))
             if conn.topic == '/cam/depth':
@@ -185,7 +192,7 @@ def test_sequence_depth_pngs(files, tmp_path: Path, capsys) -> None:
     assert 'wrote depth PNGs (metres)' in stdout
     est = estimator(files, 'metric', 80.0)
     for image in sorted((seq / 'images').iterdir()):
-        png = cv2.imread(str(seq / 'depth' / image.name), cv2.IMREAD_UNCHANGED)
+        png = imread(seq / 'depth' / image.name)
         depth = est.infer(rgb_of(image))
         assert png.dtype == np.uint16 and png.shape == depth.shape
         expected = np.rint(np.minimum(depth, 65.535) * 1000)
@@ -209,9 +216,10 @@ def test_relative_sequence_reads_back_like_its_float_depth(files, tmp_path: Path
     est = estimator(files)
     pre = Preprocessor(image_size=28, depth_norm='relative')
     for frame in read_sequence(seq):
-        png = cv2.imread(str(seq / 'depth' / f'{frame.stamp:.6f}.png'), cv2.IMREAD_UNCHANGED)
+        png = imread(seq / 'depth' / f'{frame.stamp:.6f}.png')
         assert png.max() == 65535
         direct = pre.depth(est.infer(frame.rgb))
+        assert frame.depth is not None
         np.testing.assert_allclose(pre.depth(frame.depth), direct, atol=2e-4)
 
 

@@ -23,9 +23,7 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
-    from dad_ros.depth.config import KINDS
-    from dad_ros.depth.datasets import DEFAULT_DEPTH_TOPIC
-    from dad_ros.depth.estimator import PRECISIONS
+    from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS, PRECISIONS
 
     parser.add_argument('images', nargs='*', metavar='IMAGE', type=Path,
                         help='image files (any format OpenCV reads)')

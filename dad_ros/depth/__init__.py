@@ -1,42 +1,45 @@
 """Depth Anything V2 as a built-in depth source: the network, its files and its transforms.
 
-ROS-free. The ViT is the package's DINOv2 (`dad_ros.model.vit`), shared with SALAD; the DPT head,
-loading of the released and training checkpoints, and the authors' exact pre- and
-postprocessing live here. Heavy (torch, OpenCV) imports happen when this package is imported.
+ROS-free. The ViT is the package's DINOv2 (`dad_ros.model.vit`), shared with SALAD; the DPT
+head, loading of the released and training checkpoints, and the authors' exact pre- and
+postprocessing live here. Setting names are light; everything else (torch, OpenCV) loads on
+first use, so `dad_ros --help` stays fast.
 """
 
-from dad_ros.depth.checkpoint import (
-    FileHint,
-    LoadedDav2,
-    file_hint,
-    infer_config,
-    load_dav2,
-    load_dav2_file,
-    resolve_kind,
-    save_dav2,
-)
-from dad_ros.depth.config import ENCODERS, KINDS, Dav2Config, default_layers
-from dad_ros.depth.estimator import PRECISIONS, DepthEstimator
-from dad_ros.depth.model import DepthAnythingV2, build_dav2
-from dad_ros.depth.preprocess import network_size, prepare
+from __future__ import annotations
 
-__all__ = [
-    'ENCODERS',
-    'KINDS',
-    'PRECISIONS',
-    'Dav2Config',
-    'DepthAnythingV2',
-    'DepthEstimator',
-    'FileHint',
-    'LoadedDav2',
-    'build_dav2',
-    'default_layers',
-    'file_hint',
-    'infer_config',
-    'load_dav2',
-    'load_dav2_file',
-    'network_size',
-    'prepare',
-    'resolve_kind',
-    'save_dav2',
-]
+import importlib
+from typing import Any
+
+from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS, PRECISIONS
+
+_LAZY = {
+    'ENCODERS': 'dad_ros.depth.config',
+    'Dav2Config': 'dad_ros.depth.config',
+    'default_layers': 'dad_ros.depth.config',
+    'DepthAnythingV2': 'dad_ros.depth.model',
+    'build_dav2': 'dad_ros.depth.model',
+    'FileHint': 'dad_ros.depth.checkpoint',
+    'LoadedDav2': 'dad_ros.depth.checkpoint',
+    'file_hint': 'dad_ros.depth.checkpoint',
+    'infer_config': 'dad_ros.depth.checkpoint',
+    'load_dav2': 'dad_ros.depth.checkpoint',
+    'load_dav2_file': 'dad_ros.depth.checkpoint',
+    'resolve_kind': 'dad_ros.depth.checkpoint',
+    'save_dav2': 'dad_ros.depth.checkpoint',
+    'DepthEstimator': 'dad_ros.depth.estimator',
+    'network_size': 'dad_ros.depth.preprocess',
+    'prepare': 'dad_ros.depth.preprocess',
+    'depth_bag': 'dad_ros.depth.datasets',
+    'depth_image_files': 'dad_ros.depth.datasets',
+    'depth_sequence': 'dad_ros.depth.datasets',
+}
+
+__all__ = ['DEFAULT_DEPTH_TOPIC', 'KINDS', 'PRECISIONS', *_LAZY]  # noqa: PLE0604
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+    return getattr(importlib.import_module(module), name)

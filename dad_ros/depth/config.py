@@ -13,7 +13,6 @@ from typing import Any
 from dad_ros.errors import ModelConfigError
 from dad_ros.model.config import ModelConfig
 
-KINDS = ('relative', 'metric')
 #: The authors' defaults: the Hypersim (indoor) and Virtual KITTI (outdoor) metric models.
 MAX_DEPTH_HYPERSIM = 20.0
 MAX_DEPTH_VKITTI = 80.0

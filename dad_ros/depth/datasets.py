@@ -29,11 +29,11 @@ import yaml
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.images import MAX_MM_DEPTH, image_fields, image_to_rgb, metres_to_mm
 from dad_ros.depth.estimator import DepthEstimator
+from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC
 from dad_ros.errors import BagDataError, ConfigError, ImageFormatError
 
 #: uint16 value the largest relative (inverse-depth) value of an image is written as.
 RELATIVE_PNG_MAX = 65535
-DEFAULT_DEPTH_TOPIC = '/dav2/depth'
 
 
 def _staging(parent: Path, name: str) -> Path:

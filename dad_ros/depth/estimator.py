@@ -19,13 +19,11 @@ import torch
 
 from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
 from dad_ros.depth.model import DepthAnythingV2
+from dad_ros.depth.names import PRECISIONS
 from dad_ros.depth.preprocess import as_batch, check_rgb, network_size, prepare, to_image_size
 from dad_ros.errors import ConfigError
 from dad_ros.model.checkpoint import PathLike
 
-#: 'fp32' is the reference; 'bf16' runs under autocast (about 2e-2 relative error, see
-#: docs/depth.md); 'auto' is bf16 on a CUDA GPU that supports it, else fp32.
-PRECISIONS = ('fp32', 'bf16', 'auto')
 FINGERPRINT_FORMAT = 'dad_ros.dav2-depth/1'
 
 

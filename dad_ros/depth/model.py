@@ -15,8 +15,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dad_ros.depth.config import KINDS, Dav2Config, resolve_config
+from dad_ros.depth.config import Dav2Config, resolve_config
 from dad_ros.depth.dpt import DPTHead
+from dad_ros.depth.names import KINDS
 from dad_ros.errors import ConfigError
 from dad_ros.model.vit import DinoVisionTransformer
 
