@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install test bench demo lint clean
+.PHONY: install test bench demo lint params clean
 
 install: $(STAMP)
 
@@ -29,6 +29,11 @@ demo: install
 
 lint: install
 	$(PY) -m ruff check dad_ros test bench
+
+# Regenerate params/vpr_node.yaml, params/train.yaml and the docs/node.md parameter table from
+# NodeConfig and TrainConfig (test/test_params.py fails while they differ).
+params: install
+	$(PY) -m dad_ros.params
 
 clean:
 	rm -rf $(VENV) build install log .pytest_cache

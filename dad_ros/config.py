@@ -1,9 +1,28 @@
 """Node settings: one typed, validated object shared by the ROS node, its tests and its YAML.
 
-`PARAMETERS` is the single table of every vpr_node parameter (default, range, description,
-whether it can change at run time). The ROS adapter turns it into `declare_parameter` calls with
-descriptors; `NodeConfig` checks the same ranges without ROS, so validation is testable anywhere
-and `params/vpr_node.yaml` can be loaded by tools that never start a node.
+Every vpr_node parameter is ONE field of `NodeConfig`: the annotation is its type, `param()`
+gives its default and records its description, range, choices and whether it can change at run
+time in the field metadata. `PARAMETERS` (the `ParamSpec` table) is derived from those fields;
+the ROS adapter turns it into `declare_parameter` calls with descriptors, `NodeConfig` checks
+the same ranges without ROS (testable anywhere), and `params/vpr_node.yaml` and the parameter
+table of docs/node.md are generated from it (`make params`), so no default is written twice.
+
+Adding a node parameter is one edit plus a regeneration:
+
+1. Add a field to `NodeConfig` in the group it belongs to, e.g.::
+
+       verify_min_inliers: int = param(12, 'inliers a candidate needs to be published; 0: off',
+                                       low=0, high=10000)
+
+   A float parameter needs a float default (`1.0`, not `1`: rclpy refuses an int for a double
+   parameter, and the import fails if default and annotation disagree). Pass `read_only=True`
+   for what is fixed once the node runs, `choices=(...)` for a string from a fixed set.
+   Cross-field rules go into `NodeConfig.__post_init__`.
+2. Run `make params` (`python -m dad_ros.params`) and commit the regenerated files;
+   test/test_params.py fails while they differ from this table.
+
+The node then declares, validates and (unless read-only) updates the parameter at run time
+with no further edit; the code that uses it reads `config.verify_min_inliers`.
 """
 
 from __future__ import annotations
@@ -14,14 +33,20 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
+from dad_ros import defaults
 from dad_ros.errors import ConfigError
+from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
 #: The node name the params YAML is keyed by.
 NODE_NAME = 'vpr_node'
 
 Value = bool | int | float | str
+V = TypeVar('V', bool, int, float, str)
+
+#: Field-metadata key under which `param()` stores a parameter's spec.
+_SPEC_KEY = 'dad_ros.param'
 
 
 @dataclass(frozen=True)
@@ -50,144 +75,131 @@ class ParamSpec:
             msg = (f'parameter {self.name} must be {kind.__name__}, got {value!r} '
                    f'({type(value).__name__})')
             raise ConfigError(msg)
-        if kind is float and not math.isfinite(value):
-            raise ConfigError(f'parameter {self.name} must be finite, got {value!r}')
-        if self.low is not None and self.high is not None and not self.low <= value <= self.high:
-            msg = f'parameter {self.name} = {value!r} is out of range [{self.low}, {self.high}]'
+        checked = cast(Value, value)  # its type is `kind`, one of Value's
+        if isinstance(checked, float) and not math.isfinite(checked):
+            raise ConfigError(f'parameter {self.name} must be finite, got {checked!r}')
+        if (self.low is not None and self.high is not None
+                and isinstance(checked, int | float) and not self.low <= checked <= self.high):
+            msg = f'parameter {self.name} = {checked!r} is out of range [{self.low}, {self.high}]'
             raise ConfigError(msg)
-        if self.choices and value not in self.choices:
-            msg = f'parameter {self.name} = {value!r} is not one of {", ".join(self.choices)}'
+        if self.choices and checked not in self.choices:
+            msg = f'parameter {self.name} = {checked!r} is not one of {", ".join(self.choices)}'
             raise ConfigError(msg)
-        return value
+        return checked
 
 
-def _p(name: str, default: Value, description: str, low: float | None = None,
-       high: float | None = None, choices: tuple[str, ...] = (), read_only: bool = False,
-       ) -> ParamSpec:
-    return ParamSpec(name, default, description, low, high, choices, read_only)
+def param(default: V, description: str, *, low: float | None = None,
+          high: float | None = None, choices: tuple[str, ...] = (), read_only: bool = False,
+          ) -> V:
+    """Declare a `NodeConfig` field that is a node parameter (see the module docstring).
 
+    Args:
+        default: The value the node starts with; its type must be the field's annotation.
+        description: What it does, with its unit; shown by `ros2 param describe`, `--help`,
+            the generated YAML and docs/node.md.
+        low: Smallest allowed value (numbers; give `high` too).
+        high: Largest allowed value.
+        choices: The allowed strings.
+        read_only: Fixed once the node runs (paths, topics, device).
 
-#: Every node parameter, in the order the YAML and the docs list them.
-PARAMETERS: tuple[ParamSpec, ...] = (
-    # Model and map files: fixed for the life of the node.
-    _p('base_checkpoint', '', 'SALAD checkpoint (official flat layout) the encoder is built from',
-       read_only=True),
-    _p('dad_checkpoint', '', 'DAD checkpoint (dad.pt) with the depth embedding; empty: RGB '
-       'teacher descriptors only', read_only=True),
-    _p('map_path', '~/.ros/dad_ros/map', 'descriptor map directory; reopened and extended on '
-       'restart', read_only=True),
-    _p('reset_map_on_start', False, 'delete every keyframe of the map at start-up',
-       read_only=True),
-    _p('insert_keyframes', True, 'add keyframes to the map after querying it (false: '
-       'localise against a fixed map)'),
-    # Inputs.
-    _p('rgb_topic', '/camera/color/image_raw', 'RGB image topic', read_only=True),
-    _p('depth_topic', '/camera/depth/image_raw', 'depth image topic; empty: RGB only (teacher '
-       'descriptors)', read_only=True),
-    _p('odom_topic', '/odom', 'nav_msgs/Odometry topic for keyframe poses and distance '
-       'keyframing; empty: no odometry', read_only=True),
-    _p('rgb_transport', 'auto', 'RGB message type: raw (Image), compressed (CompressedImage) '
-       'or auto (compressed when the topic ends in /compressed)',
-       choices=('auto', 'raw', 'compressed'), read_only=True),
-    _p('depth_transport', 'auto', 'depth message type: raw (Image 16UC1/32FC1), '
-       'compressedDepth, or auto (by the /compressedDepth topic suffix)',
-       choices=('auto', 'raw', 'compressedDepth'), read_only=True),
-    _p('qos_depth', 5, 'history depth of the sensor-data QoS image subscriptions', 1, 1000,
-       read_only=True),
-    _p('sync_slop_s', 0.05, 'largest RGB-depth header stamp difference paired by the '
-       'synchroniser (s)', 0.0, 1.0, read_only=True),
-    _p('sync_queue_size', 10, 'messages kept per input while waiting for a partner', 1, 1000,
-       read_only=True),
-    _p('odom_max_age_s', 0.25, 'largest stamp difference between a frame and the odometry '
-       'message giving its pose (s)', 0.0, 10.0),
-    _p('buffer_size', 1, 'frames waiting for the encoder; when full the oldest is dropped '
-       '(1: latest wins)', 1, 1000, read_only=True),
-    # Encoder.
-    _p('device', 'auto', 'torch device: cpu, cuda, or auto (cuda when available)',
-       choices=('cpu', 'cuda', 'auto'), read_only=True),
-    _p('image_size', 322, 'side of the square encoder input (px, multiple of the patch size)',
-       14, 2044, read_only=True),
-    _p('num_threads', 0, 'torch CPU threads; 0 keeps torch\'s default', 0, 256, read_only=True),
-    _p('max_depth_m', 60.0, 'depth clip and normalisation range (m); the DAD checkpoint\'s '
-       'recorded value wins', 0.1, 1000.0, read_only=True),
-    _p('depth_scale', 1.0, 'factor applied to decoded depth in metres (fixes cameras with '
-       'odd units)', 1e-6, 1e6, read_only=True),
-    _p('teacher_without_depth', False, 'use the RGB teacher descriptor for frames without '
-       'valid depth instead of dropping them'),
-    # Loop-closure candidates.
-    _p('min_score', 0.6, 'smallest cosine similarity of an accepted candidate', -1.0, 1.0),
-    _p('top_k', 5, 'candidates kept per keyframe', 1, 100),
-    _p('exclude_recent_s', 30.0, 'keyframes of the running session newer than this before '
-       'the query are never candidates (s)', 0.0, 1e7),
-    _p('exclude_recent_m', 0.0, 'keyframes the robot passed within this travelled distance '
-       'are never candidates (m, needs odometry); 0: off', 0.0, 1e6),
-    _p('exclude_scope', 'session', 'session: the recency rules apply within the running '
-       'session only (older sessions always match); all: the time window applies to every '
-       'session', choices=('session', 'all')),
-    _p('duplicate_window_s', 2.0, 'a match within this time of a better match of the same '
-       'session is a near-duplicate and dropped (s); 0: off', 0.0, 1e6),
-    _p('duplicate_radius_m', 0.0, 'a match whose pose lies within this distance of a better '
-       'match\'s is a near-duplicate (m); 0: off', 0.0, 1e6),
-    _p('consistency_frames', 1, 'consecutive keyframes that must agree on a match before it '
-       'is published (1: off)', 1, 100),
-    _p('consistency_tolerance_s', 5.0, 'map-time tolerance for consecutive matches to agree (s)',
-       0.0, 1e6),
-    _p('loop_closure_min_period_s', 1.0, 'smallest interval between ~/loop_closure messages '
-       '(LIO-SAM consumes about 1 Hz) (s)', 0.0, 3600.0),
-    # Keyframes.
-    _p('keyframe_min_interval_s', 0.5, 'smallest stamp interval between keyframes (s)',
-       0.0, 3600.0),
-    _p('keyframe_min_distance_m', 0.0, 'smallest travelled distance between keyframes when '
-       'poses are known (m); 0: time only', 0.0, 1e4),
-    # Output.
-    _p('map_frame', 'map', 'frame id of markers and candidate poses when odometry gives none',
-       read_only=True),
-    _p('diagnostics_period_s', 1.0, 'interval of /diagnostics messages (s)', 0.1, 60.0,
-       read_only=True),
-)
-
-SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
+    """
+    spec = {'description': description, 'low': low, 'high': high, 'choices': choices,
+            'read_only': read_only}
+    return field(default=default, metadata={_SPEC_KEY: spec})
 
 
 @dataclass(frozen=True)
 class NodeConfig:
     """Validated vpr_node settings; build with `from_mapping` or `from_yaml`."""
 
-    base_checkpoint: str = ''
-    dad_checkpoint: str = ''
-    map_path: str = '~/.ros/dad_ros/map'
-    reset_map_on_start: bool = False
-    insert_keyframes: bool = True
-    rgb_topic: str = '/camera/color/image_raw'
-    depth_topic: str = '/camera/depth/image_raw'
-    odom_topic: str = '/odom'
-    rgb_transport: str = 'auto'
-    depth_transport: str = 'auto'
-    qos_depth: int = 5
-    sync_slop_s: float = 0.05
-    sync_queue_size: int = 10
-    odom_max_age_s: float = 0.25
-    buffer_size: int = 1
-    device: str = 'auto'
-    image_size: int = 322
-    num_threads: int = 0
-    max_depth_m: float = 60.0
-    depth_scale: float = 1.0
-    teacher_without_depth: bool = False
-    min_score: float = 0.6
-    top_k: int = 5
-    exclude_recent_s: float = 30.0
-    exclude_recent_m: float = 0.0
-    exclude_scope: str = 'session'
-    duplicate_window_s: float = 2.0
-    duplicate_radius_m: float = 0.0
-    consistency_frames: int = 1
-    consistency_tolerance_s: float = 5.0
-    loop_closure_min_period_s: float = 1.0
-    keyframe_min_interval_s: float = 0.5
-    keyframe_min_distance_m: float = 0.0
-    map_frame: str = 'map'
-    diagnostics_period_s: float = 1.0
+    # Model and map files: fixed for the life of the node.
+    base_checkpoint: str = param('', 'SALAD checkpoint (official flat layout) the encoder is '
+                                 'built from', read_only=True)
+    dad_checkpoint: str = param('', 'DAD checkpoint (dad.pt) with the depth embedding; empty: '
+                                'RGB teacher descriptors only', read_only=True)
+    map_path: str = param('~/.ros/dad_ros/map', 'descriptor map directory; reopened and '
+                          'extended on restart', read_only=True)
+    reset_map_on_start: bool = param(False, 'delete every keyframe of the map at start-up',
+                                     read_only=True)
+    insert_keyframes: bool = param(True, 'add keyframes to the map after querying it (false: '
+                                   'localise against a fixed map)')
+    # Inputs.
+    rgb_topic: str = param('/camera/color/image_raw', 'RGB image topic', read_only=True)
+    depth_topic: str = param('/camera/depth/image_raw', 'depth image topic; empty: RGB only '
+                             '(teacher descriptors)', read_only=True)
+    odom_topic: str = param('/odom', 'nav_msgs/Odometry topic for keyframe poses and distance '
+                            'keyframing; empty: no odometry', read_only=True)
+    rgb_transport: str = param('auto', 'RGB message type: raw (Image), compressed '
+                               '(CompressedImage) or auto (compressed when the topic ends in '
+                               '/compressed)', choices=('auto', 'raw', 'compressed'),
+                               read_only=True)
+    depth_transport: str = param('auto', 'depth message type: raw (Image 16UC1/32FC1), '
+                                 'compressedDepth, or auto (by the /compressedDepth topic '
+                                 'suffix)', choices=('auto', 'raw', 'compressedDepth'),
+                                 read_only=True)
+    qos_depth: int = param(5, 'history depth of the sensor-data QoS image subscriptions',
+                           low=1, high=1000, read_only=True)
+    sync_slop_s: float = param(0.05, 'largest RGB-depth header stamp difference paired by the '
+                               'synchroniser (s)', low=0.0, high=1.0, read_only=True)
+    sync_queue_size: int = param(10, 'messages kept per input while waiting for a partner',
+                                 low=1, high=1000, read_only=True)
+    odom_max_age_s: float = param(0.25, 'largest stamp difference between a frame and the '
+                                  'odometry message giving its pose (s)', low=0.0, high=10.0)
+    buffer_size: int = param(1, 'frames waiting for the encoder; when full the oldest is '
+                             'dropped (1: latest wins)', low=1, high=1000, read_only=True)
+    # Encoder.
+    device: str = param('auto', 'torch device: cpu, cuda, or auto (cuda when available)',
+                        choices=DEVICE_CHOICES, read_only=True)
+    image_size: int = param(defaults.IMAGE_SIZE, 'side of the square encoder input (px, '
+                            'multiple of the patch size); the DAD checkpoint\'s recorded size '
+                            'wins', low=14, high=2044, read_only=True)
+    num_threads: int = param(0, 'torch CPU threads; 0 keeps torch\'s default', low=0, high=256,
+                             read_only=True)
+    max_depth_m: float = param(defaults.MAX_DEPTH_M, 'depth clip and normalisation range (m); '
+                               'the DAD checkpoint\'s recorded value wins', low=0.1,
+                               high=1000.0, read_only=True)
+    depth_scale: float = param(1.0, 'factor applied to decoded depth in metres (fixes cameras '
+                               'with odd units)', low=1e-6, high=1e6, read_only=True)
+    teacher_without_depth: bool = param(False, 'use the RGB teacher descriptor for frames '
+                                        'without valid depth instead of dropping them')
+    # Loop-closure candidates (the map layer's SelectorConfig takes its defaults from these).
+    min_score: float = param(0.6, 'smallest cosine similarity of an accepted candidate',
+                             low=-1.0, high=1.0)
+    top_k: int = param(5, 'candidates kept per keyframe', low=1, high=100)
+    exclude_recent_s: float = param(30.0, 'keyframes of the running session newer than this '
+                                    'before the query are never candidates (s)', low=0.0,
+                                    high=1e7)
+    exclude_recent_m: float = param(0.0, 'keyframes the robot passed within this travelled '
+                                    'distance are never candidates (m, needs odometry); 0: off',
+                                    low=0.0, high=1e6)
+    exclude_scope: str = param('session', 'session: the recency rules apply within the running '
+                               'session only (older sessions always match); all: the time '
+                               'window applies to every session', choices=('session', 'all'))
+    duplicate_window_s: float = param(2.0, 'a match within this time of a better match of the '
+                                      'same session is a near-duplicate and dropped (s); 0: off',
+                                      low=0.0, high=1e6)
+    duplicate_radius_m: float = param(0.0, 'a match whose pose lies within this distance of a '
+                                      'better match\'s is a near-duplicate (m); 0: off',
+                                      low=0.0, high=1e6)
+    consistency_frames: int = param(1, 'consecutive keyframes that must agree on a match '
+                                    'before it is published (1: off)', low=1, high=100)
+    consistency_tolerance_s: float = param(5.0, 'map-time tolerance for consecutive matches to '
+                                           'agree (s)', low=0.0, high=1e6)
+    loop_closure_min_period_s: float = param(1.0, 'smallest interval between ~/loop_closure '
+                                             'messages (LIO-SAM consumes about 1 Hz) (s)',
+                                             low=0.0, high=3600.0)
+    # Keyframes.
+    keyframe_min_interval_s: float = param(0.5, 'smallest stamp interval between keyframes (s)',
+                                           low=0.0, high=3600.0)
+    keyframe_min_distance_m: float = param(0.0, 'smallest travelled distance between keyframes '
+                                           'when poses are known (m); 0: time only', low=0.0,
+                                           high=1e4)
+    # Output.
+    map_frame: str = param('map', 'frame id of markers and candidate poses when odometry gives '
+                           'none', read_only=True)
+    diagnostics_period_s: float = param(1.0, 'interval of /diagnostics messages (s)', low=0.1,
+                                        high=60.0, read_only=True)
+    # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -236,17 +248,6 @@ class NodeConfig:
         """Return a copy with some values changed, validated again."""
         return dataclasses.replace(self, **changes)
 
-    def selector_config(self) -> Any:
-        """Build the map layer's SelectorConfig from these candidate settings."""
-        from dad_ros.mapping.loop_closure import SelectorConfig
-
-        return SelectorConfig(
-            min_score=self.min_score, top_k=self.top_k, exclude_recent_s=self.exclude_recent_s,
-            exclude_recent_m=self.exclude_recent_m, exclude_scope=self.exclude_scope,
-            duplicate_window_s=self.duplicate_window_s,
-            duplicate_radius_m=self.duplicate_radius_m, consistency=self.consistency_frames,
-            consistency_tolerance_s=self.consistency_tolerance_s)
-
     @property
     def map_dir(self) -> Path:
         """`map_path` with `~` expanded."""
@@ -270,6 +271,36 @@ class NodeConfig:
         if self.depth_transport == 'auto':
             return self.depth_topic.rstrip('/').endswith('/compressedDepth')
         return self.depth_transport == 'compressedDepth'
+
+
+def parameter_table(cls: type) -> tuple[ParamSpec, ...]:
+    """The `ParamSpec` of every `param()` field of a dataclass, in field order.
+
+    Raises:
+        TypeError: a default whose type is not the field's annotation, or a half-given range
+            (a programming error, so the import fails at once).
+
+    """
+    specs = []
+    for f in dataclasses.fields(cls):
+        meta = f.metadata.get(_SPEC_KEY)
+        if meta is None:
+            continue
+        spec = ParamSpec(f.name, f.default, **meta)  # type: ignore[arg-type]
+        if spec.kind.__name__ != f.type:
+            msg = (f'{cls.__name__}.{f.name} is annotated {f.type} but its default '
+                   f'{f.default!r} is {spec.kind.__name__}')
+            raise TypeError(msg)
+        if (spec.low is None) != (spec.high is None):
+            raise TypeError(f'{cls.__name__}.{f.name}: give both low and high, or neither')
+        specs.append(spec)
+    return tuple(specs)
+
+
+#: Every node parameter, in the order the YAML and the docs list them (NodeConfig's fields).
+PARAMETERS: tuple[ParamSpec, ...] = parameter_table(NodeConfig)
+
+SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
 
 
 def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,

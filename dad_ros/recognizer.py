@@ -11,12 +11,15 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dad_ros.config import NodeConfig
 from dad_ros.errors import ConfigError, ImageFormatError
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.loop_closure import SelectorConfig
 
 Log = Callable[[str], None]
 
@@ -74,6 +77,18 @@ class KeyframePolicy:
         self._last_stamp = stamp
         self._travelled = 0.0
         return True
+
+
+def selector_config(config: NodeConfig) -> SelectorConfig:
+    """The map layer's candidate-selection settings from the node's parameters."""
+    from dad_ros.mapping.loop_closure import SelectorConfig
+
+    return SelectorConfig(
+        min_score=config.min_score, top_k=config.top_k, exclude_recent_s=config.exclude_recent_s,
+        exclude_recent_m=config.exclude_recent_m, exclude_scope=config.exclude_scope,
+        duplicate_window_s=config.duplicate_window_s,
+        duplicate_radius_m=config.duplicate_radius_m, consistency=config.consistency_frames,
+        consistency_tolerance_s=config.consistency_tolerance_s)
 
 
 def resolve_device(device: str) -> str:
@@ -183,15 +198,15 @@ class PlaceRecognizer:
     def _make_selector(self, config: NodeConfig) -> Any:
         from dad_ros.mapping.loop_closure import CandidateSelector
 
-        return CandidateSelector(config.selector_config(), session=self.map.session)
+        return CandidateSelector(selector_config(config), session=self.map.session)
 
     def update(self, config: NodeConfig) -> None:
         """Take new settings (the node's dynamic parameters)."""
         old, self.config = self.config, config
-        if config.selector_config() == old.selector_config():
+        if selector_config(config) == selector_config(old):
             return
         if config.consistency_frames == old.consistency_frames:
-            self.selector.config = config.selector_config()  # keeps the travelled path
+            self.selector.config = selector_config(config)  # keeps the travelled path
         else:
             self.selector = self._make_selector(config)
 

@@ -1,4 +1,5 @@
-# dad_ros train: default options (identical to the TrainConfig defaults).
+# dad_ros train: default options, generated from dad_ros/train/config.py (TrainConfig)
+# by `make params`: edit the field there, then regenerate.
 # Use with `dad_ros train --config params/train.yaml ...`; every key is also a flag
 # (--key-name), and flags win. Empty lists/null mean "not set".
 
@@ -12,8 +13,8 @@ sequences: []
 val_bags: []
 # held-out sequence folder(s) used as validation queries
 val_sequences: []
-# without explicit validation inputs: 'last' holds out the last training traversal (when there
-# are two or more), 'none' skips validation
+# without explicit validation inputs: 'last' holds out the last training traversal (when there are
+# two or more), 'none' skips validation (last|none)
 val_holdout: last
 # RGB image topic in bags (default: auto-detect)
 rgb_topic: null
@@ -32,25 +33,25 @@ val_threshold: 25.0
 base: ''
 # seed of the random base when --base is a preset name
 base_seed: 0
-# what to train: 'dad' (F_d and alpha), 'rgb-finetune' (RGB patch embedding only, triplet loss,
-# no depth) or 'salad' (WildCross's SALAD recipe: last blocks + aggregator, multi-similarity
-# loss)
+# what to train: 'dad' (F_d and alpha), 'rgb-finetune' (RGB patch embedding only, triplet loss, no
+# depth) or 'salad' (WildCross's SALAD recipe: last blocks + aggregator, multi-similarity loss)
+# (dad|rgb-finetune|salad)
 mode: dad
 # trainable last ViT blocks in 'salad' mode (a preset base trains every parameter)
 salad_blocks: 2
-# initialisation of F_d: rgb_sum, zero or random
+# initialisation of F_d: rgb_sum, zero or random (rgb_sum|zero|random)
 depth_init: rgb_sum
 
 # --- preprocessing
 # network input size H [W] (default: 224 for 'salad' as WildCross trains SALAD, else 322)
 image_size: null
 # 'tensor' resizes the normalised float image (WildCross evaluation), 'pil' the uint8 image with
-# Pillow (SALAD's own eval)
+# Pillow (SALAD's own eval) (tensor|pil)
 resize: tensor
 # depth clip and scale in metres
 max_depth: 60.0
 # depth scaling: 'metric' (d / max_depth), 'inverted' (1 - d / max_depth: near is large, invalid
-# stays 0) or 'relative' (per-image min-max)
+# stays 0) or 'relative' (per-image min-max) (metric|inverted|relative)
 depth_norm: metric
 
 # --- tuples
@@ -60,8 +61,8 @@ positive_radius: 5.0
 positive_heading_deg: 10.0
 # negatives lie farther than this many metres
 negative_radius: 50.0
-# frames this close (metres) are not positives (WildCross: 0, i.e. the anchor itself and
-# coincident frames)
+# frames this close (metres) are not positives (WildCross: 0, i.e. the anchor itself and coincident
+# frames)
 exclude_radius: 0.0
 # frames of the same traversal within this many seconds of the anchor are not positives (0: off)
 exclude_adjacent_s: 0.0
@@ -73,7 +74,7 @@ min_positives: null
 # --- loss
 # triplet margin
 margin: 0.1
-# triplet distance on L2-normalised descriptors
+# triplet distance on L2-normalised descriptors (euclidean|cosine)
 distance: euclidean
 # weight of the alignment term 1 - cos(z_s, z_t) ('dad')
 lambda_align: 0.05
@@ -124,7 +125,7 @@ seed: 0
 # cpu, cuda, cuda:N or auto
 device: auto
 # mixed precision on GPU: 'auto' (bf16 where supported), bf16, fp16 or off (CPU always runs
-# float32)
+# float32) (auto|bf16|fp16|off)
 amp: auto
 # recompute ViT blocks in the backward pass on GPU to save memory
 grad_checkpointing: true

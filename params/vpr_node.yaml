@@ -1,51 +1,55 @@
 # vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).
-# Ranges and descriptions: `ros2 param describe /vpr_node NAME`, or dad_ros/config.py.
-# Read-only ones (paths, topics, device) are fixed once the node runs.
+# Generated from dad_ros/config.py (NodeConfig) by `make params`: edit the field there,
+# then regenerate. Read-only ones (paths, topics, device) are fixed once the node runs.
 vpr_node:
   ros__parameters:
-    # SALAD checkpoint (official flat layout) the encoder is built from
+    # SALAD checkpoint (official flat layout) the encoder is built from (read-only)
     base_checkpoint: ''
     # DAD checkpoint (dad.pt) with the depth embedding; empty: RGB teacher descriptors only
+    # (read-only)
     dad_checkpoint: ''
-    # descriptor map directory; reopened and extended on restart
+    # descriptor map directory; reopened and extended on restart (read-only)
     map_path: '~/.ros/dad_ros/map'
-    # delete every keyframe of the map at start-up
+    # delete every keyframe of the map at start-up (read-only)
     reset_map_on_start: false
     # add keyframes to the map after querying it (false: localise against a fixed map)
     insert_keyframes: true
-    # RGB image topic
+    # RGB image topic (read-only)
     rgb_topic: '/camera/color/image_raw'
-    # depth image topic; empty: RGB only (teacher descriptors)
+    # depth image topic; empty: RGB only (teacher descriptors) (read-only)
     depth_topic: '/camera/depth/image_raw'
     # nav_msgs/Odometry topic for keyframe poses and distance keyframing; empty: no odometry
+    # (read-only)
     odom_topic: '/odom'
     # RGB message type: raw (Image), compressed (CompressedImage) or auto (compressed when the
-    # topic ends in /compressed) (auto|raw|compressed)
+    # topic ends in /compressed) (auto|raw|compressed) (read-only)
     rgb_transport: 'auto'
     # depth message type: raw (Image 16UC1/32FC1), compressedDepth, or auto (by the
-    # /compressedDepth topic suffix) (auto|raw|compressedDepth)
+    # /compressedDepth topic suffix) (auto|raw|compressedDepth) (read-only)
     depth_transport: 'auto'
-    # history depth of the sensor-data QoS image subscriptions [1, 1000]
+    # history depth of the sensor-data QoS image subscriptions [1, 1000] (read-only)
     qos_depth: 5
-    # largest RGB-depth header stamp difference paired by the synchroniser (s) [0, 1]
+    # largest RGB-depth header stamp difference paired by the synchroniser (s) [0, 1] (read-only)
     sync_slop_s: 0.05
-    # messages kept per input while waiting for a partner [1, 1000]
+    # messages kept per input while waiting for a partner [1, 1000] (read-only)
     sync_queue_size: 10
-    # largest stamp difference between a frame and the odometry message giving its pose (s) [0,
-    # 10]
+    # largest stamp difference between a frame and the odometry message giving its pose (s) [0, 10]
     odom_max_age_s: 0.25
     # frames waiting for the encoder; when full the oldest is dropped (1: latest wins) [1, 1000]
+    # (read-only)
     buffer_size: 1
-    # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto)
+    # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto) (read-only)
     device: 'auto'
-    # side of the square encoder input (px, multiple of the patch size) [14, 2044]
+    # side of the square encoder input (px, multiple of the patch size); the DAD checkpoint's
+    # recorded size wins [14, 2044] (read-only)
     image_size: 322
-    # torch CPU threads; 0 keeps torch's default [0, 256]
+    # torch CPU threads; 0 keeps torch's default [0, 256] (read-only)
     num_threads: 0
-    # depth clip and normalisation range (m); the DAD checkpoint's recorded value wins [0.1,
-    # 1000]
+    # depth clip and normalisation range (m); the DAD checkpoint's recorded value wins [0.1, 1000]
+    # (read-only)
     max_depth_m: 60.0
     # factor applied to decoded depth in metres (fixes cameras with odd units) [1e-06, 1e+06]
+    # (read-only)
     depth_scale: 1.0
     # use the RGB teacher descriptor for frames without valid depth instead of dropping them
     teacher_without_depth: false
@@ -65,22 +69,21 @@ vpr_node:
     # a match within this time of a better match of the same session is a near-duplicate and
     # dropped (s); 0: off [0, 1e+06]
     duplicate_window_s: 2.0
-    # a match whose pose lies within this distance of a better match's is a near-duplicate (m);
-    # 0: off [0, 1e+06]
+    # a match whose pose lies within this distance of a better match's is a near-duplicate (m); 0:
+    # off [0, 1e+06]
     duplicate_radius_m: 0.0
     # consecutive keyframes that must agree on a match before it is published (1: off) [1, 100]
     consistency_frames: 1
     # map-time tolerance for consecutive matches to agree (s) [0, 1e+06]
     consistency_tolerance_s: 5.0
-    # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0,
-    # 3600]
+    # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0, 3600]
     loop_closure_min_period_s: 1.0
     # smallest stamp interval between keyframes (s) [0, 3600]
     keyframe_min_interval_s: 0.5
     # smallest travelled distance between keyframes when poses are known (m); 0: time only [0,
     # 10000]
     keyframe_min_distance_m: 0.0
-    # frame id of markers and candidate poses when odometry gives none
+    # frame id of markers and candidate poses when odometry gives none (read-only)
     map_frame: 'map'
-    # interval of /diagnostics messages (s) [0.1, 60]
+    # interval of /diagnostics messages (s) [0.1, 60] (read-only)
     diagnostics_period_s: 1.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,15 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, load_params_yaml
+from dad_ros.config import (
+    NODE_NAME,
+    PARAMETERS,
+    SPECS,
+    NodeConfig,
+    load_params_yaml,
+    param,
+    parameter_table,
+)
 from dad_ros.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,13 +35,29 @@ def test_fixed_parameter_names_exist() -> None:
         assert name in SPECS
 
 
-def test_dataclass_fields_match_parameter_table() -> None:
-    fields = {f.name: f.default for f in dataclasses.fields(NodeConfig) if f.name != 'extra'}
-    assert list(fields) == [spec.name for spec in PARAMETERS]
-    for spec in PARAMETERS:
-        assert fields[spec.name] == spec.default, spec.name
-        assert type(fields[spec.name]) is spec.kind
+def test_parameter_table_is_the_dataclass_fields() -> None:
+    hints = typing.get_type_hints(NodeConfig)
+    params = [f for f in dataclasses.fields(NodeConfig) if f.name != 'extra']
+    assert [f.name for f in params] == [spec.name for spec in PARAMETERS]
+    for f, spec in zip(params, PARAMETERS, strict=True):
+        assert f.default == spec.default, spec.name
+        # What mypy sees (the annotation) is what the node declares and checks.
+        assert hints[spec.name] is spec.kind, spec.name
         assert spec.description
+
+
+@pytest.mark.parametrize(('annotation', 'default', 'kwargs', 'match'), [
+    ('float', 1, {}, 'annotated float but its default 1 is int'),
+    ('int', 1, {'low': 0}, 'give both low and high'),
+])
+def test_a_mistyped_parameter_field_fails_at_definition(annotation, default, kwargs,
+                                                        match) -> None:
+    cls = dataclasses.make_dataclass(
+        'Bad', [('x', annotation, param(default, 'x', **kwargs))], frozen=True)
+    with pytest.raises(TypeError, match=match):
+        parameter_table(cls)
+    assert parameter_table(dataclasses.make_dataclass(
+        'Good', [('x', 'float', param(1.0, 'x', low=0.0, high=2.0))]))[0].high == 2.0
 
 
 def test_shipped_yaml_has_every_parameter_with_its_default() -> None:

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dad_ros.config import NodeConfig
 from dad_ros.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -63,15 +64,16 @@ class SelectorConfig:
 
     """
 
-    min_score: float = 0.5
-    top_k: int = 1
-    exclude_recent_s: float = 30.0
-    exclude_recent_m: float = 0.0
-    exclude_scope: str = 'session'
-    duplicate_window_s: float = 2.0
-    duplicate_radius_m: float = 0.0
-    consistency: int = 1
-    consistency_tolerance_s: float = 5.0
+    # The defaults are the node's (one definition: the vpr_node parameter table).
+    min_score: float = NodeConfig.min_score
+    top_k: int = NodeConfig.top_k
+    exclude_recent_s: float = NodeConfig.exclude_recent_s
+    exclude_recent_m: float = NodeConfig.exclude_recent_m
+    exclude_scope: str = NodeConfig.exclude_scope
+    duplicate_window_s: float = NodeConfig.duplicate_window_s
+    duplicate_radius_m: float = NodeConfig.duplicate_radius_m
+    consistency: int = NodeConfig.consistency_frames
+    consistency_tolerance_s: float = NodeConfig.consistency_tolerance_s
     search_k: int = 0
 
     def __post_init__(self) -> None:

@@ -1,0 +1,24 @@
+"""Values that several settings objects start from, each written once.
+
+The node's parameter table (`dad_ros.config.NodeConfig`) and `TrainConfig` own their settings;
+what they share with each other and with the library (`Preprocessor`, the `embed` and `eval`
+commands) lives here: the preprocessing recipe of the published models. The module is
+torch-free, so the parameter table and the commands' `--help` import it cheaply.
+"""
+
+from __future__ import annotations
+
+#: Encoder input side (px): SALAD's evaluation size, 23 x 23 patches of 14 px.
+IMAGE_SIZE = 322
+#: Depth clip and normalisation range (m) for 'metric' and 'inverted' depth scaling.
+MAX_DEPTH_M = 60.0
+#: RGB resize modes: 'pil' is SALAD's eval.py (Pillow on uint8), 'tensor' WildCross's (float).
+RESIZE_MODES = ('pil', 'tensor')
+#: How an RGB image is resized when nothing recorded says otherwise: an official SALAD
+#: checkpoint runs the way SALAD's own evaluation ran it (node, `dad_ros embed`).
+BASE_RESIZE = 'pil'
+#: The WildCross protocol's resize (`dad_ros eval`, and what training records by default).
+WILDCROSS_RESIZE = 'tensor'
+#: Depth scalings: d / max, 1 - d / max, or per-image min-max.
+DEPTH_NORMS = ('metric', 'inverted', 'relative')
+DEPTH_NORM = 'metric'
