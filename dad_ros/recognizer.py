@@ -16,9 +16,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dad_ros.config import NodeConfig
-from dad_ros.errors import ConfigError, ImageFormatError
+from dad_ros.errors import ImageFormatError
 
 if TYPE_CHECKING:
+    import torch
+
     from dad_ros.mapping.loop_closure import SelectorConfig
 
 Log = Callable[[str], None]
@@ -91,19 +93,6 @@ def selector_config(config: NodeConfig) -> SelectorConfig:
         consistency_tolerance_s=config.consistency_tolerance_s)
 
 
-def resolve_device(device: str) -> str:
-    """'auto' -> 'cuda' when available else 'cpu'; 'cuda' without a GPU is a ConfigError."""
-    import torch
-
-    if device == 'auto':
-        return 'cuda' if torch.cuda.is_available() else 'cpu'
-    if device == 'cuda' and not torch.cuda.is_available():
-        raise ConfigError('device is cuda but torch sees no CUDA GPU; use cpu or auto')
-    if device not in ('cpu', 'cuda'):
-        raise ConfigError(f'device must be cpu, cuda or auto, got {device!r}')
-    return device
-
-
 def weights_fingerprint(model: Any) -> str:
     """sha256 of the depth embedding and alpha: what a DAD checkpoint adds to the base."""
     from dad_ros.model.checkpoint import fingerprint
@@ -121,7 +110,7 @@ class PlaceRecognizer:
     """
 
     def __init__(self, model: Any, preprocessor: Any, descriptor_map: Any, config: NodeConfig,
-                 device: str = 'cpu', use_depth: bool | None = None) -> None:
+                 device: str | torch.device = 'cpu', use_depth: bool | None = None) -> None:
         self.model = model
         self.preprocessor = preprocessor
         self.map = descriptor_map
@@ -154,8 +143,10 @@ class PlaceRecognizer:
 
         import torch
 
+        from dad_ros import defaults
         from dad_ros.mapping import DescriptorMap
-        from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
+        from dad_ros.model import load_dad, load_salad, resolve_preprocessing
+        from dad_ros.util import resolve_device
 
         if config.num_threads > 0:
             torch.set_num_threads(config.num_threads)
@@ -163,20 +154,18 @@ class PlaceRecognizer:
         model = load_salad(base_path, device=device)
         model.eval()
         fingerprint: dict[str, Any] = {'base': model.base_fingerprint, 'dad': None}
-        patch = model.config.patch_size
-        if config.dad_checkpoint:
-            dad_config = load_dad(model, dad_path)
-            preprocessor = preprocessor_from_config(dad_config)
-            preprocessor.check_clusters(model.config.num_clusters)
-            recorded = preprocessor.image_size
-            if recorded != (config.image_size, config.image_size):
+        recorded = load_dad(model, dad_path) if config.dad_checkpoint else None
+        # A DAD checkpoint's recorded preprocessing wins; a base checkpoint runs as SALAD's own
+        # evaluation did, at the node's image size and depth range.
+        preprocessor = resolve_preprocessing(
+            recorded, fallback={'image_size': config.image_size, 'resize': defaults.BASE_RESIZE,
+                                'max_depth': config.max_depth_m},
+            patch_size=model.config.patch_size, num_clusters=model.config.num_clusters)
+        if recorded is not None:
+            if preprocessor.image_size != (config.image_size, config.image_size):
                 log(f'using the preprocessing recorded in {config.dad_checkpoint} '
                     f'({preprocessor}), not image_size={config.image_size}')
             fingerprint['dad'] = weights_fingerprint(model)
-        else:
-            preprocessor = Preprocessor(config.image_size, resize='pil',
-                                        max_depth=config.max_depth_m, patch_size=patch,
-                                        num_clusters=model.config.num_clusters)
         use_depth = config.use_depth
         fingerprint['descriptor'] = 'student' if use_depth else 'teacher'
         preprocessing = preprocessor.to_config()

@@ -168,3 +168,37 @@ def test_inverted_depth_makes_near_large_and_keeps_invalid_at_zero() -> None:
     metric = Preprocessor(image_size=(126, 126), max_depth=60.0, num_clusters=8).depth(depth)
     valid = np.isfinite(depth)
     np.testing.assert_allclose(out[valid], 1 - metric[0].numpy()[valid], atol=1e-6)
+
+
+def test_resolve_preprocessing_precedence() -> None:
+    from dad_ros import defaults
+    from dad_ros.model import resolve_preprocessing
+
+    recorded = {'preprocess': {'image_size': [126, 126], 'resize': 'tensor', 'max_depth': 30.0,
+                               'depth_norm': 'inverted'}}
+    fallback = {'image_size': 252, 'resize': 'pil', 'max_depth': 80.0}
+    # Nothing recorded: the caller's fallback, then the SALAD-eval defaults.
+    assert resolve_preprocessing(None, fallback=fallback).to_config() == {
+        'image_size': [252, 252], 'resize': 'pil', 'max_depth': 80.0,
+        'depth_norm': defaults.DEPTH_NORM}
+    assert resolve_preprocessing().to_config() == {
+        'image_size': [defaults.IMAGE_SIZE] * 2, 'resize': defaults.BASE_RESIZE,
+        'max_depth': defaults.MAX_DEPTH_M, 'depth_norm': defaults.DEPTH_NORM}
+    # A checkpoint's record beats the fallback; explicit overrides beat both; None is unset.
+    assert resolve_preprocessing(recorded, fallback=fallback).to_config() == \
+        recorded['preprocess']
+    got = resolve_preprocessing(recorded, overrides={'image_size': [98, 140], 'resize': None},
+                                fallback=fallback).to_config()
+    assert got == {**recorded['preprocess'], 'image_size': [98, 140]}
+
+
+def test_resolve_preprocessing_refuses_bad_input() -> None:
+    from dad_ros.errors import CheckpointError
+    from dad_ros.model import resolve_preprocessing
+
+    with pytest.raises(CheckpointError, match='malformed preprocess'):
+        resolve_preprocessing({'preprocess': [1, 2]})
+    with pytest.raises(ConfigError, match='unknown preprocessing keys: size'):
+        resolve_preprocessing(overrides={'size': 3})
+    with pytest.raises(ModelConfigError, match='patches'):
+        resolve_preprocessing(overrides={'image_size': 28}, num_clusters=8)

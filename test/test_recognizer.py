@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from node_support import IMAGE_SIZE, revisit_frames, tiny_checkpoints
 
 from dad_ros.config import NodeConfig
-from dad_ros.errors import CheckpointError, ConfigError, ImageFormatError, MapError
-from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer, resolve_device
+from dad_ros.errors import CheckpointError, ImageFormatError, MapError
+from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer
 
 # Revisits of a place score ~0.9986 with the seeded tiny model; other places stay below 0.995.
 MIN_SCORE = 0.997
@@ -63,16 +63,6 @@ def test_policy_keyframes_are_at_least_the_interval_apart(stamps, interval) -> N
     kept = [t for t in sorted(stamps) if policy.accept(t)]
     assert kept[0] == min(stamps)
     assert all(b - a >= interval for a, b in zip(kept, kept[1:], strict=False))
-
-
-def test_resolve_device() -> None:
-    import torch
-
-    assert resolve_device('cpu') == 'cpu'
-    assert resolve_device('auto') == ('cuda' if torch.cuda.is_available() else 'cpu')
-    if not torch.cuda.is_available():
-        with pytest.raises(ConfigError, match='no CUDA'):
-            resolve_device('cuda')
 
 
 # Start-up errors ------------------------------------------------------------------------------

@@ -8,7 +8,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dad_ros import defaults
 from dad_ros.errors import ConfigError, ImageFormatError
+from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
 if TYPE_CHECKING:
     import numpy as np
@@ -39,21 +41,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='output .npy file (written atomically)')
     parser.add_argument('--image-size', nargs='+', type=int, default=None, metavar='PX',
                         help='network input size: one value for a square or HEIGHT WIDTH, '
-                        'multiples of 14 (default: the --dad checkpoint\'s, else 322)')
-    parser.add_argument('--resize', choices=('pil', 'tensor'), default=None,
+                        'multiples of 14 (default: the --dad checkpoint\'s, else '
+                        f'{defaults.IMAGE_SIZE})')
+    parser.add_argument('--resize', choices=defaults.RESIZE_MODES, default=None,
                         help="resize mode: 'pil' = SALAD eval (Pillow bilinear on uint8), "
                         "'tensor' = WildCross eval (antialiased float resize) (default: the "
-                        "--dad checkpoint's, else pil)")
+                        f"--dad checkpoint's, else {defaults.BASE_RESIZE})")
     parser.add_argument('--max-depth', type=float, default=None, metavar='M',
                         help="depth range in metres for 'metric' depth scaling (default: the "
-                        "--dad checkpoint's, else 60)")
-    parser.add_argument('--depth-norm', choices=('metric', 'inverted', 'relative'), default=None,
+                        f"--dad checkpoint's, else {defaults.MAX_DEPTH_M:g})")
+    parser.add_argument('--depth-norm', choices=defaults.DEPTH_NORMS, default=None,
                         help="depth scaling: 'metric' (clip to --max-depth), 'inverted' "
                         "(1 - metric: near is large) or 'relative' (per-image min-max) "
-                        "(default: the --dad checkpoint's, else metric)")
+                        f"(default: the --dad checkpoint's, else {defaults.DEPTH_NORM})")
     parser.add_argument('--batch-size', type=int, default=8, metavar='N',
                         help='images per forward pass')
-    parser.add_argument('--device', choices=('cpu', 'cuda', 'auto'), default='auto',
+    parser.add_argument('--device', choices=DEVICE_CHOICES, default='auto',
                         help='where to run the model (auto = cuda when available)')
 
 
@@ -106,18 +109,6 @@ def read_depth(path: Path) -> np.ndarray:
     depth = raw.astype(np.float32) / 1000.0
     depth[raw == 0] = np.nan
     return depth
-
-
-def resolve_device(name: str) -> Any:
-    """Map cpu|cuda|auto to a torch.device, refusing cuda where there is none."""
-    import torch
-
-    if name == 'auto':
-        name = 'cuda' if torch.cuda.is_available() else 'cpu'
-    if name == 'cuda' and not torch.cuda.is_available():
-        msg = 'device cuda was requested but no CUDA GPU is available'
-        raise ConfigError(msg)
-    return torch.device(name)
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
@@ -189,22 +180,17 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
 def run(args: argparse.Namespace) -> int:
     """Embed the images and write OUT.npy."""
     _check_inputs(args)
-    from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
+    from dad_ros.model import load_dad, load_salad, resolve_preprocessing
+    from dad_ros.util import resolve_device
 
     device = resolve_device(args.device)
     model = load_salad(args.checkpoint, device=device)
-    base = Preprocessor()
-    if args.dad is not None:
-        base = preprocessor_from_config(load_dad(model, args.dad))
-    size = args.image_size if args.image_size is not None else base.image_size
-    preprocessor = Preprocessor(
-        image_size=size,
-        resize=args.resize or base.resize,
-        max_depth=args.max_depth if args.max_depth is not None else base.max_depth,
-        depth_norm=args.depth_norm or base.depth_norm,
-        patch_size=model.config.patch_size,
-        num_clusters=model.config.num_clusters,
-    )
+    recorded = load_dad(model, args.dad) if args.dad is not None else None
+    overrides = {'image_size': args.image_size, 'resize': args.resize,
+                 'max_depth': args.max_depth, 'depth_norm': args.depth_norm}
+    preprocessor = resolve_preprocessing(recorded, overrides=overrides,
+                                         patch_size=model.config.patch_size,
+                                         num_clusters=model.config.num_clusters)
     desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device)
     save_atomic(desc, args.out)
     kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dad_ros import defaults
+
 HELP = 'evaluate SALAD, the RGB fine-tuned baseline and DAD with the WildCross protocol'
 DESCRIPTION = (
     'Embed every --stride-th frame of each bag or sequence with each given model (the baseline '
@@ -64,10 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run = parser.add_argument_group('run')
     run.add_argument('--out', required=True, type=Path, metavar='DIR',
                      help='output folder for results.json, table.md and figures')
-    run.add_argument('--resize', choices=('tensor', 'pil'), default='tensor',
+    run.add_argument('--resize', choices=defaults.RESIZE_MODES,
+                     default=defaults.WILDCROSS_RESIZE,
                      help="'tensor': WildCross eval (normalise, then antialiased float resize); "
                      "'pil': SALAD eval (Pillow bilinear on uint8)")
-    run.add_argument('--image-size', type=int, nargs='+', default=[322], metavar='PX',
+    run.add_argument('--image-size', type=int, nargs='+', default=[defaults.IMAGE_SIZE],
+                     metavar='PX',
                      help='network input size: one value for a square or HEIGHT WIDTH')
     run.add_argument('--batch-size', type=int, default=32, metavar='N',
                      help='images per forward pass')
@@ -81,13 +85,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Embed, evaluate, and write the report."""
-    import torch
     from tqdm import tqdm
 
     from dad_ros.errors import ConfigError
     from dad_ros.eval import report
     from dad_ros.eval.runner import build_models, evaluate, load_sequence
     from dad_ros.eval.wildcross import Protocol, parse_env_overrides
+    from dad_ros.util import resolve_device
 
     sources = list(args.bags) + list(args.sequences)
     if not sources:
@@ -96,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
     if args.batch_size < 1 or len(args.image_size) not in (1, 2):
         msg = '--batch-size must be >= 1 and --image-size takes one or two numbers'
         raise ConfigError(msg)
-    device = args.device
-    if device == 'auto':
-        device = 'cuda' if torch.cuda.is_available() else 'cpu'
+    device = str(resolve_device(args.device))
     protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
     env = parse_env_overrides(args.env)
     models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from dad_ros import defaults
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.eval.wildcross import (
     Protocol,
@@ -73,17 +74,19 @@ def file_digest(path: str | Path) -> str:
 
 
 def build_models(base: str, base_seed: int = 0, dad: str | None = None,
-                 rgb_finetuned: str | None = None, image_size: Sequence[int] = (322, 322),
-                 resize: str = 'tensor', device: str = 'cpu',
+                 rgb_finetuned: str | None = None,
+                 image_size: Sequence[int] = (defaults.IMAGE_SIZE,),
+                 resize: str = defaults.WILDCROSS_RESIZE, device: str = 'cpu',
                  allow_base_mismatch: bool = False) -> list[ModelSpec]:
     """Load the baseline (always) and the DAD / fine-tuned models given.
 
     Every model shares the evaluation's image size and resize mode; DAD's depth scaling comes
-    from its checkpoint. Raises CheckpointError for a checkpoint trained on other base weights.
+    from its checkpoint (`resolve_preprocessing` with the size and mode as overrides). Raises
+    CheckpointError for a checkpoint trained on other base weights.
     """
     import copy
 
-    from dad_ros.model import Preprocessor, load_dad, load_rgb_finetune
+    from dad_ros.model import load_dad, load_rgb_finetune, resolve_preprocessing
     from dad_ros.train.base import load_base
 
     base_model = load_base(base, base_seed, 'cpu').eval()
@@ -91,9 +94,9 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
     size = list(image_size) if len(image_size) == 2 else [image_size[0], image_size[0]]
     common = {'image_size': size, 'resize': resize}
 
-    def prep(extra: Mapping[str, Any] | None = None) -> Any:
-        section = {**(extra or {}), **common}
-        return Preprocessor(**section, patch_size=mc.patch_size, num_clusters=mc.num_clusters)
+    def prep(recorded: Mapping[str, Any] | None = None) -> Any:
+        return resolve_preprocessing(recorded, overrides=common, patch_size=mc.patch_size,
+                                     num_clusters=mc.num_clusters)
 
     fp = base_model.base_fingerprint
     p0 = prep()
@@ -102,16 +105,13 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
     if rgb_finetuned:
         m = copy.deepcopy(base_model).cpu()
         load_rgb_finetune(m, rgb_finetuned, allow_base_mismatch)
-        p = prep()
+        p = prep()  # RGB only: its recorded depth settings do not matter
         specs.append(ModelSpec('rgb_finetuned', m.to(device).eval(), p, False,
                                cache_key([CACHE_VERSION, fp, file_digest(rgb_finetuned),
                                           p.to_config()])))
     if dad:
         m = copy.deepcopy(base_model).cpu()
-        cfg = load_dad(m, dad, allow_base_mismatch)
-        section = dict(cfg.get('preprocess', {}))
-        depth_part = {k: section[k] for k in ('max_depth', 'depth_norm') if k in section}
-        p = prep(depth_part)
+        p = prep(load_dad(m, dad, allow_base_mismatch))
         specs.append(ModelSpec('dad', m.to(device).eval(), p, True,
                                cache_key([CACHE_VERSION, fp, file_digest(dad), p.to_config()])))
     return specs

@@ -16,7 +16,7 @@ from dad_ros.model.checkpoint import (
 from dad_ros.model.config import ModelConfig
 from dad_ros.model.dad import DadModel, ModelOutput, make_depth_embed
 from dad_ros.model.freeze import set_trainable
-from dad_ros.model.preprocess import Preprocessor
+from dad_ros.model.preprocess import Preprocessor, resolve_preprocessing
 from dad_ros.model.presets import PRESETS, build_model
 from dad_ros.model.salad import Salad, log_sinkhorn_dustbin
 from dad_ros.model.vit import DinoVisionTransformer, interpolate_pos_embed
@@ -38,6 +38,7 @@ __all__ = [
     'log_sinkhorn_dustbin',
     'make_depth_embed',
     'preprocessor_from_config',
+    'resolve_preprocessing',
     'save_dad',
     'save_rgb_finetune',
     'save_salad',

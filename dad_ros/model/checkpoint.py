@@ -313,14 +313,13 @@ def with_preprocess(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def preprocessor_from_config(config: Mapping[str, Any]) -> Any:
-    """Return the Preprocessor a DAD/RGB-finetune checkpoint was trained with."""
-    from dad_ros.model.preprocess import Preprocessor
+    """Return the Preprocessor a DAD/RGB-finetune checkpoint was trained with.
 
-    section = config.get('preprocess', {})
-    if not isinstance(section, Mapping):
-        msg = 'checkpoint config has a malformed preprocess section'
-        raise CheckpointError(msg)
-    return Preprocessor.from_config(section)
+    Kept for callers of the public name; the rule itself is `resolve_preprocessing`.
+    """
+    from dad_ros.model.preprocess import resolve_preprocessing
+
+    return resolve_preprocessing(config)
 
 
 def _payload(path: PathLike, fmt: str, part: str) -> dict[str, Any]:

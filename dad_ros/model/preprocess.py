@@ -28,12 +28,12 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import Tensor
 
-from dad_ros.errors import ConfigError, ImageFormatError, ModelConfigError
+from dad_ros import defaults
+from dad_ros.defaults import DEPTH_NORMS, RESIZE_MODES
+from dad_ros.errors import CheckpointError, ConfigError, ImageFormatError, ModelConfigError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-RESIZE_MODES = ('pil', 'tensor')
-DEPTH_NORMS = ('metric', 'inverted', 'relative')
 #: RGB and depth may differ in resolution but must show the same field of view.
 ASPECT_TOLERANCE = 0.02
 #: Fraction of valid filter weight an output depth pixel needs to count as valid.
@@ -55,6 +55,9 @@ def _size_pair(image_size: int | Sequence[int]) -> tuple[int, int]:
 class Preprocessor:
     """Turns uint8 RGB and metric depth arrays into model inputs.
 
+    The defaults (`dad_ros.defaults`) are how an official SALAD checkpoint is evaluated; which
+    preprocessing a given checkpoint runs with is `resolve_preprocessing`'s decision.
+
     Args:
         image_size: Output (height, width) or one side for a square; multiples of the patch.
         resize: 'pil' or 'tensor' (see the module docstring).
@@ -67,8 +70,9 @@ class Preprocessor:
 
     CONFIG_KEYS = ('image_size', 'resize', 'max_depth', 'depth_norm')
 
-    def __init__(self, image_size: int | Sequence[int] = (322, 322), resize: str = 'pil',
-                 max_depth: float = 60.0, depth_norm: str = 'metric', patch_size: int = 14,
+    def __init__(self, image_size: int | Sequence[int] = defaults.IMAGE_SIZE,
+                 resize: str = defaults.BASE_RESIZE, max_depth: float = defaults.MAX_DEPTH_M,
+                 depth_norm: str = defaults.DEPTH_NORM, patch_size: int = 14,
                  num_clusters: int | None = None) -> None:
         self.image_size = _size_pair(image_size)
         self.resize = resize
@@ -240,3 +244,47 @@ def check_pair(rgb: np.ndarray, depth: np.ndarray, index: int = 0) -> None:
         msg = (f'frame {index}: RGB is {hr}x{wr} but depth is {hd}x{wd}; they must have '
                'the same aspect ratio')
         raise ImageFormatError(msg)
+
+
+def resolve_preprocessing(recorded: Mapping[str, Any] | None = None, *,
+                          overrides: Mapping[str, Any] | None = None,
+                          fallback: Mapping[str, Any] | None = None, patch_size: int = 14,
+                          num_clusters: int | None = None) -> Preprocessor:
+    """Decide which preprocessing a model runs with; the one rule node, embed, eval and train use.
+
+    Each of the four settings (`Preprocessor.CONFIG_KEYS`: image_size, resize, max_depth,
+    depth_norm) comes from the first source that gives it (None counts as not given):
+
+    1. `overrides`: what the user asked for explicitly (`dad_ros embed --resize`, the image size
+       and resize mode of `dad_ros eval`, the training options);
+    2. the `preprocess` section `recorded` in a DAD / RGB-finetune checkpoint's config (the
+       preprocessing the weights were trained with; a base checkpoint records none);
+    3. `fallback`: the caller's settings for models that record nothing (the node's
+       `image_size` and `max_depth_m`);
+    4. the `Preprocessor` defaults: SALAD's evaluation (322 px, Pillow resize, 60 m, metric).
+
+    Args:
+        recorded: A checkpoint config (the dict `load_dad` returns), or None for a base model.
+        overrides: Explicit settings, by `CONFIG_KEYS` name.
+        fallback: Settings for what the checkpoint does not record.
+        patch_size: The model's ViT patch size (output sizes must be multiples of it).
+        num_clusters: The model's SALAD cluster count (the patch grid must exceed it).
+
+    Raises:
+        CheckpointError: `recorded` has a malformed preprocess section.
+        ConfigError: an unknown key or an invalid value.
+        ModelConfigError: a size that does not fit the model.
+
+    """
+    section: Any = {} if recorded is None else recorded.get('preprocess', {})
+    if not isinstance(section, Mapping):
+        msg = 'checkpoint config has a malformed preprocess section'
+        raise CheckpointError(msg)
+    merged: dict[str, Any] = {}
+    for source in (fallback or {}, section, overrides or {}):
+        unknown = sorted(set(source) - set(Preprocessor.CONFIG_KEYS))
+        if unknown:
+            msg = f'unknown preprocessing keys: {", ".join(unknown)}'
+            raise ConfigError(msg)
+        merged.update({k: v for k, v in source.items() if v is not None})
+    return Preprocessor(**merged, patch_size=patch_size, num_clusters=num_clusters)
