@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dad_ros.util import atomic_path, atomic_write
+
 ROOT = Path(__file__).resolve().parent.parent
 BASE_CKPT = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'
 
@@ -624,7 +626,8 @@ def _plot_loops(track: Any, records: Sequence[Mapping[str, Any]],
            title='which earlier keyframe each query matched')
     bx.legend(loc='upper left', fontsize=8)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
 
 
@@ -693,8 +696,8 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         markdown_table(['step', 'seconds'], [[k, f'{v:.1f}'] for k, v in timings.items()]
                        + [['total', f'{total_s:.1f}']]), '']
     path = out / 'summary.md'
-    path.write_text('\n'.join(lines))
-    (out / 'summary.json').write_text(json.dumps({
+    atomic_write(path, '\n'.join(lines))
+    atomic_write(out / 'summary.json', json.dumps({
         'settings': {k: v for k, v in asdict(s).items() if k != 'extra'},
         'calibration': calib, 'timings': dict(timings), 'total_s': total_s,
         'loop_closures': [{'radius': sc.radius, 'revisits': sc.revisits,
@@ -743,9 +746,7 @@ def listen_diagnostics(out: Path, node: str = 'vpr_node') -> int:
             if status.name.startswith(f'{node}:'):
                 record = {'name': status.name, 'message': status.message,
                           'values': {kv.key: _parse(kv.value) for kv in status.values}}
-                tmp = out.with_suffix('.tmp')
-                tmp.write_text(json.dumps(record))
-                os.replace(tmp, out)
+                atomic_write(out, json.dumps(record))
 
     listener.create_subscription(DiagnosticArray, '/diagnostics', on_msg, 10)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())

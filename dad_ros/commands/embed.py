@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -138,16 +137,13 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
 
 def save_atomic(array: np.ndarray, path: Path) -> None:
-    """np.save into a temporary sibling, then rename over `path`."""
+    """np.save that leaves either the old file or the whole new one (dad_ros.util)."""
     import numpy as np
 
-    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
-    try:
-        with open(tmp, 'wb') as handle:
-            np.save(handle, array)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from dad_ros.util import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, 'wb') as handle:
+        np.save(handle, array)
 
 
 def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,

@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dad_ros.data.synth import Camera, Forest, plan_traversal, traversal_name, write_traversal
     from dad_ros.errors import ConfigError
+    from dad_ros.util import atomic_write
 
     if args.traversals < 1 or args.frames < 1:
         raise ConfigError('--traversals and --frames must be at least 1')
@@ -101,6 +102,6 @@ def run(args: argparse.Namespace) -> int:
                         fps=args.fps, speed=args.speed, fmt=args.format, storage=args.storage,
                         depth_encoding=args.depth_encoding, depth_noise=args.depth_noise,
                         progress=progress)
-    (out / 'synth.json').write_text(json.dumps(manifest, indent=2) + '\n')
+    atomic_write(out / 'synth.json', json.dumps(manifest, indent=2) + '\n')
     print(f'wrote {len(names)} traversals of {args.frames} frames to {out}')
     return 0

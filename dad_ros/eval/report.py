@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -11,20 +10,14 @@ from typing import Any
 import numpy as np
 
 from dad_ros.eval.wildcross import REPORTED_K, group_environments
+from dad_ros.util import atomic_path, atomic_write
 
 MODEL_LABELS = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    tmp = path.with_name(f'.{path.name}.tmp')
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
 def write_results(results: Mapping[str, Any], out_dir: Path) -> Path:
     """results.json with the schema of DESIGN.md (recalls in percent, null when undefined)."""
-    return _atomic_text(out_dir / 'results.json', json.dumps(results, indent=2) + '\n')
+    return atomic_write(out_dir / 'results.json', json.dumps(results, indent=2) + '\n')
 
 
 def _cell(rec: Mapping[str, Any] | None) -> str:
@@ -81,7 +74,7 @@ def table_markdown(results: Mapping[str, Any], sequences: Sequence[str],
 def write_table(results: Mapping[str, Any], sequences: Sequence[str], out_dir: Path,
                 env_overrides: Mapping[str, str] | None = None) -> Path:
     """Write table.md."""
-    return _atomic_text(out_dir / 'table.md', table_markdown(results, sequences, env_overrides))
+    return atomic_write(out_dir / 'table.md', table_markdown(results, sequences, env_overrides))
 
 
 def inter_matrix(results: Mapping[str, Any], model: str, sequences: Sequence[str]) -> np.ndarray:
@@ -97,9 +90,8 @@ def inter_matrix(results: Mapping[str, Any], model: str, sequences: Sequence[str
 
 
 def _savefig(fig: Any, path: Path) -> Path:
-    tmp = path.with_name(f'.{path.stem}.tmp.png')
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     return path
 
 

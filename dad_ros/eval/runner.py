@@ -8,7 +8,6 @@ evaluation, or adding a model to it, embeds only what is new.
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ from dad_ros.eval.wildcross import (
     intra_sequence,
 )
 from dad_ros.train.data import cache_key, check_frame, source_name, source_signature
+from dad_ros.util import atomic_path
 
 #: Model names used in results.json, in table order, with their display names.
 MODEL_NAMES = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
@@ -126,9 +126,8 @@ def _thumb(rgb: np.ndarray) -> np.ndarray:
 
 
 def _save(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f'.{path.stem}.tmp.npy')
-    np.save(tmp, array)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.save(tmp, array)
 
 
 def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_root: Path,
@@ -195,9 +194,8 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     for m in missing:
         _save(folder / f'{m.name}-{m.key}.npy', np.concatenate(out[m.name]))
     _save(folder / 'thumbs.npy', np.stack(thumbs))
-    tmp = folder / '.frames.tmp.npz'
-    np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
-    os.replace(tmp, frames_file)
+    with atomic_path(frames_file) as tmp:
+        np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
     return load_sequence(path, models, stride, cache_root, topics, batch_size, device)
 
 

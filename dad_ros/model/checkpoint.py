@@ -24,6 +24,7 @@ from torch import Tensor
 from dad_ros.errors import CheckpointError, ModelConfigError
 from dad_ros.model.config import ModelConfig
 from dad_ros.model.dad import DadModel, assemble, make_depth_embed
+from dad_ros.util import atomic_path
 
 BACKBONE = 'backbone.model.'
 AGGREGATOR = 'aggregator.'
@@ -64,13 +65,10 @@ def read_file(path: PathLike, device: str | torch.device = 'cpu') -> Any:
 def atomic_save(obj: Any, path: PathLike) -> Path:
     """torch.save into a temporary sibling, then rename: a reader never sees half a file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
     try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         msg = f'cannot write {path}: {_first_line(err)}'
         raise CheckpointError(msg) from None
     return path
