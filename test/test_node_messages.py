@@ -53,7 +53,8 @@ def test_candidates_matrix_has_labelled_layout_and_round_trips() -> None:
 
 @given(st.floats(0, 4e9, allow_nan=False))
 def test_stamp_round_trip_to_the_nanosecond(seconds) -> None:
-    from dad_ros.ros.messages import sec_to_stamp, stamp_to_sec
+    from dad_ros.ros.messages import sec_to_stamp
+    from dad_ros.util.stamps import stamp_to_sec
 
     stamp = sec_to_stamp(seconds)
     assert 0 <= stamp.nanosec < 1_000_000_000

@@ -68,3 +68,25 @@ def test_writers_that_choose_the_format_by_extension(tmp_path: Path) -> None:
         np.save(tmp, np.arange(3))
     assert np.load(target).tolist() == [0, 1, 2]
     assert [p.name for p in tmp_path.iterdir()] == ['a.npy']
+
+
+def test_stamps_round_trip_and_agree_between_layers() -> None:
+    from types import SimpleNamespace
+
+    from dad_ros.util.stamps import (
+        header_stamp_ns,
+        ns_to_sec,
+        split_stamp,
+        stamp_to_ns,
+        stamp_to_sec,
+    )
+
+    sec, nanosec = split_stamp(1_700_000_000.123456789)
+    assert 0 <= nanosec < 1_000_000_000
+    stamp = SimpleNamespace(sec=sec, nanosec=nanosec)
+    # What the bag reader computes (header ns -> s) equals what the node computes (stamp -> s).
+    msg = SimpleNamespace(header=SimpleNamespace(stamp=stamp))
+    assert stamp_to_sec(stamp) == ns_to_sec(header_stamp_ns(msg))
+    assert abs(stamp_to_sec(stamp) - 1_700_000_000.123456789) < 1e-6
+    assert stamp_to_ns(SimpleNamespace(sec=2, nsec=5)) == 2_000_000_005  # ROS 1 field name
+    assert header_stamp_ns(SimpleNamespace()) is None

@@ -17,11 +17,12 @@ from typing import Any
 
 from dad_ros.data import images
 from dad_ros.data.bagwrite import typestore
-from dad_ros.data.frame import Frame, header_stamp_ns
+from dad_ros.data.frame import Frame
 from dad_ros.data.poses import POSE_TYPES, PoseTrack
 from dad_ros.data.stream import FrameStream
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import BagDataError, ImageFormatError
+from dad_ros.util.stamps import header_stamp_ns
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,9 @@ from typing import Any
 import numpy as np
 
 from dad_ros.data import images
-from dad_ros.data.frame import Frame, Pose, split_stamp
+from dad_ros.data.frame import Frame, Pose
 from dad_ros.errors import BagDataError, ConfigError
+from dad_ros.util.stamps import split_stamp
 
 STORAGES = ('sqlite3', 'mcap', 'ros1')
 RGB_ENCODINGS = ('rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8', 'jpeg', 'png')

@@ -7,7 +7,6 @@ training, evaluation and map code never see where a frame came from.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -88,36 +87,3 @@ def yaw_to_quaternion(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.n
         cr * cp * sy - sr * sp * cy,
         cr * cp * cy + sr * sp * sy,
     ])
-
-
-def stamp_to_ns(stamp: Any) -> int:
-    """Integer nanoseconds of a builtin_interfaces/Time-like object (sec, nanosec fields)."""
-    nanosec = getattr(stamp, 'nanosec', None)
-    if nanosec is None:  # ROS 1 style field name
-        nanosec = getattr(stamp, 'nsec', 0)
-    return int(stamp.sec) * 1_000_000_000 + int(nanosec)
-
-
-def ns_to_sec(ns: int) -> float:
-    """Float seconds from integer nanoseconds."""
-    return ns / 1e9
-
-
-def sec_to_ns(seconds: float) -> int:
-    """Integer nanoseconds from float seconds, rounded to the nearest nanosecond."""
-    return int(round(seconds * 1e9))
-
-
-def split_stamp(seconds: float) -> tuple[int, int]:
-    """(sec, nanosec) fields of a time given in float seconds."""
-    ns = sec_to_ns(seconds)
-    return ns // 1_000_000_000, ns % 1_000_000_000
-
-
-def header_stamp_ns(msg: Any) -> int | None:
-    """Header stamp of a message in nanoseconds, or None when it has no header."""
-    header = getattr(msg, 'header', None)
-    stamp = getattr(header, 'stamp', None)
-    if stamp is None:
-        return None
-    return stamp_to_ns(stamp)

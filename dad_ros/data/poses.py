@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.data.frame import Pose, header_stamp_ns
+from dad_ros.data.frame import Pose
+from dad_ros.util.stamps import header_stamp_ns
 
 #: Message types a pose can be read from.
 POSE_TYPES = (

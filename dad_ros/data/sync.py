@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from dad_ros.data.frame import header_stamp_ns, sec_to_ns
+from dad_ros.util.stamps import header_stamp_ns, sec_to_ns
 
 
 @dataclass

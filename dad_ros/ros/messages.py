@@ -16,20 +16,17 @@ from geometry_msgs.msg import Point, Pose, PoseArray
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
+from dad_ros.util.stamps import split_stamp
+
 #: Column order of `~/candidates` rows; the second layout dimension's label lists them.
 CANDIDATE_FIELDS = ('query_stamp', 'match_stamp', 'score', 'query_id', 'match_id',
                     'match_session', 'rank')
 
 
-def stamp_to_sec(stamp: Any) -> float:
-    """Return seconds of a builtin_interfaces/Time (rclpy or rosbags): the LIO-SAM unit."""
-    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
-
-
 def sec_to_stamp(seconds: float) -> Time:
     """Return a builtin_interfaces/Time for `seconds`, rounded to the nanosecond."""
-    total = round(seconds * 1e9)
-    return Time(sec=total // 1_000_000_000, nanosec=total % 1_000_000_000)
+    sec, nanosec = split_stamp(seconds)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def loop_closure_message(query_stamp: float, match_stamp: float) -> Float64MultiArray:

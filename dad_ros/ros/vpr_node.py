@@ -48,6 +48,7 @@ from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer, Query
 from dad_ros.ros import messages
 from dad_ros.ros.worker import FrameBuffer, Worker
+from dad_ros.util.stamps import stamp_to_sec
 
 #: Seconds between two warnings about bad messages on the same topic.
 WARN_THROTTLE_S = 5.0
@@ -308,11 +309,11 @@ class VprNode(Node):
 
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
-        self.odometry.add(messages.stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
+        self.odometry.add(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
 
     def _on_frame(self, rgb: Any, depth: Any) -> None:
         """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
-        stamp = messages.stamp_to_sec(rgb.header.stamp)
+        stamp = stamp_to_sec(rgb.header.stamp)
         with self.stats.lock:
             self.stats.frames += 1
         if self._last_frame_stamp is not None and stamp < self._last_frame_stamp - 1.0:
@@ -373,7 +374,7 @@ class VprNode(Node):
         if depth_msg is not None:
             depth = self._decode_depth(depth_msg, rgb.shape[:2])
         pose, pose_frame = located if located else (None, '')
-        stamp = messages.stamp_to_sec(rgb_msg.header.stamp)
+        stamp = stamp_to_sec(rgb_msg.header.stamp)
         frame = Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose,
                       frame_id=rgb_msg.header.frame_id)
         return frame, pose_frame
