@@ -215,3 +215,22 @@ def test_compressed_depth_errors() -> None:
         images.image_to_depth(SimpleNamespace(**fields))
     with pytest.raises(ImageFormatError, match='got compressedDepth'):
         images.image_to_rgb(SimpleNamespace(**images.compressed_depth_fields(np.ones((2, 2)))))
+
+
+def test_read_depth_png_is_millimetres_with_zero_invalid(tmp_path) -> None:
+    import cv2
+
+    from dad_ros.data.images import read_depth_png
+
+    mm = np.array([[0, 1500], [65535, 1]], dtype=np.uint16)
+    path = tmp_path / 'd.png'
+    assert cv2.imwrite(str(path), mm)
+    depth = read_depth_png(path)
+    assert depth.dtype == np.float32 and np.isnan(depth[0, 0])
+    np.testing.assert_array_equal(depth[~np.isnan(depth)],
+                                  np.array([1.5, 65.535, 0.001], dtype=np.float32))
+    assert cv2.imwrite(str(tmp_path / 'rgb.png'), np.zeros((2, 2, 3), np.uint8))
+    with pytest.raises(ImageFormatError, match='uint16 one-channel'):
+        read_depth_png(tmp_path / 'rgb.png')
+    with pytest.raises(ImageFormatError, match='cannot read depth image'):
+        read_depth_png(tmp_path / 'missing.png')

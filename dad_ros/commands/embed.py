@@ -78,8 +78,9 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_depth(path: Path) -> np.ndarray:
     """Read a depth file to float32 [H, W] metres, NaN where invalid."""
-    import cv2
     import numpy as np
+
+    from dad_ros.data.images import read_depth_png
 
     if not path.is_file():
         msg = f'depth file {path} does not exist'
@@ -97,17 +98,7 @@ def read_depth(path: Path) -> np.ndarray:
     if path.suffix.lower() != '.png':
         msg = f'depth file {path} must be a 16-bit .png (millimetres) or a .npy (metres)'
         raise ImageFormatError(msg)
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        msg = f'cannot decode depth PNG {path}'
-        raise ImageFormatError(msg)
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        msg = f'depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} ' \
-              f'with shape {list(raw.shape)}'
-        raise ImageFormatError(msg)
-    depth = raw.astype(np.float32) / 1000.0
-    depth[raw == 0] = np.nan
-    return depth
+    return read_depth_png(path)
 
 
 def _check_inputs(args: argparse.Namespace) -> None:

@@ -14,6 +14,7 @@ through the same code. Conventions (REP 118, image_transport):
 from __future__ import annotations
 
 import array
+import os
 import struct
 import sys
 from collections.abc import Callable
@@ -195,6 +196,26 @@ def _mm_to_metres(mm: np.ndarray) -> np.ndarray:
     depth = mm.astype(np.float32) / np.float32(1000.0)
     depth[mm == 0] = np.nan
     return depth
+
+
+def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
+    """float32 [H, W] metres (NaN invalid) from a uint16 millimetre PNG file (0 = invalid).
+
+    The one reader of depth files: WildCross `depth/` folders, `dad_ros embed --depth`.
+
+    Raises:
+        ImageFormatError: the file is missing, undecodable, or not 16-bit one-channel.
+
+    """
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageFormatError(f'cannot read depth image {path}')
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise ImageFormatError(f'depth image {path} must be uint16 one-channel (millimetres), '
+                               f'got {image.dtype.name} with shape {list(image.shape)}')
+    return _mm_to_metres(image)
 
 
 def _clean_metres(depth: np.ndarray) -> np.ndarray:

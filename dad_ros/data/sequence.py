@@ -17,7 +17,7 @@ import numpy as np
 
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.frame import Frame, Pose
-from dad_ros.data.images import metres_to_mm
+from dad_ros.data.images import metres_to_mm, read_depth_png
 from dad_ros.data.stream import FrameStream
 from dad_ros.errors import ImageFormatError
 
@@ -68,21 +68,6 @@ def read_image(path: Path) -> np.ndarray:
     if image is None:
         raise ImageFormatError(f'cannot read image {path}')
     return np.ascontiguousarray(image[:, :, ::-1])
-
-
-def read_depth_png(path: Path) -> np.ndarray:
-    """float32 metres (NaN invalid) from a uint16 millimetre PNG."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ImageFormatError(f'cannot read depth image {path}')
-    if image.dtype != np.uint16 or image.ndim != 2:
-        raise ImageFormatError(f'depth image {path} must be uint16 one-channel (millimetres), '
-                               f'got {image.dtype.name} with shape {image.shape}')
-    depth = image.astype(np.float32) / np.float32(1000.0)
-    depth[image == 0] = np.nan
-    return depth
 
 
 class SequenceReader(FrameStream):
