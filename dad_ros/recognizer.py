@@ -1,14 +1,25 @@
 """Place recognition for one robot: frame -> descriptor -> map query -> candidates -> insert.
 
 This is the whole pipeline the ROS node runs, without ROS, so tests, benchmarks and offline tools
-drive exactly the same code. The order per keyframe matters: the map is queried *before* the
-keyframe is inserted (a keyframe never matches itself), candidates are published by the caller
-between `query` and `commit`, and `commit` makes the keyframe durable.
+drive exactly the same code, and every decision the node makes lives here:
+
+* `KeyframeGate` (the node's subscription side): which incoming frame becomes a keyframe
+  (`KeyframePolicy`), which odometry pose it gets (`OdometryCache`), and when time jumped back
+  (a looped bag) so keyframing starts afresh.
+* `PlaceRecognizer` (the node's worker side): whether a frame's depth is usable or falls back
+  to the RGB teacher, the descriptor, candidate selection, which candidate goes out as the
+  rate-limited loop closure, and the insert.
+
+The order per keyframe matters: the map is queried *before* the keyframe is inserted (a
+keyframe never matches itself), candidates are published by the caller between `query` and
+`commit`, and `commit` makes the keyframe durable.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -16,29 +27,49 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dad_ros.config import NodeConfig
-from dad_ros.errors import ImageFormatError
+from dad_ros.errors import ImageFormatError, MapError
 
 if TYPE_CHECKING:
     import torch
 
-    from dad_ros.mapping.loop_closure import SelectorConfig
+    from dad_ros.data.frame import Frame, Pose
+    from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
+    from dad_ros.model.dad import DadModel
+    from dad_ros.model.preprocess import Preprocessor
 
 Log = Callable[[str], None]
+#: A backwards stamp jump larger than this (s) means the input restarted (a looped bag).
+TIME_JUMP_S = 1.0
 
 
 @dataclass
 class Query:
-    """One keyframe's result: its descriptor, the accepted candidates and timings (s)."""
+    """One keyframe's result: its descriptor, the accepted candidates and timings (s).
+
+    `kind` is 'student' or 'teacher'; `fallback` is True when a depth-using recognizer had to
+    use the teacher for this frame (no usable depth, `teacher_without_depth`).
+    """
 
     stamp: float
-    pose: Any
+    pose: Pose | None
     frame_id: str
     descriptor: np.ndarray
     kind: str
-    candidates: list[Any]
-    match_poses: dict[int, Any] = field(default_factory=dict)
+    candidates: list[Candidate]
+    match_poses: dict[int, Pose | None] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     keyframe_id: int | None = None
+    fallback: bool = False
+
+    def located_matches(self) -> list[tuple[Candidate, Pose]]:
+        """The candidates whose map keyframe has a stored pose, best first."""
+        out = []
+        for candidate in self.candidates:
+            pose = self.match_poses.get(candidate.match_id)
+            if pose is not None:
+                out.append((candidate, pose))
+        return out
 
 
 class KeyframePolicy:
@@ -81,6 +112,94 @@ class KeyframePolicy:
         return True
 
 
+class OdometryCache:
+    """Recent odometry poses, looked up by the stamp nearest a frame's stamp (thread-safe)."""
+
+    def __init__(self, size: int = 512) -> None:
+        self._items: deque[tuple[float, Any, str]] = deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, stamp: float, pose: Any, frame_id: str) -> None:
+        """Store one pose (a dad_ros.data Pose) and the frame it is expressed in."""
+        with self._lock:
+            self._items.append((stamp, pose, frame_id))
+
+    def nearest(self, stamp: float, max_age: float) -> tuple[Any, str] | None:
+        """Return the pose closest in time to `stamp` if within `max_age` seconds."""
+        with self._lock:
+            if not self._items:
+                return None
+            best = min(self._items, key=lambda item: abs(item[0] - stamp))
+        if abs(best[0] - stamp) > max_age:
+            return None
+        return best[1], best[2]
+
+    def clear(self) -> None:
+        """Forget every pose (a bag loop restarted time)."""
+        with self._lock:
+            self._items.clear()
+
+
+@dataclass(frozen=True)
+class Offer:
+    """A frame the gate kept: its odometry pose (and frame) if known, and its timeline."""
+
+    located: tuple[Pose, str] | None
+    epoch: int
+
+    @property
+    def pose(self) -> Pose | None:
+        """The keyframe's pose, or None without odometry."""
+        return None if self.located is None else self.located[0]
+
+
+class KeyframeGate:
+    """Which incoming frames become keyframes; the subscription side of the node.
+
+    Frames are offered in arrival order with their header stamps. A stamp more than
+    `TIME_JUMP_S` before the previous one means the input restarted (a looped bag): keyframing
+    and the odometry cache start afresh and `epoch` increases, which tells the recognizer to
+    restart its loop-closure timeline too. Callers serialise `offer` and `add_odometry` (the
+    node runs them in one callback group); `reset` may come from another thread.
+    """
+
+    def __init__(self, config: NodeConfig) -> None:
+        self.policy = KeyframePolicy(config.keyframe_min_interval_s,
+                                     config.keyframe_min_distance_m)
+        self.odometry = OdometryCache()
+        self.config = config
+        self.epoch = 0
+        self._last_stamp: float | None = None
+
+    def update(self, config: NodeConfig) -> None:
+        """Take new settings (keyframe interval and distance, odometry age)."""
+        self.config = config
+        self.policy.min_interval_s = config.keyframe_min_interval_s
+        self.policy.min_distance_m = config.keyframe_min_distance_m
+
+    def add_odometry(self, stamp: float, pose: Pose, frame_id: str) -> None:
+        """Record one odometry pose for the frames around `stamp`."""
+        self.odometry.add(stamp, pose, frame_id)
+
+    def offer(self, stamp: float) -> Offer | None:
+        """Decide on one frame; returns its Offer when it becomes a keyframe, else None."""
+        if self._last_stamp is not None and stamp < self._last_stamp - TIME_JUMP_S:
+            self.policy.reset()
+            self.odometry.clear()
+            self.epoch += 1
+        self._last_stamp = stamp
+        located = (self.odometry.nearest(stamp, self.config.odom_max_age_s)
+                   if self.config.odom_topic else None)
+        pose = None if located is None else located[0]
+        if not self.policy.accept(stamp, None if pose is None else pose.position):
+            return None
+        return Offer(located, self.epoch)
+
+    def reset(self) -> None:
+        """Forget the last keyframe (after a map reset): the next frame is kept."""
+        self.policy.reset()
+
+
 def selector_config(config: NodeConfig) -> SelectorConfig:
     """The map layer's candidate-selection settings from the node's parameters."""
     from dad_ros.mapping.loop_closure import SelectorConfig
@@ -109,15 +228,18 @@ class PlaceRecognizer:
     Not thread-safe: one thread (the node's worker) owns an instance.
     """
 
-    def __init__(self, model: Any, preprocessor: Any, descriptor_map: Any, config: NodeConfig,
+    def __init__(self, model: DadModel, preprocessor: Preprocessor,
+                 descriptor_map: DescriptorMap, config: NodeConfig,
                  device: str | torch.device = 'cpu', use_depth: bool | None = None) -> None:
         self.model = model
         self.preprocessor = preprocessor
-        self.map = descriptor_map
+        self.map: DescriptorMap | None = descriptor_map
         self.device = device
         self.use_depth = config.use_depth if use_depth is None else use_depth
         self.config = config
         self.selector = self._make_selector(config)
+        self._last_loop_stamp: float | None = None
+        self._epoch = 0
 
     # Construction ------------------------------------------------------------------------
 
@@ -187,7 +309,7 @@ class PlaceRecognizer:
     def _make_selector(self, config: NodeConfig) -> Any:
         from dad_ros.mapping.loop_closure import CandidateSelector
 
-        return CandidateSelector(selector_config(config), session=self.map.session)
+        return CandidateSelector(selector_config(config), session=self._open_map().session)
 
     def update(self, config: NodeConfig) -> None:
         """Take new settings (the node's dynamic parameters)."""
@@ -201,7 +323,60 @@ class PlaceRecognizer:
 
     # Per keyframe ------------------------------------------------------------------------
 
-    def encode(self, frame: Any) -> tuple[np.ndarray, str]:
+    def prepare_depth(self, decode: Callable[[], np.ndarray], rgb_shape: tuple[int, ...],
+                      ) -> np.ndarray | None:
+        """Depth in metres for the encoder, or None to use the teacher for this frame.
+
+        `decode` turns the message into metres (it may raise ImageFormatError). Depth that
+        cannot be used (undecodable, another size than the RGB image, every pixel invalid)
+        falls back to the teacher with `teacher_without_depth`, else raises. `depth_scale` is
+        applied to usable depth.
+
+        Raises:
+            ImageFormatError: unusable depth without the teacher fallback.
+
+        """
+        config = self.config
+        try:
+            depth = decode()
+        except ImageFormatError as err:
+            problem = str(err)
+        else:
+            problem = ''
+            if depth.shape != tuple(rgb_shape):
+                problem = (f'depth is {depth.shape[1]}x{depth.shape[0]} but RGB on '
+                           f'{config.rgb_topic} is {rgb_shape[1]}x{rgb_shape[0]}; register '
+                           'depth to the colour camera')
+            elif not np.any(np.isfinite(depth) & (depth > 0)):
+                problem = 'every depth pixel is invalid (0, NaN or negative)'
+        if problem:
+            if config.teacher_without_depth:
+                return None
+            raise ImageFormatError(problem)
+        if config.depth_scale != 1.0:
+            depth = depth * np.float32(config.depth_scale)
+        return depth
+
+    def loop_closure(self, query: Query, epoch: int = 0) -> Candidate | None:
+        """The candidate to send as ~/loop_closure for this query, or None (rate limit).
+
+        At most one per `loop_closure_min_period_s` of query time (LIO-SAM consumes about
+        1 Hz); a stamp earlier than the last one, or a new `epoch` of the gate (the input
+        restarted), starts the timeline afresh. Calling it records the loop closure as sent.
+        """
+        if epoch != self._epoch:
+            self._epoch = epoch
+            self._last_loop_stamp = None
+        if not query.candidates:
+            return None
+        last = self._last_loop_stamp
+        if (last is not None and query.stamp - last < self.config.loop_closure_min_period_s
+                and query.stamp >= last):
+            return None
+        self._last_loop_stamp = query.stamp
+        return query.candidates[0]
+
+    def encode(self, frame: Frame) -> tuple[np.ndarray, str]:
         """Descriptor of one frame and which one it is ('student' z_s or 'teacher' z_t).
 
         Raises:
@@ -226,39 +401,41 @@ class PlaceRecognizer:
                 kind = 'teacher'
         return z[0].float().cpu().numpy(), kind
 
-    def query(self, frame: Any) -> Query:
+    def query(self, frame: Frame) -> Query:
         """Encode a frame and select loop-closure candidates among the stored keyframes."""
+        dmap = self._open_map()
         t0 = time.perf_counter()
         descriptor, kind = self.encode(frame)
         t1 = time.perf_counter()
         # The query is labelled with the id its insert will get (-1 when nothing is inserted).
-        query_id = self.map.next_id() if self.config.insert_keyframes else -1
-        candidates = self.selector.query(self.map, descriptor, frame.stamp, query_id=query_id,
+        query_id = dmap.next_id() if self.config.insert_keyframes else -1
+        candidates = self.selector.query(dmap, descriptor, frame.stamp, query_id=query_id,
                                          query_pose=frame.pose)
         t2 = time.perf_counter()
         return Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
                      descriptor=descriptor, kind=kind, candidates=list(candidates),
                      match_poses={c.match_id: c.match_pose for c in candidates},
-                     timings={'encode': t1 - t0, 'search': t2 - t1})
+                     timings={'encode': t1 - t0, 'search': t2 - t1},
+                     fallback=kind == 'teacher' and self.use_depth)
 
     def commit(self, query: Query) -> int | None:
         """Insert the keyframe (durable on return); None when insertion is switched off."""
         if not self.config.insert_keyframes:
             return None
         t0 = time.perf_counter()
-        query.keyframe_id = self.map.add(query.descriptor, query.stamp, pose=query.pose,
-                                         frame_id=query.frame_id)
+        query.keyframe_id = self._open_map().add(query.descriptor, query.stamp, pose=query.pose,
+                                                 frame_id=query.frame_id)
         self.selector.observe(query.keyframe_id, query.pose)
         query.timings['insert'] = time.perf_counter() - t0
         return query.keyframe_id
 
-    def process(self, frame: Any) -> Query:
+    def process(self, frame: Frame) -> Query:
         """`query` then `commit`, for callers that publish nothing in between."""
         query = self.query(frame)
         self.commit(query)
         return query
 
-    def run(self, frames: Iterable[Any], policy: KeyframePolicy | None = None,
+    def run(self, frames: Iterable[Frame], policy: KeyframePolicy | None = None,
             ) -> Iterator[Query]:
         """Process a stream offline, keeping only the frames `policy` accepts."""
         for frame in frames:
@@ -268,21 +445,28 @@ class PlaceRecognizer:
 
     # Map management ----------------------------------------------------------------------
 
+    def _open_map(self) -> DescriptorMap:
+        if self.map is None:
+            msg = 'the recognizer was closed'
+            raise MapError(msg)
+        return self.map
+
     @property
     def map_size(self) -> int:
         """Keyframes in the map."""
-        return len(self.map)
+        return len(self._open_map())
 
     def save_map(self) -> str:
         """Flush the map's index to disk (records are durable already); returns a summary."""
-        flush = getattr(self.map, 'flush', None) or getattr(self.map, 'save', None)
+        dmap = self._open_map()
+        flush = getattr(dmap, 'flush', None) or getattr(dmap, 'save', None)
         if flush is not None:
             flush()
-        return f'{len(self.map)} keyframes in {self.config.map_dir}'
+        return f'{len(dmap)} keyframes in {self.config.map_dir}'
 
     def reset_map(self) -> int:
         """Delete every keyframe; returns how many were removed."""
-        removed = self.map.reset()
+        removed = self._open_map().reset()
         self.selector.reset()
         return int(removed) if removed is not None else 0
 

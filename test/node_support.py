@@ -9,7 +9,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -71,6 +71,46 @@ def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.02
             return True
         time.sleep(period)
     return predicate()
+
+
+class TinyModel(NamedTuple):
+    """Tiny SALAD + DAD checkpoints and a `min_score` measured to separate revisits."""
+
+    base: Path
+    dad: Path
+    min_score: float
+
+
+def tiny_model(directory: Path) -> TinyModel:
+    """`tiny_checkpoints` plus a min_score derived from the model's own scores.
+
+    Encodes `revisit_frames()` through the recognizer (student and teacher alike) and puts the
+    threshold halfway between the best score of two different places and the worst score of a
+    place and its revisit; fails when no threshold separates them.
+    """
+    from dad_ros.config import NodeConfig
+    from dad_ros.recognizer import PlaceRecognizer
+
+    base, dad = tiny_checkpoints(directory)
+    assert dad is not None
+    n_new = 6
+    frames = revisit_frames(n_new=n_new, n_revisit=3)
+    place = [i % n_new for i in range(len(frames))]
+    same, other = [], []
+    for kind, checkpoint in (('student', str(dad)), ('teacher', '')):
+        config = NodeConfig(base_checkpoint=str(base), dad_checkpoint=checkpoint, device='cpu',
+                            map_path=str(directory / f'scores_{kind}'), image_size=IMAGE_SIZE)
+        recognizer = PlaceRecognizer.from_config(config)
+        try:
+            z = np.stack([recognizer.encode(frame)[0] for frame in frames])
+        finally:
+            recognizer.close()
+        sim = z @ z.T
+        for a, b in itertools.combinations(range(len(frames)), 2):
+            (same if place[a] == place[b] else other).append(float(sim[a, b]))
+    lo, hi = max(other), min(same)
+    assert lo < hi, f'no min_score separates revisits ({hi:.5f}) from other places ({lo:.5f})'
+    return TinyModel(base, dad, (lo + hi) / 2)
 
 
 def tiny_checkpoints(directory: Path, dad: bool = True) -> tuple[Path, Path | None]:

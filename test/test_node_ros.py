@@ -16,28 +16,27 @@ from node_support import (
     revisit_frames,
     ros_context,
     spinning,
-    tiny_checkpoints,
+    tiny_model,
     wait_for,
     write_bag,
 )
 
 pytestmark = pytest.mark.ros
 
-MIN_SCORE = 0.997  # see test_recognizer.py: revisits ~0.9986, other places < 0.995
 
 
 @pytest.fixture(scope='module')
 def checkpoints(tmp_path_factory):
-    return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'))
+    return tiny_model(tmp_path_factory.mktemp('ckpt'))
 
 
 def _overrides(checkpoints, tmp_path, **extra):
     from rclpy.parameter import Parameter
 
-    base, dad = checkpoints
+    base, dad, min_score = checkpoints
     values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
                   map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
-                  min_score=MIN_SCORE, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,
+                  min_score=min_score, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,
                   keyframe_min_interval_s=0.0, buffer_size=50, odom_topic='/odom',
                   diagnostics_period_s=0.2, num_threads=1)
     values.update(extra)
@@ -116,7 +115,7 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
     # Candidates only at the revisits, with the labelled layout.
     rows = [parse_candidates(m) for m in inbox['candidates']]
     assert [r[0]['query_stamp'] for r in rows] == pytest.approx([f.stamp for f in frames[6:]])
-    assert all(r[0]['rank'] in (0, 1) and r[0]['score'] >= MIN_SCORE for r in rows)
+    assert all(r[0]['rank'] == 1 and r[0]['score'] >= checkpoints.min_score for r in rows)
     poses = inbox['candidate_poses']
     assert [p.poses[0].position.x for p in poses] == pytest.approx([0.0, 5.0, 10.0])
     assert poses[0].header.frame_id == 'world'  # the odometry's frame
@@ -217,8 +216,8 @@ def test_parameters_out_of_range_and_read_only_are_rejected(checkpoints, tmp_pat
             results = node.set_parameters([Parameter('top_k', value=7),
                                            Parameter('keyframe_min_interval_s', value=2.0)])
             assert all(r.successful for r in results)
-            assert node.config.top_k == 7 and node.policy.min_interval_s == 2.0
-            assert node.get_parameter('min_score').value == MIN_SCORE
+            assert node.config.top_k == 7 and node.gate.policy.min_interval_s == 2.0
+            assert node.get_parameter('min_score').value == checkpoints.min_score
             described = node.describe_parameter('min_score')
             assert described.floating_point_range[0].to_value == 1.0
         finally:

@@ -125,19 +125,6 @@ def test_throttle_lets_one_message_through_per_period_and_counts_the_rest() -> N
     assert throttle('/rgb') == 2
 
 
-def test_odometry_cache_nearest_within_age() -> None:
-    from dad_ros.ros.vpr_node import OdometryCache
-
-    cache = OdometryCache(size=3)
-    for stamp in (1.0, 2.0, 3.0, 4.0):
-        cache.add(stamp, f'pose{stamp}', 'odom')
-    assert cache.nearest(2.1, 0.2) == ('pose2.0', 'odom')
-    assert cache.nearest(1.0, 0.5) is None  # evicted (size 3), 2.0 is too far
-    assert cache.nearest(10.0, 1.0) is None
-    cache.clear()
-    assert cache.nearest(3.0, 1.0) is None
-
-
 def test_parameter_descriptors_carry_ranges_and_read_only() -> None:
     from dad_ros.config import SPECS
     from dad_ros.ros.vpr_node import parameter_descriptor

@@ -6,26 +6,23 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from node_support import IMAGE_SIZE, revisit_frames, tiny_checkpoints
+from node_support import IMAGE_SIZE, revisit_frames, tiny_model
 
 from dad_ros.config import NodeConfig
 from dad_ros.errors import CheckpointError, ImageFormatError, MapError
-from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer
-
-# Revisits of a place score ~0.9986 with the seeded tiny model; other places stay below 0.995.
-MIN_SCORE = 0.997
+from dad_ros.recognizer import KeyframeGate, KeyframePolicy, OdometryCache, PlaceRecognizer
 
 
 @pytest.fixture(scope='module')
 def checkpoints(tmp_path_factory):
-    return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'))
+    return tiny_model(tmp_path_factory.mktemp('ckpt'))
 
 
 def _config(checkpoints, tmp_path, **overrides) -> NodeConfig:
-    base, dad = checkpoints
+    base, dad, min_score = checkpoints
     values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
                   map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
-                  min_score=MIN_SCORE, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,
+                  min_score=min_score, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,
                   keyframe_min_interval_s=0.0)
     values.update(overrides)
     return NodeConfig(**values)
@@ -63,6 +60,85 @@ def test_policy_keyframes_are_at_least_the_interval_apart(stamps, interval) -> N
     kept = [t for t in sorted(stamps) if policy.accept(t)]
     assert kept[0] == min(stamps)
     assert all(b - a >= interval for a, b in zip(kept, kept[1:], strict=False))
+
+
+def test_odometry_cache_nearest_within_age() -> None:
+    cache = OdometryCache(size=3)
+    for stamp in (1.0, 2.0, 3.0, 4.0):
+        cache.add(stamp, f'pose{stamp}', 'odom')
+    assert cache.nearest(2.1, 0.2) == ('pose2.0', 'odom')
+    assert cache.nearest(1.0, 0.5) is None  # evicted (size 3), 2.0 is too far
+    assert cache.nearest(10.0, 1.0) is None
+    cache.clear()
+    assert cache.nearest(3.0, 1.0) is None
+
+
+def test_gate_keeps_by_policy_attaches_odometry_and_restarts_after_a_time_jump() -> None:
+    from dad_ros.data import Pose
+
+    gate = KeyframeGate(NodeConfig(keyframe_min_interval_s=1.0, odom_max_age_s=0.1))
+    pose = Pose(np.zeros(3), np.array([0, 0, 0, 1.0]))
+    gate.add_odometry(10.0, pose, 'odom')
+    first = gate.offer(10.05)
+    assert first is not None and first.pose is pose and first.located == (pose, 'odom')
+    assert first.epoch == 0
+    assert gate.offer(10.5) is None  # within keyframe_min_interval_s
+    later = gate.offer(11.2)
+    assert later is not None and later.pose is None  # odometry too old
+    jumped = gate.offer(5.0)  # a looped bag: the policy restarts at once, a new epoch begins
+    assert jumped is not None and jumped.epoch == 1 and jumped.pose is None
+    assert gate.offer(4.5) is None  # 0.5 s back is not a jump, and inside the interval
+    no_odom = KeyframeGate(NodeConfig(odom_topic='', keyframe_min_interval_s=0.0))
+    no_odom.add_odometry(1.0, pose, 'odom')
+    offer = no_odom.offer(1.0)
+    assert offer is not None and offer.located is None
+
+
+def _bare_recognizer(**config) -> PlaceRecognizer:
+    from types import SimpleNamespace
+
+    return PlaceRecognizer(None, None, SimpleNamespace(session=1), NodeConfig(**config))
+
+
+def _query(stamp, n=1):
+    from dad_ros.mapping.loop_closure import Candidate
+    from dad_ros.recognizer import Query
+
+    candidates = [Candidate(0, stamp, i, stamp - 100, 1, 0.9 - i / 10, i + 1) for i in range(n)]
+    return Query(stamp, None, '', np.zeros(4), 'student', candidates)
+
+
+def test_loop_closures_are_rate_limited_in_query_time() -> None:
+    rec = _bare_recognizer(loop_closure_min_period_s=1.0)
+    sent = [rec.loop_closure(_query(t)) is not None for t in (0.0, 0.5, 0.99, 1.0, 1.5, 2.1)]
+    assert sent == [True, False, False, True, False, True]
+    assert rec.loop_closure(_query(3.0, n=0)) is None  # nothing to send
+    assert rec.loop_closure(_query(1.0)) is not None  # stamps went back: the timeline restarts
+    assert rec.loop_closure(_query(1.2)) is None
+    assert rec.loop_closure(_query(1.3), epoch=1) is not None  # the gate saw the input restart
+    best = rec.loop_closure(_query(9.0, n=3))
+    assert best is not None and best.rank == 1
+
+
+def test_prepare_depth_checks_size_validity_scale_and_falls_back() -> None:
+    from dad_ros.errors import ImageFormatError as Bad
+
+    rec = _bare_recognizer(depth_scale=2.0)
+    depth = np.full((4, 6), 1.5, np.float32)
+    np.testing.assert_array_equal(rec.prepare_depth(lambda: depth, (4, 6)), depth * 2)
+    with pytest.raises(Bad, match='depth is 6x4 but RGB on .* is 8x4'):
+        rec.prepare_depth(lambda: depth, (4, 8))
+    with pytest.raises(Bad, match='every depth pixel is invalid'):
+        rec.prepare_depth(lambda: np.full((4, 6), np.nan, np.float32), (4, 6))
+
+    def broken() -> np.ndarray:
+        raise Bad('truncated')
+
+    with pytest.raises(Bad, match='truncated'):
+        rec.prepare_depth(broken, (4, 6))
+    fallback = _bare_recognizer(teacher_without_depth=True)
+    assert fallback.prepare_depth(broken, (4, 6)) is None
+    assert fallback.prepare_depth(lambda: depth, (4, 8)) is None
 
 
 # Start-up errors ------------------------------------------------------------------------------
@@ -133,7 +209,7 @@ def test_revisits_give_candidates_and_new_ground_none(checkpoints, tmp_path) -> 
         assert best.query_stamp == result.stamp
         assert best.match_id == results[i].keyframe_id
         assert best.query_id == result.keyframe_id  # labelled before the insert
-        assert best.score >= MIN_SCORE
+        assert best.score >= checkpoints.min_score
         assert result.match_poses[best.match_id].position[0] == frames[i].pose.position[0]
     assert [r.keyframe_id for r in results] == sorted({r.keyframe_id for r in results})
     assert all(r.timings['encode'] > 0 for r in results)

@@ -1,9 +1,10 @@
 """vpr_node: synchronised RGB-D in, loop-closure candidates out (the thin rclpy adapter).
 
-Callbacks only pair messages, pick keyframes by stamp and travelled distance, and put them into
-a bounded latest-wins buffer. A worker thread owns the model and the map: it decodes, encodes,
-queries, publishes, then inserts. Everything that decides anything lives in ROS-free modules
-(`dad_ros.config`, `dad_ros.recognizer`, `dad_ros.data`); this file only speaks ROS.
+Callbacks only pair messages, ask the recognizer's `KeyframeGate` whether a frame is a keyframe,
+and put keyframes into a bounded latest-wins buffer. A worker thread owns the model and the map:
+it decodes, has the `PlaceRecognizer` encode, query and pick the loop closure, publishes, then
+inserts. Everything that decides anything lives in ROS-free modules (`dad_ros.config`,
+`dad_ros.recognizer`, `dad_ros.data`); this file only speaks ROS.
 
 Run: `vpr_node --ros-args --params-file params/vpr_node.yaml` (or `ros2 run dad_ros vpr_node`,
 or `python -m dad_ros.ros.vpr_node`).
@@ -44,8 +45,10 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.data.frame import Frame, Pose
+from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
-from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer, Query
+from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
 from dad_ros.ros import messages
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.stamps import stamp_to_sec
@@ -60,6 +63,9 @@ WARN_THROTTLE_S = 5.0
 GIL_SWITCH_INTERVAL_S = 2e-4
 
 RecognizerFactory = Callable[[NodeConfig], PlaceRecognizer]
+#: What the subscription side hands the worker: RGB and depth messages, the gate's offer,
+#: and when it was enqueued (perf_counter).
+Item = tuple[Any, Any, Offer, float]
 
 
 def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -109,34 +115,6 @@ class Throttle:
         return self._suppressed.pop(key, 0)
 
 
-class OdometryCache:
-    """Recent odometry poses, looked up by the stamp nearest a frame's stamp."""
-
-    def __init__(self, size: int = 512) -> None:
-        self._items: deque[tuple[float, Any, str]] = deque(maxlen=size)
-        self._lock = threading.Lock()
-
-    def add(self, stamp: float, pose: Any, frame_id: str) -> None:
-        """Store one pose (a dad_ros.data Pose) and the frame it is expressed in."""
-        with self._lock:
-            self._items.append((stamp, pose, frame_id))
-
-    def nearest(self, stamp: float, max_age: float) -> tuple[Any, str] | None:
-        """Return the pose closest in time to `stamp` if within `max_age` seconds."""
-        with self._lock:
-            if not self._items:
-                return None
-            best = min(self._items, key=lambda item: abs(item[0] - stamp))
-        if abs(best[0] - stamp) > max_age:
-            return None
-        return best[1], best[2]
-
-    def clear(self) -> None:
-        """Forget every pose (a bag loop restarted time)."""
-        with self._lock:
-            self._items.clear()
-
-
 class Stats:
     """Counters the callbacks and the worker update and /diagnostics reports."""
 
@@ -178,20 +156,16 @@ class VprNode(Node):
         self._factory = recognizer_factory or PlaceRecognizer.from_config
         self.recognizer: PlaceRecognizer | None = None
         self.stats = Stats()
-        self.policy = KeyframePolicy(self.config.keyframe_min_interval_s,
-                                     self.config.keyframe_min_distance_m)
-        self.odometry = OdometryCache()
+        self.gate = KeyframeGate(self.config)
+        self.sync: ApproximateTimeSynchronizer | None = None
         self._throttle = Throttle()
-        self._last_loop_stamp: float | None = None
-        self._last_frame_stamp: float | None = None
         self._marker_id = 0
         self._diag_last = (time.monotonic(), 0, 0, 0, 0)
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
-        self.buffer: FrameBuffer[tuple[Any, Any, Any, float]] = FrameBuffer(
-            self.config.buffer_size)
-        self.worker: Worker[tuple[Any, Any, Any, float]] = Worker(
+        self.buffer: FrameBuffer[Item] = FrameBuffer(self.config.buffer_size)
+        self.worker: Worker[Item] = Worker(
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
         try:
@@ -253,16 +227,13 @@ class VprNode(Node):
         if not changes:
             return
         self.config = self.config.replace(**changes)
-        self.policy.min_interval_s = self.config.keyframe_min_interval_s
-        self.policy.min_distance_m = self.config.keyframe_min_distance_m
+        self.gate.update(self.config)
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v!r}' for k, v in changes.items()))
 
     # Inputs -------------------------------------------------------------------------------
 
     def _subscribe(self) -> None:
-        from dad_ros.data.sync import ApproximateTimeSynchronizer
-
         config = self.config
         qos = QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
                          reliability=qos_profile_sensor_data.reliability,
@@ -282,7 +253,6 @@ class VprNode(Node):
                                      lambda m: self._add_to_sync(m, 1), qos,
                                      callback_group=self._group_inputs)
         else:
-            self.sync = None
             self.create_subscription(rgb_type, config.rgb_topic,
                                      lambda m: self._on_frame(m, None), qos,
                                      callback_group=self._group_inputs)
@@ -291,6 +261,7 @@ class VprNode(Node):
                                      callback_group=self._group_inputs)
 
     def _add_to_sync(self, msg: Any, index: int) -> None:
+        assert self.sync is not None
         self._last_input = time.monotonic()
         self.sync.add(msg, index)
 
@@ -301,33 +272,22 @@ class VprNode(Node):
         bag or when a camera stalls that message never arrives.
         """
         quiet = time.monotonic() - self._last_input > max(0.25, 2 * self.config.sync_slop_s)
-        if quiet and all(self.sync.queued()):
+        if quiet and self.sync is not None and all(self.sync.queued()):
             self.sync.flush()
 
     def _on_odometry(self, msg: Odometry) -> None:
-        from dad_ros.data import Pose
-
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
-        self.odometry.add(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
+        self.gate.add_odometry(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
 
     def _on_frame(self, rgb: Any, depth: Any) -> None:
         """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
-        stamp = stamp_to_sec(rgb.header.stamp)
         with self.stats.lock:
             self.stats.frames += 1
-        if self._last_frame_stamp is not None and stamp < self._last_frame_stamp - 1.0:
-            # Time jumped back (a replayed bag looped): start keyframing afresh.
-            self.policy.reset()
-            self.odometry.clear()
-            self._last_loop_stamp = None
-        self._last_frame_stamp = stamp
-        located = (self.odometry.nearest(stamp, self.config.odom_max_age_s)
-                   if self.config.odom_topic else None)
-        pose = located[0] if located else None
-        if not self.policy.accept(stamp, None if pose is None else pose.position):
+        offer = self.gate.offer(stamp_to_sec(rgb.header.stamp))
+        if offer is None:
             return
-        dropped = self.buffer.put((rgb, depth, located, time.perf_counter()))
+        dropped = self.buffer.put((rgb, depth, offer, time.perf_counter()))
         with self.stats.lock:
             self.stats.keyframes_offered += 1
             self.stats.dropped = self.buffer.dropped
@@ -360,10 +320,10 @@ class VprNode(Node):
         else:
             self.get_logger().error(f'keyframe dropped: unexpected {type(err).__name__}: {err}')
 
-    def _decode(self, rgb_msg: Any, depth_msg: Any, located: Any) -> Any:
+    def _decode(self, recognizer: PlaceRecognizer, rgb_msg: Any, depth_msg: Any,
+                offer: Offer) -> Frame:
         """Messages -> Frame; a bad message raises BadMessage naming its topic."""
-        from dad_ros.data import Frame
-        from dad_ros.data.images import image_to_rgb
+        from dad_ros.data.images import image_to_depth, image_to_rgb
 
         config = self.config
         try:
@@ -372,55 +332,31 @@ class VprNode(Node):
             raise BadMessage(config.rgb_topic, str(err)) from None
         depth = None
         if depth_msg is not None:
-            depth = self._decode_depth(depth_msg, rgb.shape[:2])
-        pose, pose_frame = located if located else (None, '')
-        stamp = stamp_to_sec(rgb_msg.header.stamp)
-        frame = Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose,
-                      frame_id=rgb_msg.header.frame_id)
-        return frame, pose_frame
+            try:
+                depth = recognizer.prepare_depth(
+                    lambda: image_to_depth(depth_msg, topic=config.depth_topic), rgb.shape[:2])
+            except ImageFormatError as err:
+                raise BadMessage(config.depth_topic, str(err)) from None
+        return Frame(stamp=stamp_to_sec(rgb_msg.header.stamp), rgb=rgb, depth=depth,
+                     pose=offer.pose, frame_id=rgb_msg.header.frame_id)
 
-    def _decode_depth(self, depth_msg: Any, rgb_shape: tuple[int, ...]) -> np.ndarray | None:
-        """Depth in metres, or None (teacher fallback) when it is unusable and allowed."""
-        from dad_ros.data.images import image_to_depth
-
-        config = self.config
-        topic = config.depth_topic
-        try:
-            depth = image_to_depth(depth_msg, topic=topic)
-        except ImageFormatError as err:
-            problem = str(err)
-        else:
-            problem = ''
-            if depth.shape != tuple(rgb_shape):
-                problem = (f'depth is {depth.shape[1]}x{depth.shape[0]} but RGB on '
-                           f'{config.rgb_topic} is {rgb_shape[1]}x{rgb_shape[0]}; register '
-                           'depth to the colour camera')
-            elif not np.any(np.isfinite(depth) & (depth > 0)):
-                problem = 'every depth pixel is invalid (0, NaN or negative)'
-        if problem:
-            if config.teacher_without_depth:
-                return None
-            raise BadMessage(topic, problem)
-        if config.depth_scale != 1.0:
-            depth = depth * np.float32(config.depth_scale)
-        return depth
-
-    def _handle(self, item: tuple[Any, Any, Any, float]) -> None:
+    def _handle(self, item: Item) -> None:
         started = time.perf_counter()
-        *messages_and_pose, enqueued = item
+        rgb_msg, depth_msg, offer, enqueued = item
         recognizer = self.recognizer
         assert recognizer is not None
         if recognizer.config is not self.config:
             recognizer.update(self.config)
         try:
-            frame, pose_frame = self._decode(*messages_and_pose)
+            frame = self._decode(recognizer, rgb_msg, depth_msg, offer)
         except BadMessage as err:
             with self.stats.lock:
                 self.stats.bad += 1
             self._warn(f'bad:{err.topic}', f'bad message on {err.topic} skipped: {err.problem}')
             return
         query = recognizer.query(frame)
-        self._publish(query, pose_frame or self.config.map_frame)
+        pose_frame = offer.located[1] if offer.located else ''
+        self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame)
         keyframe_id = recognizer.commit(query)
         latency = time.perf_counter() - started
         with self.stats.lock:
@@ -429,13 +365,15 @@ class VprNode(Node):
             self.stats.latency.append(latency)
             self.stats.wait.append(started - enqueued)
             self.stats.encode.append(query.timings.get('encode', float('nan')))
-            if query.kind == 'teacher' and self.config.use_depth:
+            if query.fallback:
                 self.stats.teacher_frames += 1
         if keyframe_id is None and self.config.insert_keyframes:
             self.get_logger().debug(f'keyframe at {frame.stamp:.3f} not stored')
 
-    def _publish(self, query: Query, frame_id: str) -> None:
+    def _publish(self, recognizer: PlaceRecognizer, query: Query, epoch: int,
+                 frame_id: str) -> None:
         if not query.candidates:
+            recognizer.loop_closure(query, epoch)  # a new epoch still restarts the timeline
             return
         try:
             self.pub_candidates.publish(messages.candidates_message(query.candidates))
@@ -443,23 +381,19 @@ class VprNode(Node):
             with self.stats.lock:
                 self.stats.candidates += len(query.candidates)
                 self.stats.last_score = float(best.score)
-            last = self._last_loop_stamp
-            if (last is None or query.stamp - last >= self.config.loop_closure_min_period_s
-                    or query.stamp < last):
+            loop = recognizer.loop_closure(query, epoch)
+            if loop is not None:
                 self.pub_loop.publish(messages.loop_closure_message(query.stamp,
-                                                                    best.match_stamp))
-                self._last_loop_stamp = query.stamp
+                                                                    loop.match_stamp))
                 with self.stats.lock:
                     self.stats.loop_closures += 1
-            poses = [query.match_poses[c.match_id] for c in query.candidates
-                     if query.match_poses.get(c.match_id) is not None]
+            located = query.located_matches()
+            poses = [pose for _, pose in located]
             if poses:
                 self.pub_poses.publish(messages.candidate_poses_message(query.stamp, frame_id,
                                                                         poses))
             if query.pose is not None and poses:
-                lines = [(query.match_poses[c.match_id].position, float(c.score))
-                         for c in query.candidates
-                         if query.match_poses.get(c.match_id) is not None]
+                lines = [(pose.position, float(c.score)) for c, pose in located]
                 self._marker_id += 1
                 self.pub_markers.publish(messages.markers_message(
                     query.stamp, frame_id, self._marker_id, query.pose.position, lines))
@@ -470,11 +404,19 @@ class VprNode(Node):
 
     # Services -----------------------------------------------------------------------------
 
+    def _recognizer(self) -> PlaceRecognizer:
+        """The worker's recognizer (services run on the worker after start-up built it)."""
+        if self.recognizer is None:
+            msg = 'the recognizer is not running'
+            raise RuntimeError(msg)
+        return self.recognizer
+
     def _save_map(self, request: Trigger.Request, response: Trigger.Response,
                   ) -> Trigger.Response:
         del request
         try:
-            response.message = self.worker.call(lambda: self.recognizer.save_map(), timeout=60)
+            response.message = self.worker.call(lambda: self._recognizer().save_map(),
+                                                timeout=60)
             response.success = True
         except Exception as err:  # noqa: BLE001 - reported to the caller
             response.success = False
@@ -486,10 +428,11 @@ class VprNode(Node):
         del request
 
         def reset() -> str:
-            removed = self.recognizer.reset_map()
-            self.policy.reset()
+            recognizer = self._recognizer()
+            removed = recognizer.reset_map()
+            self.gate.reset()
             with self.stats.lock:
-                self.stats.map_size = self.recognizer.map_size
+                self.stats.map_size = recognizer.map_size
             return f'removed {removed} keyframes'
 
         try:
