@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TORCH := torch==2.13.0
 
-.PHONY: install test bench demo lint params clean
+.PHONY: install test test-fast typecheck bench demo lint params clean
 
 install: $(STAMP)
 
@@ -17,8 +17,17 @@ $(STAMP): setup.py setup.cfg
 	$(PY) -m pip install -q -e '.[ros,dev]' $(TORCH)
 	touch $(STAMP)
 
-test: install
-	$(PY) -m pytest -q test
+# The full suite, as CI runs it: lint and type check first, then every test (slowest 15 listed).
+test: lint typecheck
+	$(PY) -m pytest -q --durations=15 test
+
+# The lane to run while developing: unit tests only (no rclpy graph, no training or replays,
+# i.e. not marked `ros` or `slow`), well under a minute.
+test-fast: install
+	$(PY) -m pytest -q -m 'not slow and not ros' test
+
+typecheck: install
+	$(PY) -m mypy
 
 bench: install
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
@@ -28,7 +37,7 @@ demo: install
 	$(PY) scripts/demo.py $(DEMO_ARGS)
 
 lint: install
-	$(PY) -m ruff check dad_ros test bench
+	$(PY) -m ruff check dad_ros test bench scripts
 
 # Regenerate params/vpr_node.yaml, params/train.yaml and the docs/node.md parameter table from
 # NodeConfig and TrainConfig (test/test_params.py fails while they differ).

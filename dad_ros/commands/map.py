@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.index import IndexConfig
 
 HELP = 'inspect, verify, export or compact a descriptor map'
 DESCRIPTION = ('Tools for a dad_ros descriptor map directory (manifest.json, keyframes.sqlite, '
@@ -46,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          help='shortlist size re-ranked exactly; None keeps the stored setting')
 
 
-def _config(args: argparse.Namespace, stored: dict) -> object:
+def _config(args: argparse.Namespace, stored: dict[str, Any]) -> IndexConfig:
     from dad_ros.mapping.index import IndexConfig
 
     values = IndexConfig.from_dict(stored).to_dict()

@@ -22,7 +22,7 @@ from dad_ros.data.poses import POSE_TYPES, PoseTrack
 from dad_ros.data.stream import FrameStream
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import BagDataError, ImageFormatError
-from dad_ros.util.stamps import header_stamp_ns
+from dad_ros.util.stamps import header_stamp_ns, stamp_to_sec
 
 log = logging.getLogger(__name__)
 
@@ -267,7 +267,7 @@ class BagReader(FrameStream):
     @staticmethod
     def _queue(synced: list[tuple[Any, Any]], pending: deque[tuple[float, Any, Any]]) -> None:
         for rgb, depth in synced:
-            pending.append((header_stamp_ns(rgb) / 1e9, rgb, depth))
+            pending.append((stamp_to_sec(rgb.header.stamp), rgb, depth))
         synced.clear()
 
     def _resolve(self, pending: deque[tuple[float, Any, Any]], track: PoseTrack, now: float,

@@ -18,7 +18,7 @@ maximum range; sky and far pixels have no return (NaN).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,6 +103,12 @@ class Camera:
 # -------------------------------------------------------------------------------- appearance
 
 
+def _triple(values: Iterable[float]) -> tuple[float, float, float]:
+    """Three floats (a colour or per-channel factor) from an array of three."""
+    a, b, c = (float(v) for v in values)
+    return a, b, c
+
+
 @dataclass(frozen=True)
 class Appearance:
     """Lighting and season of one traversal (geometry never changes with it)."""
@@ -135,13 +141,12 @@ class Appearance:
             sun_intensity=float(rng.uniform(0.55, 1.3)),
             ambient=float(rng.uniform(0.2, 0.45)),
             shadow_strength=float(rng.uniform(0.3, 0.75)),
-            cast=tuple(float(v) for v in rng.uniform(0.82, 1.18, 3)),
-            foliage=tuple(float(v) for v in foliage * rng.uniform(0.85, 1.15, 3)),
+            cast=_triple(rng.uniform(0.82, 1.18, 3)),
+            foliage=_triple(foliage * rng.uniform(0.85, 1.15, 3)),
             fog_distance=float(np.exp(rng.uniform(np.log(12.0), np.log(100.0)))),
-            fog_color=tuple(float(v) for v in rng.uniform(0.45, 0.8) * (
+            fog_color=_triple(rng.uniform(0.45, 0.8) * (
                 0.7 + 0.3 * foliage / foliage.max()) + rng.uniform(-0.04, 0.04, 3)),
-            sky_color=tuple(float(v) for v in np.array([0.62, 0.72, 0.86])
-                            * rng.uniform(0.7, 1.2)),
+            sky_color=_triple(np.array([0.62, 0.72, 0.86]) * rng.uniform(0.7, 1.2)),
             exposure=float(rng.uniform(0.6, 1.4)),
             gamma=float(rng.uniform(0.65, 1.5)),
         )
@@ -732,6 +737,7 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
                 bag.write_pose(next_odom, pose_at(forest, trav, next_odom, cam))
                 next_odom += odom_dt
             bag.write_rgb(frame.stamp, frame.rgb, FRAME_ID)
+            assert frame.depth is not None  # the renderer always draws depth
             bag.write_depth(frame.stamp + depth_offset, frame.depth, FRAME_ID)
             count += 1
         end = trav.t0 + (frames - 1) / fps + 0.2

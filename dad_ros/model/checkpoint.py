@@ -185,7 +185,8 @@ def infer_config(state: Mapping[str, Tensor], path: PathLike = '<state dict>',
         fields['token_dim'] = _shape(state, AGGREGATOR + 'token_features.2.weight', path)[0]
         fields['hidden'] = _shape(state, AGGREGATOR + 'token_features.0.weight', path)[0]
     try:
-        return ModelConfig(**{k: int(v) if k != 'ffn' else v for k, v in fields.items()})
+        values: dict[str, Any] = {k: int(v) if k != 'ffn' else v for k, v in fields.items()}
+        return ModelConfig(**values)
     except ModelConfigError as err:
         msg = f'{path}: inferred architecture is invalid ({err})'
         raise CheckpointError(msg) from None

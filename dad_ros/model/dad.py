@@ -50,15 +50,19 @@ def make_depth_embed(rgb_proj: nn.Conv2d, init: str = 'rgb_sum') -> nn.Conv2d:
         msg = f'depth init must be one of {DEPTH_INITS}, got {init!r}'
         raise ModelConfigError(msg)
     w = rgb_proj.weight
-    conv = nn.Conv2d(1, w.shape[0], kernel_size=rgb_proj.kernel_size, stride=rgb_proj.stride,
-                     bias=True, device=w.device, dtype=w.dtype)
+    kh, kw = rgb_proj.kernel_size[:2]
+    sh, sw = rgb_proj.stride[:2]
+    conv = nn.Conv2d(1, w.shape[0], kernel_size=(kh, kw), stride=(sh, sw), bias=True,
+                     device=w.device, dtype=w.dtype)
+    bias = conv.bias
+    assert bias is not None  # bias=True
     with torch.no_grad():
         if init == 'rgb_sum':
             conv.weight.copy_(w.sum(dim=1, keepdim=True))
-            conv.bias.zero_()
+            bias.zero_()
         elif init == 'zero':
             conv.weight.zero_()
-            conv.bias.zero_()
+            bias.zero_()
     return conv
 
 
@@ -131,7 +135,8 @@ class DadModel(nn.Module):
         # about twice as fast on CPU, and folding alpha into the small weight saves a pass.
         patches = depth.to(conv.weight.dtype).reshape(b, h // k, k, w // k, k)
         patches = patches.permute(0, 1, 3, 2, 4).reshape(b, (h // k) * (w // k), k * k)
-        return F.linear(patches, self.alpha * conv.weight.flatten(1), self.alpha * conv.bias)
+        bias = None if conv.bias is None else self.alpha * conv.bias
+        return F.linear(patches, self.alpha * conv.weight.flatten(1), bias)
 
     def encode(self, rgb: Tensor, depth: Tensor | None = None) -> ModelOutput:
         """Descriptor and backbone outputs; the student when depth is given, else the teacher.

@@ -77,7 +77,7 @@ def _sequence_setter(value_type: Any, fixed: bool) -> Callable[[Any], Any]:
     return list
 
 
-def _field_setters(cls: type) -> list[tuple[str, Callable[[Any], Any] | None]]:
+def _field_setters(cls: Any) -> list[tuple[str, Callable[[Any], Any] | None]]:
     """(field, converter) pairs; None means 'recurse into the nested message in place'."""
     setters: list[tuple[str, Callable[[Any], Any] | None]] = []
     names = list(cls.get_fields_and_field_types())

@@ -15,7 +15,7 @@ NS_PER_S = 1_000_000_000
 
 def stamp_to_ns(stamp: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time-like object (sec, nanosec fields)."""
-    nanosec = getattr(stamp, 'nanosec', None)
+    nanosec: Any = getattr(stamp, 'nanosec', None)
     if nanosec is None:  # ROS 1 style field name
         nanosec = getattr(stamp, 'nsec', 0)
     return int(stamp.sec) * NS_PER_S + int(nanosec)
