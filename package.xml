@@ -29,10 +29,8 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 
-  <test_depend>ament_copyright</test_depend>
-  <test_depend>ament_flake8</test_depend>
-  <test_depend>ament_pep257</test_depend>
-  <test_depend>ament_xmllint</test_depend>
+  <!-- Style and types are checked by ruff and mypy (pyproject.toml, `make test`), not by the
+       ament linters: the package has no ament_flake8/pep257/copyright/xmllint tests. -->
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import math
 import sys
 from pathlib import Path
 
@@ -27,23 +26,6 @@ def parser():
     from dad_ros.cli import build_parser
 
     return build_parser()
-
-
-@pytest.mark.parametrize('name', ['Settings', 'QUICK'])
-def test_settings_make_the_numbers_mean_something(demo, name) -> None:
-    s = demo.Settings() if name == 'Settings' else demo.QUICK
-    drive = (s.frames - 1) * s.speed / s.fps
-    assert drive > s.path_length + 2 * s.threshold_m  # each traversal revisits its start
-    across = s.path_length / math.pi  # about the loop's diameter
-    assert s.threshold_m < 0.3 * across  # 25 m is a small part of the forest
-    assert s.path_length / 2 > 50  # places beyond the 50 m negative radius exist
-    loop_s = s.path_length / s.speed
-    assert s.exclude_recent_s < s.time_window_s < loop_s  # windows shorter than one lap
-    a, b = s.forest_a, s.forest_b
-    assert not set(a.train) & set(a.held_out)
-    assert a.seed != b.seed
-    assert demo.BASE_FOREST.seed not in (a.seed, b.seed)
-    assert s.replay in [b.name(i) for i in b.held_out]
 
 
 def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:

@@ -45,12 +45,18 @@ print('ok', len({modules!r}))
     assert result.stdout.startswith('ok')
 
 
-def test_cli_help_lists_commands(capsys) -> None:
-    from dad_ros.cli import main
+def test_cli_help_lists_every_command_with_its_help(capsys) -> None:
+    import importlib
+
+    from dad_ros.cli import COMMANDS, main
 
     try:
         main(['--help'])
     except SystemExit as exc:
         assert exc.code == 0
     out = capsys.readouterr().out
-    assert 'dad_ros' in out
+    for name in COMMANDS:
+        summary = importlib.import_module(f'dad_ros.commands.{name}').HELP
+        # argparse wraps the summary; its first words follow the command name.
+        assert f'{name}  ' in out or f'{name}\n' in out, name
+        assert ' '.join(summary.split()[:3]) in ' '.join(out.split()), name

@@ -42,12 +42,16 @@ def test_depth_tokens_are_added_before_cls_and_position_embedding(batch) -> None
 
 def test_rgb_sum_init_and_zero_init(batch) -> None:
     model = build_model('tiny', seed=0)
-    rgb_w = model.backbone.patch_embed.proj.weight
-    torch.testing.assert_close(model.depth_embed.weight, rgb_w.sum(1, keepdim=True))
-    assert model.depth_embed.weight.shape == (128, 1, 14, 14)
-    assert torch.count_nonzero(model.depth_embed.bias) == 0
-    zero = build_model('tiny', seed=0, depth_init='zero')
     rgb, depth = batch
+    # rgb_sum: a depth map is first embedded exactly like the grey image d in all 3 channels,
+    # without the RGB bias (so invalid depth, 0, adds nothing).
+    proj = model.backbone.patch_embed.proj
+    with torch.no_grad():
+        grey = proj(depth.expand(-1, 3, -1, -1)) - proj.bias[None, :, None, None]
+        torch.testing.assert_close(model.depth_embed(depth), grey, atol=1e-5, rtol=1e-5)
+        assert torch.count_nonzero(model.depth_embed(torch.zeros_like(depth))) == 0
+    assert model.depth_embed.weight.shape == (128, 1, 14, 14)
+    zero = build_model('tiny', seed=0, depth_init='zero')
     torch.testing.assert_close(zero.student(rgb, depth), zero.teacher(rgb), atol=0, rtol=0)
     rand = build_model('tiny', seed=0, depth_init='random')
     assert not torch.allclose(rand.depth_embed.weight, model.depth_embed.weight)

@@ -1,8 +1,11 @@
-"""The files a real ROS 2 install reads (package.xml, setup.cfg, setup.py) stay consistent."""
+"""package.xml stays a valid manifest that agrees with the Python package.
+
+What colcon installs where (executables in lib/dad_ros, the ament marker, params, launch) is
+checked by building it for real in test_colcon.py, not by searching setup.py's text.
+"""
 
 from __future__ import annotations
 
-import configparser
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -34,24 +37,6 @@ def test_versions_agree() -> None:
     match = re.search(r"version='([^']+)'", setup_py)
     assert match is not None
     assert manifest().findtext('version') == match.group(1) == dad_ros.__version__
-
-
-def test_executables_install_where_ros2_run_looks() -> None:
-    config = configparser.ConfigParser()
-    config.read(ROOT / 'setup.cfg')
-    assert config['develop']['script_dir'] == '$base/lib/dad_ros'
-    assert config['install']['install_scripts'] == '$base/lib/dad_ros'
-    setup_py = (ROOT / 'setup.py').read_text(encoding='utf-8')
-    assert "'vpr_node = dad_ros.ros.vpr_node:main'" in setup_py
-    assert "'dad_ros = dad_ros.cli:main'" in setup_py
-
-
-def test_ament_resource_marker_and_installed_data_exist() -> None:
-    assert (ROOT / 'resource' / 'dad_ros').is_file()
-    assert (ROOT / 'params' / 'vpr_node.yaml').is_file()
-    assert (ROOT / 'launch' / 'vpr.launch.py').is_file()
-    setup_py = (ROOT / 'setup.py').read_text(encoding='utf-8')
-    assert 'share/ament_index/resource_index/packages' in setup_py
 
 
 def test_install_pins_torch_before_the_package() -> None:
