@@ -18,11 +18,14 @@ import os
 import struct
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from dad_ros.errors import ImageFormatError
+
+if TYPE_CHECKING:
+    from typing_extensions import TypeIs
 
 #: encoding -> (little-endian numpy dtype, channels)
 ENCODINGS: dict[str, tuple[str, int]] = {
@@ -51,6 +54,28 @@ MAX_MM_DEPTH = 65.535
 Fields = dict[str, Any]
 
 
+class ImageMessage(Protocol):
+    """The sensor_msgs/Image fields read here (rclpy and rosbags messages both have them)."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: Any  # numpy array, bytes, array.array or list of ints
+
+
+class CompressedImageMessage(Protocol):
+    """The sensor_msgs/CompressedImage fields read here."""
+
+    format: str
+    data: Any
+
+
+#: What the decoders accept: either message, told apart by `is_compressed`.
+AnyImageMessage = ImageMessage | CompressedImageMessage
+
+
 def _where(topic: str | None) -> str:
     return f' on topic {topic}' if topic else ''
 
@@ -77,12 +102,12 @@ def _buffer(data: Any) -> np.ndarray:
         return np.asarray(data, dtype=np.uint8).reshape(-1)
 
 
-def is_compressed(msg: Any) -> bool:
+def is_compressed(msg: AnyImageMessage) -> TypeIs[CompressedImageMessage]:
     """Whether a message is a CompressedImage (decided by its fields, not its class)."""
     return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
 
 
-def image_to_array(msg: Any, topic: str | None = None) -> np.ndarray:
+def image_to_array(msg: ImageMessage, topic: str | None = None) -> np.ndarray:
     """Pixels of a sensor_msgs/Image in its own encoding's layout, native byte order.
 
     Row padding (`step`) and `is_bigendian` are honoured; the result is a fresh contiguous array
@@ -155,7 +180,7 @@ def _gray_to_rgb(gray: np.ndarray) -> np.ndarray:
     return np.repeat(gray[:, :, None], 3, axis=2)
 
 
-def image_to_rgb(msg: Any, topic: str | None = None) -> np.ndarray:
+def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
     """uint8 [H, W, 3] RGB from an Image or CompressedImage message.
 
     Raises:
@@ -225,7 +250,7 @@ def _clean_metres(depth: np.ndarray) -> np.ndarray:
     return depth
 
 
-def image_to_depth(msg: Any, topic: str | None = None) -> np.ndarray:
+def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
     """float32 [H, W] metres, NaN invalid, from a depth Image or compressed depth message.
 
     Raises:
@@ -245,7 +270,7 @@ def image_to_depth(msg: Any, topic: str | None = None) -> np.ndarray:
     raise ImageFormatError(msg_)
 
 
-def _compressed_to_depth(msg: Any, topic: str | None) -> np.ndarray:
+def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> np.ndarray:
     fmt = str(msg.format)
     original, codec, depth = _parse_format(fmt)
     what = f'format {fmt!r}{_where(topic)}'
