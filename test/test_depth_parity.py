@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,7 +36,7 @@ def data() -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope='module')
-def meta(data) -> dict[str, object]:
+def meta(data) -> dict[str, Any]:
     return json.loads(str(data['meta']))
 
 
@@ -74,7 +75,7 @@ def test_network_input_matches_the_authors(data, meta, weights, size) -> None:
 @pytest.mark.parametrize('kind', ['relative', 'metric'])
 @pytest.mark.parametrize('size', [518, 266])
 def test_output_matches_the_authors(data, meta, weights, kind, size) -> None:
-    max_depth = float(meta['max_depth']) if kind == 'metric' else None  # type: ignore[arg-type]
+    max_depth = float(meta['max_depth']) if kind == 'metric' else None
     estimator = DepthEstimator(load_dav2(weights, kind, max_depth), size)
     for i in range(int(meta['images'])):
         ref = data[f'output.{kind}.{i}.{size}']
