@@ -46,7 +46,7 @@ depth_init: rgb_sum
 # network input size H [W] (default: 224 for 'salad' as WildCross trains SALAD, else 322)
 image_size: null
 # 'tensor' resizes the normalised float image (WildCross evaluation), 'pil' the uint8 image with
-# Pillow (SALAD's own eval) (tensor|pil)
+# Pillow (SALAD's own eval) (pil|tensor)
 resize: tensor
 # depth clip and scale in metres
 max_depth: 60.0

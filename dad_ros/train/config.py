@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from dad_ros import defaults
 from dad_ros.errors import ConfigError
 from dad_ros.util import atomic_write
 
@@ -23,6 +24,8 @@ MODES = ('dad', 'rgb-finetune', 'salad')
 CHECKPOINT_NAMES = {'dad': 'dad.pt', 'rgb-finetune': 'rgb_finetuned.pt', 'salad': 'salad.ckpt'}
 AMP_MODES = ('auto', 'bf16', 'fp16', 'off')
 VAL_HOLDOUTS = ('last', 'none')
+#: Input side of `--mode salad` when --image-size is not given: WildCross trains SALAD at 224.
+SALAD_TRAIN_SIZE = 224
 
 
 def _opt(default: Any, help_text: str, *, group: str = 'training', metavar: str | None = None,
@@ -73,17 +76,19 @@ class TrainConfig:
     depth_init: str = _opt('rgb_sum', 'initialisation of F_d: rgb_sum, zero or random',
                            group='model', choices=('rgb_sum', 'zero', 'random'))
     # --- preprocessing
-    image_size: list[int] | None = _opt(None, 'network input size H [W] (default: 224 for '
-                                        "'salad' as WildCross trains SALAD, else 322)",
+    image_size: list[int] | None = _opt(None, 'network input size H [W] (default: '
+                                        f"{SALAD_TRAIN_SIZE} for 'salad' as WildCross trains "
+                                        f'SALAD, else {defaults.IMAGE_SIZE})',
                                         group='preprocessing', metavar='PX')
-    resize: str = _opt('tensor', "'tensor' resizes the normalised float image (WildCross "
-                       "evaluation), 'pil' the uint8 image with Pillow (SALAD's own eval)",
-                       group='preprocessing', choices=('tensor', 'pil'))
-    max_depth: float = _opt(60.0, 'depth clip and scale in metres', group='preprocessing')
-    depth_norm: str = _opt('metric', "depth scaling: 'metric' (d / max_depth), 'inverted' "
-                           "(1 - d / max_depth: near is large, invalid stays 0) or 'relative' "
-                           '(per-image min-max)', group='preprocessing',
-                           choices=('metric', 'inverted', 'relative'))
+    resize: str = _opt(defaults.WILDCROSS_RESIZE, "'tensor' resizes the normalised float "
+                       "image (WildCross evaluation), 'pil' the uint8 image with Pillow (SALAD's "
+                       'own eval)', group='preprocessing', choices=defaults.RESIZE_MODES)
+    max_depth: float = _opt(defaults.MAX_DEPTH_M, 'depth clip and scale in metres',
+                            group='preprocessing')
+    depth_norm: str = _opt(defaults.DEPTH_NORM, "depth scaling: 'metric' (d / max_depth), "
+                           "'inverted' (1 - d / max_depth: near is large, invalid stays 0) or "
+                           "'relative' (per-image min-max)", group='preprocessing',
+                           choices=defaults.DEPTH_NORMS)
     # --- tuples
     positive_radius: float = _opt(5.0, 'positives lie within this many metres', group='tuples')
     positive_heading_deg: float = _opt(10.0, 'and travel within this many degrees of the '
@@ -147,7 +152,8 @@ class TrainConfig:
         """Image size with the mode-dependent default filled in."""
         if self.image_size:
             return list(self.image_size)
-        return [224, 224] if self.mode == 'salad' else [322, 322]
+        side = SALAD_TRAIN_SIZE if self.mode == 'salad' else defaults.IMAGE_SIZE
+        return [side, side]
 
     def resolved_min_positives(self) -> int:
         """Minimum positives with the mode-dependent default filled in."""

@@ -20,7 +20,13 @@ from tqdm import tqdm
 
 from dad_ros.data.cache import FrameStore, cache_key, load_traversal
 from dad_ros.errors import BagDataError, CheckpointError, ConfigError
-from dad_ros.model import DadModel, Preprocessor, load_base, make_depth_embed
+from dad_ros.model import (
+    DadModel,
+    Preprocessor,
+    load_base,
+    make_depth_embed,
+    resolve_preprocessing,
+)
 from dad_ros.train import distributed
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.distributed import Dist
@@ -149,8 +155,9 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
                f'{fp[:16]}...; resume with the same base')
         raise CheckpointError(msg)
     mc = model.config
-    pre = Preprocessor(**cfg.preprocess(), patch_size=mc.patch_size,
-                       num_clusters=mc.num_clusters)
+    # Training states all four settings (TrainConfig has their defaults); checkpoints record them.
+    pre = resolve_preprocessing(None, overrides=cfg.preprocess(), patch_size=mc.patch_size,
+                                num_clusters=mc.num_clusters)
     store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress)
     tuples = mine(cfg, store, train_idx)
     trainable = mode.trainable(model, cfg)
