@@ -11,7 +11,7 @@ from types import ModuleType
 from dad_ros.errors import DadRosError
 
 #: Subcommands in the order `--help` lists them.
-COMMANDS = ('embed', 'synth', 'extract', 'train', 'eval', 'play', 'map')
+COMMANDS = ('embed', 'synth', 'extract', 'train', 'eval', 'play', 'map', 'verify')
 
 
 def _load(name: str) -> ModuleType | None:

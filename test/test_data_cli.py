@@ -56,5 +56,6 @@ def test_extract_missing_topic_is_one_line(tmp_path, capsys) -> None:
                  '--pose-topic', '/gps'])
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1
-    assert "no topic '/gps' for poses; topics: /camera/color/image_raw" in err
+    assert "no topic '/gps' for poses; topics: /camera/color/camera_info" in err
+    assert '/camera/color/image_raw [sensor_msgs/msg/Image]' in err
     assert not (tmp_path / 'seq').exists()

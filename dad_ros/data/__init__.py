@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from dad_ros.data.frame import Frame, Pose
+from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.images import (
     depth_to_image,
     fill_image,
@@ -39,6 +39,7 @@ __all__ = [
     'Forest',
     'Frame',
     'FrameStream',
+    'Intrinsics',
     'Pose',
     'ReadStats',
     'SequenceReader',

@@ -3,7 +3,9 @@
 One or several bags are read through rosbags' AnyReader (merged by time), RGB and depth are
 paired by the approximate time synchroniser, and each pair gets the pose interpolated at the RGB
 stamp from an Odometry / PoseStamped / PoseWithCovarianceStamped topic. Topics can be named or
-left to be found by message type (and the word 'depth' in the name) when only one fits.
+left to be found by message type (and the word 'depth' in the name) when only one fits. A
+`sensor_msgs/CameraInfo` topic next to the RGB topic (same namespace) gives each frame its
+intrinsics; bags without one give `intrinsics=None`.
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros.data import images
-from dad_ros.data.bagwrite import typestore
-from dad_ros.data.frame import Frame, header_stamp_ns
+from dad_ros.data.bagwrite import camera_info_topic_for, typestore
+from dad_ros.data.frame import Frame, Intrinsics, header_stamp_ns
 from dad_ros.data.poses import POSE_TYPES, PoseTrack
 from dad_ros.data.stream import FrameStream
 from dad_ros.data.sync import ApproximateTimeSynchronizer
@@ -26,6 +28,7 @@ from dad_ros.errors import BagDataError, ImageFormatError
 log = logging.getLogger(__name__)
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
+CAMERA_INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,7 @@ class BagTopics:
     rgb: str
     depth: str | None
     pose: str | None
+    camera_info: str | None = None
 
 
 def bag_paths(paths: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -98,8 +102,11 @@ def _pick(kind: str, candidates: list[str], flag: str, where: str) -> str | None
 
 def select_topics(connections: Sequence[Any], rgb_topic: str | None = None,
                   depth_topic: str | None = None, pose_topic: str | None = None,
-                  where: str = 'bag') -> BagTopics:
-    """Resolve the RGB, depth and pose topics (None = find by type, '' = do not use).
+                  where: str = 'bag', camera_info_topic: str | None = None) -> BagTopics:
+    """Resolve the RGB, depth, pose and CameraInfo topics (None = find, '' = do not use).
+
+    The CameraInfo topic is found next to the RGB topic (`.../image_raw` ->
+    `.../camera_info`), or as the only CameraInfo topic of the bag; a bag without one is fine.
 
     Raises:
         BagDataError: a named topic is missing or of the wrong type, or the choice is ambiguous.
@@ -141,7 +148,15 @@ def select_topics(connections: Sequence[Any], rgb_topic: str | None = None,
         fits = [t for t, m in types.items() if m in POSE_TYPES]
         odom = [t for t in fits if types[t] == 'nav_msgs/msg/Odometry']
         pose = _pick('pose', odom if len(odom) == 1 else fits, '--pose-topic', where)
-    return BagTopics(rgb=rgb, depth=depth, pose=pose)
+    if camera_info_topic == '':
+        info = None
+    elif camera_info_topic:
+        info = check(camera_info_topic, (CAMERA_INFO_TYPE,), 'intrinsics')
+    else:
+        infos = [t for t, m in types.items() if m == CAMERA_INFO_TYPE]
+        beside = camera_info_topic_for(rgb)
+        info = beside if beside in infos else (infos[0] if len(infos) == 1 else None)
+    return BagTopics(rgb=rgb, depth=depth, pose=pose, camera_info=info)
 
 
 class BagReader(FrameStream):
@@ -151,6 +166,8 @@ class BagReader(FrameStream):
         paths: bag directories, .mcap files or ROS 1 .bag files.
         rgb_topic, depth_topic, pose_topic: topic names; None finds them by type, '' disables
             depth or pose.
+        camera_info_topic: CameraInfo topic for `Frame.intrinsics`; None finds it next to the
+            RGB topic, '' disables it.
         every: yield every Nth frame (counted after pose association).
         slop: RGB/depth synchronisation tolerance, seconds.
         queue_size: synchroniser queue per stream.
@@ -165,7 +182,7 @@ class BagReader(FrameStream):
                  depth_topic: str | None = None, pose_topic: str | None = None, every: int = 1,
                  *, slop: float = 0.05, queue_size: int = 30, max_pose_gap: float = 1.0,
                  max_pose_wait: float = 2.0, skip_bad: bool = False,
-                 strict: bool = False) -> None:
+                 strict: bool = False, camera_info_topic: str | None = None) -> None:
         self.paths = bag_paths(paths)
         super().__init__(_names(self.paths))
         if every < 1:
@@ -180,7 +197,8 @@ class BagReader(FrameStream):
         reader = open_reader(self.paths)
         try:
             self.topics = select_topics(reader.connections, rgb_topic, depth_topic, pose_topic,
-                                        where=f'bag {self.stats.source}')
+                                        where=f'bag {self.stats.source}',
+                                        camera_info_topic=camera_info_topic)
             counts: dict[str, int] = {}
             for conn in reader.connections:
                 if conn.topic in (self.topics.rgb, self.topics.depth, self.topics.pose):
@@ -203,6 +221,10 @@ class BagReader(FrameStream):
             kinds[topics.depth] = 'depth'
         if topics.pose:
             kinds[topics.pose] = 'pose'
+        if topics.camera_info:
+            kinds[topics.camera_info] = 'camera_info'
+        self._camera: Intrinsics | None = None
+        self._camera_warned = False
         stats.read = dict.fromkeys(kinds, 0)
         synced: list[tuple[Any, Any]] = []
         sync = None
@@ -225,6 +247,9 @@ class BagReader(FrameStream):
                         msg = reader.deserialize(raw, conn.msgtype)
                     except Exception:  # noqa: BLE001 (corrupt payload: count it, keep going)
                         stats.unreadable += 1
+                        continue
+                    if kind == 'camera_info':
+                        self._camera_info(msg)
                         continue
                     if kind == 'pose':
                         track.add_msg(msg)
@@ -262,6 +287,30 @@ class BagReader(FrameStream):
             if self.strict:
                 raise BagDataError(message)
             log.warning(message)
+
+    def _camera_info(self, msg: Any) -> None:
+        """Keep the latest calibrated intrinsics (an all-zero K means uncalibrated)."""
+        try:
+            camera = Intrinsics.from_camera_info(msg)
+        except (ValueError, TypeError, AttributeError):
+            camera = None
+        if camera is None and not self._camera_warned:
+            log.warning('bag %s: %s holds no usable intrinsics (uncalibrated camera?)',
+                        self.stats.source, self.topics.camera_info)
+            self._camera_warned = True
+        self._camera = camera
+
+    def _intrinsics_for(self, rgb: Any) -> Intrinsics | None:
+        if self._camera is None:
+            return None
+        height, width = rgb.shape[:2]
+        try:
+            return self._camera.for_size(width, height)
+        except ValueError as err:
+            if not self._camera_warned:
+                log.warning('bag %s: %s', self.stats.source, err)
+                self._camera_warned = True
+            return None
 
     @staticmethod
     def _queue(synced: list[tuple[Any, Any]], pending: deque[tuple[float, Any, Any]]) -> None:
@@ -315,7 +364,7 @@ class BagReader(FrameStream):
             raise ImageFormatError(f'bag {self.stats.source}: {err}') from None
         frame_id = str(getattr(rgb_msg.header, 'frame_id', ''))
         return Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose, frame_id=frame_id,
-                     index=index)
+                     index=index, intrinsics=self._intrinsics_for(rgb))
 
 
 def read_bag(paths: str | Path | Sequence[str | Path], rgb_topic: str | None = None,

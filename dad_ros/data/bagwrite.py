@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from dad_ros.data import images
-from dad_ros.data.frame import Frame, Pose, split_stamp
+from dad_ros.data.frame import Frame, Intrinsics, Pose, split_stamp
 from dad_ros.errors import BagDataError, ConfigError
 
 STORAGES = ('sqlite3', 'mcap', 'ros1')
@@ -35,6 +35,12 @@ def typestore(ros1: bool = False) -> Any:
     return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_JAZZY)
 
 
+def camera_info_topic_for(image_topic: str) -> str:
+    """The CameraInfo topic that ROS drivers publish next to an image topic."""
+    namespace = image_topic.rsplit('/', 1)[0] if '/' in image_topic else ''
+    return f'{namespace}/camera_info'
+
+
 class MessageFactory:
     """Builds rosbags message objects of one typestore from plain values."""
 
@@ -50,6 +56,22 @@ class MessageFactory:
         if self._ros1:
             return self.types['std_msgs/msg/Header'](seq=0, stamp=time, frame_id=frame_id)
         return self.types['std_msgs/msg/Header'](stamp=time, frame_id=frame_id)
+
+    def camera_info(self, intrinsics: Intrinsics, stamp: float, frame_id: str) -> Any:
+        """sensor_msgs/CameraInfo of a rectified pinhole camera (no distortion)."""
+        k = intrinsics.matrix()
+        p = np.zeros((3, 4))
+        p[:, :3] = k
+        fields = {'k': k.ravel(), 'r': np.eye(3).ravel(), 'p': p.ravel()}
+        if self._ros1:
+            fields = {name.upper(): value for name, value in fields.items()}
+        roi = self.types['sensor_msgs/msg/RegionOfInterest'](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        return self.types['sensor_msgs/msg/CameraInfo'](
+            header=self.header(stamp, frame_id), height=intrinsics.height,
+            width=intrinsics.width, distortion_model='plumb_bob',
+            **{'D' if self._ros1 else 'd': np.zeros(5)}, **fields, binning_x=0, binning_y=0,
+            roi=roi)
 
     def image(self, fields: dict[str, Any], stamp: float, frame_id: str) -> Any:
         """sensor_msgs/Image (fields from images.image_fields)."""
@@ -96,6 +118,9 @@ class BagWriter:
         path: bag directory (rosbag2) or `.bag` file (ros1); must not exist yet.
         storage: 'sqlite3', 'mcap' or 'ros1'.
         rgb_topic, depth_topic, pose_topic: topic names (depth/pose may be None to omit).
+        camera_info_topic: CameraInfo topic; '' (the default) puts it next to the RGB topic
+            (`/camera/color/image_raw` -> `/camera/color/camera_info`), None omits it. The
+            topic appears in the bag with the first `write_camera_info`.
         rgb_encoding: an Image colour encoding, or 'jpeg'/'png' for CompressedImage.
         depth_encoding: '32FC1' or '16UC1' Image, or 'compressedDepth' (16UC1 png) /
             'compressedDepth32' (quantised 32FC1 png) CompressedImage.
@@ -107,7 +132,8 @@ class BagWriter:
     def __init__(self, path: str | Path, *, storage: str = 'sqlite3',
                  rgb_topic: str = '/camera/color/image_raw',
                  depth_topic: str | None = '/camera/depth/image_raw',
-                 pose_topic: str | None = '/odom', rgb_encoding: str = 'rgb8',
+                 pose_topic: str | None = '/odom', camera_info_topic: str | None = '',
+                 rgb_encoding: str = 'rgb8',
                  depth_encoding: str = '32FC1', pose_type: str = 'odometry',
                  world_frame: str = 'world', child_frame: str = 'base_link') -> None:
         if storage not in STORAGES:
@@ -127,9 +153,12 @@ class BagWriter:
         self.pose_type = pose_type
         self.world_frame = world_frame
         self.child_frame = child_frame
-        self.topics = {'rgb': rgb_topic, 'depth': depth_topic, 'pose': pose_topic}
+        if camera_info_topic == '':
+            camera_info_topic = camera_info_topic_for(rgb_topic)
+        self.topics = {'rgb': rgb_topic, 'depth': depth_topic, 'pose': pose_topic,
+                       'camera_info': camera_info_topic}
         self.factory = MessageFactory(typestore(ros1=storage == 'ros1'))
-        self.counts = {'rgb': 0, 'depth': 0, 'pose': 0}
+        self.counts = {'rgb': 0, 'depth': 0, 'pose': 0, 'camera_info': 0}
         self._writer: Any = None
         self._conns: dict[str, Any] = {}
 
@@ -208,6 +237,14 @@ class BagWriter:
             msg = self.factory.image(fields, stamp, frame_id)
         self._write('depth', msg, stamp)
 
+    def write_camera_info(self, stamp: float, intrinsics: Intrinsics, frame_id: str = '') -> None:
+        """One CameraInfo message (stamped like the RGB image it describes)."""
+        if not self.topics['camera_info']:
+            raise ConfigError('this bag was opened without a camera_info topic')
+        if 'camera_info' not in self._conns:  # added on first use: no empty topic otherwise
+            self._add('camera_info', 'sensor_msgs/msg/CameraInfo')
+        self._write('camera_info', self.factory.camera_info(intrinsics, stamp, frame_id), stamp)
+
     def write_pose(self, stamp: float, pose: Pose) -> None:
         """One pose message in the world frame."""
         msg = self.factory.pose_message(self.pose_type, pose, stamp, self.world_frame,
@@ -215,8 +252,10 @@ class BagWriter:
         self._write('pose', msg, stamp)
 
     def write_frame(self, frame: Frame, depth_offset: float = 0.0) -> None:
-        """RGB, depth (stamped `depth_offset` s later) and, if present, the pose of a frame."""
+        """RGB, its CameraInfo, depth (`depth_offset` s later) and the pose, when present."""
         self.write_rgb(frame.stamp, frame.rgb, frame.frame_id)
+        if frame.intrinsics is not None and self.topics['camera_info']:
+            self.write_camera_info(frame.stamp, frame.intrinsics, frame.frame_id)
         if frame.depth is not None and self.topics['depth']:
             self.write_depth(frame.stamp + depth_offset, frame.depth, frame.frame_id)
         if frame.pose is not None and self.topics['pose']:

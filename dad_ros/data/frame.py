@@ -6,6 +6,7 @@ training, evaluation and map code never see where a frame came from.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +55,97 @@ class Pose:
         return f'Pose(position=[{p}], orientation=[{q}])'
 
 
+@dataclass(frozen=True)
+class Intrinsics:
+    """A pinhole camera's intrinsics in OpenCV's pixel convention (pixel centres at integers).
+
+    The convention of `sensor_msgs/CameraInfo.k` and of OpenCV keypoints: pixel (0, 0) covers
+    [-0.5, 0.5]^2, so a centred principal point of a W-pixel image is cx = (W - 1) / 2.
+    Lens distortion is not modelled (rectified images, as RGB-D drivers publish them).
+
+    Attributes:
+        fx, fy: focal lengths in pixels.
+        cx, cy: principal point, pixels.
+        width, height: the image size these values apply to.
+
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(math.isfinite(float(v)) for v in values):
+            raise ValueError(f'intrinsics must be finite, got fx, fy, cx, cy = {values}')
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f'focal lengths must be positive, got fx={self.fx}, fy={self.fy}')
+        if int(self.width) < 1 or int(self.height) < 1:
+            raise ValueError(f'image size must be positive, got {self.width}x{self.height}')
+        for name in ('fx', 'fy', 'cx', 'cy'):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, 'width', int(self.width))
+        object.__setattr__(self, 'height', int(self.height))
+
+    @classmethod
+    def from_matrix(cls, k: Any, width: int, height: int) -> Intrinsics:
+        """From a 3x3 K or its 9 row-major values (`CameraInfo.k`)."""
+        m = np.asarray(k, dtype=np.float64).reshape(-1)
+        if m.size != 9:
+            raise ValueError(f'K needs 9 values, got {m.size}')
+        return cls(fx=m[0], fy=m[4], cx=m[2], cy=m[5], width=width, height=height)
+
+    @classmethod
+    def from_camera_info(cls, msg: Any) -> Intrinsics:
+        """From a `sensor_msgs/CameraInfo`-like object (`k` or ROS 1 `K`, `width`, `height`).
+
+        Raises:
+            ValueError: an uncalibrated camera (K all zero) or an inconsistent message.
+
+        """
+        k = getattr(msg, 'k', None)
+        if k is None:
+            k = getattr(msg, 'K', None)
+        if k is None:
+            raise ValueError('a CameraInfo message has no K matrix')
+        return cls.from_matrix(k, int(msg.width), int(msg.height))
+
+    def matrix(self) -> np.ndarray:
+        """3x3 K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, width: int, height: int) -> Intrinsics:
+        """The intrinsics of the same camera after resizing the image to width x height.
+
+        Pixel centres move as u' = (u + 0.5) * s - 0.5, so the principal point does too.
+        """
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5,
+                          cy=(self.cy + 0.5) * sy - 0.5, width=width, height=height)
+
+    def for_size(self, width: int, height: int) -> Intrinsics:
+        """These intrinsics for an image of width x height: scaled if the aspect ratio holds.
+
+        Raises:
+            ValueError: the image has another aspect ratio (a crop, or another camera).
+
+        """
+        if (width, height) == (self.width, self.height):
+            return self
+        if abs(width * self.height - height * self.width) > max(width, height):
+            raise ValueError(f'intrinsics for {self.width}x{self.height} do not fit a '
+                             f'{width}x{height} image (another aspect ratio)')
+        return self.scaled(width, height)
+
+    def as_dict(self) -> dict[str, float | int]:
+        """JSON-friendly form."""
+        return {'fx': self.fx, 'fy': self.fy, 'cx': self.cx, 'cy': self.cy,
+                'width': self.width, 'height': self.height}
+
+
 @dataclass(eq=False)
 class Frame:
     """One synchronised RGB(-D) observation.
@@ -66,6 +158,8 @@ class Frame:
         pose: camera/robot pose at `stamp` in the source's world frame, or None.
         frame_id: the optical frame of the RGB image.
         index: position of the frame in its source (before any `every` subsampling).
+        intrinsics: the RGB camera's intrinsics (for this image size), or None when the
+            source does not say.
 
     """
 
@@ -75,6 +169,7 @@ class Frame:
     pose: Pose | None = None
     frame_id: str = ''
     index: int = 0
+    intrinsics: Intrinsics | None = None
 
 
 def yaw_to_quaternion(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:

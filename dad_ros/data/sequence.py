@@ -4,6 +4,10 @@ Layout (WildCross `benchmarking/VPR`): `images/` or `images_shrunk/` with `<stam
 `depth/` (or `depth_shrunk/`) with uint16 millimetre PNGs of the same stems (0 = invalid), and
 `camera_poses.csv` with header `%time,x,y,z,qx,qy,qz,qw`, one row per image in sorted order.
 Images and poses pair by position, as the official evaluation does; stamps come from the stems.
+Intrinsics come from the calibration YAML whose name starts with 'p' (WildCross reads
+`p*.yaml`), key `centre-camera` -> `intrinsics` -> `K: [fx, fy, cx, cy]` as in WildScenes'
+calibration files; they apply to full-size `images/` and are scaled for `images_shrunk/`.
+dad_ros writes `params.yaml` in that layout with `width`/`height` (the size K applies to).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dad_ros.data.errors import SequenceError
-from dad_ros.data.frame import Frame, Pose
+from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.images import metres_to_mm
 from dad_ros.data.stream import FrameStream
 from dad_ros.errors import ImageFormatError
@@ -24,6 +28,7 @@ from dad_ros.errors import ImageFormatError
 POSE_FILES = ('camera_poses.csv', 'camera_poses_aligned.csv')
 POSE_HEADER = ('%time', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
 IMAGE_DIRS = ('images_shrunk', 'images')
+CALIBRATION_FILE = 'params.yaml'
 
 
 def is_sequence(path: str | Path) -> bool:
@@ -58,6 +63,55 @@ def _read_poses(csv_path: Path) -> list[Pose | None]:
             else:
                 poses.append(None)
     return poses
+
+
+Calibration = tuple[float, float, float, float, int | None, int | None]
+
+
+def read_calibration(folder: Path) -> Calibration | None:
+    """(fx, fy, cx, cy, width, height) from the folder's p*.yaml, or None when it has none.
+
+    Width and height are None when the file does not say (WildScenes files do not).
+
+    Raises:
+        SequenceError: a calibration file that cannot be parsed or has a malformed K.
+
+    """
+    import yaml
+
+    for path in sorted(folder.glob('p*.yaml')):
+        try:
+            data = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise SequenceError(f'cannot read calibration {path}: {err}') from None
+        camera = data.get('centre-camera') if isinstance(data, dict) else None
+        intr = camera.get('intrinsics') if isinstance(camera, dict) else None
+        if not isinstance(intr, dict) or 'K' not in intr:
+            continue
+        k = intr['K']
+        try:
+            fx, fy, cx, cy = (float(v) for v in k)
+            size = [int(intr[n]) if n in intr else None for n in ('width', 'height')]
+        except (TypeError, ValueError):
+            raise SequenceError(f'{path}: centre-camera intrinsics K must be [fx, fy, cx, cy], '
+                                f'got {k!r}') from None
+        return fx, fy, cx, cy, size[0], size[1]
+    return None
+
+
+def write_calibration(folder: Path, intrinsics: Intrinsics) -> Path:
+    """Write params.yaml (WildScenes/WildCross layout; identity extrinsics)."""
+    import yaml
+
+    data = {'centre-camera': {
+        'intrinsics': {'K': [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy],
+                       'D': [0.0] * 5, 'width': intrinsics.width, 'height': intrinsics.height},
+        'extrinsics': {'translation': [0.0, 0.0, 0.0], 'rotation': [0.0, 0.0, 0.0, 1.0]},
+    }}
+    path = folder / CALIBRATION_FILE
+    path.write_text('# camera calibration written by dad_ros (K = fx, fy, cx, cy in OpenCV '
+                    'pixel convention)\n' + yaml.safe_dump(data, sort_keys=False))
+    return path
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -133,12 +187,37 @@ class SequenceReader(FrameStream):
                 msg = (f'{pose_file} has {len(self.poses)} rows but {self.image_dir} has '
                        f'{len(self.images)} images (they pair by sorted order)')
                 raise SequenceError(msg)
+        self._calibration = read_calibration(self.path)
+        self._camera: dict[tuple[int, int], Intrinsics | None] = {}
         self.stats.expected = {'rgb': len(self.images)}
         if self.depth_dir is not None:
             self.stats.expected['depth'] = len(self.images)
 
     def __len__(self) -> int:
         return -(-len(self.images) // self.every)
+
+    def intrinsics_for(self, width: int, height: int) -> Intrinsics | None:
+        """The calibration scaled to an image of this size (None without a calibration file)."""
+        key = (width, height)
+        if key not in self._camera:
+            self._camera[key] = self._scale(width, height)
+        return self._camera[key]
+
+    def _scale(self, width: int, height: int) -> Intrinsics | None:
+        if self._calibration is None:
+            return None
+        fx, fy, cx, cy, w0, h0 = self._calibration
+        if w0 is None or h0 is None:  # K is for full-size images/: take their size
+            full = sorted((self.path / 'images').glob('*.png'))[:1]
+            if full:
+                h0, w0 = read_image(full[0]).shape[:2]
+            else:
+                w0, h0 = width, height
+        try:
+            return Intrinsics(fx, fy, cx, cy, w0, h0).for_size(width, height)
+        except ValueError as err:
+            raise SequenceError(f'{self.path}: calibration does not fit the images: '
+                                f'{err}') from None
 
     def _frames(self) -> Iterator[Frame]:
         stats = self.stats
@@ -164,7 +243,8 @@ class SequenceReader(FrameStream):
             pose = self.poses[index] if self.poses is not None else None
             stats.frames += 1
             yield Frame(stamp=_stamp(image_path), rgb=rgb, depth=depth, pose=pose,
-                        frame_id='', index=index)
+                        frame_id='', index=index,
+                        intrinsics=self.intrinsics_for(rgb.shape[1], rgb.shape[0]))
 
 
 def read_sequence(path: str | Path, every: int = 1, **options: object) -> SequenceReader:
@@ -183,7 +263,8 @@ def write_sequence(frames: Iterable[Frame], out: str | Path, *, image_dir: str =
 
     Each frame's files are written before its pose row, and rows are flushed as they go, so an
     interrupted run leaves a consistent (shorter) sequence. Frames without a pose get a NaN row;
-    a frame whose stamp repeats the previous file name is skipped.
+    a frame whose stamp repeats the previous file name is skipped. The first frame with
+    intrinsics writes them to params.yaml.
 
     Raises:
         SequenceError: `out` exists and is not empty (unless overwrite), or a file cannot be
@@ -199,6 +280,7 @@ def write_sequence(frames: Iterable[Frame], out: str | Path, *, image_dir: str =
     depth_dir = out / ('depth_shrunk' if image_dir == 'images_shrunk' else 'depth')
     images_dir.mkdir(parents=True, exist_ok=True)
     written = 0
+    calibrated = False
     seen: set[str] = set()
     with (out / 'camera_poses.csv').open('w', newline='') as handle:
         writer = csv.writer(handle)
@@ -208,6 +290,9 @@ def write_sequence(frames: Iterable[Frame], out: str | Path, *, image_dir: str =
             if stem in seen:
                 continue
             seen.add(stem)
+            if frame.intrinsics is not None and not calibrated:
+                write_calibration(out, frame.intrinsics)
+                calibrated = True
             rgb = np.ascontiguousarray(frame.rgb[:, :, ::-1])
             if not cv2.imwrite(str(images_dir / f'{stem}.png'), rgb):
                 raise SequenceError(f'cannot write {images_dir / stem}.png')

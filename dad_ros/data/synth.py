@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.data.frame import Frame, Pose, yaw_to_quaternion
+from dad_ros.data.frame import Frame, Intrinsics, Pose, yaw_to_quaternion
 from dad_ros.errors import ConfigError
 
 #: Epoch of the first traversal's first frame; traversal i starts i days later.
@@ -97,8 +97,18 @@ class Camera:
         return self.height / 2.0
 
     def matrix(self) -> np.ndarray:
-        """3x3 intrinsic matrix K."""
+        """3x3 intrinsic matrix K (principal point in the renderer's corner convention)."""
         return np.array([[self.fx, 0, self.cx], [0, self.fx, self.cy], [0, 0, 1.0]])
+
+    def intrinsics(self) -> Intrinsics:
+        """The intrinsics in OpenCV / CameraInfo pixel convention.
+
+        The renderer casts pixel column u through (u + 0.5 - cx) / fx (pixel corners at
+        integers); OpenCV and `CameraInfo.k` put pixel centres at integers, so their principal
+        point is half a pixel less.
+        """
+        return Intrinsics(fx=self.fx, fy=self.fx, cx=self.cx - 0.5, cy=self.cy - 0.5,
+                          width=self.width, height=self.height)
 
 
 # -------------------------------------------------------------------------------- appearance
@@ -341,10 +351,13 @@ class Forest:
         self.ground_fine = spots((1024, 1024), (256, 256))   # 2.5 cm texels: 10 cm spots
         self.ground_mid = spots((1024, 1024), (256, 256))    # 7.5 cm texels: 30 cm tufts
         self.ground_coarse = spots((512, 512), (64, 64))     # 10 cm texels: 80 cm patches
-        self.bark_fine = spots((128, 64), (32, 16))           # 1.5 x 2 cm texels: 6-8 cm
-        self.bark_coarse = spots((64, 64), (8, 8))            # 3 x 5 cm texels: 25-40 cm
+        # bark tiles taller than a trunk's visible part and about as wide as its girth, each
+        # trunk at its own offset: no two trunks show the same bark (shared tiles made every
+        # trunk match every other one, shifted)
+        self.bark_fine = spots((512, 128), (128, 32))         # 2 x 1.5 cm texels: 6-8 cm
+        self.bark_coarse = spots((256, 64), (32, 8))          # 5 x 3 cm texels: 25-40 cm
         n = self.trunks['x'].size
-        self.trunk_offset = rng.integers(0, 128, (n, 4))
+        self.trunk_offset = rng.integers(0, 512, (n, 4))
         self.leaf_fine = spots((128, 128), (32, 32))
 
     def _fine(self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, cell_m: float,
@@ -808,6 +821,7 @@ def generate_traversal(forest: Forest, index: int = 0, frames: int = 100,
         raise ConfigError(f'fps and speed must be positive, got {fps} and {speed}')
     cam = camera or Camera(width=int(size[0]), height=int(size[1]))
     trav = plan_traversal(forest, index, (frames - 1) * speed / fps, speed, kind)
+    intrinsics = cam.intrinsics()
     for k in range(frames):
         t = k / fps
         x, y, yaw = camera_pose(forest, trav, t)
@@ -815,7 +829,7 @@ def generate_traversal(forest: Forest, index: int = 0, frames: int = 100,
                                    noise_seed=index * 1_000_003 + k)
         stamp = trav.t0 + t
         yield Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose_at(forest, trav, stamp, cam),
-                    frame_id=FRAME_ID, index=k)
+                    frame_id=FRAME_ID, index=k, intrinsics=intrinsics)
 
 
 def traversal_name(prefix: str, index: int) -> str:
@@ -831,7 +845,8 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
                     progress: Any = None) -> int:
     """Write one traversal as a rosbag2 or a WildCross sequence folder; returns frames.
 
-    The bag holds RGB, depth stamped `depth_offset` s later and /odom at `odom_rate` Hz
+    The bag holds RGB with its CameraInfo (/camera/color/camera_info), depth stamped
+    `depth_offset` s later and /odom at `odom_rate` Hz
     (covering 0.2 s beyond the first and last frame), all written in time order.
     """
     cam = Camera(width=int(size[0]), height=int(size[1]))
@@ -857,6 +872,7 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
                 bag.write_pose(next_odom, pose_at(forest, trav, next_odom, cam))
                 next_odom += odom_dt
             bag.write_rgb(frame.stamp, frame.rgb, FRAME_ID)
+            bag.write_camera_info(frame.stamp, cam.intrinsics(), FRAME_ID)
             bag.write_depth(frame.stamp + depth_offset, frame.depth, FRAME_ID)
             count += 1
         end = trav.t0 + (frames - 1) / fps + 0.2

@@ -118,3 +118,62 @@ OPTICAL_IN_BODY = np.array([
     [0.0, -1.0, 0.0, 0.0],
     [0.0, 0.0, 0.0, 1.0],
 ])
+
+
+def so3_exp(phi: Sequence[float] | np.ndarray) -> Matrix:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    w = np.asarray(phi, dtype=np.float64).ravel()[:3]
+    angle = float(np.linalg.norm(w))
+    k = skew(w)
+    if angle < 1e-8:
+        return np.eye(3) + k + 0.5 * k @ k
+    return (np.eye(3) + math.sin(angle) / angle * k
+            + (1.0 - math.cos(angle)) / angle ** 2 * k @ k)
+
+
+def so3_log(r: Matrix) -> np.ndarray:
+    """Rotation vector of a rotation matrix (angle in [0, pi])."""
+    m = np.asarray(r, dtype=np.float64)[:3, :3]
+    c = max(-1.0, min(1.0, (np.trace(m) - 1.0) / 2.0))
+    angle = math.acos(c)
+    vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    if angle < 1e-8:
+        return 0.5 * vee
+    if angle > math.pi - 1e-6:  # axis from the symmetric part: sin(angle) ~ 0
+        b = (m + np.eye(3)) / 2.0
+        axis = np.sqrt(np.clip(np.diag(b), 0.0, None))
+        i = int(np.argmax(axis))
+        axis = b[i] / max(axis[i], 1e-12)
+        axis /= np.linalg.norm(axis)
+        return angle * axis
+    return angle / (2.0 * math.sin(angle)) * vee
+
+
+def _left_jacobian(phi: np.ndarray) -> Matrix:
+    angle = float(np.linalg.norm(phi))
+    k = skew(phi)
+    if angle < 1e-8:
+        return np.eye(3) + 0.5 * k
+    return (np.eye(3) + (1.0 - math.cos(angle)) / angle ** 2 * k
+            + (angle - math.sin(angle)) / angle ** 3 * k @ k)
+
+
+def se3_exp(xi: Sequence[float] | np.ndarray) -> Matrix:
+    """4x4 transform of a twist (rho, phi): translation part first, as covariances here are."""
+    v = np.asarray(xi, dtype=np.float64).ravel()
+    out = np.eye(4)
+    out[:3, :3] = so3_exp(v[3:6])
+    out[:3, 3] = _left_jacobian(v[3:6]) @ v[:3]
+    return out
+
+
+def se3_log(t: Matrix) -> np.ndarray:
+    """Twist (rho, phi) of a 4x4 transform; inverse of `se3_exp`.
+
+    The error of an estimate against the truth in the right-perturbation convention is
+    `se3_log(invert(estimate) @ truth)`: `truth = estimate @ se3_exp(delta)`.
+    """
+    m = np.asarray(t, dtype=np.float64)
+    phi = so3_log(m[:3, :3])
+    rho = np.linalg.solve(_left_jacobian(phi), m[:3, 3])
+    return np.concatenate([rho, phi])

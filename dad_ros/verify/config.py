@@ -1,0 +1,139 @@
+"""Every threshold of geometric verification, in one place, with the reason for its default.
+
+The defaults were chosen on generated RGB-D pairs (`dad_ros.verify.pairs`, the tuning seeds),
+never on the held-out seeds; `bench/verify.py --tune` re-runs that choice and docs/verify.md
+records the sweep. Values in pixels are for the image the features came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from dad_ros.errors import ConfigError
+
+PNP_METHODS = ('sqpnp', 'magsac')
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Settings of feature extraction, matching, pose estimation, acceptance and covariance.
+
+    Attributes:
+        max_features: SIFT keypoints per frame (strongest first).
+        contrast_threshold: SIFT's detection threshold; low, because forest frames under fog
+            have little contrast and CLAHE has already equalised them.
+        clahe_clip: CLAHE clip limit applied to the grey image before SIFT (0: off). Fog,
+            gamma and exposure changes between visits otherwise cost half the matches.
+        clahe_grid: CLAHE tiles per image side.
+        min_depth_m: nearer depth is treated as invalid (sensor minimum range).
+        max_depth_m: farther depth is not used: features are detected, and lifted, only where
+            depth lies within [min_depth_m, max_depth_m]. Depth noise grows with range squared.
+        mask_dilate_px: the valid-depth detection mask is dilated by this many pixels, so
+            keypoints on the rim of a trunk are kept.
+        depth_edge_ratio: a keypoint is lifted only if the valid depths of its 3x3 window
+            agree within this fraction of their median (no 3-D point on a silhouette).
+        ratio: Lowe's ratio test (best distance < ratio x second best).
+        mutual: also require the match to be the query feature's nearest neighbour.
+        pnp_method: 'sqpnp' (classic RANSAC with SQPnP) or 'magsac' (OpenCV USAC MAGSAC++).
+        reproj_px: PnP RANSAC inlier threshold, pixels.
+        ransac_iterations: PnP RANSAC iterations (upper bound; it stops at `confidence`).
+        confidence: RANSAC confidence.
+        agree_dist_m: 3-D agreement: an inlier whose query point also has depth agrees when
+            its two 3-D points lie within agree_dist_m + agree_dist_rel * depth.
+        agree_dist_rel: range-proportional part of that distance (depth noise grows).
+        min_agree_fraction: at least this fraction of the inliers that have query depth must
+            agree (checked when at least min_inliers of them have query depth).
+        min_inliers: accept only with at least this many inliers.
+        min_spread: inlier spread: the smaller standard deviation of the inlier pixels,
+            normalised by the image size (a uniform spread is 0.29); rejects clustered inliers.
+        max_translation_m: sanity bound on the loop's translation.
+        kabsch_fallback: when PnP finds no acceptable pose, try 3-point 3-D/3-D RANSAC (Kabsch)
+            on the matches with depth on both sides.
+        kabsch_dist_m: Kabsch RANSAC inlier distance (plus agree_dist_rel * depth).
+        pixel_sigma: keypoint position noise, pixels, of the covariance's noise model.
+        depth_sigma_rel2: depth noise of the sensor, sigma_z = depth_sigma_rel2 * Z^2 (metres;
+            stereo depth cameras grow with range squared). The PnP refinement weights each
+            point by it and the covariance propagates it.
+        cov_inflation: factor on the residual covariance, calibrated so the NEES of accepted
+            true pairs follows chi-square(6) (see docs/verify.md).
+        cov_floor: floor of each covariance diagonal entry (m^2 and rad^2).
+
+    """
+
+    max_features: int = 2000
+    contrast_threshold: float = 0.01
+    clahe_clip: float = 3.0
+    clahe_grid: int = 8
+    min_depth_m: float = 0.2
+    max_depth_m: float = 20.0
+    mask_dilate_px: int = 2
+    depth_edge_ratio: float = 0.05
+    ratio: float = 0.8
+    mutual: bool = True
+    pnp_method: str = 'sqpnp'
+    reproj_px: float = 2.0
+    ransac_iterations: int = 1000
+    confidence: float = 0.999
+    agree_dist_m: float = 0.1
+    agree_dist_rel: float = 0.02
+    min_agree_fraction: float = 0.5
+    min_inliers: int = 12
+    min_spread: float = 0.02
+    max_translation_m: float = 10.0
+    kabsch_fallback: bool = True
+    kabsch_dist_m: float = 0.1
+    pixel_sigma: float = 0.5
+    depth_sigma_rel2: float = 0.001
+    cov_inflation: float = 1.0
+    cov_floor: float = 1e-6
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.max_features >= 8, 'max_features must be at least 8'),
+            (self.contrast_threshold > 0, 'contrast_threshold must be positive'),
+            (self.clahe_clip >= 0, 'clahe_clip must be >= 0 (0 = off)'),
+            (self.clahe_grid >= 1, 'clahe_grid must be >= 1'),
+            (0 <= self.min_depth_m < self.max_depth_m, 'need 0 <= min_depth_m < max_depth_m'),
+            (self.mask_dilate_px >= 0, 'mask_dilate_px must be >= 0'),
+            (self.depth_edge_ratio > 0, 'depth_edge_ratio must be positive'),
+            (0 < self.ratio <= 1, 'ratio must be within (0, 1]'),
+            (self.pnp_method in PNP_METHODS, f'pnp_method must be one of {PNP_METHODS}'),
+            (self.reproj_px > 0, 'reproj_px must be positive'),
+            (self.ransac_iterations >= 10, 'ransac_iterations must be at least 10'),
+            (0 < self.confidence < 1, 'confidence must be within (0, 1)'),
+            (self.agree_dist_m > 0 and self.agree_dist_rel >= 0,
+             'agree_dist_m must be positive and agree_dist_rel >= 0'),
+            (0 <= self.min_agree_fraction <= 1, 'min_agree_fraction must be within [0, 1]'),
+            (self.min_inliers >= 4, 'min_inliers must be at least 4 (a pose needs 4 points)'),
+            (self.min_spread >= 0, 'min_spread must be >= 0'),
+            (self.max_translation_m > 0, 'max_translation_m must be positive'),
+            (self.kabsch_dist_m > 0, 'kabsch_dist_m must be positive'),
+            (self.pixel_sigma > 0, 'pixel_sigma must be positive'),
+            (self.depth_sigma_rel2 >= 0, 'depth_sigma_rel2 must be >= 0'),
+            (self.cov_inflation > 0, 'cov_inflation must be positive'),
+            (self.cov_floor > 0, 'cov_floor must be positive'),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(f'verify settings: {message}')
+
+    def replace(self, **changes: Any) -> VerifyConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> VerifyConfig:
+        """From a dict of field names (YAML, JSON, ROS parameters); unknown keys are errors."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ConfigError(f'unknown verify settings: {", ".join(unknown)} '
+                              f'(known: {", ".join(sorted(names))})')
+        return cls(**dict(values))
+
+    def as_dict(self) -> dict[str, Any]:
+        """Field names and values."""
+        return dataclasses.asdict(self)

@@ -1,0 +1,505 @@
+"""Geometric verification of one loop-closure candidate: match, PnP RANSAC, checks, covariance.
+
+Frames: a = the match (map) keyframe, b = the query. The result `T_match_query` is the pose of
+the query camera in the match camera's frame, `X_match = T_match_query @ X_query`, in camera
+optical frames (z forward, x right, y down), metres. Its covariance is over
+`delta = (rho, phi)` with `T_true = T_match_query @ se3_exp(delta)`: a right perturbation in
+the query frame, translation first (REP 103 order). `in_base` conjugates both into the robot
+base frame with the static `camera_to_base` transform.
+
+Pipeline: k=2 nearest neighbours with Lowe's ratio and a mutual check; PnP RANSAC from the
+match keyframe's 3-D points to the query's pixels; Levenberg-Marquardt refinement on the
+inliers; a 3-D agreement check where the query has depth; acceptance (inlier count, inlier
+spread in the image, translation bound); when PnP gives nothing acceptable, 3-point 3-D/3-D
+(Kabsch) RANSAC on the matches with depth on both sides. Degenerate input (black or
+textureless images, no valid depth, fewer than 4 matches) is a rejection with a reason, never
+an exception, a NaN pose or a singular covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert, se3_exp
+from dad_ros.verify.config import VerifyConfig
+from dad_ros.verify.edge import LoopEdge
+from dad_ros.verify.features import Features
+
+#: Median of chi-square with 3 degrees of freedom: the squared norm of a 3-D Gaussian error,
+#: so median / this = per-axis variance, robust to leftover outliers.
+CHI2_MEDIAN_3 = 2.3660
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """One pose hypothesis with the measurements acceptance looks at (before any threshold).
+
+    Attributes:
+        method: 'pnp' or 'kabsch'; '' when no pose could be computed.
+        failure: why no pose was computed (None when `T_match_query` is set).
+        T_match_query: 4x4, optical frames (see the module docstring), or None.
+        raw_covariance: 6x6 residual covariance before inflation and flooring, or None.
+        matches: putative matches (ratio + mutual); matches_3d: those with match-side depth.
+        inliers: inlier count of the final pose.
+        spread: smaller std of the inlier pixels in the query image, normalised by its size.
+        agree_checked: inliers whose query pixel has depth too.
+        agree_fraction: fraction of those whose 3-D points agree (1.0 when none checked).
+        rms_px: RMS reprojection error of the inliers, pixels.
+        rms_m: RMS 3-D residual of the agreeing inliers, metres (NaN without query depth).
+
+    """
+
+    method: str = ''
+    failure: str | None = None
+    T_match_query: np.ndarray | None = None  # noqa: N815 (frame names are the point)
+    raw_covariance: np.ndarray | None = None
+    matches: int = 0
+    matches_3d: int = 0
+    inliers: int = 0
+    spread: float = 0.0
+    agree_checked: int = 0
+    agree_fraction: float = 1.0
+    rms_px: float = math.nan
+    rms_m: float = math.nan
+
+
+@dataclass(frozen=True, eq=False)
+class Verification:
+    """The verdict on one candidate.
+
+    Attributes:
+        accepted: whether the candidate is a verified loop closure.
+        reason: why it was rejected (None when accepted); the text before ' (' is a stable
+            key for counting.
+        T_match_query: 4x4 pose of the query in the match's frame, optical frames, metres;
+            None when rejected.
+        covariance: 6x6 covariance of that pose (right perturbation, query frame, translation
+            first), calibrated and floored; None when rejected.
+        estimate: the measurements behind the verdict (also for rejected candidates).
+
+    """
+
+    accepted: bool
+    reason: str | None
+    T_match_query: np.ndarray | None = None  # noqa: N815
+    covariance: np.ndarray | None = None
+    estimate: Estimate = field(default_factory=Estimate)
+
+    @property
+    def inliers(self) -> int:
+        """Inlier count of the pose (0 when none was computed)."""
+        return self.estimate.inliers
+
+    @property
+    def matches(self) -> int:
+        """Putative feature matches."""
+        return self.estimate.matches
+
+    @property
+    def reason_key(self) -> str:
+        """The reason without its figures ('' when accepted)."""
+        return (self.reason or '').split(' (')[0]
+
+    def in_base(self, camera_to_base: np.ndarray = OPTICAL_IN_BODY,
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """(T_match_query, covariance) in the robot base frame.
+
+        `camera_to_base` is the pose of the optical frame in the base frame (C). The loop
+        becomes `C @ T @ C^-1`; the right-perturbation covariance moves with the adjoint of C.
+
+        Raises:
+            ValueError: the candidate was rejected (there is no pose to convert).
+
+        """
+        if self.T_match_query is None or self.covariance is None:
+            raise ValueError(f'a rejected candidate has no pose ({self.reason})')
+        c = np.asarray(camera_to_base, dtype=np.float64)
+        ad = adjoint(c)
+        return c @ self.T_match_query @ invert(c), ad @ self.covariance @ ad.T
+
+    def to_edge(self, query_stamp: float, match_stamp: float, query_id: int, match_id: int,
+                score: float, camera_to_base: np.ndarray = OPTICAL_IN_BODY) -> LoopEdge:
+        """The verified loop as a `LoopEdge` in the base frame."""
+        t, cov = self.in_base(camera_to_base)
+        rms = self.estimate.rms_m
+        return LoopEdge(query_stamp=query_stamp, match_stamp=match_stamp, query_id=query_id,
+                        match_id=match_id, T_match_query=t, covariance=cov,
+                        inliers=self.inliers, matches=self.matches, score=score,
+                        rms=rms if math.isfinite(rms) else -1.0)
+
+
+# ------------------------------------------------------------------------------- matching
+
+
+def _float_descriptors(features: Features) -> tuple[np.ndarray, np.ndarray]:
+    desc = features.descriptors.astype(np.float32)
+    return desc, np.einsum('ij,ij->i', desc, desc)
+
+
+def match_features(query: Features, match: Features, ratio: float = 0.8,
+                   mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (query_idx, match_idx) of putative matches: ratio test and mutual check.
+
+    One distance matrix serves both directions (a BLAS product), cheaper than two brute-force
+    kNN passes.
+    """
+    n_q, n_m = len(query), len(match)
+    if n_q < 2 or n_m < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dq, nq = _float_descriptors(query)
+    dm, nm = _float_descriptors(match)
+    dist = dq @ dm.T
+    dist *= -2.0
+    dist += nq[:, None]
+    dist += nm[None, :]
+    rows = np.arange(n_q)
+    best = dist.argmin(axis=1)
+    d1 = dist[rows, best].copy()
+    if mutual:  # column minima, not argmin: numpy's argmin down columns is 20x slower
+        keep = d1 <= dist.min(axis=0)[best]
+    dist[rows, best] = np.inf
+    d2 = dist.min(axis=1)
+    # squared distances: a ratio on distances is its square on squared distances
+    ratio_ok = d1 < (ratio * ratio) * np.maximum(d2, 1e-12)
+    keep = keep & ratio_ok if mutual else ratio_ok
+    q_idx = rows[keep]
+    return q_idx, best[keep]
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
+    z = points[:, 2]
+    safe = np.where(np.abs(z) > 1e-9, z, 1e-9)
+    return np.stack([k[0, 0] * points[:, 0] / safe + k[0, 2],
+                     k[1, 1] * points[:, 1] / safe + k[1, 2]], axis=1)
+
+
+def _transform(t: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ t[:3, :3].T + t[:3, 3]
+
+
+def _spread(pixels: np.ndarray, width: int, height: int) -> float:
+    if len(pixels) < 3:
+        return 0.0
+    norm = pixels / np.array([width, height], dtype=np.float64)
+    cov = np.cov(norm.T)
+    return float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[0]), 0.0)))
+
+
+class _PnPModel:
+    """The reprojection residuals of a PnP pose with each inlier's noise, for weighted GN.
+
+    Noise model per inlier: the query keypoint's position (pixel_sigma px), the match
+    keypoint's (pixel_sigma px, seen from the query scaled by the depth ratio) and the match
+    point's depth (sigma_z = depth_sigma_rel2 * Z^2, along the match camera's ray), all
+    propagated to the query image. Far points, whose depth is noisy, count for less; the
+    covariance below is this model's, not a uniform pixel noise's.
+    """
+
+    def __init__(self, obj: np.ndarray, img: np.ndarray, k: np.ndarray, cfg: VerifyConfig):
+        self.obj, self.img, self.k = obj, img, k
+        self.ray = obj / obj[:, 2:3]
+        self.sigma_z = cfg.depth_sigma_rel2 * obj[:, 2] ** 2
+        self.pixel2 = cfg.pixel_sigma ** 2
+
+    def linearise(self, t_qm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(residuals [n, 2], Jacobians [n, 2, 6] of a left update of T_qm, weights [n, 2, 2])."""
+        xq = _transform(t_qm, self.obj)
+        z = xq[:, 2]
+        if np.any(z <= 1e-6):
+            return None
+        fx, fy = self.k[0, 0], self.k[1, 1]
+        dpi = np.zeros((len(xq), 2, 3))
+        dpi[:, 0, 0] = fx / z
+        dpi[:, 0, 2] = -fx * xq[:, 0] / z ** 2
+        dpi[:, 1, 1] = fy / z
+        dpi[:, 1, 2] = -fy * xq[:, 1] / z ** 2
+        # T_qm <- Exp(xi) T_qm moves x_q by rho + phi x x_q = rho - [x_q]x phi
+        dx = np.zeros((len(xq), 3, 6))
+        dx[:, :, :3] = np.eye(3)
+        dx[:, :, 3:] = -_skews(xq)
+        jac = dpi @ dx
+        e = _project(xq, self.k) - self.img
+        g = (dpi @ (self.ray @ t_qm[:3, :3].T)[:, :, None])[:, :, 0]       # d e / d Z_m
+        depth_ratio2 = (self.obj[:, 2] / z) ** 2
+        cov = (self.pixel2 * (1.0 + depth_ratio2))[:, None, None] * np.eye(2)
+        cov = cov + (self.sigma_z ** 2)[:, None, None] * (g[:, :, None] * g[:, None, :])
+        det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+        weights = np.empty_like(cov)
+        weights[:, 0, 0] = cov[:, 1, 1] / det
+        weights[:, 1, 1] = cov[:, 0, 0] / det
+        weights[:, 0, 1] = weights[:, 1, 0] = -cov[:, 0, 1] / det
+        return e, jac, weights
+
+    def refine(self, t_qm: np.ndarray, iterations: int = 5) -> np.ndarray:
+        """Weighted Gauss-Newton from a RANSAC / LM pose (stops early when the step is tiny)."""
+        for _ in range(iterations):
+            lin = self.linearise(t_qm)
+            if lin is None:
+                break
+            e, jac, w = lin
+            jw = np.einsum('nij,nik->njk', jac, w)                     # J^T W per point
+            h = np.einsum('njk,nkl->jl', jw, jac)
+            grad = np.einsum('njk,nk->j', jw, e)
+            try:
+                step = -np.linalg.solve(h, grad)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(step)):
+                break
+            t_qm = se3_exp(step) @ t_qm
+            if np.linalg.norm(step) < 1e-9:
+                break
+        return t_qm
+
+    def covariance(self, t_qm: np.ndarray) -> np.ndarray | None:
+        """Covariance of the pose under the noise model (the same for T_match_query, right).
+
+        A left update xi of T_qm is a right update -xi of T_match_query = T_qm^-1, so the
+        6x6 carries over unchanged.
+        """
+        lin = self.linearise(t_qm)
+        if lin is None or len(self.obj) < 4:
+            return None
+        _, jac, w = lin
+        info = np.einsum('nij,nik,nkl->jl', jac, w, jac)
+        return _covariance_from_information(info, 1.0)
+
+
+def _skews(v: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def _point_covariance(t_match_query: np.ndarray, xq: np.ndarray,
+                      xm: np.ndarray) -> np.ndarray | None:
+    """sigma^2 (J^T J)^-1 of the 3-D residuals R X_q + t - X_m, J = [R, -R [X_q]x]."""
+    if len(xq) < 4:
+        return None
+    r = _transform(t_match_query, xq) - xm
+    sigma2 = float(np.median(np.einsum('ij,ij->i', r, r))) / CHI2_MEDIAN_3
+    rot = t_match_query[:3, :3]
+    jac = np.zeros((len(xq), 3, 6))
+    jac[:, :, :3] = rot
+    jac[:, :, 3:] = -rot @ _skews(xq)
+    info = np.einsum('nij,nik->jk', jac, jac)
+    return _covariance_from_information(info, max(sigma2, 1e-8))
+
+
+def _covariance_from_information(info: np.ndarray, sigma2: float) -> np.ndarray | None:
+    if not np.all(np.isfinite(info)):
+        return None
+    eig = np.linalg.eigvalsh(info)
+    if eig[0] <= 1e-9 * max(eig[-1], 1e-300):
+        return None  # degenerate geometry (collinear points): no honest covariance
+    cov = sigma2 * np.linalg.inv(info)
+    return 0.5 * (cov + cov.T)
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched least-squares rotation+translation with a_i ~ R b_i + t ([..., n, 3] each)."""
+    ca, cb = a.mean(axis=-2, keepdims=True), b.mean(axis=-2, keepdims=True)
+    h = np.swapaxes(b - cb, -1, -2) @ (a - ca)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.swapaxes(vt, -1, -2) @ np.swapaxes(u, -1, -2)))
+    fix = np.ones(u.shape[:-2] + (3,))
+    fix[..., 2] = d
+    rot = np.swapaxes(vt, -1, -2) @ (fix[..., :, None] * np.swapaxes(u, -1, -2))
+    t = ca[..., 0, :] - (rot @ cb[..., 0, :, None])[..., 0]
+    out = np.zeros(u.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+# ------------------------------------------------------------------------------ estimation
+
+
+class _Context:
+    """The putative matches of one (query, match) pair and their geometry."""
+
+    def __init__(self, query: Features, match: Features, cfg: VerifyConfig) -> None:
+        self.query, self.match, self.cfg = query, match, cfg
+        self.q_idx, self.m_idx = match_features(query, match, cfg.ratio, cfg.mutual)
+        has_m = match.has_depth[self.m_idx]
+        self.q3, self.m3 = self.q_idx[has_m], self.m_idx[has_m]
+        self.k = query.intrinsics.matrix()
+
+    def finish(self, method: str, t_match_query: np.ndarray, inl: np.ndarray,
+               raw_cov: np.ndarray | None) -> Estimate:
+        """Measurements of a pose given inlier positions into (q3, m3)."""
+        cfg, q, m = self.cfg, self.query, self.match
+        qi, mi = self.q3[inl], self.m3[inl]
+        xm = m.points[mi].astype(np.float64)
+        img = q.keypoints[qi].astype(np.float64)
+        t_qm = invert(t_match_query)
+        e = _project(_transform(t_qm, xm), self.k) - img
+        rms_px = float(math.sqrt(np.mean(np.einsum('ij,ij->i', e, e)))) if len(e) else math.nan
+        q_depth = q.has_depth[qi]
+        checked = int(q_depth.sum())
+        fraction, rms_m = 1.0, math.nan
+        if checked:
+            xq = q.points[qi[q_depth]].astype(np.float64)
+            r = np.linalg.norm(_transform(t_match_query, xq) - xm[q_depth], axis=1)
+            limit = cfg.agree_dist_m + cfg.agree_dist_rel * xm[q_depth, 2]
+            agree = r < limit
+            fraction = float(agree.mean())
+            if agree.any():
+                rms_m = float(math.sqrt(np.mean(r[agree] ** 2)))
+        return Estimate(method=method, T_match_query=t_match_query, raw_covariance=raw_cov,
+                        matches=len(self.q_idx), matches_3d=len(self.q3), inliers=len(qi),
+                        spread=_spread(img, q.intrinsics.width, q.intrinsics.height),
+                        agree_checked=checked, agree_fraction=fraction, rms_px=rms_px,
+                        rms_m=rms_m)
+
+    def failed(self, method: str, why: str) -> Estimate:
+        return Estimate(method=method, failure=why, matches=len(self.q_idx),
+                        matches_3d=len(self.q3))
+
+    def pnp(self) -> Estimate:
+        """PnP RANSAC (match 3-D -> query pixels), LM refinement, residual covariance."""
+        import cv2
+
+        cfg = self.cfg
+        n = len(self.q3)
+        if n < max(4, cfg.min_inliers):
+            return self.failed('pnp', f'too few 3-D matches ({n} < {max(4, cfg.min_inliers)})')
+        obj = np.ascontiguousarray(self.match.points[self.m3], dtype=np.float64)
+        img = np.ascontiguousarray(self.query.keypoints[self.q3], dtype=np.float64)
+        flags = cv2.USAC_MAGSAC if cfg.pnp_method == 'magsac' else cv2.SOLVEPNP_SQPNP
+        try:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                obj, img, self.k, None, iterationsCount=cfg.ransac_iterations,
+                reprojectionError=cfg.reproj_px, confidence=cfg.confidence, flags=flags)
+        except cv2.error:
+            ok, inl = False, None
+        if not ok or inl is None or len(inl) < 4:
+            return self.failed('pnp', 'no PnP pose')
+        inl = inl.ravel()
+        try:
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.k, None, rvec, tvec)
+        except cv2.error:
+            pass
+        rot, _ = cv2.Rodrigues(rvec)
+        t_qm = np.eye(4)
+        t_qm[:3, :3] = rot
+        t_qm[:3, 3] = tvec.ravel()
+        for _ in range(2):  # weighted refinement, then re-select the inliers at that pose
+            model = _PnPModel(obj[inl], img[inl], self.k, cfg)
+            t_qm = model.refine(t_qm)
+            xq = _transform(t_qm, obj)
+            err = np.linalg.norm(_project(xq, self.k) - img, axis=1)
+            new = np.nonzero((err < cfg.reproj_px) & (xq[:, 2] > 0))[0]
+            if len(new) < 4 or np.array_equal(new, inl):
+                break
+            inl = new
+        if not np.all(np.isfinite(t_qm)):
+            return self.failed('pnp', 'no PnP pose')
+        raw = _PnPModel(obj[inl], img[inl], self.k, cfg).covariance(t_qm)
+        return self.finish('pnp', invert(t_qm), inl, raw)
+
+    def kabsch(self, rng: np.random.Generator) -> Estimate:
+        """3-point 3-D/3-D RANSAC on matches with depth on both sides, refined on inliers."""
+        cfg = self.cfg
+        both = np.nonzero(self.query.has_depth[self.q3])[0]
+        if len(both) < max(4, cfg.min_inliers):
+            return self.failed('kabsch', f'too few matches with depth on both sides '
+                                         f'({len(both)} < {max(4, cfg.min_inliers)})')
+        xq = self.query.points[self.q3[both]].astype(np.float64)
+        xm = self.match.points[self.m3[both]].astype(np.float64)
+        limit = cfg.kabsch_dist_m + cfg.agree_dist_rel * xm[:, 2]
+        hyps = min(cfg.ransac_iterations, 500)
+        samples = np.stack([rng.choice(len(both), 3, replace=False) for _ in range(hyps)])
+        models = _kabsch(xm[samples], xq[samples])
+        pred = np.einsum('hij,nj->hni', models[:, :3, :3], xq) + models[:, None, :3, 3]
+        counts = (np.linalg.norm(pred - xm[None], axis=2) < limit[None]).sum(axis=1)
+        best = models[int(np.argmax(counts))]
+        inl = np.zeros(0, np.int64)
+        for _ in range(3):
+            res = np.linalg.norm(_transform(best, xq) - xm, axis=1)
+            new = np.nonzero(res < limit)[0]
+            if len(new) < 4:
+                break
+            inl = new
+            best = _kabsch(xm[inl], xq[inl])
+        if len(inl) < 4 or not np.all(np.isfinite(best)):
+            return self.failed('kabsch', 'no 3-D/3-D pose')
+        raw = _point_covariance(best, xq[inl], xm[inl])
+        return self.finish('kabsch', best, both[inl], raw)
+
+
+def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
+    """None if the estimate passes every acceptance test, else the rejection reason."""
+    if est.T_match_query is None:
+        return est.failure or 'no pose'
+    if est.inliers < cfg.min_inliers:
+        return f'too few inliers ({est.inliers} < {cfg.min_inliers})'
+    if est.spread < cfg.min_spread:
+        return f'inliers clustered (spread {est.spread:.3f} < {cfg.min_spread})'
+    if est.agree_checked >= cfg.min_inliers and est.agree_fraction < cfg.min_agree_fraction:
+        return (f'3-D disagreement ({est.agree_fraction:.0%} of {est.agree_checked} inliers '
+                f'agree < {cfg.min_agree_fraction:.0%})')
+    distance = float(np.linalg.norm(est.T_match_query[:3, 3]))
+    if distance > cfg.max_translation_m:
+        return f'translation too large ({distance:.1f} m > {cfg.max_translation_m} m)'
+    if est.raw_covariance is None:
+        return 'degenerate geometry (no covariance)'
+    return None
+
+
+def calibrated_covariance(raw: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
+    """Inflated by the calibrated factor, diagonal floored: never zero, never singular."""
+    cov = cfg.cov_inflation * np.asarray(raw, dtype=np.float64)
+    diag = np.diag(cov).copy()
+    cov[np.diag_indices(6)] = np.maximum(diag, cfg.cov_floor)
+    return cov
+
+
+def _empty_reason(features: Features, role: str) -> str | None:
+    if len(features) >= 4:
+        return None
+    if features.depth_coverage == 0.0:
+        return f'no valid depth in the {role} image'
+    return f'too few features in the {role} image ({len(features)}: black or textureless)'
+
+
+def verify(query: Features, match: Features, config: VerifyConfig | None = None, *,
+           seed: int = 0) -> Verification:
+    """Verify that `query` revisits `match`; never raises on degenerate data.
+
+    Args:
+        query: features of the new frame.
+        match: features of the retrieved map keyframe.
+        config: thresholds (default VerifyConfig()).
+        seed: seeds the Kabsch fallback's sampling (OpenCV's PnP RANSAC is deterministic).
+
+    """
+    cfg = config or VerifyConfig()
+    for features, role in ((match, 'match'), (query, 'query')):
+        why = _empty_reason(features, role)
+        if why is not None:
+            return Verification(False, why)
+    ctx = _Context(query, match, cfg)
+    if len(ctx.q_idx) < 4:
+        return Verification(False, f'too few matches ({len(ctx.q_idx)} < 4)',
+                            estimate=Estimate(matches=len(ctx.q_idx)))
+    est = ctx.pnp()
+    reason = accept(est, cfg)
+    if reason is not None and cfg.kabsch_fallback:
+        alt = ctx.kabsch(np.random.default_rng(seed))
+        if accept(alt, cfg) is None:
+            est, reason = alt, None
+    if reason is not None:
+        return Verification(False, reason, estimate=est)
+    assert est.T_match_query is not None and est.raw_covariance is not None
+    return Verification(True, None, est.T_match_query,
+                        calibrated_covariance(est.raw_covariance, cfg), est)

@@ -1,0 +1,173 @@
+"""Pose estimation of verification: geometry, conventions, rejections, base-frame conversion."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dad_ros.data.frame import Intrinsics
+from dad_ros.util.se3 import (
+    OPTICAL_IN_BODY,
+    adjoint,
+    invert,
+    make_transform,
+    se3_exp,
+    se3_log,
+    transform_error,
+)
+from dad_ros.verify import Features, VerifyConfig, extract_features, verify
+from dad_ros.verify.pairs import plan_pairs, render_all
+
+K = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+
+
+def _truth() -> np.ndarray:
+    return make_transform([0.6, -0.1, 1.2], [0.0, math.sin(0.09), 0.0, math.cos(0.09)])
+
+
+def _synthetic_pair(rng: np.random.Generator, n: int = 300, outliers: float = 0.3,
+                    noise_px: float = 0.0) -> tuple[Features, Features, np.ndarray]:
+    """Features of points seen from two cameras, T_match_query known, some wrong matches."""
+    t_mq = _truth()
+    xm = np.stack([rng.uniform(-5, 5, n), rng.uniform(-2, 1.5, n), rng.uniform(3, 12, n)], 1)
+    xq = xm @ invert(t_mq)[:3, :3].T + invert(t_mq)[:3, 3]
+
+    def pixels(x):
+        return np.stack([K.fx * x[:, 0] / x[:, 2] + K.cx, K.fy * x[:, 1] / x[:, 2] + K.cy], 1)
+
+    desc = rng.integers(0, 256, (n, 128))
+    desc_q = desc.copy()
+    wrong = rng.random(n) < outliers
+    desc_q[wrong] = rng.integers(0, 256, (int(wrong.sum()), 128))
+    pm = pixels(xm)
+    pq = pixels(xq) + rng.normal(0, noise_px, (n, 2)) if noise_px else pixels(xq)
+    # shuffle the query side so indices carry no information
+    order = rng.permutation(n)
+    query = Features(pq[order], desc_q[order], xq[order], K)
+    match = Features(pm, desc, xm, K)
+    return query, match, t_mq
+
+
+def test_exact_geometry_is_recovered_with_outliers() -> None:
+    rng = np.random.default_rng(4)
+    query, match, truth = _synthetic_pair(rng, noise_px=0.3)
+    result = verify(query, match)
+    assert result.accepted, result.reason
+    err_t, err_r = transform_error(result.T_match_query, truth)
+    assert err_t < 0.02 and err_r < 0.2
+    assert 150 < result.inliers <= result.matches
+    cov = result.covariance
+    assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov)[0] > 0
+
+
+def test_reverse_pair_gives_the_inverse_transform() -> None:
+    rng = np.random.default_rng(5)
+    query, match, truth = _synthetic_pair(rng, noise_px=0.3)
+    forward = verify(query, match)
+    backward = verify(match, query)
+    assert forward.accepted and backward.accepted
+    err_t, err_r = transform_error(forward.T_match_query @ backward.T_match_query, np.eye(4))
+    assert err_t < 0.03 and err_r < 0.3
+
+
+def test_covariance_follows_the_noise_not_a_constant() -> None:
+    rng = np.random.default_rng(6)
+    quiet = verify(*_synthetic_pair(rng, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=0.3))
+    loud = verify(*_synthetic_pair(rng, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=1.2))
+    few = verify(*_synthetic_pair(rng, n=60, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=0.3))
+    assert quiet.accepted and loud.accepted and few.accepted
+    tq, tl, tf = (np.trace(v.covariance[:3, :3]) for v in (quiet, loud, few))
+    assert tl > 4 * tq  # 4x the pixel noise: ~16x the variance (depth noise adds the same)
+    assert tf > 2 * tq  # a fifth of the points: a larger covariance
+    assert not np.allclose(quiet.covariance, np.eye(6) * quiet.covariance[0, 0])
+
+
+def test_base_frame_conversion_conjugates_pose_and_covariance() -> None:
+    rng = np.random.default_rng(7)
+    query, match, truth = _synthetic_pair(rng, noise_px=0.3)
+    result = verify(query, match)
+    t_base, cov_base = result.in_base()
+    c = OPTICAL_IN_BODY
+    np.testing.assert_allclose(t_base, c @ result.T_match_query @ invert(c), atol=1e-12)
+    # optical z (forward) becomes base x: the forward motion shows up as +x in the base frame
+    assert t_base[0, 3] == pytest.approx(result.T_match_query[2, 3])
+    # a right perturbation in the optical frame is the adjoint-mapped one in the base frame
+    delta = rng.normal(0, 0.01, 6)
+    lhs = c @ (result.T_match_query @ se3_exp(delta)) @ invert(c)
+    np.testing.assert_allclose(se3_log(invert(t_base) @ lhs), adjoint(c) @ delta, atol=1e-6)
+    np.testing.assert_allclose(cov_base, adjoint(c) @ result.covariance @ adjoint(c).T)
+    mount = make_transform([0.2, 0.0, 1.1], [0.0, 0.0, 0.0, 1.0]) @ OPTICAL_IN_BODY
+    edge = result.to_edge(10.0, 2.0, 7, 3, 0.8, camera_to_base=mount)
+    np.testing.assert_allclose(edge.T_match_query,
+                               mount @ result.T_match_query @ invert(mount), atol=1e-12)
+    assert edge.inliers == result.inliers and edge.score == 0.8
+
+
+def test_degenerate_inputs_are_clean_rejections() -> None:
+    rng = np.random.default_rng(8)
+    query, match, _ = _synthetic_pair(rng)
+    empty = Features(np.zeros((0, 2)), np.zeros((0, 128)), np.zeros((0, 3)), K, 0.0)
+    blank = Features(np.zeros((0, 2)), np.zeros((0, 128)), np.zeros((0, 3)), K, 0.4)
+    few_q, few_m, _ = _synthetic_pair(rng, n=3, outliers=0.0)
+    no_depth = Features(match.keypoints, match.descriptors, np.full_like(match.points, np.nan),
+                        K)
+    dense_q, dense_m, _ = _synthetic_pair(rng, n=8000, outliers=0.0)
+    box = np.all(np.abs(dense_q.keypoints - [160, 120]) < 8, axis=1)  # a 16x16 px patch
+    clustered_q = Features(dense_q.keypoints[box], dense_q.descriptors[box],
+                           dense_q.points[box], K)
+    cases = {
+        'no valid depth in the match image': (query, empty),
+        'too few features in the query image': (blank, match),
+        'too few features in the match image': (few_q, few_m),
+        'too few 3-D matches': (query, no_depth),
+        'inliers clustered': (clustered_q, dense_m),
+    }
+    for expected, (q, m) in cases.items():
+        result = verify(q, m)
+        assert not result.accepted
+        assert result.reason_key == expected, result.reason
+        assert result.T_match_query is None and result.covariance is None
+        with pytest.raises(ValueError, match='rejected'):
+            result.in_base()
+
+
+@pytest.fixture(scope='module')
+def rendered():
+    specs = plan_pairs(3, 'forest', n_true=5, n_false=2, size=(320, 240), max_distance=1.2,
+                       max_yaw_deg=12) + plan_pairs(4, 'plantation', n_true=0, n_false=2,
+                                                    size=(320, 240))
+    cfg = VerifyConfig()
+    out = []
+    for pair in render_all(specs):
+        out.append((pair.spec,
+                    extract_features(pair.query_rgb, pair.query_depth, pair.intrinsics, cfg),
+                    extract_features(pair.match_rgb, pair.match_depth, pair.intrinsics, cfg)))
+    return out
+
+
+def test_rendered_true_pairs_within_targets_and_false_pairs_rejected(rendered) -> None:
+    good = 0
+    for spec, query, match in rendered:
+        result = verify(query, match)
+        if not spec.is_true:
+            assert not result.accepted, (spec.id, result.inliers)
+            continue
+        if result.accepted:
+            err_t, err_r = transform_error(result.T_match_query, spec.truth())
+            assert err_t < 0.5 and err_r < 5.0, (spec.id, err_t, err_r)  # never a wrong loop
+            good += err_t <= 0.2 and err_r <= 2.0
+    assert good >= 3  # of 5 short-baseline revisits at 320x240
+
+
+def test_rendered_pair_and_reverse_are_inverse(rendered) -> None:
+    checked = 0
+    for spec, query, match in rendered:
+        forward, backward = verify(query, match), verify(match, query)
+        if spec.is_true and forward.accepted and backward.accepted:
+            err_t, err_r = transform_error(forward.T_match_query @ backward.T_match_query,
+                                           np.eye(4))
+            assert err_t < 0.1 and err_r < 1.0, spec.id
+            checked += 1
+    assert checked >= 2
