@@ -74,14 +74,21 @@ def test_reverse_pair_gives_the_inverse_transform() -> None:
 
 def test_covariance_follows_the_noise_not_a_constant() -> None:
     rng = np.random.default_rng(6)
-    quiet = verify(*_synthetic_pair(rng, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=0.3))
-    loud = verify(*_synthetic_pair(rng, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=1.2))
-    few = verify(*_synthetic_pair(rng, n=60, noise_px=0.3)[:2], VerifyConfig(pixel_sigma=0.3))
-    assert quiet.accepted and loud.accepted and few.accepted
-    tq, tl, tf = (np.trace(v.covariance[:3, :3]) for v in (quiet, loud, few))
-    assert tl > 4 * tq  # 4x the pixel noise: ~16x the variance (depth noise adds the same)
+    base = VerifyConfig(depth_sigma_rel2=0.0, cov_floor_t_m=1e-6, cov_floor_r_rad=1e-8)
+    pair = _synthetic_pair(rng, noise_px=0.3)[:2]
+    quiet = verify(*pair, base.replace(pixel_sigma=0.3))
+    loud = verify(*pair, base.replace(pixel_sigma=1.2))
+    noisy_depth = verify(*pair, base.replace(pixel_sigma=0.3, depth_sigma_rel2=0.003))
+    few = verify(*_synthetic_pair(rng, n=60, noise_px=0.3)[:2], base.replace(pixel_sigma=0.3))
+    assert all(v.accepted for v in (quiet, loud, noisy_depth, few))
+    tq, tl, td, tf = (np.trace(v.covariance[:3, :3]) for v in (quiet, loud, noisy_depth, few))
+    assert tl == pytest.approx(16 * tq, rel=0.05)  # 4x the pixel noise: 16x the variance
+    assert td > 1.5 * tq  # far points' depth noise counts too
     assert tf > 2 * tq  # a fifth of the points: a larger covariance
     assert not np.allclose(quiet.covariance, np.eye(6) * quiet.covariance[0, 0])
+    # the default floor keeps even a near-perfect fit from a singular or zero covariance
+    exact = verify(*_synthetic_pair(rng, noise_px=0.0)[:2])
+    assert np.linalg.eigvalsh(exact.covariance)[0] >= 0.9e-8
 
 
 def test_base_frame_conversion_conjugates_pose_and_covariance() -> None:

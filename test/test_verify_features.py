@@ -72,8 +72,6 @@ def test_extraction_only_where_depth_is_valid_and_lifted_through_the_intrinsics(
     np.testing.assert_allclose(p[:, 1] / p[:, 2] * k.fy + k.cy, kp[:, 1], atol=1e-3)
     z_pixel = depth[np.rint(kp[:, 1]).astype(int), np.rint(kp[:, 0]).astype(int)]
     assert np.nanmedian(np.abs(p[:, 2] - z_pixel) / z_pixel) < 0.02
-    # no keypoint is unique in location twice (SIFT's per-orientation copies are dropped)
-    assert len(np.unique(np.rint(f.keypoints * 8), axis=0)) == len(f)
 
 
 def test_degenerate_images_give_empty_features_not_errors() -> None:

@@ -193,7 +193,8 @@ class Forest:
             to each trunk, ground grit, leaves that stick to the surface). 0, the default,
             renders exactly what earlier versions did; local-feature matching (SIFT) needs
             detail, because the default tiles are smooth and shrubs and canopy use
-            screen-locked texture coordinates.
+            screen-locked texture coordinates. With detail, shrubs also keep their
+            world-fixed outline (by default their top edge turns with the camera).
 
     """
 
@@ -547,6 +548,9 @@ class Forest:
             kk = sids[k]
             zs = np.where(hit, z_s_col, 0)
             ang = np.arctan2(zs - sz[kk], xn * zs - sx[kk])
+            if self.detail > 0:  # the angle around the shrub in world axes, not the camera's
+                lat, ahead = xn * zs - sx[kk], zs - sz[kk]
+                ang = np.arctan2(lat * right[1] + ahead * fwd[1], lat * right[0] + ahead * fwd[0])
             top_col = s['h'][kk] * (0.8 + 0.2 * np.cos(3 * ang + s['phase'][kk]))
             ang_col = (ang + s['phase'][kk]).astype(f32)
             r_col = s['r'][kk]

@@ -14,7 +14,7 @@ from typing import Any
 
 from dad_ros.errors import ConfigError
 
-PNP_METHODS = ('sqpnp', 'magsac')
+PNP_METHODS = ('magsac', 'sqpnp')
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,8 @@ class VerifyConfig:
             agree within this fraction of their median (no 3-D point on a silhouette).
         ratio: Lowe's ratio test (best distance < ratio x second best).
         mutual: also require the match to be the query feature's nearest neighbour.
-        pnp_method: 'sqpnp' (classic RANSAC with SQPnP) or 'magsac' (OpenCV USAC MAGSAC++).
+        pnp_method: 'magsac' (OpenCV USAC MAGSAC++, P3P samples) or 'sqpnp' (classic RANSAC
+            with SQPnP); the same poses on the tuning pairs, MAGSAC 6x faster on rejections.
         reproj_px: PnP RANSAC inlier threshold, pixels.
         ransac_iterations: PnP RANSAC iterations (upper bound; it stops at `confidence`).
         confidence: RANSAC confidence.
@@ -45,7 +46,8 @@ class VerifyConfig:
             its two 3-D points lie within agree_dist_m + agree_dist_rel * depth.
         agree_dist_rel: range-proportional part of that distance (depth noise grows).
         min_agree_fraction: at least this fraction of the inliers that have query depth must
-            agree (checked when at least min_inliers of them have query depth).
+            agree (checked when at least min_agree_checked of them have query depth).
+        min_agree_checked: fewer inliers with query depth than this skip the agreement test.
         min_inliers: accept only with at least this many inliers.
         min_spread: inlier spread: the smaller standard deviation of the inlier pixels,
             normalised by the image size (a uniform spread is 0.29); rejects clustered inliers.
@@ -57,9 +59,13 @@ class VerifyConfig:
         depth_sigma_rel2: depth noise of the sensor, sigma_z = depth_sigma_rel2 * Z^2 (metres;
             stereo depth cameras grow with range squared). The PnP refinement weights each
             point by it and the covariance propagates it.
-        cov_inflation: factor on the residual covariance, calibrated so the NEES of accepted
-            true pairs follows chi-square(6) (see docs/verify.md).
-        cov_floor: floor of each covariance diagonal entry (m^2 and rad^2).
+        cov_inflation: factor on the PnP noise-model covariance, calibrated so the NEES of
+            accepted true pairs has chi-square(6)'s median (see docs/verify.md).
+        kabsch_cov_inflation: the same factor for poses from the Kabsch fallback (their
+            covariance comes from 3-D residuals).
+        cov_floor_t_m: standard deviation added to each translation axis (metres): errors no
+            noise model explains (calibration, rendering) that many inliers do not average away.
+        cov_floor_r_rad: the same for each rotation axis (radians).
 
     """
 
@@ -71,24 +77,27 @@ class VerifyConfig:
     max_depth_m: float = 20.0
     mask_dilate_px: int = 2
     depth_edge_ratio: float = 0.05
-    ratio: float = 0.8
+    ratio: float = 0.85
     mutual: bool = True
-    pnp_method: str = 'sqpnp'
-    reproj_px: float = 2.0
+    pnp_method: str = 'magsac'
+    reproj_px: float = 3.0
     ransac_iterations: int = 1000
     confidence: float = 0.999
     agree_dist_m: float = 0.1
     agree_dist_rel: float = 0.02
-    min_agree_fraction: float = 0.5
-    min_inliers: int = 12
-    min_spread: float = 0.02
+    min_agree_fraction: float = 0.8
+    min_agree_checked: int = 6
+    min_inliers: int = 10
+    min_spread: float = 0.03
     max_translation_m: float = 10.0
     kabsch_fallback: bool = True
     kabsch_dist_m: float = 0.1
     pixel_sigma: float = 0.5
     depth_sigma_rel2: float = 0.001
-    cov_inflation: float = 1.0
-    cov_floor: float = 1e-6
+    cov_inflation: float = 0.54
+    kabsch_cov_inflation: float = 2.6
+    cov_floor_t_m: float = 0.002
+    cov_floor_r_rad: float = 1e-4
 
     def __post_init__(self) -> None:
         checks = [
@@ -113,8 +122,11 @@ class VerifyConfig:
             (self.kabsch_dist_m > 0, 'kabsch_dist_m must be positive'),
             (self.pixel_sigma > 0, 'pixel_sigma must be positive'),
             (self.depth_sigma_rel2 >= 0, 'depth_sigma_rel2 must be >= 0'),
-            (self.cov_inflation > 0, 'cov_inflation must be positive'),
-            (self.cov_floor > 0, 'cov_floor must be positive'),
+            (self.min_agree_checked >= 1, 'min_agree_checked must be at least 1'),
+            (self.cov_inflation > 0 and self.kabsch_cov_inflation > 0,
+             'cov_inflation and kabsch_cov_inflation must be positive'),
+            (self.cov_floor_t_m > 0 and self.cov_floor_r_rad > 0,
+             'cov_floor_t_m and cov_floor_r_rad must be positive (never a singular covariance)'),
         ]
         for ok, message in checks:
             if not ok:

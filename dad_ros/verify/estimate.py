@@ -165,8 +165,15 @@ def match_features(query: Features, match: Features, ratio: float = 0.8,
     # squared distances: a ratio on distances is its square on squared distances
     ratio_ok = d1 < (ratio * ratio) * np.maximum(d2, 1e-12)
     keep = keep & ratio_ok if mutual else ratio_ok
-    q_idx = rows[keep]
-    return q_idx, best[keep]
+    q_idx, m_idx = rows[keep], best[keep]
+    # SIFT repeats a keypoint once per dominant orientation (~14 % of keypoints here): keep one
+    # match per (query location, match location), else one surface patch counts as several
+    # independent inliers and the covariance shrinks
+    key = np.concatenate([np.rint(query.keypoints[q_idx] * 4),
+                          np.rint(match.keypoints[m_idx] * 4)], axis=1).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    first.sort()
+    return q_idx[first], m_idx[first]
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -445,7 +452,7 @@ def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
         return f'too few inliers ({est.inliers} < {cfg.min_inliers})'
     if est.spread < cfg.min_spread:
         return f'inliers clustered (spread {est.spread:.3f} < {cfg.min_spread})'
-    if est.agree_checked >= cfg.min_inliers and est.agree_fraction < cfg.min_agree_fraction:
+    if est.agree_checked >= cfg.min_agree_checked and est.agree_fraction < cfg.min_agree_fraction:
         return (f'3-D disagreement ({est.agree_fraction:.0%} of {est.agree_checked} inliers '
                 f'agree < {cfg.min_agree_fraction:.0%})')
     distance = float(np.linalg.norm(est.T_match_query[:3, 3]))
@@ -456,12 +463,12 @@ def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
     return None
 
 
-def calibrated_covariance(raw: np.ndarray, cfg: VerifyConfig) -> np.ndarray:
-    """Inflated by the calibrated factor, diagonal floored: never zero, never singular."""
-    cov = cfg.cov_inflation * np.asarray(raw, dtype=np.float64)
-    diag = np.diag(cov).copy()
-    cov[np.diag_indices(6)] = np.maximum(diag, cfg.cov_floor)
-    return cov
+def calibrated_covariance(raw: np.ndarray, cfg: VerifyConfig, method: str = 'pnp',
+                          ) -> np.ndarray:
+    """Inflated by the calibrated factor plus the floor: never zero, never singular."""
+    k = cfg.kabsch_cov_inflation if method == 'kabsch' else cfg.cov_inflation
+    floor = np.array([cfg.cov_floor_t_m ** 2] * 3 + [cfg.cov_floor_r_rad ** 2] * 3)
+    return k * np.asarray(raw, dtype=np.float64) + np.diag(floor)
 
 
 def _empty_reason(features: Features, role: str) -> str | None:
@@ -502,4 +509,4 @@ def verify(query: Features, match: Features, config: VerifyConfig | None = None,
         return Verification(False, reason, estimate=est)
     assert est.T_match_query is not None and est.raw_covariance is not None
     return Verification(True, None, est.T_match_query,
-                        calibrated_covariance(est.raw_covariance, cfg), est)
+                        calibrated_covariance(est.raw_covariance, cfg, est.method), est)

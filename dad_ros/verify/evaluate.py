@@ -38,9 +38,9 @@ class PairFeatures:
     extract_ms: tuple[float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PairRecord:
-    """The outcome of verifying one pair."""
+    """The outcome of verifying one pair (delta: truth = estimate @ Exp(delta))."""
 
     spec: PairSpec
     accepted: bool
@@ -53,6 +53,8 @@ class PairRecord:
     nees: float
     raw_nees: float
     verify_ms: float
+    delta: np.ndarray | None = None
+    raw_covariance: np.ndarray | None = None
 
 
 def nees(estimate: np.ndarray, covariance: np.ndarray, truth: np.ndarray) -> float:
@@ -81,8 +83,10 @@ def record(spec: PairSpec, result: Verification, verify_ms: float) -> PairRecord
     est = result.estimate
     truth = spec.truth()
     err_t = err_r = raw = value = math.nan
+    delta = None
     if est.T_match_query is not None:
         err_t, err_r = transform_error(est.T_match_query, truth)
+        delta = se3_log(invert(est.T_match_query) @ truth)
         if est.raw_covariance is not None:
             raw = nees(est.T_match_query, est.raw_covariance, truth)
     if result.accepted and result.covariance is not None and result.T_match_query is not None:
@@ -90,7 +94,7 @@ def record(spec: PairSpec, result: Verification, verify_ms: float) -> PairRecord
     return PairRecord(spec=spec, accepted=result.accepted, reason=result.reason_key,
                       method=est.method, inliers=est.inliers, matches=est.matches,
                       error_t=err_t, error_r=err_r, nees=value, raw_nees=raw,
-                      verify_ms=verify_ms)
+                      verify_ms=verify_ms, delta=delta, raw_covariance=est.raw_covariance)
 
 
 def evaluate(features: Sequence[PairFeatures], config: VerifyConfig) -> list[PairRecord]:
@@ -132,17 +136,41 @@ def summarise(records: Sequence[PairRecord], tol_t: float = 0.2,
     }
 
 
-def calibrate_inflation(records: Sequence[PairRecord]) -> float:
-    """The covariance factor that puts the median NEES of accepted true pairs at chi2(6)'s.
+def calibrate_inflation(records: Sequence[PairRecord], config: VerifyConfig,
+                        method: str = 'pnp') -> float:
+    """The covariance factor k that puts the median NEES of accepted true pairs at chi2(6)'s.
 
-    NEES scales as 1/k, so k = median(raw NEES) / 5.348. The median, not the mean: a few pairs
-    with a slightly wrong pose would dominate a mean.
+    The covariance is k * raw + floor (`calibrated_covariance`), so NEES falls monotonically
+    in k and a bisection finds it. The median, not the mean: a few slightly wrong poses would
+    dominate a mean. Only true pairs accepted by `method` ('pnp' or 'kabsch') count.
+
+    Raises:
+        ValueError: fewer than 5 such pairs.
+
     """
-    raw = np.array([r.raw_nees for r in records
-                    if r.spec.is_true and r.accepted and math.isfinite(r.raw_nees)])
-    if len(raw) < 5:
-        raise ValueError(f'need at least 5 accepted true pairs to calibrate, got {len(raw)}')
-    return float(np.median(raw) / CHI2_6_MEDIAN)
+    from dad_ros.verify.estimate import calibrated_covariance
+
+    use = [(r.delta, r.raw_covariance) for r in records
+           if r.spec.is_true and r.accepted and r.method == method
+           and r.delta is not None and r.raw_covariance is not None]
+    if len(use) < 5:
+        raise ValueError(f'need at least 5 accepted true pairs to calibrate, got {len(use)}')
+    field = 'kabsch_cov_inflation' if method == 'kabsch' else 'cov_inflation'
+
+    def median_nees(k: float) -> float:
+        cfg = config.replace(**{field: k})
+        return float(np.median([
+            delta @ np.linalg.solve(calibrated_covariance(raw, cfg, method), delta)
+            for delta, raw in use]))
+
+    lo, hi = 1e-4, 1e4
+    for _ in range(60):
+        mid = math.sqrt(lo * hi)
+        if median_nees(mid) > CHI2_6_MEDIAN:
+            lo = mid
+        else:
+            hi = mid
+    return math.sqrt(lo * hi)
 
 
 def nees_tolerance(n: int, quantile: float = 0.5, z: float = 3.0) -> tuple[float, float]:

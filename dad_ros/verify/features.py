@@ -266,11 +266,6 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
     if descriptors is None or not keypoints:
         return Features(empty.keypoints, empty.descriptors, empty.points, camera, coverage)
     kp = np.array([k.pt for k in keypoints], dtype=np.float32)
-    # SIFT repeats a keypoint for each dominant orientation (~14 % here): one per location,
-    # else one surface patch counts as several independent inliers and the covariance shrinks
-    _, first = np.unique(np.rint(kp * 8).astype(np.int64), axis=0, return_index=True)
-    first.sort()
-    kp, descriptors = kp[first], descriptors[first]
     z = _lift_depths(depth, kp, cfg.depth_edge_ratio)
     points = np.stack([(kp[:, 0] - camera.cx) / camera.fx * z,
                        (kp[:, 1] - camera.cy) / camera.fy * z, z], axis=1)

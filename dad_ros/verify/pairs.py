@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -257,7 +257,7 @@ def plan_pairs(seed: int, layout: str, n_true: int, n_false: int, *,
     return specs
 
 
-def plan_set(seeds: dict[str, tuple[int, ...]], n_true: int, n_false: int,
+def plan_set(seeds: Mapping[str, tuple[int, ...]], n_true: int, n_false: int,
              size: tuple[int, int] = (640, 480)) -> list[PairSpec]:
     """Specs of every seed of a set (e.g. TUNING_SEEDS)."""
     return [spec for layout, group in seeds.items() for seed in group
