@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dad_ros.util import atomic_path, atomic_write
+
 ROOT = Path(__file__).resolve().parent.parent
 BASE_CKPT = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'
 
@@ -165,21 +167,10 @@ def params_yaml(values: Mapping[str, Any], node: str = 'vpr_node') -> str:
 
 def nearest_rows(stamps: Sequence[float], reference: Sequence[float],
                  tolerance: float = 0.05) -> list[int]:
-    """Row of `reference` (sorted stamps) nearest each stamp; an error beyond `tolerance` s."""
-    import numpy as np
+    """Row of `reference` (sorted stamps) nearest each stamp (`dad_ros.eval.trajectory`)."""
+    from dad_ros.eval.trajectory import nearest_rows as rows
 
-    ref = np.asarray(reference, dtype=np.float64)
-    if len(ref) == 0:
-        raise ValueError('no ground-truth stamps')
-    out = []
-    for t in stamps:
-        i = int(np.searchsorted(ref, t))
-        best = min((j for j in (i - 1, i) if 0 <= j < len(ref)), key=lambda j: abs(ref[j] - t))
-        if abs(ref[best] - t) > tolerance:
-            msg = f'stamp {t:.3f} has no ground-truth frame within {tolerance} s'
-            raise ValueError(msg)
-        out.append(best)
-    return out
+    return rows(stamps, reference, tolerance)
 
 
 @dataclass
@@ -253,27 +244,10 @@ def score_loop_closures(records: Iterable[Mapping[str, Any]], key_ids: Sequence[
 
 def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
                         revisits: int) -> float:
-    """Score threshold with the best F1 of accepted best matches (ties: the higher threshold).
+    """Score threshold with the best F1 of accepted best matches (`dad_ros.eval.loops`)."""
+    from dad_ros.eval.loops import best_f1_threshold
 
-    Args:
-        scores: each query frame's best-match score.
-        correct: whether that best match lies within the true-positive distance.
-        revisits: query frames that have a true match at all (the recall denominator).
-
-    """
-    import numpy as np
-
-    s = np.asarray(scores, dtype=np.float64)
-    c = np.asarray(correct, dtype=bool)
-    if len(s) == 0:
-        raise ValueError('no scores to calibrate on')
-    order = np.argsort(-s, kind='stable')
-    tp = np.cumsum(c[order])
-    precision = tp / np.arange(1, len(s) + 1)
-    recall = np.minimum(tp / max(int(revisits), 1), 1.0)
-    f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
-    best = int(np.argmax(f1))  # first maximum = highest threshold among ties
-    return float(s[order[best]])
+    return best_f1_threshold(scores, correct, revisits)
 
 
 def _pct(value: float) -> str:
@@ -566,7 +540,7 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     frames = list(open_frames(info['bag'], depth_topic=''))
     gt_stamps = np.array([f.stamp for f in frames])
     gt_xyz = np.array([f.pose.position for f in frames])
-    with DescriptorMap.open(node_dir / 'map', readonly=True) as m:
+    with DescriptorMap.open_readonly(node_dir / 'map') as m:
         keys = list(m.records())
     ids = [r.id for r in keys]
     stamps = [r.stamp for r in keys]
@@ -628,7 +602,8 @@ def _plot_loops(track: Any, records: Sequence[Mapping[str, Any]],
            title='which earlier keyframe each query matched')
     bx.legend(loc='upper left', fontsize=8)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
 
 
@@ -697,8 +672,8 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         markdown_table(['step', 'seconds'], [[k, f'{v:.1f}'] for k, v in timings.items()]
                        + [['total', f'{total_s:.1f}']]), '']
     path = out / 'summary.md'
-    path.write_text('\n'.join(lines))
-    (out / 'summary.json').write_text(json.dumps({
+    atomic_write(path, '\n'.join(lines))
+    atomic_write(out / 'summary.json', json.dumps({
         'settings': {k: v for k, v in asdict(s).items() if k != 'extra'},
         'calibration': calib, 'timings': dict(timings), 'total_s': total_s,
         'loop_closures': [{'radius': sc.radius, 'revisits': sc.revisits,
@@ -747,9 +722,7 @@ def listen_diagnostics(out: Path, node: str = 'vpr_node') -> int:
             if status.name.startswith(f'{node}:'):
                 record = {'name': status.name, 'message': status.message,
                           'values': {kv.key: _parse(kv.value) for kv in status.values}}
-                tmp = out.with_suffix('.tmp')
-                tmp.write_text(json.dumps(record))
-                os.replace(tmp, out)
+                atomic_write(out, json.dumps(record))
 
     listener.create_subscription(DiagnosticArray, '/diagnostics', on_msg, 10)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dad_ros import defaults
 from dad_ros.errors import ConfigError, ImageFormatError
+from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
 if TYPE_CHECKING:
     import numpy as np
@@ -39,21 +40,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='output .npy file (written atomically)')
     parser.add_argument('--image-size', nargs='+', type=int, default=None, metavar='PX',
                         help='network input size: one value for a square or HEIGHT WIDTH, '
-                        'multiples of 14 (default: the --dad checkpoint\'s, else 322)')
-    parser.add_argument('--resize', choices=('pil', 'tensor'), default=None,
+                        'multiples of 14 (default: the --dad checkpoint\'s, else '
+                        f'{defaults.IMAGE_SIZE})')
+    parser.add_argument('--resize', choices=defaults.RESIZE_MODES, default=None,
                         help="resize mode: 'pil' = SALAD eval (Pillow bilinear on uint8), "
                         "'tensor' = WildCross eval (antialiased float resize) (default: the "
-                        "--dad checkpoint's, else pil)")
+                        f"--dad checkpoint's, else {defaults.BASE_RESIZE})")
     parser.add_argument('--max-depth', type=float, default=None, metavar='M',
                         help="depth range in metres for 'metric' depth scaling (default: the "
-                        "--dad checkpoint's, else 60)")
-    parser.add_argument('--depth-norm', choices=('metric', 'inverted', 'relative'), default=None,
+                        f"--dad checkpoint's, else {defaults.MAX_DEPTH_M:g})")
+    parser.add_argument('--depth-norm', choices=defaults.DEPTH_NORMS, default=None,
                         help="depth scaling: 'metric' (clip to --max-depth), 'inverted' "
                         "(1 - metric: near is large) or 'relative' (per-image min-max) "
-                        "(default: the --dad checkpoint's, else metric)")
+                        f"(default: the --dad checkpoint's, else {defaults.DEPTH_NORM})")
     parser.add_argument('--batch-size', type=int, default=8, metavar='N',
                         help='images per forward pass')
-    parser.add_argument('--device', choices=('cpu', 'cuda', 'auto'), default='auto',
+    parser.add_argument('--device', choices=DEVICE_CHOICES, default='auto',
                         help='where to run the model (auto = cuda when available)')
 
 
@@ -76,8 +78,9 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_depth(path: Path) -> np.ndarray:
     """Read a depth file to float32 [H, W] metres, NaN where invalid."""
-    import cv2
     import numpy as np
+
+    from dad_ros.data.images import read_depth_png
 
     if not path.is_file():
         msg = f'depth file {path} does not exist'
@@ -95,29 +98,7 @@ def read_depth(path: Path) -> np.ndarray:
     if path.suffix.lower() != '.png':
         msg = f'depth file {path} must be a 16-bit .png (millimetres) or a .npy (metres)'
         raise ImageFormatError(msg)
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        msg = f'cannot decode depth PNG {path}'
-        raise ImageFormatError(msg)
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        msg = f'depth PNG {path} must be single-channel 16-bit millimetres, got {raw.dtype} ' \
-              f'with shape {list(raw.shape)}'
-        raise ImageFormatError(msg)
-    depth = raw.astype(np.float32) / 1000.0
-    depth[raw == 0] = np.nan
-    return depth
-
-
-def resolve_device(name: str) -> Any:
-    """Map cpu|cuda|auto to a torch.device, refusing cuda where there is none."""
-    import torch
-
-    if name == 'auto':
-        name = 'cuda' if torch.cuda.is_available() else 'cpu'
-    if name == 'cuda' and not torch.cuda.is_available():
-        msg = 'device cuda was requested but no CUDA GPU is available'
-        raise ConfigError(msg)
-    return torch.device(name)
+    return read_depth_png(path)
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
@@ -147,16 +128,13 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
 
 def save_atomic(array: np.ndarray, path: Path) -> None:
-    """np.save into a temporary sibling, then rename over `path`."""
+    """np.save that leaves either the old file or the whole new one (dad_ros.util)."""
     import numpy as np
 
-    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
-    try:
-        with open(tmp, 'wb') as handle:
-            np.save(handle, array)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from dad_ros.util import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, 'wb') as handle:
+        np.save(handle, array)
 
 
 def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,
@@ -189,22 +167,17 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
 def run(args: argparse.Namespace) -> int:
     """Embed the images and write OUT.npy."""
     _check_inputs(args)
-    from dad_ros.model import Preprocessor, load_dad, load_salad, preprocessor_from_config
+    from dad_ros.model import load_dad, load_salad, resolve_preprocessing
+    from dad_ros.util import resolve_device
 
     device = resolve_device(args.device)
     model = load_salad(args.checkpoint, device=device)
-    base = Preprocessor()
-    if args.dad is not None:
-        base = preprocessor_from_config(load_dad(model, args.dad))
-    size = args.image_size if args.image_size is not None else base.image_size
-    preprocessor = Preprocessor(
-        image_size=size,
-        resize=args.resize or base.resize,
-        max_depth=args.max_depth if args.max_depth is not None else base.max_depth,
-        depth_norm=args.depth_norm or base.depth_norm,
-        patch_size=model.config.patch_size,
-        num_clusters=model.config.num_clusters,
-    )
+    recorded = load_dad(model, args.dad) if args.dad is not None else None
+    overrides = {'image_size': args.image_size, 'resize': args.resize,
+                 'max_depth': args.max_depth, 'depth_norm': args.depth_norm}
+    preprocessor = resolve_preprocessing(recorded, overrides=overrides,
+                                         patch_size=model.config.patch_size,
+                                         num_clusters=model.config.num_clusters)
     desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device)
     save_atomic(desc, args.out)
     kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'
