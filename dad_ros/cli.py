@@ -11,7 +11,8 @@ from types import ModuleType
 from dad_ros.errors import DadRosError
 
 #: Subcommands in the order `--help` lists them.
-COMMANDS = ('embed', 'synth', 'extract', 'depth', 'train', 'eval', 'play', 'map', 'posegraph')
+COMMANDS = ('embed', 'synth', 'extract', 'depth', 'train', 'eval', 'play', 'map', 'posegraph',
+            'verify')
 
 
 def _load(name: str) -> ModuleType | None:
