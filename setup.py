@@ -44,11 +44,18 @@ setup(
             'hypothesis>=6.100',
             'psutil>=5.9',
             'ruff>=0.5',
+            'mypy>=1.10',
+            'types-PyYAML',
+            'types-tqdm',
             'colcon-core>=0.21',
             'colcon-ros>=0.5',
             'colcon-python-setup-py>=0.2.9',
             'ros-jazzy-ament-package',
             'setuptools<80',
+        ],
+        # The pose-graph evaluation (dad_ros posegraph); imported only there.
+        'posegraph': [
+            'gtsam>=4.2',
         ],
     },
     zip_safe=True,

@@ -1,10 +1,11 @@
 """Fidelity of every precision and backend against fp32 torch, and the recall they give.
 
-Part 1: min / median cosine to fp32 and top-1 agreement on synthetic forest frames (queries:
-traversal 2 of a forest, database: traversal 1, so a query's nearest entry is a real place
-match, and near-ties are common). Models: the ViT-B/14 SALAD architecture with random weights
-at 322 px (the size that matters for speed), and the bundled demo SALAD (tiny, trained on
-synthetic forests) at 126 px, teacher and student (alpha 0.5 so depth matters).
+Part 1: min / median cosine to fp32 and top-1 agreement on synthetic forest frames: places
+20 m apart along one forest path, the database from one drive, the queries from a drive on
+another day (light, season, lateral line), so each query has one true match. Models: the
+ViT-B/14 SALAD architecture with random weights at 322 px (the size that matters for
+speed), and the bundled demo SALAD (tiny, trained on synthetic forests) at 126 px, teacher
+and student (alpha 0.5 so depth matters).
 
 Part 2 (--recall): `dad_ros eval --precision P --backend B` with the demo SALAD on a small
 synthetic forest (3 traversals, WildCross protocol, the demo's thresholds), side by side.
@@ -19,12 +20,13 @@ import json
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
 from dad_ros.cli import main as cli_main
-from dad_ros.data.synth import Forest, generate_traversal
+from dad_ros.data.synth import Camera, Forest, camera_pose, plan_traversal
 from dad_ros.errors import ConfigError
 from dad_ros.model import Preprocessor, build_model, load_salad
 from dad_ros.model.fidelity import compare
@@ -36,12 +38,25 @@ VARIANTS = [('torch', 'bf16'), ('torch', 'fp16'), ('openvino', 'fp32'), ('openvi
 
 
 def forest_frames(count: int, size: tuple[int, int], seed: int) -> tuple[list, list]:
-    """count/2 frames from each of two traversals of one forest: (queries, database)."""
-    forest = Forest(seed=seed, path_length=300.0)
+    """count/2 places 20 m apart along one forest path, seen on two forward drives.
+
+    Database: traversal 0; queries: traversal 3 (another day's light and season, its own
+    lateral line, starting 10 places later). So each query has one true match and the other
+    database entries are other places, as in a map lookup.
+    """
     half = count // 2
-    db = list(generate_traversal(forest, 0, half, size, fps=1.0, speed=4.0))
-    q = list(generate_traversal(forest, 1, half, size, fps=1.0, speed=4.0))
-    return q, db
+    forest = Forest(seed=seed, path_length=20.0 * (half + 20))
+    cam = Camera(width=size[0], height=size[1])
+    out = []
+    for index in (3, 0):
+        trav = plan_traversal(forest, index, 20.0 * half, 20.0, 'forward')
+        frames = []
+        for k in range(half):
+            x, y, yaw = camera_pose(forest, trav, float(k))
+            rgb, depth = forest.render(x, y, yaw, cam, trav.appearance)
+            frames.append(SimpleNamespace(rgb=rgb, depth=depth))
+        out.append(frames)
+    return out[0], out[1]
 
 
 def embed(run, frames: list, pre: Preprocessor, student: bool, batch: int = 8) -> np.ndarray:

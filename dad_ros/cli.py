@@ -12,7 +12,8 @@ from dad_ros.errors import DadRosError
 from dad_ros.util.threads import apply_thread_policy
 
 #: Subcommands in the order `--help` lists them.
-COMMANDS = ('embed', 'synth', 'extract', 'train', 'eval', 'play', 'map')
+COMMANDS = ('embed', 'synth', 'extract', 'depth', 'train', 'eval', 'play', 'map', 'posegraph',
+            'verify')
 
 
 def _load(name: str) -> ModuleType | None:

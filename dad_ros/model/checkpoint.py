@@ -24,6 +24,7 @@ from torch import Tensor
 from dad_ros.errors import CheckpointError, ModelConfigError
 from dad_ros.model.config import ModelConfig
 from dad_ros.model.dad import DadModel, assemble, make_depth_embed
+from dad_ros.util import atomic_path
 
 BACKBONE = 'backbone.model.'
 AGGREGATOR = 'aggregator.'
@@ -64,13 +65,10 @@ def read_file(path: PathLike, device: str | torch.device = 'cpu') -> Any:
 def atomic_save(obj: Any, path: PathLike) -> Path:
     """torch.save into a temporary sibling, then rename: a reader never sees half a file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f'.{path.name}.tmp{os.getpid()}')
     try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         msg = f'cannot write {path}: {_first_line(err)}'
         raise CheckpointError(msg) from None
     return path
@@ -187,7 +185,8 @@ def infer_config(state: Mapping[str, Tensor], path: PathLike = '<state dict>',
         fields['token_dim'] = _shape(state, AGGREGATOR + 'token_features.2.weight', path)[0]
         fields['hidden'] = _shape(state, AGGREGATOR + 'token_features.0.weight', path)[0]
     try:
-        return ModelConfig(**{k: int(v) if k != 'ffn' else v for k, v in fields.items()})
+        values: dict[str, Any] = {k: int(v) if k != 'ffn' else v for k, v in fields.items()}
+        return ModelConfig(**values)
     except ModelConfigError as err:
         msg = f'{path}: inferred architecture is invalid ({err})'
         raise CheckpointError(msg) from None
@@ -313,14 +312,13 @@ def with_preprocess(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def preprocessor_from_config(config: Mapping[str, Any]) -> Any:
-    """Return the Preprocessor a DAD/RGB-finetune checkpoint was trained with."""
-    from dad_ros.model.preprocess import Preprocessor
+    """Return the Preprocessor a DAD/RGB-finetune checkpoint was trained with.
 
-    section = config.get('preprocess', {})
-    if not isinstance(section, Mapping):
-        msg = 'checkpoint config has a malformed preprocess section'
-        raise CheckpointError(msg)
-    return Preprocessor.from_config(section)
+    Kept for callers of the public name; the rule itself is `resolve_preprocessing`.
+    """
+    from dad_ros.model.preprocess import resolve_preprocessing
+
+    return resolve_preprocessing(config)
 
 
 def _payload(path: PathLike, fmt: str, part: str) -> dict[str, Any]:
