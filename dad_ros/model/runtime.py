@@ -9,8 +9,8 @@ were computed:
 * backend `torch`, `bf16`: a bf16 copy of the weights (so nothing is re-cast per call, as
   autocast would), the position-embedding table left in fp32, SALAD's optimal transport
   and the normalisations in fp32 (`Salad.combine`).
-* backend `torch`, `fp16`: fp16 autocast over the fp32 weights (fp16 weights would overflow
-  in the residual stream); the transport again outside autocast in fp32.
+* backend `torch`, `fp16`: fp16 autocast over the fp32 weights (autocast keeps LayerNorm
+  and the residual sums out of fp16's narrow range); the transport outside autocast in fp32.
 * backend `openvino`: the heads exported and compiled by OpenVINO for the CPU
   (`openvino_backend.py`), the transport in fp32 torch.
 
@@ -54,7 +54,7 @@ def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
     (docs/model.md, bench/threads.py): torch bf16 with the passive OpenMP wait policy lost
     1.08x with one core busy and 1.65x with both, OpenVINO 1.9x and 3.4x (its TBB threads
     wait for the thread that lost its core; pinning off or the auto partitioner did not
-    help), and torch was also the faster of the two at every load. OpenVINO stays one flag
+    help), and torch was the faster with one or two busy processes. OpenVINO stays one flag
     away for idle CPUs.
 
     Raises:
