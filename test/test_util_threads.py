@@ -41,7 +41,9 @@ def test_policy_before_torch_sets_passive_wait_and_the_thread_count() -> None:
 
 def test_policy_default_uses_every_core_and_respects_the_environment() -> None:
     got = probe(0)
-    assert got['policy_threads'] == available_cores() == got['threads']
+    # OMP_NUM_THREADS stays unset, so torch picks its own default (its physical cores).
+    assert got['policy_threads'] == available_cores()
+    assert 1 <= got['threads'] <= available_cores()
     got = probe(0, OMP_WAIT_POLICY='ACTIVE', OMP_NUM_THREADS='1')
     assert got['wait'] == 'ACTIVE' and got['threads'] == 1
     assert 'from the environment' in got['reason'] and 'from OMP_NUM_THREADS' in got['reason']
