@@ -138,7 +138,8 @@ def test_corrupt_pages_inside_database_are_reported(tmp_path) -> None:
 
 
 @pytest.mark.parametrize('damage', ['truncate', 'garbage', 'empty'])
-def test_corrupt_index_names_file_and_compact_repairs_it(tmp_path, damage) -> None:
+def test_corrupt_index_blocks_nothing_and_a_writable_open_repairs_it(tmp_path, damage,
+                                                                      caplog) -> None:
     path = tmp_path / 'map'
     config = approx_config(threshold=20)
     x = _make_map(path, n=60, config=config)
@@ -147,13 +148,23 @@ def test_corrupt_index_names_file_and_compact_repairs_it(tmp_path, damage) -> No
     index.write_bytes({'truncate': data[: len(data) // 2], 'garbage': b'\x00garbage' * 64,
                        'empty': b''}[damage])
     before = _snapshot(path)
-    with pytest.raises(MapCorruptError, match=rf'{index}.*compact'):
-        DescriptorMap.open(path, dim=DIM)
-    assert _snapshot(path) == before
-    with DescriptorMap.rebuild(path) as m:
+    # Read-only: info reports the file, search rebuilds in memory, verify names it; no writes.
+    with DescriptorMap.open_readonly(path) as m:
+        stats = m.stats()['index']
+        assert stats['kind'] == 'corrupt' and str(index) in stats['problem']
+        with caplog.at_level('WARNING', logger='dad_ros.mapping.lifecycle'):
+            assert m.search(x[5], 1)[0].id == 6
+        assert any(str(index) in r.getMessage() and 'in memory' in r.getMessage()
+                   for r in caplog.records)
+        problems = m.verify()
+        assert len(problems) == 1 and str(index) in problems[0] and 'compact' in problems[0]
+    after = _snapshot(path)  # (SQLite may add its -shm/-wal files for a reader)
+    assert {name: after[name] for name in before} == before
+    # A writable open rebuilds and saves a good index over the damaged one.
+    with DescriptorMap.open(path, dim=DIM) as m:
         assert m.index_kind == 'hnsw' and m.search(x[5], 1)[0].id == 6
     with DescriptorMap.open_readonly(path) as m:
-        assert m.verify() == []
+        assert m.stats()['index']['in_sync'] is True and m.verify() == []
 
 
 def test_bad_manifest_is_refused(tmp_path) -> None:

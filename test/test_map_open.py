@@ -9,7 +9,6 @@ from test_map_helpers import DIM, approx_options, descriptors
 from dad_ros.mapping import (
     DescriptorMap,
     IndexConfig,
-    MapCorruptError,
     MapError,
     MapMismatchError,
     MapOptions,
@@ -26,7 +25,7 @@ def _built(path, n=60, options=None):
     return x
 
 
-def test_readonly_reads_records_without_touching_a_broken_index(tmp_path, capsys) -> None:
+def test_readonly_reads_records_without_touching_a_broken_index(tmp_path) -> None:
     path = tmp_path / 'map'
     x = _built(path)
     (path / INDEX_NAME).write_bytes(b'\x00broken' * 20)
@@ -35,10 +34,10 @@ def test_readonly_reads_records_without_touching_a_broken_index(tmp_path, capsys
         assert len(m) == 60 and m.ids()[:3] == [1, 2, 3]
         np.testing.assert_allclose(m.descriptor(7), x[6], atol=1e-6)
         m.export(tmp_path / 'out.npz')
-        # ...and the index is only read when a search needs it.
-        with pytest.raises(MapCorruptError, match=rf'{path / INDEX_NAME}.*compact'):
-            m.search(x[0], 1)
+        # ...and the index is only read when a search needs it: then it is rebuilt in memory.
+        assert m.search(x[0], 1)[0].id == 1
     assert np.load(tmp_path / 'out.npz')['ids'].shape == (60,)
+    assert (path / INDEX_NAME).read_bytes() == b'\x00broken' * 20
 
 
 def test_readonly_checks_what_it_is_given(tmp_path) -> None:
@@ -72,8 +71,6 @@ def test_rebuild_repairs_the_index_and_starts_no_session(tmp_path) -> None:
     path = tmp_path / 'map'
     x = _built(path)
     (path / INDEX_NAME).write_bytes(b'')
-    with pytest.raises(MapCorruptError):
-        DescriptorMap.open(path, dim=DIM)
     flat = approx_options('pca-flat', threshold=20, pca_dim=8).index
     with DescriptorMap.rebuild(path, index=flat) as m:
         assert m.index_kind == 'pca-flat' and m.search(x[3], 1)[0].id == 4

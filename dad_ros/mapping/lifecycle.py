@@ -5,7 +5,8 @@ by an exact in-memory scan that is refilled from the database on every open. Onc
 ``IndexConfig.approximate_above`` keyframes it switches to an approximate index that lives in
 ``index.faiss``: loaded on open when it agrees with the database, caught up when it is only
 behind (a crash after some adds: ids only grow, so the index's largest id and count tell
-exactly which records it lacks), rebuilt otherwise. Callers serialise access (the map's lock).
+exactly which records it lacks), rebuilt otherwise, also when the file is damaged (a warning;
+read-only opens keep the rebuild in memory). Callers serialise access (the map's lock).
 """
 
 from __future__ import annotations
@@ -65,11 +66,18 @@ class SearchIndex:
             self._drop_file()
             return
         if use_stored and self.path.exists():
-            stored = ApproximateIndex.load(self.path, self.store.dim)
-            if stored.matches(self.config) and self._catch_up(stored, ids):
-                return
-            LOG.info('map index %s is stale or built with other settings; rebuilding',
-                     self.path)
+            try:
+                stored = ApproximateIndex.load(self.path, self.store.dim)
+            except MapCorruptError as err:
+                # The database is the truth: a damaged index only costs a rebuild (kept in
+                # memory when the map is read-only, so nothing on disk changes).
+                LOG.warning('%s; rebuilding it from the database%s', err,
+                            '' if self.writable else ' in memory (read-only open)')
+            else:
+                if stored.matches(self.config) and self._catch_up(stored, ids):
+                    return
+                LOG.info('map index %s is stale or built with other settings; rebuilding',
+                         self.path)
         self._train_approximate(ids)
 
     def rebuild(self, ids: Collection[int]) -> None:
@@ -216,7 +224,11 @@ class SearchIndex:
             problems.append(f'search index holds {len(held)} ids but the database has '
                             f'{len(rows)} keyframes')
         if isinstance(self.structure, ApproximateIndex) and self.path.exists():
-            stored = ApproximateIndex.load(self.path, self.store.dim)
+            try:
+                stored = ApproximateIndex.load(self.path, self.store.dim)
+            except MapCorruptError as err:
+                problems.append(str(err))
+                return problems
             if not np.array_equal(np.sort(stored.ids()), rows):
                 problems.append(f'{self.path} is stale: {len(stored)} entries for '
                                 f'{len(rows)} keyframes (run `dad_ros map compact`)')
@@ -231,7 +243,12 @@ def stored_index_stats(path: Path, dim: int, config: IndexConfig,
     """Describe the index a map would search with, without building it (``map info``)."""
     settings = config.to_dict()
     if path.exists():
-        stored = ApproximateIndex.load(path, dim)
+        try:
+            stored = ApproximateIndex.load(path, dim)
+        except MapCorruptError as err:
+            # Reported, not raised: the next open rebuilds the index from the database.
+            return {'kind': 'corrupt', 'entries': 0, 'in_sync': False, 'problem': str(err),
+                    'settings': settings}
         return {'kind': stored.kind, 'entries': len(stored),
                 'in_sync': bool(np.array_equal(np.sort(stored.ids()),
                                                np.array(sorted(ids), dtype=np.int64))),
