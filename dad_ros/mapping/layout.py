@@ -24,6 +24,7 @@ from dad_ros.mapping.errors import MapCorruptError, MapError, MapLockedError
 from dad_ros.mapping.index import INDEX_NAME
 from dad_ros.mapping.manifest import MANIFEST_NAME, Manifest, write_manifest
 from dad_ros.mapping.store import DB_NAME
+from dad_ros.util import fsync_directory
 
 LOCK_NAME = 'lock'
 
@@ -82,7 +83,7 @@ class MapLayout:
             msg = f'cannot create map directory {root}: {err}'
             raise MapError(msg) from None
         write_manifest(self.manifest, manifest)
-        _sync_directory(root.parent)  # the new directory's entry itself
+        fsync_directory(root.parent)  # the new directory's entry itself
 
     def move_aside(self) -> Path:
         """Rename the map to ``PATH.replaced-<time>`` (nothing is deleted); return the new path.
@@ -103,7 +104,7 @@ class MapLayout:
             except OSError as err:
                 msg = f'cannot move the old map {root} aside: {err}'
                 raise MapError(msg) from None
-        _sync_directory(root.parent)
+        fsync_directory(root.parent)
         return target
 
 
@@ -147,20 +148,3 @@ class WriterLock:
                  trace: TracebackType | None) -> None:
         self.release()
 
-
-def _sync_directory(directory: Path) -> None:
-    """Make a rename or mkdir in ``directory`` durable (POSIX needs the directory synced).
-
-    ``dad_ros.util.atomic_write`` does this for the files it replaces; a directory rename has
-    no file to write, so it is synced here.
-    """
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:  # some file systems do not open directories; the rename is done anyway
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -16,7 +16,13 @@ from pathlib import Path
 PathLike = str | os.PathLike[str]
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_directory(directory: PathLike) -> None:
+    """Make a rename, mkdir or unlink in ``directory`` durable (POSIX needs it synced).
+
+    ``atomic_path`` calls it for the files it replaces; callers that rename or create whole
+    directories (a map moved aside, a staged output folder) call it themselves. A file system
+    that cannot open or sync directories is left alone: the rename is done anyway.
+    """
     try:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:  # some file systems do not open directories; the rename is done anyway
@@ -69,7 +75,7 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
+    fsync_directory(path.parent)
 
 
 def atomic_write(path: PathLike, data: bytes | str, encoding: str = 'utf-8') -> Path:
