@@ -234,3 +234,66 @@ def test_read_depth_png_is_millimetres_with_zero_invalid(tmp_path) -> None:
         read_depth_png(tmp_path / 'rgb.png')
     with pytest.raises(ImageFormatError, match='cannot read depth image'):
         read_depth_png(tmp_path / 'missing.png')
+
+
+def test_read_depth_file_scales_integers_and_keeps_float_metres(tmp_path) -> None:
+    import cv2
+
+    from dad_ros.data.images import read_depth_file
+
+    units = np.array([[0, 1500], [65535, 7]], dtype=np.uint16)
+    assert cv2.imwrite(str(tmp_path / 'd.png'), units)
+    mm = read_depth_file(tmp_path / 'd.png')
+    assert np.isnan(mm[0, 0])
+    np.testing.assert_array_equal(mm.ravel()[1:], np.float32([1.5, 65.535, 0.007]))
+    # the PNG reader and the general one agree bit for bit on millimetres
+    np.testing.assert_array_equal(mm, images.read_depth_png(tmp_path / 'd.png'))
+    tenth = read_depth_file(tmp_path / 'd.png', 0.0001)
+    np.testing.assert_array_equal(tenth.ravel()[1:], np.float32([0.15, 6.5535, 0.0007]))
+    metres = np.array([[np.nan, 2.5], [0.0, -1.0], [np.inf, 3.0]], dtype=np.float32)
+    np.save(tmp_path / 'm.npy', metres)
+    out = read_depth_file(tmp_path / 'm.npy', 0.001)  # float files are metres: no scaling
+    assert np.isnan(out[[0, 1, 1, 2], [0, 0, 1, 0]]).all()
+    assert out[0, 1] == 2.5 and out[2, 1] == 3.0
+    assert cv2.imwrite(str(tmp_path / 'eight.png'), np.ones((2, 2), np.uint8))
+    assert cv2.imwrite(str(tmp_path / 'rgb.png'), np.ones((2, 2, 3), np.uint16))
+    (tmp_path / 'junk.png').write_bytes(b'not a png')
+    for name, message in (('eight.png', 'is uint8'), ('rgb.png', 'expected one channel'),
+                          ('junk.png', 'cannot read depth image'), ('none.png', 'does not exist')):
+        with pytest.raises(ImageFormatError, match=message):
+            read_depth_file(tmp_path / name)
+
+
+def test_read_rgb_file_gives_rgb_from_files_and_arrays(tmp_path) -> None:
+    import cv2
+
+    from dad_ros.data.images import read_rgb_file
+
+    rgb = np.zeros((3, 4, 3), np.uint8)
+    rgb[..., 0] = 200  # red
+    assert cv2.imwrite(str(tmp_path / 'red.png'), rgb[:, :, ::-1])
+    np.testing.assert_array_equal(read_rgb_file(tmp_path / 'red.png'), rgb)
+    np.save(tmp_path / 'red.npy', rgb)
+    np.testing.assert_array_equal(read_rgb_file(tmp_path / 'red.npy'), rgb)
+    np.save(tmp_path / 'grey.npy', rgb[:, :, 0])
+    assert read_rgb_file(tmp_path / 'grey.npy').shape == (3, 4, 3)
+    np.save(tmp_path / 'float.npy', rgb.astype(np.float32))
+    with pytest.raises(ImageFormatError, match='must be uint8 HxWx3'):
+        read_rgb_file(tmp_path / 'float.npy')
+    with pytest.raises(ImageFormatError, match='does not exist'):
+        read_rgb_file(tmp_path / 'none.png')
+
+
+@pytest.mark.parametrize('bad, message', [
+    (np.zeros((2, 2, 3), np.float32), 'uint8 numpy array, got float32'),
+    ([[0]], 'uint8 numpy array, got list'),
+    (np.zeros((2, 2), np.uint8), r'shape \[H, W, 3\], got \[2, 2\]'),
+    (np.zeros((0, 2, 3), np.uint8), r'got \[0, 2, 3\]'),
+])
+def test_check_rgb_refuses_what_no_consumer_takes(bad, message) -> None:
+    from dad_ros.model import Preprocessor
+
+    with pytest.raises(ImageFormatError, match=message):
+        images.check_rgb(bad)
+    with pytest.raises(ImageFormatError, match=message):  # the encoder's preprocessing too
+        Preprocessor(image_size=28).rgb(bad)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from dad_ros.data.frame import Intrinsics
+from dad_ros.data.images import metric_depth
 from dad_ros.errors import ImageFormatError
 from dad_ros.verify import FeatureFormatError, Features, VerifyConfig, extract_features
-from dad_ros.verify.features import metric_depth
 
 
 def test_metric_depth_conventions() -> None:

@@ -18,6 +18,7 @@ import os
 import struct
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -50,6 +51,8 @@ DEPTH_MAX = 10.0
 DEPTH_QUANTIZATION = 100.0
 #: Largest depth a 16-bit millimetre image can hold.
 MAX_MM_DEPTH = 65.535
+#: Metres per unit of a 16-bit depth image (16UC1, RealSense, WildCross PNGs: millimetres).
+MM_DEPTH_SCALE = 0.001
 
 Fields = dict[str, Any]
 
@@ -217,16 +220,124 @@ def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
     raise ImageFormatError(msg_)
 
 
-def _mm_to_metres(mm: np.ndarray) -> np.ndarray:
-    depth = mm.astype(np.float32) / np.float32(1000.0)
-    depth[mm == 0] = np.nan
-    return depth
+def check_rgb(image: np.ndarray) -> None:
+    """Refuse anything but a non-empty uint8 [H, W, 3] numpy array (every RGB consumer).
+
+    Raises:
+        ImageFormatError: another type, dtype or shape (the message says which).
+
+    """
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        got = getattr(image, 'dtype', type(image).__name__)
+        msg = f'RGB image must be a uint8 numpy array, got {got}'
+        raise ImageFormatError(msg)
+    if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
+        msg = f'RGB image must have shape [H, W, 3], got {list(image.shape)}'
+        raise ImageFormatError(msg)
+
+
+def metric_depth(depth: np.ndarray, depth_scale: float = MM_DEPTH_SCALE) -> np.ndarray:
+    """float32 metres, NaN invalid, from a depth image in any common encoding.
+
+    Integer images (16UC1) times `depth_scale` are metres (0.001: millimetres) with 0
+    invalid; float images (32FC1) are metres already. NaN, inf, zero and negative values are
+    invalid. Integers are divided by the units per metre (1000 for millimetres), which is
+    exact for the usual scales where multiplying by a rounded 0.001 is not.
+
+    Raises:
+        ImageFormatError: not a one-channel numeric image.
+
+    """
+    arr = np.asarray(depth)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2 or arr.dtype.kind not in 'uif':
+        raise ImageFormatError(f'depth must be a one-channel image, got {arr.dtype.name} '
+                               f'with shape {arr.shape}')
+    if arr.dtype.kind in 'ui':
+        out = arr.astype(np.float32) / np.float32(1.0 / depth_scale)
+        out[arr <= 0] = np.nan
+        return out
+    out = arr.astype(np.float32, copy=True)
+    with np.errstate(invalid='ignore'):
+        out[~np.isfinite(out) | (out <= 0)] = np.nan
+    return out
+
+
+def _load_image_file(path: Path, what: str, flags: int | None) -> np.ndarray:
+    """An image file through OpenCV (``flags``; None: unchanged) or a .npy array."""
+    import cv2
+
+    if not path.is_file():
+        raise ImageFormatError(f'{what} {path} does not exist')
+    if path.suffix.lower() == '.npy':
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as err:
+            raise ImageFormatError(f'cannot read {what} {path}: {err}') from None
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if image is None:
+        raise ImageFormatError(f'cannot read {what} {path} (not an image OpenCV reads)')
+    return image
+
+
+def read_rgb_file(path: str | os.PathLike[str]) -> np.ndarray:
+    """uint8 [H, W, 3] RGB from an image file, or an RGB .npy array (grey is repeated).
+
+    Files are decoded as ``cv2.imread`` decodes them by default (colour, EXIF orientation
+    applied, 16-bit scaled to 8), which is what WildCross' and Depth Anything V2's own
+    loaders see; OpenCV's BGR order is undone. The one RGB file reader of sequences,
+    ``dad_ros depth`` and ``dad_ros verify``.
+
+    Raises:
+        ImageFormatError: missing or undecodable file, or an array that is not 8-bit RGB.
+
+    """
+    import cv2
+
+    path = Path(path)
+    image = _load_image_file(path, 'image', cv2.IMREAD_COLOR)
+    if path.suffix.lower() != '.npy':
+        return np.ascontiguousarray(image[:, :, ::-1])
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[:, :, :3]
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ImageFormatError(f'RGB array {path} must be uint8 HxWx3, got '
+                               f'{image.dtype.name} with shape {list(image.shape)}')
+    return np.ascontiguousarray(image)
+
+
+def read_depth_file(path: str | os.PathLike[str],
+                    scale: float = MM_DEPTH_SCALE) -> np.ndarray:
+    """float32 [H, W] metres (NaN invalid) from a depth file; see `metric_depth`.
+
+    16-bit integer images times `scale` are metres (0.001: millimetres), 0 invalid; float
+    images (TIFF, .npy) are metres with NaN, inf, 0 and negative values invalid.
+
+    Raises:
+        ImageFormatError: missing or undecodable file, several channels, or 8-bit pixels.
+
+    """
+    path = Path(path)
+    image = _load_image_file(path, 'depth image', None)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim != 2:
+        raise ImageFormatError(f'depth image {path} has shape {list(image.shape)}, expected '
+                               'one channel')
+    if image.dtype == np.uint8 or image.dtype.kind not in 'uif':
+        raise ImageFormatError(f'depth image {path} is {image.dtype.name}; depth needs 16-bit '
+                               'integers (times the depth scale) or float metres')
+    return metric_depth(image, scale)
 
 
 def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
     """float32 [H, W] metres (NaN invalid) from a uint16 millimetre PNG file (0 = invalid).
 
-    The one reader of depth files: WildCross `depth/` folders, `dad_ros embed --depth`.
+    The strict form of `read_depth_file` for folders that hold millimetre PNGs only (WildCross
+    `depth/`, `dad_ros embed --depth`).
 
     Raises:
         ImageFormatError: the file is missing, undecodable, or not 16-bit one-channel.
@@ -240,14 +351,7 @@ def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
     if image.dtype != np.uint16 or image.ndim != 2:
         raise ImageFormatError(f'depth image {path} must be uint16 one-channel (millimetres), '
                                f'got {image.dtype.name} with shape {list(image.shape)}')
-    return _mm_to_metres(image)
-
-
-def _clean_metres(depth: np.ndarray) -> np.ndarray:
-    depth = depth.astype(np.float32, copy=True)
-    with np.errstate(invalid='ignore'):
-        depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
-    return depth
+    return metric_depth(image)
 
 
 def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
@@ -262,9 +366,9 @@ def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray
     encoding = _canonical(str(msg.encoding))
     pixels = image_to_array(msg, topic)
     if encoding in ('16UC1', 'mono16'):
-        return _mm_to_metres(pixels)
+        return metric_depth(pixels)
     if encoding == '32FC1':
-        return _clean_metres(pixels)
+        return metric_depth(pixels)
     msg_ = (f'expected a depth image (16UC1 mm or 32FC1 m), got {msg.encoding!r} '
             f'({msg.width}x{msg.height}){_where(topic)}')
     raise ImageFormatError(msg_)
@@ -279,7 +383,7 @@ def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> np.n
         image = _imdecode(buf, what)
         if image.ndim != 2 or image.dtype != np.uint16:
             raise ImageFormatError(f'compressed depth must be a 16-bit one-channel PNG: {what}')
-        return _mm_to_metres(image)
+        return metric_depth(image)
     if codec == 'rvl':
         raise ImageFormatError(f'compressedDepth rvl is not supported, use png: {what}')
     if buf.size < DEPTH_HEADER.size:
@@ -291,13 +395,13 @@ def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> np.n
         raise ImageFormatError(f'compressedDepth payload is not a 16-bit one-channel PNG: {what}')
     encoding = _canonical(original) if original else '16UC1'
     if encoding in ('16UC1', 'mono16'):
-        return _mm_to_metres(image)
+        return metric_depth(image)
     if encoding == '32FC1':
         q = image.astype(np.float32)
         with np.errstate(divide='ignore', invalid='ignore'):
             metres = np.float32(quant_a) / (q - np.float32(quant_b))
         metres[image == 0] = np.nan
-        return _clean_metres(metres)
+        return metric_depth(metres)
     raise ImageFormatError(f'compressedDepth of unsupported encoding {original!r}: {what}')
 
 
@@ -399,7 +503,7 @@ def depth_to_pixels(depth: np.ndarray, encoding: str = '32FC1') -> np.ndarray:
         raise ImageFormatError(f'depth input must be an HxW array, got shape {depth.shape}')
     canonical = _canonical(encoding)
     if canonical == '32FC1':
-        return _clean_metres(depth)
+        return metric_depth(np.asarray(depth, dtype=np.float32))  # metres in, metres out
     if canonical in ('16UC1', 'mono16'):
         return metres_to_mm(depth)
     raise ImageFormatError(f'{encoding!r} is not a depth encoding ({", ".join(DEPTH_ENCODINGS)})')
@@ -471,7 +575,7 @@ def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
     canonical = _canonical(encoding)
     if depth.ndim != 2:
         raise ImageFormatError(f'depth input must be an HxW array, got shape {depth.shape}')
-    depth = _clean_metres(depth)
+    depth = metric_depth(np.asarray(depth, dtype=np.float32))  # metres, NaN invalid
     if canonical in ('16UC1', 'mono16'):
         mm = metres_to_mm(depth)
         mm[mm > depth_max * 1000.0] = 0

@@ -21,7 +21,7 @@ import numpy as np
 
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.frame import Frame, Intrinsics, Pose
-from dad_ros.data.images import metres_to_mm, read_depth_png
+from dad_ros.data.images import metres_to_mm, read_depth_png, read_rgb_file
 from dad_ros.data.stream import FrameStream
 from dad_ros.errors import ImageFormatError
 
@@ -114,16 +114,6 @@ def write_calibration(folder: Path, intrinsics: Intrinsics) -> Path:
     return path
 
 
-def read_image(path: Path) -> np.ndarray:
-    """uint8 [H, W, 3] RGB from an image file."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ImageFormatError(f'cannot read image {path}')
-    return np.ascontiguousarray(image[:, :, ::-1])
-
-
 class SequenceReader(FrameStream):
     """Frames of one WildCross sequence folder.
 
@@ -195,7 +185,7 @@ class SequenceReader(FrameStream):
         if w0 is None or h0 is None:  # K is for full-size images/: take their size
             full = sorted((self.path / 'images').glob('*.png'))[:1]
             if full:
-                h0, w0 = read_image(full[0]).shape[:2]
+                h0, w0 = read_rgb_file(full[0]).shape[:2]
             else:
                 w0, h0 = width, height
         try:
@@ -212,7 +202,7 @@ class SequenceReader(FrameStream):
                 stats.skipped_every += 1
                 continue
             try:
-                rgb = read_image(image_path)
+                rgb = read_rgb_file(image_path)
                 stats.read['rgb'] += 1
                 depth = None
                 if self.depth_dir is not None:

@@ -27,7 +27,13 @@ import numpy as np
 import yaml
 
 from dad_ros.data.errors import SequenceError
-from dad_ros.data.images import MAX_MM_DEPTH, image_fields, image_to_rgb, metres_to_mm
+from dad_ros.data.images import (
+    MAX_MM_DEPTH,
+    image_fields,
+    image_to_rgb,
+    metres_to_mm,
+    read_rgb_file,
+)
 from dad_ros.depth.estimator import DepthEstimator
 from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC
 from dad_ros.errors import BagDataError, ConfigError, ImageFormatError
@@ -65,16 +71,6 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 # ------------------------------------------------------------------------- image files
-
-
-def read_image_file(path: Path) -> np.ndarray:
-    """uint8 RGB from a file, decoded as the authors' run.py decodes it (cv2.imread)."""
-    from dad_ros.data.sequence import read_image
-
-    if not path.is_file():
-        msg = f'image {path} does not exist'
-        raise ImageFormatError(msg)
-    return read_image(path)
 
 
 def check_image_files(images: Sequence[Path], out: Path, save_input: bool,
@@ -124,7 +120,7 @@ def depth_image_files(estimator: DepthEstimator, images: Sequence[Path], out: Pa
     try:
         with _progress(len(images), progress) as bar:
             for path in images:
-                rgb = read_image_file(path)
+                rgb = read_rgb_file(path)
                 np.save(staging / f'{path.stem}.npy', estimator.infer(rgb))
                 if save_input:
                     np.save(staging / f'{path.stem}.input.npy', estimator.prepare(rgb))
@@ -354,7 +350,7 @@ def depth_sequence(estimator: DepthEstimator, sequence: str | Path, *,
     """
     import cv2
 
-    from dad_ros.data.sequence import SequenceReader, read_image
+    from dad_ros.data.sequence import SequenceReader
     from dad_ros.util import atomic_write
 
     reader = SequenceReader(sequence, image_dir=image_dir, depth=False)
@@ -371,7 +367,7 @@ def depth_sequence(estimator: DepthEstimator, sequence: str | Path, *,
     try:
         with _progress(len(reader.images), progress) as bar:
             for path in reader.images:
-                png = depth_png(estimator, estimator.infer(read_image(path)))
+                png = depth_png(estimator, estimator.infer(read_rgb_file(path)))
                 if not cv2.imwrite(str(staging / path.name), png):
                     raise SequenceError(f'cannot write {staging / path.name}')
                 bar.update(1)

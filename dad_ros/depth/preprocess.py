@@ -19,10 +19,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from dad_ros.errors import ImageFormatError, ModelConfigError
+from dad_ros.data.images import check_rgb
+from dad_ros.errors import ModelConfigError
+from dad_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
-IMAGENET_STD = np.array([0.229, 0.224, 0.225])
+#: The statistics as float64 arrays: the authors normalise in float64.
+MEAN = np.array(IMAGENET_MEAN)
+STD = np.array(IMAGENET_STD)
 PATCH = 14
 
 
@@ -64,17 +67,6 @@ def network_size(height: int, width: int, input_size: int,
             _multiple(scale_w * width, input_size, multiple))
 
 
-def check_rgb(image: np.ndarray) -> None:
-    """Refuse anything but a non-empty uint8 [H, W, 3] array."""
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
-        got = getattr(image, 'dtype', type(image).__name__)
-        msg = f'RGB image must be a uint8 numpy array, got {got}'
-        raise ImageFormatError(msg)
-    if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
-        msg = f'RGB image must have shape [H, W, 3], got {list(image.shape)}'
-        raise ImageFormatError(msg)
-
-
 def prepare(rgb: np.ndarray, input_size: int) -> np.ndarray:
     """The network input for one image, as the authors' `image2tensor` computes it.
 
@@ -92,7 +84,7 @@ def prepare(rgb: np.ndarray, input_size: int) -> np.ndarray:
     new_h, new_w = network_size(rgb.shape[0], rgb.shape[1], input_size)
     scaled = rgb / 255.0
     resized: np.ndarray = cv2.resize(scaled, (new_w, new_h), interpolation=cv2.INTER_CUBIC)
-    normalised = (resized - IMAGENET_MEAN) / IMAGENET_STD
+    normalised = (resized - MEAN) / STD
     return np.ascontiguousarray(np.transpose(normalised, (2, 0, 1))).astype(np.float32)
 
 

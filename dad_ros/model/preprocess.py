@@ -29,6 +29,7 @@ from PIL import Image
 from torch import Tensor
 
 from dad_ros import defaults
+from dad_ros.data.images import check_rgb
 from dad_ros.defaults import DEPTH_NORMS, RESIZE_MODES
 from dad_ros.errors import CheckpointError, ConfigError, ImageFormatError, ModelConfigError
 
@@ -145,13 +146,7 @@ class Preprocessor:
             float32 [3, h, w], ImageNet-normalised, at image_size.
 
         """
-        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
-            got = getattr(image, 'dtype', type(image).__name__)
-            msg = f'RGB image must be a uint8 numpy array, got {got}'
-            raise ImageFormatError(msg)
-        if image.ndim != 3 or image.shape[2] != 3 or 0 in image.shape:
-            msg = f'RGB image must have shape [H, W, 3], got {list(image.shape)}'
-            raise ImageFormatError(msg)
+        check_rgb(image)
         h, w = self.image_size
         if self.resize == 'pil':
             if image.shape[:2] != (h, w):

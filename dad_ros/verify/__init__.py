@@ -7,10 +7,11 @@ keyframe (SIFT where depth is valid, lifted to 3-D; `Features.to_bytes` to store
 """
 
 from dad_ros.data.frame import Intrinsics
+from dad_ros.data.images import metric_depth
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.edge import EDGE_FIELDS, EDGE_LABEL, LoopEdge
 from dad_ros.verify.estimate import Estimate, Verification, match_features, verify
-from dad_ros.verify.features import FeatureFormatError, Features, extract_features, metric_depth
+from dad_ros.verify.features import FeatureFormatError, Features, extract_features
 
 __all__ = [
     'EDGE_FIELDS',

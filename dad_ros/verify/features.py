@@ -120,32 +120,6 @@ class Features:
         return cls(kp.copy(), desc.copy(), pts.copy(), intrinsics, coverage)
 
 
-def metric_depth(depth: np.ndarray, depth_scale: float = 0.001) -> np.ndarray:
-    """float32 metres, NaN invalid, from a depth image in any common encoding.
-
-    Integer images (16UC1) are multiplied by `depth_scale` (0.001: millimetres) with 0 invalid;
-    float images (32FC1) are metres already. NaN, inf, zero and negative values are invalid.
-
-    Raises:
-        ImageFormatError: not a one-channel numeric image.
-
-    """
-    arr = np.asarray(depth)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[:, :, 0]
-    if arr.ndim != 2 or arr.dtype.kind not in 'uif':
-        raise ImageFormatError(f'depth must be a one-channel image, got {arr.dtype.name} '
-                               f'with shape {arr.shape}')
-    if arr.dtype.kind in 'ui':
-        out = arr.astype(np.float32) * np.float32(depth_scale)
-        out[arr <= 0] = np.nan
-        return out
-    out = arr.astype(np.float32, copy=True)
-    with np.errstate(invalid='ignore'):
-        out[~np.isfinite(out) | (out <= 0)] = np.nan
-    return out
-
-
 def _gray(rgb: np.ndarray) -> np.ndarray:
     import cv2
 
@@ -217,9 +191,9 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
 
     Args:
         rgb: uint8 [H, W, 3] RGB (or a grey image).
-        depth: float32 [H, W] metres, NaN invalid (see `metric_depth`), pixel-aligned with
-            `rgb`; None when there is no depth (then nothing is detected: features without
-            3-D points cannot anchor a loop).
+        depth: float32 [H, W] metres, NaN invalid (`dad_ros.data.images.metric_depth`),
+            pixel-aligned with `rgb`; None when there is no depth (then nothing is detected:
+            features without 3-D points cannot anchor a loop).
         intrinsics: the camera; scaled if it was given for another size of the same aspect.
         config: thresholds (default VerifyConfig()).
 
