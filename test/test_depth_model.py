@@ -181,17 +181,6 @@ def test_kind_and_max_depth_are_checked() -> None:
         build_dav2('tiny', 'disparity')
 
 
-def test_batches_match_single_images(tiny_state) -> None:
-    estimator = DepthEstimator(tiny('relative', None, tiny_state), 42, batch_size=2)
-    rng = np.random.default_rng(1)
-    images = [rng.integers(0, 256, shape, dtype=np.uint8)
-              for shape in ((30, 40, 3), (20, 20, 3), (30, 40, 3), (30, 40, 3))]
-    batch = estimator.infer_batch(images)
-    assert [d.shape for d in batch] == [(30, 40), (20, 20), (30, 40), (30, 40)]
-    for rgb, depth in zip(images, batch, strict=True):
-        np.testing.assert_allclose(depth, estimator.infer(rgb), rtol=1e-5, atol=1e-6)
-
-
 def test_bf16_is_close_but_not_the_reference(tiny_state) -> None:
     rgb = np.random.default_rng(2).integers(0, 256, (28, 28, 3), dtype=np.uint8)
     model = tiny('metric', 20.0, tiny_state)
@@ -221,8 +210,6 @@ def test_estimator_refuses_bad_settings(tiny_state) -> None:
     model = tiny('relative', None, tiny_state)
     with pytest.raises(ConfigError, match='precision must be'):
         DepthEstimator(model, 28, precision='fp16')
-    with pytest.raises(ConfigError, match='batch size'):
-        DepthEstimator(model, 28, batch_size=0)
     with pytest.raises(ModelConfigError, match='no 14-pixel patch'):
         DepthEstimator(model, 0)
     with pytest.raises(ImageFormatError):

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Iterator, Sequence
 from functools import cached_property
 from typing import Any
 
@@ -20,7 +19,7 @@ import torch
 from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
 from dad_ros.depth.model import DepthAnythingV2
 from dad_ros.depth.names import PRECISIONS
-from dad_ros.depth.preprocess import as_batch, check_rgb, network_size, prepare, to_image_size
+from dad_ros.depth.preprocess import as_batch, network_size, prepare, to_image_size
 from dad_ros.errors import ConfigError
 from dad_ros.model.checkpoint import PathLike
 
@@ -47,24 +46,19 @@ class DepthEstimator:
             authors' code; smaller is faster and coarser).
         device: A torch device or a name for `dad_ros.util.resolve_device`.
         precision: 'fp32', 'bf16' or 'auto' (see PRECISIONS).
-        batch_size: Most images per forward pass in `infer_batch`.
         source: Where the weights came from, for messages and `describe`.
 
     """
 
     def __init__(self, model: DepthAnythingV2, input_size: int = 518,
                  device: str | torch.device = 'cpu', precision: str = 'fp32',
-                 batch_size: int = 4, source: str = '<in memory>') -> None:
+                 source: str = '<in memory>') -> None:
         from dad_ros.util import resolve_device
 
         self.device = resolve_device(device) if isinstance(device, str) else device
         self.precision = resolve_precision(precision, self.device)
-        if batch_size < 1:
-            msg = f'batch size must be at least 1, got {batch_size}'
-            raise ConfigError(msg)
         network_size(1, 1, input_size)  # refuses sizes that give no patch
         self.input_size = int(input_size)
-        self.batch_size = int(batch_size)
         self.source = source
         #: A note for the user from loading (a max_depth unlike the file's), or None.
         self.warning: str | None = None
@@ -73,8 +67,7 @@ class DepthEstimator:
     @classmethod
     def load(cls, checkpoint: PathLike, kind: str | None = None,
              max_depth: float | None = None, input_size: int = 518,
-             device: str | torch.device = 'cpu', precision: str = 'fp32',
-             batch_size: int = 4) -> DepthEstimator:
+             device: str | torch.device = 'cpu', precision: str = 'fp32') -> DepthEstimator:
         """Build from a weight file (see `dad_ros.depth.checkpoint.load_dav2_file`).
 
         A note about a max_depth that differs from the file's is in `warning`.
@@ -85,8 +78,7 @@ class DepthEstimator:
         resolve_precision(precision, target)
         network_size(1, 1, input_size)
         loaded = load_dav2_file(checkpoint, kind, max_depth)
-        estimator = cls(loaded.model, input_size, target, precision, batch_size,
-                        source=str(checkpoint))
+        estimator = cls(loaded.model, input_size, target, precision, source=str(checkpoint))
         estimator.warning = loaded.warning
         return estimator
 
@@ -155,26 +147,8 @@ class DepthEstimator:
         """Depth of one uint8 [H, W, 3] RGB image: float32 [H, W].
 
         Relative models give affine-invariant inverse depth (>= 0, larger is nearer);
-        metric models give metres in (0, max_depth).
+        metric models give metres in (0, max_depth). One image per forward pass, as the
+        authors' ``infer_image`` runs: batched convolutions differ in the last bits.
         """
-        check_rgb(rgb)
-        return self._run([self.prepare(rgb)], (rgb.shape[0], rgb.shape[1]))[0]
-
-    def infer_batch(self, rgbs: Sequence[np.ndarray]) -> list[np.ndarray]:
-        """Depth of several images, in order; images of one size share forward passes."""
-        out: list[np.ndarray | None] = [None] * len(rgbs)
-        for indices in self._groups(rgbs):
-            size = (rgbs[indices[0]].shape[0], rgbs[indices[0]].shape[1])
-            maps = self._run([self.prepare(rgbs[i]) for i in indices], size)
-            for i, depth in zip(indices, maps, strict=True):
-                out[i] = depth
-        return [d for d in out if d is not None]
-
-    def _groups(self, rgbs: Sequence[np.ndarray]) -> Iterator[list[int]]:
-        by_size: dict[tuple[int, ...], list[int]] = {}
-        for i, rgb in enumerate(rgbs):
-            check_rgb(rgb)
-            by_size.setdefault(tuple(rgb.shape), []).append(i)
-        for indices in by_size.values():
-            for start in range(0, len(indices), self.batch_size):
-                yield indices[start:start + self.batch_size]
+        inputs = [self.prepare(rgb)]  # checks the image first
+        return self._run(inputs, (rgb.shape[0], rgb.shape[1]))[0]
