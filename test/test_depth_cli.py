@@ -14,6 +14,7 @@ import torch
 from dad_ros.cli import main
 from dad_ros.data.bag import read_bag
 from dad_ros.data.bagwrite import BagWriter
+from dad_ros.data.errors import SequenceError
 from dad_ros.data.frame import Frame, Pose
 from dad_ros.data.sequence import read_sequence, write_sequence
 from dad_ros.depth import DepthEstimator, load_dav2
@@ -177,30 +178,79 @@ def test_bag_header_stamps_are_copied_exactly(files, tmp_path: Path, capsys) -> 
 # -------------------------------------------------------------------------- sequences
 
 
-def test_sequence_depth_pngs(files, tmp_path: Path, capsys) -> None:
+def tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob('*'))
+            if p.is_file()}
+
+
+def test_sequence_depth_goes_beside_recorded_depth(files, tmp_path: Path, capsys) -> None:
     seq = tmp_path / 'seq'
     write_sequence(frames(3), seq)
-    before = {p.name: p.read_bytes() for p in (seq / 'depth').iterdir()}
-    code, _, err = run(capsys, '--checkpoint', files['ckpt'], '--kind', 'metric',
-                       '--max-depth', 80, '--input-size', SIZE, '--sequence', seq)
-    assert code == 2 and 'already holds depth images' in err and err.count('\n') == 1
-    assert {p.name: p.read_bytes() for p in (seq / 'depth').iterdir()} == before
-    code, stdout, err = run(capsys, '--checkpoint', files['ckpt'], '--kind', 'metric',
-                            '--max-depth', 80, '--input-size', SIZE, '--sequence', seq,
-                            '--overwrite')
+    recorded = tree(seq / 'depth')
+    metric = ['--checkpoint', files['ckpt'], '--kind', 'metric', '--max-depth', 80,
+              '--input-size', SIZE, '--sequence', seq]
+    code, stdout, err = run(capsys, *metric)
     assert code == 0, err
-    assert 'wrote depth PNGs (metres)' in stdout
+    assert 'wrote depth PNGs (metres)' in stdout and str(seq / 'depth_dav2') in stdout
     est = estimator(files, 'metric', 80.0)
     for image in sorted((seq / 'images').iterdir()):
-        png = imread(seq / 'depth' / image.name)
+        png = imread(seq / 'depth_dav2' / image.name)
         depth = est.infer(rgb_of(image))
         assert png.dtype == np.uint16 and png.shape == depth.shape
         expected = np.rint(np.minimum(depth, 65.535) * 1000)
         np.testing.assert_array_equal(png, expected.astype(np.uint16))
-    record = json.loads((seq / 'depth.json').read_text())
+    record = json.loads((seq / 'depth_dav2' / 'depth.json').read_text())
     assert record['kind'] == 'metric' and record['max_depth'] == 80.0
     assert record['depth_norm'] == 'metric' and record['fingerprint'] == est.fingerprint
-    assert record['count'] == 3 and not list(seq.glob('.depth*'))
+    assert record['count'] == 3 and record['images'] == 'images'
+    assert not list(seq.glob('.depth*')) and not (seq / 'depth.json').exists()
+    # The recorded sensor depth is untouched and still what the reader gives by default...
+    assert tree(seq / 'depth') == recorded
+    sensor = read_sequence(seq)
+    assert sensor.depth_dir == seq / 'depth' and sensor.depth_encoding.record is None
+    for frame, original in zip(sensor, frames(3), strict=True):
+        assert frame.depth is not None
+        np.testing.assert_allclose(frame.depth, original.depth, atol=6e-4)
+    # ...while depth_dir reads the DAv2 folder in metres.
+    dav2 = read_sequence(seq, depth_dir='depth_dav2')
+    assert dav2.depth_encoding.norm == 'metric'
+    for frame in dav2:
+        png = imread(seq / 'depth_dav2' / f'{frame.stamp:.6f}.png')
+        assert frame.depth is not None
+        np.testing.assert_array_equal(frame.depth[png > 0], png[png > 0] / np.float32(1000))
+    # A second run needs --overwrite, and replaces the folder as a whole.
+    written = tree(seq / 'depth_dav2')
+    code, _, err = run(capsys, *metric)
+    assert code == 2 and 'already holds depth images' in err and err.count('\n') == 1
+    code, _, err = run(capsys, *metric[:5], 20, *metric[6:], '--overwrite')
+    assert code == 0, err
+    again = tree(seq / 'depth_dav2')
+    assert again.keys() == written.keys() and again != written
+    assert json.loads(again['depth.json'])['max_depth'] == 20.0
+    assert tree(seq / 'depth') == recorded and not list(seq.glob('.depth*'))
+
+
+def test_sequence_overwrite_keeps_old_depth_when_a_run_fails(files, tmp_path: Path,
+                                                             capsys) -> None:
+    seq = tmp_path / 'seq'
+    write_sequence(frames(3), seq)
+    args = ['--checkpoint', files['ckpt'], '--kind', 'relative', '--input-size', SIZE,
+            '--sequence', seq, '--overwrite']
+    assert run(capsys, *args)[0] == 0
+    before = tree(seq)
+    last = sorted((seq / 'images').iterdir())[-1]
+    last.write_bytes(b'not a png any more')
+    code, _, err = run(capsys, *args)
+    assert code == 2 and 'cannot read image' in err and err.count('\n') == 1
+    after = tree(seq)
+    del before[f'images/{last.name}'], after[f'images/{last.name}']
+    assert after == before and not list(seq.glob('.depth*'))
+    # A depth_dav2 folder dad_ros did not write (no record) is never overwritten.
+    (seq / 'depth_dav2' / 'depth.json').unlink()
+    last.write_bytes((seq / 'images' / sorted(p.name for p in (seq / 'images').iterdir())[0])
+                     .read_bytes())
+    code, _, err = run(capsys, *args)
+    assert code == 2 and 'has no depth.json' in err
 
 
 def test_relative_sequence_reads_back_like_its_float_depth(files, tmp_path: Path,
@@ -211,16 +261,43 @@ def test_relative_sequence_reads_back_like_its_float_depth(files, tmp_path: Path
                             '--input-size', SIZE, '--sequence', seq)
     assert code == 0, err
     assert 'relative inverse depth' in stdout
-    record = json.loads((seq / 'depth.json').read_text())
+    record = json.loads((seq / 'depth_dav2' / 'depth.json').read_text())
     assert record['depth_norm'] == 'relative' and record['max_depth'] is None
     est = estimator(files)
     pre = Preprocessor(image_size=28, depth_norm='relative')
-    for frame in read_sequence(seq):
-        png = imread(seq / 'depth' / f'{frame.stamp:.6f}.png')
+    reader = read_sequence(seq, depth_dir='depth_dav2')
+    assert reader.depth_encoding.norm == 'relative'
+    for frame in reader:
+        png = imread(seq / 'depth_dav2' / f'{frame.stamp:.6f}.png')
         assert png.max() == 65535
         direct = pre.depth(est.infer(frame.rgb))
-        assert frame.depth is not None
+        assert frame.depth is not None and np.nanmax(frame.depth) == 1.0  # not millimetres
         np.testing.assert_allclose(pre.depth(frame.depth), direct, atol=2e-4)
+    # Older dad_ros wrote relative PNGs into depth/ with depth.json beside it: read as relative.
+    (seq / 'depth_dav2').rename(seq / 'depth')
+    (seq / 'depth' / 'depth.json').rename(seq / 'depth.json')
+    old = read_sequence(seq)
+    assert old.depth_encoding.norm == 'relative' and old.depth_encoding.record == (
+        seq / 'depth.json')
+    assert all(np.nanmax(frame.depth) == 1.0 for frame in old)
+
+
+def test_depth_records_are_checked(tmp_path: Path) -> None:
+    seq = tmp_path / 'seq'
+    write_sequence(frames(1), seq)
+    with pytest.raises(SequenceError, match='depth folder .*depth_dav2 does not exist'):
+        read_sequence(seq, depth_dir='depth_dav2')
+    for text, message in (('{"depth_norm": "disparity"}', 'depth_norm must be one of'),
+                          ('{"depth_scale": -1}', 'depth_scale must be a positive number'),
+                          ('{"images": "images_shrunk"}', 'holds depth for images_shrunk/'),
+                          ('{not json', 'cannot read depth record')):
+        (seq / 'depth' / 'depth.json').write_text(text)
+        with pytest.raises(SequenceError, match=message):
+            read_sequence(seq)
+    (seq / 'depth' / 'depth.json').write_text('{"depth_norm": "metric", "depth_scale": 0.0001}')
+    frame = next(iter(read_sequence(seq)))
+    assert frame.depth is not None
+    np.testing.assert_allclose(frame.depth, frames(1)[0].depth / 10, atol=6e-5)
 
 
 # ---------------------------------------------------------------------------- refusals

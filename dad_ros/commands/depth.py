@@ -14,8 +14,9 @@ DESCRIPTION = (
     'metric_depth/train.py checkpoint such as WildCross\'s fine-tunes) exactly as the authors\' '
     'infer_image does. With IMAGE files it writes OUT/<stem>.npy (float32, the image\'s height '
     'and width); with --bag it copies the bag to --out adding a 32FC1 depth topic with the RGB '
-    'stamps and frame ids; with --sequence it writes the folder\'s depth/ (or depth_shrunk/) '
-    'uint16 PNGs and a depth.json record. Metric models give metres; relative models give '
+    'stamps and frame ids; with --sequence it writes uint16 PNGs and a depth.json record into '
+    'the folder\'s depth_dav2/ (depth_shrunk_dav2/ for images_shrunk/), never into its recorded '
+    'depth/. Metric models give metres; relative models give '
     'affine-invariant inverse depth (use depth_norm relative with it). Nothing is written '
     'unless every input succeeds.'
 )
@@ -57,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--image-dir', choices=('images', 'images_shrunk'), default=None,
                         help='--sequence: which RGB folder (default: images_shrunk when present)')
     parser.add_argument('--overwrite', action='store_true',
-                        help='replace depth files that exist already')
+                        help='replace depth files that exist already (--sequence: the whole '
+                        'earlier depth_dav2/ folder, once every image succeeded)')
 
 
 def _check(args: argparse.Namespace) -> str:
@@ -71,7 +73,7 @@ def _check(args: argparse.Namespace) -> str:
         raise ConfigError(msg)
     mode = modes[0]
     if mode == 'sequence' and args.out is not None:
-        raise ConfigError('--sequence writes into DIR/depth; drop --out')
+        raise ConfigError('--sequence writes into DIR/depth_dav2; drop --out')
     if mode != 'sequence' and args.out is None:
         raise ConfigError(f'{"IMAGE files need" if mode == "images" else "--bag needs"} --out')
     if args.save_input and mode != 'images':

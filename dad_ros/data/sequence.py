@@ -3,6 +3,10 @@
 Layout (WildCross `benchmarking/VPR`): `images/` or `images_shrunk/` with `<stamp>.png` RGB,
 `depth/` (or `depth_shrunk/`) with uint16 millimetre PNGs of the same stems (0 = invalid), and
 `camera_poses.csv` with header `%time,x,y,z,qx,qy,qz,qw`, one row per image in sorted order.
+`dad_ros depth --sequence` adds `depth_dav2/` (`depth_shrunk_dav2/`) beside the recorded depth,
+never in it, with a `depth.json` record of the model and of what its PNGs hold (metric
+millimetres, or relative inverse depth scaled to 65535); `SequenceReader(depth_dir=...)` reads
+any depth folder with the encoding its record names (no record: millimetres).
 Images and poses pair by position, as the official evaluation does; stamps come from the stems.
 Intrinsics come from the calibration YAML whose name starts with 'p' (WildCross reads
 `p*.yaml`), key `centre-camera` -> `intrinsics` -> `K: [fx, fy, cx, cy]` as in WildScenes'
@@ -13,15 +17,17 @@ dad_ros writes `params.yaml` in that layout with `width`/`height` (the size K ap
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.frame import Frame, Intrinsics, Pose
-from dad_ros.data.images import metres_to_mm, read_depth_png, read_rgb_file
+from dad_ros.data.images import MM_DEPTH_SCALE, metres_to_mm, read_depth_file, read_rgb_file
 from dad_ros.data.stream import FrameStream
 from dad_ros.errors import ImageFormatError
 
@@ -29,6 +35,84 @@ POSE_FILES = ('camera_poses.csv', 'camera_poses_aligned.csv')
 POSE_HEADER = ('%time', 'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw')
 IMAGE_DIRS = ('images_shrunk', 'images')
 CALIBRATION_FILE = 'params.yaml'
+
+
+#: The record inside a depth folder saying what its PNGs hold (written by `dad_ros depth`).
+DEPTH_RECORD = 'depth.json'
+#: Name of the DAv2 folder beside a recorded one: `depth` -> `depth_dav2`.
+DAV2_SUFFIX = '_dav2'
+#: uint16 value the largest relative (inverse-depth) value of an image is written as.
+RELATIVE_PNG_MAX = 65535
+DEPTH_ENCODINGS = ('metric', 'relative')
+
+
+def recorded_depth_dir(image_dir: str) -> str:
+    """The recorded depth folder that goes with an RGB folder (WildCross naming)."""
+    return 'depth_shrunk' if image_dir == 'images_shrunk' else 'depth'
+
+
+def dav2_depth_dir(image_dir: str) -> str:
+    """The folder `dad_ros depth --sequence` writes for an RGB folder (`depth_dav2`...)."""
+    return recorded_depth_dir(image_dir) + DAV2_SUFFIX
+
+
+@dataclass(frozen=True)
+class DepthEncoding:
+    """What a depth folder's uint16 PNGs hold.
+
+    Attributes:
+        norm: 'metric' (value x scale = metres) or 'relative' (a relative model's inverse
+            depth, value x scale in (0, 1]; only a per-image normalisation makes sense of it).
+        scale: units per PNG value (0.001: millimetres).
+        record: the record file it was read from (None: no record, the WildCross default).
+
+    """
+
+    norm: str = 'metric'
+    scale: float = MM_DEPTH_SCALE
+    record: Path | None = None
+
+
+def _depth_record_path(folder: Path) -> Path | None:
+    """The folder's record: inside it, or (older dad_ros) `<folder>.json` beside it."""
+    for path in (folder / DEPTH_RECORD, folder.with_name(f'{folder.name}.json')):
+        if path.is_file():
+            return path
+    return None
+
+
+def read_depth_encoding(folder: Path, image_dir: str | None = None) -> DepthEncoding:
+    """How to read a depth folder's PNGs, from its record (no record: WildCross millimetres).
+
+    Raises:
+        SequenceError: an unreadable record, an unknown encoding, or depth written for another
+            RGB folder than `image_dir`.
+
+    """
+    path = _depth_record_path(folder)
+    if path is None:
+        return DepthEncoding()
+    try:
+        record = json.loads(path.read_text(encoding='utf-8'))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise SequenceError(f'cannot read depth record {path}: {err}') from None
+    if not isinstance(record, dict):
+        raise SequenceError(f'depth record {path} must hold a JSON object')
+    norm = record.get('depth_norm', 'metric')
+    if norm not in DEPTH_ENCODINGS:
+        raise SequenceError(f'depth record {path}: depth_norm must be one of '
+                            f'{DEPTH_ENCODINGS}, got {norm!r}')
+    default = MM_DEPTH_SCALE if norm == 'metric' else 1.0 / RELATIVE_PNG_MAX
+    scale = record.get('depth_scale', default)
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not (
+            math.isfinite(scale) and scale > 0):
+        raise SequenceError(f'depth record {path}: depth_scale must be a positive number, '
+                            f'got {scale!r}')
+    images = record.get('images')
+    if image_dir is not None and images is not None and images != image_dir:
+        raise SequenceError(f'{folder} holds depth for {images}/, but the frames come from '
+                            f'{image_dir}/; choose the matching image_dir or depth_dir')
+    return DepthEncoding(norm, float(scale), path)
 
 
 def is_sequence(path: str | Path) -> bool:
@@ -124,11 +208,19 @@ class SequenceReader(FrameStream):
             WildCross VPR code does).
         depth: read depth images when the folder has them.
         skip_bad: count unreadable files instead of raising.
+        depth_dir: the depth folder to read, e.g. `dav2_depth_dir('images')` = 'depth_dav2'
+            (default: the recorded `depth_shrunk/` or `depth/`); it must exist. Its PNGs are
+            read with the encoding its `depth.json` records (`depth_encoding`).
+
+    Attributes:
+        depth_encoding: how the depth folder's PNGs are read (`DepthEncoding`; None without
+            depth): metric depth in metres, or a relative model's inverse depth in (0, 1].
 
     """
 
     def __init__(self, path: str | Path, every: int = 1, image_dir: str | None = None,
-                 depth: bool = True, skip_bad: bool = False) -> None:
+                 depth: bool = True, skip_bad: bool = False,
+                 depth_dir: str | None = None) -> None:
         self.path = Path(path)
         super().__init__(str(self.path))
         if not self.path.is_dir():
@@ -148,12 +240,11 @@ class SequenceReader(FrameStream):
         if not self.images:
             raise SequenceError(f'{self.image_dir} holds no <stamp>.png images')
         self.depth_dir: Path | None = None
+        self.depth_encoding: DepthEncoding | None = None
         if depth:
-            shrunk = self.path / 'depth_shrunk'
-            if image_dir == 'images_shrunk' and shrunk.is_dir():
-                self.depth_dir = shrunk
-            elif (self.path / 'depth').is_dir():
-                self.depth_dir = self.path / 'depth'
+            self.depth_dir = self._find_depth(image_dir, depth_dir)
+        if self.depth_dir is not None:
+            self.depth_encoding = read_depth_encoding(self.depth_dir, image_dir)
         self.poses: list[Pose | None] | None = None
         pose_file = next((self.path / f for f in POSE_FILES if (self.path / f).exists()), None)
         if pose_file is not None:
@@ -170,6 +261,19 @@ class SequenceReader(FrameStream):
 
     def __len__(self) -> int:
         return -(-len(self.images) // self.every)
+
+    def _find_depth(self, image_dir: str, depth_dir: str | None) -> Path | None:
+        if depth_dir is not None:
+            chosen = self.path / depth_dir
+            if not chosen.is_dir():
+                raise SequenceError(f'depth folder {chosen} does not exist')
+            return chosen
+        shrunk = self.path / 'depth_shrunk'
+        if image_dir == 'images_shrunk' and shrunk.is_dir():
+            return shrunk
+        if (self.path / 'depth').is_dir():
+            return self.path / 'depth'
+        return None
 
     def intrinsics_for(self, width: int, height: int) -> Intrinsics | None:
         """The calibration scaled to an image of this size (None without a calibration file)."""
@@ -205,10 +309,10 @@ class SequenceReader(FrameStream):
                 rgb = read_rgb_file(image_path)
                 stats.read['rgb'] += 1
                 depth = None
-                if self.depth_dir is not None:
+                if self.depth_dir is not None and self.depth_encoding is not None:
                     depth_path = self.depth_dir / image_path.name
                     if depth_path.exists():
-                        depth = read_depth_png(depth_path)
+                        depth = read_depth_file(depth_path, self.depth_encoding.scale)
                         stats.read['depth'] += 1
             except ImageFormatError:
                 if not self.skip_bad:
@@ -252,7 +356,7 @@ def write_sequence(frames: Iterable[Frame], out: str | Path, *, image_dir: str =
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise SequenceError(f'{out} exists and is not empty; choose a new folder')
     images_dir = out / image_dir
-    depth_dir = out / ('depth_shrunk' if image_dir == 'images_shrunk' else 'depth')
+    depth_dir = out / recorded_depth_dir(image_dir)
     images_dir.mkdir(parents=True, exist_ok=True)
     written = 0
     calibrated = False

@@ -10,6 +10,10 @@ What the written numbers mean:
   shift unknown per image). Only a per-image normalisation (`depth_norm: relative`) makes
   sense of it. In a sequence's uint16 PNGs it is scaled per image so its maximum is 65535
   (a positive scale, which that normalisation removes again); 0 stays 0 (= invalid).
+
+A sequence's DAv2 depth goes to its own folder (`depth_dav2/`, `depth_shrunk_dav2/`) with its
+`depth.json` record inside, so recorded sensor depth is never touched and the PNGs and their
+record are published together by one rename.
 """
 
 from __future__ import annotations
@@ -17,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import secrets
 import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -29,21 +32,17 @@ import yaml
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.images import (
     MAX_MM_DEPTH,
+    MM_DEPTH_SCALE,
     image_fields,
     image_to_rgb,
     metres_to_mm,
     read_rgb_file,
 )
+from dad_ros.data.sequence import RELATIVE_PNG_MAX
 from dad_ros.depth.estimator import DepthEstimator
 from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC
 from dad_ros.errors import BagDataError, ConfigError, ImageFormatError
-
-#: uint16 value the largest relative (inverse-depth) value of an image is written as.
-RELATIVE_PNG_MAX = 65535
-
-
-def _staging(parent: Path, name: str) -> Path:
-    return parent / f'.{name}.dav2-{os.getpid()}-{secrets.token_hex(3)}'
+from dad_ros.util.atomic import fsync_directory, temporary_sibling
 
 
 def _remove(path: Path) -> None:
@@ -54,14 +53,57 @@ def _remove(path: Path) -> None:
             path.unlink()
 
 
+@contextlib.contextmanager
+def _staging(target: Path) -> Iterator[Path]:
+    """A fresh hidden folder beside `target` (same file system: renames out of it are atomic).
+
+    It is removed afterwards with whatever is still in it, so a failed run leaves nothing.
+    """
+    staging = temporary_sibling(target)
+    staging.mkdir(parents=True)
+    try:
+        yield staging
+    finally:
+        _remove(staging)
+
+
 def _publish(staging: Path, target: Path) -> None:
     """Move every file of `staging` into `target` (a rename of the folder when it is new)."""
     if not target.exists():
         os.replace(staging, target)
+        fsync_directory(target.parent)
         return
     for item in sorted(staging.iterdir()):
         os.replace(item, target / item.name)
-    staging.rmdir()
+    fsync_directory(target)
+
+
+def _replace_folder(staging: Path, target: Path) -> None:
+    """Put the folder `staging` where `target` is, the old `target` going only afterwards.
+
+    Two renames (Python has no atomic exchange): the old folder is moved aside, the new one in,
+    then the old one deleted; should the second rename fail, the old folder is moved back.
+    """
+    old = None
+    if target.exists():
+        old = temporary_sibling(target)
+        os.replace(target, old)
+    try:
+        os.replace(staging, target)
+    except OSError:
+        if old is not None:
+            os.replace(old, target)
+        raise
+    fsync_directory(target.parent)
+    if old is not None:
+        _remove(old)
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    with open(path, 'wb') as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def _progress(total: int, enabled: bool) -> Any:
@@ -114,20 +156,17 @@ def depth_image_files(estimator: DepthEstimator, images: Sequence[Path], out: Pa
     Nothing appears in `out` unless every image succeeded.
     """
     check_image_files(images, out, save_input, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = _staging(out.parent if not out.exists() else out, out.name)
-    staging.mkdir()
-    try:
-        with _progress(len(images), progress) as bar:
-            for path in images:
-                rgb = read_rgb_file(path)
-                np.save(staging / f'{path.stem}.npy', estimator.infer(rgb))
-                if save_input:
-                    np.save(staging / f'{path.stem}.input.npy', estimator.prepare(rgb))
-                bar.update(1)
+    # Staged inside `out` when it exists (its files are then replaced one by one), else
+    # beside it (the whole folder appears with one rename).
+    with _staging(out / 'depth' if out.is_dir() else out) as staging, \
+            _progress(len(images), progress) as bar:
+        for path in images:
+            rgb = read_rgb_file(path)
+            np.save(staging / f'{path.stem}.npy', estimator.infer(rgb))
+            if save_input:
+                np.save(staging / f'{path.stem}.input.npy', estimator.prepare(rgb))
+            bar.update(1)
         _publish(staging, out)
-    finally:
-        _remove(staging)
     return len(images)
 
 
@@ -258,9 +297,6 @@ def depth_bag(estimator: DepthEstimator, src: str | Path, dst: str | Path, *,
         raise BagDataError(f'{dst} exists already; bags are never overwritten')
     storage = _storage(source)
     reader = open_reader(paths)
-    staging = _staging(dst.parent, dst.name)
-    if storage == 'ros1':
-        staging = staging.with_suffix('.bag')
     try:
         topics = select_topics(reader.connections, rgb_topic, '', '', where=f'bag {source}')
         if any(c.topic == depth_topic for c in reader.connections):
@@ -268,32 +304,43 @@ def depth_bag(estimator: DepthEstimator, src: str | Path, dst: str | Path, *,
                                'with --depth-topic')
         rgb_conns = [c for c in reader.connections if c.topic == topics.rgb]
         total = sum(int(c.msgcount) for c in rgb_conns)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        written = 0
         if total == 0:
             raise BagDataError(f'bag {source}: topic {topics.rgb} has no messages')
-        with _CopyWriter(staging, storage) as writer, _progress(total, progress) as bar:
-            for conn in reader.connections:
-                writer.copy_connection(conn)
-            depth_conn = writer.add_image_topic(depth_topic, rgb_conns[0])
-            for conn, stamp, raw in _messages(reader, source):
-                writer.writer.write(writer.copy_connection(conn), stamp, raw)
-                if conn.topic != topics.rgb:
-                    continue
-                msg = reader.deserialize(raw, conn.msgtype)
-                try:
-                    rgb = image_to_rgb(msg, topics.rgb)
-                except ImageFormatError as err:
-                    raise ImageFormatError(f'bag {source}: {err}') from None
-                depth = estimator.infer(rgb)
-                writer.writer.write(depth_conn, stamp,
-                                    writer.serialize(depth_message(writer.store, msg, depth)))
-                written += 1
-                bar.update(1)
-        os.replace(staging, dst)
+        with _staging(dst) as staging:
+            # The bag is written under its own name (rosbag2 names its storage file after the
+            # folder) inside the hidden staging folder, then renamed into place.
+            written = _copy_with_depth(estimator, reader, source, staging / dst.name, storage,
+                                       topics.rgb, depth_topic, rgb_conns, total, progress)
+            os.replace(staging / dst.name, dst)
+            fsync_directory(dst.parent)
     finally:
         reader.close()
-        _remove(staging)
+    return written
+
+
+def _copy_with_depth(estimator: DepthEstimator, reader: Any, source: Path, path: Path,
+                     storage: str, rgb_topic: str, depth_topic: str, rgb_conns: list[Any],
+                     total: int, progress: bool) -> int:
+    """Write the copy of `reader`'s bag with the depth topic at `path`; the depth count."""
+    written = 0
+    with _CopyWriter(path, storage) as writer, _progress(total, progress) as bar:
+        for conn in reader.connections:
+            writer.copy_connection(conn)
+        depth_conn = writer.add_image_topic(depth_topic, rgb_conns[0])
+        for conn, stamp, raw in _messages(reader, source):
+            writer.writer.write(writer.copy_connection(conn), stamp, raw)
+            if conn.topic != rgb_topic:
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            try:
+                rgb = image_to_rgb(msg, rgb_topic)
+            except ImageFormatError as err:
+                raise ImageFormatError(f'bag {source}: {err}') from None
+            depth = estimator.infer(rgb)
+            writer.writer.write(depth_conn, stamp,
+                                writer.serialize(depth_message(writer.store, msg, depth)))
+            written += 1
+            bar.update(1)
     return written
 
 
@@ -326,23 +373,26 @@ def depth_png(estimator: DepthEstimator, depth: np.ndarray) -> np.ndarray:
 
 
 def png_encoding(estimator: DepthEstimator) -> dict[str, Any]:
-    """What a sequence's depth PNGs hold, for its sidecar file."""
+    """What a sequence's depth PNGs hold, for its record (`SequenceReader` reads it back)."""
     if estimator.kind == 'metric':
         return {'png': 'uint16 millimetres, 0 = invalid, saturated at 65535 (65.535 m)',
-                'depth_norm': 'metric'}
+                'depth_norm': 'metric', 'depth_scale': MM_DEPTH_SCALE}
     return {'png': f'uint16 relative inverse depth (larger is nearer), each image scaled so '
                    f'its maximum is {RELATIVE_PNG_MAX}; 0 = invalid',
-            'depth_norm': 'relative'}
+            'depth_norm': 'relative', 'depth_scale': 1.0 / RELATIVE_PNG_MAX}
 
 
 def depth_sequence(estimator: DepthEstimator, sequence: str | Path, *,
                    image_dir: str | None = None, overwrite: bool = False,
                    progress: bool = True) -> Path:
-    """Write WildCross-style depth PNGs (`depth/` or `depth_shrunk/`) for a sequence folder.
+    """Write DAv2 depth PNGs for a WildCross sequence folder into `depth_dav2/`.
 
-    One PNG per image, same file name; plus `<depth folder>.json` recording the model
-    (`DepthEstimator.describe`) and what the PNGs hold. Existing depth is replaced only with
-    `overwrite`; nothing changes unless every image succeeded.
+    One PNG per image, same file name, in `depth_dav2/` (`depth_shrunk_dav2/` for
+    `images_shrunk/`), plus `depth.json` inside it recording the model
+    (`DepthEstimator.describe`) and what the PNGs hold; read them back with
+    `SequenceReader(path, depth_dir='depth_dav2')`. The recorded `depth/` is never touched.
+    An earlier DAv2 folder is replaced only with `overwrite`, and only as a whole once every
+    image succeeded (a folder without a record is not ours and is refused).
 
     Returns:
         The depth folder.
@@ -350,31 +400,30 @@ def depth_sequence(estimator: DepthEstimator, sequence: str | Path, *,
     """
     import cv2
 
-    from dad_ros.data.sequence import SequenceReader
-    from dad_ros.util import atomic_write
+    from dad_ros.data.sequence import DEPTH_RECORD, SequenceReader, dav2_depth_dir
 
     reader = SequenceReader(sequence, image_dir=image_dir, depth=False)
-    root = reader.path
-    name = 'depth_shrunk' if reader.image_dir.name == 'images_shrunk' else 'depth'
-    target = root / name
-    if target.is_dir() and any(target.glob('*.png')) and not overwrite:
-        raise SequenceError(f'{target} already holds depth images; pass --overwrite to replace '
-                            'them')
+    target = reader.path / dav2_depth_dir(reader.image_dir.name)
     if target.exists() and not target.is_dir():
         raise SequenceError(f'{target} exists and is not a folder')
-    staging = _staging(root, name)
-    staging.mkdir()
-    try:
+    if target.is_dir() and any(target.iterdir()):
+        if not overwrite:
+            raise SequenceError(f'{target} already holds depth images; pass --overwrite to '
+                                'replace them')
+        if not (target / DEPTH_RECORD).is_file():
+            raise SequenceError(f'{target} has no {DEPTH_RECORD}, so dad_ros did not write it; '
+                                'move it away instead of overwriting it')
+    record = {**estimator.describe(), **png_encoding(estimator), 'images': reader.image_dir.name,
+              'count': len(reader.images)}
+    with _staging(target) as staging:
         with _progress(len(reader.images), progress) as bar:
             for path in reader.images:
                 png = depth_png(estimator, estimator.infer(read_rgb_file(path)))
-                if not cv2.imwrite(str(staging / path.name), png):
-                    raise SequenceError(f'cannot write {staging / path.name}')
+                ok, data = cv2.imencode('.png', png)
+                if not ok:
+                    raise SequenceError(f'cannot encode the depth PNG of {path}')
+                _write_durably(staging / path.name, data.tobytes())
                 bar.update(1)
-        _publish(staging, target)
-    finally:
-        _remove(staging)
-    record = {**estimator.describe(), **png_encoding(estimator), 'images': reader.image_dir.name,
-              'count': len(reader.images)}
-    atomic_write(root / f'{name}.json', json.dumps(record, indent=1) + '\n')
+        _write_durably(staging / DEPTH_RECORD, (json.dumps(record, indent=1) + '\n').encode())
+        _replace_folder(staging, target)
     return target
