@@ -14,12 +14,12 @@ from dad_ros.eval import posegraph as pg
 from dad_ros.eval.errors import LoopDataError
 from dad_ros.eval.simulate import LoopSimulation, simulate_candidates, simulate_edges
 from dad_ros.eval.trajectory import Trajectory
-from dad_ros.util.se3 import invert, make_transform
+from dad_ros.util.se3 import invert, make_transform, se3_exp
 from dad_ros.verify.edge import LoopEdge
 
 
 def random_pose(rng: np.random.Generator) -> np.ndarray:
-    return pg.se3_exp(np.concatenate([rng.normal(size=3) * 5, rng.normal(size=3)]))
+    return se3_exp(np.concatenate([rng.normal(size=3) * 5, rng.normal(size=3)]))
 
 
 def values(**poses: np.ndarray) -> gtsam.Values:
@@ -53,7 +53,7 @@ def test_se3_exp_is_gtsams_expmap_with_the_blocks_swapped() -> None:
     for scale in (1e-12, 1e-3, 0.5, 2.0):
         d = rng.normal(size=6) * scale
         expected = gtsam.Pose3.Expmap(np.concatenate([d[3:], d[:3]])).matrix()
-        np.testing.assert_allclose(pg.se3_exp(d), expected, atol=1e-12)
+        np.testing.assert_allclose(se3_exp(d), expected, atol=1e-12)
 
 
 def test_a_ground_truth_edge_gives_zero_factor_error_only_in_our_direction() -> None:
@@ -83,12 +83,12 @@ def test_our_covariance_blocks_reach_gtsam_in_its_order(axis) -> None:
     delta = np.zeros(6)
     delta[axis] = 1e-4
     factor = pg.loop_factor(pg.LoopFactor(0, 1, edge.T_match_query, edge.covariance), 'none')
-    err = factor.error(values(x0=p_match, x1=p_query @ pg.se3_exp(delta)))
+    err = factor.error(values(x0=p_match, x1=p_query @ se3_exp(delta)))
     expected = 0.5 * delta @ np.linalg.inv(cov) @ delta
     assert err == pytest.approx(expected, rel=1e-3)
     unswapped = gtsam.BetweenFactorPose3(X(0), X(1), pg._pose3(edge.T_match_query),
                                          gtsam.noiseModel.Gaussian.Covariance(cov))
-    wrong = unswapped.error(values(x0=p_match, x1=p_query @ pg.se3_exp(delta)))
+    wrong = unswapped.error(values(x0=p_match, x1=p_query @ se3_exp(delta)))
     assert wrong != pytest.approx(expected, rel=0.1)
 
 
@@ -104,8 +104,8 @@ def test_the_reversed_measurement_is_the_same_constraint_seen_from_the_query() -
     backward = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov_qm), 'none')
     naive = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov), 'none')  # covariance not moved
     for _ in range(5):
-        v = values(x0=p_match @ pg.se3_exp(rng.normal(size=6) * 0.05),
-                   x1=p_query @ pg.se3_exp(rng.normal(size=6) * 0.05))
+        v = values(x0=p_match @ se3_exp(rng.normal(size=6) * 0.05),
+                   x1=p_query @ se3_exp(rng.normal(size=6) * 0.05))
         assert backward.error(v) == pytest.approx(forward.error(v), rel=1e-9)
         assert naive.error(v) != pytest.approx(forward.error(v), rel=0.05)
 
@@ -147,7 +147,7 @@ def test_simulated_odometry_drifts_by_the_model_and_is_seeded(square) -> None:
 
 
 def test_ate_alignment_forgives_a_rigid_offset_only(square) -> None:
-    shift = pg.se3_exp([3.0, -2.0, 0.5, 0.0, 0.0, 0.4])
+    shift = se3_exp([3.0, -2.0, 0.5, 0.0, 0.0, 0.4])
     moved = np.array([shift @ p for p in square.poses])
     err = pg.trajectory_error(moved, square)
     assert err.ate_aligned_rmse_m == pytest.approx(0.0, abs=1e-9)

@@ -36,7 +36,7 @@ import numpy as np
 from dad_ros.eval.errors import LoopDataError, MissingDependencyError
 from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
 from dad_ros.mapping.loop_closure import Candidate
-from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, skew
+from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, se3_exp
 from dad_ros.verify.edge import LoopEdge
 
 #: Robust kernels for loop factors ('none': plain Gaussian).
@@ -63,37 +63,6 @@ def require_gtsam() -> None:
         msg = ("the pose graph needs GTSAM: pip install -e '.[posegraph]' (or pip install "
                "gtsam), or skip it with --no-graph")
         raise MissingDependencyError(msg) from None
-
-
-def so3_exp(phi: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    w = np.asarray(phi, dtype=np.float64).reshape(3)
-    theta = float(np.linalg.norm(w))
-    k = skew(w)
-    if theta < 1e-9:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + math.sin(theta) / theta * k + (1 - math.cos(theta)) / theta ** 2 * k @ k
-
-
-def se3_exp(delta: Sequence[float] | np.ndarray) -> np.ndarray:
-    """4x4 `Exp(delta)` of a tangent vector (x, y, z, rx, ry, rz), translation first.
-
-    The full SE(3) exponential (translation through the left Jacobian), the same map as GTSAM's
-    `Pose3.Expmap` of the block-swapped vector.
-    """
-    d = np.asarray(delta, dtype=np.float64).reshape(6)
-    rho, phi = d[:3], d[3:]
-    theta = float(np.linalg.norm(phi))
-    k = skew(phi)
-    if theta < 1e-9:
-        v = np.eye(3) + 0.5 * k
-    else:
-        v = (np.eye(3) + (1 - math.cos(theta)) / theta ** 2 * k
-             + (theta - math.sin(theta)) / theta ** 3 * k @ k)
-    out = np.eye(4)
-    out[:3, :3] = so3_exp(phi)
-    out[:3, 3] = v @ rho
-    return out
 
 
 def to_gtsam_order(cov: np.ndarray) -> np.ndarray:
