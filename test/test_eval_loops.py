@@ -207,6 +207,36 @@ def test_bad_edge_files_give_one_line_errors(tmp_path, text, message) -> None:
     assert '\n' not in str(err.value)
 
 
+def test_an_edge_covariance_no_pose_graph_can_use_is_refused_when_read(line, tmp_path) -> None:
+    bad = edge(line, 10, 0, 30).to_dict()
+    bad['cov_00'] = -1.0
+    path = tmp_path / 'edges.jsonl'
+    path.write_text(json.dumps(edge(line, 11, 1, 30).to_dict()) + '\n' + json.dumps(bad) + '\n')
+    with pytest.raises(LoopDataError, match=r'edges\.jsonl: record 2: the covariance is not '
+                       'symmetric positive definite'):
+        lp.read_edges(path)
+
+
+def test_every_loop_is_judged_once(line, monkeypatch) -> None:
+    calls = []
+    real = lp.transform_error
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(lp, 'transform_error', counted)
+    edges = [edge(line, 10, 0, 30), edge(line, 11, 1, 20, offset=3.0)]
+    judgement = lp.judge_loops(line, CONFIG, [cand(10, 0, 0.9)], edges)
+    sets = lp.loop_sets(judgement, CONFIG)
+    assert len(calls) == 2  # one transform error per edge for the pose and the place rows
+    by = {(s.source, s.judged_by): [j.correct for j in s.judged] for s in sets}
+    assert by == {('candidates', 'place'): [True], ('edges', 'pose'): [True, False],
+                  ('edges', 'place'): [True, True]}
+    assert [j.correct for j in judgement.edges] == [True, False]
+    assert judgement.revisits == {10, 11, 12}
+
+
 def test_bad_candidate_files_and_missing_files(tmp_path) -> None:
     path = tmp_path / 'c.jsonl'
     path.write_text(json.dumps({'query_stamp': 1.0, 'match_stamp': 0.0, 'score': 0.5}) + '\n')

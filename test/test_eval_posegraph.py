@@ -303,6 +303,43 @@ def test_cli_scores_without_a_graph(square, tmp_path) -> None:
     assert 'posegraph' not in json.loads((out / 'results.json').read_text())
 
 
+def test_write_report_checks_everything_before_it_writes(square, tmp_path,
+                                                         monkeypatch) -> None:
+    from dad_ros.eval import loop_report
+    from dad_ros.eval.errors import MissingDependencyError
+
+    shifted = Trajectory.from_poses(square.stamps, square.poses)
+    sim = LoopSimulation(exclude_recent_s=30.0, edge_radius_m=1.0, edge_every=2,
+                         wrong_edges=0, candidate_radius_m=3.0)
+    edges, _ = simulate_edges(shifted, sim, seed=6)
+    flat = LoopEdge(square.stamps[60], square.stamps[0], 60, 0, square.relative(0, 60),
+                    np.zeros((6, 6)), 20, 40, 0.7, 0.02)
+    out = tmp_path / 'report'
+    with pytest.raises(LoopDataError, match='not symmetric positive definite'):
+        loop_report.write_report(shifted, out, edges=[*edges, flat])
+    assert not out.exists()
+
+    def no_gtsam() -> None:
+        raise MissingDependencyError('the pose graph needs GTSAM')
+
+    monkeypatch.setattr(pg, 'require_gtsam', no_gtsam)
+    with pytest.raises(MissingDependencyError):
+        loop_report.write_report(shifted, out, edges=edges)
+    assert not out.exists()
+
+    def broken(*args, **kwargs):
+        raise LoopDataError('the graph failed')
+
+    monkeypatch.setattr(pg, 'require_gtsam', lambda: None)
+    monkeypatch.setattr(pg, 'compare', broken)
+    with pytest.raises(LoopDataError, match='the graph failed'):
+        loop_report.write_report(shifted, out, edges=edges)
+    assert not out.exists()  # no loop table or curve without the graph it belongs with
+    loop_report.write_report(shifted, out, edges=edges, graph=False)
+    assert sorted(p.name for p in out.iterdir()) == ['loops.jsonl', 'pr_curve.png',
+                                                     'results.json', 'table.md']
+
+
 def test_cli_bad_inputs_are_one_line_errors(square, tmp_path, capsys) -> None:
     from dad_ros.cli import main
 

@@ -91,12 +91,15 @@ def write_report(truth: Trajectory, out: str | Path, *,
         raise LoopDataError('nothing to evaluate: give verified edges, candidates or both')
     scoring = scoring or lp.ScoringConfig()
     settings = settings or pg.GraphSettings()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    sets = lp.score_loops(truth, scoring, candidates, edges, rank_edges_by, published)
-    lp.plot_pr_curves(sets, out / 'pr_curve.png')
+    # Everything that can refuse the inputs runs before anything is computed or written.
+    if graph:
+        pg.require_gtsam()
+    for edge in edges or ():
+        pg.check_covariance(edge.covariance, f'edge {edge.query_stamp:.3f} -> '
+                            f'{edge.match_stamp:.3f}')
+    judgement = lp.judge_loops(truth, scoring, candidates, edges, rank_edges_by, published)
+    sets = lp.loop_sets(judgement, scoring)
     records = [_judged_record(s.name, s.criterion, j, truth) for s in sets for j in s.judged]
-    atomic_write(out / 'loops.jsonl', ''.join(json.dumps(r) + '\n' for r in records))
     results: dict[str, Any] = {
         'sources': sources or {},
         'nodes': len(truth), 'distance_m': float(truth.travelled()[-1]),
@@ -108,14 +111,12 @@ def write_report(truth: Trajectory, out: str | Path, *,
         'loops': [s.as_dict() for s in sets],
     }
     text = ['## Loop closures', '', lp.loops_table(sets)]
+    runs: list[pg.GraphRun] = []
     if graph:
-        pg.require_gtsam()
-        edge_ok = None if edges is None else \
-            [j.correct for j in lp.judge_edges(edges, truth, scoring, 'pose')]
-        cand_ok = None if candidates is None else \
-            [j.correct for j in lp.judge_candidates(candidates, truth, scoring)]
+        edge_ok = None if judgement.edges is None else [j.correct for j in judgement.edges]
+        cand_ok = None if judgement.candidates is None else \
+            [j.correct for j in judgement.candidates]
         runs = pg.compare(truth, settings, edges, candidates, edge_ok, cand_ok)
-        pg.plot_trajectories(truth, runs, out / 'trajectories.png')
         results['posegraph'] = pg.summary(runs, settings)
         d = settings.drift
         text += ['## Pose graph (GTSAM, Levenberg-Marquardt)', '',
@@ -127,6 +128,13 @@ def write_report(truth: Trajectory, out: str | Path, *,
                  f'{settings.nominal_sigma_m:g} m / {settings.nominal_sigma_deg:g} deg. '
                  f'{len(truth)} nodes over {truth.travelled()[-1]:.0f} m.', '',
                  pg.runs_table(runs)]
+    # Only now, with every number computed, does anything reach the folder.
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lp.plot_pr_curves(sets, out / 'pr_curve.png')
+    if graph:
+        pg.plot_trajectories(truth, runs, out / 'trajectories.png')
+    atomic_write(out / 'loops.jsonl', ''.join(json.dumps(r) + '\n' for r in records))
     atomic_write(out / 'table.md', '\n'.join(text))
     atomic_write(out / 'results.json', json.dumps(results, indent=2) + '\n')
     return results

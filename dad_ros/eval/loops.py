@@ -21,14 +21,15 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence, Set
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from dad_ros.eval.errors import LoopDataError
+from dad_ros.eval.posegraph import check_covariance
 from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
@@ -41,6 +42,11 @@ EDGE_TOPIC = 'loop_closure_edges'
 LOOP_TOPIC = 'loop_closure'
 #: What verified edges can be ranked by in the precision-recall curve.
 EDGE_RANKINGS = ('inliers', 'score')
+#: How a loop is judged: by its places' distance, or by its transform (edges only).
+Verdict = Literal['place', 'pose']
+VERDICTS: tuple[Verdict, ...] = ('place', 'pose')
+#: Where a table row's loops came from.
+LoopSource = Literal['candidates', 'published', 'edges']
 
 
 @dataclass(frozen=True)
@@ -176,21 +182,21 @@ def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> l
     """Edges from `LoopEdge.to_dict()` objects or 51-number rows (bare or in records).
 
     Raises:
-        LoopDataError: a row lacks a field, has the wrong length or an invalid transform.
+        LoopDataError: a row lacks a field, has the wrong length, an invalid transform or a
+            covariance that is not symmetric positive definite (a pose graph could not use it).
 
     """
     out = []
     for number, row in _rows(records, EDGE_TOPIC):
         try:
-            if isinstance(row, Mapping):
-                out.append(LoopEdge.from_dict(row))
-            else:
-                out.append(LoopEdge.from_row(row))
+            edge = LoopEdge.from_dict(row) if isinstance(row, Mapping) else LoopEdge.from_row(row)
         except KeyError as err:
             raise LoopDataError(f'{where}: record {number}: edge without field {err} '
                                 f'(fields: {", ".join(EDGE_FIELDS[:4])}, ...)') from None
         except (TypeError, ValueError) as err:
             raise LoopDataError(f'{where}: record {number}: {err}') from None
+        check_covariance(edge.covariance, f'{where}: record {number}')
+        out.append(edge)
     return out
 
 
@@ -270,7 +276,7 @@ def judge_edges(edges: Sequence[LoopEdge], truth: Trajectory, config: ScoringCon
         rank_by: 'inliers' or 'score' (the retrieval score the edge carries).
 
     """
-    if criterion not in ('pose', 'place'):
+    if criterion not in VERDICTS:
         raise LoopDataError(f"criterion must be 'pose' or 'place', not {criterion!r}")
     if rank_by not in EDGE_RANKINGS:
         raise LoopDataError(f'rank_by must be one of {EDGE_RANKINGS}, not {rank_by!r}')
@@ -280,14 +286,50 @@ def judge_edges(edges: Sequence[LoopEdge], truth: Trajectory, config: ScoringCon
     for edge, q, m in zip(edges, q_rows, m_rows, strict=True):
         t_err, r_err = transform_error(edge.T_match_query, truth.relative(m, q))
         gap = float(np.linalg.norm(truth.positions[q] - truth.positions[m]))
-        if criterion == 'pose':
-            ok = t_err <= config.max_translation_m and r_err <= config.max_rotation_deg
-        else:
-            ok = gap <= config.radius_m
+        ok = t_err <= config.max_translation_m and r_err <= config.max_rotation_deg
         value = float(edge.inliers) if rank_by == 'inliers' else float(edge.score)
         out.append(JudgedLoop(q, m, int(truth.ids[q]), int(truth.ids[m]), value, ok, gap,
                               t_err, r_err))
-    return out
+    return out if criterion == 'pose' else by_place(out, config)
+
+
+def by_place(judged: Sequence[JudgedLoop], config: ScoringConfig) -> list[JudgedLoop]:
+    """The same judged loops with the place verdict (within radius_m): nothing is recomputed."""
+    return [replace(j, correct=j.distance_m <= config.radius_m) for j in judged]
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """Every input loop judged once: the table rows and the pose graph's verdicts read it.
+
+    Attributes:
+        candidates: each candidate judged by place (None: no candidates given).
+        published: each `~/loop_closure` loop judged by place (None: none given).
+        edges: each verified edge judged by pose, ranked by `edge_ranking` (None: none).
+        revisits: ids of the nodes that had a true match (the recall denominator).
+        edge_ranking: 'inliers' or 'score'.
+
+    """
+
+    candidates: tuple[JudgedLoop, ...] | None
+    published: tuple[JudgedLoop, ...] | None
+    edges: tuple[JudgedLoop, ...] | None
+    revisits: frozenset[int]
+    edge_ranking: str = 'inliers'
+
+
+def judge_loops(truth: Trajectory, config: ScoringConfig,
+                candidates: Sequence[Candidate] | None = None,
+                edges: Sequence[LoopEdge] | None = None,
+                rank_edges_by: str = 'inliers',
+                published: Sequence[Candidate] | None = None) -> Judgement:
+    """Judge every candidate, published loop and edge once (see `score_loops` for the rows)."""
+    return Judgement(
+        None if candidates is None else tuple(judge_candidates(candidates, truth, config)),
+        tuple(judge_candidates(published, truth, config)) if published else None,
+        None if edges is None else tuple(judge_edges(edges, truth, config, 'pose',
+                                                     rank_edges_by)),
+        frozenset(revisits(truth, config)), rank_edges_by)
 
 
 # ------------------------------------------------------------------------------------- metrics
@@ -398,7 +440,19 @@ def best_f1_threshold(scores: Sequence[float], correct: Sequence[bool], revisits
 
 @dataclass(frozen=True)
 class LoopSet:
-    """One row of the loop-closure table: a set of loops judged one way."""
+    """One row of the loop-closure table: a set of loops judged one way.
+
+    Attributes:
+        name: the row's label.
+        criterion: what made a loop correct, in words.
+        judged: the loops with their verdicts.
+        point: precision and recall with every loop accepted.
+        curve: the precision-recall curve over `ranked_by`.
+        ranked_by: what the curve sweeps ('score', 'inliers' or 'none').
+        source: where the loops came from ('candidates', 'published' or 'edges').
+        judged_by: 'place' or 'pose' (the verdict `criterion` describes).
+
+    """
 
     name: str
     criterion: str
@@ -406,6 +460,8 @@ class LoopSet:
     point: PrecisionRecall
     curve: PRCurve
     ranked_by: str
+    source: LoopSource = 'candidates'
+    judged_by: Verdict = 'place'
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (the curve included)."""
@@ -421,14 +477,15 @@ class LoopSet:
 
 
 def _json_float(value: float) -> float | None:
-    return None if value is None or math.isnan(value) else float(value)
+    return None if math.isnan(value) else float(value)
 
 
 def loop_set(name: str, criterion: str, judged: Sequence[JudgedLoop],
-             revisit_ids: set[int], ranked_by: str) -> LoopSet:
-    """Judge a set of loops once: its operating point and its curve."""
+             revisit_ids: Set[int], ranked_by: str, *, source: LoopSource = 'candidates',
+             judged_by: Verdict = 'place') -> LoopSet:
+    """A table row of judged loops: its operating point and its curve."""
     return LoopSet(name, criterion, tuple(judged), operating_point(judged, revisit_ids),
-                   pr_curve(judged, revisit_ids), ranked_by)
+                   pr_curve(judged, revisit_ids), ranked_by, source, judged_by)
 
 
 def score_loops(truth: Trajectory, config: ScoringConfig,
@@ -442,29 +499,34 @@ def score_loops(truth: Trajectory, config: ScoringConfig,
     row is what `~/loop_closure` publishes without verification. `published` are the loops the
     node did publish on `~/loop_closure` (verified or not, as it ran), judged by place. Edges
     are judged by pose (the verdict that matters to a back end) and by place (to compare with
-    candidates on equal terms).
+    candidates on equal terms). Same as `loop_sets(judge_loops(...), config)`.
     """
-    revisit_ids = revisits(truth, config)
+    return loop_sets(judge_loops(truth, config, candidates, edges, rank_edges_by, published),
+                     config)
+
+
+def loop_sets(judgement: Judgement, config: ScoringConfig) -> list[LoopSet]:
+    """The table rows of loops judged once (see `score_loops`)."""
     place = f'place within {config.radius_m:g} m'
     pose = f'pose within {config.max_translation_m:g} m, {config.max_rotation_deg:g} deg'
+    hits = judgement.revisits
     out = []
-    if candidates is not None:
-        judged = judge_candidates(candidates, truth, config)
+    if judgement.candidates is not None:
+        judged = judgement.candidates
         out.append(loop_set('candidates, rank 1 (unverified)', place,
-                            [j for j in judged if j.rank == 1], revisit_ids, 'score'))
+                            [j for j in judged if j.rank == 1], hits, 'score'))
         if any(j.rank != 1 for j in judged):
-            out.append(loop_set('candidates, all ranks (unverified)', place, judged,
-                                revisit_ids, 'score'))
-    if published:
-        out.append(loop_set('~/loop_closure (published)', place,
-                            judge_candidates(published, truth, config), revisit_ids, 'none'))
-    if edges is not None:
-        out.append(loop_set('verified edges', pose,
-                            judge_edges(edges, truth, config, 'pose', rank_edges_by),
-                            revisit_ids, rank_edges_by))
-        out.append(loop_set('verified edges', place,
-                            judge_edges(edges, truth, config, 'place', rank_edges_by),
-                            revisit_ids, rank_edges_by))
+            out.append(loop_set('candidates, all ranks (unverified)', place, judged, hits,
+                                'score'))
+    if judgement.published:
+        out.append(loop_set('~/loop_closure (published)', place, judgement.published, hits,
+                            'none', source='published'))
+    if judgement.edges is not None:
+        ranking = judgement.edge_ranking
+        out.append(loop_set('verified edges', pose, judgement.edges, hits, ranking,
+                            source='edges', judged_by='pose'))
+        out.append(loop_set('verified edges', place, by_place(judgement.edges, config), hits,
+                            ranking, source='edges', judged_by='place'))
     return out
 
 
@@ -508,8 +570,7 @@ def plot_pr_curves(sets: Sequence[LoopSet], out: str | Path, title: str = '') ->
             p = np.concatenate([[s.curve.precision[0]], s.curve.precision])
             label = (f'{s.name}, {s.criterion} (by {s.ranked_by}; max R@100P '
                      f'{_pct(s.curve.max_recall_at_full_precision)})')
-            style = ':' if s.name.startswith('verified') and s.criterion.startswith('place') \
-                else '-'
+            style = ':' if s.source == 'edges' and s.judged_by == 'place' else '-'
             ax.step(r, p, style, where='pre', color=colour, lw=1.5, label=label)
             ax.plot([s.point.recall], [s.point.precision], 'o', color=colour, ms=5)
     ax.set(xlabel='recall (revisits with a correct loop)',
