@@ -90,3 +90,34 @@ def test_stamps_round_trip_and_agree_between_layers() -> None:
     assert abs(stamp_to_sec(stamp) - 1_700_000_000.123456789) < 1e-6
     assert stamp_to_ns(SimpleNamespace(sec=2, nsec=5)) == 2_000_000_005  # ROS 1 field name
     assert header_stamp_ns(SimpleNamespace()) is None
+
+
+def test_save_figure_is_atomic_releases_the_figure_and_leaves_the_backend(tmp_path) -> None:
+    import subprocess
+    import sys
+    import textwrap
+
+    from dad_ros.util.figures import new_figure, save_figure
+
+    fig = new_figure(figsize=(2, 2))
+    fig.subplots().plot([0, 1], [1, 0])
+    target = save_figure(fig, tmp_path / 'plot.png', dpi=40)
+    assert target.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' and not fig.axes  # released
+    good = target.read_bytes()
+    broken = new_figure()
+    broken.subplots().set_title(r'$\notacommand{$')  # mathtext fails only when drawn
+    with pytest.raises(ValueError):
+        save_figure(broken, target)
+    assert target.read_bytes() == good and [p.name for p in tmp_path.iterdir()] == ['plot.png']
+    assert not broken.axes
+    # The eval plots neither import pyplot nor switch the caller's backend.
+    code = textwrap.dedent(f"""
+        import sys, matplotlib
+        matplotlib.use('svg')
+        from dad_ros.eval.loops import plot_pr_curves
+        plot_pr_curves([], {str(tmp_path / 'pr.png')!r})
+        assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()
+        assert 'matplotlib.pyplot' not in sys.modules
+    """)
+    subprocess.run([sys.executable, '-c', code], check=True)
+    assert (tmp_path / 'pr.png').stat().st_size > 0

@@ -554,15 +554,10 @@ def plot_pr_curves(sets: Sequence[LoopSet], out: str | Path, title: str = '') ->
     Each curve is drawn as steps over its thresholds; the marker is the published operating
     point (everything the node published accepted).
     """
-    import matplotlib
+    from dad_ros.util.figures import new_figure, save_figure
 
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    from dad_ros.util import atomic_path
-
-    out = Path(out)
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    fig = new_figure(figsize=(6.4, 5.0))
+    ax = fig.subplots()
     for k, s in enumerate(sets):
         colour = f'C{k}'
         if len(s.curve.thresholds) and not np.all(np.isnan(s.curve.recall)):
@@ -580,7 +575,4 @@ def plot_pr_curves(sets: Sequence[LoopSet], out: str | Path, title: str = '') ->
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc='lower left', fontsize=7)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)

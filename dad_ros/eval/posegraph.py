@@ -598,15 +598,10 @@ def plot_trajectories(truth: Trajectory, runs: Sequence[GraphRun], out: str | Pa
     loops drawn between their true node positions (green correct, red wrong; candidates thin).
     Right: position error against distance driven (anchored at the first node).
     """
-    import matplotlib
+    from dad_ros.util.figures import new_figure, save_figure
 
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
-    from dad_ros.util import atomic_path
-
-    out = Path(out)
-    fig, (ax, lx, bx) = plt.subplots(1, 3, figsize=(18, 5.8))
+    fig = new_figure(figsize=(18, 5.8))
+    ax, lx, bx = fig.subplots(1, 3)
     gt = truth.positions
     styles = ['--', '-', '-', '-', '-']
     colours = ['tab:orange', 'tab:blue', 'tab:purple', 'tab:brown', 'tab:olive']
@@ -642,10 +637,7 @@ def plot_trajectories(truth: Trajectory, runs: Sequence[GraphRun], out: str | Pa
     bx.grid(alpha=0.3)
     bx.legend(loc='upper left', fontsize=7)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=90)
 
 
 def summary(runs: Sequence[GraphRun], settings: GraphSettings) -> dict[str, Any]:

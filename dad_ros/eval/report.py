@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from dad_ros.eval.wildcross import REPORTED_K, group_environments
-from dad_ros.util import atomic_path, atomic_write
+from dad_ros.util import atomic_write
 
 MODEL_LABELS = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
 
@@ -89,19 +89,10 @@ def inter_matrix(results: Mapping[str, Any], model: str, sequences: Sequence[str
     return mat
 
 
-def _savefig(fig: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    return path
-
-
 def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir: Path
                    ) -> list[Path]:
     """Inter-sequence R@1 heatmaps: one per model and each model minus the baseline."""
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from dad_ros.util.figures import new_figure, save_figure
 
     inter = results.get('inter', {})
     paths: list[Path] = []
@@ -121,7 +112,8 @@ def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir
                          (-lim, lim)))
     n = len(sequences)
     for name, title, mat, cmap, (lo, hi) in jobs:
-        fig, ax = plt.subplots(figsize=(1.2 + 0.8 * n, 1.0 + 0.7 * n))
+        fig = new_figure(figsize=(1.2 + 0.8 * n, 1.0 + 0.7 * n))
+        ax = fig.subplots()
         im = ax.imshow(np.ma.masked_invalid(mat), cmap=cmap, vmin=lo, vmax=hi)
         ax.set_xticks(range(n), sequences, rotation=45, ha='right')
         ax.set_yticks(range(n), sequences)
@@ -135,8 +127,7 @@ def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir
                             color='black' if cmap == 'RdBu' else 'white')
         fig.colorbar(im, ax=ax, fraction=0.046)
         fig.tight_layout()
-        paths.append(_savefig(fig, out_dir / name))
-        plt.close(fig)
+        paths.append(save_figure(fig, out_dir / name, dpi=110))
     return paths
 
 
@@ -176,15 +167,13 @@ def write_example_grid(evaluation: Any, thumbs: Mapping[str, np.ndarray], out_di
                        first: str = 'baseline', second: str = 'dad', limit: int = 8
                        ) -> Path | None:
     """PNG grid: query | first model's top-1 | second model's top-1; green true, red false."""
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    from dad_ros.util.figures import new_figure, save_figure
 
     rows = disagreements(evaluation, first, second, limit)
     if not rows:
         return None
-    fig, axes = plt.subplots(len(rows), 3, figsize=(6.6, 2.2 * len(rows)), squeeze=False)
+    fig = new_figure(figsize=(6.6, 2.2 * len(rows)))
+    axes = fig.subplots(len(rows), 3, squeeze=False)
     titles = ['query', f'{MODEL_LABELS[first]} top-1', f'{MODEL_LABELS[second]} top-1']
     for r, rec in enumerate(rows):
         cells = [(thumbs[rec['query_seq']][rec['query']], None),
@@ -204,6 +193,4 @@ def write_example_grid(evaluation: Any, thumbs: Mapping[str, np.ndarray], out_di
         axes[r][0].set_ylabel(f'{rec["query_seq"]}#{rec["query"]}\nvs {rec["db_seq"]}',
                               fontsize=7)
     fig.tight_layout()
-    path = _savefig(fig, out_dir / f'examples_{first}_vs_{second}.png')
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_dir / f'examples_{first}_vs_{second}.png', dpi=110)
