@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -286,6 +287,10 @@ def test_cli_writes_tables_curves_and_plots(square, tmp_path, capsys) -> None:
     edges_row = next(s for s in results['loops'] if s['criterion'].startswith('pose'))
     assert edges_row['wrong'] == 2 and edges_row['revisits'] > 0
     assert results['nodes'] < len(square)  # every 3rd frame plus the loop ends
+    recorded = results['posegraph']['settings']
+    assert recorded['seed'] == 7 and recorded['drift']['heading_deg_per_sqrt_m'] == 1.0
+    assert set(recorded) >= {f.name for f in dataclasses.fields(pg.GraphSettings)}
+    assert set(recorded['drift']) == {f.name for f in dataclasses.fields(pg.DriftModel)}
     table = (out / 'table.md').read_text()
     assert table.count('| odometry only |') == 1 and '## Loop closures' in table
     lines = (out / 'loops.jsonl').read_text().splitlines()

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -641,16 +641,8 @@ def plot_trajectories(truth: Trajectory, runs: Sequence[GraphRun], out: str | Pa
 
 
 def summary(runs: Sequence[GraphRun], settings: GraphSettings) -> dict[str, Any]:
-    """JSON-ready settings and runs."""
-    d = settings.drift
-    return {'settings': {'drift': {'translation_frac': d.translation_frac,
-                                   'heading_deg_per_sqrt_m': d.heading_deg_per_sqrt_m,
-                                   'tilt_deg_per_sqrt_m': d.tilt_deg_per_sqrt_m},
-                         'seed': settings.seed, 'kernel': settings.kernel,
-                         'kernel_k': settings.kernel_k,
-                         'nominal_sigma_m': settings.nominal_sigma_m,
-                         'nominal_sigma_deg': settings.nominal_sigma_deg,
-                         'candidate_max_rank': settings.candidate_max_rank,
+    """JSON-ready settings (every field of GraphSettings) and runs."""
+    return {'settings': {**asdict(settings),
                          'optimiser': 'Levenberg-Marquardt (GTSAM), first node anchored'},
             'runs': [r.as_dict(settings.kernel) for r in runs]}
 
