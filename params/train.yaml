@@ -54,6 +54,21 @@ max_depth: 60.0
 # stays 0) or 'relative' (per-image min-max) (metric|inverted|relative)
 depth_norm: metric
 
+# --- depth source
+# DAD's depth: 'sensor' (the bags' depth topic, the sequences' depth files) or 'dav2' (Depth
+# Anything V2 on the RGB frames, computed once and cached; the data needs no depth) (sensor|dav2)
+depth_source: sensor
+# Depth Anything V2 weights (.pth) for --depth-source dav2
+depth_checkpoint: ''
+# relative or metric DAv2 head (default: from the file name) (relative|metric)
+depth_kind: null
+# metric DAv2 output range in metres (default: from the file name: hypersim 20, vkitti 80)
+depth_max_m: null
+# short side of the DAv2 input (the authors use 518)
+depth_input_size: 518
+# DAv2 precision: fp32 (reference), bf16 or auto (fp32|bf16|auto)
+depth_precision: fp32
+
 # --- tuples
 # positives lie within this many metres
 positive_radius: 5.0

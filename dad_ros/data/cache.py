@@ -34,16 +34,19 @@ Topics = dict[str, str | None]
 
 
 class DepthSource(Protocol):
-    """Where a frame's depth comes from: the recorded image, or (later) a depth model.
+    """Where a frame's depth comes from: the recorded image, or a depth model.
 
-    `key` is part of the cache key (a depth model's fingerprint), so caches built from
-    different depth never mix.
+    `key` is part of the cache key ('sensor', or a depth model's fingerprint such as
+    `dad_ros.depth.Dav2Depth`'s), so caches built from different depth never mix.
     """
 
     key: str
 
     def __call__(self, frame: Frame) -> np.ndarray | None:
-        """Metric depth [H, W] float32 for a frame (NaN: no measurement), or None."""
+        """Depth [H, W] float32 for a frame (NaN or <= 0: no measurement), or None.
+
+        Metres, or a relative model's inverse depth (normalised with depth_norm relative).
+        """
         ...
 
 
@@ -58,6 +61,54 @@ class SensorDepth:
 
 
 SENSOR_DEPTH = SensorDepth()
+
+
+class CachedDepth:
+    """A `DepthSource` that computes each frame's depth once and keeps it on disk.
+
+    Depth from a model is a function of the image and the model alone, so one file per (model
+    key, RGB digest) serves every later run: another image size or normalisation in training,
+    another DAD checkpoint in evaluation. Only the costly part (the depth network) is saved;
+    the frame caches still hold the preprocessed arrays. `computed` and `reused` count calls.
+
+    Args:
+        source: The depth model (its `key` names the folder and stays this source's key).
+        root: Folder holding one subfolder per model key.
+
+    """
+
+    def __init__(self, source: DepthSource, root: Path) -> None:
+        self.source = source
+        self.key = source.key
+        self.folder = Path(root) / f'depth-{cache_key([CACHE_VERSION, source.key])}'
+        self.computed = 0
+        self.reused = 0
+
+    def path(self, rgb: np.ndarray) -> Path:
+        """File of an image's depth: named by the sha256 of its shape and pixels."""
+        pixels = np.ascontiguousarray(rgb)
+        digest = hashlib.sha256(f'{pixels.shape}{pixels.dtype.str}'.encode())
+        digest.update(pixels.tobytes())
+        return self.folder / f'{digest.hexdigest()[:32]}.npy'
+
+    def __call__(self, frame: Frame) -> np.ndarray | None:
+        """The stored depth of the frame's image, or the source's (then stored)."""
+        path = self.path(frame.rgb)
+        if path.is_file():
+            try:
+                depth = np.load(path, allow_pickle=False)
+            except (OSError, ValueError):
+                depth = None  # damaged: computed again and replaced
+            if depth is not None and depth.shape == frame.rgb.shape[:2]:
+                self.reused += 1
+                return depth
+        depth = self.source(frame)
+        if depth is None:
+            return None
+        self.folder.mkdir(parents=True, exist_ok=True)
+        _save(path, np.asarray(depth, dtype=np.float32))
+        self.computed += 1
+        return depth
 
 
 def source_name(path: str | Path) -> str:
@@ -146,16 +197,20 @@ class FrameStore:
         return rgb, depth
 
 
-def _frames(path: str, topics: Topics, every: int) -> Iterator[Frame]:
-    from dad_ros.data.source import open_frames
+def open_traversal(path: str, topics: Topics, every: int) -> Iterator[Frame]:
+    """Frames of a bag or sequence folder; a depth topic of '' reads no depth from either."""
+    from dad_ros.data.source import open_frames, source_kind
 
+    options = {}
+    if topics.get('depth') == '' and source_kind(path) != 'bag':
+        options['depth'] = False  # a sequence's depth files are not read either
     return iter(open_frames(path, rgb_topic=topics.get('rgb'), depth_topic=topics.get('depth'),
-                            pose_topic=topics.get('pose'), every=every))
+                            pose_topic=topics.get('pose'), every=every, **options))
 
 
 def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics: Topics,
                    every: int, need_depth: bool, progress: Progress | None = None,
-                   frames: Callable[[str, Topics, int], Iterator[Frame]] = _frames,
+                   frames: Callable[[str, Topics, int], Iterator[Frame]] = open_traversal,
                    depth_source: DepthSource = SENSOR_DEPTH) -> Traversal:
     """Decode, check and preprocess one traversal, or reuse its cache.
 
@@ -182,7 +237,9 @@ def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics
     meta_path = folder / 'meta.npz'
     if not meta_path.is_file():
         source = frames(path, topics, every)
-        it = progress(source, f'reading {name}') if progress else source
+        model = depth_source.key.split(':')[0] if need_depth else 'sensor'
+        what = f'reading {name}' + (f' + {model} depth' if model != 'sensor' else '')
+        it = progress(source, what) if progress else source
         _build_cache(path, it, folder, preprocess, need_depth, depth_source)
     meta = np.load(meta_path)
     rgb = np.load(folder / 'rgb.npy', mmap_mode='r')

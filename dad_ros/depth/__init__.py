@@ -33,6 +33,11 @@ _LAZY = {
     'depth_bag': 'dad_ros.depth.datasets',
     'depth_image_files': 'dad_ros.depth.datasets',
     'depth_sequence': 'dad_ros.depth.datasets',
+    'Dav2Depth': 'dad_ros.depth.source',
+    'open_dav2': 'dad_ros.depth.source',
+    'DepthRecord': 'dad_ros.depth.settings',
+    'DepthSettings': 'dad_ros.depth.settings',
+    'check_depth_record': 'dad_ros.depth.settings',
 }
 
 __all__ = ['DEFAULT_DEPTH_TOPIC', 'KINDS', 'PRECISIONS', *_LAZY]  # noqa: PLE0604

@@ -16,6 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros import defaults
+from dad_ros.depth.names import KINDS as DEPTH_KINDS
+from dad_ros.depth.names import PRECISIONS as DEPTH_PRECISIONS
+from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
+from dad_ros.depth.settings import SOURCES as DEPTH_SOURCES
+from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.util import atomic_write
 
@@ -89,6 +94,22 @@ class TrainConfig:
                            "'inverted' (1 - d / max_depth: near is large, invalid stays 0) or "
                            "'relative' (per-image min-max)", group='preprocessing',
                            choices=defaults.DEPTH_NORMS)
+    # --- depth source
+    depth_source: str = _opt('sensor', "DAD's depth: 'sensor' (the bags' depth topic, the "
+                             "sequences' depth files) or 'dav2' (Depth Anything V2 on the RGB "
+                             'frames, computed once and cached; the data needs no depth)',
+                             group='depth source', choices=DEPTH_SOURCES)
+    depth_checkpoint: str = _opt('', 'Depth Anything V2 weights (.pth) for --depth-source dav2',
+                                 group='depth source', metavar='DAV2.pth')
+    depth_kind: str | None = _opt(None, 'relative or metric DAv2 head (default: from the file '
+                                  'name)', group='depth source', choices=DEPTH_KINDS)
+    depth_max_m: float | None = _opt(None, 'metric DAv2 output range in metres (default: from '
+                                     'the file name: hypersim 20, vkitti 80)',
+                                     group='depth source', metavar='M')
+    depth_input_size: int = _opt(DEFAULT_DEPTH_INPUT_SIZE, 'short side of the DAv2 input (the '
+                                 'authors use 518)', group='depth source', metavar='N')
+    depth_precision: str = _opt('fp32', 'DAv2 precision: fp32 (reference), bf16 or auto',
+                                group='depth source', choices=DEPTH_PRECISIONS)
     # --- tuples
     positive_radius: float = _opt(5.0, 'positives lie within this many metres', group='tuples')
     positive_heading_deg: float = _opt(10.0, 'and travel within this many degrees of the '
@@ -168,6 +189,11 @@ class TrainConfig:
                 'resize': self.resize, 'max_depth': self.max_depth,
                 'depth_norm': self.depth_norm}
 
+    def depth_settings(self) -> DepthSettings:
+        """Where the depth of 'dad' training comes from (validated)."""
+        return DepthSettings(self.depth_source, self.depth_checkpoint, self.depth_kind,
+                             self.depth_max_m, self.depth_input_size, self.depth_precision)
+
     def validate(self) -> None:
         """Refuse inconsistent settings before any data is read."""
         checks = [
@@ -198,6 +224,8 @@ class TrainConfig:
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(msg)
+        if self.mode == 'dad':
+            self.depth_settings()
 
     # ------------------------------------------------------------------ (de)serialisation
 

@@ -8,6 +8,7 @@ reproducible from its config, and every input problem raises before the first st
 from __future__ import annotations
 
 import random
+import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,15 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from dad_ros.data.cache import FrameStore, cache_key, load_traversal
+from dad_ros.data.cache import (
+    SENSOR_DEPTH,
+    CachedDepth,
+    DepthSource,
+    FrameStore,
+    cache_key,
+    load_traversal,
+)
+from dad_ros.depth.settings import DepthRecord, relative_norm_note
 from dad_ros.errors import BagDataError, CheckpointError, ConfigError
 from dad_ros.model import (
     DadModel,
@@ -108,6 +117,8 @@ class TrainState:
     progress: bool
     step: int = 0
     best_val: float | None = None
+    #: What the checkpoint records of the depth the student trains on (modes with depth).
+    depth_record: dict[str, Any] | None = None
 
     @property
     def base_fingerprint(self) -> str:
@@ -158,7 +169,10 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
     # Training states all four settings (TrainConfig has their defaults); checkpoints record them.
     pre = resolve_preprocessing(None, overrides=cfg.preprocess(), patch_size=mc.patch_size,
                                 num_clusters=mc.num_clusters)
-    store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress)
+    depth, depth_record = training_depth(cfg, run, device, pre, dist) if mode.uses_depth \
+        else (SENSOR_DEPTH, None)
+    store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress,
+                                            depth)
     tuples = mine(cfg, store, train_idx)
     trainable = mode.trainable(model, cfg)
     rng = np.random.default_rng(cfg.seed)
@@ -177,7 +191,34 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
     model.backbone.grad_checkpointing = cfg.grad_checkpointing and device.type == 'cuda'
     return TrainState(cfg, mode, run, dist, device, model, wrap(model, dist, device), pre,
                       store, train_idx, val_idx, tuples, embed, rng, teacher_z, steps,
-                      optimizer, scheduler, precision, precision.grad_scaler(), progress)
+                      optimizer, scheduler, precision, precision.grad_scaler(), progress,
+                      depth_record=depth_record)
+
+
+def training_depth(cfg: TrainConfig, run: RunDir, device: torch.device, pre: Preprocessor,
+                   dist: Dist) -> tuple[DepthSource, dict[str, Any]]:
+    """The depth source of a 'dad' run and the record its checkpoint keeps of it.
+
+    With `--depth-source dav2` the DAv2 model is loaded (its load errors stop the run before
+    any data is read) and each frame's depth is computed once into `run.cache`, where later
+    runs with other preprocessing find it again.
+
+    Raises:
+        CheckpointError: the DAv2 weights are missing, unreadable or do not fit.
+        ConfigError: their kind or range cannot be known or contradicts the file.
+
+    """
+    settings = cfg.depth_settings()
+    if not settings.is_dav2:
+        return SENSOR_DEPTH, DepthRecord.sensor(pre.depth_norm).to_dict()
+    from dad_ros.depth.source import open_dav2
+
+    dav2 = open_dav2(settings, device)
+    notes = [dav2.estimator.warning, relative_norm_note(dav2.kind, pre.depth_norm)]
+    for note in notes:
+        if note and dist.main:
+            print(f'dad_ros train: note: {note}', file=sys.stderr)
+    return CachedDepth(dav2, run.cache), dav2.record(pre.depth_norm).to_dict()
 
 
 def _fingerprint(model: DadModel) -> str:
@@ -200,14 +241,19 @@ def load_model(cfg: TrainConfig, device: torch.device) -> DadModel:
 
 
 def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
-                need_depth: bool, progress: bool) -> tuple[FrameStore, np.ndarray, np.ndarray]:
+                need_depth: bool, progress: bool, depth: DepthSource = SENSOR_DEPTH,
+                ) -> tuple[FrameStore, np.ndarray, np.ndarray]:
     """Every traversal through the frame cache; training frames first, then validation.
+
+    With depth from a model (`depth` other than the sensor's) no recorded depth is read.
 
     Returns:
         (the store, training frame indices, validation frame indices).
 
     """
-    topics = {'rgb': cfg.rgb_topic, 'depth': cfg.depth_topic, 'pose': cfg.pose_topic}
+    recorded = depth.key == SENSOR_DEPTH.key or not need_depth
+    topics = {'rgb': cfg.rgb_topic, 'depth': cfg.depth_topic if recorded else '',
+              'pose': cfg.pose_topic}
     train_src = [*cfg.bags, *cfg.sequences]
     val_src = [*cfg.val_bags, *cfg.val_sequences]
     if not val_src and cfg.val_holdout == 'last' and len(train_src) > 1:
@@ -220,7 +266,8 @@ def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
     # Under torchrun rank 0 builds the frame caches first; the others then read them.
     if not dist.main:
         distributed.barrier(dist)
-    travs = [load_traversal(p, run.cache, pre, topics, cfg.frame_every, need_depth, bar)
+    travs = [load_traversal(p, run.cache, pre, topics, cfg.frame_every, need_depth, bar,
+                            depth_source=depth)
              for p in train_src + val_src]
     if dist.main:
         distributed.barrier(dist)

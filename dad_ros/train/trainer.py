@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dad_ros.depth.settings import RECORD_KEY
 from dad_ros.eval.wildcross import Protocol, inter_sequence
 from dad_ros.train import distributed
 from dad_ros.train.config import TrainConfig
@@ -142,7 +143,7 @@ class Trainer:
                          if n_val else [], 'steps_per_epoch': state.steps_per_epoch,
                          'base_fingerprint': state.base_fingerprint,
                          'preprocess': state.pre.to_config(), 'device': str(state.device),
-                         'world_size': state.dist.world})
+                         'world_size': state.dist.world, RECORD_KEY: state.depth_record})
 
     def _log_epoch(self, state: TrainState, epoch: int, emb: np.ndarray,
                    means: dict[str, float], train_s: float, epoch_s: float) -> dict[str, Any]:
@@ -166,8 +167,11 @@ class Trainer:
             return
         mode, root = state.mode, state.run.root
         target = root / mode.checkpoint_name
-        mode.save(state.model, target, {**state.cfg.to_dict(), 'preprocess': state.pre.to_config(),
-                                        'epoch': epoch, 'steps': state.step})
+        config = {**state.cfg.to_dict(), 'preprocess': state.pre.to_config(), 'epoch': epoch,
+                  'steps': state.step}
+        if state.depth_record is not None:
+            config[RECORD_KEY] = state.depth_record  # read by the node, embed and eval
+        mode.save(state.model, target, config)
         if val_r1 is not None and (state.best_val is None or val_r1 > state.best_val):
             # The epoch with the best validation R@1 so far (the first one on ties).
             state.best_val = val_r1
