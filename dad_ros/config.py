@@ -36,6 +36,10 @@ from pathlib import Path
 from typing import Any, TypeVar, cast
 
 from dad_ros import defaults
+from dad_ros.depth.names import KINDS as DEPTH_KINDS
+from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
+from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
+from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
@@ -137,6 +141,24 @@ class NodeConfig:
                                  'compressedDepth, or auto (by the /compressedDepth topic '
                                  'suffix)', choices=('auto', 'raw', 'compressedDepth'),
                                  read_only=True)
+    depth_source: str = param('topic', "where the DAD student's depth comes from: topic "
+                              '(depth_topic, synchronised with RGB) or dav2 (Depth Anything V2 '
+                              'on each RGB keyframe, in the worker thread; no depth '
+                              'subscription)', choices=NODE_DEPTH_SOURCES, read_only=True)
+    depth_checkpoint: str = param('', 'Depth Anything V2 weights (.pth) for depth_source dav2',
+                                  read_only=True)
+    depth_kind: str = param('auto', "relative or metric DAv2 head; auto: the DAD checkpoint's "
+                            'record, else the file name', choices=('auto', *DEPTH_KINDS),
+                            read_only=True)
+    depth_max_m: float = param(0.0, "metric DAv2 output range (m); 0: the DAD checkpoint's "
+                               'record, else the file name (hypersim 20, vkitti 80)', low=0.0,
+                               high=1000.0, read_only=True)
+    depth_input_size: int = param(0, "short side of the DAv2 input (px); 0: the DAD "
+                                  f"checkpoint's record, else {DEFAULT_DEPTH_INPUT_SIZE}",
+                                  low=0, high=4096, read_only=True)
+    allow_depth_mismatch: bool = param(False, 'start even when the depth differs from the '
+                                       "DAD checkpoint's record of its training depth (a "
+                                       'warning instead of an error)', read_only=True)
     qos_depth: int = param(5, 'history depth of the sensor-data QoS image subscriptions',
                            low=1, high=1000, read_only=True)
     sync_slop_s: float = param(0.05, 'largest RGB-depth header stamp difference paired by the '
@@ -210,10 +232,14 @@ class NodeConfig:
             raise ConfigError('parameter rgb_topic is empty: the node needs an RGB topic')
         if not self.map_path:
             raise ConfigError('parameter map_path is empty: give the map directory')
-        if self.dad_checkpoint and not self.depth_topic and not self.teacher_without_depth:
-            msg = ('dad_checkpoint is set but depth_topic is empty: give a depth topic, or set '
-                   'teacher_without_depth to run on RGB teacher descriptors')
+        if (self.dad_checkpoint and self.depth_source == 'topic' and not self.depth_topic
+                and not self.teacher_without_depth):
+            msg = ('dad_checkpoint is set but depth_topic is empty: give a depth topic, set '
+                   'depth_source to dav2, or set teacher_without_depth to run on RGB teacher '
+                   'descriptors')
             raise ConfigError(msg)
+        if self.depth_source == 'dav2' and self.dad_checkpoint:
+            self.depth_settings()  # refuses a missing depth_checkpoint, an input size < 14
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], *, strict: bool = True) -> NodeConfig:
@@ -255,8 +281,23 @@ class NodeConfig:
 
     @property
     def use_depth(self) -> bool:
-        """Whether depth is subscribed (and the student descriptor computed)."""
+        """Whether the student descriptor is computed (from subscribed or estimated depth)."""
+        if self.depth_source == 'dav2':
+            return bool(self.dad_checkpoint)
         return bool(self.depth_topic) and bool(self.dad_checkpoint)
+
+    @property
+    def subscribes_depth(self) -> bool:
+        """Whether depth_topic is subscribed and synchronised with RGB."""
+        return self.use_depth and self.depth_source == 'topic'
+
+    def depth_settings(self) -> DepthSettings:
+        """The depth source as `dad_ros.depth.settings` names it (auto / 0: unset)."""
+        if self.depth_source == 'topic':
+            return DepthSettings('sensor')
+        return DepthSettings('dav2', self.depth_checkpoint,
+                             None if self.depth_kind == 'auto' else self.depth_kind,
+                             self.depth_max_m or None, self.depth_input_size or None)
 
     @property
     def rgb_compressed(self) -> bool:

@@ -17,10 +17,11 @@ keyframe never matches itself), candidates are published by the caller between `
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -32,7 +33,10 @@ from dad_ros.errors import ImageFormatError, MapError
 if TYPE_CHECKING:
     import torch
 
+    from dad_ros.data.cache import DepthSource
     from dad_ros.data.frame import Frame, Pose
+    from dad_ros.depth.settings import DepthSettings
+    from dad_ros.depth.source import Dav2Depth
     from dad_ros.mapping.descriptor_map import DescriptorMap
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel
@@ -230,12 +234,17 @@ class PlaceRecognizer:
 
     def __init__(self, model: DadModel, preprocessor: Preprocessor,
                  descriptor_map: DescriptorMap, config: NodeConfig,
-                 device: str | torch.device = 'cpu', use_depth: bool | None = None) -> None:
+                 device: str | torch.device = 'cpu', use_depth: bool | None = None,
+                 depth_provider: DepthSource | None = None) -> None:
         self.model = model
         self.preprocessor = preprocessor
         self.map: DescriptorMap | None = descriptor_map
         self.device = device
         self.use_depth = config.use_depth if use_depth is None else use_depth
+        #: Computes a frame's depth from its RGB (depth_source dav2); None: the frame's own.
+        self.depth_provider = depth_provider
+        #: Start-up notes for the user (the node logs them as warnings).
+        self.notes: list[str] = []
         self.config = config
         self.selector = self._make_selector(config)
         self._last_loop_stamp: float | None = None
@@ -262,6 +271,10 @@ class PlaceRecognizer:
         base_path = _existing(config.base_checkpoint, 'base_checkpoint')
         dad_path = _existing(config.dad_checkpoint, 'dad_checkpoint') \
             if config.dad_checkpoint else ''
+        depth_settings = config.depth_settings()
+        if depth_settings.is_dav2:
+            depth_settings = dataclasses.replace(
+                depth_settings, checkpoint=_existing(config.depth_checkpoint, 'depth_checkpoint'))
 
         import torch
 
@@ -290,6 +303,16 @@ class PlaceRecognizer:
             fingerprint['dad'] = weights_fingerprint(model)
         use_depth = config.use_depth
         fingerprint['descriptor'] = 'student' if use_depth else 'teacher'
+        notes: list[str] = []
+        if config.depth_source == 'dav2' and not config.dad_checkpoint:
+            notes.append('depth_source is dav2 but dad_checkpoint is empty: depth only feeds the '
+                         'DAD student, so the node runs on RGB teacher descriptors')
+        provider = None
+        if use_depth:
+            provider = open_depth_provider(config, depth_settings, recorded,
+                                           preprocessor.depth_norm, device, notes)
+        if provider is not None:
+            fingerprint['depth'] = provider.key  # maps of DAv2 students name their depth
         preprocessing = preprocessor.to_config()
         descriptor_map = DescriptorMap.open(config.map_dir, dim=model.descriptor_dim,
                                             fingerprint=fingerprint,
@@ -298,10 +321,14 @@ class PlaceRecognizer:
             if config.reset_map_on_start and len(descriptor_map):
                 removed = descriptor_map.reset()
                 log(f'reset_map_on_start: removed {removed} keyframes')
-            recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth)
+            recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
+                             provider)
         except BaseException:
             descriptor_map.close()
             raise
+        recognizer.notes = notes
+        for note in notes:
+            log(note)
         log(f'map {config.map_dir}: {len(descriptor_map)} keyframes, session '
             f'{descriptor_map.session}')
         return recognizer
@@ -376,6 +403,28 @@ class PlaceRecognizer:
         self._last_loop_stamp = query.stamp
         return query.candidates[0]
 
+    def frame_depth(self, frame: Frame) -> np.ndarray | None:
+        """The depth the student gets for a frame: the depth provider's, else the frame's own.
+
+        Provider depth without a valid pixel falls back to the teacher with
+        `teacher_without_depth`, else raises.
+
+        Raises:
+            ImageFormatError: the provider's depth has no valid pixel (no fallback).
+
+        """
+        if not self.use_depth:
+            return None
+        if self.depth_provider is None:
+            return frame.depth
+        depth = self.depth_provider(frame)
+        if depth is None or not np.any(np.isfinite(depth) & (depth > 0)):
+            if self.config.teacher_without_depth:
+                return None
+            msg = f'the depth model gave no valid depth pixel for the frame at {frame.stamp:.3f}'
+            raise ImageFormatError(msg)
+        return depth
+
     def encode(self, frame: Frame) -> tuple[np.ndarray, str]:
         """Descriptor of one frame and which one it is ('student' z_s or 'teacher' z_t).
 
@@ -384,9 +433,11 @@ class PlaceRecognizer:
                 RGB and depth of different sizes, bad arrays).
 
         """
+        return self._describe(frame, self.frame_depth(frame))
+
+    def _describe(self, frame: Frame, depth: np.ndarray | None) -> tuple[np.ndarray, str]:
         import torch
 
-        depth = frame.depth if self.use_depth else None
         if self.use_depth and depth is None and not self.config.teacher_without_depth:
             raise ImageFormatError(f'{self.config.depth_topic}: frame at {frame.stamp:.3f} has '
                                    'no depth')
@@ -404,8 +455,10 @@ class PlaceRecognizer:
     def query(self, frame: Frame) -> Query:
         """Encode a frame and select loop-closure candidates among the stored keyframes."""
         dmap = self._open_map()
+        t_depth = time.perf_counter()
+        depth = self.frame_depth(frame)
         t0 = time.perf_counter()
-        descriptor, kind = self.encode(frame)
+        descriptor, kind = self._describe(frame, depth)
         t1 = time.perf_counter()
         # The query is labelled with the id its insert will get (-1 when nothing is inserted).
         query_id = dmap.next_id() if self.config.insert_keyframes else -1
@@ -415,7 +468,8 @@ class PlaceRecognizer:
         return Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
                      descriptor=descriptor, kind=kind, candidates=list(candidates),
                      match_poses={c.match_id: c.match_pose for c in candidates},
-                     timings={'encode': t1 - t0, 'search': t2 - t1},
+                     timings={'encode': t1 - t0, 'search': t2 - t1,
+                              **({'depth': t0 - t_depth} if self.depth_provider else {})},
                      fallback=kind == 'teacher' and self.use_depth)
 
     def commit(self, query: Query) -> int | None:
@@ -475,6 +529,41 @@ class PlaceRecognizer:
         if self.map is not None:
             self.map.close()
             self.map = None
+
+
+def open_depth_provider(config: NodeConfig, settings: DepthSettings,
+                        recorded: Mapping[str, Any] | None, depth_norm: str,
+                        device: str | torch.device, notes: list[str]) -> Dav2Depth | None:
+    """The DAv2 depth of depth_source dav2 (None: topic depth), checked against the record.
+
+    The DAD checkpoint's record of its training depth fills the DAv2 settings left at auto and
+    is compared with what the node feeds the student; a mismatch raises unless
+    `allow_depth_mismatch`, and then, like an old checkpoint without a record, adds a note.
+
+    Raises:
+        CheckpointError: the DAv2 weights are missing, unreadable or do not fit, or the depth
+            differs from the record (without `allow_depth_mismatch`).
+        ConfigError: the DAv2 kind or range cannot be known or contradicts the file.
+
+    """
+    from dad_ros.depth.settings import DepthRecord, check_depth_record, relative_norm_note
+
+    trained = DepthRecord.from_config(recorded, config.dad_checkpoint)
+    provider = None
+    if settings.is_dav2:
+        from dad_ros.depth.source import open_dav2
+
+        provider = open_dav2(settings, device, trained)
+        for note in (provider.estimator.warning, relative_norm_note(provider.kind, depth_norm)):
+            if note:
+                notes.append(note)
+        used = provider.record(depth_norm)
+    else:
+        used = DepthRecord.sensor(depth_norm)
+    notes += check_depth_record(trained, used, allow=config.allow_depth_mismatch,
+                                checkpoint=config.dad_checkpoint,
+                                override='allow_depth_mismatch true')
+    return provider
 
 
 def _existing(path: str, name: str) -> str:

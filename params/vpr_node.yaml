@@ -27,6 +27,24 @@ vpr_node:
     # depth message type: raw (Image 16UC1/32FC1), compressedDepth, or auto (by the
     # /compressedDepth topic suffix) (auto|raw|compressedDepth) (read-only)
     depth_transport: 'auto'
+    # where the DAD student's depth comes from: topic (depth_topic, synchronised with RGB) or dav2
+    # (Depth Anything V2 on each RGB keyframe, in the worker thread; no depth subscription)
+    # (topic|dav2) (read-only)
+    depth_source: 'topic'
+    # Depth Anything V2 weights (.pth) for depth_source dav2 (read-only)
+    depth_checkpoint: ''
+    # relative or metric DAv2 head; auto: the DAD checkpoint's record, else the file name
+    # (auto|relative|metric) (read-only)
+    depth_kind: 'auto'
+    # metric DAv2 output range (m); 0: the DAD checkpoint's record, else the file name (hypersim
+    # 20, vkitti 80) [0, 1000] (read-only)
+    depth_max_m: 0.0
+    # short side of the DAv2 input (px); 0: the DAD checkpoint's record, else 518 [0, 4096]
+    # (read-only)
+    depth_input_size: 0
+    # start even when the depth differs from the DAD checkpoint's record of its training depth (a
+    # warning instead of an error) (read-only)
+    allow_depth_mismatch: false
     # history depth of the sensor-data QoS image subscriptions [1, 1000] (read-only)
     qos_depth: 5
     # largest RGB-depth header stamp difference paired by the synchroniser (s) [0, 1] (read-only)

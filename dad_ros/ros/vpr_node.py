@@ -132,6 +132,7 @@ class Stats:
         self.latency: deque[float] = deque(maxlen=1000)  # dequeue -> inserted (s)
         self.encode: deque[float] = deque(maxlen=1000)  # preprocessing + forward (s)
         self.wait: deque[float] = deque(maxlen=1000)  # time spent in the buffer (s)
+        self.depth: deque[float] = deque(maxlen=1000)  # depth estimation, depth_source dav2 (s)
         self.teacher_frames = 0
         self.errors = 0
 
@@ -142,6 +143,7 @@ class Stats:
             values['latency'] = list(self.latency)
             values['encode'] = list(self.encode)
             values['wait'] = list(self.wait)
+            values['depth'] = list(self.depth)
         return values
 
 
@@ -194,10 +196,12 @@ class VprNode(Node):
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         kind = 'student (RGB-D)' if self.config.use_depth else 'teacher (RGB)'
+        if self.config.use_depth and not self.config.subscribes_depth:
+            kind = 'student (RGB + Depth Anything V2)'
         self.get_logger().info(
             f'ready: {kind} descriptors, map {self.config.map_dir} with '
             f'{self.stats.map_size} keyframes, rgb {self.config.rgb_topic}'
-            + (f', depth {self.config.depth_topic}' if self.config.use_depth else '')
+            + (f', depth {self.config.depth_topic}' if self.config.subscribes_depth else '')
             + (f', odom {self.config.odom_topic}' if self.config.odom_topic else ''))
 
     # Parameters ---------------------------------------------------------------------------
@@ -239,7 +243,8 @@ class VprNode(Node):
                          reliability=qos_profile_sensor_data.reliability,
                          durability=qos_profile_sensor_data.durability)
         rgb_type = CompressedImage if config.rgb_compressed else Image
-        if config.use_depth:
+        # depth_source dav2: RGB only; the worker computes depth (PlaceRecognizer.frame_depth).
+        if config.subscribes_depth:
             depth_type = CompressedImage if config.depth_compressed else Image
             self.sync = ApproximateTimeSynchronizer(2, config.sync_queue_size,
                                                     config.sync_slop_s)
@@ -307,6 +312,8 @@ class VprNode(Node):
     def _setup(self) -> None:
         self.recognizer = self._factory(self.config)
         self.stats.map_size = self.recognizer.map_size
+        for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
+            self.get_logger().warning(note)
 
     def _teardown(self) -> None:
         if self.recognizer is not None:
@@ -365,6 +372,8 @@ class VprNode(Node):
             self.stats.latency.append(latency)
             self.stats.wait.append(started - enqueued)
             self.stats.encode.append(query.timings.get('encode', float('nan')))
+            if 'depth' in query.timings:
+                self.stats.depth.append(query.timings['depth'])
             if query.fallback:
                 self.stats.teacher_frames += 1
         if keyframe_id is None and self.config.insert_keyframes:
@@ -454,11 +463,13 @@ class VprNode(Node):
         self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'])
         latency = float(np.mean(s['latency'][-50:]) * 1000) if s['latency'] else float('nan')
         encode = float(np.mean(s['encode'][-50:]) * 1000) if s['encode'] else float('nan')
+        depth = float(np.mean(s['depth'][-50:]) * 1000) if s['depth'] else float('nan')
         values = {
             'input_rate_hz': (s['frames'] - frames0) / dt,
             'keyframe_rate_hz': (s['keyframes'] - keys0) / dt,
             'latency_ms': latency,
             'encode_ms': encode,
+            'depth_ms': depth,
             'frames': s['frames'],
             'keyframes': s['keyframes'],
             'dropped_keyframes': s['dropped'],
