@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dad_ros import defaults
+from dad_ros.depth.settings import add_depth_arguments
 from dad_ros.errors import ConfigError, ImageFormatError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
@@ -18,7 +19,8 @@ HELP = 'compute L2-normalised place descriptors for images (teacher, or student 
 DESCRIPTION = (
     'Compute one descriptor per image and save them as a float32 N x D .npy array (row i for '
     'IMAGE i, unit L2 norm). Without --dad the descriptors come from the SALAD teacher; with '
-    '--dad and one --depth file per image they come from the DAD student. Depth files are '
+    '--dad and one --depth file per image (or --depth-source dav2: Depth Anything V2 depth of '
+    'each image) they come from the DAD student. Depth files are '
     '16-bit PNG in millimetres (0 = invalid) or .npy float metres (NaN/inf/<=0 invalid). '
     'Nothing is written unless every image succeeds.'
 )
@@ -57,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='images per forward pass')
     parser.add_argument('--device', choices=DEVICE_CHOICES, default='auto',
                         help='where to run the model (auto = cuda when available)')
+    add_depth_arguments(parser.add_argument_group(
+        'depth source (with --dad; dav2 replaces the --depth files)'))
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -105,9 +109,14 @@ def _check_inputs(args: argparse.Namespace) -> None:
     if args.depth is not None and args.dad is None:
         msg = '--depth needs --dad (depth is only used by the DAD student)'
         raise ConfigError(msg)
-    if args.dad is not None:
+    dav2 = args.depth_source == 'dav2'
+    if dav2 and (args.dad is None or args.depth is not None):
+        msg = ('--depth-source dav2 computes the DAD student\'s depth from the images: give '
+               '--dad and no --depth files')
+        raise ConfigError(msg)
+    if args.dad is not None and not dav2:
         if args.depth is None:
-            msg = '--dad needs one --depth file per image'
+            msg = '--dad needs one --depth file per image (or --depth-source dav2)'
             raise ConfigError(msg)
         if len(args.depth) != len(args.images):
             msg = f'got {len(args.depth)} depth files for {len(args.images)} images'
@@ -138,8 +147,12 @@ def save_atomic(array: np.ndarray, path: Path) -> None:
 
 
 def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,
-                preprocessor: Any, batch_size: int, device: Any) -> np.ndarray:
-    """Descriptors [N, D] float32 for image files (and depth files for the student)."""
+                preprocessor: Any, batch_size: int, device: Any,
+                depth_of: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """Descriptors [N, D] float32 for image files (and depth for the student).
+
+    The student's depth comes from the depth files, or from `depth_of(rgb)` (a depth model).
+    """
     import numpy as np
     import torch
     from tqdm import tqdm
@@ -152,6 +165,8 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
             rgbs = [read_rgb(p) for p in chunk]
             maps = None if depths is None else [read_depth(p)
                                                for p in depths[start:start + batch_size]]
+            if depth_of is not None:
+                maps = [depth_of(rgb) for rgb in rgbs]
             try:
                 rgb, depth = preprocessor.batch(rgbs, maps)
             except ImageFormatError as err:
@@ -162,6 +177,41 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
             rows.append(desc.float().cpu().numpy())
             bar.update(len(chunk))
     return np.concatenate(rows).astype(np.float32, copy=False)
+
+
+def _student_depth(args: argparse.Namespace, recorded: dict[str, Any], depth_norm: str,
+                   device: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+    """DAv2 depth for --depth-source dav2 (None: the --depth files), checked against the record.
+
+    Notes (an old checkpoint without a record, an allowed mismatch) go to stderr.
+    """
+    import sys
+
+    from dad_ros.depth.settings import (
+        DepthRecord,
+        check_depth_record,
+        relative_norm_note,
+        settings_from_args,
+    )
+
+    settings = settings_from_args(args)
+    trained = DepthRecord.from_config(recorded, str(args.dad))
+    used = DepthRecord.sensor(depth_norm)
+    notes: list[str | None] = []
+    depth_of = None
+    if settings.is_dav2:
+        from dad_ros.depth.source import open_dav2
+
+        dav2 = open_dav2(settings, device, trained)
+        notes += [dav2.estimator.warning, relative_norm_note(dav2.kind, depth_norm)]
+        used = dav2.record(depth_norm)
+        depth_of = dav2.infer
+    notes += check_depth_record(trained, used, allow=args.allow_depth_mismatch,
+                                checkpoint=str(args.dad), override='--allow-depth-mismatch')
+    for note in notes:
+        if note:
+            print(f'dad_ros embed: note: {note}', file=sys.stderr)
+    return depth_of
 
 
 def run(args: argparse.Namespace) -> int:
@@ -178,7 +228,11 @@ def run(args: argparse.Namespace) -> int:
     preprocessor = resolve_preprocessing(recorded, overrides=overrides,
                                          patch_size=model.config.patch_size,
                                          num_clusters=model.config.num_clusters)
-    desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device)
+    depth_of = None
+    if recorded is not None:
+        depth_of = _student_depth(args, recorded, preprocessor.depth_norm, device)
+    desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device,
+                       depth_of)
     save_atomic(desc, args.out)
     kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'
     print(f'wrote {desc.shape[0]} x {desc.shape[1]} {kind} descriptors to {args.out}')

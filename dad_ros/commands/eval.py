@@ -21,6 +21,7 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
+    from dad_ros.depth.settings import add_depth_arguments
     from dad_ros.eval.wildcross import Protocol
 
     p = Protocol()
@@ -50,6 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='RGB fine-tuned baseline to evaluate as "rgb_finetuned"')
     models.add_argument('--allow-base-mismatch', action='store_true',
                         help='accept checkpoints trained on other base weights')
+    add_depth_arguments(parser.add_argument_group(
+        'depth source (DAD; checked against the record in its checkpoint)'))
     proto = parser.add_argument_group('protocol (defaults: WildCross)')
     proto.add_argument('--protocol', choices=('intra', 'inter', 'both'), default='both',
                        help='which evaluation to run')
@@ -85,8 +88,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Embed, evaluate, and write the report."""
+    import sys
+
     from tqdm import tqdm
 
+    from dad_ros.depth.settings import settings_from_args
     from dad_ros.errors import ConfigError
     from dad_ros.eval import report
     from dad_ros.eval.runner import build_models, evaluate, load_sequence
@@ -103,11 +109,19 @@ def run(args: argparse.Namespace) -> int:
     device = str(resolve_device(args.device))
     protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
     env = parse_env_overrides(args.env)
-    models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,
-                          args.image_size, args.resize, device, args.allow_base_mismatch)
+    depth = settings_from_args(args)
+    if depth.is_dav2 and not args.dad:
+        msg = '--depth-source dav2 feeds the DAD student: give --dad'
+        raise ConfigError(msg)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     cache = args.cache_dir or out / 'cache'
+    notes: list[str] = []
+    models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,
+                          args.image_size, args.resize, device, args.allow_base_mismatch,
+                          depth, cache, args.allow_depth_mismatch, notes)
+    for note in notes:
+        print(f'dad_ros eval: note: {note}', file=sys.stderr)
+    out.mkdir(parents=True, exist_ok=True)
     topics = {'rgb': args.rgb_topic, 'depth': args.depth_topic, 'pose': args.pose_topic}
     bar = None if args.no_progress else (lambda it, d: tqdm(it, desc=d, unit='frame',
                                                             leave=False))

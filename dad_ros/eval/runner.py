@@ -16,7 +16,17 @@ from typing import Any
 import numpy as np
 
 from dad_ros import defaults
-from dad_ros.data.cache import cache_key, check_frame, source_name, source_signature
+from dad_ros.data.cache import (
+    SENSOR_DEPTH,
+    CachedDepth,
+    DepthSource,
+    cache_key,
+    check_frame,
+    open_traversal,
+    source_name,
+    source_signature,
+)
+from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.eval.wildcross import (
     Protocol,
@@ -44,6 +54,8 @@ class ModelSpec:
     preprocess: Any
     uses_depth: bool
     key: str
+    #: Where the student's depth comes from (models that use depth).
+    depth: DepthSource = SENSOR_DEPTH
 
     def embed(self, rgb: Any, depth: Any) -> Any:
         """[B, 3, H, W] (+ [B, 1, H, W]) -> [B, D] descriptors."""
@@ -77,12 +89,20 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
                  rgb_finetuned: str | None = None,
                  image_size: Sequence[int] = (defaults.IMAGE_SIZE,),
                  resize: str = defaults.WILDCROSS_RESIZE, device: str = 'cpu',
-                 allow_base_mismatch: bool = False) -> list[ModelSpec]:
+                 allow_base_mismatch: bool = False, depth: DepthSettings | None = None,
+                 depth_cache: Path | None = None, allow_depth_mismatch: bool = False,
+                 notes: list[str] | None = None) -> list[ModelSpec]:
     """Load the baseline (always) and the DAD / fine-tuned models given.
 
     Every model shares the evaluation's image size and resize mode; DAD's depth scaling comes
-    from its checkpoint (`resolve_preprocessing` with the size and mode as overrides). Raises
-    CheckpointError for a checkpoint trained on other base weights.
+    from its checkpoint (`resolve_preprocessing` with the size and mode as overrides). DAD's
+    depth is the recorded one, or with `depth` 'dav2' computed by Depth Anything V2 (each
+    frame's once, into `depth_cache`), and is checked against the checkpoint's record.
+
+    Raises:
+        CheckpointError: a checkpoint trained on other base weights, or DAD fed other depth
+            than its record names (unless `allow_depth_mismatch`, then a note).
+
     """
     import copy
 
@@ -110,10 +130,37 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
                                           p.to_config()])))
     if dad:
         m = copy.deepcopy(base_model).cpu()
-        p = prep(load_dad(m, dad, allow_base_mismatch))
-        specs.append(ModelSpec('dad', m.to(device).eval(), p, True,
-                               cache_key([CACHE_VERSION, fp, file_digest(dad), p.to_config()])))
+        recorded = load_dad(m, dad, allow_base_mismatch)
+        p = prep(recorded)
+        source = dad_depth(dad, recorded, p.depth_norm, depth or DepthSettings(), device,
+                           depth_cache, allow_depth_mismatch, notes if notes is not None else [])
+        parts = [CACHE_VERSION, fp, file_digest(dad), p.to_config()]
+        if source.key != SENSOR_DEPTH.key:
+            parts.append(source.key)
+        specs.append(ModelSpec('dad', m.to(device).eval(), p, True, cache_key(parts), source))
     return specs
+
+
+def dad_depth(dad: str, recorded: Mapping[str, Any], depth_norm: str, settings: DepthSettings,
+              device: str, depth_cache: Path | None, allow_mismatch: bool,
+              notes: list[str]) -> DepthSource:
+    """The depth DAD is evaluated on, checked against its checkpoint's record."""
+    from dad_ros.depth.settings import DepthRecord, check_depth_record, relative_norm_note
+
+    trained = DepthRecord.from_config(recorded, dad)
+    source: DepthSource = SENSOR_DEPTH
+    used = DepthRecord.sensor(depth_norm)
+    if settings.is_dav2:
+        from dad_ros.depth.source import open_dav2
+
+        dav2 = open_dav2(settings, device, trained)
+        notes += [n for n in (dav2.estimator.warning, relative_norm_note(dav2.kind, depth_norm))
+                  if n]
+        used = dav2.record(depth_norm)
+        source = dav2 if depth_cache is None else CachedDepth(dav2, depth_cache)
+    notes += check_depth_record(trained, used, allow=allow_mismatch, checkpoint=dad,
+                                override='--allow-depth-mismatch')
+    return source
 
 
 def _thumb(rgb: np.ndarray) -> np.ndarray:
@@ -141,8 +188,8 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     """
     import torch
 
-    from dad_ros.data import open_frames
-
+    # The recorded depth is paired as before even when DAD's comes from a model: the frames
+    # (bags synchronise RGB with depth) stay the same whichever depth a run evaluates.
     name = source_name(path)
     key = cache_key([CACHE_VERSION, source_signature(path), dict(topics), stride])
     folder = cache_root / f'{name}-{key}'
@@ -161,7 +208,7 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     thumbs: list[np.ndarray] = []
     out: dict[str, list[np.ndarray]] = {m.name: [] for m in missing}
     batch: list[Any] = []
-    need_depth = any(m.uses_depth for m in missing)
+    need_depth = any(m.uses_depth and m.depth.key == SENSOR_DEPTH.key for m in missing)
 
     def flush() -> None:
         if not batch:
@@ -169,17 +216,19 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
         with torch.no_grad():
             for m in missing:
                 rgb, depth = m.preprocess.batch([f.rgb for f in batch],
-                                                [f.depth for f in batch] if m.uses_depth
-                                                else None)
+                                                [_depth_of(m, f, path) for f in batch]
+                                                if m.uses_depth else None)
                 d = None if depth is None else depth.to(device)
                 out[m.name].append(m.embed(rgb.to(device), d).float().cpu().numpy())
         batch.clear()
 
-    frames = open_frames(path, rgb_topic=topics.get('rgb'), depth_topic=topics.get('depth'),
-                         pose_topic=topics.get('pose'), every=stride)
-    it = progress(frames, f'embedding {name}') if progress else frames
+    frames = open_traversal(path, dict(topics), stride)
+    models_depth = {m.depth.key.split(':')[0] for m in missing if m.uses_depth} - {'sensor'}
+    what = f'embedding {name}' + ''.join(f' + {k} depth' for k in sorted(models_depth))
+    it = progress(frames, what) if progress else frames
     for frame in it:
         check_frame(frame, path, need_depth, 'evaluation')
+        assert frame.pose is not None  # check_frame refused frames without one
         positions.append(np.asarray(frame.pose.position, dtype=np.float64))
         stamps.append(float(frame.stamp))
         thumbs.append(_thumb(frame.rgb))
@@ -196,6 +245,14 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     with atomic_path(frames_file) as tmp:
         np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
     return load_sequence(path, models, stride, cache_root, topics, batch_size, device)
+
+
+def _depth_of(model: ModelSpec, frame: Any, path: str) -> Any:
+    depth = model.depth(frame)
+    if depth is None:
+        msg = f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD evaluation needs depth'
+        raise BagDataError(msg)
+    return depth
 
 
 @dataclass
