@@ -271,8 +271,8 @@ class PlaceRecognizer:
         base_path = _existing(config.base_checkpoint, 'base_checkpoint')
         dad_path = _existing(config.dad_checkpoint, 'dad_checkpoint') \
             if config.dad_checkpoint else ''
-        depth_settings = config.depth_settings()
-        if depth_settings.is_dav2:
+        depth_settings = config.depth_settings() if config.use_depth else None
+        if depth_settings is not None and depth_settings.is_dav2:
             depth_settings = dataclasses.replace(
                 depth_settings, checkpoint=_existing(config.depth_checkpoint, 'depth_checkpoint'))
 
@@ -308,7 +308,7 @@ class PlaceRecognizer:
             notes.append('depth_source is dav2 but dad_checkpoint is empty: depth only feeds the '
                          'DAD student, so the node runs on RGB teacher descriptors')
         provider = None
-        if use_depth:
+        if depth_settings is not None:
             provider = open_depth_provider(config, depth_settings, recorded,
                                            preprocessor.depth_norm, device, notes)
         if provider is not None:
@@ -469,7 +469,8 @@ class PlaceRecognizer:
                      descriptor=descriptor, kind=kind, candidates=list(candidates),
                      match_poses={c.match_id: c.match_pose for c in candidates},
                      timings={'encode': t1 - t0, 'search': t2 - t1,
-                              **({'depth': t0 - t_depth} if self.depth_provider else {})},
+                              **({'depth': t0 - t_depth} if self.depth_provider is not None
+                                 else {})},
                      fallback=kind == 'teacher' and self.use_depth)
 
     def commit(self, query: Query) -> int | None:

@@ -230,3 +230,15 @@ def test_depth_without_a_valid_pixel_falls_back_or_is_refused(files, tmp_path: P
             rec.query(frame)
     finally:
         rec.close()
+
+
+def test_dav2_without_a_dad_checkpoint_runs_the_teacher_with_a_note(files, tmp_path: Path
+                                                                     ) -> None:
+    rec = PlaceRecognizer.from_config(_config(files, tmp_path, dad_checkpoint='',
+                                              depth_checkpoint=''))
+    try:
+        assert rec.depth_provider is None and not rec.use_depth
+        assert len(rec.notes) == 1 and 'RGB teacher descriptors' in rec.notes[0]
+        assert rec.query(revisit_frames(n_new=1, n_revisit=0)[0]).kind == 'teacher'
+    finally:
+        rec.close()
