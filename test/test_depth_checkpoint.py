@@ -160,6 +160,9 @@ def test_foreign_and_broken_files(tmp_path: Path, state) -> None:
     pos = tmp_path / 'pos.pth'
     torch.save({**state, 'pretrained.pos_embed': torch.zeros(1, 1371, 16)}, pos)
     cases['does not hold a square patch grid'] = pos
+    no_grid = tmp_path / 'no_grid.pth'
+    torch.save({**state, 'pretrained.pos_embed': torch.zeros(1, 0, 16)}, no_grid)
+    cases[r'pos_embed \[1, 0, 16\] does not hold'] = no_grid
     for message, path in cases.items():
         with pytest.raises(CheckpointError, match=message) as info:
             load_dav2(path, 'relative')

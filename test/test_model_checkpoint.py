@@ -139,6 +139,29 @@ def test_unreadable_files_give_one_line_errors(tmp_path: Path) -> None:
         load_salad(other)
 
 
+@pytest.mark.parametrize('pos_shape', [(1, 0, 64), (1, 1, 64), (1, 6, 64), (50, 64)])
+def test_a_position_embedding_without_a_square_grid_is_one_line(tmp_path: Path,
+                                                                pos_shape) -> None:
+    def edit(state) -> None:
+        state['backbone.model.pos_embed'] = torch.zeros(pos_shape)
+
+    with pytest.raises(CheckpointError, match=r'pos_embed .* does not hold a square patch '
+                       'grid') as err:
+        load_salad(_saved(tmp_path, edit))
+    assert '\n' not in str(err.value)
+
+
+def test_salad_and_dav2_read_one_vit_alike() -> None:
+    from dad_ros.depth import build_dav2
+    from dad_ros.model.checkpoint import infer_vit_config
+
+    with torch.device('meta'):
+        dav2 = build_dav2('tiny').state_dict()
+        salad = base_state_dict(build_model(dataclasses.replace(
+            TINY, **infer_vit_config(dav2, 'pretrained.'), num_heads=0)))
+    assert infer_vit_config(salad, 'backbone.model.') == infer_vit_config(dav2, 'pretrained.')
+
+
 def test_infer_config_reads_every_dimension() -> None:
     with torch.device('meta'):
         model = build_model('vitb14-512-32')

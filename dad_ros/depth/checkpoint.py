@@ -34,12 +34,21 @@ from dad_ros.depth.config import (
 )
 from dad_ros.depth.model import DepthAnythingV2, check_kind
 from dad_ros.errors import CheckpointError, ConfigError, ModelConfigError
-from dad_ros.model.checkpoint import PathLike, _listing, check_keys, fingerprint, read_file
+from dad_ros.model.checkpoint import (
+    PathLike,
+    atomic_save,
+    check_keys,
+    fingerprint,
+    infer_vit_config,
+    read_file,
+    strip_wrappers,
+    tensor_dict,
+    tensor_shape,
+)
 from dad_ros.model.config import ModelConfig
 
 BACKBONE = 'pretrained.'
 HEAD = 'depth_head.'
-_WRAPPER_PREFIXES = ('module.', '_orig_mod.')
 #: WildCross's fine-tuned metric models were trained with this range (their training config).
 MAX_DEPTH_WILDCROSS = 60.0
 
@@ -131,24 +140,7 @@ def unwrap(obj: Any, path: PathLike) -> tuple[dict[str, Tensor], bool]:
 
     """
     training = isinstance(obj, Mapping) and isinstance(obj.get('model'), Mapping)
-    if training:
-        obj = obj['model']
-    if not isinstance(obj, Mapping) or not obj:
-        msg = f'{path} holds no state dict (got {type(obj).__name__})'
-        raise CheckpointError(msg)
-    bad = [str(k) for k, v in obj.items() if not isinstance(k, str) or not torch.is_tensor(v)]
-    if bad:
-        msg = f'{path} is not a state dict of tensors (non-tensor entries: {_listing(bad)})'
-        raise CheckpointError(msg)
-    state: dict[str, Tensor] = {}
-    for key, value in obj.items():
-        stripped = True
-        while stripped:
-            stripped = False
-            for prefix in _WRAPPER_PREFIXES:
-                if key.startswith(prefix):
-                    key, stripped = key[len(prefix):], True
-        state[key] = value
+    state = strip_wrappers(tensor_dict(obj, path, container='model'))
     if not any(k.startswith(BACKBONE) for k in state):
         first = ', '.join(list(state)[:4])
         if any(k.startswith('backbone.model.') for k in state):
@@ -163,49 +155,27 @@ def unwrap(obj: Any, path: PathLike) -> tuple[dict[str, Tensor], bool]:
     return state, training
 
 
-def _shape(state: Mapping[str, Tensor], key: str, path: PathLike) -> torch.Size:
-    if key not in state:
-        msg = f'{path} lacks {key}, needed to infer the architecture'
-        raise CheckpointError(msg)
-    return state[key].shape
-
-
 def infer_config(state: Mapping[str, Tensor], path: PathLike = '<state dict>') -> Dav2Config:
     """Architecture implied by a DAv2 state dict's shapes.
 
-    ViT as SALAD's loader reads it (width and patch from `patch_embed.proj.weight`, grid from
-    `pos_embed`, depth from the block indices, SwiGLU from `mlp.w12`, heads = width / 64);
-    head widths from `projects.{i}.weight` and `scratch.layer1_rn.weight`, the last-conv width
-    from `scratch.output_conv2.0.weight`; the blocks read from the depth (`default_layers`).
+    The ViT as SALAD's loader reads it (`dad_ros.model.checkpoint.infer_vit_config` under
+    `pretrained.`); head widths from `projects.{i}.weight` and `scratch.layer1_rn.weight`, the
+    last-conv width from `scratch.output_conv2.0.weight`; the blocks read from the depth
+    (`default_layers`).
     """
-    pw = _shape(state, BACKBONE + 'patch_embed.proj.weight', path)
-    pe = _shape(state, BACKBONE + 'pos_embed', path)
-    grid = math.isqrt(pe[1] - 1) if len(pe) == 3 and pe[1] > 1 else 0
-    if grid * grid != pe[1] - 1 or len(pw) != 4:
-        msg = f'{path}: pos_embed {list(pe)} does not hold a square patch grid'
-        raise CheckpointError(msg)
-    pattern = re.compile(re.escape(BACKBONE) + r'blocks\.(\d+)\.')
-    blocks = {int(m.group(1)) for k in state if (m := pattern.match(k))}
-    if not blocks:
-        msg = f'{path} has no {BACKBONE}blocks.* keys'
-        raise CheckpointError(msg)
-    swiglu = BACKBONE + 'blocks.0.mlp.w12.weight' in state
-    if swiglu:
-        hidden = _shape(state, BACKBONE + 'blocks.0.mlp.w3.weight', path)[1]
-    else:
-        hidden = _shape(state, BACKBONE + 'blocks.0.mlp.fc1.weight', path)[0]
-    out_channels = tuple(int(_shape(state, f'{HEAD}projects.{i}.weight', path)[0])
-                         for i in range(4))
-    features = int(_shape(state, HEAD + 'scratch.layer1_rn.weight', path)[0])
-    head2 = int(_shape(state, HEAD + 'scratch.output_conv2.0.weight', path)[0])
-    depth = max(blocks) + 1
+    fields = infer_vit_config(state, BACKBONE, path)
+
+    def width(key: str) -> int:
+        return int(tensor_shape(state, HEAD + key, path)[0])
+
+    oc = (width('projects.0.weight'), width('projects.1.weight'), width('projects.2.weight'),
+          width('projects.3.weight'))
+    features = width('scratch.layer1_rn.weight')
     try:
-        vit = ModelConfig(embed_dim=int(pw[0]), depth=depth, mlp_hidden=int(hidden),
-                          ffn='swiglu' if swiglu else 'mlp', patch_size=int(pw[-1]),
-                          img_size=grid * int(pw[-1]))
-        oc = (out_channels[0], out_channels[1], out_channels[2], out_channels[3])
+        vit = ModelConfig(**fields)
         return Dav2Config(vit=vit, features=features, out_channels=oc,
-                          layers=default_layers(depth), head_features_2=head2,
+                          layers=default_layers(vit.depth),
+                          head_features_2=width('scratch.output_conv2.0.weight'),
                           encoder=encoder_name(vit, features, oc))
     except ModelConfigError as err:
         msg = f'{path}: inferred architecture is invalid ({err})'
@@ -272,13 +242,5 @@ def load_dav2(path: PathLike, kind: str | None = None, max_depth: float | None =
 
 def save_dav2(model: DepthAnythingV2, path: PathLike) -> Path:
     """Write the weights in the released flat layout (loadable by the authors' code)."""
-    from dad_ros.util import atomic_path
-
-    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    try:
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
-    except OSError as err:
-        msg = f'cannot write {path}: {err}'
-        raise CheckpointError(msg) from None
-    return Path(path)
+    return atomic_save({k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+                       path)

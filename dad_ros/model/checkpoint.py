@@ -30,7 +30,8 @@ BACKBONE = 'backbone.model.'
 AGGREGATOR = 'aggregator.'
 DAD_FORMAT = 'dad_ros.dad/1'
 RGBFT_FORMAT = 'dad_ros.rgbft/1'
-_WRAPPER_PREFIXES = ('module.', '_orig_mod.')
+#: Key prefixes DDP and torch.compile add to every weight name.
+WRAPPER_PREFIXES = ('module.', '_orig_mod.')
 _MAX_LISTED = 12
 PathLike = str | os.PathLike[str]
 
@@ -102,10 +103,18 @@ def fingerprint(weights: DadModel | Mapping[str, Tensor]) -> str:
 # ------------------------------------------------------------------ state-dict shapes
 
 
-def _tensor_dict(obj: Any, path: Path) -> dict[str, Tensor]:
-    """Unwrap Lightning-style containers and check the result is a dict of tensors."""
-    if isinstance(obj, Mapping) and isinstance(obj.get('state_dict'), Mapping):
-        obj = obj['state_dict']
+def tensor_dict(obj: Any, path: PathLike, container: str = 'state_dict') -> dict[str, Tensor]:
+    """The state dict in a loaded file: `obj[container]` when that is a mapping, else `obj`.
+
+    Lightning checkpoints keep weights under 'state_dict', the DAv2 authors' training script
+    under 'model'. Every entry must be a tensor under a string key.
+
+    Raises:
+        CheckpointError: no (or an empty) mapping, or entries that are not tensors (named).
+
+    """
+    if isinstance(obj, Mapping) and isinstance(obj.get(container), Mapping):
+        obj = obj[container]
     if not isinstance(obj, Mapping) or not obj:
         msg = f'{path} holds no state dict (got {type(obj).__name__})'
         raise CheckpointError(msg)
@@ -116,21 +125,27 @@ def _tensor_dict(obj: Any, path: Path) -> dict[str, Tensor]:
     return dict(obj)
 
 
+def strip_wrappers(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Keys without the prefixes DDP ('module.') and torch.compile ('_orig_mod.') add."""
+    out: dict[str, Tensor] = {}
+    for key, value in state.items():
+        changed = True
+        while changed:
+            changed = False
+            for prefix in WRAPPER_PREFIXES:
+                if key.startswith(prefix):
+                    key, changed = key[len(prefix):], True
+        out[key] = value
+    return out
+
+
 def canonical_keys(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Strip DDP/compile wrappers and a common prefix above `backbone.model.`; map `pos_emb`.
 
     Keys that do not carry the found prefix are kept as they are (and later reported as
     unexpected), so nothing is dropped silently.
     """
-    out: dict[str, Tensor] = {}
-    for key, value in state.items():
-        changed = True
-        while changed:
-            changed = False
-            for prefix in _WRAPPER_PREFIXES:
-                if key.startswith(prefix):
-                    key, changed = key[len(prefix):], True
-        out[key] = value
+    out = strip_wrappers(state)
     anchors = [k for k in out if re.search(r'backbone\.model\.pos_emb(ed)?$', k)]
     if anchors:
         top = anchors[0][: anchors[0].index(BACKBONE)]
@@ -142,51 +157,69 @@ def canonical_keys(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
-def _shape(state: Mapping[str, Tensor], key: str, path: Path) -> torch.Size:
+def tensor_shape(state: Mapping[str, Tensor], key: str, path: PathLike) -> torch.Size:
+    """The shape of `state[key]`, or a CheckpointError saying the key is needed."""
     if key not in state:
         msg = f'{path} lacks {key}, needed to infer the architecture'
         raise CheckpointError(msg)
     return state[key].shape
 
 
+def infer_vit_config(state: Mapping[str, Tensor], prefix: str,
+                     path: PathLike = '<state dict>') -> dict[str, Any]:
+    """The ViT fields of a ModelConfig implied by DINOv2 weights under `prefix`.
+
+    Width and patch size from `patch_embed.proj.weight`, the position grid from `pos_embed`
+    ([1, 1 + grid^2, D]), depth from the block indices, FFN kind from `mlp.w12` (SwiGLU) vs
+    `mlp.fc1`; heads follow from the width (DINOv2's 64-wide heads). SALAD's and Depth Anything
+    V2's loaders both read their backbone through here.
+
+    Raises:
+        CheckpointError: a needed key is missing or its shape is not a ViT's.
+
+    """
+    pw = tensor_shape(state, prefix + 'patch_embed.proj.weight', path)
+    pe = tensor_shape(state, prefix + 'pos_embed', path)
+    grid = math.isqrt(pe[1] - 1) if len(pe) == 3 and pe[1] > 1 else 0
+    if grid < 1 or grid * grid != pe[1] - 1:
+        msg = f'{path}: pos_embed {list(pe)} does not hold a square patch grid'
+        raise CheckpointError(msg)
+    if len(pw) != 4:
+        msg = f'{path}: patch_embed.proj.weight {list(pw)} is not a convolution kernel'
+        raise CheckpointError(msg)
+    pattern = re.compile(re.escape(prefix) + r'blocks\.(\d+)\.')
+    blocks = {int(m.group(1)) for k in state if (m := pattern.match(k))}
+    if not blocks:
+        msg = f'{path} has no {prefix}blocks.* keys'
+        raise CheckpointError(msg)
+    swiglu = prefix + 'blocks.0.mlp.w12.weight' in state
+    if swiglu:
+        hidden = tensor_shape(state, prefix + 'blocks.0.mlp.w3.weight', path)[1]
+    else:
+        hidden = tensor_shape(state, prefix + 'blocks.0.mlp.fc1.weight', path)[0]
+    return {'embed_dim': int(pw[0]), 'depth': max(blocks) + 1, 'mlp_hidden': int(hidden),
+            'ffn': 'swiglu' if swiglu else 'mlp', 'patch_size': int(pw[-1]),
+            'img_size': grid * int(pw[-1])}
+
+
 def infer_config(state: Mapping[str, Tensor], path: PathLike = '<state dict>',
                  with_aggregator: bool = True) -> ModelConfig:
     """Architecture implied by an official-layout state dict's tensor shapes.
 
-    embed dim and patch size from `patch_embed.proj.weight`, position grid from `pos_embed`,
-    depth from the block indices, FFN kind from `mlp.w12` (SwiGLU) vs `mlp.fc1`, heads =
-    embed dim / 64 (DINOv2's rule); SALAD's m, l, g and hidden width from `score.3`,
-    `cluster_features.3` and `token_features.{0,2}`.
+    The ViT as `infer_vit_config` reads it under `backbone.model.`; SALAD's m, l, g and hidden
+    width from `score.3`, `cluster_features.3` and `token_features.{0,2}`.
     """
-    path = Path(path)
-    pw = _shape(state, BACKBONE + 'patch_embed.proj.weight', path)
-    pe = _shape(state, BACKBONE + 'pos_embed', path)
-    grid = math.isqrt(pe[1] - 1)
-    if grid * grid != pe[1] - 1:
-        msg = f'{path}: pos_embed {tuple(pe)} does not hold a square patch grid'
-        raise CheckpointError(msg)
-    pattern = re.compile(r'backbone\.model\.blocks\.(\d+)\.')
-    blocks = {int(m.group(1)) for k in state if (m := pattern.match(k))}
-    if not blocks:
-        msg = f'{path} has no backbone.model.blocks.* keys'
-        raise CheckpointError(msg)
-    swiglu = BACKBONE + 'blocks.0.mlp.w12.weight' in state
-    if swiglu:
-        hidden_ffn = _shape(state, BACKBONE + 'blocks.0.mlp.w3.weight', path)[1]
-    else:
-        hidden_ffn = _shape(state, BACKBONE + 'blocks.0.mlp.fc1.weight', path)[0]
-    fields: dict[str, Any] = {
-        'embed_dim': pw[0], 'depth': max(blocks) + 1, 'mlp_hidden': hidden_ffn,
-        'ffn': 'swiglu' if swiglu else 'mlp', 'patch_size': pw[-1], 'img_size': grid * pw[-1],
-    }
+    fields = infer_vit_config(state, BACKBONE, path)
     if with_aggregator:
-        fields['num_clusters'] = _shape(state, AGGREGATOR + 'score.3.weight', path)[0]
-        fields['cluster_dim'] = _shape(state, AGGREGATOR + 'cluster_features.3.weight', path)[0]
-        fields['token_dim'] = _shape(state, AGGREGATOR + 'token_features.2.weight', path)[0]
-        fields['hidden'] = _shape(state, AGGREGATOR + 'token_features.0.weight', path)[0]
+        def width(key: str) -> int:
+            return int(tensor_shape(state, AGGREGATOR + key, path)[0])
+
+        fields.update(num_clusters=width('score.3.weight'),
+                      cluster_dim=width('cluster_features.3.weight'),
+                      token_dim=width('token_features.2.weight'),
+                      hidden=width('token_features.0.weight'))
     try:
-        values: dict[str, Any] = {k: int(v) if k != 'ffn' else v for k, v in fields.items()}
-        return ModelConfig(**values)
+        return ModelConfig(**fields)
     except ModelConfigError as err:
         msg = f'{path}: inferred architecture is invalid ({err})'
         raise CheckpointError(msg) from None
@@ -249,7 +282,7 @@ def load_salad(path: PathLike, device: str | torch.device = 'cpu', *,
 
     """
     path = Path(path)
-    state = canonical_keys(_tensor_dict(read_file(path), path))
+    state = canonical_keys(tensor_dict(read_file(path), path))
     if not any(k.startswith(BACKBONE) for k in state):
         if 'pos_embed' in state and 'patch_embed.proj.weight' in state:
             if aggregator != 'random':
