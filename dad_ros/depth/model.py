@@ -120,7 +120,9 @@ def random_state(name_or_config: str | Dav2Config, seed: int = 0,
     exactly.
     """
     config = resolve_config(name_or_config)
-    with torch.random.fork_rng(devices=[]):  # the throwaway model's init leaves no trace
+    # The shapes come from a model on the meta device: no memory, no initialisation (a real
+    # vitl would allocate and initialise 335M parameters just to be thrown away).
+    with torch.random.fork_rng(devices=[]), torch.device('meta'):
         shapes = {k: v.shape for k, v in DepthAnythingV2(config).state_dict().items()}
     gen = torch.Generator().manual_seed(seed)
     state: dict[str, Tensor] = {}
