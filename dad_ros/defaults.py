@@ -2,8 +2,9 @@
 
 The node's parameter table (`dad_ros.config.NodeConfig`) and `TrainConfig` own their settings;
 what they share with each other and with the library (`Preprocessor`, the `embed` and `eval`
-commands) lives here: the preprocessing recipe of the published models. The module is
-torch-free, so the parameter table and the commands' `--help` import it cheaply.
+commands) lives here: the preprocessing recipe of the published models, the benchmark's
+distances and the bar a loop closure must meet. The module is torch- and numpy-free, so the
+parameter table and the commands' `--help` import it cheaply.
 """
 
 from __future__ import annotations
@@ -22,3 +23,13 @@ WILDCROSS_RESIZE = 'tensor'
 #: Depth scalings: d / max, 1 - d / max, or per-image min-max.
 DEPTH_NORMS = ('metric', 'inverted', 'relative')
 DEPTH_NORM = 'metric'
+
+#: Same place (m): WildCross' true-positive distance for VPR (a retrieval within it is correct),
+#: also what the loop-closure scoring and the simulated loops call the same place.
+WILDCROSS_RADIUS_M = 25.0
+#: A verified loop is correct within this translation (m) and rotation (deg) of the true
+#: relative pose: the bar for a loop a pose graph may use (issue 10).
+LOOP_MAX_TRANSLATION_M = 0.5
+LOOP_MAX_ROTATION_DEG = 5.0
+#: Metres per unit of a 16-bit depth image (16UC1, RealSense, WildCross PNGs: millimetres).
+MM_DEPTH_SCALE = 0.001

@@ -80,7 +80,6 @@ def test_our_covariance_blocks_reach_gtsam_in_its_order(axis) -> None:
     corr = np.eye(6) + 0.3 * (a + a.T) / 2 * (np.abs(a + a.T) < 0.2)  # a little correlation
     cov = np.diag(sigmas) @ (corr @ corr.T) @ np.diag(sigmas)
     edge = LoopEdge(1.0, 0.0, 1, 0, invert(p_match) @ p_query, cov, 50, 80, 0.7, 0.03)
-    np.testing.assert_allclose(edge.gtsam_covariance(), pg.to_gtsam_order(cov))
     delta = np.zeros(6)
     delta[axis] = 1e-4
     factor = pg.loop_factor(pg.LoopFactor(0, 1, edge.T_match_query, edge.covariance), 'none')

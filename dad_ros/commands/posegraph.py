@@ -19,8 +19,14 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
-    from dad_ros.eval.loops import EDGE_RANKINGS, ScoringConfig
-    from dad_ros.eval.posegraph import DEFAULT_KERNEL_K, KERNELS, DriftModel, GraphSettings
+    # The numpy-free settings module: `dad_ros --help` builds every parser.
+    from dad_ros.eval.settings import (
+        EDGE_RANKINGS,
+        KERNELS,
+        DriftModel,
+        GraphSettings,
+        ScoringConfig,
+    )
 
     s, g, d = ScoringConfig(), GraphSettings(), DriftModel()
     data = parser.add_argument_group('inputs')
@@ -71,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     graph.add_argument('--seed', type=int, default=g.seed, help='odometry noise seed')
     graph.add_argument('--kernel', choices=KERNELS, default=g.kernel,
                        help='robust kernel of the loop factors')
-    graph.add_argument('--kernel-k', type=float, default=DEFAULT_KERNEL_K, metavar='K',
+    graph.add_argument('--kernel-k', type=float, default=g.kernel_k, metavar='K',
                        help='kernel width, in whitened residual norm of the 6-D factor')
     graph.add_argument('--nominal-sigma-m', type=float, default=g.nominal_sigma_m, metavar='M',
                        help='translation sigma given to an unverified candidate (identity '
@@ -90,24 +96,25 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.errors import ConfigError
     from dad_ros.eval.errors import LoopDataError
     from dad_ros.eval.loop_report import graph_nodes, summary_lines, write_report
-    from dad_ros.eval.loops import (
-        ScoringConfig,
-        parse_candidates,
-        parse_loop_topic,
-        read_edges,
-        read_jsonl,
-    )
-    from dad_ros.eval.posegraph import DriftModel, GraphSettings, require_gtsam
+    from dad_ros.eval.loops import parse_candidates, parse_loop_topic, read_edges, read_jsonl
+    from dad_ros.eval.posegraph import require_gtsam
+    from dad_ros.eval.settings import DriftModel, GraphSettings, ScoringConfig
     from dad_ros.eval.trajectory import load_trajectory, map_keyframes
 
     if args.edges is None and args.candidates is None:
         raise ConfigError('give --edges, --candidates or both')
     try:
-        scoring = ScoringConfig(args.radius, args.exclude_recent, args.max_edge_error_m,
-                                args.max_edge_error_deg, args.stamp_tolerance)
-        settings = GraphSettings(
-            DriftModel(args.drift, args.heading_drift, args.tilt_drift), args.seed, args.kernel,
-            args.kernel_k, args.nominal_sigma_m, args.nominal_sigma_deg, args.candidate_ranks)
+        scoring = ScoringConfig(radius_m=args.radius, exclude_recent_s=args.exclude_recent,
+                                max_translation_m=args.max_edge_error_m,
+                                max_rotation_deg=args.max_edge_error_deg,
+                                tolerance_s=args.stamp_tolerance)
+        drift = DriftModel(translation_frac=args.drift, heading_deg_per_sqrt_m=args.heading_drift,
+                           tilt_deg_per_sqrt_m=args.tilt_drift)
+        settings = GraphSettings(drift=drift, seed=args.seed, kernel=args.kernel,
+                                 kernel_k=args.kernel_k, nominal_sigma_m=args.nominal_sigma_m,
+                                 nominal_sigma_deg=args.nominal_sigma_deg,
+                                 candidate_max_rank=args.candidate_ranks,
+                                 tolerance_s=args.stamp_tolerance)
     except LoopDataError as err:
         raise ConfigError(str(err)) from None
     if not args.no_graph:

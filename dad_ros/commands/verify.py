@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dad_ros import defaults
+
 HELP = 'verify RGB-D loop-closure pairs: SIFT + PnP RANSAC, relative pose and covariance'
 DESCRIPTION = (
     'Verify that each query RGB-D image revisits its match image, and estimate T_match_query '
@@ -34,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         one.add_argument(f'--{role}-depth', help=f'{role} depth image, pixel-aligned')
     for name in ('fx', 'fy', 'cx', 'cy'):
         one.add_argument(f'--{name}', type=float, help=f'intrinsic {name}, pixels')
-    one.add_argument('--depth-scale', type=float, default=0.001,
+    one.add_argument('--depth-scale', type=float, default=defaults.MM_DEPTH_SCALE,
                      help='metres per unit of 16-bit depth')
     one.add_argument('--id', default='pair', help='id echoed in the output')
     parser.add_argument('--config', help='JSON or YAML file of VerifyConfig fields overriding '

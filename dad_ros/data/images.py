@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from dad_ros import defaults
 from dad_ros.errors import ImageFormatError
 
 if TYPE_CHECKING:
@@ -51,8 +52,8 @@ DEPTH_MAX = 10.0
 DEPTH_QUANTIZATION = 100.0
 #: Largest depth a 16-bit millimetre image can hold.
 MAX_MM_DEPTH = 65.535
-#: Metres per unit of a 16-bit depth image (16UC1, RealSense, WildCross PNGs: millimetres).
-MM_DEPTH_SCALE = 0.001
+#: Metres per unit of a 16-bit depth image (millimetres; see `dad_ros.defaults`).
+MM_DEPTH_SCALE = defaults.MM_DEPTH_SCALE
 
 Fields = dict[str, Any]
 

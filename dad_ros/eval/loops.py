@@ -3,7 +3,7 @@
 Two kinds of published loops are judged against a ground-truth `Trajectory`:
 
 - unverified **candidates** (`~/candidates` rows: a retrieval match and its cosine score) are
-  correct when the two places lie within `radius_m` metres (25 m in the demo, WildCross's
+  correct when the two places lie within `radius_m` metres (25 m by default, WildCross's
   threshold);
 - verified **edges** (`LoopEdge`, `~/loop_closure_edges`) are correct only when their
   `T_match_query` is within `max_translation_m` and `max_rotation_deg` of the true relative pose
@@ -14,7 +14,8 @@ at that time, i.e. some node within `radius_m` metres that was inserted before t
 smaller keyframe id) and lies outside the node's recency window (same session and less than
 `exclude_recent_s` seconds older). This is `dad_ros.mapping.metrics.revisit_queries`, the
 definition the demo uses. Recall = revisits with at least one correct accepted loop / revisits,
-for candidates and edges alike, so the two are comparable.
+for candidates and edges alike, so the two are comparable. The settings (`ScoringConfig`,
+`EDGE_RANKINGS`) live in the numpy-free `dad_ros.eval.settings` and are importable from here.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ import numpy as np
 
 from dad_ros.eval.errors import LoopDataError
 from dad_ros.eval.posegraph import check_covariance
-from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
+from dad_ros.eval.settings import EDGE_RANKINGS, ScoringConfig
+from dad_ros.eval.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
 from dad_ros.util.se3 import transform_error
@@ -40,40 +42,11 @@ from dad_ros.verify.edge import EDGE_FIELDS, LoopEdge
 CANDIDATE_TOPIC = 'candidates'
 EDGE_TOPIC = 'loop_closure_edges'
 LOOP_TOPIC = 'loop_closure'
-#: What verified edges can be ranked by in the precision-recall curve.
-EDGE_RANKINGS = ('inliers', 'score')
 #: How a loop is judged: by its places' distance, or by its transform (edges only).
 Verdict = Literal['place', 'pose']
 VERDICTS: tuple[Verdict, ...] = ('place', 'pose')
 #: Where a table row's loops came from.
 LoopSource = Literal['candidates', 'published', 'edges']
-
-
-@dataclass(frozen=True)
-class ScoringConfig:
-    """What counts as a correct loop and as a revisit.
-
-    Attributes:
-        radius_m: places within this distance are the same place (candidates, revisits).
-        exclude_recent_s: the node's recency window; revisits count only matches outside it.
-        max_translation_m: a verified edge's largest translation error against ground truth.
-        max_rotation_deg: a verified edge's largest rotation error against ground truth.
-        tolerance_s: how far a loop's stamp may lie from its ground-truth node.
-
-    """
-
-    radius_m: float = 25.0
-    exclude_recent_s: float = 30.0
-    max_translation_m: float = 0.5
-    max_rotation_deg: float = 5.0
-    tolerance_s: float = STAMP_TOLERANCE
-
-    def __post_init__(self) -> None:
-        for name in ('radius_m', 'max_translation_m', 'max_rotation_deg', 'tolerance_s'):
-            if not getattr(self, name) > 0:
-                raise LoopDataError(f'{name} must be positive, got {getattr(self, name)}')
-        if not self.exclude_recent_s >= 0:
-            raise LoopDataError(f'exclude_recent_s must be >= 0, got {self.exclude_recent_s}')
 
 
 @dataclass(frozen=True)

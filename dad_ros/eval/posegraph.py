@@ -27,29 +27,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from dad_ros.eval.errors import LoopDataError, MissingDependencyError
-from dad_ros.eval.trajectory import STAMP_TOLERANCE, Trajectory
+from dad_ros.eval.settings import (
+    DEFAULT_KERNEL_K,
+    KERNELS,
+    STAMP_TOLERANCE,
+    DriftModel,
+    GraphSettings,
+    check_nominal_sigmas,
+)
+from dad_ros.eval.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
-from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, se3_exp
+from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, se3_exp, to_gtsam_order
 from dad_ros.verify.edge import LoopEdge
 
-#: Robust kernels for loop factors ('none': plain Gaussian).
-KERNELS = ('cauchy', 'huber', 'none')
-#: Default kernel width (whitened residual norm of the 6-D factor).
-DEFAULT_KERNEL_K = 3.0
 #: A loop whose kernel weight ends below this is counted as rejected by the kernel (Cauchy with
 #: k = 3: a residual above 9 sigma).
 REJECTED_WEIGHT = 0.1
 #: Standard deviation of the prior that anchors the first node at its ground-truth pose.
 ANCHOR_SIGMA = 1e-6
-#: Translation-first index order -> GTSAM's rotation-first order (it is its own inverse).
-_GTSAM_ORDER = [3, 4, 5, 0, 1, 2]
 
 
 # ------------------------------------------------------------------------------------ geometry
@@ -63,12 +65,6 @@ def require_gtsam() -> None:
         msg = ("the pose graph needs GTSAM: pip install -e '.[posegraph]' (or pip install "
                "gtsam), or skip it with --no-graph")
         raise MissingDependencyError(msg) from None
-
-
-def to_gtsam_order(cov: np.ndarray) -> np.ndarray:
-    """A translation-first 6x6 covariance reordered to GTSAM's rotation-first tangent."""
-    c = np.asarray(cov, dtype=np.float64)
-    return c[np.ix_(_GTSAM_ORDER, _GTSAM_ORDER)]
 
 
 def reverse_measurement(t_match_query: np.ndarray,
@@ -88,50 +84,6 @@ def reverse_measurement(t_match_query: np.ndarray,
 
 
 # ------------------------------------------------------------------------------------ odometry
-
-
-@dataclass(frozen=True)
-class DriftModel:
-    """How simulated odometry drifts: noise on each ground-truth increment.
-
-    Each increment `T_i = inv(P_i) P_(i+1)` becomes `T_i Exp(delta)`, `delta` drawn from a
-    zero-mean Gaussian (right perturbation, translation first) with standard deviations
-    proportional to the step: translation `translation_frac * step` per axis (wheel or visual
-    odometry errs by a few percent of distance), heading `heading_deg_per_sqrt_m * sqrt(step)`
-    and roll/pitch `tilt_deg_per_sqrt_m * sqrt(step)` (random walks in angle). The same
-    covariance is the odometry factor's noise model, so the graph's weights are honest.
-
-    Attributes:
-        translation_frac: translation sigma per axis as a fraction of the step length.
-        heading_deg_per_sqrt_m: yaw random walk, degrees per square-root metre.
-        tilt_deg_per_sqrt_m: roll and pitch random walk, degrees per square-root metre.
-        min_sigma_m: translation sigma floor (a standing robot still gets a usable factor).
-        min_sigma_deg: rotation sigma floor.
-
-    """
-
-    translation_frac: float = 0.03
-    heading_deg_per_sqrt_m: float = 0.3
-    tilt_deg_per_sqrt_m: float = 0.03
-    min_sigma_m: float = 0.002
-    min_sigma_deg: float = 0.01
-
-    def __post_init__(self) -> None:
-        for name in ('translation_frac', 'heading_deg_per_sqrt_m', 'tilt_deg_per_sqrt_m'):
-            if not getattr(self, name) >= 0:
-                raise LoopDataError(f'{name} must be >= 0, got {getattr(self, name)}')
-        for name in ('min_sigma_m', 'min_sigma_deg'):
-            if not getattr(self, name) > 0:
-                raise LoopDataError(f'{name} must be positive, got {getattr(self, name)}')
-
-    def covariance(self, step_m: float) -> np.ndarray:
-        """6x6 (translation first) noise of one increment of length `step_m`."""
-        s_t = max(self.translation_frac * step_m, self.min_sigma_m)
-        root = math.sqrt(max(step_m, 0.0))
-        floor = math.radians(self.min_sigma_deg)
-        s_tilt = max(math.radians(self.tilt_deg_per_sqrt_m) * root, floor)
-        s_yaw = max(math.radians(self.heading_deg_per_sqrt_m) * root, floor)
-        return np.diag([s_t ** 2] * 3 + [s_tilt ** 2, s_tilt ** 2, s_yaw ** 2])
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,8 +180,7 @@ def check_covariance(cov: np.ndarray, what: str) -> None:
 
 def nominal_covariance(sigma_m: float, sigma_deg: float) -> np.ndarray:
     """Diagonal translation-first covariance of a loop that carries no uncertainty of its own."""
-    if not (sigma_m > 0 and sigma_deg > 0):
-        raise LoopDataError(f'nominal sigmas must be positive, got {sigma_m} m, {sigma_deg} deg')
+    check_nominal_sigmas(sigma_m, sigma_deg)
     return np.diag([sigma_m ** 2] * 3 + [math.radians(sigma_deg) ** 2] * 3)
 
 
@@ -450,45 +401,6 @@ def trajectory_error(poses: np.ndarray, truth: Trajectory) -> TrajectoryError:
 
 
 # ---------------------------------------------------------------------------- the comparison
-
-
-@dataclass(frozen=True)
-class GraphSettings:
-    """Everything the three-way comparison decides.
-
-    Attributes:
-        drift: the simulated odometry's noise.
-        seed: odometry noise seed.
-        kernel: robust kernel of loop factors ('cauchy', 'huber', 'none').
-        kernel_k: its width (whitened residual norm).
-        nominal_sigma_m, nominal_sigma_deg: the covariance given to unverified candidates
-            (with an identity transform).
-        candidate_max_rank: candidates of this rank or better become loops.
-        max_iterations: Levenberg-Marquardt iteration cap.
-        tolerance_s: stamp tolerance when loop ends are looked up among the nodes.
-
-    """
-
-    drift: DriftModel = field(default_factory=DriftModel)
-    seed: int = 0
-    kernel: str = 'cauchy'
-    kernel_k: float = DEFAULT_KERNEL_K
-    nominal_sigma_m: float = 2.0
-    nominal_sigma_deg: float = 10.0
-    candidate_max_rank: int = 1
-    max_iterations: int = 100
-    tolerance_s: float = STAMP_TOLERANCE
-
-    def __post_init__(self) -> None:
-        if self.kernel not in KERNELS:
-            raise LoopDataError(f'kernel must be one of {", ".join(KERNELS)}, not '
-                                f'{self.kernel!r}')
-        if not self.kernel_k > 0:
-            raise LoopDataError(f'kernel_k must be positive, got {self.kernel_k}')
-        if self.candidate_max_rank < 1:
-            raise LoopDataError(f'candidate_max_rank must be >= 1, got '
-                                f'{self.candidate_max_rank}')
-        nominal_covariance(self.nominal_sigma_m, self.nominal_sigma_deg)
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dad_ros import defaults
+from dad_ros.config import NodeConfig
 from dad_ros.eval.errors import LoopDataError
 from dad_ros.eval.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
@@ -39,7 +41,7 @@ class LoopSimulation:
 
     """
 
-    exclude_recent_s: float = 30.0
+    exclude_recent_s: float = NodeConfig.exclude_recent_s
     edge_radius_m: float = 3.0
     edge_max_angle_deg: float = 30.0
     edge_every: int = 1
@@ -48,7 +50,7 @@ class LoopSimulation:
     wrong_edges: int = 5
     wrong_min_distance_m: float = 30.0
     candidate_precision: float = 0.4
-    candidate_radius_m: float = 25.0
+    candidate_radius_m: float = defaults.WILDCROSS_RADIUS_M
 
     def __post_init__(self) -> None:
         if self.edge_every < 1 or self.wrong_edges < 0:

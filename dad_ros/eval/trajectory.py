@@ -19,14 +19,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dad_ros.eval.errors import LoopDataError
+from dad_ros.eval.settings import STAMP_TOLERANCE
 from dad_ros.util.se3 import invert, make_transform
 
 if TYPE_CHECKING:
     from dad_ros.data.frame import Frame, Pose
 
-#: Default stamp tolerance (s) when an edge's stamp is looked up among the nodes; keyframe stamps
-#: are RGB header stamps, so they match a ground-truth frame exactly.
-STAMP_TOLERANCE = 0.05
 
 
 def nearest_rows(stamps: Sequence[float] | np.ndarray, reference: Sequence[float] | np.ndarray,

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dad_ros import defaults
 from dad_ros.errors import ConfigError
 
 #: Environment names of the WildCross forests, keyed by sequence name prefix.
@@ -37,7 +38,7 @@ class Protocol:
 
     stride: int = 5
     time_window: float = 600.0
-    threshold: float = 25.0
+    threshold: float = defaults.WILDCROSS_RADIUS_M
     min_database: int = 25
     num_recalls: int = 25
 

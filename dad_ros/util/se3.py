@@ -95,6 +95,20 @@ def skew(v: Sequence[float] | np.ndarray) -> Matrix:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+#: Translation-first tangent order -> GTSAM's rotation-first Pose3 order (its own inverse).
+_GTSAM_ORDER = [3, 4, 5, 0, 1, 2]
+
+
+def to_gtsam_order(cov: Matrix) -> Matrix:
+    """A translation-first 6x6 covariance reordered to GTSAM's rotation-first Pose3 tangent.
+
+    Both are right perturbations (GTSAM's `retract(x, xi) = x Expmap(xi)`), so only the two
+    3x3 blocks swap; applied twice it gives the input back.
+    """
+    c = np.asarray(cov, dtype=np.float64)
+    return c[np.ix_(_GTSAM_ORDER, _GTSAM_ORDER)]
+
+
 def adjoint(t: Matrix) -> Matrix:
     """6x6 adjoint of T = (R, p) for tangent vectors ordered (translation, rotation).
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.util.se3 import make_transform, split_transform
+from dad_ros.util.se3 import make_transform, split_transform, to_gtsam_order
 
 #: Column order of one edge row (K = 51); `~/loop_closure_edges` labels its second dimension
 #: with these names joined by commas.
@@ -86,6 +86,5 @@ class LoopEdge:
         return cls.from_row([data[name] for name in EDGE_FIELDS])
 
     def gtsam_covariance(self) -> np.ndarray:
-        """The covariance reordered to GTSAM's Pose3 tangent (rotation, then translation)."""
-        order = [3, 4, 5, 0, 1, 2]
-        return self.covariance[np.ix_(order, order)]
+        """The covariance reordered to GTSAM's Pose3 tangent (`util.se3.to_gtsam_order`)."""
+        return to_gtsam_order(self.covariance)

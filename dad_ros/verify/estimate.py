@@ -139,9 +139,11 @@ def _float_descriptors(features: Features) -> tuple[np.ndarray, np.ndarray]:
     return desc, np.einsum('ij,ij->i', desc, desc)
 
 
-def match_features(query: Features, match: Features, ratio: float = 0.8,
-                   mutual: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def match_features(query: Features, match: Features, ratio: float = VerifyConfig.ratio,
+                   mutual: bool = VerifyConfig.mutual) -> tuple[np.ndarray, np.ndarray]:
     """Indices (query_idx, match_idx) of putative matches: ratio test and mutual check.
+
+    The defaults are `VerifyConfig`'s (what `verify` uses).
 
     One distance matrix serves both directions (a BLAS product), cheaper than two brute-force
     kNN passes.

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from dad_ros import defaults
 from dad_ros.util.se3 import invert, se3_log, transform_error
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.estimate import Verification, verify
@@ -25,7 +26,8 @@ from dad_ros.verify.pairs import PairSpec, RenderedPair
 #: chi-square(6): median and 95 % quantile, where a calibrated NEES must sit.
 CHI2_6_MEDIAN = 5.348
 CHI2_6_P95 = 12.592
-WRONG_T, WRONG_R = 0.5, 5.0
+#: An accepted true pair outside these (m, deg) is a wrong loop (`dad_ros.defaults`).
+WRONG_T, WRONG_R = defaults.LOOP_MAX_TRANSLATION_M, defaults.LOOP_MAX_ROTATION_DEG
 
 
 @dataclass(frozen=True, eq=False)

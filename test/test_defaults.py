@@ -1,0 +1,71 @@
+"""Settings several places start from agree, and the commands' --help stays numpy-free."""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import subprocess
+import sys
+import textwrap
+
+from dad_ros.config import NodeConfig
+
+
+def _parser_defaults(module) -> dict[str, object]:
+    parser = argparse.ArgumentParser()
+    module.add_arguments(parser)
+    return {a.dest: a.default for a in parser._actions}
+
+
+def test_loop_scoring_starts_from_the_node_wildcross_and_issue_bars() -> None:
+    from dad_ros.eval.loops import ScoringConfig
+    from dad_ros.eval.simulate import LoopSimulation
+    from dad_ros.eval.wildcross import Protocol
+    from dad_ros.verify import evaluate
+
+    scoring = ScoringConfig()
+    assert scoring.exclude_recent_s == NodeConfig().exclude_recent_s
+    assert LoopSimulation().exclude_recent_s == NodeConfig().exclude_recent_s
+    assert scoring.radius_m == Protocol().threshold == LoopSimulation().candidate_radius_m
+    assert (evaluate.WRONG_T, evaluate.WRONG_R) == (scoring.max_translation_m,
+                                                    scoring.max_rotation_deg)
+
+
+def test_command_flags_default_to_the_library_settings() -> None:
+    from dad_ros.commands import posegraph, verify
+    from dad_ros.eval.posegraph import DriftModel, GraphSettings
+    from dad_ros.eval.settings import ScoringConfig
+    from dad_ros.verify.io import DEFAULT_DEPTH_SCALE
+
+    flags = _parser_defaults(posegraph)
+    s, g, d = ScoringConfig(), GraphSettings(), DriftModel()
+    assert (flags['radius'], flags['exclude_recent'], flags['stamp_tolerance']) == (
+        s.radius_m, s.exclude_recent_s, s.tolerance_s)
+    assert (flags['max_edge_error_m'], flags['max_edge_error_deg']) == (
+        s.max_translation_m, s.max_rotation_deg)
+    assert (flags['kernel'], flags['kernel_k'], flags['seed'], flags['candidate_ranks']) == (
+        g.kernel, g.kernel_k, g.seed, g.candidate_max_rank)
+    assert (flags['drift'], flags['heading_drift'], flags['tilt_drift']) == (
+        d.translation_frac, d.heading_deg_per_sqrt_m, d.tilt_deg_per_sqrt_m)
+    assert _parser_defaults(verify)['depth_scale'] == DEFAULT_DEPTH_SCALE
+
+
+def test_match_features_defaults_are_the_verifier_settings() -> None:
+    from dad_ros.verify import VerifyConfig, match_features
+
+    params = inspect.signature(match_features).parameters
+    assert params['ratio'].default == VerifyConfig().ratio
+    assert params['mutual'].default == VerifyConfig().mutual
+
+
+def test_posegraph_and_verify_help_import_no_numpy() -> None:
+    code = textwrap.dedent("""
+        import argparse, sys
+        from dad_ros.commands import posegraph, verify
+        for module in (posegraph, verify):
+            module.add_arguments(argparse.ArgumentParser())
+        heavy = [m for m in ('numpy', 'torch', 'cv2') if m in sys.modules]
+        assert not heavy, heavy
+    """)
+    subprocess.run([sys.executable, '-c', code], check=True)
+
