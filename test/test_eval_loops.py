@@ -193,7 +193,7 @@ def test_edges_and_candidates_read_from_dicts_rows_and_candidate_log_records(lin
 
 
 @pytest.mark.parametrize(('text', 'message'), [
-    ('{"query_stamp": 1.0', r'bad\.jsonl:1: not JSON'),
+    ('{"query_stamp": 1.0', r'bad\.jsonl:1: not a JSON line'),
     ('[1, 2]', r'bad\.jsonl:1: expected a JSON object'),
     ('{"topic": "loop_closure_edges"}', 'without a rows list'),
     ('{"query_stamp": 1.0, "match_stamp": 0.0}', "edge without field 'query_id'"),

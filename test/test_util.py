@@ -121,3 +121,25 @@ def test_save_figure_is_atomic_releases_the_figure_and_leaves_the_backend(tmp_pa
     """)
     subprocess.run([sys.executable, '-c', code], check=True)
     assert (tmp_path / 'pr.png').stat().st_size > 0
+
+
+def test_json_lines_name_the_file_and_line(tmp_path) -> None:
+    from dad_ros.errors import DadRosError
+    from dad_ros.util.jsonl import JsonLineError, parse_json_object, read_jsonl
+
+    path = tmp_path / 'rows.jsonl'
+    path.write_text('{"a": 1}\n\n  \n{"b": "\u00e9"}\n', encoding='utf-8')
+    assert read_jsonl(path) == [{'a': 1}, {'b': '\u00e9'}]
+    path.write_text('{"a": 1}\n{"a":\n', encoding='utf-8')
+    with pytest.raises(JsonLineError, match=r'rows\.jsonl:2: not a JSON line \(Expecting value '
+                       r'at column 6\)'):
+        read_jsonl(path)
+    path.write_text('[1]\n', encoding='utf-8')
+    with pytest.raises(JsonLineError, match=r'rows\.jsonl:1: expected a JSON object per line, '
+                       'got list'):
+        read_jsonl(path)
+    path.write_bytes(b'{"a": "\xff"}\n')
+    with pytest.raises(DadRosError, match=r'cannot read .*rows\.jsonl'):
+        read_jsonl(path)
+    with pytest.raises(JsonLineError, match='got int'):
+        parse_json_object('3')

@@ -6,9 +6,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dad_ros import defaults
+
+if TYPE_CHECKING:
+    from dad_ros.verify.config import VerifyConfig
+    from dad_ros.verify.estimate import Verification
 
 HELP = 'verify RGB-D loop-closure pairs: SIFT + PnP RANSAC, relative pose and covariance'
 DESCRIPTION = (
@@ -44,16 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
-def _config(path: str | None) -> Any:
+def _config(path: str | None) -> VerifyConfig:
     from dad_ros.errors import ConfigError
     from dad_ros.verify.config import VerifyConfig
 
     if path is None:
         return VerifyConfig()
     try:
-        text = Path(path).read_text()
-    except OSError as err:
-        raise ConfigError(f'cannot read --config {path}: {err.strerror}') from None
+        text = Path(path).read_text(encoding='utf-8')
+    except (OSError, UnicodeDecodeError) as err:
+        why = getattr(err, 'strerror', None) or str(err)
+        raise ConfigError(f'cannot read --config {path}: {why}') from None
     import yaml
 
     try:
@@ -68,24 +73,26 @@ def _config(path: str | None) -> Any:
         raise ConfigError(f'--config {path}: {err}') from None
 
 
-def result_line(pair_id: Any, result: Any) -> dict[str, Any]:
+def result_line(pair_id: object, result: Verification | str) -> dict[str, Any]:
     """The output object of one pair (a Verification, or a rejection reason string)."""
     if isinstance(result, str):
         return {'id': pair_id, 'accepted': False, 'T_match_query': None, 'covariance': None,
                 'inliers': 0, 'matches': 0, 'reason': result}
     accepted = bool(result.accepted)
+    pose = result.T_match_query if accepted else None
+    cov = result.covariance if accepted else None
     return {
         'id': pair_id,
         'accepted': accepted,
-        'T_match_query': result.T_match_query.tolist() if accepted else None,
-        'covariance': result.covariance.ravel().tolist() if accepted else None,
+        'T_match_query': None if pose is None else pose.tolist(),
+        'covariance': None if cov is None else cov.ravel().tolist(),
         'inliers': int(result.inliers),
         'matches': int(result.matches),
         'reason': result.reason,
     }
 
 
-def verify_line(line: dict[str, Any], base: Path, config: Any) -> dict[str, Any]:
+def verify_line(line: dict[str, Any], base: Path, config: VerifyConfig) -> dict[str, Any]:
     """Load, extract and verify one pairs line; any bad input becomes a rejection reason."""
     from dad_ros.errors import DadRosError
     from dad_ros.verify.estimate import verify
@@ -102,25 +109,22 @@ def verify_line(line: dict[str, Any], base: Path, config: Any) -> dict[str, Any]
     return result_line(pair_id, verify(query, match, config))
 
 
-def _run_pairs(args: argparse.Namespace, config: Any) -> int:
+def _run_pairs(args: argparse.Namespace, config: VerifyConfig) -> int:
     from tqdm import tqdm
 
-    from dad_ros.errors import ConfigError, DadRosError
+    from dad_ros.errors import ConfigError
     from dad_ros.util import atomic_path
+    from dad_ros.util.jsonl import read_text_lines
     from dad_ros.verify.io import PairInputError, parse_line
 
     pairs = Path(args.pairs)
-    try:
-        lines = pairs.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as err:
-        why = getattr(err, 'strerror', None) or str(err)
-        raise DadRosError(f'cannot read pairs file {pairs}: {why}') from None
+    lines = read_text_lines(pairs, 'pairs file')  # a JsonLineError (DadRosError) names it
     if not args.out:
         raise ConfigError('--pairs needs --out RESULTS.jsonl')
     base = pairs.parent
     entries = [text for text in lines if text.strip()]
     accepted = 0
-    with atomic_path(args.out) as tmp, open(tmp, 'w') as handle:
+    with atomic_path(args.out) as tmp, open(tmp, 'w', encoding='utf-8') as handle:
         for text in tqdm(entries, desc='verify', unit='pair',
                          disable=args.no_progress or len(entries) < 2):
             try:

@@ -20,7 +20,6 @@ for candidates and edges alike, so the two are comparable. The settings (`Scorin
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Mapping, Sequence, Set
 from dataclasses import dataclass, replace
@@ -35,6 +34,7 @@ from dad_ros.eval.settings import EDGE_RANKINGS, ScoringConfig
 from dad_ros.eval.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
+from dad_ros.util import jsonl
 from dad_ros.util.se3 import transform_error
 from dad_ros.verify.edge import EDGE_FIELDS, LoopEdge
 
@@ -81,30 +81,16 @@ class JudgedLoop:
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    """The objects of a JSON-lines file (blank lines skipped).
+    """The objects of a JSON-lines file (blank lines skipped; `dad_ros.util.jsonl`).
 
     Raises:
         LoopDataError: the file is missing or unreadable, or a line is not a JSON object.
 
     """
-    path = Path(path)
     try:
-        text = path.read_text(encoding='utf-8')
-    except (OSError, UnicodeDecodeError) as err:
-        raise LoopDataError(f'cannot read {path}: {getattr(err, "strerror", None) or err}') \
-            from None
-    out = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            item = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise LoopDataError(f'{path}:{number}: not JSON ({err.msg})') from None
-        if not isinstance(item, dict):
-            raise LoopDataError(f'{path}:{number}: expected a JSON object per line')
-        out.append(item)
-    return out
+        return jsonl.read_jsonl(path)
+    except jsonl.JsonLineError as err:
+        raise LoopDataError(str(err)) from None
 
 
 def _rows(records: Iterable[Mapping[str, Any]], topic: str) -> Iterable[tuple[int, Any]]:

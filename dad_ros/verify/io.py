@@ -8,7 +8,6 @@ Paths in a pairs file are relative to the pairs file's folder.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from dad_ros.data.frame import Intrinsics
 from dad_ros.data.images import MM_DEPTH_SCALE, read_depth_file, read_rgb_file
 from dad_ros.errors import DadRosError, ImageFormatError
+from dad_ros.util.jsonl import JsonLineError, parse_json_object
 
 #: Fields every pairs line must have (depth_scale is optional, default 0.001).
 PAIR_FIELDS = ('id', 'query_rgb', 'query_depth', 'match_rgb', 'match_depth', 'fx', 'fy', 'cx',
@@ -88,16 +88,13 @@ def load_pair(line: dict[str, Any], base: Path) -> PairImages:
 
 
 def parse_line(text: str) -> dict[str, Any]:
-    """One JSON object of a pairs file.
+    """One JSON object of a pairs file (`dad_ros.util.jsonl.parse_json_object`).
 
     Raises:
         PairInputError: not JSON, or not an object.
 
     """
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise PairInputError(f'not a JSON line ({err.msg} at column {err.colno})') from None
-    if not isinstance(value, dict):
-        raise PairInputError(f'a pairs line must be a JSON object, got {type(value).__name__}')
-    return value
+        return parse_json_object(text)
+    except JsonLineError as err:
+        raise PairInputError(str(err)) from None
