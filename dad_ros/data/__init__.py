@@ -6,8 +6,7 @@ the forest load on first use so `import dad_ros.data` stays cheap.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from typing import TYPE_CHECKING
 
 from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.images import (
@@ -19,6 +18,7 @@ from dad_ros.data.images import (
 )
 from dad_ros.data.stream import FrameStream, ReadStats
 from dad_ros.data.sync import ApproximateTimeSynchronizer
+from dad_ros.util.lazy import lazy_getattr
 
 _LAZY = {
     'open_frames': 'dad_ros.data.source',
@@ -56,8 +56,11 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    return getattr(importlib.import_module(module), name)
+if TYPE_CHECKING:
+    from dad_ros.data.bag import BagReader, read_bag
+    from dad_ros.data.bagwrite import BagWriter
+    from dad_ros.data.sequence import SequenceReader, read_sequence, write_sequence
+    from dad_ros.data.source import open_frames
+    from dad_ros.data.synth import Forest, generate_traversal
+
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -8,10 +8,10 @@ first use, so `dad_ros --help` stays fast.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from typing import TYPE_CHECKING
 
 from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS, PRECISIONS
+from dad_ros.util.lazy import lazy_getattr
 
 _LAZY = {
     'ENCODERS': 'dad_ros.depth.config',
@@ -40,11 +40,53 @@ _LAZY = {
     'check_depth_record': 'dad_ros.depth.settings',
 }
 
-__all__ = ['DEFAULT_DEPTH_TOPIC', 'KINDS', 'PRECISIONS', *_LAZY]  # noqa: PLE0604
+__all__ = [
+    'DEFAULT_DEPTH_TOPIC',
+    'Dav2Config',
+    'Dav2Depth',
+    'DepthAnythingV2',
+    'DepthEstimator',
+    'DepthRecord',
+    'DepthSettings',
+    'ENCODERS',
+    'FileHint',
+    'KINDS',
+    'LoadedDav2',
+    'PRECISIONS',
+    'build_dav2',
+    'check_depth_record',
+    'default_layers',
+    'depth_bag',
+    'depth_image_files',
+    'depth_sequence',
+    'file_hint',
+    'infer_config',
+    'load_dav2',
+    'load_dav2_file',
+    'network_size',
+    'open_dav2',
+    'prepare',
+    'resolve_kind',
+    'save_dav2',
+]
 
+if TYPE_CHECKING:
+    from dad_ros.depth.checkpoint import (
+        FileHint,
+        LoadedDav2,
+        file_hint,
+        infer_config,
+        load_dav2,
+        load_dav2_file,
+        resolve_kind,
+        save_dav2,
+    )
+    from dad_ros.depth.config import ENCODERS, Dav2Config, default_layers
+    from dad_ros.depth.datasets import depth_bag, depth_image_files, depth_sequence
+    from dad_ros.depth.estimator import DepthEstimator
+    from dad_ros.depth.model import DepthAnythingV2, build_dav2
+    from dad_ros.depth.preprocess import network_size, prepare
+    from dad_ros.depth.settings import DepthRecord, DepthSettings, check_depth_record
+    from dad_ros.depth.source import Dav2Depth, open_dav2
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    return getattr(importlib.import_module(module), name)
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -5,7 +5,9 @@ Importing this package is cheap: faiss and SQLite load only when a map is opened
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dad_ros.util.lazy import lazy_getattr
 
 __all__ = [
     'Candidate',
@@ -50,10 +52,4 @@ if TYPE_CHECKING:
     from dad_ros.mapping.records import Match, Record
 
 
-def __getattr__(name: str) -> Any:
-    """Import the public names on first use (keeps ``dad_ros --help`` fast)."""
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+__getattr__ = lazy_getattr(__name__, _LAZY)
