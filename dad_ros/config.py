@@ -170,7 +170,7 @@ class NodeConfig:
     buffer_size: int = param(1, 'frames waiting for the encoder; when full the oldest is '
                              'dropped (1: latest wins)', low=1, high=1000, read_only=True)
     # Encoder.
-    device: str = param('auto', 'torch device: cpu, cuda, or auto (cuda when available)',
+    device: str = param('auto', 'torch device: cpu, cuda, cuda:N or auto (cuda when available)',
                         choices=DEVICE_CHOICES, read_only=True)
     image_size: int = param(defaults.IMAGE_SIZE, 'side of the square encoder input (px, '
                             'multiple of the patch size); the DAD checkpoint\'s recorded size '

@@ -56,7 +56,8 @@ vpr_node:
     # frames waiting for the encoder; when full the oldest is dropped (1: latest wins) [1, 1000]
     # (read-only)
     buffer_size: 1
-    # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto) (read-only)
+    # torch device: cpu, cuda, cuda:N or auto (cuda when available) (cpu|cuda|cuda:N|auto)
+    # (read-only)
     device: 'auto'
     # side of the square encoder input (px, multiple of the patch size); the DAD checkpoint's
     # recorded size wins [14, 2044] (read-only)

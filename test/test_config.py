@@ -85,7 +85,8 @@ def test_out_of_range_values_are_rejected(spec) -> None:
 
 @pytest.mark.parametrize('spec', [s for s in PARAMETERS if s.choices], ids=lambda s: s.name)
 def test_choices_are_enforced(spec) -> None:
-    for choice in spec.choices:
+    for listed in spec.choices:
+        choice = listed.replace('cuda:N', 'cuda:1')  # the device list shows a pattern
         assert getattr(NodeConfig.from_mapping({spec.name: choice}), spec.name) == choice
     with pytest.raises(ConfigError, match=f'{spec.name} .* not one of'):
         NodeConfig.from_mapping({spec.name: 'bogus'})

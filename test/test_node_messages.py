@@ -95,3 +95,28 @@ def test_diagnostics_message() -> None:
     assert status.level == DiagnosticStatus.WARN and status.message == 'drops'
     assert {kv.key: kv.value for kv in status.values} == {
         'map_size': '12', 'latency_ms': '1.235', 'last_score': 'nan'}
+
+
+def test_a_bag_frame_and_the_node_see_the_same_stamp(tmp_path) -> None:
+    """BagReader's frame stamp equals what vpr_node computes from the played rclpy message."""
+    from rosbags.highlevel import AnyReader
+
+    from dad_ros.data.bag import read_bag
+    from dad_ros.data.bagwrite import BagWriter, typestore
+    from dad_ros.data.frame import Frame
+    from dad_ros.ros.convert import to_rclpy
+    from dad_ros.util.stamps import stamp_to_sec
+
+    stamps = [1_700_000_000.123456789, 1_700_000_000.2 + 37e-9, 1_700_000_001.999999999]
+    with BagWriter(tmp_path / 'bag', depth_topic=None, pose_topic=None) as writer:
+        for stamp in stamps:
+            writer.write_frame(Frame(stamp=stamp, rgb=np.zeros((4, 4, 3), np.uint8)))
+    from_bag = [frame.stamp for frame in read_bag(tmp_path / 'bag')]
+    node_side = []
+    with AnyReader([tmp_path / 'bag'], default_typestore=typestore()) as reader:
+        rgb = [c for c in reader.connections if c.msgtype == 'sensor_msgs/msg/Image']
+        for conn, _, raw in reader.messages(connections=rgb):
+            played = to_rclpy(reader.deserialize(raw, conn.msgtype), conn.msgtype)  # `play`
+            node_side.append(stamp_to_sec(played.header.stamp))  # vpr_node's conversion
+    assert from_bag == node_side and len(node_side) == len(stamps)
+    assert max(abs(a - b) for a, b in zip(from_bag, stamps, strict=True)) < 1e-6

@@ -48,16 +48,40 @@ def test_concurrent_writers_never_share_a_temporary(tmp_path: Path) -> None:
     assert str(os.getpid()) in seen[0].name
 
 
-def test_resolve_device() -> None:
+def test_resolve_device(monkeypatch) -> None:
     import torch
 
     assert resolve_device('cpu') == torch.device('cpu')
-    assert resolve_device('auto').type in ('cpu', 'cuda')
-    with pytest.raises(ConfigError, match='cpu, cuda, cuda:N or auto'):
-        resolve_device('tpu')
-    if not torch.cuda.is_available():
-        with pytest.raises(ConfigError, match='no CUDA GPU'):
-            resolve_device('cuda:0')
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: False)
+    assert resolve_device('auto') == torch.device('cpu')
+    with pytest.raises(ConfigError, match='no CUDA GPU'):
+        resolve_device('cuda:0')
+    monkeypatch.setattr(torch.cuda, 'is_available', lambda: True)
+    monkeypatch.setattr(torch.cuda, 'device_count', lambda: 2)
+    assert resolve_device('auto') == torch.device('cuda')
+    assert resolve_device('cuda:1') == torch.device('cuda', 1)
+    with pytest.raises(ConfigError, match='has 2 CUDA device'):
+        resolve_device('cuda:2')
+    for bad in ('tpu', 'cuda:', 'cuda:x', 'cuda:-1', 'CPU'):
+        with pytest.raises(ConfigError, match='cpu, cuda, cuda:N or auto'):
+            resolve_device(bad)
+
+
+def test_device_choice_lists_take_any_gpu_index() -> None:
+    import argparse
+
+    from dad_ros.config import NodeConfig, parameter_table
+    from dad_ros.util.device import CHOICES
+
+    assert list(CHOICES) == ['cpu', 'cuda', 'cuda:N', 'auto']
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--device', choices=CHOICES)
+    assert parser.parse_args(['--device', 'cuda:1']).device == 'cuda:1'
+    spec = next(s for s in parameter_table(NodeConfig) if s.name == 'device')
+    assert spec.check('cuda:3') == 'cuda:3' and spec.check('auto') == 'auto'
+    for bad in ('cuda:N', 'gpu', 'cuda:1x'):
+        with pytest.raises(ConfigError, match='is not one of cpu, cuda, cuda:N, auto'):
+            spec.check(bad)
 
 
 def test_writers_that_choose_the_format_by_extension(tmp_path: Path) -> None:
@@ -70,24 +94,16 @@ def test_writers_that_choose_the_format_by_extension(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ['a.npy']
 
 
-def test_stamps_round_trip_and_agree_between_layers() -> None:
+def test_stamp_fields_split_and_join_exactly() -> None:
     from types import SimpleNamespace
 
-    from dad_ros.util.stamps import (
-        header_stamp_ns,
-        ns_to_sec,
-        split_stamp,
-        stamp_to_ns,
-        stamp_to_sec,
-    )
+    from dad_ros.util.stamps import header_stamp_ns, split_stamp, stamp_to_ns
 
-    sec, nanosec = split_stamp(1_700_000_000.123456789)
-    assert 0 <= nanosec < 1_000_000_000
-    stamp = SimpleNamespace(sec=sec, nanosec=nanosec)
-    # What the bag reader computes (header ns -> s) equals what the node computes (stamp -> s).
-    msg = SimpleNamespace(header=SimpleNamespace(stamp=stamp))
-    assert stamp_to_sec(stamp) == ns_to_sec(header_stamp_ns(msg))
-    assert abs(stamp_to_sec(stamp) - 1_700_000_000.123456789) < 1e-6
+    for seconds in (0.0, 1e-9, 1_700_000_000.123456789, 2_000_000_000.999999999):
+        sec, nanosec = split_stamp(seconds)
+        assert 0 <= nanosec < 1_000_000_000
+        assert abs(stamp_to_ns(SimpleNamespace(sec=sec, nanosec=nanosec)) - seconds * 1e9) <= \
+            max(1.0, seconds * 1e9 * 2 ** -52)
     assert stamp_to_ns(SimpleNamespace(sec=2, nsec=5)) == 2_000_000_005  # ROS 1 field name
     assert header_stamp_ns(SimpleNamespace()) is None
 

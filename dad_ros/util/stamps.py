@@ -8,17 +8,29 @@ only `dad_ros.ros.messages.sec_to_stamp`, which builds an rclpy `Time`, needs RO
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Protocol
 
 NS_PER_S = 1_000_000_000
 
 
-def stamp_to_ns(stamp: Any) -> int:
+class StampLike(Protocol):
+    """A builtin_interfaces/Time-like stamp: `sec` and `nanosec` (ROS 1: `nsec`).
+
+    Only `sec` is declared: the nanoseconds field has two names, so it is looked up.
+    """
+
+    @property
+    def sec(self) -> int:
+        """Whole seconds."""
+        ...
+
+
+def stamp_to_ns(stamp: StampLike) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time-like object (sec, nanosec fields)."""
-    nanosec: Any = getattr(stamp, 'nanosec', None)
+    nanosec = getattr(stamp, 'nanosec', None)
     if nanosec is None:  # ROS 1 style field name
         nanosec = getattr(stamp, 'nsec', 0)
-    return int(stamp.sec) * NS_PER_S + int(nanosec)
+    return int(stamp.sec) * NS_PER_S + int(nanosec or 0)
 
 
 def ns_to_sec(ns: int) -> float:
@@ -26,7 +38,7 @@ def ns_to_sec(ns: int) -> float:
     return ns / 1e9
 
 
-def stamp_to_sec(stamp: Any) -> float:
+def stamp_to_sec(stamp: StampLike) -> float:
     """Float seconds of a message stamp, the unit LIO-SAM and the map use."""
     return ns_to_sec(stamp_to_ns(stamp))
 
@@ -42,7 +54,7 @@ def split_stamp(seconds: float) -> tuple[int, int]:
     return ns // NS_PER_S, ns % NS_PER_S
 
 
-def header_stamp_ns(msg: Any) -> int | None:
+def header_stamp_ns(msg: object) -> int | None:
     """Header stamp of a message in nanoseconds, or None when it has no header."""
     header = getattr(msg, 'header', None)
     stamp = getattr(header, 'stamp', None)
