@@ -103,8 +103,23 @@ def test_mismatch_without_dim_moves_nothing_aside(tmp_path) -> None:
         assert len(m) == 60
 
 
-def test_the_one_threshold_rule() -> None:
+def test_build_info_and_removal_switch_at_the_same_count(tmp_path) -> None:
+    path = tmp_path / 'map'
+    x = descriptors(20)
+    with DescriptorMap.open(path, dim=DIM, fingerprint='fp',
+                            options=approx_options(threshold=20)) as m:
+        m.add_many(x[:19], np.arange(19.0))
+        assert m.index_kind == 'exact'
+    with DescriptorMap.open_readonly(path) as m:
+        assert m.stats()['index']['kind'] == 'exact'  # info, without building anything
+    with DescriptorMap.open(path, dim=DIM) as m:
+        m.add(x[19], 19.0)  # the 20th keyframe
+        assert m.index_kind == 'hnsw' and (path / INDEX_NAME).exists()
+    (path / INDEX_NAME).unlink()
+    with DescriptorMap.open_readonly(path) as m:
+        assert m.stats()['index']['kind'] == 'missing'  # info knows an index is due
+        assert m.index_kind == 'hnsw'
+    with DescriptorMap.open(path, dim=DIM) as m:
+        m.remove([1])  # back to 19
+        assert m.index_kind == 'exact' and not (path / INDEX_NAME).exists()
     assert not IndexConfig(approximate_above=None).wants_approximate(10**9)
-    config = IndexConfig(approximate_above=100)
-    assert [config.wants_approximate(n) for n in (0, 99, 100, 101)] == [False, False, True,
-                                                                        True]
