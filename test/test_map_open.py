@@ -9,6 +9,7 @@ from test_map_helpers import DIM, approx_options, descriptors
 from dad_ros.mapping import (
     DescriptorMap,
     IndexConfig,
+    MapCorruptError,
     MapError,
     MapMismatchError,
     MapOptions,
@@ -81,6 +82,21 @@ def test_rebuild_repairs_the_index_and_starts_no_session(tmp_path) -> None:
         assert m.sessions() == [1, 2] and m.index_kind == 'pca-flat'
     with pytest.raises(MapError, match='no map at'):
         DescriptorMap.rebuild(tmp_path / 'absent')
+
+
+def test_a_failed_rebuild_or_open_leaves_the_manifest_as_it_was(tmp_path) -> None:
+    from dad_ros.mapping.store import DB_NAME
+
+    path = tmp_path / 'map'
+    _built(path)
+    before = (path / MANIFEST_NAME).read_bytes()
+    (path / DB_NAME).write_bytes(b'not a database' * 100)
+    flat = approx_options('pca-flat', threshold=5, pca_dim=8).index
+    with pytest.raises(MapCorruptError, match=DB_NAME):
+        DescriptorMap.rebuild(path, index=flat)
+    with pytest.raises(MapCorruptError, match=DB_NAME):
+        DescriptorMap.open(path, dim=DIM, options=MapOptions(index=flat))
+    assert (path / MANIFEST_NAME).read_bytes() == before
 
 
 @pytest.mark.parametrize('options, match', [

@@ -244,9 +244,26 @@ def test_next_id_predicts_add(path) -> None:
 
 def test_closed_map_refuses_work(path) -> None:
     m = DescriptorMap.open(path, dim=DIM)
+    key = m.add(descriptors(1)[0], 0.0)
     m.close()
     m.close()
-    with pytest.raises(MapError, match='closed'):
-        m.search(descriptors(1)[0])
-    with pytest.raises(MapError, match='closed'):
-        m.add(descriptors(1)[0], 0.0)
+    calls = [lambda: m.search(descriptors(1)[0]), lambda: m.add(descriptors(1)[0], 0.0),
+             lambda: m.record(key), lambda: list(m.records()), lambda: m.descriptor(key),
+             lambda: m.sessions(), lambda: m.next_id(), lambda: m.stats(),
+             lambda: m.attachment_names(), lambda: m.export(path.parent / 'out.npz')]
+    for call in calls:
+        with pytest.raises(MapError, match=f'map {path} is closed'):
+            call()
+    assert not (path.parent / 'out.npz').exists()
+
+
+def test_add_takes_a_one_row_array_like_search(path) -> None:
+    x = descriptors(3)
+    with DescriptorMap.open(path, dim=DIM) as m:
+        ids = [m.add(x[0], 0.0), m.add(x[1][None], 1.0), m.add(x[2].tolist(), 2.0)]
+        for key, v in zip(ids, x, strict=True):
+            np.testing.assert_allclose(m.descriptor(key), v, atol=1e-6)
+            assert m.search(v[None], 1)[0].id == key
+        with pytest.raises(MapMismatchError, match=r'shape \(2, 48\)'):
+            m.add(x[:2], 3.0)
+        assert len(m) == 3

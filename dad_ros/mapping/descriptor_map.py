@@ -27,6 +27,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
 from dad_ros.mapping.index import IndexConfig
@@ -41,10 +42,12 @@ from dad_ros.mapping.manifest import (
 )
 from dad_ros.mapping.records import (
     Match,
+    PoseInput,
     Record,
     attachment_values,
     descriptor_rows,
     make_pose,
+    one_row,
     pose_values,
     query_vector,
     stamp_value,
@@ -200,9 +203,6 @@ class DescriptorMap:
         """
         lock = WriterLock.acquire(layout) if writable else None
         try:
-            if writable and manifest.index != config.to_dict():
-                manifest = replace(manifest, index=config.to_dict())
-                write_manifest(layout.manifest, manifest)
             create = not layout.database.exists()
             if create and (not writable or layout.index.exists()):
                 msg = f'map database {layout.database} is missing'
@@ -215,7 +215,11 @@ class DescriptorMap:
                 if fresh_index is not None:
                     made._search.load(made._rows, use_stored=not fresh_index)
                     made._index_ready = True
-                # Only now, with everything checked, does opening write anything.
+                # Only now, with the database opened and checked and the index built, does
+                # opening write anything: the new index settings, then the session.
+                if writable and manifest.index != config.to_dict():
+                    made.manifest = replace(manifest, index=config.to_dict())
+                    write_manifest(layout.manifest, made.manifest)
                 if session:
                     made.session = store.new_session()
             except BaseException:
@@ -260,10 +264,13 @@ class DescriptorMap:
         with self._mutex:
             return self._searchable().kind
 
-    def _searchable(self) -> SearchIndex:
+    def _check_open(self) -> None:
         if self._closed:
             msg = f'map {self.path} is closed'
             raise MapError(msg)
+
+    def _searchable(self) -> SearchIndex:
+        self._check_open()
         if not self._index_ready:
             self._search.load(self._rows)
             self._index_ready = True
@@ -292,9 +299,7 @@ class DescriptorMap:
     # -- writing --------------------------------------------------------------------------
 
     def _writable(self, adding: bool = False) -> None:
-        if self._closed:
-            msg = f'map {self.path} is closed'
-            raise MapError(msg)
+        self._check_open()
         if self.readonly:
             msg = f'map {self.path} is open read-only'
             raise MapError(msg)
@@ -302,12 +307,13 @@ class DescriptorMap:
             msg = f'map {self.path} was opened without a session; it cannot take keyframes'
             raise MapError(msg)
 
-    def add(self, descriptor: Any, stamp: float, pose: Any = None, frame_id: str = '', *,
-            attachments: Mapping[str, bytes] | None = None) -> int:
+    def add(self, descriptor: ArrayLike, stamp: float, pose: PoseInput = None,
+            frame_id: str = '', *, attachments: Mapping[str, bytes] | None = None) -> int:
         """Store one keyframe; it is committed (durable) when this returns.
 
         Args:
-            descriptor: [dim] float descriptor (L2-normalised on the way in).
+            descriptor: [dim] (or [1, dim], as `search` takes) float descriptor, L2-normalised
+                on the way in.
             stamp: time in seconds (sensor clock).
             pose: optional Pose-like object or 7 numbers (xyz, quaternion xyzw).
             frame_id: optional frame name of the pose.
@@ -318,11 +324,11 @@ class DescriptorMap:
             The keyframe id (ids only grow, across sessions and resets).
 
         """
-        return self.add_many([descriptor], [stamp], [pose], [frame_id],
-                             attachments=[attachments])[0]
+        return self.add_many(one_row(descriptor, self.dim, self.path), [stamp], [pose],
+                             [frame_id], attachments=[attachments])[0]
 
-    def add_many(self, descriptors: Any, stamps: Sequence[float] | np.ndarray,
-                 poses: Sequence[Any] | None = None,
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,
+                 poses: Sequence[PoseInput] | None = None,
                  frame_ids: Sequence[str] | None = None, *,
                  attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
         """Store several keyframes in one transaction (all or none); returns their ids.
@@ -411,6 +417,7 @@ class DescriptorMap:
     def next_id(self) -> int:
         """Return the id the next ``add`` will get (to label a query before its insert)."""
         with self._mutex:
+            self._check_open()
             return self._store.next_id()
 
     def _match(self, key: int, score: float) -> Match:
@@ -418,7 +425,7 @@ class DescriptorMap:
         return Match(id=key, score=float(score), stamp=row.stamp, session=row.session,
                      pose=make_pose(row.pose), frame_id=row.frame_id)
 
-    def search(self, descriptor: Any, k: int = 1, *, min_score: float | None = None,
+    def search(self, descriptor: ArrayLike, k: int = 1, *, min_score: float | None = None,
                exclude_ids: Iterable[int] = (), max_stamp: float | None = None,
                session: int | None = None, exclude_session: int | None = None,
                where: Callable[[Match], bool] | None = None) -> list[Match]:
@@ -453,7 +460,7 @@ class DescriptorMap:
             total = len(self._rows)
             if k < 1 or total == 0:
                 return []
-            n = min(total, max(k, 1) * 4 + len(excluded))
+            n = min(total, k * 4 + len(excluded))
             while True:
                 found: list[Match] = []
                 ranked = index.ranked(query[None], n, self._rows, allow)[0]
@@ -471,7 +478,7 @@ class DescriptorMap:
                     return found
                 n = min(total, n * 4)
 
-    def search_batch(self, descriptors: Any, k: int = 1) -> list[list[Match]]:
+    def search_batch(self, descriptors: ArrayLike, k: int = 1) -> list[list[Match]]:
         """Unfiltered top-k for several descriptors [n, dim] at once (evaluation)."""
         vecs = descriptor_rows(descriptors, self.dim, self.path)
         with self._mutex:
@@ -484,9 +491,7 @@ class DescriptorMap:
     # -- reading --------------------------------------------------------------------------
 
     def _check_keyframe(self, key: int) -> None:
-        if self._closed:
-            msg = f'map {self.path} is closed'
-            raise MapError(msg)
+        self._check_open()
         if int(key) not in self._rows:
             raise KeyError(f'no keyframe {key} in map {self.path}')
 
@@ -499,6 +504,7 @@ class DescriptorMap:
     def record(self, key: int, descriptor: bool = False) -> Record:
         """One keyframe's record (KeyError when absent)."""
         with self._mutex:
+            self._check_keyframe(key)
             row = self._rows[int(key)]
             vec = self._store.vectors([row.id])[0].copy() if descriptor else None
         return Record(row.id, row.stamp, row.session, row.frame_id, make_pose(row.pose), vec)
@@ -533,6 +539,7 @@ class DescriptorMap:
     def attachment_names(self, key: int | None = None) -> list[str]:
         """Sorted names of keyframe ``key``'s attachments, or every name in the map (None)."""
         with self._mutex:
+            self._check_open()
             if key is not None:
                 self._check_keyframe(key)
             return self._store.attachment_names(None if key is None else int(key))
@@ -544,10 +551,13 @@ class DescriptorMap:
 
     def records(self, descriptors: bool = False, batch: int = 1024) -> Iterator[Record]:
         """Every keyframe in id order; descriptors are read a batch at a time when asked."""
-        keys = self.ids()
+        with self._mutex:
+            self._check_open()
+            keys = sorted(self._rows)
         for start in range(0, len(keys), batch):
             chunk = keys[start:start + batch]
             with self._mutex:
+                self._check_open()  # closed while iterating: an error, not a SQLite one
                 rows = [self._rows[k] for k in chunk if k in self._rows]
                 vecs = self._store.vectors([r.id for r in rows]) if descriptors else None
             for i, row in enumerate(rows):
@@ -560,6 +570,7 @@ class DescriptorMap:
     def sessions(self) -> list[int]:
         """Every session id ever opened on this map, ascending."""
         with self._mutex:
+            self._check_open()
             return [s for s, _ in self._store.sessions()]
 
     # -- tools ----------------------------------------------------------------------------
@@ -567,12 +578,14 @@ class DescriptorMap:
     def export(self, out: str | os.PathLike[str]) -> Path:
         """Write every record and descriptor to one ``.npz`` (atomically; no attachments)."""
         with self._mutex:
+            self._check_open()
             return export_npz(out, self.manifest, self.records(descriptors=True),
                               len(self._rows))
 
     def stats(self) -> dict[str, Any]:
         """Report counts, model, index, attachments and sizes as plain JSON-able values."""
         with self._mutex:
+            self._check_open()
             if self._index_ready:
                 index = self._search.stats()
             else:

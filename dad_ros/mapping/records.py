@@ -7,11 +7,12 @@ attachment is refused with a one-line MapError and the map is left as it was.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Protocol, SupportsFloat
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError, MapMismatchError
 
@@ -53,7 +54,25 @@ def make_pose(values: tuple[float, ...] | None) -> Pose | None:
                 orientation=np.array(values[3:], dtype=np.float64))
 
 
-def pose_values(pose: Any) -> tuple[float, ...] | None:
+class PoseLike(Protocol):
+    """Anything with a position xyz and an orientation quaternion xyzw (the data layer's Pose)."""
+
+    @property
+    def position(self) -> ArrayLike:
+        """x, y, z."""
+        ...
+
+    @property
+    def orientation(self) -> ArrayLike:
+        """Quaternion x, y, z, w."""
+        ...
+
+
+#: What a keyframe's pose may be given as: a Pose-like object, 7 numbers, or nothing.
+PoseInput = PoseLike | Sequence[float] | np.ndarray | None
+
+
+def pose_values(pose: PoseInput) -> tuple[float, ...] | None:
     """Accept a Pose-like object (``.position``, ``.orientation``) or 7 numbers."""
     if pose is None:
         return None
@@ -69,7 +88,7 @@ def pose_values(pose: Any) -> tuple[float, ...] | None:
     return tuple(float(v) for v in flat)
 
 
-def stamp_value(value: Any) -> float:
+def stamp_value(value: SupportsFloat) -> float:
     """A keyframe stamp as finite seconds."""
     try:
         stamp = float(value)
@@ -113,7 +132,7 @@ def unit_rows(vecs: np.ndarray) -> np.ndarray:
     return (vecs / norms).astype(np.float32)
 
 
-def descriptor_rows(descriptors: Any, dim: int, where: object) -> np.ndarray:
+def descriptor_rows(descriptors: ArrayLike, dim: int, where: object) -> np.ndarray:
     """Unit float32 [n, dim] rows from a [n, dim] array-like; another width is a mismatch."""
     vecs = np.asarray(descriptors, dtype=np.float32)
     if vecs.ndim != 2 or vecs.shape[1] != dim:
@@ -122,13 +141,18 @@ def descriptor_rows(descriptors: Any, dim: int, where: object) -> np.ndarray:
     return unit_rows(vecs)
 
 
-def query_vector(descriptor: Any, dim: int, where: object) -> np.ndarray:
-    """One unit float32 [dim] query from a [dim] or [1, dim] array-like."""
+def one_row(descriptor: ArrayLike, dim: int, where: object) -> np.ndarray:
+    """A float32 [1, dim] array (not normalised) from a [dim] or [1, dim] array-like."""
     vec = np.asarray(descriptor, dtype=np.float32)
-    if vec.ndim == 2 and vec.shape[0] == 1:
-        vec = vec[0]
-    if vec.shape != (dim,):
+    if vec.ndim == 1:
+        vec = vec[None]
+    if vec.shape != (1, dim):
         msg = (f'descriptor has shape {tuple(np.shape(descriptor))} but map {where} '
                f'holds {dim}-d descriptors')
         raise MapMismatchError(msg)
-    return unit_rows(vec[None])[0]
+    return vec
+
+
+def query_vector(descriptor: ArrayLike, dim: int, where: object) -> np.ndarray:
+    """One unit float32 [dim] query from a [dim] or [1, dim] array-like."""
+    return unit_rows(one_row(descriptor, dim, where))[0]
