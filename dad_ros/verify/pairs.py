@@ -19,12 +19,18 @@ import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.util.se3 import OPTICAL_IN_BODY, invert
+
+if TYPE_CHECKING:
+    from dad_ros.data.synth import Forest
+
+#: Forests already built, by (seed, layout): planning and rendering share them.
+ForestCache = dict[tuple[int, str], 'Forest']
 
 #: Forest seeds the defaults were tuned on, and seeds nothing was tuned on.
 TUNING_SEEDS = {'forest': (11, 12, 13), 'plantation': (21, 22, 23)}
@@ -123,7 +129,7 @@ def camera_pose(x: float, y: float, yaw: float, mount_height: float = 1.5) -> np
 # ----------------------------------------------------------------------------------- planning
 
 
-def _forest(seed: int, layout: str, cache: dict[tuple[int, str], Any] | None = None) -> Any:
+def _forest(seed: int, layout: str, cache: ForestCache | None = None) -> Forest:
     from dad_ros.data.synth import Forest
 
     key = (seed, layout)
@@ -136,7 +142,7 @@ def _forest(seed: int, layout: str, cache: dict[tuple[int, str], Any] | None = N
     return forest
 
 
-def _clear(forest: Any, x: float, y: float) -> bool:
+def _clear(forest: Forest, x: float, y: float) -> bool:
     """Whether a camera at (x, y) stands free of trunks and shrubs (and inside the world)."""
     x0, y0, x1, y1 = forest.bounds
     if not (x0 + 5 < x < x1 - 5 and y0 + 5 < y < y1 - 5):
@@ -147,12 +153,12 @@ def _clear(forest: Any, x: float, y: float) -> bool:
     return not np.any(np.hypot(s['x'] - x, s['y'] - y) - s['r'] < 0.3)
 
 
-def _near_path(forest: Any, x: float, y: float, margin: float = 1.5) -> bool:
+def _near_path(forest: Forest, x: float, y: float, margin: float = 1.5) -> bool:
     dist = float(forest.path_distance.sample(np.array([x]), np.array([y]))[0])
     return dist < forest.path_half_width + margin
 
 
-def _keyframe_pose(forest: Any, rng: np.random.Generator) -> tuple[float, float, float]:
+def _keyframe_pose(forest: Forest, rng: np.random.Generator) -> tuple[float, float, float]:
     """A camera on the path: lateral offset, heading wobble, a third driving the other way."""
     for _ in range(1000):
         pos, heading = forest.path_point(rng.uniform(0, forest.path_length))
@@ -179,7 +185,7 @@ def _looks(rng: np.random.Generator) -> tuple[int, int]:
     return a, b + (b >= a)
 
 
-def _true_query(forest: Any, match: tuple[float, float, float], rng: np.random.Generator,
+def _true_query(forest: Forest, match: tuple[float, float, float], rng: np.random.Generator,
                 max_distance: float, max_yaw_deg: float) -> tuple[float, float, float] | None:
     for _ in range(200):
         d = rng.uniform(0.5, max_distance)
@@ -191,7 +197,7 @@ def _true_query(forest: Any, match: tuple[float, float, float], rng: np.random.G
     return None
 
 
-def _far_query(forest: Any, match: tuple[float, float, float],
+def _far_query(forest: Forest, match: tuple[float, float, float],
                rng: np.random.Generator) -> tuple[float, float, float] | None:
     for _ in range(200):
         x, y, yaw = _keyframe_pose(forest, rng)
@@ -200,7 +206,7 @@ def _far_query(forest: Any, match: tuple[float, float, float],
     return None
 
 
-def _alias_query(forest: Any, match: tuple[float, float, float],
+def _alias_query(forest: Forest, match: tuple[float, float, float],
                  rng: np.random.Generator) -> tuple[float, float, float] | None:
     spacing = forest.lattice[2]
     for _ in range(500):
@@ -283,7 +289,7 @@ def _holes(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def render_pair(spec: PairSpec, cache: dict[tuple[int, str], Any] | None = None,
+def render_pair(spec: PairSpec, cache: ForestCache | None = None,
                 depth_noise: float = 0.0008) -> RenderedPair:
     """Render both images of a pair (depth with noise sigma = depth_noise * Z^2 and holes)."""
     from dad_ros.data.synth import Appearance, Camera
@@ -305,7 +311,7 @@ def render_pair(spec: PairSpec, cache: dict[tuple[int, str], Any] | None = None,
 def render_all(specs: Iterable[PairSpec], progress: bool = False,
                desc: str = 'render') -> Iterator[RenderedPair]:
     """Render specs in order, sharing each forest."""
-    cache: dict[tuple[int, str], Any] = {}
+    cache: ForestCache = {}
     items: Iterable[PairSpec] = specs
     if progress:
         from tqdm import tqdm
