@@ -178,3 +178,28 @@ def test_rendered_pair_and_reverse_are_inverse(rendered) -> None:
             assert err_t < 0.1 and err_r < 1.0, spec.id
             checked += 1
     assert checked >= 2
+
+
+def test_kabsch_triples_are_distinct_and_uniform() -> None:
+    from collections import Counter
+
+    from dad_ros.verify.estimate import _triples
+
+    draws = _triples(np.random.default_rng(1), 5, 60_000)
+    assert draws.shape == (60_000, 3) and draws.min() == 0 and draws.max() == 4
+    assert np.all(draws[:, 0] != draws[:, 1]) and np.all(draws[:, 1] != draws[:, 2])
+    assert np.all(draws[:, 0] != draws[:, 2])
+    counts = np.array(list(Counter(map(tuple, draws.tolist())).values()))
+    assert len(counts) == 60  # every ordered triple of 5 indices occurs
+    chi2 = float(((counts - 1000) ** 2 / 1000).sum())
+    assert chi2 < 100  # 59 degrees of freedom: the 99.9 % quantile is 99.6
+
+
+def test_kabsch_fallback_recovers_the_pose_from_3d_matches() -> None:
+    from dad_ros.verify.estimate import _Context
+
+    query, match, truth = _synthetic_pair(np.random.default_rng(8), outliers=0.4)
+    est = _Context(query, match, VerifyConfig()).kabsch(np.random.default_rng(0))
+    assert est.method == 'kabsch' and est.T_match_query is not None
+    err_t, err_r = transform_error(est.T_match_query, truth)
+    assert err_t < 0.01 and err_r < 0.1 and est.inliers > 100

@@ -313,6 +313,23 @@ def _covariance_from_information(info: np.ndarray, sigma2: float) -> np.ndarray 
     return 0.5 * (cov + cov.T)
 
 
+def _triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """[count, 3] uniformly drawn index triples of distinct values in [0, n), vectorised.
+
+    The second index is drawn from n - 1 values and shifted past the first, the third from
+    n - 2 values and shifted past both (smaller first): every ordered triple is equally likely,
+    as with `rng.choice(n, 3, replace=False)` per row, without a Python loop.
+    """
+    a = rng.integers(0, n, count)
+    b = rng.integers(0, n - 1, count)
+    b += b >= a
+    c = rng.integers(0, n - 2, count)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c += c >= lo
+    c += c >= hi
+    return np.stack([a, b, c], axis=1)
+
+
 def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched least-squares rotation+translation with a_i ~ R b_i + t ([..., n, 3] each)."""
     ca, cb = a.mean(axis=-2, keepdims=True), b.mean(axis=-2, keepdims=True)
@@ -427,7 +444,7 @@ class _Context:
         xm = self.match.points[self.m3[both]].astype(np.float64)
         limit = cfg.kabsch_dist_m + cfg.agree_dist_rel * xm[:, 2]
         hyps = min(cfg.ransac_iterations, 500)
-        samples = np.stack([rng.choice(len(both), 3, replace=False) for _ in range(hyps)])
+        samples = _triples(rng, len(both), hyps)
         models = _kabsch(xm[samples], xq[samples])
         pred = np.einsum('hij,nj->hni', models[:, :3, :3], xq) + models[:, None, :3, 3]
         counts = (np.linalg.norm(pred - xm[None], axis=2) < limit[None]).sum(axis=1)
