@@ -80,3 +80,16 @@ def test_errors(tmp_path) -> None:
         list(read_sequence(broken))
     reader = read_sequence(broken, skip_bad=True)
     assert len(list(reader)) == 1 and reader.stats.unreadable == 1
+
+
+def test_stamped_poses_pair_like_the_frames_without_decoding(tmp_path) -> None:
+    frames = [Frame(stamp=10.0 + i, rgb=np.zeros((2, 2, 3), np.uint8),
+                    pose=None if i == 2 else Pose(np.array([i, 0.0, 0.0]),
+                                                  np.array([0.0, 0.0, 0.0, 1.0])))
+              for i in range(5)]
+    write_sequence(frames, tmp_path / 'seq')
+    (tmp_path / 'seq' / 'images' / '14.000000.png').write_bytes(b'not decoded')
+    pairs = read_sequence(tmp_path / 'seq', every=2).stamped_poses()
+    assert [t for t, _ in pairs] == [10.0, 12.0, 14.0]
+    assert pairs[1][1] is None and pairs[2][1] is not None
+    np.testing.assert_array_equal(pairs[2][1].position, [4.0, 0.0, 0.0])

@@ -268,8 +268,8 @@ def test_loop_ends_outside_the_ground_truth_are_refused(line) -> None:
 
 
 def test_trajectory_validation() -> None:
-    with pytest.raises(LoopDataError, match='strictly increasing'):
-        Trajectory.from_poses([0.0, 0.0], np.stack([np.eye(4)] * 2))
+    with pytest.raises(LoopDataError, match='ascending order'):
+        Trajectory.from_poses([1.0, 0.0], np.stack([np.eye(4)] * 2))
     with pytest.raises(LoopDataError, match='N x 4 x 4'):
         Trajectory.from_poses([0.0, 1.0], np.stack([np.eye(4)] * 3))
 
@@ -301,3 +301,20 @@ def test_ground_truth_from_a_sequence_folder_and_a_map(line, tmp_path) -> None:
         store.add(np.ones(4), 500.0)
     with pytest.raises(LoopDataError, match='1 of 1 keyframes .* no ground-truth pose'):
         map_keyframes(truth, tmp_path / 'map2')
+
+
+def test_a_bag_replayed_into_two_sessions_gives_nodes_for_both(line, tmp_path) -> None:
+    from dad_ros.mapping import DescriptorMap
+
+    stamps = (1.0, 4.0, 10.0)
+    for _ in range(2):  # two sessions, the same bag stamps
+        with DescriptorMap.open(tmp_path / 'map', dim=4) as store:
+            for t in stamps:
+                store.add(np.ones(4), t)
+    keys = map_keyframes(line, tmp_path / 'map')
+    assert keys.ids.tolist() == [1, 4, 2, 5, 3, 6] and keys.sessions.tolist() == [1, 2] * 3
+    assert keys.stamps.tolist() == [1.0, 1.0, 4.0, 4.0, 10.0, 10.0]
+    np.testing.assert_allclose(keys.positions[::2], keys.positions[1::2])
+    # every session-2 keyframe revisits its session-1 twin (no recency window across
+    # sessions); 3 (x 5 m, 10 s) revisits 1 (x 10 m, 1 s) within the session
+    assert lp.revisits(keys, CONFIG) == {3, 4, 5, 6}

@@ -275,6 +275,17 @@ class SequenceReader(FrameStream):
             return self.path / 'depth'
         return None
 
+    def stamped_poses(self) -> list[tuple[float, Pose | None]]:
+        """(stamp, pose) of every `every`-th image, paired as the frames are, without decoding.
+
+        The pose is None where the folder has no pose file or the row is NaN (ground truth
+        readers skip those frames).
+        """
+        poses = self.poses if self.poses is not None else [None] * len(self.images)
+        return [(_stamp(image), pose)
+                for k, (image, pose) in enumerate(zip(self.images, poses, strict=True))
+                if k % self.every == 0]
+
     def intrinsics_for(self, width: int, height: int) -> Intrinsics | None:
         """The calibration scaled to an image of this size (None without a calibration file)."""
         key = (width, height)

@@ -59,7 +59,8 @@ class Trajectory:
     """Stamped ground-truth base poses, one per graph node.
 
     Attributes:
-        stamps: float64 [N] seconds, strictly increasing.
+        stamps: float64 [N] seconds, ascending; equal stamps are allowed (a bag replayed
+            into two map sessions gives its keyframes twice, same stamps, same poses).
         poses: float64 [N, 4, 4] `T_world_base`.
         ids: int64 [N] map keyframe ids (the row index when there is no map).
         sessions: int64 [N] map session of each node (0 without a map).
@@ -83,8 +84,8 @@ class Trajectory:
             raise LoopDataError(msg)
         if n and not (np.all(np.isfinite(stamps)) and np.all(np.isfinite(poses))):
             raise LoopDataError('a trajectory has non-finite stamps or poses')
-        if np.any(np.diff(stamps) <= 0):
-            raise LoopDataError('trajectory stamps must be strictly increasing')
+        if np.any(np.diff(stamps) < 0):
+            raise LoopDataError('trajectory stamps must be in ascending order')
         for name, value in (('stamps', stamps), ('poses', poses), ('ids', ids),
                             ('sessions', sessions)):
             object.__setattr__(self, name, value)
@@ -149,8 +150,14 @@ class Trajectory:
                 message counts them and names the first.
 
         """
-        order = np.argsort(np.asarray(stamps, dtype=np.float64), kind='stable')
-        wanted = np.asarray(stamps, dtype=np.float64)[order]
+        times = np.asarray(stamps, dtype=np.float64)
+        n = len(times)
+        given_ids = np.arange(n) if ids is None else np.asarray(ids, dtype=np.int64)
+        key_sessions = np.zeros(n, dtype=np.int64) if sessions is None \
+            else np.asarray(sessions, dtype=np.int64)
+        # Equal stamps (one bag replayed in two sessions) keep session, then id, order.
+        order = np.lexsort((given_ids, key_sessions, times))
+        wanted = times[order]
         missing = []
         rows = []
         for t in wanted:
@@ -163,11 +170,8 @@ class Trajectory:
                    f'no ground-truth pose within {tolerance} s: give the bags or sequences that '
                    f'cover them')
             raise LoopDataError(msg)
-        n = len(wanted)
-        key_ids = np.arange(n) if ids is None else np.asarray(ids)[order]
-        key_sessions = np.zeros(n, dtype=np.int64) if sessions is None \
-            else np.asarray(sessions)[order]
-        return Trajectory(wanted, self.poses[rows], key_ids, key_sessions)
+        key_ids = np.arange(n) if ids is None else given_ids[order]
+        return Trajectory(wanted, self.poses[rows], key_ids, key_sessions[order])
 
 
 def load_trajectory(paths: str | Path | Sequence[str | Path], pose_topic: str | None = None,
@@ -187,13 +191,12 @@ def load_trajectory(paths: str | Path | Sequence[str | Path], pose_topic: str | 
 
     items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     if len(items) == 1 and source_kind(items[0]) == 'sequence':
-        from dad_ros.data.sequence import SequenceReader, _stamp
+        from dad_ros.data.sequence import SequenceReader
 
         reader = SequenceReader(items[0], every=every, depth=False)
         if reader.poses is None:
             raise LoopDataError(f'{items[0]} has no camera_poses.csv (no ground truth)')
-        pairs = [(_stamp(img), pose) for k, (img, pose) in
-                 enumerate(zip(reader.images, reader.poses, strict=True)) if k % every == 0]
+        pairs = reader.stamped_poses()
         stamps = [t for t, p in pairs if p is not None and p.is_finite()]
         poses = [pose_matrix(p) for _, p in pairs if p is not None and p.is_finite()]
         trajectory = Trajectory.from_poses(stamps, np.array(poses).reshape(-1, 4, 4))
