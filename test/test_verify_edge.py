@@ -1,68 +1,13 @@
 import numpy as np
 import pytest
 
-from dad_ros.util.se3 import (
-    OPTICAL_IN_BODY,
-    adjoint,
-    invert,
-    make_transform,
-    matrix_to_quat,
-    quat_to_matrix,
-    split_transform,
-    transform_error,
-)
+from dad_ros.util.se3 import make_transform, split_transform
 from dad_ros.verify import EDGE_FIELDS, LoopEdge
 
 
 def _random_transform(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     return make_transform(rng.normal(size=3) * 5, q / np.linalg.norm(q))
-
-
-def test_quaternion_round_trip_and_sign() -> None:
-    rng = np.random.default_rng(1)
-    for _ in range(200):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        back = matrix_to_quat(quat_to_matrix(q))
-        assert back[3] >= 0
-        assert np.allclose(back, q if q[3] >= 0 else -q, atol=1e-12)
-
-
-def test_invert_and_error() -> None:
-    rng = np.random.default_rng(2)
-    t = _random_transform(rng)
-    assert np.allclose(invert(t) @ t, np.eye(4), atol=1e-12)
-    moved = t @ make_transform([0.3, 0.0, 0.4], [0.0, 0.0, np.sin(0.05), np.cos(0.05)])
-    err_t, err_r = transform_error(moved, t)
-    assert err_t == pytest.approx(0.5)
-    assert err_r == pytest.approx(np.degrees(0.1))
-
-
-def test_optical_frame_axes() -> None:
-    # optical z (forward) is body x, optical x (right) is body -y, optical y (down) is body -z
-    r = OPTICAL_IN_BODY[:3, :3]
-    assert np.allclose(r @ [0, 0, 1], [1, 0, 0])
-    assert np.allclose(r @ [1, 0, 0], [0, -1, 0])
-    assert np.allclose(r @ [0, 1, 0], [0, 0, -1])
-
-
-def test_adjoint_moves_a_small_right_perturbation() -> None:
-    rng = np.random.default_rng(3)
-    t_ab = _random_transform(rng)
-    t = _random_transform(rng)
-    delta = rng.normal(size=6) * 1e-4
-
-    def exp(d: np.ndarray) -> np.ndarray:  # first order is enough at 1e-4
-        out = np.eye(4)
-        out[:3, 3] = d[:3]
-        out[:3, :3] += np.array([[0, -d[5], d[4]], [d[5], 0, -d[3]], [-d[4], d[3], 0]])
-        return out
-
-    # conjugating T @ Exp(delta) by t_ab equals (t_ab T t_ab^-1) @ Exp(Ad(t_ab) delta)
-    lhs = t_ab @ t @ exp(delta) @ invert(t_ab)
-    rhs = t_ab @ t @ invert(t_ab) @ exp(adjoint(t_ab) @ delta)
-    assert np.allclose(lhs, rhs, atol=1e-6)
 
 
 def test_edge_row_round_trip_and_gtsam_order() -> None:

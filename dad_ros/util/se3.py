@@ -146,21 +146,29 @@ def so3_exp(phi: Sequence[float] | np.ndarray) -> Matrix:
 
 
 def so3_log(r: Matrix) -> np.ndarray:
-    """Rotation vector of a rotation matrix (angle in [0, pi])."""
+    """Rotation vector of a rotation matrix (angle in [0, pi]), accurate up to pi.
+
+    The angle is `atan2(sin, cos)` with the sine from the skew part and the cosine from the
+    trace, accurate everywhere (`acos` of the trace loses half the digits near 0 and pi).
+    Beyond 2 pi / 3 the axis comes from the symmetric part, `(R + R^T) / 2 - cos I =
+    (1 - cos) a a^T`, which is well conditioned there, with its sign taken from the skew part;
+    the skew part alone shrinks to nothing as the angle nears pi.
+    """
     m = np.asarray(r, dtype=np.float64)[:3, :3]
-    c = max(-1.0, min(1.0, (np.trace(m) - 1.0) / 2.0))
-    angle = math.acos(c)
     vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    sin = 0.5 * float(np.linalg.norm(vee))
+    cos = 0.5 * (float(np.trace(m)) - 1.0)
+    angle = math.atan2(sin, cos)
     if angle < 1e-8:
         return 0.5 * vee
-    if angle > math.pi - 1e-6:  # axis from the symmetric part: sin(angle) ~ 0
-        b = (m + np.eye(3)) / 2.0
-        axis = np.sqrt(np.clip(np.diag(b), 0.0, None))
-        i = int(np.argmax(axis))
-        axis = b[i] / max(axis[i], 1e-12)
-        axis /= np.linalg.norm(axis)
-        return angle * axis
-    return angle / (2.0 * math.sin(angle)) * vee
+    if cos > -0.5:
+        return angle / (2.0 * sin) * vee
+    sym = 0.5 * (m + m.T) - cos * np.eye(3)
+    i = int(np.argmax(np.diag(sym)))
+    axis = sym[i] / math.sqrt(max(sym[i, i] * (1.0 - cos), 1e-300))
+    if axis @ vee < 0:
+        axis = -axis
+    return angle * axis / np.linalg.norm(axis)
 
 
 def _left_jacobian(phi: np.ndarray) -> Matrix:
