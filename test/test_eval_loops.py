@@ -193,7 +193,7 @@ def test_edges_and_candidates_read_from_dicts_rows_and_candidate_log_records(lin
 
 
 @pytest.mark.parametrize(('text', 'message'), [
-    ('{"query_stamp": 1.0', r'bad\.jsonl:1: not JSON'),
+    ('{"query_stamp": 1.0', r'bad\.jsonl:1: not a JSON line'),
     ('[1, 2]', r'bad\.jsonl:1: expected a JSON object'),
     ('{"topic": "loop_closure_edges"}', 'without a rows list'),
     ('{"query_stamp": 1.0, "match_stamp": 0.0}', "edge without field 'query_id'"),
@@ -205,6 +205,36 @@ def test_bad_edge_files_give_one_line_errors(tmp_path, text, message) -> None:
     with pytest.raises(LoopDataError, match=message) as err:
         lp.read_edges(path)
     assert '\n' not in str(err.value)
+
+
+def test_an_edge_covariance_no_pose_graph_can_use_is_refused_when_read(line, tmp_path) -> None:
+    bad = edge(line, 10, 0, 30).to_dict()
+    bad['cov_00'] = -1.0
+    path = tmp_path / 'edges.jsonl'
+    path.write_text(json.dumps(edge(line, 11, 1, 30).to_dict()) + '\n' + json.dumps(bad) + '\n')
+    with pytest.raises(LoopDataError, match=r'edges\.jsonl: record 2: the covariance is not '
+                       'symmetric positive definite'):
+        lp.read_edges(path)
+
+
+def test_every_loop_is_judged_once(line, monkeypatch) -> None:
+    calls = []
+    real = lp.transform_error
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(lp, 'transform_error', counted)
+    edges = [edge(line, 10, 0, 30), edge(line, 11, 1, 20, offset=3.0)]
+    judgement = lp.judge_loops(line, CONFIG, [cand(10, 0, 0.9)], edges)
+    sets = lp.loop_sets(judgement, CONFIG)
+    assert len(calls) == 2  # one transform error per edge for the pose and the place rows
+    by = {(s.source, s.judged_by): [j.correct for j in s.judged] for s in sets}
+    assert by == {('candidates', 'place'): [True], ('edges', 'pose'): [True, False],
+                  ('edges', 'place'): [True, True]}
+    assert [j.correct for j in judgement.edges] == [True, False]
+    assert judgement.revisits == {10, 11, 12}
 
 
 def test_bad_candidate_files_and_missing_files(tmp_path) -> None:
@@ -238,8 +268,8 @@ def test_loop_ends_outside_the_ground_truth_are_refused(line) -> None:
 
 
 def test_trajectory_validation() -> None:
-    with pytest.raises(LoopDataError, match='strictly increasing'):
-        Trajectory.from_poses([0.0, 0.0], np.stack([np.eye(4)] * 2))
+    with pytest.raises(LoopDataError, match='ascending order'):
+        Trajectory.from_poses([1.0, 0.0], np.stack([np.eye(4)] * 2))
     with pytest.raises(LoopDataError, match='N x 4 x 4'):
         Trajectory.from_poses([0.0, 1.0], np.stack([np.eye(4)] * 3))
 
@@ -271,3 +301,20 @@ def test_ground_truth_from_a_sequence_folder_and_a_map(line, tmp_path) -> None:
         store.add(np.ones(4), 500.0)
     with pytest.raises(LoopDataError, match='1 of 1 keyframes .* no ground-truth pose'):
         map_keyframes(truth, tmp_path / 'map2')
+
+
+def test_a_bag_replayed_into_two_sessions_gives_nodes_for_both(line, tmp_path) -> None:
+    from dad_ros.mapping import DescriptorMap
+
+    stamps = (1.0, 4.0, 10.0)
+    for _ in range(2):  # two sessions, the same bag stamps
+        with DescriptorMap.open(tmp_path / 'map', dim=4) as store:
+            for t in stamps:
+                store.add(np.ones(4), t)
+    keys = map_keyframes(line, tmp_path / 'map')
+    assert keys.ids.tolist() == [1, 4, 2, 5, 3, 6] and keys.sessions.tolist() == [1, 2] * 3
+    assert keys.stamps.tolist() == [1.0, 1.0, 4.0, 4.0, 10.0, 10.0]
+    np.testing.assert_allclose(keys.positions[::2], keys.positions[1::2])
+    # every session-2 keyframe revisits its session-1 twin (no recency window across
+    # sessions); 3 (x 5 m, 10 s) revisits 1 (x 10 m, 1 s) within the session
+    assert lp.revisits(keys, CONFIG) == {3, 4, 5, 6}

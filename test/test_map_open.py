@@ -26,7 +26,7 @@ def _built(path, n=60, options=None):
     return x
 
 
-def test_readonly_reads_records_without_touching_a_broken_index(tmp_path, capsys) -> None:
+def test_readonly_reads_records_without_touching_a_broken_index(tmp_path) -> None:
     path = tmp_path / 'map'
     x = _built(path)
     (path / INDEX_NAME).write_bytes(b'\x00broken' * 20)
@@ -35,10 +35,10 @@ def test_readonly_reads_records_without_touching_a_broken_index(tmp_path, capsys
         assert len(m) == 60 and m.ids()[:3] == [1, 2, 3]
         np.testing.assert_allclose(m.descriptor(7), x[6], atol=1e-6)
         m.export(tmp_path / 'out.npz')
-        # ...and the index is only read when a search needs it.
-        with pytest.raises(MapCorruptError, match=rf'{path / INDEX_NAME}.*compact'):
-            m.search(x[0], 1)
+        # ...and the index is only read when a search needs it: then it is rebuilt in memory.
+        assert m.search(x[0], 1)[0].id == 1
     assert np.load(tmp_path / 'out.npz')['ids'].shape == (60,)
+    assert (path / INDEX_NAME).read_bytes() == b'\x00broken' * 20
 
 
 def test_readonly_checks_what_it_is_given(tmp_path) -> None:
@@ -72,8 +72,6 @@ def test_rebuild_repairs_the_index_and_starts_no_session(tmp_path) -> None:
     path = tmp_path / 'map'
     x = _built(path)
     (path / INDEX_NAME).write_bytes(b'')
-    with pytest.raises(MapCorruptError):
-        DescriptorMap.open(path, dim=DIM)
     flat = approx_options('pca-flat', threshold=20, pca_dim=8).index
     with DescriptorMap.rebuild(path, index=flat) as m:
         assert m.index_kind == 'pca-flat' and m.search(x[3], 1)[0].id == 4
@@ -84,6 +82,21 @@ def test_rebuild_repairs_the_index_and_starts_no_session(tmp_path) -> None:
         assert m.sessions() == [1, 2] and m.index_kind == 'pca-flat'
     with pytest.raises(MapError, match='no map at'):
         DescriptorMap.rebuild(tmp_path / 'absent')
+
+
+def test_a_failed_rebuild_or_open_leaves_the_manifest_as_it_was(tmp_path) -> None:
+    from dad_ros.mapping.store import DB_NAME
+
+    path = tmp_path / 'map'
+    _built(path)
+    before = (path / MANIFEST_NAME).read_bytes()
+    (path / DB_NAME).write_bytes(b'not a database' * 100)
+    flat = approx_options('pca-flat', threshold=5, pca_dim=8).index
+    with pytest.raises(MapCorruptError, match=DB_NAME):
+        DescriptorMap.rebuild(path, index=flat)
+    with pytest.raises(MapCorruptError, match=DB_NAME):
+        DescriptorMap.open(path, dim=DIM, options=MapOptions(index=flat))
+    assert (path / MANIFEST_NAME).read_bytes() == before
 
 
 @pytest.mark.parametrize('options, match', [
@@ -106,8 +119,23 @@ def test_mismatch_without_dim_moves_nothing_aside(tmp_path) -> None:
         assert len(m) == 60
 
 
-def test_the_one_threshold_rule() -> None:
+def test_build_info_and_removal_switch_at_the_same_count(tmp_path) -> None:
+    path = tmp_path / 'map'
+    x = descriptors(20)
+    with DescriptorMap.open(path, dim=DIM, fingerprint='fp',
+                            options=approx_options(threshold=20)) as m:
+        m.add_many(x[:19], np.arange(19.0))
+        assert m.index_kind == 'exact'
+    with DescriptorMap.open_readonly(path) as m:
+        assert m.stats()['index']['kind'] == 'exact'  # info, without building anything
+    with DescriptorMap.open(path, dim=DIM) as m:
+        m.add(x[19], 19.0)  # the 20th keyframe
+        assert m.index_kind == 'hnsw' and (path / INDEX_NAME).exists()
+    (path / INDEX_NAME).unlink()
+    with DescriptorMap.open_readonly(path) as m:
+        assert m.stats()['index']['kind'] == 'missing'  # info knows an index is due
+        assert m.index_kind == 'hnsw'
+    with DescriptorMap.open(path, dim=DIM) as m:
+        m.remove([1])  # back to 19
+        assert m.index_kind == 'exact' and not (path / INDEX_NAME).exists()
     assert not IndexConfig(approximate_above=None).wants_approximate(10**9)
-    config = IndexConfig(approximate_above=100)
-    assert [config.wants_approximate(n) for n in (0, 99, 100, 101)] == [False, False, True,
-                                                                        True]
