@@ -166,7 +166,8 @@ def test_embed_with_dav2_depth_matches_the_student(data, tmp_path: Path, capsys)
     out = tmp_path / 'z.npy'
     argv = ['embed', *map(str, images), '--checkpoint', str(salad), '--dad',
             str(data['run'] / 'dad.pt'), '--depth-source', 'dav2', '--depth-checkpoint',
-            str(data['dav2']), '--device', 'cpu', '--out', str(out)]
+            str(data['dav2']), '--device', 'cpu', '--precision', 'fp32', '--backend', 'torch',
+            '--out', str(out)]
     assert main(argv) == 0
     model = load_salad(salad)
     pre = resolve_preprocessing(load_dad(model, data['run'] / 'dad.pt'),
