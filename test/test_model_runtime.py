@@ -15,9 +15,10 @@ from dad_ros.model import precision as precision_mod
 from dad_ros.model.precision import PRECISIONS, cpu_flags, resolve_precision
 from dad_ros.model.runtime import BACKENDS, Encoder, resolve_backend
 
-#: Lowest cosine to fp32 accepted for bf16 and OpenVINO-bf16 descriptors. Measured on these
-#: tiny models: >= 0.99999 per descriptor (ViT-B/14 at 322 px in bench/fidelity.py: >= 0.99996);
-#: the bound leaves 10x that distance to 1 as margin.
+#: Lowest cosine to fp32 accepted for bf16 and OpenVINO-bf16 descriptors of these tiny random
+#: test models: measured >= 0.99999 here, so the bound leaves 50x that distance to 1. (Other
+#: models move differently: ViT-B/14 at 322 px 0.99998, the trained demo SALAD 0.99945, see
+#: bench/fidelity.py; this bound is for the test models only.)
 BF16_MIN_COSINE = 0.9995
 #: fp32 OpenVINO against fp32 torch (different kernels, same precision): measured >= 0.9999998.
 FP32_MIN_COSINE = 0.99999
