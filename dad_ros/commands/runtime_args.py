@@ -1,8 +1,8 @@
 """The inference flags `embed` and `eval` share: --precision, --backend, --threads, --ov-cache.
 
 Declared without importing torch (the parser is built before the thread policy runs); the
-choices are checked against `dad_ros.model.precision.PRECISIONS` and
-`dad_ros.model.runtime.BACKENDS` by the tests.
+choices are `dad_ros.defaults`' (also the node's `precision` and `backend` parameters), checked
+against `dad_ros.model.precision.PRECISIONS` and `dad_ros.model.runtime.BACKENDS` by the tests.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-PRECISION_CHOICES = ('fp32', 'bf16', 'fp16', 'auto')
-BACKEND_CHOICES = ('torch', 'openvino', 'auto')
+from dad_ros.defaults import BACKENDS as BACKEND_CHOICES
+from dad_ros.defaults import PRECISIONS as PRECISION_CHOICES
 
 
 def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
