@@ -106,10 +106,23 @@ class DepthEstimator:
         The precision is part of it too when it is not fp32: bf16 depth differs from fp32
         depth by about 2e-2, so a cache must not hand one out for the other.
         """
+        return self._fingerprint(with_precision=self.precision != 'fp32')
+
+    @property
+    def model_fingerprint(self) -> str:
+        """sha256 of weights, kind, range and input size, whatever the precision.
+
+        Equal to `fingerprint` in fp32. What a descriptor map names as its depth: like the
+        encoder's precision, DAv2's moves the depth (about 2e-2 relative) far less than another
+        model or input size would, so a map built on fp32 depth stays usable with bf16 depth.
+        """
+        return self._fingerprint(with_precision=False)
+
+    def _fingerprint(self, with_precision: bool) -> str:
         record = {'format': FINGERPRINT_FORMAT, 'weights': self.weights_fingerprint,
                   'kind': self.kind, 'max_depth': self.max_depth,
                   'input_size': self.input_size}
-        if self.precision != 'fp32':
+        if with_precision:
             record['precision'] = self.precision
         return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 

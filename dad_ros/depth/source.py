@@ -33,6 +33,9 @@ class Dav2Depth:
         self.estimator = estimator
         #: Part of every cache key built from this depth.
         self.key = f'dav2:{estimator.fingerprint}'
+        #: What a descriptor map records as its depth: `key` without the precision (equal to
+        #: it in fp32), so a map serves the node at every precision.
+        self.map_key = f'dav2:{estimator.model_fingerprint}'
 
     def __call__(self, frame: Frame) -> np.ndarray:
         """Depth [H, W] float32 of the frame's RGB: metres, or relative inverse depth."""
