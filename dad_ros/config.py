@@ -37,6 +37,7 @@ from typing import Any, TypeVar, cast
 
 from dad_ros import defaults
 from dad_ros.depth.names import KINDS as DEPTH_KINDS
+from dad_ros.depth.names import PRECISIONS as DEPTH_PRECISIONS
 from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
 from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
 from dad_ros.depth.settings import DepthSettings
@@ -48,6 +49,9 @@ NODE_NAME = 'vpr_node'
 
 Value = bool | int | float | str
 V = TypeVar('V', bool, int, float, str)
+
+#: `qos_reliability` values: the image subscriptions' ReliabilityPolicy.
+QOS_RELIABILITIES = ('best_effort', 'reliable')
 
 #: Field-metadata key under which `param()` stores a parameter's spec.
 _SPEC_KEY = 'dad_ros.param'
@@ -159,8 +163,13 @@ class NodeConfig:
     allow_depth_mismatch: bool = param(False, 'start even when the depth differs from the '
                                        "DAD checkpoint's record of its training depth (a "
                                        'warning instead of an error)', read_only=True)
-    qos_depth: int = param(5, 'history depth of the sensor-data QoS image subscriptions',
-                           low=1, high=1000, read_only=True)
+    qos_depth: int = param(5, 'history depth of the image subscriptions', low=1, high=1000,
+                           read_only=True)
+    qos_reliability: str = param('best_effort', 'reliability of the image and CameraInfo '
+                                 'subscriptions: best_effort (sensor-data QoS; matches every '
+                                 'publisher, a lost fragment loses the image) or reliable '
+                                 '(lost fragments are sent again; matches reliable publishers '
+                                 'only)', choices=QOS_RELIABILITIES, read_only=True)
     sync_slop_s: float = param(0.05, 'largest RGB-depth header stamp difference paired by the '
                                'synchroniser (s)', low=0.0, high=1.0, read_only=True)
     sync_queue_size: int = param(10, 'messages kept per input while waiting for a partner',
@@ -175,8 +184,19 @@ class NodeConfig:
     image_size: int = param(defaults.IMAGE_SIZE, 'side of the square encoder input (px, '
                             'multiple of the patch size); the DAD checkpoint\'s recorded size '
                             'wins', low=14, high=2044, read_only=True)
-    num_threads: int = param(0, 'torch CPU threads; 0 keeps torch\'s default', low=0, high=256,
-                             read_only=True)
+    precision: str = param('auto', 'encoder number format: fp32, bf16, fp16 (only where the '
+                           'device has fast fp16) or auto (bf16 on CPUs with AVX-512 BF16 or AMX '
+                           'and on GPUs with bf16, else fp32); a map serves every precision',
+                           choices=defaults.PRECISIONS, read_only=True)
+    backend: str = param('auto', 'encoder runtime: torch, openvino (CPU only, the '
+                         'dad_ros[openvino] extra) or auto (torch: it keeps its speed on a CPU '
+                         'that other processes share)', choices=defaults.BACKENDS,
+                         read_only=True)
+    num_threads: int = param(0, 'CPU threads of the encoder; 0: OMP_NUM_THREADS when set, else '
+                             'every core the node may use. torch waits passively '
+                             '(OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), '
+                             'so a busy core slows it down instead of stalling it', low=0,
+                             high=256, read_only=True)
     max_depth_m: float = param(defaults.MAX_DEPTH_M, 'depth clip and normalisation range (m); '
                                'the DAD checkpoint\'s recorded value wins', low=0.1,
                                high=1000.0, read_only=True)
@@ -292,12 +312,20 @@ class NodeConfig:
         return self.use_depth and self.depth_source == 'topic'
 
     def depth_settings(self) -> DepthSettings:
-        """The depth source as `dad_ros.depth.settings` names it (auto / 0: unset)."""
+        """The depth source as `dad_ros.depth.settings` names it (auto / 0: unset).
+
+        Depth Anything V2 runs at the node's `precision` where it has that format: fp32 and
+        bf16 as asked, auto by its own rule (bf16 on GPUs with bf16, fp32 on a CPU, where its
+        bf16 output differs from fp32 by 1-2e-2 relative, docs/depth.md); it has no fp16 path,
+        so fp16 follows that same auto rule.
+        """
         if self.depth_source == 'topic':
             return DepthSettings('sensor')
+        precision = self.precision if self.precision in DEPTH_PRECISIONS else 'auto'
         return DepthSettings('dav2', self.depth_checkpoint,
                              None if self.depth_kind == 'auto' else self.depth_kind,
-                             self.depth_max_m or None, self.depth_input_size or None)
+                             self.depth_max_m or None, self.depth_input_size or None,
+                             precision)
 
     @property
     def rgb_compressed(self) -> bool:

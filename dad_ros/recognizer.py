@@ -41,6 +41,7 @@ if TYPE_CHECKING:
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
+    from dad_ros.model.runtime import Encoder
 
 Log = Callable[[str], None]
 #: A backwards stamp jump larger than this (s) means the input restarted (a looped bag).
@@ -229,14 +230,25 @@ class PlaceRecognizer:
     """Encoder + descriptor map + candidate selector, driven one keyframe at a time.
 
     Build it with `from_config` (loads the checkpoints and opens the map) or inject the parts.
+    Descriptors come from `encoder` (`dad_ros.model.runtime.Encoder`), by default one built
+    for `model` at the config's `precision` and `backend`; the map's fingerprint leaves both
+    out, since every precision's descriptors agree within the bound docs/model.md measures.
     Not thread-safe: one thread (the node's worker) owns an instance.
     """
 
     def __init__(self, model: DadModel, preprocessor: Preprocessor,
                  descriptor_map: DescriptorMap, config: NodeConfig,
                  device: str | torch.device = 'cpu', use_depth: bool | None = None,
-                 depth_provider: DepthSource | None = None) -> None:
+                 depth_provider: DepthSource | None = None, encoder: Encoder | None = None,
+                 ) -> None:
+        if encoder is None and model is not None:
+            from dad_ros.model.runtime import Encoder
+
+            encoder = Encoder(model, precision=config.precision, backend=config.backend,
+                              num_threads=config.num_threads)
         self.model = model
+        #: Runs the network: teacher and student descriptors at the chosen precision.
+        self.encoder = encoder
         self.preprocessor = preprocessor
         self.map: DescriptorMap | None = descriptor_map
         self.device = device
@@ -281,9 +293,10 @@ class PlaceRecognizer:
         from dad_ros import defaults
         from dad_ros.mapping import DescriptorMap
         from dad_ros.model import load_dad, load_salad, resolve_preprocessing
+        from dad_ros.model.runtime import Encoder
         from dad_ros.util import resolve_device
 
-        if config.num_threads > 0:
+        if config.num_threads > 0:  # the node set it before torch started (apply_thread_policy)
             torch.set_num_threads(config.num_threads)
         device = resolve_device(config.device)
         model = load_salad(base_path, device=device)
@@ -312,7 +325,15 @@ class PlaceRecognizer:
             provider = open_depth_provider(config, depth_settings, recorded,
                                            preprocessor.depth_norm, device, notes)
         if provider is not None:
-            fingerprint['depth'] = provider.key  # maps of DAv2 students name their depth
+            # maps of DAv2 students name their depth (not its precision, like the encoder's)
+            fingerprint['depth'] = provider.map_key
+        # After the DAD weights are in: a bf16 encoder copies them, OpenVINO converts them.
+        encoder = Encoder(model, precision=config.precision, backend=config.backend,
+                          num_threads=config.num_threads, log=log)
+        kinds = ['student'] if use_depth else ['teacher']
+        if use_depth and config.teacher_without_depth:
+            kinds.append('teacher')
+        encoder.prepare(kinds, preprocessor.image_size)
         preprocessing = preprocessor.to_config()
         descriptor_map = DescriptorMap.open(config.map_dir, dim=model.descriptor_dim,
                                             fingerprint=fingerprint,
@@ -322,7 +343,7 @@ class PlaceRecognizer:
                 removed = descriptor_map.reset()
                 log(f'reset_map_on_start: removed {removed} keyframes')
             recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
-                             provider)
+                             provider, encoder)
         except BaseException:
             descriptor_map.close()
             raise
@@ -441,16 +462,17 @@ class PlaceRecognizer:
         if self.use_depth and depth is None and not self.config.teacher_without_depth:
             raise ImageFormatError(f'{self.config.depth_topic}: frame at {frame.stamp:.3f} has '
                                    'no depth')
+        encoder = self.encoder
+        assert encoder is not None, 'a recognizer without a model cannot encode'
         with torch.inference_mode():
-            rgb = self.preprocessor.rgb(frame.rgb)[None].to(self.device)
+            rgb = self.preprocessor.rgb(frame.rgb)[None]
             if depth is not None:
-                d = self.preprocessor.depth(depth)[None].to(self.device)
-                z = self.model.student(rgb, d)
+                z = encoder.student(rgb, self.preprocessor.depth(depth)[None])
                 kind = 'student'
             else:
-                z = self.model.teacher(rgb)
+                z = encoder.teacher(rgb)
                 kind = 'teacher'
-        return z[0].float().cpu().numpy(), kind
+        return z[0].numpy(), kind
 
     def query(self, frame: Frame) -> Query:
         """Encode a frame and select loop-closure candidates among the stored keyframes."""

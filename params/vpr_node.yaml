@@ -45,8 +45,12 @@ vpr_node:
     # start even when the depth differs from the DAD checkpoint's record of its training depth (a
     # warning instead of an error) (read-only)
     allow_depth_mismatch: false
-    # history depth of the sensor-data QoS image subscriptions [1, 1000] (read-only)
+    # history depth of the image subscriptions [1, 1000] (read-only)
     qos_depth: 5
+    # reliability of the image and CameraInfo subscriptions: best_effort (sensor-data QoS; matches
+    # every publisher, a lost fragment loses the image) or reliable (lost fragments are sent again;
+    # matches reliable publishers only) (best_effort|reliable) (read-only)
+    qos_reliability: 'best_effort'
     # largest RGB-depth header stamp difference paired by the synchroniser (s) [0, 1] (read-only)
     sync_slop_s: 0.05
     # messages kept per input while waiting for a partner [1, 1000] (read-only)
@@ -62,7 +66,16 @@ vpr_node:
     # side of the square encoder input (px, multiple of the patch size); the DAD checkpoint's
     # recorded size wins [14, 2044] (read-only)
     image_size: 322
-    # torch CPU threads; 0 keeps torch's default [0, 256] (read-only)
+    # encoder number format: fp32, bf16, fp16 (only where the device has fast fp16) or auto (bf16
+    # on CPUs with AVX-512 BF16 or AMX and on GPUs with bf16, else fp32); a map serves every
+    # precision (fp32|bf16|fp16|auto) (read-only)
+    precision: 'auto'
+    # encoder runtime: torch, openvino (CPU only, the dad_ros[openvino] extra) or auto (torch: it
+    # keeps its speed on a CPU that other processes share) (torch|openvino|auto) (read-only)
+    backend: 'auto'
+    # CPU threads of the encoder; 0: OMP_NUM_THREADS when set, else every core the node may use.
+    # torch waits passively (OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), so a
+    # busy core slows it down instead of stalling it [0, 256] (read-only)
     num_threads: 0
     # depth clip and normalisation range (m); the DAD checkpoint's recorded value wins [0.1, 1000]
     # (read-only)

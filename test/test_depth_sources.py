@@ -98,9 +98,15 @@ def test_node_settings_for_a_camera_only_robot() -> None:
     config = NodeConfig(dad_checkpoint='dad.pt', depth_source='dav2', depth_topic='',
                         depth_checkpoint='dav2.pth')
     assert config.use_depth and not config.subscribes_depth
-    assert config.depth_settings() == DepthSettings('dav2', 'dav2.pth', None, None, None)
-    tuned = config.replace(depth_kind='metric', depth_max_m=60.0, depth_input_size=266)
-    assert tuned.depth_settings() == DepthSettings('dav2', 'dav2.pth', 'metric', 60.0, 266)
+    assert config.depth_settings() == DepthSettings('dav2', 'dav2.pth', None, None, None,
+                                                    'auto')
+    tuned = config.replace(depth_kind='metric', depth_max_m=60.0, depth_input_size=266,
+                           precision='fp32')
+    assert tuned.depth_settings() == DepthSettings('dav2', 'dav2.pth', 'metric', 60.0, 266,
+                                                   'fp32')
+    # DAv2 follows the node's precision where it has it; it has no fp16 (its auto rule then)
+    for node, dav2 in (('bf16', 'bf16'), ('fp32', 'fp32'), ('auto', 'auto'), ('fp16', 'auto')):
+        assert config.replace(precision=node).depth_settings().precision == dav2
     with pytest.raises(ConfigError, match='depth_checkpoint'):
         config.replace(depth_checkpoint='')
     with pytest.raises(ConfigError, match='at least 14'):
@@ -168,7 +174,8 @@ def test_recognizer_computes_depth_from_rgb_as_the_record_says(files, tmp_path: 
 
     from dad_ros.depth import DepthEstimator
 
-    rec = PlaceRecognizer.from_config(_config(files, tmp_path))
+    # exact student numbers: fp32 (auto is bf16 on CPUs with AMX or AVX-512 BF16)
+    rec = PlaceRecognizer.from_config(_config(files, tmp_path, precision='fp32'))
     try:
         assert rec.notes == []
         assert rec.depth_provider is not None
