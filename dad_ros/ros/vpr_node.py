@@ -8,6 +8,10 @@ inserts. Everything that decides anything lives in ROS-free modules (`dad_ros.co
 
 Run: `vpr_node --ros-args --params-file params/vpr_node.yaml` (or `ros2 run dad_ros vpr_node`,
 or `python -m dad_ros.ros.vpr_node`).
+
+Nothing here imports torch: the node sets the CPU thread policy (`num_threads`, the passive
+OpenMP wait) from its parameters before the worker's recognizer imports torch, since OpenMP
+reads the wait policy only when torch's pool starts.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import (
     InvalidParameterTypeException,
     InvalidParameterValueException,
@@ -38,7 +43,7 @@ from rclpy.exceptions import (
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -52,6 +57,7 @@ from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
 from dad_ros.ros import messages
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.stamps import stamp_to_sec
+from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
 
 #: Seconds between two warnings about bad messages on the same topic.
 WARN_THROTTLE_S = 5.0
@@ -66,6 +72,22 @@ RecognizerFactory = Callable[[NodeConfig], PlaceRecognizer]
 #: What the subscription side hands the worker: RGB and depth messages, the gate's offer,
 #: and when it was enqueued (perf_counter).
 Item = tuple[Any, Any, Offer, float]
+#: `qos_reliability` -> the image subscriptions' ReliabilityPolicy.
+RELIABILITY = {'best_effort': ReliabilityPolicy.BEST_EFFORT,
+               'reliable': ReliabilityPolicy.RELIABLE}
+#: Synchroniser inputs by index, as /diagnostics names them.
+SYNC_INPUTS = ('rgb', 'depth')
+
+
+def input_qos(config: NodeConfig) -> QoSProfile:
+    """The image (and CameraInfo) subscriptions' QoS: sensor data with the chosen reliability.
+
+    Keep-last `qos_depth`, volatile; best effort by default. A reliable subscription asks the
+    publisher to resend lost fragments (a best-effort publisher cannot match it).
+    """
+    return QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
+                      reliability=RELIABILITY[config.qos_reliability],
+                      durability=qos_profile_sensor_data.durability)
 
 
 def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -135,6 +157,13 @@ class Stats:
         self.depth: deque[float] = deque(maxlen=1000)  # depth estimation, depth_source dav2 (s)
         self.teacher_frames = 0
         self.errors = 0
+        #: Messages the subscriptions received, per input ('rgb', 'depth').
+        self.received: dict[str, int] = {}
+
+    def count(self, kind: str) -> None:
+        """One more message received on input `kind`."""
+        with self.lock:
+            self.received[kind] = self.received.get(kind, 0) + 1
 
     def snapshot(self) -> dict[str, Any]:
         """Return a consistent copy of every counter."""
@@ -144,6 +173,7 @@ class Stats:
             values['encode'] = list(self.encode)
             values['wait'] = list(self.wait)
             values['depth'] = list(self.depth)
+            values['received'] = dict(self.received)
         return values
 
 
@@ -155,6 +185,10 @@ class VprNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self.config = self._declare_parameters()
+        # Before the worker imports torch: OpenMP reads its wait policy once, at start.
+        self.thread_policy: ThreadPolicy = apply_thread_policy(self.config.num_threads)
+        #: What the encoder runs (set by the worker once the recognizer is built).
+        self.runtime: dict[str, Any] = {}
         self._factory = recognizer_factory or PlaceRecognizer.from_config
         self.recognizer: PlaceRecognizer | None = None
         self.stats = Stats()
@@ -162,7 +196,7 @@ class VprNode(Node):
         self.sync: ApproximateTimeSynchronizer | None = None
         self._throttle = Throttle()
         self._marker_id = 0
-        self._diag_last = (time.monotonic(), 0, 0, 0, 0)
+        self._diag_last = (time.monotonic(), 0, 0, 0, 0, 0)
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
@@ -195,6 +229,7 @@ class VprNode(Node):
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        self._log_runtime()
         kind = 'student (RGB-D)' if self.config.use_depth else 'teacher (RGB)'
         if self.config.use_depth and not self.config.subscribes_depth:
             kind = 'student (RGB + Depth Anything V2)'
@@ -203,6 +238,17 @@ class VprNode(Node):
             f'{self.stats.map_size} keyframes, rgb {self.config.rgb_topic}'
             + (f', depth {self.config.depth_topic}' if self.config.subscribes_depth else '')
             + (f', odom {self.config.odom_topic}' if self.config.odom_topic else ''))
+
+    def _log_runtime(self) -> None:
+        """Say at start-up what the encoder runs on, with how many threads, and why."""
+        log, policy = self.get_logger(), self.thread_policy
+        log.info(f'threads: {policy.reason}')
+        if not policy.applied_before_torch:
+            log.warning('torch was imported before the node set its thread policy (node '
+                        'started inside another program?): OMP_WAIT_POLICY may not apply')
+        encoder = self.runtime.get('encoder')
+        if encoder:
+            log.info(str(encoder))
 
     # Parameters ---------------------------------------------------------------------------
 
@@ -239,9 +285,8 @@ class VprNode(Node):
 
     def _subscribe(self) -> None:
         config = self.config
-        qos = QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
-                         reliability=qos_profile_sensor_data.reliability,
-                         durability=qos_profile_sensor_data.durability)
+        qos = input_qos(config)
+        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
         rgb_type = CompressedImage if config.rgb_compressed else Image
         # depth_source dav2: RGB only; the worker computes depth (PlaceRecognizer.frame_depth).
         if config.subscribes_depth:
@@ -253,20 +298,36 @@ class VprNode(Node):
             self.create_timer(0.1, self._flush_quiet_sync, callback_group=self._group_inputs)
             self.create_subscription(rgb_type, config.rgb_topic,
                                      lambda m: self._add_to_sync(m, 0), qos,
-                                     callback_group=self._group_inputs)
+                                     callback_group=self._group_inputs, event_callbacks=events)
             self.create_subscription(depth_type, config.depth_topic,
                                      lambda m: self._add_to_sync(m, 1), qos,
-                                     callback_group=self._group_inputs)
+                                     callback_group=self._group_inputs, event_callbacks=events)
         else:
-            self.create_subscription(rgb_type, config.rgb_topic,
-                                     lambda m: self._on_frame(m, None), qos,
-                                     callback_group=self._group_inputs)
+            self.create_subscription(rgb_type, config.rgb_topic, self._on_rgb, qos,
+                                     callback_group=self._group_inputs, event_callbacks=events)
         if config.odom_topic:
-            self.create_subscription(Odometry, config.odom_topic, self._on_odometry, qos,
-                                     callback_group=self._group_inputs)
+            # Odometry keeps best effort: it matches reliable and best-effort publishers alike.
+            self.create_subscription(Odometry, config.odom_topic, self._on_odometry,
+                                     qos_profile_sensor_data, callback_group=self._group_inputs)
+
+    def _on_incompatible_qos(self, info: QoSRequestedIncompatibleQoSInfo) -> None:
+        """A publisher our subscription cannot match (a best-effort one, with `reliable`)."""
+        try:
+            policy = QoSPolicyKind(info.last_policy_kind).name.lower()
+        except ValueError:
+            policy = f'policy {info.last_policy_kind}'
+        self._warn('qos', f'an input publisher offers an incompatible QoS ({policy}; '
+                   f'{info.total_count} so far): the node receives nothing from it; with '
+                   f'qos_reliability {self.config.qos_reliability}, a best-effort publisher '
+                   'needs qos_reliability best_effort')
+
+    def _on_rgb(self, msg: Any) -> None:
+        self.stats.count('rgb')
+        self._on_frame(msg, None)
 
     def _add_to_sync(self, msg: Any, index: int) -> None:
         assert self.sync is not None
+        self.stats.count(SYNC_INPUTS[index])
         self._last_input = time.monotonic()
         self.sync.add(msg, index)
 
@@ -312,8 +373,24 @@ class VprNode(Node):
     def _setup(self) -> None:
         self.recognizer = self._factory(self.config)
         self.stats.map_size = self.recognizer.map_size
+        self.runtime = self._describe_runtime(self.recognizer)
         for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
             self.get_logger().warning(note)
+
+    def _describe_runtime(self, recognizer: PlaceRecognizer) -> dict[str, Any]:
+        """What the encoder runs, read in the worker (the thread that runs torch)."""
+        import os
+
+        runtime: dict[str, Any] = {'omp_wait_policy': os.environ.get('OMP_WAIT_POLICY', ''),
+                                   'thread_policy_before_torch':
+                                       self.thread_policy.applied_before_torch}
+        encoder = getattr(recognizer, 'encoder', None)
+        if encoder is not None:
+            import torch
+
+            runtime.update(encoder=encoder.describe(), precision=encoder.precision,
+                           backend=encoder.backend, torch_threads=torch.get_num_threads())
+        return runtime
 
     def _teardown(self) -> None:
         if self.recognizer is not None:
@@ -455,12 +532,34 @@ class VprNode(Node):
 
     # Diagnostics --------------------------------------------------------------------------
 
+    def _input_values(self, received: dict[str, int]) -> tuple[dict[str, Any], int]:
+        """Messages received per input and, with RGB-D, pairs and unpaired messages by input.
+
+        Unpaired: never part of a pair (its partner was lost or too far in stamp: unmatched;
+        the queue overflowed; an older stamp than one already paired; no header). The second
+        value is the total of unpaired messages, for the status level.
+        """
+        inputs = SYNC_INPUTS if self.sync is not None else SYNC_INPUTS[:1]
+        values: dict[str, Any] = {f'{kind}_received': received.get(kind, 0) for kind in inputs}
+        if self.sync is None:
+            return values, 0
+        stats = self.sync.stats
+        values['pairs'] = stats.sets
+        total = 0
+        for index, kind in enumerate(SYNC_INPUTS):
+            lost = (stats.unmatched[index] + stats.overflow[index] + stats.stale[index]
+                    + stats.headerless[index])
+            values[f'{kind}_unpaired'] = lost
+            total += lost
+        return values, total
+
     def _publish_diagnostics(self) -> None:
         s = self.stats.snapshot()
         now = time.monotonic()
-        t0, frames0, keys0, bad0, drop0 = self._diag_last
+        t0, frames0, keys0, bad0, drop0, unpaired0 = self._diag_last
         dt = max(now - t0, 1e-6)
-        self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'])
+        inputs, unpaired = self._input_values(s['received'])
+        self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'], unpaired)
         latency = float(np.mean(s['latency'][-50:]) * 1000) if s['latency'] else float('nan')
         encode = float(np.mean(s['encode'][-50:]) * 1000) if s['encode'] else float('nan')
         depth = float(np.mean(s['depth'][-50:]) * 1000) if s['depth'] else float('nan')
@@ -481,11 +580,16 @@ class VprNode(Node):
             'last_score': s['last_score'],
             'teacher_fallbacks': s['teacher_frames'],
             'worker_busy': self.worker.busy,
+            **inputs,
+            **{k: v for k, v in self.runtime.items() if k != 'encoder'},
         }
         if not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
         elif s['bad'] > bad0 or s['dropped'] > drop0:
             level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
+        elif unpaired > unpaired0:
+            level, text = DiagnosticStatus.WARN, ('RGB or depth messages without a partner '
+                                                  '(lost by DDS or stamps too far apart)')
         else:
             level, text = DiagnosticStatus.OK, 'running'
         try:
