@@ -52,25 +52,33 @@ def _start(params: Path, domain: int, *extra: str) -> subprocess.Popen:
 
 
 def _wait_line(proc: subprocess.Popen, needle: str, timeout: float = 60.0) -> list[str]:
-    """Read the child's output until a line contains `needle`; returns the lines read."""
+    """Read the child's output until a line contains `needle`; returns the lines up to it.
+
+    Reads the pipe's file descriptor directly: `readline` on the text wrapper would pull
+    several lines into its buffer at once, and `select` then never reports the rest (a
+    needle printed right after another line was missed until the timeout).
+    """
     import selectors
 
-    lines: list[str] = []
+    fd = proc.stdout.fileno()
+    text = ''
     sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
+    sel.register(fd, selectors.EVENT_READ)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if not sel.select(timeout=0.5):
             if proc.poll() is not None:
                 break
             continue
-        line = proc.stdout.readline()
-        if not line:
+        chunk = os.read(fd, 65536)
+        if not chunk:
             break
-        lines.append(line)
-        if needle in line:
-            return lines
-    raise AssertionError(f'no {needle!r} in output:\n' + ''.join(lines))
+        text += chunk.decode(errors='replace')
+        lines = text.splitlines(keepends=True)
+        for i, line in enumerate(lines):
+            if needle in line and line.endswith('\n'):
+                return lines[:i + 1]
+    raise AssertionError(f'no {needle!r} in output:\n' + text)
 
 
 def _play(bag: Path, domain: int) -> None:
