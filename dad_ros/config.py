@@ -15,7 +15,9 @@ Adding a node parameter is one edit plus a regeneration:
                                        low=0, high=10000)
 
    A float parameter needs a float default (`1.0`, not `1`: rclpy refuses an int for a double
-   parameter, and the import fails if default and annotation disagree). Pass `read_only=True`
+   parameter, and the import fails if default and annotation disagree). A fixed-length list of
+   doubles is `tuple[float, ...]` with a tuple of floats as default (a ROS double array; its
+   length is the default's). Pass `read_only=True`
    for what is fixed once the node runs, `choices=(...)` for a string from a fixed set.
    Cross-field rules go into `NodeConfig.__post_init__`.
 2. Run `make params` (`python -m dad_ros.params`) and commit the regenerated files;
@@ -30,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, cast
@@ -38,12 +40,19 @@ from typing import Any, TypeVar, cast
 from dad_ros import defaults
 from dad_ros.errors import ConfigError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
+from dad_ros.verify.config import VerifyConfig
 
 #: The node name the params YAML is keyed by.
 NODE_NAME = 'vpr_node'
 
-Value = bool | int | float | str
-V = TypeVar('V', bool, int, float, str)
+Value = bool | int | float | str | tuple[float, ...]
+V = TypeVar('V', bool, int, float, str, tuple[float, ...])
+#: The annotation of a double-array parameter.
+ARRAY_ANNOTATION = 'tuple[float, ...]'
+#: Pose of the camera optical frame in a REP 103 base frame sharing its origin (x, y, z, qx, qy,
+#: qz, qw): optical z = base x, optical x = -base y, optical y = -base z (`util.se3`'s
+#: OPTICAL_IN_BODY).
+OPTICAL_IN_BASE = (0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5)
 
 #: Field-metadata key under which `param()` stores a parameter's spec.
 _SPEC_KEY = 'dad_ros.param'
@@ -63,11 +72,18 @@ class ParamSpec:
 
     @property
     def kind(self) -> type:
-        """The Python type of the value (bool, int, float or str)."""
+        """The Python type of the value (bool, int, float, str, or tuple for double arrays)."""
         return type(self.default)
+
+    @property
+    def is_array(self) -> bool:
+        """A fixed-length double array (ROS DOUBLE_ARRAY); its length is the default's."""
+        return isinstance(self.default, tuple)
 
     def check(self, value: Any) -> Value:
         """Return `value` coerced to this parameter's type, or raise ConfigError."""
+        if self.is_array:
+            return self._check_array(value)
         kind = self.kind
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
@@ -86,6 +102,24 @@ class ParamSpec:
             msg = f'parameter {self.name} = {checked!r} is not one of {", ".join(self.choices)}'
             raise ConfigError(msg)
         return checked
+
+    def _check_array(self, value: Any) -> tuple[float, ...]:
+        """A list, tuple or array.array of numbers (rclpy gives either) as a tuple of floats."""
+        assert isinstance(self.default, tuple)
+        size = len(self.default)
+        items = list(value) if isinstance(value, Iterable) and not isinstance(
+            value, str | bytes | Mapping) else None
+        if items is None or any(isinstance(v, bool) or not isinstance(v, int | float)
+                                for v in items):
+            msg = f'parameter {self.name} must be a list of {size} numbers, got {value!r}'
+            raise ConfigError(msg)
+        if len(items) != size:
+            msg = f'parameter {self.name} needs {size} numbers, got {len(items)}'
+            raise ConfigError(msg)
+        out = tuple(float(v) for v in items)
+        if not all(math.isfinite(v) for v in out):
+            raise ConfigError(f'parameter {self.name} must be finite, got {list(out)}')
+        return out
 
 
 def param(default: V, description: str, *, low: float | None = None,
@@ -147,6 +181,13 @@ class NodeConfig:
                                   'odometry message giving its pose (s)', low=0.0, high=10.0)
     buffer_size: int = param(1, 'frames waiting for the encoder; when full the oldest is '
                              'dropped (1: latest wins)', low=1, high=1000, read_only=True)
+    camera_info_topic: str = param('', 'sensor_msgs/CameraInfo topic with the RGB camera\'s '
+                                   'intrinsics (for verification); empty: next to rgb_topic '
+                                   '(/camera/color/image_raw -> /camera/color/camera_info)',
+                                   read_only=True)
+    camera_intrinsics: tuple[float, ...] = param(
+        (0.0, 0.0, 0.0, 0.0), 'fx, fy, cx, cy (px, OpenCV convention) of the RGB images as '
+        'published, overriding CameraInfo; all 0: use CameraInfo')
     # Encoder.
     device: str = param('auto', 'torch device: cpu, cuda, or auto (cuda when available)',
                         choices=DEVICE_CHOICES, read_only=True)
@@ -188,6 +229,39 @@ class NodeConfig:
     loop_closure_min_period_s: float = param(1.0, 'smallest interval between ~/loop_closure '
                                              'messages (LIO-SAM consumes about 1 Hz) (s)',
                                              low=0.0, high=3600.0)
+    # Geometric verification of loop closures (dad_ros.verify; docs/verify.md).
+    verify: str = param('auto', 'geometric verification of candidates against the features '
+                        'stored with each keyframe (SIFT, PnP RANSAC): auto = on when depth is '
+                        'subscribed (DAD checkpoint and depth_topic); on = also subscribe '
+                        'depth_topic for teacher descriptors; off = loops go out unverified',
+                        choices=('auto', 'on', 'off'), read_only=True)
+    verify_max_loops: int = param(1, 'verified loops per keyframe: candidates are verified best '
+                                  'score first until this many are accepted', low=1, high=100)
+    verify_unverifiable: str = param('reject', 'candidates that cannot be verified (a map '
+                                     'keyframe without stored features, as in maps written '
+                                     'before verification, or a query without depth or '
+                                     'intrinsics): reject, or pass them to ~/loop_closure '
+                                     'unverified (never as edges)', choices=('reject', 'pass'))
+    verify_min_inliers: int = param(VerifyConfig.min_inliers, 'PnP inliers a verified loop '
+                                    'needs', low=4, high=100000)
+    verify_reproj_px: float = param(VerifyConfig.reproj_px, 'PnP RANSAC inlier threshold (px)',
+                                    low=0.1, high=100.0)
+    verify_ratio: float = param(VerifyConfig.ratio, 'Lowe ratio test of the SIFT matches',
+                                low=0.1, high=1.0)
+    verify_min_spread: float = param(VerifyConfig.min_spread, 'smallest inlier spread (std of '
+                                     'the inlier pixels / image size; uniform is 0.29)',
+                                     low=0.0, high=0.5)
+    verify_max_features: int = param(VerifyConfig.max_features, 'SIFT keypoints extracted per '
+                                     'keyframe (where depth is valid)', low=8, high=100000)
+    verify_consistency_frames: int = param(1, 'consecutive keyframes whose verified transforms '
+                                           'must agree, against map keyframes within '
+                                           'consistency_tolerance_s, before their loops are '
+                                           'published (1: off)', low=1, high=100)
+    verify_consistency_m: float = param(0.5, 'largest translation between the loop transform '
+                                        'of a keyframe and the one predicted from the previous '
+                                        'keyframe\'s loop and odometry (m)', low=0.0, high=100.0)
+    verify_consistency_deg: float = param(5.0, 'the same for rotation (deg)', low=0.0,
+                                          high=180.0)
     # Keyframes.
     keyframe_min_interval_s: float = param(0.5, 'smallest stamp interval between keyframes (s)',
                                            low=0.0, high=3600.0)
@@ -197,6 +271,11 @@ class NodeConfig:
     # Output.
     map_frame: str = param('map', 'frame id of markers and candidate poses when odometry gives '
                            'none', read_only=True)
+    base_frame: str = param('base_link', 'robot base frame: verified loop edges are between '
+                            'base frames; header frame of ~/loop_closure_pose', read_only=True)
+    camera_to_base: tuple[float, ...] = param(
+        OPTICAL_IN_BASE, 'pose of the RGB optical frame in base_frame: x, y, z (m), qx, qy, qz, '
+        'qw; default: the REP 103 optical-to-body rotation, no offset', read_only=True)
     diagnostics_period_s: float = param(1.0, 'interval of /diagnostics messages (s)', low=0.1,
                                         high=60.0, read_only=True)
     # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
@@ -213,6 +292,17 @@ class NodeConfig:
         if self.dad_checkpoint and not self.depth_topic and not self.teacher_without_depth:
             msg = ('dad_checkpoint is set but depth_topic is empty: give a depth topic, or set '
                    'teacher_without_depth to run on RGB teacher descriptors')
+            raise ConfigError(msg)
+        if self.verify == 'on' and not self.depth_topic:
+            raise ConfigError('verify is on but depth_topic is empty: verification needs depth')
+        k = self.camera_intrinsics
+        if any(k) and not (k[0] > 0 and k[1] > 0):
+            msg = (f'parameter camera_intrinsics = {list(k)}: fx and fy must be positive (all 0 '
+                   'uses CameraInfo)')
+            raise ConfigError(msg)
+        if not math.hypot(*self.camera_to_base[3:]) > 0.5:
+            msg = (f'parameter camera_to_base = {list(self.camera_to_base)}: qx, qy, qz, qw must '
+                   'be a unit quaternion')
             raise ConfigError(msg)
 
     @classmethod
@@ -259,6 +349,36 @@ class NodeConfig:
         return bool(self.depth_topic) and bool(self.dad_checkpoint)
 
     @property
+    def subscribes_depth(self) -> bool:
+        """Whether the node subscribes depth_topic (student descriptors or verification)."""
+        return bool(self.depth_topic) and (self.use_depth or self.verify == 'on')
+
+    @property
+    def verifies(self) -> bool:
+        """Whether loop closures are verified (`verify` on, or auto with depth subscribed)."""
+        return self.verify == 'on' or (self.verify == 'auto' and self.use_depth)
+
+    @property
+    def camera_info(self) -> str:
+        """The CameraInfo topic: `camera_info_topic`, or the one next to the RGB topic.
+
+        Drivers publish `<namespace>/camera_info` beside `<namespace>/image_raw`; a transport
+        suffix (`/compressed`) belongs to the image topic, not to the namespace.
+        """
+        if self.camera_info_topic:
+            return self.camera_info_topic
+        topic = self.rgb_topic.rstrip('/')
+        for suffix in ('/compressed', '/compressedDepth', '/theora'):
+            topic = topic.removesuffix(suffix)
+        namespace = topic.rsplit('/', 1)[0] if '/' in topic else ''
+        return f'{namespace}/camera_info'
+
+    @property
+    def default_camera_to_base(self) -> bool:
+        """Whether `camera_to_base` is the default (start-up warns: a guess, not a calibration)."""
+        return self.camera_to_base == OPTICAL_IN_BASE
+
+    @property
     def rgb_compressed(self) -> bool:
         """Whether the RGB topic carries sensor_msgs/CompressedImage."""
         if self.rgb_transport == 'auto':
@@ -287,9 +407,15 @@ def parameter_table(cls: type) -> tuple[ParamSpec, ...]:
         if meta is None:
             continue
         spec = ParamSpec(f.name, f.default, **meta)  # type: ignore[arg-type]
-        if spec.kind.__name__ != f.type:
+        expected = ARRAY_ANNOTATION if spec.is_array else spec.kind.__name__
+        if expected != f.type:
             msg = (f'{cls.__name__}.{f.name} is annotated {f.type} but its default '
-                   f'{f.default!r} is {spec.kind.__name__}')
+                   f'{f.default!r} is {expected}')
+            raise TypeError(msg)
+        if isinstance(spec.default, tuple) and not (
+                spec.default and all(type(v) is float for v in spec.default)):
+            msg = (f'{cls.__name__}.{f.name}: a double array needs a non-empty tuple of floats '
+                   f'as default, got {f.default!r}')
             raise TypeError(msg)
         if (spec.low is None) != (spec.high is None):
             raise TypeError(f'{cls.__name__}.{f.name}: give both low and high, or neither')

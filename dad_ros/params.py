@@ -48,6 +48,8 @@ def _node_value(spec: ParamSpec) -> str:
     """Strings single-quoted (ROS docs style), numbers and booleans as YAML writes them."""
     if isinstance(spec.default, str):
         return "'" + spec.default.replace("'", "''") + "'"
+    if isinstance(spec.default, tuple):  # a double array: a flow list of floats
+        return _scalar(list(spec.default))
     return _scalar(spec.default)
 
 

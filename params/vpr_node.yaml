@@ -38,6 +38,12 @@ vpr_node:
     # frames waiting for the encoder; when full the oldest is dropped (1: latest wins) [1, 1000]
     # (read-only)
     buffer_size: 1
+    # sensor_msgs/CameraInfo topic with the RGB camera's intrinsics (for verification); empty: next
+    # to rgb_topic (/camera/color/image_raw -> /camera/color/camera_info) (read-only)
+    camera_info_topic: ''
+    # fx, fy, cx, cy (px, OpenCV convention) of the RGB images as published, overriding CameraInfo;
+    # all 0: use CameraInfo
+    camera_intrinsics: [0.0, 0.0, 0.0, 0.0]
     # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto) (read-only)
     device: 'auto'
     # side of the square encoder input (px, multiple of the patch size); the DAD checkpoint's
@@ -78,6 +84,36 @@ vpr_node:
     consistency_tolerance_s: 5.0
     # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0, 3600]
     loop_closure_min_period_s: 1.0
+    # geometric verification of candidates against the features stored with each keyframe (SIFT,
+    # PnP RANSAC): auto = on when depth is subscribed (DAD checkpoint and depth_topic); on = also
+    # subscribe depth_topic for teacher descriptors; off = loops go out unverified (auto|on|off)
+    # (read-only)
+    verify: 'auto'
+    # verified loops per keyframe: candidates are verified best score first until this many are
+    # accepted [1, 100]
+    verify_max_loops: 1
+    # candidates that cannot be verified (a map keyframe without stored features, as in maps
+    # written before verification, or a query without depth or intrinsics): reject, or pass them to
+    # ~/loop_closure unverified (never as edges) (reject|pass)
+    verify_unverifiable: 'reject'
+    # PnP inliers a verified loop needs [4, 100000]
+    verify_min_inliers: 10
+    # PnP RANSAC inlier threshold (px) [0.1, 100]
+    verify_reproj_px: 3.0
+    # Lowe ratio test of the SIFT matches [0.1, 1]
+    verify_ratio: 0.85
+    # smallest inlier spread (std of the inlier pixels / image size; uniform is 0.29) [0, 0.5]
+    verify_min_spread: 0.03
+    # SIFT keypoints extracted per keyframe (where depth is valid) [8, 100000]
+    verify_max_features: 2000
+    # consecutive keyframes whose verified transforms must agree, against map keyframes within
+    # consistency_tolerance_s, before their loops are published (1: off) [1, 100]
+    verify_consistency_frames: 1
+    # largest translation between the loop transform of a keyframe and the one predicted from the
+    # previous keyframe's loop and odometry (m) [0, 100]
+    verify_consistency_m: 0.5
+    # the same for rotation (deg) [0, 180]
+    verify_consistency_deg: 5.0
     # smallest stamp interval between keyframes (s) [0, 3600]
     keyframe_min_interval_s: 0.5
     # smallest travelled distance between keyframes when poses are known (m); 0: time only [0,
@@ -85,5 +121,11 @@ vpr_node:
     keyframe_min_distance_m: 0.0
     # frame id of markers and candidate poses when odometry gives none (read-only)
     map_frame: 'map'
+    # robot base frame: verified loop edges are between base frames; header frame of
+    # ~/loop_closure_pose (read-only)
+    base_frame: 'base_link'
+    # pose of the RGB optical frame in base_frame: x, y, z (m), qx, qy, qz, qw; default: the REP
+    # 103 optical-to-body rotation, no offset (read-only)
+    camera_to_base: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
     # interval of /diagnostics messages (s) [0.1, 60] (read-only)
     diagnostics_period_s: 1.0

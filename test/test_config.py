@@ -42,13 +42,20 @@ def test_parameter_table_is_the_dataclass_fields() -> None:
     for f, spec in zip(params, PARAMETERS, strict=True):
         assert f.default == spec.default, spec.name
         # What mypy sees (the annotation) is what the node declares and checks.
-        assert hints[spec.name] is spec.kind, spec.name
+        if spec.is_array:
+            assert typing.get_origin(hints[spec.name]) is tuple, spec.name
+            assert typing.get_args(hints[spec.name]) == (float, ...), spec.name
+        else:
+            assert hints[spec.name] is spec.kind, spec.name
         assert spec.description
 
 
 @pytest.mark.parametrize(('annotation', 'default', 'kwargs', 'match'), [
     ('float', 1, {}, 'annotated float but its default 1 is int'),
     ('int', 1, {'low': 0}, 'give both low and high'),
+    ('tuple[float, ...]', (1.0, 2), {}, 'tuple of floats'),
+    ('tuple[float, ...]', (), {}, 'non-empty tuple'),
+    ('float', (1.0,), {}, 'annotated float but its default'),
 ])
 def test_a_mistyped_parameter_field_fails_at_definition(annotation, default, kwargs,
                                                         match) -> None:
@@ -68,7 +75,10 @@ def test_shipped_yaml_has_every_parameter_with_its_default() -> None:
     assert config == NodeConfig()
     for spec in PARAMETERS:
         # rclpy refuses an int for a double parameter: floats must be written as floats.
-        assert type(params[spec.name]) is spec.kind, spec.name
+        if spec.is_array:
+            assert all(type(v) is float for v in params[spec.name]), spec.name
+        else:
+            assert type(params[spec.name]) is spec.kind, spec.name
 
 
 @pytest.mark.parametrize('spec', [s for s in PARAMETERS if s.low is not None],
@@ -201,3 +211,37 @@ def test_float_parameters_accept_exactly_their_range(values) -> None:
     else:
         with pytest.raises(ConfigError, match='out of range'):
             NodeConfig.from_mapping(values)
+
+
+def test_double_arrays_take_any_sequence_of_numbers_of_their_length() -> None:
+    import array
+
+    config = NodeConfig.from_mapping({'camera_intrinsics': [300, 301.5, 159.5, 119.5]})
+    assert config.camera_intrinsics == (300.0, 301.5, 159.5, 119.5)
+    assert all(type(v) is float for v in config.camera_intrinsics)
+    # rclpy hands double arrays back as array.array('d')
+    values = array.array('d', [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0])
+    assert NodeConfig(camera_to_base=values).camera_to_base == tuple(values)
+    for bad, match in [([1.0, 2.0], 'needs 4 numbers, got 2'), ('1 2 3 4', 'list of 4'),
+                       ([1.0, True, 0.0, 0.0], 'list of 4'), ([1.0, 1.0, float('nan'), 1.0],
+                                                            'finite'),
+                       ([-1.0, 1.0, 0.0, 0.0], 'fx and fy must be positive')]:
+        with pytest.raises(ConfigError, match=match):
+            NodeConfig.from_mapping({'camera_intrinsics': bad})
+    with pytest.raises(ConfigError, match='unit quaternion'):
+        NodeConfig(camera_to_base=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def test_verification_follows_depth_and_the_camera_info_topic_follows_rgb() -> None:
+    assert not NodeConfig().verifies  # no DAD checkpoint: no depth, loops go out unverified
+    dad = NodeConfig(dad_checkpoint='dad.pt')
+    assert dad.verifies and dad.subscribes_depth
+    assert not dad.replace(verify='off').verifies
+    teacher = NodeConfig(verify='on')
+    assert teacher.verifies and teacher.subscribes_depth and not teacher.use_depth
+    with pytest.raises(ConfigError, match='verify is on but depth_topic is empty'):
+        NodeConfig(verify='on', depth_topic='')
+    assert NodeConfig().camera_info == '/camera/color/camera_info'
+    assert NodeConfig(rgb_topic='/cam/image_raw/compressed').camera_info == '/cam/camera_info'
+    assert NodeConfig(camera_info_topic='/k').camera_info == '/k'
+    assert NodeConfig().default_camera_to_base

@@ -46,6 +46,10 @@ def test_node_yaml_round_trips_every_default_with_its_type() -> None:
     assert list(values) == [spec.name for spec in PARAMETERS]
     for spec in PARAMETERS:
         # rclpy refuses an int for a double parameter: floats must read back as floats.
+        if spec.is_array:  # a YAML list of floats
+            assert all(type(v) is float for v in values[spec.name]), spec.name
+            assert tuple(values[spec.name]) == spec.default, spec.name
+            continue
         assert type(values[spec.name]) is spec.kind, spec.name
         assert values[spec.name] == spec.default, spec.name
 
