@@ -41,6 +41,7 @@ from dad_ros import defaults
 from dad_ros.errors import ConfigError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 from dad_ros.verify.config import VerifyConfig
+from dad_ros.verify.step import DEFAULT_CAMERA_TO_BASE
 
 #: The node name the params YAML is keyed by.
 NODE_NAME = 'vpr_node'
@@ -49,10 +50,6 @@ Value = bool | int | float | str | tuple[float, ...]
 V = TypeVar('V', bool, int, float, str, tuple[float, ...])
 #: The annotation of a double-array parameter.
 ARRAY_ANNOTATION = 'tuple[float, ...]'
-#: Pose of the camera optical frame in a REP 103 base frame sharing its origin (x, y, z, qx, qy,
-#: qz, qw): optical z = base x, optical x = -base y, optical y = -base z (`util.se3`'s
-#: OPTICAL_IN_BODY).
-OPTICAL_IN_BASE = (0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5)
 
 #: Field-metadata key under which `param()` stores a parameter's spec.
 _SPEC_KEY = 'dad_ros.param'
@@ -274,8 +271,8 @@ class NodeConfig:
     base_frame: str = param('base_link', 'robot base frame: verified loop edges are between '
                             'base frames; header frame of ~/loop_closure_pose', read_only=True)
     camera_to_base: tuple[float, ...] = param(
-        OPTICAL_IN_BASE, 'pose of the RGB optical frame in base_frame: x, y, z (m), qx, qy, qz, '
-        'qw; default: the REP 103 optical-to-body rotation, no offset', read_only=True)
+        DEFAULT_CAMERA_TO_BASE, 'pose of the RGB optical frame in base_frame: x, y, z (m), qx, '
+        'qy, qz, qw; default: the REP 103 optical-to-body rotation, no offset', read_only=True)
     diagnostics_period_s: float = param(1.0, 'interval of /diagnostics messages (s)', low=0.1,
                                         high=60.0, read_only=True)
     # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
@@ -376,7 +373,7 @@ class NodeConfig:
     @property
     def default_camera_to_base(self) -> bool:
         """Whether `camera_to_base` is the default (start-up warns: a guess, not a calibration)."""
-        return self.camera_to_base == OPTICAL_IN_BASE
+        return self.camera_to_base == DEFAULT_CAMERA_TO_BASE
 
     @property
     def rgb_compressed(self) -> bool:

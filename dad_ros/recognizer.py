@@ -7,12 +7,14 @@ drive exactly the same code, and every decision the node makes lives here:
   (`KeyframePolicy`), which odometry pose it gets (`OdometryCache`), and when time jumped back
   (a looped bag) so keyframing starts afresh.
 * `PlaceRecognizer` (the node's worker side): whether a frame's depth is usable or falls back
-  to the RGB teacher, the descriptor, candidate selection, which candidate goes out as the
-  rate-limited loop closure, and the insert.
+  to the RGB teacher, the descriptor, candidate selection, geometric verification of the
+  candidates (`dad_ros.verify.step.LoopVerifier`: features per keyframe, stored with it; verified
+  loops as `LoopEdge`s), which loop goes out as the rate-limited loop closure, and the insert.
 
 The order per keyframe matters: the map is queried *before* the keyframe is inserted (a
-keyframe never matches itself), candidates are published by the caller between `query` and
-`commit`, and `commit` makes the keyframe durable.
+keyframe never matches itself), candidates are verified inside `query`, candidates and edges
+are published by the caller between `query` and `commit`, and `commit` makes the keyframe and
+its features durable in one transaction.
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ if TYPE_CHECKING:
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
+    from dad_ros.verify.edge import LoopEdge
+    from dad_ros.verify.features import Features
+    from dad_ros.verify.step import LoopCheck, LoopVerifier, StepConfig
 
 Log = Callable[[str], None]
 #: A backwards stamp jump larger than this (s) means the input restarted (a looped bag).
@@ -48,7 +53,9 @@ class Query:
     """One keyframe's result: its descriptor, the accepted candidates and timings (s).
 
     `kind` is 'student' or 'teacher'; `fallback` is True when a depth-using recognizer had to
-    use the teacher for this frame (no usable depth, `teacher_without_depth`).
+    use the teacher for this frame (no usable depth, `teacher_without_depth`). With
+    verification on, `features` are the keyframe's local features (None when it has no depth
+    or intrinsics; stored by `commit`) and `verification` the verdict on the candidates.
     """
 
     stamp: float
@@ -61,6 +68,13 @@ class Query:
     timings: dict[str, float] = field(default_factory=dict)
     keyframe_id: int | None = None
     fallback: bool = False
+    features: Features | None = None
+    verification: LoopCheck | None = None
+
+    @property
+    def edges(self) -> list[LoopEdge]:
+        """The verified loop edges to publish (none without verification)."""
+        return [] if self.verification is None else self.verification.edges
 
     def located_matches(self) -> list[tuple[Candidate, Pose]]:
         """The candidates whose map keyframe has a stored pose, best first."""
@@ -212,6 +226,23 @@ def selector_config(config: NodeConfig) -> SelectorConfig:
         consistency_tolerance_s=config.consistency_tolerance_s)
 
 
+def step_config(config: NodeConfig) -> StepConfig:
+    """The verification step's settings from the node's parameters."""
+    from dad_ros.verify.config import VerifyConfig
+    from dad_ros.verify.step import StepConfig
+
+    thresholds = VerifyConfig(min_inliers=config.verify_min_inliers,
+                              reproj_px=config.verify_reproj_px, ratio=config.verify_ratio,
+                              min_spread=config.verify_min_spread,
+                              max_features=config.verify_max_features)
+    return StepConfig(
+        max_loops=config.verify_max_loops, unverifiable=config.verify_unverifiable,
+        consistency=config.verify_consistency_frames, consistency_m=config.verify_consistency_m,
+        consistency_deg=config.verify_consistency_deg,
+        consistency_tolerance_s=config.consistency_tolerance_s,
+        camera_to_base=config.camera_to_base, verify=thresholds)
+
+
 def weights_fingerprint(model: Any) -> str:
     """sha256 of the depth embedding and alpha: what a DAD checkpoint adds to the base."""
     from dad_ros.model.checkpoint import fingerprint
@@ -222,15 +253,18 @@ def weights_fingerprint(model: Any) -> str:
 
 
 class PlaceRecognizer:
-    """Encoder + descriptor map + candidate selector, driven one keyframe at a time.
+    """Encoder + descriptor map + candidate selector + verifier, one keyframe at a time.
 
     Build it with `from_config` (loads the checkpoints and opens the map) or inject the parts.
+    `verify` (default: `config.verifies`) switches geometric verification on or off; offline
+    tools may verify with teacher descriptors as long as their frames carry depth.
     Not thread-safe: one thread (the node's worker) owns an instance.
     """
 
     def __init__(self, model: DadModel, preprocessor: Preprocessor,
                  descriptor_map: DescriptorMap, config: NodeConfig,
-                 device: str | torch.device = 'cpu', use_depth: bool | None = None) -> None:
+                 device: str | torch.device = 'cpu', use_depth: bool | None = None,
+                 verify: bool | None = None) -> None:
         self.model = model
         self.preprocessor = preprocessor
         self.map: DescriptorMap | None = descriptor_map
@@ -238,8 +272,18 @@ class PlaceRecognizer:
         self.use_depth = config.use_depth if use_depth is None else use_depth
         self.config = config
         self.selector = self._make_selector(config)
+        self.verifier: LoopVerifier | None = None
+        if config.verifies if verify is None else verify:
+            from dad_ros.verify.step import LoopVerifier
+
+            self.verifier = LoopVerifier(step_config(config))
         self._last_loop_stamp: float | None = None
         self._epoch = 0
+
+    @property
+    def verifying(self) -> bool:
+        """Whether candidates are geometrically verified before they are published."""
+        return self.verifier is not None
 
     # Construction ------------------------------------------------------------------------
 
@@ -314,6 +358,8 @@ class PlaceRecognizer:
     def update(self, config: NodeConfig) -> None:
         """Take new settings (the node's dynamic parameters)."""
         old, self.config = self.config, config
+        if self.verifier is not None and step_config(config) != step_config(old):
+            self.verifier.update(step_config(config))
         if selector_config(config) == selector_config(old):
             return
         if config.consistency_frames == old.consistency_frames:
@@ -329,8 +375,10 @@ class PlaceRecognizer:
 
         `decode` turns the message into metres (it may raise ImageFormatError). Depth that
         cannot be used (undecodable, another size than the RGB image, every pixel invalid)
-        falls back to the teacher with `teacher_without_depth`, else raises. `depth_scale` is
-        applied to usable depth.
+        falls back to the teacher with `teacher_without_depth`, else raises. A recognizer that
+        does not encode depth (teacher descriptors, depth only for verification) returns None
+        instead: the keyframe is kept, it just cannot be verified. `depth_scale` is applied to
+        usable depth.
 
         Raises:
             ImageFormatError: unusable depth without the teacher fallback.
@@ -350,31 +398,43 @@ class PlaceRecognizer:
             elif not np.any(np.isfinite(depth) & (depth > 0)):
                 problem = 'every depth pixel is invalid (0, NaN or negative)'
         if problem:
-            if config.teacher_without_depth:
+            if config.teacher_without_depth or not self.use_depth:
                 return None
             raise ImageFormatError(problem)
         if config.depth_scale != 1.0:
             depth = depth * np.float32(config.depth_scale)
         return depth
 
+    def loop_candidates(self, query: Query) -> list[Candidate]:
+        """What `~/loop_closure` may carry for this query, best first.
+
+        With verification: the verified candidates (and the unverifiable ones passed through
+        with `verify_unverifiable: pass`); without: every retrieval candidate.
+        """
+        if query.verification is not None:
+            return query.verification.loops
+        return query.candidates
+
     def loop_closure(self, query: Query, epoch: int = 0) -> Candidate | None:
         """The candidate to send as ~/loop_closure for this query, or None (rate limit).
 
-        At most one per `loop_closure_min_period_s` of query time (LIO-SAM consumes about
-        1 Hz); a stamp earlier than the last one, or a new `epoch` of the gate (the input
-        restarted), starts the timeline afresh. Calling it records the loop closure as sent.
+        The best of `loop_candidates`, at most one per `loop_closure_min_period_s` of query
+        time (LIO-SAM consumes about 1 Hz); a stamp earlier than the last one, or a new `epoch`
+        of the gate (the input restarted), starts the timeline afresh. Calling it records the
+        loop closure as sent.
         """
         if epoch != self._epoch:
             self._epoch = epoch
             self._last_loop_stamp = None
-        if not query.candidates:
+        loops = self.loop_candidates(query)
+        if not loops:
             return None
         last = self._last_loop_stamp
         if (last is not None and query.stamp - last < self.config.loop_closure_min_period_s
                 and query.stamp >= last):
             return None
         self._last_loop_stamp = query.stamp
-        return query.candidates[0]
+        return loops[0]
 
     def encode(self, frame: Frame) -> tuple[np.ndarray, str]:
         """Descriptor of one frame and which one it is ('student' z_s or 'teacher' z_t).
@@ -402,7 +462,11 @@ class PlaceRecognizer:
         return z[0].float().cpu().numpy(), kind
 
     def query(self, frame: Frame) -> Query:
-        """Encode a frame and select loop-closure candidates among the stored keyframes."""
+        """Encode a frame, select candidates among the stored keyframes and verify them.
+
+        With verification on, the frame's features are extracted here (once; `commit` stores
+        them) and the candidates are verified best first (`Query.verification`).
+        """
         dmap = self._open_map()
         t0 = time.perf_counter()
         descriptor, kind = self.encode(frame)
@@ -412,19 +476,32 @@ class PlaceRecognizer:
         candidates = self.selector.query(dmap, descriptor, frame.stamp, query_id=query_id,
                                          query_pose=frame.pose)
         t2 = time.perf_counter()
-        return Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
-                     descriptor=descriptor, kind=kind, candidates=list(candidates),
-                     match_poses={c.match_id: c.match_pose for c in candidates},
-                     timings={'encode': t1 - t0, 'search': t2 - t1},
-                     fallback=kind == 'teacher' and self.use_depth)
+        query = Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
+                      descriptor=descriptor, kind=kind, candidates=list(candidates),
+                      match_poses={c.match_id: c.match_pose for c in candidates},
+                      timings={'encode': t1 - t0, 'search': t2 - t1},
+                      fallback=kind == 'teacher' and self.use_depth)
+        if self.verifier is not None:
+            query.features, problem = self.verifier.features(frame)
+            t3 = time.perf_counter()
+            query.verification = self.verifier.check(dmap, query.candidates, query.features,
+                                                     problem, frame.pose)
+            query.timings['features'] = t3 - t2
+            query.timings['verify'] = time.perf_counter() - t3
+        return query
 
     def commit(self, query: Query) -> int | None:
         """Insert the keyframe (durable on return); None when insertion is switched off."""
         if not self.config.insert_keyframes:
             return None
+        from dad_ros.verify.step import FEATURES
+
         t0 = time.perf_counter()
+        # the features go into the keyframe's own transaction: both survive a crash, or neither
+        attachments = None if query.features is None else {FEATURES: query.features.to_bytes()}
         query.keyframe_id = self._open_map().add(query.descriptor, query.stamp, pose=query.pose,
-                                                 frame_id=query.frame_id)
+                                                 frame_id=query.frame_id,
+                                                 attachments=attachments)
         self.selector.observe(query.keyframe_id, query.pose)
         query.timings['insert'] = time.perf_counter() - t0
         return query.keyframe_id
@@ -468,6 +545,8 @@ class PlaceRecognizer:
         """Delete every keyframe; returns how many were removed."""
         removed = self._open_map().reset()
         self.selector.reset()
+        if self.verifier is not None:
+            self.verifier.reset()
         return int(removed) if removed is not None else 0
 
     def close(self) -> None:

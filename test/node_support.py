@@ -171,3 +171,59 @@ def write_bag(path: Path, frames: list[Any], **kwargs: Any) -> Path:
         for frame in frames:
             writer.write_frame(frame, depth_offset=0.002)
     return path
+
+
+#: Synthetic camera of the textured frames (SIFT needs `detail` and at least 320x240).
+TEXTURED_SIZE = (320, 240)
+
+
+def textured_frames(places: tuple[float, ...] = (20.0, 60.0, 100.0),
+                    revisits: tuple[tuple[int, float, float], ...] = ((0, 0.6, 0.2),),
+                    period: float = 1.0, seed: int = 3) -> list[Any]:
+    """Rendered forest frames with texture, depth, intrinsics and ground-truth base poses.
+
+    The first frames stand at `places` (path positions in metres, tens of metres apart, so
+    their views share nothing); each revisit `(place, forward_m, left_m)` returns to a place
+    displaced along and across the path, same heading, same light: a pair SIFT verification
+    recovers at 320x240. Poses are the base (x forward, z up) at the camera's mount.
+    """
+    from dad_ros.data import Frame, Pose
+    from dad_ros.data.frame import yaw_to_quaternion
+    from dad_ros.data.synth import FRAME_ID, Camera
+
+    forest = _forest(seed)
+    camera = Camera(*TEXTURED_SIZE)
+    views = []
+    for s in places:
+        (x, y), heading = forest.path_point(s)
+        views.append((float(x), float(y), float(heading)))
+    for place, forward, left in revisits:
+        x, y, heading = views[place]
+        views.append((x + forward * np.cos(heading) - left * np.sin(heading),
+                      y + forward * np.sin(heading) + left * np.cos(heading), heading))
+    frames = []
+    for i, (x, y, yaw) in enumerate(views):
+        rgb, depth = forest.render(x, y, yaw, camera, depth_noise=0.0008, noise_seed=i)
+        pose = Pose(np.array([x, y, camera.mount_height]), yaw_to_quaternion(yaw))
+        frames.append(Frame(stamp=200.0 + period * i, rgb=rgb, depth=depth, pose=pose,
+                            frame_id=FRAME_ID, index=i, intrinsics=camera.intrinsics()))
+    return frames
+
+
+_FORESTS: dict[int, Any] = {}
+
+
+def _forest(seed: int) -> Any:
+    from dad_ros.data.synth import Forest
+
+    if seed not in _FORESTS:
+        _FORESTS[seed] = Forest(seed, path_length=200.0, detail=1.0)
+    return _FORESTS[seed]
+
+
+def relative_pose(match: Any, query: Any) -> np.ndarray:
+    """Ground-truth T_match_query (base frames) of two frames' poses."""
+    from dad_ros.util.se3 import invert, make_transform
+
+    return invert(make_transform(match.position, match.orientation)) @ make_transform(
+        query.position, query.orientation)

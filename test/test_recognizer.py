@@ -94,10 +94,11 @@ def test_gate_keeps_by_policy_attaches_odometry_and_restarts_after_a_time_jump()
     assert offer is not None and offer.located is None
 
 
-def _bare_recognizer(**config) -> PlaceRecognizer:
+def _bare_recognizer(use_depth: bool = True, **config) -> PlaceRecognizer:
     from types import SimpleNamespace
 
-    return PlaceRecognizer(None, None, SimpleNamespace(session=1), NodeConfig(**config))
+    return PlaceRecognizer(None, None, SimpleNamespace(session=1), NodeConfig(**config),
+                           use_depth=use_depth)
 
 
 def _query(stamp, n=1):
@@ -139,6 +140,9 @@ def test_prepare_depth_checks_size_validity_scale_and_falls_back() -> None:
     fallback = _bare_recognizer(teacher_without_depth=True)
     assert fallback.prepare_depth(broken, (4, 6)) is None
     assert fallback.prepare_depth(lambda: depth, (4, 8)) is None
+    # teacher descriptors with depth only for verification: bad depth just means unverifiable
+    teacher = _bare_recognizer(use_depth=False, verify='on')
+    assert teacher.prepare_depth(broken, (4, 6)) is None
 
 
 # Start-up errors ------------------------------------------------------------------------------
