@@ -73,6 +73,25 @@ def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.02
     return predicate()
 
 
+class Inbox:
+    """Collects messages per topic from callbacks running on executor threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[str, list[Any]] = {}
+
+    def callback(self, key: str) -> Callable[[Any], None]:
+        """A subscription callback that appends to `self[key]`."""
+        def keep(msg: Any) -> None:
+            with self.lock:
+                self.items.setdefault(key, []).append(msg)
+        return keep
+
+    def __getitem__(self, key: str) -> list[Any]:
+        with self.lock:
+            return list(self.items.get(key, []))
+
+
 class TinyModel(NamedTuple):
     """Tiny SALAD + DAD checkpoints and a `min_score` measured to separate revisits."""
 

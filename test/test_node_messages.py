@@ -95,3 +95,52 @@ def test_diagnostics_message() -> None:
     assert status.level == DiagnosticStatus.WARN and status.message == 'drops'
     assert {kv.key: kv.value for kv in status.values} == {
         'map_size': '12', 'latency_ms': '1.235', 'last_score': 'nan'}
+
+
+def _edge(query_stamp=1_700_000_123.5, match_stamp=1_700_000_001.25):
+    from dad_ros.util.se3 import make_transform
+    from dad_ros.verify import LoopEdge
+
+    t = make_transform([1.0, -0.5, 0.1], [0.0, 0.0, np.sin(0.2), np.cos(0.2)])
+    a = np.arange(36, dtype=float).reshape(6, 6) * 1e-4
+    cov = a @ a.T + np.eye(6) * 1e-3
+    return LoopEdge(query_stamp, match_stamp, 12, 3, t, cov, inliers=57, matches=120,
+                    score=0.83, rms=0.04)
+
+
+def test_edges_matrix_has_the_versioned_51_column_layout_and_round_trips() -> None:
+    from dad_ros.ros.messages import edges_message, parse_edges
+    from dad_ros.verify import EDGE_FIELDS, EDGE_LABEL
+
+    edges = [_edge(), _edge(1_700_000_124.0, 1_700_000_002.0)]
+    msg = edges_message(edges)
+    rows, cols = msg.layout.dim
+    assert (rows.label, rows.size, rows.stride) == (EDGE_LABEL, 2, 2 * 51)
+    assert rows.label == 'edges:dad_ros.loop_edge/1'
+    assert cols.label.split(',') == list(EDGE_FIELDS) and (cols.size, cols.stride) == (51, 51)
+    assert cols.label.split(',')[:11] == ['query_stamp', 'match_stamp', 'query_id', 'match_id',
+                                          'x', 'y', 'z', 'qx', 'qy', 'qz', 'qw']
+    assert len(msg.data) == 102 and msg.layout.data_offset == 0
+    assert list(msg.data[:51]) == edges[0].to_row()
+    back = parse_edges(msg)
+    np.testing.assert_allclose(back[1].T_match_query, edges[1].T_match_query, atol=1e-12)
+    np.testing.assert_allclose(back[0].covariance, edges[0].covariance)
+    assert back[0].inliers == 57 and back[0].query_id == 12
+    msg.layout.dim[0].label = 'edges:dad_ros.loop_edge/2'
+    with pytest.raises(ValueError, match='not a edges:dad_ros.loop_edge/1 message'):
+        parse_edges(msg)
+
+
+def test_edge_pose_view_carries_the_transform_and_covariance() -> None:
+    from dad_ros.ros.messages import edge_pose_message
+    from dad_ros.util.se3 import make_transform
+    from dad_ros.util.stamps import stamp_to_sec
+
+    edge = _edge()
+    msg = edge_pose_message(edge, 'base_link')
+    assert msg.header.frame_id == 'base_link'
+    assert stamp_to_sec(msg.header.stamp) == pytest.approx(edge.query_stamp, abs=1e-6)
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    np.testing.assert_allclose(make_transform([p.x, p.y, p.z], [q.x, q.y, q.z, q.w]),
+                               edge.T_match_query, atol=1e-12)
+    np.testing.assert_allclose(np.array(msg.pose.covariance).reshape(6, 6), edge.covariance)

@@ -88,27 +88,53 @@ def _map_size(path: Path) -> int:
         return len(m)
 
 
+def _with_camera(frames: list) -> list:
+    """The frames with intrinsics, so their bag carries CameraInfo and features are stored."""
+    import dataclasses
+
+    from dad_ros.data import Intrinsics
+
+    h, w = frames[0].rgb.shape[:2]
+    camera = Intrinsics(100.0, 100.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    return [dataclasses.replace(f, intrinsics=camera) for f in frames]
+
+
+def _feature_keyframes(path: Path) -> int:
+    """Keyframes of the map whose stored features decode."""
+    from dad_ros.mapping import DescriptorMap
+    from dad_ros.verify import Features
+
+    with DescriptorMap.open_readonly(path) as m:
+        blobs = [m.attachment(i, 'features') for i in m.ids()]
+    return sum(b is not None and Features.from_bytes(b) is not None for b in blobs)
+
+
 def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None:
     domain = new_domain_id()
     params = _params(checkpoints, tmp_path)
-    frames = revisit_frames(n_new=5, n_revisit=0, period=1.0)
+    frames = _with_camera(revisit_frames(n_new=5, n_revisit=0, period=1.0))
     bag = write_bag(tmp_path / 'bag', frames)
     proc = _start(params, domain, '--log-level', 'vpr_node:=debug')
     try:
         _wait_line(proc, 'ready:')
         _play(bag, domain)
-        time.sleep(1.0)  # let the worker finish the last keyframes
+        # let the worker finish the last keyframes (a loaded machine may need a while)
+        deadline = time.monotonic() + 20.0
+        while _map_size(tmp_path / 'map') < 5 and time.monotonic() < deadline:
+            time.sleep(0.2)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert _map_size(tmp_path / 'map') == 5
+    # each keyframe's features were written in its own transaction: they survived with it
+    assert _feature_keyframes(tmp_path / 'map') == 5
     # Restart: the map is reopened and extended; a revisit of the first place is recognised.
     proc = _start(params, domain)
     try:
         lines = _wait_line(proc, 'ready:')
         assert 'with 5 keyframes' in lines[-1]
-        revisit = revisit_frames(n_new=5, n_revisit=1, period=1.0)[-1]
+        revisit = _with_camera(revisit_frames(n_new=5, n_revisit=1, period=1.0))[-1]
         _play(write_bag(tmp_path / 'bag2', [revisit]), domain)
         time.sleep(1.0)
     finally:
@@ -116,7 +142,7 @@ def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
     assert 'stopped; map closed (1 keyframes this run)' in out
-    assert _map_size(tmp_path / 'map') == 6
+    assert _map_size(tmp_path / 'map') == 6 and _feature_keyframes(tmp_path / 'map') == 6
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])

@@ -6,13 +6,13 @@ counters can be read); the crash and start-up tests in test_node_process.py run 
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
 from node_support import (
     IMAGE_SIZE,
+    Inbox,
     revisit_frames,
     ros_context,
     spinning,
@@ -43,24 +43,6 @@ def _overrides(checkpoints, tmp_path, **extra):
     return [Parameter(k, value=v) for k, v in values.items()]
 
 
-class Inbox:
-    """Collects messages per topic from callbacks running on executor threads."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.items: dict[str, list] = {}
-
-    def callback(self, key: str):
-        def keep(msg) -> None:
-            with self.lock:
-                self.items.setdefault(key, []).append(msg)
-        return keep
-
-    def __getitem__(self, key: str) -> list:
-        with self.lock:
-            return list(self.items.get(key, []))
-
-
 def _listen(context, inbox: Inbox):
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseArray
@@ -81,12 +63,14 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
     from dad_ros.ros.play import BagPlayer
     from dad_ros.ros.vpr_node import VprNode
 
+    # Unverified loops (verify: off), the behaviour before verification; the verified path
+    # is test_node_verify.py's.
     frames = revisit_frames(n_new=6, n_revisit=3, period=1.0)
     bag = write_bag(tmp_path / 'bag', frames)
     inbox = Inbox()
     with ros_context() as context:
         node = VprNode(context=context,
-                       parameter_overrides=_overrides(checkpoints, tmp_path))
+                       parameter_overrides=_overrides(checkpoints, tmp_path, verify='off'))
         listener = _listen(context, inbox)
         from rclpy.node import Node
 

@@ -1,7 +1,13 @@
-"""Record what vpr_node publishes (`~/candidates`, `~/loop_closure`) as JSON lines.
+"""Record what vpr_node publishes (`~/candidates`, `~/loop_closure`, `~/loop_closure_edges`).
 
 A small listener for demos, bag replays and field debugging: it turns the node's output into a
-file that `dad_ros.mapping.metrics` (or a spreadsheet) can score against ground truth later.
+JSON-lines file that `dad_ros posegraph` (`dad_ros.eval.loops`) scores against ground truth
+later. One record per message:
+
+- `{"topic": "candidates", "rows": [{query_stamp, match_stamp, score, ...}, ...]}`
+- `{"topic": "loop_closure", "query_stamp": t, "match_stamp": t}`
+- `{"topic": "loop_closure_edges", "rows": [LoopEdge.to_dict(), ...]}`
+
 Run: `python -m dad_ros.ros.candidate_log --out LOG.jsonl [--node /vpr_node] [--duration S]`.
 """
 
@@ -22,21 +28,23 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from dad_ros.ros.messages import parse_candidates
+from dad_ros.ros.messages import parse_candidates, parse_edges
 
 
 class CandidateLog(Node):
     """Subscribe to one vpr_node's outputs and append every message to a JSONL file."""
 
-    def __init__(self, node_name: str, out: IO[str]) -> None:
-        super().__init__('candidate_log')
+    def __init__(self, node_name: str, out: IO[str], **node_kwargs: Any) -> None:
+        super().__init__('candidate_log', **node_kwargs)
         self._out = out
-        self.counts = {'candidates': 0, 'loop_closure': 0}
+        self.counts = {'candidates': 0, 'loop_closure': 0, 'loop_closure_edges': 0}
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         base = node_name.rstrip('/')
         self.create_subscription(Float64MultiArray, f'{base}/candidates', self._on_candidates,
                                  qos)
         self.create_subscription(Float64MultiArray, f'{base}/loop_closure', self._on_loop, qos)
+        self.create_subscription(Float64MultiArray, f'{base}/loop_closure_edges',
+                                 self._on_edges, qos)
 
     def _write(self, record: dict[str, Any]) -> None:
         self._out.write(json.dumps(record) + '\n')
@@ -50,6 +58,15 @@ class CandidateLog(Node):
         self.counts['loop_closure'] += 1
         query, match = (float(v) for v in msg.data)
         self._write({'topic': 'loop_closure', 'query_stamp': query, 'match_stamp': match})
+
+    def _on_edges(self, msg: Float64MultiArray) -> None:
+        try:
+            edges = parse_edges(msg)
+        except ValueError as err:  # another format version: say so, keep listening
+            self.get_logger().warning(f'loop_closure_edges message skipped: {err}')
+            return
+        self.counts['loop_closure_edges'] += 1
+        self._write({'topic': 'loop_closure_edges', 'rows': [e.to_dict() for e in edges]})
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:

@@ -1,7 +1,8 @@
 """Build the node's output messages from plain recognizer results (and stamps from headers).
 
 Kept apart from the node so each layout (LIO-SAM's two doubles, the labelled candidate matrix,
-RViz markers, diagnostics) is one small function with its own test.
+the labelled loop-edge matrix and its PoseWithCovarianceStamped view, RViz markers,
+diagnostics) is one small function with its own test.
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ from typing import Any
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, Pose, PoseArray
+from geometry_msgs.msg import Point, Pose, PoseArray, PoseWithCovarianceStamped
 from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
 from visualization_msgs.msg import Marker, MarkerArray
 
+from dad_ros.util.se3 import split_transform
 from dad_ros.util.stamps import split_stamp
+from dad_ros.verify.edge import EDGE_FIELDS, EDGE_LABEL, LoopEdge
 
 #: Column order of `~/candidates` rows; the second layout dimension's label lists them.
 CANDIDATE_FIELDS = ('query_stamp', 'match_stamp', 'score', 'query_id', 'match_id',
@@ -53,6 +56,61 @@ def parse_candidates(msg: Any) -> list[dict[str, float]]:
     k = msg.layout.dim[1].size
     data = list(msg.data)
     return [dict(zip(names, data[i:i + k], strict=True)) for i in range(0, len(data), k)]
+
+
+def edges_message(edges: Sequence[LoopEdge]) -> Float64MultiArray:
+    """Verified loops as an N x 51 row-major matrix of `LoopEdge.to_row` rows.
+
+    Labelled like `~/candidates`: dim[0] label `EDGE_LABEL` (it doubles as the format version),
+    size N; dim[1] label the comma-joined `EDGE_FIELDS`, size 51.
+    """
+    k = len(EDGE_FIELDS)
+    msg = Float64MultiArray()
+    msg.layout.data_offset = 0
+    msg.layout.dim = [
+        MultiArrayDimension(label=EDGE_LABEL, size=len(edges), stride=len(edges) * k),
+        MultiArrayDimension(label=','.join(EDGE_FIELDS), size=k, stride=k),
+    ]
+    msg.data = [value for edge in edges for value in edge.to_row()]
+    return msg
+
+
+def parse_edges(msg: Any) -> list[LoopEdge]:
+    """The edges of a `~/loop_closure_edges` message.
+
+    Raises:
+        ValueError: another layout (label, field names or sizes), e.g. a newer format.
+
+    """
+    dims = list(msg.layout.dim)
+    if len(dims) != 2 or dims[0].label != EDGE_LABEL or dims[1].label != ','.join(EDGE_FIELDS):
+        labels = [d.label for d in dims]
+        raise ValueError(f'not a {EDGE_LABEL} message (layout labels {labels})')
+    k, data = dims[1].size, list(msg.data)
+    if k != len(EDGE_FIELDS) or len(data) != dims[0].size * k:
+        raise ValueError(f'edge message of {len(data)} values does not hold {dims[0].size} '
+                         f'rows of {len(EDGE_FIELDS)}')
+    return [LoopEdge.from_row(data[i:i + k]) for i in range(0, len(data), k)]
+
+
+def edge_pose_message(edge: LoopEdge, base_frame: str) -> PoseWithCovarianceStamped:
+    """The convenience view of one edge: T_match_query with its covariance.
+
+    `header.stamp` is the query stamp and `header.frame_id` the base frame *of the match
+    keyframe* (the message cannot carry the match stamp; `~/loop_closure_edges` is the
+    contract). The covariance is the edge's, row-major over (x, y, z, rx, ry, rz): REP 103's
+    order, perturbation on the right (in the query's base frame).
+    """
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp = sec_to_stamp(edge.query_stamp)
+    msg.header.frame_id = base_frame
+    xyz, quat = split_transform(edge.T_match_query)
+    pose = msg.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in xyz)
+    pose.orientation.x, pose.orientation.y = float(quat[0]), float(quat[1])
+    pose.orientation.z, pose.orientation.w = float(quat[2]), float(quat[3])
+    msg.pose.covariance = [float(v) for v in edge.covariance.ravel()]
+    return msg
 
 
 def pose_message(pose: Any) -> Pose:

@@ -1,10 +1,11 @@
-"""vpr_node: synchronised RGB-D in, loop-closure candidates out (the thin rclpy adapter).
+"""vpr_node: synchronised RGB-D in, verified loop closures out (the thin rclpy adapter).
 
-Callbacks only pair messages, ask the recognizer's `KeyframeGate` whether a frame is a keyframe,
-and put keyframes into a bounded latest-wins buffer. A worker thread owns the model and the map:
-it decodes, has the `PlaceRecognizer` encode, query and pick the loop closure, publishes, then
-inserts. Everything that decides anything lives in ROS-free modules (`dad_ros.config`,
-`dad_ros.recognizer`, `dad_ros.data`); this file only speaks ROS.
+Callbacks only pair messages, keep the latest CameraInfo, ask the recognizer's `KeyframeGate`
+whether a frame is a keyframe, and put keyframes into a bounded latest-wins buffer. A worker
+thread owns the model and the map: it decodes, has the `PlaceRecognizer` encode, query, verify
+and pick the loop closure, publishes, then inserts. Everything that decides anything lives in
+ROS-free modules (`dad_ros.config`, `dad_ros.recognizer`, `dad_ros.verify`, `dad_ros.data`);
+this file only speaks ROS.
 
 Run: `vpr_node --ros-args --params-file params/vpr_node.yaml` (or `ros2 run dad_ros vpr_node`,
 or `python -m dad_ros.ros.vpr_node`).
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseArray
+from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -39,13 +40,13 @@ from rclpy.exceptions import (
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
-from dad_ros.data.frame import Frame, Pose
+from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
@@ -127,6 +128,7 @@ class Stats:
         self.bad = 0
         self.candidates = 0
         self.loop_closures = 0
+        self.edges = 0
         self.map_size = 0
         self.last_score = float('nan')
         self.latency: deque[float] = deque(maxlen=1000)  # dequeue -> inserted (s)
@@ -161,6 +163,7 @@ class VprNode(Node):
         self._throttle = Throttle()
         self._marker_id = 0
         self._diag_last = (time.monotonic(), 0, 0, 0, 0)
+        self._camera: Intrinsics | None = None  # the latest CameraInfo (callback thread)
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
@@ -178,6 +181,10 @@ class VprNode(Node):
         """Create publishers, services, subscriptions, timers and parameter callbacks."""
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_loop = self.create_publisher(Float64MultiArray, '~/loop_closure', reliable)
+        self.pub_edges = self.create_publisher(Float64MultiArray, '~/loop_closure_edges',
+                                               reliable)
+        self.pub_edge_pose = self.create_publisher(PoseWithCovarianceStamped,
+                                                   '~/loop_closure_pose', reliable)
         self.pub_candidates = self.create_publisher(Float64MultiArray, '~/candidates', reliable)
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
         self.pub_markers = self.create_publisher(MarkerArray, '~/markers', reliable)
@@ -193,12 +200,40 @@ class VprNode(Node):
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        kind = 'student (RGB-D)' if self.config.use_depth else 'teacher (RGB)'
+        self._log_verification()
+        config = self.config
+        kind = 'student (RGB-D)' if config.use_depth else 'teacher (RGB)'
         self.get_logger().info(
-            f'ready: {kind} descriptors, map {self.config.map_dir} with '
-            f'{self.stats.map_size} keyframes, rgb {self.config.rgb_topic}'
-            + (f', depth {self.config.depth_topic}' if self.config.use_depth else '')
-            + (f', odom {self.config.odom_topic}' if self.config.odom_topic else ''))
+            f'ready: {kind} descriptors, map {config.map_dir} with '
+            f'{self.stats.map_size} keyframes, rgb {config.rgb_topic}'
+            + (f', depth {config.depth_topic}' if config.subscribes_depth else '')
+            + (f', odom {config.odom_topic}' if config.odom_topic else '')
+            + (f', verified loops (intrinsics from {self._intrinsics_source()})'
+               if self._verifying else ', unverified loops'))
+
+    @property
+    def _verifying(self) -> bool:
+        return self.recognizer is not None and self.recognizer.verifying
+
+    def _intrinsics_source(self) -> str:
+        return 'camera_intrinsics' if any(self.config.camera_intrinsics) \
+            else self.config.camera_info
+
+    def _log_verification(self) -> None:
+        """Say at start-up how loops are checked, and warn about guessed settings."""
+        config, log = self.config, self.get_logger()
+        if not self._verifying:
+            why = 'verify is off' if config.verify == 'off' else (
+                'no depth is subscribed (needs a DAD checkpoint and depth_topic, or verify: on)')
+            log.warning(f'loop closures are NOT geometrically verified: {why}; '
+                        '~/loop_closure carries the best retrieval candidate, '
+                        '~/loop_closure_edges stays silent')
+            return
+        if config.default_camera_to_base:
+            log.warning('camera_to_base is the default (the REP 103 optical-to-body rotation '
+                        f'with no offset): loop edges in {config.base_frame} are only right if '
+                        'the base frame sits at the camera; set camera_to_base to the '
+                        'calibrated extrinsic')
 
     # Parameters ---------------------------------------------------------------------------
 
@@ -239,7 +274,10 @@ class VprNode(Node):
                          reliability=qos_profile_sensor_data.reliability,
                          durability=qos_profile_sensor_data.durability)
         rgb_type = CompressedImage if config.rgb_compressed else Image
-        if config.use_depth:
+        if self._verifying:
+            self.create_subscription(CameraInfo, config.camera_info, self._on_camera_info, qos,
+                                     callback_group=self._group_inputs)
+        if config.subscribes_depth:
             depth_type = CompressedImage if config.depth_compressed else Image
             self.sync = ApproximateTimeSynchronizer(2, config.sync_queue_size,
                                                     config.sync_slop_s)
@@ -274,6 +312,27 @@ class VprNode(Node):
         quiet = time.monotonic() - self._last_input > max(0.25, 2 * self.config.sync_slop_s)
         if quiet and self.sync is not None and all(self.sync.queued()):
             self.sync.flush()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        try:
+            self._camera = Intrinsics.from_camera_info(msg)
+        except ValueError as err:  # an uncalibrated driver publishes K = 0
+            self._warn('camera_info', f'{self.config.camera_info} ignored: {err}')
+
+    def _intrinsics(self, width: int, height: int) -> Intrinsics | None:
+        """The RGB camera for an image of width x height: the override, else CameraInfo."""
+        k = self.config.camera_intrinsics
+        if any(k):
+            return Intrinsics(k[0], k[1], k[2], k[3], width, height)
+        camera = self._camera
+        if camera is None:
+            return None
+        try:
+            return camera.for_size(width, height)
+        except ValueError as err:
+            self._warn('camera_info', f'{self.config.camera_info} does not fit the RGB images: '
+                       f'{err}')
+            return None
 
     def _on_odometry(self, msg: Odometry) -> None:
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
@@ -337,8 +396,16 @@ class VprNode(Node):
                     lambda: image_to_depth(depth_msg, topic=config.depth_topic), rgb.shape[:2])
             except ImageFormatError as err:
                 raise BadMessage(config.depth_topic, str(err)) from None
+        intrinsics = None
+        if self._verifying:
+            intrinsics = self._intrinsics(rgb.shape[1], rgb.shape[0])
+            if intrinsics is None:
+                self._warn('intrinsics', 'verification is on but no intrinsics have arrived on '
+                           f'{config.camera_info} (publish CameraInfo there or set '
+                           'camera_intrinsics): keyframes are stored without features and '
+                           'their loops cannot be verified')
         return Frame(stamp=stamp_to_sec(rgb_msg.header.stamp), rgb=rgb, depth=depth,
-                     pose=offer.pose, frame_id=rgb_msg.header.frame_id)
+                     pose=offer.pose, frame_id=rgb_msg.header.frame_id, intrinsics=intrinsics)
 
     def _handle(self, item: Item) -> None:
         started = time.perf_counter()
@@ -381,6 +448,14 @@ class VprNode(Node):
             with self.stats.lock:
                 self.stats.candidates += len(query.candidates)
                 self.stats.last_score = float(best.score)
+            edges = query.edges
+            if edges:
+                self.pub_edges.publish(messages.edges_message(edges))
+                for edge in edges:
+                    self.pub_edge_pose.publish(messages.edge_pose_message(
+                        edge, self.config.base_frame))
+                with self.stats.lock:
+                    self.stats.edges += len(edges)
             loop = recognizer.loop_closure(query, epoch)
             if loop is not None:
                 self.pub_loop.publish(messages.loop_closure_message(query.stamp,
@@ -470,11 +545,21 @@ class VprNode(Node):
             'last_score': s['last_score'],
             'teacher_fallbacks': s['teacher_frames'],
             'worker_busy': self.worker.busy,
+            'verification': 'on' if self._verifying else 'off',
         }
+        no_camera = False
+        if self._verifying and self.recognizer is not None \
+                and self.recognizer.verifier is not None:
+            values.update(self._verify_values(self.recognizer.verifier.stats.snapshot(),
+                                              s['edges']))
+            no_camera = self._camera is None and not any(self.config.camera_intrinsics)
         if not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
         elif s['bad'] > bad0 or s['dropped'] > drop0:
             level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
+        elif no_camera:
+            level, text = DiagnosticStatus.WARN, (f'no intrinsics on {self.config.camera_info}: '
+                                                  'loops cannot be verified')
         else:
             level, text = DiagnosticStatus.OK, 'running'
         try:
@@ -484,6 +569,24 @@ class VprNode(Node):
         except Exception:  # noqa: BLE001 - context going down
             if rclpy.ok(context=self.context):
                 raise
+
+    @staticmethod
+    def _verify_values(v: dict[str, Any], edges: int) -> dict[str, Any]:
+        """The verification counters of /diagnostics (one key per rejection reason)."""
+        values: dict[str, Any] = {
+            'verified_loops': v['verified'], 'loop_edges_published': edges,
+            'held_for_agreement': v['held'], 'rejected_candidates': v['rejected'],
+            'unverifiable_matches': v['unverifiable'],
+            'passed_unverified': v['passed_unverified'],
+            'keyframes_without_features': v['keyframes_without_features'],
+            'verify_ms_p50': v['verify_ms_p50'], 'verify_ms_p95': v['verify_ms_p95'],
+            'features_ms_p50': v['features_ms_p50'], 'features_ms_p95': v['features_ms_p95'],
+        }
+        for reason, count in sorted(v['rejected_by_reason'].items()):
+            values[f'rejected: {reason}'] = count
+        for reason, count in sorted(v['unverifiable_by_reason'].items()):
+            values[f'unverifiable: {reason}'] = count
+        return values
 
     # Shutdown -----------------------------------------------------------------------------
 
