@@ -241,6 +241,10 @@ def test_verification_follows_depth_and_the_camera_info_topic_follows_rgb() -> N
     assert teacher.verifies and teacher.subscribes_depth and not teacher.use_depth
     with pytest.raises(ConfigError, match='verify is on but depth_topic is empty'):
         NodeConfig(verify='on', depth_topic='')
+    # DAv2 depth is not metric enough to lift features: verification uses the sensor's depth
+    dav2 = NodeConfig(dad_checkpoint='dad.pt', depth_source='dav2', depth_checkpoint='v.pth')
+    assert not dav2.verifies and not dav2.subscribes_depth
+    assert dav2.replace(verify='on').verifies and dav2.replace(verify='on').subscribes_depth
     assert NodeConfig().camera_info == '/camera/color/camera_info'
     assert NodeConfig(rgb_topic='/cam/image_raw/compressed').camera_info == '/cam/camera_info'
     assert NodeConfig(camera_info_topic='/k').camera_info == '/k'

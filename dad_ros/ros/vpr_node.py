@@ -134,6 +134,7 @@ class Stats:
         self.latency: deque[float] = deque(maxlen=1000)  # dequeue -> inserted (s)
         self.encode: deque[float] = deque(maxlen=1000)  # preprocessing + forward (s)
         self.wait: deque[float] = deque(maxlen=1000)  # time spent in the buffer (s)
+        self.depth: deque[float] = deque(maxlen=1000)  # depth estimation, depth_source dav2 (s)
         self.teacher_frames = 0
         self.errors = 0
 
@@ -144,6 +145,7 @@ class Stats:
             values['latency'] = list(self.latency)
             values['encode'] = list(self.encode)
             values['wait'] = list(self.wait)
+            values['depth'] = list(self.depth)
         return values
 
 
@@ -203,6 +205,8 @@ class VprNode(Node):
         self._log_verification()
         config = self.config
         kind = 'student (RGB-D)' if config.use_depth else 'teacher (RGB)'
+        if config.use_depth and config.depth_source == 'dav2':
+            kind = 'student (RGB + Depth Anything V2)'
         self.get_logger().info(
             f'ready: {kind} descriptors, map {config.map_dir} with '
             f'{self.stats.map_size} keyframes, rgb {config.rgb_topic}'
@@ -224,7 +228,8 @@ class VprNode(Node):
         config, log = self.config, self.get_logger()
         if not self._verifying:
             why = 'verify is off' if config.verify == 'off' else (
-                'no depth is subscribed (needs a DAD checkpoint and depth_topic, or verify: on)')
+                'depth_topic is not subscribed (verify: auto needs a DAD checkpoint with '
+                'depth_source topic; verify: on subscribes depth_topic for verification)')
             log.warning(f'loop closures are NOT geometrically verified: {why}; '
                         '~/loop_closure carries the best retrieval candidate, '
                         '~/loop_closure_edges stays silent')
@@ -277,6 +282,8 @@ class VprNode(Node):
         if self._verifying:
             self.create_subscription(CameraInfo, config.camera_info, self._on_camera_info, qos,
                                      callback_group=self._group_inputs)
+        # depth_source dav2: RGB only; the worker computes depth (PlaceRecognizer.frame_depth),
+        # unless verify: on subscribes depth_topic for verification.
         if config.subscribes_depth:
             depth_type = CompressedImage if config.depth_compressed else Image
             self.sync = ApproximateTimeSynchronizer(2, config.sync_queue_size,
@@ -366,6 +373,8 @@ class VprNode(Node):
     def _setup(self) -> None:
         self.recognizer = self._factory(self.config)
         self.stats.map_size = self.recognizer.map_size
+        for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
+            self.get_logger().warning(note)
 
     def _teardown(self) -> None:
         if self.recognizer is not None:
@@ -432,6 +441,8 @@ class VprNode(Node):
             self.stats.latency.append(latency)
             self.stats.wait.append(started - enqueued)
             self.stats.encode.append(query.timings.get('encode', float('nan')))
+            if 'depth' in query.timings:
+                self.stats.depth.append(query.timings['depth'])
             if query.fallback:
                 self.stats.teacher_frames += 1
         if keyframe_id is None and self.config.insert_keyframes:
@@ -529,11 +540,13 @@ class VprNode(Node):
         self._diag_last = (now, s['frames'], s['keyframes'], s['bad'], s['dropped'])
         latency = float(np.mean(s['latency'][-50:]) * 1000) if s['latency'] else float('nan')
         encode = float(np.mean(s['encode'][-50:]) * 1000) if s['encode'] else float('nan')
+        depth = float(np.mean(s['depth'][-50:]) * 1000) if s['depth'] else float('nan')
         values = {
             'input_rate_hz': (s['frames'] - frames0) / dt,
             'keyframe_rate_hz': (s['keyframes'] - keys0) / dt,
             'latency_ms': latency,
             'encode_ms': encode,
+            'depth_ms': depth,
             'frames': s['frames'],
             'keyframes': s['keyframes'],
             'dropped_keyframes': s['dropped'],
