@@ -1,16 +1,24 @@
-"""vpr_node speed: per-keyframe end-to-end latency against the encoder alone, drops and memory.
+"""vpr_node speed: per-keyframe end-to-end latency against the encoder alone, with and without
+geometric verification, drops and memory.
 
 One run, same process, same weights (a randomly initialised model saved as a SALAD + DAD
 checkpoint pair, since no real weights can be downloaded here):
 
 1. encoder alone: Preprocessor + DadModel.student on the same frames, median ms (measured
-   before and after the stream; the machine may be shared);
-2. the node under a 30 Hz RGB-D stream (rclpy publisher in this process, loopback graph):
-   per keyframe, dequeue -> decode -> encode -> map query -> publish -> insert, median ms, and
-   its ratio to (1) (target <= 1.1); frames offered/dropped; RSS sampled each second, with the
-   growth between the first and last third of the run (target: flat).
+   before and after the streams; the machine may be shared);
+2. the node under a 30 Hz RGB-D stream of rendered forest frames with texture (rclpy publisher
+   in this process, loopback graph), twice: `verify: off`, then `verify: on` (intrinsics from
+   `camera_intrinsics`). The stream passes every place twice, 0.5 m apart, and every older
+   keyframe outside 1 s is a candidate (`min_score: -1`, `top_k` 5), so verification works on
+   every keyframe: true revisits and false candidates. Per keyframe, dequeue -> decode ->
+   encode -> map query -> [features + verification] -> publish -> insert, median ms, and its
+   ratio to (1) (target <= 1.1 without verification); frames offered/dropped; RSS sampled each
+   second, with the growth between the first and last third of each stream (target: flat);
+3. verification: feature extraction per keyframe and verification of one candidate with
+   stored features (read + match + RANSAC + checks), p50/p95, and verify p95 / encoder
+   (issue 10's target: <= 0.5).
 
-Example: .venv/bin/python bench/node.py --preset vits14 --image-size 224 --seconds 30
+Example: .venv/bin/python bench/node.py --preset vitb14 --image-size 322 --seconds 30
 """
 
 from __future__ import annotations
@@ -22,7 +30,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -69,22 +79,19 @@ def main() -> int:
     parser.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
     args = parser.parse_args()
 
-    import psutil
     import torch
-    from node_support import revisit_frames, ros_context, spinning
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import Image
+    from node_support import textured_frames
 
-    from dad_ros.data.images import depth_to_pixels, fill_image
     from dad_ros.model import Preprocessor, build_model, save_dad, save_salad
-    from dad_ros.ros.vpr_node import VprNode
 
     if args.threads:
         torch.set_num_threads(args.threads)
     w, h = args.frame_size
-    frames = revisit_frames(n_new=16, n_revisit=0, size=(h, w))
+    # twelve places 4 m apart, then each again 0.5 m further on: every second pass keyframe
+    # has a true revisit among its candidates, the rest are false ones
+    places = tuple(4.0 * i for i in range(12))
+    frames = textured_frames(places=places, revisits=tuple((i, 0.5, 0.1) for i in range(12)),
+                             size=(w, h))
     tmp = Path(tempfile.mkdtemp(prefix='bench_node_'))
     model = build_model(args.preset, seed=0)
     base = save_salad(model, tmp / 'salad.ckpt')
@@ -93,14 +100,80 @@ def main() -> int:
     pre = Preprocessor(args.image_size, num_clusters=model.config.num_clusters,
                        patch_size=model.config.patch_size)
     encoder_alone(model, pre, frames, 3)  # warm-up
-    enc = encoder_alone(model, pre, frames, 30)  # measured again after the stream
+    enc = encoder_alone(model, pre, frames, 30)  # measured again after the streams
+    k = frames[0].intrinsics
+    runs = {}
+    for verify in ('off', 'on'):
+        params = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+                      map_path=str(tmp / f'map-{verify}'), device='cpu',
+                      image_size=args.image_size, odom_topic='',
+                      keyframe_min_interval_s=args.keyframe_interval, min_score=-1.0, top_k=5,
+                      exclude_recent_s=1.0, duplicate_window_s=0.0, num_threads=args.threads,
+                      verify=verify, camera_intrinsics=[k.fx, k.fy, k.cx, k.cy])
+        runs[verify] = stream(params, frames, args.rate, args.seconds)
+    enc += encoder_alone(model, pre, frames, 30)
+    enc_ms = statistics.median(enc) * 1000
+    print(f'model {args.preset} random weights, input {args.image_size}px, camera {w}x{h}, '
+          f'{args.rate:g} Hz for {args.seconds:g} s per stream, torch threads '
+          f'{torch.get_num_threads()}')
+    print('| figure | verify: off | verify: on |')
+    print('| --- | --- | --- |')
+    print(f'| encoder alone (preprocess + student forward), median | {enc_ms:.1f} ms | |')
+    off, on = runs['off'], runs['on']
 
-    params = dict(base_checkpoint=str(base), dad_checkpoint=str(dad), map_path=str(tmp / 'map'),
-                  device='cpu', image_size=args.image_size, odom_topic='',
-                  keyframe_min_interval_s=args.keyframe_interval, min_score=0.99,
-                  exclude_recent_s=5.0, num_threads=args.threads)
+    def row(name: str, key: Callable[[dict[str, Any]], str]) -> None:
+        print(f'| {name} | {key(off)} | {key(on)} |')
+
+    row('node per keyframe (decode..insert), median',
+        lambda r: f'{np.median(r["latency"]):.1f} ms')
+    row('node per keyframe, p90', lambda r: f'{np.percentile(r["latency"], 90):.1f} ms')
+    row('encoder inside the node, median', lambda r: f'{np.median(r["encode"]):.1f} ms')
+    row('end-to-end / encoder alone (target <= 1.1 without verification)',
+        lambda r: f'{np.median(r["latency"]) / enc_ms:.3f}')
+    row('end-to-end / encoder inside the node',
+        lambda r: f'{np.median(r["latency"]) / np.median(r["encode"]):.3f}')
+    row('time waiting in the buffer, median', lambda r: f'{np.median(r["wait"]):.1f} ms')
+    row('frames published / received by the node',
+        lambda r: f'{r["published"]} / {r["stats"]["frames"]}')
+    row('keyframes processed / dropped (latest wins)',
+        lambda r: f'{r["stats"]["keyframes"]} / {r["stats"]["dropped"]}')
+    row('bad messages / errors', lambda r: f'{r["stats"]["bad"]} / {r["stats"]["errors"]}')
+    row('RSS first third -> last third of the stream',
+        lambda r: f'{r["rss"][0]:.0f} -> {r["rss"][1]:.0f} MiB ({r["rss"][1] - r["rss"][0]:+.1f})')
+    v = on['verify']
+    print(f'| features per keyframe (SIFT + lift), p50 / p95 | | {v["features_ms_p50"]:.1f} / '
+          f'{v["features_ms_p95"]:.1f} ms |')
+    print(f'| verification of one candidate with stored features, p50 / p95 | | '
+          f'{v["verify_ms_p50"]:.1f} / {v["verify_ms_p95"]:.1f} ms |')
+    print(f'| verify p95 / encoder alone (target <= 0.5) | | '
+          f'{v["verify_ms_p95"] / enc_ms:.3f} |')
+    tried = v['verified'] + v['rejected'] + v['held']
+    print(f'| candidates verified / keyframes; accepted | | {tried} / '
+          f'{on["stats"]["keyframes"]}; {v["verified"]} |')
+    return 0
+
+
+def stream(params: dict[str, Any], frames: list[Any], rate: float, seconds: float,
+           ) -> dict[str, Any]:
+    """One node under a `rate` Hz RGB-D stream of `frames` (cycled) for `seconds`."""
+    import psutil
+    from node_support import ros_context, spinning
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from dad_ros.data.images import depth_to_pixels, fill_image
+    from dad_ros.ros.vpr_node import VprNode
+
     process = psutil.Process(os.getpid())
     rss: list[tuple[float, float]] = []
+    messages = []
+    for f in frames:  # converted once: the stream measures the node, not this loop
+        rgb, depth = Image(), Image()
+        fill_image(rgb, f.rgb, 'rgb8')
+        fill_image(depth, depth_to_pixels(f.depth, '32FC1'), '32FC1')
+        messages.append((rgb, depth))
     with ros_context() as context:
         node = VprNode(context=context,
                        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
@@ -116,14 +189,11 @@ def main() -> int:
             time.sleep(0.5)
             start = time.monotonic()
             next_sample = start
-            period = 1.0 / args.rate
-            while time.monotonic() - start < args.seconds:
-                f = frames[published % len(frames)]
+            period = 1.0 / rate
+            while time.monotonic() - start < seconds:
+                rgb, depth = messages[published % len(messages)]
                 stamp = 1000.0 + published * period
                 sec, nsec = int(stamp), int(round((stamp % 1) * 1e9)) % 1_000_000_000
-                rgb, depth = Image(), Image()
-                fill_image(rgb, f.rgb, 'rgb8')
-                fill_image(depth, depth_to_pixels(f.depth, '32FC1'), '32FC1')
                 for msg in (rgb, depth):
                     msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
                     msg.header.frame_id = 'camera'
@@ -136,37 +206,17 @@ def main() -> int:
                     next_sample += 1.0
                 time.sleep(max(0.0, start + published * period - time.monotonic()))
             time.sleep(1.0)
+        verifier = node.recognizer.verifier if node.recognizer is not None else None
         node.close()
         node.destroy_node()
-    enc += encoder_alone(model, pre, frames, 30)
-    enc_ms = statistics.median(enc) * 1000
     stats = node.stats.snapshot()
-    lat = np.array(stats['latency']) * 1000
-    enc_node = np.array(stats['encode']) * 1000
-    wait = np.array(stats['wait']) * 1000
     third = max(1, len(rss) // 3)
-    first_mb = statistics.mean(m for _, m in rss[:third])
-    last_mb = statistics.mean(m for _, m in rss[-third:])
-    print(f'model {args.preset} random weights, input {args.image_size}px, camera {w}x{h}, '
-          f'{args.rate:g} Hz for {args.seconds:g} s, torch threads {torch.get_num_threads()}')
-    print('| figure | value |')
-    print('| --- | --- |')
-    print(f'| encoder alone (preprocess + student forward), median | {enc_ms:.1f} ms |')
-    print(f'| node per keyframe (decode..insert), median | {np.median(lat):.1f} ms |')
-    print(f'| node per keyframe, p90 | {np.percentile(lat, 90):.1f} ms |')
-    print(f'| encoder inside the node, median | {np.median(enc_node):.1f} ms |')
-    print(f'| end-to-end / encoder alone (target <= 1.1) | {np.median(lat) / enc_ms:.3f} |')
-    print(f'| end-to-end / encoder inside the node | '
-          f'{np.median(lat) / np.median(enc_node):.3f} |')
-    print(f'| time waiting in the buffer, median | {np.median(wait):.1f} ms |')
-    print(f'| frames published / received by the node | {published} / {stats["frames"]} |')
-    print(f'| keyframes processed / dropped (latest wins) | {stats["keyframes"]} / '
-          f'{stats["dropped"]} |')
-    print(f'| bad messages / errors | {stats["bad"]} / {stats["errors"]} |')
-    print(f'| map size at the end | {stats["map_size"]} |')
-    print(f'| RSS first third -> last third of the run | {first_mb:.0f} -> {last_mb:.0f} MiB '
-          f'({last_mb - first_mb:+.1f}) |')
-    return 0
+    return {'stats': stats, 'published': published,
+            'latency': np.array(stats['latency']) * 1000,
+            'encode': np.array(stats['encode']) * 1000, 'wait': np.array(stats['wait']) * 1000,
+            'rss': (statistics.mean(m for _, m in rss[:third]),
+                    statistics.mean(m for _, m in rss[-third:])),
+            'verify': verifier.stats.snapshot() if verifier is not None else None}
 
 
 if __name__ == '__main__':

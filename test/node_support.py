@@ -198,7 +198,8 @@ TEXTURED_SIZE = (320, 240)
 
 def textured_frames(places: tuple[float, ...] = (20.0, 60.0, 100.0),
                     revisits: tuple[tuple[int, float, float], ...] = ((0, 0.6, 0.2),),
-                    period: float = 1.0, seed: int = 3) -> list[Any]:
+                    period: float = 1.0, seed: int = 3,
+                    size: tuple[int, int] = TEXTURED_SIZE) -> list[Any]:
     """Rendered forest frames with texture, depth, intrinsics and ground-truth base poses.
 
     The first frames stand at `places` (path positions in metres, tens of metres apart, so
@@ -211,7 +212,7 @@ def textured_frames(places: tuple[float, ...] = (20.0, 60.0, 100.0),
     from dad_ros.data.synth import FRAME_ID, Camera
 
     forest = _forest(seed)
-    camera = Camera(*TEXTURED_SIZE)
+    camera = Camera(*size)
     views = []
     for s in places:
         (x, y), heading = forest.path_point(s)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from dad_ros import defaults
 
@@ -15,7 +16,10 @@ DESCRIPTION = (
     '(every ordered pair of sequences of one environment) Recall@1/5. Environments come from '
     'the name prefix (V-* Venman, K-* Karawatha, else the part before "-") or --env. Writes '
     'results.json, table.md, inter-sequence R@1 heatmaps and a grid of queries where the '
-    'models disagree to --out; descriptors are cached so re-running does not re-embed.'
+    'models disagree to --out; descriptors are cached so re-running does not re-embed. '
+    'With --loops it also runs the node\'s recognizer over the sources (as vpr_node would, '
+    'with geometric verification) and scores its loop closures with and without '
+    'verification in OUT/loops/.'
 )
 
 
@@ -54,8 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_depth_arguments(parser.add_argument_group(
         'depth source (DAD; checked against the record in its checkpoint)'))
     proto = parser.add_argument_group('protocol (defaults: WildCross)')
-    proto.add_argument('--protocol', choices=('intra', 'inter', 'both'), default='both',
-                       help='which evaluation to run')
+    proto.add_argument('--protocol', choices=('intra', 'inter', 'both', 'none'),
+                       default='both',
+                       help='which WildCross evaluation to run (none: only --loops)')
     proto.add_argument('--stride', type=int, default=p.stride,
                        help='use every n-th frame of each sequence')
     proto.add_argument('--time-window', type=float, default=p.time_window, metavar='S',
@@ -66,6 +71,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        'positives (<= M)')
     proto.add_argument('--min-database', type=int, default=p.min_database, metavar='N',
                        help='intra: a query counts only when its database has more frames')
+    loops = parser.add_argument_group('loop closures (the node\'s recognizer offline)')
+    loops.add_argument('--loops', action='store_true',
+                       help="run vpr_node's PlaceRecognizer over the sources in order (one "
+                       'map) and score what it would publish: candidates (unverified, correct '
+                       'within --threshold m) and verified edges (correct within 0.5 m and 5 '
+                       'deg): precision, recall, PR curve, max recall at 100%% precision, in '
+                       'OUT/loops/; verification needs depth and intrinsics (CameraInfo)')
+    loops.add_argument('--loop-params', type=Path, default=None, metavar='PARAMS.yaml',
+                       help='vpr_node parameters of that run (min_score, top_k, '
+                       'exclude_recent_s, keyframe policy, verify_*); default: the node\'s '
+                       'defaults at the square --image-size')
+    loops.add_argument('--loop-model', choices=('dad', 'baseline'), default=None,
+                       help='descriptors of the run (default: dad with --dad, else baseline)')
+    loops.add_argument('--loop-graph', action='store_true',
+                       help='also optimise odometry with simulated drift plus the loops with '
+                       'GTSAM (ATE table and trajectory plot)')
     run = parser.add_argument_group('run')
     run.add_argument('--out', required=True, type=Path, metavar='DIR',
                      help='output folder for results.json, table.md and figures')
@@ -87,16 +108,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Embed, evaluate, and write the report."""
-    import sys
-
-    from tqdm import tqdm
-
+    """Embed, evaluate, and write the report (and the loop-closure report with --loops)."""
     from dad_ros.depth.settings import settings_from_args
     from dad_ros.errors import ConfigError
-    from dad_ros.eval import report
-    from dad_ros.eval.runner import build_models, evaluate, load_sequence
-    from dad_ros.eval.wildcross import Protocol, parse_env_overrides
     from dad_ros.util import resolve_device
 
     sources = list(args.bags) + list(args.sequences)
@@ -106,13 +120,35 @@ def run(args: argparse.Namespace) -> int:
     if args.batch_size < 1 or len(args.image_size) not in (1, 2):
         msg = '--batch-size must be >= 1 and --image-size takes one or two numbers'
         raise ConfigError(msg)
+    if args.protocol == 'none' and not args.loops:
+        raise ConfigError('--protocol none evaluates nothing without --loops')
+    if args.loop_model == 'dad' and not args.dad:
+        raise ConfigError('--loop-model dad needs --dad')
     device = str(resolve_device(args.device))
-    protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
-    env = parse_env_overrides(args.env)
     depth = settings_from_args(args)
     if depth.is_dav2 and not args.dad:
         msg = '--depth-source dav2 feeds the DAD student: give --dad'
         raise ConfigError(msg)
+    if args.protocol != 'none':
+        _wildcross(args, sources, device, depth)
+    if args.loops:
+        _loops(args, sources, device, depth)
+    return 0
+
+
+def _wildcross(args: argparse.Namespace, sources: list[str], device: str, depth: Any) -> None:
+    """Embed every model, run the WildCross protocol, write its report."""
+    import sys
+
+    from tqdm import tqdm
+
+    from dad_ros.errors import ConfigError
+    from dad_ros.eval import report
+    from dad_ros.eval.runner import build_models, evaluate, load_sequence
+    from dad_ros.eval.wildcross import Protocol, parse_env_overrides
+
+    protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
+    env = parse_env_overrides(args.env)
     out: Path = args.out
     cache = args.cache_dir or out / 'cache'
     notes: list[str] = []
@@ -149,4 +185,51 @@ def run(args: argparse.Namespace) -> int:
     print(f'preprocessing: resize={args.resize}, image size {models[0].preprocess.image_size}')
     for path in written:
         print(f'wrote {path}')
-    return 0
+
+
+def _loops(args: argparse.Namespace, sources: list[str], device: str, depth: Any) -> None:
+    """The node's recognizer over the sources; loop closures scored into OUT/loops/."""
+    from tqdm import tqdm
+
+    from dad_ros.config import NodeConfig
+    from dad_ros.eval.loop_eval import evaluate_loops, loop_config
+    from dad_ros.eval.loop_report import OUTPUTS, summary_lines
+
+    out: Path = args.out / 'loops'
+    out.mkdir(parents=True, exist_ok=True)
+    if args.loop_params is not None:
+        params = NodeConfig.from_yaml(args.loop_params)
+    else:
+        params = NodeConfig(image_size=args.image_size[0]) if len(args.image_size) == 1 \
+            else NodeConfig()
+    use_dad = args.loop_model == 'dad' or (args.loop_model is None and bool(args.dad))
+    base = _base_file(args.base, args.base_seed, out)
+    config = loop_config(params, base, args.dad if use_dad else '', out / 'map', device,
+                         depth if use_dad else None)
+    topics = {'rgb': args.rgb_topic, 'depth': args.depth_topic, 'pose': args.pose_topic}
+    bar = None if args.no_progress else (lambda it, d: tqdm(it, desc=d, unit='frame',
+                                                            leave=False))
+    results = evaluate_loops(sources, config, out, radius_m=args.threshold, stride=args.stride,
+                             topics=topics, graph=args.loop_graph, progress=bar)
+    print('## Loop closures (' + ('DAD student' if use_dad else 'baseline teacher')
+          + (', verified' if results['run']['verifying'] else ', verification off') + ')')
+    for line in summary_lines(results):
+        print(line)
+    names = [n for n in OUTPUTS if (out / n).is_file()]
+    print(f'wrote {out}/' + ', '.join([*names, 'log.jsonl']))
+
+
+def _base_file(base: str, seed: int, out: Path) -> str:
+    """`base` when it is a file, else the preset it names saved as a checkpoint in `out`.
+
+    The recognizer loads checkpoints as the node does; a preset (e.g. `tiny`) is built with
+    its seed and written once.
+    """
+    if Path(base).is_file():
+        return base
+    from dad_ros.model import load_base, save_salad
+
+    path = out / f'base-{base}-seed{seed}.ckpt'
+    if not path.is_file():
+        save_salad(load_base(base, seed, 'cpu'), path)
+    return str(path)
