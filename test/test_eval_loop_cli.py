@@ -1,4 +1,4 @@
-"""`dad_ros eval --loops`: the node's recognizer offline, loops scored with and without verification.
+"""`dad_ros eval --loops`: the node's recognizer offline, loops with and without verification.
 
 A bag of rendered forest frames with texture (places 2.5 m apart along 20 m of path, then
 three revisits 0.5 m from a place) with CameraInfo; the tiny random base model retrieves
