@@ -250,10 +250,10 @@ class NodeConfig:
                                              low=0.0, high=3600.0)
     # Geometric verification of loop closures (dad_ros.verify; docs/verify.md).
     verify: str = param('auto', 'geometric verification of candidates against the features '
-                        'stored with each keyframe (SIFT, PnP RANSAC): auto = on when depth is '
-                        'subscribed (DAD checkpoint and depth_topic); on = also subscribe '
-                        'depth_topic for teacher descriptors; off = loops go out unverified',
-                        choices=('auto', 'on', 'off'), read_only=True)
+                        'stored with each keyframe (SIFT, PnP RANSAC): auto = on when the DAD '
+                        'student reads depth_topic; on = also subscribe depth_topic for '
+                        'verification alone (teacher or DAv2 descriptors); off = loops go out '
+                        'unverified', choices=('auto', 'on', 'off'), read_only=True)
     verify_max_loops: int = param(1, 'verified loops per keyframe: candidates are verified best '
                                   'score first until this many are accepted', low=1, high=100)
     verify_unverifiable: str = param('reject', 'candidates that cannot be verified (a map '

@@ -103,9 +103,9 @@ vpr_node:
     # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0, 3600]
     loop_closure_min_period_s: 1.0
     # geometric verification of candidates against the features stored with each keyframe (SIFT,
-    # PnP RANSAC): auto = on when depth is subscribed (DAD checkpoint and depth_topic); on = also
-    # subscribe depth_topic for teacher descriptors; off = loops go out unverified (auto|on|off)
-    # (read-only)
+    # PnP RANSAC): auto = on when the DAD student reads depth_topic; on = also subscribe
+    # depth_topic for verification alone (teacher or DAv2 descriptors); off = loops go out
+    # unverified (auto|on|off) (read-only)
     verify: 'auto'
     # verified loops per keyframe: candidates are verified best score first until this many are
     # accepted [1, 100]
