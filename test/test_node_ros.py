@@ -204,6 +204,15 @@ def test_parameters_out_of_range_and_read_only_are_rejected(checkpoints, tmp_pat
             assert node.get_parameter('min_score').value == checkpoints.min_score
             described = node.describe_parameter('min_score')
             assert described.floating_point_range[0].to_value == 1.0
+            # double-array parameters are set like any other; their length is checked
+            results = node.set_parameters([Parameter('camera_intrinsics',
+                                                     value=[300.0, 300.0, 63.5, 47.5])])
+            assert results[0].successful
+            assert node.config.camera_intrinsics == (300.0, 300.0, 63.5, 47.5)
+            results = node.set_parameters([Parameter('camera_intrinsics', value=[1.0, 2.0])])
+            assert not results[0].successful and 'needs 4 numbers' in results[0].reason
+            assert list(node.get_parameter('camera_to_base').value) == [
+                0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
         finally:
             node.close()
             node.destroy_node()

@@ -620,7 +620,8 @@ def _print_help() -> None:
     for spec in PARAMETERS:
         rng = f' [{spec.low:g}, {spec.high:g}]' if spec.low is not None else ''
         ro = ' (read-only)' if spec.read_only else ''
-        lines.append(f'  {spec.name} = {spec.default!r}{rng}{ro}\n      {spec.description}')
+        default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
+        lines.append(f'  {spec.name} = {default!r}{rng}{ro}\n      {spec.description}')
     print('\n'.join(lines))
 
 
