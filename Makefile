@@ -14,7 +14,7 @@ $(STAMP): setup.py setup.cfg
 	$(PY) -m pip install -q --upgrade 'pip>=24' 'setuptools<80' wheel
 	# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[ros,dev,posegraph]' $(TORCH)
+	$(PY) -m pip install -q -e '.[ros,dev,posegraph,openvino]' $(TORCH)
 	touch $(STAMP)
 
 # The full suite, as CI runs it: lint and type check first, then every test (slowest 15 listed).

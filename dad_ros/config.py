@@ -208,7 +208,7 @@ class NodeConfig:
         (0.0, 0.0, 0.0, 0.0), 'fx, fy, cx, cy (px, OpenCV convention) of the RGB images as '
         'published, overriding CameraInfo; all 0: use CameraInfo')
     # Encoder.
-    device: str = param('auto', 'torch device: cpu, cuda, or auto (cuda when available)',
+    device: str = param('auto', 'torch device: cpu, cuda, cuda:N or auto (cuda when available)',
                         choices=DEVICE_CHOICES, read_only=True)
     image_size: int = param(defaults.IMAGE_SIZE, 'side of the square encoder input (px, '
                             'multiple of the patch size); the DAD checkpoint\'s recorded size '

@@ -62,7 +62,8 @@ vpr_node:
     # fx, fy, cx, cy (px, OpenCV convention) of the RGB images as published, overriding CameraInfo;
     # all 0: use CameraInfo
     camera_intrinsics: [0.0, 0.0, 0.0, 0.0]
-    # torch device: cpu, cuda, or auto (cuda when available) (cpu|cuda|auto) (read-only)
+    # torch device: cpu, cuda, cuda:N or auto (cuda when available) (cpu|cuda|cuda:N|auto)
+    # (read-only)
     device: 'auto'
     # side of the square encoder input (px, multiple of the patch size); the DAD checkpoint's
     # recorded size wins [14, 2044] (read-only)

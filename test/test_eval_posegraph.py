@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -14,12 +15,12 @@ from dad_ros.eval import posegraph as pg
 from dad_ros.eval.errors import LoopDataError
 from dad_ros.eval.simulate import LoopSimulation, simulate_candidates, simulate_edges
 from dad_ros.eval.trajectory import Trajectory
-from dad_ros.util.se3 import invert, make_transform
+from dad_ros.util.se3 import invert, make_transform, se3_exp
 from dad_ros.verify.edge import LoopEdge
 
 
 def random_pose(rng: np.random.Generator) -> np.ndarray:
-    return pg.se3_exp(np.concatenate([rng.normal(size=3) * 5, rng.normal(size=3)]))
+    return se3_exp(np.concatenate([rng.normal(size=3) * 5, rng.normal(size=3)]))
 
 
 def values(**poses: np.ndarray) -> gtsam.Values:
@@ -53,7 +54,7 @@ def test_se3_exp_is_gtsams_expmap_with_the_blocks_swapped() -> None:
     for scale in (1e-12, 1e-3, 0.5, 2.0):
         d = rng.normal(size=6) * scale
         expected = gtsam.Pose3.Expmap(np.concatenate([d[3:], d[:3]])).matrix()
-        np.testing.assert_allclose(pg.se3_exp(d), expected, atol=1e-12)
+        np.testing.assert_allclose(se3_exp(d), expected, atol=1e-12)
 
 
 def test_a_ground_truth_edge_gives_zero_factor_error_only_in_our_direction() -> None:
@@ -79,16 +80,15 @@ def test_our_covariance_blocks_reach_gtsam_in_its_order(axis) -> None:
     corr = np.eye(6) + 0.3 * (a + a.T) / 2 * (np.abs(a + a.T) < 0.2)  # a little correlation
     cov = np.diag(sigmas) @ (corr @ corr.T) @ np.diag(sigmas)
     edge = LoopEdge(1.0, 0.0, 1, 0, invert(p_match) @ p_query, cov, 50, 80, 0.7, 0.03)
-    np.testing.assert_allclose(edge.gtsam_covariance(), pg.to_gtsam_order(cov))
     delta = np.zeros(6)
     delta[axis] = 1e-4
     factor = pg.loop_factor(pg.LoopFactor(0, 1, edge.T_match_query, edge.covariance), 'none')
-    err = factor.error(values(x0=p_match, x1=p_query @ pg.se3_exp(delta)))
+    err = factor.error(values(x0=p_match, x1=p_query @ se3_exp(delta)))
     expected = 0.5 * delta @ np.linalg.inv(cov) @ delta
     assert err == pytest.approx(expected, rel=1e-3)
     unswapped = gtsam.BetweenFactorPose3(X(0), X(1), pg._pose3(edge.T_match_query),
                                          gtsam.noiseModel.Gaussian.Covariance(cov))
-    wrong = unswapped.error(values(x0=p_match, x1=p_query @ pg.se3_exp(delta)))
+    wrong = unswapped.error(values(x0=p_match, x1=p_query @ se3_exp(delta)))
     assert wrong != pytest.approx(expected, rel=0.1)
 
 
@@ -104,8 +104,8 @@ def test_the_reversed_measurement_is_the_same_constraint_seen_from_the_query() -
     backward = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov_qm), 'none')
     naive = pg.loop_factor(pg.LoopFactor(1, 0, t_qm, cov), 'none')  # covariance not moved
     for _ in range(5):
-        v = values(x0=p_match @ pg.se3_exp(rng.normal(size=6) * 0.05),
-                   x1=p_query @ pg.se3_exp(rng.normal(size=6) * 0.05))
+        v = values(x0=p_match @ se3_exp(rng.normal(size=6) * 0.05),
+                   x1=p_query @ se3_exp(rng.normal(size=6) * 0.05))
         assert backward.error(v) == pytest.approx(forward.error(v), rel=1e-9)
         assert naive.error(v) != pytest.approx(forward.error(v), rel=0.05)
 
@@ -147,7 +147,7 @@ def test_simulated_odometry_drifts_by_the_model_and_is_seeded(square) -> None:
 
 
 def test_ate_alignment_forgives_a_rigid_offset_only(square) -> None:
-    shift = pg.se3_exp([3.0, -2.0, 0.5, 0.0, 0.0, 0.4])
+    shift = se3_exp([3.0, -2.0, 0.5, 0.0, 0.0, 0.4])
     moved = np.array([shift @ p for p in square.poses])
     err = pg.trajectory_error(moved, square)
     assert err.ate_aligned_rmse_m == pytest.approx(0.0, abs=1e-9)
@@ -286,6 +286,10 @@ def test_cli_writes_tables_curves_and_plots(square, tmp_path, capsys) -> None:
     edges_row = next(s for s in results['loops'] if s['criterion'].startswith('pose'))
     assert edges_row['wrong'] == 2 and edges_row['revisits'] > 0
     assert results['nodes'] < len(square)  # every 3rd frame plus the loop ends
+    recorded = results['posegraph']['settings']
+    assert recorded['seed'] == 7 and recorded['drift']['heading_deg_per_sqrt_m'] == 1.0
+    assert set(recorded) >= {f.name for f in dataclasses.fields(pg.GraphSettings)}
+    assert set(recorded['drift']) == {f.name for f in dataclasses.fields(pg.DriftModel)}
     table = (out / 'table.md').read_text()
     assert table.count('| odometry only |') == 1 and '## Loop closures' in table
     lines = (out / 'loops.jsonl').read_text().splitlines()
@@ -301,6 +305,43 @@ def test_cli_scores_without_a_graph(square, tmp_path) -> None:
                  '--out', str(out)]) == 0
     assert not (out / 'trajectories.png').exists()
     assert 'posegraph' not in json.loads((out / 'results.json').read_text())
+
+
+def test_write_report_checks_everything_before_it_writes(square, tmp_path,
+                                                         monkeypatch) -> None:
+    from dad_ros.eval import loop_report
+    from dad_ros.eval.errors import MissingDependencyError
+
+    shifted = Trajectory.from_poses(square.stamps, square.poses)
+    sim = LoopSimulation(exclude_recent_s=30.0, edge_radius_m=1.0, edge_every=2,
+                         wrong_edges=0, candidate_radius_m=3.0)
+    edges, _ = simulate_edges(shifted, sim, seed=6)
+    flat = LoopEdge(square.stamps[60], square.stamps[0], 60, 0, square.relative(0, 60),
+                    np.zeros((6, 6)), 20, 40, 0.7, 0.02)
+    out = tmp_path / 'report'
+    with pytest.raises(LoopDataError, match='not symmetric positive definite'):
+        loop_report.write_report(shifted, out, edges=[*edges, flat])
+    assert not out.exists()
+
+    def no_gtsam() -> None:
+        raise MissingDependencyError('the pose graph needs GTSAM')
+
+    monkeypatch.setattr(pg, 'require_gtsam', no_gtsam)
+    with pytest.raises(MissingDependencyError):
+        loop_report.write_report(shifted, out, edges=edges)
+    assert not out.exists()
+
+    def broken(*args, **kwargs):
+        raise LoopDataError('the graph failed')
+
+    monkeypatch.setattr(pg, 'require_gtsam', lambda: None)
+    monkeypatch.setattr(pg, 'compare', broken)
+    with pytest.raises(LoopDataError, match='the graph failed'):
+        loop_report.write_report(shifted, out, edges=edges)
+    assert not out.exists()  # no loop table or curve without the graph it belongs with
+    loop_report.write_report(shifted, out, edges=edges, graph=False)
+    assert sorted(p.name for p in out.iterdir()) == ['loops.jsonl', 'pr_curve.png',
+                                                     'results.json', 'table.md']
 
 
 def test_cli_bad_inputs_are_one_line_errors(square, tmp_path, capsys) -> None:

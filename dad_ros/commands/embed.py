@@ -8,6 +8,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dad_ros import defaults
+from dad_ros.commands.runtime_args import (
+    add_runtime_arguments,
+    check_runtime_arguments,
+    encoder_from_args,
+)
 from dad_ros.depth.settings import add_depth_arguments
 from dad_ros.errors import ConfigError, ImageFormatError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
@@ -59,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='images per forward pass')
     parser.add_argument('--device', choices=DEVICE_CHOICES, default='auto',
                         help='where to run the model (auto = cuda when available)')
+    add_runtime_arguments(parser)
     add_depth_arguments(parser.add_argument_group(
         'depth source (with --dad; dav2 replaces the --depth files)'))
 
@@ -106,6 +112,7 @@ def read_depth(path: Path) -> np.ndarray:
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
+    check_runtime_arguments(args)
     if args.depth is not None and args.dad is None:
         msg = '--depth needs --dad (depth is only used by the DAD student)'
         raise ConfigError(msg)
@@ -152,6 +159,7 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
     """Descriptors [N, D] float32 for image files (and depth for the student).
 
     The student's depth comes from the depth files, or from `depth_of(rgb)` (a depth model).
+    `model` is anything called as model(rgb) / model(rgb, depth): a DadModel or an Encoder.
     """
     import numpy as np
     import torch
@@ -231,7 +239,8 @@ def run(args: argparse.Namespace) -> int:
     depth_of = None
     if recorded is not None:
         depth_of = _student_depth(args, recorded, preprocessor.depth_norm, device)
-    desc = embed_files(args.images, args.depth, model, preprocessor, args.batch_size, device,
+    encoder = encoder_from_args(model, args)
+    desc = embed_files(args.images, args.depth, encoder, preprocessor, args.batch_size, device,
                        depth_of)
     save_atomic(desc, args.out)
     kind = 'student (DAD)' if args.dad is not None else 'teacher (SALAD)'

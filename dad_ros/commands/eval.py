@@ -7,6 +7,11 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros import defaults
+from dad_ros.commands.runtime_args import (
+    add_runtime_arguments,
+    check_runtime_arguments,
+    encoder_from_args,
+)
 
 HELP = 'evaluate SALAD, the RGB fine-tuned baseline and DAD with the WildCross protocol'
 DESCRIPTION = (
@@ -100,6 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument('--batch-size', type=int, default=32, metavar='N',
                      help='images per forward pass')
     run.add_argument('--device', default='auto', help='cpu, cuda, cuda:N or auto')
+    add_runtime_arguments(run)
     run.add_argument('--cache-dir', type=Path, default=None, metavar='DIR',
                      help='descriptor cache (default: OUT/cache)')
     run.add_argument('--examples', type=int, default=8, metavar='N',
@@ -117,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     if not sources:
         msg = 'give the sequences to evaluate with --bag or --sequence'
         raise ConfigError(msg)
+    check_runtime_arguments(args)
     if args.batch_size < 1 or len(args.image_size) not in (1, 2):
         msg = '--batch-size must be >= 1 and --image-size takes one or two numbers'
         raise ConfigError(msg)
@@ -154,7 +161,8 @@ def _wildcross(args: argparse.Namespace, sources: list[str], device: str, depth:
     notes: list[str] = []
     models = build_models(args.base, args.base_seed, args.dad, args.rgb_finetuned,
                           args.image_size, args.resize, device, args.allow_base_mismatch,
-                          depth, cache, args.allow_depth_mismatch, notes)
+                          depth, cache, args.allow_depth_mismatch, notes,
+                          lambda model: encoder_from_args(model, args))
     for note in notes:
         print(f'dad_ros eval: note: {note}', file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)

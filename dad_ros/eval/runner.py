@@ -91,8 +91,14 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
                  resize: str = defaults.WILDCROSS_RESIZE, device: str = 'cpu',
                  allow_base_mismatch: bool = False, depth: DepthSettings | None = None,
                  depth_cache: Path | None = None, allow_depth_mismatch: bool = False,
-                 notes: list[str] | None = None) -> list[ModelSpec]:
+                 notes: list[str] | None = None,
+                 encoder: Callable[[Any], Any] | None = None) -> list[ModelSpec]:
     """Load the baseline (always) and the DAD / fine-tuned models given.
+
+    `encoder` wraps each loaded model (e.g. in a `dad_ros.model.runtime.Encoder` with a
+    precision and backend); its `tag` joins the descriptor cache key, so descriptors
+    computed at another precision are never reused. Without it the models run as they are
+    (fp32 torch).
 
     Every model shares the evaluation's image size and resize mode; DAD's depth scaling comes
     from its checkpoint (`resolve_preprocessing` with the size and mode as overrides). DAD's
@@ -117,27 +123,36 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
         return resolve_preprocessing(recorded, overrides=common, patch_size=mc.patch_size,
                                      num_clusters=mc.num_clusters)
 
+    def wrap(model: Any) -> tuple[Any, list[str]]:
+        if encoder is None:
+            return model, []
+        enc = encoder(model)
+        return enc, [enc.tag]
+
     fp = base_model.base_fingerprint
     p0 = prep()
-    specs = [ModelSpec('baseline', base_model.to(device), p0, False,
-                       cache_key([CACHE_VERSION, fp, p0.to_config()]))]
+    run, tag = wrap(base_model.to(device))
+    specs = [ModelSpec('baseline', run, p0, False,
+                       cache_key([CACHE_VERSION, fp, p0.to_config(), *tag]))]
     if rgb_finetuned:
         m = copy.deepcopy(base_model).cpu()
         load_rgb_finetune(m, rgb_finetuned, allow_base_mismatch)
         p = prep()  # RGB only: its recorded depth settings do not matter
-        specs.append(ModelSpec('rgb_finetuned', m.to(device).eval(), p, False,
+        run, tag = wrap(m.to(device).eval())
+        specs.append(ModelSpec('rgb_finetuned', run, p, False,
                                cache_key([CACHE_VERSION, fp, file_digest(rgb_finetuned),
-                                          p.to_config()])))
+                                          p.to_config(), *tag])))
     if dad:
         m = copy.deepcopy(base_model).cpu()
         recorded = load_dad(m, dad, allow_base_mismatch)
         p = prep(recorded)
         source = dad_depth(dad, recorded, p.depth_norm, depth or DepthSettings(), device,
                            depth_cache, allow_depth_mismatch, notes if notes is not None else [])
-        parts = [CACHE_VERSION, fp, file_digest(dad), p.to_config()]
+        run, tag = wrap(m.to(device).eval())
+        parts = [CACHE_VERSION, fp, file_digest(dad), p.to_config(), *tag]
         if source.key != SENSOR_DEPTH.key:
             parts.append(source.key)
-        specs.append(ModelSpec('dad', m.to(device).eval(), p, True, cache_key(parts), source))
+        specs.append(ModelSpec('dad', run, p, True, cache_key(parts), source))
     return specs
 
 
