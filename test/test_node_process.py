@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,33 +45,65 @@ def _params(checkpoints, tmp_path: Path, **extra) -> Path:
     return path
 
 
+class _Output:
+    """A child's output, read line by line on a thread.
+
+    `select` on the pipe plus a buffered `readline` misses lines that arrive in one chunk (the
+    second stays in Python's buffer while select sees an empty pipe), e.g. a start-up warning
+    printed just before the 'ready:' line.
+    """
+
+    def __init__(self, stream) -> None:
+        self.lines: list[str] = []
+        self.seen = 0
+        self.done = False
+        self.cond = threading.Condition()
+        self.thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self.thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+        with self.cond:
+            self.done = True
+            self.cond.notify_all()
+
+
 def _start(params: Path, domain: int, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args', '--params-file',
          str(params), *extra],
         env=ros_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc.output = _Output(proc.stdout)  # type: ignore[attr-defined]
+    return proc
 
 
 def _wait_line(proc: subprocess.Popen, needle: str, timeout: float = 60.0) -> list[str]:
-    """Read the child's output until a line contains `needle`; returns the lines read."""
-    import selectors
-
-    lines: list[str] = []
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)
+    """Wait until a new output line contains `needle`; returns the new lines up to it."""
+    out: _Output = proc.output  # type: ignore[attr-defined]
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if not sel.select(timeout=0.5):
-            if proc.poll() is not None:
+    with out.cond:
+        while True:
+            for i in range(out.seen, len(out.lines)):
+                if needle in out.lines[i]:
+                    lines, out.seen = out.lines[out.seen:i + 1], i + 1
+                    return lines
+            left = deadline - time.monotonic()
+            if out.done or left <= 0:
                 break
-            continue
-        line = proc.stdout.readline()
-        if not line:
-            break
-        lines.append(line)
-        if needle in line:
-            return lines
-    raise AssertionError(f'no {needle!r} in output:\n' + ''.join(lines))
+            out.cond.wait(min(left, 0.5))
+        text = ''.join(out.lines)
+    raise AssertionError(f'no {needle!r} in output:\n' + text)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 30.0) -> str:
+    """Wait for the child to exit; its whole output."""
+    proc.wait(timeout=timeout)
+    out: _Output = proc.output  # type: ignore[attr-defined]
+    out.thread.join(timeout=timeout)
+    return ''.join(out.lines)
 
 
 def _play(bag: Path, domain: int) -> None:
@@ -139,7 +172,7 @@ def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None
         time.sleep(1.0)
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        out = _finish(proc)
     assert proc.returncode == 0, out
     assert 'stopped; map closed (1 keyframes this run)' in out
     assert _map_size(tmp_path / 'map') == 6 and _feature_keyframes(tmp_path / 'map') == 6
@@ -153,7 +186,7 @@ def test_signals_stop_cleanly_and_release_the_map(checkpoints, tmp_path, sig) ->
         _wait_line(proc, 'ready:')
     finally:
         proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=30)
+        out = _finish(proc)
     assert proc.returncode == 0, out
     assert 'Traceback' not in out
     # The lock is released: another writer can open the map right away.
