@@ -481,9 +481,10 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
                               '--listen-diagnostics', str(node_dir / 'diagnostics.json')],
               node_dir / 'diagnostics.log')
         time.sleep(2.0)  # discovery of the listeners before the first candidate
-        # the topics the node reads: synth bags also carry CameraInfo, which no node reads
-        # yet, and --wait-subscribers would wait its full time for a subscriber to it
-        topics = ['/camera/color/image_raw', '/camera/depth/image_raw', '/odom']
+        # the topics the node reads (a verifying node reads CameraInfo too); --wait-subscribers
+        # would wait its full time for a topic nobody subscribes to
+        topics = ['/camera/color/image_raw', '/camera/depth/image_raw', '/odom',
+                  '/camera/color/camera_info']
         runner.run('play', runner.dad_ros(['play', '--bag', str(bag), '--rate', str(s.rate),
                                            '--wait-subscribers', '20', '--delay', '1',
                                            '--topics', *topics]))
