@@ -23,6 +23,8 @@ from dad_ros.eval.loops import parse_candidates, parse_edges, parse_loop_topic, 
 PLACES = tuple(2.5 * i for i in range(9))
 REVISITS = ((0, 0.5, 0.1), (3, 0.5, 0.1), (6, 0.5, -0.1))
 
+pytestmark = pytest.mark.slow  # like test_eval_cli.py: a whole eval run (about 9 s)
+
 
 @pytest.fixture(scope='module')
 def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
