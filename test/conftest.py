@@ -5,9 +5,16 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import settings
 
 # Two cores on CI: keep torch from oversubscribing when tests spawn subprocesses.
 os.environ.setdefault('OMP_NUM_THREADS', '2')
+
+# CI runs the property tests on a fixed set of examples (a red CI is a regression, not a new
+# random draw); developers keep hypothesis's random exploration and its example database.
+settings.register_profile('ci', derandomize=True, database=None)
+if os.environ.get('CI'):
+    settings.load_profile('ci')
 
 
 @pytest.fixture(autouse=True, scope='session')

@@ -7,7 +7,7 @@ import time
 from types import SimpleNamespace
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from dad_ros.data.sync import ApproximateTimeSynchronizer
@@ -134,6 +134,9 @@ def test_callbacks_run_outside_the_lock() -> None:
 
 
 @settings(max_examples=60, deadline=None)
+# found by hypothesis: unpaired depth left queued after flush once its RGB partners were dropped
+@example(n=5, period=0.033, offset=0.0, jitter=[0.0] * 80, drop_rgb={3, 4}, drop_depth=set(),
+         dup=set(), shuffle_seed=3, reorder=True)
 @given(
     n=st.integers(5, 40),
     period=st.sampled_from([0.033, 0.05, 0.1]),
@@ -183,4 +186,10 @@ def test_sync_properties(n, period, offset, jitter, drop_rgb, drop_depth, dup, s
         assert out == expected
     else:
         assert len(out) >= len([k for k in range(n) if k not in drop_rgb | drop_depth]) - 2 * 8
-    assert sync.queued() == [0, 0] or sum(sync.queued()) <= 2
+    # flush leaves nothing that could still pair: any two queued messages of the two streams
+    # are farther apart than the slop, or one is older than what its stream already delivered
+    slop_ns = round(slop * 1e9)
+    last = [v if v is not None else -1 for v in sync._last]
+    for a in sync._stamps[0]:
+        for b in sync._stamps[1]:
+            assert abs(a - b) > slop_ns or a <= last[0] or b <= last[1]
