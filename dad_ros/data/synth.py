@@ -404,7 +404,12 @@ class Forest:
         that changes with every viewpoint, which is worse than no texture for matching.
         """
         rows, cols = tile.shape
-        n = tile[v.astype(np.int64) % rows, u.astype(np.int64) % cols]
+        ui, vi = u.astype(np.int64), v.astype(np.int64)
+        # Each tile-sized cell of the surface reads the tile at its own hashed offset: a plain
+        # repeat (every 25.6 m for the finest ground layer) let SIFT verify places one period
+        # apart as the same place.
+        cell = (ui // cols) * 73856093 ^ (vi // rows) * 19349663
+        n = tile[(vi + (cell >> 7)) % rows, (ui + cell) % cols]
         px = cell_m / np.maximum(footprint, 1e-6)
         fade = np.clip(px / 2.0 - 0.5, 0.0, 1.0)
         gain = np.float32(strength * self.detail)
