@@ -44,8 +44,7 @@ from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
 from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
-from dad_ros.verify.config import VerifyConfig
-from dad_ros.verify.step import DEFAULT_CAMERA_TO_BASE
+from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, VerifyConfig
 
 #: The node name the params YAML is keyed by.
 NODE_NAME = 'vpr_node'

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-PACKAGES = ('dad_ros.data', 'dad_ros.depth', 'dad_ros.mapping')
+PACKAGES = ('dad_ros.data', 'dad_ros.depth', 'dad_ros.mapping', 'dad_ros.verify')
 
 
 def _type_checking_names(path: Path) -> set[str]:
@@ -36,7 +36,7 @@ def test_lazy_names_resolve_are_exported_and_typed(name) -> None:
 
 
 def test_importing_the_packages_loads_none_of_the_heavy_modules() -> None:
-    code = ('import sys, dad_ros.data, dad_ros.depth, dad_ros.mapping\n'
+    code = ('import sys, dad_ros.data, dad_ros.depth, dad_ros.mapping, dad_ros.verify\n'
             "heavy = [m for m in ('torch', 'faiss', 'cv2', 'rosbags') if m in sys.modules]\n"
             'assert not heavy, heavy\n')
     subprocess.run([sys.executable, '-c', code], check=True)

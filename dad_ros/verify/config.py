@@ -14,6 +14,11 @@ from typing import Any
 
 from dad_ros.errors import ConfigError
 
+#: Pose of the optical frame in the base frame by default, (x, y, z, qx, qy, qz, qw): the REP 103
+#: rotation (optical z = base x, optical x = -base y, optical y = -base z, `util.se3`'s
+#: OPTICAL_IN_BODY) with no offset, i.e. "the base frame is the camera's body frame".
+DEFAULT_CAMERA_TO_BASE = (0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5)
+
 PNP_METHODS = ('magsac', 'sqpnp')
 
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from dad_ros.errors import DadRosError, ImageFormatError
 from dad_ros.util.se3 import invert, make_transform, transform_error
-from dad_ros.verify.config import VerifyConfig
+from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, VerifyConfig
 from dad_ros.verify.edge import LoopEdge
 from dad_ros.verify.estimate import Verification, verify
 from dad_ros.verify.features import Features, extract_features
@@ -51,10 +51,6 @@ FEATURES = 'features'
 UNVERIFIABLE = ('reject', 'pass')
 #: Outcome statuses of one candidate.
 STATUSES = ('verified', 'held', 'rejected', 'unverifiable', 'passed')
-#: Pose of the optical frame in the base frame by default, (x, y, z, qx, qy, qz, qw): the REP 103
-#: rotation (optical z = base x, optical x = -base y, optical y = -base z, `util.se3`'s
-#: OPTICAL_IN_BODY) with no offset, i.e. "the base frame is the camera's body frame".
-DEFAULT_CAMERA_TO_BASE = (0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5)
 #: Latencies kept for the percentiles in /diagnostics.
 HISTORY = 1000
 
