@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,41 +45,65 @@ def _params(checkpoints, tmp_path: Path, **extra) -> Path:
     return path
 
 
+class _Output:
+    """A child's output, read line by line on a thread.
+
+    `select` on the pipe plus a buffered `readline` misses lines that arrive in one chunk (the
+    second stays in Python's buffer while select sees an empty pipe), e.g. a start-up warning
+    printed just before the 'ready:' line.
+    """
+
+    def __init__(self, stream) -> None:
+        self.lines: list[str] = []
+        self.seen = 0
+        self.done = False
+        self.cond = threading.Condition()
+        self.thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self.thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+        with self.cond:
+            self.done = True
+            self.cond.notify_all()
+
+
 def _start(params: Path, domain: int, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(
+    proc = subprocess.Popen(
         [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args', '--params-file',
          str(params), *extra],
         env=ros_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc.output = _Output(proc.stdout)  # type: ignore[attr-defined]
+    return proc
 
 
 def _wait_line(proc: subprocess.Popen, needle: str, timeout: float = 60.0) -> list[str]:
-    """Read the child's output until a line contains `needle`; returns the lines up to it.
-
-    Reads the pipe's file descriptor directly: `readline` on the text wrapper would pull
-    several lines into its buffer at once, and `select` then never reports the rest (a
-    needle printed right after another line was missed until the timeout).
-    """
-    import selectors
-
-    fd = proc.stdout.fileno()
-    text = ''
-    sel = selectors.DefaultSelector()
-    sel.register(fd, selectors.EVENT_READ)
+    """Wait until a new output line contains `needle`; returns the new lines up to it."""
+    out: _Output = proc.output  # type: ignore[attr-defined]
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if not sel.select(timeout=0.5):
-            if proc.poll() is not None:
+    with out.cond:
+        while True:
+            for i in range(out.seen, len(out.lines)):
+                if needle in out.lines[i]:
+                    lines, out.seen = out.lines[out.seen:i + 1], i + 1
+                    return lines
+            left = deadline - time.monotonic()
+            if out.done or left <= 0:
                 break
-            continue
-        chunk = os.read(fd, 65536)
-        if not chunk:
-            break
-        text += chunk.decode(errors='replace')
-        lines = text.splitlines(keepends=True)
-        for i, line in enumerate(lines):
-            if needle in line and line.endswith('\n'):
-                return lines[:i + 1]
+            out.cond.wait(min(left, 0.5))
+        text = ''.join(out.lines)
     raise AssertionError(f'no {needle!r} in output:\n' + text)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 30.0) -> str:
+    """Wait for the child to exit; its whole output."""
+    proc.wait(timeout=timeout)
+    out: _Output = proc.output  # type: ignore[attr-defined]
+    out.thread.join(timeout=timeout)
+    return ''.join(out.lines)
 
 
 def _play(bag: Path, domain: int) -> None:
@@ -96,35 +121,61 @@ def _map_size(path: Path) -> int:
         return len(m)
 
 
+def _with_camera(frames: list) -> list:
+    """The frames with intrinsics, so their bag carries CameraInfo and features are stored."""
+    import dataclasses
+
+    from dad_ros.data import Intrinsics
+
+    h, w = frames[0].rgb.shape[:2]
+    camera = Intrinsics(100.0, 100.0, (w - 1) / 2, (h - 1) / 2, w, h)
+    return [dataclasses.replace(f, intrinsics=camera) for f in frames]
+
+
+def _feature_keyframes(path: Path) -> int:
+    """Keyframes of the map whose stored features decode."""
+    from dad_ros.mapping import DescriptorMap
+    from dad_ros.verify import Features
+
+    with DescriptorMap.open_readonly(path) as m:
+        blobs = [m.attachment(i, 'features') for i in m.ids()]
+    return sum(b is not None and Features.from_bytes(b) is not None for b in blobs)
+
+
 def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None:
     domain = new_domain_id()
     params = _params(checkpoints, tmp_path)
-    frames = revisit_frames(n_new=5, n_revisit=0, period=1.0)
+    frames = _with_camera(revisit_frames(n_new=5, n_revisit=0, period=1.0))
     bag = write_bag(tmp_path / 'bag', frames)
     proc = _start(params, domain, '--log-level', 'vpr_node:=debug')
     try:
         _wait_line(proc, 'ready:')
         _play(bag, domain)
-        time.sleep(1.0)  # let the worker finish the last keyframes
+        # let the worker finish the last keyframes (a loaded machine may need a while)
+        deadline = time.monotonic() + 20.0
+        while _map_size(tmp_path / 'map') < 5 and time.monotonic() < deadline:
+            time.sleep(0.2)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert _map_size(tmp_path / 'map') == 5
+    # each keyframe's features were written in its own transaction: they survived with it
+    assert _feature_keyframes(tmp_path / 'map') == 5
     # Restart: the map is reopened and extended; a revisit of the first place is recognised.
     proc = _start(params, domain)
     try:
         lines = _wait_line(proc, 'ready:')
         assert 'with 5 keyframes' in lines[-1]
-        revisit = revisit_frames(n_new=5, n_revisit=1, period=1.0)[-1]
+        revisit = _with_camera(revisit_frames(n_new=5, n_revisit=1, period=1.0))[-1]
         _play(write_bag(tmp_path / 'bag2', [revisit]), domain)
         time.sleep(1.0)
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        out = _finish(proc)
     assert proc.returncode == 0, out
     assert 'stopped; map closed (1 keyframes this run)' in out
-    assert _map_size(tmp_path / 'map') == 6
+    assert _map_size(tmp_path / 'map') == 6 and _feature_keyframes(tmp_path / 'map') == 6
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
@@ -135,7 +186,7 @@ def test_signals_stop_cleanly_and_release_the_map(checkpoints, tmp_path, sig) ->
         _wait_line(proc, 'ready:')
     finally:
         proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=30)
+        out = _finish(proc)
     assert proc.returncode == 0, out
     assert 'Traceback' not in out
     # The lock is released: another writer can open the map right away.
