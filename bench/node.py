@@ -348,86 +348,110 @@ def part_runtime(args: argparse.Namespace, tmp: Path) -> None:
 
     from dad_ros.model import Preprocessor
     from dad_ros.model.runtime import Encoder
+    from dad_ros.util.threads import apply_thread_policy
 
     model, base, dad = checkpoints(tmp, args.preset, args.image_size)
     pre = Preprocessor(args.image_size, num_clusters=model.config.num_clusters,
                        patch_size=model.config.patch_size)
     frames = camera_frames(tuple(args.camera_size))
-    rows: dict[tuple[str, int], dict[str, Any]] = {}
-    tags: dict[str, str] = {}
-    for precision in ('auto', 'fp32'):
-        encoder = Encoder(model, precision=precision, backend='torch', log=lambda _: None)
-        tags[precision] = encoder.tag
-        encoder_alone(encoder, pre, frames, 2)  # warm-up
+    variants = [tuple(v.split(':')) for v in args.variants]  # (precision, threads)
+    encoders = {p: Encoder(model, precision=p, backend='torch', log=lambda _: None)
+                for p in dict.fromkeys(p for p, _ in variants)}
+    runs: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
+    for _ in range(args.rounds):  # interleaved: the other jobs on the machine come and go
         for busy in args.busy:
-            with busy_processes(busy):
-                before = encoder_alone(encoder, pre, frames, args.repeats)
-                params = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
-                              map_path=str(tmp / f'map-runtime-{precision}-{busy}'),
-                              device='cpu', image_size=args.image_size, odom_topic='',
-                              keyframe_min_interval_s=args.keyframe_interval, min_score=0.99,
-                              exclude_recent_s=5.0, num_threads=args.threads,
-                              precision=precision, verify='off')
+            for precision, threads in variants:
+                encoder = encoders[precision]
+                with busy_processes(busy):
+                    apply_thread_policy(int(threads))  # as the node will, torch imported
+                    encoder_alone(encoder, pre, frames, 2)  # warm-up at this thread count
+                    load = [os.getloadavg()[0]]
+                    before = encoder_alone(encoder, pre, frames, args.repeats)
+                    params = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+                                  map_path=str(tmp / f'map-runtime-{len(runs)}-{time.time()}'),
+                                  device='cpu', image_size=args.image_size, odom_topic='',
+                                  keyframe_min_interval_s=args.keyframe_interval,
+                                  min_score=0.99, exclude_recent_s=5.0,
+                                  num_threads=int(threads), precision=precision,
+                                  verify='off')
 
-                def run(context: Any, node: Any, domain: int) -> int:
-                    executor = MultiThreadedExecutor(num_threads=3, context=context)
-                    executor.add_node(node)
-                    spin = threading.Thread(target=executor.spin, daemon=True)
-                    spin.start()
-                    try:
-                        camera = camera_child(domain, args, 1, args.seconds)
-                        published = int(camera.result(args.seconds + 90)['published'])
-                        time.sleep(1.0)
-                    finally:
-                        executor.shutdown(timeout_sec=5)
-                        spin.join(timeout=5)
-                    return published
+                    def run(context: Any, node: Any, domain: int) -> int:
+                        executor = MultiThreadedExecutor(num_threads=3, context=context)
+                        executor.add_node(node)
+                        spin = threading.Thread(target=executor.spin, daemon=True)
+                        spin.start()
+                        try:
+                            camera = camera_child(domain, args, 1, args.seconds)
+                            published = int(camera.result(args.seconds + 90)['published'])
+                            time.sleep(1.0)
+                        finally:
+                            executor.shutdown(timeout_sec=5)
+                            spin.join(timeout=5)
+                        return published
 
-                result = node_stats(params, run)
-                after = encoder_alone(encoder, pre, frames, args.repeats)
-            result['alone'] = np.array(before + after) * 1000
-            rows[(precision, busy)] = result
-            print(f'  {encoder.tag} with {busy} busy: alone '
-                  f'{np.median(result["alone"]):.1f} ms, node per keyframe '
-                  f'{np.median(result["latency"]):.1f} ms', file=sys.stderr)
-        del encoder
-    runtime = rows[('auto', args.busy[0])]['runtime']
+                    result = node_stats(params, run)
+                    after = encoder_alone(encoder, pre, frames, args.repeats)
+                    load.append(os.getloadavg()[0])
+                result['alone'] = np.array(before + after) * 1000
+                result['load'] = load
+                runs.setdefault((precision, threads, busy), []).append(result)
+                print(f'  {encoder.tag} {threads} threads, {busy} busy: alone '
+                      f'{np.median(result["alone"]):.1f} ms, node per keyframe '
+                      f'{np.median(result["latency"]):.1f} ms, load {load[0]:.1f}-{load[1]:.1f}',
+                      file=sys.stderr)
+    rows = {key: _merge(results) for key, results in runs.items()}
+    first = rows[(*variants[0], args.busy[0])]['runtime']
     print(f'\nruntime: model {args.preset} random weights, input {args.image_size} px, camera '
           f'{args.camera_size[0]}x{args.camera_size[1]} rgb8 + {args.depth_encoding} at '
           f'{args.rate:g} Hz in its own process, {args.seconds:g} s per stream, keyframes every '
-          f'{args.keyframe_interval:g} s; torch threads {runtime.get("torch_threads")}, '
-          f'OMP_WAIT_POLICY={runtime.get("omp_wait_policy")}')
-    cols = [(p, b) for p in ('auto', 'fp32') for b in args.busy]
-    print('| figure | ' + ' | '.join(f'{tags[p]}, {b} busy' for p, b in cols) + ' |')
-    print('| --- |' + ' --- |' * len(cols))
+          f'{args.keyframe_interval:g} s, {args.rounds} interleaved rounds; '
+          f'OMP_WAIT_POLICY={first.get("omp_wait_policy")}')
 
-    def row(name: str, key: Callable[[dict[str, Any]], str]) -> None:
-        print(f'| {name} | ' + ' | '.join(key(rows[c]) for c in cols) + ' |')
+    def name(precision: str, threads: str) -> str:
+        tag = encoders[precision].tag
+        count = int(threads) or rows[(precision, threads, args.busy[0])]['runtime'].get(
+            'torch_threads')
+        return f'{tag}, {count} threads' + (' (num_threads 0)' if threads == '0' else '')
 
-    row('encoder alone (preprocess + student), median',
-        lambda r: f'{np.median(r["alone"]):.1f} ms')
-    row('encode inside the node, median', lambda r: f'{np.median(r["encode"]):.1f} ms')
-    row('node per keyframe (decode..insert), median',
-        lambda r: f'{np.median(r["latency"]):.1f} ms')
-    row('node per keyframe / encoder alone (target <= 1.1 at the default)',
-        lambda r: f'{np.median(r["latency"]) / np.median(r["alone"]):.3f}')
-    row('node per keyframe / encode inside the node',
-        lambda r: f'{np.median(r["latency"]) / np.median(r["encode"]):.3f}')
-    row('keyframes processed / pairs received',
-        lambda r: f'{r["stats"]["keyframes"]} / {r["stats"]["frames"]}')
-    if len(args.busy) > 1:
-        b0, b1 = args.busy[0], args.busy[1]
-        for precision in ('auto', 'fp32'):
-            quiet, busy = rows[(precision, b0)], rows[(precision, b1)]
-            print(f'| {tags[precision]}: {b1} busy / {b0} busy (target <= 1.7 at the default): '
-                  f'encoder alone {np.median(busy["alone"]) / np.median(quiet["alone"]):.2f}, '
-                  f'node per keyframe '
-                  f'{np.median(busy["latency"]) / np.median(quiet["latency"]):.2f} |')
-    for busy in args.busy:
-        fast, slow = rows[('auto', busy)], rows[('fp32', busy)]
-        print(f'| fp32 / {tags["auto"]}, {busy} busy: encoder alone '
-              f'{np.median(slow["alone"]) / np.median(fast["alone"]):.2f}, node per keyframe '
-              f'{np.median(slow["latency"]) / np.median(fast["latency"]):.2f} |')
+    print('| setting | busy processes | encoder alone, median | encode inside the node, median '
+          '| node per keyframe (decode..insert), median | node / encoder alone (target <= 1.1 '
+          'at the default) | node / encode inside it | keyframes / pairs received | load '
+          'average |')
+    print('| --- |' + ' --- |' * 8)
+    for p, t in variants:
+        for b in args.busy:
+            r = rows[(p, t, b)]
+            alone, enc, lat = (float(np.median(r[k])) for k in ('alone', 'encode', 'latency'))
+            print(f'| {name(p, t)} | {b} | {alone:.1f} ms | {enc:.1f} ms | {lat:.1f} ms | '
+                  f'{lat / alone:.3f} | {lat / enc:.3f} | {r["stats"]["keyframes"]} / '
+                  f'{r["stats"]["frames"]} | {min(r["load"]):.1f}-{max(r["load"]):.1f} |')
+    print()
+
+    def ratio(a: dict[str, Any], b: dict[str, Any]) -> str:
+        return (f'alone {np.median(a["alone"]) / np.median(b["alone"]):.2f}, node per keyframe '
+                f'{np.median(a["latency"]) / np.median(b["latency"]):.2f}')
+
+    b0 = args.busy[0]
+    for b in args.busy[1:]:
+        print(f'| {b} busy / {b0} busy (target <= 1.7 at the default) | ' + ' | '.join(
+            f'{name(p, t)}: {ratio(rows[(p, t, b)], rows[(p, t, b0)])}' for p, t in variants)
+            + ' |')
+    base = variants[0]
+    for precision, threads in variants[1:]:
+        for b in args.busy:
+            other, ref = rows[(precision, threads, b)], rows[(*base, b)]
+            print(f'| {name(precision, threads)} / {name(*base)}, {b} busy | '
+                  f'{ratio(other, ref)} |')
+
+
+def _merge(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row from the rounds of one setting: samples pooled, counts summed."""
+    merged = dict(results[0])
+    for key in ('alone', 'latency', 'encode', 'wait'):
+        merged[key] = np.concatenate([r[key] for r in results])
+    merged['load'] = [x for r in results for x in r['load']]
+    merged['stats'] = {k: sum(r['stats'][k] for r in results) for k in ('keyframes', 'frames')}
+    return merged
 
 
 # Part: verify ---------------------------------------------------------------------------------
@@ -656,6 +680,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                         f'(default: {PROFILE.relative_to(ROOT)})')
     parser.add_argument('--keyframe-interval', type=float, default=0.5,
                         help='keyframe_min_interval_s of the runtime part')
+    parser.add_argument('--variants', nargs='+', default=('auto:0', 'auto:1', 'fp32:0'),
+                        metavar='PRECISION:THREADS',
+                        help="the runtime part's node settings (precision, num_threads); the "
+                        'first is the baseline of the ratios')
+    parser.add_argument('--rounds', type=int, default=1,
+                        help='interleaved rounds of the runtime part')
     parser.add_argument('--busy', type=int, nargs='+', default=(0, 1),
                         help='competing busy processes of the runtime part (the first is the '
                         'baseline)')

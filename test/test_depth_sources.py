@@ -249,3 +249,24 @@ def test_dav2_without_a_dad_checkpoint_runs_the_teacher_with_a_note(files, tmp_p
         assert rec.query(revisit_frames(n_new=1, n_revisit=0)[0]).kind == 'teacher'
     finally:
         rec.close()
+
+
+def test_a_dav2_map_built_in_fp32_serves_bf16(files, tmp_path: Path) -> None:
+    """The node's precision reaches DAv2; the map names the DAv2 model, not its precision."""
+    rec = PlaceRecognizer.from_config(_config(files, tmp_path, precision='fp32'))
+    try:
+        assert rec.depth_provider is not None and rec.map is not None
+        assert rec.depth_provider.estimator.precision == 'fp32'
+        fp32_key, fingerprint = rec.depth_provider.key, dict(rec.map.fingerprint)
+        assert fingerprint['depth'] == fp32_key == rec.depth_provider.map_key
+    finally:
+        rec.close()
+    rec = PlaceRecognizer.from_config(_config(files, tmp_path, precision='bf16'))
+    try:
+        assert rec.depth_provider is not None and rec.map is not None
+        assert rec.depth_provider.estimator.precision == 'bf16'
+        assert rec.depth_provider.key != fp32_key  # caches keep bf16 depth apart
+        assert rec.depth_provider.map_key == fp32_key
+        assert dict(rec.map.fingerprint) == fingerprint
+    finally:
+        rec.close()

@@ -282,9 +282,10 @@ class VprNode(Node):
         if not policy.applied_before_torch:
             log.warning('torch was imported before the node set its thread policy (node '
                         'started inside another program?): OMP_WAIT_POLICY may not apply')
-        encoder = self.runtime.get('encoder')
-        if encoder:
-            log.info(str(encoder))
+        runtime = self.runtime
+        if runtime.get('encoder'):
+            log.info(f'{runtime["encoder"]}; torch runs {runtime["torch_threads"]} threads, '
+                     f'OMP_WAIT_POLICY={runtime["omp_wait_policy"] or "(unset)"}')
 
     # Parameters ---------------------------------------------------------------------------
 
@@ -433,17 +434,20 @@ class VprNode(Node):
     # Worker thread ------------------------------------------------------------------------
 
     def _setup(self) -> None:
+        import os
+
+        # what OpenMP reads when the recognizer imports torch (unless something did before)
+        wait_policy = os.environ.get('OMP_WAIT_POLICY', '')
         self.recognizer = self._factory(self.config)
         self.stats.map_size = self.recognizer.map_size
-        self.runtime = self._describe_runtime(self.recognizer)
+        self.runtime = self._describe_runtime(self.recognizer, wait_policy)
         for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
             self.get_logger().warning(note)
 
-    def _describe_runtime(self, recognizer: PlaceRecognizer) -> dict[str, Any]:
+    def _describe_runtime(self, recognizer: PlaceRecognizer, wait_policy: str,
+                          ) -> dict[str, Any]:
         """What the encoder runs, read in the worker (the thread that runs torch)."""
-        import os
-
-        runtime: dict[str, Any] = {'omp_wait_policy': os.environ.get('OMP_WAIT_POLICY', ''),
+        runtime: dict[str, Any] = {'omp_wait_policy': wait_policy,
                                    'thread_policy_before_torch':
                                        self.thread_policy.applied_before_torch}
         encoder = getattr(recognizer, 'encoder', None)
