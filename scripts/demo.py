@@ -147,6 +147,7 @@ def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: fl
     """vpr_node parameters for the replay (everything else keeps params/vpr_node.yaml)."""
     return {'base_checkpoint': str(base), 'dad_checkpoint': str(dad), 'map_path': str(map_dir),
             'device': 'cpu', 'num_threads': 1, 'image_size': s.image_size,
+            'precision': 'fp32',  # min_score is calibrated on fp32 embeddings (embed above)
             'keyframe_min_interval_s': 0.5, 'min_score': round(float(min_score), 4),
             'top_k': s.top_k, 'exclude_recent_s': s.exclude_recent_s,
             'loop_closure_min_period_s': 1.0}
