@@ -65,8 +65,9 @@ class TrainConfig:
     pose_topic: str | None = _opt(None, 'pose/odometry topic in bags (default: auto-detect)',
                                   group='data', metavar='TOPIC')
     frame_every: int = _opt(1, 'use every n-th frame of each traversal', group='data')
-    val_threshold: float = _opt(25.0, 'validation: a retrieval within this many metres is '
-                                'correct (WildCross: 25)', group='data')
+    val_threshold: float = _opt(defaults.WILDCROSS_RADIUS_M, 'validation: a retrieval within '
+                                'this many metres is correct (WildCross: '
+                                f'{defaults.WILDCROSS_RADIUS_M:g})', group='data')
     # --- model
     base: str = _opt('', 'base SALAD checkpoint (official flat layout), or a model preset name '
                      '(e.g. tiny) for a seeded random base', group='model', metavar='CKPT')

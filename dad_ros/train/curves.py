@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from dad_ros.train.rundir import read_log
-from dad_ros.util import atomic_path
+from dad_ros.util.figures import new_figure, save_figure
 
 
 def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
@@ -14,16 +14,12 @@ def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
     Panels: the loss terms per step (triplet and alignment for DAD, MS loss for SALAD), alpha
     per step, and validation R@1 / R@5 per epoch when a validation part exists.
     """
-    import matplotlib
-
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-
     records = read_log(log_path)
     steps = [r for r in records if r.get('type') == 'step']
     epochs = [r for r in records if r.get('type') == 'epoch']
     loss_keys = [k for k in ('triplet', 'alignment', 'ms_loss') if any(k in r for r in steps)]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig = new_figure(figsize=(14, 3.8))
+    axes = fig.subplots(1, 3)
     ax = axes[0]
     for key in loss_keys:
         xs = [r['step'] for r in steps if key in r]
@@ -51,10 +47,4 @@ def plot_curves(log_path: str | Path, out_path: str | Path) -> Path:
     if ax.lines:
         ax.legend()
     fig.tight_layout()
-    out = Path(out_path)
-    try:
-        with atomic_path(out) as tmp:
-            fig.savefig(tmp, dpi=100)
-    finally:
-        plt.close(fig)
-    return out
+    return save_figure(fig, out_path, dpi=100)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros.util import atomic_write
+from dad_ros.util.jsonl import JsonLineError, parse_json_object, read_text_lines
 
 CONFIG_NAME = 'config.yaml'
 LOG_NAME = 'log.jsonl'
@@ -54,8 +55,30 @@ class RunDir:
 
 
 def read_log(path: str | Path) -> list[dict[str, Any]]:
-    """Return the records of a run's log.jsonl."""
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """Return the records of a run's log.jsonl, without a torn last line.
+
+    `RunLog` fsyncs every record, so a crash (or a copy taken while a run writes) can leave
+    only the last line incomplete; that line is dropped, as `RunLog.truncate` drops it on
+    resume. A bad line anywhere else is damage the log cannot explain, and is refused.
+
+    Raises:
+        JsonLineError: the file is missing or unreadable, or a line before the last is not
+            a JSON object (`PATH:LINE: why`).
+
+    """
+    lines = read_text_lines(path, 'training log')
+    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
+    records = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(parse_json_object(line))
+        except JsonLineError as err:
+            if i == last:
+                break  # torn by an interrupted write
+            raise JsonLineError(f'{path}:{i + 1}: {err}') from None
+    return records
 
 
 class RunLog:
@@ -78,7 +101,7 @@ class RunLog:
         """Add one record as a JSON line."""
         if not self.enabled:
             return
-        with open(self.path, 'a') as fh:
+        with open(self.path, 'a', encoding='utf-8') as fh:
             fh.write(json.dumps(record) + '\n')
             fh.flush()
             os.fsync(fh.fileno())
@@ -88,10 +111,10 @@ class RunLog:
         if not self.enabled or not self.path.is_file():
             return
         keep = []
-        for line in self.path.read_text().splitlines():
+        for line in read_text_lines(self.path, 'training log'):
             try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
+                rec = parse_json_object(line)
+            except JsonLineError:
                 continue
             if rec.get('type') == 'step' and rec.get('step', 0) > step:
                 continue
