@@ -24,6 +24,12 @@ WILDCROSS_RESIZE = 'tensor'
 DEPTH_NORMS = ('metric', 'inverted', 'relative')
 DEPTH_NORM = 'metric'
 
+#: Encoder number formats (`dad_ros.model.precision.PRECISIONS`, which the tests compare):
+#: the node's `precision` parameter and the commands' `--precision` choices.
+PRECISIONS = ('fp32', 'bf16', 'fp16', 'auto')
+#: Encoder runtimes (`dad_ros.model.runtime.BACKENDS`): `backend` and `--backend` choices.
+BACKENDS = ('torch', 'openvino', 'auto')
+
 #: Same place (m): WildCross' true-positive distance for VPR (a retrieval within it is correct),
 #: also what the loop-closure scoring and the simulated loops call the same place.
 WILDCROSS_RADIUS_M = 25.0

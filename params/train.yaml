@@ -139,9 +139,10 @@ seed: 0
 # --- runtime
 # cpu, cuda, cuda:N or auto
 device: auto
-# mixed precision on GPU: 'auto' (bf16 where supported), bf16, fp16 or off (CPU always runs
-# float32) (auto|bf16|fp16|off)
-amp: auto
+# number format of the forward passes: fp32, bf16 (frozen weights and the teacher cache in bf16;
+# trained weights, optimiser, losses and normalisations fp32), fp16 (GPUs with fast fp16) or auto
+# (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32) (fp32|bf16|fp16|auto)
+precision: auto
 # recompute ViT blocks in the backward pass on GPU to save memory
 grad_checkpointing: true
 # images per forward pass when embedding all frames

@@ -22,9 +22,11 @@ def steps_per_epoch(run: Path) -> int:
 
 
 def train_cmd(seqs: list[Path], out: Path) -> list[str]:
+    # fp32: the comparison is to float32 resolution (in bf16 the two ranks' half batches round
+    # differently: 4.7e-5 apart after one epoch, above the bound below).
     return ['-m', 'dad_ros.cli', 'train', '--sequence', *map(str, seqs), '--base', 'tiny',
             '--image-size', '56', '--epochs', '1', '--out', str(out), '--no-progress',
-            '--threads', '1', '--device', 'cpu', '--val-holdout', 'none']
+            '--threads', '1', '--device', 'cpu', '--val-holdout', 'none', '--precision', 'fp32']
 
 
 @pytest.mark.slow

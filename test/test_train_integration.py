@@ -33,6 +33,7 @@ TRAIN = ('A-01', 'A-02', 'A-03', 'A-05', 'A-06', 'A-07')
 #: Thresholds for a 150 m loop (WildCross's 5 m / 50 m / 25 m would find no negatives).
 COMMON = ['--image-size', '84', '--positive-radius', '3', '--negative-radius', '15',
           '--val-threshold', '5', '--warmup-epochs', '0.5', '--threads', '1', '--device', 'cpu',
+          '--precision', 'fp32',
           '--no-progress']
 #: Points of R@1 DAD must gain over the frozen base (one query is 1 point here).
 MARGIN = 10.0

@@ -11,7 +11,6 @@ from dad_ros.errors import ConfigError
 from dad_ros.model import build_model, save_salad
 from dad_ros.train.config import CHECKPOINT_NAMES, MODES, TrainConfig
 from dad_ros.train.modes import TRAINING_MODES, get_mode
-from dad_ros.train.precision import resolve_step_precision
 from dad_ros.train.state import lr_schedule
 
 
@@ -64,13 +63,6 @@ def test_lr_schedule_warms_up_then_decays_at_milestones() -> None:
     assert [factor(s) for s in range(4)] == [0.5, 1.0, 1.0, 1.0]
     assert [factor(s) for s in (7, 8, 11, 12)] == [1.0, 0.5, 0.5, 0.25]
     assert lr_schedule(cfg.replace(warmup_epochs=0.0), 4)(0) == 1.0
-
-
-def test_cpu_steps_run_in_float32_whatever_amp_says() -> None:
-    for amp in ('auto', 'bf16', 'fp16', 'off'):
-        precision = resolve_step_precision(amp, torch.device('cpu'))
-        assert precision.dtype is None
-        assert not precision.grad_scaler().is_enabled()
 
 
 def test_gradient_checkpointing_recomputes_blocks_with_the_same_result() -> None:

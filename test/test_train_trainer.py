@@ -153,6 +153,7 @@ def test_bad_base_and_base_mismatch_on_resume(loops: list[Path], tmp_path: Path,
     save_salad(build_model('tiny', seed=1), base_file)  # the base file changed since
     with pytest.raises(CheckpointError, match='trained on base'):
         train(config(loops, epochs=2, base=str(base_file)), run, resume=True, progress=False)
+    capsys.readouterr()  # the runs above reported their precision
     code = main(['train', '--sequence', str(loops[0]), '--base', 'tiny', '--image-size', '55',
                  '--out', str(tmp_path / 'y')])
     err = capsys.readouterr().err.strip()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 HELP = 'train DAD (F_d, alpha), the RGB fine-tuned baseline or SALAD on posed traversals'
@@ -44,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.train.rundir import CONFIG_NAME
     from dad_ros.train.trainer import train
 
+    notes: list[str] = []
     if args.resume is not None:
         if args.out is not None and args.out.resolve() != args.resume.resolve():
             msg = '--out and --resume name different run directories; give only --resume'
@@ -55,15 +57,23 @@ def run(args: argparse.Namespace) -> int:
         if not saved.is_file():
             msg = f'{args.resume} has no {CONFIG_NAME}: not a dad_ros training run'
             raise ConfigError(msg)
-        config = config_from_args(args, TrainConfig.from_yaml(saved))
+        config = config_from_args(args, TrainConfig.from_yaml(saved, notes), notes)
+        _print_notes(notes)
         out = train(config, args.resume, resume=True, progress=not args.no_progress)
     else:
         if args.out is None:
             msg = 'give the run directory with --out (or --resume RUN_DIR)'
             raise ConfigError(msg)
-        config = config_from_args(args)
+        config = config_from_args(args, notes=notes)
+        _print_notes(notes)
         out = train(config, args.out, progress=not args.no_progress)
     if os.environ.get('RANK', '0') == '0':  # under torchrun only rank 0 reports
         print(f'checkpoint: {out}')
         print(f'log: {out.parent / "log.jsonl"}  curves: {out.parent / "curves.png"}')
     return 0
+
+
+def _print_notes(notes: list[str]) -> None:
+    if os.environ.get('RANK', '0') == '0':
+        for note in notes:
+            print(f'dad_ros train: note: {note}', file=sys.stderr)

@@ -10,9 +10,10 @@ there is refused instead of quietly running slow.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from dad_ros.errors import ConfigError
 
@@ -145,3 +146,17 @@ def dtype_name(dtype: torch.dtype) -> str:
             return name
     msg = f'no precision name for {dtype}'
     raise ConfigError(msg)
+
+
+def without_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
+    """Leave autocast for a block that must compute in its inputs' dtype (no-op outside it).
+
+    SALAD's transport and normalisations use it, so a training step under bf16 autocast keeps
+    them in float32 as the encoder does. Entered only while autocast is on: traced and
+    exported graphs hold no autocast region.
+    """
+    import torch
+
+    if torch.is_autocast_enabled(device_type):
+        return torch.autocast(device_type, enabled=False)
+    return contextlib.nullcontext()

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dad_ros.errors import ModelConfigError
+from dad_ros.model.precision import without_autocast
 
 #: Sinkhorn iterations and entropic regularisation of the released model.
 SINKHORN_ITERS = 3
@@ -144,12 +145,13 @@ class Salad(nn.Module):
             [l, m] cluster matrix at g + c*m + k (cluster index fastest).
 
         """
-        assign = self.transport(scores)  # [B, m, n]
-        local, glob = local.to(assign.dtype), glob.to(assign.dtype)
-        clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
-        clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
-        desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
-        return F.normalize(desc, p=2, dim=-1)
+        with without_autocast(scores.device.type):  # autocast would run the bmm in bf16
+            assign = self.transport(scores)  # [B, m, n]
+            local, glob = local.to(assign.dtype), glob.to(assign.dtype)
+            clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
+            clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
+            desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
+            return F.normalize(desc, p=2, dim=-1)
 
     def forward(self, features: Tensor, token: Tensor) -> Tensor:
         """Aggregate: `combine(*heads(features, token))`.

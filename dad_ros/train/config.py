@@ -27,7 +27,10 @@ from dad_ros.util import atomic_write
 MODES = ('dad', 'rgb-finetune', 'salad')
 #: Checkpoint file each mode writes into the run directory every epoch.
 CHECKPOINT_NAMES = {'dad': 'dad.pt', 'rgb-finetune': 'rgb_finetuned.pt', 'salad': 'salad.ckpt'}
-AMP_MODES = ('auto', 'bf16', 'fp16', 'off')
+#: The deprecated `--amp` / `amp:` values and the precision each maps onto.
+AMP_PRECISIONS = {'auto': 'auto', 'bf16': 'bf16', 'fp16': 'fp16', 'off': 'fp32'}
+AMP_NOTE = ('amp is deprecated, use precision (amp off is precision fp32); unlike amp, '
+            'precision applies on CPUs too, where auto is bf16 on CPUs with AVX-512 BF16 or AMX')
 VAL_HOLDOUTS = ('last', 'none')
 #: Input side of `--mode salad` when --image-size is not given: WildCross trains SALAD at 224.
 SALAD_TRAIN_SIZE = 224
@@ -159,8 +162,11 @@ class TrainConfig:
     seed: int = _opt(0, 'seed of sampling, mining and initialisation')
     # --- runtime
     device: str = _opt('auto', 'cpu, cuda, cuda:N or auto', group='runtime')
-    amp: str = _opt('auto', "mixed precision on GPU: 'auto' (bf16 where supported), bf16, fp16 "
-                    'or off (CPU always runs float32)', group='runtime', choices=AMP_MODES)
+    precision: str = _opt('auto', 'number format of the forward passes: fp32, bf16 (frozen '
+                          'weights and the teacher cache in bf16; trained weights, optimiser, '
+                          'losses and normalisations fp32), fp16 (GPUs with fast fp16) or auto '
+                          '(bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else '
+                          'fp32)', group='runtime', choices=defaults.PRECISIONS)
     grad_checkpointing: bool = _opt(True, 'recompute ViT blocks in the backward pass on GPU to '
                                     'save memory', group='runtime')
     embed_batch_size: int = _opt(32, 'images per forward pass when embedding all frames',
@@ -199,7 +205,9 @@ class TrainConfig:
         """Refuse inconsistent settings before any data is read."""
         checks = [
             (self.mode in MODES, f'mode must be one of {MODES}, got {self.mode!r}'),
-            (self.amp in AMP_MODES, f'amp must be one of {AMP_MODES}, got {self.amp!r}'),
+            (self.precision in defaults.PRECISIONS,
+             f'precision must be one of {", ".join(defaults.PRECISIONS)}, got '
+             f'{self.precision!r}'),
             (self.val_holdout in VAL_HOLDOUTS,
              f'val_holdout must be one of {VAL_HOLDOUTS}, got {self.val_holdout!r}'),
             (bool(self.bags or self.sequences), 'give training data with --bag or --sequence'),
@@ -235,8 +243,14 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], source: str = 'config') -> TrainConfig:
-        """Build from a mapping; unknown keys and wrong types are refused with their name."""
+    def from_mapping(cls, data: Mapping[str, Any], source: str = 'config',
+                     notes: list[str] | None = None) -> TrainConfig:
+        """Build from a mapping; unknown keys and wrong types are refused with their name.
+
+        The deprecated key `amp` (older configs, run directories and resume files hold it)
+        becomes `precision` unless that is given too; `AMP_NOTE` is then added to `notes`.
+        """
+        data = _amp_alias(data, source, notes)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(data) - set(known))
         if unknown:
@@ -247,7 +261,7 @@ class TrainConfig:
         return cls(**values)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> TrainConfig:
+    def from_yaml(cls, path: str | Path, notes: list[str] | None = None) -> TrainConfig:
         """Load a YAML file (a flat mapping of option names; '-' or '_' both accepted)."""
         import yaml
 
@@ -264,7 +278,7 @@ class TrainConfig:
             msg = f'{path} must hold a mapping of training options'
             raise ConfigError(msg)
         return cls.from_mapping({str(k).replace('-', '_'): v for k, v in data.items()},
-                                str(path))
+                                str(path), notes)
 
     def write_yaml(self, path: str | Path) -> Path:
         """Write the config as YAML (atomically)."""
@@ -275,6 +289,25 @@ class TrainConfig:
     def replace(self, **changes: Any) -> TrainConfig:
         """Copy with some fields changed (validated by type)."""
         return TrainConfig.from_mapping({**self.to_dict(), **changes})
+
+
+def _amp_alias(data: Mapping[str, Any], source: str, notes: list[str] | None
+               ) -> Mapping[str, Any]:
+    """`data` with a deprecated `amp` turned into `precision` (which wins when both are set)."""
+    if 'amp' not in data:
+        return data
+    values = dict(data)
+    amp = values.pop('amp')
+    if amp is False:
+        amp = 'off'  # YAML 1.1 reads an unquoted off as false
+    if amp not in AMP_PRECISIONS:
+        msg = (f'{source}: amp (deprecated, use precision) must be one of '
+               f'{", ".join(AMP_PRECISIONS)}, got {amp!r}')
+        raise ConfigError(msg)
+    values.setdefault('precision', AMP_PRECISIONS[amp])
+    if notes is not None and AMP_NOTE not in notes:
+        notes.append(AMP_NOTE)
+    return values
 
 
 def _field_type(f: dataclasses.Field[Any]) -> Any:
@@ -367,14 +400,24 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         else:
             kwargs['type'] = base
         group.add_argument(flag, **kwargs)
+    groups['runtime'].add_argument('--amp', dest='amp', default=argparse.SUPPRESS,
+                                   choices=tuple(AMP_PRECISIONS),
+                                   help='deprecated alias of --precision (off: fp32)')
 
 
-def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
-    """Overlay the flags that were given on `base` (or the YAML in args.config, or defaults)."""
+def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None,
+                     notes: list[str] | None = None) -> TrainConfig:
+    """Overlay the flags that were given on `base` (or the YAML in args.config, or defaults).
+
+    A deprecated `--amp` counts as `--precision` (which wins when both are given); the
+    deprecation note goes to `notes`.
+    """
     if base is None:
         path = getattr(args, 'config', None)
-        base = TrainConfig.from_yaml(path) if path else TrainConfig()
+        base = TrainConfig.from_yaml(path, notes) if path else TrainConfig()
     given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
+    if hasattr(args, 'amp'):
+        given = {**_amp_alias({'amp': args.amp}, 'command line', notes), **given}
     return TrainConfig.from_mapping({**base.to_dict(), **given}, 'command line')
 
 

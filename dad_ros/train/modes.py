@@ -51,6 +51,9 @@ class TrainingMode(ABC):
     caches_teacher: ClassVar[bool] = False
     #: Whether steps run the model in train() mode (SALAD's dropout); else eval().
     train_dropout: ClassVar[bool] = False
+    #: Whether a bf16 run may keep the frozen matrix weights in bf16 (the checkpoint holds
+    #: only trained weights, so nothing rounded is ever saved).
+    reduces_frozen_weights: ClassVar[bool] = True
 
     @property
     def checkpoint_name(self) -> str:
@@ -194,9 +197,10 @@ class DadMode(TripletMode):
         """Triplet(z_s) + lambda (1 - cos(z_s, z_t)), z_t from the cache when it is on."""
         cfg = state.cfg
         if state.teacher_z is not None and cfg.teacher_cache:
-            zt = torch.from_numpy(state.teacher_z[frames]).to(state.device)
+            zt = state.teacher_z.rows(frames, state.device)
         else:
-            zt = state.model.teacher_target(rgb).float()
+            with state.precision.autocast():
+                zt = state.model.teacher_target(rgb).float()
         out = dad_loss(za, zp, zn, z, zt, cfg.margin, cfg.lambda_align, cfg.distance)
         return out.total, {'loss': out.total.item(), 'triplet': out.triplet.item(),
                            'alignment': out.alignment.item()}
@@ -228,6 +232,8 @@ class SaladMode(TrainingMode):
 
     name = 'salad'
     train_dropout = True
+    #: Its checkpoint is the whole base, frozen blocks included: they stay fp32 (autocast only).
+    reduces_frozen_weights = False
 
     def _unfreeze(self, model: DadModel, cfg: TrainConfig) -> None:
         if cfg.base in PRESETS and not Path(cfg.base).exists():

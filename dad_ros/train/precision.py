@@ -1,9 +1,22 @@
 """The number format training steps compute in: the one place that decision is made.
 
-Today `--amp` picks an autocast dtype for the forward pass on CUDA (CPU always runs float32, so
-CPU runs stay bit-reproducible). A package-wide `--precision fp32|bf16|auto` (bf16 weights for
-the frozen parts, a bf16 teacher cache) replaces it here: `resolve_step_precision` is what the
-trainer asks, `StepPrecision` is what the steps use.
+`--precision fp32|bf16|fp16|auto` is resolved by `dad_ros.model.precision.resolve_precision`,
+the rule `embed`, `eval`, `depth` and the node use: auto is bf16 on CPUs with AVX-512 BF16 or
+AMX and on GPUs with bf16, else fp32; fp16 only where the device has fast fp16. In a reduced
+precision:
+
+* the forward passes run under autocast;
+* bf16: the frozen matrix weights (every frozen Linear and Conv2d) are kept in bf16, so autocast
+  does not cast them again on every call (issue 11 measured that re-cast at 25% of a bf16
+  forward); norms, scales, the position table, SALAD's dustbin and alpha stay fp32;
+* the trainable parameters, their gradients and AdamW's state stay fp32 (the optimiser never
+  sees a bf16 parameter);
+* SALAD's optimal transport and normalisations (`dad_ros.model.precision.without_autocast`)
+  and the losses run in fp32;
+* bf16: the teacher cache holds bf16 descriptors (half the memory of fp32);
+* fp16 (GPUs): the weights stay fp32 under autocast, with a loss scaler.
+
+fp32 is exactly today's arithmetic: no autocast, nothing cast.
 """
 
 from __future__ import annotations
@@ -12,36 +25,99 @@ import contextlib
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
+from torch import Tensor, nn
+
+#: What `--precision` resolves to, by name: the autocast dtype (None: plain float32).
+_AUTOCAST = {'fp32': None, 'bf16': torch.bfloat16, 'fp16': torch.float16}
+#: Modules whose frozen weights a bf16 run stores in bf16: the matrix products.
+REDUCED_MODULES = (nn.Linear, nn.Conv2d)
 
 
 @dataclass(frozen=True)
 class StepPrecision:
-    """Autocast dtype of the training forward pass (None: plain float32)."""
+    """How a run's forward passes compute, resolved for its device.
+
+    Attributes:
+        device_type: 'cpu' or 'cuda'.
+        name: 'fp32', 'bf16' or 'fp16' (never 'auto').
+        reason: Why (the resolver's words, e.g. 'auto chose bf16: CPU reports amx_bf16').
+
+    """
 
     device_type: str
-    dtype: torch.dtype | None = None
+    name: str = 'fp32'
+    reason: str = 'fp32 was asked for'
+
+    @property
+    def dtype(self) -> torch.dtype | None:
+        """Autocast dtype of the forward passes (None: plain float32)."""
+        return _AUTOCAST[self.name]
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """The context a training forward pass runs in."""
+        """The context every forward pass of the run (steps, caches, mining) runs in."""
         if self.dtype is None:
             return contextlib.nullcontext()
         return torch.autocast(self.device_type, dtype=self.dtype)
 
     def grad_scaler(self) -> torch.amp.GradScaler:
         """A loss scaler, active only for float16 (bf16 has float32's range)."""
-        return torch.amp.GradScaler('cuda', enabled=self.dtype == torch.float16)
+        return torch.amp.GradScaler('cuda', enabled=self.name == 'fp16')
+
+    @property
+    def storage_dtype(self) -> torch.dtype:
+        """The cached descriptors' dtype: bf16 in a bf16 run, else float32."""
+        return torch.bfloat16 if self.name == 'bf16' else torch.float32
+
+    def reduce_frozen(self, model: nn.Module) -> int:
+        """Store the frozen matrix weights in bf16 (bf16 runs only); returns how many.
+
+        Call after the mode has set `requires_grad`: a trainable parameter is never touched.
+        The model cannot run outside `autocast()` afterwards.
+        """
+        if self.name != 'bf16':
+            return 0
+        count = 0
+        for module in model.modules():
+            if not isinstance(module, REDUCED_MODULES):
+                continue
+            for param in module.parameters(recurse=False):
+                if not param.requires_grad and param.dtype == torch.float32:
+                    param.data = param.data.to(torch.bfloat16)
+                    count += 1
+        return count
 
 
-def resolve_step_precision(amp: str, device: torch.device) -> StepPrecision:
-    """Turn `--amp` (auto, bf16, fp16, off) and the device into the steps' precision.
+def resolve_step_precision(name: str, device: torch.device) -> StepPrecision:
+    """Turn `--precision` (fp32, bf16, fp16, auto) and the device into the steps' precision.
 
-    'auto' is bf16 where the GPU supports it, else fp16; a CPU always gets float32.
+    Raises:
+        ConfigError: an unknown name, or fp16 on a device without fast fp16.
+
     """
-    if device.type != 'cuda' or amp == 'off':
-        return StepPrecision(device.type)
-    if amp == 'auto':
-        dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    else:
-        dtype = torch.bfloat16 if amp == 'bf16' else torch.float16
-    return StepPrecision(device.type, dtype)
+    from dad_ros.model.precision import resolve_precision
+
+    choice = resolve_precision(name, device)
+    return StepPrecision(device.type, choice.name, choice.reason)
+
+
+def to_storage(z: Tensor, precision: StepPrecision) -> np.ndarray:
+    """Descriptors as the cache keeps them: float32, or bf16 bit patterns (int16) in bf16."""
+    z = z.detach().cpu().to(precision.storage_dtype)
+    return (z.view(torch.int16) if z.dtype == torch.bfloat16 else z).numpy()
+
+
+def from_storage(stored: np.ndarray, precision: StepPrecision) -> Tensor:
+    """The cache's array as a tensor of `precision.storage_dtype` (no copy).
+
+    Raises:
+        ValueError: the array is not what `to_storage` writes for this precision.
+
+    """
+    want = np.int16 if precision.storage_dtype == torch.bfloat16 else np.float32
+    if stored.dtype != want:
+        msg = f'cached descriptors are {stored.dtype}, expected {np.dtype(want)}'
+        raise ValueError(msg)
+    tensor = torch.from_numpy(np.ascontiguousarray(stored))
+    return tensor.view(torch.bfloat16) if want == np.int16 else tensor

@@ -41,7 +41,12 @@ from dad_ros.train.config import TrainConfig
 from dad_ros.train.distributed import Dist
 from dad_ros.train.modes import Embed, TrainingMode, get_mode
 from dad_ros.train.pairs import TupleRule, Tuples, mine_tuples
-from dad_ros.train.precision import StepPrecision, resolve_step_precision
+from dad_ros.train.precision import (
+    StepPrecision,
+    from_storage,
+    resolve_step_precision,
+    to_storage,
+)
 from dad_ros.train.rundir import RunDir
 from dad_ros.util import atomic_path
 
@@ -57,6 +62,7 @@ class FrameEmbedder:
     batch_size: int
     uses_depth: bool
     progress: bool
+    precision: StepPrecision
 
     def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
         """RGB (and, where the mode uses it, depth) of global frame indices, on the device."""
@@ -78,7 +84,7 @@ class FrameEmbedder:
             chunks = tqdm(chunks, desc=what, unit='batch', leave=False)
         was_training = self.model.training
         self.model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), self.precision.autocast():
             for s in chunks:
                 rgb, depth = self.inputs(mine[s:s + bs])
                 parts.append(fn(rgb, depth).float())
@@ -108,7 +114,7 @@ class TrainState:
     embed: FrameEmbedder
     rng: np.random.Generator
     #: z_t of every frame (modes that cache the teacher), else None.
-    teacher_z: np.ndarray | None
+    teacher_z: TeacherCache | None
     steps_per_epoch: int
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
@@ -159,6 +165,7 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
 
     """
     mode = get_mode(cfg.mode)
+    precision = resolve_step_precision(cfg.precision, device)  # refuses fp16 without it
     model = load_model(cfg, device)
     fp = _fingerprint(model)
     if resumed_base is not None and resumed_base != fp:
@@ -175,11 +182,13 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
                                             depth)
     tuples = mine(cfg, store, train_idx)
     trainable = mode.trainable(model, cfg)
+    if mode.reduces_frozen_weights:
+        precision.reduce_frozen(model)
     rng = np.random.default_rng(cfg.seed)
     random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     embed = FrameEmbedder(model, store, dist, device, cfg.embed_batch_size, mode.uses_depth,
-                          progress)
+                          progress, precision)
     teacher_z = None
     if mode.caches_teacher:
         teacher_z = teacher_cache(run, model, pre, store, cfg.frame_every, embed, dist)
@@ -187,7 +196,6 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
     optimizer = torch.optim.AdamW(mode.param_groups(model, cfg, trainable), lr=cfg.lr,
                                   weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_schedule(cfg, steps))
-    precision = resolve_step_precision(cfg.amp, device)
     model.backbone.grad_checkpointing = cfg.grad_checkpointing and device.type == 'cuda'
     return TrainState(cfg, mode, run, dist, device, model, wrap(model, dist, device), pre,
                       store, train_idx, val_idx, tuples, embed, rng, teacher_z, steps,
@@ -302,21 +310,45 @@ def mine(cfg: TrainConfig, store: FrameStore, train_idx: np.ndarray) -> Tuples:
     return tuples
 
 
+@dataclass(eq=False)
+class TeacherCache:
+    """z_t of every frame, held in the run's storage dtype (bf16 in a bf16 run: half of fp32)."""
+
+    z: Tensor  # [N, D] on the CPU, float32 or bfloat16
+
+    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+        """z_t of global frame indices as float32 on `device` (the loss's dtype)."""
+        return self.z[torch.from_numpy(np.asarray(frames, dtype=np.int64))].to(device).float()
+
+    def numpy(self) -> np.ndarray:
+        """Every row as float32 (validation of the teacher)."""
+        return self.z.float().numpy()
+
+
 def teacher_cache(run: RunDir, model: DadModel, pre: Preprocessor, store: FrameStore,
-                  frame_every: int, embed: FrameEmbedder, dist: Dist) -> np.ndarray:
-    """z_t for every frame, computed once (and kept on disk for resume)."""
-    key = cache_key([_fingerprint(model), pre.to_config(),
-                     [t.path for t in store.traversals], len(store), frame_every])
+                  frame_every: int, embed: FrameEmbedder, dist: Dist) -> TeacherCache:
+    """z_t for every frame, computed once (and kept on disk for resume).
+
+    The key names the precision z_t is computed and stored in.
+    """
+    precision = embed.precision
+    key = cache_key([_fingerprint(model), pre.to_config(), [t.path for t in store.traversals],
+                     len(store), frame_every, precision.name])
     path = run.cache / f'teacher-{key}.npy'
+    shape = (len(store), model.descriptor_dim)
     if path.is_file():
-        z = np.load(path)
-        if z.shape == (len(store), model.descriptor_dim):
-            return z
+        try:
+            cached = from_storage(np.load(path, allow_pickle=False), precision)
+        except (OSError, ValueError):
+            cached = None  # damaged or foreign: computed again and replaced
+        if cached is not None and tuple(cached.shape) == shape:
+            return TeacherCache(cached)
     z = embed(lambda rgb, _d: model.teacher(rgb), 'teacher cache')
+    stored = to_storage(torch.from_numpy(z), precision)
     if dist.main:
         with atomic_path(path) as tmp:
-            np.save(tmp, z)
-    return z
+            np.save(tmp, stored)
+    return TeacherCache(from_storage(stored, precision))
 
 
 def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> Callable[[int], float]:

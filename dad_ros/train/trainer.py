@@ -12,6 +12,7 @@ exactly the weights an uninterrupted run would have.
 from __future__ import annotations
 
 import shutil
+import sys
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -133,6 +134,9 @@ class Trainer:
         return {'val_R@1': res.at(1), 'val_R@5': res.at(5), 'val_queries': res.queries}
 
     def _log_header(self, state: TrainState, start_epoch: int) -> None:
+        if state.dist.main:  # once every input was accepted
+            print(f'dad_ros train: precision {state.precision.name} on {state.device} '
+                  f'({state.precision.reason})', file=sys.stderr)
         s = state.store
         names = [t.name for t in s.traversals]
         n_val = len({int(q) for q in s.sequence[state.val_idx]})
@@ -143,6 +147,8 @@ class Trainer:
                          if n_val else [], 'steps_per_epoch': state.steps_per_epoch,
                          'base_fingerprint': state.base_fingerprint,
                          'preprocess': state.pre.to_config(), 'device': str(state.device),
+                         'precision': state.precision.name,
+                         'precision_reason': state.precision.reason,
                          'world_size': state.dist.world, RECORD_KEY: state.depth_record})
 
     def _log_epoch(self, state: TrainState, epoch: int, emb: np.ndarray,
@@ -154,7 +160,7 @@ class Trainer:
         record['lr'] = state.optimizer.param_groups[0]['lr']
         record.update(self._validate(state, emb))
         if epoch == 0 and state.teacher_z is not None:
-            teacher = self._validate(state, state.teacher_z)
+            teacher = self._validate(state, state.teacher_z.numpy())
             record.update({f'teacher_{k}': v for k, v in teacher.items()})
         record['train_s'] = round(train_s, 3)
         record['epoch_s'] = round(epoch_s, 3)
