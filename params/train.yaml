@@ -149,5 +149,8 @@ grad_checkpointing: true
 embed_batch_size: 32
 # torch CPU threads (0: leave the default)
 threads: 0
+# folder of the frame, depth and teacher caches (default: RUN_DIR/cache); entries are
+# content-addressed and built under a lock, so concurrent runs on the same data may share one
+cache_dir: ''
 # write a step line to log.jsonl every n steps
 log_every: 1

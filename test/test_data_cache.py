@@ -1,12 +1,18 @@
-"""Frame caches: decoded once, keyed by what changes the arrays, refusing unusable frames."""
+"""Frame caches: decoded once, keyed by what changes the arrays, streamed, shared under a lock."""
 
 from __future__ import annotations
 
+import gc
+import shutil
+import threading
+import time
+import weakref
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from train_eval_data import loop_frames
 
 from dad_ros.data import Frame, write_sequence
@@ -55,8 +61,11 @@ def test_a_traversal_is_decoded_once_and_rebuilt_when_settings_change(seq: Path,
     load_traversal(str(seq), tmp_path, prep(), TOPICS, 2, True, frames=reader)
     assert reader.opened == 3
     # complete caches only: no temporary file is left next to the arrays
-    names = {p.name for p in tmp_path.rglob('*') if p.is_file()}
-    assert names == {'meta.npz', 'rgb.npy', 'depth.npy'}
+    for folder in tmp_path.iterdir():
+        names = sorted(p.name for p in folder.iterdir())
+        assert names[:2] == ['depth-' + names[0][6:], 'lock'] and names[2:] == ['meta.npz',
+                                                                                 'rgb.npy']
+        assert len(names[0]) == len('depth-') + 20 + len('.npy')
 
 
 def test_depth_comes_from_the_depth_source_and_keys_the_cache(seq: Path,
@@ -67,9 +76,15 @@ def test_depth_comes_from_the_depth_source_and_keys_the_cache(seq: Path,
         def __call__(self, frame: Frame) -> np.ndarray:
             return np.full(frame.rgb.shape[:2], 3.0, dtype=np.float32)
 
-    sensor = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True)
-    model = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True, depth_source=Constant())
-    assert len(list(tmp_path.iterdir())) == 2
+    reader = CountingReader()
+    sensor = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True, frames=reader)
+    model = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True, frames=reader,
+                           depth_source=Constant())
+    # one folder: the RGB is shared, each depth is a file of its own (read once more for it)
+    (folder,) = tmp_path.iterdir()
+    assert len(list(folder.glob('depth-*.npy'))) == 2 and reader.opened == 2
+    assert model.key == sensor.key
+    np.testing.assert_array_equal(model.rgb, sensor.rgb)
     assert model.depth is not None and sensor.depth is not None
     np.testing.assert_allclose(model.depth, 3.0 / 60.0)  # metric scaling by max_depth 60 m
     assert not np.allclose(sensor.depth, 3.0 / 60.0)
@@ -105,3 +120,103 @@ def test_frame_store_gathers_across_traversals_in_request_order(seq: Path,
     assert store.gather([1])[1] is not None
     assert FrameStore([a, load_traversal(str(other), tmp_path / 'c', prep(), TOPICS, 1,
                                          False)]).gather([1])[1] is None
+
+
+class Recording(Preprocessor):
+    """A Preprocessor that keeps weak references to every tensor it hands out."""
+
+    def __init__(self) -> None:
+        super().__init__(image_size=28, resize='tensor', patch_size=14)
+        self.alive: weakref.WeakSet[torch.Tensor] = weakref.WeakSet()
+        self.most_alive = 0
+
+    def rgb(self, image: np.ndarray) -> torch.Tensor:
+        return self._keep(super().rgb(image))
+
+    def depth(self, depth: np.ndarray) -> torch.Tensor:
+        return self._keep(super().depth(depth))
+
+    def _keep(self, tensor: torch.Tensor) -> torch.Tensor:
+        self.alive.add(tensor)
+        return tensor
+
+    def frames(self, path: str, topics: dict[str, str | None], every: int) -> Iterator[Frame]:
+        """The sequence's frames, noting how many preprocessed tensors live at each read."""
+        from dad_ros.data import open_frames
+
+        for frame in open_frames(path, every=every):
+            gc.collect()
+            self.most_alive = max(self.most_alive, len(self.alive))
+            yield frame
+
+
+def test_the_builder_holds_one_frame_not_the_traversal(seq: Path, tmp_path: Path) -> None:
+    pre = Recording()
+    trav = load_traversal(str(seq), tmp_path, pre, TOPICS, 1, True, frames=pre.frames)
+    assert len(trav) == 8 and trav.depth is not None
+    # every earlier frame's tensors were written and dropped before the next frame was read
+    assert pre.most_alive == 0
+    # and the arrays are exactly what the preprocessor makes of each frame
+    frames = pre.frames(str(seq), TOPICS, 1)
+    for i, frame in enumerate(frames):
+        assert frame.depth is not None
+        np.testing.assert_array_equal(trav.rgb[i], pre.rgb(frame.rgb).numpy())
+        np.testing.assert_array_equal(trav.depth[i], pre.depth(frame.depth).numpy())
+
+
+def test_depth_for_a_cached_rgb_must_come_from_the_same_frames(seq: Path,
+                                                               tmp_path: Path) -> None:
+    load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, False)
+
+    def shifted(path: str, topics: dict[str, str | None], every: int) -> Iterator[Frame]:
+        from dad_ros.data import open_frames
+
+        for frame in open_frames(path, every=every):
+            frame.stamp += 0.5
+            yield frame
+
+    with pytest.raises(BagDataError, match=r'frame 0 \(t=1000\.500\) is not the frame its '
+                       'cached RGB holds'):
+        load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True, frames=shifted)
+    (folder,) = tmp_path.iterdir()
+    assert not list(folder.glob('depth-*')) and not list(folder.glob('.*'))  # nothing half
+    assert len(load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True)) == 8
+
+
+def test_a_regenerated_traversal_gets_a_new_cache_key(tmp_path: Path) -> None:
+    path = tmp_path / 'loop'
+    write_sequence(loop_frames(n=6, size=28, seed=1), path)
+    first = load_traversal(str(path), tmp_path / 'c', prep(), TOPICS, 1, True)
+    shutil.rmtree(path)
+    write_sequence(loop_frames(n=6, size=28, seed=2), path)  # same name and frame count
+    again = load_traversal(str(path), tmp_path / 'c', prep(), TOPICS, 1, True)
+    assert again.key != first.key and len(again) == len(first)
+    assert not np.array_equal(again.rgb, first.rgb)
+
+
+def test_two_runs_filling_one_cache_decode_it_once(seq: Path, tmp_path: Path) -> None:
+    started = threading.Event()
+
+    class Slow(CountingReader):
+        def __call__(self, path: str, topics: dict[str, str | None], every: int
+                     ) -> Iterator[Frame]:
+            for frame in super().__call__(path, topics, every):
+                started.set()
+                time.sleep(0.02)
+                yield frame
+
+    reader, waits, results = Slow(), [], {}
+
+    def run(name: str) -> None:
+        results[name] = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True,
+                                       frames=reader, on_wait=waits.append)
+
+    first = threading.Thread(target=run, args=('first',))
+    first.start()
+    assert started.wait(10)
+    run('second')  # finds the folder locked, waits, then reads what the first one built
+    first.join()
+    assert reader.opened == 1
+    assert len(waits) == 1 and 'waiting for another process filling the frame cache' in waits[0]
+    np.testing.assert_array_equal(results['second'].rgb, results['first'].rgb)
+    np.testing.assert_array_equal(results['second'].depth, results['first'].depth)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -171,3 +172,51 @@ def test_config_is_written_next_to_checkpoints(loops: list[Path], tmp_path: Path
     assert payload['config']['lr'] == 0.003
     json.dumps(payload['config'])
     assert np.isfinite(float(payload['alpha']))
+
+
+def test_runs_sharing_a_cache_dir_decode_each_traversal_once(
+        loops: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dad_ros.data.source as source
+
+    opened: list[str] = []
+    real = source.open_frames
+
+    def counting(path: str, **options: object) -> object:
+        opened.append(Path(path).name)
+        return real(path, **options)
+
+    monkeypatch.setattr(source, 'open_frames', counting)
+    shared = tmp_path / 'cache'
+    runs = {name: tmp_path / name for name in ('ft', 'dad', 'dad-fp32', 'dad-new-data')}
+    train(config(loops, mode='rgb-finetune', epochs=1, cache_dir=str(shared)), runs['ft'],
+          progress=False)
+    assert sorted(opened) == sorted(p.name for p in loops)  # one read per traversal
+    train(config(loops, epochs=1, cache_dir=str(shared), precision='bf16'), runs['dad'],
+          progress=False)
+    assert len(opened) == 2 * len(loops)  # DAD reads again for the depth alone, not the RGB
+    train(config(loops, epochs=1, cache_dir=str(shared), precision='fp32', seed=1),
+          runs['dad-fp32'], progress=False)
+    assert len(opened) == 2 * len(loops)  # everything cached
+    assert not any((run / 'cache').exists() for run in runs.values())
+    assert len([p for p in shared.iterdir() if p.is_dir()]) == len(loops)
+    # the teacher cache is keyed by the precision and stored at it: bf16 takes half
+    teachers = {read_log(runs[r] / 'log.jsonl')[0]['precision']: r for r in ('dad', 'dad-fp32')}
+    assert set(teachers) == {'bf16', 'fp32'}
+    stored = sorted((np.load(p) for p in shared.glob('teacher-*.npy')), key=lambda a: a.nbytes)
+    assert [a.dtype for a in stored] == [np.int16, np.float32]  # bf16 bit patterns
+    assert stored[0].shape == stored[1].shape and 2 * stored[0].nbytes == stored[1].nbytes
+    # a traversal regenerated with as many frames is new data: new frames, new teacher cache
+    data = tmp_path / 'data'
+    copies = [data / p.name for p in loops]
+    for src, dst in zip(loops, copies, strict=True):
+        shutil.copytree(src, dst)
+    train(config(copies, epochs=1, cache_dir=str(shared), precision='fp32'),
+          tmp_path / 'copy', progress=False)
+    assert len(opened) == 3 * len(loops)  # another path: another signature
+    shutil.rmtree(copies[0])
+    write_sequence(loop_frames(seed=7), copies[0])
+    opened.clear()
+    train(config(copies, epochs=1, cache_dir=str(shared), precision='fp32'),
+          runs['dad-new-data'], progress=False)
+    assert opened == [copies[0].name]
+    assert len(list(shared.glob('teacher-*.npy'))) == 4

@@ -1,19 +1,28 @@
 """Frame caches: every traversal preprocessed once into memory-mapped arrays.
 
-Bags and sequence folders are decoded once per run (and reused on resume); training then reads
-network-ready tensors by index without touching the sources again. Only one traversal is held in
-memory while it is being decoded. Evaluation keys its own descriptor caches with the same
-`source_name` / `source_signature` / `cache_key` and refuses unusable frames with the same
-`check_frame`, so both read a traversal alike.
+Bags and sequence folders are decoded once per cache folder (reused on resume, and by every run
+that shares a `--cache-dir`); training then reads network-ready tensors by index without
+touching the sources again. A folder is named by the traversal's content signature and how it
+is read (`traversal_key`) and holds the frames' RGB, poses and stamps, plus one file per depth
+(source and normalisation); arrays are written frame by frame, so building one holds a frame
+in memory, not the traversal, and concurrent builders take turns on the folder's lock.
+Evaluation keys its own descriptor caches with the same `source_name` / `source_signature` /
+`cache_key` and refuses unusable frames with the same `check_frame`, so both read a traversal
+alike.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import os
+import struct
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -26,8 +35,17 @@ from dad_ros.util import atomic_path
 if TYPE_CHECKING:
     from dad_ros.model.preprocess import Preprocessor
 
-#: Bumped whenever the cache layout changes, so stale caches are rebuilt.
-CACHE_VERSION = 1
+#: Bumped whenever the cache layout changes, so stale caches are rebuilt (2: RGB and each
+#: depth in files of their own, the RGB folder keyed without the depth settings).
+CACHE_VERSION = 2
+#: Preprocessing settings the RGB arrays depend on (the rest only change depth).
+RGB_SETTINGS = ('image_size', 'resize')
+#: The lock file in a cache folder (held while arrays are built; no reader needs it).
+LOCK_NAME = 'lock'
+NPY_MAGIC = b'\x93NUMPY'
+#: Bytes reserved for the header of an array written row by row (a multiple of 64, as the
+#: format aligns data; room for a 4-dimensional shape with 19-digit sizes).
+NPY_HEADER_BYTES = 192
 
 Progress = Callable[[Iterable[Any], str], Iterable[Any]]
 Topics = dict[str, str | None]
@@ -151,6 +169,8 @@ class Traversal:
     depth: np.ndarray | None  # [n, 1, h, w] float32 or None
     positions: np.ndarray  # [n, 3] float64
     stamps: np.ndarray  # [n] float64
+    #: The frame cache's key (`traversal_key`): changes with the data and how it is read.
+    key: str = ''
 
     def __len__(self) -> int:
         return len(self.stamps)
@@ -208,11 +228,33 @@ def open_traversal(path: str, topics: Topics, every: int) -> Iterator[Frame]:
                             pose_topic=topics.get('pose'), every=every, **options))
 
 
+def traversal_key(path: str, topics: Topics, every: int, preprocess: Preprocessor) -> str:
+    """Key of a traversal's frames and RGB arrays: its content signature and what reads it.
+
+    Depth settings are left out: each depth (source and normalisation) is a file of its own in
+    the same folder, so runs with and without depth, or with another depth, share the RGB.
+    """
+    rgb = {k: v for k, v in preprocess.to_config().items() if k in RGB_SETTINGS}
+    return cache_key([CACHE_VERSION, source_signature(path), topics, every, rgb])
+
+
+def depth_key(preprocess: Preprocessor, depth_source: DepthSource) -> str:
+    """Key of one depth array: the depth source and every preprocessing setting."""
+    return cache_key([CACHE_VERSION, depth_source.key, preprocess.to_config()])
+
+
 def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics: Topics,
                    every: int, need_depth: bool, progress: Progress | None = None,
                    frames: Callable[[str, Topics, int], Iterator[Frame]] = open_traversal,
-                   depth_source: DepthSource = SENSOR_DEPTH) -> Traversal:
+                   depth_source: DepthSource = SENSOR_DEPTH,
+                   on_wait: Callable[[str], None] | None = None) -> Traversal:
     """Decode, check and preprocess one traversal, or reuse its cache.
+
+    The cache folder is content-addressed (`traversal_key`), so one `cache_root` can serve
+    many runs at once: a run that finds an array missing takes the folder's lock, checks
+    again and builds what is still missing while the others wait, then everyone reads the
+    same files. A run needing depth that finds only the RGB decodes the traversal once more
+    for the depth alone.
 
     Args:
         path: a bag (folder or file) or a sequence folder; which one is read from the disk.
@@ -224,27 +266,52 @@ def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics
         progress: wraps the frame iterator in a progress bar (iterable, description).
         frames: opens the frames of `path` (tests substitute a counting reader).
         depth_source: where each frame's depth comes from.
+        on_wait: told (one line) when another process is filling the same cache.
 
     Raises:
         BagDataError: a frame has no pose (no pose topic), no depth where depth is needed,
-            or the traversal is empty.
+            the traversal is empty, or it no longer yields the frames its RGB cache holds.
 
     """
     name = source_name(path)
-    key = cache_key([CACHE_VERSION, source_signature(path), topics, every,
-                     preprocess.to_config(), depth_source.key if need_depth else None])
+    key = traversal_key(path, topics, every, preprocess)
     folder = cache_root / f'{name}-{key}'
     meta_path = folder / 'meta.npz'
-    if not meta_path.is_file():
-        source = frames(path, topics, every)
-        model = depth_source.key.split(':')[0] if need_depth else 'sensor'
-        what = f'reading {name}' + (f' + {model} depth' if model != 'sensor' else '')
-        it = progress(source, what) if progress else source
-        _build_cache(path, it, folder, preprocess, need_depth, depth_source)
+    depth_path = folder / f'depth-{depth_key(preprocess, depth_source)}.npy' if need_depth \
+        else None
+    if not _complete(meta_path, depth_path):
+        with _locked(folder, on_wait):
+            if not _complete(meta_path, depth_path):  # another run may have built it meanwhile
+                source = frames(path, topics, every)
+                model = depth_source.key.split(':')[0] if need_depth else 'sensor'
+                what = f'reading {name}' + (f' + {model} depth' if model != 'sensor' else '')
+                it = progress(source, what) if progress else source
+                _build_cache(path, it, folder, preprocess, depth_path, depth_source)
     meta = np.load(meta_path)
     rgb = np.load(folder / 'rgb.npy', mmap_mode='r')
-    depth = np.load(folder / 'depth.npy', mmap_mode='r') if need_depth else None
-    return Traversal(name, str(path), rgb, depth, meta['positions'], meta['stamps'])
+    depth = np.load(depth_path, mmap_mode='r') if depth_path is not None else None
+    return Traversal(name, str(path), rgb, depth, meta['positions'], meta['stamps'], key)
+
+
+def _complete(meta_path: Path, depth_path: Path | None) -> bool:
+    return meta_path.is_file() and (depth_path is None or depth_path.is_file())
+
+
+@contextlib.contextmanager
+def _locked(folder: Path, on_wait: Callable[[str], None] | None) -> Iterator[None]:
+    """Hold the cache folder's exclusive lock (an flock: the kernel drops it if we die)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait(f'waiting for another process filling the frame cache {folder}')
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
 
 
 def _no_depth(frame: Frame, path: str, purpose: str) -> BagDataError:
@@ -268,34 +335,117 @@ def check_frame(frame: Frame, path: str, need_depth: bool, purpose: str) -> None
 
 
 def _build_cache(path: str, frames: Iterable[Frame], folder: Path, preprocess: Preprocessor,
-                 need_depth: bool, depth_source: DepthSource) -> None:
-    import torch
+                 depth_path: Path | None, depth_source: DepthSource) -> None:
+    """Write the missing arrays of a traversal, one frame at a time.
 
-    rgbs: list[torch.Tensor] = []
-    depths: list[torch.Tensor] = []
+    Each preprocessed frame goes straight to its file (`_RowWriter`), so memory holds one
+    frame, not the traversal (5000 frames at 322 px are 6 GB of RGB alone). With the RGB
+    cached already only the depth is written, and the frames must be the cached ones.
+    """
+    meta_path = folder / 'meta.npz'
+    known = np.load(meta_path)['stamps'] if meta_path.is_file() else None
     positions: list[np.ndarray] = []
     stamps: list[float] = []
-    for frame in frames:
-        check_frame(frame, path, False, 'training')
-        rgbs.append(preprocess.rgb(frame.rgb))
-        if need_depth:
-            depth = depth_source(frame)
-            if depth is None:
-                raise _no_depth(frame, path, 'training')
-            depths.append(preprocess.depth(depth))
-        assert frame.pose is not None  # check_frame refused frames without one
-        positions.append(np.asarray(frame.pose.position, dtype=np.float64))
-        stamps.append(float(frame.stamp))
-    if not rgbs:
-        msg = f'{path} yielded no frames (check the topics)'
+    with contextlib.ExitStack() as stack:
+        rgb_out = None if known is not None else stack.enter_context(
+            _RowWriter(folder / 'rgb.npy'))
+        depth_out = None if depth_path is None else stack.enter_context(_RowWriter(depth_path))
+        for frame in frames:
+            check_frame(frame, path, False, 'training')
+            if known is not None:
+                _check_known(path, frame, known, len(stamps))
+            if rgb_out is not None:
+                rgb_out.append(preprocess.rgb(frame.rgb).numpy())
+            if depth_out is not None:
+                depth = depth_source(frame)
+                if depth is None:
+                    raise _no_depth(frame, path, 'training')
+                depth_out.append(preprocess.depth(depth).numpy())
+            assert frame.pose is not None  # check_frame refused frames without one
+            positions.append(np.asarray(frame.pose.position, dtype=np.float64))
+            stamps.append(float(frame.stamp))
+        if not stamps:
+            msg = f'{path} yielded no frames (check the topics)'
+            raise BagDataError(msg)
+        if known is not None and len(stamps) != len(known):
+            msg = (f'{path} now yields {len(stamps)} frames, its frame cache {len(known)}; '
+                   f'delete {folder} to rebuild it')
+            raise BagDataError(msg)
+    if known is None:
+        # meta last: its presence marks a complete RGB cache
+        with atomic_path(meta_path) as tmp:
+            np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
+
+
+def _check_known(path: str, frame: Frame, known: np.ndarray, i: int) -> None:
+    if i >= len(known) or float(known[i]) != float(frame.stamp):
+        msg = (f'{path}: frame {i} (t={frame.stamp:.3f}) is not the frame its cached RGB holds; '
+               'the cache is stale (delete it to rebuild)')
         raise BagDataError(msg)
-    folder.mkdir(parents=True, exist_ok=True)
-    _save(folder / 'rgb.npy', torch.stack(rgbs).numpy())
-    if need_depth:
-        _save(folder / 'depth.npy', torch.stack(depths).numpy())
-    # meta last: its presence marks a complete cache
-    with atomic_path(folder / 'meta.npz') as tmp:
-        np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
+
+
+class _RowWriter:
+    """Rows of one shape appended to a .npy file as they come; the count is written at the end.
+
+    The file is written to a temporary sibling behind a fixed-size header that is filled in
+    when the rows are done (the NPY format's header is a padded text dict, so a longer row
+    count fits in the same bytes), then fsynced and renamed over the target
+    (`dad_ros.util.atomic_path`): readers see a complete array or none. Rows are written
+    with `write`, not through a memory map, so they do not stay resident.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._stack = contextlib.ExitStack()
+        self._file: Any = None
+        self._shape: tuple[int, ...] | None = None
+        self._dtype: np.dtype[Any] | None = None
+        self.rows = 0
+
+    def __enter__(self) -> _RowWriter:
+        tmp = self._stack.enter_context(atomic_path(self.path))
+        self._file = self._stack.enter_context(open(tmp, 'wb'))
+        self._file.write(b'\0' * NPY_HEADER_BYTES)
+        return self
+
+    def append(self, row: np.ndarray) -> None:
+        """Write one row (every row must have the first one's shape and dtype)."""
+        row = np.ascontiguousarray(row)
+        if self._shape is None:
+            self._shape, self._dtype = row.shape, row.dtype
+        elif row.shape != self._shape or row.dtype != self._dtype:
+            msg = f'row {self.rows} is {row.dtype}{row.shape}, expected {self._dtype}{self._shape}'
+            raise ValueError(msg)
+        self._file.write(row.tobytes())
+        self.rows += 1
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
+                 trace: TracebackType | None) -> None:
+        if kind is not None:  # the temporary file is removed, the target left alone
+            self._stack.__exit__(kind, error, trace)
+            return
+        try:
+            if self._shape is None or self._dtype is None:
+                msg = f'no rows were written to {self.path}'
+                raise ValueError(msg)
+            self._file.seek(0)
+            self._file.write(_npy_header((self.rows, *self._shape), self._dtype))
+        except BaseException as err:
+            self._stack.__exit__(type(err), err, err.__traceback__)
+            raise
+        self._stack.close()  # closes, fsyncs and renames over the target
+
+
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype[Any]) -> bytes:
+    """NPY 1.0 magic, version and header dict, padded with spaces to NPY_HEADER_BYTES."""
+    text = repr({'descr': np.lib.format.dtype_to_descr(dtype), 'fortran_order': False,
+                 'shape': shape})
+    prefix = len(NPY_MAGIC) + 2  # magic and version, then the uint16 header length
+    body = text.ljust(NPY_HEADER_BYTES - prefix - 2 - 1) + '\n'
+    if prefix + 2 + len(body) != NPY_HEADER_BYTES:
+        msg = f'shape {shape} does not fit the reserved NPY header'
+        raise ValueError(msg)
+    return NPY_MAGIC + b'\x01\x00' + struct.pack('<H', len(body)) + body.encode('latin1')
 
 
 def _save(path: Path, array: np.ndarray) -> None:

@@ -172,6 +172,10 @@ class TrainConfig:
     embed_batch_size: int = _opt(32, 'images per forward pass when embedding all frames',
                                  group='runtime')
     threads: int = _opt(0, 'torch CPU threads (0: leave the default)', group='runtime')
+    cache_dir: str = _opt('', 'folder of the frame, depth and teacher caches (default: '
+                          'RUN_DIR/cache); entries are content-addressed and built under a '
+                          'lock, so concurrent runs on the same data may share one',
+                          group='runtime', metavar='DIR')
     log_every: int = _opt(1, 'write a step line to log.jsonl every n steps', group='runtime')
 
     # ------------------------------------------------------------------ derived values

@@ -21,7 +21,8 @@ from dad_ros.train.state import TrainState
 
 RESUME_FORMAT = 'dad_ros.resume/1'
 #: Options a resumed run may change (they do not alter the maths).
-RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size')
+RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size',
+                     'cache_dir')
 
 
 def write_resume(state: TrainState, epoch: int) -> None:

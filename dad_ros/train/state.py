@@ -152,7 +152,7 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
 
     Args:
         cfg: the validated options.
-        run: the run directory (caches go to `run.cache`).
+        run: the run directory (caches go to `run.cache` unless --cache-dir names a folder).
         dist: this process's place in a torchrun job.
         device: this process's device.
         progress: show progress bars (main process only).
@@ -176,9 +176,10 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
     # Training states all four settings (TrainConfig has their defaults); checkpoints record them.
     pre = resolve_preprocessing(None, overrides=cfg.preprocess(), patch_size=mc.patch_size,
                                 num_clusters=mc.num_clusters)
-    depth, depth_record = training_depth(cfg, run, device, pre, dist) if mode.uses_depth \
+    cache = cache_root(cfg, run)
+    depth, depth_record = training_depth(cfg, cache, device, pre, dist) if mode.uses_depth \
         else (SENSOR_DEPTH, None)
-    store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress,
+    store, train_idx, val_idx = load_frames(cfg, cache, dist, pre, mode.uses_depth, progress,
                                             depth)
     tuples = mine(cfg, store, train_idx)
     trainable = mode.trainable(model, cfg)
@@ -191,7 +192,7 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
                           progress, precision)
     teacher_z = None
     if mode.caches_teacher:
-        teacher_z = teacher_cache(run, model, pre, store, cfg.frame_every, embed, dist)
+        teacher_z = teacher_cache(cache, model, pre, store, cfg.frame_every, embed, dist)
     steps = mode.steps_per_epoch(tuples, cfg)
     optimizer = torch.optim.AdamW(mode.param_groups(model, cfg, trainable), lr=cfg.lr,
                                   weight_decay=cfg.weight_decay)
@@ -203,12 +204,22 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
                       depth_record=depth_record)
 
 
-def training_depth(cfg: TrainConfig, run: RunDir, device: torch.device, pre: Preprocessor,
+def cache_root(cfg: TrainConfig, run: RunDir) -> Path:
+    """Where the run's caches live: --cache-dir, else the run directory's own.
+
+    Per run by default: a traversal's frames take gigabytes (5000 frames at 322 px are 6 GB
+    of RGB), and a run directory's go when it is deleted; a shared folder would keep every
+    preprocessing ever used. Runs on the same data pass one --cache-dir to decode it once.
+    """
+    return Path(cfg.cache_dir) if cfg.cache_dir else run.cache
+
+
+def training_depth(cfg: TrainConfig, cache: Path, device: torch.device, pre: Preprocessor,
                    dist: Dist) -> tuple[DepthSource, dict[str, Any]]:
     """The depth source of a 'dad' run and the record its checkpoint keeps of it.
 
     With `--depth-source dav2` the DAv2 model is loaded (its load errors stop the run before
-    any data is read) and each frame's depth is computed once into `run.cache`, where later
+    any data is read) and each frame's depth is computed once into `cache`, where later
     runs with other preprocessing find it again.
 
     Raises:
@@ -225,8 +236,8 @@ def training_depth(cfg: TrainConfig, run: RunDir, device: torch.device, pre: Pre
     notes = [dav2.estimator.warning, relative_norm_note(dav2.kind, pre.depth_norm)]
     for note in notes:
         if note and dist.main:
-            print(f'dad_ros train: note: {note}', file=sys.stderr)
-    return CachedDepth(dav2, run.cache), dav2.record(pre.depth_norm).to_dict()
+            _note(note)
+    return CachedDepth(dav2, cache), dav2.record(pre.depth_norm).to_dict()
 
 
 def _fingerprint(model: DadModel) -> str:
@@ -248,7 +259,7 @@ def load_model(cfg: TrainConfig, device: torch.device) -> DadModel:
     return model.to(device).eval()
 
 
-def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
+def load_frames(cfg: TrainConfig, cache: Path, dist: Dist, pre: Preprocessor,
                 need_depth: bool, progress: bool, depth: DepthSource = SENSOR_DEPTH,
                 ) -> tuple[FrameStore, np.ndarray, np.ndarray]:
     """Every traversal through the frame cache; training frames first, then validation.
@@ -274,14 +285,18 @@ def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
     # Under torchrun rank 0 builds the frame caches first; the others then read them.
     if not dist.main:
         distributed.barrier(dist)
-    travs = [load_traversal(p, run.cache, pre, topics, cfg.frame_every, need_depth, bar,
-                            depth_source=depth)
+    travs = [load_traversal(p, cache, pre, topics, cfg.frame_every, need_depth, bar,
+                            depth_source=depth, on_wait=_note if dist.main else None)
              for p in train_src + val_src]
     if dist.main:
         distributed.barrier(dist)
     store = FrameStore(travs)
     n_train = int(store.offsets[len(train_src)])
     return store, np.arange(n_train), np.arange(n_train, len(store))
+
+
+def _note(text: str) -> None:
+    print(f'dad_ros train: note: {text}', file=sys.stderr)
 
 
 def _frame_bar(it: Iterable[Any], desc: str) -> Iterable[Any]:
@@ -325,16 +340,18 @@ class TeacherCache:
         return self.z.float().numpy()
 
 
-def teacher_cache(run: RunDir, model: DadModel, pre: Preprocessor, store: FrameStore,
+def teacher_cache(cache: Path, model: DadModel, pre: Preprocessor, store: FrameStore,
                   frame_every: int, embed: FrameEmbedder, dist: Dist) -> TeacherCache:
     """z_t for every frame, computed once (and kept on disk for resume).
 
-    The key names the precision z_t is computed and stored in.
+    The key names what z_t depends on: the base, the preprocessing, the precision it is
+    computed and stored in, and each traversal's frame cache key (its content signature and
+    how it was read), so a regenerated bag never gets the descriptors of the bag it replaced.
     """
     precision = embed.precision
-    key = cache_key([_fingerprint(model), pre.to_config(), [t.path for t in store.traversals],
-                     len(store), frame_every, precision.name])
-    path = run.cache / f'teacher-{key}.npy'
+    key = cache_key([_fingerprint(model), pre.to_config(), [t.key for t in store.traversals],
+                     frame_every, precision.name])
+    path = cache / f'teacher-{key}.npy'
     shape = (len(store), model.descriptor_dim)
     if path.is_file():
         try:
