@@ -66,7 +66,9 @@ depth_kind: null
 depth_max_m: null
 # short side of the DAv2 input (the authors use 518)
 depth_input_size: 518
-# DAv2 precision: fp32 (reference), bf16 or auto (fp32|bf16|auto)
+# DAv2 precision: fp32 (reference), bf16 or fp16 autocast (about 2e-2 relative error; fp16 only
+# where the device has fast fp16) or auto (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with
+# bf16, else fp32) (fp32|bf16|fp16|auto)
 depth_precision: fp32
 
 # --- tuples

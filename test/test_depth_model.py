@@ -206,10 +206,29 @@ def test_fingerprint_names_weights_kind_range_size_and_precision(tiny_state) -> 
     assert record['fingerprint'] == base.fingerprint and record['input_size'] == 28
 
 
+def test_precision_names_and_auto_are_the_package_wide_ones(tiny_state, monkeypatch) -> None:
+    from dad_ros.model import precision
+
+    model = tiny('metric', 20.0, tiny_state)
+    monkeypatch.setattr(precision, 'cpu_flags', lambda: frozenset({'avx512f'}))
+    plain = DepthEstimator(model, 28, precision='auto')
+    assert plain.precision == 'fp32' and plain.fingerprint == DepthEstimator(model, 28).fingerprint
+    with pytest.raises(ConfigError, match='precision fp16 needs fast fp16'):
+        DepthEstimator(model, 28, precision='fp16')
+    monkeypatch.setattr(precision, 'cpu_flags', lambda: frozenset({'amx_bf16', 'amx_fp16'}))
+    auto = DepthEstimator(model, 28, precision='auto')
+    assert auto.precision == 'bf16' and auto.describe()['precision'] == 'bf16'
+    fp16 = DepthEstimator(model, 28, precision='fp16')  # a CPU with AMX-FP16 has it
+    assert len({plain.fingerprint, auto.fingerprint, fp16.fingerprint}) == 3
+    rgb = np.random.default_rng(2).integers(0, 256, (28, 28, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(auto.infer(rgb),
+                                  DepthEstimator(model, 28, precision='bf16').infer(rgb))
+
+
 def test_estimator_refuses_bad_settings(tiny_state) -> None:
     model = tiny('relative', None, tiny_state)
-    with pytest.raises(ConfigError, match='precision must be'):
-        DepthEstimator(model, 28, precision='fp16')
+    with pytest.raises(ConfigError, match='precision must be one of fp32, bf16, fp16, auto'):
+        DepthEstimator(model, 28, precision='fp8')
     with pytest.raises(ModelConfigError, match='no 14-pixel patch'):
         DepthEstimator(model, 0)
     with pytest.raises(ImageFormatError):

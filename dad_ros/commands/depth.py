@@ -24,7 +24,8 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
-    from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS, PRECISIONS
+    from dad_ros.defaults import PRECISIONS
+    from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS
 
     parser.add_argument('images', nargs='*', metavar='IMAGE', type=Path,
                         help='image files (any format OpenCV reads)')
@@ -41,8 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--device', default='auto', metavar='DEV',
                         help='cpu, cuda, cuda:N or auto')
     parser.add_argument('--precision', choices=PRECISIONS, default='fp32',
-                        help='fp32 (reference), bf16 autocast (about 2e-2 relative error) or '
-                        'auto (bf16 on a CUDA GPU that has it)')
+                        help='fp32 (reference), bf16 or fp16 autocast (about 2e-2 relative '
+                        'error; fp16 only where the device has fast fp16) or auto (bf16 on '
+                        'CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32)')
     parser.add_argument('--out', type=Path, default=None, metavar='OUT',
                         help='output folder (images) or new bag (--bag)')
     parser.add_argument('--save-input', action='store_true',

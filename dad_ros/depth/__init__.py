@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS, PRECISIONS
+from dad_ros.defaults import PRECISIONS  # the package-wide names, re-exported
+from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC, KINDS
 from dad_ros.util.lazy import lazy_getattr
 
 _LAZY = {

@@ -18,23 +18,11 @@ import torch
 
 from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
 from dad_ros.depth.model import DepthAnythingV2
-from dad_ros.depth.names import PRECISIONS
 from dad_ros.depth.preprocess import as_batch, network_size, prepare, to_image_size
-from dad_ros.errors import ConfigError
 from dad_ros.model.checkpoint import PathLike
+from dad_ros.model.precision import resolve_precision
 
 FINGERPRINT_FORMAT = 'dad_ros.dav2-depth/1'
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'fp32' or 'bf16' for a requested precision on a device."""
-    if precision not in PRECISIONS:
-        msg = f'precision must be one of {", ".join(PRECISIONS)}, got {precision!r}'
-        raise ConfigError(msg)
-    if precision == 'auto':
-        cuda = device.type == 'cuda' and torch.cuda.is_bf16_supported()
-        return 'bf16' if cuda else 'fp32'
-    return precision
 
 
 class DepthEstimator:
@@ -45,7 +33,9 @@ class DepthEstimator:
         input_size: Short-side size the image is resized to before the network (518 in the
             authors' code; smaller is faster and coarser).
         device: A torch device or a name for `dad_ros.util.resolve_device`.
-        precision: 'fp32', 'bf16' or 'auto' (see PRECISIONS).
+        precision: 'fp32', 'bf16', 'fp16' or 'auto', resolved for the device by the
+            package-wide `dad_ros.model.precision.resolve_precision` (bf16 and fp16 run
+            under autocast; fp16 is refused where the device has no fast fp16).
         source: Where the weights came from, for messages and `describe`.
 
     """
@@ -56,7 +46,10 @@ class DepthEstimator:
         from dad_ros.util import resolve_device
 
         self.device = resolve_device(device) if isinstance(device, str) else device
-        self.precision = resolve_precision(precision, self.device)
+        choice = resolve_precision(precision, self.device)
+        #: The resolved name ('fp32', 'bf16' or 'fp16'), never 'auto'.
+        self.precision = choice.name
+        self._dtype = choice.dtype
         network_size(1, 1, input_size)  # refuses sizes that give no patch
         self.input_size = int(input_size)
         self.source = source
@@ -103,8 +96,8 @@ class DepthEstimator:
     def fingerprint(self) -> str:
         """sha256 naming everything that decides the output: weights, kind, range, size.
 
-        The precision is part of it too when it is not fp32: bf16 depth differs from fp32
-        depth by about 2e-2, so a cache must not hand one out for the other.
+        The precision is part of it too when it is not fp32: bf16 (or fp16) depth differs
+        from fp32 depth by about 2e-2, so a cache must not hand one out for the other.
         """
         record = {'format': FINGERPRINT_FORMAT, 'weights': self.weights_fingerprint,
                   'kind': self.kind, 'max_depth': self.max_depth,
@@ -132,8 +125,8 @@ class DepthEstimator:
         return prepare(rgb, self.input_size)
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        if self.precision == 'bf16':
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        if self._dtype != torch.float32:
+            return torch.autocast(self.device.type, dtype=self._dtype)
         return contextlib.nullcontext()
 
     def _run(self, inputs: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:

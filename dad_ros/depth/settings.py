@@ -21,13 +21,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
-from dad_ros.depth.names import KINDS, PRECISIONS
+from dad_ros.defaults import PRECISIONS
+from dad_ros.depth.names import KINDS
 from dad_ros.errors import CheckpointError, ConfigError
 
 #: Depth sources of training, evaluation and `embed` ('sensor': recorded with the data).
 SOURCES = ('sensor', 'dav2')
 #: The node's names for them (`depth_source`): 'topic' is its sensor depth.
 NODE_SOURCES = ('topic', 'dav2')
+#: Help of every DAv2 precision flag and option.
+DEPTH_PRECISION_HELP = ('DAv2 precision: fp32 (reference), bf16 or fp16 autocast (about 2e-2 '
+                        'relative error; fp16 only where the device has fast fp16) or auto '
+                        '(bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32)')
 #: Key of the record in a DAD checkpoint's config.
 RECORD_KEY = 'depth'
 #: The authors' input size, used when neither the user nor a DAD checkpoint's record names one.
@@ -51,7 +56,8 @@ class DepthSettings:
         kind: 'relative' or 'metric' (None: see above).
         max_depth: A metric model's range in metres (None: see above).
         input_size: Short side of the network input (None: see above).
-        precision: 'fp32' (the reference), 'bf16' or 'auto'.
+        precision: 'fp32' (the reference), 'bf16', 'fp16' or 'auto', resolved by the
+            package-wide `dad_ros.model.precision.resolve_precision`.
 
     """
 
@@ -257,7 +263,7 @@ def add_depth_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGrou
                         help="DAv2 input short side (default: the DAD checkpoint's record, else "
                         f'{DEFAULT_INPUT_SIZE})')
     parser.add_argument('--depth-precision', choices=PRECISIONS, default='fp32',
-                        help='DAv2 precision: fp32 (reference), bf16 or auto')
+                        help=DEPTH_PRECISION_HELP)
     parser.add_argument('--allow-depth-mismatch', action='store_true',
                         help='run a DAD checkpoint on other depth than it was trained on (a '
                         'warning instead of an error)')

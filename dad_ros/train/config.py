@@ -17,10 +17,9 @@ from typing import Any
 
 from dad_ros import defaults
 from dad_ros.depth.names import KINDS as DEPTH_KINDS
-from dad_ros.depth.names import PRECISIONS as DEPTH_PRECISIONS
 from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
+from dad_ros.depth.settings import DEPTH_PRECISION_HELP, DepthSettings
 from dad_ros.depth.settings import SOURCES as DEPTH_SOURCES
-from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.util import atomic_write
 
@@ -112,8 +111,8 @@ class TrainConfig:
                                      group='depth source', metavar='M')
     depth_input_size: int = _opt(DEFAULT_DEPTH_INPUT_SIZE, 'short side of the DAv2 input (the '
                                  'authors use 518)', group='depth source', metavar='N')
-    depth_precision: str = _opt('fp32', 'DAv2 precision: fp32 (reference), bf16 or auto',
-                                group='depth source', choices=DEPTH_PRECISIONS)
+    depth_precision: str = _opt('fp32', DEPTH_PRECISION_HELP, group='depth source',
+                                choices=defaults.PRECISIONS)
     # --- tuples
     positive_radius: float = _opt(5.0, 'positives lie within this many metres', group='tuples')
     positive_heading_deg: float = _opt(10.0, 'and travel within this many degrees of the '
