@@ -109,12 +109,16 @@ def base_train_args(data: Path, out: Path) -> list[str]:
             '--base-seed', '0', '--mode', 'salad', '--image-size', '126', '--epochs', '3',
             '--lr', '1e-3', '--places-per-batch', '32',
             '--exclude-adjacent-s', '10', '--seed', '0', '--device', 'cpu', '--threads', '2',
-            '--out', str(out)]
+            '--precision', 'fp32', '--out', str(out)]
 
 
 def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
                threads: int) -> list[str]:
-    """`dad_ros train` arguments for DAD or the RGB fine-tuned baseline on forest A."""
+    """`dad_ros train` arguments for DAD or the RGB fine-tuned baseline on forest A.
+
+    fp32 explicitly (the recorded figures are fp32 runs); both runs share one frame cache
+    beside their run directories, so each bag is decoded once for the two.
+    """
     fa = s.forest_a
     bags = [str(data / fa.name(i)) for i in fa.train]
     epochs, lr = (s.dad_epochs, s.dad_lr) if mode == 'dad' else (s.finetune_epochs,
@@ -123,9 +127,9 @@ def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
             '--base', str(base), '--mode', mode, '--image-size', str(s.image_size),
             '--epochs', str(epochs), '--lr', str(lr), '--exclude-adjacent-s',
             str(s.exclude_adjacent_s), '--anchor-every', str(s.anchor_every),
-            '--seed', str(s.train_seed), '--device', 'cpu',
+            '--seed', str(s.train_seed), '--device', 'cpu', '--precision', 'fp32',
             '--threads', str(threads), '--val-threshold', str(s.threshold_m),
-            '--out', str(out), '--no-progress']
+            '--cache-dir', str(out.parent / 'cache'), '--out', str(out), '--no-progress']
 
 
 def eval_args(s: Settings, data_a: Path, data_b: Path, base: Path, dad: Path, ft: Path,
@@ -380,7 +384,7 @@ def train(runner: Runner, s: Settings, data_a: Path, base: Path) -> tuple[Path, 
 
     runs = runner.out / 'runs'
     dad_dir, ft_dir = runs / 'dad', runs / 'rgb_finetune'
-    for d in (dad_dir, ft_dir):
+    for d in (dad_dir, ft_dir, runs / 'cache'):  # the shared frame cache of the two runs
         shutil.rmtree(d, ignore_errors=True)
     jobs = {'train_dad': runner.dad_ros(train_args(s, data_a, base, 'dad', dad_dir, 1)),
             'train_rgb_finetune': runner.dad_ros(

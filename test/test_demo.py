@@ -42,6 +42,9 @@ def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:
     assert [Path(b).name for b in parsed[1].bags] == ['A-01', 'A-02', 'A-03', 'A-05', 'A-07',
                                                      'A-08']
     assert parsed[1].lr == s.dad_lr and parsed[2].lr == s.finetune_lr
+    # both trainings share one frame cache; every training of the demo is fp32
+    assert parsed[1].cache_dir == parsed[2].cache_dir == str(tmp_path / 'cache')
+    assert parsed[1].precision == parsed[2].precision == parsed[4].precision == 'fp32'
     assert parsed[1].exclude_adjacent_s == parsed[2].exclude_adjacent_s == 30.0
     assert [Path(b).name for b in parsed[3].bags] == ['A-04', 'A-06', 'B-01', 'B-03']
     assert parsed[3].threshold == 25.0 and parsed[3].time_window == s.time_window_s
