@@ -114,12 +114,13 @@ def test_a_bf16_step_keeps_trained_weights_and_optimiser_state_in_fp32() -> None
     for state in optimizer.state.values():
         assert state['exp_avg'].dtype == torch.float32
         assert state['exp_avg_sq'].dtype == torch.float32
-    # frozen matrices are bf16; norms, scales, the position table and the dustbin are not
+    # the ViT's frozen matrices are bf16; its norms, scales, position table and all of SALAD
+    # are not
     assert dtypes['backbone.blocks.0.attn.qkv.weight'] == torch.bfloat16
     assert dtypes['backbone.patch_embed.proj.weight'] == torch.bfloat16
-    assert dtypes['aggregator.score.0.weight'] == torch.bfloat16
     for name in ('backbone.pos_embed', 'backbone.norm.weight', 'backbone.blocks.0.norm1.bias',
-                 'backbone.blocks.0.ls1.gamma', 'aggregator.dust_bin', 'backbone.cls_token'):
+                 'backbone.blocks.0.ls1.gamma', 'backbone.cls_token', 'aggregator.dust_bin',
+                 'aggregator.score.0.weight', 'aggregator.token_features.2.bias'):
         assert dtypes[name] == torch.float32, name
     # the same step in fp32: descriptors and gradients agree to bf16's resolution
     _, _, z32, grads32 = _step(StepPrecision('cpu', 'fp32'))

@@ -156,6 +156,11 @@ class Salad(nn.Module):
     def forward(self, features: Tensor, token: Tensor) -> Tensor:
         """Aggregate: `combine(*heads(features, token))`.
 
+        Under autocast (bf16 training) all of SALAD runs in float32, the ViT's outputs widened:
+        with the bundled demo model (126 px) the heads in bf16 moved the descriptors about 60x
+        more than the whole bf16 ViT did (min cosine to fp32 over 98 forest frames 0.99948
+        against 0.99999), while they are a few percent of a ViT-B's compute.
+
         Args:
             features: [B, D, h, w] patch features after the ViT's final norm.
             token: [B, D] CLS token after the final norm.
@@ -164,4 +169,8 @@ class Salad(nn.Module):
             [B, g + m*l] L2-normalised (see `combine`), float32 for reduced-precision inputs.
 
         """
+        device = features.device.type
+        if torch.is_autocast_enabled(device):
+            with torch.autocast(device, enabled=False):
+                return self.combine(*self.heads(features.float(), token.float()))
         return self.combine(*self.heads(features, token))

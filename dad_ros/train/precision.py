@@ -6,13 +6,14 @@ AMX and on GPUs with bf16, else fp32; fp16 only where the device has fast fp16. 
 precision:
 
 * the forward passes run under autocast;
-* bf16: the frozen matrix weights (every frozen Linear and Conv2d) are kept in bf16, so autocast
-  does not cast them again on every call (issue 11 measured that re-cast at 25% of a bf16
-  forward); norms, scales, the position table, SALAD's dustbin and alpha stay fp32;
+* bf16: the ViT's frozen matrix weights (every frozen Linear and Conv2d of the backbone) are
+  kept in bf16, so autocast does not cast them again on every call (issue 11 measured that
+  re-cast at 25% of a bf16 forward); norms, LayerScale, the position table and alpha stay fp32;
 * the trainable parameters, their gradients and AdamW's state stay fp32 (the optimiser never
   sees a bf16 parameter);
-* SALAD's optimal transport and normalisations (`dad_ros.model.precision.without_autocast`)
-  and the losses run in fp32;
+* all of SALAD (heads, optimal transport, normalisations) runs in fp32 on the ViT's widened
+  outputs (`Salad.forward`; its heads in bf16 moved the demo model's descriptors 60x more than
+  the bf16 ViT did), and so do the losses;
 * bf16: the teacher cache holds bf16 descriptors (half the memory of fp32);
 * fp16 (GPUs): the weights stay fp32 under autocast, with a loss scaler.
 
@@ -23,11 +24,14 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from dad_ros.model.dad import DadModel
 
 #: What `--precision` resolves to, by name: the autocast dtype (None: plain float32).
 _AUTOCAST = {'fp32': None, 'bf16': torch.bfloat16, 'fp16': torch.float16}
@@ -70,16 +74,18 @@ class StepPrecision:
         """The cached descriptors' dtype: bf16 in a bf16 run, else float32."""
         return torch.bfloat16 if self.name == 'bf16' else torch.float32
 
-    def reduce_frozen(self, model: nn.Module) -> int:
-        """Store the frozen matrix weights in bf16 (bf16 runs only); returns how many.
+    def reduce_frozen(self, model: DadModel) -> int:
+        """Store the ViT's frozen matrix weights in bf16 (bf16 runs only); returns how many.
 
         Call after the mode has set `requires_grad`: a trainable parameter is never touched.
-        The model cannot run outside `autocast()` afterwards.
+        SALAD's aggregator keeps fp32 weights: it runs in fp32 under autocast
+        (`dad_ros.model.salad.Salad.forward`). The model cannot run outside `autocast()`
+        afterwards.
         """
         if self.name != 'bf16':
             return 0
         count = 0
-        for module in model.modules():
+        for module in model.backbone.modules():
             if not isinstance(module, REDUCED_MODULES):
                 continue
             for param in module.parameters(recurse=False):
