@@ -66,7 +66,9 @@ depth_kind: null
 depth_max_m: null
 # short side of the DAv2 input (the authors use 518)
 depth_input_size: 518
-# DAv2 precision: fp32 (reference), bf16 or auto (fp32|bf16|auto)
+# DAv2 precision: fp32 (reference), bf16 or fp16 autocast (about 2e-2 relative error; fp16 only
+# where the device has fast fp16) or auto (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with
+# bf16, else fp32) (fp32|bf16|fp16|auto)
 depth_precision: fp32
 
 # --- tuples
@@ -139,14 +141,18 @@ seed: 0
 # --- runtime
 # cpu, cuda, cuda:N or auto
 device: auto
-# mixed precision on GPU: 'auto' (bf16 where supported), bf16, fp16 or off (CPU always runs
-# float32) (auto|bf16|fp16|off)
-amp: auto
+# number format of the forward passes: fp32, bf16 (frozen weights and the teacher cache in bf16;
+# trained weights, optimiser, losses and normalisations fp32), fp16 (GPUs with fast fp16) or auto
+# (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32) (fp32|bf16|fp16|auto)
+precision: auto
 # recompute ViT blocks in the backward pass on GPU to save memory
 grad_checkpointing: true
 # images per forward pass when embedding all frames
 embed_batch_size: 32
 # torch CPU threads (0: leave the default)
 threads: 0
+# folder of the frame, depth and teacher caches (default: RUN_DIR/cache); entries are
+# content-addressed and built under a lock, so concurrent runs on the same data may share one
+cache_dir: ''
 # write a step line to log.jsonl every n steps
 log_every: 1

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dad_ros.errors import ModelConfigError
+from dad_ros.model.precision import without_autocast
 
 #: Sinkhorn iterations and entropic regularisation of the released model.
 SINKHORN_ITERS = 3
@@ -144,15 +145,21 @@ class Salad(nn.Module):
             [l, m] cluster matrix at g + c*m + k (cluster index fastest).
 
         """
-        assign = self.transport(scores)  # [B, m, n]
-        local, glob = local.to(assign.dtype), glob.to(assign.dtype)
-        clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
-        clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
-        desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
-        return F.normalize(desc, p=2, dim=-1)
+        with without_autocast(scores.device.type):  # autocast would run the bmm in bf16
+            assign = self.transport(scores)  # [B, m, n]
+            local, glob = local.to(assign.dtype), glob.to(assign.dtype)
+            clusters = torch.bmm(local, assign.transpose(1, 2))  # [B, l, m]
+            clusters = F.normalize(clusters, p=2, dim=1).flatten(1)
+            desc = torch.cat([F.normalize(glob, p=2, dim=-1), clusters], dim=-1)
+            return F.normalize(desc, p=2, dim=-1)
 
     def forward(self, features: Tensor, token: Tensor) -> Tensor:
         """Aggregate: `combine(*heads(features, token))`.
+
+        Under autocast (bf16 training) all of SALAD runs in float32, the ViT's outputs widened:
+        with the bundled demo model (126 px) the heads in bf16 moved the descriptors about 60x
+        more than the whole bf16 ViT did (min cosine to fp32 over 98 forest frames 0.99948
+        against 0.99999), while they are a few percent of a ViT-B's compute.
 
         Args:
             features: [B, D, h, w] patch features after the ViT's final norm.
@@ -162,4 +169,8 @@ class Salad(nn.Module):
             [B, g + m*l] L2-normalised (see `combine`), float32 for reduced-precision inputs.
 
         """
+        device = features.device.type
+        if torch.is_autocast_enabled(device):
+            with torch.autocast(device, enabled=False):
+                return self.combine(*self.heads(features.float(), token.float()))
         return self.combine(*self.heads(features, token))

@@ -41,7 +41,12 @@ from dad_ros.train.config import TrainConfig
 from dad_ros.train.distributed import Dist
 from dad_ros.train.modes import Embed, TrainingMode, get_mode
 from dad_ros.train.pairs import TupleRule, Tuples, mine_tuples
-from dad_ros.train.precision import StepPrecision, resolve_step_precision
+from dad_ros.train.precision import (
+    StepPrecision,
+    from_storage,
+    resolve_step_precision,
+    to_storage,
+)
 from dad_ros.train.rundir import RunDir
 from dad_ros.util import atomic_path
 
@@ -57,6 +62,7 @@ class FrameEmbedder:
     batch_size: int
     uses_depth: bool
     progress: bool
+    precision: StepPrecision
 
     def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
         """RGB (and, where the mode uses it, depth) of global frame indices, on the device."""
@@ -78,7 +84,7 @@ class FrameEmbedder:
             chunks = tqdm(chunks, desc=what, unit='batch', leave=False)
         was_training = self.model.training
         self.model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), self.precision.autocast():
             for s in chunks:
                 rgb, depth = self.inputs(mine[s:s + bs])
                 parts.append(fn(rgb, depth).float())
@@ -108,7 +114,7 @@ class TrainState:
     embed: FrameEmbedder
     rng: np.random.Generator
     #: z_t of every frame (modes that cache the teacher), else None.
-    teacher_z: np.ndarray | None
+    teacher_z: TeacherCache | None
     steps_per_epoch: int
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
@@ -146,7 +152,7 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
 
     Args:
         cfg: the validated options.
-        run: the run directory (caches go to `run.cache`).
+        run: the run directory (caches go to `run.cache` unless --cache-dir names a folder).
         dist: this process's place in a torchrun job.
         device: this process's device.
         progress: show progress bars (main process only).
@@ -159,6 +165,7 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
 
     """
     mode = get_mode(cfg.mode)
+    precision = resolve_step_precision(cfg.precision, device)  # refuses fp16 without it
     model = load_model(cfg, device)
     fp = _fingerprint(model)
     if resumed_base is not None and resumed_base != fp:
@@ -169,25 +176,27 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
     # Training states all four settings (TrainConfig has their defaults); checkpoints record them.
     pre = resolve_preprocessing(None, overrides=cfg.preprocess(), patch_size=mc.patch_size,
                                 num_clusters=mc.num_clusters)
-    depth, depth_record = training_depth(cfg, run, device, pre, dist) if mode.uses_depth \
+    cache = cache_root(cfg, run)
+    depth, depth_record = training_depth(cfg, cache, device, pre, dist) if mode.uses_depth \
         else (SENSOR_DEPTH, None)
-    store, train_idx, val_idx = load_frames(cfg, run, dist, pre, mode.uses_depth, progress,
+    store, train_idx, val_idx = load_frames(cfg, cache, dist, pre, mode.uses_depth, progress,
                                             depth)
     tuples = mine(cfg, store, train_idx)
     trainable = mode.trainable(model, cfg)
+    if mode.reduces_frozen_weights:
+        precision.reduce_frozen(model)
     rng = np.random.default_rng(cfg.seed)
     random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     embed = FrameEmbedder(model, store, dist, device, cfg.embed_batch_size, mode.uses_depth,
-                          progress)
+                          progress, precision)
     teacher_z = None
     if mode.caches_teacher:
-        teacher_z = teacher_cache(run, model, pre, store, cfg.frame_every, embed, dist)
+        teacher_z = teacher_cache(cache, model, pre, store, cfg.frame_every, embed, dist)
     steps = mode.steps_per_epoch(tuples, cfg)
     optimizer = torch.optim.AdamW(mode.param_groups(model, cfg, trainable), lr=cfg.lr,
                                   weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_schedule(cfg, steps))
-    precision = resolve_step_precision(cfg.amp, device)
     model.backbone.grad_checkpointing = cfg.grad_checkpointing and device.type == 'cuda'
     return TrainState(cfg, mode, run, dist, device, model, wrap(model, dist, device), pre,
                       store, train_idx, val_idx, tuples, embed, rng, teacher_z, steps,
@@ -195,12 +204,22 @@ def build_state(cfg: TrainConfig, run: RunDir, dist: Dist, device: torch.device,
                       depth_record=depth_record)
 
 
-def training_depth(cfg: TrainConfig, run: RunDir, device: torch.device, pre: Preprocessor,
+def cache_root(cfg: TrainConfig, run: RunDir) -> Path:
+    """Where the run's caches live: --cache-dir, else the run directory's own.
+
+    Per run by default: a traversal's frames take gigabytes (5000 frames at 322 px are 6 GB
+    of RGB), and a run directory's go when it is deleted; a shared folder would keep every
+    preprocessing ever used. Runs on the same data pass one --cache-dir to decode it once.
+    """
+    return Path(cfg.cache_dir) if cfg.cache_dir else run.cache
+
+
+def training_depth(cfg: TrainConfig, cache: Path, device: torch.device, pre: Preprocessor,
                    dist: Dist) -> tuple[DepthSource, dict[str, Any]]:
     """The depth source of a 'dad' run and the record its checkpoint keeps of it.
 
     With `--depth-source dav2` the DAv2 model is loaded (its load errors stop the run before
-    any data is read) and each frame's depth is computed once into `run.cache`, where later
+    any data is read) and each frame's depth is computed once into `cache`, where later
     runs with other preprocessing find it again.
 
     Raises:
@@ -217,8 +236,8 @@ def training_depth(cfg: TrainConfig, run: RunDir, device: torch.device, pre: Pre
     notes = [dav2.estimator.warning, relative_norm_note(dav2.kind, pre.depth_norm)]
     for note in notes:
         if note and dist.main:
-            print(f'dad_ros train: note: {note}', file=sys.stderr)
-    return CachedDepth(dav2, run.cache), dav2.record(pre.depth_norm).to_dict()
+            _note(note)
+    return CachedDepth(dav2, cache), dav2.record(pre.depth_norm).to_dict()
 
 
 def _fingerprint(model: DadModel) -> str:
@@ -240,7 +259,7 @@ def load_model(cfg: TrainConfig, device: torch.device) -> DadModel:
     return model.to(device).eval()
 
 
-def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
+def load_frames(cfg: TrainConfig, cache: Path, dist: Dist, pre: Preprocessor,
                 need_depth: bool, progress: bool, depth: DepthSource = SENSOR_DEPTH,
                 ) -> tuple[FrameStore, np.ndarray, np.ndarray]:
     """Every traversal through the frame cache; training frames first, then validation.
@@ -266,14 +285,18 @@ def load_frames(cfg: TrainConfig, run: RunDir, dist: Dist, pre: Preprocessor,
     # Under torchrun rank 0 builds the frame caches first; the others then read them.
     if not dist.main:
         distributed.barrier(dist)
-    travs = [load_traversal(p, run.cache, pre, topics, cfg.frame_every, need_depth, bar,
-                            depth_source=depth)
+    travs = [load_traversal(p, cache, pre, topics, cfg.frame_every, need_depth, bar,
+                            depth_source=depth, on_wait=_note if dist.main else None)
              for p in train_src + val_src]
     if dist.main:
         distributed.barrier(dist)
     store = FrameStore(travs)
     n_train = int(store.offsets[len(train_src)])
     return store, np.arange(n_train), np.arange(n_train, len(store))
+
+
+def _note(text: str) -> None:
+    print(f'dad_ros train: note: {text}', file=sys.stderr)
 
 
 def _frame_bar(it: Iterable[Any], desc: str) -> Iterable[Any]:
@@ -302,21 +325,47 @@ def mine(cfg: TrainConfig, store: FrameStore, train_idx: np.ndarray) -> Tuples:
     return tuples
 
 
-def teacher_cache(run: RunDir, model: DadModel, pre: Preprocessor, store: FrameStore,
-                  frame_every: int, embed: FrameEmbedder, dist: Dist) -> np.ndarray:
-    """z_t for every frame, computed once (and kept on disk for resume)."""
-    key = cache_key([_fingerprint(model), pre.to_config(),
-                     [t.path for t in store.traversals], len(store), frame_every])
-    path = run.cache / f'teacher-{key}.npy'
+@dataclass(eq=False)
+class TeacherCache:
+    """z_t of every frame, held in the run's storage dtype (bf16 in a bf16 run: half of fp32)."""
+
+    z: Tensor  # [N, D] on the CPU, float32 or bfloat16
+
+    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+        """z_t of global frame indices as float32 on `device` (the loss's dtype)."""
+        return self.z[torch.from_numpy(np.asarray(frames, dtype=np.int64))].to(device).float()
+
+    def numpy(self) -> np.ndarray:
+        """Every row as float32 (validation of the teacher)."""
+        return self.z.float().numpy()
+
+
+def teacher_cache(cache: Path, model: DadModel, pre: Preprocessor, store: FrameStore,
+                  frame_every: int, embed: FrameEmbedder, dist: Dist) -> TeacherCache:
+    """z_t for every frame, computed once (and kept on disk for resume).
+
+    The key names what z_t depends on: the base, the preprocessing, the precision it is
+    computed and stored in, and each traversal's frame cache key (its content signature and
+    how it was read), so a regenerated bag never gets the descriptors of the bag it replaced.
+    """
+    precision = embed.precision
+    key = cache_key([_fingerprint(model), pre.to_config(), [t.key for t in store.traversals],
+                     frame_every, precision.name])
+    path = cache / f'teacher-{key}.npy'
+    shape = (len(store), model.descriptor_dim)
     if path.is_file():
-        z = np.load(path)
-        if z.shape == (len(store), model.descriptor_dim):
-            return z
+        try:
+            cached = from_storage(np.load(path, allow_pickle=False), precision)
+        except (OSError, ValueError):
+            cached = None  # damaged or foreign: computed again and replaced
+        if cached is not None and tuple(cached.shape) == shape:
+            return TeacherCache(cached)
     z = embed(lambda rgb, _d: model.teacher(rgb), 'teacher cache')
+    stored = to_storage(torch.from_numpy(z), precision)
     if dist.main:
         with atomic_path(path) as tmp:
-            np.save(tmp, z)
-    return z
+            np.save(tmp, stored)
+    return TeacherCache(from_storage(stored, precision))
 
 
 def lr_schedule(cfg: TrainConfig, steps_per_epoch: int) -> Callable[[int], float]:
