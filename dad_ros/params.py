@@ -15,11 +15,11 @@ from __future__ import annotations
 import argparse
 import sys
 import textwrap
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dad_ros.config import NODE_NAME, PARAMETERS, ParamSpec
+from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.util import atomic_write
 
 #: The source checkout these files live in (the package's parent directory).
@@ -45,12 +45,38 @@ def _scalar(value: Any) -> str:
 
 
 def _node_value(spec: ParamSpec) -> str:
+    """The default of a parameter as params/vpr_node.yaml writes it (see `_value`)."""
+    return _value(spec.default)
+
+
+def _value(value: Any) -> str:
     """Strings single-quoted (ROS docs style), numbers and booleans as YAML writes them."""
-    if isinstance(spec.default, str):
-        return "'" + spec.default.replace("'", "''") + "'"
-    if isinstance(spec.default, tuple):  # a double array: a flow list of floats
-        return _scalar(list(spec.default))
-    return _scalar(spec.default)
+    if isinstance(value, str):
+        return "'" + value.replace("'", "''") + "'"
+    if isinstance(value, tuple | list):  # a double array: a flow list of floats
+        return _scalar([float(v) for v in value])
+    return _scalar(value)
+
+
+def params_yaml(values: Mapping[str, Any], node: str = NODE_NAME) -> str:
+    """A ROS 2 parameter file (`node: ros__parameters: ...`) that sets `values` on vpr_node.
+
+    The values are checked with `NodeConfig` first, so a script fails on a misspelt name or an
+    out-of-range value before it starts a node, and each is written with its declared type
+    (rclpy refuses an integer for a double parameter: `min_score: 1` would stop the node), in
+    the same YAML as params/vpr_node.yaml.
+
+    Raises:
+        ConfigError: an unknown parameter or a value NodeConfig refuses.
+
+    """
+    NodeConfig.from_mapping(values)
+    lines = [f'{node}:', '  ros__parameters:']
+    for name, value in values.items():
+        spec = SPECS.get(name)
+        typed = spec.check(value) if spec is not None else value
+        lines.append(f'    {name}: {_value(typed)}')
+    return '\n'.join(lines) + '\n'
 
 
 def allowed(spec: ParamSpec, separator: str = '|') -> str:

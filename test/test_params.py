@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pytest
 import yaml
 
 from dad_ros import params
@@ -73,3 +74,27 @@ def test_train_yaml_round_trips_the_defaults() -> None:
     data = yaml.safe_load(params.train_yaml())
     assert TrainConfig.from_mapping(data) == TrainConfig()
     assert '# --- preprocessing' in params.train_yaml()
+
+
+def test_params_yaml_reads_back_with_the_declared_types(tmp_path) -> None:
+    values = {'map_path': "/tmp/it's a map", 'min_score': 1, 'top_k': 7, 'verify': 'on',
+              'insert_keyframes': False, 'camera_intrinsics': [100, 100, 80, 60]}
+    path = tmp_path / 'params.yaml'
+    path.write_text(params.params_yaml(values))
+    read = yaml.safe_load(path.read_text())[NODE_NAME]['ros__parameters']
+    # an int given for a double parameter is written as a float (rclpy would refuse 1)
+    assert type(read['min_score']) is float and read['min_score'] == 1.0
+    assert read['camera_intrinsics'] == [100.0, 100.0, 80.0, 60.0]
+    assert all(type(v) is float for v in read['camera_intrinsics'])
+    config = NodeConfig.from_yaml(path)
+    assert (config.map_path, config.top_k, config.verify) == ("/tmp/it's a map", 7, 'on')
+    assert config.insert_keyframes is False and config.min_score == 1.0
+
+
+def test_params_yaml_refuses_what_the_node_would_refuse() -> None:
+    from dad_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError, match='unknown parameter top_kk'):
+        params.params_yaml({'top_kk': 5})
+    with pytest.raises(ConfigError, match='min_score'):
+        params.params_yaml({'min_score': 3.0})
