@@ -169,6 +169,43 @@ def test_best_f1_threshold() -> None:
         lp.best_f1_threshold([], [], 1)
 
 
+def _unit(angle_deg: float) -> np.ndarray:
+    a = math.radians(angle_deg)
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def test_min_score_calibration_matches_each_frame_as_the_node_would(line) -> None:
+    # The `line` fixture's places (10 m apart, then back at x 5, 15, 90); descriptors are unit
+    # vectors whose angles say which frame looks like which.
+    angles = [0, 40, 80, 120, 160, 200, 240, 280, 320, 345, 3, 170, 346]
+    desc = np.array([_unit(a) for a in angles])
+    config = lp.ScoringConfig(radius_m=8.0, exclude_recent_s=3.0)
+    cal = lp.calibrate_min_score(desc, line.stamps, line.positions, config)
+    # Frames 3..12 have a frame at least 3 s older. Best matches (angle closest among those):
+    # 3..9 match older frames 30+ m away (9 -> 0 at 15 deg is the best of them); 10 (x 5) -> 0
+    # (x 0) at 3 deg is right, 11 (x 15) -> 4 (x 40) at 10 deg wrong, 12 (x 90) -> 9 (x 90,
+    # exactly 3 s older: eligible) at 1 deg right.
+    assert cal.frames_scored == 10 and cal.revisits == 3  # 10, 11, 12
+    # accepting down to cos 3 deg: P 1, R 2/3, F1 .8; down to cos 10 deg: P 2/3, R 2/3
+    assert cal.min_score == pytest.approx(math.cos(math.radians(3)))
+    assert (cal.accepted, cal.correct) == (2, 2)
+    assert cal.precision == 1.0 and cal.recall == pytest.approx(2 / 3)
+    assert cal.as_dict()['min_score'] == cal.min_score
+    # a wider window leaves frame 12's true match (3 s older) out: it matches elsewhere
+    wide = lp.calibrate_min_score(desc, line.stamps, line.positions,
+                                  lp.ScoringConfig(radius_m=8.0, exclude_recent_s=3.5))
+    assert wide.revisits == 2 and wide.correct == 1
+
+
+def test_min_score_calibration_refuses_what_it_cannot_use(line) -> None:
+    desc = np.eye(13)
+    with pytest.raises(LoopDataError, match='positions'):
+        lp.calibrate_min_score(desc[:5], line.stamps, line.positions, CONFIG)
+    with pytest.raises(LoopDataError, match='nothing to calibrate'):
+        lp.calibrate_min_score(desc, line.stamps, line.positions,
+                               lp.ScoringConfig(exclude_recent_s=100.0))
+
+
 # --------------------------------------------------------------------------- reading inputs
 
 

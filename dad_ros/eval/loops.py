@@ -368,7 +368,8 @@ def pr_curve(judged: Sequence[JudgedLoop], revisit_ids: Iterable[int]) -> PRCurv
 def best_f1_threshold(scores: Sequence[float], correct: Sequence[bool], revisits: int) -> float:
     """Score threshold with the best F1 of accepted best matches (ties: the higher threshold).
 
-    The demo calibrates the node's `min_score` this way on a training traversal.
+    `calibrate_min_score` picks the node's `min_score` this way (the demo: on a training
+    traversal).
 
     Args:
         scores: each query frame's best-match score.
@@ -392,6 +393,83 @@ def best_f1_threshold(scores: Sequence[float], correct: Sequence[bool], revisits
     f1 = np.where(tp > 0, 2 * precision * recall / np.maximum(precision + recall, 1e-12), 0.0)
     best = int(np.argmax(f1))  # first maximum = highest threshold among ties
     return float(s[order[best]])
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A `min_score` chosen on a traversal of known poses, and what it accepts there.
+
+    Attributes:
+        min_score: the score threshold with the best F1 (see `calibrate_min_score`).
+        frames_scored: frames that had an eligible older frame to match.
+        revisits: frames with a true match among those (the recall denominator).
+        accepted: best matches at or above `min_score`.
+        correct: accepted best matches within the radius.
+        precision: correct / accepted.
+        recall: correct / revisits.
+
+    """
+
+    min_score: float
+    frames_scored: int
+    revisits: int
+    accepted: int
+    correct: int
+    precision: float
+    recall: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready fields (NaN as None)."""
+        return {'min_score': self.min_score, 'frames_scored': self.frames_scored,
+                'revisits': self.revisits, 'accepted': self.accepted, 'correct': self.correct,
+                'precision': _json_float(self.precision), 'recall': _json_float(self.recall)}
+
+
+def calibrate_min_score(descriptors: np.ndarray, stamps: Sequence[float],
+                        positions: np.ndarray, config: ScoringConfig) -> Calibration:
+    """Choose the node's `min_score` on one traversal with ground truth, as the node would match.
+
+    Every frame is a query against the frames before it that lie outside the recency window
+    (at least `exclude_recent_s` older, the node's rule); its best match is correct when the two
+    lie within `radius_m`. The threshold with the best F1 of the accepted best matches
+    (`best_f1_threshold`; recall over the frames with a true match, the revisits of
+    `revisit_queries`) is the calibrated `min_score`. Use a traversal the node will not be judged
+    on (the demo takes a training traversal).
+
+    Args:
+        descriptors: [N, D] unit descriptors, in time order.
+        stamps: their stamps [N] (seconds, ascending).
+        positions: their ground-truth positions [N, 3].
+        config: radius_m and exclude_recent_s.
+
+    Raises:
+        LoopDataError: shapes disagree, or no frame has an eligible older frame.
+
+    """
+    desc = np.asarray(descriptors, dtype=np.float64)
+    t = np.asarray(stamps, dtype=np.float64).reshape(-1)
+    xyz = np.asarray(positions, dtype=np.float64)
+    if desc.ndim != 2 or len(desc) != len(t) or xyz.shape != (len(t), 3):
+        raise LoopDataError(f'calibration needs [N, D] descriptors, N stamps and [N, 3] '
+                            f'positions, got {desc.shape}, {t.shape}, {xyz.shape}')
+    # eligible[i, j]: frame j was in the map and outside the window when frame i was queried
+    eligible = np.tril(t[:, None] - t[None, :] >= config.exclude_recent_s, k=-1)
+    queries = np.flatnonzero(eligible.any(axis=1))
+    if len(queries) == 0:
+        raise LoopDataError(f'no frame is {config.exclude_recent_s:g} s younger than another: '
+                            'nothing to calibrate on')
+    sim = np.where(eligible[queries], desc[queries] @ desc.T, -np.inf)
+    best = np.argmax(sim, axis=1)
+    scores = sim[np.arange(len(queries)), best]
+    correct = np.linalg.norm(xyz[best] - xyz[queries], axis=1) <= config.radius_m
+    hits = revisit_queries(list(range(len(t))), t.tolist(), xyz, config.radius_m,
+                           config.exclude_recent_s)
+    threshold = best_f1_threshold(scores.tolist(), correct.tolist(), len(hits))
+    accepted = scores >= threshold
+    tp = int(np.sum(correct & accepted))
+    return Calibration(threshold, len(queries), len(hits), int(accepted.sum()), tp,
+                       tp / int(accepted.sum()) if accepted.any() else math.nan,
+                       tp / len(hits) if hits else math.nan)
 
 
 # ------------------------------------------------------------------------------------- summary
