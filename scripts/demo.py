@@ -1,9 +1,9 @@
 """`make demo`: synthetic forests -> DAD training -> WildCross evaluation -> live loop closures.
 
 The orchestrator only runs the project's own commands (`dad_ros synth|train|eval|play`,
-`vpr_node`, `candidate_log`) as subprocesses, then scores what they wrote. It imports no ROS
-package itself: the one ROS listener it needs (/diagnostics) runs as a child process of this
-same file (`--listen-diagnostics`).
+`vpr_node`, `candidate_log`, `diagnostics_log`) as subprocesses, then scores what they wrote
+with the package's own scorer (`dad_ros.eval.loop_report`, as `dad_ros posegraph` does). It
+imports no ROS package itself.
 
 Run: `.venv/bin/python scripts/demo.py [--out demo_out]`; `--make-base DIR` reproduces the
 bundled base model `models/dad_ros_demo_salad.ckpt` instead (see docs/demo.md).
@@ -25,7 +25,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dad_ros.util import atomic_path, atomic_write
+from dad_ros.config import NodeConfig
+from dad_ros.util import atomic_write
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_CKPT = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'
@@ -82,7 +83,7 @@ class Settings:
     rate: float = 10.0
     exclude_recent_s: float = 60.0
     min_score: float = 0.0  # 0: calibrated on a training traversal of forest A (see calibrate)
-    top_k: int = 5
+    top_k: int = NodeConfig.top_k
     extra: dict[str, Any] = field(default_factory=dict)
 
     def synth_args(self, forest: ForestSpec, out: Path) -> list[str]:
@@ -144,114 +145,38 @@ def eval_args(s: Settings, data_a: Path, data_b: Path, base: Path, dad: Path, ft
 
 
 def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: float) -> dict:
-    """vpr_node parameters for the replay (everything else keeps params/vpr_node.yaml)."""
+    """vpr_node parameters for the replay; everything else keeps its `NodeConfig` default.
+
+    Verification is on (the DAD student reads depth_topic, so `auto` would verify too; `on`
+    says it): each keyframe's candidates are checked with SIFT + PnP against the features
+    stored with the map keyframe, using the CameraInfo the bag carries, and `~/loop_closure`
+    and `~/loop_closure_edges` carry verified loops only. `exclude_recent_s` is the demo's
+    revisit window (60 s = 120 m of driving, twice the node's default), so a loop is a return
+    to a place, not the last stretch of road. `buffer_size` holds the whole traversal: the
+    replay plays faster than a verifying node keeps up on two shared cores, and every frame
+    should become a keyframe (the robot's default, latest-wins, would drop them instead).
+    """
     return {'base_checkpoint': str(base), 'dad_checkpoint': str(dad), 'map_path': str(map_dir),
             'device': 'cpu', 'num_threads': 1, 'image_size': s.image_size,
-            'keyframe_min_interval_s': 0.5, 'min_score': round(float(min_score), 4),
-            'top_k': s.top_k, 'exclude_recent_s': s.exclude_recent_s,
-            'loop_closure_min_period_s': 1.0}
+            'min_score': float(min_score), 'top_k': s.top_k,
+            'exclude_recent_s': s.exclude_recent_s, 'verify': 'on', 'buffer_size': s.frames}
 
 
-def params_yaml(values: Mapping[str, Any], node: str = 'vpr_node') -> str:
-    """A ROS 2 parameter file (`node: ros__parameters: ...`) for `values`."""
-    lines = [f'{node}:', '  ros__parameters:']
-    for key, value in values.items():
-        if isinstance(value, bool):
-            text = 'true' if value else 'false'
-        elif isinstance(value, str):
-            text = "'" + value.replace("'", "''") + "'"
-        else:
-            text = repr(value)
-        lines.append(f'    {key}: {text}')
-    return '\n'.join(lines) + '\n'
+def play_args(s: Settings, bag: Path, config: NodeConfig) -> list[str]:
+    """`dad_ros play` arguments that replay `bag` to a node configured by `config`.
 
-
-# --------------------------------------------------------------------------- scoring
-
-
-def nearest_rows(stamps: Sequence[float], reference: Sequence[float],
-                 tolerance: float = 0.05) -> list[int]:
-    """Row of `reference` (sorted stamps) nearest each stamp (`dad_ros.eval.trajectory`)."""
-    from dad_ros.eval.trajectory import nearest_rows as rows
-
-    return rows(stamps, reference, tolerance)
-
-
-@dataclass
-class LoopScore:
-    """How the node's output compares with ground truth at one distance threshold."""
-
-    radius: float
-    keyframes: int
-    revisits: int
-    rank1: Any  # PrecisionRecall of the best candidate per keyframe
-    all_candidates: Any  # PrecisionRecall of every published candidate
-    loop_closures: int
-    loop_closures_correct: int
-
-    def row(self) -> list[str]:
-        """Table cells: radius, revisits, rank-1 P/R, top-k precision, ~/loop_closure P."""
-        lc = (self.loop_closures_correct / self.loop_closures) if self.loop_closures else math.nan
-        fp = self.rank1.false_positives
-        return [f'{self.radius:g} m', str(self.revisits),
-                _pct(self.rank1.precision), _pct(self.rank1.recall),
-                f'{self.rank1.true_positives}/{self.rank1.true_positives + fp}',
-                _pct(self.all_candidates.precision),
-                f'{self.loop_closures_correct}/{self.loop_closures} ({_pct(lc)})']
-
-
-def score_loop_closures(records: Iterable[Mapping[str, Any]], key_ids: Sequence[int],
-                        key_stamps: Sequence[float], key_positions: Any, radius: float,
-                        exclude_recent_s: float) -> LoopScore:
-    """Score candidate_log records against ground-truth keyframe positions.
-
-    Args:
-        records: JSONL records of `dad_ros.ros.candidate_log` (topics candidates/loop_closure).
-        key_ids: every keyframe id of the map [N].
-        key_stamps: their stamps [N] (seconds).
-        key_positions: their ground-truth positions [N, 3].
-        radius: a candidate is correct when query and match lie within this many metres.
-        exclude_recent_s: the node's recency window (revisits are only counted outside it).
-
+    Exactly the topics the node reads (RGB, depth, odometry and the CameraInfo a verifying
+    node needs for its intrinsics): `--wait-subscribers` waits for each, and would wait its full
+    time for a topic nobody subscribes to.
     """
-    import numpy as np
-
-    from dad_ros.mapping.loop_closure import Candidate
-    from dad_ros.mapping.metrics import candidate_precision_recall, revisit_queries
-
-    pos = np.asarray(key_positions, dtype=np.float64).reshape(len(key_ids), -1)
-    positions = {int(k): pos[i] for i, k in enumerate(key_ids)}
-    by_stamp = sorted(zip(key_stamps, key_ids, strict=True))
-    stamps_sorted = [t for t, _ in by_stamp]
-    revisits = revisit_queries(list(key_ids), list(key_stamps), pos, radius, exclude_recent_s)
-    every: list[Candidate] = []
-    loops = correct_loops = 0
-    for rec in records:
-        if rec.get('topic') == 'candidates':
-            for r in rec['rows']:
-                every.append(Candidate(
-                    query_id=int(r['query_id']), query_stamp=float(r['query_stamp']),
-                    match_id=int(r['match_id']), match_stamp=float(r['match_stamp']),
-                    match_session=int(r['match_session']), score=float(r['score']),
-                    rank=int(r['rank'])))
-        elif rec.get('topic') == 'loop_closure':
-            q, m = nearest_rows([rec['query_stamp'], rec['match_stamp']], stamps_sorted)
-            loops += 1
-            gap = np.linalg.norm(positions[by_stamp[q][1]] - positions[by_stamp[m][1]])
-            correct_loops += int(gap <= radius)
-    best = [c for c in every if c.rank == 1]
-    return LoopScore(radius, len(key_ids), len(revisits),
-                     candidate_precision_recall(best, positions, radius, revisits),
-                     candidate_precision_recall(every, positions, radius, revisits),
-                     loops, correct_loops)
+    topics = [config.rgb_topic, config.depth_topic, config.odom_topic]
+    if config.verifies:
+        topics.append(config.camera_info)
+    return ['play', '--bag', str(bag), '--rate', f'{s.rate:g}', '--wait-subscribers', '20',
+            '--delay', '1', '--topics', *[t for t in topics if t]]
 
 
-def calibrate_min_score(scores: Sequence[float], correct: Sequence[bool],
-                        revisits: int) -> float:
-    """Score threshold with the best F1 of accepted best matches (`dad_ros.eval.loops`)."""
-    from dad_ros.eval.loops import best_f1_threshold
-
-    return best_f1_threshold(scores, correct, revisits)
+# --------------------------------------------------------------------------- tables
 
 
 def _pct(value: float) -> str:
@@ -405,58 +330,58 @@ def train(runner: Runner, s: Settings, data_a: Path, base: Path) -> tuple[Path, 
 def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, dict]:
     """Pick the node's min_score on training traversal A-01 (never on the replayed forest).
 
-    Embeds every frame with the DAD student, takes each frame's best match among frames more
-    than `exclude_recent_s` older, and keeps the threshold with the best F1 of those matches
-    (correct = within `threshold_m`; recall over the frames that have a true match).
+    Embeds every frame with the DAD student; `dad_ros.eval.loops.calibrate_min_score` takes
+    each frame's best match among frames at least `exclude_recent_s` older and keeps the
+    threshold with the best F1 of those matches (correct = within `threshold_m`; recall over
+    the frames that have a true match).
     """
     import numpy as np
     import torch
 
     from dad_ros.data import open_frames
+    from dad_ros.eval.loops import calibrate_min_score
+    from dad_ros.eval.settings import ScoringConfig
     from dad_ros.model import load_dad, load_salad, preprocessor_from_config
 
     torch.set_num_threads(2)
     model = load_salad(str(base))
     pre = preprocessor_from_config(load_dad(model, str(dad)))
-    frames = list(open_frames(data_a / s.forest_a.name(s.forest_a.train[0])))
-    stamps = np.array([f.stamp for f in frames])
-    xyz = np.array([f.pose.position for f in frames])
+    traversal = s.forest_a.name(s.forest_a.train[0])
+    frames = list(open_frames(data_a / traversal))
+    xyz = []
+    for f in frames:
+        if f.pose is None:
+            raise SystemExit(f'demo: {traversal} frame {f.stamp:.3f} has no ground-truth pose')
+        xyz.append(f.pose.position)
     z = []
     with torch.inference_mode():
         for i in range(0, len(frames), 64):
             chunk = frames[i:i + 64]
             rgb, depth = pre.batch([f.rgb for f in chunk], [f.depth for f in chunk])
             z.append(model.student(rgb, depth).numpy())
-    desc = np.concatenate(z)
-    scores, correct = [], []
-    revisits = 0
-    for i in range(len(frames)):
-        older = np.flatnonzero(stamps < stamps[i] - s.exclude_recent_s)
-        if len(older) == 0:
-            continue
-        sim = desc[older] @ desc[i]
-        j = older[int(np.argmax(sim))]
-        scores.append(float(sim.max()))
-        correct.append(bool(np.linalg.norm(xyz[j] - xyz[i]) <= s.threshold_m))
-        revisits += bool(np.min(np.linalg.norm(xyz[older] - xyz[i], axis=1)) <= s.threshold_m)
-    threshold = calibrate_min_score(scores, correct, revisits)
-    accepted = np.asarray(scores) >= threshold
-    hits = int(np.sum(np.asarray(correct)[accepted]))
-    info = {'traversal': s.forest_a.name(s.forest_a.train[0]), 'frames_scored': len(scores),
-            'revisits': revisits, 'accepted': int(accepted.sum()), 'correct': hits,
-            'precision': hits / max(int(accepted.sum()), 1),
-            'recall': hits / max(revisits, 1), 'min_score': threshold}
-    return threshold, info
+    cal = calibrate_min_score(np.concatenate(z), [f.stamp for f in frames], np.array(xyz),
+                              ScoringConfig(radius_m=s.threshold_m,
+                                            exclude_recent_s=s.exclude_recent_s))
+    return cal.min_score, {'traversal': traversal, **cal.as_dict()}
 
 
 def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
            min_score: float) -> dict[str, Any]:
-    """Start vpr_node + listeners, play a held-out traversal, stop with SIGINT, collect."""
+    """Start vpr_node + listeners, play a held-out traversal, stop with SIGINT, collect.
+
+    `candidate_log` records `~/candidates`, `~/loop_closure` and `~/loop_closure_edges`;
+    `diagnostics_log` keeps the node's latest /diagnostics (the demo waits on it until the
+    node has worked through its buffer).
+    """
+    from dad_ros.params import params_yaml
+
     node_dir = runner.out / 'node'
     shutil.rmtree(node_dir, ignore_errors=True)
     node_dir.mkdir(parents=True)
+    values = node_params(s, base, dad, node_dir / 'map', min_score)
     params = node_dir / 'params.yaml'
-    params.write_text(params_yaml(node_params(s, base, dad, node_dir / 'map', min_score)))
+    atomic_write(params, params_yaml(values))  # checked by NodeConfig before the node starts
+    config = NodeConfig.from_mapping(values)
     node_log = node_dir / 'vpr_node.log'
     env = dict(runner.env, OMP_NUM_THREADS='1')
     children: list[tuple[str, subprocess.Popen, Any]] = []
@@ -470,6 +395,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
 
     t0 = time.perf_counter()
     bag = data_b / s.replay
+    diagnostics = node_dir / 'diagnostics.json'
     try:
         node = spawn('vpr_node', [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args',
                                   '--params-file', str(params)], node_log)
@@ -477,18 +403,11 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
         spawn('candidate_log', [sys.executable, '-m', 'dad_ros.ros.candidate_log', '--out',
                                 str(node_dir / 'candidates.jsonl')],
               node_dir / 'candidate_log.log')
-        spawn('diagnostics', [sys.executable, str(Path(__file__).resolve()),
-                              '--listen-diagnostics', str(node_dir / 'diagnostics.json')],
-              node_dir / 'diagnostics.log')
+        spawn('diagnostics_log', [sys.executable, '-m', 'dad_ros.ros.diagnostics_log',
+                                  '--out', str(diagnostics)], node_dir / 'diagnostics_log.log')
         time.sleep(2.0)  # discovery of the listeners before the first candidate
-        # the topics the node reads (a verifying node reads CameraInfo too); --wait-subscribers
-        # would wait its full time for a topic nobody subscribes to
-        topics = ['/camera/color/image_raw', '/camera/depth/image_raw', '/odom',
-                  '/camera/color/camera_info']
-        runner.run('play', runner.dad_ros(['play', '--bag', str(bag), '--rate', str(s.rate),
-                                           '--wait-subscribers', '20', '--delay', '1',
-                                           '--topics', *topics]))
-        _settle(node_dir / 'diagnostics.json', 15.0)
+        runner.run('play', runner.dad_ros(play_args(s, bag, config)))
+        _settle(diagnostics, node, s.frames * 2.0)
     finally:
         for name, proc, fh in reversed(children):
             if proc.poll() is None:
@@ -518,98 +437,136 @@ def _wait_for(proc: subprocess.Popen, log: Path, needle: str, timeout: float) ->
     raise SystemExit(f'demo: vpr_node not ready after {timeout:.0f} s; see {log}')
 
 
-def _settle(diag: Path, timeout: float) -> None:
-    """Wait until the node's worker is idle and its keyframe count stopped changing."""
+def _settle(diag: Path, node: subprocess.Popen, timeout: float) -> None:
+    """Wait until the node's worker is idle and its counts stopped changing (3 polls running).
+
+    The node works through its buffer after the player has finished, for up to a minute when
+    verification is slower than the playback; best-effort DDS may drop a few frames, so the
+    count is not compared with the bag's frames.
+    """
     deadline = time.monotonic() + timeout
-    last = None
+    last, stable = None, 0
     while time.monotonic() < deadline:
-        time.sleep(1.2)
+        time.sleep(1.0)
+        if node.poll() is not None:
+            return  # it stopped on its own: the exit code says why
         try:
             values = json.loads(diag.read_text())['values']
         except (OSError, ValueError, KeyError):
             continue
-        now = (values.get('keyframes'), values.get('worker_busy'))
-        if now == last and str(now[1]).lower() in ('false', '0'):
-            return
+        now = (values.get('frames'), values.get('keyframes'), values.get('dropped_keyframes'))
+        idle = values.get('worker_busy') is False
+        stable = stable + 1 if now == last and idle else 0
         last = now
+        if stable >= 3:
+            return
+    print(f'demo: the node was still busy after {timeout:.0f} s; scoring what it stored',
+          file=sys.stderr)
 
 
 def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
-    """Ground truth from the bag itself, keyframes from the node's map, candidates from the log."""
-    import numpy as np
+    """Score what the node published against the bag's ground truth, and feed it to GTSAM.
 
-    from dad_ros.data import open_frames
-    from dad_ros.mapping import DescriptorMap
+    `dad_ros.eval.loop_report.write_report` (what `dad_ros posegraph` runs) on the map's
+    keyframes: loop-closure precision and recall of the unverified candidates, of
+    `~/loop_closure` and of the verified edges (correct within 0.5 m and 5 deg), their
+    precision-recall curves, and the pose graph three ways (odometry with simulated drift
+    alone, with the verified edges, with the rank-1 candidates as identity transforms). Writes
+    `node/posegraph/` (table.md, results.json, loops.jsonl, pr_curve.png, trajectories.png)
+    and `node/loop_closures.png`.
+    """
+    from dad_ros.eval import loops as lp
+    from dad_ros.eval.loop_report import write_report
+    from dad_ros.eval.settings import ScoringConfig
+    from dad_ros.eval.trajectory import load_trajectory, map_keyframes
 
     node_dir = info['node_dir']
-    frames = list(open_frames(info['bag'], depth_topic=''))
-    gt_stamps = np.array([f.stamp for f in frames])
-    gt_xyz = np.array([f.pose.position for f in frames])
-    with DescriptorMap.open_readonly(node_dir / 'map') as m:
-        keys = list(m.records())
-    ids = [r.id for r in keys]
-    stamps = [r.stamp for r in keys]
-    rows = nearest_rows(stamps, gt_stamps)
-    positions = gt_xyz[rows]
-    records = [json.loads(line) for line in
-               (node_dir / 'candidates.jsonl').read_text().splitlines() if line.strip()]
-    scores = [score_loop_closures(records, ids, stamps, positions, r, s.exclude_recent_s)
-              for r in (s.threshold_m, 10.0)]
-    from dad_ros.mapping.metrics import revisit_queries
-
-    revisits = revisit_queries(ids, stamps, positions, s.threshold_m, s.exclude_recent_s)
+    log = node_dir / 'candidates.jsonl'
+    truth = load_trajectory(info['bag'])
+    nodes = map_keyframes(truth, node_dir / 'map')
+    records = lp.read_jsonl(log)
+    candidates = lp.parse_candidates(records, str(log))
+    edges = lp.parse_edges(records, str(log))
+    published = lp.parse_loop_topic(records, str(log))
+    scoring = ScoringConfig(radius_m=s.threshold_m, exclude_recent_s=s.exclude_recent_s)
+    report = node_dir / 'posegraph'
+    results = write_report(nodes, report, edges=edges, candidates=candidates,
+                           published=published, scoring=scoring,
+                           sources={'poses': [str(info['bag'])], 'map': str(node_dir / 'map'),
+                                    'edges': str(log), 'candidates': str(log)})
+    judged = lp.judge_loops(nodes, scoring, candidates, edges, published=published)
+    plot = node_dir / 'loop_closures.png'
+    _plot_loops(truth, nodes, judged, s.threshold_m, plot)
     diag_path = node_dir / 'diagnostics.json'
     diag = json.loads(diag_path.read_text())['values'] if diag_path.is_file() else {}
-    plot = node_dir / 'loop_closures.png'
-    keys = {k: (t, p) for k, t, p in zip(ids, stamps, positions, strict=True)}
-    _plot_loops(gt_xyz, records, keys, s.threshold_m, revisits, plot)
-    return {'frames_in_bag': len(frames), 'keyframes': len(ids), 'scores': scores,
-            'diagnostics': diag, 'records': len(records), 'plot': plot}
+    return {'frames_in_bag': len(truth), 'keyframes': len(nodes), 'results': results,
+            'targets': loop_targets(results), 'diagnostics': diag, 'plot': plot,
+            'report': report}
 
 
-def _plot_loops(track: Any, records: Sequence[Mapping[str, Any]],
-                keys: Mapping[int, tuple[float, Any]], radius: float, revisits: Iterable[int],
-                out: Path) -> None:
-    """Trajectory with the queries that closed a loop, and query time against match time."""
-    import matplotlib
+def loop_targets(results: Mapping[str, Any]) -> dict[str, Any]:
+    """Issue 10's demo targets, read off a `write_report` result.
 
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    No wrong loop published: the verified edges' precision by pose (within 0.5 m and 5 deg)
+    at least 99 %; and the pose graph: ATE with the verified edges at most half of odometry
+    only, SE(3)-aligned (the usual ATE, as evo and the TUM tools report it; the anchored
+    figure is in the table too).
+    """
+    by_pose = [r for r in results['loops'] if r['name'] == 'verified edges'
+               and r['criterion'].startswith('pose')]
+    edges = by_pose[0] if by_pose else None
+    runs = {r['name']: r for r in results.get('posegraph', {}).get('runs', [])}
+    odometry, verified = runs.get('odometry only'), runs.get('odometry + verified edges')
+    ratio = None
+    if odometry and verified and odometry['ate_aligned_rmse_m'] > 0:
+        ratio = verified['ate_aligned_rmse_m'] / odometry['ate_aligned_rmse_m']
+    precision = None if edges is None else edges['precision']
+    return {'verified_edges': 0 if edges is None else edges['published'],
+            'verified_edges_correct': 0 if edges is None else edges['correct'],
+            'precision': precision, 'precision_met': precision is not None and precision >= 0.99,
+            'ate_ratio_aligned': ratio, 'ate_met': ratio is not None and ratio <= 0.5}
+
+
+def _plot_loops(track: Any, nodes: Any, judged: Any, radius: float, out: Path) -> None:
+    """Where the node closed loops, and query time against matched time.
+
+    Rank-1 candidates (unverified, judged by place) as small dots, verified edges (judged by
+    pose) as large markers; the true revisits as hollow circles.
+    """
     import numpy as np
 
-    t0 = min(t for t, _ in keys.values()) if keys else 0.0
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.5))
-    ax.plot(track[:, 0], track[:, 1], color='0.7', lw=1, label='replayed traversal')
-    rev = np.array([keys[k][1] for k in revisits if k in keys]).reshape(-1, 3)
-    ax.scatter(rev[:, 0], rev[:, 1], s=30, facecolors='none', edgecolors='tab:blue', lw=0.8,
-               label=f'true revisits ({len(rev)} keyframes)')
-    good: list[tuple[float, float, Any]] = []
-    bad: list[tuple[float, float, Any]] = []
-    for rec in records:
-        if rec.get('topic') != 'candidates':
-            continue
-        for r in rec['rows']:
-            q, m = keys.get(int(r['query_id'])), keys.get(int(r['match_id']))
-            if int(r['rank']) != 1 or q is None or m is None:
-                continue
-            ok = float(np.linalg.norm(np.asarray(q[1]) - np.asarray(m[1]))) <= radius
-            (good if ok else bad).append((q[0] - t0, m[0] - t0, q[1]))
-    for items, colour, label in ((good, 'tab:green', f'best candidate within {radius:g} m'),
-                                 (bad, 'tab:red', 'best candidate farther')):
-        xy = np.array([p for _, _, p in items]).reshape(-1, 3)
-        ax.scatter(xy[:, 0], xy[:, 1], s=12, color=colour, label=f'{label} ({len(items)})')
-        tt = np.array([(a, b) for a, b, _ in items]).reshape(-1, 2)
-        bx.scatter(tt[:, 0], tt[:, 1], s=12, color=colour, label=f'{label} ({len(items)})')
-    ax.set_aspect('equal')
+    from dad_ros.util.figures import new_figure, save_figure
+
+    xyz, stamps = nodes.positions, nodes.stamps
+    t0 = float(stamps[0]) if len(stamps) else 0.0
+    fig = new_figure(figsize=(12, 5.5))
+    ax, bx = fig.subplots(1, 2)
+    ax.plot(track.positions[:, 0], track.positions[:, 1], color='0.7', lw=1,
+            label='replayed traversal')
+    rows = np.flatnonzero(np.isin(nodes.ids, sorted(judged.revisits)))
+    ax.scatter(xyz[rows, 0], xyz[rows, 1], s=40, facecolors='none', edgecolors='tab:blue',
+               lw=0.8, label=f'true revisits ({len(rows)} keyframes)')
+    rank1 = [j for j in judged.candidates or () if j.rank == 1]
+    layers = [(rank1, True, 10, 'o', 'tab:green', f'rank-1 candidate within {radius:g} m'),
+              (rank1, False, 10, 'o', 'tab:red', 'rank-1 candidate farther'),
+              (judged.edges or (), True, 70, '*', 'darkgreen', 'verified edge, pose correct'),
+              (judged.edges or (), False, 70, 'X', 'black', 'verified edge, pose wrong')]
+    for items, correct, size, marker, colour, label in layers:
+        chosen = [j for j in items if bool(j.correct) == correct]
+        q = np.array([j.query_row for j in chosen], dtype=int)
+        m = np.array([j.match_row for j in chosen], dtype=int)
+        text = f'{label} ({len(chosen)})'
+        ax.scatter(xyz[q, 0], xyz[q, 1], s=size, marker=marker, color=colour, label=text)
+        bx.scatter(stamps[q] - t0, stamps[m] - t0, s=size, marker=marker, color=colour,
+                   label=text)
+    ax.set_aspect('equal', adjustable='datalim')
     ax.set(xlabel='x (m)', ylabel='y (m)', title='where the node closed loops')
-    ax.legend(loc='lower left', fontsize=8)
+    ax.legend(loc='best', fontsize=7)
     bx.set(xlabel='query time (s since start)', ylabel='matched keyframe time (s)',
            title='which earlier keyframe each query matched')
-    bx.legend(loc='upper left', fontsize=8)
+    bx.legend(loc='upper left', fontsize=7)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, out, dpi=100)
 
 
 # --------------------------------------------------------------------------- summary
@@ -656,21 +613,7 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         '## Setup (scaled-down WildCross settings)', '',
         *setup_lines(s), '',
         '## WildCross evaluation (Recall@1 / Recall@5, %)', '', table.strip(), '',
-        '## Live loop closures (vpr_node, DAD student descriptors)', '',
-        f'Replayed `{s.replay}` with `dad_ros play --rate {s.rate:g}`: '
-        f'{scored["frames_in_bag"]} frames in the bag, {diag.get("frames", "?")} RGB-D pairs '
-        f'received, {scored["keyframes"]} keyframes stored, '
-        f'{diag.get("dropped_keyframes", "?")} keyframes dropped, '
-        f'{diag.get("bad_messages", "?")} bad messages, mean latency '
-        f'{_num(diag.get("latency_ms"))} ms (encoder {_num(diag.get("encode_ms"))} ms). '
-        f'min_score {calib["min_score"]:.4f} (best F1 on training traversal '
-        f'{calib["traversal"]}: {calib["accepted"]} best matches accepted, '
-        f'{_pct(calib["precision"])} of them correct, recall {_pct(calib["recall"])} of '
-        f'{calib["revisits"]} revisits), exclude_recent_s '
-        f'{s.exclude_recent_s:g}, top_k {s.top_k}.', '',
-        markdown_table(['distance', 'revisit keyframes', 'rank-1 precision', 'rank-1 recall',
-                        'rank-1 correct', f'top-{s.top_k} precision', '~/loop_closure correct'],
-                       [sc.row() for sc in scored['scores']]), '',
+        *loop_lines(s, calib, scored),
         '## Figures', '',
         *[f'- `{_rel(p, out)}`' for p in figures], '',
         '## Timings', '',
@@ -681,19 +624,64 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
     atomic_write(out / 'summary.json', json.dumps({
         'settings': {k: v for k, v in asdict(s).items() if k != 'extra'},
         'calibration': calib, 'timings': dict(timings), 'total_s': total_s,
-        'loop_closures': [{'radius': sc.radius, 'revisits': sc.revisits,
-                           'rank1': asdict(sc.rank1), 'all': asdict(sc.all_candidates),
-                           'loop_closures': sc.loop_closures,
-                           'loop_closures_correct': sc.loop_closures_correct}
-                          for sc in scored['scores']],
+        'loop_closures': loop_json(scored),
         'diagnostics': diag, 'frames_in_bag': scored['frames_in_bag'],
         'keyframes': scored['keyframes']}, indent=2, default=str))
     return path
 
 
+def loop_lines(s: Settings, calib: Mapping[str, Any], scored: Mapping[str, Any]) -> list[str]:
+    """The live-replay part of summary.md: what the node did, the targets, both tables."""
+    diag, goal = scored['diagnostics'], scored['targets']
+    report = scored['report']
+    tables = (report / 'table.md').read_text(encoding='utf-8').strip()
+    tables = tables.replace('\n## ', '\n### ').removeprefix('## ').strip()
+    ratio = goal['ate_ratio_aligned']
+    return [
+        '## Live loop closures (vpr_node: DAD student descriptors, verified with SIFT + PnP)',
+        '',
+        f'Replayed `{s.replay}` with `dad_ros play --rate {s.rate:g}`: '
+        f'{scored["frames_in_bag"]} frames in the bag, {diag.get("frames", "?")} RGB-D pairs '
+        f'received, {scored["keyframes"]} keyframes stored, '
+        f'{diag.get("dropped_keyframes", "?")} keyframes dropped, '
+        f'{diag.get("bad_messages", "?")} bad messages, mean latency '
+        f'{_num(diag.get("latency_ms"))} ms per keyframe (encoder '
+        f'{_num(diag.get("encode_ms"))} ms, features {_num(diag.get("features_ms_p50"))} ms '
+        f'p50, verifying one candidate {_num(diag.get("verify_ms_p50"))} / '
+        f'{_num(diag.get("verify_ms_p95"))} ms p50 / p95). '
+        f'Verification accepted {diag.get("verified_loops", "?")} candidates and rejected '
+        f'{diag.get("rejected_candidates", "?")}. '
+        f'min_score {calib["min_score"]:.4f} (best F1 on training traversal '
+        f'{calib["traversal"]}: {calib["accepted"]} best matches accepted, '
+        f'{_pct(calib["precision"])} of them correct, recall {_pct(calib["recall"])} of '
+        f'{calib["revisits"]} revisits), exclude_recent_s {s.exclude_recent_s:g}, top_k '
+        f'{s.top_k}.', '',
+        f'- No wrong loop published (target: precision >= 99 %): '
+        f'{goal["verified_edges_correct"]} of {goal["verified_edges"]} verified loops correct '
+        f'within 0.5 m and 5 deg ({_pct(goal["precision"])}): '
+        f'**{"met" if goal["precision_met"] else "not met"}**.',
+        f'- ATE with the verified edges at most half of odometry only (SE(3)-aligned ATE RMSE): '
+        f'{"n/a" if ratio is None else f"{ratio:.2f}x"}: '
+        f'**{"met" if goal["ate_met"] else "not met"}**.', '',
+        f'### {tables}', '',
+    ]
+
+
+def loop_json(scored: Mapping[str, Any]) -> dict[str, Any]:
+    """The live-replay part of summary.json (the curves stay in node/posegraph/results.json)."""
+    results = scored['results']
+    return {'targets': scored['targets'], 'keyframes': scored['keyframes'],
+            'loops': [{k: v for k, v in row.items() if k != 'curve'}
+                      for row in results['loops']],
+            'posegraph': results.get('posegraph', {}).get('runs', []),
+            'report': str(scored['report'])}
+
+
 def _figures(out: Path, loop_plot: Path) -> list[Path]:
     ev = out / 'eval'
-    return [*sorted(ev.glob('*.png')), *sorted((out / 'runs').glob('*/curves.png')), loop_plot]
+    report = loop_plot.parent / 'posegraph'
+    return [*sorted(ev.glob('*.png')), *sorted((out / 'runs').glob('*/curves.png')), loop_plot,
+            report / 'pr_curve.png', report / 'trajectories.png']
 
 
 def _num(value: Any) -> str:
@@ -711,41 +699,6 @@ def _rel(path: Path, out: Path) -> str:
 
 
 # --------------------------------------------------------------------------- entry points
-
-
-def listen_diagnostics(out: Path, node: str = 'vpr_node') -> int:
-    """Child process: keep the node's latest /diagnostics values in `out` (JSON, atomic)."""
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import ExternalShutdownException
-
-    rclpy.init()
-    listener = rclpy.create_node('demo_diagnostics')
-
-    def on_msg(msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name.startswith(f'{node}:'):
-                record = {'name': status.name, 'message': status.message,
-                          'values': {kv.key: _parse(kv.value) for kv in status.values}}
-                atomic_write(out, json.dumps(record))
-
-    listener.create_subscription(DiagnosticArray, '/diagnostics', on_msg, 10)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
-    try:
-        rclpy.spin(listener)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        listener.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
-def _parse(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
 
 
 def make_base(out: Path) -> int:
@@ -825,7 +778,6 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
                    help='smoke run: a 300 m loop, 200 frames, 1 epoch (numbers mean nothing)')
     p.add_argument('--make-base', type=Path, metavar='DIR', default=None,
                    help='instead of the demo, reproduce the bundled base model in DIR')
-    p.add_argument('--listen-diagnostics', type=Path, default=None, help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
 
@@ -836,11 +788,8 @@ def _interrupt(*_: Any) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `make demo`."""
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if args.listen_diagnostics is None:
-        # SIGTERM unwinds like Ctrl-C, so the children are stopped and nothing is left running.
-        signal.signal(signal.SIGTERM, _interrupt)
-    if args.listen_diagnostics is not None:
-        return listen_diagnostics(args.listen_diagnostics)
+    # SIGTERM unwinds like Ctrl-C, so the children are stopped and nothing is left running.
+    signal.signal(signal.SIGTERM, _interrupt)
     if args.make_base is not None:
         return make_base(args.make_base.resolve())
     domain = args.domain_id if args.domain_id is not None else 100 + os.getpid() % 100

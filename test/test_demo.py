@@ -1,12 +1,15 @@
-"""The demo orchestrator's pure parts: its commands, node parameters and loop-closure scoring."""
+"""The demo orchestrator's pure parts: its commands, the replayed node, targets and summary.
+
+The scoring itself is the package's (`dad_ros.eval.loops`, `loop_report`; their tests).
+"""
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,78 +53,82 @@ def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:
     assert [Path(b).name for b in parsed[4].val_bags] == ['B101-06']
 
 
-def test_node_parameters_pass_the_node_validation(demo, tmp_path) -> None:
+def test_the_replayed_node_verifies_and_is_played_every_topic_it_reads(demo, parser,
+                                                                      tmp_path) -> None:
     from dad_ros.config import NodeConfig
-    from dad_ros.errors import ConfigError
+    from dad_ros.params import params_yaml
 
     s = demo.Settings()
     values = demo.node_params(s, tmp_path / 'b.ckpt', tmp_path / 'd.pt', tmp_path / "it's map",
                               0.93)
     path = tmp_path / 'params.yaml'
-    path.write_text(demo.params_yaml(values))
+    path.write_text(params_yaml(values))
     config = NodeConfig.from_yaml(path)
     assert config.min_score == pytest.approx(0.93)
-    assert config.exclude_recent_s == s.exclude_recent_s
+    assert config.verifies and config.dad_checkpoint.endswith('d.pt')
+    # the demo's revisit window (the scorer uses the same), the node's own top_k
+    assert config.exclude_recent_s == s.exclude_recent_s == 60.0
+    assert config.top_k == NodeConfig().top_k == s.top_k
+    assert config.buffer_size >= s.frames  # every frame becomes a keyframe
     assert str(config.map_path).endswith("it's map")
-    with pytest.raises(ConfigError, match='min_score'):
-        NodeConfig.from_mapping({**values, 'min_score': 3.0})
+    play = parser.parse_args(demo.play_args(s, tmp_path / 'B-01', config))
+    # a verifying node reads CameraInfo: without it no loop could be verified
+    assert set(play.topics) == {config.rgb_topic, config.depth_topic, config.odom_topic,
+                                config.camera_info} and len(play.topics) == 4
+    assert config.camera_info == '/camera/color/camera_info'
+    assert play.rate == s.rate and play.wait_subscribers > 0
+    unverified = NodeConfig.from_mapping({**values, 'verify': 'off'})
+    assert config.camera_info not in parser.parse_args(
+        demo.play_args(s, tmp_path / 'B-01', unverified)).topics
 
 
-def test_nearest_rows_matches_stamps_and_refuses_strangers(demo) -> None:
-    ref = [0.0, 1.0, 2.0, 3.0]
-    assert demo.nearest_rows([2.01, 0.0, 2.99, 0.49], ref, tolerance=0.5) == [2, 0, 3, 0]
-    with pytest.raises(ValueError, match='no ground-truth frame'):
-        demo.nearest_rows([5.0], ref)
-    with pytest.raises(ValueError, match='no ground-truth stamps'):
-        demo.nearest_rows([0.0], [])
+def _results(edges_correct: int, edges: int, ate: tuple[float, float]) -> dict:
+    """A `write_report` result with the rows loop_targets reads."""
+    row = {'name': 'verified edges', 'criterion': 'pose within 0.5 m, 5 deg',
+           'published': edges, 'correct': edges_correct,
+           'precision': edges_correct / edges if edges else None, 'curve': {'recall': [1.0]}}
+    place = {**row, 'criterion': 'place within 25 m', 'correct': edges,
+             'precision': 1.0 if edges else None}
+    runs = [{'name': 'odometry only', 'ate_aligned_rmse_m': ate[0]},
+            {'name': 'odometry + verified edges', 'ate_aligned_rmse_m': ate[1]}]
+    return {'loops': [place, row], 'posegraph': {'runs': runs}}
 
 
-def test_calibration_takes_the_best_f1_threshold(demo) -> None:
-    scores = [0.99, 0.98, 0.97, 0.96, 0.95, 0.94]
-    correct = [True, False, True, True, False, False]
-    # 4 revisits; accepting down to s: TP 1,1,2,3,3,3 -> F1 .4, .33, .57, .75, .67, .6
-    assert demo.calibrate_min_score(scores, correct, 4) == pytest.approx(0.96)
-    # many revisits make recall count: accepting more stays worth it longer
-    assert demo.calibrate_min_score([0.9, 0.8, 0.7], [True, False, True], 20) == \
-        pytest.approx(0.7)
-    assert demo.calibrate_min_score([0.9, 0.8, 0.7], [True, False, True], 1) == \
-        pytest.approx(0.9)
-    # no correct match at all: F1 is 0 everywhere, the highest threshold is kept
-    assert demo.calibrate_min_score([0.5, 0.4], [False, False], 2) == pytest.approx(0.5)
-    with pytest.raises(ValueError, match='no scores'):
-        demo.calibrate_min_score([], [], 1)
+def test_loop_targets_read_the_pose_verdict_and_the_aligned_ate(demo) -> None:
+    met = demo.loop_targets(_results(199, 200, (6.0, 3.0)))
+    assert met['precision'] == pytest.approx(0.995) and met['precision_met']
+    assert met['ate_ratio_aligned'] == pytest.approx(0.5) and met['ate_met']
+    # one wrong loop in 50 is 98 %: missed, although every loop is at the right place
+    missed = demo.loop_targets(_results(49, 50, (6.0, 3.1)))
+    assert not missed['precision_met'] and not missed['ate_met']
+    assert (missed['verified_edges'], missed['verified_edges_correct']) == (50, 49)
+    # nothing verified: no precision to speak of, and that is not a met target
+    none = demo.loop_targets(_results(0, 0, (6.0, 6.0)))
+    assert none['precision'] is None and not none['precision_met']
+    assert demo.loop_targets({'loops': []})['ate_ratio_aligned'] is None
 
 
-def _row(q, m, rank, score=0.9):
-    return {'query_stamp': float(q), 'match_stamp': float(m), 'score': score,
-            'query_id': float(q), 'match_id': float(m), 'match_session': 1.0,
-            'rank': float(rank)}
-
-
-def test_loop_closures_scored_against_ground_truth(demo) -> None:
-    # Keyframes 0..9 at 1 s, driving 10 m/s along x, then back at keyframes 10..12 (x 5, 15, 90).
-    ids = list(range(13))
-    stamps = [float(i) for i in ids]
-    xyz = np.zeros((13, 3))
-    xyz[:10, 0] = np.arange(10) * 10.0
-    xyz[10:, 0] = [5.0, 15.0, 90.0]
-    records = [
-        {'topic': 'candidates', 'rows': [_row(10, 0, 1), _row(10, 9, 2)]},  # right, then wrong
-        {'topic': 'candidates', 'rows': [_row(11, 5, 1)]},                   # wrong (35 m)
-        {'topic': 'loop_closure', 'query_stamp': 10.0, 'match_stamp': 0.0},  # right
-        {'topic': 'loop_closure', 'query_stamp': 11.0, 'match_stamp': 5.0},  # wrong
-    ]
-    score = demo.score_loop_closures(records, ids, stamps, xyz, radius=8.0,
-                                     exclude_recent_s=3.0)
-    # revisits: 10 (near 0 and 1), 11 (near 1 and 2), 12 (at 9, which is 3 s older: allowed)
-    assert score.revisits == 3
-    assert (score.rank1.true_positives, score.rank1.false_positives) == (1, 1)
-    assert score.rank1.precision == pytest.approx(0.5)
-    assert score.rank1.recall == pytest.approx(1 / 3)
-    assert score.all_candidates.precision == pytest.approx(1 / 3)
-    assert (score.loop_closures, score.loop_closures_correct) == (2, 1)
-    cells = score.row()
-    assert cells[0] == '8 m' and cells[2] == '50.0%' and cells[-1] == '1/2 (50.0%)'
+def test_the_summary_shows_both_tables_and_the_targets(demo, tmp_path) -> None:
+    report = tmp_path / 'node' / 'posegraph'
+    report.mkdir(parents=True)
+    (report / 'table.md').write_text('## Loop closures\n\n| loops |\n\n## Pose graph (GTSAM)'
+                                     '\n\n| trajectory |\n')
+    results = _results(10, 10, (5.0, 1.0))
+    scored = {'frames_in_bag': 390, 'keyframes': 388, 'results': results,
+              'targets': demo.loop_targets(results), 'report': report,
+              'plot': tmp_path / 'node' / 'loop_closures.png',
+              'diagnostics': {'frames': 390, 'dropped_keyframes': 0, 'latency_ms': 120.0}}
+    calib = {'min_score': 0.9, 'traversal': 'A-01', 'accepted': 5, 'precision': 0.8,
+             'recall': 0.5, 'revisits': 8}
+    path = demo.write_summary(tmp_path, demo.Settings(), calib, {}, scored, {'play': 40.0},
+                              41.0)
+    text = path.read_text()
+    assert '### Loop closures' in text and '### Pose graph (GTSAM)' in text
+    assert '10 of 10 verified loops correct' in text and '0.20x: **met**' in text
+    assert '388 keyframes stored' in text and 'node/posegraph/trajectories.png' in text
+    saved = json.loads((tmp_path / 'summary.json').read_text())['loop_closures']
+    assert saved['targets']['ate_met'] is True
+    assert all('curve' not in row for row in saved['loops'])  # curves stay in results.json
 
 
 def test_markdown_table_shape(demo) -> None:

@@ -7,9 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dad_ros.mapping import Candidate
 from dad_ros.mapping.metrics import (
-    candidate_precision_recall,
     positives_within,
     precision_recall_curve,
     recall_at_k,
@@ -46,24 +44,6 @@ def test_revisit_queries_respects_the_exclusion_window() -> None:
     assert revisit_queries(ids, stamps, pos, radius=2.0, exclude_recent_s=5.0) == {3, 4}
     # Another session is never "too recent".
     assert revisit_queries(ids, stamps, pos, 2.0, 30.0, sessions=[1, 1, 2, 2, 2]) == {3, 4}
-
-
-def cand(q, mt, score=0.9):
-    return Candidate(query_id=q, query_stamp=0.0, match_id=mt, match_stamp=0.0,
-                     match_session=1, score=score, rank=1)
-
-
-def test_candidate_precision_and_recall() -> None:
-    positions = {1: [0, 0, 0], 2: [1, 0, 0], 3: [30, 0, 0], 4: [0.5, 0, 0], 5: [29, 0, 0]}
-    cands = [cand(4, 1), cand(4, 3), cand(5, 2)]
-    pr = candidate_precision_recall(cands, positions, radius=2.0, revisits={4, 5, 3})
-    assert pr.true_positives == 1 and pr.false_positives == 2
-    assert pr.precision == pytest.approx(1 / 3)
-    assert pr.recall == pytest.approx(1 / 3) and pr.detected == 1 and pr.revisits == 3
-    empty = candidate_precision_recall([], positions, 2.0, revisits=set())
-    assert math.isnan(empty.precision) and math.isnan(empty.recall)
-    with pytest.raises(ValueError, match='ground-truth'):
-        candidate_precision_recall([cand(4, 42)], positions, 2.0, {4})
 
 
 def test_precision_recall_curve() -> None:

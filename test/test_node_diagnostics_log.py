@@ -80,13 +80,16 @@ def test_the_command_listens_for_its_duration(tmp_path) -> None:
             talker = Node('talker', context=context)
             pub = talker.create_publisher(DiagnosticArray, '/diagnostics', 10)
             assert wait_for(lambda: pub.get_subscription_count() > 0, 20.0)
-            # repeated, as the node does once a period: the first may beat discovery
-            assert wait_for(lambda: _publish(talker, pub, 'vpr_node: place recognition',
-                                             {'keyframes': 7}) or out.is_file(), 10.0, 0.2)
+            def published() -> bool:  # repeated, as the node does: the first may beat discovery
+                _publish(talker, pub, 'vpr_node: place recognition', {'keyframes': 7})
+                return out.is_file()
+
+            assert wait_for(published, 10.0, 0.2)
             talker.destroy_node()
     finally:
         proc.terminate()
         output, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, output
-    assert read_status(out)['values'] == {'keyframes': 7}
+    record = read_status(out)
+    assert record is not None and record['values'] == {'keyframes': 7}
     assert json.loads(output.strip().splitlines()[-1])['statuses'] >= 1

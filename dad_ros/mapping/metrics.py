@@ -6,14 +6,10 @@ which keeps an empty case from looking like a perfect or a failed one.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from dad_ros.mapping.loop_closure import Candidate
 
 
 def positives_within(queries: np.ndarray, database: np.ndarray, radius: float,
@@ -101,7 +97,7 @@ def revisit_queries(ids: Sequence[int], stamps: Sequence[float], positions: np.n
 
 @dataclass(frozen=True)
 class PrecisionRecall:
-    """Loop-closure quality at one operating point."""
+    """Loop-closure quality at one operating point (`dad_ros.eval.loops.operating_point`)."""
 
     precision: float
     recall: float
@@ -109,45 +105,6 @@ class PrecisionRecall:
     false_positives: int
     revisits: int
     detected: int
-
-
-def candidate_precision_recall(candidates: Sequence[Candidate],
-                               positions: Mapping[int, Sequence[float]], radius: float,
-                               revisits: Collection[int]) -> PrecisionRecall:
-    """Precision of candidates and recall of revisits against ground-truth positions.
-
-    A candidate is correct when its query and match keyframes lie within ``radius`` metres.
-    Precision = correct / all candidates; recall = revisit queries with at least one correct
-    candidate / all revisit queries (see ``revisit_queries``).
-
-    Args:
-        candidates: the accepted candidates (any number per query).
-        positions: keyframe id -> ground-truth position (xyz).
-        radius: distance threshold in metres.
-        revisits: ids of the queries that should produce a loop closure.
-
-    """
-    true_positive = false_positive = 0
-    detected: set[int] = set()
-    for cand in candidates:
-        if cand.query_id not in positions or cand.match_id not in positions:
-            msg = f'no ground-truth position for keyframe {cand.query_id} or {cand.match_id}'
-            raise ValueError(msg)
-        gap = np.linalg.norm(np.asarray(positions[cand.query_id], dtype=np.float64)[:3]
-                             - np.asarray(positions[cand.match_id], dtype=np.float64)[:3])
-        if gap <= radius:
-            true_positive += 1
-            detected.add(cand.query_id)
-        else:
-            false_positive += 1
-    total = true_positive + false_positive
-    revisit_set = {int(r) for r in revisits}
-    hit = len(detected & revisit_set)
-    return PrecisionRecall(
-        precision=true_positive / total if total else float('nan'),
-        recall=hit / len(revisit_set) if revisit_set else float('nan'),
-        true_positives=true_positive, false_positives=false_positive,
-        revisits=len(revisit_set), detected=hit)
 
 
 def precision_recall_curve(scores: Sequence[float], correct: Sequence[bool],
