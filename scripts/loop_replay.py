@@ -71,20 +71,6 @@ def node_params(args: argparse.Namespace, map_dir: Path, consistency: int) -> di
             'verify_consistency_frames': consistency, 'diagnostics_period_s': 1.0}
 
 
-def params_yaml(values: Mapping[str, Any]) -> str:
-    """A ROS 2 params file (`vpr_node: ros__parameters:`)."""
-    lines = ['vpr_node:', '  ros__parameters:']
-    for key, value in values.items():
-        if isinstance(value, bool):
-            text = 'true' if value else 'false'
-        elif isinstance(value, str):
-            text = "'" + value + "'"
-        else:
-            text = repr(value)
-        lines.append(f'    {key}: {text}')
-    return '\n'.join(lines) + '\n'
-
-
 def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: int,
              env: Mapping[str, str]) -> dict[str, Any]:
     """vpr_node + candidate_log + diagnostics listener, play the bag, SIGINT, collect."""
@@ -92,6 +78,8 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
 
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
+    from dad_ros.params import params_yaml
+
     params = run_dir / 'params.yaml'
     params.write_text(params_yaml(node_params(args, run_dir / 'map', consistency)))
     children: list[tuple[str, subprocess.Popen, Any]] = []
@@ -110,8 +98,8 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
         _wait_for(node, run_dir / 'vpr_node.log', 'ready:', 120.0)
         spawn('candidate_log', [sys.executable, '-m', 'dad_ros.ros.candidate_log', '--out',
                                 str(run_dir / 'log.jsonl')])
-        spawn('diagnostics', [sys.executable, str(Path(__file__).resolve()),
-                              '--listen-diagnostics', str(run_dir / 'diagnostics.json')])
+        spawn('diagnostics', [sys.executable, '-m', 'dad_ros.ros.diagnostics_log', '--out',
+                              str(run_dir / 'diagnostics.json')])
         time.sleep(2.0)  # discovery of the listeners before the first candidate
         play = subprocess.run(
             [sys.executable, '-m', 'dad_ros', 'play', '--bag', str(bag), '--rate',
@@ -167,37 +155,6 @@ def _settle(diag: Path, timeout: float) -> None:
         if stable >= 3:
             return
     raise SystemExit(f'loop_replay: the node did not settle in {timeout:.0f} s; see {diag}')
-
-
-def listen_diagnostics(out: Path) -> int:
-    """Keep the latest vpr_node /diagnostics status as JSON in `out` (a child process)."""
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-
-    from dad_ros.util import atomic_write
-
-    rclpy.init()
-    node = Node('replay_diagnostics')
-
-    def on_msg(msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name.startswith('vpr_node'):
-                values = {kv.key: kv.value for kv in status.values}
-                atomic_write(out, json.dumps({'message': status.message,
-                                              'values': values}) + '\n')
-
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_msg, 10)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
 
 
 def score(bag: Path, run_dir: Path, exclude_recent: float) -> dict[str, Any]:
@@ -265,10 +222,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help='verify_consistency_frames of each run')
     parser.add_argument('--rate', type=float, default=2.0, help='playback rate')
     parser.add_argument('--domain-id', type=int, default=150 + os.getpid() % 50)
-    parser.add_argument('--listen-diagnostics', type=Path, default=None,
-                        help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.out is None and args.listen_diagnostics is None:
+    if args.out is None:
         parser.error('--out is required')
     return args
 
@@ -276,8 +231,6 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Render (or reuse) the bag, run the node per consistency setting, score, summarise."""
     args = parse_args(argv)
-    if args.listen_diagnostics is not None:
-        return listen_diagnostics(args.listen_diagnostics)
     from dad_ros.util import atomic_write
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), OMP_NUM_THREADS='1',
