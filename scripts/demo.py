@@ -475,6 +475,7 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     `node/posegraph/` (table.md, results.json, loops.jsonl, pr_curve.png, trajectories.png)
     and `node/loop_closures.png`.
     """
+    from dad_ros.errors import DadRosError
     from dad_ros.eval import loops as lp
     from dad_ros.eval.loop_report import write_report
     from dad_ros.eval.settings import ScoringConfig
@@ -482,18 +483,22 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
 
     node_dir = info['node_dir']
     log = node_dir / 'candidates.jsonl'
-    truth = load_trajectory(info['bag'])
-    nodes = map_keyframes(truth, node_dir / 'map')
-    records = lp.read_jsonl(log)
-    candidates = lp.parse_candidates(records, str(log))
-    edges = lp.parse_edges(records, str(log))
-    published = lp.parse_loop_topic(records, str(log))
     scoring = ScoringConfig(radius_m=s.threshold_m, exclude_recent_s=s.exclude_recent_s)
     report = node_dir / 'posegraph'
-    results = write_report(nodes, report, edges=edges, candidates=candidates,
-                           published=published, scoring=scoring,
-                           sources={'poses': [str(info['bag'])], 'map': str(node_dir / 'map'),
-                                    'edges': str(log), 'candidates': str(log)})
+    try:
+        truth = load_trajectory(info['bag'])
+        nodes = map_keyframes(truth, node_dir / 'map')
+        records = lp.read_jsonl(log)
+        candidates = lp.parse_candidates(records, str(log))
+        edges = lp.parse_edges(records, str(log))
+        published = lp.parse_loop_topic(records, str(log))
+        results = write_report(nodes, report, edges=edges, candidates=candidates,
+                               published=published, scoring=scoring,
+                               sources={'poses': [str(info['bag'])],
+                                        'map': str(node_dir / 'map'), 'edges': str(log),
+                                        'candidates': str(log)})
+    except DadRosError as err:  # one line, like the CLI: what the node left cannot be scored
+        raise SystemExit(f'demo: cannot score the replay: {err}') from None
     judged = lp.judge_loops(nodes, scoring, candidates, edges, published=published)
     plot = node_dir / 'loop_closures.png'
     _plot_loops(truth, nodes, judged, s.threshold_m, plot)
@@ -750,9 +755,9 @@ def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool
     if skip_node:
         print('--skip-node: no node replay')
         return 0
-    _stage(f'4/5 vpr_node live: replaying {s.replay} (forest B, held out)')
+    _stage(f'4/5 vpr_node live, verifying: replaying {s.replay} (forest B, held out)')
     info = replay(runner, s, data_b, base, dad, calib['min_score'])
-    _stage('5/5 loop closures against ground truth')
+    _stage('5/5 loop closures and the pose graph (GTSAM) against ground truth')
     scored = score_replay(s, info)
     path = write_summary(out, s, calib, info, scored, runner.timings, time.perf_counter() - t0)
     print(path.read_text())
