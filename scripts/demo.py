@@ -212,14 +212,16 @@ class Runner:
         """Build the argv that runs the dad_ros CLI with this interpreter."""
         return [sys.executable, '-m', 'dad_ros.cli', *args]
 
-    def run(self, name: str, argv: Sequence[str], quiet: bool = False) -> None:
+    def run(self, name: str, argv: Sequence[str], quiet: bool = False,
+            env: Mapping[str, str] | None = None) -> None:
         """Run one command to completion; its output is shown (or logged when quiet)."""
         print(f'$ {" ".join(_short(a) for a in argv)}', flush=True)
         t0 = time.perf_counter()
         log = self.logs / f'{name}.log'
         with log.open('w') as fh:
             stdout = fh if quiet else None
-            result = subprocess.run(list(argv), env=self.env, cwd=ROOT, stdout=stdout,
+            result = subprocess.run(list(argv), env=dict(env or self.env), cwd=ROOT,
+                                    stdout=stdout,
                                     stderr=subprocess.STDOUT if quiet else None, check=False)
         self.timings[name] = time.perf_counter() - t0
         if result.returncode != 0:
@@ -383,7 +385,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
     atomic_write(params, params_yaml(values))  # checked by NodeConfig before the node starts
     config = NodeConfig.from_mapping(values)
     node_log = node_dir / 'vpr_node.log'
-    env = dict(runner.env, OMP_NUM_THREADS='1')
+    env = replay_env(dict(runner.env, OMP_NUM_THREADS='1'), node_dir)
     children: list[tuple[str, subprocess.Popen, Any]] = []
 
     def spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen:
@@ -406,7 +408,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
         spawn('diagnostics_log', [sys.executable, '-m', 'dad_ros.ros.diagnostics_log',
                                   '--out', str(diagnostics)], node_dir / 'diagnostics_log.log')
         time.sleep(2.0)  # discovery of the listeners before the first candidate
-        runner.run('play', runner.dad_ros(play_args(s, bag, config)))
+        runner.run('play', runner.dad_ros(play_args(s, bag, config)), env=env)
         _settle(diagnostics, node, s.frames * 2.0)
     finally:
         for name, proc, fh in reversed(children):
@@ -424,6 +426,59 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
     if codes.get('vpr_node') != 0:
         raise SystemExit(f'demo: vpr_node exited with {codes.get("vpr_node")}; see {node_log}')
     return {'node_dir': node_dir, 'bag': bag, 'exit_codes': codes, 'params': params}
+
+
+#: Fast DDS shared-memory segment of every replay participant (bytes). The default, 512 kB, is
+#: smaller than one RGB-D pair at 320x240 (230 kB RGB + 307 kB 32FC1 depth): while the node is
+#: busy verifying, the player's segment fills and best-effort frames are lost (293 of 390 pairs
+#: reached the node at --rate 10; 390 of 390 with this segment). 16 MiB holds 30 such pairs, or
+#: several at 640x480.
+SHM_SEGMENT_BYTES = 16 * 1024 * 1024
+
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<!-- Written by scripts/demo.py: a larger shared-memory segment for localhost bag replays. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>shm_large</transport_id>
+      <type>SHM</type>
+      <segment_size>{segment}</segment_size>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="dad_ros_replay" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>shm_large</transport_id>
+        <transport_id>udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+#: The variables Fast DDS 2 and 3 read their default XML profile from.
+PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def replay_env(env: Mapping[str, str], folder: Path) -> dict[str, str]:
+    """The replay's environment: `env` plus a Fast DDS profile with a large SHM segment.
+
+    Left as it is when the user chose a profile or another RMW than Fast DDS (theirs wins);
+    otherwise the profile is written into `folder` and named by both profile variables, so
+    the node, the player and the listeners all use it.
+    """
+    out = dict(env)
+    rmw = out.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') or 'rmw_fastrtps_cpp'
+    if rmw != 'rmw_fastrtps_cpp' or any(out.get(v) for v in PROFILE_VARIABLES):
+        return out
+    profile = folder / 'fastdds.xml'
+    atomic_write(profile, FASTDDS_PROFILE.format(segment=SHM_SEGMENT_BYTES))
+    out.update(dict.fromkeys(PROFILE_VARIABLES, str(profile)))
+    return out
 
 
 def _wait_for(proc: subprocess.Popen, log: Path, needle: str, timeout: float) -> None:

@@ -82,6 +82,33 @@ def test_the_replayed_node_verifies_and_is_played_every_topic_it_reads(demo, par
         demo.play_args(s, tmp_path / 'B-01', unverified)).topics
 
 
+def test_the_replay_gets_a_shared_memory_segment_larger_than_an_rgbd_pair(demo,
+                                                                         tmp_path) -> None:
+    import xml.etree.ElementTree as ET
+
+    env = demo.replay_env({'PATH': '/bin'}, tmp_path)
+    profile = tmp_path / 'fastdds.xml'
+    assert [env[v] for v in demo.PROFILE_VARIABLES] == [str(profile)] * 2
+    assert env['PATH'] == '/bin'
+    ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(profile).getroot()
+    shm = [d for d in root.iterfind('p:transport_descriptors/p:transport_descriptor', ns)
+           if d.findtext('p:type', namespaces=ns) == 'SHM']
+    segment = int(shm[0].findtext('p:segment_size', namespaces=ns))
+    pair_320x240 = 320 * 240 * 3 + 320 * 240 * 4  # RGB8 + 32FC1 depth
+    assert segment >= 8 * pair_320x240 and segment == demo.SHM_SEGMENT_BYTES
+    participant = root.find('p:participant', ns)
+    assert participant.get('is_default_profile') == 'true'
+    used = [e.text for e in participant.iterfind('p:rtps/p:userTransports/p:transport_id', ns)]
+    assert used == ['shm_large', 'udp']  # UDP stays for discovery
+    # the user's own profile, or another middleware, is left alone
+    mine = {'FASTRTPS_DEFAULT_PROFILES_FILE': '/etc/mine.xml'}
+    assert demo.replay_env(mine, tmp_path / 'x') == mine
+    cyclone = {'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'}
+    assert demo.replay_env(cyclone, tmp_path / 'y') == cyclone
+    assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
+
+
 def _results(edges_correct: int, edges: int, ate: tuple[float, float]) -> dict:
     """A `write_report` result with the rows loop_targets reads."""
     row = {'name': 'verified edges', 'criterion': 'pose within 0.5 m, 5 deg',
