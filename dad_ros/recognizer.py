@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
+    from dad_ros.model.runtime import Encoder
     from dad_ros.verify.edge import LoopEdge
     from dad_ros.verify.features import Features
     from dad_ros.verify.step import LoopCheck, LoopVerifier, StepConfig
@@ -260,6 +261,9 @@ class PlaceRecognizer:
     """Encoder + descriptor map + candidate selector + verifier, one keyframe at a time.
 
     Build it with `from_config` (loads the checkpoints and opens the map) or inject the parts.
+    Descriptors come from `encoder` (`dad_ros.model.runtime.Encoder`), by default one built
+    for `model` at the config's `precision` and `backend`; the map's fingerprint leaves both
+    out, since every precision's descriptors agree within the bound docs/model.md measures.
     `verify` (default: `config.verifies`) switches geometric verification on or off; offline
     tools may verify with teacher descriptors as long as their frames carry depth.
     Not thread-safe: one thread (the node's worker) owns an instance.
@@ -269,8 +273,15 @@ class PlaceRecognizer:
                  descriptor_map: DescriptorMap, config: NodeConfig,
                  device: str | torch.device = 'cpu', use_depth: bool | None = None,
                  depth_provider: DepthSource | None = None, verify: bool | None = None,
-                 ) -> None:
+                 encoder: Encoder | None = None) -> None:
+        if encoder is None and model is not None:
+            from dad_ros.model.runtime import Encoder
+
+            encoder = Encoder(model, precision=config.precision, backend=config.backend,
+                              num_threads=config.num_threads)
         self.model = model
+        #: Runs the network: teacher and student descriptors at the chosen precision.
+        self.encoder = encoder
         self.preprocessor = preprocessor
         self.map: DescriptorMap | None = descriptor_map
         self.device = device
@@ -325,9 +336,10 @@ class PlaceRecognizer:
         from dad_ros import defaults
         from dad_ros.mapping import DescriptorMap
         from dad_ros.model import load_dad, load_salad, resolve_preprocessing
+        from dad_ros.model.runtime import Encoder
         from dad_ros.util import resolve_device
 
-        if config.num_threads > 0:
+        if config.num_threads > 0:  # the node set it before torch started (apply_thread_policy)
             torch.set_num_threads(config.num_threads)
         device = resolve_device(config.device)
         model = load_salad(base_path, device=device)
@@ -356,7 +368,15 @@ class PlaceRecognizer:
             provider = open_depth_provider(config, depth_settings, recorded,
                                            preprocessor.depth_norm, device, notes)
         if provider is not None:
-            fingerprint['depth'] = provider.key  # maps of DAv2 students name their depth
+            # maps of DAv2 students name their depth (not its precision, like the encoder's)
+            fingerprint['depth'] = provider.map_key
+        # After the DAD weights are in: a bf16 encoder copies them, OpenVINO converts them.
+        encoder = Encoder(model, precision=config.precision, backend=config.backend,
+                          num_threads=config.num_threads, log=log)
+        kinds = ['student'] if use_depth else ['teacher']
+        if use_depth and config.teacher_without_depth:
+            kinds.append('teacher')
+        encoder.prepare(kinds, preprocessor.image_size)
         preprocessing = preprocessor.to_config()
         descriptor_map = DescriptorMap.open(config.map_dir, dim=model.descriptor_dim,
                                             fingerprint=fingerprint,
@@ -366,7 +386,7 @@ class PlaceRecognizer:
                 removed = descriptor_map.reset()
                 log(f'reset_map_on_start: removed {removed} keyframes')
             recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
-                             provider)
+                             provider, encoder=encoder)
         except BaseException:
             descriptor_map.close()
             raise
@@ -502,16 +522,17 @@ class PlaceRecognizer:
         if self.use_depth and depth is None and not self.config.teacher_without_depth:
             raise ImageFormatError(f'{self.config.depth_topic}: frame at {frame.stamp:.3f} has '
                                    'no depth')
+        encoder = self.encoder
+        assert encoder is not None, 'a recognizer without a model cannot encode'
         with torch.inference_mode():
-            rgb = self.preprocessor.rgb(frame.rgb)[None].to(self.device)
+            rgb = self.preprocessor.rgb(frame.rgb)[None]
             if depth is not None:
-                d = self.preprocessor.depth(depth)[None].to(self.device)
-                z = self.model.student(rgb, d)
+                z = encoder.student(rgb, self.preprocessor.depth(depth)[None])
                 kind = 'student'
             else:
-                z = self.model.teacher(rgb)
+                z = encoder.teacher(rgb)
                 kind = 'teacher'
-        return z[0].float().cpu().numpy(), kind
+        return z[0].numpy(), kind
 
     def query(self, frame: Frame) -> Query:
         """Encode a frame, select candidates among the stored keyframes and verify them.

@@ -158,6 +158,7 @@ def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: fl
     """
     return {'base_checkpoint': str(base), 'dad_checkpoint': str(dad), 'map_path': str(map_dir),
             'device': 'cpu', 'num_threads': 1, 'image_size': s.image_size,
+            'precision': 'fp32',  # min_score is calibrated on fp32 embeddings (calibrate)
             'min_score': float(min_score), 'top_k': s.top_k,
             'exclude_recent_s': s.exclude_recent_s, 'verify': 'on', 'buffer_size': s.frames}
 
@@ -385,7 +386,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
     atomic_write(params, params_yaml(values))  # checked by NodeConfig before the node starts
     config = NodeConfig.from_mapping(values)
     node_log = node_dir / 'vpr_node.log'
-    env = replay_env(dict(runner.env, OMP_NUM_THREADS='1'), node_dir)
+    env = replay_env(dict(runner.env, OMP_NUM_THREADS='1'))
     children: list[tuple[str, subprocess.Popen, Any]] = []
 
     def spawn(name: str, argv: list[str], log: Path) -> subprocess.Popen:
@@ -428,56 +429,28 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
     return {'node_dir': node_dir, 'bag': bag, 'exit_codes': codes, 'params': params}
 
 
-#: Fast DDS shared-memory segment of every replay participant (bytes). The default, 512 kB, is
-#: smaller than one RGB-D pair at 320x240 (230 kB RGB + 307 kB 32FC1 depth): while the node is
-#: busy verifying, the player's segment fills and best-effort frames are lost (293 of 390 pairs
-#: reached the node at --rate 10; 390 of 390 with this segment). 16 MiB holds 30 such pairs, or
-#: several at 640x480.
-SHM_SEGMENT_BYTES = 16 * 1024 * 1024
-
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<!-- Written by scripts/demo.py: a larger shared-memory segment for localhost bag replays. -->
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <transport_descriptors>
-    <transport_descriptor>
-      <transport_id>shm_large</transport_id>
-      <type>SHM</type>
-      <segment_size>{segment}</segment_size>
-    </transport_descriptor>
-    <transport_descriptor>
-      <transport_id>udp</transport_id>
-      <type>UDPv4</type>
-    </transport_descriptor>
-  </transport_descriptors>
-  <participant profile_name="dad_ros_replay" is_default_profile="true">
-    <rtps>
-      <userTransports>
-        <transport_id>shm_large</transport_id>
-        <transport_id>udp</transport_id>
-      </userTransports>
-      <useBuiltinTransports>false</useBuiltinTransports>
-    </rtps>
-  </participant>
-</profiles>
-"""
+#: The Fast DDS profile shipped for large images (16 MiB shared-memory segment; docs/node.md,
+#: "Performance and DDS"). Fast DDS's default segment, 512 kB, is smaller than one RGB-D pair
+#: at 320x240 (230 kB RGB + 307 kB 32FC1 depth): while the node was busy verifying, the
+#: player's segment filled and 97 of 390 best-effort pairs were lost at --rate 10; with the
+#: profile 390 of 390 arrived.
+DDS_PROFILE = ROOT / 'params' / 'fastdds_large_images.xml'
 #: The variables Fast DDS 2 and 3 read their default XML profile from.
 PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def replay_env(env: Mapping[str, str], folder: Path) -> dict[str, str]:
-    """The replay's environment: `env` plus a Fast DDS profile with a large SHM segment.
+def replay_env(env: Mapping[str, str]) -> dict[str, str]:
+    """The replay's environment: `env` with Fast DDS reading the large-images profile.
 
-    Left as it is when the user chose a profile or another RMW than Fast DDS (theirs wins);
-    otherwise the profile is written into `folder` and named by both profile variables, so
-    the node, the player and the listeners all use it.
+    Both ends need it (the segment belongs to the sender), so the node, the player and the
+    listeners all get it. Left as it is when the user chose a profile or another RMW than
+    Fast DDS: theirs wins.
     """
     out = dict(env)
-    rmw = out.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') or 'rmw_fastrtps_cpp'
+    rmw = out.get('RMW_IMPLEMENTATION') or 'rmw_fastrtps_cpp'
     if rmw != 'rmw_fastrtps_cpp' or any(out.get(v) for v in PROFILE_VARIABLES):
         return out
-    profile = folder / 'fastdds.xml'
-    atomic_write(profile, FASTDDS_PROFILE.format(segment=SHM_SEGMENT_BYTES))
-    out.update(dict.fromkeys(PROFILE_VARIABLES, str(profile)))
+    out.update(dict.fromkeys(PROFILE_VARIABLES, str(DDS_PROFILE)))
     return out
 
 

@@ -82,31 +82,25 @@ def test_the_replayed_node_verifies_and_is_played_every_topic_it_reads(demo, par
         demo.play_args(s, tmp_path / 'B-01', unverified)).topics
 
 
-def test_the_replay_gets_a_shared_memory_segment_larger_than_an_rgbd_pair(demo,
-                                                                         tmp_path) -> None:
+def test_the_replay_gets_a_shared_memory_segment_larger_than_an_rgbd_pair(demo) -> None:
     import xml.etree.ElementTree as ET
 
-    env = demo.replay_env({'PATH': '/bin'}, tmp_path)
-    profile = tmp_path / 'fastdds.xml'
-    assert [env[v] for v in demo.PROFILE_VARIABLES] == [str(profile)] * 2
+    env = demo.replay_env({'PATH': '/bin'})
+    assert [env[v] for v in demo.PROFILE_VARIABLES] == [str(demo.DDS_PROFILE)] * 2
     assert env['PATH'] == '/bin'
     ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
-    root = ET.parse(profile).getroot()
-    shm = [d for d in root.iterfind('p:transport_descriptors/p:transport_descriptor', ns)
+    root = ET.parse(demo.DDS_PROFILE).getroot()
+    shm = [d for d in root.iterfind('.//p:transport_descriptor', ns)
            if d.findtext('p:type', namespaces=ns) == 'SHM']
-    segment = int(shm[0].findtext('p:segment_size', namespaces=ns))
-    pair_320x240 = 320 * 240 * 3 + 320 * 240 * 4  # RGB8 + 32FC1 depth
-    assert segment >= 8 * pair_320x240 and segment == demo.SHM_SEGMENT_BYTES
-    participant = root.find('p:participant', ns)
-    assert participant.get('is_default_profile') == 'true'
-    used = [e.text for e in participant.iterfind('p:rtps/p:userTransports/p:transport_id', ns)]
-    assert used == ['shm_large', 'udp']  # UDP stays for discovery
+    pair_320x240 = 320 * 240 * 3 + 320 * 240 * 4  # RGB8 + 32FC1 depth, as the demo's bags
+    assert int(shm[0].findtext('p:segment_size', namespaces=ns)) >= 8 * pair_320x240
+    participant = root.find('.//p:participant', ns)
+    assert participant is not None and participant.get('is_default_profile') == 'true'
     # the user's own profile, or another middleware, is left alone
     mine = {'FASTRTPS_DEFAULT_PROFILES_FILE': '/etc/mine.xml'}
-    assert demo.replay_env(mine, tmp_path / 'x') == mine
+    assert demo.replay_env(mine) == mine
     cyclone = {'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'}
-    assert demo.replay_env(cyclone, tmp_path / 'y') == cyclone
-    assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
+    assert demo.replay_env(cyclone) == cyclone
 
 
 def _results(edges_correct: int, edges: int, ate: tuple[float, float]) -> dict:
