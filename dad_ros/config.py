@@ -39,7 +39,6 @@ from typing import Any, TypeVar, cast
 
 from dad_ros import defaults
 from dad_ros.depth.names import KINDS as DEPTH_KINDS
-from dad_ros.depth.names import PRECISIONS as DEPTH_PRECISIONS
 from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
 from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
 from dad_ros.depth.settings import DepthSettings
@@ -432,18 +431,17 @@ class NodeConfig:
     def depth_settings(self) -> DepthSettings:
         """The depth source as `dad_ros.depth.settings` names it (auto / 0: unset).
 
-        Depth Anything V2 runs at the node's `precision` where it has that format: fp32 and
-        bf16 as asked, auto by its own rule (bf16 on GPUs with bf16, fp32 on a CPU, where its
-        bf16 output differs from fp32 by 1-2e-2 relative, docs/depth.md); it has no fp16 path,
-        so fp16 follows that same auto rule.
+        Depth Anything V2 runs at the node's `precision`: the names and the auto rule are the
+        package's (`resolve_precision`), so auto is bf16 on this kind of CPU too, where DAv2's
+        bf16 output differs from fp32 by 1-2e-2 relative (docs/depth.md); set `precision:
+        fp32` for fp32 depth.
         """
         if self.depth_source == 'topic':
             return DepthSettings('sensor')
-        precision = self.precision if self.precision in DEPTH_PRECISIONS else 'auto'
         return DepthSettings('dav2', self.depth_checkpoint,
                              None if self.depth_kind == 'auto' else self.depth_kind,
                              self.depth_max_m or None, self.depth_input_size or None,
-                             precision)
+                             self.precision)
 
     @property
     def rgb_compressed(self) -> bool:

@@ -104,9 +104,9 @@ def test_node_settings_for_a_camera_only_robot() -> None:
                            precision='fp32')
     assert tuned.depth_settings() == DepthSettings('dav2', 'dav2.pth', 'metric', 60.0, 266,
                                                    'fp32')
-    # DAv2 follows the node's precision where it has it; it has no fp16 (its auto rule then)
-    for node, dav2 in (('bf16', 'bf16'), ('fp32', 'fp32'), ('auto', 'auto'), ('fp16', 'auto')):
-        assert config.replace(precision=node).depth_settings().precision == dav2
+    # DAv2 follows the node's precision (the package-wide names and auto rule)
+    for node in ('bf16', 'fp32', 'auto', 'fp16'):
+        assert config.replace(precision=node).depth_settings().precision == node
     with pytest.raises(ConfigError, match='depth_checkpoint'):
         config.replace(depth_checkpoint='')
     with pytest.raises(ConfigError, match='at least 14'):

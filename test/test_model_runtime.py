@@ -148,12 +148,14 @@ def test_fp32_torch_is_bit_exact(model, batch) -> None:
         assert torch.equal(model.aggregator.combine(*model.head_outputs(*batch)), student)
 
 
-def test_bf16_torch_keeps_bf16_weights_and_fp32_outputs(model, batch) -> None:
+def test_bf16_torch_keeps_bf16_vit_weights_fp32_salad_and_fp32_outputs(model, batch) -> None:
     before = copy.deepcopy(model.state_dict())
     enc = Encoder(model, 'bf16', 'torch', log=lambda _line: None)
     net = enc._runner.model
     assert net.backbone.blocks[0].attn.qkv.weight.dtype == torch.bfloat16
-    assert net.aggregator.score[0].weight.dtype == torch.bfloat16
+    assert net.depth_embed.weight.dtype == torch.bfloat16
+    # SALAD's heads read the widened ViT outputs: most of bf16's error sat in them
+    assert all(p.dtype == torch.float32 for p in net.aggregator.parameters())
     assert net.backbone.pos_embed.dtype == torch.float32
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
     assert model.alpha.dtype == torch.float32  # the caller's model is untouched

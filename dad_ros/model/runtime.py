@@ -6,9 +6,10 @@ were computed:
 
 * backend `torch`, precision `fp32`: the model itself under inference mode, bit for bit
   what `DadModel.teacher` / `.student` return.
-* backend `torch`, `bf16`: a bf16 copy of the weights (so nothing is re-cast per call, as
-  autocast would), the position-embedding table left in fp32, SALAD's optimal transport
-  and the normalisations in fp32 (`Salad.combine`).
+* backend `torch`, `bf16`: a bf16 copy of the ViT's weights (so nothing is re-cast per call,
+  as autocast would), the position-embedding table left in fp32, all of SALAD (its heads,
+  the optimal transport and the normalisations) in fp32 on the widened ViT outputs: the
+  heads are a few percent of the compute and most of bf16's error (see `reduced_copy`).
 * backend `torch`, `fp16`: fp16 autocast over the fp32 weights (autocast keeps LayerNorm
   and the residual sums out of fp16's narrow range); the transport outside autocast in fp32.
 * backend `openvino`: the heads exported and compiled by OpenVINO for the CPU
@@ -81,14 +82,18 @@ def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
 
 
 def reduced_copy(model: DadModel, dtype: torch.dtype) -> DadModel:
-    """A copy of the model with its weights in `dtype`, the position-embedding table fp32.
+    """A copy of the model with the ViT in `dtype`; position table and SALAD stay fp32.
 
     The table is interpolated to the input size (in fp32 anyway) and added once per call,
-    so keeping it exact costs nothing; every other weight is read in `dtype` directly.
+    so keeping it exact costs nothing. SALAD's heads take the widened ViT outputs: on the
+    bundled demo model bf16 heads moved the descriptors to a min cosine of 0.99948 against
+    fp32, the bf16 ViT alone to 0.99999 (98 forest frames), for a few percent of a ViT-B's
+    FLOPs. Every other weight is read in `dtype` directly.
     """
     low = copy.deepcopy(model)
     table = low.backbone.pos_embed.detach().clone()
     low.to(dtype)
+    low.aggregator.float()
     low.backbone.pos_embed = torch.nn.Parameter(table, requires_grad=False)
     low.requires_grad_(False)
     return low.eval()

@@ -112,11 +112,12 @@ class Salad(nn.Module):
         """The learned part of SALAD: its three MLPs (where the compute is).
 
         Args:
-            features: [B, D, h, w] patch features after the ViT's final norm.
+            features: [B, D, h, w] patch features after the ViT's final norm, in any float
+                dtype: they are cast to the heads' own (a bf16 ViT feeds fp32 heads).
             token: [B, D] CLS token after the final norm.
 
         Returns:
-            (local [B, l, n], scores [B, m, n], glob [B, g]) in the model's dtype.
+            (local [B, l, n], scores [B, m, n], glob [B, g]) in the heads' dtype.
 
         """
         if features.shape[2] * features.shape[3] <= self.num_clusters:
@@ -124,6 +125,7 @@ class Salad(nn.Module):
             msg = (f'SALAD needs more patches than clusters, got {n} patches for '
                    f'{self.num_clusters} clusters; use a larger image size')
             raise ModelConfigError(msg)
+        features, token = features.to(self.dust_bin.dtype), token.to(self.dust_bin.dtype)
         local = self.cluster_features(features).flatten(2)
         scores = self.score(features).flatten(2)
         return local, scores, self.token_features(token)
