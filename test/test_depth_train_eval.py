@@ -75,7 +75,8 @@ def test_train_on_bags_without_depth_records_and_caches_dav2_depth(data, tmp_pat
     files = _depth_files(cache)
     assert len(files) == len(frames)
     (trav,) = [d for d in cache.glob('toy-0-*') if d.is_dir()]
-    held = np.load(trav / 'depth.npy')
+    (depth_file,) = trav.glob('depth-*.npy')  # one depth (source + normalisation) per file
+    held = np.load(depth_file)
     pre = Preprocessor(image_size=SIZE, resize='tensor', depth_norm='relative')
     np.testing.assert_allclose(held[3], pre.depth(estimator.infer(frames[3].rgb)).numpy(),
                                atol=1e-6)
