@@ -59,3 +59,17 @@ def test_extract_missing_topic_is_one_line(tmp_path, capsys) -> None:
     assert "no topic '/gps' for poses; topics: /camera/color/camera_info" in err
     assert '/camera/color/image_raw [sensor_msgs/msg/Image]' in err
     assert not (tmp_path / 'seq').exists()
+
+
+def test_synth_detail_is_recorded_and_textures_the_frames(tmp_path) -> None:
+    plain, detail = tmp_path / 'plain', tmp_path / 'detail'
+    assert main([*SYNTH, '--out', str(plain), '--traversals', '1', '--seed', '4']) == 0
+    assert main([*SYNTH, '--out', str(detail), '--traversals', '1', '--seed', '4',
+                 '--detail', '1.0']) == 0
+    assert json.loads((plain / 'synth.json').read_text())['detail'] == 0.0
+    assert json.loads((detail / 'synth.json').read_text())['detail'] == 1.0
+    a = next(iter(open_frames(plain / 'S-01')))
+    b = next(iter(open_frames(detail / 'S-01')))
+    np.testing.assert_allclose(a.pose.position, b.pose.position)  # the same drive
+    assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() > 1.0  # other texture
+    assert main([*SYNTH, '--out', str(tmp_path / 'bad'), '--detail', '2']) == 2

@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='rosbag2 storage plugin')
     parser.add_argument('--depth-encoding', choices=('32FC1', '16UC1'), default='32FC1',
                         help='depth Image encoding (32FC1 metres NaN-invalid, 16UC1 mm 0-invalid)')
+    parser.add_argument('--detail', type=float, default=0.0, help='amplitude 0-1.5 of fine, '
+                        'world-anchored surface texture (0 = the smooth default rendering; '
+                        '1 gives SIFT enough texture to verify loops at 320x240)')
     parser.add_argument('--prefix', default='S', help='traversal name prefix (names become '
                         'PREFIX-01, ...; evaluation groups sequences by it)')
 
@@ -81,14 +84,15 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f'{out} already holds {", ".join(existing)}; choose another --out')
     out.mkdir(parents=True, exist_ok=True)
     forest = Forest(args.seed, path_length=args.path_length, tree_spacing=args.tree_spacing,
-                    max_range=args.max_range)
+                    max_range=args.max_range, detail=args.detail)
     camera = Camera(width=args.size[0], height=args.size[1])
     distance = (args.frames - 1) * args.speed / args.fps
     manifest = {
         'format': 'dad_ros.synth/1', 'seed': args.seed, 'frames': args.frames,
         'size': list(args.size), 'fps': args.fps, 'speed': args.speed,
         'path_length': args.path_length, 'tree_spacing': args.tree_spacing,
-        'max_range': args.max_range, 'origin': list(forest.origin), 'output': args.format,
+        'max_range': args.max_range, 'detail': args.detail, 'origin': list(forest.origin),
+        'output': args.format,
         'camera': {'fx': camera.fx, 'fy': camera.fx, 'cx': camera.cx, 'cy': camera.cy,
                    'mount_height': camera.mount_height},
         'traversals': {},
