@@ -137,6 +137,10 @@ gamma: 0.1
 teacher_cache: true
 # seed of sampling, mining and initialisation
 seed: 0
+# strength (0-1) of random photometric augmentation of the training steps' RGB: exposure, colour
+# cast, gamma, contrast, saturation, haze, noise, and a small zoom/shift (depth and validation
+# untouched; 0: off)
+augment: 0.0
 
 # --- runtime
 # cpu, cuda, cuda:N or auto

@@ -220,3 +220,18 @@ def test_runs_sharing_a_cache_dir_decode_each_traversal_once(
           runs['dad-new-data'], progress=False)
     assert opened == [copies[0].name]
     assert len(list(shared.glob('teacher-*.npy'))) == 4
+
+
+def test_augmented_run_trains_differently_and_resumes_exactly(loops: list[Path],
+                                                              tmp_path: Path) -> None:
+    plain = torch.load(train(config(loops, epochs=1), tmp_path / 'plain', progress=False),
+                       weights_only=True)
+    full = train(config(loops, augment=0.5), tmp_path / 'full', progress=False)
+    half = train(config(loops, augment=0.5, epochs=1), tmp_path / 'half', progress=False)
+    a1 = torch.load(half, weights_only=True)
+    assert not torch.equal(a1['alpha'], plain['alpha'])  # the augmented images were seen
+    assert main(['train', '--resume', str(half.parent), '--epochs', '2', '--no-progress']) == 0
+    a, b = torch.load(full, weights_only=True), torch.load(half, weights_only=True)
+    assert torch.equal(a['alpha'], b['alpha'])
+    for key in a['depth_embed']:
+        assert torch.equal(a['depth_embed'][key], b['depth_embed'][key])

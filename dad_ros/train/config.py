@@ -159,6 +159,10 @@ class TrainConfig:
     teacher_cache: bool = _opt(True, 'compute the teacher descriptors once per frame and reuse '
                                'them (off: recompute every step, for benchmarking only)')
     seed: int = _opt(0, 'seed of sampling, mining and initialisation')
+    augment: float = _opt(0.0, 'strength (0-1) of random photometric augmentation of the '
+                          'training steps\' RGB: exposure, colour cast, gamma, contrast, '
+                          'saturation, haze, noise, and a small zoom/shift (depth and '
+                          'validation untouched; 0: off)')
     # --- runtime
     device: str = _opt('auto', 'cpu, cuda, cuda:N or auto', group='runtime')
     precision: str = _opt('auto', 'number format of the forward passes: fp32, bf16 (frozen '
@@ -222,6 +226,7 @@ class TrainConfig:
             (all(v is None or v > 0 for v in (self.alpha_lr, self.depth_lr)),
              'alpha_lr and depth_lr must be > 0 when given'),
             (0 < self.gamma <= 1, f'gamma must be in (0, 1], got {self.gamma}'),
+            (0 <= self.augment <= 1, f'augment must be in [0, 1], got {self.augment}'),
             (self.lambda_align >= 0 and self.margin >= 0,
              'lambda_align and margin must be >= 0'),
             (1 <= self.negatives <= self.negative_pool,

@@ -37,6 +37,7 @@ from dad_ros.model import (
     resolve_preprocessing,
 )
 from dad_ros.train import distributed
+from dad_ros.train.augment import augment, step_generator
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.distributed import Dist
 from dad_ros.train.modes import Embed, TrainingMode, get_mode
@@ -132,8 +133,15 @@ class TrainState:
         return _fingerprint(self.model)
 
     def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
-        """Model inputs of global frame indices (see `FrameEmbedder.inputs`)."""
-        return self.embed.inputs(idx)
+        """A training step's inputs of global frame indices (see `FrameEmbedder.inputs`).
+
+        With `augment`, the RGB is augmented from a generator of the seed and the step, so a
+        resumed run draws what the uninterrupted one would have; depth stays as recorded.
+        """
+        rgb, depth = self.embed.inputs(idx)
+        if self.cfg.augment > 0:
+            rgb = augment(rgb, step_generator(self.cfg.seed, self.step), self.cfg.augment)
+        return rgb, depth
 
     def local(self, n: int) -> slice:
         """This process's rows of an n-row batch (all of them in a single process)."""
