@@ -37,13 +37,14 @@ BASE_CKPT = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'
 
 @dataclass(frozen=True)
 class ForestSpec:
-    """One synthetic forest: its seed, how many traversals, which ones are held out."""
+    """One synthetic forest: its seed, how many traversals, which ones train, validate, test."""
 
     prefix: str
     seed: int
     traversals: int
     train: tuple[int, ...] = ()
     held_out: tuple[int, ...] = ()
+    val: int = 0  # the traversal whose R@1 picks the learning rates (0: none); never evaluated
 
     def name(self, index: int) -> str:
         """Bag name of traversal `index` (1-based, as `dad_ros synth` names them)."""
@@ -61,13 +62,14 @@ class Settings:
     and every frame.
     """
 
-    size: str = '160x120'
+    size: str = '320x240'
+    detail: float = 1.0  # SIFT texture for the replay's verified loops (docs/demo.md)
     fps: float = 1.0
     speed: float = 2.0
     frames: int = 390
     path_length: float = 600.0
     image_size: int = 126
-    forest_a: ForestSpec = ForestSpec('A', 1, 8, train=(1, 2, 3, 5, 7, 8), held_out=(4, 6))
+    forest_a: ForestSpec = ForestSpec('A', 1, 8, train=(1, 2, 3, 5, 7), held_out=(4, 6), val=8)
     forest_b: ForestSpec = ForestSpec('B', 2, 3, held_out=(1, 3))
     replay: str = 'B-01'
     threshold_m: float = 25.0
@@ -75,8 +77,9 @@ class Settings:
     stride: int = 1
     dad_epochs: int = 5
     finetune_epochs: int = 5
-    dad_lr: float = 1e-2  # F_d and alpha (alpha * F_d needs it; see docs/train_eval.md, Proof)
-    finetune_lr: float = 1e-3
+    dad_lr: float = 1e-3  # F_d and alpha; both lrs picked on forest A's val traversal
+    finetune_lr: float = 1e-5
+    augment: float = 0.5  # photometric augmentation of both runs' RGB (dad_ros train --augment)
     exclude_adjacent_s: float = 30.0  # positives come from other traversals
     anchor_every: int = 2
     train_seed: int = 0
@@ -91,26 +94,12 @@ class Settings:
         return ['synth', '--out', str(out), '--seed', str(forest.seed), '--traversals',
                 str(forest.traversals), '--frames', str(self.frames), '--size', self.size,
                 '--fps', str(self.fps), '--speed', str(self.speed), '--path-length',
-                str(self.path_length), '--prefix', forest.prefix]
+                str(self.path_length), '--detail', f'{self.detail:g}', '--prefix',
+                forest.prefix]
 
 
 #: `--quick`: the same pipeline on less data, to check it runs (its numbers mean nothing).
 QUICK = Settings(frames=200, path_length=300.0, dad_epochs=1, finetune_epochs=1)
-
-#: The bundled base model is trained on a forest whose seed the demo never uses (the demo: 1, 2).
-#: One forest only: every forest's loop lies around the same origin, so poses of two forests
-#: would make unrelated places look like positives of each other.
-BASE_FOREST = ForestSpec('B101', 101, 6)
-
-
-def base_train_args(data: Path, out: Path) -> list[str]:
-    """`dad_ros train --mode salad` arguments that produce the bundled base model."""
-    bags = [str(data / BASE_FOREST.name(i)) for i in range(1, BASE_FOREST.traversals + 1)]
-    return ['train', '--bag', *bags[:-1], '--val-bag', bags[-1], '--base', 'tiny',
-            '--base-seed', '0', '--mode', 'salad', '--image-size', '126', '--epochs', '3',
-            '--lr', '1e-3', '--places-per-batch', '32',
-            '--exclude-adjacent-s', '10', '--seed', '0', '--device', 'cpu', '--threads', '2',
-            '--precision', 'fp32', '--out', str(out)]
 
 
 def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
@@ -118,15 +107,18 @@ def train_args(s: Settings, data: Path, base: Path, mode: str, out: Path,
     """`dad_ros train` arguments for DAD or the RGB fine-tuned baseline on forest A.
 
     fp32 explicitly (the recorded figures are fp32 runs); both runs share one frame cache
-    beside their run directories, so each bag is decoded once for the two.
+    beside their run directories, so each bag is decoded once for the two. Both validate on
+    forest A's `val` traversal, which is neither trained on nor evaluated, and get the same
+    augmentation.
     """
     fa = s.forest_a
     bags = [str(data / fa.name(i)) for i in fa.train]
     epochs, lr = (s.dad_epochs, s.dad_lr) if mode == 'dad' else (s.finetune_epochs,
                                                                   s.finetune_lr)
-    return ['train', '--bag', *bags, '--val-bag', str(data / fa.name(fa.held_out[0])),
+    return ['train', '--bag', *bags, '--val-bag', str(data / fa.name(fa.val)),
             '--base', str(base), '--mode', mode, '--image-size', str(s.image_size),
-            '--epochs', str(epochs), '--lr', str(lr), '--exclude-adjacent-s',
+            '--epochs', str(epochs), '--lr', f'{lr:g}', '--augment', f'{s.augment:g}',
+            '--exclude-adjacent-s',
             str(s.exclude_adjacent_s), '--anchor-every', str(s.anchor_every),
             '--seed', str(s.train_seed), '--device', 'cpu', '--precision', 'fp32',
             '--threads', str(threads), '--val-threshold', str(s.threshold_m),
@@ -613,13 +605,14 @@ def setup_lines(s: Settings) -> list[str]:
     """The demo's setup as Markdown bullets (printed at the start and in summary.md)."""
     return [
         f'- Forest A (seed {s.forest_a.seed}): {s.forest_a.traversals} traversals; training '
-        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.train)}, held out '
+        f'{", ".join(s.forest_a.name(i) for i in s.forest_a.train)}, validation '
+        f'{s.forest_a.name(s.forest_a.val)}, held out '
         f'{", ".join(s.forest_a.name(i) for i in s.forest_a.held_out)}.',
         f'- Forest B (seed {s.forest_b.seed}, never trained on): evaluated '
         f'{", ".join(s.forest_b.name(i) for i in s.forest_b.held_out)}; {s.replay} replayed '
         'to the node.',
         f'- {s.path_length:g} m loop (about {s.path_length / math.pi:.0f} m across), '
-        f'{s.frames} frames of {s.size} per traversal, '
+        f'{s.frames} frames of {s.size} (texture detail {s.detail:g}) per traversal, '
         f'{s.speed / s.fps:g} m apart: {(s.frames - 1) / s.fps:.0f} s and '
         f'{(s.frames - 1) * s.speed / s.fps:.0f} m of driving, so the last '
         f'{(s.frames - 1) * s.speed / s.fps - s.path_length:.0f} m revisit the start; network '
@@ -629,10 +622,11 @@ def setup_lines(s: Settings) -> list[str]:
         'positives 5 m / 10 deg, negatives beyond 50 m (as WildCross).',
         f'- Training (from the frozen base): DAD {s.dad_epochs} epochs at lr {s.dad_lr:g} '
         f'(F_d and alpha), RGB fine-tuned {s.finetune_epochs} epochs at lr {s.finetune_lr:g} '
-        f'(RGB patch embedding); positives only from other traversals (--exclude-adjacent-s '
-        f'{s.exclude_adjacent_s:g}), every {s.anchor_every}nd frame an anchor, seed '
-        f'{s.train_seed}, CPU; validation R@1 on {s.forest_a.name(s.forest_a.held_out[0])} is '
-        'only logged, the last epoch is evaluated.',
+        f'(RGB patch embedding), both with photometric augmentation {s.augment:g}; positives '
+        f'only from other traversals (--exclude-adjacent-s {s.exclude_adjacent_s:g}), every '
+        f'{s.anchor_every}nd frame an anchor, seed {s.train_seed}, CPU; each learning rate was '
+        f'picked on validation R@1 of {s.forest_a.name(s.forest_a.val)} (never evaluated), the '
+        'last epoch is evaluated.',
     ]
 
 
@@ -739,24 +733,14 @@ def _rel(path: Path, out: Path) -> str:
 
 
 def make_base(out: Path) -> int:
-    """Reproduce the bundled base model: synthesize its forests, train, print the fingerprint."""
-    runner = Runner(out, domain_id=0)
-    data = out / 'data'
-    if not (data / 'synth.json').is_file():
-        shutil.rmtree(data, ignore_errors=True)
-        runner.run('synth_base', runner.dad_ros(Settings().synth_args(BASE_FOREST, data)))
-    run_dir = out / 'run'
-    shutil.rmtree(run_dir, ignore_errors=True)
-    runner.run('train_base', runner.dad_ros(base_train_args(data, run_dir)))
-    from dad_ros.model import load_salad
+    """Reproduce the bundled base model (scripts/demo_base.py) and compare fingerprints.
 
-    made = load_salad(str(run_dir / 'salad.ckpt')).base_fingerprint
-    print(f'trained:  {run_dir / "salad.ckpt"}  fingerprint {made}')
-    if BASE_CKPT.is_file():
-        bundled = load_salad(str(BASE_CKPT)).base_fingerprint
-        same = 'identical' if made == bundled else 'DIFFERENT'
-        print(f'bundled:  {_short(str(BASE_CKPT))}  fingerprint {bundled}  ({same})')
-    return 0
+    Exit code 1 when the result differs from `models/dad_ros_demo_salad.ckpt`.
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import demo_base
+
+    return demo_base.main([str(out), '--against', str(BASE_CKPT)])
 
 
 def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool) -> int:

@@ -25,35 +25,51 @@ def demo():
 
 
 @pytest.fixture(scope='module')
+def demo_base():
+    spec = importlib.util.spec_from_file_location('demo_base', ROOT / 'scripts' / 'demo_base.py')
+    module = importlib.util.module_from_spec(spec)
+    sys.modules['demo_base'] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope='module')
 def parser():
     from dad_ros.cli import build_parser
 
     return build_parser()
 
 
-def test_every_command_parses_with_the_real_cli(demo, parser, tmp_path) -> None:
+def test_every_command_parses_with_the_real_cli(demo, demo_base, parser, tmp_path) -> None:
     s = demo.Settings()
     base, dad, ft = tmp_path / 'b.ckpt', tmp_path / 'dad.pt', tmp_path / 'ft.pt'
     commands = [s.synth_args(s.forest_a, tmp_path / 'a'),
                 demo.train_args(s, tmp_path / 'a', base, 'dad', tmp_path / 'r', 1),
                 demo.train_args(s, tmp_path / 'a', base, 'rgb-finetune', tmp_path / 'f', 1),
                 demo.eval_args(s, tmp_path / 'a', tmp_path / 'b', base, dad, ft, tmp_path / 'e'),
-                demo.base_train_args(tmp_path / 'base', tmp_path / 'run')]
+                demo_base.RECIPE.synth_args(101, tmp_path / 'base')]
     parsed = [parser.parse_args(c) for c in commands]
     assert parsed[0].seed == s.forest_a.seed and parsed[0].prefix == 'A'
+    assert parsed[0].size == (320, 240) and parsed[0].detail == 1.0  # SIFT texture
     assert parsed[1].mode == 'dad' and parsed[2].mode == 'rgb-finetune'
-    assert [Path(b).name for b in parsed[1].bags] == ['A-01', 'A-02', 'A-03', 'A-05', 'A-07',
-                                                     'A-08']
+    assert [Path(b).name for b in parsed[1].bags] == ['A-01', 'A-02', 'A-03', 'A-05', 'A-07']
+    # the validation traversal is neither trained on nor evaluated, and the same for both rows
+    assert [Path(b).name for b in parsed[1].val_bags] == ['A-08']
+    assert parsed[2].val_bags == parsed[1].val_bags and parsed[2].bags == parsed[1].bags
     assert parsed[1].lr == s.dad_lr and parsed[2].lr == s.finetune_lr
+    assert parsed[1].augment == parsed[2].augment == s.augment > 0
     # both trainings share one frame cache; every training of the demo is fp32
     assert parsed[1].cache_dir == parsed[2].cache_dir == str(tmp_path / 'cache')
-    assert parsed[1].precision == parsed[2].precision == parsed[4].precision == 'fp32'
+    assert parsed[1].precision == parsed[2].precision == 'fp32'
     assert parsed[1].exclude_adjacent_s == parsed[2].exclude_adjacent_s == 30.0
     assert [Path(b).name for b in parsed[3].bags] == ['A-04', 'A-06', 'B-01', 'B-03']
+    assert not {Path(b).name for b in parsed[3].bags} & {Path(b).name for b in
+                                                         parsed[1].bags + parsed[1].val_bags}
     assert parsed[3].threshold == 25.0 and parsed[3].time_window == s.time_window_s
     assert (parsed[3].precision, parsed[3].backend) == ('fp32', 'torch')  # reference figures
-    assert parsed[4].mode == 'salad' and parsed[4].base == 'tiny'
-    assert [Path(b).name for b in parsed[4].val_bags] == ['B101-06']
+    # the base's training forests are other seeds than the demo's, rendered without detail
+    assert parsed[4].seed == 101 and parsed[4].prefix == 'B101' and parsed[4].detail == 0.0
+    assert not {s.forest_a.seed, s.forest_b.seed} & set(demo_base.RECIPE.seeds)
 
 
 def test_the_replayed_node_verifies_and_is_played_every_topic_it_reads(demo, parser,
