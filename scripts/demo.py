@@ -78,7 +78,7 @@ class Settings:
     dad_epochs: int = 5
     finetune_epochs: int = 5
     dad_lr: float = 1e-3  # F_d and alpha; both lrs picked on forest A's val traversal
-    finetune_lr: float = 1e-5
+    finetune_lr: float = 3e-5
     augment: float = 0.5  # photometric augmentation of both runs' RGB (dad_ros train --augment)
     exclude_adjacent_s: float = 30.0  # positives come from other traversals
     anchor_every: int = 2
