@@ -203,3 +203,84 @@ def test_kabsch_fallback_recovers_the_pose_from_3d_matches() -> None:
     assert est.method == 'kabsch' and est.T_match_query is not None
     err_t, err_r = transform_error(est.T_match_query, truth)
     assert err_t < 0.01 and err_r < 0.1 and est.inliers > 100
+
+
+def _trunk_pair(rng: np.random.Generator, n_trunk: int = 20, n_coincidences: int = 2,
+                n_outliers: int = 60) -> tuple[Features, Features, np.ndarray, np.ndarray]:
+    """Matches on one trunk, a few coincidences that fit a wrong pose, and random outliers.
+
+    The trunk is a vertical line 8 m ahead of the match camera: rotating the query about it
+    moves none of its points, so the trunk alone cannot tell the true pose from `wrong` (the
+    truth turned 25 degrees about the trunk: 2.9 m and 25 degrees away). Two coincidental
+    matches elsewhere in the image fit `wrong` exactly: the pose with the most inliers is the
+    wrong one, supported by a line in the image plus two points (how a 4.5 m wrong loop with
+    12 inliers passed the old spread test on generated forest pairs).
+    """
+    truth = _truth()
+    axis_point = np.array([0.3, 0.0, 8.0])
+    turn = make_transform([0.0, 0.0, 0.0], [0.0, math.sin(math.radians(12.5)), 0.0,
+                                            math.cos(math.radians(12.5))])
+    about_trunk = (make_transform(axis_point, [0, 0, 0, 1]) @ turn
+                   @ make_transform(-axis_point, [0, 0, 0, 1]))
+    wrong = about_trunk @ truth
+    trunk = np.stack([np.full(n_trunk, 0.3), np.linspace(-2.5, 1.2, n_trunk),
+                      np.full(n_trunk, 8.0)], 1)
+    # seen across the image from the trunk (which the query sees on its left)
+    elsewhere_q = np.array([[2.5, -0.8, 7.0], [1.8, 0.9, 8.5], [2.2, 0.2, 6.0]])[:n_coincidences]
+    elsewhere = _transform(wrong, elsewhere_q)
+    junk = np.stack([rng.uniform(-5, 5, n_outliers), rng.uniform(-2, 1.5, n_outliers),
+                     rng.uniform(3, 12, n_outliers)], 1)
+    xm = np.concatenate([trunk, elsewhere, junk])
+    xq = np.concatenate([_transform(invert(truth), trunk), elsewhere_q,
+                         rng.uniform([-5, -2, 3], [5, 1.5, 12], (n_outliers, 3))])
+
+    def pixels(x: np.ndarray) -> np.ndarray:
+        return np.stack([K.fx * x[:, 0] / x[:, 2] + K.cx, K.fy * x[:, 1] / x[:, 2] + K.cy], 1)
+
+    desc = rng.integers(0, 256, (len(xm), 128))
+    query = Features(pixels(xq) + rng.normal(0, 0.2, (len(xq), 2)), desc, xq, K)
+    match = Features(pixels(xm), desc, xm, K)
+    return query, match, truth, wrong
+
+
+def _transform(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return x @ t[:3, :3].T + t[:3, 3]
+
+
+def test_inliers_on_one_trunk_plus_coincidences_are_not_a_loop() -> None:
+    """The trunk ambiguity: rejected as clustered, where the untrimmed spread accepted it."""
+    query, match, truth, wrong = _trunk_pair(np.random.default_rng(11))
+    err_t, err_r = transform_error(wrong, truth)
+    assert err_t > 1.0 and err_r > 20.0  # a wrong loop by any standard
+    untrimmed = verify(query, match, VerifyConfig(spread_trim=0))
+    assert untrimmed.accepted and untrimmed.inliers >= 20  # the failure, reproduced
+    err_t, err_r = transform_error(untrimmed.T_match_query, truth)
+    assert err_t > 1.0 and err_r > 20.0
+    result = verify(query, match)
+    assert not result.accepted and result.reason_key == 'inliers clustered', result.reason
+    # the same trunk with enough support elsewhere to pin the rotation is still a loop
+    query, match, truth, _ = _trunk_pair(np.random.default_rng(12), n_coincidences=0)
+    rng = np.random.default_rng(13)
+    spread_q, spread_m, _ = _synthetic_pair(rng, n=40, outliers=0.0, noise_px=0.2)
+    both = [Features(np.concatenate([a.keypoints, b.keypoints]),
+                     np.concatenate([a.descriptors, b.descriptors]),
+                     np.concatenate([a.points, b.points]), K)
+            for a, b in ((query, spread_q), (match, spread_m))]
+    result = verify(*both)
+    assert result.accepted, result.reason
+    err_t, err_r = transform_error(result.T_match_query, truth)
+    assert err_t < 0.05 and err_r < 0.5
+
+
+def test_inlier_spread_leaves_out_the_points_that_widen_it_most() -> None:
+    from dad_ros.verify.estimate import inlier_spread
+
+    rng = np.random.default_rng(3)
+    line = np.stack([160 + rng.normal(0, 1.0, 20), np.linspace(20, 220, 20)], 1)
+    widened = np.concatenate([line, [[20.0, 100.0], [300.0, 150.0]]])
+    assert inlier_spread(widened, 320, 240) > 0.1
+    assert inlier_spread(widened, 320, 240, trim=1) > 0.05  # one is not enough here
+    assert inlier_spread(widened, 320, 240, trim=2) < 0.01
+    uniform = rng.uniform([0, 0], [320, 240], (60, 2))
+    assert inlier_spread(uniform, 320, 240, trim=2) > 0.8 * inlier_spread(uniform, 320, 240)
+    assert inlier_spread(uniform[:4], 320, 240, trim=2) == 0.0  # too few left to measure

@@ -55,7 +55,11 @@ class VerifyConfig:
         min_agree_checked: fewer inliers with query depth than this skip the agreement test.
         min_inliers: accept only with at least this many inliers.
         min_spread: inlier spread: the smaller standard deviation of the inlier pixels,
-            normalised by the image size (a uniform spread is 0.29); rejects clustered inliers.
+            normalised by the image size (a uniform spread is 0.29), measured after leaving out
+            the `spread_trim` inliers that widen it most; rejects clustered inliers.
+        spread_trim: inliers left out of the spread measurement: a pose whose inliers lie on
+            one trunk (a line in the image, rotation about it unconstrained) must not pass on
+            the strength of one or two coincidental inliers elsewhere.
         max_translation_m: sanity bound on the loop's translation.
         kabsch_fallback: when PnP finds no acceptable pose, try 3-point 3-D/3-D RANSAC (Kabsch)
             on the matches with depth on both sides.
@@ -94,6 +98,7 @@ class VerifyConfig:
     min_agree_checked: int = 6
     min_inliers: int = 10
     min_spread: float = 0.03
+    spread_trim: int = 2
     max_translation_m: float = 10.0
     kabsch_fallback: bool = True
     kabsch_dist_m: float = 0.1
@@ -123,6 +128,7 @@ class VerifyConfig:
             (0 <= self.min_agree_fraction <= 1, 'min_agree_fraction must be within [0, 1]'),
             (self.min_inliers >= 4, 'min_inliers must be at least 4 (a pose needs 4 points)'),
             (self.min_spread >= 0, 'min_spread must be >= 0'),
+            (self.spread_trim >= 0, 'spread_trim must be >= 0'),
             (self.max_translation_m > 0, 'max_translation_m must be positive'),
             (self.kabsch_dist_m > 0, 'kabsch_dist_m must be positive'),
             (self.pixel_sigma > 0, 'pixel_sigma must be positive'),

@@ -44,7 +44,9 @@ class Estimate:
         raw_covariance: 6x6 residual covariance before inflation and flooring, or None.
         matches: putative matches (ratio + mutual); matches_3d: those with match-side depth.
         inliers: inlier count of the final pose.
-        spread: smaller std of the inlier pixels in the query image, normalised by its size.
+        spread: smaller std of the inlier pixels in the query image, normalised by its size,
+            with `VerifyConfig.spread_trim` of them left out (`inlier_spread`).
+        pixels: the inliers' query pixels [inliers, 2] (what the spread is measured on).
         agree_checked: inliers whose query pixel has depth too.
         agree_fraction: fraction of those whose 3-D points agree (1.0 when none checked).
         rms_px: RMS reprojection error of the inliers, pixels.
@@ -60,6 +62,7 @@ class Estimate:
     matches_3d: int = 0
     inliers: int = 0
     spread: float = 0.0
+    pixels: np.ndarray | None = None
     agree_checked: int = 0
     agree_fraction: float = 1.0
     rms_px: float = math.nan
@@ -192,12 +195,36 @@ def _transform(t: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ t[:3, :3].T + t[:3, 3]
 
 
-def _spread(pixels: np.ndarray, width: int, height: int) -> float:
-    if len(pixels) < 3:
+def _smallest_eigenvalue(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Smaller eigenvalue of symmetric 2x2 matrices [[a, b], [b, c]] (arrays, closed form)."""
+    return 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b ** 2)
+
+
+def inlier_spread(pixels: np.ndarray, width: int, height: int, trim: int = 0) -> float:
+    """Smaller std of the pixels (normalised by the image size) once `trim` are left out.
+
+    The left-out pixels are the ones whose removal shrinks the spread most, one at a time
+    (greedy; each step evaluates every leave-one-out covariance in closed form). Inliers on
+    one trunk form a line in the image, and one or two coincidental inliers elsewhere made that
+    line look spread (a wrong pose with 12 inliers on a trunk passed at spread 0.11); with
+    `trim` of them left out the line is measured as the line it is.
+    """
+    pts = pixels / np.array([width, height], dtype=np.float64)
+    for _ in range(trim):
+        n = len(pts)
+        if n < 4:
+            return 0.0
+        total, outer = pts.sum(axis=0), pts.T @ pts
+        mean = (total[None, :] - pts) / (n - 1)                 # mean without point i
+        sxx = outer[0, 0] - pts[:, 0] ** 2 - (n - 1) * mean[:, 0] ** 2
+        syy = outer[1, 1] - pts[:, 1] ** 2 - (n - 1) * mean[:, 1] ** 2
+        sxy = outer[0, 1] - pts[:, 0] * pts[:, 1] - (n - 1) * mean[:, 0] * mean[:, 1]
+        pts = np.delete(pts, int(np.argmin(_smallest_eigenvalue(sxx, sxy, syy))), axis=0)
+    if len(pts) < 3:
         return 0.0
-    norm = pixels / np.array([width, height], dtype=np.float64)
-    cov = np.cov(norm.T)
-    return float(math.sqrt(max(float(np.linalg.eigvalsh(cov)[0]), 0.0)))
+    cov = np.cov(pts.T)
+    return float(math.sqrt(max(float(_smallest_eigenvalue(cov[0, 0], cov[0, 1], cov[1, 1])),
+                               0.0)))
 
 
 class _PnPModel:
@@ -383,7 +410,8 @@ class _Context:
                 rms_m = float(math.sqrt(np.mean(r[agree] ** 2)))
         return Estimate(method=method, T_match_query=t_match_query, raw_covariance=raw_cov,
                         matches=len(self.q_idx), matches_3d=len(self.q3), inliers=len(qi),
-                        spread=_spread(img, q.intrinsics.width, q.intrinsics.height),
+                        spread=inlier_spread(img, q.intrinsics.width, q.intrinsics.height,
+                                             cfg.spread_trim), pixels=img,
                         agree_checked=checked, agree_fraction=fraction, rms_px=rms_px,
                         rms_m=rms_m)
 
