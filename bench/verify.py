@@ -15,6 +15,7 @@ calibration that chose VerifyConfig's defaults.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import statistics
 import sys
@@ -27,7 +28,13 @@ import numpy as np
 
 from dad_ros.verify import VerifyConfig, verify
 from dad_ros.verify import pairs as gen
-from dad_ros.verify.estimate import Verification, _Context, accept, calibrated_covariance
+from dad_ros.verify.estimate import (
+    Verification,
+    _Context,
+    accept,
+    calibrated_covariance,
+    inlier_spread,
+)
 from dad_ros.verify.evaluate import (
     CHI2_6_P95,
     PairFeatures,
@@ -136,9 +143,21 @@ def latency(features: Sequence[PairFeatures], config: VerifyConfig, rounds: int,
 
 GRID = {
     'min_inliers': (6, 8, 10, 12, 15, 20),
-    'min_spread': (0.01, 0.02, 0.03, 0.04, 0.05),
+    'min_spread': (0.0, 0.01, 0.02, 0.03, 0.04, 0.05),
+    'spread_trim': (0, 1, 2, 3, 4),
     'min_agree_fraction': (0.5, 0.6, 0.7, 0.8),
 }
+
+
+def _trimmed(pre: Sequence[tuple], trim: int) -> list[tuple]:
+    """The estimates with their spread re-measured leaving out `trim` inliers."""
+    out = []
+    for spec, pnp, kab in pre:
+        ests = [est if est.pixels is None else dataclasses.replace(
+            est, spread=inlier_spread(est.pixels, spec.width, spec.height, trim))
+            for est in (pnp, kab)]
+        out.append((spec, *ests))
+    return out
 
 
 def _outcome(pre: Sequence[tuple], cfg: VerifyConfig) -> dict:
@@ -158,10 +177,13 @@ def sweep(features: Sequence[PairFeatures], base: VerifyConfig,
           ) -> tuple[VerifyConfig, list[tuple]]:
     """Acceptance thresholds by grid search on the tuning pairs; returns the chosen config.
 
-    A setting is safe when it and each of its one-step-looser neighbours in the grid accept no
-    false pair and no wrong loop (a margin: held-out data is never quite the tuning data).
-    Among safe settings: the most recovered pairs, then the stricter thresholds. Estimates
-    are computed once; only acceptance is re-run.
+    A setting is safe when it, each of its one-step-looser neighbours in the grid and the
+    setting one step looser on every axis at once accept no false pair and no wrong loop (a
+    margin: held-out data is never quite the tuning data; one axis at a time let the sweep pick
+    8 inliers, leaving false pairs to the spread test alone). A setting at the loosest end of an
+    axis has no looser neighbour there, so its margin is unchecked and it is not safe. Among
+    safe settings: the most recovered pairs, then the stricter thresholds. Estimates are
+    computed once; only the spread and acceptance are re-run.
     """
     loose = base.replace(min_inliers=4, min_spread=0.0, min_agree_fraction=0.0)
     pre = []
@@ -169,10 +191,11 @@ def sweep(features: Sequence[PairFeatures], base: VerifyConfig,
         ctx = _Context(item.query, item.match, loose)
         pre.append((item.spec, ctx.pnp(), ctx.kabsch(np.random.default_rng(0))))
     names = list(GRID)
+    by_trim = {trim: _trimmed(pre, trim) for trim in GRID['spread_trim']}
     index = {}
     for combo in np.ndindex(*(len(GRID[n]) for n in names)):
         setting = {n: GRID[n][i] for n, i in zip(names, combo, strict=True)}
-        index[combo] = _outcome(pre, base.replace(**setting))
+        index[combo] = _outcome(by_trim[setting['spread_trim']], base.replace(**setting))
 
     def bad(combo: tuple[int, ...]) -> int:
         s = index[combo]
@@ -182,20 +205,22 @@ def sweep(features: Sequence[PairFeatures], base: VerifyConfig,
     for combo, s in index.items():
         looser = [combo[:d] + (combo[d] - 1,) + combo[d + 1:] for d in range(len(combo))
                   if combo[d] > 0]
-        safe = bad(combo) == 0 and all(bad(c) == 0 for c in looser)
+        if len(looser) == len(combo):
+            looser.append(tuple(i - 1 for i in combo))  # every axis looser at once
+        safe = (len(looser) == len(combo) + 1 and bad(combo) == 0
+                and all(bad(c) == 0 for c in looser))
         rows.append((not safe, -s['recovered'], tuple(-i for i in combo), combo, s))
     rows.sort(key=lambda r: r[:3])
-    print('\nsweep (tuning seeds): min_inliers, min_spread, min_agree -> recovered/true, '
-          'outside tolerance, wrong loops, false accepts, safe; best 10:')
+    print('\nsweep (tuning seeds): min_inliers, min_spread, spread_trim, min_agree -> '
+          'recovered/true, outside tolerance, wrong loops, false accepts, safe; best 10:')
     for unsafe, _, _, combo, out in rows[:10]:
         values = [GRID[n][i] for n, i in zip(names, combo, strict=True)]
-        print(f'  {values[0]:>3} {values[1]:.2f} {values[2]:.1f} -> {out["recovered"]:>3}/'
-              f'{out["true"]} {out["outside_tolerance"]:>2} {out["wrong_loops"]:>2} '
-              f'{out["false_accepts"]:>2} {"no" if unsafe else "yes"}')
+        print(f'  {values[0]:>3} {values[1]:.2f} {values[2]} {values[3]:.1f} -> '
+              f'{out["recovered"]:>3}/{out["true"]} {out["outside_tolerance"]:>2} '
+              f'{out["wrong_loops"]:>2} {out["false_accepts"]:>2} {"no" if unsafe else "yes"}')
     best = rows[0][3]
     chosen = base.replace(**{n: GRID[n][i] for n, i in zip(names, best, strict=True)})
-    print(f'chosen: min_inliers={chosen.min_inliers} min_spread={chosen.min_spread} '
-          f'min_agree_fraction={chosen.min_agree_fraction}')
+    print('chosen: ' + ' '.join(f'{n}={getattr(chosen, n)}' for n in names))
     return chosen, pre
 
 

@@ -129,7 +129,7 @@ vpr_node:
     # ~/loop_closure unverified (never as edges) (reject|pass)
     verify_unverifiable: 'reject'
     # PnP inliers a verified loop needs [4, 100000]
-    verify_min_inliers: 10
+    verify_min_inliers: 15
     # PnP RANSAC inlier threshold (px) [0.1, 100]
     verify_reproj_px: 3.0
     # Lowe ratio test of the SIFT matches [0.1, 1]

@@ -96,7 +96,7 @@ class VerifyConfig:
     agree_dist_rel: float = 0.02
     min_agree_fraction: float = 0.8
     min_agree_checked: int = 6
-    min_inliers: int = 10
+    min_inliers: int = 15
     min_spread: float = 0.03
     spread_trim: int = 2
     max_translation_m: float = 10.0
@@ -104,8 +104,8 @@ class VerifyConfig:
     kabsch_dist_m: float = 0.1
     pixel_sigma: float = 0.5
     depth_sigma_rel2: float = 0.001
-    cov_inflation: float = 0.54
-    kabsch_cov_inflation: float = 2.6
+    cov_inflation: float = 0.39
+    kabsch_cov_inflation: float = 1.79
     cov_floor_t_m: float = 0.002
     cov_floor_r_rad: float = 1e-4
 
