@@ -191,11 +191,11 @@ def sweep(features: Sequence[PairFeatures], base: VerifyConfig,
         ctx = _Context(item.query, item.match, loose)
         pre.append((item.spec, ctx.pnp(), ctx.kabsch(np.random.default_rng(0))))
     names = list(GRID)
-    by_trim = {trim: _trimmed(pre, trim) for trim in GRID['spread_trim']}
+    by_trim = {int(trim): _trimmed(pre, int(trim)) for trim in GRID['spread_trim']}
     index = {}
     for combo in np.ndindex(*(len(GRID[n]) for n in names)):
         setting = {n: GRID[n][i] for n, i in zip(names, combo, strict=True)}
-        index[combo] = _outcome(by_trim[setting['spread_trim']], base.replace(**setting))
+        index[combo] = _outcome(by_trim[int(setting['spread_trim'])], base.replace(**setting))
 
     def bad(combo: tuple[int, ...]) -> int:
         s = index[combo]

@@ -254,6 +254,7 @@ def test_inliers_on_one_trunk_plus_coincidences_are_not_a_loop() -> None:
     assert err_t > 1.0 and err_r > 20.0  # a wrong loop by any standard
     untrimmed = verify(query, match, VerifyConfig(spread_trim=0))
     assert untrimmed.accepted and untrimmed.inliers >= 20  # the failure, reproduced
+    assert untrimmed.T_match_query is not None
     err_t, err_r = transform_error(untrimmed.T_match_query, truth)
     assert err_t > 1.0 and err_r > 20.0
     result = verify(query, match)
@@ -266,8 +267,8 @@ def test_inliers_on_one_trunk_plus_coincidences_are_not_a_loop() -> None:
                      np.concatenate([a.descriptors, b.descriptors]),
                      np.concatenate([a.points, b.points]), K)
             for a, b in ((query, spread_q), (match, spread_m))]
-    result = verify(*both)
-    assert result.accepted, result.reason
+    result = verify(both[0], both[1])
+    assert result.accepted and result.T_match_query is not None, result.reason
     err_t, err_r = transform_error(result.T_match_query, truth)
     assert err_t < 0.05 and err_r < 0.5
 
