@@ -2,8 +2,8 @@
 
 1. A demo-like synthetic forest (`dad_ros synth`, the demo's 600 m loop at 160x120): A-01..A-03
    and A-05 train, A-04 validates, A-06 is held out.
-2. For each training seed, DAD on the bundled base (`models/dad_ros_demo_salad.ckpt`, the
-   demo's recipe: lr 1e-2, cross-traversal positives, 126 px) twice, `--precision fp32` and
+2. For each training seed, DAD on the bundled base (`models/dad_ros_demo_salad.ckpt`; `--lr`,
+   default 1e-2; cross-traversal positives, 126 px) twice, `--precision fp32` and
    `--precision bf16`, side by side (one thread each, one shared frame cache), so both see the
    same machine load. Training is chaotic: bf16's rounding sends a run down another path, much
    as another seed does, so the seeds give the spread a difference must be judged against.
@@ -48,10 +48,11 @@ def records(run_dir: Path, kind: str) -> list[dict]:
     return [r for r in map(json.loads, filter(None, lines)) if r['type'] == kind]
 
 
-def train_pair(root: Path, bags: dict[str, str], base: Path, seed: int, epochs: int) -> None:
+def train_pair(root: Path, bags: dict[str, str], base: Path, seed: int, epochs: int,
+               lr: float) -> None:
     """Both precisions of one seed at once (one thread each)."""
     common = ['--base', str(base), '--image-size', '126', '--epochs', str(epochs), '--lr',
-              '1e-2', '--exclude-adjacent-s', '30', '--anchor-every', '2', '--seed', str(seed),
+              str(lr), '--exclude-adjacent-s', '30', '--anchor-every', '2', '--seed', str(seed),
               '--device', 'cpu', '--threads', '1', '--val-threshold', '25', '--no-progress',
               '--cache-dir', str(root / 'cache')]
     train = [bags['A-01'], bags['A-02'], bags['A-03'], bags['A-05']]
@@ -126,6 +127,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--frames', type=int, default=390, help='frames per traversal')
     parser.add_argument('--epochs', type=int, default=5, help='DAD epochs (the demo: 5)')
+    parser.add_argument('--lr', type=float, default=1e-2, help='DAD learning rate (F_d, alpha)')
     parser.add_argument('--forest-seed', type=int, default=1, help='forest seed (the demo: 1)')
     parser.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2],
                         help='training seeds (the demo: 0)')
@@ -145,15 +147,15 @@ def main() -> int:
                 '--fps', '1', '--speed', '2', '--path-length', '600', '--prefix', 'A'))
     results = {}
     for seed in args.seeds:
-        train_pair(root, bags, args.base, seed, args.epochs)
+        train_pair(root, bags, args.base, seed, args.epochs, args.lr)
         for p in PRECISIONS:
             results[p, seed] = evaluate(root, bags, args.base, f'{p}-s{seed}')
     steps = (step_times(args.step_preset, args.step_size, args.step_batch, args.step_repeats)
              if args.step_preset else None)
 
     print(f'\n== DAD in bf16 vs fp32: forest seed {args.forest_seed}, {args.frames} frames per '
-          f'traversal, {args.epochs} epochs, base {args.base.name}, 126 px, CPU, one thread '
-          'each, the two precisions of a seed at once')
+          f'traversal, {args.epochs} epochs at lr {args.lr:g}, base {args.base.name}, 126 px, '
+          'CPU, one thread each, the two precisions of a seed at once')
     print('\nValidation: A-04 queries against the training traversals (25 m), last epoch. '
           'Eval: dad_ros eval (fp32 torch) on A-04 and A-06. R@1 / R@5 (%); epoch: median '
           'training-step time per epoch (s).')
