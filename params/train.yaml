@@ -142,8 +142,9 @@ seed: 0
 # cpu, cuda, cuda:N or auto
 device: auto
 # number format of the forward passes: fp32, bf16 (frozen weights and the teacher cache in bf16;
-# trained weights, optimiser, losses and normalisations fp32), fp16 (GPUs with fast fp16) or auto
-# (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32) (fp32|bf16|fp16|auto)
+# trained weights, optimiser, losses and normalisations fp32), fp16 (devices with fast fp16,
+# loss-scaled) or auto (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else fp32)
+# (fp32|bf16|fp16|auto)
 precision: auto
 # recompute ViT blocks in the backward pass on GPU to save memory
 grad_checkpointing: true

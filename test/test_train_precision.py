@@ -150,3 +150,30 @@ def test_descriptor_storage_halves_in_bf16() -> None:
     assert torch.equal(from_storage(to_storage(z, fp32), fp32), z)
     with pytest.raises(ValueError, match='cached descriptors are float32, expected int16'):
         from_storage(to_storage(z, fp32), bf16)
+
+
+def test_resume_refuses_a_precision_the_saved_run_did_not_compute_in() -> None:
+    from types import SimpleNamespace
+
+    from dad_ros.train.resume import check_precision
+
+    def state(device: str, name: str) -> SimpleNamespace:
+        return SimpleNamespace(device=torch.device(device),
+                               precision=StepPrecision(device, name, f'auto chose {name}'))
+
+    check_precision(state('cpu', 'bf16'), {'precision': 'bf16'})  # type: ignore[arg-type]
+    # `--precision auto` on both runs, resolved differently (another device or CPU)
+    with pytest.raises(ConfigError, match='computed in fp32 and this resume resolves bf16 '
+                       r'\(auto chose bf16\); pass --precision fp32'):
+        check_precision(state('cpu', 'bf16'), {'precision': 'fp32'})  # type: ignore[arg-type]
+    # a resume file from before `precision`: `amp` never applied on a CPU, so it was fp32
+    with pytest.raises(ConfigError, match='computed in fp32'):
+        check_precision(state('cpu', 'bf16'), {})  # type: ignore[arg-type]
+    check_precision(state('cpu', 'fp32'), {})  # type: ignore[arg-type]
+    check_precision(state('cuda', 'bf16'), {})  # type: ignore[arg-type]  # unknown: trusted
+
+
+def test_fp16_is_loss_scaled_on_the_device_it_runs_on() -> None:
+    assert StepPrecision('cpu', 'fp16').grad_scaler().is_enabled()
+    assert not StepPrecision('cpu', 'bf16').grad_scaler().is_enabled()
+    assert not StepPrecision('cpu', 'fp32').grad_scaler().is_enabled()

@@ -163,9 +163,9 @@ class TrainConfig:
     device: str = _opt('auto', 'cpu, cuda, cuda:N or auto', group='runtime')
     precision: str = _opt('auto', 'number format of the forward passes: fp32, bf16 (frozen '
                           'weights and the teacher cache in bf16; trained weights, optimiser, '
-                          'losses and normalisations fp32), fp16 (GPUs with fast fp16) or auto '
-                          '(bf16 on CPUs with AVX-512 BF16 or AMX and GPUs with bf16, else '
-                          'fp32)', group='runtime', choices=defaults.PRECISIONS)
+                          'losses and normalisations fp32), fp16 (devices with fast fp16, '
+                          'loss-scaled) or auto (bf16 on CPUs with AVX-512 BF16 or AMX and GPUs '
+                          'with bf16, else fp32)', group='runtime', choices=defaults.PRECISIONS)
     grad_checkpointing: bool = _opt(True, 'recompute ViT blocks in the backward pass on GPU to '
                                     'save memory', group='runtime')
     embed_batch_size: int = _opt(32, 'images per forward pass when embedding all frames',

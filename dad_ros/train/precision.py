@@ -15,7 +15,8 @@ precision:
   outputs (`Salad.forward`; its heads in bf16 moved the demo model's descriptors 60x more than
   the bf16 ViT did), and so do the losses;
 * bf16: the teacher cache holds bf16 descriptors (half the memory of fp32);
-* fp16 (GPUs): the weights stay fp32 under autocast, with a loss scaler.
+* fp16 (GPUs, and CPUs with AMX-FP16): the weights stay fp32 under autocast, with a loss
+  scaler on that device.
 
 fp32 is exactly today's arithmetic: no autocast, nothing cast.
 """
@@ -67,7 +68,7 @@ class StepPrecision:
 
     def grad_scaler(self) -> torch.amp.GradScaler:
         """A loss scaler, active only for float16 (bf16 has float32's range)."""
-        return torch.amp.GradScaler('cuda', enabled=self.name == 'fp16')
+        return torch.amp.GradScaler(self.device_type, enabled=self.name == 'fp16')
 
     @property
     def storage_dtype(self) -> torch.dtype:

@@ -42,6 +42,7 @@ def write_resume(state: TrainState, epoch: int) -> None:
         'python_rng': json.dumps(random.getstate()),
         'base_fingerprint': state.base_fingerprint,
         'best_val': state.best_val,
+        'precision': state.precision.name,
         'config': json.loads(json.dumps(state.cfg.to_dict())),
     }
     atomic_save(payload, state.run.resume)
@@ -77,8 +78,10 @@ def restore(state: TrainState, saved: dict[str, Any]) -> int:
 
     Raises:
         CheckpointError: a saved parameter the model lacks or holds in another shape.
+        ConfigError: this run resolves another precision than the saved one computed in.
 
     """
+    check_precision(state, saved)
     names = dict(state.model.named_parameters())
     with torch.no_grad():
         for n, v in saved['trainable'].items():
@@ -97,6 +100,23 @@ def restore(state: TrainState, saved: dict[str, Any]) -> int:
     state.step = int(saved['step'])
     state.best_val = saved.get('best_val')
     return int(saved['epoch'])
+
+
+def check_precision(state: TrainState, saved: dict[str, Any]) -> None:
+    """Refuse a resume whose steps would compute in another number format than the saved run.
+
+    The option alone cannot tell: `auto` (and the deprecated `amp: auto` of older files) may
+    resolve differently on another device, and before `precision` existed `amp` never applied
+    on a CPU, so a resume file without the record computed in fp32 there.
+    """
+    was = saved.get('precision')
+    if was is None and state.device.type == 'cpu':
+        was = 'fp32'
+    now = state.precision.name
+    if was is not None and was != now:
+        msg = (f'the run being resumed computed in {was} and this resume resolves {now} '
+               f'({state.precision.reason}); pass --precision {was}')
+        raise ConfigError(msg)
 
 
 def _tuples(obj: Any) -> Any:
