@@ -52,3 +52,30 @@ def test_torchrun_two_processes_train_the_same_model_as_one(tmp_path: Path) -> N
         torch.testing.assert_close(two['depth_embed'][key], value, rtol=1e-3, atol=1e-5)
     model = build_model('tiny', seed=0)
     load_dad(model, tmp_path / 'two' / 'dad.pt')
+
+
+def _agree(rank: int, port: int, flags: list[bool], out: str) -> None:
+    from dad_ros.train.distributed import Dist, all_agree
+
+    torch.distributed.init_process_group('gloo', init_method=f'tcp://127.0.0.1:{port}',
+                                         rank=rank, world_size=len(flags))
+    try:
+        Path(out, f'{rank}.txt').write_text(str(all_agree(flags[rank], Dist(rank, len(flags)))))
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_ranks_agree_on_a_cache_only_one_of_them_found(tmp_path: Path) -> None:
+    """A shared cache written between two ranks' checks: neither may skip the collective."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    for flags in ([True, False], [True, True]):
+        with socket.socket() as s:
+            s.bind(('127.0.0.1', 0))
+            port = s.getsockname()[1]
+        mp.spawn(_agree, args=(port, flags, str(tmp_path)), nprocs=2, join=True)
+        answers = {(tmp_path / f'{r}.txt').read_text() for r in range(2)}
+        assert answers == {str(all(flags))}

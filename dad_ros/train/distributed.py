@@ -86,6 +86,21 @@ def gather_rows(part: torch.Tensor, n: int, info: Dist) -> torch.Tensor:
     return torch.cat([o[:s] for o, s in zip(out, sizes, strict=True)])
 
 
+def all_agree(flag: bool, info: Dist) -> bool:
+    """True only when `flag` is true in every process: before a collective only some would run.
+
+    A file another run writes between two ranks' checks (a shared cache) would otherwise send
+    one rank into `gather_rows` and leave the other waiting forever.
+    """
+    if not info.enabled:
+        return flag
+    value = torch.tensor([int(flag)])
+    if torch.distributed.get_backend() == 'nccl':
+        value = value.cuda()
+    torch.distributed.all_reduce(value, op=torch.distributed.ReduceOp.MIN)
+    return bool(value.item())
+
+
 def barrier(info: Dist) -> None:
     """Wait for every process (no-op alone)."""
     if info.enabled:

@@ -353,13 +353,16 @@ def teacher_cache(cache: Path, model: DadModel, pre: Preprocessor, store: FrameS
                      frame_every, precision.name])
     path = cache / f'teacher-{key}.npy'
     shape = (len(store), model.descriptor_dim)
+    cached = None
     if path.is_file():
         try:
             cached = from_storage(np.load(path, allow_pickle=False), precision)
         except (OSError, ValueError):
             cached = None  # damaged or foreign: computed again and replaced
-        if cached is not None and tuple(cached.shape) == shape:
-            return TeacherCache(cached)
+    usable = cached is not None and tuple(cached.shape) == shape
+    # every rank embeds (a collective) or none does
+    if distributed.all_agree(usable, dist) and cached is not None:
+        return TeacherCache(cached)
     z = embed(lambda rgb, _d: model.teacher(rgb), 'teacher cache')
     stored = to_storage(torch.from_numpy(z), precision)
     if dist.main:
