@@ -123,11 +123,15 @@ def test_frame_store_gathers_across_traversals_in_request_order(seq: Path,
 
 
 class Recording(Preprocessor):
-    """A Preprocessor that keeps weak references to every tensor it hands out."""
+    """A Preprocessor that hands out tensors over buffers it owns, and watches the buffers.
+
+    Weak references to the tensors would not do: a builder that kept each tensor's `.numpy()`
+    (the old way to run out of memory) drops the tensor object but keeps its buffer.
+    """
 
     def __init__(self) -> None:
         super().__init__(image_size=28, resize='tensor', patch_size=14)
-        self.alive: weakref.WeakSet[torch.Tensor] = weakref.WeakSet()
+        self.buffers: list[weakref.ref[np.ndarray]] = []
         self.most_alive = 0
 
     def rgb(self, image: np.ndarray) -> torch.Tensor:
@@ -137,8 +141,12 @@ class Recording(Preprocessor):
         return self._keep(super().depth(depth))
 
     def _keep(self, tensor: torch.Tensor) -> torch.Tensor:
-        self.alive.add(tensor)
-        return tensor
+        buffer = tensor.numpy().copy()
+        self.buffers.append(weakref.ref(buffer))
+        return torch.from_numpy(buffer)
+
+    def alive(self) -> int:
+        return sum(ref() is not None for ref in self.buffers)
 
     def frames(self, path: str, topics: dict[str, str | None], every: int) -> Iterator[Frame]:
         """The sequence's frames, noting how many preprocessed tensors live at each read."""
@@ -146,7 +154,7 @@ class Recording(Preprocessor):
 
         for frame in open_frames(path, every=every):
             gc.collect()
-            self.most_alive = max(self.most_alive, len(self.alive))
+            self.most_alive = max(self.most_alive, self.alive())
             yield frame
 
 
@@ -162,6 +170,35 @@ def test_the_builder_holds_one_frame_not_the_traversal(seq: Path, tmp_path: Path
         assert frame.depth is not None
         np.testing.assert_array_equal(trav.rgb[i], pre.rgb(frame.rgb).numpy())
         np.testing.assert_array_equal(trav.depth[i], pre.depth(frame.depth).numpy())
+
+
+def test_a_builder_that_kept_every_row_is_caught(seq: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """The check above can fail: rows kept as arrays (not tensors) count as alive."""
+    import dad_ros.data.cache as cache_mod
+
+    kept: list[np.ndarray] = []
+    real = cache_mod._RowWriter.append
+
+    def keeping(self, row):  # type: ignore[no-untyped-def]
+        kept.append(row)
+        return real(self, row)
+
+    monkeypatch.setattr(cache_mod._RowWriter, 'append', keeping)
+    pre = Recording()
+    load_traversal(str(seq), tmp_path, pre, TOPICS, 1, True, frames=pre.frames)
+    assert pre.most_alive > 0
+
+
+def test_a_killed_build_leaves_no_temporaries_after_the_next(seq: Path, tmp_path: Path) -> None:
+    first = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True)
+    (folder,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    (folder / 'meta.npz').unlink()  # as if the build died before its last rename
+    leftover = folder / '.rgb.npy.4242.deadbeef.tmp.npy'
+    leftover.write_bytes(b'\0' * 1024)
+    again = load_traversal(str(seq), tmp_path, prep(), TOPICS, 1, True)
+    assert not leftover.exists()
+    np.testing.assert_array_equal(again.rgb, first.rgb)
 
 
 def test_depth_for_a_cached_rgb_must_come_from_the_same_frames(seq: Path,

@@ -38,6 +38,9 @@ if TYPE_CHECKING:
 #: Bumped whenever the cache layout changes, so stale caches are rebuilt (2: RGB and each
 #: depth in files of their own, the RGB folder keyed without the depth settings).
 CACHE_VERSION = 2
+#: Version of the per-image DAv2 depth files (`CachedDepth`): unchanged by CACHE_VERSION 2, so
+#: depth computed before it (the expensive network pass) is still found.
+DEPTH_CACHE_VERSION = 1
 #: Preprocessing settings the RGB arrays depend on (the rest only change depth).
 RGB_SETTINGS = ('image_size', 'resize')
 #: The lock file in a cache folder (held while arrays are built; no reader needs it).
@@ -98,7 +101,7 @@ class CachedDepth:
     def __init__(self, source: DepthSource, root: Path) -> None:
         self.source = source
         self.key = source.key
-        self.folder = Path(root) / f'depth-{cache_key([CACHE_VERSION, source.key])}'
+        self.folder = Path(root) / f'depth-{cache_key([DEPTH_CACHE_VERSION, source.key])}'
         self.computed = 0
         self.reused = 0
 
@@ -282,6 +285,7 @@ def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics
     if not _complete(meta_path, depth_path):
         with _locked(folder, on_wait):
             if not _complete(meta_path, depth_path):  # another run may have built it meanwhile
+                _remove_leftovers(folder)
                 source = frames(path, topics, every)
                 model = depth_source.key.split(':')[0] if need_depth else 'sensor'
                 what = f'reading {name}' + (f' + {model} depth' if model != 'sensor' else '')
@@ -291,6 +295,15 @@ def load_traversal(path: str, cache_root: Path, preprocess: Preprocessor, topics
     rgb = np.load(folder / 'rgb.npy', mmap_mode='r')
     depth = np.load(depth_path, mmap_mode='r') if depth_path is not None else None
     return Traversal(name, str(path), rgb, depth, meta['positions'], meta['stamps'], key)
+
+
+def _remove_leftovers(folder: Path) -> None:
+    """Delete the temporaries of a build that was killed (GBs of RGB otherwise left forever).
+
+    Only the holder of the folder's lock writes in it, so any temporary found then is dead.
+    """
+    for leftover in folder.glob('.*.tmp*'):
+        leftover.unlink(missing_ok=True)
 
 
 def _complete(meta_path: Path, depth_path: Path | None) -> bool:
