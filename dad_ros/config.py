@@ -222,7 +222,8 @@ class NodeConfig:
                             'wins', low=14, high=2044, read_only=True)
     precision: str = param('auto', 'encoder number format: fp32, bf16, fp16 (only where the '
                            'device has fast fp16) or auto (bf16 on CPUs with AVX-512 BF16 or AMX '
-                           'and on GPUs with bf16, else fp32); a map serves every precision',
+                           'and on GPUs with bf16, else fp32), Depth Anything V2\'s too with '
+                           'depth_source dav2; a map serves every precision',
                            choices=defaults.PRECISIONS, read_only=True)
     backend: str = param('auto', 'encoder runtime: torch, openvino (CPU only, the '
                          'dad_ros[openvino] extra) or auto (torch: it keeps its speed on a CPU '

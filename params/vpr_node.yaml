@@ -73,8 +73,8 @@ vpr_node:
     # recorded size wins [14, 2044] (read-only)
     image_size: 322
     # encoder number format: fp32, bf16, fp16 (only where the device has fast fp16) or auto (bf16
-    # on CPUs with AVX-512 BF16 or AMX and on GPUs with bf16, else fp32); a map serves every
-    # precision (fp32|bf16|fp16|auto) (read-only)
+    # on CPUs with AVX-512 BF16 or AMX and on GPUs with bf16, else fp32), Depth Anything V2's too
+    # with depth_source dav2; a map serves every precision (fp32|bf16|fp16|auto) (read-only)
     precision: 'auto'
     # encoder runtime: torch, openvino (CPU only, the dad_ros[openvino] extra) or auto (torch: it
     # keeps its speed on a CPU that other processes share) (torch|openvino|auto) (read-only)
