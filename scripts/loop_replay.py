@@ -65,6 +65,7 @@ def node_params(args: argparse.Namespace, map_dir: Path, consistency: int) -> di
     """vpr_node parameters of one run (the rest keep their defaults)."""
     return {'base_checkpoint': str(args.base), 'dad_checkpoint': '', 'map_path': str(map_dir),
             'device': 'cpu', 'image_size': 126, 'num_threads': 1, 'verify': 'on',
+            'precision': 'fp32',  # min_score is an fp32 similarity (the node's auto is bf16)
             'min_score': args.min_score, 'top_k': args.top_k,
             'exclude_recent_s': args.exclude_recent,
             'keyframe_min_interval_s': 0.0, 'buffer_size': 1000,
@@ -79,9 +80,10 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
     from dad_ros.params import params_yaml
+    from dad_ros.util import atomic_write
 
     params = run_dir / 'params.yaml'
-    params.write_text(params_yaml(node_params(args, run_dir / 'map', consistency)))
+    atomic_write(params, params_yaml(node_params(args, run_dir / 'map', consistency)))
     children: list[tuple[str, subprocess.Popen, Any]] = []
 
     def spawn(name: str, argv: list[str]) -> subprocess.Popen:
@@ -231,10 +233,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Render (or reuse) the bag, run the node per consistency setting, score, summarise."""
     args = parse_args(argv)
+    from demo import replay_env  # scripts/ is this script's first sys.path entry
+
     from dad_ros.util import atomic_write
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), OMP_NUM_THREADS='1',
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    env = replay_env(dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), OMP_NUM_THREADS='1',
+                          ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1'))
     env.pop('ROS_LOCALHOST_ONLY', None)
     out: Path = args.out
     bag = write_bag(out, args)
