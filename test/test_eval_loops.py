@@ -197,6 +197,31 @@ def test_min_score_calibration_matches_each_frame_as_the_node_would(line) -> Non
     assert wide.revisits == 2 and wide.correct == 1
 
 
+def test_min_score_calibration_in_chunks_scores_like_the_whole_matrix(monkeypatch) -> None:
+    rng = np.random.default_rng(4)
+    n = 300
+    stamps = np.cumsum(rng.uniform(0.5, 1.5, n))
+    stamps[50] = stamps[49]  # equal stamps: the later one may not match the earlier at 0 s
+    positions = np.c_[rng.uniform(0, 60, (n, 2)), np.zeros(n)]
+    desc = rng.normal(size=(n, 16))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    config = lp.ScoringConfig(radius_m=10.0, exclude_recent_s=20.0)
+    whole = lp.calibrate_min_score(desc, stamps, positions, config)
+    monkeypatch.setattr(lp, 'CALIBRATION_CHUNK', 7)
+    assert lp.calibrate_min_score(desc, stamps, positions, config) == whole
+    # the reference: every pair, masked, in one matrix
+    eligible = np.tril(stamps[:, None] - stamps[None, :] >= 20.0, k=-1)
+    q = np.flatnonzero(eligible.any(axis=1))
+    sim = np.where(eligible[q], desc[q] @ desc.T, -np.inf)
+    best = np.argmax(sim, axis=1)
+    scores = sim[np.arange(len(q)), best]
+    correct = np.linalg.norm(positions[best] - positions[q], axis=1) <= 10.0
+    assert whole.frames_scored == len(q)
+    assert whole.min_score == lp.best_f1_threshold(scores.tolist(), correct.tolist(),
+                                                   whole.revisits)
+    assert whole.correct == int(np.sum(correct & (scores >= whole.min_score)))
+
+
 def test_min_score_calibration_refuses_what_it_cannot_use(line) -> None:
     desc = np.eye(13)
     with pytest.raises(LoopDataError, match='positions'):
@@ -204,6 +229,8 @@ def test_min_score_calibration_refuses_what_it_cannot_use(line) -> None:
     with pytest.raises(LoopDataError, match='nothing to calibrate'):
         lp.calibrate_min_score(desc, line.stamps, line.positions,
                                lp.ScoringConfig(exclude_recent_s=100.0))
+    with pytest.raises(LoopDataError, match='ascending'):
+        lp.calibrate_min_score(desc, line.stamps[::-1], line.positions, CONFIG)
 
 
 # --------------------------------------------------------------------------- reading inputs

@@ -64,7 +64,7 @@ def test_the_latest_status_of_the_node_is_kept(tmp_path) -> None:
                                 'last_score': None, 'verification': 'on'}
 
 
-def test_the_command_listens_for_its_duration(tmp_path) -> None:
+def test_the_command_keeps_the_status_until_it_is_stopped(tmp_path) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
 
@@ -93,3 +93,16 @@ def test_the_command_listens_for_its_duration(tmp_path) -> None:
     record = read_status(out)
     assert record is not None and record['values'] == {'keyframes': 7}
     assert json.loads(output.strip().splitlines()[-1])['statuses'] >= 1
+
+
+def test_the_command_stops_by_itself_after_its_duration(tmp_path) -> None:
+    out = tmp_path / 'diag.json'
+    start = time.monotonic()
+    done = subprocess.run([sys.executable, '-m', 'dad_ros.ros.diagnostics_log', '--out',
+                           str(out), '--duration', '2'], env=ros_env(new_domain_id()), cwd=ROOT,
+                          capture_output=True, text=True, timeout=30, check=False)
+    took = time.monotonic() - start
+    assert done.returncode == 0, done.stderr
+    assert 2.0 <= took < 25.0  # the listener's own start-up (rclpy import) counts too
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == {'statuses': 0}
+    assert not out.exists()  # nothing heard, nothing written

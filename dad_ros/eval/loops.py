@@ -425,6 +425,10 @@ class Calibration:
                 'precision': _json_float(self.precision), 'recall': _json_float(self.recall)}
 
 
+#: Queries scored at once by `calibrate_min_score` (its memory is this many rows of N).
+CALIBRATION_CHUNK = 1024
+
+
 def calibrate_min_score(descriptors: np.ndarray, stamps: Sequence[float],
                         positions: np.ndarray, config: ScoringConfig) -> Calibration:
     """Choose the node's `min_score` on one traversal with ground truth, as the node would match.
@@ -443,7 +447,8 @@ def calibrate_min_score(descriptors: np.ndarray, stamps: Sequence[float],
         config: radius_m and exclude_recent_s.
 
     Raises:
-        LoopDataError: shapes disagree, or no frame has an eligible older frame.
+        LoopDataError: shapes disagree, stamps descend, or no frame has an eligible older
+            frame.
 
     """
     desc = np.asarray(descriptors, dtype=np.float64)
@@ -452,15 +457,24 @@ def calibrate_min_score(descriptors: np.ndarray, stamps: Sequence[float],
     if desc.ndim != 2 or len(desc) != len(t) or xyz.shape != (len(t), 3):
         raise LoopDataError(f'calibration needs [N, D] descriptors, N stamps and [N, 3] '
                             f'positions, got {desc.shape}, {t.shape}, {xyz.shape}')
-    # eligible[i, j]: frame j was in the map and outside the window when frame i was queried
-    eligible = np.tril(t[:, None] - t[None, :] >= config.exclude_recent_s, k=-1)
-    queries = np.flatnonzero(eligible.any(axis=1))
+    # frames 0 .. limit[i]-1 were in the map and outside the window when frame i was queried
+    if np.any(np.diff(t) < 0):
+        raise LoopDataError('calibration needs stamps in ascending order')
+    limit = np.minimum(np.searchsorted(t, t - config.exclude_recent_s, side='right'),
+                       np.arange(len(t)))
+    queries = np.flatnonzero(limit > 0)
     if len(queries) == 0:
         raise LoopDataError(f'no frame is {config.exclude_recent_s:g} s younger than another: '
                             'nothing to calibrate on')
-    sim = np.where(eligible[queries], desc[queries] @ desc.T, -np.inf)
-    best = np.argmax(sim, axis=1)
-    scores = sim[np.arange(len(queries)), best]
+    best = np.empty(len(queries), dtype=np.int64)
+    scores = np.empty(len(queries))
+    for start in range(0, len(queries), CALIBRATION_CHUNK):  # memory: chunk x N, not N x N
+        q = queries[start:start + CALIBRATION_CHUNK]
+        width = int(limit[q].max())
+        sim = desc[q] @ desc[:width].T
+        sim[np.arange(width)[None, :] >= limit[q][:, None]] = -np.inf
+        best[start:start + len(q)] = np.argmax(sim, axis=1)
+        scores[start:start + len(q)] = sim[np.arange(len(q)), best[start:start + len(q)]]
     correct = np.linalg.norm(xyz[best] - xyz[queries], axis=1) <= config.radius_m
     hits = revisit_queries(list(range(len(t))), t.tolist(), xyz, config.radius_m,
                            config.exclude_recent_s)
