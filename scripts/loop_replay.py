@@ -69,7 +69,8 @@ def node_params(args: argparse.Namespace, map_dir: Path, consistency: int) -> di
             'min_score': args.min_score, 'top_k': args.top_k,
             'exclude_recent_s': args.exclude_recent,
             'keyframe_min_interval_s': 0.0, 'buffer_size': 1000,
-            'verify_consistency_frames': consistency, 'diagnostics_period_s': 1.0}
+            'verify_consistency_frames': consistency, 'diagnostics_period_s': 1.0,
+            **({} if args.min_inliers is None else {'verify_min_inliers': args.min_inliers})}
 
 
 def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: int,
@@ -223,6 +224,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument('--consistency', type=int, nargs='+', default=[1, 2],
                         help='verify_consistency_frames of each run')
     parser.add_argument('--rate', type=float, default=2.0, help='playback rate')
+    parser.add_argument('--min-inliers', type=int, default=None,
+                        help='node verify_min_inliers (default: the node\'s, VerifyConfig\'s)')
     parser.add_argument('--domain-id', type=int, default=150 + os.getpid() % 50)
     args = parser.parse_args(argv)
     if args.out is None:
