@@ -65,10 +65,12 @@ def node_params(args: argparse.Namespace, map_dir: Path, consistency: int) -> di
     """vpr_node parameters of one run (the rest keep their defaults)."""
     return {'base_checkpoint': str(args.base), 'dad_checkpoint': '', 'map_path': str(map_dir),
             'device': 'cpu', 'image_size': 126, 'num_threads': 1, 'verify': 'on',
+            'precision': 'fp32',  # min_score is an fp32 similarity (the node's auto is bf16)
             'min_score': args.min_score, 'top_k': args.top_k,
             'exclude_recent_s': args.exclude_recent,
             'keyframe_min_interval_s': 0.0, 'buffer_size': 1000,
-            'verify_consistency_frames': consistency, 'diagnostics_period_s': 1.0}
+            'verify_consistency_frames': consistency, 'diagnostics_period_s': 1.0,
+            **({} if args.min_inliers is None else {'verify_min_inliers': args.min_inliers})}
 
 
 def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: int,
@@ -79,9 +81,10 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
     from dad_ros.params import params_yaml
+    from dad_ros.util import atomic_write
 
     params = run_dir / 'params.yaml'
-    params.write_text(params_yaml(node_params(args, run_dir / 'map', consistency)))
+    atomic_write(params, params_yaml(node_params(args, run_dir / 'map', consistency)))
     children: list[tuple[str, subprocess.Popen, Any]] = []
 
     def spawn(name: str, argv: list[str]) -> subprocess.Popen:
@@ -221,6 +224,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument('--consistency', type=int, nargs='+', default=[1, 2],
                         help='verify_consistency_frames of each run')
     parser.add_argument('--rate', type=float, default=2.0, help='playback rate')
+    parser.add_argument('--min-inliers', type=int, default=None,
+                        help='node verify_min_inliers (default: the node\'s, VerifyConfig\'s)')
     parser.add_argument('--domain-id', type=int, default=150 + os.getpid() % 50)
     args = parser.parse_args(argv)
     if args.out is None:
@@ -231,10 +236,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Render (or reuse) the bag, run the node per consistency setting, score, summarise."""
     args = parse_args(argv)
+    from demo import replay_env  # scripts/ is this script's first sys.path entry
+
     from dad_ros.util import atomic_write
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), OMP_NUM_THREADS='1',
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    env = replay_env(dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id), OMP_NUM_THREADS='1',
+                          ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1'))
     env.pop('ROS_LOCALHOST_ONLY', None)
     out: Path = args.out
     bag = write_bag(out, args)
