@@ -91,6 +91,44 @@ def test_covariance_follows_the_noise_not_a_constant() -> None:
     assert np.linalg.eigvalsh(exact.covariance)[0] >= 0.9e-8
 
 
+def _scaled(pair: tuple[Features, Features, np.ndarray], scale: float,
+            ) -> tuple[Features, Features]:
+    """The same pair with the scene and the baseline `scale` times larger: identical pixels."""
+    query, match, _ = pair
+    return (Features(query.keypoints, query.descriptors, query.points * scale, K),
+            Features(match.keypoints, match.descriptors, match.points * scale, K))
+
+
+def test_covariance_is_spd_and_larger_for_far_points_at_equal_pixel_residuals() -> None:
+    """Depth noise (sigma_z ~ Z^2) makes a farther scene less certain than its pixels say.
+
+    Scaling the scene and the baseline together leaves every pixel, and so every pixel
+    residual, unchanged: without depth noise the rotation covariance is then the same (pixels
+    constrain directions) and the translation's grows with the scale squared; with depth
+    noise both grow faster, and the far scene is the less certain one.
+    """
+    rng = np.random.default_rng(11)
+    pair = _synthetic_pair(rng, noise_px=0.3)
+    pixels_only = VerifyConfig(depth_sigma_rel2=0.0, cov_floor_t_m=1e-6, cov_floor_r_rad=1e-8)
+    with_depth = pixels_only.replace(depth_sigma_rel2=0.001)
+    covs, inliers = {}, {}
+    for cfg_name, cfg in (('pixels', pixels_only), ('depth', with_depth)):
+        for scale in (0.5, 2.0):
+            result = verify(*_scaled(pair, scale), cfg)
+            assert result.accepted and result.covariance is not None, result.reason
+            covs[cfg_name, scale], inliers[cfg_name, scale] = result.covariance, result.inliers
+    for cov in covs.values():
+        assert np.allclose(cov, cov.T)
+        assert np.linalg.eigvalsh(cov)[0] > 0
+    assert inliers['pixels', 0.5] == inliers['pixels', 2.0]
+    rot = {key: np.trace(cov[3:, 3:]) for key, cov in covs.items()}
+    trans = {key: np.trace(cov[:3, :3]) for key, cov in covs.items()}
+    assert rot['pixels', 2.0] == pytest.approx(rot['pixels', 0.5], rel=0.05)
+    assert trans['pixels', 2.0] == pytest.approx(16 * trans['pixels', 0.5], rel=0.05)
+    assert rot['depth', 2.0] > 1.2 * rot['depth', 0.5]  # 1.36x measured
+    assert trans['depth', 2.0] > 1.2 * 16 * trans['depth', 0.5]  # 1.59x measured
+
+
 def test_base_frame_conversion_conjugates_pose_and_covariance() -> None:
     rng = np.random.default_rng(7)
     query, match, truth = _synthetic_pair(rng, noise_px=0.3)
