@@ -86,7 +86,9 @@ def test_student_descriptors_with_png_and_npy_depth(files, tmp_path: Path, capsy
 
 
 @pytest.mark.parametrize(('precision', 'backend', 'min_cosine'), [
-    ('bf16', 'torch', 0.9995), ('fp32', 'openvino', 0.99999), ('auto', 'auto', 0.9995)])
+    ('bf16', 'torch', 0.9995),
+    pytest.param('fp32', 'openvino', 0.99999, marks=pytest.mark.slow),  # converts (seconds)
+    ('auto', 'auto', 0.9995)])
 def test_precision_and_backend_flags(files, tmp_path: Path, capsys, precision: str,
                                      backend: str, min_cosine: float) -> None:
     if backend != 'torch':

@@ -200,6 +200,7 @@ def ov_fp32(model, ov_cache):
     return enc
 
 
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
 def test_openvino_agrees_with_torch_and_batch_is_dynamic(model, batch, ov_fp32) -> None:
     teacher, student = reference(model, batch)
     assert cosine(ov_fp32.teacher(batch[0]), teacher).min() >= FP32_MIN_COSINE
@@ -209,6 +210,7 @@ def test_openvino_agrees_with_torch_and_batch_is_dynamic(model, batch, ov_fp32) 
     assert len(ov_fp32._runner.entries) == 2
 
 
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
 def test_openvino_bf16_within_the_measured_bound(model, batch, ov_cache, ov_fp32) -> None:
     enc = Encoder(model, 'bf16', 'openvino', cache_dir=ov_cache, log=lambda _line: None)
     teacher, student = reference(model, batch)
@@ -244,6 +246,7 @@ def test_openvino_cache_key_follows_weights_kind_and_size(model) -> None:
     assert name(copy.deepcopy(model)) == name(model)
 
 
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
 def test_openvino_never_reuses_a_stale_conversion(model, batch, ov_cache, ov_fp32) -> None:
     folder, _ = ov_fp32._runner.entries[('teacher', 126, 154)]
     dad = copy.deepcopy(model)
@@ -260,6 +263,7 @@ def test_openvino_never_reuses_a_stale_conversion(model, batch, ov_cache, ov_fp3
     assert cosine(expected, reference(model, batch)[1]).min() < 0.999  # alpha mattered
 
 
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
 def test_damaged_cache_entry_is_converted_again(model, batch, ov_cache, ov_fp32) -> None:
     folder, _ = ov_fp32._runner.entries[('teacher', 126, 154)]
     (folder / 'model.xml').write_text('<net broken')

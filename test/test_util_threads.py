@@ -39,6 +39,7 @@ def test_policy_before_torch_sets_passive_wait_and_the_thread_count() -> None:
     assert got['before'] is True
 
 
+@pytest.mark.slow  # two fresh interpreters importing torch
 def test_policy_default_uses_every_core_and_respects_the_environment() -> None:
     got = probe(0)
     # OMP_NUM_THREADS stays unset, so torch picks its own default (its physical cores).
