@@ -279,7 +279,10 @@ class PlaceRecognizer:
 
             encoder = Encoder(model, precision=config.precision, backend=config.backend,
                               num_threads=config.num_threads)
-        self.model = model
+        #: The fp32 model; None where the encoder computes with its own copy (torch bf16),
+        #: so a node does not hold the weights twice.
+        self.model: DadModel | None = None if encoder is not None and encoder.holds_copy \
+            else model
         #: Runs the network: teacher and student descriptors at the chosen precision.
         self.encoder = encoder
         self.preprocessor = preprocessor

@@ -181,3 +181,33 @@ def test_openvino_backend_is_converted_at_start_up(checkpoints, frames, tmp_path
         rec.close()
     cosine = np.sum(expected.astype(np.float64) * got, axis=1)
     assert cosine.min() >= FP32_MIN_COSINE, cosine
+
+
+def test_bf16_keeps_one_copy_of_the_weights(checkpoints, frames, tmp_path, monkeypatch) -> None:
+    """The encoder's bf16 copy computes; the loaded fp32 model is released, not held twice."""
+    import gc
+    import weakref
+
+    import dad_ros.model as model_pkg
+
+    loaded: list[weakref.ref] = []
+    real = model_pkg.load_salad
+
+    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+        model = real(*args, **kwargs)
+        loaded.append(weakref.ref(model.backbone.blocks[0].attn.qkv.weight))
+        return model
+
+    monkeypatch.setattr(model_pkg, 'load_salad', recording)
+    for precision, kept in (('bf16', False), ('fp32', True)):
+        rec = PlaceRecognizer.from_config(_config(
+            checkpoints, tmp_path, map_path=str(tmp_path / precision), precision=precision,
+            backend='torch'))
+        try:
+            gc.collect()
+            assert rec.encoder is not None and rec.encoder.holds_copy is not kept
+            assert (rec.model is not None) is kept
+            assert (loaded[-1]() is not None) is kept  # the fp32 weights are gone in bf16
+            rec.encode(frames[0])  # and the encoder still computes
+        finally:
+            rec.close()

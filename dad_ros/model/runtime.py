@@ -185,6 +185,11 @@ class Encoder:
                                           self.log, openvino_properties)
         else:
             self._runner = TorchRunner(model, self.dtype)
+        #: Whether descriptors come from the encoder's own copy of the weights (torch bf16):
+        #: then the caller's fp32 model can be dropped (336 MiB for ViT-B/14 with SALAD). The
+        #: encoder keeps no reference to it.
+        self.holds_copy = (isinstance(self._runner, TorchRunner)
+                           and self._runner.model is not model)
         self.log(self.describe())
 
     @property
