@@ -15,19 +15,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
+from dad_ros.ros import listener
 from dad_ros.ros.messages import parse_candidates, parse_edges
 
 
@@ -83,19 +81,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Listen until interrupted or `--duration` passes; print the message counts."""
-    argv = list(sys.argv) if args is None else ['candidate_log', *args]
-    rclpy.init(args=argv)
-    options = parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    options = parse_args(listener.init('candidate_log', args))
     options.out.parent.mkdir(parents=True, exist_ok=True)
     with options.out.open('w', encoding='utf-8') as out:
         node = CandidateLog(options.node, out)
-        end = time.monotonic() + options.duration if options.duration > 0 else None
         try:
-            while rclpy.ok() and (end is None or time.monotonic() < end):
-                rclpy.spin_once(node, timeout_sec=0.1)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
+            listener.spin_for(node, options.duration)
         finally:
             print(json.dumps(node.counts), flush=True)
             node.destroy_node()

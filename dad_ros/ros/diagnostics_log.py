@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import time
 from collections.abc import Iterable, Sequence
@@ -28,9 +27,9 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from dad_ros.ros import listener
 from dad_ros.util import atomic_write
 
 _BOOLEANS = {'true': True, 'false': False}
@@ -109,18 +108,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 def main(args: Sequence[str] | None = None) -> int:
     """Listen until interrupted or `--duration` passes; print how many statuses were kept."""
-    argv = list(sys.argv) if args is None else ['diagnostics_log', *args]
-    rclpy.init(args=argv)
-    options = parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    options = parse_args(listener.init('diagnostics_log', args))
     options.out.parent.mkdir(parents=True, exist_ok=True)
     node = DiagnosticsLog(options.node, options.out)
-    end = time.monotonic() + options.duration if options.duration > 0 else None
     try:
-        while rclpy.ok() and (end is None or time.monotonic() < end):
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        listener.spin_for(node, options.duration)
     finally:
         print(json.dumps({'statuses': node.messages}), flush=True)
         node.destroy_node()
