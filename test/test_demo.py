@@ -5,32 +5,21 @@ The scoring itself is the package's (`dad_ros.eval.loops`, `loop_report`; their 
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parent.parent
+from script_support import load_script
 
 
 @pytest.fixture(scope='module')
 def demo():
-    spec = importlib.util.spec_from_file_location('demo', ROOT / 'scripts' / 'demo.py')
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['demo'] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('demo')
 
 
 @pytest.fixture(scope='module')
 def demo_base():
-    spec = importlib.util.spec_from_file_location('demo_base', ROOT / 'scripts' / 'demo_base.py')
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['demo_base'] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('demo_base')
 
 
 @pytest.fixture(scope='module')

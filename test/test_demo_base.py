@@ -3,27 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-
-ROOT = Path(__file__).resolve().parent.parent
+from script_support import load_script
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope='module')
 def demo_base():
-    spec = importlib.util.spec_from_file_location('demo_base', ROOT / 'scripts' / 'demo_base.py')
-    module = importlib.util.module_from_spec(spec)
-    sys.modules['demo_base'] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('demo_base')
 
 
 def _mini(demo_base):
