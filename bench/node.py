@@ -38,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -130,14 +130,7 @@ def run_camera(args: argparse.Namespace) -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
-    from dad_ros.data.images import depth_to_pixels, fill_image
-
-    messages = []
-    for f in camera_frames(tuple(args.frame_size)):
-        rgb, depth = Image(), Image()
-        fill_image(rgb, f.rgb, 'rgb8')
-        fill_image(depth, depth_to_pixels(f.depth, args.depth_encoding), args.depth_encoding)
-        messages.append((rgb, depth))
+    messages = image_pairs(camera_frames(tuple(args.frame_size)), args.depth_encoding)
     rclpy.init()
     node = rclpy.create_node('bench_camera')
     reliability = (ReliabilityPolicy.RELIABLE if args.camera_qos == 'reliable'
@@ -150,20 +143,7 @@ def run_camera(args: argparse.Namespace) -> int:
            < args.readers and time.monotonic() < deadline):
         time.sleep(0.05)
     time.sleep(1.0)
-    published = 0
-    period = 1.0 / args.rate
-    start = time.monotonic()
-    while time.monotonic() - start < args.seconds:
-        rgb, depth = messages[published % len(messages)]
-        stamp = 1000.0 + published * period
-        sec, nsec = int(stamp), int(round((stamp % 1) * 1e9)) % 1_000_000_000
-        for msg in (rgb, depth):
-            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
-            msg.header.frame_id = 'camera'
-        pub_rgb.publish(rgb)
-        pub_d.publish(depth)
-        published += 1
-        time.sleep(max(0.0, start + published * period - time.monotonic()))
+    published = publish_paced(pub_rgb, pub_d, messages, args.rate, args.seconds)
     time.sleep(0.5)
     print(json.dumps({'published': published,
                       'bytes': [len(messages[0][0].data), len(messages[0][1].data)]}),
@@ -527,6 +507,44 @@ def part_verify(args: argparse.Namespace, tmp: Path) -> None:
           f'{on["stats"]["keyframes"]}; {v["verified"]} |')
 
 
+def image_pairs(frames: Iterable[Any], depth_encoding: str) -> list[tuple[Any, Any]]:
+    """sensor_msgs/Image (RGB, depth) pairs of rendered frames, converted once up front."""
+    from sensor_msgs.msg import Image
+
+    from dad_ros.data.images import depth_to_pixels, fill_image
+
+    pairs = []
+    for f in frames:
+        rgb, depth = Image(), Image()
+        fill_image(rgb, f.rgb, 'rgb8')
+        fill_image(depth, depth_to_pixels(f.depth, depth_encoding), depth_encoding)
+        pairs.append((rgb, depth))
+    return pairs
+
+
+def publish_paced(pub_rgb: Any, pub_depth: Any, messages: list[tuple[Any, Any]], rate: float,
+                  seconds: float) -> int:
+    """Publish the pairs (cycled) at `rate` Hz for `seconds`; returns how many were published.
+
+    Both images of a pair go out at one instant with one stamp, as a camera sends them.
+    """
+    published = 0
+    period = 1.0 / rate
+    start = time.monotonic()
+    while time.monotonic() - start < seconds:
+        rgb, depth = messages[published % len(messages)]
+        stamp = 1000.0 + published * period
+        sec, nsec = int(stamp), int(round((stamp % 1) * 1e9)) % 1_000_000_000
+        for msg in (rgb, depth):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+            msg.header.frame_id = 'camera'
+        pub_rgb.publish(rgb)
+        pub_depth.publish(depth)
+        published += 1
+        time.sleep(max(0.0, start + published * period - time.monotonic()))
+    return published
+
+
 def stream_in_process(context: Any, node: Any, frames: list[Any], rate: float,
                       seconds: float) -> int:
     """Publish `frames` (cycled) at `rate` Hz from this process to `node`; returns the count."""
@@ -535,14 +553,7 @@ def stream_in_process(context: Any, node: Any, frames: list[Any], rate: float,
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image
 
-    from dad_ros.data.images import depth_to_pixels, fill_image
-
-    messages = []
-    for f in frames:  # converted once: the stream measures the node, not this loop
-        rgb, depth = Image(), Image()
-        fill_image(rgb, f.rgb, 'rgb8')
-        fill_image(depth, depth_to_pixels(f.depth, '32FC1'), '32FC1')
-        messages.append((rgb, depth))
+    messages = image_pairs(frames, '32FC1')  # converted once: the stream measures the node
     cam = Node('camera', context=context)
     pub_rgb = cam.create_publisher(Image, RGB_TOPIC, qos_profile_sensor_data)
     pub_d = cam.create_publisher(Image, DEPTH_TOPIC, qos_profile_sensor_data)
@@ -553,19 +564,7 @@ def stream_in_process(context: Any, node: Any, frames: list[Any], rate: float,
                ) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
-        start = time.monotonic()
-        period = 1.0 / rate
-        while time.monotonic() - start < seconds:
-            rgb, depth = messages[published % len(messages)]
-            stamp = 1000.0 + published * period
-            sec, nsec = int(stamp), int(round((stamp % 1) * 1e9)) % 1_000_000_000
-            for msg in (rgb, depth):
-                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
-                msg.header.frame_id = 'camera'
-            pub_rgb.publish(rgb)
-            pub_d.publish(depth)
-            published += 1
-            time.sleep(max(0.0, start + published * period - time.monotonic()))
+        published = publish_paced(pub_rgb, pub_d, messages, rate, seconds)
         time.sleep(1.0)
     cam.destroy_node()
     return published
