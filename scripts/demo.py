@@ -398,7 +398,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
     try:
         node = spawn('vpr_node', [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args',
                                   '--params-file', str(params)], node_log)
-        _wait_for(node, node_log, 'ready:', 120.0)
+        wait_for_line(node, node_log, 'ready:', 120.0)
         spawn('candidate_log', [sys.executable, '-m', 'dad_ros.ros.candidate_log', '--out',
                                 str(node_dir / 'candidates.jsonl')],
               node_dir / 'candidate_log.log')
@@ -408,16 +408,7 @@ def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
         runner.run('play', runner.dad_ros(play_args(s, bag, config)), env=env)
         _settle(diagnostics, node, s.frames * 2.0)
     finally:
-        for name, proc, fh in reversed(children):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                print(f'demo: {name} ignored SIGINT for 30 s; killing it', file=sys.stderr)
-                proc.kill()
-                proc.wait()
-            fh.close()
+        stop_children(children)
     runner.timings['node_replay'] = time.perf_counter() - t0
     codes = {name: proc.returncode for name, proc, _ in children}
     if codes.get('vpr_node') != 0:
@@ -450,15 +441,32 @@ def replay_env(env: Mapping[str, str]) -> dict[str, str]:
     return out
 
 
-def _wait_for(proc: subprocess.Popen, log: Path, needle: str, timeout: float) -> None:
+def wait_for_line(proc: subprocess.Popen, log: Path, needle: str, timeout: float,
+                  who: str = 'demo') -> None:
+    """Wait until the node's log shows `needle`; stop (naming `who`) if it dies or times out."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if needle in log.read_text(errors='replace'):
             return
         if proc.poll() is not None:
-            raise SystemExit(f'demo: vpr_node stopped during start-up:\n{log.read_text()}')
+            raise SystemExit(f'{who}: vpr_node stopped during start-up:\n{log.read_text()}')
         time.sleep(0.25)
-    raise SystemExit(f'demo: vpr_node not ready after {timeout:.0f} s; see {log}')
+    raise SystemExit(f'{who}: vpr_node not ready after {timeout:.0f} s; see {log}')
+
+
+def stop_children(children: Sequence[tuple[str, subprocess.Popen, Any]],
+                  who: str = 'demo') -> None:
+    """SIGINT the replay's processes, newest first (30 s each, then kill); close their logs."""
+    for name, proc, log in reversed(children):
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            print(f'{who}: {name} ignored SIGINT for 30 s; killing it', file=sys.stderr)
+            proc.kill()
+            proc.wait()
+        log.close()
 
 
 def _settle(diag: Path, node: subprocess.Popen, timeout: float) -> None:

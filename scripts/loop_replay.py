@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -78,6 +77,8 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
     """vpr_node + candidate_log + diagnostics listener, play the bag, SIGINT, collect."""
     import shutil
 
+    from demo import stop_children, wait_for_line  # scripts/ is this script's sys.path[0]
+
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
     from dad_ros.params import params_yaml
@@ -98,7 +99,7 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
     try:
         node = spawn('vpr_node', [sys.executable, '-m', 'dad_ros.ros.vpr_node', '--ros-args',
                                   '--params-file', str(params)])
-        _wait_for(node, run_dir / 'vpr_node.log', 'ready:', 120.0)
+        wait_for_line(node, run_dir / 'vpr_node.log', 'ready:', 120.0, 'loop_replay')
         spawn('candidate_log', [sys.executable, '-m', 'dad_ros.ros.candidate_log', '--out',
                                 str(run_dir / 'log.jsonl')])
         spawn('diagnostics', [sys.executable, '-m', 'dad_ros.ros.diagnostics_log', '--out',
@@ -112,29 +113,9 @@ def run_node(bag: Path, run_dir: Path, args: argparse.Namespace, consistency: in
             raise SystemExit(f'loop_replay: dad_ros play failed: {play.stderr.strip()}')
         _settle(run_dir / 'diagnostics.json', 600.0)
     finally:
-        for _name, proc, log in reversed(children):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
+        stop_children(children, 'loop_replay')
     diagnostics = json.loads((run_dir / 'diagnostics.json').read_text())['values']
     return {'wall_s': time.monotonic() - t0, 'diagnostics': diagnostics}
-
-
-def _wait_for(proc: subprocess.Popen, log: Path, needle: str, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if needle in log.read_text(errors='replace'):
-            return
-        if proc.poll() is not None:
-            raise SystemExit(f'loop_replay: vpr_node stopped during start-up:\n'
-                             f'{log.read_text()}')
-        time.sleep(0.25)
-    raise SystemExit(f'loop_replay: vpr_node not ready after {timeout:.0f} s; see {log}')
 
 
 def _settle(diag: Path, timeout: float) -> None:
