@@ -3,19 +3,38 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Exact versions of everything the development venv holds (pip constraints, `make lock`).
+LOCK := requirements/lock.txt
+EXTRAS := ros,dev,posegraph,openvino
 TORCH := torch==2.13.0
 
-.PHONY: install test test-fast typecheck bench demo lint params clean
+.PHONY: install lock test test-fast typecheck bench demo lint params clean
 
 install: $(STAMP)
 
-$(STAMP): setup.py setup.cfg
+# Every package comes from the lock, so a fresh clone gets the versions CI passed with, not
+# whatever the index serves that day. torch goes first: an unpinned one pulls a CUDA build.
+$(STAMP): setup.py setup.cfg $(LOCK)
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade 'pip>=24' 'setuptools<80' wheel
-	# torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
-	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[ros,dev,posegraph,openvino]' $(TORCH)
+	$(PY) -m pip install -q -c $(LOCK) pip setuptools wheel
+	$(PY) -m pip install -q -c $(LOCK) torch
+	$(PY) -m pip install -q -c $(LOCK) -e '.[$(EXTRAS)]'
+	$(PY) -m pip check
 	touch $(STAMP)
+
+# Refresh the lock on purpose (a reviewed change, never a side effect of install): a throw-away
+# venv takes the newest versions setup.py's ranges allow, and its freeze becomes the lock.
+LOCK_VENV := build/lock-venv
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip 'setuptools<80' wheel
+	$(LOCK_VENV)/bin/python -m pip install -q $(TORCH)
+	$(LOCK_VENV)/bin/python -m pip install -q '.[$(EXTRAS)]' $(TORCH)
+	$(LOCK_VENV)/bin/python -m pip check
+	$(LOCK_VENV)/bin/python scripts/write_lock.py $(LOCK)
+	rm -rf $(LOCK_VENV)
+	@echo "$(LOCK) refreshed: review the diff, run make clean test, commit it"
 
 # The full suite, as CI runs it: lint and type check first, then every test (slowest 15 listed).
 test: lint typecheck

@@ -19,16 +19,18 @@ setup(
         (f'share/{PACKAGE}/models', glob('models/*.md') + glob('models/*.pt') + glob('models/*.ckpt')),
     ],
     python_requires='>=3.10',
+    # Compatible ranges for users who `pip install` the package; the development venv installs
+    # the exact versions of requirements/lock.txt instead (`make install`, `make lock`).
     install_requires=[
-        'numpy>=1.24',
-        'torch>=2.2',
-        'faiss-cpu>=1.8',
-        'rosbags>=0.11.9',
-        'opencv-python-headless>=4.8',
-        'Pillow>=10',
-        'PyYAML>=6',
-        'tqdm>=4.60',
-        'matplotlib>=3.7',
+        'numpy>=1.24,<3',
+        'torch>=2.2,<3',
+        'faiss-cpu>=1.8,<2',
+        'rosbags>=0.11.9,<0.12',
+        'opencv-python-headless>=4.8,<6',
+        'Pillow>=10,<14',
+        'PyYAML>=6,<7',
+        'tqdm>=4.60,<5',
+        'matplotlib>=3.7,<4',
     ],
     extras_require={
         'ros': [
@@ -37,7 +39,7 @@ setup(
         ],
         # The fast CPU backend (dad_ros.model.openvino_backend); the core never imports it.
         'openvino': [
-            'openvino>=2025.0',
+            'openvino>=2025.0,<2027',
         ],
         'dev': [
             'pytest>=8',
@@ -55,7 +57,7 @@ setup(
         ],
         # The pose-graph evaluation (dad_ros posegraph); imported only there.
         'posegraph': [
-            'gtsam>=4.2',
+            'gtsam>=4.2,<5',
         ],
     },
     zip_safe=True,

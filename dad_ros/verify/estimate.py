@@ -438,7 +438,7 @@ class _Context:
             ok, inl = False, None
         if not ok or inl is None or len(inl) < 4:
             return self.failed('pnp', 'no PnP pose')
-        inl = inl.ravel()
+        inl = np.asarray(inl, dtype=np.intp).ravel()  # OpenCV types it as Mat | ndarray
         try:
             rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.k, None, rvec, tvec)
         except cv2.error:
