@@ -40,8 +40,14 @@ def test_versions_agree() -> None:
 
 
 def test_install_pins_torch_before_the_package() -> None:
+    """torch comes from the lock and goes first: an unpinned torch pulls a CUDA build."""
     makefile = (ROOT / 'Makefile').read_text(encoding='utf-8')
-    assert 'TORCH := torch==2.13.0' in makefile
+    lock = (ROOT / 'requirements' / 'lock.txt').read_text(encoding='utf-8').splitlines()
+    assert 'torch==2.13.0' in lock
     install = makefile[makefile.index('$(STAMP):'):]
-    assert install.index('install -q $(TORCH)') < install.index(
-        "-e '.[ros,dev,posegraph,openvino]'")
+    install = install[:install.index('touch $(STAMP)')]
+    assert install.index('-c $(LOCK) torch') < install.index("-c $(LOCK) -e '.[$(EXTRAS)]'")
+    assert re.search(r'^EXTRAS := .*\bros\b.*\bdev\b', makefile, re.M), 'EXTRAS: ros, dev'
+    # every pip install of the venv is constrained by the lock
+    pip_lines = [ln for ln in install.splitlines() if 'pip install' in ln]
+    assert pip_lines and all('-c $(LOCK)' in ln for ln in pip_lines), pip_lines
