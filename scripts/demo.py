@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import os
+import platform
 import shutil
 import signal
 import subprocess
@@ -323,7 +324,20 @@ def train(runner: Runner, s: Settings, data_a: Path, base: Path) -> tuple[Path, 
     finally:
         for bar in bars:
             bar.close()
-    return dad_dir / 'dad.pt', ft_dir / 'rgb_finetuned.pt'
+    return best_checkpoint(dad_dir / 'dad.pt'), best_checkpoint(ft_dir / 'rgb_finetuned.pt')
+
+
+def best_checkpoint(last: Path) -> Path:
+    """The best-validation copy beside a run's last checkpoint (A-08 picks the epoch).
+
+    The last epoch is what training happened to end on; the epoch with the best R@1 on the
+    validation traversal is the recipe's choice, made without looking at evaluated data.
+    """
+    best = last.with_name(f'{last.stem}_best{last.suffix}')
+    if not best.is_file():
+        raise SystemExit(f'demo: {best} missing: training wrote no best-validation checkpoint '
+                         '(was --val-bag given?)')
+    return best
 
 
 def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, dict]:
@@ -633,8 +647,8 @@ def setup_lines(s: Settings) -> list[str]:
         f'(RGB patch embedding), both with photometric augmentation {s.augment:g}; positives '
         f'only from other traversals (--exclude-adjacent-s {s.exclude_adjacent_s:g}), every '
         f'{s.anchor_every}nd frame an anchor, seed {s.train_seed}, CPU; each learning rate was '
-        f'picked on validation R@1 of {s.forest_a.name(s.forest_a.val)} (never evaluated), the '
-        'last epoch is evaluated.',
+        f'picked on validation R@1 of {s.forest_a.name(s.forest_a.val)} (never evaluated), and '
+        'the epoch with the best validation R@1 is the one evaluated.',
     ]
 
 
@@ -652,6 +666,7 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         '## Setup (scaled-down WildCross settings)', '',
         *setup_lines(s), '',
         '## WildCross evaluation (Recall@1 / Recall@5, %)', '', table.strip(), '',
+        *verdict_lines(ev / 'results.json'),
         *loop_lines(s, calib, scored),
         '## Figures', '',
         *[f'- `{_rel(p, out)}`' for p in figures], '',
@@ -667,6 +682,45 @@ def write_summary(out: Path, s: Settings, calib: Mapping[str, Any], replay_info:
         'diagnostics': diag, 'frames_in_bag': scored['frames_in_bag'],
         'keyframes': scored['keyframes']}, indent=2, default=str))
     return path
+
+
+def verdict_lines(results_json: Path) -> list[str]:
+    """Each trained model against the base, the verdict computed from this run's numbers."""
+    if not results_json.is_file():
+        return []
+    res = json.loads(results_json.read_text())
+    lines = []
+    for model, label in (('dad', 'DAD'), ('rgb_finetuned', 'Baseline fine-tuned')):
+        parts = []
+        for proto in ('intra', 'inter'):
+            try:
+                mine = res[proto][model]['average']['R@1']
+                base = res[proto]['baseline']['average']['R@1']
+            except (KeyError, TypeError):
+                continue
+            if mine is None or base is None:
+                continue
+            diff = mine - base
+            word = 'better than' if diff > 0 else 'worse than' if diff < 0 else 'tied with'
+            parts.append(f'{proto}-sequence avg R@1 {mine:.2f} vs {base:.2f}: {word} the base '
+                         f'by {abs(diff):.2f} points')
+        if parts:
+            lines.append(f'- {label}: ' + '; '.join(parts) + '.')
+    cpu = cpu_model()
+    return [*lines, f'- One seed on one CPU ({cpu}): the spread over seeds and numerical '
+            'perturbations is what `scripts/demo_spread.py` measures (README).', '']
+
+
+def cpu_model(cpuinfo: Path = Path('/proc/cpuinfo')) -> str:
+    """The CPU's model name as the kernel reports it: every figure is named with it."""
+    try:
+        for line in cpuinfo.read_text(errors='replace').splitlines():
+            key, _, value = line.partition(':')
+            if key.strip() == 'model name':
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def loop_lines(s: Settings, calib: Mapping[str, Any], scored: Mapping[str, Any]) -> list[str]:
