@@ -26,11 +26,11 @@ import numpy as np
 import torch
 
 from dad_ros.cli import main as cli_main
-from dad_ros.data.synth import Camera, Forest, camera_pose, plan_traversal
 from dad_ros.errors import ConfigError
 from dad_ros.model import Preprocessor, build_model, load_salad
 from dad_ros.model.fidelity import compare
 from dad_ros.model.runtime import Encoder
+from dad_ros.sim.forest import Camera, Forest, camera_pose, plan_traversal
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / 'models' / 'dad_ros_demo_salad.ckpt'

@@ -1,6 +1,6 @@
 """Peak memory of building a training frame cache (prints figures, asserts nothing).
 
-`dad_ros.data.cache.load_traversal` decodes a traversal once into network-ready arrays on disk.
+`dad_ros.frames.cache.load_traversal` decodes a traversal once into network-ready arrays on disk.
 This measures how much the process's peak resident memory grows while it does, against the
 size of the arrays it writes: a builder that collects every preprocessed frame before writing
 holds the traversal in memory (twice, when it stacks), one that streams them holds a frame.
@@ -24,7 +24,7 @@ import json, resource, sys, tempfile
 from pathlib import Path
 import numpy as np
 from dad_ros.data import Frame, Pose
-from dad_ros.data.cache import load_traversal
+from dad_ros.frames.cache import load_traversal
 from dad_ros.model import Preprocessor
 
 frames, size, need_depth = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == '1'

@@ -163,7 +163,7 @@ def run_listener(args: argparse.Namespace) -> int:
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image
 
-    from dad_ros.config import NodeConfig
+    from dad_ros.pipeline.node_config import NodeConfig
     from dad_ros.ros.vpr_node import input_qos
 
     rclpy.init()

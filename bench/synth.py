@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dad_ros.data.synth import (
+from dad_ros.sim.forest import (
     Camera,
     Forest,
     camera_pose,

@@ -1,6 +1,6 @@
 """Geometric verification on generated RGB-D pairs: the held-out table, latency, tuning.
 
-Default: renders the held-out seeds (`dad_ros.verify.pairs.HELDOUT_SEEDS`, never used for
+Default: renders the held-out seeds (`dad_ros.sim.pairs.HELDOUT_SEEDS`, never used for
 tuning), extracts SIFT features once per image (timed), verifies every pair with the default
 VerifyConfig and prints recall within 0.2 m / 2 deg, false accepts, wrong loops, NEES median
 and fraction under chi2(6)'s 95 % bound, rejection reasons, then the latency of one
@@ -26,16 +26,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from dad_ros.verify import VerifyConfig, verify
-from dad_ros.verify import pairs as gen
-from dad_ros.verify.estimate import (
-    Verification,
-    _Context,
-    accept,
-    calibrated_covariance,
-    inlier_spread,
-)
-from dad_ros.verify.evaluate import (
+from dad_ros.sim import pairs as gen
+from dad_ros.sim.evaluate import (
     CHI2_6_P95,
     PairFeatures,
     PairRecord,
@@ -44,6 +36,14 @@ from dad_ros.verify.evaluate import (
     extract_pairs,
     record,
     summarise,
+)
+from dad_ros.verify import VerifyConfig, verify
+from dad_ros.verify.estimate import (
+    Verification,
+    _Context,
+    accept,
+    calibrated_covariance,
+    inlier_spread,
 )
 
 

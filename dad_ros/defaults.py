@@ -1,6 +1,7 @@
 """Values that several settings objects start from, each written once.
 
-The node's parameter table (`dad_ros.config.NodeConfig`) and `TrainConfig` own their settings;
+The node's parameter table (`dad_ros.pipeline.node_config.NodeConfig`) and `TrainConfig` own
+their settings;
 what they share with each other and with the library (`Preprocessor`, the `embed` and `eval`
 commands) lives here: the preprocessing recipe of the published models, the benchmark's
 distances and the bar a loop closure must meet. The module is torch- and numpy-free, so the

@@ -1,8 +1,8 @@
 """The generated settings files: params/vpr_node.yaml, params/train.yaml, the docs' tables.
 
-Their one source is the code: the `NodeConfig` fields (`dad_ros.config`, the node's parameter
-table) and the `TrainConfig` fields (`dad_ros.train.config`). Comments are the descriptions,
-ranges and choices recorded there. After changing a field, regenerate and commit::
+Their one source is the code: the `NodeConfig` fields (`dad_ros.pipeline.node_config`, the
+node's parameter table) and the `TrainConfig` fields (`dad_ros.train.config`). Comments are the
+descriptions, ranges and choices recorded there. After changing a field, regenerate and commit::
 
     make params            # or: python -m dad_ros.params
     python -m dad_ros.params --check    # exit 1 naming every file that differs
@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.util import atomic_write
 
 #: The source checkout these files live in (the package's parent directory).
@@ -90,8 +90,9 @@ def node_yaml() -> str:
     """params/vpr_node.yaml: every node parameter at its default, described."""
     lines = [
         '# vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).',
-        '# Generated from dad_ros/config.py (NodeConfig) by `make params`: edit the field there,',
-        '# then regenerate. Read-only ones (paths, topics, device) are fixed once the node runs.',
+        '# Generated from dad_ros/pipeline/node_config.py (NodeConfig) by `make params`: edit the',
+        '# field there, then regenerate. Read-only ones (paths, topics, device) are fixed once',
+        '# the node runs.',
         f'{NODE_NAME}:',
         '  ros__parameters:',
     ]

@@ -1,6 +1,7 @@
 # vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).
-# Generated from dad_ros/config.py (NodeConfig) by `make params`: edit the field there,
-# then regenerate. Read-only ones (paths, topics, device) are fixed once the node runs.
+# Generated from dad_ros/pipeline/node_config.py (NodeConfig) by `make params`: edit the
+# field there, then regenerate. Read-only ones (paths, topics, device) are fixed once
+# the node runs.
 vpr_node:
   ros__parameters:
     # SALAD checkpoint (official flat layout) the encoder is built from (read-only)

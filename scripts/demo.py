@@ -2,7 +2,7 @@
 
 The orchestrator only runs the project's own commands (`dad_ros synth|train|eval|play`,
 `vpr_node`, `candidate_log`, `diagnostics_log`) as subprocesses, then scores what they wrote
-with the package's own scorer (`dad_ros.eval.loop_report`, as `dad_ros posegraph` does). It
+with the package's own scorer (`dad_ros.eval.loops.report`, as `dad_ros posegraph` does). It
 imports no ROS package itself.
 
 Run: `.venv/bin/python scripts/demo.py [--out demo_out]`; `--make-base DIR` reproduces the
@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dad_ros.config import NodeConfig
+from dad_ros.pipeline.node_config import NodeConfig
 from dad_ros.util import atomic_write
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -329,7 +329,7 @@ def train(runner: Runner, s: Settings, data_a: Path, base: Path) -> tuple[Path, 
 def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, dict]:
     """Pick the node's min_score on training traversal A-01 (never on the replayed forest).
 
-    Embeds every frame with the DAD student; `dad_ros.eval.loops.calibrate_min_score` takes
+    Embeds every frame with the DAD student; `dad_ros.eval.loops.scoring.calibrate_min_score` takes
     each frame's best match among frames at least `exclude_recent_s` older and keeps the
     threshold with the best F1 of those matches (correct = within `threshold_m`; recall over
     the frames that have a true match).
@@ -338,8 +338,8 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
     import torch
 
     from dad_ros.data import open_frames
-    from dad_ros.eval.loops import calibrate_min_score
-    from dad_ros.eval.settings import ScoringConfig
+    from dad_ros.eval.loops.scoring import calibrate_min_score
+    from dad_ros.eval.loops.settings import ScoringConfig
     from dad_ros.model import load_dad, load_salad, preprocessor_from_config
 
     torch.set_num_threads(2)
@@ -499,7 +499,7 @@ def _settle(diag: Path, node: subprocess.Popen, timeout: float) -> None:
 def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     """Score what the node published against the bag's ground truth, and feed it to GTSAM.
 
-    `dad_ros.eval.loop_report.write_report` (what `dad_ros posegraph` runs) on the map's
+    `dad_ros.eval.loops.report.write_report` (what `dad_ros posegraph` runs) on the map's
     keyframes: loop-closure precision and recall of the unverified candidates, of
     `~/loop_closure` and of the verified edges (correct within 0.5 m and 5 deg), their
     precision-recall curves, and the pose graph three ways (odometry with simulated drift
@@ -508,10 +508,10 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     and `node/loop_closures.png`.
     """
     from dad_ros.errors import DadRosError
-    from dad_ros.eval import loops as lp
-    from dad_ros.eval.loop_report import write_report
-    from dad_ros.eval.settings import ScoringConfig
-    from dad_ros.eval.trajectory import load_trajectory, map_keyframes
+    from dad_ros.eval.loops.report import write_report
+    from dad_ros.eval.loops.scoring import scoring as lp
+    from dad_ros.eval.loops.settings import ScoringConfig
+    from dad_ros.eval.loops.trajectory import load_trajectory, map_keyframes
 
     node_dir = info['node_dir']
     log = node_dir / 'candidates.jsonl'

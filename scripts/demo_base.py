@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import torch
 
-    from dad_ros.data.cache import FrameStore
+    from dad_ros.frames.cache import FrameStore
     from dad_ros.model import DadModel
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -143,7 +143,7 @@ def _check_manifest(recipe: BaseRecipe, seed: int, out: Path) -> None:
 def load_store(recipe: BaseRecipe, bags: Sequence[Path], cache: Path,
                need_depth: bool) -> FrameStore:
     """Preprocess the training traversals (cached) into one frame store."""
-    from dad_ros.data.cache import FrameStore, load_traversal
+    from dad_ros.frames.cache import FrameStore, load_traversal
     from dad_ros.model import Preprocessor
 
     pre = Preprocessor(image_size=recipe.image_size, resize='tensor',

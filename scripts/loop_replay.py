@@ -38,7 +38,7 @@ def write_bag(out: Path, args: argparse.Namespace) -> Path:
     """The traversal as a bag (reused when it exists with the same settings)."""
     from tqdm import tqdm
 
-    from dad_ros.data.synth import Forest, write_traversal
+    from dad_ros.sim.forest import Forest, write_traversal
     from dad_ros.util import atomic_write
 
     bag = out / 'data' / 'bag'

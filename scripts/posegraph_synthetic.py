@@ -28,9 +28,9 @@ def write_inputs(out: Path, wrong_edges: int, seed: int, frames: int = 390,
     """Sequence folder, edges.jsonl and candidates.jsonl under `out`; returns their paths."""
     from dad_ros.data.frame import Frame
     from dad_ros.data.sequence import write_sequence
-    from dad_ros.data.synth import Forest, plan_traversal, pose_at
-    from dad_ros.eval.simulate import LoopSimulation, simulate_candidates, simulate_edges
-    from dad_ros.eval.trajectory import Trajectory
+    from dad_ros.eval.loops.simulate import LoopSimulation, simulate_candidates, simulate_edges
+    from dad_ros.eval.loops.trajectory import Trajectory
+    from dad_ros.sim.forest import Forest, plan_traversal, pose_at
     from dad_ros.util import atomic_write
 
     fps, speed = 1.0, 2.0

@@ -107,8 +107,8 @@ def tiny_model(directory: Path) -> TinyModel:
     threshold halfway between the best score of two different places and the worst score of a
     place and its revisit; fails when no threshold separates them.
     """
-    from dad_ros.config import NodeConfig
-    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
 
     base, dad = tiny_checkpoints(directory)
     assert dad is not None
@@ -209,7 +209,7 @@ def textured_frames(places: tuple[float, ...] = (20.0, 60.0, 100.0),
     """
     from dad_ros.data import Frame, Pose
     from dad_ros.data.frame import yaw_to_quaternion
-    from dad_ros.data.synth import FRAME_ID, Camera
+    from dad_ros.sim.forest import FRAME_ID, Camera
 
     forest = _forest(seed)
     camera = Camera(*size)
@@ -234,7 +234,7 @@ _FORESTS: dict[int, Any] = {}
 
 
 def _forest(seed: int) -> Any:
-    from dad_ros.data.synth import Forest
+    from dad_ros.sim.forest import Forest
 
     if seed not in _FORESTS:
         _FORESTS[seed] = Forest(seed, path_length=200.0, detail=1.0)

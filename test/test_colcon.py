@@ -97,7 +97,7 @@ def test_ros2_run_executable_starts_from_the_install(installed) -> None:
     # (a meta-path hook that would shadow PYTHONPATH here) removed, it imports from there.
     code = ('import sys; sys.meta_path[:] = [f for f in sys.meta_path '
             'if "editable" not in getattr(f, "__module__", "")]; '
-            'import dad_ros.ros.vpr_node as m, dad_ros.recognizer; print(m.__file__)')
+            'import dad_ros.ros.vpr_node as m, dad_ros.pipeline.recognizer; print(m.__file__)')
     where = subprocess.run([sys.executable, '-c', code], env=installed, capture_output=True,
                            text=True, check=True, cwd=installed['PREFIX']).stdout
     assert where.startswith(installed['PREFIX'])

@@ -11,7 +11,8 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dad_ros.config import (
+from dad_ros.errors import ConfigError
+from dad_ros.pipeline.node_config import (
     NODE_NAME,
     PARAMETERS,
     SPECS,
@@ -20,7 +21,6 @@ from dad_ros.config import (
     param,
     parameter_table,
 )
-from dad_ros.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_YAML = ROOT / 'params' / 'vpr_node.yaml'

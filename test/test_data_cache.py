@@ -16,8 +16,8 @@ import torch
 from train_eval_data import loop_frames
 
 from dad_ros.data import Frame, write_sequence
-from dad_ros.data.cache import FrameStore, load_traversal
 from dad_ros.errors import BagDataError
+from dad_ros.frames.cache import FrameStore, load_traversal
 from dad_ros.model import Preprocessor
 
 TOPICS: dict[str, str | None] = {'rgb': None, 'depth': None, 'pose': None}
@@ -175,7 +175,7 @@ def test_the_builder_holds_one_frame_not_the_traversal(seq: Path, tmp_path: Path
 def test_a_builder_that_kept_every_row_is_caught(seq: Path, tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     """The check above can fail: rows kept as arrays (not tensors) count as alive."""
-    import dad_ros.data.cache as cache_mod
+    import dad_ros.frames.cache as cache_mod
 
     kept: list[np.ndarray] = []
     real = cache_mod._RowWriter.append

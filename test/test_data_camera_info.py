@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dad_ros.data import BagWriter, Forest, Intrinsics, open_frames
-from dad_ros.data.synth import Camera, write_traversal
+from dad_ros.data import BagWriter, Intrinsics, open_frames
+from dad_ros.sim.forest import Camera, Forest, write_traversal
 
 
 @pytest.fixture(scope='module')

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from dad_ros.data import read_bag
-from dad_ros.data.synth import (
+from dad_ros.errors import ConfigError
+from dad_ros.sim.forest import (
     Appearance,
     Camera,
     Forest,
@@ -19,7 +20,6 @@ from dad_ros.data.synth import (
     world_origin,
     write_traversal,
 )
-from dad_ros.errors import ConfigError
 
 SMALL = Camera(width=64, height=48)
 

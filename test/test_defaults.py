@@ -8,7 +8,7 @@ import subprocess
 import sys
 import textwrap
 
-from dad_ros.config import NodeConfig
+from dad_ros.pipeline.node_config import NodeConfig
 
 
 def _parser_defaults(module) -> dict[str, object]:
@@ -18,10 +18,10 @@ def _parser_defaults(module) -> dict[str, object]:
 
 
 def test_loop_scoring_starts_from_the_node_wildcross_and_issue_bars() -> None:
-    from dad_ros.eval.loops import ScoringConfig
-    from dad_ros.eval.simulate import LoopSimulation
-    from dad_ros.eval.wildcross import Protocol
-    from dad_ros.verify import evaluate
+    from dad_ros.eval.loops.scoring import ScoringConfig
+    from dad_ros.eval.loops.simulate import LoopSimulation
+    from dad_ros.eval.retrieval.wildcross import Protocol
+    from dad_ros.sim import evaluate
 
     scoring = ScoringConfig()
     assert scoring.exclude_recent_s == NodeConfig().exclude_recent_s
@@ -33,8 +33,8 @@ def test_loop_scoring_starts_from_the_node_wildcross_and_issue_bars() -> None:
 
 def test_command_flags_default_to_the_library_settings() -> None:
     from dad_ros.commands import posegraph, verify
-    from dad_ros.eval.posegraph import DriftModel, GraphSettings
-    from dad_ros.eval.settings import ScoringConfig
+    from dad_ros.eval.loops.posegraph import DriftModel, GraphSettings
+    from dad_ros.eval.loops.settings import ScoringConfig
     from dad_ros.verify.io import DEFAULT_DEPTH_SCALE
 
     flags = _parser_defaults(posegraph)

@@ -1,6 +1,6 @@
 """The demo orchestrator's pure parts: its commands, the replayed node, targets and summary.
 
-The scoring itself is the package's (`dad_ros.eval.loops`, `loop_report`; their tests).
+The scoring itself is the package's (`dad_ros.eval.loops.scoring`, `loop_report`; their tests).
 """
 
 from __future__ import annotations
@@ -63,8 +63,8 @@ def test_every_command_parses_with_the_real_cli(demo, demo_base, parser, tmp_pat
 
 def test_the_replayed_node_verifies_and_is_played_every_topic_it_reads(demo, parser,
                                                                       tmp_path) -> None:
-    from dad_ros.config import NodeConfig
     from dad_ros.params import params_yaml
+    from dad_ros.pipeline.node_config import NodeConfig
 
     s = demo.Settings()
     values = demo.node_params(s, tmp_path / 'b.ckpt', tmp_path / 'd.pt', tmp_path / "it's map",

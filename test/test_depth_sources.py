@@ -14,9 +14,7 @@ import pytest
 from depth_support import DAV2_INPUT, dad_with_record, dav2_record, tiny_dav2
 from node_support import IMAGE_SIZE, revisit_frames
 
-from dad_ros.config import NodeConfig
 from dad_ros.data import Frame
-from dad_ros.data.cache import CachedDepth
 from dad_ros.depth.settings import (
     DepthRecord,
     DepthSettings,
@@ -24,7 +22,9 @@ from dad_ros.depth.settings import (
     depth_mismatches,
 )
 from dad_ros.errors import CheckpointError, ConfigError, ImageFormatError
-from dad_ros.recognizer import PlaceRecognizer
+from dad_ros.frames.cache import CachedDepth
+from dad_ros.pipeline.node_config import NodeConfig
+from dad_ros.pipeline.recognizer import PlaceRecognizer
 
 
 @pytest.fixture(scope='module')

@@ -9,7 +9,7 @@ import pytest
 from train_eval_data import write_loops
 
 from dad_ros.cli import main
-from dad_ros.eval.report import table_markdown
+from dad_ros.eval.retrieval.report import table_markdown
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.trainer import train
 

@@ -18,7 +18,7 @@ import pytest
 from node_support import textured_frames, write_bag
 
 from dad_ros.cli import main
-from dad_ros.eval.loops import parse_candidates, parse_edges, parse_loop_topic, read_jsonl
+from dad_ros.eval.loops.scoring import parse_candidates, parse_edges, parse_loop_topic, read_jsonl
 
 PLACES = tuple(2.5 * i for i in range(9))
 REVISITS = ((0, 0.5, 0.1), (3, 0.5, 0.1), (6, 0.5, -0.1))

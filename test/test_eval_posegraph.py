@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from dad_ros.eval import posegraph as pg
-from dad_ros.eval.errors import LoopDataError
-from dad_ros.eval.simulate import LoopSimulation, simulate_candidates, simulate_edges
-from dad_ros.eval.trajectory import Trajectory
+from dad_ros.eval.loops import posegraph as pg
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.simulate import LoopSimulation, simulate_candidates, simulate_edges
+from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.util.se3 import invert, make_transform, se3_exp
 from dad_ros.verify.edge import LoopEdge
 
@@ -309,8 +309,8 @@ def test_cli_scores_without_a_graph(square, tmp_path) -> None:
 
 def test_write_report_checks_everything_before_it_writes(square, tmp_path,
                                                          monkeypatch) -> None:
-    from dad_ros.eval import loop_report
-    from dad_ros.eval.errors import MissingDependencyError
+    from dad_ros.eval.loops import report as loop_report
+    from dad_ros.eval.loops.errors import MissingDependencyError
 
     shifted = Trajectory.from_poses(square.stamps, square.poses)
     sim = LoopSimulation(exclude_recent_s=30.0, edge_radius_m=1.0, edge_every=2,

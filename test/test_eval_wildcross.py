@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dad_ros.errors import ConfigError
-from dad_ros.eval.wildcross import (
+from dad_ros.eval.retrieval.wildcross import (
     Protocol,
     average_inter,
     average_intra,

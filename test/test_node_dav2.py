@@ -51,8 +51,8 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Dav2Model:
     The threshold lies halfway between the best score of two different places and the worst
     score of a place and its revisit, both with DAv2 depth computed from the RGB images.
     """
-    from dad_ros.config import NodeConfig
-    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
 
     root = tmp_path_factory.mktemp('dav2node')
     dav2 = tiny_dav2(root)

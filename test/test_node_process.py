@@ -217,9 +217,9 @@ def test_bad_setup_fails_with_one_line_and_exit_2(checkpoints, tmp_path, extra, 
 
 
 def test_map_of_another_model_stops_start_up(checkpoints, tmp_path) -> None:
-    from dad_ros.config import NodeConfig
     from dad_ros.model import build_model, save_salad
-    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
 
     other = save_salad(build_model('tiny', seed=3), tmp_path / 'other.ckpt')
     params = _params(checkpoints, tmp_path, dad_checkpoint='')

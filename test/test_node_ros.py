@@ -222,7 +222,7 @@ def test_save_and_reset_services(checkpoints, tmp_path) -> None:
     from rclpy.node import Node
     from std_srvs.srv import Trigger
 
-    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
     from dad_ros.ros.vpr_node import VprNode
 
     config_holder = {}

@@ -110,7 +110,7 @@ def _diagnostics(inbox) -> tuple[dict[str, str], str, int]:
 
 def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, tmp_path,
                                                                   frames) -> None:
-    from dad_ros.eval.loops import parse_candidates, read_edges, read_jsonl
+    from dad_ros.eval.loops.scoring import parse_candidates, read_edges, read_jsonl
     from dad_ros.mapping import DescriptorMap
     from dad_ros.ros.messages import parse_candidates as candidate_rows
     from dad_ros.ros.messages import parse_edges
@@ -163,8 +163,8 @@ def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, t
 
 
 def test_an_old_map_passes_unverified_loops_when_asked(checkpoints, tmp_path, frames) -> None:
-    from dad_ros.config import NodeConfig
-    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
 
     # keyframes written without features (a map from before verification)
     base, dad = checkpoints

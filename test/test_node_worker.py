@@ -126,7 +126,7 @@ def test_throttle_lets_one_message_through_per_period_and_counts_the_rest() -> N
 
 
 def test_parameter_descriptors_carry_ranges_and_read_only() -> None:
-    from dad_ros.config import SPECS
+    from dad_ros.pipeline.node_config import SPECS
     from dad_ros.ros.vpr_node import parameter_descriptor
 
     d = parameter_descriptor(SPECS['min_score'])

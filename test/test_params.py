@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from dad_ros import params
-from dad_ros.config import NODE_NAME, PARAMETERS, NodeConfig
+from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, NodeConfig
 from dad_ros.train.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,9 +8,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 from node_support import IMAGE_SIZE, revisit_frames, tiny_model
 
-from dad_ros.config import NodeConfig
 from dad_ros.errors import CheckpointError, ImageFormatError, MapError
-from dad_ros.recognizer import KeyframeGate, KeyframePolicy, OdometryCache, PlaceRecognizer
+from dad_ros.pipeline.node_config import NodeConfig
+from dad_ros.pipeline.recognizer import (
+    KeyframeGate,
+    KeyframePolicy,
+    OdometryCache,
+    PlaceRecognizer,
+)
 
 
 @pytest.fixture(scope='module')
@@ -103,7 +108,7 @@ def _bare_recognizer(use_depth: bool = True, **config) -> PlaceRecognizer:
 
 def _query(stamp, n=1):
     from dad_ros.mapping.loop_closure import Candidate
-    from dad_ros.recognizer import Query
+    from dad_ros.pipeline.recognizer import Query
 
     candidates = [Candidate(0, stamp, i, stamp - 100, 1, 0.9 - i / 10, i + 1) for i in range(n)]
     return Query(stamp, None, '', np.zeros(4), 'student', candidates)

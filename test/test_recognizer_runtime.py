@@ -14,11 +14,11 @@ import pytest
 import torch
 from node_support import IMAGE_SIZE, revisit_frames, tiny_checkpoints
 
-from dad_ros.config import SPECS, NodeConfig
 from dad_ros.defaults import BACKENDS, PRECISIONS
 from dad_ros.model import precision as precision_mod
 from dad_ros.model.runtime import openvino_available
-from dad_ros.recognizer import PlaceRecognizer
+from dad_ros.pipeline.node_config import SPECS, NodeConfig
+from dad_ros.pipeline.recognizer import PlaceRecognizer
 
 #: Lowest cosine of a bf16 descriptor to fp32 on the tiny test models (test_model_runtime's
 #: bound: 50x their measured distance).

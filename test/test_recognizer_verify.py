@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from node_support import IMAGE_SIZE, relative_pose, textured_frames, tiny_checkpoints
 
-from dad_ros.config import NodeConfig
-from dad_ros.recognizer import PlaceRecognizer
+from dad_ros.pipeline.node_config import NodeConfig
+from dad_ros.pipeline.recognizer import PlaceRecognizer
 from dad_ros.util.se3 import OPTICAL_IN_BODY, invert, make_transform, transform_error
 from dad_ros.verify import Features, LoopEdge
 from dad_ros.verify.step import FEATURES, LoopVerifier, StepConfig

@@ -70,7 +70,7 @@ def test_resolve_device(monkeypatch) -> None:
 def test_device_choice_lists_take_any_gpu_index() -> None:
     import argparse
 
-    from dad_ros.config import NodeConfig, parameter_table
+    from dad_ros.pipeline.node_config import NodeConfig, parameter_table
     from dad_ros.util.device import CHOICES
 
     assert list(CHOICES) == ['cpu', 'cuda', 'cuda:N', 'auto']
@@ -130,7 +130,7 @@ def test_save_figure_is_atomic_releases_the_figure_and_leaves_the_backend(tmp_pa
     code = textwrap.dedent(f"""
         import sys, matplotlib
         matplotlib.use('svg')
-        from dad_ros.eval.loops import plot_pr_curves
+        from dad_ros.eval.loops.scoring import plot_pr_curves
         plot_pr_curves([], {str(tmp_path / 'pr.png')!r})
         assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()
         assert 'matplotlib.pyplot' not in sys.modules

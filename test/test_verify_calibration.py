@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from dad_ros.verify import VerifyConfig
-from dad_ros.verify.evaluate import (
+from dad_ros.sim.evaluate import (
     CHI2_6_MEDIAN,
     CHI2_6_P95,
     calibrate_inflation,
@@ -18,7 +17,8 @@ from dad_ros.verify.evaluate import (
     extract_pairs,
     nees_tolerance,
 )
-from dad_ros.verify.pairs import plan_pairs, render_all
+from dad_ros.sim.pairs import plan_pairs, render_all
+from dad_ros.verify import VerifyConfig
 
 
 def test_chi2_6_helpers() -> None:

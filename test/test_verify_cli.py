@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dad_ros.cli import main
-from dad_ros.verify.pairs import plan_pairs, render_all, write_pairs
+from dad_ros.sim.pairs import plan_pairs, render_all, write_pairs
 
 OUT_FIELDS = ['id', 'accepted', 'T_match_query', 'covariance', 'inliers', 'matches', 'reason']
 

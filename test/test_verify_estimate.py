@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dad_ros.data.frame import Intrinsics
+from dad_ros.sim.pairs import plan_pairs, render_all
 from dad_ros.util.se3 import (
     OPTICAL_IN_BODY,
     adjoint,
@@ -18,7 +19,6 @@ from dad_ros.util.se3 import (
     transform_error,
 )
 from dad_ros.verify import Features, VerifyConfig, extract_features, verify
-from dad_ros.verify.pairs import plan_pairs, render_all
 
 K = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
 

@@ -43,7 +43,7 @@ def test_intrinsics_scaling_and_camera_info() -> None:
 
 
 def _frame(size=(320, 240)):
-    from dad_ros.data.synth import Appearance, Camera, Forest
+    from dad_ros.sim.forest import Appearance, Camera, Forest
 
     forest = Forest(3, path_length=60.0, detail=1.0)
     cam = Camera(*size)

@@ -31,7 +31,7 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
     from dad_ros.depth.settings import add_depth_arguments
-    from dad_ros.eval.wildcross import Protocol
+    from dad_ros.eval.retrieval.wildcross import Protocol
 
     p = Protocol()
     data = parser.add_argument_group('data')
@@ -150,9 +150,9 @@ def _wildcross(args: argparse.Namespace, sources: list[str], device: str, depth:
     from tqdm import tqdm
 
     from dad_ros.errors import ConfigError
-    from dad_ros.eval import report
-    from dad_ros.eval.runner import build_models, evaluate, load_sequence
-    from dad_ros.eval.wildcross import Protocol, parse_env_overrides
+    from dad_ros.eval.retrieval import report
+    from dad_ros.eval.retrieval.runner import build_models, evaluate, load_sequence
+    from dad_ros.eval.retrieval.wildcross import Protocol, parse_env_overrides
 
     protocol = Protocol(args.stride, args.time_window, args.threshold, args.min_database)
     env = parse_env_overrides(args.env)
@@ -199,9 +199,9 @@ def _loops(args: argparse.Namespace, sources: list[str], device: str, depth: Any
     """The node's recognizer over the sources; loop closures scored into OUT/loops/."""
     from tqdm import tqdm
 
-    from dad_ros.config import NodeConfig
-    from dad_ros.eval.loop_eval import evaluate_loops, loop_config
-    from dad_ros.eval.loop_report import OUTPUTS, summary_lines
+    from dad_ros.eval.loops.report import OUTPUTS, summary_lines
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.replay import evaluate_loops, loop_config
 
     out: Path = args.out / 'loops'
     out.mkdir(parents=True, exist_ok=True)

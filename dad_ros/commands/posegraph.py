@@ -20,7 +20,7 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the command's flags."""
     # The numpy-free settings module: `dad_ros --help` builds every parser.
-    from dad_ros.eval.settings import (
+    from dad_ros.eval.loops.settings import (
         EDGE_RANKINGS,
         KERNELS,
         DriftModel,
@@ -94,12 +94,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Read the inputs, evaluate, write the report, print a summary."""
     from dad_ros.errors import ConfigError
-    from dad_ros.eval.errors import LoopDataError
-    from dad_ros.eval.loop_report import graph_nodes, summary_lines, write_report
-    from dad_ros.eval.loops import parse_candidates, parse_loop_topic, read_edges, read_jsonl
-    from dad_ros.eval.posegraph import require_gtsam
-    from dad_ros.eval.settings import DriftModel, GraphSettings, ScoringConfig
-    from dad_ros.eval.trajectory import load_trajectory, map_keyframes
+    from dad_ros.eval.loops.errors import LoopDataError
+    from dad_ros.eval.loops.posegraph import require_gtsam
+    from dad_ros.eval.loops.report import graph_nodes, summary_lines, write_report
+    from dad_ros.eval.loops.scoring import (
+        parse_candidates,
+        parse_loop_topic,
+        read_edges,
+        read_jsonl,
+    )
+    from dad_ros.eval.loops.settings import DriftModel, GraphSettings, ScoringConfig
+    from dad_ros.eval.loops.trajectory import load_trajectory, map_keyframes
 
     if args.edges is None and args.candidates is None:
         raise ConfigError('give --edges, --candidates or both')

@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from dad_ros.data.synth import Camera, Forest, plan_traversal, traversal_name, write_traversal
     from dad_ros.errors import ConfigError
+    from dad_ros.sim.forest import Camera, Forest, plan_traversal, traversal_name, write_traversal
     from dad_ros.util import atomic_write
 
     if args.traversals < 1 or args.frames < 1:

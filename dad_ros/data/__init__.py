@@ -1,7 +1,7 @@
-"""The data layer: frames from live messages, bags, WildCross folders and a synthetic forest.
+"""The data layer: frames from live messages, bags and WildCross folders.
 
-ROS-free: everything works on message fields. Light names are imported here; the readers and
-the forest load on first use so `import dad_ros.data` stays cheap.
+ROS-free: everything works on message fields. Light names are imported here; the readers load
+on first use so `import dad_ros.data` stays cheap.
 """
 
 from __future__ import annotations
@@ -28,15 +28,12 @@ _LAZY = {
     'write_sequence': 'dad_ros.data.sequence',
     'SequenceReader': 'dad_ros.data.sequence',
     'BagWriter': 'dad_ros.data.bagwrite',
-    'Forest': 'dad_ros.data.synth',
-    'generate_traversal': 'dad_ros.data.synth',
 }
 
 __all__ = [
     'ApproximateTimeSynchronizer',
     'BagReader',
     'BagWriter',
-    'Forest',
     'Frame',
     'FrameStream',
     'Intrinsics',
@@ -45,7 +42,6 @@ __all__ = [
     'SequenceReader',
     'depth_to_image',
     'fill_image',
-    'generate_traversal',
     'image_to_depth',
     'image_to_rgb',
     'open_frames',
@@ -61,6 +57,5 @@ if TYPE_CHECKING:
     from dad_ros.data.bagwrite import BagWriter
     from dad_ros.data.sequence import SequenceReader, read_sequence, write_sequence
     from dad_ros.data.source import open_frames
-    from dad_ros.data.synth import Forest, generate_traversal
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

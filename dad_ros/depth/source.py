@@ -1,6 +1,6 @@
 """Depth Anything V2 as a frame's depth source: for the node, the training cache and evaluation.
 
-`Dav2Depth` is a `dad_ros.data.cache.DepthSource`: its `key` is the estimator's fingerprint
+`Dav2Depth` is a `dad_ros.frames.cache.DepthSource`: its `key` is the estimator's fingerprint
 (weights, kind, range, input size, precision), so a frame cache built from one model's depth is
 never handed out for another's, and calling it on a frame computes the depth of the frame's RGB
 image (whatever depth the frame carries is ignored).

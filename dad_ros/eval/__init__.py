@@ -1,0 +1,1 @@
+"""Evaluation in two rooms: `retrieval` (WildCross recall), `loops` (loop closures, pose graph)."""

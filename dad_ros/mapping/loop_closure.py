@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dad_ros.config import NodeConfig
 from dad_ros.errors import ConfigError
+from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
     from dad_ros.mapping.descriptor_map import DescriptorMap

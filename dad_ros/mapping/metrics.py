@@ -97,7 +97,7 @@ def revisit_queries(ids: Sequence[int], stamps: Sequence[float], positions: np.n
 
 @dataclass(frozen=True)
 class PrecisionRecall:
-    """Loop-closure quality at one operating point (`dad_ros.eval.loops.operating_point`)."""
+    """Loop-closure quality at one operating point (`eval.loops.scoring.operating_point`)."""
 
     precision: float
     recall: float

@@ -1,7 +1,7 @@
 """Record what vpr_node publishes (`~/candidates`, `~/loop_closure`, `~/loop_closure_edges`).
 
 A small listener for demos, bag replays and field debugging: it turns the node's output into a
-JSON-lines file that `dad_ros posegraph` (`dad_ros.eval.loops`) scores against ground truth
+JSON-lines file that `dad_ros posegraph` (`dad_ros.eval.loops.scoring`) scores against ground truth
 later. One record per message:
 
 - `{"topic": "candidates", "rows": [{query_stamp, match_stamp, score, ...}, ...]}`

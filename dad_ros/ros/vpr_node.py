@@ -4,8 +4,8 @@ Callbacks only pair messages, keep the latest CameraInfo, ask the recognizer's `
 whether a frame is a keyframe, and put keyframes into a bounded latest-wins buffer. A worker
 thread owns the model and the map: it decodes, has the `PlaceRecognizer` encode, query, verify
 and pick the loop closure, publishes, then inserts. Everything that decides anything lives in
-ROS-free modules (`dad_ros.config`, `dad_ros.recognizer`, `dad_ros.verify`, `dad_ros.data`);
-this file only speaks ROS.
+ROS-free modules (`dad_ros.pipeline.node_config`, `dad_ros.pipeline.recognizer`,
+`dad_ros.verify`, `dad_ros.data`); this file only speaks ROS.
 
 Run: `vpr_node --ros-args --params-file params/vpr_node.yaml` (or `ros2 run dad_ros vpr_node`,
 or `python -m dad_ros.ros.vpr_node`).
@@ -50,11 +50,11 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from dad_ros.config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
-from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
+from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.pipeline.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
 from dad_ros.ros import messages
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.stamps import stamp_to_sec

@@ -19,7 +19,9 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from dad_ros.data.cache import (
+from dad_ros.depth.settings import DepthRecord, relative_norm_note
+from dad_ros.errors import BagDataError, CheckpointError, ConfigError
+from dad_ros.frames.cache import (
     SENSOR_DEPTH,
     CachedDepth,
     DepthSource,
@@ -27,8 +29,6 @@ from dad_ros.data.cache import (
     cache_key,
     load_traversal,
 )
-from dad_ros.depth.settings import DepthRecord, relative_norm_note
-from dad_ros.errors import BagDataError, CheckpointError, ConfigError
 from dad_ros.model import (
     DadModel,
     Preprocessor,

@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from dad_ros.depth.settings import RECORD_KEY
-from dad_ros.eval.wildcross import Protocol, inter_sequence
+from dad_ros.eval.retrieval.wildcross import Protocol, inter_sequence
 from dad_ros.train import distributed
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.curves import plot_curves

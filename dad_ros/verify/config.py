@@ -1,6 +1,6 @@
 """Every threshold of geometric verification, in one place, with the reason for its default.
 
-The defaults were chosen on generated RGB-D pairs (`dad_ros.verify.pairs`, the tuning seeds),
+The defaults were chosen on generated RGB-D pairs (`dad_ros.sim.pairs`, the tuning seeds),
 never on the held-out seeds; `bench/verify.py --tune` re-runs that choice and docs/verify.md
 records the sweep. Values in pixels are for the image the features came from.
 """

@@ -15,7 +15,7 @@ smaller keyframe id) and lies outside the node's recency window (same session an
 `exclude_recent_s` seconds older). This is `dad_ros.mapping.metrics.revisit_queries`, the
 definition the demo uses. Recall = revisits with at least one correct accepted loop / revisits,
 for candidates and edges alike, so the two are comparable. The settings (`ScoringConfig`,
-`EDGE_RANKINGS`) live in the numpy-free `dad_ros.eval.settings` and are importable from here.
+`EDGE_RANKINGS`) live in the numpy-free `dad_ros.eval.loops.settings` and are importable from here.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from dad_ros.eval.errors import LoopDataError
-from dad_ros.eval.posegraph import check_covariance
-from dad_ros.eval.settings import EDGE_RANKINGS, ScoringConfig
-from dad_ros.eval.trajectory import Trajectory
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.posegraph import check_covariance
+from dad_ros.eval.loops.settings import EDGE_RANKINGS, ScoringConfig
+from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
 from dad_ros.util import jsonl

@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 
 from dad_ros import defaults
+from dad_ros.sim.pairs import PairSpec, RenderedPair
 from dad_ros.util.se3 import invert, se3_log, transform_error
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.estimate import Verification, verify
 from dad_ros.verify.features import Features, extract_features
-from dad_ros.verify.pairs import PairSpec, RenderedPair
 
 #: chi-square(6): median and 95 % quantile, where a calibrated NEES must sit.
 CHI2_6_MEDIAN = 5.348

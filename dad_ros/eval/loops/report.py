@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.eval import loops as lp
-from dad_ros.eval import posegraph as pg
-from dad_ros.eval.errors import LoopDataError
-from dad_ros.eval.trajectory import Trajectory
+from dad_ros.eval.loops import posegraph as pg
+from dad_ros.eval.loops import scoring as lp
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.util import atomic_write
 from dad_ros.verify.edge import LoopEdge

@@ -3,7 +3,7 @@
 The node's `PlaceRecognizer` (same weights, preprocessing, keyframe policy, candidate
 selection and geometric verification as `vpr_node` with the given parameters) runs over the
 evaluation traversals in order, into one fresh map, and what it would have published is scored
-against the ground-truth poses of the frames with `dad_ros.eval.loops` / `loop_report`:
+against the ground-truth poses of the frames with `dad_ros.eval.loops.scoring` / `loop_report`:
 
 - *without verification*: the retrieval candidates (`~/candidates`; rank 1 is what an
   unverified `~/loop_closure` publishes), correct within `radius_m` of the true place;
@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.config import NodeConfig
 from dad_ros.errors import ConfigError
-from dad_ros.eval.trajectory import Trajectory, pose_matrix
+from dad_ros.eval.loops.trajectory import Trajectory, pose_matrix
 from dad_ros.mapping.loop_closure import Candidate
+from dad_ros.pipeline.node_config import NodeConfig
 from dad_ros.util import atomic_write
 from dad_ros.verify.edge import LoopEdge
 
@@ -108,7 +108,7 @@ def run_loops(sources: Sequence[str | Path], config: NodeConfig, *, stride: int 
 
     """
     from dad_ros.data import open_frames
-    from dad_ros.recognizer import KeyframePolicy, PlaceRecognizer
+    from dad_ros.pipeline.recognizer import KeyframePolicy, PlaceRecognizer
 
     if config.map_dir.exists():
         raise ConfigError(f'{config.map_dir} exists: loop evaluation starts from an empty map')
@@ -182,8 +182,8 @@ def evaluate_loops(sources: Sequence[str | Path], config: NodeConfig, out: Path,
         The results.json content, with the run's counts under 'run'.
 
     """
-    from dad_ros.eval import loops as lp
-    from dad_ros.eval.loop_report import write_report
+    from dad_ros.eval.loops import scoring as lp
+    from dad_ros.eval.loops.report import write_report
 
     out.mkdir(parents=True, exist_ok=True)
     map_dir = out / 'map'

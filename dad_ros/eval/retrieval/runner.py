@@ -16,7 +16,18 @@ from typing import Any
 import numpy as np
 
 from dad_ros import defaults
-from dad_ros.data.cache import (
+from dad_ros.depth.settings import DepthSettings
+from dad_ros.errors import BagDataError, ConfigError
+from dad_ros.eval.retrieval.wildcross import (
+    Protocol,
+    RecallResult,
+    average_inter,
+    average_intra,
+    inter_pairs,
+    inter_sequence,
+    intra_sequence,
+)
+from dad_ros.frames.cache import (
     SENSOR_DEPTH,
     CachedDepth,
     DepthSource,
@@ -25,17 +36,6 @@ from dad_ros.data.cache import (
     open_traversal,
     source_name,
     source_signature,
-)
-from dad_ros.depth.settings import DepthSettings
-from dad_ros.errors import BagDataError, ConfigError
-from dad_ros.eval.wildcross import (
-    Protocol,
-    RecallResult,
-    average_inter,
-    average_intra,
-    inter_pairs,
-    inter_sequence,
-    intra_sequence,
 )
 from dad_ros.util import atomic_path
 

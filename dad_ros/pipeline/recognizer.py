@@ -29,16 +29,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dad_ros.config import NodeConfig
 from dad_ros.errors import ImageFormatError, MapError
+from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
     import torch
 
-    from dad_ros.data.cache import DepthSource
     from dad_ros.data.frame import Frame, Pose
     from dad_ros.depth.settings import DepthSettings
     from dad_ros.depth.source import Dav2Depth
+    from dad_ros.frames.cache import DepthSource
     from dad_ros.mapping.descriptor_map import DescriptorMap
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel

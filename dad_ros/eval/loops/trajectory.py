@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dad_ros.eval.errors import LoopDataError
-from dad_ros.eval.settings import STAMP_TOLERANCE
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.settings import STAMP_TOLERANCE
 from dad_ros.util.se3 import invert, make_transform
 
 if TYPE_CHECKING:

@@ -1,7 +1,8 @@
 """The settings of the loop-closure scoring and of the pose graph, importable without numpy.
 
 `dad_ros posegraph --help` shows these defaults, so they live apart from the code that uses
-them (`dad_ros.eval.loops`, `dad_ros.eval.posegraph`, which re-export every name here). Each
+them (`dad_ros.eval.loops.scoring`, `dad_ros.eval.loops.posegraph`, which re-export every name
+here). Each
 default is written once: the recency window is the node's (`NodeConfig.exclude_recent_s`), the
 radius WildCross' and the pose bar issue 10's (`dad_ros.defaults`).
 """
@@ -13,8 +14,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from dad_ros import defaults
-from dad_ros.config import NodeConfig
-from dad_ros.eval.errors import LoopDataError
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
     import numpy as np

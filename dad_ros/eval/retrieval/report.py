@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.eval.wildcross import REPORTED_K, group_environments
+from dad_ros.eval.retrieval.wildcross import REPORTED_K, group_environments
 from dad_ros.util import atomic_write
 
 MODEL_LABELS = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from dad_ros import defaults
-from dad_ros.config import NodeConfig
-from dad_ros.eval.errors import LoopDataError
-from dad_ros.eval.trajectory import Trajectory
+from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
+from dad_ros.pipeline.node_config import NodeConfig
 from dad_ros.util.se3 import rotation_angle_deg, se3_exp
 from dad_ros.verify.edge import LoopEdge
 

@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from dad_ros.eval.errors import LoopDataError, MissingDependencyError
-from dad_ros.eval.settings import (
+from dad_ros.eval.loops.errors import LoopDataError, MissingDependencyError
+from dad_ros.eval.loops.settings import (
     DEFAULT_KERNEL_K,
     KERNELS,
     STAMP_TOLERANCE,
@@ -42,7 +42,7 @@ from dad_ros.eval.settings import (
     GraphSettings,
     check_nominal_sigmas,
 )
-from dad_ros.eval.trajectory import Trajectory
+from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, se3_exp, to_gtsam_order
 from dad_ros.verify.edge import LoopEdge

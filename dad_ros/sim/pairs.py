@@ -7,7 +7,7 @@ lattice rows apart facing along the rows (the views differ only in texture). Eve
 fixed by a pair's spec, so a set is reproducible from its seeds, and tuning seeds never mix
 with held-out seeds.
 
-The renderer is `dad_ros.data.synth.Forest` with `detail` texture (its default tiles are too
+The renderer is `dad_ros.sim.forest.Forest` with `detail` texture (its default tiles are too
 smooth for local features, see docs/verify.md). Poses are the body frame (x forward, z up) at
 the camera's mount height; the camera's optical frame is `OPTICAL_IN_BODY` in it.
 """
@@ -27,7 +27,7 @@ from dad_ros.data.frame import Intrinsics
 from dad_ros.util.se3 import OPTICAL_IN_BODY, invert
 
 if TYPE_CHECKING:
-    from dad_ros.data.synth import Forest
+    from dad_ros.sim.forest import Forest
 
 #: Forests already built, by (seed, layout): planning and rendering share them.
 ForestCache = dict[tuple[int, str], 'Forest']
@@ -130,7 +130,7 @@ def camera_pose(x: float, y: float, yaw: float, mount_height: float = 1.5) -> np
 
 
 def _forest(seed: int, layout: str, cache: ForestCache | None = None) -> Forest:
-    from dad_ros.data.synth import Forest
+    from dad_ros.sim.forest import Forest
 
     key = (seed, layout)
     if cache is not None and key in cache:
@@ -229,7 +229,7 @@ def plan_pairs(seed: int, layout: str, n_true: int, n_false: int, *,
     In a plantation half the false pairs are lattice aliases, half far apart; in a forest all
     are far apart. Deterministic in its arguments.
     """
-    from dad_ros.data.synth import LAYOUTS
+    from dad_ros.sim.forest import LAYOUTS
 
     if layout not in LAYOUTS:
         raise ValueError(f'unknown layout {layout!r} ({LAYOUTS})')
@@ -292,7 +292,7 @@ def _holes(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def render_pair(spec: PairSpec, cache: ForestCache | None = None,
                 depth_noise: float = 0.0008) -> RenderedPair:
     """Render both images of a pair (depth with noise sigma = depth_noise * Z^2 and holes)."""
-    from dad_ros.data.synth import Appearance, Camera
+    from dad_ros.sim.forest import Appearance, Camera
 
     forest = _forest(spec.seed, spec.layout, cache)
     cam = Camera(width=spec.width, height=spec.height)

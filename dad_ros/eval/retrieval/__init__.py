@@ -1,0 +1,1 @@
+"""Retrieval evaluation: the WildCross intra/inter protocol, its runner and its report."""
