@@ -69,3 +69,50 @@ def test_posegraph_and_verify_help_import_no_numpy() -> None:
     """)
     subprocess.run([sys.executable, '-c', code], check=True)
 
+
+
+def _docs_table(path: str, heading: str) -> dict[str, str]:
+    """`setting -> default` of the first Markdown table after `heading` in a docs file."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / path).read_text(encoding='utf-8')
+    rows: dict[str, str] = {}
+    for line in text.split(heading, 1)[1].splitlines():
+        cells = [c.strip() for c in line.strip().strip('|').split('|')]
+        if line.startswith('|') and len(cells) >= 2 and cells[0].startswith('`'):
+            rows[cells[0].strip('`')] = cells[1].strip('`')
+        elif rows and not line.startswith('|'):
+            break
+    return rows
+
+
+def test_docs_selector_table_is_the_code() -> None:
+    """docs/map.md lists every SelectorConfig field at the default the code gives it."""
+    import dataclasses
+
+    from dad_ros.mapping.selector_config import SelectorConfig
+
+    table = _docs_table('docs/map.md', '## Loop-closure candidates')
+    fields = {f.name: f.default for f in dataclasses.fields(SelectorConfig)}
+    assert set(table) == set(fields)
+    for name, default in fields.items():
+        shown = table[name]
+        assert (shown == default) if isinstance(default, str) else float(shown) == default, name
+
+
+def test_node_parameters_reference_the_library_defaults() -> None:
+    """The selector and the verification step own their defaults; NodeConfig starts from them."""
+    from dad_ros.mapping.selector_config import SelectorConfig
+    from dad_ros.verify.config import StepConfig
+
+    node, sel, step = NodeConfig(), SelectorConfig(), StepConfig()
+    assert (node.min_score, node.top_k, node.exclude_recent_s, node.exclude_recent_m,
+            node.exclude_scope, node.duplicate_window_s, node.duplicate_radius_m,
+            node.consistency_frames, node.consistency_tolerance_s) == (
+        sel.min_score, sel.top_k, sel.exclude_recent_s, sel.exclude_recent_m, sel.exclude_scope,
+        sel.duplicate_window_s, sel.duplicate_radius_m, sel.consistency,
+        sel.consistency_tolerance_s)
+    assert (node.verify_max_loops, node.verify_unverifiable, node.verify_consistency_frames,
+            node.verify_consistency_m, node.verify_consistency_deg) == (
+        step.max_loops, step.unverifiable, step.consistency, step.consistency_m,
+        step.consistency_deg)

@@ -32,7 +32,7 @@ _LAZY = {
     'IndexConfig': 'dad_ros.mapping.index',
     'Candidate': 'dad_ros.mapping.loop_closure',
     'CandidateSelector': 'dad_ros.mapping.loop_closure',
-    'SelectorConfig': 'dad_ros.mapping.loop_closure',
+    'SelectorConfig': 'dad_ros.mapping.selector_config',
     'MapCorruptError': 'dad_ros.mapping.errors',
     'MapError': 'dad_ros.mapping.errors',
     'MapLockedError': 'dad_ros.mapping.errors',
@@ -48,8 +48,9 @@ if TYPE_CHECKING:
         MapMismatchError,
     )
     from dad_ros.mapping.index import IndexConfig
-    from dad_ros.mapping.loop_closure import Candidate, CandidateSelector, SelectorConfig
+    from dad_ros.mapping.loop_closure import Candidate, CandidateSelector
     from dad_ros.mapping.records import Match, Record
+    from dad_ros.mapping.selector_config import SelectorConfig
 
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

@@ -9,7 +9,6 @@ matched the same stretch of the map, which trades a little latency for precision
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -17,15 +16,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dad_ros.errors import ConfigError
-from dad_ros.pipeline.node_config import NodeConfig
+# re-exported: the selector's settings live apart so settings code needs no numpy
+from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
     from dad_ros.mapping.descriptor_map import DescriptorMap
     from dad_ros.mapping.records import Match
-
-SCOPES = ('session', 'all')
-
 
 @dataclass(frozen=True)
 class Candidate:
@@ -39,69 +35,6 @@ class Candidate:
     score: float
     rank: int
     match_pose: Any | None = None
-
-
-@dataclass(frozen=True)
-class SelectorConfig:
-    """Candidate selection settings.
-
-    Attributes:
-        min_score: minimum cosine similarity of a match.
-        top_k: most candidates per query.
-        exclude_recent_s: ignore matches closer in time than this to the query (seconds).
-        exclude_recent_m: ignore matches the robot passed within this travelled distance
-            (metres along its path, needs poses; 0 disables).
-        exclude_scope: 'session' applies the recency rules within the current session only
-            (other sessions are always eligible: bags replayed with old stamps still match);
-            'all' applies the time window to every session.
-        duplicate_window_s: a match within this time of a better match of the same session
-            is a duplicate of it (0 disables).
-        duplicate_radius_m: a match whose pose lies within this distance of a better match's
-            is a duplicate (0 disables; needs poses).
-        consistency: consecutive queries that must agree before a match is accepted (1: off).
-        consistency_tolerance_s: how far apart (map time, same session) the matches of
-            consecutive queries may be and still agree.
-        search_k: matches fetched from the map per query before filtering (0: 8 x top_k + 8).
-
-    """
-
-    # The defaults are the node's (one definition: the vpr_node parameter table).
-    min_score: float = NodeConfig.min_score
-    top_k: int = NodeConfig.top_k
-    exclude_recent_s: float = NodeConfig.exclude_recent_s
-    exclude_recent_m: float = NodeConfig.exclude_recent_m
-    exclude_scope: str = NodeConfig.exclude_scope
-    duplicate_window_s: float = NodeConfig.duplicate_window_s
-    duplicate_radius_m: float = NodeConfig.duplicate_radius_m
-    consistency: int = NodeConfig.consistency_frames
-    consistency_tolerance_s: float = NodeConfig.consistency_tolerance_s
-    search_k: int = 0
-
-    def __post_init__(self) -> None:
-        problems = []
-        if not -1.0 <= self.min_score <= 1.0:
-            problems.append(f'min_score must be in [-1, 1], not {self.min_score}')
-        if self.top_k < 1:
-            problems.append(f'top_k must be at least 1, not {self.top_k}')
-        if self.consistency < 1:
-            problems.append(f'consistency must be at least 1, not {self.consistency}')
-        if self.search_k < 0:
-            problems.append(f'search_k must be 0 (auto) or positive, not {self.search_k}')
-        for name in ('exclude_recent_s', 'exclude_recent_m', 'duplicate_window_s',
-                     'duplicate_radius_m', 'consistency_tolerance_s'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                problems.append(f'{name} must be a finite number >= 0, not {value}')
-        if self.exclude_scope not in SCOPES:
-            problems.append(f'exclude_scope must be one of {SCOPES}, not '
-                            f'{self.exclude_scope!r}')
-        if problems:
-            raise ConfigError('; '.join(problems))
-
-    @property
-    def fetch_k(self) -> int:
-        """How many raw matches to ask the map for."""
-        return self.search_k or 8 * self.top_k + 8
 
 
 def _position(pose: Any) -> np.ndarray | None:

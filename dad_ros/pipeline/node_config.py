@@ -43,8 +43,10 @@ from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZ
 from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
 from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
+from dad_ros.mapping.selector_config import SCOPES as SELECTOR_SCOPES
+from dad_ros.mapping.selector_config import SelectorConfig
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
-from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, VerifyConfig
+from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, UNVERIFIABLE, StepConfig, VerifyConfig
 
 #: The node name the params YAML is keyed by.
 NODE_NAME = 'vpr_node'
@@ -241,29 +243,33 @@ class NodeConfig:
                                'with odd units)', low=1e-6, high=1e6, read_only=True)
     teacher_without_depth: bool = param(False, 'use the RGB teacher descriptor for frames '
                                         'without valid depth instead of dropping them')
-    # Loop-closure candidates (the map layer's SelectorConfig takes its defaults from these).
-    min_score: float = param(0.6, 'smallest cosine similarity of an accepted candidate',
-                             low=-1.0, high=1.0)
-    top_k: int = param(5, 'candidates kept per keyframe', low=1, high=100)
-    exclude_recent_s: float = param(30.0, 'keyframes of the running session newer than this '
-                                    'before the query are never candidates (s)', low=0.0,
-                                    high=1e7)
-    exclude_recent_m: float = param(0.0, 'keyframes the robot passed within this travelled '
-                                    'distance are never candidates (m, needs odometry); 0: off',
-                                    low=0.0, high=1e6)
-    exclude_scope: str = param('session', 'session: the recency rules apply within the running '
-                               'session only (older sessions always match); all: the time '
-                               'window applies to every session', choices=('session', 'all'))
-    duplicate_window_s: float = param(2.0, 'a match within this time of a better match of the '
-                                      'same session is a near-duplicate and dropped (s); 0: off',
-                                      low=0.0, high=1e6)
-    duplicate_radius_m: float = param(0.0, 'a match whose pose lies within this distance of a '
-                                      'better match\'s is a near-duplicate (m); 0: off',
-                                      low=0.0, high=1e6)
-    consistency_frames: int = param(1, 'consecutive keyframes that must agree on a match '
-                                    'before it is published (1: off)', low=1, high=100)
-    consistency_tolerance_s: float = param(5.0, 'map-time tolerance for consecutive matches to '
-                                           'agree (s)', low=0.0, high=1e6)
+    # Loop-closure candidates: the map layer's SelectorConfig owns the defaults.
+    min_score: float = param(
+        SelectorConfig.min_score, 'smallest cosine similarity of an accepted candidate',
+        low=-1.0, high=1.0)
+    top_k: int = param(SelectorConfig.top_k, 'candidates kept per keyframe', low=1, high=100)
+    exclude_recent_s: float = param(
+        SelectorConfig.exclude_recent_s, 'keyframes of the running session newer than this '
+        'before the query are never candidates (s)', low=0.0, high=1e7)
+    exclude_recent_m: float = param(
+        SelectorConfig.exclude_recent_m, 'keyframes the robot passed within this travelled '
+        'distance are never candidates (m, needs odometry); 0: off', low=0.0, high=1e6)
+    exclude_scope: str = param(
+        SelectorConfig.exclude_scope, 'session: the recency rules apply within the running '
+        'session only (older sessions always match); all: the time window applies to every '
+        'session', choices=SELECTOR_SCOPES)
+    duplicate_window_s: float = param(
+        SelectorConfig.duplicate_window_s, 'a match within this time of a better match of the '
+        'same session is a near-duplicate and dropped (s); 0: off', low=0.0, high=1e6)
+    duplicate_radius_m: float = param(
+        SelectorConfig.duplicate_radius_m, 'a match whose pose lies within this distance of a '
+        "better match's is a near-duplicate (m); 0: off", low=0.0, high=1e6)
+    consistency_frames: int = param(
+        SelectorConfig.consistency, 'consecutive keyframes that must agree on a match before '
+        'it is published (1: off)', low=1, high=100)
+    consistency_tolerance_s: float = param(
+        SelectorConfig.consistency_tolerance_s, 'map-time tolerance for consecutive matches '
+        'to agree (s)', low=0.0, high=1e6)
     loop_closure_min_period_s: float = param(1.0, 'smallest interval between ~/loop_closure '
                                              'messages (LIO-SAM consumes about 1 Hz) (s)',
                                              low=0.0, high=3600.0)
@@ -273,13 +279,14 @@ class NodeConfig:
                         'student reads depth_topic; on = also subscribe depth_topic for '
                         'verification alone (teacher or DAv2 descriptors); off = loops go out '
                         'unverified', choices=('auto', 'on', 'off'), read_only=True)
-    verify_max_loops: int = param(1, 'verified loops per keyframe: candidates are verified best '
-                                  'score first until this many are accepted', low=1, high=100)
-    verify_unverifiable: str = param('reject', 'candidates that cannot be verified (a map '
-                                     'keyframe without stored features, as in maps written '
-                                     'before verification, or a query without depth or '
-                                     'intrinsics): reject, or pass them to ~/loop_closure '
-                                     'unverified (never as edges)', choices=('reject', 'pass'))
+    verify_max_loops: int = param(
+        StepConfig.max_loops, 'verified loops per keyframe: candidates are verified best '
+        'score first until this many are accepted', low=1, high=100)
+    verify_unverifiable: str = param(
+        StepConfig.unverifiable, 'candidates that cannot be verified (a map keyframe without '
+        'stored features, as in maps written before verification, or a query without depth or '
+        'intrinsics): reject, or pass them to ~/loop_closure unverified (never as edges)',
+        choices=UNVERIFIABLE)
     verify_min_inliers: int = param(VerifyConfig.min_inliers, 'PnP inliers a verified loop '
                                     'needs', low=4, high=100000)
     verify_reproj_px: float = param(VerifyConfig.reproj_px, 'PnP RANSAC inlier threshold (px)',
@@ -291,15 +298,16 @@ class NodeConfig:
                                      low=0.0, high=0.5)
     verify_max_features: int = param(VerifyConfig.max_features, 'SIFT keypoints extracted per '
                                      'keyframe (where depth is valid)', low=8, high=100000)
-    verify_consistency_frames: int = param(1, 'consecutive keyframes whose verified transforms '
-                                           'must agree, against map keyframes within '
-                                           'consistency_tolerance_s, before their loops are '
-                                           'published (1: off)', low=1, high=100)
-    verify_consistency_m: float = param(0.5, 'largest translation between the loop transform '
-                                        'of a keyframe and the one predicted from the previous '
-                                        'keyframe\'s loop and odometry (m)', low=0.0, high=100.0)
-    verify_consistency_deg: float = param(5.0, 'the same for rotation (deg)', low=0.0,
-                                          high=180.0)
+    verify_consistency_frames: int = param(
+        StepConfig.consistency, 'consecutive keyframes whose verified transforms must agree, '
+        'against map keyframes within consistency_tolerance_s, before their loops are '
+        'published (1: off)', low=1, high=100)
+    verify_consistency_m: float = param(
+        StepConfig.consistency_m, 'largest translation between the loop transform of a '
+        "keyframe and the one predicted from the previous keyframe's loop and odometry (m)",
+        low=0.0, high=100.0)
+    verify_consistency_deg: float = param(
+        StepConfig.consistency_deg, 'the same for rotation (deg)', low=0.0, high=180.0)
     # Keyframes.
     keyframe_min_interval_s: float = param(0.5, 'smallest stamp interval between keyframes (s)',
                                            low=0.0, high=3600.0)

@@ -9,16 +9,21 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from dad_ros.errors import ConfigError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 #: Pose of the optical frame in the base frame by default, (x, y, z, qx, qy, qz, qw): the REP 103
 #: rotation (optical z = base x, optical x = -base y, optical y = -base z, `util.se3`'s
 #: OPTICAL_IN_BODY) with no offset, i.e. "the base frame is the camera's body frame".
 DEFAULT_CAMERA_TO_BASE = (0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5)
 
+#: What happens to candidates that cannot be verified (`StepConfig.unverifiable`).
+UNVERIFIABLE = ('reject', 'pass')
 PNP_METHODS = ('magsac', 'sqpnp')
 
 
@@ -160,3 +165,46 @@ class VerifyConfig:
     def as_dict(self) -> dict[str, Any]:
         """Field names and values."""
         return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """Settings of the verification step (the node's `verify_*` parameters).
+
+    Attributes:
+        max_loops: candidates are verified best first until this many are accepted.
+        unverifiable: 'reject' or 'pass' (see the module docstring).
+        consistency: consecutive keyframes that must agree before an edge is published (1: off).
+        consistency_m: largest translation between an edge and the one predicted from the
+            previous keyframe's edge and odometry.
+        consistency_deg: the same for rotation.
+        consistency_tolerance_s: the two edges' match keyframes lie within this map time.
+        camera_to_base: pose of the optical frame in the base frame, (x, y, z, qx, qy, qz, qw).
+        verify: the thresholds of `dad_ros.verify.verify`.
+
+    """
+
+    max_loops: int = 1
+    unverifiable: str = 'reject'
+    consistency: int = 1
+    consistency_m: float = 0.5
+    consistency_deg: float = 5.0
+    consistency_tolerance_s: float = 5.0
+    camera_to_base: tuple[float, ...] = DEFAULT_CAMERA_TO_BASE
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def __post_init__(self) -> None:
+        if self.unverifiable not in UNVERIFIABLE:
+            raise ValueError(f'unverifiable must be one of {UNVERIFIABLE}, '
+                             f'got {self.unverifiable!r}')
+        if self.max_loops < 1 or self.consistency < 1:
+            raise ValueError('max_loops and consistency must be at least 1')
+        if len(self.camera_to_base) != 7:
+            raise ValueError(f'camera_to_base needs 7 values, got {len(self.camera_to_base)}')
+
+    @property
+    def camera_to_base_matrix(self) -> np.ndarray:
+        """4x4 pose of the optical frame in the base frame."""
+        from dad_ros.util.se3 import make_transform  # numpy: loaded on use, not with settings
+
+        return make_transform(self.camera_to_base[:3], self.camera_to_base[3:])

@@ -30,14 +30,16 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dad_ros.errors import DadRosError, ImageFormatError
 from dad_ros.util.se3 import invert, make_transform, transform_error
-from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, VerifyConfig
+
+# re-exported: the step's settings live with the thresholds, numpy-free for settings code
+from dad_ros.verify.config import UNVERIFIABLE, StepConfig  # noqa: F401
 from dad_ros.verify.edge import LoopEdge
 from dad_ros.verify.estimate import Verification, verify
 from dad_ros.verify.features import Features, extract_features
@@ -47,53 +49,10 @@ if TYPE_CHECKING:
 
 #: Name of the per-keyframe map attachment holding `Features.to_bytes()`.
 FEATURES = 'features'
-#: What happens to candidates that cannot be verified.
-UNVERIFIABLE = ('reject', 'pass')
 #: Outcome statuses of one candidate.
 STATUSES = ('verified', 'held', 'rejected', 'unverifiable', 'passed')
 #: Latencies kept for the percentiles in /diagnostics.
 HISTORY = 1000
-
-
-@dataclass(frozen=True)
-class StepConfig:
-    """Settings of the verification step (the node's `verify_*` parameters).
-
-    Attributes:
-        max_loops: candidates are verified best first until this many are accepted.
-        unverifiable: 'reject' or 'pass' (see the module docstring).
-        consistency: consecutive keyframes that must agree before an edge is published (1: off).
-        consistency_m: largest translation between an edge and the one predicted from the
-            previous keyframe's edge and odometry.
-        consistency_deg: the same for rotation.
-        consistency_tolerance_s: the two edges' match keyframes lie within this map time.
-        camera_to_base: pose of the optical frame in the base frame, (x, y, z, qx, qy, qz, qw).
-        verify: the thresholds of `dad_ros.verify.verify`.
-
-    """
-
-    max_loops: int = 1
-    unverifiable: str = 'reject'
-    consistency: int = 1
-    consistency_m: float = 0.5
-    consistency_deg: float = 5.0
-    consistency_tolerance_s: float = 5.0
-    camera_to_base: tuple[float, ...] = DEFAULT_CAMERA_TO_BASE
-    verify: VerifyConfig = field(default_factory=VerifyConfig)
-
-    def __post_init__(self) -> None:
-        if self.unverifiable not in UNVERIFIABLE:
-            raise ValueError(f'unverifiable must be one of {UNVERIFIABLE}, '
-                             f'got {self.unverifiable!r}')
-        if self.max_loops < 1 or self.consistency < 1:
-            raise ValueError('max_loops and consistency must be at least 1')
-        if len(self.camera_to_base) != 7:
-            raise ValueError(f'camera_to_base needs 7 values, got {len(self.camera_to_base)}')
-
-    @property
-    def camera_to_base_matrix(self) -> np.ndarray:
-        """4x4 pose of the optical frame in the base frame."""
-        return make_transform(self.camera_to_base[:3], self.camera_to_base[3:])
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,9 +2,9 @@
 
 `dad_ros posegraph --help` shows these defaults, so they live apart from the code that uses
 them (`dad_ros.eval.loops.scoring`, `dad_ros.eval.loops.posegraph`, which re-export every name
-here). Each
-default is written once: the recency window is the node's (`NodeConfig.exclude_recent_s`), the
-radius WildCross' and the pose bar issue 10's (`dad_ros.defaults`).
+here). Each default is written once: the recency window is the candidate selector's
+(`SelectorConfig.exclude_recent_s`, which the node's parameter references), the radius
+WildCross' and the pose bar issue 10's (`dad_ros.defaults`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 from dad_ros import defaults
 from dad_ros.eval.loops.errors import LoopDataError
-from dad_ros.pipeline.node_config import NodeConfig
+from dad_ros.mapping.selector_config import SelectorConfig
 
 if TYPE_CHECKING:
     import numpy as np
@@ -45,7 +45,7 @@ class ScoringConfig:
     """
 
     radius_m: float = defaults.WILDCROSS_RADIUS_M
-    exclude_recent_s: float = NodeConfig.exclude_recent_s
+    exclude_recent_s: float = SelectorConfig.exclude_recent_s
     max_translation_m: float = defaults.LOOP_MAX_TRANSLATION_M
     max_rotation_deg: float = defaults.LOOP_MAX_ROTATION_DEG
     tolerance_s: float = STAMP_TOLERANCE

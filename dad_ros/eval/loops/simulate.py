@@ -16,7 +16,7 @@ from dad_ros import defaults
 from dad_ros.eval.loops.errors import LoopDataError
 from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
-from dad_ros.pipeline.node_config import NodeConfig
+from dad_ros.mapping.selector_config import SelectorConfig
 from dad_ros.util.se3 import rotation_angle_deg, se3_exp
 from dad_ros.verify.edge import LoopEdge
 
@@ -41,7 +41,7 @@ class LoopSimulation:
 
     """
 
-    exclude_recent_s: float = NodeConfig.exclude_recent_s
+    exclude_recent_s: float = SelectorConfig.exclude_recent_s
     edge_radius_m: float = 3.0
     edge_max_angle_deg: float = 30.0
     edge_every: int = 1
