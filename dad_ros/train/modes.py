@@ -18,7 +18,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -31,13 +31,78 @@ from dad_ros.train.losses import dad_loss, triplet_loss, wildcross_ms_loss
 from dad_ros.train.pairs import Tuples, hard_negatives, make_places, place_batches
 
 if TYPE_CHECKING:
-    from dad_ros.train.state import TrainState
+    from dad_ros.frames.cache import FrameStore
+    from dad_ros.train.precision import StepPrecision
 
 Batch = tuple[np.ndarray, ...]
 #: A loss and the numbers the step log records for it.
 StepLoss = tuple[Tensor, dict[str, float]]
 #: (RGB [B, 3, H, W], depth [B, 1, H, W] or None) -> descriptors [B, D].
 Embed = Callable[[Tensor, Tensor | None], Tensor]
+
+
+class TeacherRows(Protocol):
+    """The cached teacher descriptors a distillation step reads (`state.TeacherCache`)."""
+
+    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+        """z_t of global frame indices on `device`."""
+        ...
+
+
+class StepState(Protocol):
+    """What a mode's steps read of the run; `train.state.TrainState` satisfies it.
+
+    The modes' own view (read-only), so this module never imports the state that imports it.
+    """
+
+    @property
+    def cfg(self) -> TrainConfig:
+        """The run's settings."""
+        ...
+    @property
+    def device(self) -> torch.device:
+        """Where the step runs."""
+        ...
+    @property
+    def model(self) -> DadModel:
+        """The DAD model (unwrapped)."""
+        ...
+    @property
+    def forward(self) -> nn.Module:
+        """What steps call: the model, DDP-wrapped under torchrun."""
+        ...
+    @property
+    def store(self) -> FrameStore:
+        """The preprocessed frames."""
+        ...
+    @property
+    def train_idx(self) -> np.ndarray:
+        """Global indices of the training frames."""
+        ...
+    @property
+    def tuples(self) -> Tuples:
+        """Positives and negatives per anchor."""
+        ...
+    @property
+    def rng(self) -> np.random.Generator:
+        """The run's generator (batches)."""
+        ...
+    @property
+    def teacher_z(self) -> TeacherRows | None:
+        """Cached z_t, or None."""
+        ...
+    @property
+    def precision(self) -> StepPrecision:
+        """Autocast and scaling of the step."""
+        ...
+
+    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+        """RGB (and depth where the mode uses it) of global frame indices, on the device."""
+        ...
+
+    def local(self, n: int) -> slice:
+        """This process's rows of an n-row batch."""
+        ...
 
 
 class TrainingMode(ABC):
@@ -98,7 +163,7 @@ class TrainingMode(ABC):
         """Optimiser steps in one epoch over `tuples`."""
 
     @abstractmethod
-    def batches(self, state: TrainState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
         """One epoch of batches (global frame indices), drawn with `state.rng`.
 
         Args:
@@ -108,7 +173,7 @@ class TrainingMode(ABC):
         """
 
     @abstractmethod
-    def loss(self, state: TrainState, batch: Batch) -> StepLoss:
+    def loss(self, state: StepState, batch: Batch) -> StepLoss:
         """This process's share of a batch through the training forward, and its loss."""
 
     @abstractmethod
@@ -123,7 +188,7 @@ class TripletMode(TrainingMode):
         """One step per `batch_size` anchors."""
         return math.ceil(len(tuples) / cfg.batch_size)
 
-    def batches(self, state: TrainState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
         """Every anchor once, shuffled, with one random positive and fresh hard negatives."""
         cfg, t, rng = state.cfg, state.tuples, state.rng
         negs = hard_negatives(emb, t, cfg.negatives, cfg.negative_pool, rng,
@@ -134,7 +199,7 @@ class TripletMode(TrainingMode):
             rows = order[s:s + cfg.batch_size]
             yield t.anchors[rows], pos[rows], negs[rows]
 
-    def loss(self, state: TrainState, batch: Batch) -> StepLoss:
+    def loss(self, state: StepState, batch: Batch) -> StepLoss:
         """Each distinct frame of the rows runs once; the objective sees them per role."""
         anchors, pos, negs = batch
         sl = state.local(len(anchors))
@@ -151,7 +216,7 @@ class TripletMode(TrainingMode):
         return self.objective(state, za, zp, zn, z, rgb, uniq)
 
     @abstractmethod
-    def objective(self, state: TrainState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
+    def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
                   rgb: Tensor, frames: np.ndarray) -> StepLoss:
         """The loss of anchor / positive / negative descriptors ([b, D], [b, D], [b, K, D]).
 
@@ -192,7 +257,7 @@ class DadMode(TripletMode):
 
         return student
 
-    def objective(self, state: TrainState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
+    def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
                   rgb: Tensor, frames: np.ndarray) -> StepLoss:
         """Triplet(z_s) + lambda (1 - cos(z_s, z_t)), z_t from the cache when it is on."""
         cfg = state.cfg
@@ -215,7 +280,7 @@ class RgbFinetuneMode(TripletMode):
 
     name = 'rgb-finetune'
 
-    def objective(self, state: TrainState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
+    def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
                   rgb: Tensor, frames: np.ndarray) -> StepLoss:
         """Triplet on the RGB descriptor."""
         cfg = state.cfg
@@ -257,14 +322,14 @@ class SaladMode(TrainingMode):
             raise BagDataError(msg)
         return steps
 
-    def batches(self, state: TrainState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
         """Shuffled places, `views` frames each (the descriptors are not needed)."""
         del emb
         cfg = state.cfg
         yield from place_batches(make_places(state.tuples), cfg.places_per_batch, cfg.views,
                                  state.rng)
 
-    def loss(self, state: TrainState, batch: Batch) -> StepLoss:
+    def loss(self, state: StepState, batch: Batch) -> StepLoss:
         """MS loss with the MS miner; pairs farther than --negative-radius are negatives."""
         cfg = state.cfg
         frames, labels = batch
