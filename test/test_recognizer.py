@@ -9,13 +9,9 @@ from hypothesis import strategies as st
 from node_support import IMAGE_SIZE, revisit_frames, tiny_model
 
 from dad_ros.errors import CheckpointError, ImageFormatError, MapError
+from dad_ros.pipeline.gate import KeyframeGate, KeyframePolicy, OdometryCache
 from dad_ros.pipeline.node_config import NodeConfig
-from dad_ros.pipeline.recognizer import (
-    KeyframeGate,
-    KeyframePolicy,
-    OdometryCache,
-    PlaceRecognizer,
-)
+from dad_ros.pipeline.recognizer import PlaceRecognizer
 
 
 @pytest.fixture(scope='module')

@@ -3,9 +3,9 @@
 This is the whole pipeline the ROS node runs, without ROS, so tests, benchmarks and offline tools
 drive exactly the same code, and every decision the node makes lives here:
 
-* `KeyframeGate` (the node's subscription side): which incoming frame becomes a keyframe
-  (`KeyframePolicy`), which odometry pose it gets (`OdometryCache`), and when time jumped back
-  (a looped bag) so keyframing starts afresh.
+* `dad_ros.pipeline.gate.KeyframeGate` (the node's subscription side): which incoming frame
+  becomes a keyframe (`KeyframePolicy`), which odometry pose it gets (`OdometryCache`), and
+  when time jumped back (a looped bag) so keyframing starts afresh.
 * `PlaceRecognizer` (the node's worker side): whether a frame's depth is usable or falls back
   to the RGB teacher, the descriptor, candidate selection, geometric verification of the
   candidates (`dad_ros.verify.step.LoopVerifier`: features per keyframe, stored with it; verified
@@ -20,37 +20,39 @@ its features durable in one transaction.
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dad_ros.errors import ImageFormatError, MapError
+from dad_ros.pipeline.assemble import (
+    existing_file,
+    open_depth_provider,
+    selector_config,
+    step_config,
+    weights_fingerprint,
+)
+from dad_ros.pipeline.gate import KeyframePolicy
 from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
     import torch
 
     from dad_ros.data.frame import Frame, Pose
-    from dad_ros.depth.settings import DepthSettings
-    from dad_ros.depth.source import Dav2Depth
     from dad_ros.frames.cache import DepthSource
     from dad_ros.mapping.descriptor_map import DescriptorMap
-    from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
+    from dad_ros.mapping.loop_closure import Candidate
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
     from dad_ros.model.runtime import Encoder
     from dad_ros.verify.edge import LoopEdge
     from dad_ros.verify.features import Features
-    from dad_ros.verify.step import LoopCheck, LoopVerifier, StepConfig
+    from dad_ros.verify.step import LoopCheck, LoopVerifier
 
 Log = Callable[[str], None]
-#: A backwards stamp jump larger than this (s) means the input restarted (a looped bag).
-TIME_JUMP_S = 1.0
 
 
 @dataclass
@@ -89,172 +91,6 @@ class Query:
             if pose is not None:
                 out.append((candidate, pose))
         return out
-
-
-class KeyframePolicy:
-    """Keeps a frame when enough time passed *and* enough path was travelled since the last.
-
-    Distance is the path length summed over every offered frame with a position, so turning
-    on the spot or driving a circle counts what was driven, not the straight-line offset.
-    Without positions only the time rule applies.
-    """
-
-    def __init__(self, min_interval_s: float = 0.0, min_distance_m: float = 0.0) -> None:
-        self.min_interval_s = min_interval_s
-        self.min_distance_m = min_distance_m
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the last keyframe: the next frame is always kept."""
-        self._last_stamp: float | None = None
-        self._last_position: np.ndarray | None = None
-        self._travelled = 0.0
-
-    def accept(self, stamp: float, position: Any = None) -> bool:
-        """Decide on one frame (in stamp order); returns True if it becomes a keyframe."""
-        if position is not None:
-            position = np.asarray(position, dtype=np.float64)
-            if not np.all(np.isfinite(position)):
-                position = None
-        if position is not None and self._last_position is not None:
-            self._travelled += float(np.linalg.norm(position - self._last_position))
-        if position is not None:
-            self._last_position = position
-        if self._last_stamp is not None:
-            if stamp - self._last_stamp < self.min_interval_s:
-                return False
-            if (self.min_distance_m > 0 and position is not None
-                    and self._travelled < self.min_distance_m):
-                return False
-        self._last_stamp = stamp
-        self._travelled = 0.0
-        return True
-
-
-class OdometryCache:
-    """Recent odometry poses, looked up by the stamp nearest a frame's stamp (thread-safe)."""
-
-    def __init__(self, size: int = 512) -> None:
-        self._items: deque[tuple[float, Any, str]] = deque(maxlen=size)
-        self._lock = threading.Lock()
-
-    def add(self, stamp: float, pose: Any, frame_id: str) -> None:
-        """Store one pose (a dad_ros.data Pose) and the frame it is expressed in."""
-        with self._lock:
-            self._items.append((stamp, pose, frame_id))
-
-    def nearest(self, stamp: float, max_age: float) -> tuple[Any, str] | None:
-        """Return the pose closest in time to `stamp` if within `max_age` seconds."""
-        with self._lock:
-            if not self._items:
-                return None
-            best = min(self._items, key=lambda item: abs(item[0] - stamp))
-        if abs(best[0] - stamp) > max_age:
-            return None
-        return best[1], best[2]
-
-    def clear(self) -> None:
-        """Forget every pose (a bag loop restarted time)."""
-        with self._lock:
-            self._items.clear()
-
-
-@dataclass(frozen=True)
-class Offer:
-    """A frame the gate kept: its odometry pose (and frame) if known, and its timeline."""
-
-    located: tuple[Pose, str] | None
-    epoch: int
-
-    @property
-    def pose(self) -> Pose | None:
-        """The keyframe's pose, or None without odometry."""
-        return None if self.located is None else self.located[0]
-
-
-class KeyframeGate:
-    """Which incoming frames become keyframes; the subscription side of the node.
-
-    Frames are offered in arrival order with their header stamps. A stamp more than
-    `TIME_JUMP_S` before the previous one means the input restarted (a looped bag): keyframing
-    and the odometry cache start afresh and `epoch` increases, which tells the recognizer to
-    restart its loop-closure timeline too. Callers serialise `offer` and `add_odometry` (the
-    node runs them in one callback group); `reset` may come from another thread.
-    """
-
-    def __init__(self, config: NodeConfig) -> None:
-        self.policy = KeyframePolicy(config.keyframe_min_interval_s,
-                                     config.keyframe_min_distance_m)
-        self.odometry = OdometryCache()
-        self.config = config
-        self.epoch = 0
-        self._last_stamp: float | None = None
-
-    def update(self, config: NodeConfig) -> None:
-        """Take new settings (keyframe interval and distance, odometry age)."""
-        self.config = config
-        self.policy.min_interval_s = config.keyframe_min_interval_s
-        self.policy.min_distance_m = config.keyframe_min_distance_m
-
-    def add_odometry(self, stamp: float, pose: Pose, frame_id: str) -> None:
-        """Record one odometry pose for the frames around `stamp`."""
-        self.odometry.add(stamp, pose, frame_id)
-
-    def offer(self, stamp: float) -> Offer | None:
-        """Decide on one frame; returns its Offer when it becomes a keyframe, else None."""
-        if self._last_stamp is not None and stamp < self._last_stamp - TIME_JUMP_S:
-            self.policy.reset()
-            self.odometry.clear()
-            self.epoch += 1
-        self._last_stamp = stamp
-        located = (self.odometry.nearest(stamp, self.config.odom_max_age_s)
-                   if self.config.odom_topic else None)
-        pose = None if located is None else located[0]
-        if not self.policy.accept(stamp, None if pose is None else pose.position):
-            return None
-        return Offer(located, self.epoch)
-
-    def reset(self) -> None:
-        """Forget the last keyframe (after a map reset): the next frame is kept."""
-        self.policy.reset()
-
-
-def selector_config(config: NodeConfig) -> SelectorConfig:
-    """The map layer's candidate-selection settings from the node's parameters."""
-    from dad_ros.mapping.loop_closure import SelectorConfig
-
-    return SelectorConfig(
-        min_score=config.min_score, top_k=config.top_k, exclude_recent_s=config.exclude_recent_s,
-        exclude_recent_m=config.exclude_recent_m, exclude_scope=config.exclude_scope,
-        duplicate_window_s=config.duplicate_window_s,
-        duplicate_radius_m=config.duplicate_radius_m, consistency=config.consistency_frames,
-        consistency_tolerance_s=config.consistency_tolerance_s)
-
-
-def step_config(config: NodeConfig) -> StepConfig:
-    """The verification step's settings from the node's parameters."""
-    from dad_ros.verify.config import VerifyConfig
-    from dad_ros.verify.step import StepConfig
-
-    thresholds = VerifyConfig(min_inliers=config.verify_min_inliers,
-                              reproj_px=config.verify_reproj_px, ratio=config.verify_ratio,
-                              min_spread=config.verify_min_spread,
-                              max_features=config.verify_max_features)
-    return StepConfig(
-        max_loops=config.verify_max_loops, unverifiable=config.verify_unverifiable,
-        consistency=config.verify_consistency_frames, consistency_m=config.verify_consistency_m,
-        consistency_deg=config.verify_consistency_deg,
-        consistency_tolerance_s=config.consistency_tolerance_s,
-        camera_to_base=config.camera_to_base, verify=thresholds)
-
-
-def weights_fingerprint(model: Any) -> str:
-    """sha256 of the depth embedding and alpha: what a DAD checkpoint adds to the base."""
-    from dad_ros.model.checkpoint import fingerprint
-
-    state = {f'depth_embed.{k}': v for k, v in model.depth_embed.state_dict().items()}
-    state['alpha'] = model.alpha
-    return fingerprint(state)
 
 
 class PlaceRecognizer:
@@ -326,13 +162,13 @@ class PlaceRecognizer:
         if not config.base_checkpoint:
             raise CheckpointError('base_checkpoint is not set: give the SALAD checkpoint path')
         # Check the files before the (slow) torch import so a typo fails at once.
-        base_path = _existing(config.base_checkpoint, 'base_checkpoint')
-        dad_path = _existing(config.dad_checkpoint, 'dad_checkpoint') \
+        base_path = existing_file(config.base_checkpoint, 'base_checkpoint')
+        dad_path = existing_file(config.dad_checkpoint, 'dad_checkpoint') \
             if config.dad_checkpoint else ''
         depth_settings = config.depth_settings() if config.use_depth else None
         if depth_settings is not None and depth_settings.is_dav2:
-            depth_settings = dataclasses.replace(
-                depth_settings, checkpoint=_existing(config.depth_checkpoint, 'depth_checkpoint'))
+            checkpoint = existing_file(config.depth_checkpoint, 'depth_checkpoint')
+            depth_settings = dataclasses.replace(depth_settings, checkpoint=checkpoint)
 
         import torch
 
@@ -635,50 +471,3 @@ class PlaceRecognizer:
         if self.map is not None:
             self.map.close()
             self.map = None
-
-
-def open_depth_provider(config: NodeConfig, settings: DepthSettings,
-                        recorded: Mapping[str, Any] | None, depth_norm: str,
-                        device: str | torch.device, notes: list[str]) -> Dav2Depth | None:
-    """The DAv2 depth of depth_source dav2 (None: topic depth), checked against the record.
-
-    The DAD checkpoint's record of its training depth fills the DAv2 settings left at auto and
-    is compared with what the node feeds the student; a mismatch raises unless
-    `allow_depth_mismatch`, and then, like an old checkpoint without a record, adds a note.
-
-    Raises:
-        CheckpointError: the DAv2 weights are missing, unreadable or do not fit, or the depth
-            differs from the record (without `allow_depth_mismatch`).
-        ConfigError: the DAv2 kind or range cannot be known or contradicts the file.
-
-    """
-    from dad_ros.depth.settings import DepthRecord, check_depth_record, relative_norm_note
-
-    trained = DepthRecord.from_config(recorded, config.dad_checkpoint)
-    provider = None
-    if settings.is_dav2:
-        from dad_ros.depth.source import open_dav2
-
-        provider = open_dav2(settings, device, trained)
-        for note in (provider.estimator.warning, relative_norm_note(provider.kind, depth_norm)):
-            if note:
-                notes.append(note)
-        used = provider.record(depth_norm)
-    else:
-        used = DepthRecord.sensor(depth_norm)
-    notes += check_depth_record(trained, used, allow=config.allow_depth_mismatch,
-                                checkpoint=config.dad_checkpoint,
-                                override='allow_depth_mismatch true')
-    return provider
-
-
-def _existing(path: str, name: str) -> str:
-    """`path` with ~ expanded, or a CheckpointError naming the parameter."""
-    import os
-
-    from dad_ros.errors import CheckpointError
-
-    full = os.path.expanduser(path)
-    if not os.path.isfile(full):
-        raise CheckpointError(f'{name} {path} does not exist')
-    return full

@@ -108,7 +108,8 @@ def run_loops(sources: Sequence[str | Path], config: NodeConfig, *, stride: int 
 
     """
     from dad_ros.data import open_frames
-    from dad_ros.pipeline.recognizer import KeyframePolicy, PlaceRecognizer
+    from dad_ros.pipeline.gate import KeyframePolicy
+    from dad_ros.pipeline.recognizer import PlaceRecognizer
 
     if config.map_dir.exists():
         raise ConfigError(f'{config.map_dir} exists: loop evaluation starts from an empty map')

@@ -53,8 +53,9 @@ from visualization_msgs.msg import MarkerArray
 from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
+from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
-from dad_ros.pipeline.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
+from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.stamps import stamp_to_sec
