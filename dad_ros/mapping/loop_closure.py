@@ -20,8 +20,9 @@ import numpy as np
 from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
+    from dad_ros.data.frame import Pose
     from dad_ros.mapping.descriptor_map import DescriptorMap
-    from dad_ros.mapping.records import Match
+    from dad_ros.mapping.records import Match, PoseInput
 
 @dataclass(frozen=True)
 class Candidate:
@@ -34,10 +35,10 @@ class Candidate:
     match_session: int
     score: float
     rank: int
-    match_pose: Any | None = None
+    match_pose: Pose | None = None
 
 
-def _position(pose: Any) -> np.ndarray | None:
+def _position(pose: PoseInput) -> np.ndarray | None:
     if pose is None:
         return None
     if hasattr(pose, 'position'):
@@ -73,7 +74,7 @@ class CandidateSelector:
         """Distance the robot has moved so far (metres), from the poses seen."""
         return self._odometer
 
-    def _advance(self, pose: Any) -> None:
+    def _advance(self, pose: PoseInput) -> None:
         position = _position(pose)
         if position is None or not np.all(np.isfinite(position)):
             return
@@ -81,7 +82,7 @@ class CandidateSelector:
             self._odometer += float(np.linalg.norm(position - self._last_position))
         self._last_position = position
 
-    def observe(self, keyframe_id: int, pose: Any = None) -> None:
+    def observe(self, keyframe_id: int, pose: PoseInput = None) -> None:
         """Record that keyframe ``keyframe_id`` was inserted at the current travelled distance."""
         self._advance(pose)
         self._travelled[int(keyframe_id)] = self._odometer
@@ -125,7 +126,7 @@ class CandidateSelector:
         return True
 
     def select(self, query_stamp: float, matches: Sequence[Match], query_id: int = -1,
-               query_pose: Any = None, session: int | None = None) -> list[Candidate]:
+               query_pose: PoseInput = None, session: int | None = None) -> list[Candidate]:
         """Filter one query's matches (any order) into ranked candidates.
 
         Args:
@@ -155,7 +156,7 @@ class CandidateSelector:
         return [replace(c, rank=i + 1) for i, c in enumerate(accepted[:cfg.top_k])]
 
     def query(self, dmap: DescriptorMap, descriptor: Any, query_stamp: float,
-              query_id: int = -1, query_pose: Any = None) -> list[Candidate]:
+              query_id: int = -1, query_pose: PoseInput = None) -> list[Candidate]:
         """Search ``dmap`` and select; recency is filtered inside the search so it widens."""
         session = self.session if self.session is not None else dmap.session
         cfg = self.config

@@ -10,13 +10,15 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
     from dad_ros.data.frame import Pose
 
 #: A backwards stamp jump larger than this (s) means the input restarted (a looped bag).
@@ -42,20 +44,19 @@ class KeyframePolicy:
         self._last_position: np.ndarray | None = None
         self._travelled = 0.0
 
-    def accept(self, stamp: float, position: Any = None) -> bool:
+    def accept(self, stamp: float, position: ArrayLike | None = None) -> bool:
         """Decide on one frame (in stamp order); returns True if it becomes a keyframe."""
-        if position is not None:
-            position = np.asarray(position, dtype=np.float64)
-            if not np.all(np.isfinite(position)):
-                position = None
-        if position is not None and self._last_position is not None:
-            self._travelled += float(np.linalg.norm(position - self._last_position))
-        if position is not None:
-            self._last_position = position
+        xyz = None if position is None else np.asarray(position, dtype=np.float64)
+        if xyz is not None and not np.all(np.isfinite(xyz)):
+            xyz = None
+        if xyz is not None and self._last_position is not None:
+            self._travelled += float(np.linalg.norm(xyz - self._last_position))
+        if xyz is not None:
+            self._last_position = xyz
         if self._last_stamp is not None:
             if stamp - self._last_stamp < self.min_interval_s:
                 return False
-            if (self.min_distance_m > 0 and position is not None
+            if (self.min_distance_m > 0 and xyz is not None
                     and self._travelled < self.min_distance_m):
                 return False
         self._last_stamp = stamp
@@ -67,15 +68,15 @@ class OdometryCache:
     """Recent odometry poses, looked up by the stamp nearest a frame's stamp (thread-safe)."""
 
     def __init__(self, size: int = 512) -> None:
-        self._items: deque[tuple[float, Any, str]] = deque(maxlen=size)
+        self._items: deque[tuple[float, Pose, str]] = deque(maxlen=size)
         self._lock = threading.Lock()
 
-    def add(self, stamp: float, pose: Any, frame_id: str) -> None:
+    def add(self, stamp: float, pose: Pose, frame_id: str) -> None:
         """Store one pose (a dad_ros.data Pose) and the frame it is expressed in."""
         with self._lock:
             self._items.append((stamp, pose, frame_id))
 
-    def nearest(self, stamp: float, max_age: float) -> tuple[Any, str] | None:
+    def nearest(self, stamp: float, max_age: float) -> tuple[Pose, str] | None:
         """Return the pose closest in time to `stamp` if within `max_age` seconds."""
         with self._lock:
             if not self._items:

@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from dad_ros.data.frame import Frame, Pose
     from dad_ros.frames.cache import DepthSource
     from dad_ros.mapping.descriptor_map import DescriptorMap
-    from dad_ros.mapping.loop_closure import Candidate
+    from dad_ros.mapping.loop_closure import Candidate, CandidateSelector
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
     from dad_ros.model.runtime import Encoder
@@ -76,7 +76,7 @@ class Query:
     keyframe_id: int | None = None
     fallback: bool = False
     features: Features | None = None
-    verification: LoopCheck | None = None
+    verification: LoopCheck[Candidate] | None = None
 
     @property
     def edges(self) -> list[LoopEdge]:
@@ -236,7 +236,7 @@ class PlaceRecognizer:
             f'{descriptor_map.session}')
         return recognizer
 
-    def _make_selector(self, config: NodeConfig) -> Any:
+    def _make_selector(self, config: NodeConfig) -> CandidateSelector:
         from dad_ros.mapping.loop_closure import CandidateSelector
 
         return CandidateSelector(selector_config(config), session=self._open_map().session)
@@ -453,9 +453,7 @@ class PlaceRecognizer:
     def save_map(self) -> str:
         """Flush the map's index to disk (records are durable already); returns a summary."""
         dmap = self._open_map()
-        flush = getattr(dmap, 'flush', None) or getattr(dmap, 'save', None)
-        if flush is not None:
-            flush()
+        dmap.save()
         return f'{len(dmap)} keyframes in {self.config.map_dir}'
 
     def reset_map(self) -> int:
@@ -464,7 +462,7 @@ class PlaceRecognizer:
         self.selector.reset()
         if self.verifier is not None:
             self.verifier.reset()
-        return int(removed) if removed is not None else 0
+        return removed
 
     def close(self) -> None:
         """Close the map (safe to call twice)."""

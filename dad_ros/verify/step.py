@@ -31,7 +31,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -45,7 +45,7 @@ from dad_ros.verify.estimate import Verification, verify
 from dad_ros.verify.features import Features, extract_features
 
 if TYPE_CHECKING:
-    from dad_ros.data.frame import Frame
+    from dad_ros.data.frame import Frame, Pose
 
 #: Name of the per-keyframe map attachment holding `Features.to_bytes()`.
 FEATURES = 'features'
@@ -55,8 +55,55 @@ STATUSES = ('verified', 'held', 'rejected', 'unverifiable', 'passed')
 HISTORY = 1000
 
 
+class FeatureSource(Protocol):
+    """The map as verification reads it: a keyframe's stored features (`DescriptorMap`)."""
+
+    def attachment(self, key: int, name: str, /) -> bytes | None:
+        """The blob `name` of keyframe `key`, None without one; KeyError when it is gone."""
+        ...
+
+
+class CandidateLike(Protocol):
+    """A retrieval candidate as verification reads it (`mapping.loop_closure.Candidate`).
+
+    A Protocol, since verification sits beside the map layer, not above it.
+    """
+
+    @property
+    def query_id(self) -> int:
+        """The query keyframe's id."""
+        ...
+    @property
+    def query_stamp(self) -> float:
+        """The query's stamp (s)."""
+        ...
+    @property
+    def match_id(self) -> int:
+        """The matched keyframe's id."""
+        ...
+    @property
+    def match_stamp(self) -> float:
+        """The match's stamp (s)."""
+        ...
+    @property
+    def match_session(self) -> int:
+        """The match's session."""
+        ...
+    @property
+    def score(self) -> float:
+        """Cosine similarity."""
+        ...
+    @property
+    def match_pose(self) -> Pose | None:
+        """The match's stored pose, if any."""
+        ...
+
+
+C = TypeVar('C', bound=CandidateLike)
+
+
 @dataclass(frozen=True, eq=False)
-class Outcome:
+class Outcome(Generic[C]):
     """What verification made of one candidate.
 
     Attributes:
@@ -69,7 +116,7 @@ class Outcome:
 
     """
 
-    candidate: Any
+    candidate: C
     status: str
     reason: str = ''
     verification: Verification | None = None
@@ -78,7 +125,7 @@ class Outcome:
 
 
 @dataclass(frozen=True, eq=False)
-class LoopCheck:
+class LoopCheck(Generic[C]):
     """The verification of one query's candidates.
 
     Attributes:
@@ -87,7 +134,7 @@ class LoopCheck:
 
     """
 
-    outcomes: tuple[Outcome, ...]
+    outcomes: tuple[Outcome[C], ...]
     query_problem: str = ''
 
     @property
@@ -96,7 +143,7 @@ class LoopCheck:
         return [o.edge for o in self.outcomes if o.status == 'verified' and o.edge is not None]
 
     @property
-    def loops(self) -> list[Any]:
+    def loops(self) -> list[C]:
         """Candidates `~/loop_closure` may carry, best first: verified, or passed unverified."""
         return [o.candidate for o in self.outcomes if o.status in ('verified', 'passed')]
 
@@ -204,8 +251,9 @@ class LoopVerifier:
             self.stats.keyframes_without_features += 1
         return None, problem
 
-    def check(self, descriptor_map: Any, candidates: Sequence[Any], query: Features | None,
-              query_problem: str = '', query_pose: Any = None) -> LoopCheck:
+    def check(self, descriptor_map: FeatureSource, candidates: Sequence[C],
+              query: Features | None, query_problem: str = '',
+              query_pose: Pose | None = None) -> LoopCheck[C]:
         """Verify candidates best first until `max_loops` are accepted (see module docstring).
 
         Args:
@@ -217,7 +265,7 @@ class LoopVerifier:
 
         """
         cfg = self.config
-        outcomes: list[Outcome] = []
+        outcomes: list[Outcome[C]] = []
         accepted = 0
         for candidate in candidates:
             if accepted >= cfg.max_loops:
@@ -232,8 +280,8 @@ class LoopVerifier:
         self.stats.record(check)
         return check
 
-    def _one(self, descriptor_map: Any, candidate: Any, query: Features | None,
-             query_problem: str) -> Outcome:
+    def _one(self, descriptor_map: FeatureSource, candidate: C, query: Features | None,
+             query_problem: str) -> Outcome[C]:
         if query is None:
             return Outcome(candidate, 'unverifiable', query_problem or 'query has no features')
         t0 = time.perf_counter()
@@ -260,7 +308,7 @@ class LoopVerifier:
 
     # Temporal agreement ------------------------------------------------------------------
 
-    def _agree(self, outcomes: list[Outcome], query_pose: Any) -> list[Outcome]:
+    def _agree(self, outcomes: list[Outcome[C]], query_pose: Pose | None) -> list[Outcome[C]]:
         """Hold the verified edges that do not yet extend a chain of `consistency` keyframes."""
         cfg = self.config
         q_pose = _matrix(query_pose)
@@ -271,7 +319,7 @@ class LoopVerifier:
                 out.append(o)
                 continue
             link = _Link(o.edge, int(o.candidate.match_session), q_pose,
-                         _matrix(getattr(o.candidate, 'match_pose', None)), 1)
+                         _matrix(o.candidate.match_pose), 1)
             streak = 1 + max((p.streak for p in self._previous if self._agrees(p, link)),
                              default=0)
             link = _Link(link.edge, link.session, link.query_pose, link.match_pose, streak)
@@ -302,7 +350,7 @@ class LoopVerifier:
         return err_t <= cfg.consistency_m and err_r <= cfg.consistency_deg
 
 
-def _matrix(pose: Any) -> np.ndarray | None:
+def _matrix(pose: Pose | None) -> np.ndarray | None:
     """4x4 of a `dad_ros.data.Pose` (None when absent or not finite)."""
     if pose is None:
         return None
