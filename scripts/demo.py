@@ -508,8 +508,8 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
     and `node/loop_closures.png`.
     """
     from dad_ros.errors import DadRosError
+    from dad_ros.eval.loops import scoring as lp
     from dad_ros.eval.loops.report import write_report
-    from dad_ros.eval.loops.scoring import scoring as lp
     from dad_ros.eval.loops.settings import ScoringConfig
     from dad_ros.eval.loops.trajectory import load_trajectory, map_keyframes
 

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from dad_ros.eval.loops import scoring as lp
 from dad_ros.eval.loops.errors import LoopDataError
-from dad_ros.eval.loops.scoring import scoring as lp
 from dad_ros.eval.loops.trajectory import Trajectory, load_trajectory, map_keyframes, nearest_rows
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.util.se3 import make_transform
