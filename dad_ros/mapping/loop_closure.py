@@ -9,7 +9,6 @@ matched the same stretch of the map, which trades a little latency for precision
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -17,15 +16,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dad_ros.config import NodeConfig
-from dad_ros.errors import ConfigError
+# re-exported: the selector's settings live apart so settings code needs no numpy
+from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
+    from dad_ros.data.frame import Pose
     from dad_ros.mapping.descriptor_map import DescriptorMap
-    from dad_ros.mapping.records import Match
-
-SCOPES = ('session', 'all')
-
+    from dad_ros.mapping.records import Match, PoseInput
 
 @dataclass(frozen=True)
 class Candidate:
@@ -38,73 +35,10 @@ class Candidate:
     match_session: int
     score: float
     rank: int
-    match_pose: Any | None = None
+    match_pose: Pose | None = None
 
 
-@dataclass(frozen=True)
-class SelectorConfig:
-    """Candidate selection settings.
-
-    Attributes:
-        min_score: minimum cosine similarity of a match.
-        top_k: most candidates per query.
-        exclude_recent_s: ignore matches closer in time than this to the query (seconds).
-        exclude_recent_m: ignore matches the robot passed within this travelled distance
-            (metres along its path, needs poses; 0 disables).
-        exclude_scope: 'session' applies the recency rules within the current session only
-            (other sessions are always eligible: bags replayed with old stamps still match);
-            'all' applies the time window to every session.
-        duplicate_window_s: a match within this time of a better match of the same session
-            is a duplicate of it (0 disables).
-        duplicate_radius_m: a match whose pose lies within this distance of a better match's
-            is a duplicate (0 disables; needs poses).
-        consistency: consecutive queries that must agree before a match is accepted (1: off).
-        consistency_tolerance_s: how far apart (map time, same session) the matches of
-            consecutive queries may be and still agree.
-        search_k: matches fetched from the map per query before filtering (0: 8 x top_k + 8).
-
-    """
-
-    # The defaults are the node's (one definition: the vpr_node parameter table).
-    min_score: float = NodeConfig.min_score
-    top_k: int = NodeConfig.top_k
-    exclude_recent_s: float = NodeConfig.exclude_recent_s
-    exclude_recent_m: float = NodeConfig.exclude_recent_m
-    exclude_scope: str = NodeConfig.exclude_scope
-    duplicate_window_s: float = NodeConfig.duplicate_window_s
-    duplicate_radius_m: float = NodeConfig.duplicate_radius_m
-    consistency: int = NodeConfig.consistency_frames
-    consistency_tolerance_s: float = NodeConfig.consistency_tolerance_s
-    search_k: int = 0
-
-    def __post_init__(self) -> None:
-        problems = []
-        if not -1.0 <= self.min_score <= 1.0:
-            problems.append(f'min_score must be in [-1, 1], not {self.min_score}')
-        if self.top_k < 1:
-            problems.append(f'top_k must be at least 1, not {self.top_k}')
-        if self.consistency < 1:
-            problems.append(f'consistency must be at least 1, not {self.consistency}')
-        if self.search_k < 0:
-            problems.append(f'search_k must be 0 (auto) or positive, not {self.search_k}')
-        for name in ('exclude_recent_s', 'exclude_recent_m', 'duplicate_window_s',
-                     'duplicate_radius_m', 'consistency_tolerance_s'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                problems.append(f'{name} must be a finite number >= 0, not {value}')
-        if self.exclude_scope not in SCOPES:
-            problems.append(f'exclude_scope must be one of {SCOPES}, not '
-                            f'{self.exclude_scope!r}')
-        if problems:
-            raise ConfigError('; '.join(problems))
-
-    @property
-    def fetch_k(self) -> int:
-        """How many raw matches to ask the map for."""
-        return self.search_k or 8 * self.top_k + 8
-
-
-def _position(pose: Any) -> np.ndarray | None:
+def _position(pose: PoseInput) -> np.ndarray | None:
     if pose is None:
         return None
     if hasattr(pose, 'position'):
@@ -140,7 +74,7 @@ class CandidateSelector:
         """Distance the robot has moved so far (metres), from the poses seen."""
         return self._odometer
 
-    def _advance(self, pose: Any) -> None:
+    def _advance(self, pose: PoseInput) -> None:
         position = _position(pose)
         if position is None or not np.all(np.isfinite(position)):
             return
@@ -148,7 +82,7 @@ class CandidateSelector:
             self._odometer += float(np.linalg.norm(position - self._last_position))
         self._last_position = position
 
-    def observe(self, keyframe_id: int, pose: Any = None) -> None:
+    def observe(self, keyframe_id: int, pose: PoseInput = None) -> None:
         """Record that keyframe ``keyframe_id`` was inserted at the current travelled distance."""
         self._advance(pose)
         self._travelled[int(keyframe_id)] = self._odometer
@@ -192,7 +126,7 @@ class CandidateSelector:
         return True
 
     def select(self, query_stamp: float, matches: Sequence[Match], query_id: int = -1,
-               query_pose: Any = None, session: int | None = None) -> list[Candidate]:
+               query_pose: PoseInput = None, session: int | None = None) -> list[Candidate]:
         """Filter one query's matches (any order) into ranked candidates.
 
         Args:
@@ -222,7 +156,7 @@ class CandidateSelector:
         return [replace(c, rank=i + 1) for i, c in enumerate(accepted[:cfg.top_k])]
 
     def query(self, dmap: DescriptorMap, descriptor: Any, query_stamp: float,
-              query_id: int = -1, query_pose: Any = None) -> list[Candidate]:
+              query_id: int = -1, query_pose: PoseInput = None) -> list[Candidate]:
         """Search ``dmap`` and select; recency is filtered inside the search so it widens."""
         session = self.session if self.session is not None else dmap.session
         cfg = self.config
