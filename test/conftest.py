@@ -10,11 +10,12 @@ from hypothesis import settings
 # Two cores on CI: keep torch from oversubscribing when tests spawn subprocesses.
 os.environ.setdefault('OMP_NUM_THREADS', '2')
 
-# CI runs the property tests on a fixed set of examples (a red CI is a regression, not a new
-# random draw); developers keep hypothesis's random exploration and its example database.
+# The property tests run on a fixed set of examples by default, in CI and in `make test` alike
+# (a red run is a regression, not a new random draw). `make test-random` sets
+# HYPOTHESIS_PROFILE=random: fresh random examples (500 where a test sets no count of its own).
 settings.register_profile('ci', derandomize=True, database=None)
-if os.environ.get('CI'):
-    settings.load_profile('ci')
+settings.register_profile('random', derandomize=False, max_examples=500, database=None)
+settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'ci'))
 
 
 @pytest.fixture(autouse=True, scope='session')

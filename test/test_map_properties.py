@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -19,19 +19,29 @@ FAST = settings(max_examples=25, deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
+# Two directions 3e-4 rad apart: float32 search may rank either first (a near-tie, once seen
+# failing the old descriptor check at random).
+_NEAR = np.array([1.0] + [0.0] * (DIM - 1), dtype=np.float32)
+_TILTED = np.array([1.0, 3e-4] + [0.0] * (DIM - 2), dtype=np.float32)
+
+
 @FAST
 @given(batch=batches, stamps=st.lists(st.floats(-1e9, 1e9), min_size=12, max_size=12))
+@example(batch=[_NEAR, _TILTED, _NEAR * 3], stamps=[float(i) for i in range(12)])
 def test_add_then_search_finds_an_identical_vector_with_score_one(tmp_path_factory, batch,
                                                                    stamps) -> None:
     path = tmp_path_factory.mktemp('m') / 'map'
     with DescriptorMap.open(path, dim=DIM) as m:
         ids = [m.add(v, stamps[i]) for i, v in enumerate(batch)]
+        stored = {key: m.descriptor(key).astype(np.float64) for key in ids}
         for key, vec in zip(ids, batch, strict=True):
+            unit = vec.astype(np.float64) / np.linalg.norm(vec.astype(np.float64))
+            np.testing.assert_allclose(stored[key], unit, atol=1e-6)  # stored as given
             top = m.search(vec, 1)[0]
             assert top.score == pytest.approx(1.0, abs=1e-4)
-            # Ties (duplicate directions) may return another copy, never a worse match.
-            unit = vec / np.linalg.norm(vec)
-            np.testing.assert_allclose(m.descriptor(top.id), unit, atol=1e-4)
+            # A tie or near-tie (another stored direction within float32 rounding of this
+            # one) may come first; never a worse match than the vector itself.
+            assert float(stored[top.id] @ unit) >= float(stored[key] @ unit) - 1e-5
             assert m.record(key).stamp == stamps[ids.index(key)]
 
 

@@ -149,3 +149,59 @@ def test_wildcross_ms_loss_backpropagates() -> None:
     assert loss.item() > 0
     assert 0 < active <= 1
     assert z.grad is not None and z.grad.abs().sum() > 0
+
+
+def _reference_ms_loss(z: list[list[float]], labels: list[int], positions: list[float],
+                       radius: float, epsilon: float, alpha: float, beta: float,
+                       base: float) -> float:
+    """Multi-similarity with its miner, written out per anchor from the paper's definition."""
+    unit = [[c / math.hypot(*v) for c in v] for v in z]
+    sim = [[sum(a * b for a, b in zip(u, w, strict=True)) for w in unit] for u in unit]
+    total = 0.0
+    for i in range(len(z)):
+        pos = [sim[i][j] for j in range(len(z)) if j != i and labels[j] == labels[i]]
+        neg = [sim[i][j] for j in range(len(z))
+               if labels[j] != labels[i] and abs(positions[j] - positions[i]) > radius]
+        if not pos or not neg:
+            continue
+        kept_pos = [s for s in pos if s - epsilon < max(neg)]
+        kept_neg = [s for s in neg if s + epsilon > min(pos)]
+        total += math.log(1 + sum(math.exp(-alpha * (s - base)) for s in kept_pos)) / alpha
+        total += math.log(1 + sum(math.exp(beta * (s - base)) for s in kept_neg)) / beta
+    return total / len(z)
+
+
+def _ms(z: list[list[float]], labels: list[int], positions: list[float]) -> tuple[float, float]:
+    xyz = torch.tensor([[p, 0.0, 0.0] for p in positions])
+    loss, active = wildcross_ms_loss(torch.tensor(z), torch.tensor(labels), xyz, 50.0,
+                                     epsilon=0.1, alpha=2.0, beta=10.0, base=0.5)
+    return loss.item(), active
+
+
+def test_wildcross_ms_loss_mines_easy_pairs_away() -> None:
+    # Same places 10 degrees apart, other places 110-130 degrees away: every positive is
+    # easier than every negative by more than epsilon, so the miner keeps nothing.
+    z = [unit(0), unit(10), unit(120), unit(130)]
+    loss, active = _ms(z, [0, 0, 1, 1], [0.0, 0.0, 100.0, 100.0])
+    assert loss == 0.0 and active == 0.0
+    # the unmined loss of the same batch is not zero: mining is what made it vanish
+    sim = torch.tensor(z) @ torch.tensor(z).t()
+    pos, neg = wildcross_pair_masks(torch.tensor([0, 0, 1, 1]),
+                                    torch.tensor([[0.0, 0, 0], [0, 0, 0], [100, 0, 0],
+                                                  [100, 0, 0]]), 50.0)
+    assert multi_similarity_loss(sim, pos, neg, 2.0, 10.0, 0.5).item() > 0.1
+
+
+def test_wildcross_ms_loss_matches_the_definition_on_unnormalised_hard_pairs() -> None:
+    # Lengths 3, 0.5, 2, 7, 1: the loss normalises first, so only the directions count.
+    z = [[3 * c for c in unit(0)], [0.5 * c for c in unit(100)], [2 * c for c in unit(20)],
+         [7 * c for c in unit(75)], unit(-40)]
+    labels, positions = [0, 0, 1, 1, 2], [0.0, 0.0, 100.0, 100.0, 30.0]
+    loss, active = _ms(z, labels, positions)
+    expected = _reference_ms_loss(z, labels, positions, 50.0, 0.1, 2.0, 10.0, 0.5)
+    assert expected > 0.1
+    assert loss == pytest.approx(expected, rel=1e-5)
+    # anchors 0-3 keep a positive; anchor 4 has no positive at all
+    assert active == pytest.approx(4 / 5)
+    unit_z = [[c / math.hypot(*v) for c in v] for v in z]
+    assert _ms(unit_z, labels, positions)[0] == pytest.approx(loss, rel=1e-5)

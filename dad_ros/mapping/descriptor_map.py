@@ -594,6 +594,12 @@ class DescriptorMap:
             return map_stats(self._layout, self.manifest, self._store, self._rows.values(),
                              index, self.session)
 
+    def durability(self) -> tuple[str, str]:
+        """(journal mode, synchronous level) the map's database connection runs with."""
+        with self._mutex:
+            self._check_open()
+            return self._store.durability()
+
     def verify(self) -> list[str]:
         """Deep check that database, attachments, index and manifest agree; the problems."""
         with self._mutex:

@@ -32,6 +32,8 @@ DB_NAME = 'keyframes.sqlite'
 SCHEMA_VERSION = 2
 SQLITE_MAGIC = b'SQLite format 3\x00'
 SYNC_MODES = ('full', 'normal')
+# PRAGMA synchronous reads back as a number.
+_SYNC_LEVELS = {0: 'off', 1: 'normal', 2: 'full', 3: 'extra'}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -320,6 +322,15 @@ class KeyframeStore:
             return self._db.execute(sql, params).fetchall()
         except sqlite3.DatabaseError as err:
             raise self.corrupt(err) from None
+
+    def durability(self) -> tuple[str, str]:
+        """(journal mode, synchronous level) of this connection, as SQLite reports them.
+
+        Read back rather than remembered, so a test (or a user) sees what is in force.
+        """
+        journal = str(self._query('PRAGMA journal_mode')[0][0]).lower()
+        level = int(self._query('PRAGMA synchronous')[0][0])
+        return journal, _SYNC_LEVELS.get(level, str(level))
 
     def count(self) -> int:
         """Count the keyframes."""
