@@ -44,6 +44,7 @@ setup(
         'dev': [
             'pytest>=8',
             'hypothesis>=6.100',
+            'mutmut>=3.8,<4',
             'psutil>=5.9',
             'ruff>=0.5',
             'mypy>=1.10',
