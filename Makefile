@@ -8,7 +8,7 @@ LOCK := requirements/lock.txt
 EXTRAS := ros,dev,posegraph,openvino
 TORCH := torch==2.13.0
 
-.PHONY: install lock test test-fast typecheck bench demo lint params clean
+.PHONY: install lock test test-fast test-random mutants typecheck bench demo lint params clean
 
 install: $(STAMP)
 
@@ -44,6 +44,17 @@ test: lint typecheck
 # i.e. not marked `ros` or `slow`), well under a minute.
 test-fast: install
 	$(PY) -m pytest -q -m 'not slow and not ros' test
+
+# The property tests with fresh random examples (hypothesis profile 'random'); `make test`
+# always runs them on the fixed, derandomised 'ci' examples.
+test-random: install
+	HYPOTHESIS_PROFILE=random $(PY) -m pytest -q -m 'not slow and not ros' \
+		$$(grep -l '@given' test/test_*.py)
+
+# Mutation testing (a bench run, not part of `make test`): one mutmut run per scope, one worker,
+# MUTANTS_TIMEOUT seconds per scope; MUTANTS="poses losses" picks scopes. See docs/testing.md.
+mutants: install
+	$(PY) scripts/mutants.py $(MUTANTS)
 
 typecheck: install
 	$(PY) -m mypy

@@ -140,3 +140,33 @@ def test_messages_are_read_by_their_header_stamp_and_either_pose_layout() -> Non
     assert yaw_deg(p.orientation) == pytest.approx(15.0, abs=1e-9)
     direct = pose_from_msg(_msg(0, 0, 7.0, about_z(90), wrapped=True))
     np.testing.assert_allclose(direct.orientation, about_z(90), atol=1e-12)
+
+
+def test_slerp_of_identical_or_single_precision_quaternions_is_exact_float64() -> None:
+    q = about_z(33)
+    np.testing.assert_allclose(slerp(q, q, 0.3), q, atol=1e-12)  # no 0/0 at zero angle
+    np.testing.assert_allclose(slerp(q, -q, 0.7), q, atol=1e-12)
+    # float32 messages are computed in float64 (no single-precision rounding in the result)
+    mid = slerp(about_z(0).astype(np.float32), about_z(60).astype(np.float32), 0.5)
+    assert mid.dtype == np.float64
+    ref = slerp(about_z(0).astype(np.float32).astype(np.float64),
+                about_z(60).astype(np.float32).astype(np.float64), 0.5)
+    np.testing.assert_array_equal(mid, ref)
+
+
+def test_the_default_gap_limit_is_one_second() -> None:
+    assert track(1.0, (0.0, 0.0, 0.0), (1.0, 1.0, 0.0)).at(0.5) is not None
+    default = PoseTrack()
+    for stamp, x in ((0.0, 0.0), (1.5, 1.0)):
+        default.add(stamp, Pose(np.array([x, 0.0, 0.0]), about_z(0)))
+    assert default.at(0.75) is None  # 1.5 s apart: longer than the default 1 s
+    short = PoseTrack()
+    for stamp, x in ((0.0, 0.0), (1.0, 1.0)):
+        short.add(stamp, Pose(np.array([x, 0.0, 0.0]), about_z(0)))
+    assert short.at(0.5) is not None
+
+
+def test_trim_drops_a_single_older_pose() -> None:
+    t = track(1.0, (0.0, 0.0, 0.0), (1.0, 1.0, 0.0), (2.0, 2.0, 0.0))
+    t.trim(1.5)  # the pose at 1.0 is the one at or before the cut: only 0.0 goes
+    assert (len(t), t.start) == (2, 1.0)
