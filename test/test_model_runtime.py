@@ -274,3 +274,54 @@ def test_damaged_cache_entry_is_converted_again(model, batch, ov_cache, ov_fp32)
     assert any('unreadable' in line for line in lines)
     assert enc._runner.entries[('teacher', 126, 154)] == (folder, False)
     assert (folder / 'model.xml').read_text().startswith('<?xml')
+
+
+#: CPU flags with which OpenVINO's CPU plugin runs bf16 kernels (else it compiles fp32).
+OV_BF16_FLAGS = ('amx_bf16', 'avx512_bf16')
+
+
+def _ov_has_bf16() -> bool:
+    import openvino as ov
+
+    return 'BF16' in ov.Core().get_property('CPU', 'OPTIMIZATION_CAPABILITIES')
+
+
+def _graph_precisions(enc: Encoder, kind: str) -> set[str]:
+    """runtimePrecision of every node of the compiled (execution) graph."""
+    request = enc._runner.prepare(kind, (126, 154))
+    graph = request.get_compiled_model().get_runtime_model()
+    return {op.get_rt_info()['runtimePrecision'].astype(str) for op in graph.get_ops()}
+
+
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
+def test_openvino_fp32_execution_graph_runs_fp32(ov_fp32) -> None:
+    assert ov_fp32._runner.runtime_precision('teacher', (126, 154)) == 'fp32'
+    ran = _graph_precisions(ov_fp32, 'student')
+    assert 'f32' in ran and not ran & {'bf16', 'f16'}
+
+
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
+def test_openvino_bf16_execution_graph_runs_bf16(model, batch, ov_cache, ov_fp32) -> None:
+    if not _ov_has_bf16():
+        present = sorted(cpu_flags() & set(OV_BF16_FLAGS))
+        why = (f'has {", ".join(present)} yet OpenVINO reports no BF16' if present
+               else 'has neither')
+        pytest.skip(f'OpenVINO runs bf16 only with {" or ".join(OV_BF16_FLAGS)}; this CPU {why}')
+    enc = Encoder(model, 'bf16', 'openvino', cache_dir=ov_cache, log=lambda _line: None)
+    enc.student(*batch)
+    assert enc._runner.runtime_precision('student', (126, 154)) == 'bf16'
+    assert 'bf16' in _graph_precisions(enc, 'student')
+
+
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
+def test_openvino_bf16_without_the_units_says_it_compiled_fp32(model, batch, ov_cache,
+                                                               ov_fp32) -> None:
+    if _ov_has_bf16():
+        pytest.skip('this CPU runs OpenVINO bf16 (amx_bf16 / avx512_bf16): no fallback to see')
+    lines: list[str] = []
+    enc = Encoder(model, 'bf16', 'openvino', cache_dir=ov_cache, log=lines.append)
+    enc.teacher(batch[0])
+    assert enc._runner.runtime_precision('teacher', (126, 154)) == 'fp32'
+    assert not _graph_precisions(enc, 'teacher') & {'bf16', 'f16'}
+    assert any('bf16 was asked for, the CPU plugin compiled the teacher for 126x154 as fp32'
+               in line for line in lines), lines

@@ -209,7 +209,22 @@ class OpenVinoRunner:
             request = compiled.create_infer_request()
             self._compiled[key] = request
             self.entries[key] = (folder, cached)
+            ran = self.runtime_precision(kind, (key[1], key[2]))
+            if ran != self.precision:  # the CPU plugin falls back silently: say so
+                self.log(f'openvino: {self.precision} was asked for, the CPU plugin compiled '
+                         f'the {kind} for {key[1]}x{key[2]} as {ran} (no {self.precision} '
+                         f'units on this CPU)')
         return request
+
+    def runtime_precision(self, kind: str, size: tuple[int, int]) -> str:
+        """The precision the compiled graph runs in (fp32, bf16 or fp16), as OpenVINO reports.
+
+        Not always the hint: on a CPU without bf16 (or fp16) units the plugin compiles fp32.
+        """
+        compiled = self.prepare(kind, size).get_compiled_model()
+        ran = compiled.get_property('INFERENCE_PRECISION_HINT').get_type_name()
+        names = {ov_name: name for name, ov_name in OV_PRECISION.items()}
+        return names.get(ran, ran)
 
     def __call__(self, kind: str, rgb: Tensor, depth: Tensor | None) -> Tensor:
         """Descriptors [B, D] float32 on the CPU."""
