@@ -127,7 +127,9 @@ def test_callbacks_run_outside_the_lock() -> None:
     start = time.monotonic()
     sync.add(stamped(2.0), 0)  # must not block behind the slow callback
     sync.add(stamped(2.0), 1)
-    assert time.monotonic() - start < 1.0
+    # Blocking would last until release (5 s). Half of that, not a figure measured on one
+    # machine: a loaded 2-core CI box can take a while to switch threads, never 2.5 s.
+    assert time.monotonic() - start < 2.5
     release.set()
     worker.join(5)
     assert seen == [1.0, 2.0]  # the second set was delivered by the busy thread, in order
