@@ -205,3 +205,71 @@ def test_wildcross_ms_loss_matches_the_definition_on_unnormalised_hard_pairs() -
     assert active == pytest.approx(4 / 5)
     unit_z = [[c / math.hypot(*v) for c in v] for v in z]
     assert _ms(unit_z, labels, positions)[0] == pytest.approx(loss, rel=1e-5)
+
+
+def _reference_distance(a: list[float], b: list[float], distance: str) -> float:
+    na, nb = math.hypot(*a), math.hypot(*b)
+    cos = sum(x * y for x, y in zip(a, b, strict=True)) / (na * nb)
+    if distance == 'cosine':
+        return 1.0 - cos
+    return math.sqrt(max(2.0 - 2.0 * cos, 0.0))
+
+
+def test_descriptor_distance_of_a_batch_row_by_row_with_euclidean_by_default() -> None:
+    a = [[3.0, 1.0, -2.0], [0.2, 0.1, 0.4]]
+    b = [[2.5, 1.5, -1.0], [-1.0, 4.0, 2.0]]
+    got = descriptor_distance(torch.tensor(a), torch.tensor(b))  # default: euclidean
+    assert got.shape == (2,)
+    for i in range(2):
+        assert got[i].item() == pytest.approx(_reference_distance(a[i], b[i], 'euclidean'),
+                                              abs=1e-6)
+    cos = descriptor_distance(torch.tensor(a), torch.tensor(b), 'cosine')
+    for i in range(2):
+        assert cos[i].item() == pytest.approx(_reference_distance(a[i], b[i], 'cosine'),
+                                              abs=1e-6)
+    # small distances are not clamped up: only the sqrt's argument is kept off zero
+    close = descriptor_distance(torch.tensor([unit(0)]), torch.tensor([unit(1)]))
+    assert close.item() == pytest.approx(2 * math.sin(math.radians(0.5)), rel=1e-4)
+
+
+def test_triplets_with_several_unnormalised_negatives_match_the_definition() -> None:
+    a = [[2.0, 1.0, 0.5], [0.3, -0.2, 0.9]]
+    p = [[1.5, 1.2, 0.0], [0.1, -0.3, 1.0]]
+    n = [[[0.0, 3.0, 1.0], [2.0, 0.5, 0.6]], [[0.2, -0.1, 0.8], [-1.0, 0.0, 0.1]]]
+    for distance, margin in (('euclidean', 0.3), ('cosine', 0.1)):
+        loss = triplet_loss(torch.tensor(a), torch.tensor(p), torch.tensor(n), margin, distance)
+        hinges = [max(0.0, _reference_distance(a[i], p[i], distance)
+                      - _reference_distance(a[i], n[i][k], distance) + margin)
+                  for i in range(2) for k in range(2)]
+        assert sum(hinges) > 0
+        assert loss.item() == pytest.approx(sum(hinges) / 4, abs=1e-6)
+        single = triplet_loss(torch.tensor(a), torch.tensor(p), torch.tensor(n)[:, 1],
+                              margin, distance)
+        hinges = [max(0.0, _reference_distance(a[i], p[i], distance)
+                      - _reference_distance(a[i], n[i][1], distance) + margin)
+                  for i in range(2)]
+        assert single.item() == pytest.approx(sum(hinges) / 2, abs=1e-6)
+
+
+def test_unknown_distance_names_the_choices() -> None:
+    with pytest.raises(ConfigError, match='choose one of euclidean, cosine'):
+        descriptor_distance(torch.ones(1, 2), torch.ones(1, 2), 'manhattan')
+
+
+def test_exactly_the_negative_distance_apart_is_not_a_negative() -> None:
+    labels = torch.tensor([0, 1, 2])
+    positions = torch.tensor([[0.0, 0, 0], [50.0, 0, 0], [50.5, 0, 0]])
+    _, neg = wildcross_pair_masks(labels, positions, 50.0)
+    assert not neg[0, 1] and neg[0, 2]  # "farther than", not "at least"
+
+
+def test_the_miner_keeps_only_strictly_informative_pairs_at_a_tie() -> None:
+    # dyadic values: the comparisons are exact. Positive 0.75 - 0.25 == hardest negative 0.5,
+    # negative 0.5 + 0.25 == hardest positive 0.75: both ties are dropped.
+    sim = torch.tensor([[1.0, 0.75, 0.5], [0.75, 1.0, 0.0], [0.5, 0.0, 1.0]])
+    pos = torch.tensor([[False, True, False], [False] * 3, [False] * 3])
+    neg = torch.tensor([[False, False, True], [False] * 3, [False] * 3])
+    mp, mn = multi_similarity_mine(sim, pos, neg, epsilon=0.25)
+    assert not mp.any() and not mn.any()
+    mp, mn = multi_similarity_mine(sim, pos, neg, epsilon=0.375)
+    assert mp[0, 1] and mn[0, 2]
