@@ -279,3 +279,60 @@ def test_compressed_rgb_and_compressed_depth_inputs(checkpoints, tmp_path) -> No
             node.close()
             node.destroy_node()
     assert node.stats.bad == 0 and node.stats.map_size == 3
+
+
+def test_compressed_inputs_reach_the_recognizer_decoded_to_the_recorded_images(
+        checkpoints, tmp_path) -> None:
+    """Not just a count: the frames the node hands on are the bag's pictures and depths."""
+    from rclpy.node import Node
+
+    from dad_ros.recognizer import PlaceRecognizer
+    from dad_ros.ros.play import BagPlayer
+    from dad_ros.ros.vpr_node import VprNode
+
+    rgb_topic = '/camera/color/image_raw/compressed'
+    depth_topic = '/camera/depth/image_raw/compressedDepth'
+    frames = revisit_frames(n_new=3, n_revisit=0, period=0.5)
+    bag = write_bag(tmp_path / 'bag', frames, rgb_topic=rgb_topic, depth_topic=depth_topic,
+                    rgb_encoding='jpeg', depth_encoding='compressedDepth')
+    seen = []
+
+    def factory(config):
+        rec = PlaceRecognizer.from_config(config)
+        query = rec.query
+
+        def capture(frame):
+            seen.append(frame)
+            return query(frame)
+
+        rec.query = capture
+        return rec
+
+    with ros_context() as context:
+        node = VprNode(factory, context=context, parameter_overrides=_overrides(
+            checkpoints, tmp_path, rgb_topic=rgb_topic, depth_topic=depth_topic))
+        player = BagPlayer(Node('player', context=context), [bag], rate=5.0)
+        try:
+            with spinning(context, node):
+                assert player.wait_for_subscribers(10.0)
+                time.sleep(0.3)
+                player.play()
+                assert wait_for(lambda: len(seen) == 3, 15.0), node.stats.snapshot()
+        finally:
+            node.close()
+            node.destroy_node()
+    by_stamp = {round(f.stamp, 3): f for f in frames}
+    for got in seen:
+        want = by_stamp[round(got.stamp, 3)]
+        assert got.rgb.shape == want.rgb.shape and got.rgb.dtype == np.uint8
+        error = np.abs(got.rgb.astype(float) - want.rgb.astype(float)).mean()
+        others = [np.abs(f.rgb.astype(float) - want.rgb.astype(float)).mean()
+                  for f in frames if f is not want]
+        # JPEG is lossy: a few grey levels off on average, far less than another place
+        assert error < 6.0 and error < 0.25 * min(others), (error, others)
+        # channel order kept: swapping red and blue would be much further off
+        assert error < np.abs(got.rgb[..., ::-1].astype(float) - want.rgb).mean()
+        valid = np.isfinite(got.depth)
+        # compressedDepth drops depths beyond its 10 m default range, and only those
+        assert valid.any() and (valid == (want.depth < 10.0)).mean() > 0.99
+        np.testing.assert_allclose(got.depth[valid], want.depth[valid], atol=2e-3)
