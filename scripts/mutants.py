@@ -20,8 +20,8 @@ import re
 import shutil
 import subprocess
 import sys
-import textwrap
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +60,19 @@ SCOPES = (
 )
 
 
+def _option(name: str, values: Sequence[str]) -> str:
+    """A setup.cfg list option, one value a line (mutmut splits on newlines)."""
+    return f'{name} =\n' + ''.join(f'    {v}\n' for v in values)
+
+
+def _config(modules: Sequence[str], tests: Sequence[str]) -> str:
+    """The [mutmut] section of setup.cfg for one scope."""
+    return ('[mutmut]\nsource_paths = dad_ros\nprocess_isolation = forkserver\n'
+            + _option('only_mutate', modules)
+            + _option('pytest_add_cli_args_test_selection', tests)
+            + _option('pytest_add_cli_args', ['-q', '-p', 'no:cacheprovider']))
+
+
 def _prepare(scope: Scope) -> Path:
     """A scratch tree with the package, the helpers and the scope's tests, plus its config."""
     work = WORK / scope.name
@@ -72,21 +85,8 @@ def _prepare(scope: Scope) -> Path:
     for name in SUPPORT + scope.tests:
         if (ROOT / 'test' / name).exists():
             shutil.copy2(ROOT / 'test' / name, work / 'test' / name)
-    tests = '\n    '.join(f'test/{t}' for t in scope.tests if (ROOT / 'test' / t).exists())
-    only = '\n    '.join(scope.modules)
-    (work / 'setup.cfg').write_text(textwrap.dedent(f"""\
-        [mutmut]
-        source_paths = dad_ros
-        only_mutate =
-            {only}
-        pytest_add_cli_args_test_selection =
-            {tests}
-        pytest_add_cli_args =
-            -q
-            -p
-            no:cacheprovider
-        process_isolation = forkserver
-        """).replace('\n            ', '\n    '))
+    tests = [f'test/{t}' for t in scope.tests if (ROOT / 'test' / t).exists()]
+    (work / 'setup.cfg').write_text(_config(scope.modules, tests))
     return work
 
 
