@@ -122,3 +122,33 @@ def test_table_layout_matches_the_paper() -> None:
     row = next(line for line in text.splitlines() if line.startswith('| Baseline |'))
     assert row == ('| Baseline | 40.00 / 50.00 | - | 40.00 / 50.00 | 57.49 / 64.49 | '
                    '57.49 / 64.49 |')
+
+
+def _mean2(values: list[float]) -> float:
+    """Mean of recalls already rounded to 2 decimals, rounded again (WildCross's tables)."""
+    return round(sum(values) / len(values) + 1e-12, 2)
+
+
+def test_eval_values_are_hit_fractions_and_their_means(setup, tmp_path: Path) -> None:
+    """Values, not only the schema: each recall is hits / queries, each average their mean."""
+    loops, dad = setup
+    out = tmp_path / 'ev'
+    assert run_eval(loops, dad, out) == 0
+    res = json.loads((out / 'results.json').read_text())
+    seqs = ['toy-0', 'toy-1', 'toy-2']
+    for model in ('baseline', 'dad'):
+        intra, inter = res['intra'][model], res['inter'][model]
+        for per in [intra[s] for s in seqs] + [inter[k] for k in inter if '/' in k]:
+            n = per['queries']
+            for k in ('R@1', 'R@5'):
+                hits = per[k] * n / 100  # a whole number of queries, up to the 2-decimal rounding
+                assert abs(hits - round(hits)) <= 0.005 * n / 100 + 1e-9, (per, k)
+        for k in ('R@1', 'R@5'):
+            assert intra['average'][k] == pytest.approx(_mean2([intra[s][k] for s in seqs]),
+                                                        abs=0.0051)
+            pairs = [inter[key][k] for key in inter if '/' in key]
+            assert len(pairs) == 6
+            assert inter['toy'][k] == pytest.approx(_mean2(pairs), abs=0.0051)
+        # toy-0 and toy-1 trained DAD; the three toy loops revisit their places (laps=2), so
+        # a working pipeline finds some of them: a recall of exactly zero everywhere is a bug
+        assert max(intra[s]['R@5'] for s in seqs) > 0
