@@ -162,7 +162,8 @@ def test_kill_9_then_restart_keeps_every_keyframe(checkpoints, tmp_path) -> None
     assert _map_size(tmp_path / 'map') == 5
     # each keyframe's features were written in its own transaction: they survived with it
     assert _feature_keyframes(tmp_path / 'map') == 5
-    # Restart: the map is reopened and extended; a revisit of the first place is recognised.
+    # Restart: the map is reopened and extended by one more keyframe (whether that revisit is
+    # recognised is test_node_ros's business: nothing here listens to the candidates).
     proc = _start(params, domain)
     try:
         lines = _wait_line(proc, 'ready:')
@@ -230,3 +231,55 @@ def test_map_of_another_model_stops_start_up(checkpoints, tmp_path) -> None:
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and 'fingerprint' in lines[0], result.stderr
     assert sorted(os.listdir(tmp_path / 'map')) == before
+
+
+def _committed(path: Path) -> dict[int, float]:
+    """Keyframe id -> stamp of every keyframe a reader sees committed (none before creation)."""
+    from dad_ros.mapping import DescriptorMap, MapError
+
+    try:
+        with DescriptorMap.open_readonly(path) as m:
+            return {r.id: r.stamp for r in m}
+    except MapError:  # the node has not created the map yet
+        return {}
+
+
+def test_kill_9_in_the_middle_of_keyframe_writes_keeps_every_acknowledged_one(
+        checkpoints, tmp_path) -> None:
+    """SIGKILL while frames still stream in and keyframes are being written.
+
+    'Acknowledged' is what a concurrent reader saw committed before the kill: each of those
+    must be there afterwards with its stamp and decodable features, and no keyframe may be
+    left without its features (they share one transaction).
+    """
+    domain = new_domain_id()
+    params = _params(checkpoints, tmp_path)
+    frames = _with_camera(revisit_frames(n_new=40, n_revisit=0, period=0.25))
+    bag = write_bag(tmp_path / 'bag', frames)
+    path = tmp_path / 'map'
+    proc = _start(params, domain)
+    player = None
+    acked: dict[int, float] = {}
+    try:
+        _wait_line(proc, 'ready:')
+        # the player paces itself and waits for the node's subscriptions (DDS discovery)
+        player = subprocess.Popen(
+            [sys.executable, '-m', 'dad_ros', 'play', '--bag', str(bag), '--rate', '4',
+             '--wait-subscribers', '15', '--delay', '0.5', '--no-progress'],
+            env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60.0
+        while len(acked) < 6 and time.monotonic() < deadline and player.poll() is None:
+            acked.update(_committed(path))
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)  # frames keep arriving: the worker is mid-keyframe
+        proc.wait(timeout=30)
+        if player is not None:
+            player.terminate()
+            player.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    assert len(acked) >= 6, f'only {len(acked)} keyframes committed before the kill'
+    after = _committed(path)
+    assert all(after.get(key) == stamp for key, stamp in acked.items()), (acked, after)
+    assert len(after) < len(frames)  # it was killed mid-stream, not after the last frame
+    assert _feature_keyframes(path) == len(after)
