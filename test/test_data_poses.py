@@ -147,11 +147,14 @@ def test_slerp_of_identical_or_single_precision_quaternions_is_exact_float64() -
     np.testing.assert_allclose(slerp(q, q, 0.3), q, atol=1e-12)  # no 0/0 at zero angle
     np.testing.assert_allclose(slerp(q, -q, 0.7), q, atol=1e-12)
     # float32 messages are computed in float64 (no single-precision rounding in the result)
-    mid = slerp(about_z(0).astype(np.float32), about_z(60).astype(np.float32), 0.5)
+    q0 = np.array([0.1, 0.2, 0.3, 0.9]) / np.linalg.norm([0.1, 0.2, 0.3, 0.9])
+    q1 = np.array([-0.3, 0.5, 0.1, 0.8]) / np.linalg.norm([-0.3, 0.5, 0.1, 0.8])
+    single = (q0.astype(np.float32), q1.astype(np.float32))
+    mid = slerp(*single, 0.5)
     assert mid.dtype == np.float64
-    ref = slerp(about_z(0).astype(np.float32).astype(np.float64),
-                about_z(60).astype(np.float32).astype(np.float64), 0.5)
-    np.testing.assert_array_equal(mid, ref)
+    # the same numbers widened first: a float32 dot product (rounded ~5e-8 here) would differ
+    ref = slerp(single[0].astype(np.float64), single[1].astype(np.float64), 0.5)
+    np.testing.assert_allclose(mid, ref, rtol=0, atol=1e-12)
 
 
 def test_the_default_gap_limit_is_one_second() -> None:
