@@ -10,6 +10,7 @@ not the whole suite. One worker, a wall-clock cap per scope: a bench run, not pa
     python scripts/mutants.py                 # every scope
     python scripts/mutants.py poses losses    # some scopes
     MUTANTS_TIMEOUT=900 python scripts/mutants.py store
+    MUTANTS_RESUME=1 python scripts/mutants.py losses   # go on where a capped run stopped
 """
 
 from __future__ import annotations
@@ -111,7 +112,9 @@ def _survivors(work: Path) -> list[str]:
 
 def run_scope(scope: Scope, timeout: int) -> dict[str, object]:
     """Run mutmut on one scope (one worker); its counts and surviving mutant names."""
-    work = _prepare(scope)
+    work = WORK / scope.name
+    if not (os.environ.get('MUTANTS_RESUME') and (work / 'mutants').exists()):
+        work = _prepare(scope)  # else mutmut carries on with the mutants not checked yet
     env = {**os.environ, 'OMP_NUM_THREADS': '1', 'HYPOTHESIS_PROFILE': 'ci'}
     try:
         subprocess.run([sys.executable, '-m', 'mutmut', 'run', '--max-children', '1'],
