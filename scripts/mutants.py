@@ -43,9 +43,11 @@ class Scope:
 
 
 SCOPES = (
+    # test_map_durability's kill -9 writers are child processes that import the unmutated
+    # package: they would only slow the scope down.
     Scope('store', ('dad_ros/mapping/store.py',),
-          ('test_map_store.py', 'test_map_pragmas.py', 'test_map_durability.py',
-           'test_map_attachments.py', 'test_map_open.py')),
+          ('test_map_store.py', 'test_map_pragmas.py', 'test_map_attachments.py',
+           'test_map_open.py')),
     Scope('verify', ('dad_ros/verify/estimate.py',),
           ('test_verify_estimate.py', 'test_verify_noise.py', 'test_verify_edge.py')),
     Scope('calibration', ('dad_ros/verify/evaluate.py',),
