@@ -43,8 +43,8 @@ class Scope:
 
 
 SCOPES = (
-    # test_map_durability's kill -9 writers are child processes that import the unmutated
-    # package: they would only slow the scope down.
+    # test_map_durability (kill -9 writers in child processes, tens of seconds a run) is left
+    # out to keep the scope within its time cap; test_map_pragmas covers the durability settings.
     Scope('store', ('dad_ros/mapping/store.py',),
           ('test_map_store.py', 'test_map_pragmas.py', 'test_map_attachments.py',
            'test_map_open.py')),
