@@ -229,3 +229,26 @@ def test_recalls_are_monotone_percentages(seed: int) -> None:
         assert np.all(np.diff(res.recalls) >= 0)
         assert 0 <= res.recalls[0] and res.recalls[-1] <= 100
         assert math.isclose(res.recalls[0], 100 * res.top1_correct.mean())
+
+
+def test_environment_prefix_is_the_text_before_the_first_dash() -> None:
+    assert environment_of('forestA-2-night') == 'forestA'
+    assert environment_of('V-03-b') == 'Venman'
+
+
+def test_env_overrides_reject_malformed_and_conflicting_specs() -> None:
+    for bad in ('=a,b', 'Mine=', 'Mine= , ', ' =a'):
+        with pytest.raises(ConfigError, match=r'--env expects NAME=SEQ,SEQ\[,\.\.\.\]'):
+            parse_env_overrides([bad])
+    # an '=' inside a sequence name stays in the name (split at the first '=' only)
+    assert parse_env_overrides(['Mine=a=1,b']) == {'a=1': 'Mine', 'b': 'Mine'}
+    # the same environment twice is fine; two different ones for a sequence are not
+    assert parse_env_overrides(['Mine=a', 'Mine=a,b']) == {'a': 'Mine', 'b': 'Mine'}
+    with pytest.raises(ConfigError, match="sequence 'a' is given two environments: Mine and"):
+        parse_env_overrides(['Mine=a', 'Other=a'])
+
+
+def test_inter_pairs_follow_the_overrides() -> None:
+    pairs = inter_pairs(['a', 'b', 'V-01'], {'a': 'Venman', 'b': 'Venman'})
+    assert sorted(pairs) == sorted(
+        (q, d, 'Venman') for q in ('a', 'b', 'V-01') for d in ('a', 'b', 'V-01') if q != d)
