@@ -252,3 +252,34 @@ def test_inter_pairs_follow_the_overrides() -> None:
     pairs = inter_pairs(['a', 'b', 'V-01'], {'a': 'Venman', 'b': 'Venman'})
     assert sorted(pairs) == sorted(
         (q, d, 'Venman') for q in ('a', 'b', 'V-01') for d in ('a', 'b', 'V-01') if q != d)
+
+
+def test_inter_without_a_protocol_uses_the_wildcross_defaults() -> None:
+    db_pos, db_desc = far_line(5), scalar_desc([0, 1, 2, 3, 4])
+    q_pos = np.array([[0.0, 0, 0], [101.0, 0, 0], [50.0, 0, 0]])
+    q_desc = scalar_desc([0.1, 3.0, 2.0])
+    default = inter_sequence(q_pos, q_desc, db_pos, db_desc)
+    explicit = inter_sequence(q_pos, q_desc, db_pos, db_desc, Protocol())
+    assert default.query_index.tolist() == explicit.query_index.tolist() == [0, 1]
+    assert default.top1.tolist() == explicit.top1.tolist() == [0, 3]
+    assert default.at(1) == explicit.at(1) == 50.0
+
+
+@pytest.mark.parametrize('which, name', [(0, 'query positions'), (2, 'database positions')])
+def test_inter_names_the_bad_positions(which: int, name: str) -> None:
+    args = [np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((2, 4))]
+    args[which] = np.zeros((2, 2))
+    with pytest.raises(ConfigError, match=f'^{name} must be N x 3 positions'):
+        inter_sequence(*args)
+    args[which] = np.full((2, 3), np.nan)
+    with pytest.raises(ConfigError, match=f'^{name} contain NaN'):
+        inter_sequence(*args)
+
+
+def test_pairwise_distances_cover_every_block() -> None:
+    from dad_ros.eval.wildcross import _pairwise
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(10, 3)), rng.normal(size=(4, 3))
+    expected = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    np.testing.assert_allclose(_pairwise(a, b, block=3), expected, rtol=1e-12)
