@@ -283,3 +283,22 @@ def test_pairwise_distances_cover_every_block() -> None:
     a, b = rng.normal(size=(10, 3)), rng.normal(size=(4, 3))
     expected = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     np.testing.assert_allclose(_pairwise(a, b, block=3), expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize('n_query, n_db', [(3, 0), (0, 4), (0, 0)])
+def test_inter_with_an_empty_side_counts_no_query(n_query: int, n_db: int) -> None:
+    res = inter_sequence(np.zeros((n_query, 3)), np.zeros((n_query, 2)), np.zeros((n_db, 3)),
+                         np.zeros((n_db, 2)), SMALL)
+    assert res.summary() == {'R@1': None, 'R@5': None, 'queries': 0}
+    assert res.removed == n_query and len(res.recalls) == SMALL.num_recalls
+
+
+def test_inter_against_a_one_frame_database() -> None:
+    res = inter_sequence(np.array([[1.0, 0, 0], [300.0, 0, 0]]), scalar_desc([0.5, 0.2]),
+                         np.zeros((1, 3)), scalar_desc([0.0]), SMALL)
+    assert res.summary() == {'R@1': 100.0, 'R@5': 100.0, 'queries': 1} and res.removed == 1
+
+
+def test_inter_names_bad_database_descriptors() -> None:
+    with pytest.raises(ConfigError, match=r'^database descriptors must be 2 x D'):
+        inter_sequence(np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((3, 4)))
