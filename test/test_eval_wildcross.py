@@ -299,6 +299,8 @@ def test_inter_against_a_one_frame_database() -> None:
     assert res.summary() == {'R@1': 100.0, 'R@5': 100.0, 'queries': 1} and res.removed == 1
 
 
-def test_inter_names_bad_database_descriptors() -> None:
+def test_inter_names_bad_query_and_database_descriptors() -> None:
     with pytest.raises(ConfigError, match=r'^database descriptors must be 2 x D'):
         inter_sequence(np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((3, 4)))
+    with pytest.raises(ConfigError, match=r'^query descriptors must be 2 x D'):
+        inter_sequence(np.zeros((2, 3)), np.zeros((4,)), np.zeros((2, 3)), np.zeros((2, 4)))
