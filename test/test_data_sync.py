@@ -195,3 +195,65 @@ def test_sync_properties(n, period, offset, jitter, drop_rgb, drop_depth, dup, s
     for a in sync._stamps[0]:
         for b in sync._stamps[1]:
             assert abs(a - b) > slop_ns or a <= last[0] or b <= last[1]
+
+
+def test_constructor_accepts_the_smallest_settings_and_names_bad_ones() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=1, slop=0)
+    assert (sync.queue_size, sync.slop, sync.allow_headerless) == (1, 0.0, False)
+    assert isinstance(sync.slop, float)
+    out = collect(sync)
+    sync.add(stamped(1.0), 0)
+    sync.add(stamped(1.0), 1)  # slop 0 is inclusive: equal stamps make a set
+    sync.flush()
+    assert out == [(1.0, 1.0)]
+    with pytest.raises(ValueError, match='queue_size must be >= 1, got 0'):
+        ApproximateTimeSynchronizer(2, queue_size=0, slop=0.1)
+    with pytest.raises(ValueError, match=r'slop must be >= 0 seconds, got -0.1'):
+        ApproximateTimeSynchronizer(2, queue_size=3, slop=-0.1)
+
+
+def test_input_index_and_filter_count_are_checked_with_a_message() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=3, slop=0.1)
+    with pytest.raises(IndexError, match='input index 2 out of range for 2 inputs'):
+        sync.add(stamped(1.0), 2)
+    with pytest.raises(ValueError, match='expected 2 filters, got 3'):
+        sync.connectInput([object(), object(), object()])
+
+
+def test_every_drop_counter_counts_each_message() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=2, slop=0.01)
+    out = collect(sync)
+    for t in (1.0, 1.0, 1.0):  # the second and third replace the first: two duplicates
+        sync.add(stamped(t), 0)
+    for t in (2.0, 3.0, 4.0):  # queue of 2: 1.0 and 2.0 pushed out
+        sync.add(stamped(t), 0)
+    headerless = SimpleNamespace(t=0.0)
+    sync.add(headerless, 1)
+    sync.add(headerless, 1)
+    assert sync.stats.duplicates == [2, 0]
+    assert sync.stats.overflow == [2, 0]
+    assert sync.stats.headerless == [0, 2]
+    for t in (3.0, 4.0, 5.0):
+        sync.add(stamped(t), 1)
+    sync.flush()
+    assert out == [(3.0, 3.0), (4.0, 4.0)] and sync.stats.sets == 2
+    sync.add(stamped(3.5), 0)  # older than what was emitted on input 0
+    sync.add(stamped(4.0), 0)  # equal to the last emitted: stale too
+    assert sync.stats.stale == [2, 0]
+    assert sync.stats.dropped == 2 + 2 + 2 + sum(sync.stats.unmatched)
+
+
+def test_an_explicit_stamp_overrides_the_header_and_clear_forgets_the_order() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=5, slop=0.01)
+    out = []
+    sync.registerCallback(lambda a, b: out.append((a.tag, b.tag)))
+    sync.add(stamped(50.0, 'a'), 0, stamp=1.0)
+    sync.add(stamped(1.0, 'b'), 1)
+    sync.flush()
+    assert out == [('a', 'b')]
+    sync.clear()
+    assert sync.queued() == [0, 0]
+    sync.add(stamped(0.5, 'c'), 0)  # older than before the clear: accepted again
+    sync.add(stamped(0.5, 'd'), 1)
+    sync.flush()
+    assert out[-1] == ('c', 'd') and sync.stats.stale == [0, 0]
