@@ -257,3 +257,25 @@ def test_an_explicit_stamp_overrides_the_header_and_clear_forgets_the_order() ->
     sync.add(stamped(0.5, 'd'), 1)
     sync.flush()
     assert out[-1] == ('c', 'd') and sync.stats.stale == [0, 0]
+
+
+def test_headerless_messages_can_be_stamped_on_arrival() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=5, slop=1e6, allow_headerless=True)
+    out = []
+    sync.registerCallback(lambda a, b: out.append((a.tag, b.tag)))
+    now = time.time()
+    sync.add(SimpleNamespace(tag='x'), 0)
+    sync.add(SimpleNamespace(tag='y'), 0)
+    sync.add(stamped(now, 'z'), 1)
+    sync.flush()
+    assert out and out[-1][1] == 'z' and sync.stats.headerless == [0, 0]
+
+
+def test_unmatched_counts_every_anchor_dropped_without_a_partner() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.01)
+    out = collect(sync)
+    for t in (1.0, 2.0, 3.0):
+        sync.add(stamped(t), 0)
+    sync.add(stamped(3.0), 1)  # 1.0 and 2.0 can never find a partner within 10 ms
+    sync.flush()
+    assert out == [(3.0, 3.0)] and sync.stats.unmatched == [2, 0]
