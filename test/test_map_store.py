@@ -267,3 +267,14 @@ def test_add_takes_a_one_row_array_like_search(path) -> None:
         with pytest.raises(MapMismatchError, match=r'shape \(2, 48\)'):
             m.add(x[:2], 3.0)
         assert len(m) == 3
+
+
+def test_descriptors_come_back_as_float32_rows(tmp_path) -> None:
+    vecs = np.random.default_rng(1).standard_normal((3, 8)).astype(np.float32)
+    with DescriptorMap.open(tmp_path / 'map', dim=8) as m:
+        keys = [m.add(v, float(i)) for i, v in enumerate(vecs)]
+    with DescriptorMap.open_readonly(tmp_path / 'map') as m:
+        got = [m.descriptor(k) for k in keys]
+    assert all(g.dtype == np.float32 and g.shape == (8,) for g in got)
+    for g, v in zip(got, vecs, strict=True):
+        np.testing.assert_allclose(g, v / np.linalg.norm(v), atol=1e-6)
