@@ -229,3 +229,78 @@ def test_recalls_are_monotone_percentages(seed: int) -> None:
         assert np.all(np.diff(res.recalls) >= 0)
         assert 0 <= res.recalls[0] and res.recalls[-1] <= 100
         assert math.isclose(res.recalls[0], 100 * res.top1_correct.mean())
+
+
+def test_environment_prefix_is_the_text_before_the_first_dash() -> None:
+    assert environment_of('forestA-2-night') == 'forestA'
+    assert environment_of('V-03-b') == 'Venman'
+
+
+def test_env_overrides_reject_malformed_and_conflicting_specs() -> None:
+    for bad in ('=a,b', 'Mine=', 'Mine= , ', ' =a'):
+        with pytest.raises(ConfigError, match=r'--env expects NAME=SEQ,SEQ\[,\.\.\.\]'):
+            parse_env_overrides([bad])
+    # an '=' inside a sequence name stays in the name (split at the first '=' only)
+    assert parse_env_overrides(['Mine=a=1,b']) == {'a=1': 'Mine', 'b': 'Mine'}
+    # the same environment twice is fine; two different ones for a sequence are not
+    assert parse_env_overrides(['Mine=a', 'Mine=a,b']) == {'a': 'Mine', 'b': 'Mine'}
+    with pytest.raises(ConfigError, match="sequence 'a' is given two environments: Mine and"):
+        parse_env_overrides(['Mine=a', 'Other=a'])
+
+
+def test_inter_pairs_follow_the_overrides() -> None:
+    pairs = inter_pairs(['a', 'b', 'V-01'], {'a': 'Venman', 'b': 'Venman'})
+    assert sorted(pairs) == sorted(
+        (q, d, 'Venman') for q in ('a', 'b', 'V-01') for d in ('a', 'b', 'V-01') if q != d)
+
+
+def test_inter_without_a_protocol_uses_the_wildcross_defaults() -> None:
+    db_pos, db_desc = far_line(5), scalar_desc([0, 1, 2, 3, 4])
+    q_pos = np.array([[0.0, 0, 0], [101.0, 0, 0], [50.0, 0, 0]])
+    q_desc = scalar_desc([0.1, 3.0, 2.0])
+    default = inter_sequence(q_pos, q_desc, db_pos, db_desc)
+    explicit = inter_sequence(q_pos, q_desc, db_pos, db_desc, Protocol())
+    assert default.query_index.tolist() == explicit.query_index.tolist() == [0, 1]
+    assert default.top1.tolist() == explicit.top1.tolist() == [0, 3]
+    assert default.at(1) == explicit.at(1) == 50.0
+
+
+@pytest.mark.parametrize('which, name', [(0, 'query positions'), (2, 'database positions')])
+def test_inter_names_the_bad_positions(which: int, name: str) -> None:
+    args = [np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((2, 4))]
+    args[which] = np.zeros((2, 2))
+    with pytest.raises(ConfigError, match=f'^{name} must be N x 3 positions'):
+        inter_sequence(*args)
+    args[which] = np.full((2, 3), np.nan)
+    with pytest.raises(ConfigError, match=f'^{name} contain NaN'):
+        inter_sequence(*args)
+
+
+def test_pairwise_distances_cover_every_block() -> None:
+    from dad_ros.eval.wildcross import _pairwise
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(10, 3)), rng.normal(size=(4, 3))
+    expected = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    np.testing.assert_allclose(_pairwise(a, b, block=3), expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize('n_query, n_db', [(3, 0), (0, 4), (0, 0)])
+def test_inter_with_an_empty_side_counts_no_query(n_query: int, n_db: int) -> None:
+    res = inter_sequence(np.zeros((n_query, 3)), np.zeros((n_query, 2)), np.zeros((n_db, 3)),
+                         np.zeros((n_db, 2)), SMALL)
+    assert res.summary() == {'R@1': None, 'R@5': None, 'queries': 0}
+    assert res.removed == n_query and len(res.recalls) == SMALL.num_recalls
+
+
+def test_inter_against_a_one_frame_database() -> None:
+    res = inter_sequence(np.array([[1.0, 0, 0], [300.0, 0, 0]]), scalar_desc([0.5, 0.2]),
+                         np.zeros((1, 3)), scalar_desc([0.0]), SMALL)
+    assert res.summary() == {'R@1': 100.0, 'R@5': 100.0, 'queries': 1} and res.removed == 1
+
+
+def test_inter_names_bad_query_and_database_descriptors() -> None:
+    with pytest.raises(ConfigError, match=r'^database descriptors must be 2 x D'):
+        inter_sequence(np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((3, 4)))
+    with pytest.raises(ConfigError, match=r'^query descriptors must be 2 x D'):
+        inter_sequence(np.zeros((2, 3)), np.zeros((4,)), np.zeros((2, 3)), np.zeros((2, 4)))
