@@ -50,16 +50,16 @@ SCOPES = (
            'test_map_open.py')),
     Scope('verify', ('dad_ros/verify/estimate.py',),
           ('test_verify_estimate.py', 'test_verify_noise.py', 'test_verify_edge.py')),
-    Scope('calibration', ('dad_ros/verify/evaluate.py',),
+    Scope('calibration', ('dad_ros/sim/evaluate.py',),
           ('test_verify_calibration.py', 'test_verify_noise.py')),
     Scope('losses', ('dad_ros/train/losses.py',), ('test_train_losses.py',)),
     Scope('pairs', ('dad_ros/train/pairs.py',), ('test_train_pairs.py',)),
-    Scope('wildcross', ('dad_ros/eval/wildcross.py',), ('test_eval_wildcross.py',)),
+    Scope('wildcross', ('dad_ros/eval/retrieval/wildcross.py',), ('test_eval_wildcross.py',)),
     Scope('poses', ('dad_ros/data/poses.py',), ('test_data_poses.py',)),
     Scope('sync', ('dad_ros/data/sync.py',), ('test_data_sync.py',)),
     Scope('precision', ('dad_ros/model/precision.py', 'dad_ros/train/precision.py'),
           ('test_train_precision.py', 'test_model_runtime.py')),
-    Scope('posegraph', ('dad_ros/eval/posegraph.py',), ('test_eval_posegraph.py',)),
+    Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',), ('test_eval_posegraph.py',)),
 )
 
 

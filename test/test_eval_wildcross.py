@@ -277,7 +277,7 @@ def test_inter_names_the_bad_positions(which: int, name: str) -> None:
 
 
 def test_pairwise_distances_cover_every_block() -> None:
-    from dad_ros.eval.wildcross import _pairwise
+    from dad_ros.eval.retrieval.wildcross import _pairwise
 
     rng = np.random.default_rng(3)
     a, b = rng.normal(size=(10, 3)), rng.normal(size=(4, 3))
