@@ -54,6 +54,8 @@ setup(
             'colcon-python-setup-py>=0.2.9',
             'ros-jazzy-ament-package',
             'setuptools<80',
+            # the tests check our TUM trajectories' ATE against evo's (evo_ape ... --align)
+            'evo>=1.30,<2',
         ],
         # The pose-graph evaluation (dad_ros posegraph); imported only there.
         'posegraph': [

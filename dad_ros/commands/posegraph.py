@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 HELP = 'score loop closures against ground truth and measure their effect on a pose graph'
 DESCRIPTION = (
@@ -46,6 +47,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument('--edges', type=Path, default=None, metavar='EDGES.jsonl',
                       help='verified edges: LoopEdge.to_dict() lines, or candidate_log records '
                       'of topic loop_closure_edges')
+    data.add_argument('--edges-topic', default=None, metavar='TOPIC',
+                      help='when --edges is a bag: its ~/loop_closure_edges topic (default: the '
+                      'one whose name ends in loop_closure_edges)')
+    data.add_argument('--verify-results', type=Path, default=None, metavar='RESULTS.jsonl',
+                      help='edges from `dad_ros verify --pairs` results (accepted lines)')
+    data.add_argument('--verify-pairs', type=Path, default=None, metavar='PAIRS.jsonl',
+                      help='the pairs file of --verify-results: its lines give each pair\'s '
+                      'query_stamp and match_stamp (joined by id)')
+    data.add_argument('--odometry', choices=('simulated', 'recorded'), default='simulated',
+                      help='simulated: --poses are ground truth, odometry is simulated drift, '
+                      'loops are scored; recorded: --poses are the robot\'s own odometry, '
+                      'used as is, and only odometry.tum and optimised.tum are written')
     data.add_argument('--candidates', type=Path, default=None, metavar='CANDS.jsonl',
                       help='unverified candidates: ~/candidates rows, or candidate_log records '
                       'of topic candidates (its loop_closure records are scored too)')
@@ -101,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.eval.settings import DriftModel, GraphSettings, ScoringConfig
     from dad_ros.eval.trajectory import load_trajectory, map_keyframes
 
-    if args.edges is None and args.candidates is None:
-        raise ConfigError('give --edges, --candidates or both')
+    if args.edges is None and args.candidates is None and args.verify_results is None:
+        raise ConfigError('give --edges, --candidates, --verify-results or some of them')
     try:
         scoring = ScoringConfig(radius_m=args.radius, exclude_recent_s=args.exclude_recent,
                                 max_translation_m=args.max_edge_error_m,
@@ -119,7 +132,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(str(err)) from None
     if not args.no_graph:
         require_gtsam()  # before the slow reading
-    edges = read_edges(args.edges) if args.edges is not None else None
+    edges = _edges(args, read_edges)
+    if args.odometry == 'recorded':
+        return _run_recorded(args, edges or [], settings, scoring.tolerance_s)
     candidates = published = None
     if args.candidates is not None:
         records = read_jsonl(args.candidates)
@@ -141,4 +156,38 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     print(f'wrote {args.out}/table.md, results.json, loops.jsonl, pr_curve.png'
           + ('' if args.no_graph else ', trajectories.png'))
+    return 0
+
+
+def _edges(args: argparse.Namespace, read_edges: Any) -> list[Any] | None:
+    """Edges of --edges (JSON lines or a bag) and --verify-results, or None when neither."""
+    from dad_ros.eval.recorded import edges_from_bag, edges_from_verify
+
+    if args.edges is None and args.verify_results is None:
+        return None
+    edges: list[Any] = []
+    if args.edges is not None:
+        is_bag = args.edges.is_dir() or args.edges.suffix in ('.mcap', '.db3', '.bag')
+        edges += (edges_from_bag([args.edges], args.edges_topic) if is_bag
+                  else read_edges(args.edges))
+    if args.verify_results is not None:
+        edges += edges_from_verify(args.verify_results, args.verify_pairs)
+    return edges
+
+
+def _run_recorded(args: argparse.Namespace, edges: list[Any], settings: Any,
+                  tolerance: float) -> int:
+    """The bag's own odometry plus the edges: write odometry.tum and optimised.tum."""
+    from dad_ros.eval.loop_report import graph_nodes
+    from dad_ros.eval.recorded import optimise_recorded
+    from dad_ros.eval.trajectory import load_trajectory
+
+    recorded = load_trajectory(args.poses, args.pose_topic, args.rgb_topic)
+    nodes = graph_nodes(recorded, args.every, edges, None, tolerance)
+    graph = optimise_recorded(nodes, edges, settings)
+    paths = graph.write(args.out)
+    kept = int((graph.result.loop_weights >= 0.1).sum())
+    print(f'{len(nodes)} nodes, {len(graph.loops)} loops ({kept} kept by the {settings.kernel} '
+          f'kernel), {graph.result.iterations} iterations')
+    print('wrote ' + ', '.join(str(p) for p in paths))
     return 0

@@ -17,13 +17,15 @@ import numpy as np
 
 from dad_ros.eval import loops as lp
 from dad_ros.eval import posegraph as pg
+from dad_ros.eval import tum
 from dad_ros.eval.errors import LoopDataError
 from dad_ros.eval.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.util import atomic_write
 from dad_ros.verify.edge import LoopEdge
 
-#: Files write_report creates in its output folder.
+#: Files write_report creates in its output folder (with the graph: TUM trajectories too,
+#: `dad_ros.eval.tum.TRUTH_FILE` and `RUN_FILES`).
 OUTPUTS = ('table.md', 'results.json', 'loops.jsonl', 'pr_curve.png', 'trajectories.png')
 
 
@@ -134,6 +136,7 @@ def write_report(truth: Trajectory, out: str | Path, *,
     lp.plot_pr_curves(sets, out / 'pr_curve.png')
     if graph:
         pg.plot_trajectories(truth, runs, out / 'trajectories.png')
+        tum.write_runs(out, truth.stamps, {r.name: r.poses for r in runs}, truth.poses)
     atomic_write(out / 'loops.jsonl', ''.join(json.dumps(r) + '\n' for r in records))
     atomic_write(out / 'table.md', '\n'.join(text))
     atomic_write(out / 'results.json', json.dumps(results, indent=2) + '\n')
