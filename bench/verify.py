@@ -30,9 +30,10 @@ from dad_ros.verify import VerifyConfig, verify
 from dad_ros.verify import pairs as gen
 from dad_ros.verify.estimate import (
     Verification,
-    _Context,
     accept,
     calibrated_covariance,
+    choose,
+    hypotheses,
     inlier_spread,
 )
 from dad_ros.verify.evaluate import (
@@ -152,19 +153,18 @@ GRID = {
 def _trimmed(pre: Sequence[tuple], trim: int) -> list[tuple]:
     """The estimates with their spread re-measured leaving out `trim` inliers."""
     out = []
-    for spec, pnp, kab in pre:
-        ests = [est if est.pixels is None else dataclasses.replace(
+    for spec, ests in pre:
+        out.append((spec, [est if est.pixels is None else dataclasses.replace(
             est, spread=inlier_spread(est.pixels, spec.width, spec.height, trim))
-            for est in (pnp, kab)]
-        out.append((spec, *ests))
+            for est in ests]))
     return out
 
 
 def _outcome(pre: Sequence[tuple], cfg: VerifyConfig) -> dict:
     recs = []
-    for spec, pnp, kab in pre:
-        est = pnp if accept(pnp, cfg) is None else kab
-        ok = accept(est, cfg) is None
+    for spec, ests in pre:
+        est, reason = choose(ests, cfg)
+        ok = reason is None
         cov = (calibrated_covariance(est.raw_covariance, cfg, est.method)
                if ok and est.raw_covariance is not None else None)
         result = Verification(ok, None if ok else 'rejected',
@@ -186,10 +186,7 @@ def sweep(features: Sequence[PairFeatures], base: VerifyConfig,
     computed once; only the spread and acceptance are re-run.
     """
     loose = base.replace(min_inliers=4, min_spread=0.0, min_agree_fraction=0.0)
-    pre = []
-    for item in features:
-        ctx = _Context(item.query, item.match, loose)
-        pre.append((item.spec, ctx.pnp(), ctx.kabsch(np.random.default_rng(0))))
+    pre = [(item.spec, list(hypotheses(item.query, item.match, loose))) for item in features]
     names = list(GRID)
     by_trim = {int(trim): _trimmed(pre, int(trim)) for trim in GRID['spread_trim']}
     index = {}
@@ -231,8 +228,9 @@ def calibrate_kabsch(pre: Sequence[tuple], cfg: VerifyConfig) -> float:
     the only estimator; that gives it enough pairs.
     """
     recs = []
-    for spec, _, kab in pre:
-        ok = accept(kab, cfg) is None
+    for spec, ests in pre:
+        kab = next(e for e in ests if e.method in ('kabsch', 'pnp'))  # 'pnp': too few matches
+        ok = kab.method == 'kabsch' and accept(kab, cfg) is None
         recs.append(record(spec, Verification(ok, None, kab.T_match_query if ok else None,
                                               None, kab), 0.0))
     return calibrate_inflation(recs, cfg, 'kabsch')

@@ -169,13 +169,17 @@ def test_degenerate_inputs_are_clean_rejections() -> None:
         'too few 3-D matches': (query, no_depth),
         'inliers clustered': (clustered_q, dense_m),
     }
+    one_way = VerifyConfig(both_directions=False)
     for expected, (q, m) in cases.items():
-        result = verify(q, m)
-        assert not result.accepted
+        result = verify(q, m, one_way if expected == 'too few 3-D matches' else None)
+        assert not result.accepted, expected
         assert result.reason_key == expected, result.reason
         assert result.T_match_query is None and result.covariance is None
         with pytest.raises(ValueError, match='rejected'):
             result.in_base()
+    # the other direction lifts the query's keypoints instead: a match without depth verifies
+    both = verify(query, no_depth)
+    assert both.accepted and both.estimate.method.endswith('reversed')
 
 
 @pytest.fixture(scope='module')

@@ -75,6 +75,20 @@ class VerifyConfig:
         cov_floor_t_m: standard deviation added to each translation axis (metres): errors no
             noise model explains (calibration, rendering) that many inliers do not average away.
         cov_floor_r_rad: the same for each rotation axis (radians).
+        guided: after a first pose (PnP or Kabsch), match again within `guided_window_px` of
+            where each match point projects and estimate again (`dad_ros.verify.guided`);
+            RTAB-Map's `Reg/RepeatOnce`.
+        guided_window_px: radius of that search window, pixels (RTAB-Map's
+            `Vis/CorGuessWinSize` default, 40 px).
+        guided_ratio: Lowe's ratio among the query keypoints inside the window.
+        guided_min_inliers: a first pose with fewer inliers is too likely a random one to
+            guide anything; it is not re-matched.
+        guided_min_spread: nor is a first pose whose inliers are clustered (spread below
+            this): inliers on one trunk leave the rotation about it free, and re-matching
+            along such a wrong guess grew 13 inliers to 33 for a pose 2.7 m / 25 deg off
+            (tuning pair f11-true-008).
+        both_directions: when query -> match finds no acceptable pose, verify match -> query
+            (the query's depth, the match's pixels) and invert the result.
 
     """
 
@@ -108,6 +122,12 @@ class VerifyConfig:
     kabsch_cov_inflation: float = 1.79
     cov_floor_t_m: float = 0.002
     cov_floor_r_rad: float = 1e-4
+    guided: bool = True
+    guided_window_px: float = 40.0
+    guided_ratio: float = 0.9
+    guided_min_inliers: int = 8
+    guided_min_spread: float = 0.03
+    both_directions: bool = True
 
     def __post_init__(self) -> None:
         checks = [
@@ -136,6 +156,10 @@ class VerifyConfig:
             (self.min_agree_checked >= 1, 'min_agree_checked must be at least 1'),
             (self.cov_inflation > 0 and self.kabsch_cov_inflation > 0,
              'cov_inflation and kabsch_cov_inflation must be positive'),
+            (self.guided_window_px > 0, 'guided_window_px must be positive'),
+            (0 < self.guided_ratio <= 1, 'guided_ratio must be within (0, 1]'),
+            (self.guided_min_inliers >= 4, 'guided_min_inliers must be at least 4'),
+            (self.guided_min_spread >= 0, 'guided_min_spread must be >= 0'),
             (self.cov_floor_t_m > 0 and self.cov_floor_r_rad > 0,
              'cov_floor_t_m and cov_floor_r_rad must be positive (never a singular covariance)'),
         ]

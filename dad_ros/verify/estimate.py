@@ -18,7 +18,9 @@ an exception, a NaN pose or a singular covariance.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +29,7 @@ from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert, se3_exp
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.edge import LoopEdge
 from dad_ros.verify.features import Features
+from dad_ros.verify.guided import guided_matches
 
 #: Median of chi-square with 3 degrees of freedom: the squared norm of a 3-D Gaussian error,
 #: so median / this = per-axis variance, robust to leftover outliers.
@@ -380,9 +383,11 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class _Context:
     """The putative matches of one (query, match) pair and their geometry."""
 
-    def __init__(self, query: Features, match: Features, cfg: VerifyConfig) -> None:
+    def __init__(self, query: Features, match: Features, cfg: VerifyConfig,
+                 pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.query, self.match, self.cfg = query, match, cfg
-        self.q_idx, self.m_idx = match_features(query, match, cfg.ratio, cfg.mutual)
+        self.q_idx, self.m_idx = pairs if pairs is not None else \
+            match_features(query, match, cfg.ratio, cfg.mutual)
         has_m = match.has_depth[self.m_idx]
         self.q3, self.m3 = self.q_idx[has_m], self.m_idx[has_m]
         self.k = query.intrinsics.matrix()
@@ -461,6 +466,17 @@ class _Context:
         raw = _PnPModel(obj[inl], img[inl], self.k, cfg).covariance(t_qm)
         return self.finish('pnp', invert(t_qm), inl, raw)
 
+    def guided(self, first: Estimate) -> Estimate:
+        """PnP again on matches searched around the projections of `first`'s pose."""
+        cfg = self.cfg
+        if (first.T_match_query is None or first.inliers < cfg.guided_min_inliers
+                or first.spread < cfg.guided_min_spread):
+            return self.failed('guided', 'no first pose to guide matching')
+        pairs = guided_matches(self.query, self.match, invert(first.T_match_query), self.k,
+                               cfg.guided_window_px, cfg.guided_ratio)
+        est = _Context(self.query, self.match, cfg, pairs).pnp()
+        return dataclasses.replace(est, method=f'guided {first.method}')
+
     def kabsch(self, rng: np.random.Generator) -> Estimate:
         """3-point 3-D/3-D RANSAC on matches with depth on both sides, refined on inliers."""
         cfg = self.cfg
@@ -491,6 +507,45 @@ class _Context:
         return self.finish('kabsch', best, both[inl], raw)
 
 
+def reversed_estimate(est: Estimate) -> Estimate:
+    """An estimate of match -> query seen as query -> match: inverse pose, moved covariance.
+
+    Verifying (match, query) gives T_query_match = T with `T_true = T Exp(d)`; its inverse is
+    `inv(T) Exp(-Ad(T) d)`, so the right-perturbation covariance becomes `Ad(T) cov Ad(T)^T`.
+    """
+    if est.T_match_query is None:
+        return est
+    t = est.T_match_query
+    ad = adjoint(t)
+    cov = None if est.raw_covariance is None else ad @ est.raw_covariance @ ad.T
+    return dataclasses.replace(est, method=f'{est.method} reversed', T_match_query=invert(t),
+                               raw_covariance=cov)
+
+
+def hypotheses(query: Features, match: Features, cfg: VerifyConfig,
+               seed: int = 0) -> Iterator[Estimate]:
+    """Pose estimates in the order verification tries them (lazily: it stops at one accepted).
+
+    Per direction (query -> match, then match -> query when `both_directions`): PnP and its
+    guided re-estimate, then Kabsch and its guided re-estimate; of each two, the one with more
+    inliers first (the guided one on a tie), the other stays a candidate.
+    """
+    directions = [(query, match, False)]
+    if cfg.both_directions:
+        directions.append((match, query, True))
+    for q, m, backwards in directions:
+        ctx = _Context(q, m, cfg)
+        if len(ctx.q_idx) < 4:
+            yield ctx.failed('pnp', f'too few matches ({len(ctx.q_idx)} < 4)')
+            continue
+        methods = ('pnp', 'kabsch') if cfg.kabsch_fallback else ('pnp',)
+        for method in methods:
+            first = ctx.pnp() if method == 'pnp' else ctx.kabsch(np.random.default_rng(seed))
+            tries = [ctx.guided(first), first] if cfg.guided else [first]
+            for est in sorted(tries, key=lambda e: -e.inliers):  # guided first on a tie
+                yield reversed_estimate(est) if backwards else est
+
+
 def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
     """None if the estimate passes every acceptance test, else the rejection reason."""
     if est.T_match_query is None:
@@ -510,12 +565,40 @@ def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
     return None
 
 
+def estimator(method: str) -> str:
+    """'kabsch' when the pose (and its covariance) comes from the 3-D/3-D fit, else 'pnp'.
+
+    A guided re-estimate is a PnP pose whichever first pose seeded it; reversing a pose
+    does not change where its covariance came from.
+    """
+    words = method.split()
+    return 'kabsch' if words[:1] == ['kabsch'] else 'pnp'
+
+
 def calibrated_covariance(raw: np.ndarray, cfg: VerifyConfig, method: str = 'pnp',
                           ) -> np.ndarray:
     """Inflated by the calibrated factor plus the floor: never zero, never singular."""
-    k = cfg.kabsch_cov_inflation if method == 'kabsch' else cfg.cov_inflation
+    k = cfg.kabsch_cov_inflation if estimator(method) == 'kabsch' else cfg.cov_inflation
     floor = np.array([cfg.cov_floor_t_m ** 2] * 3 + [cfg.cov_floor_r_rad ** 2] * 3)
     return k * np.asarray(raw, dtype=np.float64) + np.diag(floor)
+
+
+def choose(estimates: Iterable[Estimate], cfg: VerifyConfig) -> tuple[Estimate, str | None]:
+    """The first accepted estimate, else the reason of the most telling rejection.
+
+    Rejected, the report is the plain query -> match PnP's (the one every earlier version
+    reported), so rejection reasons stay comparable.
+    """
+    shown: tuple[Estimate, str] | None = None
+    for est in estimates:
+        reason = accept(est, cfg)
+        if reason is None:
+            return est, None
+        if shown is None or (shown[0].method != 'pnp' and est.method == 'pnp'):
+            shown = (est, reason)
+    if shown is None:
+        return Estimate(), 'too few matches (< 4)'
+    return shown
 
 
 def _empty_reason(features: Features, role: str) -> str | None:
@@ -542,16 +625,7 @@ def verify(query: Features, match: Features, config: VerifyConfig | None = None,
         why = _empty_reason(features, role)
         if why is not None:
             return Verification(False, why)
-    ctx = _Context(query, match, cfg)
-    if len(ctx.q_idx) < 4:
-        return Verification(False, f'too few matches ({len(ctx.q_idx)} < 4)',
-                            estimate=Estimate(matches=len(ctx.q_idx)))
-    est = ctx.pnp()
-    reason = accept(est, cfg)
-    if reason is not None and cfg.kabsch_fallback:
-        alt = ctx.kabsch(np.random.default_rng(seed))
-        if accept(alt, cfg) is None:
-            est, reason = alt, None
+    est, reason = choose(hypotheses(query, match, cfg, seed), cfg)
     if reason is not None:
         return Verification(False, reason, estimate=est)
     assert est.T_match_query is not None and est.raw_covariance is not None

@@ -150,10 +150,10 @@ def calibrate_inflation(records: Sequence[PairRecord], config: VerifyConfig,
         ValueError: fewer than 5 such pairs.
 
     """
-    from dad_ros.verify.estimate import calibrated_covariance
+    from dad_ros.verify.estimate import calibrated_covariance, estimator
 
     use = [(r.delta, r.raw_covariance) for r in records
-           if r.spec.is_true and r.accepted and r.method == method
+           if r.spec.is_true and r.accepted and estimator(r.method) == method
            and r.delta is not None and r.raw_covariance is not None]
     if len(use) < 5:
         raise ValueError(f'need at least 5 accepted true pairs to calibrate, got {len(use)}')
