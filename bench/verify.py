@@ -17,17 +17,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import pickle
 import statistics
 import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from dad_ros.verify import VerifyConfig, verify
 from dad_ros.verify import pairs as gen
+from dad_ros.verify.calibration import TAIL_QUANTILE, calibrate_tail
 from dad_ros.verify.estimate import (
     Verification,
     accept,
@@ -236,6 +239,22 @@ def calibrate_kabsch(pre: Sequence[tuple], cfg: VerifyConfig) -> float:
     return calibrate_inflation(recs, cfg, 'kabsch')
 
 
+def _features(specs: Sequence[gen.PairSpec], config: VerifyConfig,
+              cache: Path | None) -> list[PairFeatures]:
+    """Render and extract, or read the features a previous run pickled to `cache`."""
+    if cache is not None and cache.exists():
+        with cache.open('rb') as handle:
+            features: list[PairFeatures] = pickle.load(handle)  # noqa: S301 (our own file)
+        if [f.spec.id for f in features] != [s.id for s in specs]:
+            raise SystemExit(f'{cache} holds other pairs than these seeds and sizes: delete it')
+        return features
+    features = extract_pairs(gen.render_all(specs, progress=True), config)
+    if cache is not None:
+        with cache.open('wb') as handle:
+            pickle.dump(features, handle)
+    return features
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -248,6 +267,12 @@ def main() -> None:
                         'every verification, interleaved)')
     parser.add_argument('--threads', type=int, default=1, help='torch and OpenCV threads')
     parser.add_argument('--no-latency', action='store_true', help='skip the encoder timing')
+    parser.add_argument('--features-cache', type=Path, default=None, metavar='FILE',
+                        help='pickle of the extracted features: read when it exists (same '
+                        'seeds and sizes are the caller\'s business), written otherwise')
+    parser.add_argument('--calibrate', choices=('tail', 'median'), default='tail',
+                        help='with --tune: the PnP covariance factor puts the 92nd percentile '
+                        '(tail) or the median of the NEES on chi2(6)\'s')
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
     seeds = gen.TUNING_SEEDS if args.tune else gen.HELDOUT_SEEDS
@@ -255,14 +280,19 @@ def main() -> None:
     config = VerifyConfig()
     print(f'{"tuning" if args.tune else "held-out"} seeds {dict(seeds)}, {len(specs)} pairs, '
           f'{args.size[0]}x{args.size[1]}', file=sys.stderr)
-    features = extract_pairs(gen.render_all(specs, progress=True), config)
+    features = _features(specs, config, args.features_cache)
     if args.tune:
         chosen, pre = sweep(features, config)
+        chosen_records = evaluate(features, chosen)
+        pnp = (calibrate_tail(chosen_records, chosen) if args.calibrate == 'tail'
+               else calibrate_inflation(chosen_records, chosen))
         factors = {
-            'cov_inflation': round(calibrate_inflation(evaluate(features, chosen), chosen), 2),
+            'cov_inflation': round(pnp, 2),
             'kabsch_cov_inflation': round(calibrate_kabsch(pre, chosen), 2),
         }
-        print('covariance factors (median NEES of accepted true pairs = 5.348): '
+        target = (f'{100 * TAIL_QUANTILE:.0f}th percentile of the NEES = chi2(6)\'s' if
+                  args.calibrate == 'tail' else 'median NEES = 5.348')
+        print(f'covariance factors (PnP: {target}; Kabsch: median, accepted true pairs): '
               + ', '.join(f'{k} = {v}' for k, v in factors.items()))
         config = chosen.replace(**factors)
     records = evaluate(features, config)
@@ -279,7 +309,8 @@ def main() -> None:
     if values:
         q = np.percentile(values, [25, 50, 75, 90, 95])
         print(f'NEES quartiles/90/95: {", ".join(f"{v:.1f}" for v in q)} (chi2(6): 3.45, '
-              f'5.35, 7.84, 10.64, {CHI2_6_P95:.2f})')
+              f'5.35, 7.84, 10.64, {CHI2_6_P95:.2f}); tail: {sum(v > CHI2_6_P95 for v in values)}'
+              f' of {len(values)} above {CHI2_6_P95:.2f}, max {max(values):.1f}')
     if not args.no_latency:
         latency(features, config, args.rounds, args.threads)
 

@@ -68,8 +68,10 @@ class VerifyConfig:
         depth_sigma_rel2: depth noise of the sensor, sigma_z = depth_sigma_rel2 * Z^2 (metres;
             stereo depth cameras grow with range squared). The PnP refinement weights each
             point by it and the covariance propagates it.
-        cov_inflation: factor on the PnP noise-model covariance, calibrated so the NEES of
-            accepted true pairs has chi-square(6)'s median (see docs/verify.md).
+        cov_inflation: factor on the PnP noise-model covariance, calibrated on the tuning
+            seeds so that the 92nd percentile of the NEES of accepted true pairs is
+            chi-square(6)'s (`verify.calibration.calibrate_tail`; the median then sits below
+            chi-square's, see docs/verify.md).
         kabsch_cov_inflation: the same factor for poses from the Kabsch fallback (their
             covariance comes from 3-D residuals).
         cov_floor_t_m: standard deviation added to each translation axis (metres): errors no
@@ -118,7 +120,7 @@ class VerifyConfig:
     kabsch_dist_m: float = 0.1
     pixel_sigma: float = 0.5
     depth_sigma_rel2: float = 0.001
-    cov_inflation: float = 0.39
+    cov_inflation: float = 1.13
     kabsch_cov_inflation: float = 1.79
     cov_floor_t_m: float = 0.002
     cov_floor_r_rad: float = 1e-4
