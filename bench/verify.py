@@ -232,8 +232,10 @@ def calibrate_kabsch(pre: Sequence[tuple], cfg: VerifyConfig) -> float:
     """
     recs = []
     for spec, ests in pre:
-        kab = next(e for e in ests if e.method in ('kabsch', 'pnp'))  # 'pnp': too few matches
-        ok = kab.method == 'kabsch' and accept(kab, cfg) is None
+        kab = next((e for e in ests if e.method == 'kabsch'), None)  # query -> match
+        if kab is None:
+            continue
+        ok = accept(kab, cfg) is None
         recs.append(record(spec, Verification(ok, None, kab.T_match_query if ok else None,
                                               None, kab), 0.0))
     return calibrate_inflation(recs, cfg, 'kabsch')
