@@ -145,11 +145,24 @@ def _float_descriptors(features: Features) -> tuple[np.ndarray, np.ndarray]:
     return desc, np.einsum('ij,ij->i', desc, desc)
 
 
+def descriptor_distances(query: Features, match: Features) -> np.ndarray:
+    """[query, match] squared SIFT distances (float32, one BLAS product)."""
+    dq, nq = _float_descriptors(query)
+    dm, nm = _float_descriptors(match)
+    dist = dq @ dm.T
+    dist *= -2.0
+    dist += nq[:, None]
+    dist += nm[None, :]
+    return dist
+
+
 def match_features(query: Features, match: Features, ratio: float = VerifyConfig.ratio,
-                   mutual: bool = VerifyConfig.mutual) -> tuple[np.ndarray, np.ndarray]:
+                   mutual: bool = VerifyConfig.mutual,
+                   distances: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices (query_idx, match_idx) of putative matches: ratio test and mutual check.
 
-    The defaults are `VerifyConfig`'s (what `verify` uses).
+    The defaults are `VerifyConfig`'s (what `verify` uses). `distances` (from
+    `descriptor_distances`, left unchanged) saves computing them again.
 
     One distance matrix serves both directions (a BLAS product), cheaper than two brute-force
     kNN passes.
@@ -157,12 +170,7 @@ def match_features(query: Features, match: Features, ratio: float = VerifyConfig
     n_q, n_m = len(query), len(match)
     if n_q < 2 or n_m < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    dq, nq = _float_descriptors(query)
-    dm, nm = _float_descriptors(match)
-    dist = dq @ dm.T
-    dist *= -2.0
-    dist += nq[:, None]
-    dist += nm[None, :]
+    dist = descriptor_distances(query, match) if distances is None else distances
     rows = np.arange(n_q)
     best = dist.argmin(axis=1)
     d1 = dist[rows, best].copy()
@@ -170,6 +178,7 @@ def match_features(query: Features, match: Features, ratio: float = VerifyConfig
         keep = d1 <= dist.min(axis=0)[best]
     dist[rows, best] = np.inf
     d2 = dist.min(axis=1)
+    dist[rows, best] = d1  # leave the matrix as it was (guided matching reads it)
     # squared distances: a ratio on distances is its square on squared distances
     ratio_ok = d1 < (ratio * ratio) * np.maximum(d2, 1e-12)
     keep = keep & ratio_ok if mutual else ratio_ok
@@ -384,10 +393,18 @@ class _Context:
     """The putative matches of one (query, match) pair and their geometry."""
 
     def __init__(self, query: Features, match: Features, cfg: VerifyConfig,
-                 pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 pairs: tuple[np.ndarray, np.ndarray] | None = None,
+                 distances: np.ndarray | None = None) -> None:
         self.query, self.match, self.cfg = query, match, cfg
-        self.q_idx, self.m_idx = pairs if pairs is not None else \
-            match_features(query, match, cfg.ratio, cfg.mutual)
+        self.distances = distances
+        if pairs is None and len(query) >= 2 and len(match) >= 2:
+            if self.distances is None:
+                self.distances = descriptor_distances(query, match)
+            pairs = match_features(query, match, cfg.ratio, cfg.mutual, self.distances)
+        if pairs is None:
+            pairs = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        self.q_idx: np.ndarray = pairs[0]
+        self.m_idx: np.ndarray = pairs[1]
         has_m = match.has_depth[self.m_idx]
         self.q3, self.m3 = self.q_idx[has_m], self.m_idx[has_m]
         self.k = query.intrinsics.matrix()
@@ -473,7 +490,7 @@ class _Context:
                 or first.spread < cfg.guided_min_spread):
             return self.failed('guided', 'no first pose to guide matching')
         pairs = guided_matches(self.query, self.match, invert(first.T_match_query), self.k,
-                               cfg.guided_window_px, cfg.guided_ratio)
+                               cfg.guided_window_px, cfg.guided_ratio, self.distances)
         est = _Context(self.query, self.match, cfg, pairs).pnp()
         return dataclasses.replace(est, method=f'guided {first.method}')
 
@@ -533,8 +550,12 @@ def hypotheses(query: Features, match: Features, cfg: VerifyConfig,
     directions = [(query, match, False)]
     if cfg.both_directions:
         directions.append((match, query, True))
+    distances = None
     for q, m, backwards in directions:
-        ctx = _Context(q, m, cfg)
+        if distances is not None:  # the reverse direction: the same distances, transposed
+            distances = np.ascontiguousarray(distances.T)
+        ctx = _Context(q, m, cfg, distances=distances)
+        distances = ctx.distances
         if len(ctx.q_idx) < 4:
             yield ctx.failed('pnp', f'too few matches ({len(ctx.q_idx)} < 4)')
             continue

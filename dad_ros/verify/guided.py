@@ -31,7 +31,8 @@ def predicted_pixels(match: Features, t_qm: np.ndarray, k: np.ndarray
 
 
 def guided_matches(query: Features, match: Features, t_qm: np.ndarray, k: np.ndarray,
-                   window_px: float, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+                   window_px: float, ratio: float, distances: np.ndarray | None = None,
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Indices (query_idx, match_idx) of matches found within `window_px` of the prediction.
 
     For each match point: the nearest query descriptor among the query keypoints within the
@@ -45,15 +46,20 @@ def guided_matches(query: Features, match: Features, t_qm: np.ndarray, k: np.nda
         k: the query camera matrix.
         window_px: half-size of the search window (radius), pixels.
         ratio: Lowe's ratio within the window (1.0 keeps every nearest neighbour).
+        distances: [query, match] squared descriptor distances when already computed (the
+            first matching's); otherwise only the window pairs' are computed.
 
     """
     m_idx, uv = predicted_pixels(match, t_qm, k)
     rows, cols = window_pairs(uv, query.keypoints, window_px)
     if len(rows) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    dm = match.descriptors[m_idx[rows]].astype(np.float32)
-    dq = query.descriptors[cols].astype(np.float32)
-    dist = ((dm - dq) ** 2).sum(axis=1)  # squared, only for the pairs inside a window
+    if distances is not None:
+        dist = distances[cols, m_idx[rows]]
+    else:  # squared, only for the pairs inside a window
+        dm = match.descriptors[m_idx[rows]].astype(np.float32)
+        dq = query.descriptors[cols].astype(np.float32)
+        dist = ((dm - dq) ** 2).sum(axis=1)
     # per match point (rows are sorted): nearest and second nearest in its window
     order = np.lexsort((dist, rows))
     rows, cols, dist = rows[order], cols[order], dist[order]
