@@ -14,7 +14,11 @@ DESCRIPTION = (
     'precision-recall curve and the maximum recall at 100% precision. Then optimise odometry '
     'with simulated drift three ways with GTSAM (odometry only, plus the verified edges, plus '
     'the candidates as identity transforms) and report the trajectory error. Writes table.md, '
-    'results.json, loops.jsonl, pr_curve.png and trajectories.png to --out.'
+    'results.json, loops.jsonl, pr_curve.png, trajectories.png and TUM trajectories '
+    '(truth.tum, odometry.tum, optimised.tum, optimised_candidates.tum: timestamp tx ty tz qx '
+    'qy qz qw, for evo_ape and other SLAM tools) to --out. With --odometry recorded the pose '
+    "topic is the robot's own odometry: no scoring, the graph of that odometry plus the edges "
+    'is written as odometry.tum and optimised.tum.'
 )
 
 
