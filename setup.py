@@ -56,6 +56,9 @@ setup(
             'setuptools<80',
             # the tests check our TUM trajectories' ATE against evo's (evo_ape ... --align)
             'evo>=1.30,<2',
+            # ICP on depth clouds (dad_ros.verify.icp), measured in docs/verify.md; not yet a
+            # runtime dependency: verify does not call it
+            'small_gicp>=1,<2',
         ],
         # The pose-graph evaluation (dad_ros posegraph); imported only there.
         'posegraph': [
