@@ -194,3 +194,32 @@ def test_verify_results_become_base_frame_edges(tmp_path) -> None:
     (tmp_path / 'nostamp.jsonl').write_text(json.dumps({'id': 'a'}) + '\n')
     with pytest.raises(LoopDataError, match='needs T_match_query, covariance, query_stamp'):
         edges_from_verify(tmp_path / 'results.jsonl', tmp_path / 'nostamp.jsonl')
+
+
+def test_posegraph_cli_takes_verify_results_on_a_recorded_bag(tmp_path, capsys) -> None:
+    from dad_ros.cli import main
+
+    truth = lap_square(offset=0.2)
+    odometry = pg.simulate_odometry(truth, pg.DriftModel(0.05, 1.5, 0.05),
+                                    seed=3).integrate(truth.poses[0])
+    bag = write_recording(tmp_path, odometry, truth.stamps, [])
+    c = OPTICAL_IN_BODY
+    n = len(truth) // 2
+    pairs, results = [], []
+    for i in range(0, n, 3):
+        t_optical = invert(c) @ truth.relative(i, n + i) @ c
+        pairs.append({'id': i, 'query_stamp': float(truth.stamps[n + i]),
+                      'match_stamp': float(truth.stamps[i])})
+        results.append({'id': i, 'accepted': True, 'T_match_query': t_optical.ravel().tolist(),
+                        'covariance': np.diag([1e-3] * 3 + [1e-4] * 3).ravel().tolist(),
+                        'inliers': 50, 'matches': 70, 'reason': None})
+    (tmp_path / 'pairs.jsonl').write_text(''.join(json.dumps(p) + '\n' for p in pairs))
+    (tmp_path / 'results.jsonl').write_text(''.join(json.dumps(r) + '\n' for r in results))
+    out = tmp_path / 'out'
+    code = main(['posegraph', '--poses', str(bag), '--odometry', 'recorded', '--verify-results',
+                 str(tmp_path / 'results.jsonl'), '--verify-pairs', str(tmp_path / 'pairs.jsonl'),
+                 '--out', str(out)])
+    assert code == 0, capsys.readouterr().err
+    _, optimised = tum.read_tum(out / 'optimised.tum')
+    before = pg.trajectory_error(odometry, truth).ate_aligned_rmse_m
+    assert pg.trajectory_error(optimised, truth).ate_aligned_rmse_m < 0.3 * before
