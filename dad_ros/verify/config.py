@@ -73,13 +73,29 @@ class VerifyConfig:
         depth_sigma_rel2: depth noise of the sensor, sigma_z = depth_sigma_rel2 * Z^2 (metres;
             stereo depth cameras grow with range squared). The PnP refinement weights each
             point by it and the covariance propagates it.
-        cov_inflation: factor on the PnP noise-model covariance, calibrated so the NEES of
-            accepted true pairs has chi-square(6)'s median (see docs/verify.md).
+        cov_inflation: factor on the PnP noise-model covariance, calibrated on the tuning
+            seeds so that the 92nd percentile of the NEES of accepted true pairs is
+            chi-square(6)'s (`sim.calibration.calibrate_tail`; the median then sits below
+            chi-square's, see docs/verify.md).
         kabsch_cov_inflation: the same factor for poses from the Kabsch fallback (their
             covariance comes from 3-D residuals).
         cov_floor_t_m: standard deviation added to each translation axis (metres): errors no
             noise model explains (calibration, rendering) that many inliers do not average away.
         cov_floor_r_rad: the same for each rotation axis (radians).
+        guided: after a first pose (PnP or Kabsch), match again within `guided_window_px` of
+            where each match point projects and estimate again (`dad_ros.verify.guided`);
+            RTAB-Map's `Reg/RepeatOnce`.
+        guided_window_px: radius of that search window, pixels (RTAB-Map's
+            `Vis/CorGuessWinSize` default, 40 px).
+        guided_ratio: Lowe's ratio among the query keypoints inside the window.
+        guided_min_inliers: a first pose with fewer inliers is too likely a random one to
+            guide anything; it is not re-matched.
+        guided_min_spread: nor is a first pose whose inliers are clustered (spread below
+            this): inliers on one trunk leave the rotation about it free, and re-matching
+            along such a wrong guess grew 13 inliers to 33 for a pose 2.7 m / 25 deg off
+            (tuning pair f11-true-008).
+        both_directions: when query -> match finds no acceptable pose, verify match -> query
+            (the query's depth, the match's pixels) and invert the result.
 
     """
 
@@ -109,10 +125,16 @@ class VerifyConfig:
     kabsch_dist_m: float = 0.1
     pixel_sigma: float = 0.5
     depth_sigma_rel2: float = 0.001
-    cov_inflation: float = 0.39
+    cov_inflation: float = 1.13
     kabsch_cov_inflation: float = 1.79
     cov_floor_t_m: float = 0.002
     cov_floor_r_rad: float = 1e-4
+    guided: bool = True
+    guided_window_px: float = 40.0
+    guided_ratio: float = 0.9
+    guided_min_inliers: int = 8
+    guided_min_spread: float = 0.03
+    both_directions: bool = True
 
     def __post_init__(self) -> None:
         checks = [
@@ -141,6 +163,10 @@ class VerifyConfig:
             (self.min_agree_checked >= 1, 'min_agree_checked must be at least 1'),
             (self.cov_inflation > 0 and self.kabsch_cov_inflation > 0,
              'cov_inflation and kabsch_cov_inflation must be positive'),
+            (self.guided_window_px > 0, 'guided_window_px must be positive'),
+            (0 < self.guided_ratio <= 1, 'guided_ratio must be within (0, 1]'),
+            (self.guided_min_inliers >= 4, 'guided_min_inliers must be at least 4'),
+            (self.guided_min_spread >= 0, 'guided_min_spread must be >= 0'),
             (self.cov_floor_t_m > 0 and self.cov_floor_r_rad > 0,
              'cov_floor_t_m and cov_floor_r_rad must be positive (never a singular covariance)'),
         ]
