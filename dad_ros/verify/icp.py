@@ -12,7 +12,7 @@ features per keyframe, not clouds (docs/verify.md, issue 20).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from types import ModuleType
 
 import numpy as np
 
@@ -57,7 +57,7 @@ def depth_cloud(depth: np.ndarray, intrinsics: Intrinsics, max_depth_m: float = 
     return np.stack([x, y, z], axis=1)
 
 
-def _require() -> Any:
+def _require() -> ModuleType:
     try:
         import small_gicp  # type: ignore[import-not-found, import-untyped, unused-ignore]
     except ImportError:
