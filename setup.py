@@ -41,6 +41,13 @@ setup(
         'openvino': [
             'openvino>=2025.0,<2027',
         ],
+        # ONNX export (dad_ros.model.onnx_export) and the onnxruntime backend; imported only
+        # by `dad_ros export --format onnx` and `backend: onnxruntime`.
+        'onnx': [
+            'onnx>=1.16,<2',
+            'onnxscript>=0.2,<1',
+            'onnxruntime>=1.18,<2',
+        ],
         'dev': [
             'pytest>=8',
             'hypothesis>=6.100',

@@ -5,15 +5,20 @@ ViT-B/14 SALAD teacher (random weights) at 322 px on the CPU. Each variant is ti
 load from other processes hits every variant alike) and compared with torch fp32 on
 synthetic forest frames (min cosine, top-1 agreement of queries from one traversal against
 a database from another). The thread policy (`apply_thread_policy`) is applied before torch
-starts, as the CLI and node do. Targets: the default (auto/auto) path >= 3.5x faster than
-fp32 at batch 1 with top-1 agreement >= 99%; the plain functional forward row checks the
+starts, as the CLI and node do. The header names the CPU model, its kind for the auto policy
+and the load average; `--busy N` adds N busy processes for the whole run. bf16 rows are
+left out on CPUs without bf16 units (emulated there, about 7x slower than fp32) unless
+`--bf16`. Targets: the default (auto/auto) path >= 3.5x faster than fp32 at batch 1 on AMX,
+>= 2.5x on AVX2, with top-1 agreement >= 99%; the plain functional forward row checks the
 model adds no overhead over hand-written torch (teacher / plain <= 1.05).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -81,18 +86,20 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
             return plain_forward(model, x, pos)
 
     fns['plain F.* forward fp32'] = plain
+    compiled_encoders = [('fp32', fp32)]
+    if args.bf16:
+        def autocast(x: Any) -> Any:
+            with torch.inference_mode():
+                with torch.autocast('cpu', torch.bfloat16):
+                    heads = model.head_outputs(x)
+                return model.aggregator.combine(*heads)
 
-    def autocast(x: Any) -> Any:
-        with torch.inference_mode():
-            with torch.autocast('cpu', torch.bfloat16):
-                heads = model.head_outputs(x)
-            return model.aggregator.combine(*heads)
-
-    fns['torch bf16 autocast, fp32 weights'] = autocast
-    bf16 = Encoder(model, 'bf16', 'torch', **quiet)
-    fns['torch bf16 weights'] = bf16.teacher
+        fns['torch bf16 autocast, fp32 weights'] = autocast
+        bf16 = Encoder(model, 'bf16', 'torch', **quiet)
+        fns['torch bf16 weights'] = bf16.teacher
+        compiled_encoders.append(('bf16 weights', bf16))
     if args.compile:
-        for label, enc in (('fp32', fp32), ('bf16 weights', bf16)):
+        for label, enc in compiled_encoders:
             net = enc._runner.model
             compiled = torch.compile(lambda x, net=net: net.aggregator.combine(
                 *net.head_outputs(x)))
@@ -107,22 +114,59 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
                     return fn(x)
 
             fns[f'torch.compile {label}'] = run
-    for precision in ('fp32', 'bf16'):
+    ov_variants = [('openvino fp32', 'fp32', {}),
+                   # OpenVINO's own thread choice under the latency hint (the old setting)
+                   ('openvino fp32, its thread choice', 'fp32', {'INFERENCE_NUM_THREADS': '0'})]
+    if args.bf16:
+        ov_variants.append(('openvino bf16', 'bf16', {}))
+    for label, precision, props in ov_variants:
         try:
-            enc = Encoder(model, precision, 'openvino', num_threads=args.threads, **quiet)
+            enc = Encoder(model, precision, 'openvino', num_threads=args.threads,
+                          openvino_properties=props, **quiet)
         except ConfigError as err:
-            notes[f'openvino {precision}'] = str(err)
+            notes[label] = str(err)
             continue
         start = time.perf_counter()
         enc.prepare(['teacher'], [args.image_size])
-        notes[f'openvino {precision} start-up'] = f'{time.perf_counter() - start:.1f} s'
-        fns[f'openvino {precision}'] = enc.teacher
+        notes[f'{label} start-up'] = f'{time.perf_counter() - start:.1f} s'
+        fns[label] = enc.teacher
+    try:
+        ort = Encoder(model, 'fp32', 'onnxruntime', num_threads=args.threads, **quiet)
+        start = time.perf_counter()
+        ort.prepare(['teacher'], [args.image_size])
+        notes['onnxruntime fp32 start-up'] = f'{time.perf_counter() - start:.1f} s'
+        fns['onnxruntime fp32'] = ort.teacher
+    except ConfigError as err:
+        notes['onnxruntime fp32'] = str(err)
     default = Encoder(model, 'auto', 'auto', **quiet)
     notes['default (auto/auto)'] = default.describe()
     row = f'{default.backend} {default.precision}'
     notes['default row'] = {'torch fp32': 'torch fp32 (today)',
                             'torch bf16': 'torch bf16 weights'}.get(row, row)
     return fns, notes
+
+
+def cpu_header() -> str:
+    """CPU model, its kind for the auto policy and the load average (for every table)."""
+    from dad_ros.model.policy import cpu_kind, load_per_core
+    from dad_ros.model.precision import cpu_flags
+
+    name = 'unknown CPU'
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                name = line.partition(':')[2].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg()[0] if hasattr(os, 'getloadavg') else float('nan')
+    return (f'CPU {name}, {os.cpu_count()} cores, kind {cpu_kind(cpu_flags())}, load average '
+            f'{load:.1f} ({load_per_core():.2f} per core) at the start')
+
+
+def start_busy(count: int) -> list[subprocess.Popen[bytes]]:
+    """Busy processes (plain Python loops) that hold `count` cores for the run."""
+    return [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(count)]
 
 
 def main() -> None:
@@ -137,6 +181,10 @@ def main() -> None:
     parser.add_argument('--frames', type=int, default=64,
                         help='synthetic frames for the fidelity columns (half are queries)')
     parser.add_argument('--compile', action='store_true', help='also time torch.compile')
+    parser.add_argument('--bf16', action=argparse.BooleanOptionalAction, default=None,
+                        help='time the bf16 rows (default: where the CPU has bf16 units)')
+    parser.add_argument('--busy', type=int, default=0, metavar='N',
+                        help='busy processes (one core each) running during the whole run')
     args = parser.parse_args()
     from dad_ros.util.threads import apply_thread_policy
 
@@ -150,6 +198,12 @@ def main() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from fidelity import embed, forest_frames
 
+    from dad_ros.model.precision import cpu_fast_dtype
+
+    if args.bf16 is None:
+        args.bf16 = cpu_fast_dtype('bf16')[0]
+    header = cpu_header()
+    busy = start_busy(args.busy)
     model = build_model(args.preset, seed=0)
     s = args.image_size
     with tempfile.TemporaryDirectory() as cache:
@@ -174,9 +228,13 @@ def main() -> None:
                     runs[name].append((time.perf_counter() - start) * 1000 / bs)
             for name in names:
                 times[name][bs] = statistics.median(runs[name])
+    for proc in busy:
+        proc.kill()
+        proc.wait()
     base = times['torch fp32 (today)']
+    print(header)
     print(f'preset {args.preset}, {s}x{s}, CPU, {policy.reason}, median of {args.repeats}, '
-          f'fidelity on {args.frames} synthetic forest frames')
+          f'{args.busy} busy processes, fidelity on {args.frames} synthetic forest frames')
     cols = ' | '.join(f'b{bs} ms/frame' for bs in args.batch_sizes)
     ratios = ' / '.join(f'b{bs}' for bs in args.batch_sizes)
     print(f'| variant | {cols} | vs fp32 ({ratios}) | min cosine | top-1 unchanged |')

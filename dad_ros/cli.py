@@ -13,7 +13,7 @@ from dad_ros.util.threads import apply_thread_policy
 
 #: Subcommands in the order `--help` lists them.
 COMMANDS = ('embed', 'synth', 'extract', 'depth', 'train', 'eval', 'play', 'map', 'posegraph',
-            'verify')
+            'verify', 'export')
 
 
 def _load(name: str) -> ModuleType | None:

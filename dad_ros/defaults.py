@@ -28,7 +28,7 @@ DEPTH_NORM = 'metric'
 #: the node's `precision` parameter and the commands' `--precision` choices.
 PRECISIONS = ('fp32', 'bf16', 'fp16', 'auto')
 #: Encoder runtimes (`dad_ros.model.runtime.BACKENDS`): `backend` and `--backend` choices.
-BACKENDS = ('torch', 'openvino', 'auto')
+BACKENDS = ('torch', 'openvino', 'onnxruntime', 'auto')
 
 #: Same place (m): WildCross' true-positive distance for VPR (a retrieval within it is correct),
 #: also what the loop-closure scoring and the simulated loops call the same place.

@@ -191,11 +191,16 @@ class OpenVinoRunner:
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
     def compile_config(self) -> dict[str, Any]:
-        """Properties passed to compile_model: precision, latency hint, thread count."""
+        """Properties passed to compile_model: precision, latency, one stream, every core.
+
+        OpenVINO's own thread choice for the latency hint left one of two cores idle on an
+        AVX2 CPU (docs/model.md); one stream on every core the process may use, as torch's
+        thread policy does, was 1.1x to 1.5x faster there. `properties` override these.
+        """
+        threads = self.num_threads if self.num_threads > 0 else usable_cores()
         config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
-                                  'PERFORMANCE_HINT': 'LATENCY'}
-        if self.num_threads > 0:
-            config['INFERENCE_NUM_THREADS'] = str(self.num_threads)
+                                  'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': '1',
+                                  'INFERENCE_NUM_THREADS': str(threads)}
         return {**config, **self.properties}
 
     def prepare(self, kind: str, size: tuple[int, int]) -> Any:
@@ -221,6 +226,13 @@ class OpenVinoRunner:
                 for i in range(3)]
         with torch.inference_mode():
             return self.model.aggregator.combine(*outs)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity mask), as the torch thread policy counts."""
+    if hasattr(os, 'sched_getaffinity'):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
 
 
 def _host(x: Tensor) -> np.ndarray:

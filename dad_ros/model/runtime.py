@@ -14,6 +14,11 @@ were computed:
   and the residual sums out of fp16's narrow range); the transport outside autocast in fp32.
 * backend `openvino`: the heads exported and compiled by OpenVINO for the CPU
   (`openvino_backend.py`), the transport in fp32 torch.
+* backend `onnxruntime`: the whole encoder as one ONNX graph (`onnx_export.py`, fp32 or fp16
+  weights, the transport in fp32 inside the graph) on onnxruntime's execution providers
+  (`onnx_backend.py`).
+* backend `auto` on a CPU: `dad_ros.model.policy.auto_cpu_plan`, from the CPU's flags and
+  load; torch on a GPU.
 
 On CUDA, batches go through pinned host memory with non-blocking copies; the only wait is
 reading the descriptors back.
@@ -33,13 +38,15 @@ import torch
 from torch import Tensor
 
 from dad_ros.errors import ConfigError
+from dad_ros.model import precision as precision_mod
 from dad_ros.model.dad import DadModel
 from dad_ros.model.export import KINDS
-from dad_ros.model.precision import resolve_precision
+from dad_ros.model.policy import auto_cpu_plan, load_per_core
+from dad_ros.model.precision import PrecisionChoice, resolve_precision
 
 LOG = logging.getLogger(__name__)
 #: Values of every `--backend` flag and `backend` parameter.
-BACKENDS = ('torch', 'openvino', 'auto')
+BACKENDS = ('torch', 'openvino', 'onnxruntime', 'auto')
 Log = Callable[[str], None]
 
 
@@ -48,18 +55,24 @@ def openvino_available() -> bool:
     return importlib.util.find_spec('openvino') is not None
 
 
-def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
-    """Torch | openvino | auto -> (backend, reason).
+def onnxruntime_available() -> bool:
+    """True when onnxruntime and the ONNX exporter's packages import (`dad_ros[onnx]`)."""
+    from dad_ros.model.onnx_export import onnx_available
 
-    `auto` is torch everywhere. Measured on a 2-core CPU that other processes share
-    (docs/model.md, bench/threads.py): torch bf16 with the passive OpenMP wait policy lost
-    1.08x with one core busy and 1.65x with both, OpenVINO 1.9x and 3.4x (its TBB threads
-    wait for the thread that lost its core; pinning off or the auto partitioner did not
-    help), and torch was the faster with one or two busy processes. OpenVINO stays one flag
-    away for idle CPUs.
+    return importlib.util.find_spec('onnxruntime') is not None and onnx_available()
+
+
+def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
+    """Torch | openvino | onnxruntime | auto -> (backend, reason), `auto` as on a busy CPU.
+
+    This is the load-blind answer: `auto` is torch. On a 2-core CPU that other processes
+    share (docs/model.md, bench/threads.py) torch with the passive OpenMP wait policy lost
+    1.08x with one core busy, OpenVINO 1.9x (its TBB threads wait for the thread that lost
+    its core). `resolve_runtime` refines `auto` by the CPU's flags and load.
 
     Raises:
-        ConfigError: an unknown name, openvino without the package, or openvino on a GPU.
+        ConfigError: an unknown name, a backend without its package, or openvino /
+            onnxruntime with a model on a GPU.
 
     """
     if name not in BACKENDS:
@@ -71,6 +84,8 @@ def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
         return 'torch', ('auto chose torch: it keeps its speed on a shared CPU (OpenVINO '
                          'is the explicit alternative)' if device.type == 'cpu'
                          else f'auto chose torch: the device is {device}')
+    if name == 'onnxruntime':
+        return _onnxruntime_backend(device)
     if device.type != 'cpu':
         msg = f'the openvino backend runs on the CPU, not on {device}; use backend torch'
         raise ConfigError(msg)
@@ -79,6 +94,65 @@ def resolve_backend(name: str, device: torch.device) -> tuple[str, str]:
                "'dad_ros[openvino]' (or use backend torch)")
         raise ConfigError(msg)
     return 'openvino', 'openvino was asked for'
+
+
+def _onnxruntime_backend(device: torch.device) -> tuple[str, str]:
+    if device.type != 'cpu':
+        msg = (f'the onnxruntime backend exports from a model on the CPU, not on {device} '
+               '(its execution providers choose the GPU); use device cpu')
+        raise ConfigError(msg)
+    if not onnxruntime_available():
+        msg = ("backend onnxruntime needs onnx, onnxscript and onnxruntime: pip install "
+               "'dad_ros[onnx]' (or use backend torch)")
+        raise ConfigError(msg)
+    return 'onnxruntime', 'onnxruntime was asked for'
+
+
+def onnx_precision(name: str) -> PrecisionChoice:
+    """fp32 | fp16 | auto (fp32) for the onnxruntime backend: the export's weight format.
+
+    fp16 is meant for GPU providers (TensorRT, CUDA); on the CPU provider onnxruntime
+    computes it through casts, so it is allowed (for parity checks) but not fast.
+
+    Raises:
+        ConfigError: bf16 or an unknown name.
+
+    """
+    if name in ('auto', 'fp32'):
+        why = 'fp32 was asked for' if name == 'fp32' else 'auto chose fp32 for onnxruntime'
+        return PrecisionChoice(torch.float32, why, 'fp32')
+    if name == 'fp16':
+        return PrecisionChoice(torch.float16, 'fp16 export was asked for', 'fp16')
+    msg = (f'the onnxruntime backend runs fp32 or fp16 exports, not {name!r}; use fp32, fp16 '
+           'or auto')
+    raise ConfigError(msg)
+
+
+def resolve_runtime(precision: str, backend: str, device: torch.device,
+                    flags: frozenset[str] | None = None, load: float | None = None
+                    ) -> tuple[str, PrecisionChoice, str]:
+    """(backend, precision choice, backend reason) for the flags, with `auto` by policy.
+
+    On a CPU `auto` follows `auto_cpu_plan` (CPU flags and load per core, read now unless
+    given); an explicit precision keeps the plan's backend only where the plan runs that
+    precision, else torch.
+
+    Raises:
+        ConfigError: see `resolve_backend`, `resolve_precision` and `onnx_precision`.
+
+    """
+    name, reason = resolve_backend(backend, device)
+    if name == 'onnxruntime':
+        return name, onnx_precision(precision), reason
+    choice = resolve_precision(precision, device)
+    if backend != 'auto' or device.type != 'cpu':
+        return name, choice, reason
+    flags = precision_mod.cpu_flags() if flags is None else flags
+    plan = auto_cpu_plan(flags, load_per_core() if load is None else load,
+                         openvino_available())
+    if plan.precision != choice.name:
+        return 'torch', choice, f'auto chose torch: {choice.name} was asked for ({plan.reason})'
+    return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}'
 
 
 def reduced_copy(model: DadModel, dtype: torch.dtype) -> DadModel:
@@ -144,13 +218,15 @@ class Encoder:
             with bf16 on torch the encoder keeps its own bf16 copy, so the caller can drop
             the fp32 model.
         precision: fp32 | bf16 | fp16 | auto (see `resolve_precision`).
-        backend: torch | openvino | auto (see `resolve_backend`; auto is torch).
+        backend: torch | openvino | onnxruntime | auto (see `resolve_runtime`).
         device: Where torch runs (None: where the model is). openvino needs the CPU.
         num_threads: OpenVINO inference threads (0: OpenVINO's choice); torch's thread
             count is process-wide, set by `dad_ros.util.threads.apply_thread_policy`.
-        cache_dir: OpenVINO conversion cache (default $XDG_CACHE_HOME/dad_ros/openvino).
+        cache_dir: Conversion cache of openvino and onnxruntime (default
+            $XDG_CACHE_HOME/dad_ros/openvino and .../onnx).
         log: Receives the start-up choices and conversion messages (default: logging).
         openvino_properties: Extra OpenVINO compile properties (e.g. ENABLE_CPU_PINNING).
+        providers: onnxruntime execution providers in order (empty: the best installed).
 
     Not thread-safe: one thread owns an encoder.
     """
@@ -159,7 +235,8 @@ class Encoder:
                  device: str | torch.device | None = None, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None,
                  log: Log | None = None,
-                 openvino_properties: dict[str, Any] | None = None) -> None:
+                 openvino_properties: dict[str, Any] | None = None,
+                 providers: Sequence[str] = ()) -> None:
         self.log = log or LOG.info
         if device is not None:
             from dad_ros.util.device import resolve_device
@@ -172,8 +249,7 @@ class Encoder:
         model.eval()
         self.device = model.alpha.device
         self.descriptor_dim = model.descriptor_dim
-        choice = resolve_precision(precision, self.device)
-        self.backend, backend_reason = resolve_backend(backend, self.device)
+        self.backend, choice, backend_reason = resolve_runtime(precision, backend, self.device)
         self.dtype = choice.dtype
         self.precision = choice.name
         self.reasons = (choice.reason, backend_reason)
@@ -183,6 +259,11 @@ class Encoder:
 
             self._runner = OpenVinoRunner(model, self.precision, num_threads, cache_dir,
                                           self.log, openvino_properties)
+        elif self.backend == 'onnxruntime':
+            from dad_ros.model.onnx_backend import OnnxRuntimeRunner
+
+            self._runner = OnnxRuntimeRunner(model, self.precision, num_threads, cache_dir,
+                                             self.log, providers)
         else:
             self._runner = TorchRunner(model, self.dtype)
         #: Whether descriptors come from the encoder's own copy of the weights (torch bf16):
@@ -207,7 +288,7 @@ class Encoder:
         size = _size(image_size)
         for kind in kinds:
             _check_kind(kind)
-            if self.backend == 'openvino':
+            if self.backend in ('openvino', 'onnxruntime'):
                 self._runner.prepare(kind, size)
 
     def teacher(self, rgb: Tensor) -> Tensor:

@@ -1,0 +1,106 @@
+"""The `auto` policy: one decision per CPU-flag set and load, and how the Encoder applies it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dad_ros.errors import ConfigError
+from dad_ros.model import runtime
+from dad_ros.model.policy import (
+    BUSY_LOAD_PER_CORE,
+    CPU_KINDS,
+    LOAD_ENV,
+    auto_cpu_plan,
+    cpu_busy,
+    cpu_kind,
+    load_per_core,
+)
+from dad_ros.model.runtime import resolve_runtime
+
+AVX2 = frozenset({'sse4_2', 'fma', 'avx2'})
+AVX512 = AVX2 | {'avx512f', 'avx512bw'}
+VNNI = AVX512 | {'avx512_vnni'}
+AVX512_BF16 = VNNI | {'avx512_bf16'}
+AMX = AVX512_BF16 | {'amx_tile', 'amx_bf16', 'amx_int8'}
+OLD = frozenset({'sse4_2'})
+FREE, BUSY = 0.0, 1.0
+CPU = torch.device('cpu')
+
+#: flags -> (kind, plan with free cores and openvino, plan with busy cores and openvino)
+TABLE = [
+    (AMX, 'amx', ('torch', 'bf16'), ('torch', 'bf16')),
+    (AVX512_BF16, 'avx512_bf16', ('torch', 'bf16'), ('torch', 'bf16')),
+    (VNNI, 'avx512_vnni', ('torch', 'fp32'), ('torch', 'fp32')),
+    (AVX512, 'avx512', ('torch', 'fp32'), ('torch', 'fp32')),
+    (AVX2, 'avx2', ('openvino', 'fp32'), ('torch', 'fp32')),
+    (OLD, 'other', ('torch', 'fp32'), ('torch', 'fp32')),
+]
+
+
+@pytest.mark.parametrize(('flags', 'kind', 'free', 'busy'), TABLE)
+def test_plan_per_cpu_kind_and_load(flags, kind, free, busy) -> None:
+    assert cpu_kind(flags) == kind
+    got_free = auto_cpu_plan(flags, FREE, openvino=True)
+    got_busy = auto_cpu_plan(flags, BUSY, openvino=True)
+    assert got_free[:2] == free and got_busy[:2] == busy
+    assert got_free.reason.startswith(f'{kind} CPU') and '(free)' in got_free.reason
+    assert '(busy)' in got_busy.reason
+
+
+def test_every_kind_is_in_the_table() -> None:
+    assert {kind for _f, kind, _a, _b in TABLE} == set(CPU_KINDS)
+
+
+@pytest.mark.parametrize('flags', [flags for flags, *_ in TABLE])
+def test_without_openvino_the_plan_is_torch(flags) -> None:
+    plan = auto_cpu_plan(flags, FREE, openvino=False)
+    assert plan.backend == 'torch'
+    if cpu_kind(flags) == 'avx2':
+        assert "pip install 'dad_ros[openvino]'" in plan.reason
+
+
+def test_int8_is_never_chosen() -> None:
+    """INT8 is not measured to win anywhere yet (slower than fp32 without VNNI)."""
+    assert all(auto_cpu_plan(f, load, True).precision in ('fp32', 'bf16')
+               for f, *_ in TABLE for load in (FREE, BUSY))
+
+
+def test_busy_threshold() -> None:
+    assert not cpu_busy(BUSY_LOAD_PER_CORE - 0.01) and cpu_busy(BUSY_LOAD_PER_CORE)
+
+
+def test_load_comes_from_the_environment_when_stated(monkeypatch) -> None:
+    monkeypatch.setenv(LOAD_ENV, '0.25')
+    assert load_per_core() == 0.25
+    monkeypatch.setenv(LOAD_ENV, 'many')
+    with pytest.raises(ConfigError, match=LOAD_ENV):
+        load_per_core()
+    monkeypatch.delenv(LOAD_ENV)
+    assert load_per_core() >= 0
+
+
+@pytest.mark.parametrize(('flags', 'kind', 'free', 'busy'), TABLE)
+def test_resolve_runtime_applies_the_plan(monkeypatch, flags, kind, free, busy) -> None:
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: flags)
+    for load, (backend, precision) in ((FREE, free), (BUSY, busy)):
+        got, choice, reason = resolve_runtime('auto', 'auto', CPU, flags, load)
+        assert (got, choice.name) == (backend, precision)
+        assert reason.startswith(f'auto chose {backend}: {kind} CPU')
+
+
+def test_an_explicit_precision_keeps_torch_unless_the_plan_runs_it(monkeypatch) -> None:
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: AVX2)
+    assert resolve_runtime('fp32', 'auto', CPU, AVX2, FREE)[0] == 'openvino'
+    backend, choice, reason = resolve_runtime('bf16', 'auto', CPU, AVX2, FREE)
+    assert (backend, choice.name) == ('torch', 'bf16') and 'bf16 was asked for' in reason
+    # An explicit backend is never overridden.
+    assert resolve_runtime('auto', 'torch', CPU, AVX2, FREE)[0] == 'torch'
+
+
+def test_auto_on_a_gpu_is_torch(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cuda, 'is_bf16_supported', lambda including_emulation=True: True)
+    backend, choice, _ = resolve_runtime('auto', 'auto', torch.device('cuda'), AVX2, FREE)
+    assert (backend, choice.name) == ('torch', 'bf16')
