@@ -226,9 +226,13 @@ class NodeConfig:
                            'depth_source dav2; a map serves every precision',
                            choices=defaults.PRECISIONS, read_only=True)
     backend: str = param('auto', 'encoder runtime: torch, openvino (CPU only, the '
-                         'dad_ros[openvino] extra) or auto (torch: it keeps its speed on a CPU '
-                         'that other processes share)', choices=defaults.BACKENDS,
-                         read_only=True)
+                         'dad_ros[openvino] extra), onnxruntime (the dad_ros[onnx] extra) or '
+                         'auto (by CPU kind and load, docs/model.md: torch bf16 with bf16 '
+                         'units, OpenVINO fp32 on free AVX2 cores, else torch)',
+                         choices=defaults.BACKENDS, read_only=True)
+    ort_providers: str = param('', 'onnxruntime execution providers in order, comma-separated '
+                               '(e.g. TensorrtExecutionProvider,CUDAExecutionProvider); empty: '
+                               'the best installed', read_only=True)
     num_threads: int = param(0, 'CPU threads of the encoder; 0: OMP_NUM_THREADS when set, else '
                              'every core the node may use. torch waits passively '
                              '(OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), '

@@ -278,7 +278,8 @@ class PlaceRecognizer:
             from dad_ros.model.runtime import Encoder
 
             encoder = Encoder(model, precision=config.precision, backend=config.backend,
-                              num_threads=config.num_threads)
+                              num_threads=config.num_threads,
+                              providers=config.ort_providers)
         #: The fp32 model; None where the encoder computes with its own copy (torch bf16),
         #: so a node does not hold the weights twice.
         self.model: DadModel | None = None if encoder is not None and encoder.holds_copy \
@@ -375,7 +376,8 @@ class PlaceRecognizer:
             fingerprint['depth'] = provider.map_key
         # After the DAD weights are in: a bf16 encoder copies them, OpenVINO converts them.
         encoder = Encoder(model, precision=config.precision, backend=config.backend,
-                          num_threads=config.num_threads, log=log)
+                          num_threads=config.num_threads, log=log,
+                          providers=config.ort_providers)
         kinds = ['student'] if use_depth else ['teacher']
         if use_depth and config.teacher_without_depth:
             kinds.append('teacher')

@@ -76,9 +76,14 @@ vpr_node:
     # on CPUs with AVX-512 BF16 or AMX and on GPUs with bf16, else fp32), Depth Anything V2's too
     # with depth_source dav2; a map serves every precision (fp32|bf16|fp16|auto) (read-only)
     precision: 'auto'
-    # encoder runtime: torch, openvino (CPU only, the dad_ros[openvino] extra) or auto (torch: it
-    # keeps its speed on a CPU that other processes share) (torch|openvino|auto) (read-only)
+    # encoder runtime: torch, openvino (CPU only, the dad_ros[openvino] extra), onnxruntime (the
+    # dad_ros[onnx] extra) or auto (by CPU kind and load, docs/model.md: torch bf16 with bf16
+    # units, OpenVINO fp32 on free AVX2 cores, else torch) (torch|openvino|onnxruntime|auto)
+    # (read-only)
     backend: 'auto'
+    # onnxruntime execution providers in order, comma-separated (e.g.
+    # TensorrtExecutionProvider,CUDAExecutionProvider); empty: the best installed (read-only)
+    ort_providers: ''
     # CPU threads of the encoder; 0: OMP_NUM_THREADS when set, else every core the node may use.
     # torch waits passively (OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), so a
     # busy core slows it down instead of stalling it [0, 256] (read-only)

@@ -1,4 +1,4 @@
-"""The inference flags `embed` and `eval` share: --precision, --backend, --threads, --ov-cache.
+"""The inference flags `embed` and `eval` share: --precision, --backend, --threads, caches.
 
 Declared without importing torch (the parser is built before the thread policy runs); the
 choices are `dad_ros.defaults`' (also the node's `precision` and `backend` parameters), checked
@@ -22,14 +22,20 @@ def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
                         'AMX and on GPUs with bf16, else fp32; fp16 only on devices with fast '
                         'fp16 (reference figures use fp32)')
     parser.add_argument('--backend', choices=BACKEND_CHOICES, default='auto',
-                        help='encoder runtime: auto = torch (it keeps its speed on a shared '
-                        'CPU); openvino needs the dad_ros[openvino] extra and the CPU')
+                        help='encoder runtime: auto = by CPU kind and load (torch bf16 with '
+                        'bf16 units, OpenVINO fp32 on free AVX2 cores, else torch; '
+                        'docs/model.md); openvino needs the dad_ros[openvino] extra and the '
+                        'CPU, onnxruntime the dad_ros[onnx] extra')
+    parser.add_argument('--ort-providers', default='', metavar='P1,P2',
+                        help='onnxruntime execution providers in order, e.g. '
+                        'TensorrtExecutionProvider,CPUExecutionProvider (empty: the best '
+                        'installed)')
     parser.add_argument('--threads', type=int, default=0, metavar='N',
                         help='CPU threads for torch and openvino (0: every core, with the '
                         'passive OpenMP wait policy; see docs/model.md)')
     parser.add_argument('--ov-cache', type=Path, default=None, metavar='DIR',
-                        help='where openvino conversions are kept (default: '
-                        '$XDG_CACHE_HOME/dad_ros/openvino)')
+                        help='where openvino conversions and onnxruntime exports are kept '
+                        '(default: $XDG_CACHE_HOME/dad_ros/openvino and .../onnx)')
 
 
 def check_runtime_arguments(args: argparse.Namespace) -> None:
@@ -46,4 +52,5 @@ def encoder_from_args(model: Any, args: argparse.Namespace) -> Any:
     from dad_ros.model.runtime import Encoder
 
     return Encoder(model, precision=args.precision, backend=args.backend,
-                   num_threads=args.threads, cache_dir=args.ov_cache, log=print)
+                   num_threads=args.threads, cache_dir=args.ov_cache, log=print,
+                   providers=getattr(args, 'ort_providers', ''))

@@ -226,7 +226,8 @@ class Encoder:
             $XDG_CACHE_HOME/dad_ros/openvino and .../onnx).
         log: Receives the start-up choices and conversion messages (default: logging).
         openvino_properties: Extra OpenVINO compile properties (e.g. ENABLE_CPU_PINNING).
-        providers: onnxruntime execution providers in order (empty: the best installed).
+        providers: onnxruntime execution providers in order, a sequence or one
+            comma-separated string (empty: the best installed).
 
     Not thread-safe: one thread owns an encoder.
     """
@@ -236,7 +237,7 @@ class Encoder:
                  cache_dir: str | os.PathLike[str] | None = None,
                  log: Log | None = None,
                  openvino_properties: dict[str, Any] | None = None,
-                 providers: Sequence[str] = ()) -> None:
+                 providers: str | Sequence[str] = ()) -> None:
         self.log = log or LOG.info
         if device is not None:
             from dad_ros.util.device import resolve_device
@@ -263,7 +264,7 @@ class Encoder:
             from dad_ros.model.onnx_backend import OnnxRuntimeRunner
 
             self._runner = OnnxRuntimeRunner(model, self.precision, num_threads, cache_dir,
-                                             self.log, providers)
+                                             self.log, split_providers(providers))
         else:
             self._runner = TorchRunner(model, self.dtype)
         #: Whether descriptors come from the encoder's own copy of the weights (torch bf16):
@@ -305,6 +306,12 @@ class Encoder:
     def __call__(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
         """The student when depth is given, else the teacher (like `DadModel.forward`)."""
         return self.teacher(rgb) if depth is None else self.student(rgb, depth)
+
+
+def split_providers(providers: str | Sequence[str]) -> list[str]:
+    """Provider names from a comma-separated string (node parameter, flag) or a sequence."""
+    items = providers.split(',') if isinstance(providers, str) else list(providers)
+    return [name.strip() for name in items if name.strip()]
 
 
 def _check_kind(kind: str) -> None:
