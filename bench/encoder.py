@@ -7,7 +7,7 @@ synthetic forest frames (min cosine, top-1 agreement of queries from one travers
 a database from another). The thread policy (`apply_thread_policy`) is applied before torch
 starts, as the CLI and node do. The header names the CPU model, its kind for the auto policy
 and the load average; `--busy N` adds N busy processes for the whole run. bf16 rows are
-left out on CPUs without bf16 units (emulated there, about 7x slower than fp32) unless
+left out on CPUs without bf16 units (emulated there, about 6x slower than fp32) unless
 `--bf16`. Targets: the default (auto/auto) path >= 3.5x faster than fp32 at batch 1 on AMX,
 >= 2.5x on AVX2, with top-1 agreement >= 99%; the plain functional forward row checks the
 model adds no overhead over hand-written torch (teacher / plain <= 1.05).

@@ -193,9 +193,10 @@ class OpenVinoRunner:
     def compile_config(self) -> dict[str, Any]:
         """Properties passed to compile_model: precision, latency, one stream, every core.
 
-        OpenVINO's own thread choice for the latency hint left one of two cores idle on an
-        AVX2 CPU (docs/model.md); one stream on every core the process may use, as torch's
-        thread policy does, was 1.1x to 1.5x faster there. `properties` override these.
+        On a 2-core AVX2 CPU one stream on every core the process may use (as torch's
+        thread policy counts them) beat OpenVINO's own thread choice for the latency hint:
+        1.05x with the cores 5x oversubscribed (docs/model.md), 1.5x in issue 25's probe on
+        quieter cores. `properties` override these.
         """
         threads = self.num_threads if self.num_threads > 0 else usable_cores()
         config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
