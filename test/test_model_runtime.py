@@ -274,3 +274,15 @@ def test_damaged_cache_entry_is_converted_again(model, batch, ov_cache, ov_fp32)
     assert any('unreadable' in line for line in lines)
     assert enc._runner.entries[('teacher', 126, 154)] == (folder, False)
     assert (folder / 'model.xml').read_text().startswith('<?xml')
+
+
+def test_openvino_compiles_one_stream_on_every_usable_core(model) -> None:
+    pytest.importorskip('openvino')
+    from dad_ros.model.openvino_backend import OpenVinoRunner, usable_cores
+
+    config = OpenVinoRunner(model, 'fp32').compile_config()
+    assert config['NUM_STREAMS'] == '1'
+    assert config['INFERENCE_NUM_THREADS'] == str(usable_cores())
+    assert OpenVinoRunner(model, 'fp32', 1).compile_config()['INFERENCE_NUM_THREADS'] == '1'
+    own = OpenVinoRunner(model, 'fp32', properties={'INFERENCE_NUM_THREADS': '0'})
+    assert own.compile_config()['INFERENCE_NUM_THREADS'] == '0'  # properties win
