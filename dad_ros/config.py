@@ -228,7 +228,7 @@ class NodeConfig:
     backend: str = param('auto', 'encoder runtime: torch, openvino (CPU only, the '
                          'dad_ros[openvino] extra), onnxruntime (the dad_ros[onnx] extra) or '
                          'auto (by CPU kind and load, docs/model.md: torch bf16 with bf16 '
-                         'units, OpenVINO fp32 on free AVX2 cores, else torch)',
+                         'units, OpenVINO fp32 on AVX2 where installed, else torch)',
                          choices=defaults.BACKENDS, read_only=True)
     ort_providers: str = param('', 'onnxruntime execution providers in order, comma-separated '
                                '(e.g. TensorrtExecutionProvider,CUDAExecutionProvider); empty: '

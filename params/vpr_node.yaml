@@ -78,7 +78,7 @@ vpr_node:
     precision: 'auto'
     # encoder runtime: torch, openvino (CPU only, the dad_ros[openvino] extra), onnxruntime (the
     # dad_ros[onnx] extra) or auto (by CPU kind and load, docs/model.md: torch bf16 with bf16
-    # units, OpenVINO fp32 on free AVX2 cores, else torch) (torch|openvino|onnxruntime|auto)
+    # units, OpenVINO fp32 on AVX2 where installed, else torch) (torch|openvino|onnxruntime|auto)
     # (read-only)
     backend: 'auto'
     # onnxruntime execution providers in order, comma-separated (e.g.

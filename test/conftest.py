@@ -9,9 +9,10 @@ from hypothesis import settings
 
 # Two cores on CI: keep torch from oversubscribing when tests spawn subprocesses.
 os.environ.setdefault('OMP_NUM_THREADS', '2')
-# `auto` reads the CPU's load (dad_ros.model.policy): state it, so every run of the suite takes
-# the same path (torch) whatever else the machine is doing; policy tests pass loads explicitly.
-os.environ.setdefault('DAD_ROS_CPU_LOAD', '1')
+# `auto` picks OpenVINO on AVX2 CPUs (dad_ros.model.policy): keep the suite on torch on every
+# CPU, so tests that rely on auto = torch (bit-exact fp32) hold anywhere; the policy's own
+# tests pass flags and availability explicitly.
+os.environ.setdefault('DAD_ROS_AUTO_OPENVINO', '0')
 
 # CI runs the property tests on a fixed set of examples (a red CI is a regression, not a new
 # random draw); developers keep hypothesis's random exploration and its example database.

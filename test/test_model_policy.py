@@ -10,11 +10,12 @@ from dad_ros.model import runtime
 from dad_ros.model.policy import (
     BUSY_LOAD_PER_CORE,
     CPU_KINDS,
-    LOAD_ENV,
+    OPENVINO_ENV,
     auto_cpu_plan,
     cpu_busy,
     cpu_kind,
     load_per_core,
+    openvino_allowed,
 )
 from dad_ros.model.runtime import resolve_runtime
 
@@ -33,7 +34,7 @@ TABLE = [
     (AVX512_BF16, 'avx512_bf16', ('torch', 'bf16'), ('torch', 'bf16')),
     (VNNI, 'avx512_vnni', ('torch', 'fp32'), ('torch', 'fp32')),
     (AVX512, 'avx512', ('torch', 'fp32'), ('torch', 'fp32')),
-    (AVX2, 'avx2', ('openvino', 'fp32'), ('torch', 'fp32')),
+    (AVX2, 'avx2', ('openvino', 'fp32'), ('openvino', 'fp32')),
     (OLD, 'other', ('torch', 'fp32'), ('torch', 'fp32')),
 ]
 
@@ -70,18 +71,22 @@ def test_busy_threshold() -> None:
     assert not cpu_busy(BUSY_LOAD_PER_CORE - 0.01) and cpu_busy(BUSY_LOAD_PER_CORE)
 
 
-def test_load_comes_from_the_environment_when_stated(monkeypatch) -> None:
-    monkeypatch.setenv(LOAD_ENV, '0.25')
-    assert load_per_core() == 0.25
-    monkeypatch.setenv(LOAD_ENV, 'many')
-    with pytest.raises(ConfigError, match=LOAD_ENV):
-        load_per_core()
-    monkeypatch.delenv(LOAD_ENV)
+def test_openvino_can_be_kept_out_of_auto(monkeypatch) -> None:
+    monkeypatch.setenv(OPENVINO_ENV, '0')
+    assert not openvino_allowed()
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    assert resolve_runtime('auto', 'auto', CPU, AVX2, FREE)[0] == 'torch'
+    monkeypatch.setenv(OPENVINO_ENV, '1')
+    assert openvino_allowed()
+    monkeypatch.setenv(OPENVINO_ENV, 'yes')
+    with pytest.raises(ConfigError, match=OPENVINO_ENV):
+        openvino_allowed()
     assert load_per_core() >= 0
 
 
 @pytest.mark.parametrize(('flags', 'kind', 'free', 'busy'), TABLE)
 def test_resolve_runtime_applies_the_plan(monkeypatch, flags, kind, free, busy) -> None:
+    monkeypatch.setenv(OPENVINO_ENV, '1')
     monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
     monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: flags)
     for load, (backend, precision) in ((FREE, free), (BUSY, busy)):
@@ -91,6 +96,7 @@ def test_resolve_runtime_applies_the_plan(monkeypatch, flags, kind, free, busy) 
 
 
 def test_an_explicit_precision_keeps_torch_unless_the_plan_runs_it(monkeypatch) -> None:
+    monkeypatch.setenv(OPENVINO_ENV, '1')
     monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
     monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: AVX2)
     assert resolve_runtime('fp32', 'auto', CPU, AVX2, FREE)[0] == 'openvino'

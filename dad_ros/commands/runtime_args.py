@@ -23,7 +23,7 @@ def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
                         'fp16 (reference figures use fp32)')
     parser.add_argument('--backend', choices=BACKEND_CHOICES, default='auto',
                         help='encoder runtime: auto = by CPU kind and load (torch bf16 with '
-                        'bf16 units, OpenVINO fp32 on free AVX2 cores, else torch; '
+                        'bf16 units, OpenVINO fp32 on AVX2 where installed, else torch; '
                         'docs/model.md); openvino needs the dad_ros[openvino] extra and the '
                         'CPU, onnxruntime the dad_ros[onnx] extra')
     parser.add_argument('--ort-providers', default='', metavar='P1,P2',

@@ -8,13 +8,15 @@ cores, so the choice is made from those two facts alone, by a table that measure
 | --- | --- | --- |
 | AMX or AVX-512 BF16 | torch bf16 | torch bf16 |
 | AVX-512 VNNI / AVX-512 (no bf16) | torch fp32 | torch fp32 |
-| AVX2 | OpenVINO fp32 (tuned) where installed | torch fp32 |
+| AVX2 | OpenVINO fp32 where installed | OpenVINO fp32 where installed |
 | older | torch fp32 | torch fp32 |
 
-bf16 where bf16 units exist (3.9x fp32 on an AMX CPU), INT8 nowhere yet (it was slower than
-fp32 without VNNI and is not measured with it), fp32 otherwise, through OpenVINO on AVX2 only
-while the cores are free: OpenVINO's TBB threads lose several times their speed when a core
-is taken, torch with the passive wait policy does not.
+bf16 where bf16 units exist (3.9x fp32 on an AMX CPU; there OpenVINO lost 1.9x on a busy core
+and torch kept its speed), INT8 nowhere yet (slower than fp32 without VNNI, not measured
+with it), fp32 otherwise, through OpenVINO on AVX2 (1.05x and 1.46x torch fp32 in two runs on
+oversubscribed cores). The load is part of the reason so a log shows what the choice met;
+no measured row depends on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its
+first conversion of ViT-B took 36 s to 56 s here; the test suite sets it).
 """
 
 from __future__ import annotations
@@ -29,8 +31,8 @@ CPU_KINDS = ('amx', 'avx512_bf16', 'avx512_vnni', 'avx512', 'avx2', 'other')
 #: Load per core (1-minute load average / usable cores) from which cores count as busy:
 #: with one of two cores taken by another process the average is about 0.5 per core.
 BUSY_LOAD_PER_CORE = 0.5
-#: Environment variable that overrides the measured load per core.
-LOAD_ENV = 'DAD_ROS_CPU_LOAD'
+#: Environment variable: 0 keeps `auto` off OpenVINO (explicit `backend: openvino` still works).
+OPENVINO_ENV = 'DAD_ROS_AUTO_OPENVINO'
 
 
 class Plan(NamedTuple):
@@ -61,26 +63,22 @@ def cpu_busy(load_per_core: float) -> bool:
     return load_per_core >= BUSY_LOAD_PER_CORE
 
 
-def load_per_core() -> float:
-    """Load per core: $DAD_ROS_CPU_LOAD if set, else the 1-minute load average / cores.
-
-    The variable lets a launcher state what it knows (the rest of a robot's stack starts
-    with the node, after the average was read) and keeps test suites on one path.
+def openvino_allowed() -> bool:
+    """False when $DAD_ROS_AUTO_OPENVINO is 0 (a launcher or test suite opting out).
 
     Raises:
-        ConfigError: a DAD_ROS_CPU_LOAD that is not a number >= 0.
+        ConfigError: a value other than 0 or 1.
 
     """
-    given = os.environ.get(LOAD_ENV, '').strip()
-    if given:
-        try:
-            value = float(given)
-        except ValueError:
-            value = -1.0
-        if not value >= 0:
-            msg = f'{LOAD_ENV} must be a load per core >= 0 (e.g. 0 or 1), got {given!r}'
-            raise ConfigError(msg)
-        return value
+    value = os.environ.get(OPENVINO_ENV, '1').strip() or '1'
+    if value not in ('0', '1'):
+        msg = f'{OPENVINO_ENV} must be 0 or 1, got {value!r}'
+        raise ConfigError(msg)
+    return value == '1'
+
+
+def load_per_core() -> float:
+    """The 1-minute load average over the cores this process may use (0 where unknown)."""
     try:
         load = os.getloadavg()[0]
     except OSError:
@@ -95,7 +93,7 @@ def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool) -> Plan:
     Args:
         flags: CPU feature flags (`dad_ros.model.precision.cpu_flags`).
         load: Load per core when the encoder starts (`load_per_core`).
-        openvino: Whether the openvino package is importable.
+        openvino: Whether auto may use OpenVINO (installed, `openvino_allowed`).
 
     Returns:
         The plan, its reason naming the CPU kind and the load that decided it.
@@ -106,14 +104,11 @@ def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool) -> Plan:
     where = f'{kind} CPU, load {load:.2f} per core ({"busy" if busy else "free"})'
     if kind in ('amx', 'avx512_bf16'):
         return Plan('torch', 'bf16', f'{where}: bf16 units, torch keeps its speed under load')
-    if kind == 'avx2' and openvino and not busy:
+    if kind == 'avx2' and openvino:
         return Plan('openvino', 'fp32', f'{where}: OpenVINO fp32 is the fastest fp32 path '
                     'measured on AVX2')
-    if kind == 'avx2' and not busy:
-        return Plan('torch', 'fp32', f"{where}: no bf16 units; OpenVINO (faster here) is "
-                    "not installed: pip install 'dad_ros[openvino]'")
     if kind == 'avx2':
-        return Plan('torch', 'fp32', f'{where}: no bf16 units, torch keeps its speed on busy '
-                    'cores')
+        return Plan('torch', 'fp32', f"{where}: no bf16 units; OpenVINO (faster here) is "
+                    f"not installed or {OPENVINO_ENV}=0: pip install 'dad_ros[openvino]'")
     return Plan('torch', 'fp32', f'{where}: no bf16 units, fp32 (INT8 is not measured to win '
                 'here)')

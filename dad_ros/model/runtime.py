@@ -41,7 +41,7 @@ from dad_ros.errors import ConfigError
 from dad_ros.model import precision as precision_mod
 from dad_ros.model.dad import DadModel
 from dad_ros.model.export import KINDS
-from dad_ros.model.policy import auto_cpu_plan, load_per_core
+from dad_ros.model.policy import auto_cpu_plan, load_per_core, openvino_allowed
 from dad_ros.model.precision import PrecisionChoice, resolve_precision
 
 LOG = logging.getLogger(__name__)
@@ -149,7 +149,7 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
         return name, choice, reason
     flags = precision_mod.cpu_flags() if flags is None else flags
     plan = auto_cpu_plan(flags, load_per_core() if load is None else load,
-                         openvino_available())
+                         openvino_available() and openvino_allowed())
     if plan.precision != choice.name:
         return 'torch', choice, f'auto chose torch: {choice.name} was asked for ({plan.reason})'
     return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}'
