@@ -162,7 +162,7 @@ class OpenVinoRunner:
         model: The fp32 CPU model (kept: new sizes are converted from it on demand, and its
             aggregator runs the float32 `combine`).
         precision: fp32, bf16 or fp16 (OpenVINO's inference precision hint).
-        num_threads: OpenVINO inference threads; 0 lets OpenVINO choose.
+        num_threads: OpenVINO inference threads; 0: every core of the affinity mask.
         cache_dir: Where conversions are kept (default `default_cache_dir()`).
         log: Receives one line per conversion or cache problem.
         properties: Extra compile_model properties (they override the defaults).

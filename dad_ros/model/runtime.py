@@ -220,8 +220,9 @@ class Encoder:
         precision: fp32 | bf16 | fp16 | auto (see `resolve_precision`).
         backend: torch | openvino | onnxruntime | auto (see `resolve_runtime`).
         device: Where torch runs (None: where the model is). openvino needs the CPU.
-        num_threads: OpenVINO inference threads (0: OpenVINO's choice); torch's thread
-            count is process-wide, set by `dad_ros.util.threads.apply_thread_policy`.
+        num_threads: OpenVINO / onnxruntime threads (0: every usable core for OpenVINO,
+            onnxruntime's choice); torch's thread count is process-wide, set by
+            `dad_ros.util.threads.apply_thread_policy`.
         cache_dir: Conversion cache of openvino and onnxruntime (default
             $XDG_CACHE_HOME/dad_ros/openvino and .../onnx).
         log: Receives the start-up choices and conversion messages (default: logging).
