@@ -193,10 +193,11 @@ class OpenVinoRunner:
     def compile_config(self) -> dict[str, Any]:
         """Properties passed to compile_model: precision, latency, one stream, every core.
 
-        On a 2-core AVX2 CPU one stream on every core the process may use (as torch's
-        thread policy counts them) beat OpenVINO's own thread choice for the latency hint:
-        1.05x with the cores 5x oversubscribed (docs/model.md), 1.5x in issue 25's probe on
-        quieter cores. `properties` override these.
+        One stream on every core the process may use, counted as torch's thread policy
+        counts them, so both runtimes size themselves alike. On a 2-core AVX2 CPU with the
+        cores 5x oversubscribed it was 1.05x / 1.09x / 0.86x OpenVINO's own thread choice in
+        three runs (docs/model.md): no measurable difference at that load; issue 25's
+        quieter probe with these settings ran 1.5x its default. `properties` override these.
         """
         threads = self.num_threads if self.num_threads > 0 else usable_cores()
         config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],

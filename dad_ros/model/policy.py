@@ -13,10 +13,11 @@ cores, so the choice is made from those two facts alone, by a table that measure
 
 bf16 where bf16 units exist (3.9x fp32 on an AMX CPU; there OpenVINO lost 1.9x on a busy core
 and torch kept its speed), INT8 nowhere yet (slower than fp32 without VNNI, not measured
-with it), fp32 otherwise, through OpenVINO on AVX2 (1.05x and 1.46x torch fp32 in two runs on
-oversubscribed cores). The load is part of the reason so a log shows what the choice met;
-no measured row depends on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its
-first conversion of ViT-B took 36 s to 56 s here; the test suite sets it).
+with it), fp32 otherwise, through OpenVINO on AVX2 (1.05x, 1.46x and 0.91x torch fp32 in
+three runs on oversubscribed cores, geometric mean 1.12x; 1.5x in issue 25's quieter probe).
+The load is part of the reason so a log shows what the choice met; no measured row depends
+on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its first conversion of
+ViT-B took 17 s to 56 s here; the test suite sets it).
 """
 
 from __future__ import annotations
