@@ -9,6 +9,10 @@ from hypothesis import settings
 
 # Two cores on CI: keep torch from oversubscribing when tests spawn subprocesses.
 os.environ.setdefault('OMP_NUM_THREADS', '2')
+# `auto` picks OpenVINO on AVX2 CPUs (dad_ros.model.policy): keep the suite on torch on every
+# CPU, so tests that rely on auto = torch (bit-exact fp32) hold anywhere; the policy's own
+# tests pass flags and availability explicitly.
+os.environ.setdefault('DAD_ROS_AUTO_OPENVINO', '0')
 
 # The property tests run on a fixed set of examples by default, in CI and in `make test` alike
 # (a red run is a regression, not a new random draw). `make test-random` sets

@@ -325,3 +325,14 @@ def test_openvino_bf16_without_the_units_says_it_compiled_fp32(model, batch, ov_
     assert not _graph_precisions(enc, 'teacher') & {'bf16', 'f16'}
     assert any('bf16 was asked for, the CPU plugin compiled the teacher for 126x154 as fp32'
                in line for line in lines), lines
+
+def test_openvino_compiles_one_stream_on_every_usable_core(model) -> None:
+    pytest.importorskip('openvino')
+    from dad_ros.model.openvino_backend import OpenVinoRunner, usable_cores
+
+    config = OpenVinoRunner(model, 'fp32').compile_config()
+    assert config['NUM_STREAMS'] == '1'
+    assert config['INFERENCE_NUM_THREADS'] == str(usable_cores())
+    assert OpenVinoRunner(model, 'fp32', 1).compile_config()['INFERENCE_NUM_THREADS'] == '1'
+    own = OpenVinoRunner(model, 'fp32', properties={'INFERENCE_NUM_THREADS': '0'})
+    assert own.compile_config()['INFERENCE_NUM_THREADS'] == '0'  # properties win

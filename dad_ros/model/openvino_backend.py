@@ -162,7 +162,7 @@ class OpenVinoRunner:
         model: The fp32 CPU model (kept: new sizes are converted from it on demand, and its
             aggregator runs the float32 `combine`).
         precision: fp32, bf16 or fp16 (OpenVINO's inference precision hint).
-        num_threads: OpenVINO inference threads; 0 lets OpenVINO choose.
+        num_threads: OpenVINO inference threads; 0: every core of the affinity mask.
         cache_dir: Where conversions are kept (default `default_cache_dir()`).
         log: Receives one line per conversion or cache problem.
         properties: Extra compile_model properties (they override the defaults).
@@ -191,11 +191,18 @@ class OpenVinoRunner:
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
     def compile_config(self) -> dict[str, Any]:
-        """Properties passed to compile_model: precision, latency hint, thread count."""
+        """Properties passed to compile_model: precision, latency, one stream, every core.
+
+        One stream on every core the process may use, counted as torch's thread policy
+        counts them, so both runtimes size themselves alike. On a 2-core AVX2 CPU with the
+        cores 5x oversubscribed it was 1.05x / 1.09x / 0.86x OpenVINO's own thread choice in
+        three runs (docs/model.md): no measurable difference at that load; issue 25's
+        quieter probe with these settings ran 1.5x its default. `properties` override these.
+        """
+        threads = self.num_threads if self.num_threads > 0 else usable_cores()
         config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
-                                  'PERFORMANCE_HINT': 'LATENCY'}
-        if self.num_threads > 0:
-            config['INFERENCE_NUM_THREADS'] = str(self.num_threads)
+                                  'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': '1',
+                                  'INFERENCE_NUM_THREADS': str(threads)}
         return {**config, **self.properties}
 
     def prepare(self, kind: str, size: tuple[int, int]) -> Any:
@@ -236,6 +243,13 @@ class OpenVinoRunner:
                 for i in range(3)]
         with torch.inference_mode():
             return self.model.aggregator.combine(*outs)
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity mask), as the torch thread policy counts."""
+    if hasattr(os, 'sched_getaffinity'):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
 
 
 def _host(x: Tensor) -> np.ndarray:

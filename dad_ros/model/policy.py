@@ -1,0 +1,115 @@
+"""The `auto` choice of backend and precision on a CPU: one pure function of flags and load.
+
+What wins depends on which matrix units the CPU has and on whether other processes share its
+cores, so the choice is made from those two facts alone, by a table that measurements filled
+(docs/model.md, "Auto policy"; `bench/encoder.py`, `bench/threads.py`):
+
+| CPU kind | idle cores | busy cores |
+| --- | --- | --- |
+| AMX or AVX-512 BF16 | torch bf16 | torch bf16 |
+| AVX-512 VNNI / AVX-512 (no bf16) | torch fp32 | torch fp32 |
+| AVX2 | OpenVINO fp32 where installed | OpenVINO fp32 where installed |
+| older | torch fp32 | torch fp32 |
+
+bf16 where bf16 units exist (3.9x fp32 on an AMX CPU; there OpenVINO lost 1.9x on a busy core
+and torch kept its speed), INT8 nowhere yet (slower than fp32 without VNNI, not measured
+with it), fp32 otherwise, through OpenVINO on AVX2 (1.05x, 1.46x and 0.91x torch fp32 in
+three runs on oversubscribed cores, geometric mean 1.12x; 1.5x in issue 25's quieter probe).
+The load is part of the reason so a log shows what the choice met; no measured row depends
+on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its first conversion of
+ViT-B took 17 s to 56 s here; the test suite sets it).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import NamedTuple
+
+from dad_ros.errors import ConfigError
+
+#: CPU kinds, fastest matrix units first.
+CPU_KINDS = ('amx', 'avx512_bf16', 'avx512_vnni', 'avx512', 'avx2', 'other')
+#: Load per core (1-minute load average / usable cores) from which cores count as busy:
+#: with one of two cores taken by another process the average is about 0.5 per core.
+BUSY_LOAD_PER_CORE = 0.5
+#: Environment variable: 0 keeps `auto` off OpenVINO (explicit `backend: openvino` still works).
+OPENVINO_ENV = 'DAD_ROS_AUTO_OPENVINO'
+
+
+class Plan(NamedTuple):
+    """What `auto` runs: backend, precision name, and why (for the start-up log)."""
+
+    backend: str
+    precision: str
+    reason: str
+
+
+def cpu_kind(flags: frozenset[str]) -> str:
+    """The CPU kind of a flag set (Linux /proc/cpuinfo names), see `CPU_KINDS`."""
+    if 'amx_bf16' in flags:
+        return 'amx'
+    if 'avx512_bf16' in flags:
+        return 'avx512_bf16'
+    if 'avx512_vnni' in flags or 'avx512vnni' in flags:
+        return 'avx512_vnni'
+    if 'avx512f' in flags:
+        return 'avx512'
+    if 'avx2' in flags:
+        return 'avx2'
+    return 'other'
+
+
+def cpu_busy(load_per_core: float) -> bool:
+    """Whether other processes hold the cores (see `BUSY_LOAD_PER_CORE`)."""
+    return load_per_core >= BUSY_LOAD_PER_CORE
+
+
+def openvino_allowed() -> bool:
+    """False when $DAD_ROS_AUTO_OPENVINO is 0 (a launcher or test suite opting out).
+
+    Raises:
+        ConfigError: a value other than 0 or 1.
+
+    """
+    value = os.environ.get(OPENVINO_ENV, '1').strip() or '1'
+    if value not in ('0', '1'):
+        msg = f'{OPENVINO_ENV} must be 0 or 1, got {value!r}'
+        raise ConfigError(msg)
+    return value == '1'
+
+
+def load_per_core() -> float:
+    """The 1-minute load average over the cores this process may use (0 where unknown)."""
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        return 0.0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
+    return load / max(1, cores or 1)
+
+
+def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool) -> Plan:
+    """Backend and precision for `auto` on a CPU with `flags`, `load` per core.
+
+    Args:
+        flags: CPU feature flags (`dad_ros.model.precision.cpu_flags`).
+        load: Load per core when the encoder starts (`load_per_core`).
+        openvino: Whether auto may use OpenVINO (installed, `openvino_allowed`).
+
+    Returns:
+        The plan, its reason naming the CPU kind and the load that decided it.
+
+    """
+    kind = cpu_kind(flags)
+    busy = cpu_busy(load)
+    where = f'{kind} CPU, load {load:.2f} per core ({"busy" if busy else "free"})'
+    if kind in ('amx', 'avx512_bf16'):
+        return Plan('torch', 'bf16', f'{where}: bf16 units, torch keeps its speed under load')
+    if kind == 'avx2' and openvino:
+        return Plan('openvino', 'fp32', f'{where}: OpenVINO fp32 is the fastest fp32 path '
+                    'measured on AVX2')
+    if kind == 'avx2':
+        return Plan('torch', 'fp32', f"{where}: no bf16 units; OpenVINO (faster here) is "
+                    f"not installed or {OPENVINO_ENV}=0: pip install 'dad_ros[openvino]'")
+    return Plan('torch', 'fp32', f'{where}: no bf16 units, fp32 (INT8 is not measured to win '
+                'here)')
