@@ -7,6 +7,8 @@
   <maintainer email="dad-ros@example.org">dad_ros developers</maintainer>
   <license>GPL-3.0-only</license>
 
+  <!-- Every key here resolves in ros/rosdistro (test/test_rosdep_keys.py, against the pinned
+       copy test/data/rosdep_keys.yaml), so rosdep install resolves them all. -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
@@ -23,9 +25,11 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-torch-pip</exec_depend>
-  <exec_depend>python3-faiss-pip</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-faiss</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- optional at run time: camera_to_base from /tf_static when it imports -->
+  <exec_depend>tf2_ros</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
 
