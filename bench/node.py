@@ -289,6 +289,7 @@ def node_stats(params: dict[str, Any], run: Callable[[Any, Any, int], int]) -> d
 
     from dad_ros.ros.vpr_node import VprNode
 
+    params = {'rgb_topic': RGB_TOPIC, 'depth_topic': DEPTH_TOPIC, **params}
     domain = new_domain_id()
     process = psutil.Process(os.getpid())
     rss: list[float] = []

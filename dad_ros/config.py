@@ -37,13 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
-from dad_ros import defaults
+from dad_ros import defaults, topics
 from dad_ros.depth.names import KINDS as DEPTH_KINDS
 from dad_ros.depth.settings import DEFAULT_INPUT_SIZE as DEFAULT_DEPTH_INPUT_SIZE
 from dad_ros.depth.settings import NODE_SOURCES as NODE_DEPTH_SOURCES
 from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
+from dad_ros.util.ros_home import DEFAULT_MAP_PATH, resolve_map_path
 from dad_ros.verify.config import DEFAULT_CAMERA_TO_BASE, VerifyConfig
 
 #: The node name the params YAML is keyed by.
@@ -154,25 +155,30 @@ class NodeConfig:
                                  'built from', read_only=True)
     dad_checkpoint: str = param('', 'DAD checkpoint (dad.pt) with the depth embedding; empty: '
                                 'RGB teacher descriptors only', read_only=True)
-    map_path: str = param('~/.ros/dad_ros/map', 'descriptor map directory; reopened and '
-                          'extended on restart', read_only=True)
+    map_path: str = param(DEFAULT_MAP_PATH, 'descriptor map directory; reopened and extended '
+                          'on restart; {ros_home} is $ROS_HOME (~/.ros when unset), {namespace} '
+                          "the node's namespace (/robot1; empty at the root)", read_only=True)
     reset_map_on_start: bool = param(False, 'delete every keyframe of the map at start-up',
                                      read_only=True)
     insert_keyframes: bool = param(True, 'add keyframes to the map after querying it (false: '
                                    'localise against a fixed map)')
     # Inputs.
-    rgb_topic: str = param('/camera/color/image_raw', 'RGB image topic', read_only=True)
-    depth_topic: str = param('/camera/depth/image_raw', 'depth image topic; empty: RGB only '
+    rgb_topic: str = param('rgb/image', 'RGB image topic (relative: under the node namespace; '
+                           'remap it onto the camera, e.g. rgb/image:=/camera/color/image_raw)',
+                           read_only=True)
+    depth_topic: str = param('depth/image', 'depth image topic, registered to the colour camera '
+                             '(e.g. /camera/aligned_depth_to_color/image_raw); empty: RGB only '
                              '(teacher descriptors)', read_only=True)
-    odom_topic: str = param('/odom', 'nav_msgs/Odometry topic for keyframe poses and distance '
+    odom_topic: str = param('odom', 'nav_msgs/Odometry topic for keyframe poses and distance '
                             'keyframing; empty: no odometry', read_only=True)
-    rgb_transport: str = param('auto', 'RGB message type: raw (Image), compressed '
-                               '(CompressedImage) or auto (compressed when the topic ends in '
-                               '/compressed)', choices=('auto', 'raw', 'compressed'),
-                               read_only=True)
-    depth_transport: str = param('auto', 'depth message type: raw (Image 16UC1/32FC1), '
-                                 'compressedDepth, or auto (by the /compressedDepth topic '
-                                 'suffix)', choices=('auto', 'raw', 'compressedDepth'),
+    rgb_transport: str = param('auto', 'RGB transport as image_transport names it: raw (Image on '
+                               'rgb_topic), compressed (CompressedImage on rgb_topic/compressed) '
+                               'or auto (compressed when rgb_topic ends in /compressed)',
+                               choices=('auto', 'raw', 'compressed'), read_only=True)
+    depth_transport: str = param('auto', 'depth transport: raw (Image 16UC1/32FC1 on '
+                                 'depth_topic), compressedDepth (on depth_topic/compressedDepth) '
+                                 'or auto (compressedDepth when depth_topic ends in '
+                                 '/compressedDepth)', choices=('auto', 'raw', 'compressedDepth'),
                                  read_only=True)
     depth_source: str = param('topic', "where the DAD student's depth comes from: topic "
                               '(depth_topic, synchronised with RGB) or dav2 (Depth Anything V2 '
@@ -209,7 +215,7 @@ class NodeConfig:
                              'dropped (1: latest wins)', low=1, high=1000, read_only=True)
     camera_info_topic: str = param('', 'sensor_msgs/CameraInfo topic with the RGB camera\'s '
                                    'intrinsics (for verification); empty: next to rgb_topic '
-                                   '(/camera/color/image_raw -> /camera/color/camera_info)',
+                                   '(rgb/image -> rgb/camera_info, relative stays relative)',
                                    read_only=True)
     camera_intrinsics: tuple[float, ...] = param(
         (0.0, 0.0, 0.0, 0.0), 'fx, fy, cx, cy (px, OpenCV convention) of the RGB images as '
@@ -316,6 +322,9 @@ class NodeConfig:
         'qy, qz, qw; default: the REP 103 optical-to-body rotation, no offset', read_only=True)
     diagnostics_period_s: float = param(1.0, 'interval of /diagnostics messages (s)', low=0.1,
                                         high=60.0, read_only=True)
+    silent_input_s: float = param(5.0, 'an input without messages this long is silent: a WARN '
+                                  'naming it and its type every this many seconds, and '
+                                  '/diagnostics WARN (s)', low=0.1, high=3600.0, read_only=True)
     # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
     extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -327,6 +336,10 @@ class NodeConfig:
             raise ConfigError('parameter rgb_topic is empty: the node needs an RGB topic')
         if not self.map_path:
             raise ConfigError('parameter map_path is empty: give the map directory')
+        try:
+            resolve_map_path(self.map_path)
+        except ValueError as err:
+            raise ConfigError(f'parameter {err}') from None
         if (self.dad_checkpoint and self.depth_source == 'topic' and not self.depth_topic
                 and not self.teacher_without_depth):
             msg = ('dad_checkpoint is set but depth_topic is empty: give a depth topic, set '
@@ -382,8 +395,8 @@ class NodeConfig:
 
     @property
     def map_dir(self) -> Path:
-        """`map_path` with `~` expanded."""
-        return Path(os.path.expanduser(self.map_path))
+        """`map_path` with `~`, `{ros_home}` and `{namespace}` (root: empty) expanded."""
+        return resolve_map_path(self.map_path)
 
     @property
     def use_depth(self) -> bool:
@@ -416,13 +429,7 @@ class NodeConfig:
         Drivers publish `<namespace>/camera_info` beside `<namespace>/image_raw`; a transport
         suffix (`/compressed`) belongs to the image topic, not to the namespace.
         """
-        if self.camera_info_topic:
-            return self.camera_info_topic
-        topic = self.rgb_topic.rstrip('/')
-        for suffix in ('/compressed', '/compressedDepth', '/theora'):
-            topic = topic.removesuffix(suffix)
-        namespace = topic.rsplit('/', 1)[0] if '/' in topic else ''
-        return f'{namespace}/camera_info'
+        return self.camera_info_topic or topics.camera_info_topic(self.rgb_topic)
 
     @property
     def default_camera_to_base(self) -> bool:
@@ -447,16 +454,22 @@ class NodeConfig:
     @property
     def rgb_compressed(self) -> bool:
         """Whether the RGB topic carries sensor_msgs/CompressedImage."""
-        if self.rgb_transport == 'auto':
-            return self.rgb_topic.rstrip('/').endswith('/compressed')
-        return self.rgb_transport == 'compressed'
+        return topics.transport_of(self.rgb_subscription) == 'compressed'
 
     @property
     def depth_compressed(self) -> bool:
         """Whether the depth topic carries compressedDepth CompressedImage messages."""
-        if self.depth_transport == 'auto':
-            return self.depth_topic.rstrip('/').endswith('/compressedDepth')
-        return self.depth_transport == 'compressedDepth'
+        return topics.transport_of(self.depth_subscription) == 'compressedDepth'
+
+    @property
+    def rgb_subscription(self) -> str:
+        """The RGB topic subscribed: `<rgb_topic>/compressed` with rgb_transport compressed."""
+        return topics.subscription_topic(self.rgb_topic, self.rgb_transport)
+
+    @property
+    def depth_subscription(self) -> str:
+        """The depth topic subscribed (`<depth_topic>/compressedDepth` for that transport)."""
+        return topics.subscription_topic(self.depth_topic, self.depth_transport)
 
 
 def parameter_table(cls: type) -> tuple[ParamSpec, ...]:

@@ -92,7 +92,9 @@ def node_yaml() -> str:
         '# vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).',
         '# Generated from dad_ros/config.py (NodeConfig) by `make params`: edit the field there,',
         '# then regenerate. Read-only ones (paths, topics, device) are fixed once the node runs.',
-        f'{NODE_NAME}:',
+        f'# Keyed /** so it applies under any namespace and node name (/robot1/{NODE_NAME}, ...);',
+        '# relative topics resolve under the namespace: remap them onto the camera.',
+        "'/**':",
         '  ros__parameters:',
     ]
     for spec in PARAMETERS:

@@ -1,31 +1,38 @@
 # vpr_node parameters (ros2 run dad_ros vpr_node --ros-args --params-file THIS).
 # Generated from dad_ros/config.py (NodeConfig) by `make params`: edit the field there,
 # then regenerate. Read-only ones (paths, topics, device) are fixed once the node runs.
-vpr_node:
+# Keyed /** so it applies under any namespace and node name (/robot1/vpr_node, ...);
+# relative topics resolve under the namespace: remap them onto the camera.
+'/**':
   ros__parameters:
     # SALAD checkpoint (official flat layout) the encoder is built from (read-only)
     base_checkpoint: ''
     # DAD checkpoint (dad.pt) with the depth embedding; empty: RGB teacher descriptors only
     # (read-only)
     dad_checkpoint: ''
-    # descriptor map directory; reopened and extended on restart (read-only)
-    map_path: '~/.ros/dad_ros/map'
+    # descriptor map directory; reopened and extended on restart; {ros_home} is $ROS_HOME (~/.ros
+    # when unset), {namespace} the node's namespace (/robot1; empty at the root) (read-only)
+    map_path: '{ros_home}/dad_ros{namespace}/map'
     # delete every keyframe of the map at start-up (read-only)
     reset_map_on_start: false
     # add keyframes to the map after querying it (false: localise against a fixed map)
     insert_keyframes: true
-    # RGB image topic (read-only)
-    rgb_topic: '/camera/color/image_raw'
-    # depth image topic; empty: RGB only (teacher descriptors) (read-only)
-    depth_topic: '/camera/depth/image_raw'
+    # RGB image topic (relative: under the node namespace; remap it onto the camera, e.g.
+    # rgb/image:=/camera/color/image_raw) (read-only)
+    rgb_topic: 'rgb/image'
+    # depth image topic, registered to the colour camera (e.g.
+    # /camera/aligned_depth_to_color/image_raw); empty: RGB only (teacher descriptors) (read-only)
+    depth_topic: 'depth/image'
     # nav_msgs/Odometry topic for keyframe poses and distance keyframing; empty: no odometry
     # (read-only)
-    odom_topic: '/odom'
-    # RGB message type: raw (Image), compressed (CompressedImage) or auto (compressed when the
-    # topic ends in /compressed) (auto|raw|compressed) (read-only)
+    odom_topic: 'odom'
+    # RGB transport as image_transport names it: raw (Image on rgb_topic), compressed
+    # (CompressedImage on rgb_topic/compressed) or auto (compressed when rgb_topic ends in
+    # /compressed) (auto|raw|compressed) (read-only)
     rgb_transport: 'auto'
-    # depth message type: raw (Image 16UC1/32FC1), compressedDepth, or auto (by the
-    # /compressedDepth topic suffix) (auto|raw|compressedDepth) (read-only)
+    # depth transport: raw (Image 16UC1/32FC1 on depth_topic), compressedDepth (on
+    # depth_topic/compressedDepth) or auto (compressedDepth when depth_topic ends in
+    # /compressedDepth) (auto|raw|compressedDepth) (read-only)
     depth_transport: 'auto'
     # where the DAD student's depth comes from: topic (depth_topic, synchronised with RGB) or dav2
     # (Depth Anything V2 on each RGB keyframe, in the worker thread; no depth subscription)
@@ -61,7 +68,7 @@ vpr_node:
     # (read-only)
     buffer_size: 1
     # sensor_msgs/CameraInfo topic with the RGB camera's intrinsics (for verification); empty: next
-    # to rgb_topic (/camera/color/image_raw -> /camera/color/camera_info) (read-only)
+    # to rgb_topic (rgb/image -> rgb/camera_info, relative stays relative) (read-only)
     camera_info_topic: ''
     # fx, fy, cx, cy (px, OpenCV convention) of the RGB images as published, overriding CameraInfo;
     # all 0: use CameraInfo
@@ -161,3 +168,6 @@ vpr_node:
     camera_to_base: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
     # interval of /diagnostics messages (s) [0.1, 60] (read-only)
     diagnostics_period_s: 1.0
+    # an input without messages this long is silent: a WARN naming it and its type every this many
+    # seconds, and /diagnostics WARN (s) [0.1, 3600] (read-only)
+    silent_input_s: 5.0

@@ -156,7 +156,10 @@ def node_params(s: Settings, base: Path, dad: Path, map_dir: Path, min_score: fl
             'device': 'cpu', 'num_threads': 1, 'image_size': s.image_size,
             'precision': 'fp32',  # min_score is calibrated on fp32 embeddings (calibrate)
             'min_score': float(min_score), 'top_k': s.top_k,
-            'exclude_recent_s': s.exclude_recent_s, 'verify': 'on', 'buffer_size': s.frames}
+            'exclude_recent_s': s.exclude_recent_s, 'verify': 'on', 'buffer_size': s.frames,
+            # the synthetic bag's topics (the node's defaults are relative, for remapping)
+            'rgb_topic': '/camera/color/image_raw', 'depth_topic': '/camera/depth/image_raw',
+            'odom_topic': '/odom'}
 
 
 def play_args(s: Settings, bag: Path, config: NodeConfig) -> list[str]:

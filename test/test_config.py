@@ -12,7 +12,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from dad_ros.config import (
-    NODE_NAME,
     PARAMETERS,
     SPECS,
     NodeConfig,
@@ -69,7 +68,7 @@ def test_a_mistyped_parameter_field_fails_at_definition(annotation, default, kwa
 
 def test_shipped_yaml_has_every_parameter_with_its_default() -> None:
     data = yaml.safe_load(PARAMS_YAML.read_text())
-    params = data[NODE_NAME]['ros__parameters']
+    params = data['/**']['ros__parameters']
     assert list(params) == [spec.name for spec in PARAMETERS]
     config = NodeConfig.from_yaml(PARAMS_YAML)
     assert config == NodeConfig()
@@ -157,21 +156,58 @@ def test_replace_validates_again() -> None:
     ('/camera/color/image_raw/compressed', 'auto', True),
     ('/camera/color/image_raw', 'compressed', True),
     ('/camera/color/image_raw/compressed', 'raw', False),
+    ('rgb/image', 'auto', False),
+    ('rgb/image', 'compressed', True),
 ])
 def test_rgb_transport(topic, transport, expected) -> None:
     config = NodeConfig(rgb_topic=topic, rgb_transport=transport)
     assert config.rgb_compressed is expected
 
 
+@pytest.mark.parametrize(('topic', 'transport', 'subscribed'), [
+    ('rgb/image', 'auto', 'rgb/image'),
+    ('rgb/image', 'compressed', 'rgb/image/compressed'),  # as image_transport names it
+    ('rgb/image/compressed', 'compressed', 'rgb/image/compressed'),  # not doubled
+    ('/cam/image_raw/compressed', 'raw', '/cam/image_raw'),
+])
+def test_compressed_transport_subscribes_the_image_transport_topic(topic, transport,
+                                                                   subscribed) -> None:
+    assert NodeConfig(rgb_topic=topic, rgb_transport=transport).rgb_subscription == subscribed
+
+
+def test_relative_defaults_stay_relative() -> None:
+    """rtabmap/cslam-style defaults resolve under the node's namespace; remap them."""
+    config = NodeConfig()
+    assert (config.rgb_topic, config.depth_topic, config.odom_topic) == (
+        'rgb/image', 'depth/image', 'odom')
+    assert config.camera_info == 'rgb/camera_info'
+    assert NodeConfig(rgb_topic='image').camera_info == 'camera_info'
+    assert NodeConfig(rgb_topic='rgb/image/compressed').camera_info == 'rgb/camera_info'
+    assert NodeConfig(depth_transport='compressedDepth').depth_subscription == \
+        'depth/image/compressedDepth'
+
+
 def test_depth_transport() -> None:
     assert NodeConfig(depth_topic='/d/image_raw/compressedDepth').depth_compressed
     assert not NodeConfig(depth_topic='/d/image_raw').depth_compressed
     assert NodeConfig(depth_transport='compressedDepth').depth_compressed
+    assert NodeConfig(depth_transport='compressedDepth').depth_subscription.endswith(
+        '/compressedDepth')
 
 
 def test_map_dir_expands_home(monkeypatch, tmp_path) -> None:
     monkeypatch.setenv('HOME', str(tmp_path))
     assert NodeConfig(map_path='~/m').map_dir == tmp_path / 'm'
+
+
+def test_default_map_dir_lives_under_ros_home(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv('HOME', str(tmp_path))
+    monkeypatch.delenv('ROS_HOME', raising=False)
+    assert NodeConfig().map_dir == tmp_path / '.ros' / 'dad_ros' / 'map'
+    monkeypatch.setenv('ROS_HOME', str(tmp_path / 'rh'))
+    assert NodeConfig().map_dir == tmp_path / 'rh' / 'dad_ros' / 'map'
+    with pytest.raises(ConfigError, match=r'map_path .*only \{ros_home\} and \{namespace\}'):
+        NodeConfig(map_path='{robot}/map')
 
 
 def test_yaml_wildcard_block_is_overridden_by_node_block(tmp_path) -> None:
@@ -246,7 +282,8 @@ def test_verification_follows_depth_and_the_camera_info_topic_follows_rgb() -> N
     dav2 = NodeConfig(dad_checkpoint='dad.pt', depth_source='dav2', depth_checkpoint='v.pth')
     assert not dav2.verifies and not dav2.subscribes_depth
     assert dav2.replace(verify='on').verifies and dav2.replace(verify='on').subscribes_depth
-    assert NodeConfig().camera_info == '/camera/color/camera_info'
+    assert NodeConfig(rgb_topic='/camera/color/image_raw').camera_info == \
+        '/camera/color/camera_info'
     assert NodeConfig(rgb_topic='/cam/image_raw/compressed').camera_info == '/cam/camera_info'
     assert NodeConfig(camera_info_topic='/k').camera_info == '/k'
     assert NodeConfig().default_camera_to_base

@@ -78,6 +78,7 @@ def _overrides(model: Dav2Model, tmp_path: Path, **extra: Any) -> list[Any]:
     from rclpy.parameter import Parameter
 
     values: dict[str, Any] = dict(
+        rgb_topic='/camera/color/image_raw', depth_topic='/camera/depth/image_raw',
         base_checkpoint=str(model.base), dad_checkpoint=str(model.dad),
         map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
         min_score=model.min_score, top_k=3, exclude_recent_s=2.5, duplicate_window_s=0.5,

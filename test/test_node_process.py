@@ -30,7 +30,8 @@ def checkpoints(tmp_path_factory):
 
 def _params(checkpoints, tmp_path: Path, **extra) -> Path:
     base, dad = checkpoints
-    values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+    values = dict(rgb_topic='/camera/color/image_raw', depth_topic='/camera/depth/image_raw',
+                  base_checkpoint=str(base), dad_checkpoint=str(dad),
                   map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
                   keyframe_min_interval_s=0.0, buffer_size=50, num_threads=1,
                   min_score=0.997, exclude_recent_s=2.5)

@@ -43,7 +43,8 @@ def _overrides(checkpoints, tmp_path, **extra):
     from rclpy.parameter import Parameter
 
     base, dad = checkpoints
-    values = dict(base_checkpoint=str(base), dad_checkpoint=str(dad),
+    values = dict(rgb_topic='/camera/color/image_raw', depth_topic='/camera/depth/image_raw',
+                  base_checkpoint=str(base), dad_checkpoint=str(dad),
                   map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
                   min_score=-1.0, top_k=5, exclude_recent_s=2.5, duplicate_window_s=0.0,
                   keyframe_min_interval_s=0.0, buffer_size=50, odom_topic='/odom',

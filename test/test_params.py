@@ -43,7 +43,7 @@ def test_check_fails_on_a_hand_edit_and_write_repairs_it(tmp_path, capsys) -> No
 
 def test_node_yaml_round_trips_every_default_with_its_type() -> None:
     text = params.node_yaml()
-    values = yaml.safe_load(text)[NODE_NAME]['ros__parameters']
+    values = yaml.safe_load(text)['/**']['ros__parameters']
     assert list(values) == [spec.name for spec in PARAMETERS]
     for spec in PARAMETERS:
         # rclpy refuses an int for a double parameter: floats must read back as floats.

@@ -55,8 +55,10 @@ from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
-from dad_ros.ros import messages
+from dad_ros.ros import messages, watchdog
+from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
+from dad_ros.util.ros_home import resolve_map_path
 from dad_ros.util.stamps import stamp_to_sec
 from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
 
@@ -89,6 +91,12 @@ def input_qos(config: NodeConfig) -> QoSProfile:
     return QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
                       reliability=RELIABILITY[config.qos_reliability],
                       durability=qos_profile_sensor_data.durability)
+
+
+def message_type_name(msg_type: Any) -> str:
+    """`sensor_msgs/msg/Image` for the Image class (as `ros2 topic info` prints it)."""
+    package = msg_type.__module__.split('.')[0]
+    return f'{package}/msg/{msg_type.__name__}'
 
 
 def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -187,6 +195,10 @@ class VprNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self.config = self._declare_parameters()
+        # {ros_home}/{namespace} resolved here, where the namespace is known: two robots on
+        # one host with one params file get two maps (and two map locks).
+        self.config = self.config.replace(map_path=str(resolve_map_path(
+            self.config.map_path, self.get_namespace())))
         # Before the worker imports torch: OpenMP reads its wait policy once, at start.
         self.thread_policy: ThreadPolicy = apply_thread_policy(self.config.num_threads)
         #: What the encoder runs (set by the worker once the recognizer is built).
@@ -200,6 +212,9 @@ class VprNode(Node):
         self._marker_id = 0
         self._diag_last = (time.monotonic(), 0, 0, 0, 0, 0)
         self._camera: Intrinsics | None = None  # the latest CameraInfo (callback thread)
+        #: Resolved input topic -> the message type subscribed there ('sensor_msgs/msg/Image').
+        self.input_types: dict[str, str] = {}
+        self.watchdog = InputWatchdog({})
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
@@ -242,11 +257,12 @@ class VprNode(Node):
         kind = 'student (RGB-D)' if config.use_depth else 'teacher (RGB)'
         if config.use_depth and config.depth_source == 'dav2':
             kind = 'student (RGB + Depth Anything V2)'
+        topic = self.resolve_topic_name
         self.get_logger().info(
             f'ready: {kind} descriptors, map {config.map_dir} with '
-            f'{self.stats.map_size} keyframes, rgb {config.rgb_topic}'
-            + (f', depth {config.depth_topic}' if config.subscribes_depth else '')
-            + (f', odom {config.odom_topic}' if config.odom_topic else '')
+            f'{self.stats.map_size} keyframes, rgb {topic(config.rgb_subscription)}'
+            + (f', depth {topic(config.depth_subscription)}' if config.subscribes_depth else '')
+            + (f', odom {topic(config.odom_topic)}' if config.odom_topic else '')
             + (f', verified loops (intrinsics from {self._intrinsics_source()})'
                if self._verifying else ', unverified loops'))
 
@@ -323,11 +339,9 @@ class VprNode(Node):
     def _subscribe(self) -> None:
         config = self.config
         qos = input_qos(config)
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
         rgb_type = CompressedImage if config.rgb_compressed else Image
         if self._verifying:
-            self.create_subscription(CameraInfo, config.camera_info, self._on_camera_info, qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(CameraInfo, config.camera_info, self._on_camera_info, qos)
         # depth_source dav2: RGB only; the worker computes depth (PlaceRecognizer.frame_depth),
         # unless verify: on subscribes depth_topic for verification.
         if config.subscribes_depth:
@@ -337,27 +351,72 @@ class VprNode(Node):
             self.sync.registerCallback(self._on_frame)
             self._last_input = time.monotonic()
             self.create_timer(0.1, self._flush_quiet_sync, callback_group=self._group_inputs)
-            self.create_subscription(rgb_type, config.rgb_topic,
-                                     lambda m: self._add_to_sync(m, 0), qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
-            self.create_subscription(depth_type, config.depth_topic,
-                                     lambda m: self._add_to_sync(m, 1), qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(rgb_type, config.rgb_subscription, lambda m: self._add_to_sync(m, 0),
+                        qos)
+            self._input(depth_type, config.depth_subscription,
+                        lambda m: self._add_to_sync(m, 1), qos)
         else:
-            self.create_subscription(rgb_type, config.rgb_topic, self._on_rgb, qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(rgb_type, config.rgb_subscription, self._on_rgb, qos)
         if config.odom_topic:
             # Odometry keeps best effort: it matches reliable and best-effort publishers alike.
-            self.create_subscription(Odometry, config.odom_topic, self._on_odometry,
-                                     qos_profile_sensor_data, callback_group=self._group_inputs)
+            self._input(Odometry, config.odom_topic, self._on_odometry, qos_profile_sensor_data)
+        self.watchdog = InputWatchdog(self.input_types, config.silent_input_s)
+        self.create_timer(1.0, self._check_inputs, callback_group=self._group_inputs)
 
-    def _on_incompatible_qos(self, info: QoSRequestedIncompatibleQoSInfo) -> None:
+    def _input(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+               qos: QoSProfile) -> None:
+        """Subscribe `topic`, watched for silence and for incompatible QoS or type."""
+        name = self.resolve_topic_name(topic)
+        type_name = message_type_name(msg_type)
+        self.input_types[name] = type_name
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._on_incompatible_qos(name, info),
+            incompatible_type=lambda info: self._on_incompatible_type(name, type_name, info))
+
+        def receive(msg: Any) -> None:
+            self.watchdog.seen(name)
+            callback(msg)
+
+        self.create_subscription(msg_type, topic, receive, qos,
+                                 callback_group=self._group_inputs, event_callbacks=events)
+
+    def _check_inputs(self) -> None:
+        """Every `silent_input_s` while an input is silent: WARN naming each topic and type.
+
+        A silent topic with a publisher of another type is reported as such from the graph:
+        the incompatible-type event is not fired by every RMW (Fast DDS in Jazzy never does).
+        """
+        text = self.watchdog.warning()
+        if text is None:
+            return
+        self.get_logger().warning(text)
+        for silent in self.watchdog.silent():
+            self._report_wrong_type(silent.topic, silent.type_name)
+
+    def _report_wrong_type(self, topic: str, type_name: str, events: int | None = None) -> bool:
+        """WARN when `topic` has publishers of another type than the one subscribed."""
+        offered = sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)
+                          if i.topic_type != type_name})
+        if not offered and events is None:
+            return False
+        so_far = f' ({events} so far)' if events is not None else ''
+        self._warn(f'type:{topic}', f'{topic}: a publisher offers '
+                   f'{", ".join(offered) or "another type"} but the node subscribes {type_name}'
+                   f'{so_far}: it receives nothing from it; remap to the right topic or set '
+                   'the transport parameter (rgb_transport, depth_transport)')
+        return True
+
+    def _on_incompatible_type(self, topic: str, type_name: str, info: Any) -> None:
+        """The RMW's incompatible-type event: a publisher DDS will never match with us."""
+        self._report_wrong_type(topic, type_name, info.total_count)
+
+    def _on_incompatible_qos(self, topic: str, info: QoSRequestedIncompatibleQoSInfo) -> None:
         """A publisher our subscription cannot match (a best-effort one, with `reliable`)."""
         try:
             policy = QoSPolicyKind(info.last_policy_kind).name.lower()
         except ValueError:
             policy = f'policy {info.last_policy_kind}'
-        self._warn('qos', f'an input publisher offers an incompatible QoS ({policy}; '
+        self._warn(f'qos:{topic}', f'{topic}: a publisher offers an incompatible QoS ({policy}; '
                    f'{info.total_count} so far): the node receives nothing from it; with '
                    f'qos_reliability {self.config.qos_reliability}, a best-effort publisher '
                    'needs qos_reliability best_effort')
@@ -674,8 +733,12 @@ class VprNode(Node):
             values.update(self._verify_values(self.recognizer.verifier.stats.snapshot(),
                                               s['edges']))
             no_camera = self._camera is None and not any(self.config.camera_intrinsics)
+        silent = self.watchdog.silent()
+        values['silent_inputs'] = ', '.join(q.topic for q in silent)
         if not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
+        elif silent:
+            level, text = DiagnosticStatus.WARN, watchdog.reason(silent)
         elif s['bad'] > bad0 or s['dropped'] > drop0:
             level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
         elif no_camera:
