@@ -139,7 +139,8 @@ def test_edge_pose_view_carries_the_transform_and_covariance() -> None:
     edge = _edge()
     msg = edge_pose_message(edge, 'base_link')
     assert msg.header.frame_id == 'base_link'
-    assert stamp_to_sec(msg.header.stamp) == pytest.approx(edge.query_stamp, abs=1e-6)
+    # true header: the pose is in base_link as it was at the match keyframe
+    assert stamp_to_sec(msg.header.stamp) == pytest.approx(edge.match_stamp, abs=1e-6)
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     np.testing.assert_allclose(make_transform([p.x, p.y, p.z], [q.x, q.y, q.z, q.w]),
                                edge.T_match_query, atol=1e-12)

@@ -21,6 +21,8 @@ from node_support import (
     write_bag,
 )
 
+from dad_ros.util.stamps import stamp_to_sec
+
 pytestmark = pytest.mark.ros
 
 
@@ -103,9 +105,49 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
     assert all(r[0]['rank'] == 1 and r[0]['score'] >= checkpoints.min_score for r in rows)
     poses = inbox['candidate_poses']
     assert [p.poses[0].position.x for p in poses] == pytest.approx([0.0, 5.0, 10.0])
-    assert poses[0].header.frame_id == 'world'  # the odometry's frame
+    # true headers: the odometry's frame, the query's stamp, on every pose and marker
+    for msg, frame in zip(poses, frames[6:], strict=True):
+        assert msg.header.frame_id == 'world'
+        assert stamp_to_sec(msg.header.stamp) == pytest.approx(frame.stamp, abs=1e-6)
     markers = inbox['markers']
     assert len(markers) == 3 and len(markers[0].markers[0].points) >= 2
+    for msg, frame in zip(markers, frames[6:], strict=True):
+        for marker in msg.markers:
+            assert marker.header.frame_id == 'world'
+            assert stamp_to_sec(marker.header.stamp) == pytest.approx(frame.stamp, abs=1e-6)
+
+
+def test_older_sessions_stay_out_of_poses_and_markers() -> None:
+    """An older session's pose is in an odometry frame that restarted at zero."""
+    from dad_ros.data.frame import Pose
+    from dad_ros.mapping.loop_closure import Candidate
+    from dad_ros.ros.vpr_node import same_session
+
+    pose = Pose(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+    old, new = (Candidate(1, 10.0, m, 1.0, s, 0.9, r) for m, s, r in ((5, 1, 1), (6, 2, 2)))
+    assert same_session([(old, pose), (new, pose)], 2) == [(new, pose)]
+
+
+def test_odometry_child_frame_other_than_base_frame_is_warned_once(checkpoints, tmp_path,
+                                                                   capfd) -> None:
+    from nav_msgs.msg import Odometry
+
+    from dad_ros.ros.vpr_node import VprNode
+
+    with ros_context() as context:
+        node = VprNode(context=context, parameter_overrides=_overrides(checkpoints, tmp_path))
+        try:
+            msg = Odometry()
+            msg.header.frame_id, msg.child_frame_id = 'odom', 'camera_link'
+            msg.pose.pose.orientation.w = 1.0
+            for sec in (1, 2):
+                msg.header.stamp.sec = sec
+                node._on_odometry(msg)
+        finally:
+            node.close()
+            node.destroy_node()
+    err = capfd.readouterr().err
+    assert err.count("child_frame_id 'camera_link' is not base_frame 'base_link'") == 1, err
 
 
 def _image(encoding='rgb8', width=128, height=96, data=None, stamp=(100, 0), frame='camera'):

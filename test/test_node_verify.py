@@ -24,6 +24,8 @@ from node_support import (
     write_bag,
 )
 
+from dad_ros.util.stamps import stamp_to_sec
+
 pytestmark = pytest.mark.ros
 
 PERIOD = 3.0  # s of bag time between frames; exclude_recent_s 2.5 leaves every older one
@@ -144,7 +146,9 @@ def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, t
     assert err_t < 0.1 and err_r < 1.0, (err_t, err_r)
     assert np.linalg.eigvalsh(edge.covariance)[0] > 0
     (pose,) = inbox['loop_closure_pose']
+    # true header: the query's pose in base_link as it was at the match keyframe
     assert pose.header.frame_id == 'base_link'
+    assert stamp_to_sec(pose.header.stamp) == pytest.approx(edge.match_stamp, abs=1e-6)
     p, q = pose.pose.pose.position, pose.pose.pose.orientation
     np.testing.assert_allclose(make_transform([p.x, p.y, p.z], [q.x, q.y, q.z, q.w]),
                                edge.T_match_query, atol=1e-9)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dad_ros.data import images
+from dad_ros.data import images, tf_tree
 from dad_ros.data.bagwrite import camera_info_topic_for, typestore
 from dad_ros.data.frame import Frame, Intrinsics
 from dad_ros.data.poses import POSE_TYPES, PoseTrack
@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 
 IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
 CAMERA_INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
+TF_TYPE = 'tf2_msgs/msg/TFMessage'
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,14 @@ def select_topics(connections: Sequence[Any], rgb_topic: str | None = None,
         depth = _pick('depth image', [t for t in depth_like if t != rgb], '--depth-topic', where)
     if pose_topic == '':
         pose = None
+    elif pose_topic and pose_topic.startswith(tf_tree.TF_PREFIX):
+        tf_tree.parse_pose_tf(pose_topic.removeprefix(tf_tree.TF_PREFIX))
+        if not {tf_tree.TF_TOPIC, tf_tree.TF_STATIC_TOPIC} & {
+                t for t, m in types.items() if m == TF_TYPE}:
+            msg = (f'{where}: --pose-tf needs {tf_tree.TF_TOPIC} or {tf_tree.TF_STATIC_TOPIC} '
+                   f'({TF_TYPE}); topics: {listing}')
+            raise BagDataError(msg)
+        pose = pose_topic
     elif pose_topic:
         pose = check(pose_topic, POSE_TYPES, 'poses')
     else:
@@ -220,7 +229,10 @@ class BagReader(FrameStream):
         kinds = {topics.rgb: 'rgb'}
         if topics.depth:
             kinds[topics.depth] = 'depth'
-        if topics.pose:
+        track = PoseTrack(max_gap=self.max_pose_gap)
+        if topics.pose and topics.pose.startswith(tf_tree.TF_PREFIX):
+            self._fill_from_tf(track, topics.pose.removeprefix(tf_tree.TF_PREFIX))
+        elif topics.pose:
             kinds[topics.pose] = 'pose'
         if topics.camera_info:
             kinds[topics.camera_info] = 'camera_info'
@@ -232,7 +244,6 @@ class BagReader(FrameStream):
         if topics.depth:
             sync = ApproximateTimeSynchronizer(2, self.queue_size, self.slop)
             sync.registerCallback(lambda rgb, depth: synced.append((rgb, depth)))
-        track = PoseTrack(max_gap=self.max_pose_gap)
         pending: deque[tuple[float, Any, Any]] = deque()
         counter = [0]
         reader = open_reader(self.paths)
@@ -288,6 +299,36 @@ class BagReader(FrameStream):
             if self.strict:
                 raise BagDataError(message)
             log.warning(message)
+
+    def _fill_from_tf(self, track: PoseTrack, pose_tf: str) -> None:
+        """Put the PARENT <- CHILD chain of /tf and /tf_static into `track` (a first pass)."""
+        parent, child = tf_tree.parse_pose_tf(pose_tf)
+        tree = tf_tree.TfTree(self.max_pose_gap)
+        reader = open_reader(self.paths)
+        try:
+            conns = [c for c in reader.connections if c.msgtype == TF_TYPE
+                     and c.topic in (tf_tree.TF_TOPIC, tf_tree.TF_STATIC_TOPIC)]
+            for conn, _, raw in reader.messages(connections=conns):
+                tree.add_msg(reader.deserialize(raw, conn.msgtype),
+                             static=conn.topic == tf_tree.TF_STATIC_TOPIC)
+        finally:
+            reader.close()
+        where = f'bag {self.stats.source}'
+        try:
+            for stamp, pose in tree.samples(parent, child):
+                if stamp == float('-inf'):
+                    msg = (f'{where}: the TF chain {parent} <- {child} is static only: it '
+                           'holds no motion to take poses from')
+                    raise tf_tree.TfChainError(msg)
+                track.add(stamp, pose)
+        except tf_tree.TfChainError as err:
+            if str(err).startswith(where):
+                raise
+            raise tf_tree.TfChainError(f'{where}: {err}') from None
+        if not len(track):
+            msg = (f'{where}: the TF chain {parent} <- {child} is never complete at one time '
+                   f'(a dynamic edge has no samples within {self.max_pose_gap:g} s of another)')
+            raise tf_tree.TfChainError(msg)
 
     def _camera_info(self, msg: Any) -> None:
         """Keep the latest calibrated intrinsics (an all-zero K means uncalibrated)."""

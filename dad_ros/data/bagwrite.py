@@ -213,6 +213,27 @@ class BagWriter:
         self._writer.write(conn, sec * 1_000_000_000 + nanosec, raw)
         self.counts[key] += 1
 
+    def write_tf(self, stamp: float, transforms: list[tuple[str, str, Any]], *,
+                 static: bool = False) -> None:
+        """One tf2_msgs/TFMessage on /tf (or /tf_static): (parent, child, Pose) triples."""
+        key = 'tf_static' if static else 'tf'
+        if key not in self._conns:
+            self.topics[key] = '/' + key
+            self._conns[key] = self._writer.add_connection(
+                self.topics[key], 'tf2_msgs/msg/TFMessage', typestore=self.factory.store)
+            self.counts[key] = 0
+        t = self.factory.types
+        items = []
+        for parent, child, pose in transforms:
+            x, y, z = (float(v) for v in pose.position)
+            qx, qy, qz, qw = (float(v) for v in pose.orientation)
+            items.append(t['geometry_msgs/msg/TransformStamped'](
+                header=self.factory.header(stamp, parent), child_frame_id=child,
+                transform=t['geometry_msgs/msg/Transform'](
+                    translation=t['geometry_msgs/msg/Vector3'](x=x, y=y, z=z),
+                    rotation=t['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw))))
+        self._write(key, t['tf2_msgs/msg/TFMessage'](transforms=items), stamp)
+
     def write_rgb(self, stamp: float, rgb: np.ndarray, frame_id: str = '') -> None:
         """One colour message at `stamp` (also used as the bag receive time)."""
         if self.rgb_encoding in ('jpeg', 'png'):

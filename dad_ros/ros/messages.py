@@ -96,13 +96,15 @@ def parse_edges(msg: Any) -> list[LoopEdge]:
 def edge_pose_message(edge: LoopEdge, base_frame: str) -> PoseWithCovarianceStamped:
     """The convenience view of one edge: T_match_query with its covariance.
 
-    `header.stamp` is the query stamp and `header.frame_id` the base frame *of the match
-    keyframe* (the message cannot carry the match stamp; `~/loop_closure_edges` is the
-    contract). The covariance is the edge's, row-major over (x, y, z, rx, ry, rz): REP 103's
+    The pose of the query's base in the base frame *as it was at the match keyframe*, so the
+    header says exactly that: `frame_id` the base frame, `stamp` the match stamp (a TF lookup
+    of base_frame at that time places it right while the odometry still holds that time). The
+    query stamp is in `~/loop_closure_edges`, the contract for pose graphs. The covariance
+    is the edge's, row-major over (x, y, z, rx, ry, rz): REP 103's
     order, perturbation on the right (in the query's base frame).
     """
     msg = PoseWithCovarianceStamped()
-    msg.header.stamp = sec_to_stamp(edge.query_stamp)
+    msg.header.stamp = sec_to_stamp(edge.match_stamp)
     msg.header.frame_id = base_frame
     xyz, quat = split_transform(edge.T_match_query)
     pose = msg.pose.pose

@@ -99,6 +99,17 @@ def message_type_name(msg_type: Any) -> str:
     return f'{package}/msg/{msg_type.__name__}'
 
 
+def same_session(located: list[tuple[Any, Pose]], session: int | None,
+                 ) -> list[tuple[Any, Pose]]:
+    """The matches whose stored pose is in the running odometry frame.
+
+    Each session's odometry starts at zero again, so a pose stored by an older session drawn
+    in today's odometry frame is in the wrong place: those matches are left out of
+    ~/candidate_poses and ~/markers (they stay in ~/candidates and the loop outputs).
+    """
+    return [(c, p) for c, p in located if session is None or c.match_session == session]
+
+
 def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
     """Build the rclpy descriptor of one parameter: description, range, read-only flag."""
     descriptor = ParameterDescriptor(name=spec.name, description=spec.description,
@@ -215,6 +226,8 @@ class VprNode(Node):
         #: Resolved input topic -> the message type subscribed there ('sensor_msgs/msg/Image').
         self.input_types: dict[str, str] = {}
         self.watchdog = InputWatchdog({})
+        self._warned_once: set[str] = set()
+        self._camera_frame: str | None = None  # frame_id of the latest CameraInfo
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
@@ -443,6 +456,7 @@ class VprNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self.stats.count('camera_info')
+        self._camera_frame = msg.header.frame_id
         try:
             self._camera = Intrinsics.from_camera_info(msg)
         except ValueError as err:  # an uncalibrated driver publishes K = 0
@@ -464,6 +478,11 @@ class VprNode(Node):
             return None
 
     def _on_odometry(self, msg: Odometry) -> None:
+        child, base = msg.child_frame_id, self.config.base_frame
+        if child and child != base:
+            self._warn_once('odom_child', f'{self.config.odom_topic}: child_frame_id {child!r} '
+                            f'is not base_frame {base!r}: keyframe poses are of {child}, loop '
+                            f'edges of {base}; set base_frame (and camera_to_base) to match')
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
         self.gate.add_odometry(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
@@ -482,6 +501,24 @@ class VprNode(Node):
         if dropped:
             self._warn('frames', 'the encoder is slower than the keyframe rate: '
                        f'{self.buffer.dropped} keyframes dropped so far')
+
+    def _warn_once(self, key: str, text: str) -> None:
+        """WARN the first time only (a wiring fact that does not change while running)."""
+        if key not in self._warned_once:
+            self._warned_once.add(key)
+            self.get_logger().warning(text)
+
+    def _check_frames(self, rgb_msg: Any, depth_msg: Any) -> None:
+        """Warn once when RGB, depth and CameraInfo name different frames (unregistered)."""
+        rgb = rgb_msg.header.frame_id
+        if depth_msg is not None and depth_msg.header.frame_id != rgb:
+            self._warn_once('depth_frame', f'depth frame {depth_msg.header.frame_id!r} is not '
+                            f'the RGB frame {rgb!r}: the node needs depth registered to colour '
+                            '(e.g. aligned_depth_to_color/image_raw)')
+        info = self._camera_frame
+        if info is not None and info != rgb:
+            self._warn_once('info_frame', f'{self.config.camera_info} frame {info!r} is not the '
+                            f'RGB frame {rgb!r}: the intrinsics may belong to another camera')
 
     def _warn(self, key: str, text: str) -> None:
         suppressed = self._throttle(key)
@@ -535,6 +572,7 @@ class VprNode(Node):
         from dad_ros.data.images import image_to_depth, image_to_rgb
 
         config = self.config
+        self._check_frames(rgb_msg, depth_msg)
         try:
             rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
         except ImageFormatError as err:
@@ -614,7 +652,7 @@ class VprNode(Node):
                                                                     loop.match_stamp))
                 with self.stats.lock:
                     self.stats.loop_closures += 1
-            located = query.located_matches()
+            located = same_session(query.located_matches(), recognizer.selector.session)
             poses = [pose for _, pose in located]
             if poses:
                 self.pub_poses.publish(messages.candidate_poses_message(query.stamp, frame_id,
@@ -737,13 +775,13 @@ class VprNode(Node):
         values['silent_inputs'] = ', '.join(q.topic for q in silent)
         if not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
-        elif silent:
-            level, text = DiagnosticStatus.WARN, watchdog.reason(silent)
         elif s['bad'] > bad0 or s['dropped'] > drop0:
             level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
         elif no_camera:
             level, text = DiagnosticStatus.WARN, (f'no intrinsics on {self.config.camera_info}: '
                                                   'loops cannot be verified')
+        elif silent:
+            level, text = DiagnosticStatus.WARN, watchdog.reason(silent)
         elif unpaired > unpaired0:
             level, text = DiagnosticStatus.WARN, ('RGB or depth messages without a partner '
                                                   '(lost by DDS or stamps too far apart)')
