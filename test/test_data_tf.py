@@ -109,3 +109,19 @@ def test_bag_without_tf_topics_is_refused(tmp_path) -> None:
 
     with pytest.raises(BagDataError, match=r'--pose-tf needs /tf or /tf_static'):
         read_bag(tmp_path / 'bag', depth_topic='', pose_topic='tf:odom:base_link')
+
+
+def test_extract_cli_takes_pose_tf(tmp_path, capsys) -> None:
+    """`dad_ros extract --pose-tf odom:camera` writes the TF poses; bad input: one line."""
+    from dad_ros.cli import main
+
+    bag = _tf_bag(tmp_path / 'bag')
+    out = tmp_path / 'seq'
+    code = main(['extract', '--bag', str(bag), '--out', str(out), '--depth-topic', '',
+                 '--pose-tf', 'odom:camera'])
+    assert code == 0, capsys.readouterr().err
+    rows = (out / 'camera_poses.csv').read_text().splitlines()[1:]
+    assert len(rows) == 6 and float(rows[2].split(',')[1]) == pytest.approx(2.4, abs=1e-6)
+    code = main(['extract', '--bag', str(bag), '--out', str(tmp_path / 'x'),
+                 '--pose-tf', 'odom:camera', '--pose-topic', '/odom'])
+    assert code == 2 and 'give --pose-topic or --pose-tf, not both' in capsys.readouterr().err

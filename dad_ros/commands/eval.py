@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_ros import defaults
+from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
 from dad_ros.commands.runtime_args import (
     add_runtime_arguments,
     check_runtime_arguments,
@@ -45,6 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help='depth topic in bags (default: auto-detect)')
     data.add_argument('--pose-topic', default=None, metavar='TOPIC',
                       help='pose/odometry topic in bags (default: auto-detect)')
+    add_pose_tf_argument(data)
     data.add_argument('--env', action='append', default=[], metavar='NAME=SEQ,SEQ',
                       help='put sequences into a named environment (repeatable); others use '
                       'their name prefix')
@@ -119,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.errors import ConfigError
     from dad_ros.util import resolve_device
 
+    apply_pose_tf(args)
     sources = list(args.bags) + list(args.sequences)
     if not sources:
         msg = 'give the sequences to evaluate with --bag or --sequence'

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
+
 HELP = 'extract synchronised RGB, depth and poses from rosbags into a WildCross sequence folder'
 DESCRIPTION = (
     'Read one or several bags (rosbag2 sqlite3/mcap or ROS 1; several are merged by time), '
@@ -25,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         'image topic with "depth" in its name; "" for none)')
     parser.add_argument('--pose-topic', default=None, help='Odometry/PoseStamped/'
                         'PoseWithCovarianceStamped topic (default: found by type; "" for none)')
+    add_pose_tf_argument(parser)
     parser.add_argument('--every', type=int, default=1, help='keep every Nth frame')
     parser.add_argument('--image-dir', choices=('images', 'images_shrunk'), default='images',
                         help='name of the RGB folder to write')
@@ -44,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.data.sequence import write_sequence
     from dad_ros.errors import BagDataError
 
+    apply_pose_tf(args)
     if args.every < 1:
         raise BagDataError(f'--every must be >= 1, got {args.every}')
     reader = read_bag(args.bag, args.rgb_topic, args.depth_topic, args.pose_topic, args.every,

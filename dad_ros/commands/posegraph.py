@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
+
 HELP = 'score loop closures against ground truth and measure their effect on a pose graph'
 DESCRIPTION = (
     'Judge verified edges (~/loop_closure_edges rows, LoopEdge JSON lines) and unverified '
@@ -35,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       'folder; poses are taken at the RGB stamps')
     data.add_argument('--pose-topic', default=None, metavar='TOPIC',
                       help='pose/odometry topic in bags (default: auto-detect)')
+    add_pose_tf_argument(data)
     data.add_argument('--rgb-topic', default=None, metavar='TOPIC',
                       help='RGB topic whose stamps are the frames (default: auto-detect)')
     data.add_argument('--map', type=Path, default=None, metavar='DIR',
@@ -93,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Read the inputs, evaluate, write the report, print a summary."""
+    apply_pose_tf(args)
     from dad_ros.errors import ConfigError
     from dad_ros.eval.errors import LoopDataError
     from dad_ros.eval.loop_report import graph_nodes, summary_lines, write_report

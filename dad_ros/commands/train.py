@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
+
 HELP = 'train DAD (F_d, alpha), the RGB fine-tuned baseline or SALAD on posed traversals'
 DESCRIPTION = (
     'Train on bags or WildCross sequence folders with poses. --mode dad trains only the depth '
@@ -35,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help='training options as YAML (e.g. params/train.yaml); flags win')
     run.add_argument('--no-progress', action='store_true',
                      help='hide the progress bars')
+    add_pose_tf_argument(run)
     add_config_arguments(parser)
 
 
@@ -45,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from dad_ros.train.rundir import CONFIG_NAME
     from dad_ros.train.trainer import train
 
+    apply_pose_tf(args)
     notes: list[str] = []
     if args.resume is not None:
         if args.out is not None and args.out.resolve() != args.resume.resolve():
