@@ -55,18 +55,25 @@ class Pose:
         return f'Pose(position=[{p}], orientation=[{q}])'
 
 
+#: CameraInfo distortion models OpenCV undistorts, and the coefficients each needs.
+DISTORTION_MODELS = {'plumb_bob': 5, 'rational_polynomial': 8, 'equidistant': 4}
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """A pinhole camera's intrinsics in OpenCV's pixel convention (pixel centres at integers).
 
     The convention of `sensor_msgs/CameraInfo.k` and of OpenCV keypoints: pixel (0, 0) covers
     [-0.5, 0.5]^2, so a centred principal point of a W-pixel image is cx = (W - 1) / 2.
-    Lens distortion is not modelled (rectified images, as RGB-D drivers publish them).
+    Lens distortion is CameraInfo's (`distortion_model`, `d`): empty or all zero for rectified
+    images; `dad_ros.verify.undistort` removes it from keypoints before estimation.
 
     Attributes:
         fx, fy: focal lengths in pixels.
         cx, cy: principal point, pixels.
         width, height: the image size these values apply to.
+        distortion_model: plumb_bob, rational_polynomial, equidistant, or '' (none).
+        distortion: the model's coefficients (scale-free: resizing keeps them).
 
     """
 
@@ -76,6 +83,8 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    distortion_model: str = ''
+    distortion: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         values = (self.fx, self.fy, self.cx, self.cy)
@@ -89,6 +98,24 @@ class Intrinsics:
             object.__setattr__(self, name, float(getattr(self, name)))
         object.__setattr__(self, 'width', int(self.width))
         object.__setattr__(self, 'height', int(self.height))
+        object.__setattr__(self, 'distortion', tuple(float(v) for v in self.distortion))
+        if self.distorted:
+            needed = DISTORTION_MODELS.get(self.distortion_model)
+            if needed is None:
+                raise ValueError(f'distortion model {self.distortion_model!r} is not one of '
+                                 f'{", ".join(DISTORTION_MODELS)}')
+            if len(self.distortion) < needed:
+                raise ValueError(f'distortion model {self.distortion_model} needs {needed} '
+                                 f'coefficients, got {len(self.distortion)}')
+
+    @property
+    def distorted(self) -> bool:
+        """Whether any distortion coefficient is non-zero."""
+        return any(v != 0.0 for v in self.distortion)
+
+    def pinhole(self) -> Intrinsics:
+        """The same K without distortion (for keypoints already undistorted)."""
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
     @classmethod
     def from_matrix(cls, k: Any, width: int, height: int) -> Intrinsics:
@@ -111,7 +138,16 @@ class Intrinsics:
             k = getattr(msg, 'K', None)
         if k is None:
             raise ValueError('a CameraInfo message has no K matrix')
-        return cls.from_matrix(k, int(msg.width), int(msg.height))
+        plain = cls.from_matrix(k, int(msg.width), int(msg.height))
+        d = getattr(msg, 'd', None)
+        if d is None:
+            d = getattr(msg, 'D', ())
+        coefficients = tuple(float(v) for v in d)
+        if not any(coefficients):  # rectified: the plain pinhole camera
+            return plain
+        model = str(getattr(msg, 'distortion_model', '') or '')
+        return cls(plain.fx, plain.fy, plain.cx, plain.cy, plain.width, plain.height,
+                   model, coefficients)
 
     def matrix(self) -> np.ndarray:
         """3x3 K."""
@@ -124,7 +160,8 @@ class Intrinsics:
         """
         sx, sy = width / self.width, height / self.height
         return Intrinsics(fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5,
-                          cy=(self.cy + 0.5) * sy - 0.5, width=width, height=height)
+                          cy=(self.cy + 0.5) * sy - 0.5, width=width, height=height,
+                          distortion_model=self.distortion_model, distortion=self.distortion)
 
     def for_size(self, width: int, height: int) -> Intrinsics:
         """These intrinsics for an image of width x height: scaled if the aspect ratio holds.

@@ -239,8 +239,12 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
     keypoints, descriptors = sift.detectAndCompute(gray, mask)
     if descriptors is None or not keypoints:
         return Features(empty.keypoints, empty.descriptors, empty.points, camera, coverage)
-    kp = np.array([k.pt for k in keypoints], dtype=np.float32)
-    z = _lift_depths(depth, kp, cfg.depth_edge_ratio)
+    from dad_ros.verify.undistort import undistort_pixels
+
+    observed = np.array([k.pt for k in keypoints], dtype=np.float32)
+    z = _lift_depths(depth, observed, cfg.depth_edge_ratio)  # depth where it was measured
+    kp = undistort_pixels(observed, camera)  # pinhole pixels from here on (PnP, lifting)
+    camera = camera.pinhole()
     points = np.stack([(kp[:, 0] - camera.cx) / camera.fx * z,
                        (kp[:, 1] - camera.cy) / camera.fy * z, z], axis=1)
     return Features(kp, descriptors, points, camera, coverage)
