@@ -3,8 +3,15 @@
     ros2 launch dad_ros vpr.launch.py params_file:=/path/to/params.yaml \
         base_checkpoint:=/path/to/dino_salad.ckpt dad_checkpoint:=/path/to/dad.pt
 
-Launch arguments left empty keep the values from the params file. To feed LIO-SAM, remap the
+Two robots on one host, one params file (keyed /**), each with its own topics and map:
+
+    ros2 launch dad_ros vpr.launch.py namespace:=robot1
+    ros2 launch dad_ros vpr.launch.py namespace:=robot2
+
+Launch arguments left empty keep the values from the params file. `log_level` sets the node's
+severity, `use_respawn:=true` restarts a crashed node after 2 s. To feed LIO-SAM, remap the
 node's loop output onto LIO-SAM's input with `loop_topic:=/lio_loop/loop_closure_detection`.
+The argument logic is dad_ros.ros.launch_args (unit-tested without `launch`).
 """
 
 import os
@@ -15,36 +22,38 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-OVERRIDES = ('base_checkpoint', 'dad_checkpoint', 'map_path', 'rgb_topic', 'depth_topic',
-             'odom_topic', 'device')
+from dad_ros.ros.launch_args import OVERRIDES, node_settings
+
+ARGUMENTS = ('params_file', 'namespace', 'log_level', 'use_respawn', 'use_sim_time',
+             'loop_topic', *OVERRIDES)
 
 
 def _node(context, *args, **kwargs):
     """Build the node with only the overrides the user actually gave."""
     del args, kwargs
-    overrides = {}
-    for name in OVERRIDES:
-        value = LaunchConfiguration(name).perform(context)
-        if value:
-            overrides[name] = value
-    use_sim_time = LaunchConfiguration('use_sim_time').perform(context).lower() == 'true'
-    params = [LaunchConfiguration('params_file').perform(context), overrides,
-              {'use_sim_time': use_sim_time}]
-    remappings = []
-    loop_topic = LaunchConfiguration('loop_topic').perform(context)
-    if loop_topic:
-        remappings.append(('~/loop_closure', loop_topic))
+    values = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
+    settings = node_settings(values)
+    params = [values['params_file'], settings.overrides, {'use_sim_time': settings.use_sim_time}]
     return [Node(package='dad_ros', executable='vpr_node', name='vpr_node', output='screen',
-                 parameters=params, remappings=remappings)]
+                 namespace=settings.namespace, parameters=params,
+                 remappings=settings.remappings, ros_arguments=settings.ros_arguments,
+                 respawn=settings.respawn, respawn_delay=settings.respawn_delay)]
 
 
 def generate_launch_description():
-    """Launch description: params file, optional overrides, sim time, loop-topic remap."""
+    """Launch description: params file, namespace, log level, respawn, overrides, remaps."""
     default_params = os.path.join(get_package_share_directory('dad_ros'), 'params',
                                   'vpr_node.yaml')
     arguments = [
         DeclareLaunchArgument('params_file', default_value=default_params,
-                              description='vpr_node parameters YAML'),
+                              description='vpr_node parameters YAML (keyed /**)'),
+        DeclareLaunchArgument('namespace', default_value='',
+                              description='node namespace (robot1): relative topics and the '
+                              'default map path follow it'),
+        DeclareLaunchArgument('log_level', default_value='info',
+                              description='debug, info, warn, error or fatal'),
+        DeclareLaunchArgument('use_respawn', default_value='false',
+                              description='restart the node if it crashes'),
         DeclareLaunchArgument('use_sim_time', default_value='false',
                               description='follow /clock (bag replay)'),
         DeclareLaunchArgument('loop_topic', default_value='',

@@ -55,7 +55,7 @@ from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
-from dad_ros.ros import messages, watchdog
+from dad_ros.ros import messages, static_tf, watchdog
 from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.ros_home import resolve_map_path
@@ -260,6 +260,9 @@ class VprNode(Node):
                             callback_group=self._group_services)
         self.create_service(Trigger, '~/reset_map', self._reset_map,
                             callback_group=self._group_services)
+        # camera_to_base left at its default: looked up once from TF at the first image
+        self._tf_pending = self._verifying and self.config.default_camera_to_base
+        self._tf_buffer = static_tf.make_buffer(self) if self._tf_pending else None
         self._subscribe()
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -302,7 +305,9 @@ class VprNode(Node):
             log.warning('camera_to_base is the default (the REP 103 optical-to-body rotation '
                         f'with no offset): loop edges in {config.base_frame} are only right if '
                         'the base frame sits at the camera; set camera_to_base to the '
-                        'calibrated extrinsic')
+                        'calibrated extrinsic'
+                        + (' (looking it up from /tf_static at the first image instead)'
+                           if self._tf_buffer is not None else ''))
 
     def _log_runtime(self) -> None:
         """Say at start-up what the encoder runs on, with how many threads, and why."""
@@ -508,6 +513,19 @@ class VprNode(Node):
             self._warned_once.add(key)
             self.get_logger().warning(text)
 
+    def _camera_to_base_from_tf(self, recognizer: PlaceRecognizer, camera_frame: str) -> None:
+        """Once, in the worker: base_frame <- the image's frame from /tf_static if it can."""
+        self._tf_pending = False
+        found, why = static_tf.lookup(self._tf_buffer, self.config.base_frame, camera_frame)
+        value, line = static_tf.choose(self.config.camera_to_base,
+                                       self.config.default_camera_to_base, found, why)
+        if found is None:
+            self.get_logger().warning(line)
+            return
+        self.get_logger().info(line)
+        self.config = self.config.replace(camera_to_base=value)
+        recognizer.update(self.config)
+
     def _check_frames(self, rgb_msg: Any, depth_msg: Any) -> None:
         """Warn once when RGB, depth and CameraInfo name different frames (unregistered)."""
         rgb = rgb_msg.header.frame_id
@@ -571,8 +589,10 @@ class VprNode(Node):
         """Messages -> Frame; a bad message raises BadMessage naming its topic."""
         from dad_ros.data.images import image_to_depth, image_to_rgb
 
-        config = self.config
         self._check_frames(rgb_msg, depth_msg)
+        if self._tf_pending:
+            self._camera_to_base_from_tf(recognizer, rgb_msg.header.frame_id)
+        config = self.config
         try:
             rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
         except ImageFormatError as err:
