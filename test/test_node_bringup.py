@@ -148,6 +148,27 @@ def test_a_publisher_of_the_wrong_type_is_named(
         rclpy.try_shutdown(context=context)
 
 
+def test_compressed_transports_subscribe_the_image_transport_names(checkpoints,
+                                                                  tmp_path) -> None:
+    import rclpy
+
+    context = _context()
+    try:
+        node = _node(context, checkpoints, tmp_path, rgb_transport='compressed',
+                     depth_transport='compressedDepth', verify='on')
+        try:
+            assert node.input_types == {
+                '/rgb/image/compressed': 'sensor_msgs/msg/CompressedImage',
+                '/depth/image/compressedDepth': 'sensor_msgs/msg/CompressedImage',
+                '/rgb/camera_info': 'sensor_msgs/msg/CameraInfo',  # beside the base topic
+                '/odom': 'nav_msgs/msg/Odometry'}
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 def _frame_messages(stamp: int):
     from sensor_msgs.msg import Image
 
