@@ -240,3 +240,44 @@ def test_two_namespaced_nodes_from_one_params_file(checkpoints, tmp_path, monkey
             assert (len(one), len(two)) == (3, 0)
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_camera_to_base_is_taken_from_tf_at_the_first_image(checkpoints, tmp_path, capfd,
+                                                            monkeypatch) -> None:
+    """The node's wiring of dad_ros.ros.static_tf, with a fake tf2 buffer (no tf2_ros here)."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from test_node_static_tf import MOUNT, FakeBuffer
+
+    from dad_ros.ros import static_tf
+
+    buffer = FakeBuffer({('base_link', 'camera_color_optical_frame'): MOUNT})
+    monkeypatch.setattr(static_tf, 'make_buffer', lambda node: buffer)
+    context = _context()
+    try:
+        node = _node(context, checkpoints, tmp_path, verify='on', odom_topic='')
+        camera = Node('camera', context=context)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pubs = (camera.create_publisher(Image, '/rgb/image', qos),
+                camera.create_publisher(Image, '/depth/image', qos))
+        try:
+            with spinning(context, node, camera):
+                assert wait_for(lambda: all(p.get_subscription_count() for p in pubs), 10.0)
+                for stamp in (100, 101):
+                    for pub, msg in zip(pubs, _frame_messages(stamp), strict=True):
+                        pub.publish(msg)
+                    time.sleep(0.15)
+                assert wait_for(lambda: node.stats.keyframes >= 1, 30.0), \
+                    node.stats.snapshot()
+                assert node.config.camera_to_base == MOUNT
+                assert buffer.asked == [('base_link', 'camera_color_optical_frame')]  # once
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    err = capfd.readouterr().err
+    assert 'camera_to_base from /tf (base_link <- camera_color_optical_frame)' in err
+    assert 'looking it up from /tf_static at the first image' in err
