@@ -11,6 +11,8 @@ if TYPE_CHECKING:
     from dad_ros.eval.loops.settings import GraphSettings
     from dad_ros.verify.edge import LoopEdge
 
+from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
+
 HELP = 'score loop closures against ground truth and measure their effect on a pose graph'
 DESCRIPTION = (
     'Judge verified edges (~/loop_closure_edges rows, LoopEdge JSON lines) and unverified '
@@ -45,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       'folder; poses are taken at the RGB stamps')
     data.add_argument('--pose-topic', default=None, metavar='TOPIC',
                       help='pose/odometry topic in bags (default: auto-detect)')
+    add_pose_tf_argument(data)
     data.add_argument('--rgb-topic', default=None, metavar='TOPIC',
                       help='RGB topic whose stamps are the frames (default: auto-detect)')
     data.add_argument('--map', type=Path, default=None, metavar='DIR',
@@ -115,6 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Read the inputs, evaluate, write the report, print a summary."""
+    apply_pose_tf(args)
     from dad_ros.errors import ConfigError
     from dad_ros.eval.loops.errors import LoopDataError
     from dad_ros.eval.loops.posegraph import require_gtsam

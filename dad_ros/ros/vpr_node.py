@@ -56,8 +56,10 @@ from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
-from dad_ros.ros import messages
+from dad_ros.ros import messages, static_tf, watchdog
+from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
+from dad_ros.util.ros_home import resolve_map_path
 from dad_ros.util.stamps import stamp_to_sec
 from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
 
@@ -90,6 +92,23 @@ def input_qos(config: NodeConfig) -> QoSProfile:
     return QoSProfile(depth=config.qos_depth, history=qos_profile_sensor_data.history,
                       reliability=RELIABILITY[config.qos_reliability],
                       durability=qos_profile_sensor_data.durability)
+
+
+def message_type_name(msg_type: Any) -> str:
+    """`sensor_msgs/msg/Image` for the Image class (as `ros2 topic info` prints it)."""
+    package = msg_type.__module__.split('.')[0]
+    return f'{package}/msg/{msg_type.__name__}'
+
+
+def same_session(located: list[tuple[Any, Pose]], session: int | None,
+                 ) -> list[tuple[Any, Pose]]:
+    """The matches whose stored pose is in the running odometry frame.
+
+    Each session's odometry starts at zero again, so a pose stored by an older session drawn
+    in today's odometry frame is in the wrong place: those matches are left out of
+    ~/candidate_poses and ~/markers (they stay in ~/candidates and the loop outputs).
+    """
+    return [(c, p) for c, p in located if session is None or c.match_session == session]
 
 
 def parameter_descriptor(spec: ParamSpec) -> ParameterDescriptor:
@@ -188,6 +207,10 @@ class VprNode(Node):
         super().__init__(NODE_NAME, **node_kwargs)
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self.config = self._declare_parameters()
+        # {ros_home}/{namespace} resolved here, where the namespace is known: two robots on
+        # one host with one params file get two maps (and two map locks).
+        self.config = self.config.replace(map_path=str(resolve_map_path(
+            self.config.map_path, self.get_namespace())))
         # Before the worker imports torch: OpenMP reads its wait policy once, at start.
         self.thread_policy: ThreadPolicy = apply_thread_policy(self.config.num_threads)
         #: What the encoder runs (set by the worker once the recognizer is built).
@@ -201,6 +224,11 @@ class VprNode(Node):
         self._marker_id = 0
         self._diag_last = (time.monotonic(), 0, 0, 0, 0, 0)
         self._camera: Intrinsics | None = None  # the latest CameraInfo (callback thread)
+        #: Resolved input topic -> the message type subscribed there ('sensor_msgs/msg/Image').
+        self.input_types: dict[str, str] = {}
+        self.watchdog = InputWatchdog({})
+        self._warned_once: set[str] = set()
+        self._camera_frame: str | None = None  # frame_id of the latest CameraInfo
 
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
@@ -233,6 +261,9 @@ class VprNode(Node):
                             callback_group=self._group_services)
         self.create_service(Trigger, '~/reset_map', self._reset_map,
                             callback_group=self._group_services)
+        # camera_to_base left at its default: looked up once from TF at the first image
+        self._tf_pending = self._verifying and self.config.default_camera_to_base
+        self._tf_buffer = static_tf.make_buffer(self) if self._tf_pending else None
         self._subscribe()
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -243,11 +274,12 @@ class VprNode(Node):
         kind = 'student (RGB-D)' if config.use_depth else 'teacher (RGB)'
         if config.use_depth and config.depth_source == 'dav2':
             kind = 'student (RGB + Depth Anything V2)'
+        topic = self.resolve_topic_name
         self.get_logger().info(
             f'ready: {kind} descriptors, map {config.map_dir} with '
-            f'{self.stats.map_size} keyframes, rgb {config.rgb_topic}'
-            + (f', depth {config.depth_topic}' if config.subscribes_depth else '')
-            + (f', odom {config.odom_topic}' if config.odom_topic else '')
+            f'{self.stats.map_size} keyframes, rgb {topic(config.rgb_subscription)}'
+            + (f', depth {topic(config.depth_subscription)}' if config.subscribes_depth else '')
+            + (f', odom {topic(config.odom_topic)}' if config.odom_topic else '')
             + (f', verified loops (intrinsics from {self._intrinsics_source()})'
                if self._verifying else ', unverified loops'))
 
@@ -274,7 +306,9 @@ class VprNode(Node):
             log.warning('camera_to_base is the default (the REP 103 optical-to-body rotation '
                         f'with no offset): loop edges in {config.base_frame} are only right if '
                         'the base frame sits at the camera; set camera_to_base to the '
-                        'calibrated extrinsic')
+                        'calibrated extrinsic'
+                        + (' (looking it up from /tf_static at the first image instead)'
+                           if self._tf_buffer is not None else ''))
 
     def _log_runtime(self) -> None:
         """Say at start-up what the encoder runs on, with how many threads, and why."""
@@ -324,11 +358,9 @@ class VprNode(Node):
     def _subscribe(self) -> None:
         config = self.config
         qos = input_qos(config)
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
         rgb_type = CompressedImage if config.rgb_compressed else Image
         if self._verifying:
-            self.create_subscription(CameraInfo, config.camera_info, self._on_camera_info, qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(CameraInfo, config.camera_info, self._on_camera_info, qos)
         # depth_source dav2: RGB only; the worker computes depth (PlaceRecognizer.frame_depth),
         # unless verify: on subscribes depth_topic for verification.
         if config.subscribes_depth:
@@ -338,27 +370,72 @@ class VprNode(Node):
             self.sync.registerCallback(self._on_frame)
             self._last_input = time.monotonic()
             self.create_timer(0.1, self._flush_quiet_sync, callback_group=self._group_inputs)
-            self.create_subscription(rgb_type, config.rgb_topic,
-                                     lambda m: self._add_to_sync(m, 0), qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
-            self.create_subscription(depth_type, config.depth_topic,
-                                     lambda m: self._add_to_sync(m, 1), qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(rgb_type, config.rgb_subscription, lambda m: self._add_to_sync(m, 0),
+                        qos)
+            self._input(depth_type, config.depth_subscription,
+                        lambda m: self._add_to_sync(m, 1), qos)
         else:
-            self.create_subscription(rgb_type, config.rgb_topic, self._on_rgb, qos,
-                                     callback_group=self._group_inputs, event_callbacks=events)
+            self._input(rgb_type, config.rgb_subscription, self._on_rgb, qos)
         if config.odom_topic:
             # Odometry keeps best effort: it matches reliable and best-effort publishers alike.
-            self.create_subscription(Odometry, config.odom_topic, self._on_odometry,
-                                     qos_profile_sensor_data, callback_group=self._group_inputs)
+            self._input(Odometry, config.odom_topic, self._on_odometry, qos_profile_sensor_data)
+        self.watchdog = InputWatchdog(self.input_types, config.silent_input_s)
+        self.create_timer(1.0, self._check_inputs, callback_group=self._group_inputs)
 
-    def _on_incompatible_qos(self, info: QoSRequestedIncompatibleQoSInfo) -> None:
+    def _input(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+               qos: QoSProfile) -> None:
+        """Subscribe `topic`, watched for silence and for incompatible QoS or type."""
+        name = self.resolve_topic_name(topic)
+        type_name = message_type_name(msg_type)
+        self.input_types[name] = type_name
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._on_incompatible_qos(name, info),
+            incompatible_type=lambda info: self._on_incompatible_type(name, type_name, info))
+
+        def receive(msg: Any) -> None:
+            self.watchdog.seen(name)
+            callback(msg)
+
+        self.create_subscription(msg_type, topic, receive, qos,
+                                 callback_group=self._group_inputs, event_callbacks=events)
+
+    def _check_inputs(self) -> None:
+        """Every `silent_input_s` while an input is silent: WARN naming each topic and type.
+
+        A silent topic with a publisher of another type is reported as such from the graph:
+        the incompatible-type event is not fired by every RMW (Fast DDS in Jazzy never does).
+        """
+        text = self.watchdog.warning()
+        if text is None:
+            return
+        self.get_logger().warning(text)
+        for silent in self.watchdog.silent():
+            self._report_wrong_type(silent.topic, silent.type_name)
+
+    def _report_wrong_type(self, topic: str, type_name: str, events: int | None = None) -> bool:
+        """WARN when `topic` has publishers of another type than the one subscribed."""
+        offered = sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)
+                          if i.topic_type != type_name})
+        if not offered and events is None:
+            return False
+        so_far = f' ({events} so far)' if events is not None else ''
+        self._warn(f'type:{topic}', f'{topic}: a publisher offers '
+                   f'{", ".join(offered) or "another type"} but the node subscribes {type_name}'
+                   f'{so_far}: it receives nothing from it; remap to the right topic or set '
+                   'the transport parameter (rgb_transport, depth_transport)')
+        return True
+
+    def _on_incompatible_type(self, topic: str, type_name: str, info: Any) -> None:
+        """The RMW's incompatible-type event: a publisher DDS will never match with us."""
+        self._report_wrong_type(topic, type_name, info.total_count)
+
+    def _on_incompatible_qos(self, topic: str, info: QoSRequestedIncompatibleQoSInfo) -> None:
         """A publisher our subscription cannot match (a best-effort one, with `reliable`)."""
         try:
             policy = QoSPolicyKind(info.last_policy_kind).name.lower()
         except ValueError:
             policy = f'policy {info.last_policy_kind}'
-        self._warn('qos', f'an input publisher offers an incompatible QoS ({policy}; '
+        self._warn(f'qos:{topic}', f'{topic}: a publisher offers an incompatible QoS ({policy}; '
                    f'{info.total_count} so far): the node receives nothing from it; with '
                    f'qos_reliability {self.config.qos_reliability}, a best-effort publisher '
                    'needs qos_reliability best_effort')
@@ -385,6 +462,7 @@ class VprNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self.stats.count('camera_info')
+        self._camera_frame = msg.header.frame_id
         try:
             self._camera = Intrinsics.from_camera_info(msg)
         except ValueError as err:  # an uncalibrated driver publishes K = 0
@@ -406,6 +484,11 @@ class VprNode(Node):
             return None
 
     def _on_odometry(self, msg: Odometry) -> None:
+        child, base = msg.child_frame_id, self.config.base_frame
+        if child and child != base:
+            self._warn_once('odom_child', f'{self.config.odom_topic}: child_frame_id {child!r} '
+                            f'is not base_frame {base!r}: keyframe poses are of {child}, loop '
+                            f'edges of {base}; set base_frame (and camera_to_base) to match')
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
         self.gate.add_odometry(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
@@ -424,6 +507,37 @@ class VprNode(Node):
         if dropped:
             self._warn('frames', 'the encoder is slower than the keyframe rate: '
                        f'{self.buffer.dropped} keyframes dropped so far')
+
+    def _warn_once(self, key: str, text: str) -> None:
+        """WARN the first time only (a wiring fact that does not change while running)."""
+        if key not in self._warned_once:
+            self._warned_once.add(key)
+            self.get_logger().warning(text)
+
+    def _camera_to_base_from_tf(self, recognizer: PlaceRecognizer, camera_frame: str) -> None:
+        """Once, in the worker: base_frame <- the image's frame from /tf_static if it can."""
+        self._tf_pending = False
+        found, why = static_tf.lookup(self._tf_buffer, self.config.base_frame, camera_frame)
+        value, line = static_tf.choose(self.config.camera_to_base,
+                                       self.config.default_camera_to_base, found, why)
+        if found is None:
+            self.get_logger().warning(line)
+            return
+        self.get_logger().info(line)
+        self.config = self.config.replace(camera_to_base=value)
+        recognizer.update(self.config)
+
+    def _check_frames(self, rgb_msg: Any, depth_msg: Any) -> None:
+        """Warn once when RGB, depth and CameraInfo name different frames (unregistered)."""
+        rgb = rgb_msg.header.frame_id
+        if depth_msg is not None and depth_msg.header.frame_id != rgb:
+            self._warn_once('depth_frame', f'depth frame {depth_msg.header.frame_id!r} is not '
+                            f'the RGB frame {rgb!r}: the node needs depth registered to colour '
+                            '(e.g. aligned_depth_to_color/image_raw)')
+        info = self._camera_frame
+        if info is not None and info != rgb:
+            self._warn_once('info_frame', f'{self.config.camera_info} frame {info!r} is not the '
+                            f'RGB frame {rgb!r}: the intrinsics may belong to another camera')
 
     def _warn(self, key: str, text: str) -> None:
         suppressed = self._throttle(key)
@@ -476,6 +590,9 @@ class VprNode(Node):
         """Messages -> Frame; a bad message raises BadMessage naming its topic."""
         from dad_ros.data.images import image_to_depth, image_to_rgb
 
+        self._check_frames(rgb_msg, depth_msg)
+        if self._tf_pending:
+            self._camera_to_base_from_tf(recognizer, rgb_msg.header.frame_id)
         config = self.config
         try:
             rgb = image_to_rgb(rgb_msg, topic=config.rgb_topic)
@@ -556,7 +673,7 @@ class VprNode(Node):
                                                                     loop.match_stamp))
                 with self.stats.lock:
                     self.stats.loop_closures += 1
-            located = query.located_matches()
+            located = same_session(query.located_matches(), recognizer.selector.session)
             poses = [pose for _, pose in located]
             if poses:
                 self.pub_poses.publish(messages.candidate_poses_message(query.stamp, frame_id,
@@ -675,6 +792,8 @@ class VprNode(Node):
             values.update(self._verify_values(self.recognizer.verifier.stats.snapshot(),
                                               s['edges']))
             no_camera = self._camera is None and not any(self.config.camera_intrinsics)
+        silent = self.watchdog.silent()
+        values['silent_inputs'] = ', '.join(q.topic for q in silent)
         if not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
         elif s['bad'] > bad0 or s['dropped'] > drop0:
@@ -682,6 +801,8 @@ class VprNode(Node):
         elif no_camera:
             level, text = DiagnosticStatus.WARN, (f'no intrinsics on {self.config.camera_info}: '
                                                   'loops cannot be verified')
+        elif silent:
+            level, text = DiagnosticStatus.WARN, watchdog.reason(silent)
         elif unpaired > unpaired0:
             level, text = DiagnosticStatus.WARN, ('RGB or depth messages without a partner '
                                                   '(lost by DDS or stamps too far apart)')
