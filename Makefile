@@ -3,14 +3,27 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The interface package is built into the venv after it (see `interfaces` below).
+IFACE_STAMP := $(VENV)/.interfaces-built
 # Exact versions of everything the development venv holds (pip constraints, `make lock`).
 LOCK := requirements/lock.txt
-EXTRAS := ros,dev,posegraph,openvino
+EXTRAS := ros,dev,posegraph,openvino,interfaces
 TORCH := torch==2.13.0
 
-.PHONY: install lock test test-fast typecheck bench demo lint params clean
+.PHONY: install interfaces lock test test-fast typecheck bench demo lint params clean
 
-install: $(STAMP)
+install: $(STAMP) $(IFACE_STAMP)
+
+# The typed messages (interfaces/dad_ros_interfaces): colcon from the venv builds them against
+# the ROS wheels and installs them into .venv itself (site-packages, lib, share), so the node
+# and the tests import them with nothing to source. Rebuilt when a definition changes.
+IFACE_SOURCES := $(wildcard interfaces/*.cmake interfaces/dad_ros_interfaces/*.txt \
+	interfaces/dad_ros_interfaces/*.xml interfaces/dad_ros_interfaces/msg/*.msg \
+	interfaces/dad_ros_interfaces/srv/*.srv)
+interfaces: $(IFACE_STAMP)
+$(IFACE_STAMP): $(STAMP) $(IFACE_SOURCES) scripts/build_interfaces.py
+	$(PY) scripts/build_interfaces.py
+	touch $(IFACE_STAMP)
 
 # Every package comes from the lock, so a fresh clone gets the versions CI passed with, not
 # whatever the index serves that day. torch goes first: an unpinned one pulls a CUDA build.

@@ -11,7 +11,8 @@ import dad_ros
 
 ROS_MODULES = ('rclpy', 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'nav_msgs',
                'visualization_msgs', 'diagnostic_msgs', 'std_srvs', 'rosgraph_msgs',
-               'message_filters', 'cv_bridge')
+               'message_filters', 'cv_bridge', 'dad_ros_interfaces', 'lifecycle_msgs',
+               'builtin_interfaces')
 
 
 def core_modules() -> list[str]:
