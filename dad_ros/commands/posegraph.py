@@ -44,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument('--every', type=int, default=1, metavar='N',
                       help='without --map: every N-th frame is a node (loop ends always are)')
     data.add_argument('--edges', type=Path, default=None, metavar='EDGES.jsonl',
-                      help='verified edges: LoopEdge.to_dict() lines, or candidate_log records '
-                      'of topic loop_closure_edges')
+                      help='verified edges: LoopEdge.to_dict() lines, candidate_log records '
+                      'of topic loop_closure_edges, or a bag recording ~/loop_closures '
+                      '(dad_ros_interfaces/LoopClosureArray)')
     data.add_argument('--candidates', type=Path, default=None, metavar='CANDS.jsonl',
                       help='unverified candidates: ~/candidates rows, or candidate_log records '
                       'of topic candidates (its loop_closure records are scored too)')

@@ -187,7 +187,15 @@ def read_candidates(path: str | Path) -> list[Candidate]:
 
 
 def read_edges(path: str | Path) -> list[LoopEdge]:
-    """Verified edges of a JSON-lines file (see `parse_edges`)."""
+    """Verified edges of a JSON-lines file (see `parse_edges`), or of a bag's typed topic.
+
+    A bag (rosbag2 directory or .mcap) is read through its one
+    `dad_ros_interfaces/msg/LoopClosureArray` topic (`dad_ros.data.loop_bag`).
+    """
+    from dad_ros.data.loop_bag import is_bag, read_loop_records
+
+    if is_bag(path):
+        return parse_edges([r.edge.to_dict() for r in read_loop_records(path)], str(path))
     return parse_edges(read_jsonl(path), str(path))
 
 

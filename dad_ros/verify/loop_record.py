@@ -1,0 +1,92 @@
+"""LoopRecord: a LoopEdge plus what the typed `dad_ros_interfaces/LoopClosure` adds to it.
+
+`LoopEdge` carries float seconds (the map's unit, about 2.4e-7 s apart at today's epoch), so a
+stamp read back from it cannot name a keyframe exactly. The typed message carries integer
+nanoseconds, the robot and the map session of both ends; this record holds them next to the
+edge. `from_message` reads rclpy and rosbags messages alike (same field names), so the
+evaluation tools read typed topics from bags without ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dad_ros.util.se3 import make_transform
+from dad_ros.util.stamps import NS_PER_S, ns_to_sec, sec_to_ns, stamp_to_ns
+from dad_ros.verify.edge import LoopEdge
+
+#: The `version` this release writes into every LoopClosure (LoopClosure.VERSION).
+LOOP_CLOSURE_VERSION = 1
+#: Message type names, as rosbags and `ros2 topic` spell them.
+LOOP_CLOSURE_TYPE = 'dad_ros_interfaces/msg/LoopClosure'
+LOOP_CLOSURE_ARRAY_TYPE = 'dad_ros_interfaces/msg/LoopClosureArray'
+
+
+@dataclass(frozen=True)
+class LoopRecord:
+    """One typed loop closure: the edge, exact stamps (ns), robots and sessions of both ends."""
+
+    edge: LoopEdge
+    query_stamp_ns: int
+    match_stamp_ns: int
+    query_robot: str = ''
+    match_robot: str = ''
+    query_session: int = -1
+    match_session: int = -1
+
+    def __post_init__(self) -> None:
+        for name in ('query_stamp_ns', 'match_stamp_ns'):
+            value = getattr(self, name)
+            if not 0 <= value < (2 ** 31) * NS_PER_S:
+                raise ValueError(f'{name} must fit builtin_interfaces/Time, got {value}')
+
+    @classmethod
+    def from_edge(cls, edge: LoopEdge, query_stamp_ns: int | None = None,
+                  match_stamp_ns: int | None = None, **ends: Any) -> LoopRecord:
+        """Wrap an edge; stamps not given exactly are the edge's seconds rounded to the ns."""
+        q = sec_to_ns(edge.query_stamp) if query_stamp_ns is None else int(query_stamp_ns)
+        m = sec_to_ns(edge.match_stamp) if match_stamp_ns is None else int(match_stamp_ns)
+        return cls(edge=edge, query_stamp_ns=q, match_stamp_ns=m, **ends)
+
+    def involves(self, keyframe_id: int) -> bool:
+        """True when `keyframe_id` is either end (the get_loop_closures filter)."""
+        return keyframe_id in (self.edge.query_id, self.edge.match_id)
+
+
+def _vector(xyz: Any) -> list[float]:
+    return [float(xyz.x), float(xyz.y), float(xyz.z)]
+
+
+def record_from_message(msg: Any) -> LoopRecord:
+    """A LoopRecord from a LoopClosure message (rclpy or rosbags).
+
+    Raises:
+        ValueError: another layout version, or a transform / covariance a LoopEdge refuses.
+
+    """
+    version = int(msg.version)
+    if version != LOOP_CLOSURE_VERSION:
+        raise ValueError(f'LoopClosure version {version} is not {LOOP_CLOSURE_VERSION} '
+                         '(written by another dad_ros release)')
+    pose = msg.t_match_query.pose
+    o = pose.orientation
+    q_ns, m_ns = stamp_to_ns(msg.query_stamp), stamp_to_ns(msg.match_stamp)
+    edge = LoopEdge(
+        query_stamp=ns_to_sec(q_ns), match_stamp=ns_to_sec(m_ns), query_id=int(msg.query_id),
+        match_id=int(msg.match_id),
+        T_match_query=make_transform(_vector(pose.position),
+                                     [float(o.x), float(o.y), float(o.z), float(o.w)]),
+        covariance=np.asarray(msg.t_match_query.covariance, dtype=np.float64).reshape(6, 6),
+        inliers=int(msg.inliers), matches=int(msg.matches), score=float(msg.score),
+        rms=float(msg.rms))
+    return LoopRecord(edge=edge, query_stamp_ns=q_ns, match_stamp_ns=m_ns,
+                      query_robot=str(msg.query_robot), match_robot=str(msg.match_robot),
+                      query_session=int(msg.query_session), match_session=int(msg.match_session))
+
+
+def records_from_array(msg: Any) -> list[LoopRecord]:
+    """Every loop closure of a LoopClosureArray message (rclpy or rosbags)."""
+    return [record_from_message(item) for item in msg.loop_closures]
