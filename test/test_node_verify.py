@@ -63,12 +63,19 @@ def _listen(context, inbox: Inbox):
                       ('loop_closure_edges', Float64MultiArray),
                       ('loop_closure_pose', PoseWithCovarianceStamped)):
         node.create_subscription(kind, f'/vpr_node/{key}', inbox.callback(key), 50)
+    from dad_ros.ros.loop_msgs import interfaces
+
+    node.create_subscription(interfaces().LoopClosureArray, '/vpr_node/loop_closures',
+                             inbox.callback('loop_closures'), 50)
     node.create_subscription(DiagnosticArray, '/diagnostics', inbox.callback('diagnostics'), 50)
     return node
 
 
-def _replay(checkpoints, tmp_path, bag, n_frames, inbox, log_path=None, **params):
-    """Run the node over a bag (rate 3: one frame a second); returns the node's stats."""
+def _replay(checkpoints, tmp_path, bag, n_frames, inbox, log_path=None, after=None, **params):
+    """Run the node over a bag (rate 3: one frame a second); returns the node's stats.
+
+    `after(listener)`, when given, runs once the replay is done, with the node still up.
+    """
     from rclpy.node import Node
 
     from dad_ros.ros.candidate_log import CandidateLog
@@ -95,6 +102,8 @@ def _replay(checkpoints, tmp_path, bag, n_frames, inbox, log_path=None, **params
                 seen = len(inbox['diagnostics'])
                 assert wait_for(lambda: len(inbox['diagnostics']) > seen + 1, 5.0)
                 time.sleep(0.3)
+                if after is not None:
+                    after(listener)
         finally:
             node.close()
             node.destroy_node()
@@ -120,7 +129,18 @@ def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, t
     bag = write_bag(tmp_path / 'bag', frames)
     inbox = Inbox()
     log = tmp_path / 'log.jsonl'
-    stats = _replay(checkpoints, tmp_path, bag, len(frames), inbox, log)
+    fetched = {}
+
+    def fetch(listener) -> None:  # a late back end catching up through the service
+        from dad_ros_interfaces.srv import GetLoopClosures
+
+        client = listener.create_client(GetLoopClosures, '/vpr_node/get_loop_closures')
+        assert client.wait_for_service(timeout_sec=10.0)
+        fetched['all'] = client.call(GetLoopClosures.Request(), timeout_sec=10.0)
+        later = GetLoopClosures.Request(keyframe_id=10_000)
+        fetched['none'] = client.call(later, timeout_sec=10.0)
+
+    stats = _replay(checkpoints, tmp_path, bag, len(frames), inbox, log, after=fetch)
     assert stats['bad'] == 0 and stats['dropped'] == 0 and stats['errors'] == 0
     # every keyframe went into the map with its features
     with DescriptorMap.open_readonly(tmp_path / 'map') as m:
@@ -142,6 +162,21 @@ def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, t
     err_t, err_r = transform_error(edge.T_match_query, truth)
     assert err_t < 0.1 and err_r < 1.0, (err_t, err_r)
     assert np.linalg.eigvalsh(edge.covariance)[0] > 0
+    # the same edge typed, with the header stamps of the bag's two RGB images
+    from dad_ros.ros.loop_msgs import records_from_array
+    from dad_ros.util.stamps import split_stamp
+
+    (typed,) = inbox['loop_closures']
+    (item,) = typed.loop_closures
+    assert (item.query_stamp.sec, item.query_stamp.nanosec) == split_stamp(frames[3].stamp)
+    assert (item.match_stamp.sec, item.match_stamp.nanosec) == split_stamp(frames[0].stamp)
+    assert typed.header.frame_id == item.header.frame_id == 'base_link'
+    (record,) = records_from_array(typed)
+    assert record.edge.to_row() == pytest.approx(edge.to_row())
+    assert (record.query_session, record.match_session) == (1, 1)
+    assert fetched['all'].success and len(fetched['all'].loop_closures.loop_closures) == 1
+    assert fetched['all'].loop_closures.loop_closures[0] == item
+    assert fetched['none'].loop_closures.loop_closures == []
     (pose,) = inbox['loop_closure_pose']
     assert pose.header.frame_id == 'base_link'
     p, q = pose.pose.pose.position, pose.pose.pose.orientation

@@ -573,6 +573,20 @@ class DescriptorMap:
             self._check_open()
             return [s for s, _ in self._store.sessions()]
 
+    def new_session(self) -> int:
+        """Start a new session on a map opened for writing; keyframes added next carry its id.
+
+        For a new run in the same process (vpr_node's `~/new_session`): the recency rules
+        apply per session, so the new run matches the old one's places at once.
+        """
+        with self._mutex:
+            self._check_open()
+            if self.session < 0:
+                msg = f'map {self.path} was opened without a session; it cannot start one'
+                raise MapError(msg)
+            self.session = self._store.new_session()
+            return self.session
+
     # -- tools ----------------------------------------------------------------------------
 
     def export(self, out: str | os.PathLike[str]) -> Path:

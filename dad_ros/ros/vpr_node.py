@@ -56,8 +56,9 @@ from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.recognizer import KeyframeGate, Offer, PlaceRecognizer, Query
 from dad_ros.ros import messages
+from dad_ros.ros.services import LATCHED, NodeServices
 from dad_ros.ros.worker import FrameBuffer, Worker
-from dad_ros.util.stamps import stamp_to_sec
+from dad_ros.util.stamps import stamp_to_ns, stamp_to_sec
 from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
 
 #: Seconds between two warnings about bad messages on the same topic.
@@ -217,13 +218,14 @@ class VprNode(Node):
         """Create publishers, services, subscriptions, timers and parameter callbacks."""
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_loop = self.create_publisher(Float64MultiArray, '~/loop_closure', reliable)
+        # Deprecated: ~/loop_closures carries the same edges typed, with exact stamps.
         self.pub_edges = self.create_publisher(Float64MultiArray, '~/loop_closure_edges',
                                                reliable)
         self.pub_edge_pose = self.create_publisher(PoseWithCovarianceStamped,
                                                    '~/loop_closure_pose', reliable)
         self.pub_candidates = self.create_publisher(Float64MultiArray, '~/candidates', reliable)
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
-        self.pub_markers = self.create_publisher(MarkerArray, '~/markers', reliable)
+        self.pub_markers = self.create_publisher(MarkerArray, '~/markers', LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
 
         self._group_inputs = MutuallyExclusiveCallbackGroup()
@@ -232,6 +234,8 @@ class VprNode(Node):
                             callback_group=self._group_services)
         self.create_service(Trigger, '~/reset_map', self._reset_map,
                             callback_group=self._group_services)
+        # ~/loop_closures, ~/get_loop_closures, ~/new_session, ~/set_mode, ~/pause, ~/resume
+        self.loop_services = NodeServices(self, self._group_services)
         self._subscribe()
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -413,6 +417,8 @@ class VprNode(Node):
         """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
         with self.stats.lock:
             self.stats.frames += 1
+        if self.loop_services.paused:
+            return
         offer = self.gate.offer(stamp_to_sec(rgb.header.stamp))
         if offer is None:
             return
@@ -514,8 +520,11 @@ class VprNode(Node):
             return
         query = recognizer.query(frame)
         pose_frame = offer.located[1] if offer.located else ''
-        self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame)
+        stamp_ns = stamp_to_ns(rgb_msg.header.stamp)
+        self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame,
+                      stamp_ns)
         keyframe_id = recognizer.commit(query)
+        self.loop_services.committed(keyframe_id, stamp_ns)
         latency = time.perf_counter() - started
         with self.stats.lock:
             self.stats.keyframes += 1
@@ -531,7 +540,7 @@ class VprNode(Node):
             self.get_logger().debug(f'keyframe at {frame.stamp:.3f} not stored')
 
     def _publish(self, recognizer: PlaceRecognizer, query: Query, epoch: int,
-                 frame_id: str) -> None:
+                 frame_id: str, stamp_ns: int) -> None:
         if not query.candidates:
             recognizer.loop_closure(query, epoch)  # a new epoch still restarts the timeline
             return
@@ -547,6 +556,8 @@ class VprNode(Node):
                 for edge in edges:
                     self.pub_edge_pose.publish(messages.edge_pose_message(
                         edge, self.config.base_frame))
+                typed = self.loop_services
+                typed.publish(typed.records(recognizer, query, stamp_ns), self.config.base_frame)
                 with self.stats.lock:
                     self.stats.edges += len(edges)
             loop = recognizer.loop_closure(query, epoch)
@@ -599,6 +610,7 @@ class VprNode(Node):
             recognizer = self._recognizer()
             removed = recognizer.reset_map()
             self.gate.reset()
+            self.loop_services.reset()
             with self.stats.lock:
                 self.stats.map_size = recognizer.map_size
             return f'removed {removed} keyframes'
@@ -664,6 +676,7 @@ class VprNode(Node):
             'last_score': s['last_score'],
             'teacher_fallbacks': s['teacher_frames'],
             'worker_busy': self.worker.busy,
+            'paused': self.loop_services.paused,
             'verification': 'on' if self._verifying else 'off',
             **inputs,
             **{k: v for k, v in self.runtime.items() if k != 'encoder'},

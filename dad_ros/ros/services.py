@@ -1,0 +1,190 @@
+"""vpr_node's typed outputs and the services back ends and operators call.
+
+Kept out of vpr_node.py so the node wires them in a few lines:
+
+- `~/loop_closures` (dad_ros_interfaces/LoopClosureArray): every verified loop of a keyframe,
+  with exact stamps; reliable and transient-local (depth TYPED_DEPTH), so a subscriber that
+  joins late still gets the recent ones (REP 2003 treats map-like state this way);
+- `~/get_loop_closures`: everything published since start-up, filtered by stamp or keyframe;
+- `~/new_session`, `~/set_mode` (mapping / localisation = the insert_keyframes parameter);
+- `~/pause`, `~/resume` (std_srvs/Trigger): drop incoming frames without unloading anything.
+
+Without the interface package (a failed build), the typed topic and the typed services are
+left out with one warning; the Float64MultiArray topics and pause/resume still work.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
+
+from dad_ros.errors import ConfigError
+from dad_ros.ros import loop_msgs
+from dad_ros.util.stamps import sec_to_ns
+from dad_ros.verify.loop_record import LoopRecord
+
+if TYPE_CHECKING:
+    from dad_ros.recognizer import PlaceRecognizer, Query
+
+#: Arrays a late subscriber of `~/loop_closures` still receives (transient local).
+TYPED_DEPTH = 100
+#: QoS of the map-like outputs: reliable, transient local (REP 2003's "latched" map topics).
+LATCHED = QoSProfile(depth=TYPED_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MODES = ('mapping', 'localisation')
+
+
+def robot_name(namespace: str) -> str:
+    """The robot a node serves: its namespace without slashes ('' in the root namespace)."""
+    return namespace.strip('/')
+
+
+def start_session(recognizer: PlaceRecognizer) -> int:
+    """Open a new map session and restart candidate selection in it (worker thread)."""
+    from dad_ros.mapping.loop_closure import CandidateSelector
+    from dad_ros.recognizer import selector_config
+
+    dmap = recognizer.map
+    if dmap is None:
+        msg = 'the map is closed'
+        raise RuntimeError(msg)
+    session = dmap.new_session()
+    recognizer.selector = CandidateSelector(selector_config(recognizer.config), session=session)
+    return session
+
+
+class NodeServices:
+    """The typed publisher, the loop history and the services of one VprNode."""
+
+    def __init__(self, node: Any, callback_group: Any = None) -> None:
+        self.node = node
+        self.robot = robot_name(node.get_namespace())
+        self.history = loop_msgs.LoopHistory()
+        self._paused = threading.Event()
+        self._stamps: dict[int, int] = {}  # keyframe id -> exact stamp (ns), this run
+        self._lock = threading.Lock()
+        self.pub_typed: Any = None
+        group = {'callback_group': callback_group}
+        node.create_service(Trigger, '~/pause', self._pause, **group)
+        node.create_service(Trigger, '~/resume', self._resume, **group)
+        try:
+            self.types = loop_msgs.interfaces()
+        except ConfigError as err:
+            node.get_logger().warning(f'{err}; ~/loop_closures, ~/get_loop_closures, '
+                                      '~/new_session and ~/set_mode are off')
+            return
+        from dad_ros_interfaces.srv import GetLoopClosures, NewSession, SetMode
+
+        self.pub_typed = node.create_publisher(self.types.LoopClosureArray, '~/loop_closures',
+                                               LATCHED)
+        node.create_service(GetLoopClosures, '~/get_loop_closures', self._get, **group)
+        node.create_service(NewSession, '~/new_session', self._new_session, **group)
+        node.create_service(SetMode, '~/set_mode', self._set_mode, **group)
+
+    @property
+    def paused(self) -> bool:
+        """True between ~/pause and ~/resume: incoming frames are dropped."""
+        return self._paused.is_set()
+
+    # Publishing (worker thread) ------------------------------------------------------------
+
+    def records(self, recognizer: PlaceRecognizer, query: Query,
+                query_stamp_ns: int) -> list[LoopRecord]:
+        """The query's verified edges with exact stamps, robots and sessions."""
+        dmap = recognizer.map
+        session = -1 if dmap is None else int(dmap.session)
+        match_sessions = {c.match_id: int(c.match_session) for c in query.candidates}
+        out = []
+        with self._lock:
+            stamps = {e.match_id: self._stamps.get(e.match_id) for e in query.edges}
+        for edge in query.edges:
+            # a keyframe of an earlier run: the map's float seconds, rounded to the ns
+            match_ns = stamps[edge.match_id]
+            out.append(LoopRecord.from_edge(
+                edge, query_stamp_ns, sec_to_ns(edge.match_stamp) if match_ns is None
+                else match_ns, query_robot=self.robot, match_robot=self.robot,
+                query_session=session, match_session=match_sessions.get(edge.match_id, -1)))
+        return out
+
+    def publish(self, records: Sequence[LoopRecord], frame_id: str) -> None:
+        """Publish one LoopClosureArray and remember its loops for ~/get_loop_closures."""
+        if not records or self.pub_typed is None:
+            return
+        self.pub_typed.publish(loop_msgs.loop_closure_array(records, frame_id))
+        self.history.extend(records)
+
+    def committed(self, keyframe_id: int | None, stamp_ns: int) -> None:
+        """Remember a stored keyframe's exact stamp (a later loop to it names it exactly)."""
+        if keyframe_id is not None:
+            with self._lock:
+                self._stamps[int(keyframe_id)] = int(stamp_ns)
+
+    def reset(self) -> None:
+        """The map was emptied: its loops and stamps are gone."""
+        self.history.clear()
+        with self._lock:
+            self._stamps.clear()
+
+    # Services ------------------------------------------------------------------------------
+
+    def _pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        del request
+        was = self.paused
+        self._paused.set()
+        response.success = True
+        response.message = 'already paused' if was else 'paused: incoming frames are dropped'
+        if not was:
+            self.node.get_logger().info('paused')
+        return response
+
+    def _resume(self, request: Trigger.Request, response: Trigger.Response,
+                ) -> Trigger.Response:
+        del request
+        was = self.paused
+        self._paused.clear()
+        response.success = True
+        response.message = 'resumed' if was else 'not paused'
+        if was:
+            self.node.get_logger().info('resumed')
+        return response
+
+    def _get(self, request: Any, response: Any) -> Any:
+        records = self.history.select(request.since, int(request.keyframe_id))
+        response.loop_closures = loop_msgs.loop_closure_array(records,
+                                                              self.node.config.base_frame)
+        response.success = True
+        response.message = f'{len(records)} of {len(self.history)} loop closures'
+        return response
+
+    def _new_session(self, request: Any, response: Any) -> Any:
+        del request
+        try:
+            response.session = int(self.node.worker.call(
+                lambda: start_session(self.node._recognizer()), timeout=60))
+        except Exception as err:  # noqa: BLE001 - reported to the caller
+            response.success, response.session = False, -1
+            response.message = f'new session failed: {err}'
+            return response
+        self.node.gate.reset()
+        response.success = True
+        response.message = f'session {response.session}'
+        self.node.get_logger().info(f'new map session {response.session}')
+        return response
+
+    def _set_mode(self, request: Any, response: Any) -> Any:
+        mode = str(request.mode)
+        if mode not in MODES:
+            response.success = False
+            response.message = f'mode must be one of {", ".join(MODES)}, not {mode!r}'
+        else:
+            (result,) = self.node.set_parameters(
+                [Parameter('insert_keyframes', Parameter.Type.BOOL, mode == 'mapping')])
+            response.success = bool(result.successful)
+            response.message = mode if result.successful else result.reason
+        response.mode = MODES[0] if self.node.config.insert_keyframes else MODES[1]
+        return response
