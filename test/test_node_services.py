@@ -1,0 +1,110 @@
+"""vpr_node's operator services over real rclpy: pause/resume, set_mode, new_session.
+
+`~/get_loop_closures` and `~/loop_closures` are exercised with real verified edges in
+test_node_verify.py; this file checks the services that change what the node does.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from node_support import IMAGE_SIZE, ros_context, spinning, tiny_checkpoints, wait_for
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope='module')
+def checkpoints(tmp_path_factory):
+    return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'), dad=False)
+
+
+def _overrides(checkpoints, tmp_path):
+    from rclpy.parameter import Parameter
+
+    base, _ = checkpoints
+    values = dict(base_checkpoint=str(base), dad_checkpoint='', map_path=str(tmp_path / 'map'),
+                  device='cpu', image_size=IMAGE_SIZE, keyframe_min_interval_s=0.0,
+                  num_threads=1, verify='off')
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def _image(stamp_s: int):
+    """A textured rgb8 sensor_msgs/Image at `stamp_s`."""
+    from sensor_msgs.msg import Image
+
+    rng = np.random.default_rng(stamp_s)
+    pixels = rng.integers(0, 255, size=(96, 128, 3), dtype=np.uint8)
+    msg = Image(height=96, width=128, encoding='rgb8', step=128 * 3, data=pixels.tobytes())
+    msg.header.stamp.sec = stamp_s
+    msg.header.frame_id = 'camera'
+    return msg
+
+
+def _feed(node, pub, stamp_s: int, until, timeout: float = 20.0) -> bool:
+    """Publish one image a tenth of a second until `until()` holds (discovery may lag)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        pub.publish(_image(stamp_s))
+        stamp_s += 1
+        if wait_for(until, 0.1):
+            return True
+    return until()
+
+
+def test_pause_resume_set_mode_and_new_session(checkpoints, tmp_path) -> None:
+    from dad_ros_interfaces.srv import NewSession, SetMode
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+    from std_srvs.srv import Trigger
+
+    from dad_ros.ros.vpr_node import VprNode
+
+    with ros_context() as context:
+        node = VprNode(context=context, parameter_overrides=_overrides(checkpoints, tmp_path))
+        client = Node('client', context=context)
+        pub = client.create_publisher(Image, node.config.rgb_topic, 10)
+
+        def call(kind, name, request):
+            cli = client.create_client(kind, f'/vpr_node/{name}')
+            assert cli.wait_for_service(timeout_sec=10.0), name
+            response = cli.call(request, timeout_sec=10.0)
+            assert response is not None, f'{name} did not answer'
+            return response
+
+        try:
+            with spinning(context, node, client):
+                # pause: frames are dropped before the keyframe gate; resume lets them in
+                reply = call(Trigger, 'pause', Trigger.Request())
+                assert reply.success and reply.message.startswith('paused')
+                assert call(Trigger, 'pause', Trigger.Request()).message == 'already paused'
+                assert _feed(node, pub, 100, lambda: node.stats.frames >= 3)
+                assert node.stats.keyframes_offered == 0 and node.stats.keyframes == 0
+                reply = call(Trigger, 'resume', Trigger.Request())
+                assert reply.success and reply.message == 'resumed'
+                assert _feed(node, pub, 200, lambda: node.stats.keyframes >= 1)
+                # set_mode: localisation switches insert_keyframes off, mapping back on
+                localise = SetMode.Request(mode=SetMode.Request.LOCALISATION)
+                reply = call(SetMode, 'set_mode', localise)
+                assert reply.success and reply.mode == 'localisation'
+                assert node.get_parameter('insert_keyframes').value is False
+                assert node.config.insert_keyframes is False
+                reply = call(SetMode, 'set_mode', SetMode.Request(mode='flying'))
+                assert not reply.success and reply.mode == 'localisation'
+                assert reply.message == "mode must be one of mapping, localisation, not 'flying'"
+                reply = call(SetMode, 'set_mode', SetMode.Request(mode='mapping'))
+                assert reply.success and node.get_parameter('insert_keyframes').value is True
+                # new_session: the map and the candidate selector move to the next session
+                first = node.recognizer.map.session
+                reply = call(NewSession, 'new_session', NewSession.Request())
+                assert reply.success and reply.session == first + 1
+                assert node.recognizer.map.session == node.recognizer.selector.session == \
+                    first + 1
+        finally:
+            node.close()
+            node.destroy_node()
+    from dad_ros.mapping import DescriptorMap
+
+    with DescriptorMap.open_readonly(tmp_path / 'map') as m:
+        assert m.sessions()[-2:] == [first, first + 1]
