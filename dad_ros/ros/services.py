@@ -66,6 +66,8 @@ class NodeServices:
         self.robot = robot_name(node.get_namespace())
         self.history = loop_msgs.LoopHistory()
         self._paused = threading.Event()
+        self._inactive = threading.Event()  # lifecycle: not active
+        self._inactive.set()
         self._stamps: dict[int, int] = {}  # keyframe id -> exact stamp (ns), this run
         self._lock = threading.Lock()
         self.pub_typed: Any = None
@@ -88,8 +90,15 @@ class NodeServices:
 
     @property
     def paused(self) -> bool:
-        """True between ~/pause and ~/resume: incoming frames are dropped."""
-        return self._paused.is_set()
+        """True between ~/pause and ~/resume, or while not active: frames are dropped."""
+        return self._paused.is_set() or self._inactive.is_set()
+
+    def set_active(self, active: bool) -> None:
+        """Lifecycle activate / deactivate (independent of ~/pause)."""
+        if active:
+            self._inactive.clear()
+        else:
+            self._inactive.set()
 
     # Publishing (worker thread) ------------------------------------------------------------
 
@@ -134,7 +143,7 @@ class NodeServices:
 
     def _pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         del request
-        was = self.paused
+        was = self._paused.is_set()
         self._paused.set()
         response.success = True
         response.message = 'already paused' if was else 'paused: incoming frames are dropped'
@@ -145,7 +154,7 @@ class NodeServices:
     def _resume(self, request: Trigger.Request, response: Trigger.Response,
                 ) -> Trigger.Response:
         del request
-        was = self.paused
+        was = self._paused.is_set()
         self._paused.clear()
         response.success = True
         response.message = 'resumed' if was else 'not paused'

@@ -43,7 +43,7 @@ from rclpy.exceptions import (
     ParameterException,
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray
@@ -180,8 +180,15 @@ class Stats:
         return values
 
 
-class VprNode(Node):
-    """The rclpy side of dad_ros place recognition; see the module docstring."""
+class VprNode(LifecycleNode):
+    """The rclpy side of dad_ros place recognition; see the module docstring.
+
+    A managed node: configure loads the model and opens the map (on the worker) and creates
+    the outputs, services and subscriptions, activate takes frames, deactivate pauses without
+    unloading, cleanup closes the map, shutdown stops. With `autostart` (default) the constructor
+    configures and activates, so `ros2 run` and a plain executor just work; with
+    `autostart:=false` a lifecycle manager (nav2's, or `~/change_state` calls) drives it.
+    """
 
     def __init__(self, recognizer_factory: RecognizerFactory | None = None,
                  **node_kwargs: Any) -> None:
@@ -202,17 +209,71 @@ class VprNode(Node):
         self._diag_last = (time.monotonic(), 0, 0, 0, 0, 0)
         self._camera: Intrinsics | None = None  # the latest CameraInfo (callback thread)
 
+        self._ros_side = False
+        self._failure: BaseException | None = None
+        self._autostart = bool(self.declare_parameter('autostart', True, ParameterDescriptor(
+            name='autostart', read_only=True, description='configure and activate at start-up '
+            '(false: wait for lifecycle transitions, e.g. from a lifecycle manager)')).value)
+        if self._autostart:  # a bad setup fails here with the real error, as before
+            self.trigger_configure()
+            if self._failure is not None:
+                raise self._failure
+            self.trigger_activate()
+
+    # Lifecycle ----------------------------------------------------------------------------
+
+    def _configure(self) -> None:
+        """Build the recognizer on a new worker, then (once) the outputs and services."""
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
         self.buffer: FrameBuffer[Item] = FrameBuffer(self.config.buffer_size)
         self.worker: Worker[Item] = Worker(
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
+        if self._ros_side:
+            return
         try:
             self._start_ros_side()
+            self._ros_side = True
         except BaseException:
             self.worker.stop(timeout=60)  # closes the map before the error propagates
             raise
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Load the model and open the map; a failure stays unconfigured, saying why."""
+        self._failure = None
+        try:
+            self._configure()
+        except Exception as err:  # noqa: BLE001 - autostart re-raises it, managed logs it
+            self._failure = err
+            if not self._autostart:
+                self.get_logger().error(f'configure failed: {err}')
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Take frames (the subscriptions exist from configure on, so none is missed)."""
+        self.loop_services.set_active(True)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Drop incoming frames; model, map and outputs stay."""
+        self.loop_services.set_active(False)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the map and release the model (configure builds them again)."""
+        self.worker.stop(timeout=60)
+        self.recognizer = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Finish the keyframe in progress and close the map."""
+        if self._ros_side:
+            self.loop_services.set_active(False)
+        if hasattr(self, 'worker'):
+            self.worker.stop(timeout=60)
+        return TransitionCallbackReturn.SUCCESS
 
     def _start_ros_side(self) -> None:
         """Create publishers, services, subscriptions, timers and parameter callbacks."""
@@ -236,7 +297,7 @@ class VprNode(Node):
                             callback_group=self._group_services)
         # ~/loop_closures, ~/get_loop_closures, ~/new_session, ~/set_mode, ~/pause, ~/resume
         self.loop_services = NodeServices(self, self._group_services)
-        self._subscribe()
+        self._subscribe()  # frames are dropped until activate (LoopServices.paused)
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -729,7 +790,8 @@ class VprNode(Node):
 
     def close(self) -> None:
         """Finish the keyframe in progress and close the map (it is durable after each add)."""
-        self.worker.stop(timeout=60)
+        if hasattr(self, 'worker'):
+            self.worker.stop(timeout=60)
 
 
 USAGE = """usage: vpr_node [--help] --ros-args --params-file PARAMS.yaml [-p NAME:=VALUE ...]
@@ -746,6 +808,8 @@ def _print_help() -> None:
         ro = ' (read-only)' if spec.read_only else ''
         default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
         lines.append(f'  {spec.name} = {default!r}{rng}{ro}\n      {spec.description}')
+    lines.append('  autostart = True (read-only)\n      configure and activate at start-up '
+                 '(false: a lifecycle manager drives ~/change_state)')
     print('\n'.join(lines))
 
 
