@@ -108,3 +108,49 @@ def test_pause_resume_set_mode_and_new_session(checkpoints, tmp_path) -> None:
 
     with DescriptorMap.open_readonly(tmp_path / 'map') as m:
         assert m.sessions()[-2:] == [first, first + 1]
+
+
+def test_without_the_interface_package_the_typed_parts_are_left_out(monkeypatch) -> None:
+    from rclpy.node import Node
+
+    from dad_ros.errors import ConfigError
+    from dad_ros.ros import loop_msgs
+    from dad_ros.ros.services import NodeServices
+
+    def missing():
+        raise ConfigError('dad_ros_interfaces is not importable (test): run `make install`')
+
+    monkeypatch.setattr(loop_msgs, 'interfaces', missing)
+    with ros_context() as context:
+        node = Node('vpr_node', namespace='/husky2', context=context)
+        services = NodeServices(node)
+        names = {node.resolve_service_name(s.srv_name, only_expand=True)
+                 for s in node.services}
+        node.destroy_node()
+    assert services.pub_typed is None and services.robot == 'husky2'
+    assert '/husky2/vpr_node/pause' in names and '/husky2/vpr_node/resume' in names
+    assert not any(n.endswith(('get_loop_closures', 'new_session', 'set_mode')) for n in names)
+    services.publish([object()], 'base_link')  # no typed publisher: nothing to do, no error
+    assert len(services.history) == 0
+
+
+def test_the_history_filters_by_stamp_and_keyframe() -> None:
+    from dad_ros.ros.loop_msgs import LoopHistory, ns_to_time
+    from dad_ros.util.se3 import make_transform
+    from dad_ros.verify.edge import LoopEdge
+    from dad_ros.verify.loop_record import LoopRecord
+
+    def record(q_ns: int, query_id: int, match_id: int) -> LoopRecord:
+        edge = LoopEdge(query_stamp=q_ns / 1e9, match_stamp=1.0, query_id=query_id,
+                        match_id=match_id, T_match_query=make_transform([0, 0, 0], [0, 0, 0, 1]),
+                        covariance=np.eye(6), inliers=1, matches=1, score=1.0, rms=0.0)
+        return LoopRecord.from_edge(edge, q_ns, 1_000_000_000)
+
+    history = LoopHistory(size=3)
+    base = 1_766_380_000_000_000_000
+    history.extend([record(base + i, 10 + i, 2) for i in range(4)])  # the oldest falls out
+    assert [r.edge.query_id for r in history.select()] == [11, 12, 13]
+    assert [r.edge.query_id for r in history.select(ns_to_time(base + 2))] == [12, 13]
+    assert [r.edge.query_id for r in history.select(keyframe_id=12)] == [12]
+    assert len(history.select(keyframe_id=2)) == 3  # the match end counts too
+    assert history.select(ns_to_time(base + 3), keyframe_id=12) == []

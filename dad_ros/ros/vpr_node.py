@@ -297,7 +297,7 @@ class VprNode(LifecycleNode):
                             callback_group=self._group_services)
         # ~/loop_closures, ~/get_loop_closures, ~/new_session, ~/set_mode, ~/pause, ~/resume
         self.loop_services = NodeServices(self, self._group_services)
-        self._subscribe()  # frames are dropped until activate (LoopServices.paused)
+        self._subscribe()  # frames are dropped until activate (NodeServices.paused)
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
