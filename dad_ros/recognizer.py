@@ -75,6 +75,8 @@ class Query:
     fallback: bool = False
     features: Features | None = None
     verification: LoopCheck | None = None
+    #: More named blobs `commit` stores with the keyframe (the node: its exact stamp).
+    attachments: dict[str, bytes] = field(default_factory=dict)
 
     @property
     def edges(self) -> list[LoopEdge]:
@@ -579,10 +581,12 @@ class PlaceRecognizer:
 
         t0 = time.perf_counter()
         # the features go into the keyframe's own transaction: both survive a crash, or neither
-        attachments = None if query.features is None else {FEATURES: query.features.to_bytes()}
+        attachments = dict(query.attachments)
+        if query.features is not None:
+            attachments[FEATURES] = query.features.to_bytes()
         query.keyframe_id = self._open_map().add(query.descriptor, query.stamp, pose=query.pose,
                                                  frame_id=query.frame_id,
-                                                 attachments=attachments)
+                                                 attachments=attachments or None)
         self.selector.observe(query.keyframe_id, query.pose)
         query.timings['insert'] = time.perf_counter() - t0
         return query.keyframe_id

@@ -154,3 +154,42 @@ def test_the_history_filters_by_stamp_and_keyframe() -> None:
     assert [r.edge.query_id for r in history.select(keyframe_id=12)] == [12]
     assert len(history.select(keyframe_id=2)) == 3  # the match end counts too
     assert history.select(ns_to_time(base + 3), keyframe_id=12) == []
+
+
+def test_a_loop_to_an_earlier_run_names_its_exact_stamp(tmp_path) -> None:
+    """The map stores seconds; the stamp attachment keeps the nanoseconds across runs."""
+    from types import SimpleNamespace
+
+    from rclpy.node import Node
+
+    from dad_ros.mapping import DescriptorMap
+    from dad_ros.ros.services import NodeServices
+    from dad_ros.util.se3 import make_transform
+    from dad_ros.util.stamps import sec_to_ns
+    from dad_ros.verify.edge import LoopEdge
+    from dad_ros.verify.loop_record import STAMP_ATTACHMENT, encode_stamp
+
+    exact = 1_766_380_000_123_456_789
+    assert sec_to_ns(exact / 1e9) != exact  # what the map's seconds alone would give
+    with DescriptorMap.open(tmp_path / 'map', dim=4) as dmap:
+        kept = dmap.add(np.full(4, 0.5), exact / 1e9,
+                        attachments={STAMP_ATTACHMENT: encode_stamp(exact)})
+        old = dmap.add(np.full(4, 0.5), 1000.25)  # a keyframe of a map written before
+
+        def edge(match_id: int, match_stamp: float) -> LoopEdge:
+            return LoopEdge(query_stamp=2000.0, match_stamp=match_stamp, query_id=9,
+                            match_id=match_id, covariance=np.eye(6), inliers=1, matches=1,
+                            T_match_query=make_transform([0, 0, 0], [0, 0, 0, 1]), score=1.0,
+                            rms=0.0)
+
+        query = SimpleNamespace(edges=[edge(kept, exact / 1e9), edge(old, 1000.25)],
+                                candidates=[SimpleNamespace(match_id=kept, match_session=4)])
+        with ros_context() as context:
+            node = Node('vpr_node', context=context)
+            records = NodeServices(node).records(SimpleNamespace(map=dmap), query,
+                                                 2_000_000_000_007)
+            node.destroy_node()
+    assert [r.match_stamp_ns for r in records] == [exact, 1_000_250_000_000]
+    assert [r.query_stamp_ns for r in records] == [2_000_000_000_007] * 2
+    assert [r.match_session for r in records] == [4, -1]
+    assert records[0].query_session == dmap.session

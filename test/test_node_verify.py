@@ -147,6 +147,12 @@ def test_the_node_publishes_edges_and_only_verified_loop_closures(checkpoints, t
         ids = m.ids()
         assert len(ids) == 4
         assert all(len(Features.from_bytes(m.attachment(i, 'features'))) > 300 for i in ids)
+        # and its exact header stamp, so a loop to it from a later run names it exactly
+        from dad_ros.util.stamps import sec_to_ns
+        from dad_ros.verify.loop_record import STAMP_ATTACHMENT, decode_stamp
+
+        assert [decode_stamp(m.attachment(i, STAMP_ATTACHMENT)) for i in ids] == \
+            [sec_to_ns(f.stamp) for f in frames]
     # candidates for each frame with an older one, false ones included
     rows = [candidate_rows(msg) for msg in inbox['candidates']]
     assert [r[0]['query_stamp'] for r in rows] == pytest.approx([f.stamp for f in frames[1:]])

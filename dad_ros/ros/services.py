@@ -26,7 +26,12 @@ from std_srvs.srv import Trigger
 from dad_ros.errors import ConfigError
 from dad_ros.ros import loop_msgs
 from dad_ros.util.stamps import sec_to_ns
-from dad_ros.verify.loop_record import LoopRecord
+from dad_ros.verify.loop_record import (
+    STAMP_ATTACHMENT,
+    LoopRecord,
+    decode_stamp,
+    encode_stamp,
+)
 
 if TYPE_CHECKING:
     from dad_ros.recognizer import PlaceRecognizer, Query
@@ -68,8 +73,6 @@ class NodeServices:
         self._paused = threading.Event()
         self._inactive = threading.Event()  # lifecycle: not active
         self._inactive.set()
-        self._stamps: dict[int, int] = {}  # keyframe id -> exact stamp (ns), this run
-        self._lock = threading.Lock()
         self.pub_typed: Any = None
         group = {'callback_group': callback_group}
         node.create_service(Trigger, '~/pause', self._pause, **group)
@@ -109,11 +112,10 @@ class NodeServices:
         session = -1 if dmap is None else int(dmap.session)
         match_sessions = {c.match_id: int(c.match_session) for c in query.candidates}
         out = []
-        with self._lock:
-            stamps = {e.match_id: self._stamps.get(e.match_id) for e in query.edges}
         for edge in query.edges:
-            # a keyframe of an earlier run: the map's float seconds, rounded to the ns
-            match_ns = stamps[edge.match_id]
+            # stored exactly with the keyframe, or (maps written before) the map's seconds
+            match_ns = None if dmap is None else decode_stamp(
+                dmap.attachment(edge.match_id, STAMP_ATTACHMENT))
             out.append(LoopRecord.from_edge(
                 edge, query_stamp_ns, sec_to_ns(edge.match_stamp) if match_ns is None
                 else match_ns, query_robot=self.robot, match_robot=self.robot,
@@ -127,17 +129,14 @@ class NodeServices:
         self.pub_typed.publish(loop_msgs.loop_closure_array(records, frame_id))
         self.history.extend(records)
 
-    def committed(self, keyframe_id: int | None, stamp_ns: int) -> None:
-        """Remember a stored keyframe's exact stamp (a later loop to it names it exactly)."""
-        if keyframe_id is not None:
-            with self._lock:
-                self._stamps[int(keyframe_id)] = int(stamp_ns)
+    @staticmethod
+    def keep_stamp(query: Query, stamp_ns: int) -> None:
+        """Have `commit` store the keyframe's exact stamp with it (a later loop names it)."""
+        query.attachments[STAMP_ATTACHMENT] = encode_stamp(stamp_ns)
 
     def reset(self) -> None:
-        """The map was emptied: its loops and stamps are gone."""
+        """The map was emptied: its loops are gone."""
         self.history.clear()
-        with self._lock:
-            self._stamps.clear()
 
     # Services ------------------------------------------------------------------------------
 

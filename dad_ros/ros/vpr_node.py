@@ -582,10 +582,10 @@ class VprNode(LifecycleNode):
         query = recognizer.query(frame)
         pose_frame = offer.located[1] if offer.located else ''
         stamp_ns = stamp_to_ns(rgb_msg.header.stamp)
+        self.loop_services.keep_stamp(query, stamp_ns)
         self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame,
                       stamp_ns)
         keyframe_id = recognizer.commit(query)
-        self.loop_services.committed(keyframe_id, stamp_ns)
         latency = time.perf_counter() - started
         with self.stats.lock:
             self.stats.keyframes += 1

@@ -20,6 +20,9 @@ from dad_ros.verify.edge import LoopEdge
 
 #: The `version` this release writes into every LoopClosure (LoopClosure.VERSION).
 LOOP_CLOSURE_VERSION = 1
+#: Map attachment holding a keyframe's exact stamp (int64 ns, little endian), so a loop to a
+#: keyframe of an earlier run still names its stamp exactly (the map's own stamp is seconds).
+STAMP_ATTACHMENT = 'stamp_ns'
 #: Message type names, as rosbags and `ros2 topic` spell them.
 LOOP_CLOSURE_TYPE = 'dad_ros_interfaces/msg/LoopClosure'
 LOOP_CLOSURE_ARRAY_TYPE = 'dad_ros_interfaces/msg/LoopClosureArray'
@@ -54,6 +57,18 @@ class LoopRecord:
     def involves(self, keyframe_id: int) -> bool:
         """True when `keyframe_id` is either end (the get_loop_closures filter)."""
         return keyframe_id in (self.edge.query_id, self.edge.match_id)
+
+
+def encode_stamp(ns: int) -> bytes:
+    """The STAMP_ATTACHMENT blob of a stamp in nanoseconds."""
+    return int(ns).to_bytes(8, 'little', signed=True)
+
+
+def decode_stamp(blob: bytes | None) -> int | None:
+    """Inverse of `encode_stamp`; None for no (or a malformed) blob."""
+    if blob is None or len(blob) != 8:
+        return None
+    return int.from_bytes(blob, 'little', signed=True)
 
 
 def _vector(xyz: Any) -> list[float]:
