@@ -57,8 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument('--every', type=int, default=1, metavar='N',
                       help='without --map: every N-th frame is a node (loop ends always are)')
     data.add_argument('--edges', type=Path, default=None, metavar='EDGES.jsonl',
-                      help='verified edges: LoopEdge.to_dict() lines, or candidate_log records '
-                      'of topic loop_closure_edges')
+                      help='verified edges: LoopEdge.to_dict() lines, candidate_log records '
+                      'of topic loop_closure_edges, or a bag recording ~/loop_closures '
+                      '(dad_ros_interfaces/LoopClosureArray) or the deprecated '
+                      '~/loop_closure_edges arrays')
     data.add_argument('--edges-topic', default=None, metavar='TOPIC',
                       help='when --edges is a bag: its ~/loop_closure_edges topic (default: the '
                       'one whose name ends in loop_closure_edges)')
@@ -180,15 +182,19 @@ def run(args: argparse.Namespace) -> int:
 def _edges(args: argparse.Namespace, read_edges: Callable[[Path], list[LoopEdge]]
            ) -> list[LoopEdge] | None:
     """Edges of --edges (JSON lines or a bag) and --verify-results, or None when neither."""
+    from dad_ros.data.loop_bag import is_bag, typed_topics
     from dad_ros.eval.loops.recorded import edges_from_bag, edges_from_verify
 
     if args.edges is None and args.verify_results is None:
         return None
     edges: list[LoopEdge] = []
     if args.edges is not None:
-        is_bag = args.edges.is_dir() or args.edges.suffix in ('.mcap', '.db3', '.bag')
-        edges += (edges_from_bag([args.edges], args.edges_topic) if is_bag
-                  else read_edges(args.edges))
+        if not is_bag(args.edges):
+            edges += read_edges(args.edges)
+        elif args.edges_topic is None and typed_topics(args.edges):
+            edges += read_edges(args.edges)  # the typed ~/loop_closures
+        else:
+            edges += edges_from_bag([args.edges], args.edges_topic)  # the deprecated arrays
     if args.verify_results is not None:
         edges += edges_from_verify(args.verify_results, args.verify_pairs)
     return edges

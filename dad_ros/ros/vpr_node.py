@@ -43,7 +43,7 @@ from rclpy.exceptions import (
     ParameterException,
 )
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import QoSPolicyKind, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray
@@ -57,10 +57,11 @@ from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages, static_tf, watchdog
+from dad_ros.ros.services import LATCHED, NodeServices
 from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.ros_home import resolve_map_path
-from dad_ros.util.stamps import stamp_to_sec
+from dad_ros.util.stamps import stamp_to_ns, stamp_to_sec
 from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
 
 #: Seconds between two warnings about bad messages on the same topic.
@@ -199,8 +200,15 @@ class Stats:
         return values
 
 
-class VprNode(Node):
-    """The rclpy side of dad_ros place recognition; see the module docstring."""
+class VprNode(LifecycleNode):
+    """The rclpy side of dad_ros place recognition; see the module docstring.
+
+    A managed node: configure loads the model and opens the map (on the worker) and creates
+    the outputs, services and subscriptions, activate takes frames, deactivate pauses without
+    unloading, cleanup closes the map, shutdown stops. With `autostart` (default) the constructor
+    configures and activates, so `ros2 run` and a plain executor just work; with
+    `autostart:=false` a lifecycle manager (nav2's, or `~/change_state` calls) drives it.
+    """
 
     def __init__(self, recognizer_factory: RecognizerFactory | None = None,
                  **node_kwargs: Any) -> None:
@@ -230,29 +238,84 @@ class VprNode(Node):
         self._warned_once: set[str] = set()
         self._camera_frame: str | None = None  # frame_id of the latest CameraInfo
 
+        self._ros_side = False
+        self._failure: BaseException | None = None
+        self._autostart = bool(self.declare_parameter('autostart', True, ParameterDescriptor(
+            name='autostart', read_only=True, description='configure and activate at start-up '
+            '(false: wait for lifecycle transitions, e.g. from a lifecycle manager)')).value)
+        if self._autostart:  # a bad setup fails here with the real error, as before
+            self.trigger_configure()
+            if self._failure is not None:
+                raise self._failure
+            self.trigger_activate()
+
+    # Lifecycle ----------------------------------------------------------------------------
+
+    def _configure(self) -> None:
+        """Build the recognizer on a new worker, then (once) the outputs and services."""
         # The worker builds the recognizer in its own thread and start-up waits for it, so a
         # missing checkpoint or an incompatible map fails here with the real error.
         self.buffer: FrameBuffer[Item] = FrameBuffer(self.config.buffer_size)
         self.worker: Worker[Item] = Worker(
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
+        if self._ros_side:
+            return
         try:
             self._start_ros_side()
+            self._ros_side = True
         except BaseException:
             self.worker.stop(timeout=60)  # closes the map before the error propagates
             raise
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Load the model and open the map; a failure stays unconfigured, saying why."""
+        self._failure = None
+        try:
+            self._configure()
+        except Exception as err:  # noqa: BLE001 - autostart re-raises it, managed logs it
+            self._failure = err
+            if not self._autostart:
+                self.get_logger().error(f'configure failed: {err}')
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Take frames (the subscriptions exist from configure on, so none is missed)."""
+        self.loop_services.set_active(True)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Drop incoming frames; model, map and outputs stay."""
+        self.loop_services.set_active(False)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the map and release the model (configure builds them again)."""
+        self.worker.stop(timeout=60)
+        self.recognizer = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Finish the keyframe in progress and close the map."""
+        if self._ros_side:
+            self.loop_services.set_active(False)
+        if hasattr(self, 'worker'):
+            self.worker.stop(timeout=60)
+        return TransitionCallbackReturn.SUCCESS
 
     def _start_ros_side(self) -> None:
         """Create publishers, services, subscriptions, timers and parameter callbacks."""
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_loop = self.create_publisher(Float64MultiArray, '~/loop_closure', reliable)
+        # Deprecated: ~/loop_closures carries the same edges typed, with exact stamps.
         self.pub_edges = self.create_publisher(Float64MultiArray, '~/loop_closure_edges',
                                                reliable)
         self.pub_edge_pose = self.create_publisher(PoseWithCovarianceStamped,
                                                    '~/loop_closure_pose', reliable)
         self.pub_candidates = self.create_publisher(Float64MultiArray, '~/candidates', reliable)
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
-        self.pub_markers = self.create_publisher(MarkerArray, '~/markers', reliable)
+        self.pub_markers = self.create_publisher(MarkerArray, '~/markers', LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
 
         self._group_inputs = MutuallyExclusiveCallbackGroup()
@@ -264,7 +327,9 @@ class VprNode(Node):
         # camera_to_base left at its default: looked up once from TF at the first image
         self._tf_pending = self._verifying and self.config.default_camera_to_base
         self._tf_buffer = static_tf.make_buffer(self) if self._tf_pending else None
-        self._subscribe()
+        # ~/loop_closures, ~/get_loop_closures, ~/new_session, ~/set_mode, ~/pause, ~/resume
+        self.loop_services = NodeServices(self, self._group_services)
+        self._subscribe()  # frames are dropped until activate (NodeServices.paused)
         self.create_timer(self.config.diagnostics_period_s, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -497,6 +562,8 @@ class VprNode(Node):
         """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
         with self.stats.lock:
             self.stats.frames += 1
+        if self.loop_services.paused:
+            return
         offer = self.gate.offer(stamp_to_sec(rgb.header.stamp))
         if offer is None:
             return
@@ -632,7 +699,10 @@ class VprNode(Node):
             return
         query = recognizer.query(frame)
         pose_frame = offer.located[1] if offer.located else ''
-        self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame)
+        stamp_ns = stamp_to_ns(rgb_msg.header.stamp)
+        self.loop_services.keep_stamp(query, stamp_ns)
+        self._publish(recognizer, query, offer.epoch, pose_frame or self.config.map_frame,
+                      stamp_ns)
         keyframe_id = recognizer.commit(query)
         latency = time.perf_counter() - started
         with self.stats.lock:
@@ -649,7 +719,7 @@ class VprNode(Node):
             self.get_logger().debug(f'keyframe at {frame.stamp:.3f} not stored')
 
     def _publish(self, recognizer: PlaceRecognizer, query: Query, epoch: int,
-                 frame_id: str) -> None:
+                 frame_id: str, stamp_ns: int) -> None:
         if not query.candidates:
             recognizer.loop_closure(query, epoch)  # a new epoch still restarts the timeline
             return
@@ -665,6 +735,8 @@ class VprNode(Node):
                 for edge in edges:
                     self.pub_edge_pose.publish(messages.edge_pose_message(
                         edge, self.config.base_frame))
+                typed = self.loop_services
+                typed.publish(typed.records(recognizer, query, stamp_ns), self.config.base_frame)
                 with self.stats.lock:
                     self.stats.edges += len(edges)
             loop = recognizer.loop_closure(query, epoch)
@@ -717,6 +789,7 @@ class VprNode(Node):
             recognizer = self._recognizer()
             removed = recognizer.reset_map()
             self.gate.reset()
+            self.loop_services.reset()
             with self.stats.lock:
                 self.stats.map_size = recognizer.map_size
             return f'removed {removed} keyframes'
@@ -782,6 +855,7 @@ class VprNode(Node):
             'last_score': s['last_score'],
             'teacher_fallbacks': s['teacher_frames'],
             'worker_busy': self.worker.busy,
+            'paused': self.loop_services.paused,
             'verification': 'on' if self._verifying else 'off',
             **inputs,
             **{k: v for k, v in self.runtime.items() if k != 'encoder'},
@@ -838,7 +912,8 @@ class VprNode(Node):
 
     def close(self) -> None:
         """Finish the keyframe in progress and close the map (it is durable after each add)."""
-        self.worker.stop(timeout=60)
+        if hasattr(self, 'worker'):
+            self.worker.stop(timeout=60)
 
 
 USAGE = """usage: vpr_node [--help] --ros-args --params-file PARAMS.yaml [-p NAME:=VALUE ...]
@@ -855,6 +930,8 @@ def _print_help() -> None:
         ro = ' (read-only)' if spec.read_only else ''
         default = list(spec.default) if isinstance(spec.default, tuple) else spec.default
         lines.append(f'  {spec.name} = {default!r}{rng}{ro}\n      {spec.description}')
+    lines.append('  autostart = True (read-only)\n      configure and activate at start-up '
+                 '(false: a lifecycle manager drives ~/change_state)')
     print('\n'.join(lines))
 
 
