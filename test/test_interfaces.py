@@ -130,7 +130,7 @@ def _write_bag(path: Path, messages: list, topic: str = '/vpr_node/loop_closures
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import Writer
 
-    from dad_ros.data.loop_bag import loop_typestore
+    from dad_ros.eval.loops.loop_bag import loop_typestore
 
     store = loop_typestore()
     with Writer(path, version=9) as writer:
@@ -142,8 +142,8 @@ def _write_bag(path: Path, messages: list, topic: str = '/vpr_node/loop_closures
 
 def test_a_bag_of_the_typed_topic_reads_back_exactly_without_ros(tmp_path) -> None:
     _interfaces()
-    from dad_ros.data.loop_bag import read_loop_records
-    from dad_ros.eval.loops import read_edges
+    from dad_ros.eval.loops.loop_bag import read_loop_records
+    from dad_ros.eval.loops.scoring import read_edges
     from dad_ros.ros.loop_msgs import loop_closure_array
 
     first, second = _record(Q_NS, M_NS, 7), _record(Q_NS + 1, M_NS + 1, 8)
@@ -160,8 +160,8 @@ def test_a_bag_of_the_typed_topic_reads_back_exactly_without_ros(tmp_path) -> No
 def test_a_bag_without_the_typed_topic_is_refused_in_one_line(tmp_path) -> None:
     from rosbags.rosbag2 import Writer
 
-    from dad_ros.data.loop_bag import loop_typestore, read_loop_records
     from dad_ros.errors import BagDataError
+    from dad_ros.eval.loops.loop_bag import loop_typestore, read_loop_records
 
     with Writer(tmp_path / 'bag', version=9) as writer:
         writer.add_connection('/x', 'std_msgs/msg/String', typestore=loop_typestore())

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from dad_ros.eval.posegraph import reverse_measurement
 
-from dad_ros.mapping.rtabmap_link import USER_CLOSURE, NodeIndex, rtabmap_link
+from dad_ros.eval.loops.posegraph import reverse_measurement
+from dad_ros.eval.loops.rtabmap_link import USER_CLOSURE, NodeIndex, rtabmap_link
 from dad_ros.util.se3 import invert, make_transform, se3_exp, se3_log
 from dad_ros.verify.edge import LoopEdge
 from dad_ros.verify.loop_record import LoopRecord

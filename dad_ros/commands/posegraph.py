@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
 def _edges(args: argparse.Namespace, read_edges: Callable[[Path], list[LoopEdge]]
            ) -> list[LoopEdge] | None:
     """Edges of --edges (JSON lines or a bag) and --verify-results, or None when neither."""
-    from dad_ros.data.loop_bag import is_bag, typed_topics
+    from dad_ros.eval.loops.loop_bag import is_bag, typed_topics
     from dad_ros.eval.loops.recorded import edges_from_bag, edges_from_verify
 
     if args.edges is None and args.verify_results is None:

@@ -34,7 +34,7 @@ from dad_ros.verify.loop_record import (
 )
 
 if TYPE_CHECKING:
-    from dad_ros.recognizer import PlaceRecognizer, Query
+    from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 
 #: Arrays a late subscriber of `~/loop_closures` still receives (transient local).
 TYPED_DEPTH = 100
@@ -52,7 +52,7 @@ def robot_name(namespace: str) -> str:
 def start_session(recognizer: PlaceRecognizer) -> int:
     """Open a new map session and restart candidate selection in it (worker thread)."""
     from dad_ros.mapping.loop_closure import CandidateSelector
-    from dad_ros.recognizer import selector_config
+    from dad_ros.pipeline.assemble import selector_config
 
     dmap = recognizer.map
     if dmap is None:

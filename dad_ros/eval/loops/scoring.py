@@ -190,9 +190,9 @@ def read_edges(path: str | Path) -> list[LoopEdge]:
     """Verified edges of a JSON-lines file (see `parse_edges`), or of a bag's typed topic.
 
     A bag (rosbag2 directory or .mcap) is read through its one
-    `dad_ros_interfaces/msg/LoopClosureArray` topic (`dad_ros.data.loop_bag`).
+    `dad_ros_interfaces/msg/LoopClosureArray` topic (`dad_ros.eval.loops.loop_bag`).
     """
-    from dad_ros.data.loop_bag import is_bag, read_loop_records
+    from dad_ros.eval.loops.loop_bag import is_bag, read_loop_records
 
     if is_bag(path):
         return parse_edges([r.edge.to_dict() for r in read_loop_records(path)], str(path))
