@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # Exact versions of everything the development venv holds (pip constraints, `make lock`).
 LOCK := requirements/lock.txt
-EXTRAS := ros,dev,posegraph,openvino
+EXTRAS := ros,dev,posegraph,openvino,fleet
 TORCH := torch==2.13.0
 
 .PHONY: install lock test test-fast typecheck bench demo lint params clean

@@ -54,6 +54,12 @@ setup(
             'colcon-python-setup-py>=0.2.9',
             'ros-jazzy-ament-package',
             'setuptools<80',
+            # The bundled PostgreSQL 16 + pgvector the fleet map tests start (never run time).
+            'pgserver>=0.1.4,<0.2',
+        ],
+        # The fleet map on PostgreSQL + pgvector (dad_ros.mapping.postgres); imported only there.
+        'fleet': [
+            'psycopg[binary]>=3.2,<4',
         ],
         # The pose-graph evaluation (dad_ros posegraph); imported only there.
         'posegraph': [
