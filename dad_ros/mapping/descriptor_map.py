@@ -53,7 +53,7 @@ from dad_ros.mapping.records import (
     stamp_value,
 )
 from dad_ros.mapping.store import SYNC_MODES, KeyframeStore, NewKeyframe, Row
-from dad_ros.mapping.tools import export_npz, map_problems, map_stats
+from dad_ros.mapping.tools import export_npz, import_npz, map_problems, map_stats
 
 __all__ = ['DescriptorMap', 'MapOptions', 'Match', 'Record']
 
@@ -237,6 +237,16 @@ class DescriptorMap:
     def path(self) -> Path:
         """The map directory."""
         return self._layout.root
+
+    @property
+    def location(self) -> str:
+        """The map directory as text (``MapBackend``)."""
+        return str(self._layout.root)
+
+    @property
+    def robot(self) -> str:
+        """An embedded map belongs to one robot: always ''."""
+        return ''
 
     @property
     def readonly(self) -> bool:
@@ -581,6 +591,10 @@ class DescriptorMap:
             self._check_open()
             return export_npz(out, self.manifest, self.records(descriptors=True),
                               len(self._rows))
+
+    def import_npz(self, source: str | os.PathLike[str]) -> int:
+        """Add every record of an ``export`` file to the current session; how many."""
+        return import_npz(self, source)
 
     def stats(self) -> dict[str, Any]:
         """Report counts, model, index, attachments and sizes as plain JSON-able values."""

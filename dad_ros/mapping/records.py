@@ -30,6 +30,8 @@ class Match:
     session: int
     pose: Pose | None = None
     frame_id: str = ''
+    #: The robot that added the keyframe ('' in an embedded map: the robot itself).
+    robot: str = ''
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,7 @@ class Record:
     frame_id: str
     pose: Pose | None
     descriptor: np.ndarray | None = None
+    robot: str = ''
 
 
 def make_pose(values: tuple[float, ...] | None) -> Pose | None:

@@ -58,6 +58,30 @@ def export_npz(out: str | os.PathLike[str], manifest: Manifest,
     return target
 
 
+def import_npz(target: Any, source: str | os.PathLike[str], batch: int = 512) -> int:
+    """Add the records of an ``export`` file to ``target`` (any map), a batch per transaction.
+
+    Ids are the target's own (a fleet map assigns them); stamps, poses and frame ids are kept.
+    """
+    try:
+        data = np.load(Path(source), allow_pickle=False)
+        vecs, stamps = data['descriptors'], data['stamps']
+        poses, frames = data['poses'], data['frame_ids']
+    except (OSError, KeyError, ValueError) as err:
+        msg = f'cannot read map export {source}: {err}'
+        raise MapError(msg) from None
+    if vecs.ndim != 2 or vecs.shape[1] != target.dim:
+        msg = f'{source} holds {vecs.shape[-1]}-d descriptors, the map {target.dim}-d'
+        raise MapError(msg)
+    total = 0
+    for start in range(0, len(vecs), batch):
+        end = start + batch
+        pose_list = [None if np.isnan(p).any() else p for p in poses[start:end]]
+        total += len(target.add_many(vecs[start:end], stamps[start:end], pose_list,
+                                     [str(f) for f in frames[start:end]]))
+    return total
+
+
 def map_stats(layout: MapLayout, manifest: Manifest, store: KeyframeStore,
               rows: Iterable[Row], index: dict[str, Any], session: int) -> dict[str, Any]:
     """Counts, model, index, attachments and sizes as plain JSON-able values."""

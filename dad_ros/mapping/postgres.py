@@ -1,0 +1,790 @@
+"""PostgresMap: the fleet map on PostgreSQL + pgvector, shared by several robots.
+
+Every keyframe row carries its robot, its session (a server-wide id) and, when it came from a
+robot's embedded map, the id it has there (``UNIQUE(robot, local_id)`` makes uploads
+idempotent). Ids come from the server at insert, so several writers never race for one.
+
+Search is two-stage, like the embedded map's approximate index: an HNSW scan over a fleet-wide
+PCA code (at most 128-d) gives a shortlist, re-ranked exactly on the full descriptors in SQL.
+pgvector 0.6.2 filters *after* its HNSW scan, so a selective filter can return a short
+shortlist; a short one is detected and the scan widened (``hnsw.ef_search`` up to 1000), then
+replaced by an exact scan of the filtered rows. A filter therefore never hides a match.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
+from dad_ros.mapping.manifest import (
+    Fingerprint,
+    Manifest,
+    fingerprint_text,
+    normalize_fingerprint,
+)
+from dad_ros.mapping.records import (
+    Match,
+    PoseInput,
+    Record,
+    attachment_values,
+    descriptor_rows,
+    make_pose,
+    one_row,
+    pose_values,
+    query_vector,
+    stamp_value,
+)
+from dad_ros.mapping.schema import CODE_DIM, PROJECTION_LOCK, as_vector, migrate, register_vector
+from dad_ros.mapping.tools import export_npz, import_npz
+
+if TYPE_CHECKING:
+    import psycopg
+
+__all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
+
+#: Shortlist re-ranked exactly per query (at least; grows with k and the filters).
+RERANK = 100
+#: pgvector's largest hnsw.ef_search.
+MAX_EF_SEARCH = 1000
+DEFAULT_TEAM = 'default'
+
+_COLUMNS = 'k.id, k.stamp, k.session, k.pose, k.frame_id, k.robot'
+
+
+@dataclass(frozen=True)
+class FleetKeyframe:
+    """One row to insert: what the map stores, plus where it came from (sync)."""
+
+    descriptor: np.ndarray
+    stamp: float
+    session: int
+    pose: tuple[float, ...] | None = None
+    frame_id: str = ''
+    attachments: Mapping[str, bytes] | None = None
+    local_id: int | None = None
+
+
+@dataclass
+class Projection:
+    """The fleet code: ``components @ (x - mean)``, renormalised (version-stamped)."""
+
+    version: int
+    mean: np.ndarray
+    components: np.ndarray
+
+    def codes(self, vecs: np.ndarray) -> np.ndarray:
+        """Unit codes [n, code_dim] of unit descriptors [n, dim]."""
+        codes = (vecs - self.mean) @ self.components.T
+        norms = np.linalg.norm(codes, axis=1, keepdims=True)
+        return (codes / np.maximum(norms, 1e-12)).astype(np.float32)
+
+
+def random_projection(dim: int, code_dim: int, seed: int = 0) -> np.ndarray:
+    """A seeded orthonormal projection: the code before the fleet PCA is fitted.
+
+    Descriptors narrower than the code are copied and zero-padded (the schema fixes the width).
+    """
+    if code_dim >= dim:
+        return np.eye(code_dim, dim, dtype=np.float32)
+    gauss = np.random.default_rng(seed).standard_normal((dim, code_dim))
+    basis, _ = np.linalg.qr(gauss)
+    return basis.T.astype(np.float32)
+
+
+def connect(uri: str) -> psycopg.Connection[Any]:
+    """Open a connection, turning libpq's multi-line failures into one actionable line."""
+    try:
+        import psycopg
+    except ImportError:
+        msg = "a postgresql:// map needs psycopg: pip install 'dad_ros[fleet]'"
+        raise MapError(msg) from None
+    try:
+        conn = psycopg.connect(uri, autocommit=True)
+    except psycopg.ProgrammingError as err:
+        msg = f'invalid fleet map URI {uri!r}: {str(err).splitlines()[0]}'
+        raise MapError(msg) from None
+    except psycopg.OperationalError as err:
+        first = str(err).strip().splitlines()[-1] if str(err).strip() else 'no reason given'
+        msg = (f'cannot reach the fleet map {uri}: {first} (is the server running? '
+               'dad_ros map server start DIR)')
+        raise MapError(msg) from None
+    return conn
+
+
+class PostgresMap:
+    """A fleet map; the ``MapBackend`` the node uses when ``map_path`` is a postgresql:// URI.
+
+    Thread-safe in the way the node needs: one connection, used by one thread at a time
+    (psycopg serialises calls on a connection).
+    """
+
+    def __init__(self, conn: psycopg.Connection[Any], uri: str, manifest: Manifest,
+                 projection: Projection, robot: str, readonly: bool) -> None:
+        self._conn = conn
+        self._uri = uri
+        self.manifest = manifest
+        self._projection = projection
+        self._robot = robot
+        self.readonly = readonly
+        self.session = -1
+        self._closed = False
+
+    # -- opening --------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, uri: str, dim: int | None = None, fingerprint: Fingerprint = None, *,
+             preprocessing: dict[str, Any] | None = None, readonly: bool = False,
+             robot: str | None = None, session: bool = True) -> PostgresMap:
+        """Connect, migrate the schema, check the model and (writable) start a session.
+
+        Raises:
+            MapError: the server is unreachable or the URI is wrong (one line each).
+            MapMismatchError: the fleet map holds another model's descriptors.
+
+        """
+        conn = connect(uri)
+        try:
+            if _has_vector(conn):
+                register_vector(conn)
+            if not readonly:
+                migrate(conn, uri)
+                register_vector(conn)
+            manifest = _manifest(conn, uri, dim, fingerprint, preprocessing, readonly)
+            made = cls(conn, uri, manifest, _projection(conn), _robot(conn, robot, readonly),
+                       readonly)
+            if not readonly and session:
+                made.session = made.new_session()
+        except BaseException:
+            conn.close()
+            raise
+        return made
+
+    def new_session(self, local_session: int | None = None) -> int:
+        """A server-wide session id for this robot (the local one's, when it was synced)."""
+        with self._conn.transaction():
+            if local_session is not None:
+                row = self._conn.execute(
+                    'SELECT id FROM sessions WHERE robot = %s AND local_session = %s',
+                    (self._robot, local_session)).fetchone()
+                if row is not None:
+                    return int(row[0])
+            row = self._conn.execute(
+                'INSERT INTO sessions (robot, local_session) VALUES (%s, %s) RETURNING id',
+                (self._robot, local_session)).fetchone()
+        assert row is not None
+        return int(row[0])
+
+    # -- properties -----------------------------------------------------------------------
+
+    @property
+    def dim(self) -> int:
+        """Descriptor dimension."""
+        return self.manifest.dim
+
+    @property
+    def robot(self) -> str:
+        """The robot this open writes as."""
+        return self._robot
+
+    @property
+    def fingerprint(self) -> dict[str, Any] | None:
+        """The fleet's model fingerprint."""
+        return self.manifest.fingerprint
+
+    @property
+    def location(self) -> str:
+        """The URI."""
+        return self._uri
+
+    @property
+    def path(self) -> str:
+        """The URI (where the embedded map has its directory)."""
+        return self._uri
+
+    def _check_open(self) -> None:
+        if self._closed:
+            msg = f'fleet map {self._uri} is closed'
+            raise MapError(msg)
+
+    def __len__(self) -> int:
+        self._check_open()
+        row = self._conn.execute('SELECT count(*) FROM keyframes').fetchone()
+        return int(row[0]) if row else 0
+
+    def __contains__(self, key: object) -> bool:
+        if not isinstance(key, int):
+            return False
+        return self._conn.execute('SELECT 1 FROM keyframes WHERE id = %s',
+                                  (key,)).fetchone() is not None
+
+    def __enter__(self) -> PostgresMap:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, value: BaseException | None,
+                 trace: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the connection (safe to call twice)."""
+        if not self._closed:
+            self._closed = True
+            self._conn.close()
+
+    def save(self) -> None:
+        """Nothing to flush: every add is committed, the index lives in the server."""
+
+    def next_id(self) -> int | None:
+        """Unknown before the insert: the server assigns ids (several writers)."""
+        return None
+
+    # -- writing --------------------------------------------------------------------------
+
+    def _writable(self, adding: bool = False) -> None:
+        self._check_open()
+        if self.readonly:
+            msg = f'fleet map {self._uri} is open read-only'
+            raise MapError(msg)
+        if adding and self.session < 0:
+            msg = f'fleet map {self._uri} was opened without a session; it cannot take keyframes'
+            raise MapError(msg)
+
+    def add(self, descriptor: ArrayLike, stamp: float, pose: PoseInput = None,
+            frame_id: str = '', *, attachments: Mapping[str, bytes] | None = None) -> int:
+        """Store one keyframe and its attachments in one transaction; the server's id."""
+        return self.add_many(one_row(descriptor, self.dim, self._uri), [stamp], [pose],
+                             [frame_id], attachments=[attachments])[0]
+
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,
+                 poses: Sequence[PoseInput] | None = None,
+                 frame_ids: Sequence[str] | None = None, *,
+                 attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
+        """Store several keyframes in one transaction (all or none); their server ids."""
+        vecs = descriptor_rows(descriptors, self.dim, self._uri)
+        count = len(vecs)
+        poses = list(poses) if poses is not None else [None] * count
+        frames = list(frame_ids) if frame_ids is not None else [''] * count
+        blobs = list(attachments) if attachments is not None else [None] * count
+        if not len(stamps) == len(poses) == len(frames) == len(blobs) == count:
+            msg = ('descriptors, stamps, poses, frame ids and attachments must have the same '
+                   'length')
+            raise MapError(msg)
+        self._writable(adding=True)
+        items = [FleetKeyframe(vecs[i], stamp_value(stamps[i]), self.session,
+                               pose_values(poses[i]), str(frames[i]),
+                               attachment_values(blobs[i])) for i in range(count)]
+        ids = self.insert(items)
+        return [int(k) for k in ids if k is not None]
+
+    def insert(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
+        """Insert rows in one transaction; a (robot, local_id) already there gives None.
+
+        The projection lock is taken shared, so a refit (exclusive) never interleaves with
+        codes computed from the old projection.
+        """
+        self._writable()
+        ids: list[int | None] = []
+        with self._conn.transaction():
+            self._conn.execute('SELECT pg_advisory_xact_lock_shared(%s)', (PROJECTION_LOCK,))
+            self._fresh_projection()
+            vecs = np.stack([item.descriptor for item in items]).astype(np.float32)
+            codes = self._projection.codes(vecs)
+            with self._conn.cursor() as cur:
+                for item, vec, code in zip(items, vecs, codes, strict=True):
+                    cur.execute(
+                        'INSERT INTO keyframes (robot, local_id, session, stamp, pose, '
+                        'frame_id, descriptor, code) VALUES (%s, %s, %s, %s, %s, %s, %b, %b) '
+                        'ON CONFLICT (robot, local_id) DO NOTHING RETURNING id',
+                        (self._robot, item.local_id, item.session, item.stamp,
+                         None if item.pose is None else list(item.pose), item.frame_id,
+                         as_vector(vec), as_vector(code)))
+                    row = cur.fetchone()
+                    key = None if row is None else int(row[0])
+                    ids.append(key)
+                    if key is not None and item.attachments:
+                        cur.executemany(
+                            'INSERT INTO attachments (keyframe, robot, name, data) '
+                            'VALUES (%s, %s, %s, %s)',
+                            [(key, self._robot, name, data)
+                             for name, data in item.attachments.items()])
+        return ids
+
+    def remove(self, ids: Iterable[int]) -> int:
+        """Delete this robot's keyframes by id; how many existed."""
+        self._writable()
+        keys = [int(k) for k in ids]
+        cur = self._conn.execute('DELETE FROM keyframes WHERE id = ANY(%s) AND robot = %s',
+                                 (keys, self._robot))
+        return cur.rowcount
+
+    def reset(self) -> int:
+        """Delete this robot's keyframes (never another robot's); how many."""
+        self._writable()
+        return self._conn.execute('DELETE FROM keyframes WHERE robot = %s',
+                                  (self._robot,)).rowcount
+
+    def _fresh_projection(self) -> None:
+        row = self._conn.execute('SELECT projection_version FROM maps').fetchone()
+        if row is not None and int(row[0]) != self._projection.version:
+            self._projection = _projection(self._conn)
+
+    def refit_projection(self, sample: int = 20000, seed: int = 0) -> int:
+        """Fit the fleet PCA on (a sample of) the stored descriptors and recode every row.
+
+        Exclusive against inserts (advisory lock); returns the rows recoded.
+        """
+        self._writable()
+        with self._conn.transaction():
+            self._conn.execute('SELECT pg_advisory_xact_lock(%s)', (PROJECTION_LOCK,))
+            rows = self._conn.execute(
+                'SELECT descriptor FROM keyframes ORDER BY random() LIMIT %s',
+                (sample,), binary=True).fetchall()
+            if len(rows) < 2:
+                return 0
+            vecs = np.stack([r[0] for r in rows])
+            mean = vecs.mean(axis=0)
+            code_dim = CODE_DIM
+            _, _, vt = np.linalg.svd(vecs - mean, full_matrices=False)
+            components = np.zeros((code_dim, self.dim), dtype=np.float32)
+            components[:min(code_dim, len(vt))] = vt[:code_dim]
+            version = self._projection.version + 1
+            self._conn.execute(
+                'UPDATE maps SET projection_version = %s, mean = %b, components = %s',
+                (version, as_vector(mean), components.astype('<f4').tobytes()))
+            self._projection = Projection(version, mean.astype(np.float32), components)
+            return self._recode()
+
+    def _recode(self, batch: int = 1000) -> int:
+        done, last = 0, 0
+        while True:
+            rows = self._conn.execute(
+                'SELECT id, descriptor FROM keyframes WHERE id > %s ORDER BY id LIMIT %s',
+                (last, batch), binary=True).fetchall()
+            if not rows:
+                return done
+            codes = self._projection.codes(np.stack([r[1] for r in rows]))
+            with self._conn.cursor() as cur:
+                cur.executemany('UPDATE keyframes SET code = %b WHERE id = %s',
+                                [(as_vector(c), int(r[0])) for c, r in zip(codes, rows,
+                                                                             strict=True)])
+            done += len(rows)
+            last = int(rows[-1][0])
+
+    # -- searching ------------------------------------------------------------------------
+
+    def search(self, descriptor: ArrayLike, k: int = 1, *, min_score: float | None = None,
+               exclude_ids: Iterable[int] = (), max_stamp: float | None = None,
+               session: int | None = None, exclude_session: int | None = None,
+               where: Callable[[Match], bool] | None = None,
+               robots: Sequence[str] | None = None) -> list[Match]:
+        """The ``k`` best matches after the filters, best first (exact scores).
+
+        SQL filters (ids, stamp, session, robots) run in the server; ``where`` and
+        ``min_score`` here, widening the search until ``k`` pass or nothing is left.
+        """
+        self._check_open()
+        query = query_vector(descriptor, self.dim, self._uri)
+        sql, params = _filters(exclude_ids, max_stamp, session, exclude_session, robots)
+        if k < 1:
+            return []
+        n = k * 4 + len(params[0] if params else [])
+        while True:
+            ranked, exhausted = self._ranked(query, n, sql, params)
+            found: list[Match] = []
+            for match in ranked:
+                if min_score is not None and match.score < min_score:
+                    return found
+                if where is None or where(match):
+                    found.append(match)
+                    if len(found) == k:
+                        return found
+            if exhausted:
+                return found
+            n *= 4
+
+    def _ranked(self, query: np.ndarray, n: int, sql: str,
+                params: list[Any]) -> tuple[list[Match], bool]:
+        """Up to ``n`` best filtered rows by exact score; True when no more rows pass."""
+        code = self._projection.codes(query[None])[0]
+        shortlist = max(RERANK, 2 * n)
+        ef = min(MAX_EF_SEARCH, max(40, shortlist))
+        while shortlist <= MAX_EF_SEARCH:
+            rows = self._hnsw(query, code, n, shortlist, ef, sql, params)
+            if rows is not None:
+                return rows, False
+            if ef >= MAX_EF_SEARCH:
+                break
+            ef = MAX_EF_SEARCH  # short: the filter discarded part of the HNSW scan
+        rows = self._exact(query, n, sql, params)
+        return rows, len(rows) < n
+
+    def _hnsw(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int, ef: int,
+              sql: str, params: list[Any]) -> list[Match] | None:
+        """HNSW shortlist re-ranked exactly; None when the shortlist came back short."""
+        with self._conn.transaction():
+            self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
+            rows = self._conn.execute(
+                f'WITH short AS (SELECT id, descriptor FROM keyframes k WHERE true {sql} '
+                'ORDER BY code <#> %b LIMIT %s) '
+                f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, count(*) OVER () '
+                'FROM short s JOIN keyframes k USING (id) ORDER BY score DESC LIMIT %s',
+                [*params, as_vector(code), shortlist, as_vector(query), n]).fetchall()
+        if not rows or int(rows[0][-1]) < shortlist:
+            return None
+        return [_match(r) for r in rows]
+
+    def _exact(self, query: np.ndarray, n: int, sql: str, params: list[Any]) -> list[Match]:
+        """Exact scan of the filtered rows (no ANN index can drop one)."""
+        with self._conn.transaction():
+            self._conn.execute('SET LOCAL enable_indexscan = off')
+            rows = self._conn.execute(
+                f'SELECT {_COLUMNS}, -(k.descriptor <#> %b) AS score, 0 FROM keyframes k '
+                f'WHERE true {sql} ORDER BY k.descriptor <#> %b LIMIT %s',
+                [as_vector(query), *params, as_vector(query), n]).fetchall()
+        return [_match(r) for r in rows]
+
+    def search_batch(self, descriptors: ArrayLike, k: int = 1) -> list[list[Match]]:
+        """Unfiltered top-k for several descriptors (one query each)."""
+        vecs = descriptor_rows(descriptors, self.dim, self._uri)
+        return [self.search(v, k) for v in vecs]
+
+    # -- reading --------------------------------------------------------------------------
+
+    def descriptor(self, key: int) -> np.ndarray:
+        """The stored descriptor, exactly as added (KeyError when absent or not readable)."""
+        row = self._conn.execute('SELECT descriptor FROM keyframes WHERE id = %s',
+                                 (int(key),), binary=True).fetchone()
+        if row is None:
+            raise KeyError(f'no keyframe {key} in fleet map {self._uri}')
+        return np.asarray(row[0], dtype=np.float32)
+
+    def record(self, key: int, descriptor: bool = False) -> Record:
+        """One keyframe's record (KeyError when absent)."""
+        found = self._records('WHERE k.id = %s', [int(key)], descriptor)
+        if not found:
+            raise KeyError(f'no keyframe {key} in fleet map {self._uri}')
+        return found[0]
+
+    def _records(self, sql: str, params: list[Any], descriptors: bool) -> list[Record]:
+        extra = ', k.descriptor' if descriptors else ''
+        rows = self._conn.execute(f'SELECT {_COLUMNS}{extra} FROM keyframes k {sql}', params,
+                                  binary=True).fetchall()
+        return [Record(int(r[0]), float(r[1]), int(r[2]), str(r[4]), _pose(r[3]),
+                       np.asarray(r[6], dtype=np.float32) if descriptors else None, str(r[5]))
+                for r in rows]
+
+    def records(self, descriptors: bool = False, batch: int = 1024) -> Iterator[Record]:
+        """Every readable keyframe in id order, a page at a time (keyset pagination)."""
+        self._check_open()
+        last = 0
+        while True:
+            page = self._records('WHERE k.id > %s ORDER BY k.id LIMIT %s', [last, batch],
+                                 descriptors)
+            yield from page
+            if len(page) < batch:
+                return
+            last = page[-1].id
+
+    def __iter__(self) -> Iterator[Record]:
+        return self.records()
+
+    def ids(self) -> list[int]:
+        """Every readable keyframe id, ascending."""
+        return [int(r[0]) for r in self._conn.execute('SELECT id FROM keyframes ORDER BY id')]
+
+    def attachment(self, key: int, name: str) -> bytes | None:
+        """The blob ``name`` of keyframe ``key`` exactly as added (None: it has none)."""
+        if int(key) not in self:
+            raise KeyError(f'no keyframe {key} in fleet map {self._uri}')
+        row = self._conn.execute('SELECT data FROM attachments WHERE keyframe = %s AND '
+                                 'name = %s', (int(key), str(name))).fetchone()
+        return None if row is None else bytes(row[0])
+
+    def has_attachment(self, key: int, name: str) -> bool:
+        """Whether keyframe ``key`` has an attachment ``name``."""
+        return self.attachment(key, name) is not None
+
+    def attachment_names(self, key: int | None = None) -> list[str]:
+        """Sorted names of one keyframe's attachments, or of the whole map."""
+        if key is None:
+            rows = self._conn.execute('SELECT DISTINCT name FROM attachments ORDER BY name')
+        else:
+            if int(key) not in self:
+                raise KeyError(f'no keyframe {key} in fleet map {self._uri}')
+            rows = self._conn.execute('SELECT name FROM attachments WHERE keyframe = %s '
+                                      'ORDER BY name', (int(key),))
+        return [str(r[0]) for r in rows]
+
+    def sessions(self) -> list[int]:
+        """Every readable session id, ascending."""
+        return [int(r[0]) for r in self._conn.execute('SELECT id FROM sessions ORDER BY id')]
+
+    # -- sync -----------------------------------------------------------------------------
+
+    def last_local_id(self) -> int:
+        """The highest embedded-map id this robot has uploaded (-1: none): where to resume."""
+        row = self._conn.execute('SELECT max(local_id) FROM keyframes WHERE robot = %s',
+                                 (self._robot,)).fetchone()
+        return -1 if row is None or row[0] is None else int(row[0])
+
+    def codes(self, exclude_robot: str | None = None) -> dict[str, np.ndarray]:
+        """Fleet codes and metadata of the readable keyframes (what a robot keeps offline)."""
+        rows = self._conn.execute(
+            'SELECT id, robot, session, stamp, pose, code FROM keyframes '
+            'WHERE robot IS DISTINCT FROM %s ORDER BY id', (exclude_robot,),
+            binary=True).fetchall()
+        code_dim = int(self._projection.components.shape[0])
+        poses = np.full((len(rows), 7), np.nan)
+        for i, r in enumerate(rows):
+            if r[4] is not None:
+                poses[i] = r[4]
+        return {
+            'ids': np.array([r[0] for r in rows], dtype=np.int64),
+            'robots': np.array([r[1] for r in rows], dtype=str),
+            'sessions': np.array([r[2] for r in rows], dtype=np.int64),
+            'stamps': np.array([r[3] for r in rows], dtype=np.float64),
+            'poses': poses,
+            'codes': (np.stack([r[5] for r in rows]) if rows
+                      else np.empty((0, code_dim))).astype(np.float16),
+            'projection_version': np.array(self._projection.version),
+        }
+
+    # -- tools ----------------------------------------------------------------------------
+
+    def export(self, out: str | os.PathLike[str]) -> Path:
+        """Every readable record and descriptor to one ``.npz`` (the embedded map's format)."""
+        return export_npz(out, self.manifest, self.records(descriptors=True), len(self))
+
+    def import_npz(self, source: str | os.PathLike[str]) -> int:
+        """Add an export file's records as this robot, in the current session; how many."""
+        return import_npz(self, source)
+
+    def stats(self) -> dict[str, Any]:
+        """Counts per robot and session, model, schema, index and attachment sizes."""
+        conn = self._conn
+        per_robot = dict(conn.execute('SELECT robot, count(*) FROM keyframes GROUP BY robot '
+                                      'ORDER BY robot').fetchall())
+        per_session = dict(conn.execute('SELECT session, count(*) FROM keyframes GROUP BY '
+                                        'session ORDER BY session').fetchall())
+        usage = conn.execute('SELECT name, count(*), sum(length(data)) FROM attachments '
+                             'GROUP BY name ORDER BY name').fetchall()
+        version = conn.execute('SELECT max(version) FROM schema_version').fetchone()
+        return {
+            'uri': self._uri,
+            'count': sum(per_robot.values()),
+            'dim': self.dim,
+            'fingerprint': self.fingerprint,
+            'preprocessing': self.manifest.preprocessing,
+            'robot': self._robot,
+            'sessions': len(self.sessions()),
+            'keyframes_per_robot': {str(k): int(v) for k, v in per_robot.items()},
+            'keyframes_per_session': {str(k): int(v) for k, v in per_session.items()},
+            'current_session': self.session,
+            'schema_version': int(version[0]) if version and version[0] is not None else 0,
+            'index': {'kind': 'hnsw-pca', 'code_dim': int(self._projection.components.shape[0]),
+                      'projection_version': self._projection.version},
+            'attachments': {str(n): {'keyframes': int(c), 'bytes': int(b or 0)}
+                            for n, c, b in usage},
+        }
+
+    def verify(self) -> list[str]:
+        """Check schema, descriptors, codes, attachments and the HNSW index; the problems."""
+        problems: list[str] = []
+        conn = self._conn
+        checks = [
+            ('SELECT count(*) FROM keyframes WHERE vector_dims(descriptor) <> %s', [self.dim],
+             'keyframes whose descriptor is not {dim}-d'),
+            ('SELECT count(*) FROM keyframes WHERE abs(vector_norm(descriptor) - 1) > 1e-3',
+             [], 'keyframes whose descriptor is not a unit vector'),
+            ('SELECT count(*) FROM keyframes WHERE vector_dims(code) <> %s',
+             [int(self._projection.components.shape[0])], 'keyframes with a wrong-size code'),
+            ('SELECT count(*) FROM keyframes k LEFT JOIN sessions s ON s.id = k.session '
+             'WHERE s.id IS NULL', [], 'keyframes of an unknown session'),
+            ('SELECT count(*) FROM attachments a JOIN keyframes k ON k.id = a.keyframe '
+             'WHERE a.robot <> k.robot', [], 'attachments filed under another robot'),
+            ("SELECT count(*) FROM pg_index i JOIN pg_class c ON c.oid = i.indexrelid "
+             "WHERE c.relname LIKE 'keyframes%%' AND NOT (i.indisvalid AND i.indisready)", [],
+             'invalid keyframe indexes (rebuild with REINDEX TABLE keyframes)'),
+        ]
+        for sql, params, text in checks:
+            row = conn.execute(sql, params).fetchone()
+            if row and int(row[0]):
+                problems.append(f'{self._uri}: {int(row[0])} {text.format(dim=self.dim)}')
+        return problems
+
+
+def _has_vector(conn: psycopg.Connection[Any]) -> bool:
+    row = conn.execute("SELECT 1 FROM pg_type WHERE typname = 'vector'").fetchone()
+    return row is not None
+
+
+def _filters(exclude_ids: Iterable[int], max_stamp: float | None, session: int | None,
+             exclude_session: int | None,
+             robots: Sequence[str] | None) -> tuple[str, list[Any]]:
+    """SQL conditions and their parameters (the excluded ids first, for the sizing)."""
+    excluded = [int(k) for k in exclude_ids]
+    sql = ' AND NOT (k.id = ANY(%s))'
+    params: list[Any] = [excluded]
+    if max_stamp is not None:
+        sql += ' AND k.stamp <= %s'
+        params.append(float(max_stamp))
+    if session is not None:
+        sql += ' AND k.session = %s'
+        params.append(int(session))
+    if exclude_session is not None:
+        sql += ' AND k.session <> %s'
+        params.append(int(exclude_session))
+    if robots is not None:
+        sql += ' AND k.robot = ANY(%s)'
+        params.append(list(robots))
+    return sql, params
+
+
+def _pose(values: Any) -> Any:
+    return None if values is None else make_pose(tuple(float(v) for v in values))
+
+
+def _match(row: Sequence[Any]) -> Match:
+    return Match(id=int(row[0]), score=float(row[6]), stamp=float(row[1]),
+                 session=int(row[2]), pose=_pose(row[3]), frame_id=str(row[4]),
+                 robot=str(row[5]))
+
+
+def _manifest(conn: psycopg.Connection[Any], uri: str, dim: int | None,
+              fingerprint: Fingerprint, preprocessing: dict[str, Any] | None,
+              readonly: bool) -> Manifest:
+    """The map row, created on the first writable open; a different model is refused."""
+    wanted = normalize_fingerprint(fingerprint)
+    if not readonly:
+        with conn.transaction():
+            conn.execute('SELECT pg_advisory_xact_lock(%s)', (PROJECTION_LOCK,))
+            if conn.execute('SELECT 1 FROM maps').fetchone() is None:
+                _create_map(conn, uri, dim, wanted, preprocessing)
+    try:
+        row = conn.execute('SELECT dim, fingerprint, preprocessing FROM maps').fetchone()
+    except Exception:  # noqa: BLE001 - no schema yet: name the cure, not the SQL
+        row = None
+    if row is None:
+        msg = f'no fleet map at {uri}: open it writable once (a node or dad_ros map sync)'
+        raise MapError(msg)
+    manifest = Manifest(dim=int(row[0]), fingerprint=json.loads(row[1]),
+                        preprocessing=json.loads(row[2]))
+    if dim is not None and int(dim) != manifest.dim:
+        msg = (f'fleet map {uri} holds {manifest.dim}-d descriptors but the model gives '
+               f'{dim}-d; use another database for this model')
+        raise MapMismatchError(msg)
+    if fingerprint is not None and wanted != manifest.fingerprint:
+        msg = (f'fleet map {uri} was built with model fingerprint '
+               f'{fingerprint_text(manifest.fingerprint)} but the model has '
+               f'{fingerprint_text(wanted)}; use another database for this model')
+        raise MapMismatchError(msg)
+    if preprocessing and manifest.preprocessing:
+        given = json.loads(json.dumps(preprocessing, sort_keys=True))
+        if given != manifest.preprocessing:
+            msg = (f'fleet map {uri} was built with preprocessing '
+                   f'{json.dumps(manifest.preprocessing)} but the model uses '
+                   f'{json.dumps(given)}; use another database for this model')
+            raise MapMismatchError(msg)
+    return manifest
+
+
+def _create_map(conn: psycopg.Connection[Any], uri: str, dim: int | None,
+                fingerprint: dict[str, Any] | None,
+                preprocessing: dict[str, Any] | None) -> None:
+    if dim is None or int(dim) < 1:
+        msg = f'no fleet map at {uri} yet: give the descriptor dim to create it'
+        raise MapError(msg)
+    code_dim = CODE_DIM
+    components = random_projection(int(dim), code_dim)
+    conn.execute('INSERT INTO maps (dim, fingerprint, preprocessing, code_dim, mean, '
+                 'components) VALUES (%s, %s, %s, %s, %b, %s)',
+                 (int(dim), fingerprint_text(fingerprint),
+                  json.dumps(preprocessing or {}, sort_keys=True), code_dim,
+                  as_vector(np.zeros(int(dim), dtype=np.float32)),
+                  components.astype('<f4').tobytes()))
+
+
+def _projection(conn: psycopg.Connection[Any]) -> Projection:
+    row = conn.execute('SELECT projection_version, mean, components, dim, code_dim FROM maps',
+                       binary=True).fetchone()
+    if row is None:
+        msg = 'the fleet map has no maps row; its schema is incomplete'
+        raise MapCorruptError(msg)
+    components = np.frombuffer(bytes(row[2]), dtype='<f4').reshape(int(row[4]), int(row[3]))
+    return Projection(int(row[0]), np.asarray(row[1], dtype=np.float32),
+                      components.astype(np.float32))
+
+
+def _robot(conn: psycopg.Connection[Any], robot: str | None, readonly: bool) -> str:
+    """The robot to write as: the given one, else the role's robot, else the role's name.
+
+    A superuser registers an unknown robot in the default team; a robot role must already
+    be registered (``dad_ros map grant``).
+    """
+    row = conn.execute('SELECT current_user, (SELECT rolsuper FROM pg_roles WHERE rolname = '
+                       'current_user)').fetchone()
+    assert row is not None
+    user, superuser = str(row[0]), bool(row[1])
+    if robot is None:
+        mine = conn.execute('SELECT name FROM robots WHERE role = current_user').fetchone() \
+            if not readonly or _has_table(conn, 'robots') else None
+        robot = str(mine[0]) if mine else user
+    if readonly:
+        return robot
+    if conn.execute('SELECT 1 FROM robots WHERE name = %s', (robot,)).fetchone() is None:
+        if not superuser:
+            msg = (f'robot {robot!r} is not registered in the fleet map: run dad_ros map grant '
+                   f'URI --robot {robot} --team TEAM as the operator')
+            raise MapError(msg)
+        with conn.transaction():
+            conn.execute('INSERT INTO teams VALUES (%s) ON CONFLICT DO NOTHING', (DEFAULT_TEAM,))
+            conn.execute('INSERT INTO robots (name, team) VALUES (%s, %s) ON CONFLICT DO '
+                         'NOTHING', (robot, DEFAULT_TEAM))
+    return robot
+
+
+def _has_table(conn: psycopg.Connection[Any], name: str) -> bool:
+    row = conn.execute('SELECT to_regclass(%s) IS NOT NULL', (name,)).fetchone()
+    return bool(row and row[0])
+
+
+def grant_robot(uri: str, robot: str, team: str, *, role: str | None = None,
+                operator: bool = False) -> str:
+    """Register ``robot`` in ``team`` with its own login role (row-level security); the role.
+
+    Run as the operator (a superuser). The role may insert only as ``robot`` and read only
+    its team's rows; ``operator`` makes it a member of fleet_operator (reads every team).
+    """
+    from psycopg import sql
+
+    name = role or f'robot_{robot}'
+    conn = connect(uri)
+    try:
+        migrate(conn, uri)
+        ident = sql.Identifier(name)
+        with conn.transaction():
+            exists = conn.execute('SELECT 1 FROM pg_roles WHERE rolname = %s', (name,))
+            if exists.fetchone() is None:
+                conn.execute(sql.SQL('CREATE ROLE {} LOGIN').format(ident))
+            conn.execute('INSERT INTO teams VALUES (%s) ON CONFLICT DO NOTHING', (team,))
+            conn.execute('INSERT INTO robots (name, team, role) VALUES (%s, %s, %s) '
+                         'ON CONFLICT (name) DO UPDATE SET team = EXCLUDED.team, '
+                         'role = EXCLUDED.role', (robot, team, name))
+            for grant in ('GRANT SELECT ON maps, teams, robots, schema_version TO {}',
+                          'GRANT SELECT, INSERT, DELETE ON keyframes, attachments TO {}',
+                          'GRANT SELECT, INSERT ON sessions TO {}',
+                          'GRANT USAGE ON SEQUENCE keyframes_id_seq, sessions_id_seq TO {}'):
+                conn.execute(sql.SQL(grant).format(ident))
+            if operator:
+                conn.execute(sql.SQL('GRANT fleet_operator TO {}').format(ident))
+    finally:
+        conn.close()
+    return name
