@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from dad_ros.data.frame import Frame, Pose
     from dad_ros.depth.settings import DepthSettings
     from dad_ros.depth.source import Dav2Depth
-    from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.backend import MapBackend
     from dad_ros.mapping.loop_closure import Candidate, SelectorConfig
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
@@ -270,7 +270,7 @@ class PlaceRecognizer:
     """
 
     def __init__(self, model: DadModel, preprocessor: Preprocessor,
-                 descriptor_map: DescriptorMap, config: NodeConfig,
+                 descriptor_map: MapBackend, config: NodeConfig,
                  device: str | torch.device = 'cpu', use_depth: bool | None = None,
                  depth_provider: DepthSource | None = None, verify: bool | None = None,
                  encoder: Encoder | None = None) -> None:
@@ -286,7 +286,7 @@ class PlaceRecognizer:
         #: Runs the network: teacher and student descriptors at the chosen precision.
         self.encoder = encoder
         self.preprocessor = preprocessor
-        self.map: DescriptorMap | None = descriptor_map
+        self.map: MapBackend | None = descriptor_map
         self.device = device
         self.use_depth = config.use_depth if use_depth is None else use_depth
         #: Computes a frame's depth from its RGB (depth_source dav2); None: the frame's own.
@@ -337,7 +337,7 @@ class PlaceRecognizer:
         import torch
 
         from dad_ros import defaults
-        from dad_ros.mapping import DescriptorMap
+        from dad_ros.mapping.backend import is_uri, open_map
         from dad_ros.model import load_dad, load_salad, resolve_preprocessing
         from dad_ros.model.runtime import Encoder
         from dad_ros.util import resolve_device
@@ -381,9 +381,10 @@ class PlaceRecognizer:
             kinds.append('teacher')
         encoder.prepare(kinds, preprocessor.image_size)
         preprocessing = preprocessor.to_config()
-        descriptor_map = DescriptorMap.open(config.map_dir, dim=model.descriptor_dim,
-                                            fingerprint=fingerprint,
-                                            preprocessing=preprocessing)
+        # map_path: a directory (embedded map) or a postgresql:// URI (fleet map)
+        location = config.map_path if is_uri(config.map_path) else config.map_dir
+        descriptor_map = open_map(location, dim=model.descriptor_dim, fingerprint=fingerprint,
+                                  preprocessing=preprocessing)
         try:
             if config.reset_map_on_start and len(descriptor_map):
                 removed = descriptor_map.reset()
@@ -396,14 +397,16 @@ class PlaceRecognizer:
         recognizer.notes = notes
         for note in notes:
             log(note)
-        log(f'map {config.map_dir}: {len(descriptor_map)} keyframes, session '
+        log(f'map {descriptor_map.location}: {len(descriptor_map)} keyframes, session '
             f'{descriptor_map.session}')
         return recognizer
 
     def _make_selector(self, config: NodeConfig) -> Any:
         from dad_ros.mapping.loop_closure import CandidateSelector
 
-        return CandidateSelector(selector_config(config), session=self._open_map().session)
+        dmap = self._open_map()
+        return CandidateSelector(selector_config(config), session=dmap.session,
+                                 robot=dmap.robot)
 
     def update(self, config: NodeConfig) -> None:
         """Take new settings (the node's dynamic parameters)."""
@@ -549,8 +552,10 @@ class PlaceRecognizer:
         t0 = time.perf_counter()
         descriptor, kind = self._describe(frame, depth)
         t1 = time.perf_counter()
-        # The query is labelled with the id its insert will get (-1 when nothing is inserted).
-        query_id = dmap.next_id() if self.config.insert_keyframes else -1
+        # The query is labelled with the id its insert will get when the map knows it; a fleet
+        # map's ids come from the server at insert (-1 here, the id after commit).
+        known = dmap.next_id() if self.config.insert_keyframes else None
+        query_id = -1 if known is None else known
         candidates = self.selector.query(dmap, descriptor, frame.stamp, query_id=query_id,
                                          query_pose=frame.pose)
         t2 = time.perf_counter()
@@ -603,7 +608,7 @@ class PlaceRecognizer:
 
     # Map management ----------------------------------------------------------------------
 
-    def _open_map(self) -> DescriptorMap:
+    def _open_map(self) -> MapBackend:
         if self.map is None:
             msg = 'the recognizer was closed'
             raise MapError(msg)
@@ -620,7 +625,7 @@ class PlaceRecognizer:
         flush = getattr(dmap, 'flush', None) or getattr(dmap, 'save', None)
         if flush is not None:
             flush()
-        return f'{len(dmap)} keyframes in {self.config.map_dir}'
+        return f'{len(dmap)} keyframes in {dmap.location}'
 
     def reset_map(self) -> int:
         """Delete every keyframe; returns how many were removed."""

@@ -97,7 +97,7 @@ def test_gate_keeps_by_policy_attaches_odometry_and_restarts_after_a_time_jump()
 def _bare_recognizer(use_depth: bool = True, **config) -> PlaceRecognizer:
     from types import SimpleNamespace
 
-    return PlaceRecognizer(None, None, SimpleNamespace(session=1), NodeConfig(**config),
+    return PlaceRecognizer(None, None, SimpleNamespace(session=1, robot=''), NodeConfig(**config),
                            use_depth=use_depth)
 
 

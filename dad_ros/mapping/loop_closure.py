@@ -21,7 +21,7 @@ from dad_ros.config import NodeConfig
 from dad_ros.errors import ConfigError
 
 if TYPE_CHECKING:
-    from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.backend import MapBackend
     from dad_ros.mapping.records import Match
 
 SCOPES = ('session', 'all')
@@ -39,6 +39,16 @@ class Candidate:
     score: float
     rank: int
     match_pose: Any | None = None
+    #: Fleet maps: the robots and sessions of both ends ('' / -1 in an embedded map), so a
+    #: multi-robot back end can add an inter-robot factor.
+    match_robot: str = ''
+    query_robot: str = ''
+    query_session: int = -1
+
+    @property
+    def cross_robot(self) -> bool:
+        """True when the match was mapped by another robot (its own loop topic)."""
+        return self.match_robot != self.query_robot
 
 
 @dataclass(frozen=True)
@@ -120,9 +130,13 @@ class CandidateSelector:
     since each keyframe.
     """
 
-    def __init__(self, config: SelectorConfig | None = None, session: int | None = None) -> None:
+    def __init__(self, config: SelectorConfig | None = None, session: int | None = None,
+                 robot: str = '') -> None:
         self.config = config or SelectorConfig()
         self.session = session
+        #: The robot the queries come from: the recency rules never apply to another robot's
+        #: keyframes (another clock, another session).
+        self.robot = robot
         self._odometer = 0.0
         self._last_position: np.ndarray | None = None
         self._travelled: dict[int, float] = {}
@@ -155,6 +169,8 @@ class CandidateSelector:
 
     def _too_recent(self, match: Match, query_stamp: float, session: int | None) -> bool:
         cfg = self.config
+        if match.robot != self.robot:
+            return False
         same_session = session is None or match.session == session
         if cfg.exclude_scope == 'all' or same_session:
             if abs(query_stamp - match.stamp) < cfg.exclude_recent_s:
@@ -197,7 +213,7 @@ class CandidateSelector:
 
         Args:
             query_stamp: the query frame's time (seconds).
-            matches: raw map matches (``DescriptorMap.search`` results).
+            matches: raw map matches (``MapBackend.search`` results).
             query_id: the id the query keyframe has or will get (-1: not a keyframe).
             query_pose: the query's pose, to track travelled distance.
             session: the map session the query belongs to (default: the selector's).
@@ -215,13 +231,15 @@ class CandidateSelector:
             kept.append(match)
         raw = [Candidate(query_id=int(query_id), query_stamp=float(query_stamp),
                          match_id=m.id, match_stamp=m.stamp, match_session=m.session,
-                         score=m.score, rank=0, match_pose=m.pose) for m in kept]
+                         score=m.score, rank=0, match_pose=m.pose, match_robot=m.robot,
+                         query_robot=self.robot, query_session=-1 if session is None else session)
+               for m in kept]
         accepted = [c for c in raw if self._consistent(c)]
         if self._history.maxlen:
             self._history.append(raw)
         return [replace(c, rank=i + 1) for i, c in enumerate(accepted[:cfg.top_k])]
 
-    def query(self, dmap: DescriptorMap, descriptor: Any, query_stamp: float,
+    def query(self, dmap: MapBackend, descriptor: Any, query_stamp: float,
               query_id: int = -1, query_pose: Any = None) -> list[Candidate]:
         """Search ``dmap`` and select; recency is filtered inside the search so it widens."""
         session = self.session if self.session is not None else dmap.session

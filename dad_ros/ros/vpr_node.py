@@ -243,7 +243,7 @@ class VprNode(Node):
         if config.use_depth and config.depth_source == 'dav2':
             kind = 'student (RGB + Depth Anything V2)'
         self.get_logger().info(
-            f'ready: {kind} descriptors, map {config.map_dir} with '
+            f'ready: {kind} descriptors, map {config.map_path} with '
             f'{self.stats.map_size} keyframes, rgb {config.rgb_topic}'
             + (f', depth {config.depth_topic}' if config.subscribes_depth else '')
             + (f', odom {config.odom_topic}' if config.odom_topic else '')
