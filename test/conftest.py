@@ -32,3 +32,7 @@ def _seed() -> None:
 
     random.seed(0)
     np.random.seed(0)
+
+
+# The session's PostgreSQL server and a fresh fleet map database per test (test/fleet_support).
+from fleet_support import fleet_server, fleet_uri  # noqa: E402, F401

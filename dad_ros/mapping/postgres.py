@@ -13,6 +13,7 @@ replaced by an exact scan of the filtered rows. A filter therefore never hides a
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -43,7 +44,14 @@ from dad_ros.mapping.records import (
     query_vector,
     stamp_value,
 )
-from dad_ros.mapping.schema import CODE_DIM, PROJECTION_LOCK, as_vector, migrate, register_vector
+from dad_ros.mapping.schema import (
+    CODE_DIM,
+    INDEX_SQL,
+    PROJECTION_LOCK,
+    as_vector,
+    migrate,
+    register_vector,
+)
 from dad_ros.mapping.tools import export_npz, import_npz
 
 if TYPE_CHECKING:
@@ -290,7 +298,17 @@ class PostgresMap:
         The projection lock is taken shared, so a refit (exclusive) never interleaves with
         codes computed from the old projection.
         """
+        import psycopg
+
         self._writable()
+        try:
+            return self._insert(items)
+        except psycopg.errors.InsufficientPrivilege as err:
+            msg = (f'fleet map {self._uri} refused keyframes of robot {self._robot!r}: '
+                   f'{str(err).splitlines()[0]} (a robot role writes only as its own robot)')
+            raise MapError(msg) from None
+
+    def _insert(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
         ids: list[int | None] = []
         with self._conn.transaction():
             self._conn.execute('SELECT pg_advisory_xact_lock_shared(%s)', (PROJECTION_LOCK,))
@@ -331,6 +349,20 @@ class PostgresMap:
         return self._conn.execute('DELETE FROM keyframes WHERE robot = %s',
                                   (self._robot,)).rowcount
 
+    @contextlib.contextmanager
+    def index_deferred(self) -> Iterator[None]:
+        """Bulk loads: drop the HNSW index, add, then build it once.
+
+        Building once is far faster than inserting into the graph row by row. Needs the table
+        owner (the operator); searches meanwhile scan exactly.
+        """
+        self._writable()
+        self._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+        try:
+            yield
+        finally:
+            self._conn.execute(INDEX_SQL)
+
     def _fresh_projection(self) -> None:
         row = self._conn.execute('SELECT projection_version FROM maps').fetchone()
         if row is not None and int(row[0]) != self._projection.version:
@@ -339,7 +371,9 @@ class PostgresMap:
     def refit_projection(self, sample: int = 20000, seed: int = 0) -> int:
         """Fit the fleet PCA on (a sample of) the stored descriptors and recode every row.
 
-        Exclusive against inserts (advisory lock); returns the rows recoded.
+        Exclusive against inserts (advisory lock); the HNSW index is dropped and built again
+        in the same transaction (recoding through it would insert every row anew). Returns the
+        rows recoded.
         """
         self._writable()
         with self._conn.transaction():
@@ -360,7 +394,10 @@ class PostgresMap:
                 'UPDATE maps SET projection_version = %s, mean = %b, components = %s',
                 (version, as_vector(mean), components.astype('<f4').tobytes()))
             self._projection = Projection(version, mean.astype(np.float32), components)
-            return self._recode()
+            self._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+            done = self._recode()
+            self._conn.execute(INDEX_SQL)
+            return done
 
     def _recode(self, batch: int = 1000) -> int:
         done, last = 0, 0

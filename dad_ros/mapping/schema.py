@@ -106,10 +106,9 @@ GRANT SELECT ON keyframes, attachments, sessions TO fleet_operator;
 
 # The HNSW index on the fleet code, built after the tables so a bulk import can drop and
 # rebuild it (CREATE INDEX is faster than incremental inserts).
-_V3 = """
-CREATE INDEX keyframes_code ON keyframes USING hnsw (code vector_ip_ops)
-    WITH (m = 16, ef_construction = 64);
-"""
+INDEX_SQL = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw '
+             '(code vector_ip_ops) WITH (m = 16, ef_construction = 64)')
+_V3 = INDEX_SQL
 
 MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3)
 SCHEMA_VERSION = len(MIGRATIONS)

@@ -132,12 +132,16 @@ class PgServer:
         self._create_database()
         return self.uri()
 
-    def stop(self, timeout: float = 60.0) -> int | None:
-        """Fast shutdown by pid (SIGINT to the postmaster), waiting for it; the pid or None."""
+    def stop(self, timeout: float = 60.0, immediate: bool = False) -> int | None:
+        """Shut down by pid, waiting for it; the pid, or None when none was running.
+
+        Fast shutdown (SIGINT: a checkpoint, then exit); ``immediate`` (SIGQUIT) skips the
+        checkpoint, so the next start replays the WAL (committed data is kept either way).
+        """
         pid = self.pid()
         if pid is None:
             return None
-        os.kill(pid, signal.SIGINT)
+        os.kill(pid, signal.SIGQUIT if immediate else signal.SIGINT)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if not _alive(pid):

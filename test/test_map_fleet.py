@@ -1,0 +1,123 @@
+"""The fleet map on a real PostgreSQL + pgvector: filters, writers, robots, errors, schema."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from test_map_helpers import DIM, descriptors, noisy
+
+from dad_ros.mapping import MapCorruptError, MapError
+from dad_ros.mapping.backend import open_map
+from dad_ros.mapping.loop_closure import CandidateSelector, SelectorConfig
+from dad_ros.mapping.postgres import PostgresMap, _filters
+from dad_ros.mapping.schema import SCHEMA_VERSION
+
+
+def _two_robots(uri: str, n_a: int, n_b: int) -> tuple[np.ndarray, list[int], list[int]]:
+    """Robot a maps most of the forest, robot b a few places (bulk-loaded, one index build)."""
+    x = descriptors(n_a + n_b, seed=3)
+    with PostgresMap.open(uri, DIM, robot='a') as a, a.index_deferred():
+        ids_a = a.add_many(x[:n_a], np.arange(n_a, dtype=float))
+    with PostgresMap.open(uri, DIM, robot='b') as b, b.index_deferred():
+        ids_b = b.add_many(x[n_a:], np.arange(n_b, dtype=float))
+    return x, ids_a, ids_b
+
+
+def test_a_selective_filter_still_returns_k_matches(fleet_uri) -> None:
+    x, ids_a, ids_b = _two_robots(fleet_uri, 1960, 40)  # robot b: 2 % of the rows
+    with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
+        q = noisy(x[5:6], seed=7)[0]
+        sql, params = _filters((), None, None, None, ['b'])
+        code = m._projection.codes(q[None])[0]
+        # pgvector filters after its HNSW scan: the raw shortlist of b's rows comes back short
+        assert m._hnsw(q, code, 10, 100, 100, sql, params) is None
+        found = m.search(q, 10, robots=['b'])
+        exact = np.array(ids_b)[np.argsort(-(x[1960:] @ q))[:10]]
+        assert [r.id for r in found] == exact.tolist()
+        assert all(r.robot == 'b' for r in found)
+        # a session filter that passes 40 rows: all of them, when 40 are asked for
+        one = m.search(q, 40, session=m.record(ids_b[0]).session)
+        assert sorted(r.id for r in one) == ids_b
+
+
+def test_top1_agrees_with_exact_search(fleet_uri) -> None:
+    x, ids_a, ids_b = _two_robots(fleet_uri, 900, 100)
+    keys = np.array(ids_a + ids_b)
+    with PostgresMap.open(fleet_uri, DIM, robot='a', session=False) as m:
+        assert m.refit_projection() == 1000  # the fleet PCA, fitted on the stored rows
+        queries = noisy(x[::10], seed=9)
+        hits = [m.search(q, 1)[0].id == keys[int(np.argmax(x @ q))] for q in queries]
+    assert np.mean(hits) >= 0.99
+
+
+def test_two_writers_get_distinct_server_ids(fleet_uri) -> None:
+    x = descriptors(80)
+    got: dict[str, list[int]] = {}
+    with PostgresMap.open(fleet_uri, DIM, robot='a'):
+        pass  # create the map once
+
+    def write(robot: str, rows: np.ndarray) -> None:
+        with PostgresMap.open(fleet_uri, DIM, robot=robot) as m:
+            got[robot] = [m.add(v, float(i)) for i, v in enumerate(rows)]
+
+    threads = [threading.Thread(target=write, args=('a', x[:40])),
+               threading.Thread(target=write, args=('b', x[40:]))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    every = got['a'] + got['b']
+    assert len(set(every)) == 80
+    with PostgresMap.open(fleet_uri, readonly=True) as m:
+        assert m.ids() == sorted(every)
+        assert m.stats()['keyframes_per_robot'] == {'a': 40, 'b': 40}
+
+
+def test_robot_b_finds_robot_a_keyframes_and_recency_stays_within_b(fleet_uri) -> None:
+    x = descriptors(30)
+    with PostgresMap.open(fleet_uri, DIM, robot='a') as a:
+        ids_a = a.add_many(x[:20], np.arange(20.0))
+    with PostgresMap.open(fleet_uri, DIM, robot='b') as b:
+        own = b.add(x[25], 100.0)
+        # b's clock is at 100 s: a's keyframes have stamps near it, b's own one is too recent
+        selector = CandidateSelector(SelectorConfig(min_score=0.0, top_k=3, exclude_recent_s=1e6),
+                                     session=b.session, robot=b.robot)
+        found = selector.query(b, noisy(x[5:6])[0], 100.5)
+        assert found and found[0].match_id == ids_a[5]
+        assert all(c.match_id != own for c in found)
+        best = found[0]
+        assert (best.match_robot, best.query_robot, best.query_session) == ('a', 'b', b.session)
+        assert best.cross_robot and best.match_session != b.session
+        assert b.attachment(ids_a[5], 'features') is None  # readable: a's rows, from b
+
+
+def test_unreachable_server_and_wrong_uri_are_one_line_errors(tmp_path) -> None:
+    with pytest.raises(MapError, match='is the server running') as err:
+        open_map(f'postgresql://postgres@/fleet?host={tmp_path}')
+    assert '\n' not in str(err.value)
+    with pytest.raises(MapError, match='invalid fleet map URI'):
+        open_map('postgresql://postgres@/fleet?nosuchoption=1')
+    with pytest.raises(MapError, match='neither a directory nor'):
+        open_map('http://example.org/map')
+
+
+def test_schema_is_versioned_and_a_newer_one_refused(fleet_uri) -> None:
+    with PostgresMap.open(fleet_uri, DIM, robot='a') as m:
+        rows = m._conn.execute('SELECT version FROM schema_version ORDER BY version').fetchall()
+        assert [r[0] for r in rows] == list(range(1, SCHEMA_VERSION + 1))
+    with PostgresMap.open(fleet_uri, DIM, robot='a') as m:  # reopening applies nothing twice
+        assert len(m._conn.execute('SELECT * FROM schema_version').fetchall()) == SCHEMA_VERSION
+        m._conn.execute('INSERT INTO schema_version (version) VALUES (%s)',
+                        (SCHEMA_VERSION + 1,))
+    with pytest.raises(MapCorruptError, match='upgrade dad_ros'):
+        PostgresMap.open(fleet_uri, DIM, robot='a')
+
+
+def test_server_refuses_a_second_start_and_reports_its_pid(fleet_server) -> None:
+    pid = fleet_server.pid()
+    assert pid is not None
+    assert int((fleet_server.data / 'postmaster.pid').read_text().split()[0]) == pid
+    with pytest.raises(MapError, match=f'already running \\(pid {pid}\\)'):
+        fleet_server.start()
