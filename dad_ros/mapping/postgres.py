@@ -178,7 +178,8 @@ class PostgresMap:
 
     def new_session(self, local_session: int | None = None) -> int:
         """A server-wide session id for this robot (the local one's, when it was synced)."""
-        with self._conn.transaction():
+        with _refused(f'fleet map {self._uri} refused a session of robot {self._robot!r}'), \
+                self._conn.transaction():
             if local_session is not None:
                 row = self._conn.execute(
                     'SELECT id FROM sessions WHERE robot = %s AND local_session = %s',
@@ -298,15 +299,9 @@ class PostgresMap:
         The projection lock is taken shared, so a refit (exclusive) never interleaves with
         codes computed from the old projection.
         """
-        import psycopg
-
         self._writable()
-        try:
+        with _refused(f'fleet map {self._uri} refused keyframes of robot {self._robot!r}'):
             return self._insert(items)
-        except psycopg.errors.InsufficientPrivilege as err:
-            msg = (f'fleet map {self._uri} refused keyframes of robot {self._robot!r}: '
-                   f'{str(err).splitlines()[0]} (a robot role writes only as its own robot)')
-            raise MapError(msg) from None
 
     def _insert(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
         ids: list[int | None] = []
@@ -658,6 +653,19 @@ class PostgresMap:
         return problems
 
 
+@contextlib.contextmanager
+def _refused(what: str) -> Iterator[None]:
+    """Row-level security and missing grants become one actionable line."""
+    import psycopg
+
+    try:
+        yield
+    except psycopg.errors.InsufficientPrivilege as err:
+        msg = (f'{what}: {str(err).splitlines()[0]} (a robot role writes only as its own '
+               'robot; dad_ros map grant registers it)')
+        raise MapError(msg) from None
+
+
 def _has_vector(conn: psycopg.Connection[Any]) -> bool:
     row = conn.execute("SELECT 1 FROM pg_type WHERE typname = 'vector'").fetchone()
     return row is not None
@@ -701,7 +709,9 @@ def _manifest(conn: psycopg.Connection[Any], uri: str, dim: int | None,
     """The map row, created on the first writable open; a different model is refused."""
     wanted = normalize_fingerprint(fingerprint)
     if not readonly:
-        with conn.transaction():
+        with _refused(f'no fleet map at {uri} yet, and this role may not create it: the '
+                      'operator creates it first (dad_ros map sync or import as postgres)'), \
+                conn.transaction():
             conn.execute('SELECT pg_advisory_xact_lock(%s)', (PROJECTION_LOCK,))
             if conn.execute('SELECT 1 FROM maps').fetchone() is None:
                 _create_map(conn, uri, dim, wanted, preprocessing)

@@ -75,17 +75,17 @@ CREATE TABLE attachments (
 """
 
 # Row-level security: a robot role inserts only as its own robot and reads only its team's
-# rows; members of fleet_operator read everything. The helper functions run as the owner so
-# a robot needs no rights on the robots table to be identified.
+# rows; members of fleet_operator read everything. The helpers run as the caller (current_user
+# is the robot's role; every role may read the robots table, which holds no secrets).
 _V2 = """
 DO $$ BEGIN
     IF NOT EXISTS (SELECT 1 FROM pg_roles WHERE rolname = 'fleet_operator') THEN
         CREATE ROLE fleet_operator NOLOGIN;
     END IF;
 END $$;
-CREATE FUNCTION fleet_robot() RETURNS text LANGUAGE sql STABLE SECURITY DEFINER
+CREATE FUNCTION fleet_robot() RETURNS text LANGUAGE sql STABLE
     SET search_path = public AS $$ SELECT name FROM robots WHERE role = current_user $$;
-CREATE FUNCTION fleet_readable(owner text) RETURNS boolean LANGUAGE sql STABLE SECURITY DEFINER
+CREATE FUNCTION fleet_readable(owner text) RETURNS boolean LANGUAGE sql STABLE
     SET search_path = public AS $$
     SELECT pg_has_role(current_user, 'fleet_operator', 'MEMBER')
         OR EXISTS (SELECT 1 FROM robots mine JOIN robots theirs ON theirs.team = mine.team

@@ -1,0 +1,66 @@
+"""Row-level security: a robot role reads only its team's rows and writes only as itself."""
+
+from __future__ import annotations
+
+import pytest
+from fleet_support import as_role
+from test_map_helpers import DIM, descriptors
+
+from dad_ros.cli import main
+from dad_ros.mapping import MapError
+from dad_ros.mapping.postgres import PostgresMap
+
+
+@pytest.fixture
+def fleet(fleet_uri, capsys) -> str:
+    """A map with robots a1, a2 (team T1) and b1 (team T2), each with its own role."""
+    with PostgresMap.open(fleet_uri, DIM, robot='operator', session=False):
+        pass  # the operator creates the map
+    for robot, team in (('a1', 'T1'), ('a2', 'T1'), ('b1', 'T2')):
+        assert main(['map', 'grant', fleet_uri, '--robot', robot, '--team', team]) == 0
+    assert main(['map', 'grant', fleet_uri, '--robot', 'base', '--team', 'T0', '--role',
+                 'base_station', '--operator']) == 0
+    assert 'connects as role base_station' in capsys.readouterr().out
+    return fleet_uri
+
+
+def test_a_robot_reads_only_its_team(fleet) -> None:
+    x = descriptors(5)
+    with PostgresMap.open(as_role(fleet, 'robot_a1'), DIM) as a1:
+        assert a1.robot == 'a1'  # the role's robot
+        a1.add_many(x[:3], [1.0, 2.0, 3.0], attachments=[{'f': b'a'}] * 3)
+    with PostgresMap.open(as_role(fleet, 'robot_b1'), DIM) as b1:
+        hidden = b1.add_many(x[3:], [4.0, 5.0], attachments=[{'f': b'b'}] * 2)
+        assert len(b1) == 2
+    with PostgresMap.open(as_role(fleet, 'robot_a2'), DIM) as a2:
+        assert len(a2) == 3 and {r.robot for r in a2.records()} == {'a1'}
+        assert all(m.robot == 'a1' for m in a2.search(x[4], 5))
+        with pytest.raises(KeyError):
+            a2.attachment(hidden[0], 'f')
+        assert a2.attachment_names() == ['f'] and len(a2.sessions()) == 2  # a1's and its own
+        rows = a2._conn.execute("SELECT count(*) FROM keyframes WHERE robot = 'b1'").fetchone()
+        assert rows == (0,)  # team T2's rows do not exist for a T1 role, even in plain SQL
+    with PostgresMap.open(as_role(fleet, 'base_station'), readonly=True) as base:
+        assert len(base) == 5  # the operator role reads every team
+
+
+def test_a_robot_cannot_insert_or_delete_as_another(fleet) -> None:
+    with PostgresMap.open(as_role(fleet, 'robot_b1'), DIM) as b1:
+        b1.add(descriptors(1)[0], 1.0)
+    with pytest.raises(MapError, match="refused a session of robot 'b1'"):
+        PostgresMap.open(as_role(fleet, 'robot_a1'), DIM, robot='b1')
+    with PostgresMap.open(as_role(fleet, 'robot_a1'), DIM) as a1:
+        a1._robot = 'b1'  # past the session check: the keyframe insert itself is refused
+        with pytest.raises(MapError, match="refused keyframes of robot 'b1'"):
+            a1.add(descriptors(1)[0], 2.0)
+        a1._robot = 'a1'
+        assert a1.reset() == 0  # deletes only its own rows
+        raw = a1._conn.execute("DELETE FROM keyframes WHERE robot = 'b1'")
+        assert raw.rowcount == 0
+    with PostgresMap.open(fleet, readonly=True) as operator:
+        assert operator.stats()['keyframes_per_robot'] == {'b1': 1}
+
+
+def test_an_unregistered_robot_role_is_told_to_run_grant(fleet) -> None:
+    with pytest.raises(MapError, match='dad_ros map grant'):
+        PostgresMap.open(as_role(fleet, 'robot_a1'), DIM, robot='nobody')
