@@ -7,7 +7,7 @@ must reach it), Unix socket only, stopped by pid at the end; each test gets a fr
 from __future__ import annotations
 
 import itertools
-import shutil
+import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,19 +29,41 @@ def fleet_server() -> Iterator[PgServer]:
     try:
         server.init()
         server.start()
+        _make_template(server)
         yield server
     finally:
         server.stop(immediate=True)  # a throw-away server: no shutdown checkpoint
-        shutil.rmtree(root, ignore_errors=True)
+        # Deleting a cluster's thousands of files takes seconds on a busy disk: in the
+        # background, so the suite does not wait for it.
+        subprocess.Popen(['rm', '-rf', str(root)], start_new_session=True)
+
+
+TEMPLATE = 'fleet_template'
+
+
+def _make_template(server: PgServer) -> None:
+    """A database with every migration applied and no map yet, copied for each test.
+
+    Migrating once instead of per test saves seconds of fsync'd DDL each time; the migrations
+    themselves are exercised by building this template (and test_map_fleet's schema test).
+    """
+    import psycopg
+
+    from dad_ros.mapping.schema import migrate
+
+    with psycopg.connect(server.uri('postgres'), autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE {TEMPLATE}')
+    with psycopg.connect(server.uri(TEMPLATE), autocommit=True) as conn:
+        migrate(conn, server.uri(TEMPLATE))
 
 
 def new_database(server: PgServer) -> str:
-    """A fresh, empty database on ``server``; its superuser URI."""
+    """A fresh fleet database on ``server`` (migrated, no map yet); its superuser URI."""
     import psycopg
 
     name = f'fleet_test_{next(_NAMES)}'
     with psycopg.connect(server.uri('postgres'), autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE {name}')
+        conn.execute(f'CREATE DATABASE {name} TEMPLATE {TEMPLATE}')
     return server.uri(name)
 
 

@@ -61,6 +61,9 @@ __all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
 
 #: Shortlist re-ranked exactly per query (at least; grows with k and the filters).
 RERANK = 100
+#: hnsw.ef_search per shortlisted row: a wider graph search than the shortlist finds the
+#: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck.
+EF_FACTOR = 4
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
@@ -83,17 +86,19 @@ class FleetKeyframe:
 
 @dataclass
 class Projection:
-    """The fleet code: ``components @ (x - mean)``, renormalised (version-stamped)."""
+    """The fleet code ``components @ (x - mean)`` (version-stamped).
+
+    Codes are not renormalised and the fitted projection is not centred (mean 0): the code's
+    inner product then approximates the descriptors' own, which the shortlist ranks by.
+    """
 
     version: int
     mean: np.ndarray
     components: np.ndarray
 
     def codes(self, vecs: np.ndarray) -> np.ndarray:
-        """Unit codes [n, code_dim] of unit descriptors [n, dim]."""
-        codes = (vecs - self.mean) @ self.components.T
-        norms = np.linalg.norm(codes, axis=1, keepdims=True)
-        return (codes / np.maximum(norms, 1e-12)).astype(np.float32)
+        """Codes [n, code_dim] of unit descriptors [n, dim]."""
+        return ((vecs - self.mean) @ self.components.T).astype(np.float32)
 
 
 def random_projection(dim: int, code_dim: int, seed: int = 0) -> np.ndarray:
@@ -366,9 +371,10 @@ class PostgresMap:
     def refit_projection(self, sample: int = 20000, seed: int = 0) -> int:
         """Fit the fleet PCA on (a sample of) the stored descriptors and recode every row.
 
-        Exclusive against inserts (advisory lock); the HNSW index is dropped and built again
-        in the same transaction (recoding through it would insert every row anew). Returns the
-        rows recoded.
+        Exclusive against inserts (advisory lock). The HNSW index is dropped for the recode
+        (recoding through it would insert every row anew) and built after the commit and a
+        VACUUM: built in the recoding transaction it also indexes the dead row versions and
+        misses live ones (measured: top-1 agreement fell to 85 %). Returns the rows recoded.
         """
         self._writable()
         with self._conn.transaction():
@@ -379,9 +385,9 @@ class PostgresMap:
             if len(rows) < 2:
                 return 0
             vecs = np.stack([r[0] for r in rows])
-            mean = vecs.mean(axis=0)
+            mean = np.zeros(self.dim, dtype=np.float32)  # uncentred: keeps inner products
             code_dim = CODE_DIM
-            _, _, vt = np.linalg.svd(vecs - mean, full_matrices=False)
+            _, _, vt = np.linalg.svd(vecs, full_matrices=False)
             components = np.zeros((code_dim, self.dim), dtype=np.float32)
             components[:min(code_dim, len(vt))] = vt[:code_dim]
             version = self._projection.version + 1
@@ -391,8 +397,9 @@ class PostgresMap:
             self._projection = Projection(version, mean.astype(np.float32), components)
             self._conn.execute('DROP INDEX IF EXISTS keyframes_code')
             done = self._recode()
-            self._conn.execute(INDEX_SQL)
-            return done
+        self._conn.execute('VACUUM keyframes')
+        self._conn.execute(INDEX_SQL)
+        return done
 
     def _recode(self, batch: int = 1000) -> int:
         done, last = 0, 0
@@ -447,7 +454,7 @@ class PostgresMap:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass."""
         code = self._projection.codes(query[None])[0]
         shortlist = max(RERANK, 2 * n)
-        ef = min(MAX_EF_SEARCH, max(40, shortlist))
+        ef = min(MAX_EF_SEARCH, EF_FACTOR * shortlist)
         while shortlist <= MAX_EF_SEARCH:
             rows = self._hnsw(query, code, n, shortlist, ef, sql, params)
             if rows is not None:

@@ -41,6 +41,7 @@ unix_socket_permissions = 0770
 fsync = on
 synchronous_commit = on
 full_page_writes = on
+recovery_init_sync_method = syncfs
 max_connections = 100
 shared_buffers = 256MB
 """
@@ -105,13 +106,7 @@ class PgServer:
             pid = int(text)
         except (OSError, ValueError):
             return None
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return None
-        except PermissionError:
-            return pid
-        return pid
+        return pid if _alive(pid) else None  # a killed postmaster may linger as a zombie
 
     def start(self, timeout: float = 60.0) -> str:
         """Start the postmaster (waits until it takes connections), create the database.
@@ -126,11 +121,36 @@ class PgServer:
             msg = f'the server in {self.root} is already running (pid {running})'
             raise MapError(msg)
         self._give_to_server_user()
-        _run(self._as_server([str(binaries() / 'pg_ctl'), 'start', '-w', '-t', str(int(timeout)),
-                              '-D', str(self.data), '-l', str(self.log)]),
-             f'pg_ctl start (see {self.log})')
+        self._spawn()
+        self._wait_ready(timeout)
         self._create_database()
         return self.uri()
+
+    def _spawn(self) -> None:
+        """Start the postmaster in its own session, its log appended to server.log.
+
+        Not through pg_ctl: pg_ctl's postmaster is orphaned at once, and where PID 1 does
+        not reap promptly a killed one lingers as a zombie whose pid blocks the next start.
+        Under runuser the postmaster's parent is runuser, which reaps it.
+        """
+        argv = self._as_server([str(binaries() / 'postgres'), '-D', str(self.data)])
+        with open(self.log, 'ab') as log:
+            subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                             start_new_session=True)
+
+    def _wait_ready(self, timeout: float) -> None:
+        """Wait until the pid file says ready (PostgreSQL writes its state on line 8)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                lines = (self.data / 'postmaster.pid').read_text().splitlines()
+            except OSError:
+                lines = []
+            if len(lines) >= 8 and lines[7].strip() == 'ready' and self.pid() is not None:
+                return
+            time.sleep(0.05)
+        msg = f'the server in {self.root} did not start within {timeout:.0f} s; see {self.log}'
+        raise MapError(msg)
 
     def stop(self, timeout: float = 60.0, immediate: bool = False) -> int | None:
         """Shut down by pid, waiting for it; the pid, or None when none was running.
