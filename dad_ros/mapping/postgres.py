@@ -113,6 +113,24 @@ def random_projection(dim: int, code_dim: int, seed: int = 0) -> np.ndarray:
     return basis.T.astype(np.float32)
 
 
+def top_components(vecs: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """The ``count`` leading right singular vectors of ``vecs`` [n, dim], as rows.
+
+    A randomised range finder with two power iterations: a full SVD of 20 000 x 8448 costs
+    minutes on two cores, this seconds, and the code only needs the leading subspace.
+    """
+    rank = min(count, *vecs.shape)
+    if rank == min(vecs.shape):
+        return np.linalg.svd(vecs, full_matrices=False)[2][:rank].astype(np.float32)
+    rng = np.random.default_rng(seed)
+    x = vecs.astype(np.float32)
+    basis = np.linalg.qr(x.T @ rng.standard_normal((x.shape[0], rank + 16)).astype(np.float32))[0]
+    for _ in range(2):
+        basis = np.linalg.qr(x.T @ (x @ basis))[0]
+    _, _, vt = np.linalg.svd(x @ basis, full_matrices=False)
+    return (vt[:rank] @ basis.T).astype(np.float32)
+
+
 def connect(uri: str) -> psycopg.Connection[Any]:
     """Open a connection, turning libpq's multi-line failures into one actionable line."""
     try:
@@ -387,9 +405,9 @@ class PostgresMap:
             vecs = np.stack([r[0] for r in rows])
             mean = np.zeros(self.dim, dtype=np.float32)  # uncentred: keeps inner products
             code_dim = CODE_DIM
-            _, _, vt = np.linalg.svd(vecs, full_matrices=False)
+            vt = top_components(vecs, code_dim, seed)
             components = np.zeros((code_dim, self.dim), dtype=np.float32)
-            components[:min(code_dim, len(vt))] = vt[:code_dim]
+            components[:len(vt)] = vt
             version = self._projection.version + 1
             self._conn.execute(
                 'UPDATE maps SET projection_version = %s, mean = %b, components = %s',

@@ -110,7 +110,13 @@ INDEX_SQL = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw 
              '(code vector_ip_ops) WITH (m = 16, ef_construction = 64)')
 _V3 = INDEX_SQL
 
-MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3)
+# Full descriptors are float noise to pglz: stored out of line uncompressed, the re-rank reads
+# them without a decompression attempt each.
+_V4 = """
+ALTER TABLE keyframes ALTER COLUMN descriptor SET STORAGE EXTERNAL;
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3, _V4)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 

@@ -1,0 +1,169 @@
+"""Fleet map speed on the bundled PostgreSQL + pgvector: load, index build, query, writers.
+
+Descriptors are bench/map.py's structured ones (keyframes along smooth routes, noisy revisits
+as queries), not random vectors. Two robots share the map: one keyframe in eight belongs to
+robot b, so a query restricted to robot b is a 12.5 % filter, the case where pgvector 0.6.2's
+post-HNSW filtering loses matches unless the map falls back (it does: widened ef_search, then
+an exact scan of the filtered rows). Agreement is the fraction of queries whose top-1 equals
+exact search's over the same rows. The writer section times durable adds (one transaction
+and WAL fsync each) with ~300 KB of features from 2 processes at once.
+
+Usage: python bench/fleet.py [--size 10000] [--dim 8448] [--queries 200] [--adds 100]
+       [--uri postgresql://...]  (default: a server started in a temp dir, removed after)
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from map import CHUNK, Generator  # noqa: E402
+
+from dad_ros.mapping.postgres import PostgresMap  # noqa: E402
+from dad_ros.mapping.server import PgServer  # noqa: E402
+
+EVERY_B = 8
+
+
+def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
+    """Bulk-load n keyframes (robot b every EVERY_B-th); row ids, load s, PCA + index s."""
+    ids = [0] * n
+    t0 = time.perf_counter()
+    with PostgresMap.open(uri, gen.dim, robot='a') as a, \
+            PostgresMap.open(uri, gen.dim, robot='b') as b, a.index_deferred():
+        for start in range(0, n, CHUNK):
+            rows = gen.chunk(start, min(CHUNK, n - start))
+            idx = np.arange(start, start + len(rows))
+            mine = idx % EVERY_B == 0
+            for who, sel in ((b, mine), (a, ~mine)):
+                got = who.add_many(rows[sel], idx[sel].astype(float))
+                for row, key in zip(idx[sel], got, strict=True):
+                    ids[int(row)] = key
+        t1 = time.perf_counter()
+    t2 = time.perf_counter()
+    with PostgresMap.open(uri, gen.dim, robot='a', session=False) as a:
+        a.refit_projection(sample=5000)  # the fleet PCA, then the HNSW build
+    return ids, t1 - t0, (t2 - t1) + (time.perf_counter() - t2)
+
+
+def exact_top1(gen: Generator, n: int, queries: np.ndarray, only_b: bool) -> np.ndarray:
+    """Ground-truth top-1 row per query (optionally among robot b's rows)."""
+    best = np.full(len(queries), -np.inf)
+    arg = np.zeros(len(queries), dtype=np.int64)
+    for start in range(0, n, CHUNK):
+        block = gen.chunk(start, min(CHUNK, n - start))
+        scores = queries @ block.T
+        if only_b:
+            scores[:, (np.arange(start, start + len(block)) % EVERY_B) != 0] = -np.inf
+        top = scores.argmax(axis=1)
+        val = scores[np.arange(len(queries)), top]
+        better = val > best
+        best[better], arg[better] = val[better], top[better] + start
+    return arg
+
+
+def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int) -> dict:
+    """Query p50/p95 and top-1 agreement, unfiltered and restricted to robot b."""
+    queries, _ = gen.queries(n, count)
+    out = {}
+    with PostgresMap.open(uri, gen.dim, robot='b', session=False) as fleet:
+        for label, robots in (('all', None), ('robot b (12.5 %)', ['b'])):
+            truth = exact_top1(gen, n, queries, robots is not None)
+            times, hits = [], 0
+            for q, row in zip(queries, truth, strict=True):
+                t0 = time.perf_counter()
+                found = fleet.search(q, 1, robots=robots)
+                times.append(time.perf_counter() - t0)
+                hits += bool(found) and found[0].id == ids[int(row)]
+            times.sort()
+            out[label] = {'p50_ms': 1e3 * statistics.median(times),
+                          'p95_ms': 1e3 * times[int(0.95 * (len(times) - 1))],
+                          'top1_agreement': hits / len(queries)}
+    return out
+
+
+def _writer(uri: str, robot: str, dim: int, adds: int, feature_bytes: int,
+            start: multiprocessing.synchronize.Event, done: multiprocessing.Queue) -> None:
+    rng = np.random.default_rng(abs(hash(robot)) % 2**32)
+    with PostgresMap.open(uri, dim, robot=robot) as fleet:
+        vecs = rng.standard_normal((adds, dim)).astype(np.float32)
+        blob = rng.bytes(feature_bytes)
+        start.wait()
+        t0 = time.perf_counter()
+        for i in range(adds):
+            fleet.add(vecs[i], float(i), attachments={'features': blob})
+        done.put(time.perf_counter() - t0)
+
+
+def writers_bench(uri: str, dim: int, adds: int, feature_bytes: int = 300_000) -> dict:
+    """Durable adds/s in total from 2 writer processes (features in the same transaction)."""
+    ctx = multiprocessing.get_context('spawn')
+    start, done = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_writer, args=(uri, r, dim, adds, feature_bytes, start, done))
+             for r in ('w1', 'w2')]
+    for p in procs:
+        p.start()
+    time.sleep(3.0)  # both connected and ready
+    t0 = time.perf_counter()
+    start.set()
+    walls = [done.get(timeout=600) for _ in procs]
+    wall = time.perf_counter() - t0
+    for p in procs:
+        p.join()
+    return {'adds_per_s_total': 2 * adds / wall, 'per_writer_s': walls}
+
+
+def cpu_name() -> str:
+    text = subprocess.run(['lscpu'], capture_output=True, text=True, check=False).stdout
+    for line in text.splitlines():
+        if line.startswith('Model name'):
+            return line.split(':', 1)[1].strip()
+    return 'unknown CPU'
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument('--size', type=int, default=10000, help='keyframes in the map')
+    parser.add_argument('--dim', type=int, default=8448, help='descriptor dimension')
+    parser.add_argument('--queries', type=int, default=200, help='queries timed per filter')
+    parser.add_argument('--adds', type=int, default=100, help='durable adds per writer')
+    parser.add_argument('--uri', default=None, help='an existing fleet map database (empty)')
+    args = parser.parse_args()
+    print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d')
+    root = None
+    uri = args.uri
+    if uri is None:
+        root = Path(tempfile.mkdtemp(prefix='dad_ros_fleet_bench_'))
+        server = PgServer(root)
+        server.init()
+        uri = server.start()
+    try:
+        gen = Generator(args.dim)
+        ids, load_s, index_s = load(uri, gen, args.size)
+        print(f'load: {args.size / load_s:.0f} keyframes/s bulk ({load_s:.1f} s); fleet PCA + '
+              f'HNSW build {index_s:.1f} s')
+        for label, row in queries_bench(uri, gen, args.size, ids, args.queries).items():
+            print(f'query {label}: p50 {row["p50_ms"]:.1f} ms, p95 {row["p95_ms"]:.1f} ms, '
+                  f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %')
+        w = writers_bench(uri, args.dim, args.adds)
+        print(f'2 writers, 300 KB features each add: {w["adds_per_s_total"]:.0f} durable adds/s '
+              'in total')
+    finally:
+        if root is not None:
+            server.stop()
+            subprocess.run(['rm', '-rf', str(root)], check=False)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
