@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import threading
 
 import numpy as np
 import pytest
 from test_map_helpers import DIM, descriptors, noisy
 
+from dad_ros.cli import main
 from dad_ros.mapping import MapCorruptError, MapError
 from dad_ros.mapping.backend import open_map
 from dad_ros.mapping.loop_closure import CandidateSelector, SelectorConfig
@@ -121,3 +123,26 @@ def test_server_refuses_a_second_start_and_reports_its_pid(fleet_server) -> None
     assert int((fleet_server.data / 'postmaster.pid').read_text().split()[0]) == pid
     with pytest.raises(MapError, match=f'already running \\(pid {pid}\\)'):
         fleet_server.start()
+
+
+def test_map_tools_take_a_uri(fleet_uri, tmp_path, capsys) -> None:
+    x = descriptors(20)
+    with open_map(tmp_path / 'local', DIM) as local:
+        local.add_many(x, np.arange(20.0))
+        local.export(tmp_path / 'all.npz')
+    with PostgresMap.open(fleet_uri, DIM, robot='a', session=False):
+        pass
+    assert main(['map', 'import', fleet_uri, str(tmp_path / 'all.npz'), '--robot', 'a']) == 0
+    assert main(['map', 'compact', fleet_uri]) == 0
+    assert 'recoded 20 keyframes' in capsys.readouterr().out
+    assert main(['map', 'info', fleet_uri]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info['count'] == 20 and info['keyframes_per_robot'] == {'a': 20}
+    assert info['index']['projection_version'] == 2
+
+
+def test_server_commands_name_the_cure(tmp_path, capsys) -> None:
+    assert main(['map', 'server', 'stop', str(tmp_path)]) == 0
+    assert 'no server running' in capsys.readouterr().out
+    assert main(['map', 'server', 'start', str(tmp_path)]) == 2
+    assert 'dad_ros map server init' in capsys.readouterr().err
