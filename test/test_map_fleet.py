@@ -34,7 +34,8 @@ def test_a_selective_filter_still_returns_k_matches(fleet_uri) -> None:
         sql, params = _filters((), None, None, None, ['b'])
         code = m._projection.codes(q[None])[0]
         # pgvector filters after its HNSW scan: the raw shortlist of b's rows comes back short
-        assert m._hnsw(q, code, 10, 100, 100, sql, params) is None
+        rows, full = m._shortlist(q, code, 10, 100, sql, params, 400)
+        assert not full and len(rows) < 100
         found = m.search(q, 10, robots=['b'])
         exact = np.array(ids_b)[np.argsort(-(x[1960:] @ q))[:10]]
         assert [r.id for r in found] == exact.tolist()

@@ -7,8 +7,8 @@ idempotent). Ids come from the server at insert, so several writers never race f
 Search is two-stage, like the embedded map's approximate index: an HNSW scan over a fleet-wide
 PCA code (at most 128-d) gives a shortlist, re-ranked exactly on the full descriptors in SQL.
 pgvector 0.6.2 filters *after* its HNSW scan, so a selective filter can return a short
-shortlist; a short one is detected and the scan widened (``hnsw.ef_search`` up to 1000), then
-replaced by an exact scan of the filtered rows. A filter therefore never hides a match.
+shortlist; a short one is detected and replaced by an exact scan of the filtered rows' codes,
+re-ranked exactly. A filter therefore never hides a match.
 """
 
 from __future__ import annotations
@@ -469,44 +469,43 @@ class PostgresMap:
 
     def _ranked(self, query: np.ndarray, n: int, sql: str,
                 params: list[Any]) -> tuple[list[Match], bool]:
-        """Up to ``n`` best filtered rows by exact score; True when no more rows pass."""
+        """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
+
+        The HNSW shortlist is trusted only when the filter left it full. A short one means
+        the filter discarded part of the graph scan; widening ``ef_search`` to 1000 was
+        measured not to be enough (95 % top-1 agreement with a 12.5 % robot filter at 10k
+        keyframes), so the fallback scans the filtered rows' codes exactly (no HNSW), which
+        is cheap (128 floats a row, in the heap), and re-ranks that shortlist exactly.
+        """
         code = self._projection.codes(query[None])[0]
         shortlist = max(RERANK, 2 * n)
-        ef = min(MAX_EF_SEARCH, EF_FACTOR * shortlist)
-        while shortlist <= MAX_EF_SEARCH:
-            rows = self._hnsw(query, code, n, shortlist, ef, sql, params)
-            if rows is not None:
+        ef = EF_FACTOR * shortlist
+        if ef <= MAX_EF_SEARCH:
+            rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
+            if full:
                 return rows, False
-            if ef >= MAX_EF_SEARCH:
-                break
-            ef = MAX_EF_SEARCH  # short: the filter discarded part of the HNSW scan
-        rows = self._exact(query, n, sql, params)
-        return rows, len(rows) < n
+        rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
+        return rows, not full and len(rows) < n
 
-    def _hnsw(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int, ef: int,
-              sql: str, params: list[Any]) -> list[Match] | None:
-        """HNSW shortlist re-ranked exactly; None when the shortlist came back short."""
+    def _shortlist(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int,
+                   sql: str, params: list[Any], ef: int | None) -> tuple[list[Match], bool]:
+        """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
+
+        ``ef`` None scans the filtered rows' codes exactly instead of walking the HNSW graph.
+        """
         with self._conn.transaction():
-            self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
+            if ef is None:
+                self._conn.execute('SET LOCAL enable_indexscan = off')
+            else:
+                self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
             rows = self._conn.execute(
                 f'WITH short AS (SELECT id, descriptor FROM keyframes k WHERE true {sql} '
                 'ORDER BY code <#> %b LIMIT %s) '
                 f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, count(*) OVER () '
                 'FROM short s JOIN keyframes k USING (id) ORDER BY score DESC LIMIT %s',
                 [*params, as_vector(code), shortlist, as_vector(query), n]).fetchall()
-        if not rows or int(rows[0][-1]) < shortlist:
-            return None
-        return [_match(r) for r in rows]
-
-    def _exact(self, query: np.ndarray, n: int, sql: str, params: list[Any]) -> list[Match]:
-        """Exact scan of the filtered rows (no ANN index can drop one)."""
-        with self._conn.transaction():
-            self._conn.execute('SET LOCAL enable_indexscan = off')
-            rows = self._conn.execute(
-                f'SELECT {_COLUMNS}, -(k.descriptor <#> %b) AS score, 0 FROM keyframes k '
-                f'WHERE true {sql} ORDER BY k.descriptor <#> %b LIMIT %s',
-                [as_vector(query), *params, as_vector(query), n]).fetchall()
-        return [_match(r) for r in rows]
+        full = bool(rows) and int(rows[0][-1]) >= shortlist
+        return [_match(r) for r in rows], full
 
     def search_batch(self, descriptors: ArrayLike, k: int = 1) -> list[list[Match]]:
         """Unfiltered top-k for several descriptors (one query each)."""
