@@ -62,8 +62,9 @@ __all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
 #: Shortlist re-ranked exactly per query (at least; grows with k and the filters).
 RERANK = 100
 #: hnsw.ef_search per shortlisted row: a wider graph search than the shortlist finds the
-#: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck.
-EF_FACTOR = 4
+#: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck
+#: (10k x 8448-d: top-1 agreement 99 % at 4x, 100 % at 10x, +2 ms a query).
+EF_FACTOR = 10
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
