@@ -30,6 +30,7 @@ def _two_robots(uri: str, n_a: int, n_b: int) -> tuple[np.ndarray, list[int], li
 def test_a_selective_filter_still_returns_k_matches(fleet_uri) -> None:
     x, ids_a, ids_b = _two_robots(fleet_uri, 1960, 40)  # robot b: 2 % of the rows
     with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
+        m.exact_codes_below = 0  # walk the HNSW graph, as a large map does
         q = noisy(x[5:6], seed=7)[0]
         sql, params = _filters((), None, None, None, ['b'])
         code = m._projection.codes(q[None])[0]
@@ -51,8 +52,12 @@ def test_top1_agrees_with_exact_search(fleet_uri) -> None:
     with PostgresMap.open(fleet_uri, DIM, robot='a', session=False) as m:
         assert m.refit_projection() == 1000  # the fleet PCA, fitted on the stored rows
         queries = noisy(x[::10], seed=9)
-        hits = [m.search(q, 1)[0].id == keys[int(np.argmax(x @ q))] for q in queries]
-    assert np.mean(hits) >= 0.99
+        exact = keys[np.argmax(queries @ x.T, axis=1)]
+        scanned = [m.search(q, 1)[0].id for q in queries]  # small map: exact code scan
+        m.exact_codes_below = 0
+        graph = [m.search(q, 1)[0].id for q in queries]  # the HNSW graph, as at scale
+    assert np.mean(scanned == exact) == 1.0
+    assert np.mean(graph == exact) >= 0.99
 
 
 def test_two_writers_get_distinct_server_ids(fleet_uri) -> None:

@@ -65,6 +65,10 @@ RERANK = 100
 #: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck
 #: (10k x 8448-d: top-1 agreement 99 % at 4x, 100 % at 10x, +2 ms a query).
 EF_FACTOR = 10
+#: Below this many keyframes the codes are scanned exactly instead of walking the HNSW graph:
+#: at 10k x 8448-d the graph (ef_search 1000) agreed with exact top-1 on 98.5 % of queries, the
+#: code scan on 100 %, 2.5 ms slower (the embedded map is exact below 10k for the same reason).
+EXACT_CODES_BELOW = 50_000
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
@@ -169,6 +173,8 @@ class PostgresMap:
         self.readonly = readonly
         self.session = -1
         self._closed = False
+        #: Maps smaller than this (planner estimate) scan codes exactly, skipping the graph.
+        self.exact_codes_below = EXACT_CODES_BELOW
 
     # -- opening --------------------------------------------------------------------------
 
@@ -481,12 +487,18 @@ class PostgresMap:
         code = self._projection.codes(query[None])[0]
         shortlist = max(RERANK, 2 * n)
         ef = EF_FACTOR * shortlist
-        if ef <= MAX_EF_SEARCH:
+        if ef <= MAX_EF_SEARCH and self._estimated_rows() >= self.exact_codes_below:
             rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
             if full:
                 return rows, False
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
+
+    def _estimated_rows(self) -> float:
+        """The planner's row estimate of keyframes (cheap: no count)."""
+        row = self._conn.execute("SELECT reltuples FROM pg_class WHERE relname = 'keyframes' "
+                                 "AND relkind = 'r'").fetchone()
+        return float(row[0]) if row and row[0] is not None else 0.0
 
     def _shortlist(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int,
                    sql: str, params: list[Any], ef: int | None) -> tuple[list[Match], bool]:
