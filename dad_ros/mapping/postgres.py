@@ -511,13 +511,21 @@ class PostgresMap:
                 self._conn.execute('SET LOCAL enable_indexscan = off')
             else:
                 self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
+            window = shortlist if ef is None else ef
             rows = self._conn.execute(
-                f'WITH short AS (SELECT id, descriptor FROM keyframes k WHERE true {sql} '
-                'ORDER BY code <#> %b LIMIT %s) '
-                f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, count(*) OVER () '
-                'FROM short s JOIN keyframes k USING (id) ORDER BY score DESC LIMIT %s',
-                [*params, as_vector(code), shortlist, as_vector(query), n]).fetchall()
-        full = bool(rows) and int(rows[0][-1]) >= shortlist
+                'WITH cand AS (SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
+                f'WHERE true {sql} ORDER BY code <#> %b LIMIT %s), '
+                'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
+                f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
+                '(SELECT count(*) FROM cand) FROM short s JOIN keyframes k USING (id) '
+                'ORDER BY score DESC LIMIT %s',
+                [as_vector(code), *params, as_vector(code), window, shortlist,
+                 as_vector(query), n]).fetchall()
+        passed = int(rows[0][-1]) if rows else 0
+        # The graph's window is trusted only when the filter kept most of it: a selective
+        # filter that still leaves a full shortlist is a biased one (measured: 89.5 % top-1
+        # agreement with a 12.5 % filter at 60k when only the count was checked).
+        full = passed >= (shortlist if ef is None else max(shortlist, ef // 2))
         return [_match(r) for r in rows], full
 
     def search_batch(self, descriptors: ArrayLike, k: int = 1) -> list[list[Match]]:

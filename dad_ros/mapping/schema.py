@@ -106,9 +106,11 @@ GRANT SELECT ON keyframes, attachments, sessions TO fleet_operator;
 
 # The HNSW index on the fleet code, built after the tables so a bulk import can drop and
 # rebuild it (CREATE INDEX is faster than incremental inserts).
+_V3 = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw '
+       '(code vector_ip_ops) WITH (m = 16, ef_construction = 64)')
+#: The current HNSW index (migration 5; refits and bulk loads build it again with this).
 INDEX_SQL = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw '
-             '(code vector_ip_ops) WITH (m = 16, ef_construction = 64)')
-_V3 = INDEX_SQL
+             '(code vector_ip_ops) WITH (m = 16, ef_construction = 200)')
 
 # Full descriptors are float noise to pglz: stored out of line uncompressed, the re-rank reads
 # them without a decompression attempt each.
@@ -116,7 +118,13 @@ _V4 = """
 ALTER TABLE keyframes ALTER COLUMN descriptor SET STORAGE EXTERNAL;
 """
 
-MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3, _V4)
+# A better graph: at 60k x 8448-d, ef_construction 64 agreed with exact top-1 on 94.5 %.
+_V5 = f"""
+DROP INDEX IF EXISTS keyframes_code;
+{INDEX_SQL};
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3, _V4, _V5)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
