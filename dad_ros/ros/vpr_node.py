@@ -341,7 +341,7 @@ class VprNode(LifecycleNode):
             kind = 'student (RGB + Depth Anything V2)'
         topic = self.resolve_topic_name
         self.get_logger().info(
-            f'ready: {kind} descriptors, map {config.map_dir} with '
+            f'ready: {kind} descriptors, map {config.map_path} with '
             f'{self.stats.map_size} keyframes, rgb {topic(config.rgb_subscription)}'
             + (f', depth {topic(config.depth_subscription)}' if config.subscribes_depth else '')
             + (f', odom {topic(config.odom_topic)}' if config.odom_topic else '')
