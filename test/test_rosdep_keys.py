@@ -24,6 +24,12 @@ def _package_keys() -> list[str]:
     return [el.text.strip() for tag in DEPEND_TAGS for el in root.iter(tag) if el.text]
 
 
+def _workspace_packages() -> set[str]:
+    """Packages this repository holds: `rosdep install --from-paths src --ignore-src` skips them."""
+    return {ET.parse(p).getroot().findtext('name', '').strip()
+            for p in ROOT.glob('interfaces/*/package.xml')}
+
+
 def _ubuntu_rule(entry: Any, release: str) -> Any:
     """What rosdep installs on Ubuntu `release` for one python.yaml entry (None: nothing)."""
     rule = entry.get('ubuntu', entry.get('*')) if isinstance(entry, dict) else None
@@ -44,6 +50,8 @@ def test_pinned_copy_names_its_source() -> None:
 def test_every_package_xml_key_exists(key: str) -> None:
     """Each dependency is a Jazzy package or a rosdep/python.yaml key."""
     keys = _keys()
+    if key in _workspace_packages():
+        return  # built from source beside dad_ros, never looked up
     assert key in keys['ros_packages'] or key in keys['system_keys'], (
         f'{key} is not a rosdep key (not in ros/rosdistro jazzy/distribution.yaml or '
         'rosdep/python.yaml): rosdep install would fail')

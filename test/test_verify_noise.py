@@ -100,8 +100,10 @@ def _assert_calibrated(values: np.ndarray) -> None:
     assert 4.3 <= float(np.median(values)) <= 6.5
 
 
-# Tiny floors: they would otherwise dominate this low-noise geometry.
-FLOORLESS = dict(cov_floor_t_m=1e-6, cov_floor_r_rad=1e-8)
+# Tiny floors: they would otherwise dominate this low-noise geometry. No guided re-matching:
+# these pairs test the covariance of the first PnP / Kabsch estimate with exactly known
+# correspondences (test_verify_guided covers the guided estimate).
+FLOORLESS = dict(cov_floor_t_m=1e-6, cov_floor_r_rad=1e-8, guided=False)
 
 
 @pytest.fixture(scope='module')

@@ -4,7 +4,8 @@
 # A key missing here is a key `rosdep install` cannot resolve (test/test_rosdep_keys.py).
 # Refresh: copy the entries again from that repository; never invent a key.
 source: ros/rosdistro@8468e88ccd523427f9131e39d2af0938f1c298b2
-ros_packages: {ament_index_python: ament_index, diagnostic_msgs: common_interfaces,
+ros_packages: {ament_index_python: ament_index, builtin_interfaces: rcl_interfaces,
+  diagnostic_msgs: common_interfaces, lifecycle_msgs: rcl_interfaces,
   geometry_msgs: common_interfaces, launch: launch, launch_ros: launch_ros, nav_msgs: common_interfaces,
   rclpy: rclpy, rosgraph_msgs: rcl_interfaces, sensor_msgs: common_interfaces, std_msgs: common_interfaces,
   std_srvs: common_interfaces, tf2_msgs: geometry2, tf2_ros: geometry2, visualization_msgs: common_interfaces}
