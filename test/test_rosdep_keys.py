@@ -25,7 +25,7 @@ def _package_keys() -> list[str]:
 
 
 def _workspace_packages() -> set[str]:
-    """Packages this repository holds: `rosdep install --from-paths src --ignore-src` skips them."""
+    """Packages this repository holds (`rosdep install --ignore-src` skips them)."""
     return {ET.parse(p).getroot().findtext('name', '').strip()
             for p in ROOT.glob('interfaces/*/package.xml')}
 
