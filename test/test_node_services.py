@@ -183,7 +183,8 @@ def test_a_loop_to_an_earlier_run_names_its_exact_stamp(tmp_path) -> None:
                             rms=0.0)
 
         query = SimpleNamespace(edges=[edge(kept, exact / 1e9), edge(old, 1000.25)],
-                                candidates=[SimpleNamespace(match_id=kept, match_session=4)])
+                                candidates=[SimpleNamespace(match_id=kept, match_session=4,
+                                                            match_robot='robot_a')])
         with ros_context() as context:
             node = Node('vpr_node', context=context)
             records = NodeServices(node).records(SimpleNamespace(map=dmap), query,
@@ -193,3 +194,6 @@ def test_a_loop_to_an_earlier_run_names_its_exact_stamp(tmp_path) -> None:
     assert [r.query_stamp_ns for r in records] == [2_000_000_000_007] * 2
     assert [r.match_session for r in records] == [4, -1]
     assert records[0].query_session == dmap.session
+    # a fleet match names its robot; otherwise both ends are this node's (an embedded map)
+    assert [r.match_robot for r in records] == ['robot_a', records[1].query_robot]
+    assert records[0].query_robot == records[1].query_robot != 'robot_a'

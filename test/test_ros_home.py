@@ -54,3 +54,13 @@ def test_transport_of() -> None:
     assert topics.transport_of('depth/compressedDepth') == 'compressedDepth'
     assert topics.transport_of('compressed') == 'raw'  # a base name, not a suffix
     assert topics.transport_of('rgb/image') == 'raw'
+
+
+def test_the_node_keeps_a_fleet_map_uri_and_expands_a_path(monkeypatch, tmp_path) -> None:
+    from dad_ros.ros.vpr_node import map_location
+
+    monkeypatch.setenv('ROS_HOME', str(tmp_path))
+    uri = 'postgresql://dad@db:5432/fleet?host=/run/dad_ros'
+    assert map_location(uri, '/robot1') == uri  # a path would collapse '//'
+    assert map_location('{ros_home}/dad_ros{namespace}/map', '/robot1') == \
+        str(tmp_path / 'dad_ros' / 'robot1' / 'map')

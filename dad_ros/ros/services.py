@@ -59,7 +59,8 @@ def start_session(recognizer: PlaceRecognizer) -> int:
         msg = 'the map is closed'
         raise RuntimeError(msg)
     session = dmap.new_session()
-    recognizer.selector = CandidateSelector(selector_config(recognizer.config), session=session)
+    recognizer.selector = CandidateSelector(selector_config(recognizer.config), session=session,
+                                            robot=dmap.robot)
     return session
 
 
@@ -111,6 +112,10 @@ class NodeServices:
         dmap = recognizer.map
         session = -1 if dmap is None else int(dmap.session)
         match_sessions = {c.match_id: int(c.match_session) for c in query.candidates}
+        # a fleet map names the robot of each end (another robot's keyframe: an inter-robot
+        # loop); the embedded map has one robot, this node's
+        match_robots = {c.match_id: c.match_robot for c in query.candidates}
+        query_robot = (dmap.robot if dmap is not None else '') or self.robot
         out = []
         for edge in query.edges:
             # stored exactly with the keyframe, or (maps written before) the map's seconds
@@ -118,7 +123,8 @@ class NodeServices:
                 dmap.attachment(edge.match_id, STAMP_ATTACHMENT))
             out.append(LoopRecord.from_edge(
                 edge, query_stamp_ns, sec_to_ns(edge.match_stamp) if match_ns is None
-                else match_ns, query_robot=self.robot, match_robot=self.robot,
+                else match_ns, query_robot=query_robot,
+                match_robot=match_robots.get(edge.match_id) or query_robot,
                 query_session=session, match_session=match_sessions.get(edge.match_id, -1)))
         return out
 

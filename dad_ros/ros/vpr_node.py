@@ -53,6 +53,7 @@ from visualization_msgs.msg import MarkerArray
 from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
+from dad_ros.mapping.backend import is_uri
 from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
@@ -82,6 +83,17 @@ RELIABILITY = {'best_effort': ReliabilityPolicy.BEST_EFFORT,
                'reliable': ReliabilityPolicy.RELIABLE}
 #: Synchroniser inputs by index, as /diagnostics names them.
 SYNC_INPUTS = ('rgb', 'depth')
+
+
+def map_location(map_path: str, namespace: str) -> str:
+    """`map_path` with `{ros_home}` / `{namespace}` expanded; a fleet map's URI is kept as is.
+
+    A path would collapse the URI's `//` (`postgresql://host/db` -> `postgresql:/host/db`), and
+    the node would then open an embedded map in a directory named `postgresql:`.
+    """
+    if is_uri(map_path):
+        return map_path
+    return str(resolve_map_path(map_path, namespace))
 
 
 def input_qos(config: NodeConfig) -> QoSProfile:
@@ -217,8 +229,11 @@ class VprNode(LifecycleNode):
         self.config = self._declare_parameters()
         # {ros_home}/{namespace} resolved here, where the namespace is known: two robots on
         # one host with one params file get two maps (and two map locks).
-        self.config = self.config.replace(map_path=str(resolve_map_path(
-            self.config.map_path, self.get_namespace())))
+        self.config = self.config.replace(
+            map_path=map_location(self.config.map_path, self.get_namespace()))
+        # camera_to_base from /tf_static: the buffer (first configure) and whether to look
+        self._tf_buffer: object | None = None
+        self._tf_pending = False
         # Before the worker imports torch: OpenMP reads its wait policy once, at start.
         self.thread_policy: ThreadPolicy = apply_thread_policy(self.config.num_threads)
         #: What the encoder runs (set by the worker once the recognizer is built).
@@ -260,6 +275,10 @@ class VprNode(LifecycleNode):
             self.buffer, self._setup, self._handle, self._teardown, self._worker_error)
         self.worker.start_and_wait()
         if self._ros_side:
+            # configure after cleanup looks camera_to_base up again: the TF publisher may have
+            # started after the first try
+            self._tf_pending = (self._tf_buffer is not None and self._verifying
+                                and self.config.default_camera_to_base)
             return
         try:
             self._start_ros_side()
