@@ -247,3 +247,57 @@ def relative_pose(match: Any, query: Any) -> np.ndarray:
 
     return invert(make_transform(match.position, match.orientation)) @ make_transform(
         query.position, query.orientation)
+
+
+def rgbd_messages(stamp: int, frame_id: str = 'camera') -> tuple[Any, Any]:
+    """An RGB and a depth sensor_msgs/Image of one revisit-frame place, stamped `stamp` s."""
+    from sensor_msgs.msg import Image
+
+    from dad_ros.data.images import depth_to_pixels, fill_image
+
+    frame = revisit_frames(n_new=1, n_revisit=0)[0]
+    rgb, depth = Image(), Image()
+    fill_image(rgb, frame.rgb, 'rgb8')
+    fill_image(depth, depth_to_pixels(frame.depth, '32FC1'), '32FC1')
+    for msg in (rgb, depth):
+        msg.header.stamp.sec = stamp
+        msg.header.frame_id = frame_id
+    return rgb, depth
+
+
+def tiny_node_overrides(checkpoints: tuple[Path, Path | None], tmp_path: Path,
+                        **extra: Any) -> list[Any]:
+    """Parameters of an RGB-only tiny-model node without verification, storing every frame."""
+    from rclpy.parameter import Parameter
+
+    base, _ = checkpoints
+    values: dict[str, Any] = dict(
+        base_checkpoint=str(base), dad_checkpoint='', map_path=str(tmp_path / 'map'),
+        device='cpu', image_size=IMAGE_SIZE, keyframe_min_interval_s=0.0, num_threads=1,
+        verify='off')
+    values.update(extra)
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def textured_image(stamp_s: int) -> Any:
+    """A textured rgb8 sensor_msgs/Image at `stamp_s` (texture seeded by the stamp)."""
+    from sensor_msgs.msg import Image
+
+    rng = np.random.default_rng(stamp_s)
+    pixels = rng.integers(0, 255, size=(96, 128, 3), dtype=np.uint8)
+    msg = Image(height=96, width=128, encoding='rgb8', step=128 * 3, data=pixels.tobytes())
+    msg.header.stamp.sec = stamp_s
+    msg.header.frame_id = 'camera'
+    return msg
+
+
+def feed_images(pub: Any, stamp_s: int, until: Callable[[], bool],
+                timeout: float = 20.0) -> bool:
+    """Publish one image every 0.1 s until `until()` holds (discovery may lag)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        pub.publish(textured_image(stamp_s))
+        stamp_s += 1
+        if wait_for(until, 0.1):
+            return True
+    return until()

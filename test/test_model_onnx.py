@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from model_support import student_batch, tiny_student
 
 from dad_ros.errors import ConfigError
-from dad_ros.model import build_model, runtime
+from dad_ros.model import runtime
 from dad_ros.model.onnx_backend import PREFERRED_PROVIDERS, choose_providers
 from dad_ros.model.runtime import Encoder, onnx_precision, resolve_backend
 
@@ -24,18 +25,12 @@ CPU_ONLY = ['CPUExecutionProvider']
 
 @pytest.fixture(scope='module')
 def model():
-    m = build_model('tiny', seed=4)
-    with torch.no_grad():
-        m.alpha.fill_(0.5)
-        m.depth_embed.bias.copy_(torch.randn(m.depth_embed.bias.shape,
-                                             generator=torch.Generator().manual_seed(1)) * 0.1)
-    return m
+    return tiny_student()
 
 
 @pytest.fixture(scope='module')
 def batch() -> tuple[torch.Tensor, torch.Tensor]:
-    gen = torch.Generator().manual_seed(2)
-    return torch.randn(3, 3, *SIZE, generator=gen), torch.rand(3, 1, *SIZE, generator=gen)
+    return student_batch()
 
 
 @pytest.fixture(scope='module')

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from model_support import student_batch, tiny_student
 
 from dad_ros.commands.runtime_args import BACKEND_CHOICES, PRECISION_CHOICES
 from dad_ros.errors import ConfigError
-from dad_ros.model import build_model, runtime
 from dad_ros.model import precision as precision_mod
+from dad_ros.model import runtime
 from dad_ros.model.precision import PRECISIONS, cpu_flags, resolve_precision
 from dad_ros.model.runtime import BACKENDS, Encoder, resolve_backend
 
@@ -29,18 +30,12 @@ BF16 = frozenset({'avx512f', 'avx512_bf16', 'amx_bf16'})
 
 @pytest.fixture(scope='module')
 def model():
-    m = build_model('tiny', seed=4)
-    with torch.no_grad():
-        m.alpha.fill_(0.5)
-        m.depth_embed.bias.copy_(torch.randn(m.depth_embed.bias.shape,
-                                             generator=torch.Generator().manual_seed(1)) * 0.1)
-    return m
+    return tiny_student()
 
 
 @pytest.fixture(scope='module')
 def batch() -> tuple[torch.Tensor, torch.Tensor]:
-    gen = torch.Generator().manual_seed(2)
-    return torch.randn(3, 3, 126, 154, generator=gen), torch.rand(3, 1, 126, 154, generator=gen)
+    return student_batch()
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

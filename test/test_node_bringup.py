@@ -16,7 +16,7 @@ from node_support import (
     IMAGE_SIZE,
     Inbox,
     new_domain_id,
-    revisit_frames,
+    rgbd_messages,
     spinning,
     tiny_checkpoints,
     wait_for,
@@ -169,20 +169,6 @@ def test_compressed_transports_subscribe_the_image_transport_names(checkpoints,
         rclpy.try_shutdown(context=context)
 
 
-def _frame_messages(stamp: int):
-    from sensor_msgs.msg import Image
-
-    from dad_ros.data.images import depth_to_pixels, fill_image
-
-    frame = revisit_frames(n_new=1, n_revisit=0)[0]
-    rgb, depth = Image(), Image()
-    fill_image(rgb, frame.rgb, 'rgb8')
-    fill_image(depth, depth_to_pixels(frame.depth, '32FC1'), '32FC1')
-    for msg in (rgb, depth):
-        msg.header.stamp.sec = stamp
-        msg.header.frame_id = 'camera_color_optical_frame'
-    return rgb, depth
-
 
 def test_two_namespaced_nodes_from_one_params_file(checkpoints, tmp_path, monkeypatch) -> None:
     """robot1 and robot2 share one `/**` file: own topics, own outputs, own maps."""
@@ -221,7 +207,7 @@ def test_two_namespaced_nodes_from_one_params_file(checkpoints, tmp_path, monkey
                     assert {f'/{ns}/vpr_node/loop_closure', f'/{ns}/vpr_node/candidates',
                             f'/{ns}/vpr_node/candidate_poses'} <= published, published
                 for stamp in (100, 101, 102):
-                    rgb, depth = _frame_messages(stamp)
+                    rgb, depth = rgbd_messages(stamp, 'camera_color_optical_frame')
                     rgb_pub.publish(rgb)
                     depth_pub.publish(depth)
                     time.sleep(0.15)
@@ -266,7 +252,8 @@ def test_camera_to_base_is_taken_from_tf_at_the_first_image(checkpoints, tmp_pat
             with spinning(context, node, camera):
                 assert wait_for(lambda: all(p.get_subscription_count() for p in pubs), 10.0)
                 for stamp in (100, 101):
-                    for pub, msg in zip(pubs, _frame_messages(stamp), strict=True):
+                    msgs = rgbd_messages(stamp, 'camera_color_optical_frame')
+                    for pub, msg in zip(pubs, msgs, strict=True):
                         pub.publish(msg)
                     time.sleep(0.15)
                 assert wait_for(lambda: node.stats.keyframes >= 1, 30.0), \

@@ -21,7 +21,7 @@ from node_support import (
     ROOT,
     Inbox,
     new_domain_id,
-    revisit_frames,
+    rgbd_messages,
     ros_context,
     ros_env,
     spinning,
@@ -60,21 +60,6 @@ def _node(context, checkpoints, tmp_path: Path, **extra):
                    parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
 
 
-def _messages(stamp: int):
-    """An RGB and a depth Image of one place, both stamped `stamp` seconds."""
-    from sensor_msgs.msg import Image
-
-    from dad_ros.data.images import depth_to_pixels, fill_image
-
-    frame = revisit_frames(n_new=1, n_revisit=0)[0]
-    rgb, depth = Image(), Image()
-    fill_image(rgb, frame.rgb, 'rgb8')
-    fill_image(depth, depth_to_pixels(frame.depth, '32FC1'), '32FC1')
-    for msg in (rgb, depth):
-        msg.header.stamp.sec = stamp
-        msg.header.frame_id = 'camera'
-    return rgb, depth
-
 
 def _publishers(context, reliability):
     from rclpy.node import Node
@@ -111,7 +96,7 @@ def test_reliable_subscriptions_match_reliable_publishers_only(checkpoints, tmp_
                 # a best-effort publisher cannot serve a reliable subscription
                 assert lossy_rgb.get_subscription_count() == 0
                 for stamp in (100, 101, 102):
-                    rgb, depth = _messages(stamp)
+                    rgb, depth = rgbd_messages(stamp)
                     rgb_pub.publish(rgb)
                     depth_pub.publish(depth)
                     time.sleep(0.1)
@@ -145,7 +130,7 @@ def test_diagnostics_count_inputs_pairs_and_unpaired_messages(checkpoints, tmp_p
                                 and depth_pub.get_subscription_count() == 1, 10.0)
                 time.sleep(0.5)
                 for stamp, kind in sequence:
-                    rgb, depth = _messages(stamp)
+                    rgb, depth = rgbd_messages(stamp)
                     (rgb_pub if kind == 'rgb' else depth_pub).publish(
                         rgb if kind == 'rgb' else depth)
                     time.sleep(0.15)

@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
-from node_support import IMAGE_SIZE, ros_context, spinning, tiny_checkpoints, wait_for
+from node_support import (
+    feed_images,
+    ros_context,
+    spinning,
+    tiny_checkpoints,
+    tiny_node_overrides,
+    wait_for,
+)
 
 pytestmark = pytest.mark.ros
 
@@ -16,35 +22,7 @@ def checkpoints(tmp_path_factory):
     return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'), dad=False)
 
 
-def _overrides(checkpoints, tmp_path, **extra):
-    from rclpy.parameter import Parameter
 
-    base, _ = checkpoints
-    values = dict(base_checkpoint=str(base), dad_checkpoint='', map_path=str(tmp_path / 'map'),
-                  device='cpu', image_size=IMAGE_SIZE, keyframe_min_interval_s=0.0,
-                  num_threads=1, verify='off')
-    values.update(extra)
-    return [Parameter(k, value=v) for k, v in values.items()]
-
-
-def _image(stamp_s: int):
-    from sensor_msgs.msg import Image
-
-    pixels = np.random.default_rng(stamp_s).integers(0, 255, size=(96, 128, 3), dtype=np.uint8)
-    msg = Image(height=96, width=128, encoding='rgb8', step=128 * 3, data=pixels.tobytes())
-    msg.header.stamp.sec = stamp_s
-    return msg
-
-
-def _feed(pub, stamp_s: int, until, timeout: float = 20.0) -> bool:
-    """Publish an image every 0.1 s until `until()` holds."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        pub.publish(_image(stamp_s))
-        stamp_s += 1
-        if wait_for(until, 0.1):
-            return True
-    return until()
 
 
 def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) -> None:
@@ -58,7 +36,8 @@ def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) 
 
     with ros_context() as context:
         node = VprNode(context=context,
-                       parameter_overrides=_overrides(checkpoints, tmp_path, autostart=False))
+                       parameter_overrides=tiny_node_overrides(checkpoints, tmp_path,
+                                                               autostart=False))
         client = Node('manager', context=context)
         pub = client.create_publisher(Image, node.config.rgb_topic, 10)
         get = client.create_client(GetState, '/vpr_node/get_state')
@@ -80,18 +59,18 @@ def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) 
                 go(Transition.TRANSITION_CONFIGURE)
                 assert state() == State.PRIMARY_STATE_INACTIVE and node.recognizer is not None
                 frames = node.stats.frames  # inactive: frames arrive and are dropped
-                assert _feed(pub, 50, lambda: node.stats.frames >= frames + 3)
+                assert feed_images(pub, 50, lambda: node.stats.frames >= frames + 3)
                 assert node.stats.keyframes == 0
                 go(Transition.TRANSITION_ACTIVATE)
                 assert state() == State.PRIMARY_STATE_ACTIVE
-                assert _feed(pub, 100, lambda: node.stats.keyframes >= 1)
+                assert feed_images(pub, 100, lambda: node.stats.keyframes >= 1)
                 go(Transition.TRANSITION_DEACTIVATE)
                 assert state() == State.PRIMARY_STATE_INACTIVE
                 # keyframes taken before deactivate still finish; then nothing more is stored
                 assert wait_for(lambda: len(node.buffer) == 0 and not node.worker.busy, 20.0)
                 time.sleep(0.2)
                 stored, frames = node.stats.keyframes, node.stats.frames
-                assert _feed(pub, 200, lambda: node.stats.frames >= frames + 3)
+                assert feed_images(pub, 200, lambda: node.stats.frames >= frames + 3)
                 time.sleep(0.3)
                 assert node.stats.keyframes == stored  # paused, model still loaded
                 assert node.recognizer is not None
@@ -105,7 +84,7 @@ def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) 
                 with pytest.raises(MapLockedError):
                     DescriptorMap.open(tmp_path / 'map')
                 go(Transition.TRANSITION_ACTIVATE)
-                assert _feed(pub, 300, lambda: node.stats.keyframes > stored)
+                assert feed_images(pub, 300, lambda: node.stats.keyframes > stored)
                 go(Transition.TRANSITION_ACTIVE_SHUTDOWN)
                 assert state() == State.PRIMARY_STATE_FINALIZED
                 assert not node.worker.is_alive()
@@ -122,7 +101,8 @@ def test_autostart_makes_it_active_at_once(checkpoints, tmp_path) -> None:
     from dad_ros.ros.vpr_node import VprNode
 
     with ros_context() as context:
-        node = VprNode(context=context, parameter_overrides=_overrides(checkpoints, tmp_path))
+        overrides = tiny_node_overrides(checkpoints, tmp_path)
+        node = VprNode(context=context, parameter_overrides=overrides)
         client = Node('manager', context=context)
         get = client.create_client(GetState, '/vpr_node/get_state')
         try:

@@ -6,11 +6,15 @@ test_node_verify.py; this file checks the services that change what the node doe
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
-from node_support import IMAGE_SIZE, ros_context, spinning, tiny_checkpoints, wait_for
+from node_support import (
+    feed_images,
+    ros_context,
+    spinning,
+    tiny_checkpoints,
+    tiny_node_overrides,
+)
 
 pytestmark = pytest.mark.ros
 
@@ -20,37 +24,7 @@ def checkpoints(tmp_path_factory):
     return tiny_checkpoints(tmp_path_factory.mktemp('ckpt'), dad=False)
 
 
-def _overrides(checkpoints, tmp_path):
-    from rclpy.parameter import Parameter
 
-    base, _ = checkpoints
-    values = dict(base_checkpoint=str(base), dad_checkpoint='', map_path=str(tmp_path / 'map'),
-                  device='cpu', image_size=IMAGE_SIZE, keyframe_min_interval_s=0.0,
-                  num_threads=1, verify='off')
-    return [Parameter(k, value=v) for k, v in values.items()]
-
-
-def _image(stamp_s: int):
-    """A textured rgb8 sensor_msgs/Image at `stamp_s`."""
-    from sensor_msgs.msg import Image
-
-    rng = np.random.default_rng(stamp_s)
-    pixels = rng.integers(0, 255, size=(96, 128, 3), dtype=np.uint8)
-    msg = Image(height=96, width=128, encoding='rgb8', step=128 * 3, data=pixels.tobytes())
-    msg.header.stamp.sec = stamp_s
-    msg.header.frame_id = 'camera'
-    return msg
-
-
-def _feed(node, pub, stamp_s: int, until, timeout: float = 20.0) -> bool:
-    """Publish one image a tenth of a second until `until()` holds (discovery may lag)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        pub.publish(_image(stamp_s))
-        stamp_s += 1
-        if wait_for(until, 0.1):
-            return True
-    return until()
 
 
 def test_pause_resume_set_mode_and_new_session(checkpoints, tmp_path) -> None:
@@ -62,7 +36,8 @@ def test_pause_resume_set_mode_and_new_session(checkpoints, tmp_path) -> None:
     from dad_ros.ros.vpr_node import VprNode
 
     with ros_context() as context:
-        node = VprNode(context=context, parameter_overrides=_overrides(checkpoints, tmp_path))
+        overrides = tiny_node_overrides(checkpoints, tmp_path)
+        node = VprNode(context=context, parameter_overrides=overrides)
         client = Node('client', context=context)
         pub = client.create_publisher(Image, node.config.rgb_topic, 10)
 
@@ -79,11 +54,11 @@ def test_pause_resume_set_mode_and_new_session(checkpoints, tmp_path) -> None:
                 reply = call(Trigger, 'pause', Trigger.Request())
                 assert reply.success and reply.message.startswith('paused')
                 assert call(Trigger, 'pause', Trigger.Request()).message == 'already paused'
-                assert _feed(node, pub, 100, lambda: node.stats.frames >= 3)
+                assert feed_images(pub, 100, lambda: node.stats.frames >= 3)
                 assert node.stats.keyframes_offered == 0 and node.stats.keyframes == 0
                 reply = call(Trigger, 'resume', Trigger.Request())
                 assert reply.success and reply.message == 'resumed'
-                assert _feed(node, pub, 200, lambda: node.stats.keyframes >= 1)
+                assert feed_images(pub, 200, lambda: node.stats.keyframes >= 1)
                 # set_mode: localisation switches insert_keyframes off, mapping back on
                 localise = SetMode.Request(mode=SetMode.Request.LOCALISATION)
                 reply = call(SetMode, 'set_mode', localise)
