@@ -125,6 +125,21 @@ def test_throttle_lets_one_message_through_per_period_and_counts_the_rest() -> N
     assert throttle('/rgb') == 2
 
 
+def test_stats_snapshot_has_exactly_the_keys_its_typed_dict_declares() -> None:
+    # StatsSnapshot is the static type of Stats.snapshot(): a counter added to one and not the
+    # other would be read untyped (or fail at run time) in /diagnostics
+    from dad_ros.ros.node_types import StatsSnapshot
+    from dad_ros.ros.vpr_node import Stats
+
+    stats = Stats()
+    stats.count('rgb')
+    stats.latency.append(0.5)
+    snap = stats.snapshot()
+    assert set(snap) == set(StatsSnapshot.__annotations__)
+    assert snap['received'] == {'rgb': 1} and snap['latency'] == [0.5]
+    assert isinstance(snap['frames'], int) and snap['frames'] == 0
+
+
 def test_parameter_descriptors_carry_ranges_and_read_only() -> None:
     from dad_ros.pipeline.node_config import SPECS
     from dad_ros.ros.vpr_node import parameter_descriptor

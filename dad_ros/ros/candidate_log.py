@@ -18,7 +18,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING
 
 import rclpy
 from rclpy.node import Node
@@ -26,13 +26,18 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
 from dad_ros.ros import listener
+from dad_ros.ros.listener import NodeOptions
 from dad_ros.ros.messages import parse_candidates, parse_edges
+from dad_ros.util.jsontypes import JsonObject
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 
 class CandidateLog(Node):
     """Subscribe to one vpr_node's outputs and append every message to a JSONL file."""
 
-    def __init__(self, node_name: str, out: IO[str], **node_kwargs: Any) -> None:
+    def __init__(self, node_name: str, out: IO[str], **node_kwargs: Unpack[NodeOptions]) -> None:
         super().__init__('candidate_log', **node_kwargs)
         self._out = out
         self.counts = {'candidates': 0, 'loop_closure': 0, 'loop_closure_edges': 0}
@@ -44,7 +49,7 @@ class CandidateLog(Node):
         self.create_subscription(Float64MultiArray, f'{base}/loop_closure_edges',
                                  self._on_edges, qos)
 
-    def _write(self, record: dict[str, Any]) -> None:
+    def _write(self, record: JsonObject) -> None:
         self._out.write(json.dumps(record) + '\n')
         self._out.flush()
 

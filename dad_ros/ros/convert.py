@@ -10,11 +10,17 @@ from __future__ import annotations
 
 import array
 import importlib
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import SupportsInt, TypeVar
 
 import numpy as np
-from rosidl_parser.definition import AbstractNestedType, Array, BasicType, NamespacedType
+from rosidl_parser.definition import (
+    AbstractNestedType,
+    AbstractType,
+    Array,
+    BasicType,
+    NamespacedType,
+)
 
 from dad_ros.errors import BagDataError
 
@@ -26,10 +32,15 @@ _TYPECODES = {
     'int64': ('q', np.int64), 'float': ('f', np.float32), 'double': ('d', np.float64),
 }
 
-_CLASSES: dict[str, type] = {}
+_CLASSES: dict[str, type[object]] = {}
+
+#: An rclpy message instance being filled (generated classes share no base but `object`).
+M = TypeVar('M')
+#: Turns one rosbags field value into what the rclpy field accepts.
+Converter = Callable[[object], object]
 
 
-def message_class(msgtype: str) -> type:
+def message_class(msgtype: str) -> type[object]:
     """Return the rclpy class of a ROS type name such as `sensor_msgs/msg/Image` (cached)."""
     cls = _CLASSES.get(msgtype)
     if cls is not None:
@@ -50,22 +61,29 @@ def message_class(msgtype: str) -> type:
     return cls
 
 
-def _nested_class(definition: NamespacedType) -> type:
+def _nested_class(definition: NamespacedType) -> type[object]:
     return message_class('/'.join([*definition.namespaces, definition.name]))
 
 
-def _sequence_setter(value_type: Any, fixed: bool) -> Callable[[Any], Any]:
+def _items(values: object) -> Iterable[object]:
+    """A sequence field's values (rosbags gives lists or numpy arrays)."""
+    if not isinstance(values, Iterable):
+        raise TypeError(f'a sequence field holds a {type(values).__name__}, not a sequence')
+    return values
+
+
+def _sequence_setter(value_type: AbstractType, fixed: bool) -> Converter:
     if isinstance(value_type, NamespacedType):
         cls = _nested_class(value_type)
-        return lambda values: [to_rclpy_as(v, cls) for v in values]
+        return lambda values: [to_rclpy_as(v, cls) for v in _items(values)]
     if isinstance(value_type, BasicType) and value_type.typename == 'octet':
-        return lambda values: [_octet(v) for v in values]
+        return lambda values: [_octet(v) for v in _items(values)]
     if isinstance(value_type, BasicType) and value_type.typename in _TYPECODES:
         code, dtype = _TYPECODES[value_type.typename]
         if fixed:  # rclpy stores fixed-size numeric arrays as numpy arrays
             return lambda values: np.asarray(values, dtype=dtype)
 
-        def numeric(values: Any) -> array.array:
+        def numeric(values: object) -> array.array[int] | array.array[float]:
             if isinstance(values, (bytes, bytearray, memoryview)):
                 return array.array(code, bytes(values))
             buffer = np.ascontiguousarray(values, dtype=dtype)
@@ -74,14 +92,22 @@ def _sequence_setter(value_type: Any, fixed: bool) -> Callable[[Any], Any]:
             return out
 
         return numeric
-    return list
+    return lambda values: list(_items(values))
 
 
-def _field_setters(cls: Any) -> list[tuple[str, Callable[[Any], Any] | None]]:
+def _slots(cls: type) -> list[tuple[str, AbstractType]]:
+    """Field names with their rosidl definitions, as every generated rclpy class lists them."""
+    fields = getattr(cls, 'get_fields_and_field_types', None)
+    definitions = getattr(cls, 'SLOT_TYPES', None)
+    if fields is None or definitions is None:
+        raise TypeError(f'{cls.__name__} is not a generated rclpy message class')
+    return list(zip(fields(), definitions, strict=True))
+
+
+def _field_setters(cls: type) -> list[tuple[str, Converter | None]]:
     """(field, converter) pairs; None means 'recurse into the nested message in place'."""
-    setters: list[tuple[str, Callable[[Any], Any] | None]] = []
-    names = list(cls.get_fields_and_field_types())
-    for name, definition in zip(names, cls.SLOT_TYPES, strict=True):
+    setters: list[tuple[str, Converter | None]] = []
+    for name, definition in _slots(cls):
         if isinstance(definition, NamespacedType):
             setters.append((name, None))
         elif isinstance(definition, AbstractNestedType):
@@ -94,23 +120,25 @@ def _field_setters(cls: Any) -> list[tuple[str, Callable[[Any], Any] | None]]:
     return setters
 
 
-def _octet(value: Any) -> bytes:
+def _octet(value: object) -> bytes:
     """Convert a `byte` field: rclpy wants 1-byte bytes, rosbags gives ints."""
     if isinstance(value, (bytes, bytearray)):
         return bytes(value)
+    if not isinstance(value, SupportsInt):
+        raise TypeError(f'a byte field holds a {type(value).__name__}, not an integer')
     return bytes([int(value)])
 
 
-def _scalar(value: Any) -> Any:
+def _scalar(value: object) -> object:
     if isinstance(value, np.generic):
         return value.item()
     return value
 
 
-_SETTERS: dict[type, list[tuple[str, Callable[[Any], Any] | None]]] = {}
+_SETTERS: dict[type, list[tuple[str, Converter | None]]] = {}
 
 
-def _fill(target: Any, source: Any) -> Any:
+def _fill(target: M, source: object) -> M:
     cls = type(target)
     setters = _SETTERS.get(cls)
     if setters is None:
@@ -124,7 +152,7 @@ def _fill(target: Any, source: Any) -> Any:
     return target
 
 
-def to_rclpy_as(msg: Any, cls: type) -> Any:
+def to_rclpy_as(msg: object, cls: type[M]) -> M:
     """Convert a rosbags message to an instance of rclpy class `cls`."""
     try:
         return _fill(cls(), msg)
@@ -133,7 +161,7 @@ def to_rclpy_as(msg: Any, cls: type) -> Any:
         raise BagDataError(msg_text) from None
 
 
-def to_rclpy(msg: Any, msgtype: str | None = None) -> Any:
+def to_rclpy(msg: object, msgtype: str | None = None) -> object:
     """Convert a rosbags message to the rclpy message of the same ROS type."""
     name = msgtype or getattr(msg, '__msgtype__', None)
     if not name:

@@ -23,14 +23,19 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 
 from dad_ros.ros import listener
+from dad_ros.ros.listener import NodeOptions
 from dad_ros.util import atomic_write
+from dad_ros.util.jsontypes import JsonDict, JsonObject
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 _BOOLEANS = {'true': True, 'false': False}
 
@@ -55,7 +60,7 @@ def parse_value(text: str) -> bool | int | float | str | None:
     return None if math.isnan(number) else number
 
 
-def status_record(status: DiagnosticStatus, messages: int) -> dict[str, Any]:
+def status_record(status: DiagnosticStatus, messages: int) -> JsonObject:
     """The JSON record of one status (see the module docstring)."""
     level = status.level[0] if isinstance(status.level, bytes | bytearray) else int(status.level)
     return {'name': status.name, 'level': int(level), 'message': status.message,
@@ -66,7 +71,7 @@ def status_record(status: DiagnosticStatus, messages: int) -> dict[str, Any]:
 class DiagnosticsLog(Node):
     """Subscribe to /diagnostics and keep the latest status of one node in a JSON file."""
 
-    def __init__(self, node_name: str, out: Path, **node_kwargs: Any) -> None:
+    def __init__(self, node_name: str, out: Path, **node_kwargs: Unpack[NodeOptions]) -> None:
         super().__init__('diagnostics_log', **node_kwargs)
         # The node names its status '<node name>: place recognition' (no namespace).
         self._prefix = node_name.rstrip('/').rsplit('/', 1)[-1] + ':'
@@ -83,7 +88,7 @@ class DiagnosticsLog(Node):
         return [s for s in statuses if s.name.startswith(self._prefix)]
 
 
-def read_status(path: str | Path) -> dict[str, Any] | None:
+def read_status(path: str | Path) -> JsonDict | None:
     """The record a DiagnosticsLog wrote, or None while there is none (or it cannot be read)."""
     try:
         record = json.loads(Path(path).read_text(encoding='utf-8'))

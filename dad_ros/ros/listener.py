@@ -10,10 +10,28 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from typing import TypedDict
 
 import rclpy
+from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+
+class NodeOptions(TypedDict, total=False):
+    """rclpy `Node`'s keyword options, which the package's nodes pass on (tests give a context)."""
+
+    context: Context | None
+    cli_args: list[str] | None
+    namespace: str | None
+    use_global_arguments: bool
+    enable_rosout: bool
+    start_parameter_services: bool
+    parameter_overrides: list[Parameter] | None
+    allow_undeclared_parameters: bool
+    automatically_declare_parameters_from_overrides: bool
+    enable_logger_service: bool
 
 
 def init(program: str, args: Sequence[str] | None) -> list[str]:

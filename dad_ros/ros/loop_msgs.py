@@ -10,7 +10,8 @@ from __future__ import annotations
 import threading
 from collections import deque
 from collections.abc import Iterable, Sequence
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
 
@@ -24,6 +25,9 @@ from dad_ros.verify.loop_record import (
     records_from_array,
 )
 
+if TYPE_CHECKING:
+    from dad_ros_interfaces.msg import LoopClosure, LoopClosureArray
+
 __all__ = ['LoopHistory', 'interfaces', 'loop_closure_array', 'loop_closure_message',
            'ns_to_time', 'record_from_message', 'records_from_array']
 
@@ -31,7 +35,7 @@ __all__ = ['LoopHistory', 'interfaces', 'loop_closure_array', 'loop_closure_mess
 HISTORY_SIZE = 10_000
 
 
-def interfaces() -> Any:
+def interfaces() -> ModuleType:
     """The generated `dad_ros_interfaces.msg` module, or a one-line error on how to build it."""
     try:
         from dad_ros_interfaces import msg
@@ -47,7 +51,7 @@ def ns_to_time(ns: int) -> Time:
     return Time(sec=int(ns) // NS_PER_S, nanosec=int(ns) % NS_PER_S)
 
 
-def loop_closure_message(record: LoopRecord, frame_id: str) -> Any:
+def loop_closure_message(record: LoopRecord, frame_id: str) -> LoopClosure:
     """The typed LoopClosure of one record; header = query stamp and `frame_id` (base frame)."""
     msg = interfaces().LoopClosure()
     edge = record.edge
@@ -71,7 +75,7 @@ def loop_closure_message(record: LoopRecord, frame_id: str) -> Any:
 
 
 def loop_closure_array(records: Sequence[LoopRecord], frame_id: str,
-                       stamp_ns: int | None = None) -> Any:
+                       stamp_ns: int | None = None) -> LoopClosureArray:
     """A LoopClosureArray; header stamp = `stamp_ns`, else the latest query stamp (else 0)."""
     msg = interfaces().LoopClosureArray()
     if stamp_ns is None:
@@ -103,7 +107,7 @@ class LoopHistory:
         with self._lock:
             return len(self._items)
 
-    def select(self, since: Any = None, keyframe_id: int = -1) -> list[LoopRecord]:
+    def select(self, since: Time | None = None, keyframe_id: int = -1) -> list[LoopRecord]:
         """Records with query stamp >= `since` (a Time; None: all) that touch the keyframe."""
         since_ns = 0 if since is None else stamp_to_ns(since)
         with self._lock:

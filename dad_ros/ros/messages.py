@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -20,6 +20,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 from dad_ros.util.se3 import split_transform
 from dad_ros.util.stamps import split_stamp
 from dad_ros.verify.edge import EDGE_FIELDS, EDGE_LABEL, LoopEdge
+
+if TYPE_CHECKING:
+    from dad_ros.data.frame import Pose as FramePose
+    from dad_ros.mapping.loop_closure import Candidate
 
 #: Column order of `~/candidates` rows; the second layout dimension's label lists them.
 CANDIDATE_FIELDS = ('query_stamp', 'match_stamp', 'score', 'query_id', 'match_id',
@@ -37,7 +41,7 @@ def loop_closure_message(query_stamp: float, match_stamp: float) -> Float64Multi
     return Float64MultiArray(data=[float(query_stamp), float(match_stamp)])
 
 
-def candidates_message(candidates: Sequence[Any]) -> Float64MultiArray:
+def candidates_message(candidates: Sequence[Candidate]) -> Float64MultiArray:
     """Pack candidates as an N x K row-major matrix with a labelled layout (CANDIDATE_FIELDS)."""
     k = len(CANDIDATE_FIELDS)
     msg = Float64MultiArray()
@@ -50,7 +54,7 @@ def candidates_message(candidates: Sequence[Any]) -> Float64MultiArray:
     return msg
 
 
-def parse_candidates(msg: Any) -> list[dict[str, float]]:
+def parse_candidates(msg: Float64MultiArray) -> list[dict[str, float]]:
     """Rows of a `~/candidates` message as dicts (for tools and tests that consume it)."""
     names = msg.layout.dim[1].label.split(',')
     k = msg.layout.dim[1].size
@@ -75,7 +79,7 @@ def edges_message(edges: Sequence[LoopEdge]) -> Float64MultiArray:
     return msg
 
 
-def parse_edges(msg: Any) -> list[LoopEdge]:
+def parse_edges(msg: Float64MultiArray) -> list[LoopEdge]:
     """The edges of a `~/loop_closure_edges` message.
 
     Raises:
@@ -115,7 +119,7 @@ def edge_pose_message(edge: LoopEdge, base_frame: str) -> PoseWithCovarianceStam
     return msg
 
 
-def pose_message(pose: Any) -> Pose:
+def pose_message(pose: FramePose) -> Pose:
     """Convert a dad_ros Pose to geometry_msgs/Pose (position xyz, orientation xyzw)."""
     msg = Pose()
     x, y, z = (float(v) for v in pose.position)
@@ -126,7 +130,8 @@ def pose_message(pose: Any) -> Pose:
     return msg
 
 
-def candidate_poses_message(stamp: float, frame_id: str, poses: Iterable[Any]) -> PoseArray:
+def candidate_poses_message(stamp: float, frame_id: str, poses: Iterable[FramePose],
+                            ) -> PoseArray:
     """Pack the stored poses of the matched keyframes, stamped with the query's stamp."""
     msg = PoseArray()
     msg.header.stamp = sec_to_stamp(stamp)
@@ -135,13 +140,14 @@ def candidate_poses_message(stamp: float, frame_id: str, poses: Iterable[Any]) -
     return msg
 
 
-def _point(position: Any) -> Point:
+def _point(position: Iterable[float]) -> Point:
     x, y, z = (float(v) for v in position)
     return Point(x=x, y=y, z=z)
 
 
-def markers_message(stamp: float, frame_id: str, marker_id: int, query_position: Any,
-                    matches: Sequence[tuple[Any, float]]) -> MarkerArray:
+def markers_message(stamp: float, frame_id: str, marker_id: int,
+                    query_position: Iterable[float],
+                    matches: Sequence[tuple[Iterable[float], float]]) -> MarkerArray:
     """RViz lines from the query's position to each match's, plus the best score as text.
 
     Args:
@@ -183,14 +189,15 @@ def markers_message(stamp: float, frame_id: str, marker_id: int, query_position:
     return MarkerArray(markers=[lines, text])
 
 
-def _format(value: Any) -> str:
+def _format(value: object) -> str:
     if isinstance(value, float):
         return 'nan' if math.isnan(value) else f'{value:.4g}'
     return str(value)
 
 
-def diagnostics_message(stamp: Any, name: str, level: int | bytes, message: str,
-                        values: Mapping[str, Any], hardware_id: str = '') -> DiagnosticArray:
+def diagnostics_message(stamp: Time, name: str, level: int | bytes, message: str,
+                        values: Mapping[str, object], hardware_id: str = '',
+                        ) -> DiagnosticArray:
     """One DiagnosticStatus in a DiagnosticArray; `level` is DiagnosticStatus.OK/WARN/ERROR."""
     status = DiagnosticStatus()
     status.level = level if isinstance(level, bytes) else bytes([level])

@@ -13,16 +13,21 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import rclpy
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
 from dad_ros.errors import BagDataError
 from dad_ros.ros.convert import message_class, to_rclpy_as
 from dad_ros.ros.messages import sec_to_stamp
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
 
 
 @dataclass
@@ -65,11 +70,11 @@ class BagPlayer:
         self.topics = set(topics) if topics else None
         self.qos = QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         self.clock_pub = node.create_publisher(Clock, '/clock', 10) if clock else None
-        self._publishers: dict[str, tuple[Any, type]] = {}
+        self._publishers: dict[str, tuple[Publisher, type[object]]] = {}
         self.stats = PlayStats()
 
     @contextlib.contextmanager
-    def _open(self) -> Iterator[Any]:
+    def _open(self) -> Iterator[AnyReader]:
         from dad_ros.data.bag import open_reader
 
         reader = open_reader(self.paths)  # opened already: BagDataError names a bad bag
@@ -78,7 +83,7 @@ class BagPlayer:
         finally:
             reader.close()
 
-    def _prepare(self, reader: Any) -> list[Any]:
+    def _prepare(self, reader: AnyReader) -> list[Connection]:
         """Make publishers for the selected connections; unknown types are skipped."""
         chosen = []
         present = {c.topic for c in reader.connections}

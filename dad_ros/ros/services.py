@@ -16,11 +16,16 @@ left out with one warning; the Float64MultiArray topics and pause/resume still w
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import CallbackGroup
+from rclpy.impl.rcutils_logger import RcutilsLogger
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.service import Service
 from std_srvs.srv import Trigger
 
 from dad_ros.errors import ConfigError
@@ -34,7 +39,15 @@ from dad_ros.verify.loop_record import (
 )
 
 if TYPE_CHECKING:
+    from dad_ros_interfaces.srv import GetLoopClosures, NewSession, SetMode
+
+    from dad_ros.pipeline.gate import KeyframeGate
+    from dad_ros.pipeline.node_config import NodeConfig
     from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
+
+R = TypeVar('R')
+Request = TypeVar('Request')
+Response = TypeVar('Response')
 
 #: Arrays a late subscriber of `~/loop_closures` still receives (transient local).
 TYPED_DEPTH = 100
@@ -64,17 +77,64 @@ def start_session(recognizer: PlaceRecognizer) -> int:
     return session
 
 
+class WorkerCalls(Protocol):
+    """The node's worker as the services use it: run a function there, wait for the result."""
+
+    def call(self, fn: Callable[[], R], timeout: float | None = None) -> R:
+        """`fn()` run on the worker thread."""
+        ...
+
+
+class ServiceHost(Protocol):
+    """What NodeServices needs of its node (VprNode): rclpy's calls and the node's parts."""
+
+    config: NodeConfig
+    gate: KeyframeGate
+
+    @property
+    def worker(self) -> WorkerCalls:
+        """The thread that owns the recognizer and the map."""
+        ...
+
+    def _recognizer(self) -> PlaceRecognizer:
+        """The running recognizer (only on the worker thread)."""
+        ...
+
+    def get_namespace(self) -> str:
+        """As rclpy's `Node.get_namespace`."""
+        ...
+
+    def get_logger(self) -> RcutilsLogger:
+        """As rclpy's `Node.get_logger`."""
+        ...
+
+    def create_service(self, srv_type: type, srv_name: str,
+                       callback: Callable[[Request, Response], Response], *,
+                       callback_group: CallbackGroup | None = None) -> Service:
+        """As rclpy's `Node.create_service`."""
+        ...
+
+    def create_publisher(self, msg_type: type, topic: str,
+                         qos_profile: QoSProfile | int) -> Publisher:
+        """As rclpy's `Node.create_publisher`."""
+        ...
+
+    def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
+        """As rclpy's `Node.set_parameters`."""
+        ...
+
+
 class NodeServices:
     """The typed publisher, the loop history and the services of one VprNode."""
 
-    def __init__(self, node: Any, callback_group: Any = None) -> None:
+    def __init__(self, node: ServiceHost, callback_group: CallbackGroup | None = None) -> None:
         self.node = node
         self.robot = robot_name(node.get_namespace())
         self.history = loop_msgs.LoopHistory()
         self._paused = threading.Event()
         self._inactive = threading.Event()  # lifecycle: not active
         self._inactive.set()
-        self.pub_typed: Any = None
+        self.pub_typed: Publisher | None = None
         group = {'callback_group': callback_group}
         node.create_service(Trigger, '~/pause', self._pause, **group)
         node.create_service(Trigger, '~/resume', self._resume, **group)
@@ -167,7 +227,8 @@ class NodeServices:
             self.node.get_logger().info('resumed')
         return response
 
-    def _get(self, request: Any, response: Any) -> Any:
+    def _get(self, request: GetLoopClosures.Request, response: GetLoopClosures.Response,
+             ) -> GetLoopClosures.Response:
         records = self.history.select(request.since, int(request.keyframe_id))
         response.loop_closures = loop_msgs.loop_closure_array(records,
                                                               self.node.config.base_frame)
@@ -175,7 +236,8 @@ class NodeServices:
         response.message = f'{len(records)} of {len(self.history)} loop closures'
         return response
 
-    def _new_session(self, request: Any, response: Any) -> Any:
+    def _new_session(self, request: NewSession.Request, response: NewSession.Response,
+                     ) -> NewSession.Response:
         del request
         try:
             response.session = int(self.node.worker.call(
@@ -190,7 +252,8 @@ class NodeServices:
         self.node.get_logger().info(f'new map session {response.session}')
         return response
 
-    def _set_mode(self, request: Any, response: Any) -> Any:
+    def _set_mode(self, request: SetMode.Request, response: SetMode.Response,
+                  ) -> SetMode.Response:
         mode = str(request.mode)
         if mode not in MODES:
             response.success = False

@@ -10,19 +10,34 @@ its default is used, and the log says which source won.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.duration import Duration
+    from rclpy.node import Node
+    from rclpy.time import Time
 
 #: How long the first lookup waits for /tf_static (s); it is latched, so it is there or not.
 LOOKUP_TIMEOUT_S = 2.0
 
 
-def transform_tuple(tf: Any) -> tuple[float, ...]:
+class TransformSource(Protocol):
+    """The one call of a tf2_ros `Buffer` this module makes (tf2_ros ships no types)."""
+
+    def lookup_transform(self, target_frame: str, source_frame: str, time: Time,
+                         timeout: Duration) -> TransformStamped:
+        """The transform taking `source_frame` coordinates into `target_frame`."""
+        ...
+
+
+def transform_tuple(tf: TransformStamped) -> tuple[float, ...]:
     """geometry_msgs/TransformStamped -> (x, y, z, qx, qy, qz, qw)."""
     t, r = tf.transform.translation, tf.transform.rotation
     return tuple(float(v) for v in (t.x, t.y, t.z, r.x, r.y, r.z, r.w))
 
 
-def lookup(buffer: Any, base_frame: str, camera_frame: str,
+def lookup(buffer: TransformSource | None, base_frame: str, camera_frame: str,
            timeout_s: float = LOOKUP_TIMEOUT_S) -> tuple[tuple[float, ...] | None, str]:
     """The pose of `camera_frame` in `base_frame` from a tf2 buffer, or None and why not."""
     if buffer is None:
@@ -40,7 +55,7 @@ def lookup(buffer: Any, base_frame: str, camera_frame: str,
     return transform_tuple(tf), f'/tf ({base_frame} <- {camera_frame})'
 
 
-def make_buffer(node: Any) -> Any:
+def make_buffer(node: Node) -> TransformSource | None:
     """A tf2 buffer listening on `node`, or None without tf2_ros (pip installs)."""
     try:
         from tf2_ros import Buffer, TransformListener  # type: ignore[import-not-found]

@@ -21,8 +21,8 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 import rclpy
@@ -36,7 +36,11 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.event_handler import QoSRequestedIncompatibleQoSInfo, SubscriptionEventCallbacks
+from rclpy.event_handler import (
+    IncompatibleTypeInfo,
+    QoSRequestedIncompatibleQoSInfo,
+    SubscriptionEventCallbacks,
+)
 from rclpy.exceptions import (
     InvalidParameterTypeException,
     InvalidParameterValueException,
@@ -58,12 +62,19 @@ from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages, static_tf, watchdog
+from dad_ros.ros.listener import NodeOptions
+from dad_ros.ros.node_types import ImageMessage, RuntimeValue, StatsSnapshot
 from dad_ros.ros.services import LATCHED, NodeServices
 from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
 from dad_ros.util.ros_home import resolve_map_path
 from dad_ros.util.stamps import stamp_to_ns, stamp_to_sec
 from dad_ros.util.threads import ThreadPolicy, apply_thread_policy
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
+    from dad_ros.mapping.loop_closure import Candidate
 
 #: Seconds between two warnings about bad messages on the same topic.
 WARN_THROTTLE_S = 5.0
@@ -77,7 +88,9 @@ GIL_SWITCH_INTERVAL_S = 2e-4
 RecognizerFactory = Callable[[NodeConfig], PlaceRecognizer]
 #: What the subscription side hands the worker: RGB and depth messages, the gate's offer,
 #: and when it was enqueued (perf_counter).
-Item = tuple[Any, Any, Offer, float]
+Item = tuple[ImageMessage, ImageMessage | None, Offer, float]
+#: A subscription's message class (the generated classes share no base).
+M = TypeVar('M')
 #: `qos_reliability` -> the image subscriptions' ReliabilityPolicy.
 RELIABILITY = {'best_effort': ReliabilityPolicy.BEST_EFFORT,
                'reliable': ReliabilityPolicy.RELIABLE}
@@ -107,14 +120,14 @@ def input_qos(config: NodeConfig) -> QoSProfile:
                       durability=qos_profile_sensor_data.durability)
 
 
-def message_type_name(msg_type: Any) -> str:
+def message_type_name(msg_type: type) -> str:
     """`sensor_msgs/msg/Image` for the Image class (as `ros2 topic info` prints it)."""
     package = msg_type.__module__.split('.')[0]
     return f'{package}/msg/{msg_type.__name__}'
 
 
-def same_session(located: list[tuple[Any, Pose]], session: int | None,
-                 ) -> list[tuple[Any, Pose]]:
+def same_session(located: list[tuple[Candidate, Pose]], session: int | None,
+                 ) -> list[tuple[Candidate, Pose]]:
     """The matches whose stored pose is in the running odometry frame.
 
     Each session's odometry starts at zero again, so a pose stored by an older session drawn
@@ -200,7 +213,7 @@ class Stats:
         with self.lock:
             self.received[kind] = self.received.get(kind, 0) + 1
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> StatsSnapshot:
         """Return a consistent copy of every counter."""
         with self.lock:
             values = {k: v for k, v in vars(self).items() if k != 'lock'}
@@ -209,7 +222,7 @@ class Stats:
             values['wait'] = list(self.wait)
             values['depth'] = list(self.depth)
             values['received'] = dict(self.received)
-        return values
+        return cast(StatsSnapshot, values)
 
 
 class VprNode(LifecycleNode):
@@ -223,7 +236,7 @@ class VprNode(LifecycleNode):
     """
 
     def __init__(self, recognizer_factory: RecognizerFactory | None = None,
-                 **node_kwargs: Any) -> None:
+                 **node_kwargs: Unpack[NodeOptions]) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self.config = self._declare_parameters()
@@ -232,12 +245,12 @@ class VprNode(LifecycleNode):
         self.config = self.config.replace(
             map_path=map_location(self.config.map_path, self.get_namespace()))
         # camera_to_base from /tf_static: the buffer (first configure) and whether to look
-        self._tf_buffer: object | None = None
+        self._tf_buffer: static_tf.TransformSource | None = None
         self._tf_pending = False
         # Before the worker imports torch: OpenMP reads its wait policy once, at start.
         self.thread_policy: ThreadPolicy = apply_thread_policy(self.config.num_threads)
         #: What the encoder runs (set by the worker once the recognizer is built).
-        self.runtime: dict[str, Any] = {}
+        self.runtime: dict[str, RuntimeValue] = {}
         self._factory = recognizer_factory or PlaceRecognizer.from_config
         self.recognizer: PlaceRecognizer | None = None
         self.stats = Stats()
@@ -409,7 +422,7 @@ class VprNode(LifecycleNode):
     # Parameters ---------------------------------------------------------------------------
 
     def _declare_parameters(self) -> NodeConfig:
-        values: dict[str, Any] = {}
+        values: dict[str, object] = {}
         for spec in PARAMETERS:
             try:
                 param = self.declare_parameter(spec.name, spec.default, parameter_descriptor(spec))
@@ -466,7 +479,7 @@ class VprNode(LifecycleNode):
         self.watchdog = InputWatchdog(self.input_types, config.silent_input_s)
         self.create_timer(1.0, self._check_inputs, callback_group=self._group_inputs)
 
-    def _input(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+    def _input(self, msg_type: type[M], topic: str, callback: Callable[[M], None],
                qos: QoSProfile) -> None:
         """Subscribe `topic`, watched for silence and for incompatible QoS or type."""
         name = self.resolve_topic_name(topic)
@@ -476,7 +489,7 @@ class VprNode(LifecycleNode):
             incompatible_qos=lambda info: self._on_incompatible_qos(name, info),
             incompatible_type=lambda info: self._on_incompatible_type(name, type_name, info))
 
-        def receive(msg: Any) -> None:
+        def receive(msg: M) -> None:
             self.watchdog.seen(name)
             callback(msg)
 
@@ -509,7 +522,8 @@ class VprNode(LifecycleNode):
                    'the transport parameter (rgb_transport, depth_transport)')
         return True
 
-    def _on_incompatible_type(self, topic: str, type_name: str, info: Any) -> None:
+    def _on_incompatible_type(self, topic: str, type_name: str, info: IncompatibleTypeInfo,
+                              ) -> None:
         """The RMW's incompatible-type event: a publisher DDS will never match with us."""
         self._report_wrong_type(topic, type_name, info.total_count)
 
@@ -524,11 +538,11 @@ class VprNode(LifecycleNode):
                    f'qos_reliability {self.config.qos_reliability}, a best-effort publisher '
                    'needs qos_reliability best_effort')
 
-    def _on_rgb(self, msg: Any) -> None:
+    def _on_rgb(self, msg: ImageMessage) -> None:
         self.stats.count('rgb')
         self._on_frame(msg, None)
 
-    def _add_to_sync(self, msg: Any, index: int) -> None:
+    def _add_to_sync(self, msg: ImageMessage, index: int) -> None:
         assert self.sync is not None
         self.stats.count(SYNC_INPUTS[index])
         self._last_input = time.monotonic()
@@ -577,7 +591,7 @@ class VprNode(LifecycleNode):
         pose = Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
         self.gate.add_odometry(stamp_to_sec(msg.header.stamp), pose, msg.header.frame_id)
 
-    def _on_frame(self, rgb: Any, depth: Any) -> None:
+    def _on_frame(self, rgb: ImageMessage, depth: ImageMessage | None) -> None:
         """Take a synchronised pair (or RGB alone): keyframe decision and enqueue only."""
         with self.stats.lock:
             self.stats.frames += 1
@@ -613,7 +627,7 @@ class VprNode(LifecycleNode):
         self.config = self.config.replace(camera_to_base=value)
         recognizer.update(self.config)
 
-    def _check_frames(self, rgb_msg: Any, depth_msg: Any) -> None:
+    def _check_frames(self, rgb_msg: ImageMessage, depth_msg: ImageMessage | None) -> None:
         """Warn once when RGB, depth and CameraInfo name different frames (unregistered)."""
         rgb = rgb_msg.header.frame_id
         if depth_msg is not None and depth_msg.header.frame_id != rgb:
@@ -646,9 +660,9 @@ class VprNode(LifecycleNode):
             self.get_logger().warning(note)
 
     def _describe_runtime(self, recognizer: PlaceRecognizer, wait_policy: str,
-                          ) -> dict[str, Any]:
+                          ) -> dict[str, RuntimeValue]:
         """What the encoder runs, read in the worker (the thread that runs torch)."""
-        runtime: dict[str, Any] = {'omp_wait_policy': wait_policy,
+        runtime: dict[str, RuntimeValue] = {'omp_wait_policy': wait_policy,
                                    'thread_policy_before_torch':
                                        self.thread_policy.applied_before_torch}
         encoder = getattr(recognizer, 'encoder', None)
@@ -671,8 +685,8 @@ class VprNode(LifecycleNode):
         else:
             self.get_logger().error(f'keyframe dropped: unexpected {type(err).__name__}: {err}')
 
-    def _decode(self, recognizer: PlaceRecognizer, rgb_msg: Any, depth_msg: Any,
-                offer: Offer) -> Frame:
+    def _decode(self, recognizer: PlaceRecognizer, rgb_msg: ImageMessage,
+                depth_msg: ImageMessage | None, offer: Offer) -> Frame:
         """Messages -> Frame; a bad message raises BadMessage naming its topic."""
         from dad_ros.data.images import image_to_depth, image_to_rgb
 
@@ -824,7 +838,7 @@ class VprNode(LifecycleNode):
 
     # Diagnostics --------------------------------------------------------------------------
 
-    def _input_values(self, received: dict[str, int]) -> tuple[dict[str, Any], int]:
+    def _input_values(self, received: dict[str, int]) -> tuple[dict[str, int], int]:
         """Messages received per input and, with RGB-D, pairs and unpaired messages by input.
 
         Unpaired: never part of a pair (its partner was lost or too far in stamp: unmatched;
@@ -834,7 +848,7 @@ class VprNode(LifecycleNode):
         inputs = list(SYNC_INPUTS if self.sync is not None else SYNC_INPUTS[:1])
         if self._verifying:
             inputs.append('camera_info')
-        values: dict[str, Any] = {f'{kind}_received': received.get(kind, 0) for kind in inputs}
+        values = {f'{kind}_received': received.get(kind, 0) for kind in inputs}
         if self.sync is None:
             return values, 0
         stats = self.sync.stats
@@ -909,10 +923,13 @@ class VprNode(LifecycleNode):
             if rclpy.ok(context=self.context):
                 raise
 
+    # Any: verify/step.py's snapshot is an untyped dict today (its owner types it) and the
+    # reason counts in it are read as dicts here; Mapping[str, Any] takes its TypedDict or
+    # dict[str, object] unchanged once it has one.
     @staticmethod
-    def _verify_values(v: dict[str, Any], edges: int) -> dict[str, Any]:
+    def _verify_values(v: Mapping[str, Any], edges: int) -> dict[str, int | float]:
         """The verification counters of /diagnostics (one key per rejection reason)."""
-        values: dict[str, Any] = {
+        values: dict[str, int | float] = {
             'verified_loops': v['verified'], 'loop_edges_published': edges,
             'held_for_agreement': v['held'], 'rejected_candidates': v['rejected'],
             'unverifiable_matches': v['unverifiable'],

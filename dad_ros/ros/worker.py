@@ -12,9 +12,10 @@ import threading
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from typing import Any, Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 T = TypeVar('T')
+R = TypeVar('R')
 
 
 class FrameBuffer(Generic[T]):
@@ -68,6 +69,35 @@ class FrameBuffer(Generic[T]):
             return len(self._items)
 
 
+class _Pending(Protocol):
+    """A queued `Worker.call`, whatever its result type."""
+
+    def run(self) -> None:
+        """Run the function and hand its result (or exception) to the waiting caller."""
+        ...
+
+    def fail(self, err: BaseException) -> None:
+        """Hand `err` to the caller without running the function."""
+        ...
+
+
+class _Call(Generic[R]):
+    """One function to run on the worker and the future its caller waits on."""
+
+    def __init__(self, fn: Callable[[], R]) -> None:
+        self.fn = fn
+        self.future: Future[R] = Future()
+
+    def run(self) -> None:
+        try:
+            self.future.set_result(self.fn())
+        except BaseException as err:  # handed to the caller, not swallowed
+            self.future.set_exception(err)
+
+    def fail(self, err: BaseException) -> None:
+        self.future.set_exception(err)
+
+
 class Worker(threading.Thread, Generic[T]):
     """Runs `setup`, then `handle(item)` for each buffered item and queued calls, then `teardown`.
 
@@ -84,7 +114,7 @@ class Worker(threading.Thread, Generic[T]):
         self._handle = handle
         self._teardown = teardown
         self._on_error = on_error
-        self._calls: deque[tuple[Callable[[], Any], Future[Any]]] = deque()
+        self._calls: deque[_Pending] = deque()
         self._stopping = threading.Event()
         self._ready: Future[None] = Future()
         self.busy = False
@@ -94,14 +124,14 @@ class Worker(threading.Thread, Generic[T]):
         self.start()
         self._ready.result(timeout)
 
-    def call(self, fn: Callable[[], Any], timeout: float | None = None) -> Any:
+    def call(self, fn: Callable[[], R], timeout: float | None = None) -> R:
         """Run `fn` on the worker thread between items and return its result (or raise)."""
-        future: Future[Any] = Future()
+        pending = _Call(fn)
         if not self.is_alive() or self._stopping.is_set():
             raise RuntimeError('the worker thread is not running')
-        self._calls.append((fn, future))
+        self._calls.append(pending)
         self._buffer.wake()
-        return future.result(timeout)
+        return pending.future.result(timeout)
 
     def stop(self, timeout: float | None = None) -> None:
         """Finish the item in progress, run `teardown` and join the thread."""
@@ -112,11 +142,7 @@ class Worker(threading.Thread, Generic[T]):
 
     def _run_calls(self) -> None:
         while self._calls:
-            fn, future = self._calls.popleft()
-            try:
-                future.set_result(fn())
-            except BaseException as err:  # handed to the caller, not swallowed
-                future.set_exception(err)
+            self._calls.popleft().run()
 
     def run(self) -> None:
         """Thread body: setup, the item loop, teardown."""
@@ -141,7 +167,7 @@ class Worker(threading.Thread, Generic[T]):
                     self.busy = False
             self._run_calls()
         finally:
-            for _, future in self._calls:
-                future.set_exception(RuntimeError('the worker thread stopped'))
+            for pending in self._calls:
+                pending.fail(RuntimeError('the worker thread stopped'))
             self._calls.clear()
             self._teardown()
