@@ -17,7 +17,6 @@ import sys
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
 
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.util import atomic_write
@@ -36,7 +35,7 @@ def _comment(text: str, indent: str = '') -> list[str]:
                          subsequent_indent=indent + '# ', break_on_hyphens=False)
 
 
-def _scalar(value: Any) -> str:
+def _scalar(value: object) -> str:
     """One YAML scalar or flow list exactly as PyYAML reads it back (1e-06 stays a float)."""
     import yaml
 
@@ -49,7 +48,7 @@ def _node_value(spec: ParamSpec) -> str:
     return _value(spec.default)
 
 
-def _value(value: Any) -> str:
+def _value(value: object) -> str:
     """Strings single-quoted (ROS docs style), numbers and booleans as YAML writes them."""
     if isinstance(value, str):
         return "'" + value.replace("'", "''") + "'"
@@ -58,7 +57,7 @@ def _value(value: Any) -> str:
     return _scalar(value)
 
 
-def params_yaml(values: Mapping[str, Any], node: str = NODE_NAME) -> str:
+def params_yaml(values: Mapping[str, object], node: str = NODE_NAME) -> str:
     """A ROS 2 parameter file (`node: ros__parameters: ...`) that sets `values` on vpr_node.
 
     The values are checked with `NodeConfig` first, so a script fails on a misspelt name or an

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from dad_ros import defaults
 from dad_ros.commands.runtime_args import (
@@ -19,6 +19,18 @@ from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 
 if TYPE_CHECKING:
     import numpy as np
+    import torch
+    from numpy.typing import NDArray
+
+    from dad_ros.model.preprocess import Preprocessor
+
+    #: uint8 [H, W, 3] RGB, float32 [H, W] metres (NaN invalid), float32 [N, D] descriptors.
+    Rgb = NDArray[np.uint8]
+    Depth = NDArray[np.float32]
+    Descriptors = NDArray[np.float32]
+
+    #: What embeds a batch: model(rgb, depth or None) -> descriptors (DadModel, Encoder).
+    Embedder = Callable[[torch.Tensor, torch.Tensor | None], torch.Tensor]
 
 HELP = 'compute L2-normalised place descriptors for images (teacher, or student with depth)'
 DESCRIPTION = (
@@ -69,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         'depth source (with --dad; dav2 replaces the --depth files)'))
 
 
-def read_rgb(path: Path) -> np.ndarray:
+def read_rgb(path: Path) -> Rgb:
     """Decode an image file to uint8 [H, W, 3] RGB with Pillow, as SALAD's eval loader does."""
     import numpy as np
     from PIL import Image, UnidentifiedImageError
@@ -86,7 +98,7 @@ def read_rgb(path: Path) -> np.ndarray:
         raise ImageFormatError(msg) from None
 
 
-def read_depth(path: Path) -> np.ndarray:
+def read_depth(path: Path) -> Depth:
     """Read a depth file to float32 [H, W] metres, NaN where invalid."""
     import numpy as np
 
@@ -143,7 +155,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
         raise ImageFormatError(msg)
 
 
-def save_atomic(array: np.ndarray, path: Path) -> None:
+def save_atomic(array: Descriptors, path: Path) -> None:
     """np.save that leaves either the old file or the whole new one (dad_ros.util)."""
     import numpy as np
 
@@ -153,9 +165,9 @@ def save_atomic(array: np.ndarray, path: Path) -> None:
         np.save(handle, array)
 
 
-def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Any,
-                preprocessor: Any, batch_size: int, device: Any,
-                depth_of: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: Embedder,
+                preprocessor: Preprocessor, batch_size: int, device: str | torch.device,
+                depth_of: Callable[[Rgb], Depth] | None = None) -> Descriptors:
     """Descriptors [N, D] float32 for image files (and depth for the student).
 
     The student's depth comes from the depth files, or from `depth_of(rgb)` (a depth model).
@@ -187,8 +199,8 @@ def embed_files(images: Sequence[Path], depths: Sequence[Path] | None, model: An
     return np.concatenate(rows).astype(np.float32, copy=False)
 
 
-def _student_depth(args: argparse.Namespace, recorded: dict[str, Any], depth_norm: str,
-                   device: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+def _student_depth(args: argparse.Namespace, recorded: Mapping[str, object], depth_norm: str,
+                   device: torch.device) -> Callable[[Rgb], Depth] | None:
     """DAv2 depth for --depth-source dav2 (None: the --depth files), checked against the record.
 
     Notes (an old checkpoint without a record, an allowed mismatch) go to stderr.

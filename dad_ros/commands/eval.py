@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from dad_ros import defaults
 from dad_ros.commands.pose_tf import add_pose_tf_argument, apply_pose_tf
@@ -13,6 +13,9 @@ from dad_ros.commands.runtime_args import (
     check_runtime_arguments,
     encoder_from_args,
 )
+
+if TYPE_CHECKING:
+    from dad_ros.depth.settings import DepthSettings
 
 HELP = 'evaluate SALAD, the RGB fine-tuned baseline and DAD with the WildCross protocol'
 DESCRIPTION = (
@@ -146,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _wildcross(args: argparse.Namespace, sources: list[str], device: str, depth: Any) -> None:
+def _wildcross(args: argparse.Namespace, sources: list[str], device: str,
+               depth: DepthSettings) -> None:
     """Embed every model, run the WildCross protocol, write its report."""
     import sys
 
@@ -198,7 +202,8 @@ def _wildcross(args: argparse.Namespace, sources: list[str], device: str, depth:
         print(f'wrote {path}')
 
 
-def _loops(args: argparse.Namespace, sources: list[str], device: str, depth: Any) -> None:
+def _loops(args: argparse.Namespace, sources: list[str], device: str,
+           depth: DepthSettings) -> None:
     """The node's recognizer over the sources; loop closures scored into OUT/loops/."""
     from tqdm import tqdm
 

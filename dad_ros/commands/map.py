@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from dad_ros.mapping.index import IndexConfig
@@ -61,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _fleet_arguments(sub, fmt)
 
 
-def _fleet_arguments(sub: Any, fmt: type[argparse.HelpFormatter]) -> None:
+def _fleet_arguments(sub: argparse._SubParsersAction[argparse.ArgumentParser],
+                     fmt: type[argparse.HelpFormatter]) -> None:
     """The fleet map tools: server, sync, grant."""
     server = sub.add_parser('server', help='init, start or stop the bundled PostgreSQL (Unix '
                             'socket only) for a fleet map', formatter_class=fmt)
@@ -88,10 +89,11 @@ def _fleet_arguments(sub: Any, fmt: type[argparse.HelpFormatter]) -> None:
                        help='the role reads every team (member of fleet_operator)')
 
 
-def _config(args: argparse.Namespace, stored: dict[str, Any]) -> IndexConfig:
+def _config(args: argparse.Namespace, stored: IndexConfig) -> IndexConfig:
+    """The stored index settings with the flags given to `compact` put over them."""
     from dad_ros.mapping.index import IndexConfig
 
-    values = IndexConfig.from_dict(stored).to_dict()
+    values = stored.to_dict()
     if args.approximate_above is not None:
         values['approximate_above'] = args.approximate_above or None
     for name in ('method', 'pca_dim', 'rerank'):
@@ -142,6 +144,7 @@ def _compact(args: argparse.Namespace) -> int:
 
     from dad_ros.mapping.backend import is_uri
     from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.index import IndexConfig
     from dad_ros.mapping.manifest import MANIFEST_NAME, read_manifest
 
     if is_uri(args.path):
@@ -152,7 +155,7 @@ def _compact(args: argparse.Namespace) -> int:
         print(f'refitted the fleet PCA and recoded {recoded} keyframes in {args.path}')
         return 0
     stored = read_manifest(Path(args.path) / MANIFEST_NAME).index
-    config = _config(args, stored)
+    config = _config(args, IndexConfig.from_dict(stored))
     with DescriptorMap.rebuild(args.path, index=config) as dmap:
         stats = dmap.stats()
     print(f"rebuilt the {stats['index']['kind']} index of {stats['count']} keyframes in "

@@ -7,12 +7,12 @@ topic `tf:PARENT:CHILD` that `dad_ros.data.bag` composes and interpolates at ima
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
+from dad_ros.commands.runtime_args import ArgumentTarget
 from dad_ros.errors import ConfigError
 
 
-def add_pose_tf_argument(parser: argparse.ArgumentParser | Any) -> None:
+def add_pose_tf_argument(parser: ArgumentTarget) -> None:
     """Declare --pose-tf on a parser or argument group."""
     parser.add_argument('--pose-tf', default=None, metavar='PARENT:CHILD',
                         help='poses from /tf and /tf_static instead of a pose topic, e.g. '

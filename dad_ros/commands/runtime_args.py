@@ -9,13 +9,20 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from dad_ros.defaults import BACKENDS as BACKEND_CHOICES
 from dad_ros.defaults import PRECISIONS as PRECISION_CHOICES
 
+if TYPE_CHECKING:
+    from dad_ros.model.dad import DadModel
+    from dad_ros.model.runtime import Encoder
 
-def add_runtime_arguments(parser: argparse.ArgumentParser | Any) -> None:
+#: A parser or one of its argument groups (both take `add_argument`).
+ArgumentTarget = argparse.ArgumentParser | argparse._ArgumentGroup
+
+
+def add_runtime_arguments(parser: ArgumentTarget) -> None:
     """Declare the flags on a parser or argument group."""
     parser.add_argument('--precision', choices=PRECISION_CHOICES, default='auto',
                         help='encoder number format: auto = bf16 on CPUs with AVX-512 BF16 or '
@@ -47,7 +54,7 @@ def check_runtime_arguments(args: argparse.Namespace) -> None:
         raise ConfigError(msg)
 
 
-def encoder_from_args(model: Any, args: argparse.Namespace) -> Any:
+def encoder_from_args(model: DadModel, args: argparse.Namespace) -> Encoder:
     """An `Encoder` for a loaded model with the flags' precision, backend and threads."""
     from dad_ros.model.runtime import Encoder
 

@@ -6,11 +6,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, TypedDict
 
 from dad_ros import defaults
 
 if TYPE_CHECKING:
+    from dad_ros.util.jsontypes import JsonDict
     from dad_ros.verify.config import VerifyConfig
     from dad_ros.verify.estimate import Verification
 
@@ -73,7 +74,19 @@ def _config(path: str | None) -> VerifyConfig:
         raise ConfigError(f'--config {path}: {err}') from None
 
 
-def result_line(pair_id: object, result: Verification | str) -> dict[str, Any]:
+class PairResult(TypedDict):
+    """One output line: the pose and covariance of an accepted pair, else why not."""
+
+    id: object
+    accepted: bool
+    T_match_query: list[list[float]] | None
+    covariance: list[float] | None
+    inliers: int
+    matches: int
+    reason: str | None
+
+
+def result_line(pair_id: object, result: Verification | str) -> PairResult:
     """The output object of one pair (a Verification, or a rejection reason string)."""
     if isinstance(result, str):
         return {'id': pair_id, 'accepted': False, 'T_match_query': None, 'covariance': None,
@@ -92,7 +105,7 @@ def result_line(pair_id: object, result: Verification | str) -> dict[str, Any]:
     }
 
 
-def verify_line(line: dict[str, Any], base: Path, config: VerifyConfig) -> dict[str, Any]:
+def verify_line(line: JsonDict, base: Path, config: VerifyConfig) -> PairResult:
     """Load, extract and verify one pairs line; any bad input becomes a rejection reason."""
     from dad_ros.errors import DadRosError
     from dad_ros.verify.estimate import verify
