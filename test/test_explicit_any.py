@@ -20,8 +20,9 @@ ROOT = Path(dad_ros.__file__).parent
 #: message objects, tf2 buffers and rosbags messages: the PyPI message wheels ship no types),
 #: plus 25 from issue 23's typed interfaces (generated message classes and rclpy service
 #: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
-#: JSON columns). Only ever lower this.
-CEILING = 470
+#: JSON columns); 112 fewer once ros/, commands/ and params.py got their seam types (470
+#: before: one left in ros/vpr_node.py, justified there). Only ever lower this.
+CEILING = 358
 
 
 def explicit_any(path: Path) -> int:
