@@ -73,6 +73,20 @@ def test_convert_nested_sequences_and_fixed_arrays() -> None:
     assert list(to_rclpy(floats).data) == [1.5, -2.25]
 
 
+def test_a_field_of_the_wrong_kind_is_a_one_line_error_naming_the_message() -> None:
+    from dad_ros.ros.convert import to_rclpy
+
+    t = STORE.types
+    status = t['diagnostic_msgs/msg/DiagnosticStatus']
+    not_a_list = status(level=1, name='n', message='m', hardware_id='h', values=5)
+    wrong = 'DiagnosticStatus.*sequence field: expected a list or array, got int'
+    with pytest.raises(BagDataError, match=wrong):
+        to_rclpy(not_a_list)
+    not_a_byte = status(level=None, name='n', message='m', hardware_id='h', values=[])
+    with pytest.raises(BagDataError, match='byte field: expected an integer, got NoneType'):
+        to_rclpy(not_a_byte)
+
+
 def test_unknown_message_type_is_a_clear_error() -> None:
     from dad_ros.ros.convert import message_class
 

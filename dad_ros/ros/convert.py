@@ -68,7 +68,7 @@ def _nested_class(definition: NamespacedType) -> type[object]:
 def _items(values: object) -> Iterable[object]:
     """A sequence field's values (rosbags gives lists or numpy arrays)."""
     if not isinstance(values, Iterable):
-        raise TypeError(f'a sequence field holds a {type(values).__name__}, not a sequence')
+        raise TypeError(f'sequence field: expected a list or array, got {type(values).__name__}')
     return values
 
 
@@ -125,7 +125,7 @@ def _octet(value: object) -> bytes:
     if isinstance(value, (bytes, bytearray)):
         return bytes(value)
     if not isinstance(value, SupportsInt):
-        raise TypeError(f'a byte field holds a {type(value).__name__}, not an integer')
+        raise TypeError(f'byte field: expected an integer, got {type(value).__name__}')
     return bytes([int(value)])
 
 
