@@ -15,16 +15,21 @@ from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, cast
 
 from dad_ros.data import images, tf_tree
 from dad_ros.data.bagwrite import camera_info_topic_for, typestore
-from dad_ros.data.frame import Frame, Intrinsics
-from dad_ros.data.poses import POSE_TYPES, PoseTrack
+from dad_ros.data.frame import CameraInfoLike, Frame, Intrinsics, Pose
+from dad_ros.data.poses import POSE_TYPES, PoseMessage, PoseTrack
 from dad_ros.data.stream import FrameStream
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import BagDataError, ImageFormatError
-from dad_ros.util.stamps import header_stamp_ns, stamp_to_sec
+from dad_ros.util.stamps import header_stamp_ns, ns_to_sec
+
+if TYPE_CHECKING:
+    import numpy as np
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +76,13 @@ def _names(paths: Sequence[Path]) -> str:
     return ', '.join(str(p) for p in paths)
 
 
-def open_reader(paths: Sequence[Path]) -> Any:
+#: An RGB message and its depth partner (None without a depth topic), as synchronised.
+Pair = tuple[images.AnyImageMessage, images.AnyImageMessage | None]
+#: A pair waiting for its pose, with the RGB stamp in seconds.
+Pending = tuple[float, images.AnyImageMessage, images.AnyImageMessage | None]
+
+
+def open_reader(paths: Sequence[Path]) -> AnyReader:
     """Open an AnyReader; rosbags' errors become BagDataError naming the bag(s)."""
     from rosbags.highlevel import AnyReader, AnyReaderError
 
@@ -88,7 +99,7 @@ def open_reader(paths: Sequence[Path]) -> Any:
     return reader
 
 
-def _topic_types(connections: Sequence[Any]) -> dict[str, str]:
+def _topic_types(connections: Sequence[Connection]) -> dict[str, str]:
     return {c.topic: c.msgtype for c in connections}
 
 
@@ -102,7 +113,7 @@ def _pick(kind: str, candidates: list[str], flag: str, where: str) -> str | None
     raise BagDataError(msg)
 
 
-def select_topics(connections: Sequence[Any], rgb_topic: str | None = None,
+def select_topics(connections: Sequence[Connection], rgb_topic: str | None = None,
                   depth_topic: str | None = None, pose_topic: str | None = None,
                   where: str = 'bag', camera_info_topic: str | None = None) -> BagTopics:
     """Resolve the RGB, depth, pose and CameraInfo topics (None = find, '' = do not use).
@@ -239,12 +250,12 @@ class BagReader(FrameStream):
         self._camera: Intrinsics | None = None
         self._camera_warned = False
         stats.read = dict.fromkeys(kinds, 0)
-        synced: list[tuple[Any, Any]] = []
+        synced: list[Pair] = []
         sync = None
         if topics.depth:
             sync = ApproximateTimeSynchronizer(2, self.queue_size, self.slop)
             sync.registerCallback(lambda rgb, depth: synced.append((rgb, depth)))
-        pending: deque[tuple[float, Any, Any]] = deque()
+        pending: deque[Pending] = deque()
         counter = [0]
         reader = open_reader(self.paths)
         try:
@@ -261,17 +272,20 @@ class BagReader(FrameStream):
                         stats.unreadable += 1
                         continue
                     if kind == 'camera_info':
-                        self._camera_info(msg)
+                        # select_topics checked the type: sensor_msgs/CameraInfo
+                        self._camera_info(cast(CameraInfoLike, msg))
                         continue
                     if kind == 'pose':
-                        track.add_msg(msg)
+                        # select_topics checked the type: one of POSE_TYPES
+                        track.add_msg(cast(PoseMessage, msg))
                         if len(track) > 4096:  # bounded memory with long image-less stretches
                             horizon = pending[0][0] if pending else t_ns / 1e9
                             track.trim(horizon - 2 * self.max_pose_wait - self.slop)
                     elif header_stamp_ns(msg) is None:
                         stats.unreadable += 1
                     elif sync is None:
-                        synced.append((msg, None))
+                        # select_topics checked the type: Image or CompressedImage
+                        synced.append((cast(images.AnyImageMessage, msg), None))
                     else:
                         sync.add(msg, 0 if kind == 'rgb' else 1)
                     self._queue(synced, pending)
@@ -309,8 +323,8 @@ class BagReader(FrameStream):
             conns = [c for c in reader.connections if c.msgtype == TF_TYPE
                      and c.topic in (tf_tree.TF_TOPIC, tf_tree.TF_STATIC_TOPIC)]
             for conn, _, raw in reader.messages(connections=conns):
-                tree.add_msg(reader.deserialize(raw, conn.msgtype),
-                             static=conn.topic == tf_tree.TF_STATIC_TOPIC)
+                tf_msg = cast(tf_tree.TfMessage, reader.deserialize(raw, conn.msgtype))  # TF_TYPE
+                tree.add_msg(tf_msg, static=conn.topic == tf_tree.TF_STATIC_TOPIC)
         finally:
             reader.close()
         where = f'bag {self.stats.source}'
@@ -330,7 +344,7 @@ class BagReader(FrameStream):
                    f'(a dynamic edge has no samples within {self.max_pose_gap:g} s of another)')
             raise tf_tree.TfChainError(msg)
 
-    def _camera_info(self, msg: Any) -> None:
+    def _camera_info(self, msg: CameraInfoLike) -> None:
         """Keep the latest calibrated intrinsics (an all-zero K means uncalibrated)."""
         try:
             camera = Intrinsics.from_camera_info(msg)
@@ -342,7 +356,7 @@ class BagReader(FrameStream):
             self._camera_warned = True
         self._camera = camera
 
-    def _intrinsics_for(self, rgb: Any) -> Intrinsics | None:
+    def _intrinsics_for(self, rgb: np.ndarray) -> Intrinsics | None:
         if self._camera is None:
             return None
         height, width = rgb.shape[:2]
@@ -355,12 +369,12 @@ class BagReader(FrameStream):
             return None
 
     @staticmethod
-    def _queue(synced: list[tuple[Any, Any]], pending: deque[tuple[float, Any, Any]]) -> None:
+    def _queue(synced: list[Pair], pending: deque[Pending]) -> None:
         for rgb, depth in synced:
-            pending.append((stamp_to_sec(rgb.header.stamp), rgb, depth))
+            pending.append((ns_to_sec(_stamp_ns(rgb)), rgb, depth))
         synced.clear()
 
-    def _resolve(self, pending: deque[tuple[float, Any, Any]], track: PoseTrack, now: float,
+    def _resolve(self, pending: deque[Pending], track: PoseTrack, now: float,
                  final: bool, counter: list[int]) -> Iterator[Frame]:
         """Yield pending pairs whose pose is decided (covered, or certainly not covered)."""
         stats = self.stats
@@ -392,7 +406,8 @@ class BagReader(FrameStream):
                 stats.frames += 1
                 yield frame
 
-    def _convert(self, stamp: float, rgb_msg: Any, depth_msg: Any, pose: Any,
+    def _convert(self, stamp: float, rgb_msg: images.AnyImageMessage,
+                 depth_msg: images.AnyImageMessage | None, pose: Pose | None,
                  index: int) -> Frame | None:
         try:
             rgb = images.image_to_rgb(rgb_msg, self.topics.rgb)
@@ -404,13 +419,22 @@ class BagReader(FrameStream):
                 self.stats.unreadable += 1
                 return None
             raise ImageFormatError(f'bag {self.stats.source}: {err}') from None
-        frame_id = str(getattr(rgb_msg.header, 'frame_id', ''))
+        frame_id = str(getattr(getattr(rgb_msg, 'header', None), 'frame_id', ''))
         return Frame(stamp=stamp, rgb=rgb, depth=depth, pose=pose, frame_id=frame_id,
                      index=index, intrinsics=self._intrinsics_for(rgb))
 
 
 def read_bag(paths: str | Path | Sequence[str | Path], rgb_topic: str | None = None,
              depth_topic: str | None = None, pose_topic: str | None = None, every: int = 1,
-             **options: Any) -> BagReader:
+             **options: object) -> BagReader:
     """Frames of one or several bags (see BagReader for the options)."""
-    return BagReader(paths, rgb_topic, depth_topic, pose_topic, every, **options)
+    return BagReader(paths, rgb_topic, depth_topic, pose_topic, every,
+                     **options)  # type: ignore[arg-type]
+
+
+def _stamp_ns(msg: object) -> int:
+    """Header stamp of a message the reader already found to have one (ns)."""
+    ns = header_stamp_ns(msg)
+    if ns is None:  # only messages with a header stamp are synchronised
+        raise BagDataError(f'a {type(msg).__name__} message lost its header stamp')
+    return ns

@@ -6,10 +6,11 @@ rosbags' typestore classes (no ROS install needed) and serialised for the chosen
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,12 @@ from dad_ros.data import images
 from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.util.stamps import split_stamp
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Writer as Ros1Writer
+    from rosbags.rosbag2 import Writer as Ros2Writer
+    from rosbags.typesys.store import MsgType, Typestore
 
 STORAGES = ('sqlite3', 'mcap', 'ros1')
 RGB_ENCODINGS = ('rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8', 'jpeg', 'png')
@@ -29,7 +36,7 @@ POSE_MSG_TYPES = {
 
 
 @functools.lru_cache(maxsize=2)
-def typestore(ros1: bool = False) -> Any:
+def typestore(ros1: bool = False) -> Typestore:
     """Return the rosbags typestore for ROS 2 Jazzy (or ROS 1 Noetic for .bag files)."""
     from rosbags.typesys import Stores, get_typestore
 
@@ -45,12 +52,14 @@ def camera_info_topic_for(image_topic: str) -> str:
 class MessageFactory:
     """Builds rosbags message objects of one typestore from plain values."""
 
-    def __init__(self, store: Any) -> None:
+    def __init__(self, store: Typestore) -> None:
         self.store = store
         self.types = store.types
-        self._ros1 = 'seq' in self.types['std_msgs/msg/Header'].__dataclass_fields__
+        header = self.types['std_msgs/msg/Header']
+        self._ros1 = dataclasses.is_dataclass(header) and 'seq' in {
+            f.name for f in dataclasses.fields(header)}
 
-    def header(self, stamp: float, frame_id: str) -> Any:
+    def header(self, stamp: float, frame_id: str) -> MsgType:
         """std_msgs/Header at `stamp` seconds."""
         sec, nanosec = split_stamp(stamp)
         time = self.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec)
@@ -58,7 +67,7 @@ class MessageFactory:
             return self.types['std_msgs/msg/Header'](seq=0, stamp=time, frame_id=frame_id)
         return self.types['std_msgs/msg/Header'](stamp=time, frame_id=frame_id)
 
-    def camera_info(self, intrinsics: Intrinsics, stamp: float, frame_id: str) -> Any:
+    def camera_info(self, intrinsics: Intrinsics, stamp: float, frame_id: str) -> MsgType:
         """sensor_msgs/CameraInfo of a rectified pinhole camera (no distortion)."""
         k = intrinsics.matrix()
         p = np.zeros((3, 4))
@@ -74,16 +83,17 @@ class MessageFactory:
             **{'D' if self._ros1 else 'd': np.zeros(5)}, **fields, binning_x=0, binning_y=0,
             roi=roi)
 
-    def image(self, fields: dict[str, Any], stamp: float, frame_id: str) -> Any:
+    def image(self, fields: images.ImageFields, stamp: float, frame_id: str) -> MsgType:
         """sensor_msgs/Image (fields from images.image_fields)."""
         return self.types['sensor_msgs/msg/Image'](header=self.header(stamp, frame_id), **fields)
 
-    def compressed(self, fields: dict[str, Any], stamp: float, frame_id: str) -> Any:
+    def compressed(self, fields: images.CompressedFields, stamp: float,
+                   frame_id: str) -> MsgType:
         """sensor_msgs/CompressedImage (fields from images.compressed*_fields)."""
         cls = self.types['sensor_msgs/msg/CompressedImage']
         return cls(header=self.header(stamp, frame_id), **fields)
 
-    def _pose(self, pose: Pose) -> Any:
+    def _pose(self, pose: Pose) -> MsgType:
         t = self.types
         p, q = pose.position, pose.orientation
         return t['geometry_msgs/msg/Pose'](
@@ -93,7 +103,7 @@ class MessageFactory:
         )
 
     def pose_message(self, kind: str, pose: Pose, stamp: float, frame_id: str,
-                     child_frame_id: str = 'base_link') -> Any:
+                     child_frame_id: str = 'base_link') -> MsgType:
         """Build an Odometry, PoseStamped or PoseWithCovarianceStamped message."""
         t = self.types
         header = self.header(stamp, frame_id)
@@ -160,8 +170,8 @@ class BagWriter:
                        'camera_info': camera_info_topic}
         self.factory = MessageFactory(typestore(ros1=storage == 'ros1'))
         self.counts = {'rgb': 0, 'depth': 0, 'pose': 0, 'camera_info': 0}
-        self._writer: Any = None
-        self._conns: dict[str, Any] = {}
+        self._writer: Ros1Writer | Ros2Writer | None = None
+        self._conns: dict[str, Connection] = {}
 
     def __enter__(self) -> BagWriter:
         self.open()
@@ -176,13 +186,14 @@ class BagWriter:
         if self.storage == 'ros1':
             from rosbags.rosbag1 import Writer as Ros1Writer
 
-            self._writer = Ros1Writer(self.path)
+            writer: Ros1Writer | Ros2Writer = Ros1Writer(self.path)
         else:
             from rosbags.rosbag2 import StoragePlugin, Writer
 
             plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
-            self._writer = Writer(self.path, version=9, storage_plugin=plugin)
-        self._writer.open()
+            writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self._writer = writer
+        writer.open()
         compressed = self.rgb_encoding in ('jpeg', 'png')
         self._add('rgb', 'sensor_msgs/msg/CompressedImage' if compressed
                   else 'sensor_msgs/msg/Image')
@@ -193,8 +204,18 @@ class BagWriter:
             self._add('pose', POSE_MSG_TYPES[self.pose_type])
 
     def _add(self, key: str, msgtype: str) -> None:
-        self._conns[key] = self._writer.add_connection(self.topics[key], msgtype,
-                                                       typestore=self.factory.store)
+        topic = self.topics[key]
+        if topic is None:  # open() and write_camera_info add only the topics they have
+            msg = f'bag {self.path} has no {key} topic'
+            raise ConfigError(msg)
+        self._conns[key] = self._open_writer().add_connection(topic, msgtype,
+                                                              typestore=self.factory.store)
+
+    def _open_writer(self) -> Ros1Writer | Ros2Writer:
+        if self._writer is None:
+            msg = f'bag {self.path} is not open: call open() or use BagWriter in a with block'
+            raise BagDataError(msg)
+        return self._writer
 
     def close(self) -> None:
         """Finish the bag (writes metadata / index)."""
@@ -202,7 +223,7 @@ class BagWriter:
             self._writer.close()
             self._writer = None
 
-    def _write(self, key: str, msg: Any, stamp: float) -> None:
+    def _write(self, key: str, msg: object, stamp: float) -> None:
         conn = self._conns[key]
         store = self.factory.store
         if self.storage == 'ros1':
@@ -210,17 +231,18 @@ class BagWriter:
         else:
             raw = store.serialize_cdr(msg, conn.msgtype)
         sec, nanosec = split_stamp(stamp)
-        self._writer.write(conn, sec * 1_000_000_000 + nanosec, raw)
+        self._open_writer().write(conn, sec * 1_000_000_000 + nanosec, raw)
         self.counts[key] += 1
 
-    def write_tf(self, stamp: float, transforms: list[tuple[str, str, Any]], *,
+    def write_tf(self, stamp: float, transforms: list[tuple[str, str, Pose]], *,
                  static: bool = False) -> None:
         """One tf2_msgs/TFMessage on /tf (or /tf_static): (parent, child, Pose) triples."""
         key = 'tf_static' if static else 'tf'
         if key not in self._conns:
-            self.topics[key] = '/' + key
-            self._conns[key] = self._writer.add_connection(
-                self.topics[key], 'tf2_msgs/msg/TFMessage', typestore=self.factory.store)
+            topic = '/' + key
+            self.topics[key] = topic
+            self._conns[key] = self._open_writer().add_connection(
+                topic, 'tf2_msgs/msg/TFMessage', typestore=self.factory.store)
             self.counts[key] = 0
         t = self.factory.types
         items = []
@@ -237,8 +259,8 @@ class BagWriter:
     def write_rgb(self, stamp: float, rgb: np.ndarray, frame_id: str = '') -> None:
         """One colour message at `stamp` (also used as the bag receive time)."""
         if self.rgb_encoding in ('jpeg', 'png'):
-            fields = images.compressed_fields(rgb, self.rgb_encoding)
-            msg = self.factory.compressed(fields, stamp, frame_id)
+            msg = self.factory.compressed(images.compressed_fields(rgb, self.rgb_encoding),
+                                          stamp, frame_id)
         else:
             fields = images.image_fields(images.rgb_to_pixels(rgb, self.rgb_encoding),
                                          self.rgb_encoding)
@@ -247,12 +269,10 @@ class BagWriter:
 
     def write_depth(self, stamp: float, depth: np.ndarray, frame_id: str = '') -> None:
         """One depth message (metres in, NaN invalid)."""
-        if self.depth_encoding == 'compressedDepth':
-            fields = images.compressed_depth_fields(depth, '16UC1')
-            msg = self.factory.compressed(fields, stamp, frame_id)
-        elif self.depth_encoding == 'compressedDepth32':
-            fields = images.compressed_depth_fields(depth, '32FC1')
-            msg = self.factory.compressed(fields, stamp, frame_id)
+        if self.depth_encoding.startswith('compressedDepth'):
+            stored = '32FC1' if self.depth_encoding == 'compressedDepth32' else '16UC1'
+            msg = self.factory.compressed(images.compressed_depth_fields(depth, stored),
+                                          stamp, frame_id)
         else:
             fields = images.image_fields(images.depth_to_pixels(depth, self.depth_encoding),
                                          self.depth_encoding)

@@ -8,9 +8,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
+
+
+class CameraInfoLike(Protocol):
+    """The sensor_msgs/CameraInfo fields always read.
+
+    K, D and the distortion model are looked up by name: ROS 1 spells them `K` and `D`.
+    """
+
+    @property
+    def width(self) -> int: ...  # noqa: D102
+    @property
+    def height(self) -> int: ...  # noqa: D102
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,7 +131,7 @@ class Intrinsics:
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
     @classmethod
-    def from_matrix(cls, k: Any, width: int, height: int) -> Intrinsics:
+    def from_matrix(cls, k: npt.ArrayLike, width: int, height: int) -> Intrinsics:
         """From a 3x3 K or its 9 row-major values (`CameraInfo.k`)."""
         m = np.asarray(k, dtype=np.float64).reshape(-1)
         if m.size != 9:
@@ -126,7 +139,7 @@ class Intrinsics:
         return cls(fx=m[0], fy=m[4], cx=m[2], cy=m[5], width=width, height=height)
 
     @classmethod
-    def from_camera_info(cls, msg: Any) -> Intrinsics:
+    def from_camera_info(cls, msg: CameraInfoLike) -> Intrinsics:
         """From a `sensor_msgs/CameraInfo`-like object (`k` or ROS 1 `K`, `width`, `height`).
 
         Raises:

@@ -19,9 +19,10 @@ import struct
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Protocol, TypedDict, TypeVar, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros import defaults
 from dad_ros.errors import ImageFormatError
@@ -55,25 +56,64 @@ MAX_MM_DEPTH = 65.535
 #: Metres per unit of a 16-bit depth image (millimetres; see `dad_ros.defaults`).
 MM_DEPTH_SCALE = defaults.MM_DEPTH_SCALE
 
-Fields = dict[str, Any]
 
 
-class ImageMessage(Protocol):
-    """The sensor_msgs/Image fields read here (rclpy and rosbags messages both have them)."""
+class ImageFields(TypedDict):
+    """sensor_msgs/Image fields without the header, as `image_fields` makes them."""
 
     height: int
     width: int
     encoding: str
     is_bigendian: int
     step: int
-    data: Any  # numpy array, bytes, array.array or list of ints
+    data: npt.NDArray[np.uint8]
+
+
+class CompressedFields(TypedDict):
+    """sensor_msgs/CompressedImage fields without the header (`compressed*_fields`)."""
+
+    format: str
+    data: npt.NDArray[np.uint8]
+
+
+#: Either kind of field dict; `_finish` adds a header when no message class is given.
+Fields = ImageFields | CompressedFields
+
+
+class ImageMessage(Protocol):
+    """The sensor_msgs/Image fields read here (rclpy and rosbags messages both have them).
+
+    Read-only properties, so any message class whose fields are narrower types fits.
+    """
+
+    @property
+    def height(self) -> int: ...  # noqa: D102
+    @property
+    def width(self) -> int: ...  # noqa: D102
+    @property
+    def encoding(self) -> str: ...  # noqa: D102
+    @property
+    def is_bigendian(self) -> int: ...  # noqa: D102
+    @property
+    def step(self) -> int: ...  # noqa: D102
+    @property
+    def data(self) -> object:
+        """Numpy array, bytes, array.array or list of ints."""
+        ...
 
 
 class CompressedImageMessage(Protocol):
     """The sensor_msgs/CompressedImage fields read here."""
 
-    format: str
-    data: Any
+    @property
+    def format(self) -> str: ...  # noqa: D102
+    @property
+    def data(self) -> object:
+        """Numpy array, bytes, array.array or list of ints."""
+        ...
+
+#: The message class `fill_image` / `fill_compressed` fill in and hand back (rclpy's or rosbags').
+M = TypeVar('M')
 
 
 #: What the decoders accept: either message, told apart by `is_compressed`.
@@ -96,12 +136,12 @@ def _canonical(encoding: str) -> str | None:
     return None
 
 
-def _buffer(data: Any) -> np.ndarray:
+def _buffer(data: object) -> np.ndarray:
     """View as flat uint8 the a message's data field (numpy, bytes, array.array or list)."""
     if isinstance(data, np.ndarray):
         return data.reshape(-1).view(np.uint8) if data.dtype != np.uint8 else data.reshape(-1)
-    try:
-        return np.frombuffer(data, dtype=np.uint8)
+    try:  # any buffer; numpy raises TypeError for the rest (lists)
+        return np.frombuffer(cast(bytes, data), dtype=np.uint8)
     except TypeError:
         return np.asarray(data, dtype=np.uint8).reshape(-1)
 
@@ -424,7 +464,7 @@ def _check_array(array_: np.ndarray, encoding: str) -> tuple[np.dtype, int]:
 
 
 def image_fields(pixels: np.ndarray, encoding: str, *, big_endian: bool | None = None,
-                 step: int | None = None) -> Fields:
+                 step: int | None = None) -> ImageFields:
     """sensor_msgs/Image fields (no header) for pixels already in `encoding`'s layout.
 
     Args:
@@ -510,17 +550,18 @@ def depth_to_pixels(depth: np.ndarray, encoding: str = '32FC1') -> np.ndarray:
     raise ImageFormatError(f'{encoding!r} is not a depth encoding ({", ".join(DEPTH_ENCODINGS)})')
 
 
-def _finish(fields: Fields, factory: Callable[..., Any] | None, header: Any) -> Any:
+def _finish(fields: ImageFields, factory: Callable[..., object] | None,
+            header: object) -> object:
     if factory is None:
         if header is not None:
-            fields['header'] = header
+            return {**fields, 'header': header}
         return fields
     return factory(header=header, **fields)
 
 
 def rgb_to_image(rgb: np.ndarray, encoding: str = 'rgb8', *,
-                 factory: Callable[..., Any] | None = None, header: Any = None,
-                 big_endian: bool | None = None, step: int | None = None) -> Any:
+                 factory: Callable[..., object] | None = None, header: object = None,
+                 big_endian: bool | None = None, step: int | None = None) -> object:
     """Build an Image message (via `factory`, e.g. a rosbags class) or field dict from RGB."""
     fields = image_fields(rgb_to_pixels(rgb, encoding), encoding, big_endian=big_endian,
                           step=step)
@@ -528,8 +569,8 @@ def rgb_to_image(rgb: np.ndarray, encoding: str = 'rgb8', *,
 
 
 def depth_to_image(depth: np.ndarray, encoding: str = '32FC1', *,
-                   factory: Callable[..., Any] | None = None, header: Any = None,
-                   big_endian: bool | None = None, step: int | None = None) -> Any:
+                   factory: Callable[..., object] | None = None, header: object = None,
+                   big_endian: bool | None = None, step: int | None = None) -> object:
     """Build an Image message (via `factory`) or field dict from metres, NaN invalid."""
     fields = image_fields(depth_to_pixels(depth, encoding), encoding, big_endian=big_endian,
                           step=step)
@@ -537,7 +578,7 @@ def depth_to_image(depth: np.ndarray, encoding: str = '32FC1', *,
 
 
 def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90,
-                      encoding: str = 'rgb8') -> Fields:
+                      encoding: str = 'rgb8') -> CompressedFields:
     """CompressedImage fields (format, data) the way image_transport's `compressed` writes them.
 
     Colour is encoded as bgr8 (OpenCV order) whatever `encoding` names; the format string
@@ -564,7 +605,7 @@ def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90
 def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
                             depth_max: float = DEPTH_MAX,
                             quantization: float = DEPTH_QUANTIZATION,
-                            png_level: int = 3) -> Fields:
+                            png_level: int = 3) -> CompressedFields:
     """CompressedImage fields in image_transport's `compressedDepth png` form.
 
     16UC1 stores millimetres (depths beyond `depth_max` are dropped, as the publisher does);
@@ -598,28 +639,31 @@ def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
     return {'format': f'{canonical}; compressedDepth png', 'data': data}
 
 
-def _set_data(msg: Any, data: np.ndarray) -> None:
+def _set_data(msg: object, data: np.ndarray) -> None:
+    value: object
     if isinstance(getattr(msg, 'data', None), np.ndarray):
-        msg.data = np.ascontiguousarray(data, dtype=np.uint8)
+        value = np.ascontiguousarray(data, dtype=np.uint8)
     else:  # rclpy messages keep uint8[] as array.array('B'); bytes go in without a slow check
-        msg.data = array.array('B', np.ascontiguousarray(data, dtype=np.uint8).tobytes())
+        value = array.array('B', np.ascontiguousarray(data, dtype=np.uint8).tobytes())
+    setattr(msg, 'data', value)  # noqa: B010 (any message class; rclpy's have no types)
 
 
-def fill_image(msg: Any, pixels: np.ndarray, encoding: str, **kwargs: Any) -> Any:
+def fill_image(msg: M, pixels: np.ndarray, encoding: str, *, big_endian: bool | None = None,
+               step: int | None = None) -> M:
     """Set the image fields of any Image-like message object in place and return it.
 
     `pixels` is in the encoding's layout (see image_fields); the header is left alone. Works for
     rclpy messages (data becomes array.array('B')) and rosbags dataclasses (numpy data).
     """
-    fields = image_fields(pixels, encoding, **kwargs)
+    fields = image_fields(pixels, encoding, big_endian=big_endian, step=step)
     for name in ('height', 'width', 'encoding', 'is_bigendian', 'step'):
         setattr(msg, name, fields[name])
     _set_data(msg, fields['data'])
     return msg
 
 
-def fill_compressed(msg: Any, fields: Fields) -> Any:
+def fill_compressed(msg: M, fields: CompressedFields) -> M:
     """Set `format` and `data` of any CompressedImage-like message from *_fields output."""
-    msg.format = fields['format']
+    setattr(msg, 'format', fields['format'])  # noqa: B010 (as in _set_data)
     _set_data(msg, fields['data'])
     return msg

@@ -8,7 +8,7 @@ the covered time span (or inside a gap longer than `max_gap`) get no pose.
 from __future__ import annotations
 
 import bisect
-from typing import Any
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -23,12 +23,46 @@ POSE_TYPES = (
 )
 
 
-def pose_from_msg(msg: Any) -> Pose:
+class _Point(Protocol):
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def z(self) -> float: ...
+
+
+class _Quaternion(_Point, Protocol):
+    @property
+    def w(self) -> float: ...
+
+
+class PoseFields(Protocol):
+    """geometry_msgs/Pose: what every pose message holds in the end."""
+
+    @property
+    def position(self) -> _Point: ...  # noqa: D102
+    @property
+    def orientation(self) -> _Quaternion: ...  # noqa: D102
+
+
+class PoseMessage(Protocol):
+    """Odometry, PoseStamped or PoseWithCovarianceStamped, read by field name.
+
+    `pose` is a geometry_msgs/Pose, or a PoseWithCovariance whose own `pose` is one.
+    """
+
+    @property
+    def pose(self) -> object: ...  # noqa: D102
+
+
+def pose_from_msg(msg: PoseMessage) -> Pose:
     """Read the pose of an Odometry, PoseStamped or PoseWithCovarianceStamped (by fields)."""
     pose = msg.pose
     if hasattr(pose, 'pose'):  # Odometry / PoseWithCovarianceStamped wrap a PoseWithCovariance
         pose = pose.pose
-    p, q = pose.position, pose.orientation
+    fields = cast(PoseFields, pose)  # the fields are read by name: any message class fits
+    p, q = fields.position, fields.orientation
     return Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
 
 
@@ -93,7 +127,7 @@ class PoseTrack:
         self._stamps.insert(pos, stamp)
         self._poses.insert(pos, pose)
 
-    def add_msg(self, msg: Any) -> float | None:
+    def add_msg(self, msg: PoseMessage) -> float | None:
         """Insert the pose of a message by its header stamp; returns that stamp (s)."""
         ns = header_stamp_ns(msg)
         if ns is None:

@@ -22,9 +22,20 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol
 
 from dad_ros.util.stamps import header_stamp_ns, sec_to_ns
+
+#: A set of messages, one per input, in input order (messages are opaque here: only their
+#: header stamp is read).
+MessageSet = tuple[object, ...]
+
+
+class MessageFilter(Protocol):
+    """What `connectInput` needs of an input (a message_filters.Subscriber has it)."""
+
+    def registerCallback(self, cb: Callable[..., object], *args: object) -> object:  # noqa: N802
+        """Call `cb(msg, *args)` for every message."""
 
 
 @dataclass
@@ -58,7 +69,7 @@ class ApproximateTimeSynchronizer:
 
     """
 
-    def __init__(self, fs: int | Sequence[Any], queue_size: int, slop: float,
+    def __init__(self, fs: int | Sequence[MessageFilter], queue_size: int, slop: float,
                  allow_headerless: bool = False) -> None:
         n_inputs = fs if isinstance(fs, int) else len(fs)
         if n_inputs < 2:
@@ -73,11 +84,11 @@ class ApproximateTimeSynchronizer:
         self.allow_headerless = allow_headerless
         self._slop_ns = sec_to_ns(slop)
         self._stamps: list[list[int]] = [[] for _ in range(n_inputs)]
-        self._msgs: list[list[Any]] = [[] for _ in range(n_inputs)]
+        self._msgs: list[list[object]] = [[] for _ in range(n_inputs)]
         self._last: list[int | None] = [None] * n_inputs
-        self._callbacks: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
+        self._callbacks: list[tuple[Callable[..., object], tuple[object, ...]]] = []
         self._lock = threading.Lock()
-        self._pending: deque[tuple[Any, ...]] = deque()
+        self._pending: deque[MessageSet] = deque()
         self._delivering = False
         zeros = [0] * n_inputs
         self.stats = SyncStats(stale=list(zeros), unmatched=list(zeros), overflow=list(zeros),
@@ -87,20 +98,20 @@ class ApproximateTimeSynchronizer:
 
     # -- message_filters-compatible API ---------------------------------------------------------
 
-    def connectInput(self, fs: Sequence[Any]) -> None:  # noqa: N802 (message_filters name)
+    def connectInput(self, fs: Sequence[MessageFilter]) -> None:  # noqa: N802 (message_filters name)
         """Feed each filter's messages into input `i` (filters must have registerCallback)."""
         if len(fs) != self.n_inputs:
             raise ValueError(f'expected {self.n_inputs} filters, got {len(fs)}')
         for index, f in enumerate(fs):
             f.registerCallback(self.add, index)
 
-    def registerCallback(self, cb: Callable[..., Any], *args: Any) -> None:  # noqa: N802
+    def registerCallback(self, cb: Callable[..., object], *args: object) -> None:  # noqa: N802
         """Call `cb(msg_0, ..., msg_{n-1}, *args)` for every set, in time order."""
         self._callbacks.append((cb, args))
 
     # -- feeding ----------------------------------------------------------------------------------
 
-    def add(self, msg: Any, index: int, stamp: float | None = None) -> None:
+    def add(self, msg: object, index: int, stamp: float | None = None) -> None:
         """Offer one message to input `index` (stamp in seconds overrides the header stamp)."""
         ready = self._insert(msg, index, stamp)
         self._deliver(ready)
@@ -126,7 +137,7 @@ class ApproximateTimeSynchronizer:
 
     # -- internals --------------------------------------------------------------------------------
 
-    def _insert(self, msg: Any, index: int, stamp: float | None) -> list[tuple[Any, ...]]:
+    def _insert(self, msg: object, index: int, stamp: float | None) -> list[MessageSet]:
         if not 0 <= index < self.n_inputs:
             raise IndexError(f'input index {index} out of range for {self.n_inputs} inputs')
         stamp_ns = sec_to_ns(stamp) if stamp is not None else header_stamp_ns(msg)
@@ -154,9 +165,9 @@ class ApproximateTimeSynchronizer:
                 self.stats.overflow[index] += 1
             return self._match(final=False)
 
-    def _match(self, final: bool) -> list[tuple[Any, ...]]:
+    def _match(self, final: bool) -> list[MessageSet]:
         """Form every decidable set; caller holds the lock."""
-        ready: list[tuple[Any, ...]] = []
+        ready: list[MessageSet] = []
         stamps = self._stamps
         while all(stamps):
             anchor = min(range(self.n_inputs), key=lambda i: stamps[i][0])
@@ -195,7 +206,7 @@ class ApproximateTimeSynchronizer:
         self._msgs[index].pop(0)
         self.stats.unmatched[index] += 1
 
-    def _deliver(self, ready: list[tuple[Any, ...]]) -> None:
+    def _deliver(self, ready: list[MessageSet]) -> None:
         """Run callbacks outside the lock; one deliverer at a time keeps sets in order."""
         with self._lock:
             self._pending.extend(ready)

@@ -9,9 +9,9 @@ their two samples around the asked time and never extrapolated.
 from __future__ import annotations
 
 import bisect
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol
 
 import numpy as np
 
@@ -19,11 +19,61 @@ from dad_ros.data.frame import Pose
 from dad_ros.data.poses import interpolate
 from dad_ros.errors import BagDataError
 from dad_ros.util.se3 import invert, make_transform, split_transform
+from dad_ros.util.stamps import StampLike
 
 #: The prefix that turns a pose topic into a TF chain: `tf:odom:base_link`.
 TF_PREFIX = 'tf:'
 TF_TOPIC = '/tf'
 TF_STATIC_TOPIC = '/tf_static'
+
+
+class _Vector(Protocol):
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def z(self) -> float: ...
+
+
+class _Rotation(_Vector, Protocol):
+    @property
+    def w(self) -> float: ...
+
+
+class _Transform(Protocol):
+    @property
+    def translation(self) -> _Vector: ...
+    @property
+    def rotation(self) -> _Rotation: ...
+
+
+class _Stamp(StampLike, Protocol):
+    @property
+    def nanosec(self) -> int: ...
+
+
+class _Header(Protocol):
+    @property
+    def stamp(self) -> _Stamp: ...
+    @property
+    def frame_id(self) -> str: ...
+
+
+class _TransformStamped(Protocol):
+    @property
+    def header(self) -> _Header: ...
+    @property
+    def child_frame_id(self) -> str: ...
+    @property
+    def transform(self) -> _Transform: ...
+
+
+class TfMessage(Protocol):
+    """The tf2_msgs/TFMessage fields read here (rosbags and rclpy messages both have them)."""
+
+    @property
+    def transforms(self) -> Sequence[_TransformStamped]: ...  # noqa: D102
 
 
 class TfChainError(BagDataError):
@@ -94,7 +144,7 @@ class TfTree:
         else:
             edge.add(stamp, pose)
 
-    def add_msg(self, msg: Any, *, static: bool) -> None:
+    def add_msg(self, msg: TfMessage, *, static: bool) -> None:
         """A tf2_msgs/TFMessage (from rosbags or rclpy)."""
         for tf in msg.transforms:
             t, r = tf.transform.translation, tf.transform.rotation
@@ -169,7 +219,8 @@ class TfTree:
                 yield stamp, pose
 
 
-def tree_from_messages(messages: Iterable[tuple[str, Any]], max_gap: float = 1.0) -> TfTree:
+def tree_from_messages(messages: Iterable[tuple[str, TfMessage]],
+                       max_gap: float = 1.0) -> TfTree:
     """A TfTree from (topic, TFMessage) pairs of /tf and /tf_static."""
     tree = TfTree(max_gap)
     for topic, msg in messages:

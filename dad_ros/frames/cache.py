@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, BinaryIO, Protocol
 
 import numpy as np
 
@@ -50,7 +50,8 @@ NPY_MAGIC = b'\x93NUMPY'
 #: format aligns data; room for a 4-dimensional shape with 19-digit sizes).
 NPY_HEADER_BYTES = 192
 
-Progress = Callable[[Iterable[Any], str], Iterable[Any]]
+#: Wraps the frame iterator in a progress bar: (frames, description) -> the same frames.
+Progress = Callable[[Iterable[Frame], str], Iterable[Frame]]
 Topics = dict[str, str | None]
 
 
@@ -142,21 +143,21 @@ def source_name(path: str | Path) -> str:
     return name
 
 
-def source_signature(path: str | Path) -> list[Any]:
+def source_signature(path: str | Path) -> list[object]:
     """Paths, sizes and mtimes of everything under `path`: changes when the data changes."""
     p = Path(path)
     if not p.exists():
         msg = f'input {p} does not exist'
         raise BagDataError(msg)
     files = [p] if p.is_file() else sorted(q for q in p.rglob('*') if q.is_file())
-    sig: list[Any] = [str(p.resolve())]
+    sig: list[object] = [str(p.resolve())]
     for q in files:
         st = q.stat()
         sig.append([str(q.relative_to(p)) if q != p else q.name, st.st_size, st.st_mtime_ns])
     return sig
 
 
-def cache_key(parts: Any) -> str:
+def cache_key(parts: object) -> str:
     """Short stable hash of JSON-able parts."""
     blob = json.dumps(parts, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:20]
@@ -410,9 +411,9 @@ class _RowWriter:
     def __init__(self, path: Path) -> None:
         self.path = path
         self._stack = contextlib.ExitStack()
-        self._file: Any = None
+        self._file: BinaryIO | None = None
         self._shape: tuple[int, ...] | None = None
-        self._dtype: np.dtype[Any] | None = None
+        self._dtype: np.dtype[np.generic] | None = None
         self.rows = 0
 
     def __enter__(self) -> _RowWriter:
@@ -420,6 +421,12 @@ class _RowWriter:
         self._file = self._stack.enter_context(open(tmp, 'wb'))
         self._file.write(b'\0' * NPY_HEADER_BYTES)
         return self
+
+    def _out(self) -> BinaryIO:
+        if self._file is None:
+            msg = f'rows for {self.path} are written inside a with block'
+            raise ValueError(msg)
+        return self._file
 
     def append(self, row: np.ndarray) -> None:
         """Write one row (every row must have the first one's shape and dtype)."""
@@ -429,7 +436,7 @@ class _RowWriter:
         elif row.shape != self._shape or row.dtype != self._dtype:
             msg = f'row {self.rows} is {row.dtype}{row.shape}, expected {self._dtype}{self._shape}'
             raise ValueError(msg)
-        self._file.write(row.tobytes())
+        self._out().write(row.tobytes())
         self.rows += 1
 
     def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
@@ -441,15 +448,16 @@ class _RowWriter:
             if self._shape is None or self._dtype is None:
                 msg = f'no rows were written to {self.path}'
                 raise ValueError(msg)
-            self._file.seek(0)
-            self._file.write(_npy_header((self.rows, *self._shape), self._dtype))
+            out = self._out()
+            out.seek(0)
+            out.write(_npy_header((self.rows, *self._shape), self._dtype))
         except BaseException as err:
             self._stack.__exit__(type(err), err, err.__traceback__)
             raise
         self._stack.close()  # closes, fsyncs and renames over the target
 
 
-def _npy_header(shape: tuple[int, ...], dtype: np.dtype[Any]) -> bytes:
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype[np.generic]) -> bytes:
     """NPY 1.0 magic, version and header dict, padded with spaces to NPY_HEADER_BYTES."""
     text = repr({'descr': np.lib.format.dtype_to_descr(dtype), 'fortran_order': False,
                  'shape': shape})

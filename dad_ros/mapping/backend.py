@@ -11,14 +11,15 @@ import os
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError
 from dad_ros.mapping.manifest import Fingerprint
-from dad_ros.mapping.records import Match, PoseInput, Record
+from dad_ros.mapping.records import MapStats, Match, PoseInput, Record
+from dad_ros.util.jsontypes import JsonDict
 
 __all__ = ['URI_SCHEMES', 'MapBackend', 'is_uri', 'open_map']
 
@@ -50,7 +51,7 @@ class MapBackend(Protocol):
         ...
 
     @property
-    def fingerprint(self) -> dict[str, Any] | None:
+    def fingerprint(self) -> JsonDict | None:
         """The model fingerprint the map was built with (normalised)."""
         ...
 
@@ -121,7 +122,7 @@ class MapBackend(Protocol):
         """Every session id, ascending."""
         ...
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> MapStats:
         """Counts, model and index as plain JSON-able values."""
         ...
 
@@ -160,7 +161,8 @@ def is_uri(location: str | os.PathLike[str]) -> bool:
 
 
 def open_map(location: str | os.PathLike[str], dim: int | None = None,
-             fingerprint: Fingerprint = None, *, preprocessing: dict[str, Any] | None = None,
+             fingerprint: Fingerprint = None, *,
+             preprocessing: Mapping[str, object] | None = None,
              readonly: bool = False, robot: str | None = None) -> MapBackend:
     """Open the map a path or URI names: embedded for a path, PostgreSQL for a URI.
 

@@ -24,7 +24,6 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -36,11 +35,13 @@ from dad_ros.mapping.lifecycle import SearchIndex, stored_index_stats
 from dad_ros.mapping.manifest import (
     Fingerprint,
     Manifest,
+    json_settings,
     normalize_fingerprint,
     read_manifest,
     write_manifest,
 )
 from dad_ros.mapping.records import (
+    MapStats,
     Match,
     PoseInput,
     Record,
@@ -54,6 +55,7 @@ from dad_ros.mapping.records import (
 )
 from dad_ros.mapping.store import SYNC_MODES, KeyframeStore, NewKeyframe, Row
 from dad_ros.mapping.tools import export_npz, import_npz, map_problems, map_stats
+from dad_ros.util.jsontypes import JsonDict
 
 __all__ = ['DescriptorMap', 'MapOptions', 'Match', 'Record']
 
@@ -115,7 +117,8 @@ class DescriptorMap:
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], dim: int | None = None,
-             fingerprint: Fingerprint = None, *, preprocessing: dict[str, Any] | None = None,
+             fingerprint: Fingerprint = None, *,
+             preprocessing: Mapping[str, object] | None = None,
              options: MapOptions | None = None) -> DescriptorMap:
         """Open the map at ``path`` for reading and writing, creating it when absent.
 
@@ -259,7 +262,7 @@ class DescriptorMap:
         return self.manifest.dim
 
     @property
-    def fingerprint(self) -> dict[str, Any] | None:
+    def fingerprint(self) -> JsonDict | None:
         """The model fingerprint the map was built with (normalised)."""
         return self.manifest.fingerprint
 
@@ -610,7 +613,7 @@ class DescriptorMap:
         """Add every record of an ``export`` file to the current session; how many."""
         return import_npz(self, source)
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> MapStats:
         """Report counts, model, index, attachments and sizes as plain JSON-able values."""
         with self._mutex:
             self._check_open()
@@ -636,7 +639,7 @@ class DescriptorMap:
 
 
 def _manifest_for_writing(layout: MapLayout, dim: int | None, fingerprint: Fingerprint,
-                          preprocessing: dict[str, Any] | None,
+                          preprocessing: Mapping[str, object] | None,
                           options: MapOptions) -> tuple[Manifest, Path | None]:
     """The manifest of the map a writable open works on, and where a mismatch was moved."""
     root = layout.root
@@ -653,7 +656,7 @@ def _manifest_for_writing(layout: MapLayout, dim: int | None, fingerprint: Finge
             replaced = layout.move_aside()
             LOG.warning('map %s did not match the model; moved it to %s', root, replaced)
     manifest = Manifest(dim=_check_dim(root, dim), fingerprint=normalize_fingerprint(fingerprint),
-                        preprocessing=dict(preprocessing or {}),
+                        preprocessing=json_settings(preprocessing),
                         index=(options.index or IndexConfig()).to_dict())
     layout.create(manifest)
     return manifest, replaced

@@ -12,18 +12,60 @@ the inner product of the original unit vectors (|x - q|^2 = 2 - 2 x.q).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar, Protocol, cast
 
 import faiss
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.mapping.errors import MapCorruptError, MapError
 from dad_ros.util import atomic_path
+from dad_ros.util.jsontypes import JsonDict
 
 INDEX_NAME = 'index.faiss'
 METHODS = ('pca-sq8', 'pca-flat', 'hnsw')
+
+
+class _RemoveIds(Protocol):
+    """faiss' Python ``remove_ids`` takes an id array (its stubs name the C++ IDSelector)."""
+
+    def remove_ids(self, ids: npt.NDArray[np.int64]) -> int: ...  # noqa: D102
+
+
+class _Hnsw(Protocol):
+    """The faiss HNSW graph settings used here (``nb_neighbors`` is not in faiss' stubs)."""
+
+    efSearch: int  # noqa: N815 (faiss' name)
+
+    def nb_neighbors(self, layer_no: int) -> int: ...  # noqa: D102
+
+
+class _SimdKernels(Protocol):
+    """faiss' SIMD helper used by ``row_dots`` (not in faiss' stubs; arguments are swig_ptr)."""
+
+    def fvec_inner_products_ny(self, out: object, x: object, y: object, d: int,  # noqa: D102
+                               ny: int) -> None: ...
+
+
+def _remove_ids(index: faiss.IndexIDMap, ids: npt.NDArray[np.int64]) -> None:
+    cast(_RemoveIds, index).remove_ids(ids)
+
+
+def _setting(name: str, value: object) -> int | str | None:
+    """One stored index setting, checked for the type its field has."""
+    if name == 'method':
+        if isinstance(value, str):
+            return value
+    elif isinstance(value, int) and not isinstance(value, bool):
+        return value
+    elif name == 'approximate_above' and value is None:
+        return None
+    kind = 'a string' if name == 'method' else 'an integer'
+    msg = f'index setting {name} must be {kind}, not {value!r}'
+    raise MapError(msg)
 
 
 @dataclass(frozen=True)
@@ -67,14 +109,16 @@ class IndexConfig:
         """
         return self.approximate_above is not None and count >= self.approximate_above
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonDict:
         """Return the settings worth keeping with the map."""
         return {name: getattr(self, name) for name in self.STORED}
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], threads: int | None = None) -> IndexConfig:
+    def from_dict(cls, values: Mapping[str, object], threads: int | None = None) -> IndexConfig:
         """Rebuild settings read from a manifest; unknown keys are ignored (newer writers)."""
-        return cls(**{k: v for k, v in values.items() if k in cls.STORED}, threads=threads)
+        settings = {k: _setting(k, v) for k, v in values.items() if k in cls.STORED}
+        # Each value has its field's type now (_setting); mypy cannot tie keys to fields.
+        return cls(**settings, threads=threads)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -98,8 +142,7 @@ class ExactIndex:
 
     def __init__(self, dim: int) -> None:
         self.dim = dim
-        # faiss' SWIG classes take numpy arrays where its stubs name C++ types: typed as Any.
-        self.index: Any = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
 
     def __len__(self) -> int:
         return int(self.index.ntotal)
@@ -111,7 +154,7 @@ class ExactIndex:
 
     def remove(self, ids: np.ndarray) -> None:
         """Forget these ids."""
-        self.index.remove_ids(np.ascontiguousarray(ids, dtype=np.int64))
+        _remove_ids(self.index, np.ascontiguousarray(ids, dtype=np.int64))
 
     def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-n (scores [q, n], ids [q, n]); missing slots have id -1."""
@@ -168,17 +211,24 @@ class ApproximateIndex:
 
     persistent = True
 
-    def __init__(self, index: Any, dim: int, owner: object = None) -> None:
+    def __init__(self, index: faiss.IndexIDMap, dim: int, owner: object = None) -> None:
         # ``owner`` is the wrapper that owns the C++ object; downcast views do not, so it must
-        # outlive them or faiss frees the index under our feet. The downcast views are typed
-        # Any: their class is only known at run time.
+        # outlive them or faiss frees the index under our feet. The downcast views' classes
+        # are only known at run time: checked here (``train`` and ``load`` build them so).
         self._owner = owner
         self.index = index
         self.dim = dim
-        pre: Any = faiss.downcast_index(index.index)
+        pre = faiss.downcast_index(index.index)
+        transform = (faiss.downcast_VectorTransform(pre.chain.at(0))
+                     if isinstance(pre, faiss.IndexPreTransform) else None)
+        if not isinstance(pre, faiss.IndexPreTransform) or not isinstance(
+                transform, faiss.LinearTransform):
+            msg = 'a faiss index that is not IDMap(PreTransform(LinearTransform, ...))'
+            raise MapCorruptError(msg)
         self._pre = pre
-        self._inner: Any = faiss.downcast_index(pre.index)
-        transform: Any = faiss.downcast_VectorTransform(pre.chain.at(0))
+        self._inner = faiss.downcast_index(pre.index)
+        self._hnsw = (cast(_Hnsw, self._inner.hnsw)
+                      if isinstance(self._inner, faiss.IndexHNSW) else None)
         self.reduced_dim = int(self._inner.d)
         self._matrix = faiss.vector_to_array(transform.A).reshape(self.reduced_dim, dim)
         self._offset = faiss.vector_to_array(transform.b)
@@ -199,10 +249,11 @@ class ApproximateIndex:
         faiss.copy_array_to_vector(components.ravel(), transform.A)
         faiss.copy_array_to_vector(-(components @ mean), transform.b)
         transform.is_trained = True
-        inner: Any
+        inner: faiss.Index
         if config.method == 'hnsw':
-            inner = faiss.IndexHNSWFlat(reduced, config.hnsw_m)
-            inner.hnsw.efConstruction = config.ef_construction
+            graph = faiss.IndexHNSWFlat(reduced, config.hnsw_m)
+            graph.hnsw.efConstruction = config.ef_construction
+            inner = graph
         elif config.method == 'pca-sq8':
             inner = faiss.IndexScalarQuantizer(reduced, faiss.ScalarQuantizer.QT_8bit)
             codes = (np.asarray(sample, dtype=np.float32) - mean) @ components.T
@@ -218,7 +269,7 @@ class ApproximateIndex:
         """Tell whether this index was built with the settings ``config`` asks for."""
         return (self.kind == config.method
                 and self.reduced_dim == max(1, min(config.pca_dim, self.dim))
-                and (self.kind != 'hnsw' or self._inner.hnsw.nb_neighbors(1) == config.hnsw_m))
+                and (self._hnsw is None or self._hnsw.nb_neighbors(1) == config.hnsw_m))
 
     def __len__(self) -> int:
         return int(self.index.ntotal)
@@ -253,7 +304,7 @@ class ApproximateIndex:
 
     def remove(self, ids: np.ndarray) -> None:
         """Forget these ids (scanned codes only)."""
-        self.index.remove_ids(np.ascontiguousarray(ids, dtype=np.int64))
+        _remove_ids(self.index, np.ascontiguousarray(ids, dtype=np.int64))
         self._ids = faiss.vector_to_array(self.index.id_map).astype(np.int64)
 
     def project(self, queries: np.ndarray) -> np.ndarray:
@@ -265,8 +316,8 @@ class ApproximateIndex:
     def shortlist(self, queries: np.ndarray, n: int, ef_search: int) -> np.ndarray:
         """Ids [q, n] of the approximate nearest neighbours (-1 where fewer exist)."""
         n = max(1, min(n, len(self)))
-        if self.kind == 'hnsw':
-            self._inner.hnsw.efSearch = max(ef_search, n)
+        if self._hnsw is not None:
+            self._hnsw.efSearch = max(ef_search, n)
         _, positions = self._inner.search(self.project(queries), n)
         return np.where(positions >= 0, self._ids[np.maximum(positions, 0)], -1)
 
@@ -277,9 +328,9 @@ class ApproximateIndex:
     def nbytes(self) -> int:
         """Approximate memory the index holds (codes, graph links, ids, PCA matrix)."""
         per = (1 if self.kind == 'pca-sq8' else 4) * self.reduced_dim + 8
-        if self.kind == 'hnsw':
+        if self._hnsw is not None:
             # Level-0 links (2M ints) plus the few upper levels (about 1/M of the nodes).
-            per += int(4 * self._inner.hnsw.nb_neighbors(0) * 1.1)
+            per += int(4 * self._hnsw.nb_neighbors(0) * 1.1)
         return len(self) * per + 4 * self.dim * (self.reduced_dim + 1)
 
     def save(self, path: Path) -> None:
@@ -301,16 +352,14 @@ class ApproximateIndex:
             msg = (f'map index {path} is corrupt or truncated ({first}); rebuild it from the '
                    f'database with `dad_ros map compact {path.parent}`')
             raise MapCorruptError(msg) from None
-        index: Any = faiss.downcast_index(raw)
-        pre: Any = None
-        ok = isinstance(index, faiss.IndexIDMap)
-        if ok:
+        index = faiss.downcast_index(raw)
+        ok = False
+        if isinstance(index, faiss.IndexIDMap):
             pre = faiss.downcast_index(index.index)
-            ok = isinstance(pre, faiss.IndexPreTransform) and pre.chain.size() == 1
-        if ok:
-            ok = isinstance(faiss.downcast_VectorTransform(pre.chain.at(0)),
-                            faiss.LinearTransform)
-        if not ok:
+            ok = (isinstance(pre, faiss.IndexPreTransform) and pre.chain.size() == 1
+                  and isinstance(faiss.downcast_VectorTransform(pre.chain.at(0)),
+                                 faiss.LinearTransform))
+        if not ok or not isinstance(index, faiss.IndexIDMap):
             msg = f'map index {path} is not a dad_ros approximate index'
             raise MapCorruptError(msg)
         if int(index.d) != dim:
@@ -329,7 +378,7 @@ def row_dots(rows: np.ndarray, vector: np.ndarray) -> np.ndarray:
     vector = np.ascontiguousarray(vector, dtype=np.float32)
     out = np.empty(len(rows), dtype=np.float32)
     if len(rows):
-        kernels: Any = faiss  # the SIMD helpers are not in faiss' type stubs
+        kernels = cast(_SimdKernels, faiss)  # the SIMD helpers are not in faiss' type stubs
         kernels.fvec_inner_products_ny(faiss.swig_ptr(out), faiss.swig_ptr(vector),
                                        faiss.swig_ptr(rows), rows.shape[1], len(rows))
     return out

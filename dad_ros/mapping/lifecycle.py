@@ -15,13 +15,16 @@ import logging
 import time
 from collections.abc import Callable, Collection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dad_ros.mapping.errors import MapCorruptError
 from dad_ros.mapping.index import ApproximateIndex, ExactIndex, IndexConfig, row_dots, set_threads
 from dad_ros.mapping.store import KeyframeStore
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.records import IndexStats
 
 LOG = logging.getLogger(__name__)
 
@@ -210,7 +213,7 @@ class SearchIndex:
 
     # -- reporting ------------------------------------------------------------------------
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> IndexStats:
         """Kind, entries, memory and settings of the index in use."""
         return {'kind': self.kind, 'entries': len(self), 'memory_bytes': self.structure.nbytes(),
                 'settings': self.config.to_dict()}
@@ -239,7 +242,7 @@ class SearchIndex:
 
 
 def stored_index_stats(path: Path, dim: int, config: IndexConfig,
-                       ids: Collection[int]) -> dict[str, Any]:
+                       ids: Collection[int]) -> IndexStats:
     """Describe the index a map would search with, without building it (``map info``)."""
     settings = config.to_dict()
     if path.exists():

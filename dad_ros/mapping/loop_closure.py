@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +20,8 @@ import numpy as np
 from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
     from dad_ros.data.frame import Pose
     from dad_ros.mapping.backend import MapBackend
     from dad_ros.mapping.records import Match, PoseInput
@@ -173,7 +175,7 @@ class CandidateSelector:
             self._history.append(raw)
         return [replace(c, rank=i + 1) for i, c in enumerate(accepted[:cfg.top_k])]
 
-    def query(self, dmap: MapBackend, descriptor: Any, query_stamp: float,
+    def query(self, dmap: MapBackend, descriptor: ArrayLike, query_stamp: float,
               query_id: int = -1, query_pose: PoseInput = None) -> list[Candidate]:
         """Search ``dmap`` and select; recency is filtered inside the search so it widens."""
         session = self.session if self.session is not None else dmap.session

@@ -10,24 +10,26 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
 from dad_ros.util import atomic_write
+from dad_ros.util.jsontypes import JsonDict, JsonObject
 
 FORMAT = 'dad_ros.map'
 VERSION = 1
 MANIFEST_NAME = 'manifest.json'
 
-Fingerprint = str | dict[str, Any] | None
+#: What a caller names its model by: a string, a dict of parts (JSON-serialisable), or None.
+Fingerprint = str | Mapping[str, object] | None
 
 #: How the mismatch errors tell a user to start over instead.
 START_OVER = 'open it with MapOptions(on_mismatch="new") to start a new map'
 
 
-def normalize_fingerprint(fingerprint: Fingerprint) -> dict[str, Any] | None:
+def normalize_fingerprint(fingerprint: Fingerprint) -> JsonDict | None:
     """Bring a fingerprint to one comparable form.
 
     A plain string names a single model (for example the base weights' sha256); a dict may hold
@@ -39,7 +41,8 @@ def normalize_fingerprint(fingerprint: Fingerprint) -> dict[str, Any] | None:
         return {'model': fingerprint}
     if isinstance(fingerprint, dict):
         try:
-            return json.loads(json.dumps(fingerprint, sort_keys=True))
+            normal: JsonDict = json.loads(json.dumps(fingerprint, sort_keys=True))
+            return normal
         except (TypeError, ValueError) as err:
             msg = f'map fingerprint must be JSON-serialisable: {err}'
             raise MapError(msg) from None
@@ -47,7 +50,13 @@ def normalize_fingerprint(fingerprint: Fingerprint) -> dict[str, Any] | None:
     raise MapError(msg)
 
 
-def fingerprint_text(fingerprint: dict[str, Any] | None) -> str:
+def json_settings(values: Mapping[str, object] | None) -> JsonDict:
+    """Settings as they read back from JSON (keys sorted), the form maps store and compare."""
+    settings: JsonDict = json.loads(json.dumps(dict(values or {}), sort_keys=True))
+    return settings
+
+
+def fingerprint_text(fingerprint: JsonDict | None) -> str:
     """One-line canonical text of a normalised fingerprint, for messages and the database."""
     return json.dumps(fingerprint, sort_keys=True, separators=(',', ':'))
 
@@ -57,14 +66,14 @@ class Manifest:
     """What every descriptor in a map was made with."""
 
     dim: int
-    fingerprint: dict[str, Any] | None = None
-    preprocessing: dict[str, Any] = field(default_factory=dict)
+    fingerprint: JsonDict | None = None
+    preprocessing: JsonDict = field(default_factory=dict)
     created: float = field(default_factory=time.time)
-    index: dict[str, Any] = field(default_factory=dict)
+    index: JsonDict = field(default_factory=dict)
     format: str = FORMAT
     version: int = VERSION
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         """Plain dict for ``json.dump``."""
         return {
             'format': self.format,
@@ -78,7 +87,7 @@ class Manifest:
         }
 
     def check(self, dim: int | None, fingerprint: Fingerprint, where: Path,
-              preprocessing: dict[str, Any] | None = None) -> None:
+              preprocessing: Mapping[str, object] | None = None) -> None:
         """Raise MapMismatchError naming both sides when the caller's model is not this map's.
 
         Each of ``dim``, ``fingerprint`` and ``preprocessing`` is only compared when given;
@@ -96,7 +105,7 @@ class Manifest:
                        f'{fingerprint_text(wanted)}; {START_OVER}')
                 raise MapMismatchError(msg)
         if preprocessing and self.preprocessing:
-            settings = json.loads(json.dumps(preprocessing, sort_keys=True))
+            settings = json_settings(preprocessing)
             if settings != self.preprocessing:
                 msg = (f'map {where} was built with preprocessing '
                        f'{json.dumps(self.preprocessing)} but the model uses '

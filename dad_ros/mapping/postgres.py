@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -33,6 +33,7 @@ from dad_ros.mapping.manifest import (
     normalize_fingerprint,
 )
 from dad_ros.mapping.records import (
+    MapStats,
     Match,
     PoseInput,
     Record,
@@ -53,9 +54,13 @@ from dad_ros.mapping.schema import (
     register_vector,
 )
 from dad_ros.mapping.tools import export_npz, import_npz
+from dad_ros.util.jsontypes import JsonDict
 
 if TYPE_CHECKING:
     import psycopg
+    from psycopg.rows import TupleRow
+
+    from dad_ros.data.frame import Pose
 
 __all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
 
@@ -136,7 +141,7 @@ def top_components(vecs: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
     return (vt[:rank] @ basis.T).astype(np.float32)
 
 
-def connect(uri: str) -> psycopg.Connection[Any]:
+def connect(uri: str) -> psycopg.Connection[TupleRow]:
     """Open a connection, turning libpq's multi-line failures into one actionable line."""
     try:
         import psycopg
@@ -163,7 +168,7 @@ class PostgresMap:
     (psycopg serialises calls on a connection).
     """
 
-    def __init__(self, conn: psycopg.Connection[Any], uri: str, manifest: Manifest,
+    def __init__(self, conn: psycopg.Connection[TupleRow], uri: str, manifest: Manifest,
                  projection: Projection, robot: str, readonly: bool) -> None:
         self._conn = conn
         self._uri = uri
@@ -180,7 +185,7 @@ class PostgresMap:
 
     @classmethod
     def open(cls, uri: str, dim: int | None = None, fingerprint: Fingerprint = None, *,
-             preprocessing: dict[str, Any] | None = None, readonly: bool = False,
+             preprocessing: Mapping[str, object] | None = None, readonly: bool = False,
              robot: str | None = None, session: bool = True) -> PostgresMap:
         """Connect, migrate the schema, check the model and (writable) start a session.
 
@@ -241,7 +246,7 @@ class PostgresMap:
         return self._robot
 
     @property
-    def fingerprint(self) -> dict[str, Any] | None:
+    def fingerprint(self) -> JsonDict | None:
         """The fleet's model fingerprint."""
         return self.manifest.fingerprint
 
@@ -465,7 +470,8 @@ class PostgresMap:
         sql, params = _filters(exclude_ids, max_stamp, session, exclude_session, robots)
         if k < 1:
             return []
-        n = k * 4 + len(params[0] if params else [])
+        excluded = params[0] if params else []  # _filters puts the excluded id list first
+        n = k * 4 + (len(excluded) if isinstance(excluded, list) else 0)
         while True:
             ranked, exhausted = self._ranked(query, n, sql, params)
             found: list[Match] = []
@@ -481,7 +487,7 @@ class PostgresMap:
             n *= 4
 
     def _ranked(self, query: np.ndarray, n: int, sql: str,
-                params: list[Any]) -> tuple[list[Match], bool]:
+                params: list[object]) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
         The HNSW shortlist is trusted only when the filter left it full. A short one means
@@ -507,7 +513,7 @@ class PostgresMap:
         return float(row[0]) if row and row[0] is not None else 0.0
 
     def _shortlist(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int,
-                   sql: str, params: list[Any], ef: int | None) -> tuple[list[Match], bool]:
+                   sql: str, params: list[object], ef: int | None) -> tuple[list[Match], bool]:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
         ``ef`` None scans the filtered rows' codes exactly instead of walking the HNSW graph.
@@ -556,7 +562,7 @@ class PostgresMap:
             raise KeyError(f'no keyframe {key} in fleet map {self._uri}')
         return found[0]
 
-    def _records(self, sql: str, params: list[Any], descriptors: bool) -> list[Record]:
+    def _records(self, sql: str, params: list[object], descriptors: bool) -> list[Record]:
         extra = ', k.descriptor' if descriptors else ''
         rows = self._conn.execute(f'SELECT {_COLUMNS}{extra} FROM keyframes k {sql}', params,
                                   binary=True).fetchall()
@@ -650,9 +656,11 @@ class PostgresMap:
         """Add an export file's records as this robot, in the current session; how many."""
         return import_npz(self, source)
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> MapStats:
         """Counts per robot and session, model, schema, index and attachment sizes."""
         conn = self._conn
+        per_robot: dict[str, int]
+        per_session: dict[int, int]
         per_robot = dict(conn.execute('SELECT robot, count(*) FROM keyframes GROUP BY robot '
                                       'ORDER BY robot').fetchall())
         per_session = dict(conn.execute('SELECT session, count(*) FROM keyframes GROUP BY '
@@ -717,18 +725,18 @@ def _refused(what: str) -> Iterator[None]:
         raise MapError(msg) from None
 
 
-def _has_vector(conn: psycopg.Connection[Any]) -> bool:
+def _has_vector(conn: psycopg.Connection[TupleRow]) -> bool:
     row = conn.execute("SELECT 1 FROM pg_type WHERE typname = 'vector'").fetchone()
     return row is not None
 
 
 def _filters(exclude_ids: Iterable[int], max_stamp: float | None, session: int | None,
              exclude_session: int | None,
-             robots: Sequence[str] | None) -> tuple[str, list[Any]]:
+             robots: Sequence[str] | None) -> tuple[str, list[object]]:
     """SQL conditions and their parameters (the excluded ids first, for the sizing)."""
     excluded = [int(k) for k in exclude_ids]
     sql = ' AND NOT (k.id = ANY(%s))'
-    params: list[Any] = [excluded]
+    params: list[object] = [excluded]
     if max_stamp is not None:
         sql += ' AND k.stamp <= %s'
         params.append(float(max_stamp))
@@ -744,18 +752,18 @@ def _filters(exclude_ids: Iterable[int], max_stamp: float | None, session: int |
     return sql, params
 
 
-def _pose(values: Any) -> Any:
+def _pose(values: Sequence[float] | None) -> Pose | None:
     return None if values is None else make_pose(tuple(float(v) for v in values))
 
 
-def _match(row: Sequence[Any]) -> Match:
+def _match(row: TupleRow) -> Match:
     return Match(id=int(row[0]), score=float(row[6]), stamp=float(row[1]),
                  session=int(row[2]), pose=_pose(row[3]), frame_id=str(row[4]),
                  robot=str(row[5]))
 
 
-def _manifest(conn: psycopg.Connection[Any], uri: str, dim: int | None,
-              fingerprint: Fingerprint, preprocessing: dict[str, Any] | None,
+def _manifest(conn: psycopg.Connection[TupleRow], uri: str, dim: int | None,
+              fingerprint: Fingerprint, preprocessing: Mapping[str, object] | None,
               readonly: bool) -> Manifest:
     """The map row, created on the first writable open; a different model is refused."""
     wanted = normalize_fingerprint(fingerprint)
@@ -794,9 +802,9 @@ def _manifest(conn: psycopg.Connection[Any], uri: str, dim: int | None,
     return manifest
 
 
-def _create_map(conn: psycopg.Connection[Any], uri: str, dim: int | None,
-                fingerprint: dict[str, Any] | None,
-                preprocessing: dict[str, Any] | None) -> None:
+def _create_map(conn: psycopg.Connection[TupleRow], uri: str, dim: int | None,
+                fingerprint: JsonDict | None,
+                preprocessing: Mapping[str, object] | None) -> None:
     if dim is None or int(dim) < 1:
         msg = f'no fleet map at {uri} yet: give the descriptor dim to create it'
         raise MapError(msg)
@@ -810,7 +818,7 @@ def _create_map(conn: psycopg.Connection[Any], uri: str, dim: int | None,
                   components.astype('<f4').tobytes()))
 
 
-def _projection(conn: psycopg.Connection[Any]) -> Projection:
+def _projection(conn: psycopg.Connection[TupleRow]) -> Projection:
     row = conn.execute('SELECT projection_version, mean, components, dim, code_dim FROM maps',
                        binary=True).fetchone()
     if row is None:
@@ -821,7 +829,7 @@ def _projection(conn: psycopg.Connection[Any]) -> Projection:
                       components.astype(np.float32))
 
 
-def _robot(conn: psycopg.Connection[Any], robot: str | None, readonly: bool) -> str:
+def _robot(conn: psycopg.Connection[TupleRow], robot: str | None, readonly: bool) -> str:
     """The robot to write as: the given one, else the role's robot, else the role's name.
 
     A superuser registers an unknown robot in the default team; a robot role must already
@@ -849,7 +857,7 @@ def _robot(conn: psycopg.Connection[Any], robot: str | None, readonly: bool) -> 
     return robot
 
 
-def _has_table(conn: psycopg.Connection[Any], name: str) -> bool:
+def _has_table(conn: psycopg.Connection[TupleRow], name: str) -> bool:
     row = conn.execute('SELECT to_regclass(%s) IS NOT NULL', (name,)).fetchone()
     return bool(row and row[0])
 

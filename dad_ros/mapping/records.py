@@ -9,12 +9,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol, SupportsFloat
+from typing import TYPE_CHECKING, Protocol, SupportsFloat, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError, MapMismatchError
+from dad_ros.util.jsontypes import JsonDict
 
 if TYPE_CHECKING:
     from dad_ros.data.frame import Pose
@@ -73,6 +74,53 @@ class PoseLike(Protocol):
 
 #: What a keyframe's pose may be given as: a Pose-like object, 7 numbers, or nothing.
 PoseInput = PoseLike | Sequence[float] | np.ndarray | None
+
+
+class AttachmentStats(TypedDict):
+    """Use of one attachment name: keyframes holding it and their bytes."""
+
+    keyframes: int
+    bytes: int
+
+
+class IndexStats(TypedDict, total=False):
+    """The search index part of `map info`: kind and entries always, the rest by backend."""
+
+    kind: str
+    entries: int
+    memory_bytes: int
+    in_sync: bool
+    problem: str
+    settings: JsonDict
+    code_dim: int
+    projection_version: int
+
+
+class MapStats(TypedDict, total=False):
+    """`map info` of either backend (`MapBackend.stats`); JSON-able values only.
+
+    Keys a backend does not have are absent: ``path``, ``disk_bytes``, ``files`` and
+    ``next_id`` are the embedded map's, ``uri``, ``robot``, ``keyframes_per_robot`` and
+    ``schema_version`` the fleet map's.
+    """
+
+    path: str
+    uri: str
+    count: int
+    dim: int
+    fingerprint: JsonDict | None
+    preprocessing: JsonDict
+    robot: str
+    sessions: int
+    keyframes_per_robot: dict[str, int]
+    keyframes_per_session: dict[str, int]
+    current_session: int
+    schema_version: int
+    index: IndexStats
+    attachments: dict[str, AttachmentStats]
+    disk_bytes: int
+    files: dict[str, int]
+    next_id: int
 
 
 def pose_values(pose: PoseInput) -> tuple[float, ...] | None:

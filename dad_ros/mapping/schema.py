@@ -9,7 +9,7 @@ covers only the fleet code (pgvector cannot index more than 2000 dimensions).
 from __future__ import annotations
 
 import struct
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from dad_ros.mapping.errors import MapCorruptError
 
 if TYPE_CHECKING:
     import psycopg
+    from psycopg.abc import Buffer
 
 __all__ = ['CODE_DIM', 'MIGRATIONS', 'SCHEMA_VERSION', 'migrate', 'register_vector']
 
@@ -128,16 +129,22 @@ MIGRATIONS: tuple[str, ...] = (_V1, _V2, _V3, _V4, _V5)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
-def schema_version(conn: psycopg.Connection[Any]) -> int:
+def schema_version(conn: psycopg.Connection[tuple[object, ...]]) -> int:
     """The version a database is at (0: no fleet map yet)."""
     found = conn.execute("SELECT to_regclass('schema_version') IS NOT NULL").fetchone()
     if not found or not found[0]:
         return 0
     row = conn.execute('SELECT max(version) FROM schema_version').fetchone()
-    return int(row[0]) if row and row[0] is not None else 0
+    version = row[0] if row else None
+    if version is None:
+        return 0
+    if not isinstance(version, int):
+        msg = f'schema_version holds a {type(version).__name__}, not an integer version'
+        raise MapCorruptError(msg)
+    return version
 
 
-def migrate(conn: psycopg.Connection[Any], where: str) -> int:
+def migrate(conn: psycopg.Connection[tuple[object, ...]], where: str) -> int:
     """Apply the missing migrations (one transaction each); returns the version reached.
 
     A database already at this version is left untouched (robot roles may not run DDL).
@@ -172,7 +179,7 @@ def as_vector(values: np.ndarray) -> Vector:
     return np.ascontiguousarray(values, dtype=np.float32).view(Vector)
 
 
-def register_vector(conn: psycopg.Connection[Any]) -> None:
+def register_vector(conn: psycopg.Connection[tuple[object, ...]]) -> None:
     """Teach one connection pgvector's binary format (both directions, exact float4)."""
     from psycopg.adapt import Dumper, Loader
     from psycopg.pq import Format
@@ -188,19 +195,19 @@ def register_vector(conn: psycopg.Connection[Any]) -> None:
         format = Format.BINARY
         oid = vector_oid
 
-        def dump(self, obj: Any) -> bytes:
+        def dump(self, obj: object) -> bytes:
             vec = np.asarray(obj, dtype='>f4')
             return struct.pack('>HH', vec.shape[0], 0) + vec.tobytes()
 
     class VectorLoader(Loader):
         format = Format.BINARY
 
-        def load(self, data: Any) -> np.ndarray:
+        def load(self, data: Buffer) -> np.ndarray:
             raw = bytes(data)
             return np.frombuffer(raw, dtype='>f4', offset=4).astype(np.float32)
 
     class VectorTextLoader(Loader):
-        def load(self, data: Any) -> np.ndarray:
+        def load(self, data: Buffer) -> np.ndarray:
             text = bytes(data).decode('ascii').strip('[]')
             return np.array([float(v) for v in text.split(',')], dtype=np.float32)
 

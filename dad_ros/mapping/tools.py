@@ -11,15 +11,16 @@ import json
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError
 from dad_ros.mapping.layout import MapLayout
 from dad_ros.mapping.lifecycle import SearchIndex
 from dad_ros.mapping.manifest import Manifest
-from dad_ros.mapping.records import Record
+from dad_ros.mapping.records import IndexStats, MapStats, PoseInput, Record
 from dad_ros.mapping.store import KeyframeStore, Row
 from dad_ros.util import atomic_path
 
@@ -58,7 +59,18 @@ def export_npz(out: str | os.PathLike[str], manifest: Manifest,
     return target
 
 
-def import_npz(target: Any, source: str | os.PathLike[str], batch: int = 512) -> int:
+class _Importer(Protocol):
+    """What ``import_npz`` needs of a map (either backend)."""
+
+    @property
+    def dim(self) -> int: ...  # noqa: D102
+
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,  # noqa: D102
+                 poses: Sequence[PoseInput] | None = None,
+                 frame_ids: Sequence[str] | None = None) -> list[int]: ...
+
+
+def import_npz(target: _Importer, source: str | os.PathLike[str], batch: int = 512) -> int:
     """Add the records of an ``export`` file to ``target`` (any map), a batch per transaction.
 
     Ids are the target's own (a fleet map assigns them); stamps, poses and frame ids are kept.
@@ -83,7 +95,7 @@ def import_npz(target: Any, source: str | os.PathLike[str], batch: int = 512) ->
 
 
 def map_stats(layout: MapLayout, manifest: Manifest, store: KeyframeStore,
-              rows: Iterable[Row], index: dict[str, Any], session: int) -> dict[str, Any]:
+              rows: Iterable[Row], index: IndexStats, session: int) -> MapStats:
     """Counts, model, index, attachments and sizes as plain JSON-able values."""
     per_session: dict[int, int] = {}
     count = 0
