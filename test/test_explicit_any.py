@@ -20,8 +20,9 @@ ROOT = Path(dad_ros.__file__).parent
 #: message objects, tf2 buffers and rosbags messages: the PyPI message wheels ship no types),
 #: plus 25 from issue 23's typed interfaces (generated message classes and rclpy service
 #: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
-#: JSON columns). Only ever lower this.
-CEILING = 470
+#: JSON columns), minus 159 from issue 19's typed seams in mapping/, data/, frames/, verify/ and
+#: sim/ (message Protocols, rosbags, faiss and psycopg types, TypedDicts). Only ever lower this.
+CEILING = 311
 
 
 def explicit_any(path: Path) -> int:

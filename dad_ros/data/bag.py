@@ -28,6 +28,7 @@ from dad_ros.util.stamps import header_stamp_ns, ns_to_sec
 
 if TYPE_CHECKING:
     import numpy as np
+    import numpy.typing as npt
     from rosbags.highlevel import AnyReader
     from rosbags.interfaces import Connection
 
@@ -356,7 +357,7 @@ class BagReader(FrameStream):
             self._camera_warned = True
         self._camera = camera
 
-    def _intrinsics_for(self, rgb: np.ndarray) -> Intrinsics | None:
+    def _intrinsics_for(self, rgb: npt.NDArray[np.uint8]) -> Intrinsics | None:
         if self._camera is None:
             return None
         height, width = rgb.shape[:2]

@@ -13,6 +13,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data import images
 from dad_ros.data.frame import Frame, Intrinsics, Pose
@@ -256,7 +257,7 @@ class BagWriter:
                     rotation=t['geometry_msgs/msg/Quaternion'](x=qx, y=qy, z=qz, w=qw))))
         self._write(key, t['tf2_msgs/msg/TFMessage'](transforms=items), stamp)
 
-    def write_rgb(self, stamp: float, rgb: np.ndarray, frame_id: str = '') -> None:
+    def write_rgb(self, stamp: float, rgb: npt.NDArray[np.uint8], frame_id: str = '') -> None:
         """One colour message at `stamp` (also used as the bag receive time)."""
         if self.rgb_encoding in ('jpeg', 'png'):
             msg = self.factory.compressed(images.compressed_fields(rgb, self.rgb_encoding),
@@ -267,7 +268,8 @@ class BagWriter:
             msg = self.factory.image(fields, stamp, frame_id)
         self._write('rgb', msg, stamp)
 
-    def write_depth(self, stamp: float, depth: np.ndarray, frame_id: str = '') -> None:
+    def write_depth(self, stamp: float, depth: npt.NDArray[np.float32],
+                    frame_id: str = '') -> None:
         """One depth message (metres in, NaN invalid)."""
         if self.depth_encoding.startswith('compressedDepth'):
             stored = '32FC1' if self.depth_encoding == 'compressedDepth32' else '16UC1'

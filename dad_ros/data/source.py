@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 from dad_ros.data.stream import FrameStream
 from dad_ros.errors import BagDataError
@@ -41,7 +40,7 @@ def source_kind(path: str | Path) -> str:
 
 def open_frames(path: str | Path | Sequence[str | Path], rgb_topic: str | None = None,
                 depth_topic: str | None = None, pose_topic: str | None = None, every: int = 1,
-                **options: Any) -> FrameStream:
+                **options: object) -> FrameStream:
     """Frames from a bag, several bags (merged by time) or a WildCross sequence folder.
 
     Topic arguments apply to bags only; `options` go to BagReader or SequenceReader.

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.mapping.errors import MapCorruptError
 from dad_ros.mapping.index import ApproximateIndex, ExactIndex, IndexConfig, row_dots, set_threads
@@ -143,7 +144,8 @@ class SearchIndex:
 
     # -- following the database -----------------------------------------------------------
 
-    def added(self, ids: list[int], vecs: np.ndarray, all_ids: Collection[int]) -> None:
+    def added(self, ids: list[int], vecs: npt.NDArray[np.float32],
+              all_ids: Collection[int]) -> None:
         """Index freshly stored keyframes; switch to approximate once the map is big enough."""
         self.structure.add(np.array(ids, dtype=np.int64), vecs)
         self._dirty = True
@@ -184,7 +186,7 @@ class SearchIndex:
 
     # -- searching ------------------------------------------------------------------------
 
-    def ranked(self, queries: np.ndarray, n: int, known: Collection[int],
+    def ranked(self, queries: npt.NDArray[np.float32], n: int, known: Collection[int],
                allow: Callable[[int], bool] | None = None) -> Ranked:
         """Exact top-n (id, score) per query, best first, among ids ``allow`` accepts.
 

@@ -20,6 +20,7 @@ import numpy as np
 from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
     from numpy.typing import ArrayLike
 
     from dad_ros.data.frame import Pose
@@ -50,7 +51,7 @@ class Candidate:
         return self.match_robot != self.query_robot
 
 
-def _position(pose: PoseInput) -> np.ndarray | None:
+def _position(pose: PoseInput) -> npt.NDArray[np.float64] | None:
     if pose is None:
         return None
     if hasattr(pose, 'position'):
@@ -74,7 +75,7 @@ class CandidateSelector:
         #: keyframes (another clock, another session).
         self.robot = robot
         self._odometer = 0.0
-        self._last_position: np.ndarray | None = None
+        self._last_position: npt.NDArray[np.float64] | None = None
         self._travelled: dict[int, float] = {}
         self._history: deque[list[Candidate]] = deque(maxlen=max(0, self.config.consistency - 1))
 

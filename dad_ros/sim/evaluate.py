@@ -12,12 +12,12 @@ import math
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from dad_ros import defaults
 from dad_ros.sim.pairs import PairSpec, RenderedPair
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.util.se3 import invert, se3_log, transform_error
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.estimate import Verification, verify
@@ -115,7 +115,7 @@ def _within(r: PairRecord, tol_t: float, tol_r: float) -> bool:
 
 
 def summarise(records: Sequence[PairRecord], tol_t: float = 0.2,
-              tol_r: float = 2.0) -> dict[str, Any]:
+              tol_r: float = 2.0) -> JsonObject:
     """The figures the issue asks for, over a set of records."""
     true = [r for r in records if r.spec.is_true]
     false = [r for r in records if not r.spec.is_true]

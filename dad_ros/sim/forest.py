@@ -23,15 +23,15 @@ evaluated together without unrelated places looking like positives of each other
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from dad_ros.data.frame import Frame, Intrinsics, Pose, yaw_to_quaternion
 from dad_ros.errors import ConfigError
+from dad_ros.util.jsontypes import JsonObject
 
 #: Epoch of the first traversal's first frame; traversal i starts i days later.
 EPOCH = 1_700_000_000.0
@@ -797,7 +797,7 @@ class Traversal:
     t0: float
     appearance: Appearance = field(default_factory=Appearance)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
         """JSON-friendly form for the ground-truth manifest."""
         return asdict(self)
 
@@ -890,7 +890,7 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
                     fmt: str = 'rosbag', storage: str = 'sqlite3',
                     depth_encoding: str = '32FC1', depth_offset: float = 0.004,
                     odom_rate: float = 30.0, depth_noise: float = 0.0008,
-                    progress: Any = None) -> int:
+                    progress: Callable[[Iterable[Frame]], Iterable[Frame]] | None = None) -> int:
     """Write one traversal as a rosbag2 or a WildCross sequence folder; returns frames.
 
     The bag holds RGB with its CameraInfo (/camera/color/camera_info), depth stamped
@@ -898,8 +898,8 @@ def write_traversal(forest: Forest, index: int, out: Path, *, frames: int = 100,
     (covering 0.2 s beyond the first and last frame), all written in time order.
     """
     cam = Camera(width=int(size[0]), height=int(size[1]))
-    stream = generate_traversal(forest, index, frames, size, fps, speed, camera=cam,
-                                depth_noise=depth_noise)
+    stream: Iterable[Frame] = generate_traversal(forest, index, frames, size, fps, speed,
+                                                 camera=cam, depth_noise=depth_noise)
     if progress is not None:
         stream = progress(stream)
     if fmt == 'wildcross':

@@ -17,13 +17,14 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dad_ros.data.frame import Intrinsics
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.util.se3 import OPTICAL_IN_BODY, invert
 
 if TYPE_CHECKING:
@@ -93,17 +94,53 @@ class PairSpec:
         d = (self.query[2] - self.match[2] + math.pi) % (2 * math.pi) - math.pi
         return abs(math.degrees(d))
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
         """JSON-friendly form."""
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PairSpec:
-        """Inverse of `as_dict`."""
-        values = dict(data)
-        values['match'] = tuple(values['match'])
-        values['query'] = tuple(values['query'])
-        return cls(**values)
+    def from_dict(cls, data: Mapping[str, object]) -> PairSpec:
+        """Inverse of `as_dict`; a missing, unknown or mistyped field is a TypeError naming it."""
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise TypeError(f'unknown pair spec fields: {", ".join(unknown)}')
+        size = {name: _int(data, name) for name in ('width', 'height') if name in data}
+        return cls(id=_str(data, 'id'), seed=_int(data, 'seed'), layout=_str(data, 'layout'),
+                   kind=_str(data, 'kind'), match=_place(data, 'match'),
+                   query=_place(data, 'query'), match_look=_int(data, 'match_look'),
+                   query_look=_int(data, 'query_look'), noise_seed=_int(data, 'noise_seed'),
+                   **size)
+
+
+def _field(data: Mapping[str, object], name: str) -> object:
+    if name not in data:
+        raise TypeError(f'pair spec has no field {name!r}')
+    return data[name]
+
+
+def _str(data: Mapping[str, object], name: str) -> str:
+    value = _field(data, name)
+    if not isinstance(value, str):
+        raise TypeError(f'pair spec field {name} must be a string, not {value!r}')
+    return value
+
+
+def _int(data: Mapping[str, object], name: str) -> int:
+    value = _field(data, name)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f'pair spec field {name} must be an integer, not {value!r}')
+    return value
+
+
+def _place(data: Mapping[str, object], name: str) -> tuple[float, float, float]:
+    """(x, y, yaw) from a JSON list of three numbers."""
+    value = _field(data, name)
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise TypeError(f'pair spec field {name} must be three numbers (x, y, yaw), '
+                        f'not {value!r}')
+    x, y, yaw = (float(v) for v in value)
+    return x, y, yaw
 
 
 @dataclass(frozen=True, eq=False)

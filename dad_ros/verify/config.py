@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from dad_ros.errors import ConfigError
+from dad_ros.util.jsontypes import JsonObject
 
 if TYPE_CHECKING:
     import numpy as np
@@ -174,11 +175,14 @@ class VerifyConfig:
             if not ok:
                 raise ConfigError(f'verify settings: {message}')
 
+    # Any: values for fields of several types, checked by the dataclass' __post_init__
     def replace(self, **changes: Any) -> VerifyConfig:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
     @classmethod
+    # Any: YAML, JSON or ROS parameter values for fields of several types, checked by
+    # __post_init__ (a wrong type raises TypeError, which callers turn into ConfigError)
     def from_mapping(cls, values: Mapping[str, Any]) -> VerifyConfig:
         """From a dict of field names (YAML, JSON, ROS parameters); unknown keys are errors."""
         names = {f.name for f in dataclasses.fields(cls)}
@@ -188,7 +192,7 @@ class VerifyConfig:
                               f'(known: {", ".join(sorted(names))})')
         return cls(**dict(values))
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
         """Field names and values."""
         return dataclasses.asdict(self)
 

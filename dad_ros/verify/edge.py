@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -76,15 +75,22 @@ class LoopEdge:
                    covariance=np.array(v[11:47]).reshape(6, 6), inliers=int(v[47]),
                    matches=int(v[48]), score=v[49], rms=v[50])
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, float]:
         """JSON-ready: the EDGE_FIELDS names and values."""
         return dict(zip(EDGE_FIELDS, self.to_row(), strict=True))
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> LoopEdge:
+    def from_dict(cls, data: Mapping[str, object]) -> LoopEdge:
         """Inverse of `to_dict`; a missing field raises KeyError naming it."""
-        return cls.from_row([data[name] for name in EDGE_FIELDS])
+        return cls.from_row([_number(data[name], name) for name in EDGE_FIELDS])
 
     def gtsam_covariance(self) -> np.ndarray:
         """The covariance reordered to GTSAM's Pose3 tangent (`util.se3.to_gtsam_order`)."""
         return to_gtsam_order(self.covariance)
+
+
+def _number(value: object, name: str) -> float:
+    """A field value as float() reads it, or a TypeError naming the field."""
+    if not isinstance(value, (int, float, str)):
+        raise TypeError(f'edge field {name} must be a number, not {value!r}')
+    return float(value)

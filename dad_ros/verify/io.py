@@ -9,9 +9,9 @@ Paths in a pairs file are relative to the pairs file's folder.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from dad_ros.data.frame import Intrinsics
 from dad_ros.data.images import MM_DEPTH_SCALE, read_depth_file, read_rgb_file
 from dad_ros.errors import DadRosError, ImageFormatError
 from dad_ros.util.jsonl import JsonLineError, parse_json_object
+from dad_ros.util.jsontypes import JsonDict
 
 #: Fields every pairs line must have (depth_scale is optional, default 0.001).
 PAIR_FIELDS = ('id', 'query_rgb', 'query_depth', 'match_rgb', 'match_depth', 'fx', 'fy', 'cx',
@@ -34,7 +35,7 @@ class PairInputError(DadRosError):
 class PairImages:
     """The loaded images of one pair (depth in metres) and the shared intrinsics."""
 
-    id: Any
+    id: object  # the line's own id, echoed into its result
     query_rgb: np.ndarray
     query_depth: np.ndarray
     match_rgb: np.ndarray
@@ -42,7 +43,7 @@ class PairImages:
     intrinsics: Intrinsics
 
 
-def _number(line: dict[str, Any], name: str) -> float:
+def _number(line: Mapping[str, object], name: str) -> float:
     value = line[name]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
             value):
@@ -50,7 +51,7 @@ def _number(line: dict[str, Any], name: str) -> float:
     return float(value)
 
 
-def load_pair(line: dict[str, Any], base: Path) -> PairImages:
+def load_pair(line: Mapping[str, object], base: Path) -> PairImages:
     """Images of one pairs line (paths relative to `base`).
 
     Raises:
@@ -87,7 +88,7 @@ def load_pair(line: dict[str, Any], base: Path) -> PairImages:
     return PairImages(line['id'], query_rgb, query_depth, match_rgb, match_depth, intrinsics)
 
 
-def parse_line(text: str) -> dict[str, Any]:
+def parse_line(text: str) -> JsonDict:
     """One JSON object of a pairs file (`dad_ros.util.jsonl.parse_json_object`).
 
     Raises:

@@ -10,13 +10,90 @@ evaluation tools read typed topics from bags without ROS.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Protocol, TypedDict, cast
 
 import numpy as np
 
 from dad_ros.util.se3 import make_transform
 from dad_ros.util.stamps import NS_PER_S, ns_to_sec, sec_to_ns, stamp_to_ns
 from dad_ros.verify.edge import LoopEdge
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from typing_extensions import Unpack
+
+    from dad_ros.util.stamps import StampLike
+
+
+class RecordEnds(TypedDict, total=False):
+    """The robot and session of each end, as `LoopRecord.from_edge` takes them."""
+
+    query_robot: str
+    match_robot: str
+    query_session: int
+    match_session: int
+
+
+class _Vector(Protocol):
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def z(self) -> float: ...
+
+
+class _Quaternion(_Vector, Protocol):
+    @property
+    def w(self) -> float: ...
+
+
+class _Pose(Protocol):
+    @property
+    def position(self) -> _Vector: ...
+    @property
+    def orientation(self) -> _Quaternion: ...
+
+
+class _PoseWithCovariance(Protocol):
+    @property
+    def pose(self) -> _Pose: ...
+    @property
+    def covariance(self) -> Sequence[float]: ...
+
+
+class LoopClosureLike(Protocol):
+    """The dad_ros_interfaces/LoopClosure fields read here (rclpy and rosbags messages)."""
+
+    @property
+    def version(self) -> int: ...  # noqa: D102
+    @property
+    def query_stamp(self) -> StampLike: ...  # noqa: D102
+    @property
+    def match_stamp(self) -> StampLike: ...  # noqa: D102
+    @property
+    def query_id(self) -> int: ...  # noqa: D102
+    @property
+    def match_id(self) -> int: ...  # noqa: D102
+    @property
+    def t_match_query(self) -> _PoseWithCovariance: ...  # noqa: D102
+    @property
+    def inliers(self) -> int: ...  # noqa: D102
+    @property
+    def matches(self) -> int: ...  # noqa: D102
+    @property
+    def score(self) -> float: ...  # noqa: D102
+    @property
+    def rms(self) -> float: ...  # noqa: D102
+    @property
+    def query_robot(self) -> str: ...  # noqa: D102
+    @property
+    def match_robot(self) -> str: ...  # noqa: D102
+    @property
+    def query_session(self) -> int: ...  # noqa: D102
+    @property
+    def match_session(self) -> int: ...  # noqa: D102
 
 #: The `version` this release writes into every LoopClosure (LoopClosure.VERSION).
 LOOP_CLOSURE_VERSION = 1
@@ -48,7 +125,7 @@ class LoopRecord:
 
     @classmethod
     def from_edge(cls, edge: LoopEdge, query_stamp_ns: int | None = None,
-                  match_stamp_ns: int | None = None, **ends: Any) -> LoopRecord:
+                  match_stamp_ns: int | None = None, **ends: Unpack[RecordEnds]) -> LoopRecord:
         """Wrap an edge; stamps not given exactly are the edge's seconds rounded to the ns."""
         q = sec_to_ns(edge.query_stamp) if query_stamp_ns is None else int(query_stamp_ns)
         m = sec_to_ns(edge.match_stamp) if match_stamp_ns is None else int(match_stamp_ns)
@@ -71,11 +148,11 @@ def decode_stamp(blob: bytes | None) -> int | None:
     return int.from_bytes(blob, 'little', signed=True)
 
 
-def _vector(xyz: Any) -> list[float]:
+def _vector(xyz: _Vector) -> list[float]:
     return [float(xyz.x), float(xyz.y), float(xyz.z)]
 
 
-def record_from_message(msg: Any) -> LoopRecord:
+def record_from_message(msg: LoopClosureLike) -> LoopRecord:
     """A LoopRecord from a LoopClosure message (rclpy or rosbags).
 
     Raises:
@@ -102,6 +179,18 @@ def record_from_message(msg: Any) -> LoopRecord:
                       query_session=int(msg.query_session), match_session=int(msg.match_session))
 
 
-def records_from_array(msg: Any) -> list[LoopRecord]:
-    """Every loop closure of a LoopClosureArray message (rclpy or rosbags)."""
-    return [record_from_message(item) for item in msg.loop_closures]
+def records_from_array(msg: object) -> list[LoopRecord]:
+    """Every loop closure of a LoopClosureArray message (rclpy or rosbags).
+
+    Any message class fits (a bag's are built from its own definitions at run time): the
+    fields are read by name.
+
+    Raises:
+        ValueError: not a LoopClosureArray, or a loop closure `record_from_message` refuses.
+
+    """
+    items = getattr(msg, 'loop_closures', None)
+    if items is None:
+        raise ValueError(f'a {type(msg).__name__} message is not a LoopClosureArray '
+                         '(no loop_closures field)')
+    return [record_from_message(cast('LoopClosureLike', item)) for item in items]

@@ -31,11 +31,12 @@ import time
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from dad_ros.errors import DadRosError, ImageFormatError
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.util.se3 import invert, make_transform, transform_error
 
 # re-exported: the step's settings live with the thresholds, numpy-free for settings code
@@ -176,12 +177,12 @@ class VerifyStats:
                 if o.verification is not None:
                     self.verify_s.append(o.seconds)
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> JsonObject:
         """A consistent copy: counts per status and reason, latency percentiles in ms."""
         with self.lock:
             verify_ms = np.array(self.verify_s) * 1000
             features_ms = np.array(self.features_s) * 1000
-            out: dict[str, Any] = {
+            out: JsonObject = {
                 'verified': self.status['verified'], 'held': self.status['held'],
                 'rejected': self.status['rejected'],
                 'unverifiable': self.status['unverifiable'] + self.status['passed'],
