@@ -20,10 +20,8 @@ class CameraInfoLike(Protocol):
     K, D and the distortion model are looked up by name: ROS 1 spells them `K` and `D`.
     """
 
-    @property
-    def width(self) -> int: ...  # noqa: D102
-    @property
-    def height(self) -> int: ...  # noqa: D102
+    width: int
+    height: int
 
 
 @dataclass(frozen=True, eq=False)

@@ -81,21 +81,14 @@ Fields = ImageFields | CompressedFields
 
 
 class ImageMessage(Protocol):
-    """The sensor_msgs/Image fields read here (rclpy and rosbags messages both have them).
+    """The sensor_msgs/Image fields read here (rclpy and rosbags messages both have them)."""
 
-    Read-only properties, so any message class whose fields are narrower types fits.
-    """
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
 
-    @property
-    def height(self) -> int: ...  # noqa: D102
-    @property
-    def width(self) -> int: ...  # noqa: D102
-    @property
-    def encoding(self) -> str: ...  # noqa: D102
-    @property
-    def is_bigendian(self) -> int: ...  # noqa: D102
-    @property
-    def step(self) -> int: ...  # noqa: D102
     @property
     def data(self) -> object:
         """Numpy array, bytes, array.array or list of ints."""
@@ -105,8 +98,8 @@ class ImageMessage(Protocol):
 class CompressedImageMessage(Protocol):
     """The sensor_msgs/CompressedImage fields read here."""
 
-    @property
-    def format(self) -> str: ...  # noqa: D102
+    format: str
+
     @property
     def data(self) -> object:
         """Numpy array, bytes, array.array or list of ints."""

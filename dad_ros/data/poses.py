@@ -41,9 +41,13 @@ class PoseFields(Protocol):
     """geometry_msgs/Pose: what every pose message holds in the end."""
 
     @property
-    def position(self) -> _Point: ...  # noqa: D102
+    def position(self) -> _Point:
+        """Metres."""
+        ...
     @property
-    def orientation(self) -> _Quaternion: ...  # noqa: D102
+    def orientation(self) -> _Quaternion:
+        """Unit quaternion."""
+        ...
 
 
 class PoseMessage(Protocol):
@@ -53,7 +57,9 @@ class PoseMessage(Protocol):
     """
 
     @property
-    def pose(self) -> object: ...  # noqa: D102
+    def pose(self) -> object:
+        """A Pose (PoseStamped) or a PoseWithCovariance (the others)."""
+        ...
 
 
 def pose_from_msg(msg: PoseMessage) -> Pose:

@@ -73,7 +73,9 @@ class TfMessage(Protocol):
     """The tf2_msgs/TFMessage fields read here (rosbags and rclpy messages both have them)."""
 
     @property
-    def transforms(self) -> Sequence[_TransformStamped]: ...  # noqa: D102
+    def transforms(self) -> Sequence[_TransformStamped]:
+        """One parent <- child transform each, stamped."""
+        ...
 
 
 class TfChainError(BagDataError):

@@ -66,34 +66,33 @@ class _PoseWithCovariance(Protocol):
 class LoopClosureLike(Protocol):
     """The dad_ros_interfaces/LoopClosure fields read here (rclpy and rosbags messages)."""
 
+    version: int
+    query_id: int
+    match_id: int
+    inliers: int
+    matches: int
+    score: float
+    rms: float
+    query_robot: str
+    match_robot: str
+    query_session: int
+    match_session: int
+
     @property
-    def version(self) -> int: ...  # noqa: D102
+    def query_stamp(self) -> StampLike:
+        """When the query keyframe was taken."""
+        ...
+
     @property
-    def query_stamp(self) -> StampLike: ...  # noqa: D102
+    def match_stamp(self) -> StampLike:
+        """When the matched map keyframe was taken."""
+        ...
+
     @property
-    def match_stamp(self) -> StampLike: ...  # noqa: D102
-    @property
-    def query_id(self) -> int: ...  # noqa: D102
-    @property
-    def match_id(self) -> int: ...  # noqa: D102
-    @property
-    def t_match_query(self) -> _PoseWithCovariance: ...  # noqa: D102
-    @property
-    def inliers(self) -> int: ...  # noqa: D102
-    @property
-    def matches(self) -> int: ...  # noqa: D102
-    @property
-    def score(self) -> float: ...  # noqa: D102
-    @property
-    def rms(self) -> float: ...  # noqa: D102
-    @property
-    def query_robot(self) -> str: ...  # noqa: D102
-    @property
-    def match_robot(self) -> str: ...  # noqa: D102
-    @property
-    def query_session(self) -> int: ...  # noqa: D102
-    @property
-    def match_session(self) -> int: ...  # noqa: D102
+    def t_match_query(self) -> _PoseWithCovariance:
+        """The query camera in the match camera's frame, with its covariance."""
+        ...
+
 
 #: The `version` this release writes into every LoopClosure (LoopClosure.VERSION).
 LOOP_CLOSURE_VERSION = 1
