@@ -223,7 +223,7 @@ class ApproximateIndex:
                      if isinstance(pre, faiss.IndexPreTransform) else None)
         if not isinstance(pre, faiss.IndexPreTransform) or not isinstance(
                 transform, faiss.LinearTransform):
-            msg = 'a faiss index that is not IDMap(PreTransform(LinearTransform, ...))'
+            msg = 'not a dad_ros approximate index: IDMap(PreTransform(LinearTransform, ...))'
             raise MapCorruptError(msg)
         self._pre = pre
         self._inner = faiss.downcast_index(pre.index)
