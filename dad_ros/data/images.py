@@ -76,7 +76,7 @@ class CompressedFields(TypedDict):
     data: npt.NDArray[np.uint8]
 
 
-#: Either kind of field dict; `_finish` adds a header when no message class is given.
+#: Either kind of field dict the `*_fields` functions return.
 Fields = ImageFields | CompressedFields
 
 
