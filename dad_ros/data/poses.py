@@ -11,6 +11,7 @@ import bisect
 from typing import Protocol, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Pose
 from dad_ros.util.stamps import header_stamp_ns
@@ -72,19 +73,19 @@ def pose_from_msg(msg: PoseMessage) -> Pose:
     return Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+def slerp(q0: npt.ArrayLike, q1: npt.ArrayLike, t: float) -> npt.NDArray[np.float64]:
     """Spherical linear interpolation of unit quaternions (shortest arc), t in [0, 1]."""
-    q0 = np.asarray(q0, dtype=np.float64)
-    q1 = np.asarray(q1, dtype=np.float64)
-    dot = float(np.dot(q0, q1))
+    a = np.asarray(q0, dtype=np.float64)
+    b = np.asarray(q1, dtype=np.float64)
+    dot = float(np.dot(a, b))
     if dot < 0.0:
-        q1, dot = -q1, -dot
+        b, dot = -b, -dot
     if dot > 0.9995:  # nearly parallel: lerp is exact enough and avoids dividing by ~0
-        q = q0 + t * (q1 - q0)
+        q = a + t * (b - a)
         return q / np.linalg.norm(q)
     theta = np.arccos(min(dot, 1.0))
     s = np.sin(theta)
-    return (np.sin((1.0 - t) * theta) * q0 + np.sin(t * theta) * q1) / s
+    return (np.sin((1.0 - t) * theta) * a + np.sin(t * theta) * b) / s
 
 
 def interpolate(stamp0: float, pose0: Pose, stamp1: float, pose1: Pose, stamp: float) -> Pose:

@@ -14,6 +14,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.sim.evaluate import PairRecord, chi2_6_quantile
 from dad_ros.verify.config import VerifyConfig
@@ -25,13 +26,14 @@ TAIL_QUANTILE = 0.92
 
 
 def nees_values(records: Sequence[PairRecord], config: VerifyConfig,
-                method: str = 'pnp') -> np.ndarray:
+                method: str = 'pnp') -> npt.NDArray[np.float64]:
     """NEES of every accepted true pair of `method` with the covariance `config` gives."""
     return np.array([delta @ np.linalg.solve(calibrated_covariance(raw, config, method), delta)
                      for delta, raw in _usable(records, method)])
 
 
-def _usable(records: Sequence[PairRecord], method: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def _usable(records: Sequence[PairRecord],
+            method: str) -> list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]]:
     return [(r.delta, r.raw_covariance) for r in records
             if r.spec.is_true and r.accepted and estimator(r.method) == method
             and r.delta is not None and r.raw_covariance is not None]

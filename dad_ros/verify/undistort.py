@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Intrinsics
 
@@ -17,7 +18,7 @@ from dad_ros.data.frame import Intrinsics
 CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
 
 
-def undistort_pixels(pixels: np.ndarray, camera: Intrinsics) -> np.ndarray:
+def undistort_pixels(pixels: npt.ArrayLike, camera: Intrinsics) -> npt.NDArray[np.float32]:
     """Observed pixels [N, 2] -> where a pinhole camera with the same K would see them."""
     pts = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
     if not camera.distorted or pts.shape[0] == 0:
@@ -32,7 +33,7 @@ def undistort_pixels(pixels: np.ndarray, camera: Intrinsics) -> np.ndarray:
     return np.asarray(out, dtype=np.float32).reshape(-1, 2)
 
 
-def distort_points(points: np.ndarray, camera: Intrinsics) -> np.ndarray:
+def distort_points(points: npt.ArrayLike, camera: Intrinsics) -> npt.NDArray[np.float64]:
     """Project camera-frame 3-D points [N, 3] through the distorted camera (tests, demos)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 1, 3)
     zero = np.zeros(3)
