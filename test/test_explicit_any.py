@@ -1,6 +1,6 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 75 of
+Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 88 of
 them); the others may keep what they have until their seams get package types (issue 19
 aims below 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.
@@ -20,9 +20,10 @@ ROOT = Path(dad_ros.__file__).parent
 #: message objects, tf2 buffers and rosbags messages: the PyPI message wheels ship no types),
 #: plus 25 from issue 23's typed interfaces (generated message classes and rclpy service
 #: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
-#: JSON columns); 112 fewer once ros/, commands/ and params.py got their seam types (470
-#: before: one left in ros/vpr_node.py, justified there). Only ever lower this.
-CEILING = 358
+#: JSON columns); then issue 19's typed seams: 112 fewer in ros/, commands/ and params.py, 159
+#: fewer in mapping/, data/, frames/, verify/ and sim/ (message Protocols, rclpy, rosbags, faiss
+#: and psycopg types, TypedDicts). Each one left has a `# Any:` comment. Only ever lower this.
+CEILING = 199
 
 
 def explicit_any(path: Path) -> int:

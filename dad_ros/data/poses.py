@@ -8,9 +8,10 @@ the covered time span (or inside a gap longer than `max_gap`) get no pose.
 from __future__ import annotations
 
 import bisect
-from typing import Any
+from typing import Protocol, cast
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Pose
 from dad_ros.util.stamps import header_stamp_ns
@@ -23,28 +24,68 @@ POSE_TYPES = (
 )
 
 
-def pose_from_msg(msg: Any) -> Pose:
+class _Point(Protocol):
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def z(self) -> float: ...
+
+
+class _Quaternion(_Point, Protocol):
+    @property
+    def w(self) -> float: ...
+
+
+class PoseFields(Protocol):
+    """geometry_msgs/Pose: what every pose message holds in the end."""
+
+    @property
+    def position(self) -> _Point:
+        """Metres."""
+        ...
+    @property
+    def orientation(self) -> _Quaternion:
+        """Unit quaternion."""
+        ...
+
+
+class PoseMessage(Protocol):
+    """Odometry, PoseStamped or PoseWithCovarianceStamped, read by field name.
+
+    `pose` is a geometry_msgs/Pose, or a PoseWithCovariance whose own `pose` is one.
+    """
+
+    @property
+    def pose(self) -> object:
+        """A Pose (PoseStamped) or a PoseWithCovariance (the others)."""
+        ...
+
+
+def pose_from_msg(msg: PoseMessage) -> Pose:
     """Read the pose of an Odometry, PoseStamped or PoseWithCovarianceStamped (by fields)."""
     pose = msg.pose
     if hasattr(pose, 'pose'):  # Odometry / PoseWithCovarianceStamped wrap a PoseWithCovariance
         pose = pose.pose
-    p, q = pose.position, pose.orientation
+    fields = cast(PoseFields, pose)  # the fields are read by name: any message class fits
+    p, q = fields.position, fields.orientation
     return Pose(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+def slerp(q0: npt.ArrayLike, q1: npt.ArrayLike, t: float) -> npt.NDArray[np.float64]:
     """Spherical linear interpolation of unit quaternions (shortest arc), t in [0, 1]."""
-    q0 = np.asarray(q0, dtype=np.float64)
-    q1 = np.asarray(q1, dtype=np.float64)
-    dot = float(np.dot(q0, q1))
+    a = np.asarray(q0, dtype=np.float64)
+    b = np.asarray(q1, dtype=np.float64)
+    dot = float(np.dot(a, b))
     if dot < 0.0:
-        q1, dot = -q1, -dot
+        b, dot = -b, -dot
     if dot > 0.9995:  # nearly parallel: lerp is exact enough and avoids dividing by ~0
-        q = q0 + t * (q1 - q0)
+        q = a + t * (b - a)
         return q / np.linalg.norm(q)
     theta = np.arccos(min(dot, 1.0))
     s = np.sin(theta)
-    return (np.sin((1.0 - t) * theta) * q0 + np.sin(t * theta) * q1) / s
+    return (np.sin((1.0 - t) * theta) * a + np.sin(t * theta) * b) / s
 
 
 def interpolate(stamp0: float, pose0: Pose, stamp1: float, pose1: Pose, stamp: float) -> Pose:
@@ -93,7 +134,7 @@ class PoseTrack:
         self._stamps.insert(pos, stamp)
         self._poses.insert(pos, pose)
 
-    def add_msg(self, msg: Any) -> float | None:
+    def add_msg(self, msg: PoseMessage) -> float | None:
         """Insert the pose of a message by its header stamp; returns that stamp (s)."""
         ns = header_stamp_ns(msg)
         if ns is None:

@@ -15,13 +15,17 @@ import logging
 import time
 from collections.abc import Callable, Collection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.mapping.errors import MapCorruptError
 from dad_ros.mapping.index import ApproximateIndex, ExactIndex, IndexConfig, row_dots, set_threads
 from dad_ros.mapping.store import KeyframeStore
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.records import IndexStats
 
 LOG = logging.getLogger(__name__)
 
@@ -140,7 +144,8 @@ class SearchIndex:
 
     # -- following the database -----------------------------------------------------------
 
-    def added(self, ids: list[int], vecs: np.ndarray, all_ids: Collection[int]) -> None:
+    def added(self, ids: list[int], vecs: npt.NDArray[np.float32],
+              all_ids: Collection[int]) -> None:
         """Index freshly stored keyframes; switch to approximate once the map is big enough."""
         self.structure.add(np.array(ids, dtype=np.int64), vecs)
         self._dirty = True
@@ -181,7 +186,7 @@ class SearchIndex:
 
     # -- searching ------------------------------------------------------------------------
 
-    def ranked(self, queries: np.ndarray, n: int, known: Collection[int],
+    def ranked(self, queries: npt.NDArray[np.float32], n: int, known: Collection[int],
                allow: Callable[[int], bool] | None = None) -> Ranked:
         """Exact top-n (id, score) per query, best first, among ids ``allow`` accepts.
 
@@ -210,7 +215,7 @@ class SearchIndex:
 
     # -- reporting ------------------------------------------------------------------------
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> IndexStats:
         """Kind, entries, memory and settings of the index in use."""
         return {'kind': self.kind, 'entries': len(self), 'memory_bytes': self.structure.nbytes(),
                 'settings': self.config.to_dict()}
@@ -239,7 +244,7 @@ class SearchIndex:
 
 
 def stored_index_stats(path: Path, dim: int, config: IndexConfig,
-                       ids: Collection[int]) -> dict[str, Any]:
+                       ids: Collection[int]) -> IndexStats:
     """Describe the index a map would search with, without building it (``map info``)."""
     settings = config.to_dict()
     if path.exists():

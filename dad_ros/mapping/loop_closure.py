@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +20,9 @@ import numpy as np
 from dad_ros.mapping.selector_config import SCOPES, SelectorConfig  # noqa: F401
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
+    from numpy.typing import ArrayLike
+
     from dad_ros.data.frame import Pose
     from dad_ros.mapping.backend import MapBackend
     from dad_ros.mapping.records import Match, PoseInput
@@ -48,7 +51,7 @@ class Candidate:
         return self.match_robot != self.query_robot
 
 
-def _position(pose: PoseInput) -> np.ndarray | None:
+def _position(pose: PoseInput) -> npt.NDArray[np.float64] | None:
     if pose is None:
         return None
     if hasattr(pose, 'position'):
@@ -72,7 +75,7 @@ class CandidateSelector:
         #: keyframes (another clock, another session).
         self.robot = robot
         self._odometer = 0.0
-        self._last_position: np.ndarray | None = None
+        self._last_position: npt.NDArray[np.float64] | None = None
         self._travelled: dict[int, float] = {}
         self._history: deque[list[Candidate]] = deque(maxlen=max(0, self.config.consistency - 1))
 
@@ -173,7 +176,7 @@ class CandidateSelector:
             self._history.append(raw)
         return [replace(c, rank=i + 1) for i, c in enumerate(accepted[:cfg.top_k])]
 
-    def query(self, dmap: MapBackend, descriptor: Any, query_stamp: float,
+    def query(self, dmap: MapBackend, descriptor: ArrayLike, query_stamp: float,
               query_id: int = -1, query_pose: PoseInput = None) -> list[Candidate]:
         """Search ``dmap`` and select; recency is filtered inside the search so it widens."""
         session = self.session if self.session is not None else dmap.session
