@@ -26,6 +26,7 @@ def checkpoints(tmp_path_factory):
 
 
 def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from lifecycle_msgs.msg import State, Transition
     from lifecycle_msgs.srv import ChangeState, GetState
     from rclpy.node import Node
@@ -37,9 +38,13 @@ def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) 
     with ros_context() as context:
         node = VprNode(context=context,
                        parameter_overrides=tiny_node_overrides(checkpoints, tmp_path,
-                                                               autostart=False))
+                                                               autostart=False,
+                                                               diagnostics_period_s=0.2))
         client = Node('manager', context=context)
         pub = client.create_publisher(Image, node.config.rgb_topic, 10)
+        statuses: list[DiagnosticStatus] = []
+        client.create_subscription(DiagnosticArray, '/diagnostics',
+                                   lambda msg: statuses.extend(msg.status), 50)
         get = client.create_client(GetState, '/vpr_node/get_state')
         change = client.create_client(ChangeState, '/vpr_node/change_state')
 
@@ -76,11 +81,20 @@ def test_every_transition_through_the_lifecycle_services(checkpoints, tmp_path) 
                 assert node.recognizer is not None
                 go(Transition.TRANSITION_CLEANUP)
                 assert state() == State.PRIMARY_STATE_UNCONFIGURED and node.recognizer is None
+                # a cleaned-up node is unconfigured on purpose: not an ERROR, not silent inputs
+                statuses.clear()
+                assert wait_for(lambda: len(statuses) >= 2, 10.0)
+                latest = statuses[-1]
+                assert latest.level == DiagnosticStatus.OK, latest.message
+                assert latest.message.startswith('unconfigured'), latest.message
                 # the map is closed: another writer may open it now
                 with DescriptorMap.open(tmp_path / 'map') as other:
                     assert len(other) == stored
                 go(Transition.TRANSITION_CONFIGURE)  # configure again: map reopened
                 assert node.recognizer is not None and node.recognizer.map_size == stored
+                statuses.clear()
+                assert wait_for(lambda: len(statuses) >= 2, 10.0)
+                assert not statuses[-1].message.startswith('unconfigured')
                 with pytest.raises(MapLockedError):
                     DescriptorMap.open(tmp_path / 'map')
                 go(Transition.TRANSITION_ACTIVATE)

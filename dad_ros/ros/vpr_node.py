@@ -268,6 +268,7 @@ class VprNode(LifecycleNode):
 
         self._ros_side = False
         self._failure: BaseException | None = None
+        self._cleaned_up = False  # after a lifecycle cleanup, until the next configure
         self._autostart = bool(self.declare_parameter('autostart', True, ParameterDescriptor(
             name='autostart', read_only=True, description='configure and activate at start-up '
             '(false: wait for lifecycle transitions, e.g. from a lifecycle manager)')).value)
@@ -303,6 +304,7 @@ class VprNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Load the model and open the map; a failure stays unconfigured, saying why."""
         self._failure = None
+        self._cleaned_up = False
         try:
             self._configure()
         except Exception as err:  # noqa: BLE001 - autostart re-raises it, managed logs it
@@ -326,6 +328,7 @@ class VprNode(LifecycleNode):
         """Close the map and release the model (configure builds them again)."""
         self.worker.stop(timeout=60)
         self.recognizer = None
+        self._cleaned_up = True  # /diagnostics says so; silence of inputs is expected now
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -502,6 +505,8 @@ class VprNode(LifecycleNode):
         A silent topic with a publisher of another type is reported as such from the graph:
         the incompatible-type event is not fired by every RMW (Fast DDS in Jazzy never does).
         """
+        if self._cleaned_up:
+            return
         text = self.watchdog.warning()
         if text is None:
             return
@@ -901,7 +906,10 @@ class VprNode(LifecycleNode):
             no_camera = self._camera is None and not any(self.config.camera_intrinsics)
         silent = self.watchdog.silent()
         values['silent_inputs'] = ', '.join(q.topic for q in silent)
-        if not self.worker.is_alive():
+        if self._cleaned_up:
+            level, text = DiagnosticStatus.OK, ('unconfigured (lifecycle cleanup): configure to '
+                                                'load the model and open the map')
+        elif not self.worker.is_alive():
             level, text = DiagnosticStatus.ERROR, 'worker thread stopped'
         elif s['bad'] > bad0 or s['dropped'] > drop0:
             level, text = DiagnosticStatus.WARN, 'bad messages or dropped keyframes'
