@@ -18,7 +18,14 @@ import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.pipeline.node_config import (
+    DEPRECATED_NAMES,
+    NODE_NAME,
+    PARAMETERS,
+    SPECS,
+    NodeConfig,
+    ParamSpec,
+)
 from dad_ros.util import atomic_write
 
 #: The source checkout these files live in (the package's parent directory).
@@ -117,6 +124,10 @@ def node_table() -> str:
         cells = [f'`{spec.name}`', f'`{_node_value(spec)}`', allowed(spec, ' \\| '), runtime,
                  spec.description]
         lines.append('| ' + ' | '.join(cells) + ' |')
+    renames = ', '.join(f'`{old}` (now `{new}`)' for old, new in DEPRECATED_NAMES.items())
+    lines += ['', *textwrap.wrap(f'Deprecated names, still read (with a warning; the new name '
+                                 f'wins when both are given): {renames}.', WIDTH,
+                                 break_on_hyphens=False)]
     return '\n'.join([*lines, '', TABLE_END])
 
 

@@ -44,9 +44,9 @@
     # relative or metric DAv2 head; auto: the DAD checkpoint's record, else the file name
     # (auto|relative|metric) (read-only)
     depth_kind: 'auto'
-    # metric DAv2 output range (m); 0: the DAD checkpoint's record, else the file name (hypersim
-    # 20, vkitti 80) [0, 1000] (read-only)
-    depth_max_m: 0.0
+    # output range of a metric DAv2 head (m); 0: the DAD checkpoint's record, else the file name
+    # (hypersim 20, vkitti 80) [0, 1000] (read-only)
+    depth_metric_range_m: 0.0
     # short side of the DAv2 input (px); 0: the DAD checkpoint's record, else 518 [0, 4096]
     # (read-only)
     depth_input_size: 0
@@ -96,9 +96,9 @@
     # torch waits passively (OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), so a
     # busy core slows it down instead of stalling it [0, 256] (read-only)
     num_threads: 0
-    # depth clip and normalisation range (m); the DAD checkpoint's recorded value wins [0.1, 1000]
-    # (read-only)
-    max_depth_m: 60.0
+    # depth the encoder input is clipped to and normalised by (m); the DAD checkpoint's recorded
+    # value wins [0.1, 1000] (read-only)
+    depth_clip_m: 60.0
     # factor applied to decoded depth in metres (fixes cameras with odd units) [1e-06, 1e+06]
     # (read-only)
     depth_scale: 1.0
@@ -123,8 +123,9 @@
     # a match whose pose lies within this distance of a better match's is a near-duplicate (m); 0:
     # off [0, 1e+06]
     duplicate_radius_m: 0.0
-    # consecutive keyframes that must agree on a match before it is published (1: off) [1, 100]
-    consistency_frames: 1
+    # consecutive keyframes whose retrieval matches must agree before a match is published (1: off)
+    # [1, 100]
+    match_consistency_frames: 1
     # map-time tolerance for consecutive matches to agree (s) [0, 1e+06]
     consistency_tolerance_s: 5.0
     # smallest interval between ~/loop_closure messages (LIO-SAM consumes about 1 Hz) (s) [0, 3600]

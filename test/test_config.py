@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from dad_ros.errors import ConfigError
 from dad_ros.pipeline.node_config import (
+    DEPRECATED_NAMES,
     PARAMETERS,
     SPECS,
     NodeConfig,
@@ -121,6 +122,37 @@ def test_unknown_parameter_names_a_hint() -> None:
         NodeConfig.from_mapping({'top_kk': 3})
     config = NodeConfig.from_mapping({'top_kk': 3}, strict=False)
     assert config.extra == {'top_kk': 3}
+
+
+@pytest.mark.parametrize('old, new, value', [('consistency_frames', 'match_consistency_frames', 3),
+                                            ('depth_max_m', 'depth_metric_range_m', 20.0),
+                                            ('max_depth_m', 'depth_clip_m', 30.0)])
+def test_deprecated_names_set_the_new_parameter_with_a_warning(old, new, value) -> None:
+    assert DEPRECATED_NAMES[old] == new
+    with pytest.warns(FutureWarning, match=f'parameter {old} is deprecated: use {new}$'):
+        config = NodeConfig.from_mapping({old: value})
+    assert getattr(config, new) == value != SPECS[new].default
+    assert config.extra == {}
+
+
+def test_the_new_name_wins_over_its_deprecated_alias(tmp_path) -> None:
+    path = tmp_path / 'old.yaml'
+    path.write_text('vpr_node:\n  ros__parameters:\n    consistency_frames: 4\n'
+                    '    match_consistency_frames: 2\n    max_depth_m: 30.0\n')
+    with pytest.warns(FutureWarning) as caught:
+        config = NodeConfig.from_yaml(path)
+    assert (config.match_consistency_frames, config.depth_clip_m) == (2, 30.0)
+    assert sorted(str(w.message) for w in caught) == [
+        'parameter consistency_frames is deprecated: use match_consistency_frames (both are '
+        'given: match_consistency_frames wins)',
+        'parameter max_depth_m is deprecated: use depth_clip_m']
+
+
+def test_deprecated_names_are_checked_like_the_new_ones() -> None:
+    with pytest.warns(FutureWarning), pytest.raises(ConfigError, match='match_consistency_frames'):
+        NodeConfig.from_mapping({'consistency_frames': 0})
+    with pytest.raises(ConfigError, match='unknown parameter consistency_framez'):
+        NodeConfig.from_mapping({'consistency_framez': 2})
 
 
 def test_ros_parameters_go_to_extra() -> None:

@@ -108,11 +108,11 @@ def test_node_parameters_reference_the_library_defaults() -> None:
     node, sel, step = NodeConfig(), SelectorConfig(), StepConfig()
     assert (node.min_score, node.top_k, node.exclude_recent_s, node.exclude_recent_m,
             node.exclude_scope, node.duplicate_window_s, node.duplicate_radius_m,
-            node.consistency_frames, node.consistency_tolerance_s) == (
+            node.match_consistency_frames, node.consistency_tolerance_s) == (
         sel.min_score, sel.top_k, sel.exclude_recent_s, sel.exclude_recent_m, sel.exclude_scope,
-        sel.duplicate_window_s, sel.duplicate_radius_m, sel.consistency,
+        sel.duplicate_window_s, sel.duplicate_radius_m, sel.match_consistency_frames,
         sel.consistency_tolerance_s)
     assert (node.verify_max_loops, node.verify_unverifiable, node.verify_consistency_frames,
             node.verify_consistency_m, node.verify_consistency_deg) == (
-        step.max_loops, step.unverifiable, step.consistency, step.consistency_m,
+        step.max_loops, step.unverifiable, step.consistency_frames, step.consistency_m,
         step.consistency_deg)

@@ -100,7 +100,7 @@ def test_node_settings_for_a_camera_only_robot() -> None:
     assert config.use_depth and not config.subscribes_depth
     assert config.depth_settings() == DepthSettings('dav2', 'dav2.pth', None, None, None,
                                                     'auto')
-    tuned = config.replace(depth_kind='metric', depth_max_m=60.0, depth_input_size=266,
+    tuned = config.replace(depth_kind='metric', depth_metric_range_m=60.0, depth_input_size=266,
                            precision='fp32')
     assert tuned.depth_settings() == DepthSettings('dav2', 'dav2.pth', 'metric', 60.0, 266,
                                                    'fp32')

@@ -74,7 +74,8 @@ def test_travelled_distance_exclusion() -> None:
 
 
 def test_temporal_consistency_needs_n_agreeing_queries() -> None:
-    sel = CandidateSelector(cfg(consistency=3, consistency_tolerance_s=3.0), session=1)
+    sel = CandidateSelector(cfg(match_consistency_frames=3, consistency_tolerance_s=3.0),
+                            session=1)
     stream = [
         (100.0, [m(1, 0.9, 10.0)]),
         (101.0, [m(2, 0.9, 11.0)]),
@@ -91,15 +92,16 @@ def test_temporal_consistency_needs_n_agreeing_queries() -> None:
 
 
 def test_consistency_requires_same_session() -> None:
-    sel = CandidateSelector(cfg(consistency=2, consistency_tolerance_s=5.0), session=3)
+    sel = CandidateSelector(cfg(match_consistency_frames=2, consistency_tolerance_s=5.0),
+                            session=3)
     sel.select(100.0, [m(1, 0.9, 10.0, session=1)])
     assert sel.select(101.0, [m(2, 0.9, 11.0, session=2)]) == []
     assert [c.match_id for c in sel.select(102.0, [m(3, 0.9, 12.0, session=2)])] == [3]
 
 
 @pytest.mark.parametrize('field, value', [('min_score', 2.0), ('top_k', 0),
-                                          ('consistency', 0), ('exclude_recent_s', -1.0),
-                                          ('exclude_scope', 'world'),
+                                          ('match_consistency_frames', 0),
+                                          ('exclude_recent_s', -1.0), ('exclude_scope', 'world'),
                                           ('duplicate_window_s', float('nan'))])
 def test_bad_settings_raise_config_error(field, value) -> None:
     with pytest.raises(ConfigError, match=field):

@@ -261,6 +261,28 @@ def test_parameters_out_of_range_and_read_only_are_rejected(checkpoints, tmp_pat
             node.destroy_node()
 
 
+def test_deprecated_parameter_names_in_a_params_file_still_work(checkpoints, tmp_path) -> None:
+    from dad_ros.ros.vpr_node import VprNode
+
+    with ros_context() as context:
+        with pytest.warns(FutureWarning) as caught:
+            node = VprNode(context=context, parameter_overrides=_overrides(
+                checkpoints, tmp_path, autostart=False, consistency_frames=3,
+                max_depth_m=30.0, depth_clip_m=40.0))
+        try:
+            # the old name's value is the new parameter's, which wins when both are given
+            assert (node.config.match_consistency_frames, node.config.depth_clip_m) == (3, 40.0)
+            assert node.get_parameter('match_consistency_frames').value == 3
+            assert node.get_parameter('depth_clip_m').value == 40.0
+            assert not node.has_parameter('consistency_frames')
+            assert sorted(str(w.message) for w in caught) == [
+                'parameter consistency_frames is deprecated: use match_consistency_frames',
+                'parameter max_depth_m is deprecated: use depth_clip_m']
+        finally:
+            node.close()
+            node.destroy_node()
+
+
 def test_save_and_reset_services(checkpoints, tmp_path) -> None:
     from rclpy.node import Node
     from std_srvs.srv import Trigger

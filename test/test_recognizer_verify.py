@@ -222,7 +222,7 @@ def test_temporal_agreement_publishes_once_consecutive_loops_agree() -> None:
     queries = [_body(0.3, 0.2, 3.0), _body(1.3, 0.2, 3.0), _body(2.3, 0.2, 3.0)]
     # odometry of the query session lives in its own frame (it never met the map's)
     drift = _body(50.0, -20.0, 40.0)
-    step = LoopVerifier(StepConfig(consistency=2))
+    step = LoopVerifier(StepConfig(consistency_frames=2))
     statuses = []
     for i, q in enumerate(queries):
         check = step.check(dmap, [_candidate(10 + i, 100.0 + i, i, float(i), maps[i])],
@@ -241,7 +241,7 @@ def test_temporal_agreement_holds_loops_whose_transforms_disagree() -> None:
     maps = {0: _body(0.0, 0.0), 1: _body(1.0, 0.0)}
     dmap = FakeMap(maps)
     queries = [_body(0.3, 0.2), _body(1.3, 0.2)]
-    step = LoopVerifier(StepConfig(consistency=2))
+    step = LoopVerifier(StepConfig(consistency_frames=2))
     # the second match keyframe's stored pose is 2 m off what its features say: the two loops
     # cannot both be right, so neither chain reaches two keyframes
     stored = {0: maps[0], 1: _body(3.0, 0.0)}
@@ -252,7 +252,7 @@ def test_temporal_agreement_holds_loops_whose_transforms_disagree() -> None:
         statuses.append(check.outcomes[0].status)
     assert statuses == ['held', 'held']
     # matches far apart in map time are not neighbours either, poses or not
-    step = LoopVerifier(StepConfig(consistency=2, consistency_tolerance_s=0.5))
+    step = LoopVerifier(StepConfig(consistency_frames=2, consistency_tolerance_s=0.5))
     for i, q in enumerate(queries):
         check = step.check(dmap, [_candidate(10 + i, 100.0 + i, i, 10.0 * i, maps[i])],
                            _features(q))

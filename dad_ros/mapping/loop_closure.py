@@ -77,7 +77,8 @@ class CandidateSelector:
         self._odometer = 0.0
         self._last_position: npt.NDArray[np.float64] | None = None
         self._travelled: dict[int, float] = {}
-        self._history: deque[list[Candidate]] = deque(maxlen=max(0, self.config.consistency - 1))
+        self._history: deque[list[Candidate]] = deque(
+            maxlen=max(0, self.config.match_consistency_frames - 1))
 
     def reset(self) -> None:
         """Forget the travelled path and the consistency history (e.g. after a map reset)."""
@@ -131,7 +132,7 @@ class CandidateSelector:
         return False
 
     def _consistent(self, candidate: Candidate) -> bool:
-        need = self.config.consistency - 1
+        need = self.config.match_consistency_frames - 1
         if need == 0:
             return True
         if len(self._history) < need:

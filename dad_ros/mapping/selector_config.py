@@ -31,7 +31,8 @@ class SelectorConfig:
             is a duplicate of it (0 disables).
         duplicate_radius_m: a match whose pose lies within this distance of a better match's
             is a duplicate (0 disables; needs poses).
-        consistency: consecutive queries that must agree before a match is accepted (1: off).
+        match_consistency_frames: consecutive queries that must agree on a match before it
+            is accepted (1: off).
         consistency_tolerance_s: how far apart (map time, same session) the matches of
             consecutive queries may be and still agree.
         search_k: matches fetched from the map per query before filtering (0: 8 x top_k + 8).
@@ -46,7 +47,7 @@ class SelectorConfig:
     exclude_scope: str = 'session'
     duplicate_window_s: float = 2.0
     duplicate_radius_m: float = 0.0
-    consistency: int = 1
+    match_consistency_frames: int = 1
     consistency_tolerance_s: float = 5.0
     search_k: int = 0
 
@@ -56,8 +57,9 @@ class SelectorConfig:
             problems.append(f'min_score must be in [-1, 1], not {self.min_score}')
         if self.top_k < 1:
             problems.append(f'top_k must be at least 1, not {self.top_k}')
-        if self.consistency < 1:
-            problems.append(f'consistency must be at least 1, not {self.consistency}')
+        if self.match_consistency_frames < 1:
+            problems.append('match_consistency_frames must be at least 1, not '
+                            f'{self.match_consistency_frames}')
         if self.search_k < 0:
             problems.append(f'search_k must be 0 (auto) or positive, not {self.search_k}')
         for name in ('exclude_recent_s', 'exclude_recent_m', 'duplicate_window_s',

@@ -30,7 +30,8 @@ def selector_config(config: NodeConfig) -> SelectorConfig:
         min_score=config.min_score, top_k=config.top_k, exclude_recent_s=config.exclude_recent_s,
         exclude_recent_m=config.exclude_recent_m, exclude_scope=config.exclude_scope,
         duplicate_window_s=config.duplicate_window_s,
-        duplicate_radius_m=config.duplicate_radius_m, consistency=config.consistency_frames,
+        duplicate_radius_m=config.duplicate_radius_m,
+        match_consistency_frames=config.match_consistency_frames,
         consistency_tolerance_s=config.consistency_tolerance_s)
 
 
@@ -45,7 +46,8 @@ def step_config(config: NodeConfig) -> StepConfig:
                               max_features=config.verify_max_features)
     return StepConfig(
         max_loops=config.verify_max_loops, unverifiable=config.verify_unverifiable,
-        consistency=config.verify_consistency_frames, consistency_m=config.verify_consistency_m,
+        consistency_frames=config.verify_consistency_frames,
+        consistency_m=config.verify_consistency_m,
         consistency_deg=config.verify_consistency_deg,
         consistency_tolerance_s=config.consistency_tolerance_s,
         camera_to_base=config.camera_to_base, verify=thresholds)

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,9 +193,9 @@ class NodeConfig:
     depth_kind: str = param('auto', "relative or metric DAv2 head; auto: the DAD checkpoint's "
                             'record, else the file name', choices=('auto', *DEPTH_KINDS),
                             read_only=True)
-    depth_max_m: float = param(0.0, "metric DAv2 output range (m); 0: the DAD checkpoint's "
-                               'record, else the file name (hypersim 20, vkitti 80)', low=0.0,
-                               high=1000.0, read_only=True)
+    depth_metric_range_m: float = param(
+        0.0, "output range of a metric DAv2 head (m); 0: the DAD checkpoint's record, else the "
+        'file name (hypersim 20, vkitti 80)', low=0.0, high=1000.0, read_only=True)
     depth_input_size: int = param(0, "short side of the DAv2 input (px); 0: the DAD "
                                   f"checkpoint's record, else {DEFAULT_DEPTH_INPUT_SIZE}",
                                   low=0, high=4096, read_only=True)
@@ -247,9 +248,9 @@ class NodeConfig:
                              '(OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), '
                              'so a busy core slows it down instead of stalling it', low=0,
                              high=256, read_only=True)
-    max_depth_m: float = param(defaults.MAX_DEPTH_M, 'depth clip and normalisation range (m); '
-                               'the DAD checkpoint\'s recorded value wins', low=0.1,
-                               high=1000.0, read_only=True)
+    depth_clip_m: float = param(defaults.MAX_DEPTH_M, 'depth the encoder input is clipped to '
+                                'and normalised by (m); the DAD checkpoint\'s recorded value '
+                                'wins', low=0.1, high=1000.0, read_only=True)
     depth_scale: float = param(1.0, 'factor applied to decoded depth in metres (fixes cameras '
                                'with odd units)', low=1e-6, high=1e6, read_only=True)
     teacher_without_depth: bool = param(False, 'use the RGB teacher descriptor for frames '
@@ -275,9 +276,9 @@ class NodeConfig:
     duplicate_radius_m: float = param(
         SelectorConfig.duplicate_radius_m, 'a match whose pose lies within this distance of a '
         "better match's is a near-duplicate (m); 0: off", low=0.0, high=1e6)
-    consistency_frames: int = param(
-        SelectorConfig.consistency, 'consecutive keyframes that must agree on a match before '
-        'it is published (1: off)', low=1, high=100)
+    match_consistency_frames: int = param(
+        SelectorConfig.match_consistency_frames, 'consecutive keyframes whose retrieval matches '
+        'must agree before a match is published (1: off)', low=1, high=100)
     consistency_tolerance_s: float = param(
         SelectorConfig.consistency_tolerance_s, 'map-time tolerance for consecutive matches '
         'to agree (s)', low=0.0, high=1e6)
@@ -310,8 +311,8 @@ class NodeConfig:
     verify_max_features: int = param(VerifyConfig.max_features, 'SIFT keypoints extracted per '
                                      'keyframe (where depth is valid)', low=8, high=100000)
     verify_consistency_frames: int = param(
-        StepConfig.consistency, 'consecutive keyframes whose verified transforms must agree, '
-        'against map keyframes within consistency_tolerance_s, before their loops are '
+        StepConfig.consistency_frames, 'consecutive keyframes whose verified transforms must '
+        'agree, against map keyframes within consistency_tolerance_s, before their loops are '
         'published (1: off)', low=1, high=100)
     verify_consistency_m: float = param(
         StepConfig.consistency_m, 'largest translation between the loop transform of a '
@@ -378,11 +379,12 @@ class NodeConfig:
         """Build from parameter values; unknown names raise unless `strict` is False.
 
         ROS adds `use_sim_time` (and callers may pass `qos_overrides.*`); those are kept in
-        `extra` rather than rejected.
+        `extra` rather than rejected. A deprecated name (`DEPRECATED_NAMES`) still sets the
+        parameter that replaced it, with a warning, unless the new name is given too.
         """
         known: dict[str, Any] = {}
         extra: dict[str, Any] = {}
-        for name, value in values.items():
+        for name, value in renamed(values).items():
             if name in SPECS:
                 known[name] = value
             elif name == 'use_sim_time' or name.startswith('qos_overrides') or not strict:
@@ -461,7 +463,7 @@ class NodeConfig:
             return DepthSettings('sensor')
         return DepthSettings('dav2', self.depth_checkpoint,
                              None if self.depth_kind == 'auto' else self.depth_kind,
-                             self.depth_max_m or None, self.depth_input_size or None,
+                             self.depth_metric_range_m or None, self.depth_input_size or None,
                              self.precision)
 
     @property
@@ -519,6 +521,38 @@ def parameter_table(cls: type) -> tuple[ParamSpec, ...]:
 PARAMETERS: tuple[ParamSpec, ...] = parameter_table(NodeConfig)
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
+
+#: Former parameter names -> the parameters that replaced them (renamed so each says what it
+#: is). Users' params files may still carry them: they keep working, with a warning, for one
+#: release.
+DEPRECATED_NAMES: dict[str, str] = {
+    'consistency_frames': 'match_consistency_frames',
+    'depth_max_m': 'depth_metric_range_m',
+    'max_depth_m': 'depth_clip_m',
+}
+assert all(new in SPECS and old not in SPECS for old, new in DEPRECATED_NAMES.items())
+
+T = TypeVar('T')
+
+
+def renamed(values: Mapping[str, T]) -> dict[str, T]:
+    """`values` with each deprecated name replaced by its new one; the new name wins if both.
+
+    Warns (FutureWarning, once per name and process) so users fix their params files.
+    """
+    out: dict[str, T] = {}
+    for name, value in values.items():
+        new = DEPRECATED_NAMES.get(name)
+        if new is None:
+            out[name] = value
+            continue
+        both = new in values
+        warnings.warn(f'parameter {name} is deprecated: use {new}'
+                      + (f' (both are given: {new} wins)' if both else ''),
+                      FutureWarning, stacklevel=2)
+        if not both:
+            out[new] = value
+    return out
 
 
 def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,

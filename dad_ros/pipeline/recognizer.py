@@ -192,7 +192,7 @@ class PlaceRecognizer:
         # evaluation did, at the node's image size and depth range.
         preprocessor = resolve_preprocessing(
             recorded, fallback={'image_size': config.image_size, 'resize': defaults.BASE_RESIZE,
-                                'max_depth': config.max_depth_m},
+                                'max_depth': config.depth_clip_m},
             patch_size=model.config.patch_size, num_clusters=model.config.num_clusters)
         if recorded is not None:
             if preprocessor.image_size != (config.image_size, config.image_size):
@@ -255,7 +255,7 @@ class PlaceRecognizer:
             self.verifier.update(step_config(config))
         if selector_config(config) == selector_config(old):
             return
-        if config.consistency_frames == old.consistency_frames:
+        if config.match_consistency_frames == old.match_consistency_frames:
             self.selector.config = selector_config(config)  # keeps the travelled path
         else:
             self.selector = self._make_selector(config)

@@ -88,7 +88,8 @@ def loop_config(config: NodeConfig, base: str, dad: str, map_dir: Path, device: 
                                'verify': 'off' if config.verify == 'off' else 'on'}
     if depth is not None and getattr(depth, 'is_dav2', False):
         changes.update(depth_source='dav2', depth_checkpoint=depth.checkpoint,
-                       depth_kind=depth.kind or 'auto', depth_max_m=depth.max_depth or 0.0,
+                       depth_kind=depth.kind or 'auto',
+                       depth_metric_range_m=depth.max_depth or 0.0,
                        depth_input_size=depth.input_size or 0)
     return config.replace(**changes)
 

@@ -59,7 +59,15 @@ from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.mapping.backend import is_uri
 from dad_ros.pipeline.gate import KeyframeGate, Offer
-from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.pipeline.node_config import (
+    DEPRECATED_NAMES,
+    NODE_NAME,
+    PARAMETERS,
+    SPECS,
+    NodeConfig,
+    ParamSpec,
+    renamed,
+)
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages, static_tf, watchdog
 from dad_ros.ros.listener import NodeOptions
@@ -422,16 +430,36 @@ class VprNode(LifecycleNode):
     # Parameters ---------------------------------------------------------------------------
 
     def _declare_parameters(self) -> NodeConfig:
+        # A former name in a params file still works: its value becomes the new parameter's
+        # default, so the new name wins when both are given (`renamed` warns).
+        defaults = renamed(self._deprecated_values())
         values: dict[str, object] = {}
         for spec in PARAMETERS:
             try:
-                param = self.declare_parameter(spec.name, spec.default, parameter_descriptor(spec))
+                param = self.declare_parameter(spec.name, defaults.get(spec.name, spec.default),
+                                               parameter_descriptor(spec))
             except (InvalidParameterValueException, InvalidParameterTypeException,
                     ParameterException) as err:
                 detail = ' '.join(str(err).split())
                 raise ConfigError(f'parameter {spec.name}: {detail}') from None
             values[spec.name] = param.value
         return NodeConfig.from_mapping(values)
+
+    def _deprecated_values(self) -> dict[str, object]:
+        """The deprecated parameter names the params file sets, with their values."""
+        given: dict[str, object] = {}
+        for old, new in DEPRECATED_NAMES.items():
+            kind = rclpy.Parameter.Type.from_parameter_value(SPECS[new].default)
+            try:  # declared with a type only: no value unless the file sets one
+                value = self.declare_parameter(old, kind).value
+            except (InvalidParameterValueException, InvalidParameterTypeException,
+                    ParameterException) as err:
+                detail = ' '.join(str(err).split())
+                raise ConfigError(f'parameter {old}: {detail}') from None
+            self.undeclare_parameter(old)
+            if value is not None:
+                given[old] = value
+        return given
 
     def _check_parameters(self, params: Sequence[rclpy.Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in params if p.name in SPECS}

@@ -204,7 +204,8 @@ class StepConfig:
     Attributes:
         max_loops: candidates are verified best first until this many are accepted.
         unverifiable: 'reject' or 'pass' (see the module docstring).
-        consistency: consecutive keyframes that must agree before an edge is published (1: off).
+        consistency_frames: consecutive keyframes that must agree before an edge is
+            published (1: off).
         consistency_m: largest translation between an edge and the one predicted from the
             previous keyframe's edge and odometry.
         consistency_deg: the same for rotation.
@@ -216,7 +217,7 @@ class StepConfig:
 
     max_loops: int = 1
     unverifiable: str = 'reject'
-    consistency: int = 1
+    consistency_frames: int = 1
     consistency_m: float = 0.5
     consistency_deg: float = 5.0
     consistency_tolerance_s: float = 5.0
@@ -227,8 +228,8 @@ class StepConfig:
         if self.unverifiable not in UNVERIFIABLE:
             raise ValueError(f'unverifiable must be one of {UNVERIFIABLE}, '
                              f'got {self.unverifiable!r}')
-        if self.max_loops < 1 or self.consistency < 1:
-            raise ValueError('max_loops and consistency must be at least 1')
+        if self.max_loops < 1 or self.consistency_frames < 1:
+            raise ValueError('max_loops and consistency_frames must be at least 1')
         if len(self.camera_to_base) != 7:
             raise ValueError(f'camera_to_base needs 7 values, got {len(self.camera_to_base)}')
 

@@ -15,7 +15,7 @@
    `unverifiable='pass'` handed to `~/loop_closure` unverified (never as edges: they have no
    transform).
 3. Optional temporal agreement (ORB-SLAM3 accepts a loop once consecutive keyframes agree): with
-   `consistency` N > 1 an edge is published only when it extends a chain of N consecutive
+   `consistency_frames` N > 1 an edge is published only when it extends a chain of N consecutive
    keyframes whose verified loops land on neighbouring map keyframes (same session, match
    stamps within `consistency_tolerance_s`) and, where odometry gives all four poses, whose
    transforms predict each other within `consistency_m` / `consistency_deg`. Edges still
@@ -310,7 +310,7 @@ class LoopVerifier:
     # Temporal agreement ------------------------------------------------------------------
 
     def _agree(self, outcomes: list[Outcome[C]], query_pose: Pose | None) -> list[Outcome[C]]:
-        """Hold the verified edges that do not yet extend a chain of `consistency` keyframes."""
+        """Hold the verified edges not yet extending a chain of `consistency_frames` keyframes."""
         cfg = self.config
         q_pose = _matrix(query_pose)
         links: list[_Link] = []
@@ -325,9 +325,9 @@ class LoopVerifier:
                              default=0)
             link = _Link(link.edge, link.session, link.query_pose, link.match_pose, streak)
             links.append(link)
-            if streak < cfg.consistency:
+            if streak < cfg.consistency_frames:
                 out.append(Outcome(o.candidate, 'held',
-                                   f'waiting for agreement ({streak}/{cfg.consistency})',
+                                   f'waiting for agreement ({streak}/{cfg.consistency_frames})',
                                    o.verification, o.edge, o.seconds))
             else:
                 out.append(o)
