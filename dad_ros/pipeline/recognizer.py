@@ -19,21 +19,20 @@ its features durable in one transaction.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dad_ros.errors import ImageFormatError, MapError
 from dad_ros.pipeline.assemble import (
-    existing_file,
-    open_depth_provider,
+    Log,
+    RecognizerClass,
+    assemble_recognizer,
     selector_config,
     step_config,
-    weights_fingerprint,
 )
 from dad_ros.pipeline.gate import KeyframePolicy
 from dad_ros.pipeline.node_config import NodeConfig
@@ -51,8 +50,6 @@ if TYPE_CHECKING:
     from dad_ros.verify.edge import LoopEdge
     from dad_ros.verify.features import Features
     from dad_ros.verify.step import LoopCheck, LoopVerifier
-
-Log = Callable[[str], None]
 
 
 @dataclass
@@ -153,93 +150,10 @@ class PlaceRecognizer:
     def from_config(cls, config: NodeConfig, log: Log | None = None) -> PlaceRecognizer:
         """Load the SALAD (+ DAD) weights, build the preprocessing and open the map.
 
-        Raises:
-            CheckpointError: a checkpoint is missing, unreadable or does not fit.
-            MapError: the map is corrupt or was built by another model or preprocessing.
-            ConfigError: settings that cannot work together (device, image size).
-
+        The composition root is `dad_ros.pipeline.assemble.assemble_recognizer`; see there.
         """
-        from dad_ros.errors import CheckpointError
-
-        log = log or (lambda text: None)
-        if not config.base_checkpoint:
-            raise CheckpointError('base_checkpoint is not set: give the SALAD checkpoint path')
-        # Check the files before the (slow) torch import so a typo fails at once.
-        base_path = existing_file(config.base_checkpoint, 'base_checkpoint')
-        dad_path = existing_file(config.dad_checkpoint, 'dad_checkpoint') \
-            if config.dad_checkpoint else ''
-        depth_settings = config.depth_settings() if config.use_depth else None
-        if depth_settings is not None and depth_settings.is_dav2:
-            checkpoint = existing_file(config.depth_checkpoint, 'depth_checkpoint')
-            depth_settings = dataclasses.replace(depth_settings, checkpoint=checkpoint)
-
-        import torch
-
-        from dad_ros import defaults
-        from dad_ros.mapping.backend import is_uri, open_map
-        from dad_ros.model import load_dad, load_salad, resolve_preprocessing
-        from dad_ros.model.runtime import Encoder
-        from dad_ros.util import resolve_device
-
-        if config.num_threads > 0:  # the node set it before torch started (apply_thread_policy)
-            torch.set_num_threads(config.num_threads)
-        device = resolve_device(config.device)
-        model = load_salad(base_path, device=device)
-        model.eval()
-        fingerprint: dict[str, Any] = {'base': model.base_fingerprint, 'dad': None}
-        recorded = load_dad(model, dad_path) if config.dad_checkpoint else None
-        # A DAD checkpoint's recorded preprocessing wins; a base checkpoint runs as SALAD's own
-        # evaluation did, at the node's image size and depth range.
-        preprocessor = resolve_preprocessing(
-            recorded, fallback={'image_size': config.image_size, 'resize': defaults.BASE_RESIZE,
-                                'max_depth': config.depth_clip_m},
-            patch_size=model.config.patch_size, num_clusters=model.config.num_clusters)
-        if recorded is not None:
-            if preprocessor.image_size != (config.image_size, config.image_size):
-                log(f'using the preprocessing recorded in {config.dad_checkpoint} '
-                    f'({preprocessor}), not image_size={config.image_size}')
-            fingerprint['dad'] = weights_fingerprint(model)
-        use_depth = config.use_depth
-        fingerprint['descriptor'] = 'student' if use_depth else 'teacher'
-        notes: list[str] = []
-        if config.depth_source == 'dav2' and not config.dad_checkpoint:
-            notes.append('depth_source is dav2 but dad_checkpoint is empty: depth only feeds the '
-                         'DAD student, so the node runs on RGB teacher descriptors')
-        provider = None
-        if depth_settings is not None:
-            provider = open_depth_provider(config, depth_settings, recorded,
-                                           preprocessor.depth_norm, device, notes)
-        if provider is not None:
-            # maps of DAv2 students name their depth (not its precision, like the encoder's)
-            fingerprint['depth'] = provider.map_key
-        # After the DAD weights are in: a bf16 encoder copies them, OpenVINO converts them.
-        encoder = Encoder(model, precision=config.precision, backend=config.backend,
-                          num_threads=config.num_threads, log=log,
-                          providers=config.ort_providers)
-        kinds = ['student'] if use_depth else ['teacher']
-        if use_depth and config.teacher_without_depth:
-            kinds.append('teacher')
-        encoder.prepare(kinds, preprocessor.image_size)
-        preprocessing = preprocessor.to_config()
-        # map_path: a directory (embedded map) or a postgresql:// URI (fleet map)
-        location = config.map_path if is_uri(config.map_path) else config.map_dir
-        descriptor_map = open_map(location, dim=model.descriptor_dim, fingerprint=fingerprint,
-                                  preprocessing=preprocessing)
-        try:
-            if config.reset_map_on_start and len(descriptor_map):
-                removed = descriptor_map.reset()
-                log(f'reset_map_on_start: removed {removed} keyframes')
-            recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
-                             provider, encoder=encoder)
-        except BaseException:
-            descriptor_map.close()
-            raise
-        recognizer.notes = notes
-        for note in notes:
-            log(note)
-        log(f'map {descriptor_map.location}: {len(descriptor_map)} keyframes, session '
-            f'{descriptor_map.session}')
-        return recognizer
+        factory: RecognizerClass[PlaceRecognizer] = cls  # a subclass builds itself
+        return assemble_recognizer(config, factory, log)
 
     def _make_selector(self, config: NodeConfig) -> CandidateSelector:
         from dad_ros.mapping.loop_closure import CandidateSelector
