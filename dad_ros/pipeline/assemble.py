@@ -10,7 +10,7 @@ record; `weights_fingerprint` names the DAD weights a map was built with.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 from dad_ros.pipeline.node_config import NodeConfig
 
@@ -87,7 +87,7 @@ def step_config(config: NodeConfig) -> StepConfig:
         camera_to_base=config.camera_to_base, verify=thresholds)
 
 
-def weights_fingerprint(model: Any) -> str:
+def weights_fingerprint(model: DadModel) -> str:
     """sha256 of the depth embedding and alpha: what a DAD checkpoint adds to the base."""
     from dad_ros.model.checkpoint import fingerprint
 
@@ -97,7 +97,7 @@ def weights_fingerprint(model: Any) -> str:
 
 
 def open_depth_provider(config: NodeConfig, settings: DepthSettings,
-                        recorded: Mapping[str, Any] | None, depth_norm: str,
+                        recorded: Mapping[str, object] | None, depth_norm: str,
                         device: str | torch.device, notes: list[str]) -> Dav2Depth | None:
     """The DAv2 depth of depth_source dav2 (None: topic depth), checked against the record.
 
@@ -174,7 +174,7 @@ def assemble_recognizer(config: NodeConfig, factory: RecognizerClass[R],
     device = resolve_device(config.device)
     model = load_salad(base_path, device=device)
     model.eval()
-    fingerprint: dict[str, Any] = {'base': model.base_fingerprint, 'dad': None}
+    fingerprint: dict[str, str | None] = {'base': model.base_fingerprint, 'dad': None}
     recorded = load_dad(model, dad_path) if config.dad_checkpoint else None
     # A DAD checkpoint's recorded preprocessing wins; a base checkpoint runs as SALAD's own
     # evaluation did, at the node's image size and depth range.

@@ -17,7 +17,7 @@ import numpy as np
 from dad_ros.pipeline.node_config import NodeConfig
 
 if TYPE_CHECKING:
-    from numpy.typing import ArrayLike
+    from numpy.typing import ArrayLike, NDArray
 
     from dad_ros.data.frame import Pose
 
@@ -41,7 +41,7 @@ class KeyframePolicy:
     def reset(self) -> None:
         """Forget the last keyframe: the next frame is always kept."""
         self._last_stamp: float | None = None
-        self._last_position: np.ndarray | None = None
+        self._last_position: NDArray[np.float64] | None = None
         self._travelled = 0.0
 
     def accept(self, stamp: float, position: ArrayLike | None = None) -> bool:

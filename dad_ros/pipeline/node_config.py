@@ -88,7 +88,7 @@ class ParamSpec:
         """A fixed-length double array (ROS DOUBLE_ARRAY); its length is the default's."""
         return isinstance(self.default, tuple)
 
-    def check(self, value: Any) -> Value:
+    def check(self, value: object) -> Value:
         """Return `value` coerced to this parameter's type, or raise ConfigError."""
         if self.is_array:
             return self._check_array(value)
@@ -111,7 +111,7 @@ class ParamSpec:
             raise ConfigError(msg)
         return checked
 
-    def _check_array(self, value: Any) -> tuple[float, ...]:
+    def _check_array(self, value: object) -> tuple[float, ...]:
         """A list, tuple or array.array of numbers (rclpy gives either) as a tuple of floats."""
         assert isinstance(self.default, tuple)
         size = len(self.default)
@@ -340,7 +340,7 @@ class NodeConfig:
                                   'naming it and its type every this many seconds, and '
                                   '/diagnostics WARN (s)', low=0.1, high=3600.0, read_only=True)
     # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
-    extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    extra: dict[str, object] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         for spec in PARAMETERS:
@@ -375,15 +375,16 @@ class NodeConfig:
             self.depth_settings()  # refuses a missing depth_checkpoint, an input size < 14
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], *, strict: bool = True) -> NodeConfig:
+    def from_mapping(cls, values: Mapping[str, object], *, strict: bool = True) -> NodeConfig:
         """Build from parameter values; unknown names raise unless `strict` is False.
 
         ROS adds `use_sim_time` (and callers may pass `qos_overrides.*`); those are kept in
         `extra` rather than rejected. A deprecated name (`DEPRECATED_NAMES`) still sets the
         parameter that replaced it, with a warning, unless the new name is given too.
         """
+        # Any: each value is checked against its field's type by __post_init__ (ParamSpec.check)
         known: dict[str, Any] = {}
-        extra: dict[str, Any] = {}
+        extra: dict[str, object] = {}
         for name, value in renamed(values).items():
             if name in SPECS:
                 known[name] = value
@@ -404,7 +405,7 @@ class NodeConfig:
         """Return the parameter values by name, in `PARAMETERS` order."""
         return {spec.name: getattr(self, spec.name) for spec in PARAMETERS}
 
-    def replace(self, **changes: Any) -> NodeConfig:
+    def replace(self, **changes: Any) -> NodeConfig:  # Any: __post_init__ checks each value
         """Return a copy with some values changed, validated again."""
         return dataclasses.replace(self, **changes)
 
@@ -556,7 +557,7 @@ def renamed(values: Mapping[str, T]) -> dict[str, T]:
 
 
 def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
-                     ) -> dict[str, Any]:
+                     ) -> dict[str, object]:
     """Read the `ros__parameters` block for `node_name` from a ROS 2 params file.
 
     Blocks under `/**` apply to every node and are overridden by the node's own block, as rcl
@@ -573,7 +574,7 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
         raise ConfigError(f'cannot read params file {path}: {err}') from None
     if not isinstance(data, dict):
         raise ConfigError(f'params file {path} is not a mapping of node names')
-    values: dict[str, Any] = {}
+    values: dict[str, object] = {}
     found = False
     for key in ('/**', node_name, f'/{node_name}'):
         block = data.get(key)
@@ -589,8 +590,8 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
     return values
 
 
-def _flatten(params: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
-    out: dict[str, Any] = {}
+def _flatten(params: Mapping[str, object], prefix: str = '') -> dict[str, object]:
+    out: dict[str, object] = {}
     for key, value in params.items():
         name = f'{prefix}{key}'
         if isinstance(value, dict):

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.errors import ImageFormatError, MapError
 from dad_ros.pipeline.assemble import (
@@ -51,6 +52,9 @@ if TYPE_CHECKING:
     from dad_ros.verify.features import Features
     from dad_ros.verify.step import LoopCheck, LoopVerifier
 
+#: Depth in metres, float32 [H, W] (NaN or <= 0: no measurement).
+Depth = NDArray[np.float32]
+
 
 @dataclass
 class Query:
@@ -65,7 +69,7 @@ class Query:
     stamp: float
     pose: Pose | None
     frame_id: str
-    descriptor: np.ndarray
+    descriptor: NDArray[np.float32]
     kind: str
     candidates: list[Candidate]
     match_poses: dict[int, Pose | None] = field(default_factory=dict)
@@ -176,8 +180,8 @@ class PlaceRecognizer:
 
     # Per keyframe ------------------------------------------------------------------------
 
-    def prepare_depth(self, decode: Callable[[], np.ndarray], rgb_shape: tuple[int, ...],
-                      ) -> np.ndarray | None:
+    def prepare_depth(self, decode: Callable[[], Depth], rgb_shape: tuple[int, ...],
+                      ) -> Depth | None:
         """Depth in metres for the encoder, or None to use the teacher for this frame.
 
         `decode` turns the message into metres (it may raise ImageFormatError). Depth that
@@ -244,7 +248,7 @@ class PlaceRecognizer:
         self._last_loop_stamp = query.stamp
         return loops[0]
 
-    def frame_depth(self, frame: Frame) -> np.ndarray | None:
+    def frame_depth(self, frame: Frame) -> Depth | None:
         """The depth the student gets for a frame: the depth provider's, else the frame's own.
 
         Provider depth without a valid pixel falls back to the teacher with
@@ -266,7 +270,7 @@ class PlaceRecognizer:
             raise ImageFormatError(msg)
         return depth
 
-    def encode(self, frame: Frame) -> tuple[np.ndarray, str]:
+    def encode(self, frame: Frame) -> tuple[NDArray[np.float32], str]:
         """Descriptor of one frame and which one it is ('student' z_s or 'teacher' z_t).
 
         Raises:
@@ -276,7 +280,8 @@ class PlaceRecognizer:
         """
         return self._describe(frame, self.frame_depth(frame))
 
-    def _describe(self, frame: Frame, depth: np.ndarray | None) -> tuple[np.ndarray, str]:
+    def _describe(self, frame: Frame, depth: Depth | None,
+                  ) -> tuple[NDArray[np.float32], str]:
         import torch
 
         if self.use_depth and depth is None and not self.config.teacher_without_depth:

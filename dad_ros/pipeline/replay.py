@@ -23,7 +23,7 @@ import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,9 +32,15 @@ from dad_ros.eval.loops.trajectory import Trajectory, pose_matrix
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.pipeline.node_config import NodeConfig
 from dad_ros.util import atomic_write
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.verify.edge import LoopEdge
 
-Progress = Callable[[Iterable[Any], str], Iterable[Any]]
+if TYPE_CHECKING:
+    from dad_ros.data.frame import Frame
+    from dad_ros.depth.settings import DepthSettings
+
+#: Wraps a source's frames for display (a tqdm bar), labelled; yields them unchanged.
+Progress = Callable[[Iterable['Frame'], str], Iterable['Frame']]
 
 
 @dataclass
@@ -57,7 +63,7 @@ class LoopRun:
     candidates: list[Candidate] = field(default_factory=list)
     edges: list[LoopEdge] = field(default_factory=list)
     published: list[Candidate] = field(default_factory=list)
-    counts: dict[str, Any] = field(default_factory=dict)
+    counts: JsonObject = field(default_factory=dict)
 
     def truth(self) -> Trajectory:
         """The keyframes as graph nodes with their ground-truth poses.
@@ -75,23 +81,24 @@ class LoopRun:
 
 
 def loop_config(config: NodeConfig, base: str, dad: str, map_dir: Path, device: str,
-                depth: Any = None) -> NodeConfig:
+                depth: DepthSettings | None = None) -> NodeConfig:
     """The node settings of an offline run: given checkpoints, a fresh map, verification on.
 
     `verify` becomes 'on' unless the parameters say 'off' (offline there is no subscription to
     save: a teacher-only run is verified too). `depth` (`DepthSettings`) with source dav2 feeds
     the student as the node's `depth_source: dav2` does; verification keeps the frames' depth.
     """
-    changes: dict[str, Any] = {'base_checkpoint': base, 'dad_checkpoint': dad or '',
-                               'map_path': str(map_dir), 'device': device,
-                               'reset_map_on_start': False, 'insert_keyframes': True,
-                               'verify': 'off' if config.verify == 'off' else 'on'}
-    if depth is not None and getattr(depth, 'is_dav2', False):
-        changes.update(depth_source='dav2', depth_checkpoint=depth.checkpoint,
-                       depth_kind=depth.kind or 'auto',
-                       depth_metric_range_m=depth.max_depth or 0.0,
-                       depth_input_size=depth.input_size or 0)
-    return config.replace(**changes)
+    dav2 = depth if depth is not None and depth.is_dav2 else None
+    return config.replace(
+        base_checkpoint=base, dad_checkpoint=dad or '', map_path=str(map_dir), device=device,
+        reset_map_on_start=False, insert_keyframes=True,
+        verify='off' if config.verify == 'off' else 'on',
+        # without DAv2 settings the parameters' own depth settings stay
+        depth_source='dav2' if dav2 else config.depth_source,
+        depth_checkpoint=dav2.checkpoint if dav2 else config.depth_checkpoint,
+        depth_kind=(dav2.kind or 'auto') if dav2 else config.depth_kind,
+        depth_metric_range_m=(dav2.max_depth or 0.0) if dav2 else config.depth_metric_range_m,
+        depth_input_size=(dav2.input_size or 0) if dav2 else config.depth_input_size)
 
 
 def run_loops(sources: Sequence[str | Path], config: NodeConfig, *, stride: int = 1,
@@ -173,7 +180,8 @@ def write_loop_files(run: LoopRun, out: Path) -> None:
 def evaluate_loops(sources: Sequence[str | Path], config: NodeConfig, out: Path, *,
                    radius_m: float = 25.0, stride: int = 1,
                    topics: dict[str, str | None] | None = None, graph: bool = False,
-                   progress: Progress | None = None) -> dict[str, Any]:
+                   progress: Progress | None = None,
+                   ) -> dict[str, Any]:  # Any: write_report's nested results document
     """Run the recognizer, then score with `loop_report.write_report` into `out`.
 
     Writes table.md, results.json, loops.jsonl, pr_curve.png (+ trajectories.png with
