@@ -1,6 +1,6 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 88 of
+Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 91 of
 them); the others may keep what they have until their seams get package types (issue 19
 aims below 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.
@@ -22,8 +22,9 @@ ROOT = Path(dad_ros.__file__).parent
 #: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
 #: JSON columns); then issue 19's typed seams: 112 fewer in ros/, commands/ and params.py, 159
 #: fewer in mapping/, data/, frames/, verify/ and sim/ (message Protocols, rclpy, rosbags, faiss
-#: and psycopg types, TypedDicts). Each one left has a `# Any:` comment. Only ever lower this.
-CEILING = 199
+#: and psycopg types, TypedDicts). 18 fewer in pipeline/ (parameter values as object, NDArray,
+#: a structural recognizer class). Each one left has a `# Any:` comment. Only ever lower this.
+CEILING = 181
 
 
 def explicit_any(path: Path) -> int:
