@@ -91,3 +91,27 @@ def test_protocol_none_needs_loops(bag, tmp_path, capsys) -> None:
     assert main(['eval', '--bag', str(bag), '--base', 'tiny', '--protocol', 'none',
                  '--out', str(tmp_path / 'ev')]) != 0
     assert 'evaluates nothing without --loops' in capsys.readouterr().err
+
+
+def test_loop_config_takes_dav2_settings_and_otherwise_keeps_the_parameters(
+        tmp_path: Path) -> None:
+    from dad_ros.depth.settings import DepthSettings
+    from dad_ros.pipeline.node_config import NodeConfig
+    from dad_ros.pipeline.replay import loop_config
+
+    weights = tmp_path / 'dav2.pth'
+    weights.write_bytes(b'')
+    params = NodeConfig(verify='auto', depth_kind='relative', depth_input_size=280)
+    kept = loop_config(params, 'base.ckpt', '', tmp_path / 'map', 'cpu')
+    assert (kept.base_checkpoint, kept.dad_checkpoint, kept.map_path, kept.device) == (
+        'base.ckpt', '', str(tmp_path / 'map'), 'cpu')
+    assert (kept.verify, kept.insert_keyframes, kept.reset_map_on_start) == ('on', True, False)
+    assert (kept.depth_source, kept.depth_kind, kept.depth_input_size) == (
+        'topic', 'relative', 280)
+    assert loop_config(params, 'b', '', tmp_path, 'cpu', DepthSettings('sensor')) == kept.replace(
+        base_checkpoint='b', map_path=str(tmp_path))
+    dav2 = loop_config(params.replace(verify='off'), 'b', 'dad.pt', tmp_path, 'cpu',
+                       DepthSettings('dav2', str(weights), 'metric', 20.0, None, 'fp32'))
+    assert (dav2.depth_source, dav2.depth_checkpoint, dav2.depth_kind) == (
+        'dav2', str(weights), 'metric')
+    assert (dav2.depth_metric_range_m, dav2.depth_input_size, dav2.verify) == (20.0, 0, 'off')
