@@ -25,6 +25,7 @@ from dad_ros.pipeline.node_config import (
     SPECS,
     NodeConfig,
     ParamSpec,
+    renamed,
 )
 from dad_ros.util import atomic_write
 
@@ -70,15 +71,17 @@ def params_yaml(values: Mapping[str, object], node: str = NODE_NAME) -> str:
     The values are checked with `NodeConfig` first, so a script fails on a misspelt name or an
     out-of-range value before it starts a node, and each is written with its declared type
     (rclpy refuses an integer for a double parameter: `min_score: 1` would stop the node), in
-    the same YAML as params/vpr_node.yaml.
+    the same YAML as params/vpr_node.yaml. A deprecated name is written as the one that
+    replaced it (with a warning).
 
     Raises:
         ConfigError: an unknown parameter or a value NodeConfig refuses.
 
     """
-    NodeConfig.from_mapping(values)
+    current = renamed(values)
+    NodeConfig.from_mapping(current)
     lines = [f'{node}:', '  ros__parameters:']
-    for name, value in values.items():
+    for name, value in current.items():
         spec = SPECS.get(name)
         typed = spec.check(value) if spec is not None else value
         lines.append(f'    {name}: {_value(typed)}')

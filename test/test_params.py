@@ -91,6 +91,13 @@ def test_params_yaml_reads_back_with_the_declared_types(tmp_path) -> None:
     assert config.insert_keyframes is False and config.min_score == 1.0
 
 
+def test_params_yaml_writes_a_deprecated_name_as_its_replacement() -> None:
+    with pytest.warns(FutureWarning, match='max_depth_m is deprecated: use depth_clip_m'):
+        text = params.params_yaml({'max_depth_m': 30, 'top_k': 2})
+    assert yaml.safe_load(text)[NODE_NAME]['ros__parameters'] == {'depth_clip_m': 30.0,
+                                                                  'top_k': 2}
+
+
 def test_params_yaml_refuses_what_the_node_would_refuse() -> None:
     from dad_ros.errors import ConfigError
 
