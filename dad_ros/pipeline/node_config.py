@@ -25,6 +25,10 @@ Adding a node parameter is one edit plus a regeneration:
 
 The node then declares, validates and (unless read-only) updates the parameter at run time
 with no further edit; the code that uses it reads `config.verify_min_inliers`.
+
+Renaming a parameter: rename the field and add `old: new` to `DEPRECATED_NAMES`, so users'
+params files keep working for a release (a warning names the new name; `make params` lists
+the old names under the docs table).
 """
 
 from __future__ import annotations
