@@ -18,7 +18,15 @@ import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
+from dad_ros.pipeline.node_config import (
+    DEPRECATED_NAMES,
+    NODE_NAME,
+    PARAMETERS,
+    SPECS,
+    NodeConfig,
+    ParamSpec,
+    renamed,
+)
 from dad_ros.util import atomic_write
 
 #: The source checkout these files live in (the package's parent directory).
@@ -63,15 +71,17 @@ def params_yaml(values: Mapping[str, object], node: str = NODE_NAME) -> str:
     The values are checked with `NodeConfig` first, so a script fails on a misspelt name or an
     out-of-range value before it starts a node, and each is written with its declared type
     (rclpy refuses an integer for a double parameter: `min_score: 1` would stop the node), in
-    the same YAML as params/vpr_node.yaml.
+    the same YAML as params/vpr_node.yaml. A deprecated name is written as the one that
+    replaced it (with a warning).
 
     Raises:
         ConfigError: an unknown parameter or a value NodeConfig refuses.
 
     """
-    NodeConfig.from_mapping(values)
+    current = renamed(values)
+    NodeConfig.from_mapping(current)
     lines = [f'{node}:', '  ros__parameters:']
-    for name, value in values.items():
+    for name, value in current.items():
         spec = SPECS.get(name)
         typed = spec.check(value) if spec is not None else value
         lines.append(f'    {name}: {_value(typed)}')
@@ -117,6 +127,10 @@ def node_table() -> str:
         cells = [f'`{spec.name}`', f'`{_node_value(spec)}`', allowed(spec, ' \\| '), runtime,
                  spec.description]
         lines.append('| ' + ' | '.join(cells) + ' |')
+    renames = ', '.join(f'`{old}` (now `{new}`)' for old, new in DEPRECATED_NAMES.items())
+    lines += ['', *textwrap.wrap(f'Deprecated names, still read (with a warning; the new name '
+                                 f'wins when both are given): {renames}.', WIDTH,
+                                 break_on_hyphens=False)]
     return '\n'.join([*lines, '', TABLE_END])
 
 

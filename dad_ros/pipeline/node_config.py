@@ -25,6 +25,10 @@ Adding a node parameter is one edit plus a regeneration:
 
 The node then declares, validates and (unless read-only) updates the parameter at run time
 with no further edit; the code that uses it reads `config.verify_min_inliers`.
+
+Renaming a parameter: rename the field and add `old: new` to `DEPRECATED_NAMES`, so users'
+params files keep working for a release (a warning names the new name; `make params` lists
+the old names under the docs table).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,7 +92,7 @@ class ParamSpec:
         """A fixed-length double array (ROS DOUBLE_ARRAY); its length is the default's."""
         return isinstance(self.default, tuple)
 
-    def check(self, value: Any) -> Value:
+    def check(self, value: object) -> Value:
         """Return `value` coerced to this parameter's type, or raise ConfigError."""
         if self.is_array:
             return self._check_array(value)
@@ -110,7 +115,7 @@ class ParamSpec:
             raise ConfigError(msg)
         return checked
 
-    def _check_array(self, value: Any) -> tuple[float, ...]:
+    def _check_array(self, value: object) -> tuple[float, ...]:
         """A list, tuple or array.array of numbers (rclpy gives either) as a tuple of floats."""
         assert isinstance(self.default, tuple)
         size = len(self.default)
@@ -192,9 +197,9 @@ class NodeConfig:
     depth_kind: str = param('auto', "relative or metric DAv2 head; auto: the DAD checkpoint's "
                             'record, else the file name', choices=('auto', *DEPTH_KINDS),
                             read_only=True)
-    depth_max_m: float = param(0.0, "metric DAv2 output range (m); 0: the DAD checkpoint's "
-                               'record, else the file name (hypersim 20, vkitti 80)', low=0.0,
-                               high=1000.0, read_only=True)
+    depth_metric_range_m: float = param(
+        0.0, "output range of a metric DAv2 head (m); 0: the DAD checkpoint's record, else the "
+        'file name (hypersim 20, vkitti 80)', low=0.0, high=1000.0, read_only=True)
     depth_input_size: int = param(0, "short side of the DAv2 input (px); 0: the DAD "
                                   f"checkpoint's record, else {DEFAULT_DEPTH_INPUT_SIZE}",
                                   low=0, high=4096, read_only=True)
@@ -247,9 +252,9 @@ class NodeConfig:
                              '(OMP_WAIT_POLICY=PASSIVE unless the environment names a policy), '
                              'so a busy core slows it down instead of stalling it', low=0,
                              high=256, read_only=True)
-    max_depth_m: float = param(defaults.MAX_DEPTH_M, 'depth clip and normalisation range (m); '
-                               'the DAD checkpoint\'s recorded value wins', low=0.1,
-                               high=1000.0, read_only=True)
+    depth_clip_m: float = param(defaults.MAX_DEPTH_M, 'depth the encoder input is clipped to '
+                                'and normalised by (m); the DAD checkpoint\'s recorded value '
+                                'wins', low=0.1, high=1000.0, read_only=True)
     depth_scale: float = param(1.0, 'factor applied to decoded depth in metres (fixes cameras '
                                'with odd units)', low=1e-6, high=1e6, read_only=True)
     teacher_without_depth: bool = param(False, 'use the RGB teacher descriptor for frames '
@@ -275,9 +280,9 @@ class NodeConfig:
     duplicate_radius_m: float = param(
         SelectorConfig.duplicate_radius_m, 'a match whose pose lies within this distance of a '
         "better match's is a near-duplicate (m); 0: off", low=0.0, high=1e6)
-    consistency_frames: int = param(
-        SelectorConfig.consistency, 'consecutive keyframes that must agree on a match before '
-        'it is published (1: off)', low=1, high=100)
+    match_consistency_frames: int = param(
+        SelectorConfig.match_consistency_frames, 'consecutive keyframes whose retrieval matches '
+        'must agree before a match is published (1: off)', low=1, high=100)
     consistency_tolerance_s: float = param(
         SelectorConfig.consistency_tolerance_s, 'map-time tolerance for consecutive matches '
         'to agree (s)', low=0.0, high=1e6)
@@ -310,8 +315,8 @@ class NodeConfig:
     verify_max_features: int = param(VerifyConfig.max_features, 'SIFT keypoints extracted per '
                                      'keyframe (where depth is valid)', low=8, high=100000)
     verify_consistency_frames: int = param(
-        StepConfig.consistency, 'consecutive keyframes whose verified transforms must agree, '
-        'against map keyframes within consistency_tolerance_s, before their loops are '
+        StepConfig.consistency_frames, 'consecutive keyframes whose verified transforms must '
+        'agree, against map keyframes within consistency_tolerance_s, before their loops are '
         'published (1: off)', low=1, high=100)
     verify_consistency_m: float = param(
         StepConfig.consistency_m, 'largest translation between the loop transform of a '
@@ -339,7 +344,7 @@ class NodeConfig:
                                   'naming it and its type every this many seconds, and '
                                   '/diagnostics WARN (s)', low=0.1, high=3600.0, read_only=True)
     # Not a parameter: names ROS adds (use_sim_time, qos_overrides.*) or non-strict extras.
-    extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    extra: dict[str, object] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         for spec in PARAMETERS:
@@ -374,15 +379,17 @@ class NodeConfig:
             self.depth_settings()  # refuses a missing depth_checkpoint, an input size < 14
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], *, strict: bool = True) -> NodeConfig:
+    def from_mapping(cls, values: Mapping[str, object], *, strict: bool = True) -> NodeConfig:
         """Build from parameter values; unknown names raise unless `strict` is False.
 
         ROS adds `use_sim_time` (and callers may pass `qos_overrides.*`); those are kept in
-        `extra` rather than rejected.
+        `extra` rather than rejected. A deprecated name (`DEPRECATED_NAMES`) still sets the
+        parameter that replaced it, with a warning, unless the new name is given too.
         """
+        # Any: each value is checked against its field's type by __post_init__ (ParamSpec.check)
         known: dict[str, Any] = {}
-        extra: dict[str, Any] = {}
-        for name, value in values.items():
+        extra: dict[str, object] = {}
+        for name, value in renamed(values).items():
             if name in SPECS:
                 known[name] = value
             elif name == 'use_sim_time' or name.startswith('qos_overrides') or not strict:
@@ -402,7 +409,7 @@ class NodeConfig:
         """Return the parameter values by name, in `PARAMETERS` order."""
         return {spec.name: getattr(self, spec.name) for spec in PARAMETERS}
 
-    def replace(self, **changes: Any) -> NodeConfig:
+    def replace(self, **changes: Any) -> NodeConfig:  # Any: __post_init__ checks each value
         """Return a copy with some values changed, validated again."""
         return dataclasses.replace(self, **changes)
 
@@ -461,7 +468,7 @@ class NodeConfig:
             return DepthSettings('sensor')
         return DepthSettings('dav2', self.depth_checkpoint,
                              None if self.depth_kind == 'auto' else self.depth_kind,
-                             self.depth_max_m or None, self.depth_input_size or None,
+                             self.depth_metric_range_m or None, self.depth_input_size or None,
                              self.precision)
 
     @property
@@ -520,9 +527,41 @@ PARAMETERS: tuple[ParamSpec, ...] = parameter_table(NodeConfig)
 
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
 
+#: Former parameter names -> the parameters that replaced them (renamed so each says what it
+#: is). Users' params files may still carry them: they keep working, with a warning, for one
+#: release.
+DEPRECATED_NAMES: dict[str, str] = {
+    'consistency_frames': 'match_consistency_frames',
+    'depth_max_m': 'depth_metric_range_m',
+    'max_depth_m': 'depth_clip_m',
+}
+assert all(new in SPECS and old not in SPECS for old, new in DEPRECATED_NAMES.items())
+
+T = TypeVar('T')
+
+
+def renamed(values: Mapping[str, T]) -> dict[str, T]:
+    """`values` with each deprecated name replaced by its new one; the new name wins if both.
+
+    Warns (FutureWarning, once per name and process) so users fix their params files.
+    """
+    out: dict[str, T] = {}
+    for name, value in values.items():
+        new = DEPRECATED_NAMES.get(name)
+        if new is None:
+            out[name] = value
+            continue
+        both = new in values
+        warnings.warn(f'parameter {name} is deprecated: use {new}'
+                      + (f' (both are given: {new} wins)' if both else ''),
+                      FutureWarning, stacklevel=2)
+        if not both:
+            out[new] = value
+    return out
+
 
 def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
-                     ) -> dict[str, Any]:
+                     ) -> dict[str, object]:
     """Read the `ros__parameters` block for `node_name` from a ROS 2 params file.
 
     Blocks under `/**` apply to every node and are overridden by the node's own block, as rcl
@@ -539,7 +578,7 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
         raise ConfigError(f'cannot read params file {path}: {err}') from None
     if not isinstance(data, dict):
         raise ConfigError(f'params file {path} is not a mapping of node names')
-    values: dict[str, Any] = {}
+    values: dict[str, object] = {}
     found = False
     for key in ('/**', node_name, f'/{node_name}'):
         block = data.get(key)
@@ -555,8 +594,8 @@ def load_params_yaml(path: str | os.PathLike[str], node_name: str = NODE_NAME,
     return values
 
 
-def _flatten(params: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
-    out: dict[str, Any] = {}
+def _flatten(params: Mapping[str, object], prefix: str = '') -> dict[str, object]:
+    out: dict[str, object] = {}
     for key, value in params.items():
         name = f'{prefix}{key}'
         if isinstance(value, dict):
