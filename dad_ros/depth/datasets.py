@@ -24,7 +24,7 @@ import os
 import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, NoReturn, Protocol, cast
 
 import numpy as np
 import yaml
@@ -43,6 +43,32 @@ from dad_ros.depth.estimator import DepthEstimator
 from dad_ros.depth.names import DEFAULT_DEPTH_TOPIC
 from dad_ros.errors import BagDataError, ConfigError, ImageFormatError
 from dad_ros.util.atomic import fsync_directory, temporary_sibling
+
+if TYPE_CHECKING:
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Writer as Ros1Writer
+    from rosbags.rosbag2 import Writer as Ros2Writer
+    from rosbags.typesys.store import Msgarg, Typestore
+    from tqdm import tqdm
+
+    from dad_ros.data.images import AnyImageMessage
+
+
+class _Time(Protocol):
+    sec: int
+    nanosec: int
+
+
+class _Header(Protocol):
+    stamp: _Time
+    frame_id: str
+
+
+class _Stamped(Protocol):
+    """A deserialized message with a std_msgs/Header (what a depth image copies from)."""
+
+    header: _Header
 
 
 def _remove(path: Path) -> None:
@@ -106,7 +132,7 @@ def _write_durably(path: Path, data: bytes) -> None:
         os.fsync(handle.fileno())
 
 
-def _progress(total: int, enabled: bool) -> Any:
+def _progress(total: int, enabled: bool) -> tqdm[NoReturn]:
     from tqdm import tqdm
 
     return tqdm(total=total, desc='depth', unit='img', disable=not enabled, leave=False)
@@ -201,13 +227,16 @@ class _CopyWriter:
         if storage == 'ros1':
             from rosbags.rosbag1 import Writer as Ros1Writer
 
-            self.writer: Any = Ros1Writer(path)
+            self._ros1: Ros1Writer | None = Ros1Writer(path)
+            self._ros2: Ros2Writer | None = None
+            self.writer: Ros1Writer | Ros2Writer = self._ros1
         else:
             from rosbags.rosbag2 import StoragePlugin, Writer
 
             plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-            self.writer = Writer(path, version=9, storage_plugin=plugin)
-        self.conns: dict[tuple[str, str], Any] = {}
+            self._ros1, self._ros2 = None, Writer(path, version=9, storage_plugin=plugin)
+            self.writer = self._ros2
+        self.conns: dict[tuple[str, str], Connection] = {}
 
     def __enter__(self) -> _CopyWriter:
         self.writer.open()
@@ -216,21 +245,22 @@ class _CopyWriter:
     def __exit__(self, *exc: object) -> None:
         self.writer.close()
 
-    def copy_connection(self, conn: Any) -> Any:
+    def copy_connection(self, conn: Connection) -> Connection:
         """The output connection for a source connection (one per topic and type)."""
         key = (conn.topic, conn.msgtype)
         if key in self.conns:
             return self.conns[key]
         ext = conn.ext
-        if self.storage == 'ros1':
+        if self._ros1 is not None:  # storage 'ros1'
             known = bool(conn.msgdef.data) and bool(conn.digest)
-            new = self.writer.add_connection(
+            new = self._ros1.add_connection(
                 conn.topic, conn.msgtype, typestore=None if known else self.store,
                 msgdef=conn.msgdef.data if known else None, md5sum=conn.digest if known else None,
                 callerid=getattr(ext, 'callerid', None), latching=getattr(ext, 'latching', None))
         else:
+            assert self._ros2 is not None  # __init__ opens one of the two
             known = bool(conn.msgdef.data) and str(conn.digest).startswith('RIHS01_')
-            new = self.writer.add_connection(
+            new = self._ros2.add_connection(
                 conn.topic, conn.msgtype, typestore=None if known else self.store,
                 msgdef=conn.msgdef.data if known else None, rihs01=conn.digest if known else None,
                 serialization_format=getattr(ext, 'serialization_format', 'cdr'),
@@ -238,31 +268,32 @@ class _CopyWriter:
         self.conns[key] = new
         return new
 
-    def add_image_topic(self, topic: str, like: Any) -> Any:
+    def add_image_topic(self, topic: str, like: Connection) -> Connection:
         """A sensor_msgs/Image connection (QoS / caller id copied from `like`)."""
         ext = like.ext
-        if self.storage == 'ros1':
-            return self.writer.add_connection(topic, 'sensor_msgs/msg/Image', typestore=self.store,
-                                              callerid=getattr(ext, 'callerid', None))
-        return self.writer.add_connection(
+        if self._ros1 is not None:  # storage 'ros1'
+            return self._ros1.add_connection(topic, 'sensor_msgs/msg/Image', typestore=self.store,
+                                             callerid=getattr(ext, 'callerid', None))
+        assert self._ros2 is not None  # __init__ opens one of the two
+        return self._ros2.add_connection(
             topic, 'sensor_msgs/msg/Image', typestore=self.store,
             offered_qos_profiles=getattr(ext, 'offered_qos_profiles', ()))
 
-    def serialize(self, msg: Any) -> bytes:
+    def serialize(self, msg: object) -> bytes:
         """Bytes of a message in this bag's serialisation."""
         if self.storage == 'ros1':
             return bytes(self.store.serialize_ros1(msg, 'sensor_msgs/msg/Image'))
         return bytes(self.store.serialize_cdr(msg, 'sensor_msgs/msg/Image'))
 
 
-def depth_message(store: Any, rgb_msg: Any, depth: np.ndarray) -> Any:
+def depth_message(store: Typestore, rgb_msg: _Stamped, depth: np.ndarray) -> object:
     """A 32FC1 sensor_msgs/Image of `depth` with the RGB message's header (stamp, frame id)."""
     types = store.types
     header_cls = types['std_msgs/msg/Header']
     stamp = types['builtin_interfaces/msg/Time'](sec=int(rgb_msg.header.stamp.sec),
                                                   nanosec=int(rgb_msg.header.stamp.nanosec))
-    fields: dict[str, Any] = {'stamp': stamp, 'frame_id': str(rgb_msg.header.frame_id)}
-    if 'seq' in header_cls.__dataclass_fields__:
+    fields: dict[str, Msgarg] = {'stamp': stamp, 'frame_id': str(rgb_msg.header.frame_id)}
+    if 'seq' in getattr(header_cls, '__dataclass_fields__', {}):  # ROS 1 headers have a seq
         fields['seq'] = int(getattr(rgb_msg.header, 'seq', 0))
     pixels = np.ascontiguousarray(depth, dtype=np.float32)
     return types['sensor_msgs/msg/Image'](header=header_cls(**fields),
@@ -318,8 +349,8 @@ def depth_bag(estimator: DepthEstimator, src: str | Path, dst: str | Path, *,
     return written
 
 
-def _copy_with_depth(estimator: DepthEstimator, reader: Any, source: Path, path: Path,
-                     storage: str, rgb_topic: str, depth_topic: str, rgb_conns: list[Any],
+def _copy_with_depth(estimator: DepthEstimator, reader: AnyReader, source: Path, path: Path,
+                     storage: str, rgb_topic: str, depth_topic: str, rgb_conns: list[Connection],
                      total: int, progress: bool) -> int:
     """Write the copy of `reader`'s bag with the depth topic at `path`; the depth count."""
     written = 0
@@ -331,20 +362,22 @@ def _copy_with_depth(estimator: DepthEstimator, reader: Any, source: Path, path:
             writer.writer.write(writer.copy_connection(conn), stamp, raw)
             if conn.topic != rgb_topic:
                 continue
+            # select_topics chose rgb_topic for its Image / CompressedImage type.
             msg = reader.deserialize(raw, conn.msgtype)
             try:
-                rgb = image_to_rgb(msg, rgb_topic)
+                rgb = image_to_rgb(cast('AnyImageMessage', msg), rgb_topic)
             except ImageFormatError as err:
                 raise ImageFormatError(f'bag {source}: {err}') from None
             depth = estimator.infer(rgb)
             writer.writer.write(depth_conn, stamp,
-                                writer.serialize(depth_message(writer.store, msg, depth)))
+                                writer.serialize(depth_message(writer.store, cast('_Stamped', msg),
+                                                               depth)))
             written += 1
             bar.update(1)
     return written
 
 
-def _messages(reader: Any, source: Path) -> Iterator[tuple[Any, int, bytes]]:
+def _messages(reader: AnyReader, source: Path) -> Iterator[tuple[Connection, int, bytes]]:
     try:
         yield from reader.messages()
     except (BagDataError, ImageFormatError):
@@ -372,7 +405,7 @@ def depth_png(estimator: DepthEstimator, depth: np.ndarray) -> np.ndarray:
     return np.clip(scaled, 0, RELATIVE_PNG_MAX).astype(np.uint16)
 
 
-def png_encoding(estimator: DepthEstimator) -> dict[str, Any]:
+def png_encoding(estimator: DepthEstimator) -> dict[str, str | float]:
     """What a sequence's depth PNGs hold, for its record (`SequenceReader` reads it back)."""
     if estimator.kind == 'metric':
         return {'png': 'uint16 millimetres, 0 = invalid, saturated at 65535 (65.535 m)',

@@ -16,7 +16,7 @@ import re
 from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict
 
 import torch
 from torch import Tensor
@@ -25,6 +25,10 @@ from dad_ros.errors import CheckpointError, ModelConfigError
 from dad_ros.model.config import ModelConfig
 from dad_ros.model.dad import DadModel, assemble, make_depth_embed
 from dad_ros.util import atomic_path
+from dad_ros.util.jsontypes import JsonDict, JsonObject
+
+if TYPE_CHECKING:
+    from dad_ros.model.preprocess import Preprocessor
 
 BACKBONE = 'backbone.model.'
 AGGREGATOR = 'aggregator.'
@@ -34,6 +38,26 @@ RGBFT_FORMAT = 'dad_ros.rgbft/1'
 WRAPPER_PREFIXES = ('module.', '_orig_mod.')
 _MAX_LISTED = 12
 PathLike = str | os.PathLike[str]
+
+
+class VitFields(TypedDict):
+    """The ViT fields of a `ModelConfig` that a backbone's tensor shapes decide."""
+
+    embed_dim: int
+    depth: int
+    mlp_hidden: int
+    ffn: str
+    patch_size: int
+    img_size: int
+
+
+class _HeadFields(TypedDict, total=False):
+    """SALAD's widths, inferred when the file has an aggregator."""
+
+    num_clusters: int
+    cluster_dim: int
+    token_dim: int
+    hidden: int
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -50,8 +74,11 @@ def _listing(names: list[str]) -> str:
     return shown + (f' ... and {more} more' if more > 0 else '')
 
 
-def read_file(path: PathLike, device: str | torch.device = 'cpu') -> Any:
-    """torch.load with weights_only=True; any failure becomes a one-line CheckpointError."""
+def read_file(path: PathLike, device: str | torch.device = 'cpu') -> object:
+    """torch.load with weights_only=True; any failure becomes a one-line CheckpointError.
+
+    The result is `object`: what a file holds is only known once the caller has checked it.
+    """
     path = Path(path)
     if not path.is_file():
         msg = f'checkpoint {path} does not exist or is not a file'
@@ -63,7 +90,7 @@ def read_file(path: PathLike, device: str | torch.device = 'cpu') -> Any:
         raise CheckpointError(msg) from None
 
 
-def atomic_save(obj: Any, path: PathLike) -> Path:
+def atomic_save(obj: object, path: PathLike) -> Path:
     """torch.save into a temporary sibling, then rename: a reader never sees half a file."""
     path = Path(path)
     try:
@@ -103,7 +130,7 @@ def fingerprint(weights: DadModel | Mapping[str, Tensor]) -> str:
 # ------------------------------------------------------------------ state-dict shapes
 
 
-def tensor_dict(obj: Any, path: PathLike, container: str = 'state_dict') -> dict[str, Tensor]:
+def tensor_dict(obj: object, path: PathLike, container: str = 'state_dict') -> dict[str, Tensor]:
     """The state dict in a loaded file: `obj[container]` when that is a mapping, else `obj`.
 
     Lightning checkpoints keep weights under 'state_dict', the DAv2 authors' training script
@@ -166,7 +193,7 @@ def tensor_shape(state: Mapping[str, Tensor], key: str, path: PathLike) -> torch
 
 
 def infer_vit_config(state: Mapping[str, Tensor], prefix: str,
-                     path: PathLike = '<state dict>') -> dict[str, Any]:
+                     path: PathLike = '<state dict>') -> VitFields:
     """The ViT fields of a ModelConfig implied by DINOv2 weights under `prefix`.
 
     Width and patch size from `patch_embed.proj.weight`, the position grid from `pos_embed`
@@ -209,17 +236,18 @@ def infer_config(state: Mapping[str, Tensor], path: PathLike = '<state dict>',
     The ViT as `infer_vit_config` reads it under `backbone.model.`; SALAD's m, l, g and hidden
     width from `score.3`, `cluster_features.3` and `token_features.{0,2}`.
     """
-    fields = infer_vit_config(state, BACKBONE, path)
+    vit = infer_vit_config(state, BACKBONE, path)
+    head: _HeadFields = {}
     if with_aggregator:
         def width(key: str) -> int:
             return int(tensor_shape(state, AGGREGATOR + key, path)[0])
 
-        fields.update(num_clusters=width('score.3.weight'),
-                      cluster_dim=width('cluster_features.3.weight'),
-                      token_dim=width('token_features.2.weight'),
-                      hidden=width('token_features.0.weight'))
+        head = {'num_clusters': width('score.3.weight'),
+                'cluster_dim': width('cluster_features.3.weight'),
+                'token_dim': width('token_features.2.weight'),
+                'hidden': width('token_features.0.weight')}
     try:
-        return ModelConfig(**fields)
+        return ModelConfig(**vit, **head)
     except ModelConfigError as err:
         msg = f'{path}: inferred architecture is invalid ({err})'
         raise CheckpointError(msg) from None
@@ -323,12 +351,12 @@ def save_salad(model: DadModel, path: PathLike) -> Path:
 # ---------------------------------------------------------------- DAD / RGB-finetune I/O
 
 
-def _plain(config: Mapping[str, Any]) -> dict[str, Any]:
+def _plain(config: Mapping[str, object]) -> JsonDict:
     """Copy config as JSON-clean data that weights_only loading accepts (paths -> str)."""
     return json.loads(json.dumps(dict(config), default=str))
 
 
-def with_preprocess(config: Mapping[str, Any]) -> dict[str, Any]:
+def with_preprocess(config: Mapping[str, object]) -> JsonObject:
     """Config copy that is sure to carry a 'preprocess' section.
 
     Taken from config['preprocess'], else from top-level image_size / resize / max_depth /
@@ -336,15 +364,15 @@ def with_preprocess(config: Mapping[str, Any]) -> dict[str, Any]:
     """
     from dad_ros.model.preprocess import Preprocessor
 
-    out = _plain(config)
-    section = out.get('preprocess')
-    if not isinstance(section, Mapping):
-        section = {k: out[k] for k in Preprocessor.CONFIG_KEYS if k in out}
+    out: JsonObject = dict(_plain(config))
+    recorded = out.get('preprocess')
+    section = (recorded if isinstance(recorded, Mapping)
+               else {k: out[k] for k in Preprocessor.CONFIG_KEYS if k in out})
     out['preprocess'] = Preprocessor.from_config(section).to_config()
     return out
 
 
-def preprocessor_from_config(config: Mapping[str, Any]) -> Any:
+def preprocessor_from_config(config: Mapping[str, object]) -> Preprocessor:
     """Return the Preprocessor a DAD/RGB-finetune checkpoint was trained with.
 
     Kept for callers of the public name; the rule itself is `resolve_preprocessing`.
@@ -354,7 +382,7 @@ def preprocessor_from_config(config: Mapping[str, Any]) -> Any:
     return resolve_preprocessing(config)
 
 
-def _payload(path: PathLike, fmt: str, part: str) -> dict[str, Any]:
+def _payload(path: PathLike, fmt: str, part: str) -> dict[str, object]:
     path = Path(path)
     obj = read_file(path)
     if not isinstance(obj, Mapping) or obj.get('format') != fmt:
@@ -369,7 +397,16 @@ def _payload(path: PathLike, fmt: str, part: str) -> dict[str, Any]:
     return dict(obj)
 
 
-def _check_base(model: DadModel, obj: Mapping[str, Any], path: PathLike,
+def _config_of(obj: Mapping[str, object], path: PathLike) -> JsonDict:
+    """The training config a checkpoint recorded (JSON-clean data, see `_plain`)."""
+    config = obj['config']
+    if not isinstance(config, Mapping):
+        msg = f'{path} has a malformed config entry (got {type(config).__name__})'
+        raise CheckpointError(msg)
+    return dict(config)
+
+
+def _check_base(model: DadModel, obj: Mapping[str, object], path: PathLike,
                 allow_base_mismatch: bool) -> None:
     mine = model.base_fingerprint or fingerprint(model)
     theirs = obj['base_fingerprint']
@@ -380,7 +417,7 @@ def _check_base(model: DadModel, obj: Mapping[str, Any], path: PathLike,
         raise CheckpointError(msg)
 
 
-def save_dad(model: DadModel, path: PathLike, config: Mapping[str, Any]) -> Path:
+def save_dad(model: DadModel, path: PathLike, config: Mapping[str, object]) -> Path:
     """Write F_d, alpha, the training config (with preprocessing) and the base fingerprint."""
     payload = {
         'format': DAD_FORMAT,
@@ -394,7 +431,7 @@ def save_dad(model: DadModel, path: PathLike, config: Mapping[str, Any]) -> Path
 
 
 def load_dad(model: DadModel, path: PathLike, allow_base_mismatch: bool = False
-             ) -> dict[str, Any]:
+             ) -> JsonDict:
     """Put a DAD checkpoint's F_d and alpha into model; returns its config.
 
     Raises:
@@ -413,10 +450,10 @@ def load_dad(model: DadModel, path: PathLike, allow_base_mismatch: bool = False
     model.depth_embed.load_state_dict({k: v.to(dtype) for k, v in state.items()})
     with torch.no_grad():
         model.alpha.copy_(alpha.reshape(()).to(dtype))
-    return dict(obj['config'])
+    return _config_of(obj, path)
 
 
-def save_rgb_finetune(model: DadModel, path: PathLike, config: Mapping[str, Any]) -> Path:
+def save_rgb_finetune(model: DadModel, path: PathLike, config: Mapping[str, object]) -> Path:
     """Write only the fine-tuned RGB patch embedding (plus config and base fingerprint)."""
     payload = {
         'format': RGBFT_FORMAT,
@@ -429,7 +466,7 @@ def save_rgb_finetune(model: DadModel, path: PathLike, config: Mapping[str, Any]
 
 
 def load_rgb_finetune(model: DadModel, path: PathLike, allow_base_mismatch: bool = False
-                      ) -> dict[str, Any]:
+                      ) -> JsonDict:
     """Replace the RGB patch embedding with a fine-tuned one; returns its config.
 
     `model.base_fingerprint` keeps naming the original base weights.
@@ -443,4 +480,4 @@ def load_rgb_finetune(model: DadModel, path: PathLike, allow_base_mismatch: bool
     pe = model.backbone.patch_embed
     check_keys(pe.state_dict(), state, path)
     pe.load_state_dict({k: v.to(model.alpha.dtype) for k, v in state.items()})
-    return dict(obj['config'])
+    return _config_of(obj, path)

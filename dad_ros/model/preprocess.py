@@ -20,7 +20,7 @@ Invalid pixels become 0.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import SupportsFloat, SupportsIndex, TypedDict
 
 import numpy as np
 import torch
@@ -32,6 +32,7 @@ from dad_ros import defaults
 from dad_ros.data.images import check_rgb
 from dad_ros.defaults import DEPTH_NORMS, RESIZE_MODES
 from dad_ros.errors import CheckpointError, ConfigError, ImageFormatError, ModelConfigError
+from dad_ros.util.jsontypes import JsonObject
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -39,6 +40,44 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 ASPECT_TOLERANCE = 0.02
 #: Fraction of valid filter weight an output depth pixel needs to count as valid.
 VALID_FRACTION = 0.5
+
+
+
+class _Settings(TypedDict, total=False):
+    """Some of `Preprocessor`'s settings, typed for its constructor."""
+
+    image_size: int | Sequence[int]
+    resize: str
+    max_depth: float
+    depth_norm: str
+
+
+def _settings(values: Mapping[str, object]) -> _Settings:
+    """`values` (CONFIG_KEYS only) as constructor arguments; a wrong kind is refused by name.
+
+    Only the kind is checked here: the ranges and choices are the constructor's to refuse.
+    """
+    out: _Settings = {}
+    for key, value in values.items():
+        if key == 'image_size':
+            if isinstance(value, np.integer):
+                value = int(value)
+            if not isinstance(value, int | Sequence):
+                msg = f'image_size must be one size or (height, width), got {value!r}'
+                raise ModelConfigError(msg)
+            out['image_size'] = value
+        elif key == 'max_depth':
+            if not isinstance(value, str | SupportsFloat | SupportsIndex):
+                msg = f'max_depth must be a positive number of metres, got {value!r}'
+                raise ConfigError(msg)
+            out['max_depth'] = float(value)
+        elif key in ('resize', 'depth_norm'):
+            if not isinstance(value, str):
+                choices = RESIZE_MODES if key == 'resize' else DEPTH_NORMS
+                msg = f'{key} must be one of {choices}, got {value!r}'
+                raise ConfigError(msg)
+            out['resize' if key == 'resize' else 'depth_norm'] = value
+    return out
 
 
 def _size_pair(image_size: int | Sequence[int]) -> tuple[int, int]:
@@ -119,20 +158,20 @@ class Preprocessor:
 
     # ------------------------------------------------------------------ config round trip
 
-    def to_config(self) -> dict[str, Any]:
+    def to_config(self) -> JsonObject:
         """Return the settings a checkpoint or map records so consumers preprocess alike."""
         return {'image_size': list(self.image_size), 'resize': self.resize,
                 'max_depth': self.max_depth, 'depth_norm': self.depth_norm}
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any], **overrides: Any) -> Preprocessor:
+    def from_config(cls, config: Mapping[str, object], **overrides: object) -> Preprocessor:
         """Inverse of `to_config`; missing keys take the defaults, unknown keys are refused."""
         unknown = sorted(set(config) - set(cls.CONFIG_KEYS))
         if unknown:
             msg = f'unknown preprocessing keys: {", ".join(unknown)}'
             raise ConfigError(msg)
         merged = {**config, **{k: v for k, v in overrides.items() if v is not None}}
-        return cls(**merged)
+        return cls(**_settings(merged))
 
     # ------------------------------------------------------------------------------ RGB
 
@@ -241,9 +280,9 @@ def check_pair(rgb: np.ndarray, depth: np.ndarray, index: int = 0) -> None:
         raise ImageFormatError(msg)
 
 
-def resolve_preprocessing(recorded: Mapping[str, Any] | None = None, *,
-                          overrides: Mapping[str, Any] | None = None,
-                          fallback: Mapping[str, Any] | None = None, patch_size: int = 14,
+def resolve_preprocessing(recorded: Mapping[str, object] | None = None, *,
+                          overrides: Mapping[str, object] | None = None,
+                          fallback: Mapping[str, object] | None = None, patch_size: int = 14,
                           num_clusters: int | None = None) -> Preprocessor:
     """Decide which preprocessing a model runs with; the one rule node, embed, eval and train use.
 
@@ -271,15 +310,16 @@ def resolve_preprocessing(recorded: Mapping[str, Any] | None = None, *,
         ModelConfigError: a size that does not fit the model.
 
     """
-    section: Any = {} if recorded is None else recorded.get('preprocess', {})
+    section = {} if recorded is None else recorded.get('preprocess', {})
     if not isinstance(section, Mapping):
         msg = 'checkpoint config has a malformed preprocess section'
         raise CheckpointError(msg)
-    merged: dict[str, Any] = {}
-    for source in (fallback or {}, section, overrides or {}):
+    merged: dict[str, object] = {}
+    sources: tuple[Mapping[str, object], ...] = (fallback or {}, section, overrides or {})
+    for source in sources:
         unknown = sorted(set(source) - set(Preprocessor.CONFIG_KEYS))
         if unknown:
             msg = f'unknown preprocessing keys: {", ".join(unknown)}'
             raise ConfigError(msg)
         merged.update({k: v for k, v in source.items() if v is not None})
-    return Preprocessor(**merged, patch_size=patch_size, num_clusters=num_clusters)
+    return Preprocessor(**_settings(merged), patch_size=patch_size, num_clusters=num_clusters)

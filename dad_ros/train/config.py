@@ -8,12 +8,13 @@ the resolved config next to its checkpoints so a run can be reproduced or resume
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsFloat, SupportsIndex, SupportsInt, TypedDict, TypeVar
 
 from dad_ros import defaults
 from dad_ros.depth.names import KINDS as DEPTH_KINDS
@@ -22,6 +23,7 @@ from dad_ros.depth.settings import DEPTH_PRECISION_HELP, DepthSettings
 from dad_ros.depth.settings import SOURCES as DEPTH_SOURCES
 from dad_ros.errors import ConfigError
 from dad_ros.util import atomic_write
+from dad_ros.util.jsontypes import JsonObject
 
 MODES = ('dad', 'rgb-finetune', 'salad')
 #: Checkpoint file each mode writes into the run directory every epoch.
@@ -35,12 +37,16 @@ VAL_HOLDOUTS = ('last', 'none')
 SALAD_TRAIN_SIZE = 224
 
 
-def _opt(default: Any, help_text: str, *, group: str = 'training', metavar: str | None = None,
-         choices: tuple[str, ...] | None = None) -> Any:
+_T = TypeVar('_T')
+
+
+def _opt(default: _T, help_text: str, *, group: str = 'training', metavar: str | None = None,
+         choices: tuple[str, ...] | None = None) -> _T:
     """Make a dataclass field carrying its CLI help, group and choices."""
     meta = {'help': help_text, 'group': group, 'metavar': metavar, 'choices': choices}
     if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=meta)
+        # A fresh (shallow) copy of the list for every instance.
+        return field(default_factory=lambda: copy.copy(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -196,7 +202,7 @@ class TrainConfig:
             return self.min_positives
         return 4 if self.mode == 'salad' else 1
 
-    def preprocess(self) -> dict[str, Any]:
+    def preprocess(self) -> JsonObject:
         """Return the preprocessing section checkpoints record (Preprocessor.to_config keys)."""
         size = self.resolved_image_size()
         return {'image_size': size if len(size) == 2 else [size[0], size[0]],
@@ -246,12 +252,12 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ (de)serialisation
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """Plain data (for YAML and checkpoints)."""
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], source: str = 'config',
+    def from_mapping(cls, data: Mapping[str, object], source: str = 'config',
                      notes: list[str] | None = None) -> TrainConfig:
         """Build from a mapping; unknown keys and wrong types are refused with their name.
 
@@ -264,8 +270,9 @@ class TrainConfig:
         if unknown:
             msg = f'{source}: unknown training options: {", ".join(unknown)}'
             raise ConfigError(msg)
-        values = {name: _coerce(name, value, _field_type(known[name]), source)
-                  for name, value in data.items()}
+        # Any: each value has just been checked against its field's annotation by _coerce.
+        values: dict[str, Any] = {name: _coerce(name, value, _field_type(known[name]), source)
+                                  for name, value in data.items()}
         return cls(**values)
 
     @classmethod
@@ -294,13 +301,13 @@ class TrainConfig:
 
         return atomic_write(path, yaml.safe_dump(self.to_dict(), sort_keys=False))
 
-    def replace(self, **changes: Any) -> TrainConfig:
+    def replace(self, **changes: object) -> TrainConfig:
         """Copy with some fields changed (validated by type)."""
         return TrainConfig.from_mapping({**self.to_dict(), **changes})
 
 
-def _amp_alias(data: Mapping[str, Any], source: str, notes: list[str] | None
-               ) -> Mapping[str, Any]:
+def _amp_alias(data: Mapping[str, object], source: str, notes: list[str] | None
+               ) -> Mapping[str, object]:
     """`data` with a deprecated `amp` turned into `precision` (which wins when both are set)."""
     if 'amp' not in data:
         return data
@@ -318,12 +325,12 @@ def _amp_alias(data: Mapping[str, Any], source: str, notes: list[str] | None
     return values
 
 
-def _field_type(f: dataclasses.Field[Any]) -> Any:
+def _field_type(f: dataclasses.Field[object]) -> object:
     hints = typing.get_type_hints(TrainConfig)
     return hints[f.name]
 
 
-def _coerce(name: str, value: Any, hint: Any, source: str) -> Any:
+def _coerce(name: str, value: object, hint: object, source: str) -> object:
     """Check/convert one value against its annotation (int, float, str, bool, list, Optional)."""
     args = typing.get_args(hint)
     optional = type(None) in args
@@ -346,7 +353,7 @@ def _coerce(name: str, value: Any, hint: Any, source: str) -> Any:
         raise ConfigError(msg) from None
 
 
-def _scalar(kind: Any, value: Any) -> Any:
+def _scalar(kind: object, value: object) -> object:
     if kind is bool:
         if not isinstance(value, bool):
             raise TypeError
@@ -354,10 +361,14 @@ def _scalar(kind: Any, value: Any) -> Any:
     if kind is int:
         if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
             raise TypeError
+        if not isinstance(value, str | bytes | SupportsInt | SupportsIndex):
+            raise TypeError  # what int() refuses with a TypeError too
         return int(value)
     if kind is float:
         if isinstance(value, bool):
             raise TypeError
+        if not isinstance(value, str | bytes | SupportsFloat | SupportsIndex):
+            raise TypeError  # what float() refuses with a TypeError too
         return float(value)
     if kind is str:
         if not isinstance(value, str):
@@ -366,11 +377,24 @@ def _scalar(kind: Any, value: Any) -> Any:
     raise TypeError
 
 
-def _describe(hint: Any) -> str:
+def _describe(hint: object) -> str:
     origin = typing.get_origin(hint)
     if origin is list:
         return f'a list of {typing.get_args(hint)[0].__name__}'
     return getattr(hint, '__name__', str(hint))
+
+
+class _ArgumentOptions(TypedDict, total=False):
+    """The `add_argument` keywords one TrainConfig flag is made with."""
+
+    dest: str
+    default: str
+    help: str
+    metavar: str
+    choices: tuple[str, ...]
+    action: str | type[argparse.Action]
+    nargs: str
+    type: Callable[[str], object]
 
 
 #: Fields whose flag name differs from `--field-name` (the issue's spelling).
@@ -395,8 +419,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         hint = hints[f.name]
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         base = args[0] if args and typing.get_origin(hint) is not list else hint
-        kwargs: dict[str, Any] = {'dest': f.name, 'default': argparse.SUPPRESS,
-                                  'help': help_text}
+        kwargs: _ArgumentOptions = {'dest': f.name, 'default': argparse.SUPPRESS,
+                                    'help': help_text}
         if meta['metavar']:
             kwargs['metavar'] = meta['metavar']
         if meta['choices']:
@@ -404,7 +428,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         if base is bool:
             kwargs['action'] = argparse.BooleanOptionalAction
         elif typing.get_origin(base) is list:
-            kwargs.update(action='extend', nargs='+', type=typing.get_args(base)[0])
+            kwargs['action'], kwargs['nargs'] = 'extend', '+'
+            kwargs['type'] = typing.get_args(base)[0]
         else:
             kwargs['type'] = base
         group.add_argument(flag, **kwargs)

@@ -5,29 +5,51 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
+from numpy.typing import NDArray
 
-from dad_ros.eval.retrieval.wildcross import REPORTED_K, group_environments
+from dad_ros.eval.retrieval.wildcross import (
+    REPORTED_K,
+    RecallResult,
+    Recalls,
+    ResultsView,
+    group_environments,
+)
 from dad_ros.util import atomic_write
+
+if TYPE_CHECKING:
+    from dad_ros.eval.retrieval.runner import Evaluation
 
 MODEL_LABELS = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
 
 
-def write_results(results: Mapping[str, Any], out_dir: Path) -> Path:
+class Disagreement(TypedDict):
+    """One query where exactly one of two models has a correct top-1 match."""
+
+    query_seq: str
+    query: int
+    db_seq: str
+    first: int
+    first_ok: bool
+    second: int
+    second_ok: bool
+
+
+def write_results(results: ResultsView, out_dir: Path) -> Path:
     """results.json with the schema of DESIGN.md (recalls in percent, null when undefined)."""
     return atomic_write(out_dir / 'results.json', json.dumps(results, indent=2) + '\n')
 
 
-def _cell(rec: Mapping[str, Any] | None) -> str:
+def _cell(rec: Recalls | None) -> str:
     if not rec:
         return '-'
     vals = [rec.get(f'R@{k}') for k in REPORTED_K]
     return ' / '.join('-' if v is None else f'{v:.2f}' for v in vals)
 
 
-def table_markdown(results: Mapping[str, Any], sequences: Sequence[str],
+def table_markdown(results: ResultsView, sequences: Sequence[str],
                    env_overrides: Mapping[str, str] | None = None) -> str:
     """Lay results out like the paper's table, one row per model.
 
@@ -71,25 +93,27 @@ def table_markdown(results: Mapping[str, Any], sequences: Sequence[str],
     return '\n'.join(lines) + '\n'
 
 
-def write_table(results: Mapping[str, Any], sequences: Sequence[str], out_dir: Path,
+def write_table(results: ResultsView, sequences: Sequence[str], out_dir: Path,
                 env_overrides: Mapping[str, str] | None = None) -> Path:
     """Write table.md."""
     return atomic_write(out_dir / 'table.md', table_markdown(results, sequences, env_overrides))
 
 
-def inter_matrix(results: Mapping[str, Any], model: str, sequences: Sequence[str]) -> np.ndarray:
+def inter_matrix(results: ResultsView, model: str, sequences: Sequence[str]
+                 ) -> NDArray[np.float64]:
     """R@1 matrix [queries, databases]; NaN on the diagonal and for pairs not evaluated."""
     per = results.get('inter', {}).get(model, {})
     mat = np.full((len(sequences), len(sequences)), np.nan)
     for i, q in enumerate(sequences):
         for j, d in enumerate(sequences):
             rec = per.get(f'{q}/{d}')
-            if rec is not None and rec.get('R@1') is not None:
-                mat[i, j] = rec['R@1']
+            r1 = None if rec is None else rec.get('R@1')
+            if r1 is not None:
+                mat[i, j] = r1
     return mat
 
 
-def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir: Path
+def write_heatmaps(results: ResultsView, sequences: Sequence[str], out_dir: Path
                    ) -> list[Path]:
     """Inter-sequence R@1 heatmaps: one per model and each model minus the baseline."""
     from dad_ros.util.figures import new_figure, save_figure
@@ -131,16 +155,16 @@ def write_heatmaps(results: Mapping[str, Any], sequences: Sequence[str], out_dir
     return paths
 
 
-def disagreements(evaluation: Any, first: str = 'baseline', second: str = 'dad',
-                  limit: int = 8) -> list[dict[str, Any]]:
+def disagreements(evaluation: Evaluation, first: str = 'baseline', second: str = 'dad',
+                  limit: int = 8) -> list[Disagreement]:
     """Find queries where exactly one of two models retrieves a correct top-1 match.
 
     Returns records (kind, query seq, query index, database seq, first's top-1, second's top-1,
     correctness of each), second-model wins first, alternating sources for variety.
     """
-    wins: list[dict[str, Any]] = []
-    losses: list[dict[str, Any]] = []
-    sources: list[tuple[str, str, Any, Any]] = []
+    wins: list[Disagreement] = []
+    losses: list[Disagreement] = []
+    sources: list[tuple[str, str, RecallResult, RecallResult]] = []
     for (model, q, d), res in evaluation.inter.items():
         if model == first and (second, q, d) in evaluation.inter:
             sources.append((q, d, res, evaluation.inter[(second, q, d)]))
@@ -153,9 +177,9 @@ def disagreements(evaluation: Any, first: str = 'baseline', second: str = 'dad',
             kb = rows_b.get(int(qi))
             if kb is None or bool(a.top1_correct[k]) == bool(b.top1_correct[kb]):
                 continue
-            rec = {'query_seq': q, 'query': int(qi), 'db_seq': d,
-                   'first': int(a.top1[k]), 'first_ok': bool(a.top1_correct[k]),
-                   'second': int(b.top1[kb]), 'second_ok': bool(b.top1_correct[kb])}
+            rec: Disagreement = {'query_seq': q, 'query': int(qi), 'db_seq': d,
+                                'first': int(a.top1[k]), 'first_ok': bool(a.top1_correct[k]),
+                                'second': int(b.top1[kb]), 'second_ok': bool(b.top1_correct[kb])}
             (wins if rec['second_ok'] else losses).append(rec)
     step_w = max(1, len(wins) // max(1, limit))
     chosen = wins[::step_w][: max(1, limit - min(len(losses), limit // 4))]
@@ -163,7 +187,7 @@ def disagreements(evaluation: Any, first: str = 'baseline', second: str = 'dad',
     return chosen[:limit]
 
 
-def write_example_grid(evaluation: Any, thumbs: Mapping[str, np.ndarray], out_dir: Path,
+def write_example_grid(evaluation: Evaluation, thumbs: Mapping[str, np.ndarray], out_dir: Path,
                        first: str = 'baseline', second: str = 'dad', limit: int = 8
                        ) -> Path | None:
     """PNG grid: query | first model's top-1 | second model's top-1; green true, red false."""

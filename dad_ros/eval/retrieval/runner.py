@@ -8,19 +8,23 @@ evaluation, or adding a model to it, embeds only what is new.
 from __future__ import annotations
 
 import hashlib
+import typing
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros import defaults
+from dad_ros.data.frame import Frame
 from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.eval.retrieval.wildcross import (
     Protocol,
     RecallResult,
+    Recalls,
     average_inter,
     average_intra,
     inter_pairs,
@@ -39,10 +43,37 @@ from dad_ros.frames.cache import (
 )
 from dad_ros.util import atomic_path
 
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from dad_ros.model.dad import DadModel
+    from dad_ros.model.preprocess import Preprocessor
+
 #: Model names used in results.json, in table order, with their display names.
 MODEL_NAMES = {'baseline': 'Baseline', 'rgb_finetuned': 'Baseline fine-tuned', 'dad': 'DAD'}
 THUMB_SIDE = 96
 CACHE_VERSION = 1
+
+
+class Embedder(typing.Protocol):
+    """What evaluation runs: a `DadModel`, or a `dad_ros.model.runtime.Encoder` around one."""
+
+    def teacher(self, rgb: Tensor) -> Tensor:
+        """[B, 3, H, W] -> [B, D] RGB-only descriptors."""
+        ...
+
+    def student(self, rgb: Tensor, depth: Tensor) -> Tensor:
+        """[B, 3, H, W] + [B, 1, H, W] -> [B, D] depth-aware descriptors."""
+        ...
+
+
+class TaggedEmbedder(Embedder, typing.Protocol):
+    """An `Embedder` whose `tag` (precision, backend) joins the descriptor cache key."""
+
+    @property
+    def tag(self) -> str:
+        """Short name of how it computes (e.g. 'fp32-torch')."""
+        ...
 
 
 @dataclass
@@ -50,16 +81,17 @@ class ModelSpec:
     """One compared model and how its inputs are prepared."""
 
     name: str
-    model: Any
-    preprocess: Any
+    model: Embedder
+    preprocess: Preprocessor
     uses_depth: bool
     key: str
     #: Where the student's depth comes from (models that use depth).
     depth: DepthSource = SENSOR_DEPTH
 
-    def embed(self, rgb: Any, depth: Any) -> Any:
+    def embed(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
         """[B, 3, H, W] (+ [B, 1, H, W]) -> [B, D] descriptors."""
         if self.uses_depth:
+            assert depth is not None  # load_sequence gives depth to every model that uses it
             return self.model.student(rgb, depth)
         return self.model.teacher(rgb)
 
@@ -92,7 +124,7 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
                  allow_base_mismatch: bool = False, depth: DepthSettings | None = None,
                  depth_cache: Path | None = None, allow_depth_mismatch: bool = False,
                  notes: list[str] | None = None,
-                 encoder: Callable[[Any], Any] | None = None) -> list[ModelSpec]:
+                 encoder: Callable[[DadModel], TaggedEmbedder] | None = None) -> list[ModelSpec]:
     """Load the baseline (always) and the DAD / fine-tuned models given.
 
     `encoder` wraps each loaded model (e.g. in a `dad_ros.model.runtime.Encoder` with a
@@ -119,11 +151,11 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
     size = list(image_size) if len(image_size) == 2 else [image_size[0], image_size[0]]
     common = {'image_size': size, 'resize': resize}
 
-    def prep(recorded: Mapping[str, Any] | None = None) -> Any:
+    def prep(recorded: Mapping[str, object] | None = None) -> Preprocessor:
         return resolve_preprocessing(recorded, overrides=common, patch_size=mc.patch_size,
                                      num_clusters=mc.num_clusters)
 
-    def wrap(model: Any) -> tuple[Any, list[str]]:
+    def wrap(model: DadModel) -> tuple[Embedder, list[str]]:
         if encoder is None:
             return model, []
         enc = encoder(model)
@@ -156,7 +188,7 @@ def build_models(base: str, base_seed: int = 0, dad: str | None = None,
     return specs
 
 
-def dad_depth(dad: str, recorded: Mapping[str, Any], depth_norm: str, settings: DepthSettings,
+def dad_depth(dad: str, recorded: Mapping[str, object], depth_norm: str, settings: DepthSettings,
               device: str, depth_cache: Path | None, allow_mismatch: bool,
               notes: list[str]) -> DepthSource:
     """The depth DAD is evaluated on, checked against its checkpoint's record."""
@@ -178,7 +210,7 @@ def dad_depth(dad: str, recorded: Mapping[str, Any], depth_norm: str, settings: 
     return source
 
 
-def _thumb(rgb: np.ndarray) -> np.ndarray:
+def _thumb(rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
     from PIL import Image
 
     img = Image.fromarray(rgb)
@@ -193,7 +225,7 @@ def _save(path: Path, array: np.ndarray) -> None:
 
 def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_root: Path,
                   topics: Mapping[str, str | None], batch_size: int = 32, device: str = 'cpu',
-                  progress: Callable[[Iterable[Any], str], Iterable[Any]] | None = None
+                  progress: Callable[[Iterable[Frame], str], Iterable[Frame]] | None = None
                   ) -> SequenceData:
     """Every stride-th frame of a sequence with each model's descriptors (cached).
 
@@ -222,7 +254,7 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     stamps: list[float] = []
     thumbs: list[np.ndarray] = []
     out: dict[str, list[np.ndarray]] = {m.name: [] for m in missing}
-    batch: list[Any] = []
+    batch: list[Frame] = []
     need_depth = any(m.uses_depth and m.depth.key == SENSOR_DEPTH.key for m in missing)
 
     def flush() -> None:
@@ -262,7 +294,7 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
     return load_sequence(path, models, stride, cache_root, topics, batch_size, device)
 
 
-def _depth_of(model: ModelSpec, frame: Any, path: str) -> Any:
+def _depth_of(model: ModelSpec, frame: Frame, path: str) -> NDArray[np.float32]:
     depth = model.depth(frame)
     if depth is None:
         msg = f'{path}: frame at t={frame.stamp:.3f} has no depth; DAD evaluation needs depth'
@@ -270,11 +302,15 @@ def _depth_of(model: ModelSpec, frame: Any, path: str) -> Any:
     return depth
 
 
+#: results.json as built: 'intra' / 'inter' -> model -> sequence, pair or average.
+Results: typing.TypeAlias = dict[str, dict[str, dict[str, Recalls]]]
+
+
 @dataclass
 class Evaluation:
     """Results of one evaluation: the results.json content plus per-query details."""
 
-    results: dict[str, dict[str, Any]]
+    results: Results
     intra: dict[tuple[str, str], RecallResult]
     inter: dict[tuple[str, str, str], RecallResult]
     pair_env: dict[str, str]
@@ -304,7 +340,7 @@ def evaluate(sequences: Sequence[SequenceData], model_names: Sequence[str],
         msg = f'sequence names must be unique, got {names}'
         raise ConfigError(msg)
     by_name = {s.name: s for s in sequences}
-    results: dict[str, dict[str, Any]] = {'intra': {}, 'inter': {}}
+    results: Results = {'intra': {}, 'inter': {}}
     intra: dict[tuple[str, str], RecallResult] = {}
     inter: dict[tuple[str, str, str], RecallResult] = {}
     pairs = inter_pairs(names, env_overrides)
@@ -315,7 +351,7 @@ def evaluate(sequences: Sequence[SequenceData], model_names: Sequence[str],
         raise ConfigError(msg)
     for model in model_names:
         if which in ('intra', 'both'):
-            per: dict[str, Any] = {}
+            per: dict[str, Recalls] = {}
             for s in sequences:
                 res = intra_sequence(s.positions, s.stamps, s.descriptors[model], protocol)
                 intra[(model, s.name)] = res

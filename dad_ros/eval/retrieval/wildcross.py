@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TypeAlias
 
 import numpy as np
 
@@ -30,6 +31,11 @@ from dad_ros.errors import ConfigError
 ENVIRONMENTS = {'V': 'Venman', 'K': 'Karawatha'}
 #: Recall@K values reported in results.json and table.md.
 REPORTED_K = (1, 5)
+#: One summary record of results.json: R@1, R@5 in percent (None when undefined), queries ...
+Recalls: TypeAlias = Mapping[str, float | int | None]
+#: results.json as read: 'intra' / 'inter' -> model -> sequence, pair, environment or
+#: 'average' -> its `Recalls`.
+ResultsView: TypeAlias = Mapping[str, Mapping[str, Mapping[str, Recalls]]]
 
 
 @dataclass(frozen=True)
