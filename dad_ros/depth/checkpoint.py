@@ -20,7 +20,6 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -131,7 +130,7 @@ def resolve_kind(path: PathLike, kind: str | None, max_depth: float | None,
 # ------------------------------------------------------------------------ state dicts
 
 
-def unwrap(obj: Any, path: PathLike) -> tuple[dict[str, Tensor], bool]:
+def unwrap(obj: object, path: PathLike) -> tuple[dict[str, Tensor], bool]:
     """The flat DAv2 state dict inside a loaded file, and whether it was a training checkpoint.
 
     Raises:

@@ -8,10 +8,10 @@ checkpoint file: `dad_ros.depth.checkpoint` infers every field from the tensor s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from dad_ros.errors import ModelConfigError
 from dad_ros.model.config import ModelConfig
+from dad_ros.util.jsontypes import JsonObject
 
 #: The authors' defaults: the Hypersim (indoor) and Virtual KITTI (outdoor) metric models.
 MAX_DEPTH_HYPERSIM = 20.0
@@ -75,7 +75,7 @@ class Dav2Config:
             msg = f'layers {list(self.layers)} must be four block indices below {self.vit.depth}'
             raise ModelConfigError(msg)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """Plain dict for reports and manifests."""
         return {'encoder': self.encoder, 'vit': self.vit.to_dict(), 'features': self.features,
                 'out_channels': list(self.out_channels), 'layers': list(self.layers),

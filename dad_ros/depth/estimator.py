@@ -11,7 +11,6 @@ import contextlib
 import hashlib
 import json
 from functools import cached_property
-from typing import Any
 
 import numpy as np
 import torch
@@ -21,6 +20,7 @@ from dad_ros.depth.model import DepthAnythingV2
 from dad_ros.depth.preprocess import as_batch, network_size, prepare, to_image_size
 from dad_ros.model.checkpoint import PathLike
 from dad_ros.model.precision import resolve_precision
+from dad_ros.util.jsontypes import JsonObject
 
 FINGERPRINT_FORMAT = 'dad_ros.dav2-depth/1'
 
@@ -119,7 +119,7 @@ class DepthEstimator:
             record['precision'] = self.precision
         return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
-    def describe(self) -> dict[str, Any]:
+    def describe(self) -> JsonObject:
         """JSON-clean record of the settings (for sidecar files and checkpoint records)."""
         return {'model': 'depth_anything_v2', 'encoder': self.model.config.encoder,
                 'kind': self.kind, 'max_depth': self.max_depth, 'input_size': self.input_size,
@@ -137,7 +137,7 @@ class DepthEstimator:
         """Network input for one uint8 RGB image: float32 [3, H', W'], normalised."""
         return prepare(rgb, self.input_size)
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+    def _autocast(self) -> contextlib.AbstractContextManager[object]:
         if self._dtype != torch.float32:
             return torch.autocast(self.device.type, dtype=self._dtype)
         return contextlib.nullcontext()

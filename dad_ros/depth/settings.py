@@ -19,11 +19,11 @@ import argparse
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Any
 
 from dad_ros.defaults import PRECISIONS
 from dad_ros.depth.names import KINDS
 from dad_ros.errors import CheckpointError, ConfigError
+from dad_ros.util.jsontypes import JsonObject
 
 #: Depth sources of training, evaluation and `embed` ('sensor': recorded with the data).
 SOURCES = ('sensor', 'dav2')
@@ -101,11 +101,18 @@ class DepthSettings:
         """
         model = trained.dav2 if trained is not None and trained.source == 'dav2' else None
         model = model or {}
-        kind = self.kind if self.kind is not None else model.get('kind')
-        max_depth = self.max_depth if self.max_depth is not None else model.get('max_depth')
+        recorded = model.get('kind'), model.get('max_depth'), model.get('input_size')
+        rec_kind, rec_max, rec_size = recorded
+        if (not isinstance(rec_kind, str | None) or not isinstance(rec_max, int | float | None)
+                or not isinstance(rec_size, int | float | None)):
+            msg = (f'malformed Depth Anything V2 record (kind, max_depth, input_size): '
+                   f'{recorded!r}')
+            raise CheckpointError(msg)
+        kind = self.kind if self.kind is not None else rec_kind
+        max_depth = self.max_depth if self.max_depth is not None else rec_max
         if kind == 'relative' and self.max_depth is None:
             max_depth = None  # a relative record's None, or a metric record's range: not ours
-        size = self.input_size or model.get('input_size') or DEFAULT_INPUT_SIZE
+        size = self.input_size or rec_size or DEFAULT_INPUT_SIZE
         return replace(self, kind=kind, max_depth=max_depth, input_size=int(size))
 
 
@@ -124,7 +131,7 @@ class DepthRecord:
 
     source: str
     depth_norm: str | None = None
-    dav2: Mapping[str, Any] | None = None
+    dav2: Mapping[str, object] | None = None
     known: bool = True
 
     @classmethod
@@ -133,12 +140,12 @@ class DepthRecord:
         return cls('sensor', depth_norm)
 
     @classmethod
-    def of_dav2(cls, described: Mapping[str, Any], depth_norm: str | None) -> DepthRecord:
+    def of_dav2(cls, described: Mapping[str, object], depth_norm: str | None) -> DepthRecord:
         """Depth from a `DepthEstimator` (its `describe()`)."""
         return cls('dav2', depth_norm, dict(described))
 
     @classmethod
-    def from_config(cls, config: Mapping[str, Any] | None, where: str = 'checkpoint',
+    def from_config(cls, config: Mapping[str, object] | None, where: str = 'checkpoint',
                     ) -> DepthRecord:
         """Read the record of a DAD checkpoint's config; an old checkpoint reads as unknown.
 
@@ -149,20 +156,25 @@ class DepthRecord:
         config = config or {}
         preprocess = config.get('preprocess')
         norm = preprocess.get('depth_norm') if isinstance(preprocess, Mapping) else None
+        if norm is not None and not isinstance(norm, str):
+            msg = f'{where} has a malformed preprocess depth_norm {norm!r}'
+            raise CheckpointError(msg)
         entry = config.get(RECORD_KEY)
         if entry is None:
             return cls('sensor', norm, None, known=False)
         source = entry.get('source') if isinstance(entry, Mapping) else None
         dav2 = entry.get('dav2') if isinstance(entry, Mapping) else None
-        if source not in SOURCES or (source == 'dav2') != isinstance(dav2, Mapping):
+        depth_norm = entry.get('depth_norm', norm) if isinstance(entry, Mapping) else None
+        if (not isinstance(source, str) or source not in SOURCES
+                or (source == 'dav2') != isinstance(dav2, Mapping)
+                or not isinstance(depth_norm, str | None)):
             msg = f'{where} has a malformed depth record {entry!r}'
             raise CheckpointError(msg)
-        assert isinstance(entry, Mapping)  # narrowed by the check above
-        return cls(source, entry.get('depth_norm', norm), dav2)
+        return cls(source, depth_norm, dav2 if isinstance(dav2, Mapping) else None)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """JSON-clean form, as stored under `RECORD_KEY`."""
-        out: dict[str, Any] = {'source': self.source, 'depth_norm': self.depth_norm}
+        out: JsonObject = {'source': self.source, 'depth_norm': self.depth_norm}
         if self.dav2 is not None:
             out['dav2'] = dict(self.dav2)
         return out

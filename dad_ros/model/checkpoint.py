@@ -8,6 +8,7 @@ mis-shaped key is reported by name.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -327,7 +328,7 @@ def load_salad(path: PathLike, device: str | torch.device = 'cpu', *,
         head = True
     config = infer_config(state, path, with_aggregator=head)
     if dropout != config.dropout:
-        config = ModelConfig(**{**config.to_dict(), 'dropout': dropout})
+        config = dataclasses.replace(config, dropout=dropout)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         with torch.device('cpu'):

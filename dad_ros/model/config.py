@@ -89,11 +89,13 @@ class ModelConfig:
         """Length of the SALAD descriptor: token_dim + num_clusters * cluster_dim."""
         return self.token_dim + self.num_clusters * self.cluster_dim
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, int | float | str]:
         """Plain dict (JSON- and weights_only-safe) for checkpoints and manifests."""
         return asdict(self)
 
     @classmethod
+    # Any: keyword values of the constructor (unknown keys refused here, the values checked by
+    # __post_init__), as a stored architecture record holds them.
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of `to_dict`; unknown keys are refused so typos do not pass silently."""
         known = {f.name for f in fields(cls)}

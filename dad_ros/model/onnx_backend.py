@@ -16,9 +16,9 @@ import logging
 import os
 import secrets
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from dad_ros.model.onnx_export import INPUT_NAMES, export_onnx
 from dad_ros.model.openvino_backend import weights_key
 
 if TYPE_CHECKING:
+    from dad_ros.model.backend_types import OrtSession, OrtSessionOptions
     from dad_ros.model.dad import DadModel
 
 LOG = logging.getLogger(__name__)
@@ -107,7 +108,7 @@ class OnnxRuntimeRunner:
     def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None,
                  providers: Sequence[str] = (),
-                 provider_options: Sequence[dict[str, Any]] | None = None) -> None:
+                 provider_options: Sequence[Mapping[str, object]] | None = None) -> None:
         import onnxruntime as ort
 
         if model.alpha.device.type != 'cpu':
@@ -121,10 +122,10 @@ class OnnxRuntimeRunner:
         self.log = log or LOG.info
         self.providers = choose_providers(providers, ort.get_available_providers())
         self.provider_options = list(provider_options) if provider_options else None
-        self._sessions: dict[tuple[str, int, int], Any] = {}
+        self._sessions: dict[tuple[str, int, int], OrtSession] = {}
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
-    def session_options(self) -> Any:
+    def session_options(self) -> OrtSessionOptions:
         """Sessions use every graph optimisation and the configured thread count."""
         import onnxruntime as ort
 
@@ -134,7 +135,7 @@ class OnnxRuntimeRunner:
             options.intra_op_num_threads = self.num_threads
         return options
 
-    def prepare(self, kind: str, size: tuple[int, int]) -> Any:
+    def prepare(self, kind: str, size: tuple[int, int]) -> OrtSession:
         """Load or export the graph for kind and size, then open its session (idempotent)."""
         import onnxruntime as ort
 

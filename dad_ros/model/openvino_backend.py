@@ -17,9 +17,9 @@ import os
 import secrets
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from dad_ros.errors import ConfigError
 from dad_ros.model.export import export_heads
 
 if TYPE_CHECKING:
+    from dad_ros.model.backend_types import OvEntryMeta, OvInferRequest, OvModel
     from dad_ros.model.dad import DadModel
 
 LOG = logging.getLogger(__name__)
@@ -63,7 +64,7 @@ def weights_key(model: DadModel, kind: str) -> str:
     return fingerprint(state)
 
 
-def entry_meta(model: DadModel, kind: str, size: tuple[int, int]) -> dict[str, Any]:
+def entry_meta(model: DadModel, kind: str, size: tuple[int, int]) -> OvEntryMeta:
     """Everything a conversion depends on; its hash names the cache entry."""
     import openvino
 
@@ -72,14 +73,14 @@ def entry_meta(model: DadModel, kind: str, size: tuple[int, int]) -> dict[str, A
             'torch': torch.__version__}
 
 
-def entry_name(meta: dict[str, Any]) -> str:
+def entry_name(meta: OvEntryMeta) -> str:
     """Folder name of a cache entry: kind, size and a hash of the whole meta."""
     digest = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
     h, w = meta['size']
     return f'{meta["kind"]}-{h}x{w}-{digest}'
 
 
-def _entry_valid(folder: Path, meta: dict[str, Any]) -> bool:
+def _entry_valid(folder: Path, meta: OvEntryMeta) -> bool:
     try:
         stored = json.loads((folder / META).read_text())
     except (OSError, ValueError):
@@ -87,7 +88,7 @@ def _entry_valid(folder: Path, meta: dict[str, Any]) -> bool:
     return bool(stored == meta and (folder / XML).is_file() and (folder / BIN).is_file())
 
 
-def convert(model: DadModel, kind: str, size: tuple[int, int]) -> Any:
+def convert(model: DadModel, kind: str, size: tuple[int, int]) -> OvModel:
     """Export the heads and convert them to an openvino.Model with input [?, C, H, W]."""
     import openvino as ov
 
@@ -99,7 +100,7 @@ def convert(model: DadModel, kind: str, size: tuple[int, int]) -> Any:
     return ov_model
 
 
-def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
+def _store(ov_model: OvModel, folder: Path, meta: OvEntryMeta) -> None:
     """Write an entry into a temporary sibling folder, then rename it into place.
 
     A reader sees no folder or a complete one. If another process stored the same entry
@@ -126,7 +127,7 @@ def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
 
 
 def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir: Path,
-                    log: Log) -> tuple[Any, Path, bool]:
+                    log: Log) -> tuple[OvModel, Path, bool]:
     """The openvino.Model for (weights, kind, size): from the cache, else converted and stored.
 
     Returns:
@@ -171,7 +172,7 @@ class OpenVinoRunner:
 
     def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None,
-                 properties: dict[str, Any] | None = None) -> None:
+                 properties: Mapping[str, object] | None = None) -> None:
         import openvino as ov
 
         if model.alpha.device.type != 'cpu':
@@ -187,10 +188,10 @@ class OpenVinoRunner:
         self.log = log or LOG.info
         self.properties = dict(properties or {})
         self._core = ov.Core()
-        self._compiled: dict[tuple[str, int, int], Any] = {}
+        self._compiled: dict[tuple[str, int, int], OvInferRequest] = {}
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
-    def compile_config(self) -> dict[str, Any]:
+    def compile_config(self) -> dict[str, object]:
         """Properties passed to compile_model: precision, latency, one stream, every core.
 
         One stream on every core the process may use, counted as torch's thread policy
@@ -200,12 +201,12 @@ class OpenVinoRunner:
         quieter probe with these settings ran 1.5x its default. `properties` override these.
         """
         threads = self.num_threads if self.num_threads > 0 else usable_cores()
-        config: dict[str, Any] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
+        config: dict[str, object] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
                                   'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': '1',
                                   'INFERENCE_NUM_THREADS': str(threads)}
         return {**config, **self.properties}
 
-    def prepare(self, kind: str, size: tuple[int, int]) -> Any:
+    def prepare(self, kind: str, size: tuple[int, int]) -> OvInferRequest:
         """Load or convert, then compile, the graph for kind and size (idempotent)."""
         key = (kind, int(size[0]), int(size[1]))
         request = self._compiled.get(key)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from dad_ros.errors import ConfigError
 
@@ -148,7 +148,7 @@ def dtype_name(dtype: torch.dtype) -> str:
     raise ConfigError(msg)
 
 
-def without_autocast(device_type: str) -> contextlib.AbstractContextManager[Any]:
+def without_autocast(device_type: str) -> contextlib.AbstractContextManager[object]:
     """Leave autocast for a block that must compute in its inputs' dtype (no-op outside it).
 
     SALAD's transport and normalisations use it, so a training step under bf16 autocast keeps

@@ -31,7 +31,7 @@ import copy
 import importlib.util
 import logging
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -237,7 +237,7 @@ class Encoder:
                  device: str | torch.device | None = None, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None,
                  log: Log | None = None,
-                 openvino_properties: dict[str, Any] | None = None,
+                 openvino_properties: Mapping[str, object] | None = None,
                  providers: str | Sequence[str] = ()) -> None:
         self.log = log or LOG.info
         if device is not None:
@@ -255,6 +255,8 @@ class Encoder:
         self.dtype = choice.dtype
         self.precision = choice.name
         self.reasons = (choice.reason, backend_reason)
+        # Any: TorchRunner, OpenVinoRunner or OnnxRuntimeRunner; only the last two have
+        # `prepare`, which is called when `self.backend` names one of them.
         self._runner: Any
         if self.backend == 'openvino':
             from dad_ros.model.openvino_backend import OpenVinoRunner

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -60,7 +60,7 @@ class StepPrecision:
         """Autocast dtype of the forward passes (None: plain float32)."""
         return _AUTOCAST[self.name]
 
-    def autocast(self) -> contextlib.AbstractContextManager[Any]:
+    def autocast(self) -> contextlib.AbstractContextManager[object]:
         """The context every forward pass of the run (steps, caches, mining) runs in."""
         if self.dtype is None:
             return contextlib.nullcontext()

@@ -10,10 +10,10 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from dad_ros.util import atomic_write
 from dad_ros.util.jsonl import JsonLineError, parse_json_object, read_text_lines
+from dad_ros.util.jsontypes import JsonDict, JsonObject, as_float
 
 CONFIG_NAME = 'config.yaml'
 LOG_NAME = 'log.jsonl'
@@ -54,7 +54,7 @@ class RunDir:
         return self.root / CACHE_NAME
 
 
-def read_log(path: str | Path) -> list[dict[str, Any]]:
+def read_log(path: str | Path) -> list[JsonDict]:
     """Return the records of a run's log.jsonl, without a torn last line.
 
     `RunLog` fsyncs every record, so a crash (or a copy taken while a run writes) can leave
@@ -97,7 +97,7 @@ class RunLog:
         if self.enabled:
             atomic_write(self.path, '')
 
-    def append(self, record: dict[str, Any]) -> None:
+    def append(self, record: JsonObject) -> None:
         """Add one record as a JSON line."""
         if not self.enabled:
             return
@@ -116,9 +116,10 @@ class RunLog:
                 rec = parse_json_object(line)
             except JsonLineError:
                 continue
-            if rec.get('type') == 'step' and rec.get('step', 0) > step:
+            where = f'{self.path}: a {rec.get("type")} record'
+            if rec.get('type') == 'step' and as_float(rec.get('step', 0), where) > step:
                 continue
-            if rec.get('type') == 'epoch' and rec.get('epoch', 0) > epoch:
+            if rec.get('type') == 'epoch' and as_float(rec.get('epoch', 0), where) > epoch:
                 continue
             keep.append(line)
         atomic_write(self.path, ''.join(k + '\n' for k in keep))

@@ -10,7 +10,7 @@ made (the caller's own) is closed there too.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from dad_ros.util.atomic import PathLike, atomic_path
 
@@ -18,11 +18,12 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
-def new_figure(**kwargs: Any) -> Figure:
-    """A Figure (``Figure(**kwargs)``: figsize, dpi...) that only the caller holds."""
+def new_figure(figsize: tuple[float, float] | None = None, dpi: float | None = None
+               ) -> Figure:
+    """A Figure (inches, dots per inch; None: matplotlib's defaults) that only the caller holds."""
     from matplotlib.figure import Figure
 
-    return Figure(**kwargs)
+    return Figure(figsize=figsize, dpi=dpi)
 
 
 def save_figure(fig: Figure, path: PathLike, dpi: float = 100) -> Path:

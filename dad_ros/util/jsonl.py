@@ -9,17 +9,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 from dad_ros.errors import DadRosError
 from dad_ros.util.atomic import PathLike
+from dad_ros.util.jsontypes import JsonDict
 
 
 class JsonLineError(DadRosError, ValueError):
     """A JSON-lines file that cannot be read, or a line that is not one JSON object."""
 
 
-def parse_json_object(text: str) -> dict[str, Any]:
+def parse_json_object(text: str) -> JsonDict:
     """The JSON object on one line.
 
     Raises:
@@ -50,7 +50,7 @@ def read_text_lines(path: PathLike, what: str = '') -> list[str]:
         raise JsonLineError(f'cannot read {what + " " if what else ""}{path}: {why}') from None
 
 
-def read_jsonl(path: PathLike) -> list[dict[str, Any]]:
+def read_jsonl(path: PathLike) -> list[JsonDict]:
     """Every object of a JSON-lines file, in order (blank lines skipped).
 
     Raises:

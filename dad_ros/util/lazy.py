@@ -10,15 +10,14 @@ from __future__ import annotations
 import importlib
 import sys
 from collections.abc import Callable, Mapping
-from typing import Any
 
 
-def lazy_getattr(package: str, names: Mapping[str, str]) -> Callable[[str], Any]:
+def lazy_getattr(package: str, names: Mapping[str, str]) -> Callable[[str], object]:
     """A module ``__getattr__`` that imports ``names[name]`` when ``name`` is first used.
 
     The value is then stored in the package, so later lookups are plain attribute reads.
     """
-    def __getattr__(name: str) -> Any:
+    def __getattr__(name: str) -> object:
         module = names.get(name)
         if module is None:
             raise AttributeError(f'module {package!r} has no attribute {name!r}')
