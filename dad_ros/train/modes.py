@@ -18,7 +18,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -149,7 +149,7 @@ class TrainingMode(ABC):
         set_trainable(model, self.name, cfg.salad_blocks)
 
     def param_groups(self, model: DadModel, cfg: TrainConfig, params: list[nn.Parameter]
-                     ) -> list[dict[str, Any]]:
+                     ) -> list[dict[str, object]]:
         """AdamW parameter groups (one, at --lr, unless the mode needs more)."""
         del model, cfg
         return [{'params': params}]
@@ -177,7 +177,7 @@ class TrainingMode(ABC):
         """This process's share of a batch through the training forward, and its loss."""
 
     @abstractmethod
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """Write the mode's checkpoint (`config`: the run's options and preprocessing)."""
 
 
@@ -233,7 +233,7 @@ class DadMode(TripletMode):
     caches_teacher = True
 
     def param_groups(self, model: DadModel, cfg: TrainConfig, params: list[nn.Parameter]
-                     ) -> list[dict[str, Any]]:
+                     ) -> list[dict[str, object]]:
         """F_d and alpha in their own groups (--depth-lr, --alpha-lr; alpha without decay).
 
         alpha scales every depth token, so a step on F_d moves the tokens alpha times less than
@@ -270,7 +270,7 @@ class DadMode(TripletMode):
         return out.total, {'loss': out.total.item(), 'triplet': out.triplet.item(),
                            'alignment': out.alignment.item()}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """F_d and alpha with the base fingerprint and the run's options (DAD format)."""
         save_dad(model, path, config)
 
@@ -287,7 +287,7 @@ class RgbFinetuneMode(TripletMode):
         loss = triplet_loss(za, zp, zn, cfg.margin, cfg.distance)
         return loss, {'loss': loss.item(), 'triplet': loss.item()}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """The patch embedding with the base fingerprint (RGB-finetune format)."""
         save_rgb_finetune(model, path, config)
 
@@ -344,7 +344,7 @@ class SaladMode(TrainingMode):
                                          cfg.ms_alpha, cfg.ms_beta, cfg.ms_base)
         return loss, {'loss': loss.item(), 'ms_loss': loss.item(), 'mined': active}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """The base weights in the official flat SALAD layout (the options are not stored)."""
         del config
         save_salad(model, path)

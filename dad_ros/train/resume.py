@@ -9,20 +9,46 @@ from __future__ import annotations
 
 import json
 import random
-from typing import Any
+from typing import TypedDict, cast
 
 import torch
+from torch import Tensor
 
 from dad_ros.errors import CheckpointError, ConfigError
 from dad_ros.model.checkpoint import atomic_save, read_file
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.rundir import RunDir
 from dad_ros.train.state import TrainState
+from dad_ros.util.jsontypes import JsonDict
 
 RESUME_FORMAT = 'dad_ros.resume/1'
 #: Options a resumed run may change (they do not alter the maths).
 RESUMABLE_CHANGES = ('epochs', 'device', 'threads', 'log_every', 'embed_batch_size',
                      'cache_dir')
+
+
+class _ResumeOptional(TypedDict, total=False):
+    best_val: float | None
+    #: Absent in files written before the precision option existed.
+    precision: str
+
+
+class ResumeFile(_ResumeOptional):
+    """What resume.pt holds (`write_resume` writes it, `read_resume` checks its format)."""
+
+    format: str
+    epoch: int
+    step: int
+    trainable: dict[str, Tensor]
+    optimizer: dict[str, object]
+    scheduler: dict[str, object]
+    scaler: dict[str, object]
+    torch_rng: Tensor
+    cuda_rng: list[Tensor]
+    numpy_rng: str
+    python_rng: str
+    base_fingerprint: str | None
+    config: JsonDict
 
 
 def write_resume(state: TrainState, epoch: int) -> None:
@@ -48,7 +74,7 @@ def write_resume(state: TrainState, epoch: int) -> None:
     atomic_save(payload, state.run.resume)
 
 
-def read_resume(run: RunDir, cfg: TrainConfig) -> dict[str, Any]:
+def read_resume(run: RunDir, cfg: TrainConfig) -> ResumeFile:
     """Load a run's resume.pt and check that `cfg` changes only resumable options.
 
     Raises:
@@ -70,10 +96,11 @@ def read_resume(run: RunDir, cfg: TrainConfig) -> dict[str, Any]:
         msg = (f'cannot change {", ".join(changed)} when resuming {run.root}; only '
                f'{", ".join(RESUMABLE_CHANGES)} may differ')
         raise ConfigError(msg)
-    return saved
+    # Its format names a file `write_resume` wrote: the entries are the ones it stores.
+    return cast('ResumeFile', saved)
 
 
-def restore(state: TrainState, saved: dict[str, Any]) -> int:
+def restore(state: TrainState, saved: ResumeFile) -> int:
     """Put the saved weights, optimiser and RNG states into `state`; returns the epoch done.
 
     Raises:
@@ -96,13 +123,13 @@ def restore(state: TrainState, saved: dict[str, Any]) -> int:
     if torch.cuda.is_available() and saved['cuda_rng']:
         torch.cuda.set_rng_state_all(saved['cuda_rng'])
     state.rng.bit_generator.state = json.loads(saved['numpy_rng'])
-    random.setstate(_tuples(json.loads(saved['python_rng'])))
+    random.setstate(_python_rng(saved['python_rng']))
     state.step = int(saved['step'])
     state.best_val = saved.get('best_val')
     return int(saved['epoch'])
 
 
-def check_precision(state: TrainState, saved: dict[str, Any]) -> None:
+def check_precision(state: TrainState, saved: ResumeFile) -> None:
     """Refuse a resume whose steps would compute in another number format than the saved run.
 
     The option alone cannot tell: `auto` (and the deprecated `amp: auto` of older files) may
@@ -119,7 +146,16 @@ def check_precision(state: TrainState, saved: dict[str, Any]) -> None:
         raise ConfigError(msg)
 
 
-def _tuples(obj: Any) -> Any:
+def _python_rng(text: str) -> tuple[object, ...]:
+    """`random.getstate()` back from its JSON text."""
+    state = _tuples(json.loads(text))
+    if not isinstance(state, tuple):
+        msg = 'resume file has a malformed python_rng entry'
+        raise CheckpointError(msg)
+    return state
+
+
+def _tuples(obj: object) -> object:
     """JSON lists back to the nested tuples `random.setstate` wants."""
     if isinstance(obj, list):
         return tuple(_tuples(o) for o in obj)

@@ -12,13 +12,13 @@ import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from dad_ros.data.frame import Frame
 from dad_ros.depth.settings import DepthRecord, relative_norm_note
 from dad_ros.errors import BagDataError, CheckpointError, ConfigError
 from dad_ros.frames.cache import (
@@ -50,6 +50,7 @@ from dad_ros.train.precision import (
 )
 from dad_ros.train.rundir import RunDir
 from dad_ros.util import atomic_path
+from dad_ros.util.jsontypes import JsonObject
 
 
 @dataclass(eq=False)
@@ -125,7 +126,7 @@ class TrainState:
     step: int = 0
     best_val: float | None = None
     #: What the checkpoint records of the depth the student trains on (modes with depth).
-    depth_record: dict[str, Any] | None = None
+    depth_record: JsonObject | None = None
 
     @property
     def base_fingerprint(self) -> str:
@@ -223,7 +224,7 @@ def cache_root(cfg: TrainConfig, run: RunDir) -> Path:
 
 
 def training_depth(cfg: TrainConfig, cache: Path, device: torch.device, pre: Preprocessor,
-                   dist: Dist) -> tuple[DepthSource, dict[str, Any]]:
+                   dist: Dist) -> tuple[DepthSource, JsonObject]:
     """The depth source of a 'dad' run and the record its checkpoint keeps of it.
 
     With `--depth-source dav2` the DAv2 model is loaded (its load errors stop the run before
@@ -307,7 +308,7 @@ def _note(text: str) -> None:
     print(f'dad_ros train: note: {text}', file=sys.stderr)
 
 
-def _frame_bar(it: Iterable[Any], desc: str) -> Iterable[Any]:
+def _frame_bar(it: Iterable[Frame], desc: str) -> Iterable[Frame]:
     return tqdm(it, desc=desc, unit='frame', leave=False)
 
 

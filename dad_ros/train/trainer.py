@@ -16,7 +16,6 @@ import sys
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -32,6 +31,7 @@ from dad_ros.train.resume import read_resume, restore, write_resume
 from dad_ros.train.rundir import RunDir, RunLog
 from dad_ros.train.state import TrainState, build_state
 from dad_ros.util import atomic_path
+from dad_ros.util.jsontypes import JsonObject
 
 
 class Trainer:
@@ -79,9 +79,9 @@ class Trainer:
             means = self._train_epoch(state, epoch, emb)
             train_s = time.perf_counter() - t0
             emb = state.retrieval_descriptors()
-            record = self._log_epoch(state, epoch + 1, emb, means, train_s,
+            val_r1 = self._log_epoch(state, epoch + 1, emb, means, train_s,
                                      time.perf_counter() - t0)
-            self._save(state, epoch + 1, record.get('val_R@1'))
+            self._save(state, epoch + 1, val_r1)
         distributed.barrier(dist)
         return run.root / state.mode.checkpoint_name
 
@@ -152,20 +152,22 @@ class Trainer:
                          'world_size': state.dist.world, RECORD_KEY: state.depth_record})
 
     def _log_epoch(self, state: TrainState, epoch: int, emb: np.ndarray,
-                   means: dict[str, float], train_s: float, epoch_s: float) -> dict[str, Any]:
+                   means: dict[str, float], train_s: float, epoch_s: float) -> float | None:
+        """Log the epoch's record (main process only); returns its validation R@1, if any."""
         if not state.dist.main:
-            return {}
-        record: dict[str, Any] = {'type': 'epoch', 'epoch': epoch, 'step': state.step, **means}
+            return None
+        val = self._validate(state, emb)
+        record: JsonObject = {'type': 'epoch', 'epoch': epoch, 'step': state.step, **means}
         record['alpha'] = float(state.model.alpha.detach())
         record['lr'] = state.optimizer.param_groups[0]['lr']
-        record.update(self._validate(state, emb))
+        record.update(val)
         if epoch == 0 and state.teacher_z is not None:
             teacher = self._validate(state, state.teacher_z.numpy())
             record.update({f'teacher_{k}': v for k, v in teacher.items()})
         record['train_s'] = round(train_s, 3)
         record['epoch_s'] = round(epoch_s, 3)
         self.log.append(record)
-        return record
+        return val.get('val_R@1')
 
     def _save(self, state: TrainState, epoch: int, val_r1: float | None = None) -> None:
         if not state.dist.main:
