@@ -1,6 +1,6 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 54 of
+Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 72 of
 them); the others may keep what they have until their seams get package types (issue 19
 aims below 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.
@@ -20,8 +20,9 @@ ROOT = Path(dad_ros.__file__).parent
 #: message objects, tf2 buffers and rosbags messages: the PyPI message wheels ship no types),
 #: plus 25 from issue 23's typed interfaces (generated message classes and rclpy service
 #: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
-#: JSON columns). Only ever lower this.
-CEILING = 470
+#: JSON columns); 298 after the typed seams of eval/, train/, model/, depth/ and util/ (issue 19).
+#: Only ever lower this.
+CEILING = 298
 
 
 def explicit_any(path: Path) -> int:

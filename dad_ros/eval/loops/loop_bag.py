@@ -13,10 +13,15 @@ import os
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from dad_ros.errors import BagDataError
 from dad_ros.verify.loop_record import LOOP_CLOSURE_ARRAY_TYPE, LoopRecord, records_from_array
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+    from rosbags.interfaces.typing import Typesdict
+    from rosbags.typesys.store import Typestore
 
 PACKAGE = 'dad_ros_interfaces'
 #: Message files in dependency order (the array refers to the element).
@@ -44,25 +49,25 @@ def msg_definitions() -> dict[str, str]:
                        f'{", ".join(str(d) for d in msg_dirs())}')
 
 
-def register(store: Any) -> Any:
+def register(store: Typestore) -> Typestore:
     """Add the dad_ros_interfaces messages to a rosbags typestore; returns it."""
     from rosbags.typesys import get_types_from_msg
 
-    types: dict[str, Any] = {}
+    types: Typesdict = {}
     for name, text in msg_definitions().items():
         types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
 
 
-def loop_typestore() -> Any:
+def loop_typestore() -> Typestore:
     """The ROS 2 Jazzy typestore with the dad_ros_interfaces messages registered."""
     from rosbags.typesys import Stores, get_typestore
 
     return register(get_typestore(Stores.ROS2_JAZZY))
 
 
-def _pick_topic(connections: Sequence[Any], topic: str | None, where: str) -> str:
+def _pick_topic(connections: Sequence[Connection], topic: str | None, where: str) -> str:
     typed = sorted({c.topic for c in connections if c.msgtype == LOOP_CLOSURE_ARRAY_TYPE})
     if topic is not None:
         if topic not in typed:

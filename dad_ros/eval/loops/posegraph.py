@@ -29,7 +29,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -44,8 +44,12 @@ from dad_ros.eval.loops.settings import (
 )
 from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.util.se3 import adjoint, invert, rotation_angle_deg, se3_exp, to_gtsam_order
 from dad_ros.verify.edge import LoopEdge
+
+if TYPE_CHECKING:
+    import gtsam
 
 #: A loop whose kernel weight ends below this is counted as rejected by the kernel (Cauchy with
 #: k = 3: a residual above 9 sigma).
@@ -240,7 +244,7 @@ def kernel_weight(kernel: str, k: float, residual: np.ndarray) -> np.ndarray:
     return np.ones_like(r)
 
 
-def _pose3(t: np.ndarray) -> Any:
+def _pose3(t: np.ndarray) -> gtsam.Pose3:
     import gtsam
 
     m = np.asarray(t, dtype=np.float64)
@@ -248,7 +252,7 @@ def _pose3(t: np.ndarray) -> Any:
 
 
 def loop_noise(covariance: np.ndarray, kernel: str = 'cauchy',
-               kernel_k: float = DEFAULT_KERNEL_K) -> Any:
+               kernel_k: float = DEFAULT_KERNEL_K) -> gtsam.noiseModel.Base:
     """GTSAM noise model of a loop: our covariance block-swapped, wrapped in the kernel."""
     import gtsam
 
@@ -265,7 +269,7 @@ def loop_noise(covariance: np.ndarray, kernel: str = 'cauchy',
 
 
 def loop_factor(factor: LoopFactor, kernel: str = 'cauchy',
-                kernel_k: float = DEFAULT_KERNEL_K) -> Any:
+                kernel_k: float = DEFAULT_KERNEL_K) -> gtsam.BetweenFactorPose3:
     """`BetweenFactorPose3(X(match), X(query), Pose3(T_match_query), noise)`."""
     import gtsam
     from gtsam.symbol_shorthand import X
@@ -413,10 +417,10 @@ class GraphRun:
     loops: tuple[LoopFactor, ...] = ()
     result: GraphResult | None = None
 
-    def as_dict(self, kernel: str) -> dict[str, Any]:
+    def as_dict(self, kernel: str) -> JsonObject:
         """JSON-ready summary (without the poses)."""
         e = self.error
-        out: dict[str, Any] = {'name': self.name, 'loops': len(self.loops),
+        out: JsonObject = {'name': self.name, 'loops': len(self.loops),
                                'loops_correct': sum(f.correct is True for f in self.loops),
                                'loops_wrong': sum(f.correct is False for f in self.loops),
                                'ate_rmse_m': e.ate_rmse_m,
@@ -552,7 +556,7 @@ def plot_trajectories(truth: Trajectory, runs: Sequence[GraphRun], out: str | Pa
     return save_figure(fig, out, dpi=90)
 
 
-def summary(runs: Sequence[GraphRun], settings: GraphSettings) -> dict[str, Any]:
+def summary(runs: Sequence[GraphRun], settings: GraphSettings) -> JsonObject:
     """JSON-ready settings (every field of GraphSettings) and runs."""
     return {'settings': {**asdict(settings),
                          'optimiser': 'Levenberg-Marquardt (GTSAM), first node anchored'},

@@ -15,20 +15,38 @@ against whatever reference you have). Loops come from any of:
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Protocol
 
 import numpy as np
 
 from dad_ros.eval.loops import posegraph as pg
 from dad_ros.eval.loops import tum
 from dad_ros.eval.loops.errors import LoopDataError
+from dad_ros.eval.loops.scoring import row_float, row_int
 from dad_ros.eval.loops.settings import GraphSettings
 from dad_ros.eval.loops.trajectory import Trajectory
+from dad_ros.util.jsontypes import JsonDict
 from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert
 from dad_ros.verify.edge import EDGE_FIELDS, EDGE_LABEL, LoopEdge
+
+
+class _Dimension(Protocol):
+    label: str
+    size: int
+
+
+class _Layout(Protocol):
+    dim: Sequence[_Dimension]
+
+
+class _MultiArray(Protocol):
+    """The std_msgs/Float64MultiArray fields an edges message is read from."""
+
+    layout: _Layout
+    data: Sequence[float]
 
 #: Message type of `~/loop_closure_edges`.
 EDGE_MSGTYPE = 'std_msgs/msg/Float64MultiArray'
@@ -103,7 +121,7 @@ def edges_from_bag(paths: Sequence[str | Path], topic: str | None = None) -> lis
     return edges
 
 
-def _message_edges(msg: Any, where: str) -> list[LoopEdge]:
+def _message_edges(msg: _MultiArray, where: str) -> list[LoopEdge]:
     dims = list(msg.layout.dim)
     if len(dims) != 2 or dims[0].label != EDGE_LABEL:
         raise LoopDataError(f'{where}: not a {EDGE_LABEL} message (labels '
@@ -115,7 +133,7 @@ def _message_edges(msg: Any, where: str) -> list[LoopEdge]:
     return [LoopEdge.from_row(list(data[i:i + k])) for i in range(0, len(data), k)]
 
 
-def _jsonl(path: str | Path) -> list[dict[str, Any]]:
+def _jsonl(path: str | Path) -> list[JsonDict]:
     try:
         lines = Path(path).read_text(encoding='utf-8').splitlines()
     except (OSError, UnicodeDecodeError) as err:
@@ -134,7 +152,7 @@ def _jsonl(path: str | Path) -> list[dict[str, Any]]:
     return out
 
 
-def verify_result_edge(result: dict[str, Any], pair: dict[str, Any],
+def verify_result_edge(result: Mapping[str, object], pair: Mapping[str, object],
                        camera_to_base: np.ndarray = OPTICAL_IN_BODY,
                        where: str = 'results') -> LoopEdge:
     """A `LoopEdge` (base frame) of one accepted `dad_ros verify` result and its pair line.
@@ -145,18 +163,20 @@ def verify_result_edge(result: dict[str, Any], pair: dict[str, Any],
     try:
         t = np.asarray(result['T_match_query'], dtype=np.float64).reshape(4, 4)
         cov = np.asarray(result['covariance'], dtype=np.float64).reshape(6, 6)
-        q_stamp = float(pair.get('query_stamp', result.get('query_stamp')))  # type: ignore[arg-type]
-        m_stamp = float(pair.get('match_stamp', result.get('match_stamp')))  # type: ignore[arg-type]
+        q_stamp = row_float(pair.get('query_stamp', result.get('query_stamp')))
+        m_stamp = row_float(pair.get('match_stamp', result.get('match_stamp')))
     except (KeyError, TypeError, ValueError):
         raise LoopDataError(f'{where}: pair {result.get("id")!r} needs T_match_query, '
                             f'covariance, query_stamp and match_stamp') from None
     c = np.asarray(camera_to_base, dtype=np.float64)
     ad = adjoint(c)
     return LoopEdge(query_stamp=q_stamp, match_stamp=m_stamp,
-                    query_id=int(pair.get('query_id', -1)), match_id=int(pair.get('match_id', -1)),
+                    query_id=row_int(pair.get('query_id', -1)),
+                    match_id=row_int(pair.get('match_id', -1)),
                     T_match_query=c @ t @ invert(c), covariance=ad @ cov @ ad.T,
-                    inliers=int(result.get('inliers', 0)), matches=int(result.get('matches', 0)),
-                    score=float(pair.get('score', 0.0)), rms=-1.0)
+                    inliers=row_int(result.get('inliers', 0)),
+                    matches=row_int(result.get('matches', 0)),
+                    score=row_float(pair.get('score', 0.0)), rms=-1.0)
 
 
 def edges_from_verify(results: str | Path, pairs: str | Path | None = None,

@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from dad_ros.eval.loops.errors import LoopDataError
 from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.util import atomic_write
+from dad_ros.util.jsontypes import JsonObject
 from dad_ros.verify.edge import LoopEdge
 
 #: Files write_report creates in its output folder (with the graph: TUM trajectories too,
@@ -52,7 +52,7 @@ def graph_nodes(truth: Trajectory, every: int, edges: Sequence[LoopEdge] | None,
 
 
 def _judged_record(kind: str, criterion: str, j: lp.JudgedLoop, truth: Trajectory
-                   ) -> dict[str, Any]:
+                   ) -> JsonObject:
     def num(v: float) -> float | None:
         return None if math.isnan(v) else round(float(v), 6)
 
@@ -70,7 +70,7 @@ def write_report(truth: Trajectory, out: str | Path, *,
                  settings: pg.GraphSettings | None = None,
                  rank_edges_by: str = 'inliers', graph: bool = True,
                  published: Sequence[Candidate] | None = None,
-                 sources: dict[str, Any] | None = None) -> dict[str, Any]:
+                 sources: Mapping[str, object] | None = None) -> JsonObject:
     """Score the loops, run the three pose graphs and write OUTPUTS into `out`.
 
     Args:
@@ -102,7 +102,7 @@ def write_report(truth: Trajectory, out: str | Path, *,
     judgement = lp.judge_loops(truth, scoring, candidates, edges, rank_edges_by, published)
     sets = lp.loop_sets(judgement, scoring)
     records = [_judged_record(s.name, s.criterion, j, truth) for s in sets for j in s.judged]
-    results: dict[str, Any] = {
+    results: JsonObject = {
         'sources': sources or {},
         'nodes': len(truth), 'distance_m': float(truth.travelled()[-1]),
         'scoring': asdict(scoring),
@@ -143,20 +143,27 @@ def write_report(truth: Trajectory, out: str | Path, *,
     return results
 
 
-def summary_lines(results: dict[str, Any]) -> list[str]:
+def _objects(value: object) -> list[Mapping[str, object]]:
+    """The objects of a results.json list (its loop sets, its pose-graph runs)."""
+    return [v for v in value if isinstance(v, Mapping)] if isinstance(value, list) else []
+
+
+def summary_lines(results: Mapping[str, object]) -> list[str]:
     """A few lines for a terminal: precision/recall per loop set and ATE per run."""
     lines = []
-    for s in results['loops']:
+    for s in _objects(results['loops']):
         p, r = s['precision'], s['recall']
         lines.append(f'{s["name"]} ({s["criterion"]}): {s["correct"]}/{s["published"]} correct'
                      f', precision {_pct(p)}, recall {_pct(r)}, max recall @100% P '
                      f'{_pct(s["max_recall_at_100p"])}')
-    for run in results.get('posegraph', {}).get('runs', []):
+    graph = results.get('posegraph')
+    for run in _objects(graph.get('runs') if isinstance(graph, Mapping) else None):
         lines.append(f'{run["name"]}: ATE {run["ate_aligned_rmse_m"]:.2f} m aligned, '
                      f'{run["ate_rmse_m"]:.2f} m anchored')
     return lines
 
 
-def _pct(value: float | None) -> str:
-    return 'n/a' if value is None or (isinstance(value, float) and np.isnan(value)) \
-        else f'{100 * value:.1f}%'
+def _pct(value: object) -> str:
+    if not isinstance(value, int | float) or (isinstance(value, float) and np.isnan(value)):
+        return 'n/a'  # None: undefined (no loop, no revisit)
+    return f'{100 * value:.1f}%'

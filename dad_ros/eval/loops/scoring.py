@@ -24,7 +24,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence, Set
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -35,6 +35,7 @@ from dad_ros.eval.loops.trajectory import Trajectory
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.metrics import PrecisionRecall, revisit_queries
 from dad_ros.util import jsonl
+from dad_ros.util.jsontypes import JsonDict, JsonObject
 from dad_ros.util.se3 import transform_error
 from dad_ros.verify.edge import EDGE_FIELDS, LoopEdge
 
@@ -80,7 +81,7 @@ class JudgedLoop:
 # ------------------------------------------------------------------------------ reading files
 
 
-def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+def read_jsonl(path: str | Path) -> list[JsonDict]:
     """The objects of a JSON-lines file (blank lines skipped; `dad_ros.util.jsonl`).
 
     Raises:
@@ -93,7 +94,28 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
         raise LoopDataError(str(err)) from None
 
 
-def _rows(records: Iterable[Mapping[str, Any]], topic: str) -> Iterable[tuple[int, Any]]:
+def row_float(value: object) -> float:
+    """`float(value)` of a JSON row's field; a list, object or null is a TypeError there too."""
+    if not isinstance(value, str | int | float):
+        raise TypeError(f'not a number: {value!r}')
+    return float(value)
+
+
+def row_int(value: object) -> int:
+    """`int(value)` of a JSON row's field; a list, object or null is a TypeError there too."""
+    if not isinstance(value, str | int | float):
+        raise TypeError(f'not a number: {value!r}')
+    return int(value)
+
+
+def _numbers(row: object) -> Sequence[float]:
+    """A bare edge row as `LoopEdge.from_row` takes it (which checks its length and values)."""
+    if not isinstance(row, Sequence):
+        raise TypeError(f'an edge row is a list of numbers, got {row!r}')
+    return row
+
+
+def _rows(records: Iterable[Mapping[str, object]], topic: str) -> Iterable[tuple[int, object]]:
     """(record number, row) of bare rows and of `{"topic": topic, "rows": [...]}` records."""
     for number, rec in enumerate(records, start=1):
         if 'topic' in rec:
@@ -108,7 +130,7 @@ def _rows(records: Iterable[Mapping[str, Any]], topic: str) -> Iterable[tuple[in
             yield number, rec
 
 
-def parse_candidates(records: Iterable[Mapping[str, Any]], where: str = 'candidates'
+def parse_candidates(records: Iterable[Mapping[str, object]], where: str = 'candidates'
                      ) -> list[Candidate]:
     """Candidates from `~/candidates` rows (bare, or inside candidate_log records).
 
@@ -124,11 +146,13 @@ def parse_candidates(records: Iterable[Mapping[str, Any]], where: str = 'candida
         if isinstance(row, Mapping) and 'cov_00' in row:
             continue
         try:
+            if not isinstance(row, Mapping):
+                raise TypeError(f'not an object: {row!r}')
             out.append(Candidate(
-                query_id=int(row['query_id']), query_stamp=float(row['query_stamp']),
-                match_id=int(row['match_id']), match_stamp=float(row['match_stamp']),
-                match_session=int(row.get('match_session', 0)), score=float(row['score']),
-                rank=int(row.get('rank', 1))))
+                query_id=row_int(row['query_id']), query_stamp=row_float(row['query_stamp']),
+                match_id=row_int(row['match_id']), match_stamp=row_float(row['match_stamp']),
+                match_session=row_int(row.get('match_session', 0)),
+                score=row_float(row['score']), rank=row_int(row.get('rank', 1))))
         except KeyError as err:
             raise LoopDataError(f'{where}: record {number}: candidate without {err}') from None
         except (TypeError, ValueError):
@@ -137,7 +161,8 @@ def parse_candidates(records: Iterable[Mapping[str, Any]], where: str = 'candida
     return out
 
 
-def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> list[LoopEdge]:
+def parse_edges(records: Iterable[Mapping[str, object]], where: str = 'edges'
+                ) -> list[LoopEdge]:
     """Edges from `LoopEdge.to_dict()` objects or 51-number rows (bare or in records).
 
     Raises:
@@ -148,7 +173,8 @@ def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> l
     out = []
     for number, row in _rows(records, EDGE_TOPIC):
         try:
-            edge = LoopEdge.from_dict(row) if isinstance(row, Mapping) else LoopEdge.from_row(row)
+            edge = (LoopEdge.from_dict(row) if isinstance(row, Mapping)
+                    else LoopEdge.from_row(_numbers(row)))
         except KeyError as err:
             raise LoopDataError(f'{where}: record {number}: edge without field {err} '
                                 f'(fields: {", ".join(EDGE_FIELDS[:4])}, ...)') from None
@@ -159,7 +185,7 @@ def parse_edges(records: Iterable[Mapping[str, Any]], where: str = 'edges') -> l
     return out
 
 
-def parse_loop_topic(records: Iterable[Mapping[str, Any]], where: str = 'loops'
+def parse_loop_topic(records: Iterable[Mapping[str, object]], where: str = 'loops'
                      ) -> list[Candidate]:
     """What `~/loop_closure` published (LIO-SAM's `[t_query, t_match]`), from candidate_log.
 
@@ -172,8 +198,8 @@ def parse_loop_topic(records: Iterable[Mapping[str, Any]], where: str = 'loops'
         if rec.get('topic') != LOOP_TOPIC:
             continue
         try:
-            out.append(Candidate(query_id=-1, query_stamp=float(rec['query_stamp']),
-                                 match_id=-1, match_stamp=float(rec['match_stamp']),
+            out.append(Candidate(query_id=-1, query_stamp=row_float(rec['query_stamp']),
+                                 match_id=-1, match_stamp=row_float(rec['match_stamp']),
                                  match_session=0, score=1.0, rank=1))
         except (KeyError, TypeError, ValueError):
             raise LoopDataError(f'{where}: record {number}: a loop_closure record needs '
@@ -426,7 +452,7 @@ class Calibration:
     precision: float
     recall: float
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
         """JSON-ready fields (NaN as None)."""
         return {'min_score': self.min_score, 'frames_scored': self.frames_scored,
                 'revisits': self.revisits, 'accepted': self.accepted, 'correct': self.correct,
@@ -522,7 +548,7 @@ class LoopSet:
     source: LoopSource = 'candidates'
     judged_by: Verdict = 'place'
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JsonObject:
         """JSON-ready summary (the curve included)."""
         p = self.point
         return {'name': self.name, 'criterion': self.criterion, 'ranked_by': self.ranked_by,
