@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, NoReturn, Protocol, cast
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 from dad_ros.data.errors import SequenceError
 from dad_ros.data.images import (
@@ -286,7 +287,7 @@ class _CopyWriter:
         return bytes(self.store.serialize_cdr(msg, 'sensor_msgs/msg/Image'))
 
 
-def depth_message(store: Typestore, rgb_msg: _Stamped, depth: np.ndarray) -> object:
+def depth_message(store: Typestore, rgb_msg: _Stamped, depth: NDArray[np.float32]) -> object:
     """A 32FC1 sensor_msgs/Image of `depth` with the RGB message's header (stamp, frame id)."""
     types = store.types
     header_cls = types['std_msgs/msg/Header']
@@ -390,7 +391,7 @@ def _messages(reader: AnyReader, source: Path) -> Iterator[tuple[Connection, int
 # --------------------------------------------------------------------------- sequences
 
 
-def depth_png(estimator: DepthEstimator, depth: np.ndarray) -> np.ndarray:
+def depth_png(estimator: DepthEstimator, depth: NDArray[np.float32]) -> NDArray[np.uint16]:
     """uint16 PNG pixels for a depth map (see the module docstring for what they mean).
 
     Metric: millimetres, saturated at 65.535 m (the largest a uint16 holds) rather than

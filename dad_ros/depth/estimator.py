@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
 from dad_ros.depth.model import DepthAnythingV2
@@ -133,7 +134,7 @@ class DepthEstimator:
         """The (height, width) an image of this size is resized to."""
         return network_size(height, width, self.input_size)
 
-    def prepare(self, rgb: np.ndarray) -> np.ndarray:
+    def prepare(self, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Network input for one uint8 RGB image: float32 [3, H', W'], normalised."""
         return prepare(rgb, self.input_size)
 
@@ -142,14 +143,15 @@ class DepthEstimator:
             return torch.autocast(self.device.type, dtype=self._dtype)
         return contextlib.nullcontext()
 
-    def _run(self, inputs: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    def _run(self, inputs: list[NDArray[np.float32]], size: tuple[int, int]
+             ) -> NDArray[np.float32]:
         with torch.inference_mode(), self._autocast():
             pred = self.model(as_batch(inputs).to(self.device))
         with torch.inference_mode():
             out = to_image_size(pred.float(), size)
         return out.cpu().numpy().astype(np.float32, copy=False)
 
-    def infer(self, rgb: np.ndarray) -> np.ndarray:
+    def infer(self, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Depth of one uint8 [H, W, 3] RGB image: float32 [H, W].
 
         Relative models give affine-invariant inverse depth (>= 0, larger is nearer);

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.depth.settings import DepthRecord, DepthSettings
 
@@ -37,11 +38,11 @@ class Dav2Depth:
         #: it in fp32), so a map serves the node at every precision.
         self.map_key = f'dav2:{estimator.model_fingerprint}'
 
-    def __call__(self, frame: Frame) -> np.ndarray:
+    def __call__(self, frame: Frame) -> NDArray[np.float32]:
         """Depth [H, W] float32 of the frame's RGB: metres, or relative inverse depth."""
         return self.estimator.infer(frame.rgb)
 
-    def infer(self, rgb: np.ndarray) -> np.ndarray:
+    def infer(self, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Depth of one uint8 RGB image (see `DepthEstimator.infer`)."""
         return self.estimator.infer(rgb)
 

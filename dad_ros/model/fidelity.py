@@ -8,8 +8,10 @@ Two figures matter for place recognition: the cosine of each descriptor to its f
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,11 @@ class Fidelity:
     max_flip_margin: float = 0.0
 
 
-def row_cosines(reference: np.ndarray, other: np.ndarray) -> np.ndarray:
+#: Descriptor rows of one model, in the precision it computed them.
+Descriptors: TypeAlias = NDArray[np.float32] | NDArray[np.float64]
+
+
+def row_cosines(reference: Descriptors, other: Descriptors) -> NDArray[np.float64]:
     """Cosine of each row of `other` to the same row of `reference`, in float64."""
     ref = np.asarray(reference, dtype=np.float64)
     oth = np.asarray(other, dtype=np.float64)
@@ -33,14 +39,14 @@ def row_cosines(reference: np.ndarray, other: np.ndarray) -> np.ndarray:
     return (ref * oth).sum(axis=1) / np.maximum(norms, 1e-300)
 
 
-def nearest(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+def nearest(queries: Descriptors, database: Descriptors) -> NDArray[np.int64]:
     """Index of each query's most similar database row (inner product, unit vectors)."""
     sims = np.asarray(queries, np.float64) @ np.asarray(database, np.float64).T
     return np.argmax(sims, axis=1)
 
 
-def compare(reference_queries: np.ndarray, reference_database: np.ndarray,
-            queries: np.ndarray, database: np.ndarray) -> Fidelity:
+def compare(reference_queries: Descriptors, reference_database: Descriptors,
+            queries: Descriptors, database: Descriptors) -> Fidelity:
     """Cosines over every descriptor (queries and database) and top-1 agreement per query."""
     cos = np.concatenate([row_cosines(reference_queries, queries),
                           row_cosines(reference_database, database)])

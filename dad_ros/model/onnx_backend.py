@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from dad_ros.errors import ConfigError
@@ -163,6 +164,6 @@ class OnnxRuntimeRunner:
         return torch.from_numpy(np.asarray(desc, dtype=np.float32))
 
 
-def _host(x: Tensor) -> np.ndarray:
+def _host(x: Tensor) -> NDArray[np.float32]:
     """A C-contiguous float32 numpy array of a tensor for onnxruntime."""
     return np.ascontiguousarray(x.detach().to('cpu', torch.float32).numpy())

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from dad_ros.errors import ConfigError
@@ -253,6 +254,6 @@ def usable_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-def _host(x: Tensor) -> np.ndarray:
+def _host(x: Tensor) -> NDArray[np.float32]:
     """A C-contiguous float32 numpy view (or copy) of a CPU tensor for OpenVINO."""
     return np.ascontiguousarray(x.detach().to('cpu', torch.float32).numpy())

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from dad_ros.util import resolve_device
 
@@ -68,7 +69,7 @@ def shutdown(info: Dist) -> None:
         torch.distributed.destroy_process_group()
 
 
-def shard(n: int, info: Dist) -> np.ndarray:
+def shard(n: int, info: Dist) -> NDArray[np.int64]:
     """Return the contiguous part of range(n) this process handles."""
     return np.array_split(np.arange(n), info.world)[info.rank]
 

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 if TYPE_CHECKING:
@@ -109,13 +110,15 @@ def resolve_step_precision(name: str, device: torch.device) -> StepPrecision:
     return StepPrecision(device.type, choice.name, choice.reason)
 
 
-def to_storage(z: Tensor, precision: StepPrecision) -> np.ndarray:
+def to_storage(z: Tensor, precision: StepPrecision
+               ) -> NDArray[np.float32] | NDArray[np.int16]:
     """Descriptors as the cache keeps them: float32, or bf16 bit patterns (int16) in bf16."""
     z = z.detach().cpu().to(precision.storage_dtype)
     return (z.view(torch.int16) if z.dtype == torch.bfloat16 else z).numpy()
 
 
-def from_storage(stored: np.ndarray, precision: StepPrecision) -> Tensor:
+def from_storage(stored: NDArray[np.float32] | NDArray[np.int16], precision: StepPrecision
+                 ) -> Tensor:
     """The cache's array as a tensor of `precision.storage_dtype` (no copy).
 
     Raises:

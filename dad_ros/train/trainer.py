@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from dad_ros.depth.settings import RECORD_KEY
@@ -87,7 +88,8 @@ class Trainer:
 
     # ----------------------------------------------------------------------- training
 
-    def _train_epoch(self, state: TrainState, epoch: int, emb: np.ndarray) -> dict[str, float]:
+    def _train_epoch(self, state: TrainState, epoch: int, emb: NDArray[np.float32]
+                     ) -> dict[str, float]:
         cfg, main = state.cfg, state.dist.main
         state.model.train(state.mode.train_dropout)
         batches: Iterable[Batch] = state.mode.batches(state, emb)
@@ -125,7 +127,8 @@ class Trainer:
 
     # ----------------------------------------------------------------------- outputs
 
-    def _validate(self, state: TrainState, emb: np.ndarray) -> dict[str, float | int | None]:
+    def _validate(self, state: TrainState, emb: NDArray[np.float32]
+                  ) -> dict[str, float | int | None]:
         if len(state.val_idx) == 0:
             return {}
         s, val, train = state.store, state.val_idx, state.train_idx
@@ -151,7 +154,7 @@ class Trainer:
                          'precision_reason': state.precision.reason,
                          'world_size': state.dist.world, RECORD_KEY: state.depth_record})
 
-    def _log_epoch(self, state: TrainState, epoch: int, emb: np.ndarray,
+    def _log_epoch(self, state: TrainState, epoch: int, emb: NDArray[np.float32],
                    means: dict[str, float], train_s: float, epoch_s: float) -> float | None:
         """Log the epoch's record (main process only); returns its validation R@1, if any."""
         if not state.dist.main:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.eval.loops import posegraph as pg
 from dad_ros.eval.loops import tum
@@ -153,7 +154,7 @@ def _jsonl(path: str | Path) -> list[JsonDict]:
 
 
 def verify_result_edge(result: Mapping[str, object], pair: Mapping[str, object],
-                       camera_to_base: np.ndarray = OPTICAL_IN_BODY,
+                       camera_to_base: NDArray[np.float64] = OPTICAL_IN_BODY,
                        where: str = 'results') -> LoopEdge:
     """A `LoopEdge` (base frame) of one accepted `dad_ros verify` result and its pair line.
 
@@ -180,7 +181,7 @@ def verify_result_edge(result: Mapping[str, object], pair: Mapping[str, object],
 
 
 def edges_from_verify(results: str | Path, pairs: str | Path | None = None,
-                      camera_to_base: np.ndarray = OPTICAL_IN_BODY) -> list[LoopEdge]:
+                      camera_to_base: NDArray[np.float64] = OPTICAL_IN_BODY) -> list[LoopEdge]:
     """Edges of the accepted results of `dad_ros verify --pairs`, stamps from the pairs file."""
     by_id = {p.get('id'): p for p in _jsonl(pairs)} if pairs is not None else {}
     edges = []

@@ -22,6 +22,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.util.se3 import adjoint, invert, split_transform
 from dad_ros.util.stamps import NS_PER_S
@@ -43,7 +44,7 @@ class RtabmapLink:
     information: tuple[float, ...]  # 36 values, row-major, translation first
 
     @property
-    def transform(self) -> np.ndarray:
+    def transform(self) -> NDArray[np.float64]:
         """The 4x4 `T_query_match` the link carries."""
         from dad_ros.util.se3 import make_transform
         return make_transform(self.translation, self.rotation)
@@ -73,7 +74,8 @@ class NodeIndex:
         raise KeyError(msg)
 
 
-def reversed_information(t_match_query: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+def reversed_information(t_match_query: NDArray[np.float64], covariance: NDArray[np.float64]
+                         ) -> NDArray[np.float64]:
     """Information of the reversed edge: `inv(Ad(T) cov Ad(T)^T)`, translation first."""
     ad = adjoint(np.asarray(t_match_query, dtype=np.float64))
     moved = ad @ np.asarray(covariance, dtype=np.float64) @ ad.T

@@ -19,6 +19,7 @@ from dad_ros.mapping.selector_config import SelectorConfig
 
 if TYPE_CHECKING:
     import numpy as np
+    from numpy.typing import NDArray
 
 #: Default stamp tolerance (s) when an edge's stamp is looked up among the nodes; keyframe stamps
 #: are RGB header stamps, so they match a ground-truth frame exactly.
@@ -92,7 +93,7 @@ class DriftModel:
             if not getattr(self, name) > 0:
                 raise LoopDataError(f'{name} must be positive, got {getattr(self, name)}')
 
-    def covariance(self, step_m: float) -> np.ndarray:
+    def covariance(self, step_m: float) -> NDArray[np.float64]:
         """6x6 (translation first) noise of one increment of length `step_m`."""
         import numpy as np
 

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros import defaults
 from dad_ros.eval.loops.errors import LoopDataError
@@ -59,12 +60,12 @@ class LoopSimulation:
             raise LoopDataError(f'candidate_precision must be in [0, 1], got '
                                 f'{self.candidate_precision}')
 
-    def edge_covariance(self) -> np.ndarray:
+    def edge_covariance(self) -> NDArray[np.float64]:
         """Translation-first covariance of a simulated edge."""
         return np.diag([self.edge_sigma_m ** 2] * 3 + [math.radians(self.edge_sigma_deg) ** 2] * 3)
 
 
-def _eligible(truth: Trajectory, q: int, exclude_recent_s: float) -> np.ndarray:
+def _eligible(truth: Trajectory, q: int, exclude_recent_s: float) -> NDArray[np.int64]:
     """Rows a query may match: older than the recency window (or from another session)."""
     rows = np.arange(q)
     same = truth.sessions[:q] == truth.sessions[q]
@@ -72,8 +73,8 @@ def _eligible(truth: Trajectory, q: int, exclude_recent_s: float) -> np.ndarray:
     return rows[~same | old]
 
 
-def _edge(truth: Trajectory, q: int, m: int, t: np.ndarray, cov: np.ndarray, inliers: int,
-          score: float, rms: float) -> LoopEdge:
+def _edge(truth: Trajectory, q: int, m: int, t: NDArray[np.float64], cov: NDArray[np.float64],
+          inliers: int, score: float, rms: float) -> LoopEdge:
     return LoopEdge(query_stamp=float(truth.stamps[q]), match_stamp=float(truth.stamps[m]),
                     query_id=int(truth.ids[q]), match_id=int(truth.ids[m]), T_match_query=t,
                     covariance=cov, inliers=inliers, matches=inliers * 3, score=score, rms=rms)

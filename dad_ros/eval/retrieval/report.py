@@ -122,7 +122,7 @@ def write_heatmaps(results: ResultsView, sequences: Sequence[str], out_dir: Path
     paths: list[Path] = []
     mats = {m: inter_matrix(results, m, sequences) for m in MODEL_LABELS if m in inter}
     # (file, title, matrix, colour map, colour range)
-    jobs: list[tuple[str, str, np.ndarray, str, tuple[float, float]]] = [
+    jobs: list[tuple[str, str, NDArray[np.float64], str, tuple[float, float]]] = [
         (f'inter_r1_{m}.png', f'{MODEL_LABELS[m]}: inter-sequence R@1 (%)', mat, 'viridis',
          (0, 100)) for m, mat in mats.items()]
     if 'baseline' in mats:
@@ -187,9 +187,9 @@ def disagreements(evaluation: Evaluation, first: str = 'baseline', second: str =
     return chosen[:limit]
 
 
-def write_example_grid(evaluation: Evaluation, thumbs: Mapping[str, np.ndarray], out_dir: Path,
-                       first: str = 'baseline', second: str = 'dad', limit: int = 8
-                       ) -> Path | None:
+def write_example_grid(evaluation: Evaluation, thumbs: Mapping[str, NDArray[np.uint8]],
+                       out_dir: Path, first: str = 'baseline', second: str = 'dad',
+                       limit: int = 8) -> Path | None:
     """PNG grid: query | first model's top-1 | second model's top-1; green true, red false."""
     from dad_ros.util.figures import new_figure, save_figure
 
