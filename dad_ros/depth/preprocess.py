@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from torch import Tensor
 
 from dad_ros.data.images import check_rgb
@@ -67,7 +68,7 @@ def network_size(height: int, width: int, input_size: int,
             _multiple(scale_w * width, input_size, multiple))
 
 
-def prepare(rgb: np.ndarray, input_size: int) -> np.ndarray:
+def prepare(rgb: NDArray[np.uint8], input_size: int) -> NDArray[np.float32]:
     """The network input for one image, as the authors' `image2tensor` computes it.
 
     Args:
@@ -83,7 +84,9 @@ def prepare(rgb: np.ndarray, input_size: int) -> np.ndarray:
     check_rgb(rgb)
     new_h, new_w = network_size(rgb.shape[0], rgb.shape[1], input_size)
     scaled = rgb / 255.0
-    resized: np.ndarray = cv2.resize(scaled, (new_w, new_h), interpolation=cv2.INTER_CUBIC)
+    # float64 in, float64 out: asarray only gives the result its type (no copy).
+    resized = np.asarray(cv2.resize(scaled, (new_w, new_h), interpolation=cv2.INTER_CUBIC),
+                         dtype=np.float64)
     normalised = (resized - MEAN) / STD
     return np.ascontiguousarray(np.transpose(normalised, (2, 0, 1))).astype(np.float32)
 
@@ -94,6 +97,6 @@ def to_image_size(depth: Tensor, size: tuple[int, int]) -> Tensor:
                          align_corners=True)[:, 0]
 
 
-def as_batch(inputs: list[np.ndarray]) -> Tensor:
+def as_batch(inputs: list[NDArray[np.float32]]) -> Tensor:
     """Stack prepared inputs of one size into a [B, 3, H', W'] tensor."""
     return torch.from_numpy(np.stack(inputs))

@@ -20,11 +20,12 @@ Invalid pixels become 0.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import SupportsFloat, SupportsIndex, TypedDict
+from typing import SupportsFloat, SupportsIndex, TypeAlias, TypedDict
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.typing import NDArray
 from PIL import Image
 from torch import Tensor
 
@@ -41,6 +42,10 @@ ASPECT_TOLERANCE = 0.02
 #: Fraction of valid filter weight an output depth pixel needs to count as valid.
 VALID_FRACTION = 0.5
 
+
+
+#: Depth as callers hold it: metres (or relative inverse depth), float32 or float64.
+DepthArray: TypeAlias = NDArray[np.float32] | NDArray[np.float64]
 
 
 class _Settings(TypedDict, total=False):
@@ -175,7 +180,7 @@ class Preprocessor:
 
     # ------------------------------------------------------------------------------ RGB
 
-    def rgb(self, image: np.ndarray) -> Tensor:
+    def rgb(self, image: NDArray[np.uint8]) -> Tensor:
         """Preprocess one image.
 
         Args:
@@ -202,7 +207,7 @@ class Preprocessor:
 
     # ---------------------------------------------------------------------------- depth
 
-    def depth(self, depth: np.ndarray) -> Tensor:
+    def depth(self, depth: DepthArray) -> Tensor:
         """Preprocess one depth map.
 
         Args:
@@ -242,7 +247,7 @@ class Preprocessor:
 
     # ---------------------------------------------------------------------------- batch
 
-    def batch(self, rgbs: Sequence[np.ndarray], depths: Sequence[np.ndarray] | None = None
+    def batch(self, rgbs: Sequence[NDArray[np.uint8]], depths: Sequence[DepthArray] | None = None
               ) -> tuple[Tensor, Tensor | None]:
         """Preprocess a list of frames.
 
@@ -270,7 +275,7 @@ class Preprocessor:
         return rgb, torch.stack(out)
 
 
-def check_pair(rgb: np.ndarray, depth: np.ndarray, index: int = 0) -> None:
+def check_pair(rgb: NDArray[np.uint8], depth: DepthArray, index: int = 0) -> None:
     """Refuse an RGB-D pair whose aspect ratios differ (they would not cover the same grid)."""
     hr, wr = rgb.shape[:2]
     hd, wd = depth.shape[:2]

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.eval.loops.errors import LoopDataError
 from dad_ros.eval.loops.posegraph import check_covariance
@@ -352,9 +353,9 @@ class PRCurve:
 
     """
 
-    thresholds: np.ndarray
-    precision: np.ndarray
-    recall: np.ndarray
+    thresholds: NDArray[np.float64]
+    precision: NDArray[np.float64]
+    recall: NDArray[np.float64]
 
     @property
     def max_recall_at_full_precision(self) -> float:
@@ -463,8 +464,8 @@ class Calibration:
 CALIBRATION_CHUNK = 1024
 
 
-def calibrate_min_score(descriptors: np.ndarray, stamps: Sequence[float],
-                        positions: np.ndarray, config: ScoringConfig) -> Calibration:
+def calibrate_min_score(descriptors: ArrayLike, stamps: Sequence[float],
+                        positions: ArrayLike, config: ScoringConfig) -> Calibration:
     """Choose the node's `min_score` on one traversal with ground truth, as the node would match.
 
     Every frame is a query against the frames before it that lie outside the recency window

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.eval.loops.errors import LoopDataError
 from dad_ros.util import atomic_write
@@ -21,7 +22,7 @@ STAMP_DIGITS = 9
 VALUE_DIGITS = 7
 
 
-def format_tum(stamps: np.ndarray, poses: np.ndarray, comment: str = '') -> str:
+def format_tum(stamps: ArrayLike, poses: ArrayLike, comment: str = '') -> str:
     """TUM text of `poses` [N, 4, 4] (`T_world_base`) at `stamps` [N] seconds."""
     t = np.asarray(stamps, dtype=np.float64).reshape(-1)
     p = np.asarray(poses, dtype=np.float64)
@@ -37,7 +38,7 @@ def format_tum(stamps: np.ndarray, poses: np.ndarray, comment: str = '') -> str:
     return '\n'.join(lines) + '\n'
 
 
-def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray,
+def write_tum(path: str | Path, stamps: ArrayLike, poses: ArrayLike,
               comment: str = '') -> Path:
     """Write a TUM trajectory file atomically; returns its path."""
     out = Path(path)
@@ -45,14 +46,14 @@ def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray,
     return out
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_tum(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(stamps [N], poses [N, 4, 4]) of a TUM file; a bad line is one error naming it."""
     try:
         text = Path(path).read_text(encoding='utf-8')
     except (OSError, UnicodeDecodeError) as err:
         raise LoopDataError(f'cannot read TUM trajectory {path}: {err}') from None
     stamps: list[float] = []
-    poses: list[np.ndarray] = []
+    poses: list[NDArray[np.float64]] = []
     for number, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith('#'):
@@ -93,8 +94,8 @@ def run_file(name: str) -> str:
     return f'{slug or "run"}.tum'
 
 
-def write_runs(out: str | Path, stamps: np.ndarray, runs: dict[str, np.ndarray],
-               truth: np.ndarray | None = None) -> list[Path]:
+def write_runs(out: str | Path, stamps: ArrayLike, runs: dict[str, NDArray[np.float64]],
+               truth: NDArray[np.float64] | None = None) -> list[Path]:
     """One TUM file per run (and the ground truth when given) in `out`; returns the paths."""
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)

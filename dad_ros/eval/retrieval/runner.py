@@ -102,10 +102,10 @@ class SequenceData:
 
     name: str
     path: str
-    positions: np.ndarray
-    stamps: np.ndarray
-    thumbs: np.ndarray  # [N, h, w, 3] uint8 (memory-mapped)
-    descriptors: dict[str, np.ndarray] = field(default_factory=dict)
+    positions: NDArray[np.float64]
+    stamps: NDArray[np.float64]
+    thumbs: NDArray[np.uint8]  # [N, h, w, 3] (memory-mapped)
+    descriptors: dict[str, NDArray[np.float32]] = field(default_factory=dict)
 
 
 def file_digest(path: str | Path) -> str:
@@ -218,7 +218,7 @@ def _thumb(rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return np.asarray(img)
 
 
-def _save(path: Path, array: np.ndarray) -> None:
+def _save(path: Path, array: NDArray[np.float32] | NDArray[np.uint8]) -> None:
     with atomic_path(path) as tmp:
         np.save(tmp, array)
 
@@ -250,10 +250,10 @@ def load_sequence(path: str, models: Sequence[ModelSpec], stride: int, cache_roo
             seq.descriptors[m.name] = np.load(folder / f'{m.name}-{m.key}.npy')
         return seq
     folder.mkdir(parents=True, exist_ok=True)
-    positions: list[np.ndarray] = []
+    positions: list[NDArray[np.float64]] = []
     stamps: list[float] = []
-    thumbs: list[np.ndarray] = []
-    out: dict[str, list[np.ndarray]] = {m.name: [] for m in missing}
+    thumbs: list[NDArray[np.uint8]] = []
+    out: dict[str, list[NDArray[np.float32]]] = {m.name: [] for m in missing}
     batch: list[Frame] = []
     need_depth = any(m.uses_depth and m.depth.key == SENSOR_DEPTH.key for m in missing)
 

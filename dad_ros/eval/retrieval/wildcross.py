@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import TypeAlias
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros import defaults
 from dad_ros.errors import ConfigError
@@ -76,12 +77,12 @@ class RecallResult:
 
     """
 
-    recalls: np.ndarray
+    recalls: NDArray[np.float64]
     queries: int
     removed: int
-    query_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    top1: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    top1_correct: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    query_index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    top1: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    top1_correct: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def at(self, k: int) -> float | None:
         """Recall@k rounded as the reference stores it, None when undefined."""
@@ -101,12 +102,12 @@ def round2(value: float) -> float | None:
     return float(np.round(value, 2))
 
 
-def subsample(n: int, stride: int) -> np.ndarray:
+def subsample(n: int, stride: int) -> NDArray[np.int64]:
     """Return indices 0, stride, 2*stride, ... of a sequence of `n` frames."""
     return np.arange(0, n, stride, dtype=np.int64)
 
 
-def _as_positions(positions: np.ndarray, name: str) -> np.ndarray:
+def _as_positions(positions: ArrayLike, name: str) -> NDArray[np.float64]:
     arr = np.asarray(positions, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3:
         msg = f'{name} must be N x 3 positions, got shape {arr.shape}'
@@ -117,7 +118,7 @@ def _as_positions(positions: np.ndarray, name: str) -> np.ndarray:
     return arr
 
 
-def _as_descriptors(descriptors: np.ndarray, n: int, name: str) -> np.ndarray:
+def _as_descriptors(descriptors: ArrayLike, n: int, name: str) -> NDArray[np.float32]:
     arr = np.ascontiguousarray(descriptors, dtype=np.float32)
     if arr.ndim != 2 or arr.shape[0] != n:
         msg = f'{name} must be {n} x D, got shape {arr.shape}'
@@ -125,7 +126,7 @@ def _as_descriptors(descriptors: np.ndarray, n: int, name: str) -> np.ndarray:
     return arr
 
 
-def intra_sequence(positions: np.ndarray, stamps: np.ndarray, descriptors: np.ndarray,
+def intra_sequence(positions: ArrayLike, stamps: ArrayLike, descriptors: ArrayLike,
                    protocol: Protocol | None = None, block: int = 512) -> RecallResult:
     """Intra-sequence (loop closure) Recall@K of one already subsampled sequence.
 
@@ -193,8 +194,8 @@ def intra_sequence(positions: np.ndarray, stamps: np.ndarray, descriptors: np.nd
                         np.asarray(top1, dtype=np.int64), np.asarray(top1_ok, dtype=bool))
 
 
-def inter_sequence(query_positions: np.ndarray, query_descriptors: np.ndarray,
-                   db_positions: np.ndarray, db_descriptors: np.ndarray,
+def inter_sequence(query_positions: ArrayLike, query_descriptors: ArrayLike,
+                   db_positions: ArrayLike, db_descriptors: ArrayLike,
                    protocol: Protocol | None = None) -> RecallResult:
     """Inter-sequence (re-localisation) Recall@K of one query sequence against one database.
 
@@ -244,7 +245,8 @@ def inter_sequence(query_positions: np.ndarray, query_descriptors: np.ndarray,
                         pred[:, 0].astype(np.int64), top1_ok)
 
 
-def _pairwise(a: np.ndarray, b: np.ndarray, block: int = 2048) -> np.ndarray:
+def _pairwise(a: NDArray[np.float64], b: NDArray[np.float64], block: int = 2048
+              ) -> NDArray[np.float64]:
     """Euclidean distances [len(a), len(b)], in blocks to bound memory."""
     out = np.empty((len(a), len(b)))
     for s in range(0, len(a), block):
