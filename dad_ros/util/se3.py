@@ -12,11 +12,15 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
-Matrix = np.ndarray
+#: A 3x3 or 4x4 (or 6x6) float64 matrix.
+Matrix = NDArray[np.float64]
+#: A vector: a quaternion, a position, a rotation or twist vector, as a sequence or an array.
+VectorLike = Sequence[float] | NDArray[np.float64] | NDArray[np.float32]
 
 
-def quat_to_matrix(q: Sequence[float] | np.ndarray) -> Matrix:
+def quat_to_matrix(q: VectorLike) -> Matrix:
     """3x3 rotation of a quaternion (x, y, z, w); it is normalised first."""
     x, y, z, w = (float(v) for v in np.asarray(q, dtype=np.float64).ravel())
     n = math.sqrt(x * x + y * y + z * z + w * w)
@@ -30,7 +34,7 @@ def quat_to_matrix(q: Sequence[float] | np.ndarray) -> Matrix:
     ])
 
 
-def matrix_to_quat(r: Matrix) -> np.ndarray:
+def matrix_to_quat(r: Matrix) -> NDArray[np.float64]:
     """Quaternion (x, y, z, w) with w >= 0 of a 3x3 rotation (Shepperd's stable branch)."""
     m = np.asarray(r, dtype=np.float64)[:3, :3]
     trace = m[0, 0] + m[1, 1] + m[2, 2]
@@ -51,8 +55,8 @@ def matrix_to_quat(r: Matrix) -> np.ndarray:
     return -out if out[3] < 0 else out
 
 
-def make_transform(position: Sequence[float] | np.ndarray,
-                   quaternion: Sequence[float] | np.ndarray) -> Matrix:
+def make_transform(position: VectorLike,
+                   quaternion: VectorLike) -> Matrix:
     """4x4 transform from a translation and a quaternion (x, y, z, w)."""
     t = np.eye(4)
     t[:3, :3] = quat_to_matrix(quaternion)
@@ -60,7 +64,7 @@ def make_transform(position: Sequence[float] | np.ndarray,
     return t
 
 
-def split_transform(t: Matrix) -> tuple[np.ndarray, np.ndarray]:
+def split_transform(t: Matrix) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(translation xyz, quaternion xyzw with w >= 0) of a 4x4 transform."""
     t = np.asarray(t, dtype=np.float64)
     return t[:3, 3].copy(), matrix_to_quat(t[:3, :3])
@@ -89,7 +93,7 @@ def transform_error(estimate: Matrix, truth: Matrix) -> tuple[float, float]:
     return float(np.linalg.norm(delta[:3, 3])), rotation_angle_deg(delta)
 
 
-def skew(v: Sequence[float] | np.ndarray) -> Matrix:
+def skew(v: VectorLike) -> Matrix:
     """The cross-product matrix: `skew(v) @ u == cross(v, u)`."""
     x, y, z = (float(a) for a in np.asarray(v, dtype=np.float64).ravel())
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
@@ -134,7 +138,7 @@ OPTICAL_IN_BODY = np.array([
 ])
 
 
-def so3_exp(phi: Sequence[float] | np.ndarray) -> Matrix:
+def so3_exp(phi: VectorLike) -> Matrix:
     """Rotation matrix of a rotation vector (Rodrigues)."""
     w = np.asarray(phi, dtype=np.float64).ravel()[:3]
     angle = float(np.linalg.norm(w))
@@ -145,7 +149,7 @@ def so3_exp(phi: Sequence[float] | np.ndarray) -> Matrix:
             + (1.0 - math.cos(angle)) / angle ** 2 * k @ k)
 
 
-def so3_log(r: Matrix) -> np.ndarray:
+def so3_log(r: Matrix) -> NDArray[np.float64]:
     """Rotation vector of a rotation matrix (angle in [0, pi]), accurate up to pi.
 
     The angle is `atan2(sin, cos)` with the sine from the skew part and the cosine from the
@@ -171,7 +175,7 @@ def so3_log(r: Matrix) -> np.ndarray:
     return angle * axis / np.linalg.norm(axis)
 
 
-def _left_jacobian(phi: np.ndarray) -> Matrix:
+def _left_jacobian(phi: NDArray[np.float64]) -> Matrix:
     angle = float(np.linalg.norm(phi))
     k = skew(phi)
     if angle < 1e-8:
@@ -180,7 +184,7 @@ def _left_jacobian(phi: np.ndarray) -> Matrix:
             + (angle - math.sin(angle)) / angle ** 3 * k @ k)
 
 
-def se3_exp(xi: Sequence[float] | np.ndarray) -> Matrix:
+def se3_exp(xi: VectorLike) -> Matrix:
     """4x4 transform of a twist (rho, phi): translation part first, as covariances here are."""
     v = np.asarray(xi, dtype=np.float64).ravel()
     out = np.eye(4)
@@ -189,7 +193,7 @@ def se3_exp(xi: Sequence[float] | np.ndarray) -> Matrix:
     return out
 
 
-def se3_log(t: Matrix) -> np.ndarray:
+def se3_log(t: Matrix) -> NDArray[np.float64]:
     """Twist (rho, phi) of a 4x4 transform; inverse of `se3_exp`.
 
     The error of an estimate against the truth in the right-perturbation convention is

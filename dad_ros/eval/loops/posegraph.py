@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.eval.loops.errors import LoopDataError, MissingDependencyError
 from dad_ros.eval.loops.settings import (
@@ -71,8 +72,8 @@ def require_gtsam() -> None:
         raise MissingDependencyError(msg) from None
 
 
-def reverse_measurement(t_match_query: np.ndarray,
-                        covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def reverse_measurement(t_match_query: NDArray[np.float64], covariance: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The same loop seen from the query: `(T_query_match, its covariance)`, translation first.
 
     Back ends that store a loop from the new node to the old one (RTAB-Map's `Link(new, old)`,
@@ -100,10 +101,10 @@ class Odometry:
 
     """
 
-    increments: np.ndarray
-    covariances: np.ndarray
+    increments: NDArray[np.float64]
+    covariances: NDArray[np.float64]
 
-    def integrate(self, first: np.ndarray) -> np.ndarray:
+    def integrate(self, first: NDArray[np.float64]) -> NDArray[np.float64]:
         """[N, 4, 4] dead-reckoned poses starting at `first`."""
         poses = [np.asarray(first, dtype=np.float64)]
         for inc in self.increments:
@@ -111,7 +112,7 @@ class Odometry:
         return np.array(poses)
 
 
-def true_increments(truth: Trajectory) -> np.ndarray:
+def true_increments(truth: Trajectory) -> NDArray[np.float64]:
     """[N-1, 4, 4] ground-truth increments between consecutive nodes."""
     return np.array([truth.relative(i, i + 1) for i in range(len(truth) - 1)]).reshape(-1, 4, 4)
 
@@ -149,8 +150,8 @@ class LoopFactor:
 
     match_row: int
     query_row: int
-    T_match_query: np.ndarray  # noqa: N815 (the frame names are the point)
-    covariance: np.ndarray
+    T_match_query: NDArray[np.float64]  # noqa: N815 (the frame names are the point)
+    covariance: NDArray[np.float64]
     correct: bool | None = None
 
 
@@ -170,7 +171,7 @@ def edge_factors(edges: Sequence[LoopEdge], truth: Trajectory,
     return out
 
 
-def check_covariance(cov: np.ndarray, what: str) -> None:
+def check_covariance(cov: NDArray[np.float64], what: str) -> None:
     """Refuse a covariance GTSAM cannot use as a noise model (not symmetric positive definite)."""
     c = np.asarray(cov, dtype=np.float64)
     try:
@@ -182,7 +183,7 @@ def check_covariance(cov: np.ndarray, what: str) -> None:
         raise LoopDataError(f'{what}: the covariance is not symmetric positive definite')
 
 
-def nominal_covariance(sigma_m: float, sigma_deg: float) -> np.ndarray:
+def nominal_covariance(sigma_m: float, sigma_deg: float) -> NDArray[np.float64]:
     """Diagonal translation-first covariance of a loop that carries no uncertainty of its own."""
     check_nominal_sigmas(sigma_m, sigma_deg)
     return np.diag([sigma_m ** 2] * 3 + [math.radians(sigma_deg) ** 2] * 3)
@@ -226,15 +227,15 @@ class GraphResult:
 
     """
 
-    poses: np.ndarray
+    poses: NDArray[np.float64]
     iterations: int
     initial_error: float
     final_error: float
-    loop_residuals: np.ndarray
-    loop_weights: np.ndarray
+    loop_residuals: NDArray[np.float64]
+    loop_weights: NDArray[np.float64]
 
 
-def kernel_weight(kernel: str, k: float, residual: np.ndarray) -> np.ndarray:
+def kernel_weight(kernel: str, k: float, residual: NDArray[np.float64]) -> NDArray[np.float64]:
     """The weight a robust kernel gives a factor with this whitened residual norm."""
     r = np.asarray(residual, dtype=np.float64)
     if kernel == 'cauchy':
@@ -244,14 +245,14 @@ def kernel_weight(kernel: str, k: float, residual: np.ndarray) -> np.ndarray:
     return np.ones_like(r)
 
 
-def _pose3(t: np.ndarray) -> gtsam.Pose3:
+def _pose3(t: NDArray[np.float64]) -> gtsam.Pose3:
     import gtsam
 
     m = np.asarray(t, dtype=np.float64)
     return gtsam.Pose3(gtsam.Rot3(m[:3, :3]), gtsam.Point3(*m[:3, 3]))
 
 
-def loop_noise(covariance: np.ndarray, kernel: str = 'cauchy',
+def loop_noise(covariance: NDArray[np.float64], kernel: str = 'cauchy',
                kernel_k: float = DEFAULT_KERNEL_K) -> gtsam.noiseModel.Base:
     """GTSAM noise model of a loop: our covariance block-swapped, wrapped in the kernel."""
     import gtsam
@@ -279,8 +280,8 @@ def loop_factor(factor: LoopFactor, kernel: str = 'cauchy',
                                     loop_noise(factor.covariance, kernel, kernel_k))
 
 
-def optimise(odometry: Odometry, loops: Sequence[LoopFactor], anchor: np.ndarray,
-             initial: np.ndarray | None = None, kernel: str = 'cauchy',
+def optimise(odometry: Odometry, loops: Sequence[LoopFactor], anchor: NDArray[np.float64],
+             initial: NDArray[np.float64] | None = None, kernel: str = 'cauchy',
              kernel_k: float = DEFAULT_KERNEL_K, max_iterations: int = 100) -> GraphResult:
     """Optimise odometry plus loops with Levenberg-Marquardt.
 
@@ -337,7 +338,7 @@ def optimise(odometry: Odometry, loops: Sequence[LoopFactor], anchor: np.ndarray
                        float(graph.error(result)), r, kernel_weight(kernel, kernel_k, r))
 
 
-def _log_gtsam(t: np.ndarray) -> np.ndarray:
+def _log_gtsam(t: NDArray[np.float64]) -> NDArray[np.float64]:
     """GTSAM's Pose3 Logmap (rotation first) of a 4x4 transform."""
     import gtsam
 
@@ -347,7 +348,7 @@ def _log_gtsam(t: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- trajectory error
 
 
-def align_se3(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+def align_se3(estimate: NDArray[np.float64], truth: NDArray[np.float64]) -> NDArray[np.float64]:
     """4x4 rigid transform (no scale) that best maps `estimate` positions onto `truth` (Umeyama).
 
     Args:
@@ -388,7 +389,7 @@ class TrajectoryError:
     rotation_rmse_deg: float
 
 
-def trajectory_error(poses: np.ndarray, truth: Trajectory) -> TrajectoryError:
+def trajectory_error(poses: NDArray[np.float64], truth: Trajectory) -> TrajectoryError:
     """ATE and rotation error of `poses` [N, 4, 4] against the ground-truth nodes."""
     est = np.asarray(poses, dtype=np.float64)
     if est.shape != truth.poses.shape:
@@ -412,7 +413,7 @@ class GraphRun:
     """One row of the trajectory table."""
 
     name: str
-    poses: np.ndarray
+    poses: NDArray[np.float64]
     error: TrajectoryError
     loops: tuple[LoopFactor, ...] = ()
     result: GraphResult | None = None

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.eval.loops.errors import LoopDataError
 from dad_ros.eval.loops.settings import STAMP_TOLERANCE
@@ -27,7 +28,8 @@ if TYPE_CHECKING:
 
 
 
-def nearest_rows(stamps: Sequence[float] | np.ndarray, reference: Sequence[float] | np.ndarray,
+def nearest_rows(stamps: Sequence[float] | NDArray[np.float64],
+                 reference: Sequence[float] | NDArray[np.float64],
                  tolerance: float = STAMP_TOLERANCE) -> list[int]:
     """Row of `reference` (sorted ascending) nearest each stamp.
 
@@ -49,7 +51,7 @@ def nearest_rows(stamps: Sequence[float] | np.ndarray, reference: Sequence[float
     return out
 
 
-def pose_matrix(pose: Pose) -> np.ndarray:
+def pose_matrix(pose: Pose) -> NDArray[np.float64]:
     """4x4 `T_world_base` of a `dad_ros.data.Pose`."""
     return make_transform(pose.position, pose.orientation)
 
@@ -67,10 +69,10 @@ class Trajectory:
 
     """
 
-    stamps: np.ndarray
-    poses: np.ndarray
-    ids: np.ndarray
-    sessions: np.ndarray
+    stamps: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    ids: NDArray[np.int64]
+    sessions: NDArray[np.int64]
 
     def __post_init__(self) -> None:
         stamps = np.asarray(self.stamps, dtype=np.float64).reshape(-1)
@@ -94,9 +96,9 @@ class Trajectory:
         return len(self.stamps)
 
     @classmethod
-    def from_poses(cls, stamps: Sequence[float] | np.ndarray, poses: np.ndarray,
-                   ids: Sequence[int] | np.ndarray | None = None,
-                   sessions: Sequence[int] | np.ndarray | None = None) -> Trajectory:
+    def from_poses(cls, stamps: Sequence[float] | NDArray[np.float64], poses: ArrayLike,
+                   ids: Sequence[int] | NDArray[np.int64] | None = None,
+                   sessions: Sequence[int] | NDArray[np.int64] | None = None) -> Trajectory:
         """Build from arrays; ids default to the row index, sessions to 0."""
         n = len(stamps)
         return cls(np.asarray(stamps, dtype=np.float64), np.asarray(poses, dtype=np.float64),
@@ -107,7 +109,7 @@ class Trajectory:
     def from_frames(cls, frames: Iterable[Frame]) -> Trajectory:
         """Nodes from frames with poses (frames without one are left out; images dropped)."""
         stamps: list[float] = []
-        poses: list[np.ndarray] = []
+        poses: list[NDArray[np.float64]] = []
         for frame in frames:
             if frame.pose is None or not frame.pose.is_finite():
                 continue
@@ -118,11 +120,11 @@ class Trajectory:
         return cls.from_poses(stamps, np.array(poses).reshape(-1, 4, 4))
 
     @property
-    def positions(self) -> np.ndarray:
+    def positions(self) -> NDArray[np.float64]:
         """[N, 3] base positions in the world frame."""
         return self.poses[:, :3, 3]
 
-    def travelled(self) -> np.ndarray:
+    def travelled(self) -> NDArray[np.float64]:
         """[N] distance driven from the first node (metres along the polyline)."""
         steps = np.linalg.norm(np.diff(self.positions, axis=0), axis=1)
         return np.concatenate([[0.0], np.cumsum(steps)])
@@ -131,11 +133,11 @@ class Trajectory:
         """Node row of each stamp (nearest within `tolerance` s, else LoopDataError)."""
         return nearest_rows(stamps, self.stamps, tolerance)
 
-    def relative(self, match_row: int, query_row: int) -> np.ndarray:
+    def relative(self, match_row: int, query_row: int) -> NDArray[np.float64]:
         """True `T_match_query` between two nodes: `inv(P_match) @ P_query`."""
         return invert(self.poses[match_row]) @ self.poses[query_row]
 
-    def subset(self, rows: Sequence[int] | np.ndarray) -> Trajectory:
+    def subset(self, rows: Sequence[int] | NDArray[np.int64]) -> Trajectory:
         """The nodes at `rows` (ascending), keeping their ids and sessions."""
         r = np.asarray(rows, dtype=np.int64)
         return Trajectory(self.stamps[r], self.poses[r], self.ids[r], self.sessions[r])
