@@ -1,6 +1,6 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 95 of
+Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 98 of
 them); the others may keep what they have until their seams get package types (issue 19
 aims below 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.

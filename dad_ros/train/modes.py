@@ -22,19 +22,21 @@ from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.model import PRESETS, DadModel, save_dad, save_rgb_finetune, save_salad, set_trainable
 from dad_ros.train.config import CHECKPOINT_NAMES, TrainConfig
 from dad_ros.train.losses import dad_loss, triplet_loss, wildcross_ms_loss
-from dad_ros.train.pairs import Tuples, hard_negatives, make_places, place_batches
+from dad_ros.train.pairs import Indices, Tuples, hard_negatives, make_places, place_batches
 
 if TYPE_CHECKING:
     from dad_ros.frames.cache import FrameStore
     from dad_ros.train.precision import StepPrecision
 
-Batch = tuple[np.ndarray, ...]
+#: Global frame indices of one batch (anchors, positives, negatives ...).
+Batch = tuple[Indices, ...]
 #: A loss and the numbers the step log records for it.
 StepLoss = tuple[Tensor, dict[str, float]]
 #: (RGB [B, 3, H, W], depth [B, 1, H, W] or None) -> descriptors [B, D].
@@ -44,7 +46,7 @@ Embed = Callable[[Tensor, Tensor | None], Tensor]
 class TeacherRows(Protocol):
     """The cached teacher descriptors a distillation step reads (`state.TeacherCache`)."""
 
-    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+    def rows(self, frames: Indices, device: torch.device) -> Tensor:
         """z_t of global frame indices on `device`."""
         ...
 
@@ -76,7 +78,7 @@ class StepState(Protocol):
         """The preprocessed frames."""
         ...
     @property
-    def train_idx(self) -> np.ndarray:
+    def train_idx(self) -> Indices:
         """Global indices of the training frames."""
         ...
     @property
@@ -96,11 +98,11 @@ class StepState(Protocol):
         """Autocast and scaling of the step."""
         ...
 
-    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+    def inputs(self, idx: Indices) -> tuple[Tensor, Tensor | None]:
         """RGB (and depth where the mode uses it) of global frame indices, on the device."""
         ...
 
-    def local(self, n: int) -> slice:
+    def local(self, n: int) -> slice[int, int, int]:
         """This process's rows of an n-row batch."""
         ...
 
@@ -163,7 +165,7 @@ class TrainingMode(ABC):
         """Optimiser steps in one epoch over `tuples`."""
 
     @abstractmethod
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """One epoch of batches (global frame indices), drawn with `state.rng`.
 
         Args:
@@ -188,7 +190,7 @@ class TripletMode(TrainingMode):
         """One step per `batch_size` anchors."""
         return math.ceil(len(tuples) / cfg.batch_size)
 
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """Every anchor once, shuffled, with one random positive and fresh hard negatives."""
         cfg, t, rng = state.cfg, state.tuples, state.rng
         negs = hard_negatives(emb, t, cfg.negatives, cfg.negative_pool, rng,
@@ -217,7 +219,7 @@ class TripletMode(TrainingMode):
 
     @abstractmethod
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """The loss of anchor / positive / negative descriptors ([b, D], [b, D], [b, K, D]).
 
         `z` holds the descriptor of every frame in `frames` (the batch's distinct frames) and
@@ -258,7 +260,7 @@ class DadMode(TripletMode):
         return student
 
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """Triplet(z_s) + lambda (1 - cos(z_s, z_t)), z_t from the cache when it is on."""
         cfg = state.cfg
         if state.teacher_z is not None and cfg.teacher_cache:
@@ -281,7 +283,7 @@ class RgbFinetuneMode(TripletMode):
     name = 'rgb-finetune'
 
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """Triplet on the RGB descriptor."""
         cfg = state.cfg
         loss = triplet_loss(za, zp, zn, cfg.margin, cfg.distance)
@@ -322,7 +324,7 @@ class SaladMode(TrainingMode):
             raise BagDataError(msg)
         return steps
 
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """Shuffled places, `views` frames each (the descriptors are not needed)."""
         del emb
         cfg = state.cfg

@@ -8,10 +8,17 @@ a negative lies more than 50 m away. Frames from any traversal of the same world
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.errors import ConfigError
+
+#: Frame indices.
+Indices: TypeAlias = NDArray[np.int64]
+#: [N, 3] positions (or unit headings), metres.
+Points: TypeAlias = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -35,7 +42,7 @@ class TupleRule:
             raise ConfigError(msg)
 
 
-def headings(positions: np.ndarray, sequence: np.ndarray | None = None) -> np.ndarray:
+def headings(positions: ArrayLike, sequence: ArrayLike | None = None) -> Points:
     """Direction of travel per frame: unit vector to the next frame of the same traversal.
 
     The last frame of a traversal copies the one before; frames that do not move take the
@@ -74,7 +81,7 @@ def headings(positions: np.ndarray, sequence: np.ndarray | None = None) -> np.nd
     return out
 
 
-def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _distances(a: Points, b: Points) -> Points:
     diff = a[:, None, :] - b[None, :, :]
     return np.sqrt((diff * diff).sum(-1))
 
@@ -92,29 +99,29 @@ class Tuples:
 
     """
 
-    anchors: np.ndarray
-    pos_ptr: np.ndarray
-    pos_idx: np.ndarray
-    positions: np.ndarray
+    anchors: Indices
+    pos_ptr: Indices
+    pos_idx: Indices
+    positions: Points
     negative_radius: float
 
     def __len__(self) -> int:
         return len(self.anchors)
 
-    def positives(self, i: int) -> np.ndarray:
+    def positives(self, i: int) -> Indices:
         """Positive frame indices of the i-th anchor."""
         return self.pos_idx[self.pos_ptr[i]:self.pos_ptr[i + 1]]
 
-    def negative_mask(self, i: int, candidates: np.ndarray | None = None) -> np.ndarray:
+    def negative_mask(self, i: int, candidates: Indices | None = None) -> NDArray[np.bool_]:
         """Which frames (or `candidates`) are negatives of the i-th anchor."""
         cand = self.positions if candidates is None else self.positions[candidates]
         d = np.linalg.norm(cand - self.positions[self.anchors[i]], axis=1)
         return d > self.negative_radius
 
 
-def mine_tuples(positions: np.ndarray, stamps: np.ndarray, sequence: np.ndarray | None = None,
+def mine_tuples(positions: ArrayLike, stamps: ArrayLike, sequence: ArrayLike | None = None,
                 rule: TupleRule | None = None, anchor_every: int = 1,
-                candidates: np.ndarray | None = None, min_positives: int = 1,
+                candidates: ArrayLike | None = None, min_positives: int = 1,
                 block: int = 1024) -> Tuples:
     """Find every anchor's positives and check it has negatives.
 
@@ -160,7 +167,7 @@ def mine_tuples(positions: np.ndarray, stamps: np.ndarray, sequence: np.ndarray 
     pool = np.flatnonzero(allowed)
     anchors: list[int] = []
     ptr = [0]
-    idx_out: list[np.ndarray] = []
+    idx_out: list[Indices] = []
     for start in range(0, len(anchor_cand), block):
         a = anchor_cand[start:start + block]
         d = _distances(pos[a], pos[pool])
@@ -184,9 +191,9 @@ def mine_tuples(positions: np.ndarray, stamps: np.ndarray, sequence: np.ndarray 
                   pos_idx.astype(np.int64), pos, r.negative_radius)
 
 
-def hard_negatives(descriptors: np.ndarray, tuples: Tuples, count: int, pool: int,
-                   rng: np.random.Generator, candidates: np.ndarray | None = None,
-                   block: int = 512) -> np.ndarray:
+def hard_negatives(descriptors: ArrayLike, tuples: Tuples, count: int, pool: int,
+                   rng: np.random.Generator, candidates: ArrayLike | None = None,
+                   block: int = 512) -> Indices:
     """Per anchor, `count` negatives drawn from its `pool` most similar true negatives.
 
     Mining happens in descriptor space with the descriptors of the current model, so it is
@@ -233,8 +240,8 @@ def hard_negatives(descriptors: np.ndarray, tuples: Tuples, count: int, pool: in
 class Places:
     """WildCross places for `--mode salad`: an anchor and its pool of positive frames."""
 
-    anchors: np.ndarray
-    members: list[np.ndarray]
+    anchors: Indices
+    members: list[Indices]
 
     def __len__(self) -> int:
         return len(self.anchors)
@@ -246,7 +253,7 @@ def make_places(tuples: Tuples) -> Places:
 
 
 def place_batches(places: Places, places_per_batch: int, views: int,
-                  rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+                  rng: np.random.Generator) -> list[tuple[Indices, Indices]]:
     """One epoch of places x views batches: (frame indices, place labels) per batch.
 
     Places are shuffled; each contributes `views` frames drawn without replacement from its

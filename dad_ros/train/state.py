@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 from tqdm import tqdm
 
@@ -41,7 +42,7 @@ from dad_ros.train.augment import augment, step_generator
 from dad_ros.train.config import TrainConfig
 from dad_ros.train.distributed import Dist
 from dad_ros.train.modes import Embed, TrainingMode, get_mode
-from dad_ros.train.pairs import TupleRule, Tuples, mine_tuples
+from dad_ros.train.pairs import Indices, TupleRule, Tuples, mine_tuples
 from dad_ros.train.precision import (
     StepPrecision,
     from_storage,
@@ -66,7 +67,7 @@ class FrameEmbedder:
     progress: bool
     precision: StepPrecision
 
-    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+    def inputs(self, idx: Indices) -> tuple[Tensor, Tensor | None]:
         """RGB (and, where the mode uses it, depth) of global frame indices, on the device."""
         rgb, depth = self.store.gather(idx)
         rgb_t = torch.from_numpy(rgb).to(self.device)
@@ -75,7 +76,7 @@ class FrameEmbedder:
             depth_t = torch.from_numpy(depth).to(self.device)
         return rgb_t, depth_t
 
-    def __call__(self, fn: Embed, what: str) -> np.ndarray:
+    def __call__(self, fn: Embed, what: str) -> NDArray[np.float32]:
         """Descriptors of every frame (train and validation), sharded over processes."""
         n = len(self.store)
         mine = distributed.shard(n, self.dist)
@@ -110,8 +111,8 @@ class TrainState:
     forward: nn.Module
     pre: Preprocessor
     store: FrameStore
-    train_idx: np.ndarray
-    val_idx: np.ndarray
+    train_idx: Indices
+    val_idx: Indices
     tuples: Tuples
     embed: FrameEmbedder
     rng: np.random.Generator
@@ -133,7 +134,7 @@ class TrainState:
         """sha256 of the base weights the run trains on."""
         return _fingerprint(self.model)
 
-    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+    def inputs(self, idx: Indices) -> tuple[Tensor, Tensor | None]:
         """A training step's inputs of global frame indices (see `FrameEmbedder.inputs`).
 
         With `augment`, the RGB is augmented from a generator of the seed and the step, so a
@@ -144,12 +145,12 @@ class TrainState:
             rgb = augment(rgb, step_generator(self.cfg.seed, self.step), self.cfg.augment)
         return rgb, depth
 
-    def local(self, n: int) -> slice:
+    def local(self, n: int) -> slice[int, int, int]:
         """This process's rows of an n-row batch (all of them in a single process)."""
         part = distributed.shard(n, self.dist)
         return slice(int(part[0]), int(part[-1]) + 1) if len(part) else slice(0, 0)
 
-    def retrieval_descriptors(self) -> np.ndarray:
+    def retrieval_descriptors(self) -> NDArray[np.float32]:
         """Every frame's descriptor from the current model in the mode's retrieval path."""
         what = 'embedding (student)' if self.mode.uses_depth else 'embedding'
         return self.embed(self.mode.retrieval(self.model), what)
@@ -270,7 +271,7 @@ def load_model(cfg: TrainConfig, device: torch.device) -> DadModel:
 
 def load_frames(cfg: TrainConfig, cache: Path, dist: Dist, pre: Preprocessor,
                 need_depth: bool, progress: bool, depth: DepthSource = SENSOR_DEPTH,
-                ) -> tuple[FrameStore, np.ndarray, np.ndarray]:
+                ) -> tuple[FrameStore, Indices, Indices]:
     """Every traversal through the frame cache; training frames first, then validation.
 
     With depth from a model (`depth` other than the sensor's) no recorded depth is read.
@@ -312,7 +313,7 @@ def _frame_bar(it: Iterable[Frame], desc: str) -> Iterable[Frame]:
     return tqdm(it, desc=desc, unit='frame', leave=False)
 
 
-def mine(cfg: TrainConfig, store: FrameStore, train_idx: np.ndarray) -> Tuples:
+def mine(cfg: TrainConfig, store: FrameStore, train_idx: Indices) -> Tuples:
     """Anchors of the training frames with their positives (poses only, no descriptors).
 
     Raises:
@@ -340,11 +341,11 @@ class TeacherCache:
 
     z: Tensor  # [N, D] on the CPU, float32 or bfloat16
 
-    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+    def rows(self, frames: Indices, device: torch.device) -> Tensor:
         """z_t of global frame indices as float32 on `device` (the loss's dtype)."""
         return self.z[torch.from_numpy(np.asarray(frames, dtype=np.int64))].to(device).float()
 
-    def numpy(self) -> np.ndarray:
+    def numpy(self) -> NDArray[np.float32]:
         """Every row as float32 (validation of the teacher)."""
         return self.z.float().numpy()
 
