@@ -55,6 +55,7 @@ THUMB_SIDE = 96
 CACHE_VERSION = 1
 
 
+# typing.Protocol: `Protocol` in this module is WildCross's thresholds.
 class Embedder(typing.Protocol):
     """What evaluation runs: a `DadModel`, or a `dad_ros.model.runtime.Encoder` around one."""
 
@@ -72,7 +73,7 @@ class TaggedEmbedder(Embedder, typing.Protocol):
 
     @property
     def tag(self) -> str:
-        """Short name of how it computes (e.g. 'fp32-torch')."""
+        """Short name of how it computes (e.g. 'openvino-bf16')."""
         ...
 
 
