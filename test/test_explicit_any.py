@@ -1,8 +1,8 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (`disallow_any_explicit` in pyproject.toml, 91 of
-them); the others may keep what they have until their seams get package types (issue 19
-aims below 40).
+Modules without any are held there by mypy (the `disallow_any_explicit` list in
+pyproject.toml); the few left elsewhere each carry a `# Any: <reason>` comment saying why no
+package type fits (issue 19 asked for under 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.
 """
 
@@ -14,17 +14,11 @@ from pathlib import Path
 import dad_ros
 
 ROOT = Path(dad_ros.__file__).parent
-#: Explicit `Any` uses in dad_ros/ (annotations, casts, aliases) after the layout move (407
-#: before it), plus 4 in eval/loops/recorded.py (JSON objects of `dad_ros verify` results and a
-#: rosbags message, neither with a static type), plus 21 from issue 22's node work (ROS
-#: message objects, tf2 buffers and rosbags messages: the PyPI message wheels ship no types),
-#: plus 25 from issue 23's typed interfaces (generated message classes and rclpy service
-#: requests, untyped for the same reason), plus 33 from issue 24's fleet map (psycopg rows and
-#: JSON columns); then issue 19's typed seams: 112 fewer in ros/, commands/ and params.py, 159
-#: fewer in mapping/, data/, frames/, verify/ and sim/ (message Protocols, rclpy, rosbags, faiss
-#: and psycopg types, TypedDicts). 18 fewer in pipeline/ (parameter values as object, NDArray,
-#: a structural recognizer class). Each one left has a `# Any:` comment. Only ever lower this.
-CEILING = 181
+#: Explicit `Any` uses in dad_ros/ (annotations, casts, aliases): 470 before issue 19's typed
+#: seams (ROS message classes, rclpy, rosbags, faiss and psycopg types, JSON types from
+#: util/jsontypes.py, TypedDicts, Protocols for OpenVINO and onnxruntime objects, NDArray).
+#: Only ever lower this.
+CEILING = 9
 
 
 def explicit_any(path: Path) -> int:

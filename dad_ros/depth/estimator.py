@@ -11,16 +11,17 @@ import contextlib
 import hashlib
 import json
 from functools import cached_property
-from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from dad_ros.depth.checkpoint import load_dav2_file, weights_fingerprint
 from dad_ros.depth.model import DepthAnythingV2
 from dad_ros.depth.preprocess import as_batch, network_size, prepare, to_image_size
 from dad_ros.model.checkpoint import PathLike
 from dad_ros.model.precision import resolve_precision
+from dad_ros.util.jsontypes import JsonObject
 
 FINGERPRINT_FORMAT = 'dad_ros.dav2-depth/1'
 
@@ -119,7 +120,7 @@ class DepthEstimator:
             record['precision'] = self.precision
         return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
 
-    def describe(self) -> dict[str, Any]:
+    def describe(self) -> JsonObject:
         """JSON-clean record of the settings (for sidecar files and checkpoint records)."""
         return {'model': 'depth_anything_v2', 'encoder': self.model.config.encoder,
                 'kind': self.kind, 'max_depth': self.max_depth, 'input_size': self.input_size,
@@ -133,23 +134,24 @@ class DepthEstimator:
         """The (height, width) an image of this size is resized to."""
         return network_size(height, width, self.input_size)
 
-    def prepare(self, rgb: np.ndarray) -> np.ndarray:
+    def prepare(self, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Network input for one uint8 RGB image: float32 [3, H', W'], normalised."""
         return prepare(rgb, self.input_size)
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+    def _autocast(self) -> contextlib.AbstractContextManager[object]:
         if self._dtype != torch.float32:
             return torch.autocast(self.device.type, dtype=self._dtype)
         return contextlib.nullcontext()
 
-    def _run(self, inputs: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    def _run(self, inputs: list[NDArray[np.float32]], size: tuple[int, int]
+             ) -> NDArray[np.float32]:
         with torch.inference_mode(), self._autocast():
             pred = self.model(as_batch(inputs).to(self.device))
         with torch.inference_mode():
             out = to_image_size(pred.float(), size)
         return out.cpu().numpy().astype(np.float32, copy=False)
 
-    def infer(self, rgb: np.ndarray) -> np.ndarray:
+    def infer(self, rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
         """Depth of one uint8 [H, W, 3] RGB image: float32 [H, W].
 
         Relative models give affine-invariant inverse depth (>= 0, larger is nearer);

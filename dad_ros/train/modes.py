@@ -18,23 +18,25 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from dad_ros.errors import BagDataError, ConfigError
 from dad_ros.model import PRESETS, DadModel, save_dad, save_rgb_finetune, save_salad, set_trainable
 from dad_ros.train.config import CHECKPOINT_NAMES, TrainConfig
 from dad_ros.train.losses import dad_loss, triplet_loss, wildcross_ms_loss
-from dad_ros.train.pairs import Tuples, hard_negatives, make_places, place_batches
+from dad_ros.train.pairs import Indices, Tuples, hard_negatives, make_places, place_batches
 
 if TYPE_CHECKING:
     from dad_ros.frames.cache import FrameStore
     from dad_ros.train.precision import StepPrecision
 
-Batch = tuple[np.ndarray, ...]
+#: Global frame indices of one batch (anchors, positives, negatives ...).
+Batch = tuple[Indices, ...]
 #: A loss and the numbers the step log records for it.
 StepLoss = tuple[Tensor, dict[str, float]]
 #: (RGB [B, 3, H, W], depth [B, 1, H, W] or None) -> descriptors [B, D].
@@ -44,7 +46,7 @@ Embed = Callable[[Tensor, Tensor | None], Tensor]
 class TeacherRows(Protocol):
     """The cached teacher descriptors a distillation step reads (`state.TeacherCache`)."""
 
-    def rows(self, frames: np.ndarray, device: torch.device) -> Tensor:
+    def rows(self, frames: Indices, device: torch.device) -> Tensor:
         """z_t of global frame indices on `device`."""
         ...
 
@@ -76,7 +78,7 @@ class StepState(Protocol):
         """The preprocessed frames."""
         ...
     @property
-    def train_idx(self) -> np.ndarray:
+    def train_idx(self) -> Indices:
         """Global indices of the training frames."""
         ...
     @property
@@ -96,11 +98,11 @@ class StepState(Protocol):
         """Autocast and scaling of the step."""
         ...
 
-    def inputs(self, idx: np.ndarray) -> tuple[Tensor, Tensor | None]:
+    def inputs(self, idx: Indices) -> tuple[Tensor, Tensor | None]:
         """RGB (and depth where the mode uses it) of global frame indices, on the device."""
         ...
 
-    def local(self, n: int) -> slice:
+    def local(self, n: int) -> slice[int, int, int]:
         """This process's rows of an n-row batch."""
         ...
 
@@ -149,7 +151,7 @@ class TrainingMode(ABC):
         set_trainable(model, self.name, cfg.salad_blocks)
 
     def param_groups(self, model: DadModel, cfg: TrainConfig, params: list[nn.Parameter]
-                     ) -> list[dict[str, Any]]:
+                     ) -> list[dict[str, object]]:
         """AdamW parameter groups (one, at --lr, unless the mode needs more)."""
         del model, cfg
         return [{'params': params}]
@@ -163,7 +165,7 @@ class TrainingMode(ABC):
         """Optimiser steps in one epoch over `tuples`."""
 
     @abstractmethod
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """One epoch of batches (global frame indices), drawn with `state.rng`.
 
         Args:
@@ -177,7 +179,7 @@ class TrainingMode(ABC):
         """This process's share of a batch through the training forward, and its loss."""
 
     @abstractmethod
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """Write the mode's checkpoint (`config`: the run's options and preprocessing)."""
 
 
@@ -188,7 +190,7 @@ class TripletMode(TrainingMode):
         """One step per `batch_size` anchors."""
         return math.ceil(len(tuples) / cfg.batch_size)
 
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """Every anchor once, shuffled, with one random positive and fresh hard negatives."""
         cfg, t, rng = state.cfg, state.tuples, state.rng
         negs = hard_negatives(emb, t, cfg.negatives, cfg.negative_pool, rng,
@@ -217,7 +219,7 @@ class TripletMode(TrainingMode):
 
     @abstractmethod
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """The loss of anchor / positive / negative descriptors ([b, D], [b, D], [b, K, D]).
 
         `z` holds the descriptor of every frame in `frames` (the batch's distinct frames) and
@@ -233,7 +235,7 @@ class DadMode(TripletMode):
     caches_teacher = True
 
     def param_groups(self, model: DadModel, cfg: TrainConfig, params: list[nn.Parameter]
-                     ) -> list[dict[str, Any]]:
+                     ) -> list[dict[str, object]]:
         """F_d and alpha in their own groups (--depth-lr, --alpha-lr; alpha without decay).
 
         alpha scales every depth token, so a step on F_d moves the tokens alpha times less than
@@ -258,7 +260,7 @@ class DadMode(TripletMode):
         return student
 
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """Triplet(z_s) + lambda (1 - cos(z_s, z_t)), z_t from the cache when it is on."""
         cfg = state.cfg
         if state.teacher_z is not None and cfg.teacher_cache:
@@ -270,7 +272,7 @@ class DadMode(TripletMode):
         return out.total, {'loss': out.total.item(), 'triplet': out.triplet.item(),
                            'alignment': out.alignment.item()}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """F_d and alpha with the base fingerprint and the run's options (DAD format)."""
         save_dad(model, path, config)
 
@@ -281,13 +283,13 @@ class RgbFinetuneMode(TripletMode):
     name = 'rgb-finetune'
 
     def objective(self, state: StepState, za: Tensor, zp: Tensor, zn: Tensor, z: Tensor,
-                  rgb: Tensor, frames: np.ndarray) -> StepLoss:
+                  rgb: Tensor, frames: Indices) -> StepLoss:
         """Triplet on the RGB descriptor."""
         cfg = state.cfg
         loss = triplet_loss(za, zp, zn, cfg.margin, cfg.distance)
         return loss, {'loss': loss.item(), 'triplet': loss.item()}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """The patch embedding with the base fingerprint (RGB-finetune format)."""
         save_rgb_finetune(model, path, config)
 
@@ -322,7 +324,7 @@ class SaladMode(TrainingMode):
             raise BagDataError(msg)
         return steps
 
-    def batches(self, state: StepState, emb: np.ndarray) -> Iterator[Batch]:
+    def batches(self, state: StepState, emb: NDArray[np.float32]) -> Iterator[Batch]:
         """Shuffled places, `views` frames each (the descriptors are not needed)."""
         del emb
         cfg = state.cfg
@@ -344,7 +346,7 @@ class SaladMode(TrainingMode):
                                          cfg.ms_alpha, cfg.ms_beta, cfg.ms_base)
         return loss, {'loss': loss.item(), 'ms_loss': loss.item(), 'mined': active}
 
-    def save(self, model: DadModel, path: Path, config: Mapping[str, Any]) -> None:
+    def save(self, model: DadModel, path: Path, config: Mapping[str, object]) -> None:
         """The base weights in the official flat SALAD layout (the options are not stored)."""
         del config
         save_salad(model, path)
