@@ -618,11 +618,17 @@ class PostgresMap:
                                  (self._robot,)).fetchone()
         return -1 if row is None or row[0] is None else int(row[0])
 
-    def codes(self, exclude_robot: str | None = None) -> dict[str, np.ndarray]:
-        """Fleet codes and metadata of the readable keyframes (what a robot keeps offline)."""
+    @property
+    def projection(self) -> Projection:
+        """The fleet code's projection as of the last insert or open (a robot codes offline)."""
+        return self._projection
+
+    def codes(self, exclude_robot: str | None = None, after: int = -1) -> dict[str, np.ndarray]:
+        """Fleet codes and metadata of the readable keyframes with id > ``after`` (offline)."""
+        self._fresh_projection()  # projection_version names the projection these codes use
         rows = self._conn.execute(
-            'SELECT id, robot, session, stamp, pose, code FROM keyframes '
-            'WHERE robot IS DISTINCT FROM %s ORDER BY id', (exclude_robot,),
+            'SELECT id, robot, session, stamp, pose, code, local_id FROM keyframes '
+            'WHERE robot IS DISTINCT FROM %s AND id > %s ORDER BY id', (exclude_robot, after),
             binary=True).fetchall()
         code_dim = int(self._projection.components.shape[0])
         poses = np.full((len(rows), 7), np.nan)
@@ -631,6 +637,7 @@ class PostgresMap:
                 poses[i] = r[4]
         return {
             'ids': np.array([r[0] for r in rows], dtype=np.int64),
+            'local_ids': np.array([-1 if r[6] is None else r[6] for r in rows], dtype=np.int64),
             'robots': np.array([r[1] for r in rows], dtype=str),
             'sessions': np.array([r[2] for r in rows], dtype=np.int64),
             'stamps': np.array([r[3] for r in rows], dtype=np.float64),

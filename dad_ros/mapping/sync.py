@@ -21,7 +21,7 @@ from dad_ros.mapping.postgres import FleetKeyframe, PostgresMap
 from dad_ros.mapping.records import pose_values
 from dad_ros.util import atomic_path
 
-__all__ = ['SyncReport', 'cache_path', 'sync_map']
+__all__ = ['SyncReport', 'cache_path', 'sync_map', 'upload_keyframes']
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def sync_map(local: str | os.PathLike[str], uri: str, robot: str, *, batch: int 
             PostgresMap.open(uri, src.dim, src.fingerprint,
                              preprocessing=src.manifest.preprocessing, robot=robot,
                              session=False) as fleet:
-        uploaded, already = _upload(src, fleet, batch, limit)
+        uploaded, already = upload_keyframes(src, fleet, batch, limit)
         cache = None
         downloaded = 0
         if download:
@@ -59,8 +59,8 @@ def sync_map(local: str | os.PathLike[str], uri: str, robot: str, *, batch: int 
     return SyncReport(uploaded, already, downloaded, cache)
 
 
-def _upload(src: DescriptorMap, fleet: PostgresMap, batch: int,
-            limit: int | None) -> tuple[int, int]:
+def upload_keyframes(src: DescriptorMap, fleet: PostgresMap, batch: int,
+                     limit: int | None) -> tuple[int, int]:
     """Send the keyframes after the last one the fleet holds; (new, already there)."""
     last = fleet.last_local_id()
     todo = [k for k in src.ids() if k > last]

@@ -1,0 +1,332 @@
+"""The node's fleet link: a background thread that syncs the embedded map with the fleet map.
+
+A forest has no network, so the robot keeps writing its embedded map and never waits on the
+server. `FleetLink` runs beside the node's worker: it uploads the keyframes the fleet lacks
+(`upload_keyframes`: in id order, ``ON CONFLICT (robot, local_id) DO NOTHING``, so a retry
+after a lost link adds each keyframe exactly once), downloads the other robots' codes and
+metadata into memory and to ``LOCAL.fleet.npz``, and reconnects after failures. The worker
+only reads what the thread last downloaded (`FleetCodes.search`, numpy in memory), so cross-
+robot candidates are found while disconnected and encode -> publish never touches the network.
+The node reads `state()` for /diagnostics: connected or unreachable since when, and the
+upload backlog (local keyframes the fleet does not hold yet).
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dad_ros.mapping.descriptor_map import DescriptorMap
+from dad_ros.mapping.errors import MapMismatchError
+from dad_ros.mapping.loop_closure import Candidate
+from dad_ros.mapping.postgres import PostgresMap, Projection
+from dad_ros.mapping.records import make_pose
+from dad_ros.mapping.sync import cache_path, upload_keyframes
+from dad_ros.util import atomic_path
+
+__all__ = ['FleetCodes', 'FleetLink', 'LinkState']
+
+#: Keyframes per upload transaction (and between two looks at the stop flag).
+UPLOAD_BATCH = 32
+#: Shortest interval between two rewrites of the codes file (it holds the projection, MBs).
+SAVE_PERIOD_S = 30.0
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """What /diagnostics reports about the link (a snapshot; times are Unix seconds)."""
+
+    connected: bool
+    #: When the link last came up or went down (None: never tried yet).
+    since: float | None
+    #: Why the link is down (one line; '' while connected).
+    error: str
+    #: Local keyframes the fleet does not hold yet (-1: unknown, the fleet never answered).
+    backlog: int
+    #: Keyframes this link uploaded since the node started.
+    uploaded: int
+    #: Other robots' keyframes held for offline search.
+    fleet_keyframes: int
+    #: The fleet session of this node's current local session (-1: not known yet).
+    session: int
+
+    @property
+    def link(self) -> str:
+        """'connected', 'unreachable since <UTC time>' or 'not tried yet'."""
+        if self.since is None:
+            return 'not tried yet'
+        if self.connected:
+            return 'connected'
+        return 'unreachable since ' + time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(self.since))
+
+
+class FleetCodes:
+    """The other robots' fleet codes in memory: cross-robot candidates without the network.
+
+    Scores are cosines of the codes (projection of the descriptors), an approximation of the
+    descriptors' own cosine: exact with the fleet PCA on descriptors of its span, noisier with
+    the seeded projection a fresh fleet map uses before `dad_ros map compact URI`.
+    """
+
+    def __init__(self, projection: Projection, rows: dict[str, np.ndarray]) -> None:
+        self.projection = projection
+        self.rows = rows
+        codes = rows['codes'].astype(np.float32)
+        norms = np.linalg.norm(codes, axis=1, keepdims=True)
+        self._unit = codes / np.maximum(norms, 1e-12)
+
+    def __len__(self) -> int:
+        return int(len(self.rows['ids']))
+
+    @property
+    def last_id(self) -> int:
+        """The highest fleet id held (-1: none): where the next download resumes."""
+        return int(self.rows['ids'].max()) if len(self) else -1
+
+    def extended(self, rows: dict[str, np.ndarray]) -> FleetCodes:
+        """These codes plus newly downloaded rows of the same projection."""
+        if not len(rows['ids']):
+            return self
+        merged = {name: np.concatenate([self.rows[name], rows[name]])
+                  for name in _ROW_FIELDS}
+        return FleetCodes(self.projection, merged)
+
+    def search(self, descriptor: np.ndarray, k: int, min_score: float, *, query_id: int,
+               query_stamp: float, query_robot: str, query_session: int) -> list[Candidate]:
+        """The ``k`` best other-robot keyframes scoring at least ``min_score``, best first.
+
+        Each end is named by the id its own robot's map knows it by: ``query_id`` is this
+        robot's embedded-map id, ``match_id`` the other robot's ``local_id`` when its keyframe
+        came up by sync, else its fleet id (a robot writing straight to the fleet map).
+        """
+        if not len(self) or k <= 0:
+            return []
+        vec = np.asarray(descriptor, dtype=np.float32).reshape(1, -1)
+        vec = vec / max(float(np.linalg.norm(vec)), 1e-12)
+        code = self.projection.codes(vec)[0]
+        code = code / max(float(np.linalg.norm(code)), 1e-12)
+        scores = self._unit @ code
+        order = np.argsort(-scores, kind='stable')[:k]
+        out: list[Candidate] = []
+        for i in order:
+            if float(scores[i]) < min_score:
+                break
+            out.append(self._candidate(int(i), float(scores[i]), len(out) + 1, query_id,
+                                       query_stamp, query_robot, query_session))
+        return out
+
+    def _candidate(self, i: int, score: float, rank: int, query_id: int, query_stamp: float,
+                   query_robot: str, query_session: int) -> Candidate:
+        rows = self.rows
+        local = int(rows['local_ids'][i])
+        pose = rows['poses'][i]
+        return Candidate(query_id=query_id, query_stamp=query_stamp,
+                         match_id=local if local >= 0 else int(rows['ids'][i]),
+                         match_stamp=float(rows['stamps'][i]),
+                         match_session=int(rows['sessions'][i]), score=score, rank=rank,
+                         match_pose=make_pose(pose) if np.all(np.isfinite(pose)) else None,
+                         match_robot=str(rows['robots'][i]), query_robot=query_robot,
+                         query_session=query_session)
+
+
+_ROW_FIELDS = ('ids', 'local_ids', 'robots', 'sessions', 'stamps', 'poses', 'codes')
+
+
+def save_codes(path: Path, codes: FleetCodes, uploaded_through: int) -> None:
+    """Write the codes, their projection and the upload mark atomically (read at restart)."""
+    arrays = {name: codes.rows[name] for name in _ROW_FIELDS}
+    arrays.update(projection_version=np.array(codes.projection.version),
+                  mean=codes.projection.mean, components=codes.projection.components,
+                  uploaded_through=np.array(uploaded_through))
+    with atomic_path(path) as tmp, open(tmp, 'wb') as handle:
+        np.savez(handle, allow_pickle=False, **arrays)
+
+
+def load_codes(path: Path) -> tuple[FleetCodes | None, int]:
+    """The codes a previous run saved and its upload mark; (None, -1) when unusable.
+
+    A cache written by ``dad_ros map sync`` holds no projection, so it cannot be searched:
+    the link replaces it at its first contact.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if 'components' not in data or 'local_ids' not in data:
+                return None, -1
+            projection = Projection(int(data['projection_version']), data['mean'],
+                                    data['components'])
+            rows = {name: data[name] for name in _ROW_FIELDS}
+            return FleetCodes(projection, rows), int(data['uploaded_through'])
+    except (OSError, ValueError, KeyError):
+        return None, -1
+
+
+class FleetLink:
+    """The sync thread: start it, `notify` it after each insert, read `state`/`codes`, stop it.
+
+    Every call the worker makes returns at once: `notify` sets an event, `codes` and `state`
+    read what the thread last stored. Only the thread talks to the server.
+    """
+
+    def __init__(self, local: DescriptorMap, uri: str, robot: str, *, period: float = 2.0,
+                 log: Log | None = None, cache: Path | None = None) -> None:
+        if not robot:
+            msg = 'the fleet link needs a robot name (fleet_robot)'
+            raise ValueError(msg)
+        self.local = local
+        self.uri = uri
+        self.robot = robot
+        self.period = period
+        self._log = log or (lambda text: None)
+        self._cache = cache_path(local.location) if cache is None else cache
+        self._codes, self._uploaded_through = load_codes(self._cache)
+        #: Whether the upload mark is known (from the fleet, or saved by an earlier run).
+        self._mark_known = self._codes is not None
+        self._saved_at = -np.inf
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fleet: PostgresMap | None = None
+        self._connected = False
+        self._since: float | None = None
+        self._error = ''
+        self._uploaded = 0
+        self._session = -1
+
+    # -- what the node calls -------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the thread (a daemon: a hung server never blocks the process' exit)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name='fleet-link', daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Ask the thread to finish its transaction and disconnect; wait up to ``timeout``."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def notify(self) -> None:
+        """A keyframe was inserted: upload soon (returns at once)."""
+        self._wake.set()
+
+    @property
+    def session(self) -> int:
+        """The fleet session of the local map's current session (-1: not known yet)."""
+        return self._session
+
+    @property
+    def codes(self) -> FleetCodes | None:
+        """The other robots' codes as last downloaded (or loaded at start), or None."""
+        return self._codes
+
+    def state(self) -> LinkState:
+        """A snapshot for /diagnostics (reads the local map's ids: no network)."""
+        with self._lock:
+            mark, known = self._uploaded_through, self._mark_known
+            connected, since, error = self._connected, self._since, self._error
+            uploaded, session = self._uploaded, self._session
+        backlog = self._backlog(mark) if known else -1
+        codes = self._codes
+        return LinkState(connected, since, error, backlog, uploaded,
+                         0 if codes is None else len(codes), session)
+
+    # -- the thread ----------------------------------------------------------------------
+
+    def _backlog(self, mark: int) -> int:
+        ids = self.local.ids()
+        return len(ids) - bisect.bisect_right(ids, mark)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._wake.clear()
+                try:
+                    self._cycle()
+                except Exception as err:  # noqa: BLE001 - any failure is a lost link: retry
+                    self._down(err)
+                self._wake.wait(self.period)
+        finally:
+            self._disconnect()
+            codes = self._codes
+            if codes is not None and self._mark_known:
+                with contextlib.suppress(OSError):
+                    save_codes(self._cache, codes, self._uploaded_through)
+
+    def _cycle(self) -> None:
+        """Connect when needed, upload the backlog, then download the new codes."""
+        fleet = self._connect()
+        while not self._stop.is_set():
+            uploaded, _ = upload_keyframes(self.local, fleet, UPLOAD_BATCH, UPLOAD_BATCH)
+            mark = fleet.last_local_id()
+            with self._lock:
+                self._uploaded += uploaded
+                self._uploaded_through, self._mark_known = mark, True
+            if self._backlog(mark) == 0:
+                break
+        self._session = fleet.new_session(local_session=self.local.session)
+        self._download(fleet)
+
+    def _connect(self) -> PostgresMap:
+        if self._fleet is not None:
+            return self._fleet
+        local = self.local
+        fleet = PostgresMap.open(self.uri, local.dim, local.fingerprint,
+                                 preprocessing=local.manifest.preprocessing, robot=self.robot,
+                                 session=False)
+        self._fleet = fleet
+        with self._lock:
+            self._connected, self._since, self._error = True, time.time(), ''
+        self._log(f'fleet map {self.uri}: connected as robot {self.robot}')
+        return fleet
+
+    def _download(self, fleet: PostgresMap) -> None:
+        """Fetch the other robots' rows after the last one held (all after a refit)."""
+        codes = self._codes
+        if codes is not None and codes.projection.version != fleet.projection.version:
+            codes = None  # refitted since: every code changed
+        rows = fleet.codes(exclude_robot=self.robot, after=-1 if codes is None else codes.last_id)
+        if int(rows['projection_version']) != fleet.projection.version:
+            return  # refitted between the two reads: the next cycle downloads everything
+        fresh = codes is None
+        updated = FleetCodes(fleet.projection, rows) if codes is None else codes.extended(rows)
+        self._codes = updated
+        # the file only serves a restart without a link: rewritten at most every SAVE_PERIOD_S
+        now = time.monotonic()
+        if updated is not codes and (fresh or now - self._saved_at >= SAVE_PERIOD_S):
+            save_codes(self._cache, updated, self._uploaded_through)
+            self._saved_at = now
+
+    def _down(self, err: Exception) -> None:
+        """Record a lost link once (the first failure's time and reason) and disconnect."""
+        self._disconnect()
+        line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if isinstance(err, MapMismatchError):
+            line = f'refused: {line}'
+        with self._lock:
+            was_up = self._connected or self._since is None
+            self._connected = False
+            if was_up:
+                self._since = time.time()
+            self._error = line
+        if was_up:
+            self._log(f'fleet map {self.uri} unreachable ({line}): mapping goes on locally, '
+                      'the backlog is uploaded when it is back')
+
+    def _disconnect(self) -> None:
+        fleet, self._fleet = self._fleet, None
+        if fleet is not None:
+            with contextlib.suppress(Exception):
+                fleet.close()
