@@ -18,6 +18,15 @@
     reset_map_on_start: false
     # add keyframes to the map after querying it (false: localise against a fixed map)
     insert_keyframes: true
+    # fleet map (postgresql:// URI) the embedded map is synced with in the background: uploads the
+    # keyframes, downloads the other robots' codes for cross-robot loops offline; empty: no sync
+    # (read-only)
+    fleet_uri: ''
+    # robot name this node uploads as (needed with fleet_uri) (read-only)
+    fleet_robot: ''
+    # fleet sync interval, and the retry interval while the server is unreachable (s) [0.1, 3600]
+    # (read-only)
+    fleet_sync_period_s: 2.0
     # RGB image topic (relative: under the node namespace; remap it onto the camera, e.g.
     # rgb/image:=/camera/color/image_raw) (read-only)
     rgb_topic: 'rgb/image'

@@ -45,6 +45,7 @@ from dad_ros.depth.settings import DepthSettings
 from dad_ros.errors import ConfigError
 from dad_ros.mapping.selector_config import SCOPES as SELECTOR_SCOPES
 from dad_ros.mapping.selector_config import SelectorConfig
+from dad_ros.pipeline.fleet_config import fleet_sync_problem
 from dad_ros.util import topics
 from dad_ros.util.device import CHOICES as DEVICE_CHOICES
 from dad_ros.util.ros_home import DEFAULT_MAP_PATH, resolve_map_path
@@ -165,6 +166,16 @@ class NodeConfig:
                                      read_only=True)
     insert_keyframes: bool = param(True, 'add keyframes to the map after querying it (false: '
                                    'localise against a fixed map)')
+    # Fleet map sync (offline first): the embedded map_path is synced by a background thread.
+    fleet_uri: str = param('', 'fleet map (postgresql:// URI) the embedded map is synced with '
+                           'in the background: uploads the keyframes, downloads the other '
+                           "robots' codes for cross-robot loops offline; empty: no sync",
+                           read_only=True)
+    fleet_robot: str = param('', 'robot name this node uploads as (needed with fleet_uri)',
+                             read_only=True)
+    fleet_sync_period_s: float = param(2.0, 'fleet sync interval, and the retry interval while '
+                                       'the server is unreachable (s)', low=0.1, high=3600.0,
+                                       read_only=True)
     # Inputs.
     rgb_topic: str = param('rgb/image', 'RGB image topic (relative: under the node namespace; '
                            'remap it onto the camera, e.g. rgb/image:=/camera/color/image_raw)',
@@ -353,6 +364,7 @@ class NodeConfig:
             resolve_map_path(self.map_path)
         except ValueError as err:
             raise ConfigError(f'parameter {err}') from None
+        fleet_sync_problem(self.fleet_uri, self.fleet_robot, self.map_path)
         if (self.dad_checkpoint and self.depth_source == 'topic' and not self.depth_topic
                 and not self.teacher_without_depth):
             msg = ('dad_checkpoint is set but depth_topic is empty: give a depth topic, set '

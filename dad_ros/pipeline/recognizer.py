@@ -35,6 +35,7 @@ from dad_ros.pipeline.assemble import (
     step_config,
     weights_fingerprint,
 )
+from dad_ros.pipeline.fleet import cross_robot_candidates, start_fleet_link
 from dad_ros.pipeline.gate import KeyframePolicy
 from dad_ros.pipeline.node_config import NodeConfig
 
@@ -44,6 +45,7 @@ if TYPE_CHECKING:
     from dad_ros.data.frame import Frame, Pose
     from dad_ros.frames.cache import DepthSource
     from dad_ros.mapping.backend import MapBackend
+    from dad_ros.mapping.fleet_link import FleetLink
     from dad_ros.mapping.loop_closure import Candidate, CandidateSelector
     from dad_ros.model.dad import DadModel
     from dad_ros.model.preprocess import Preprocessor
@@ -79,6 +81,8 @@ class Query:
     verification: LoopCheck[Candidate] | None = None
     #: More named blobs `commit` stores with the keyframe (the node: its exact stamp).
     attachments: dict[str, bytes] = field(default_factory=dict)
+    #: Other robots' keyframes from the fleet sync's codes (unverified; their own topic).
+    fleet_candidates: list[Candidate] = field(default_factory=list)
 
     @property
     def edges(self) -> list[LoopEdge]:
@@ -141,6 +145,8 @@ class PlaceRecognizer:
             self.verifier = LoopVerifier(step_config(config))
         self._last_loop_stamp: float | None = None
         self._epoch = 0
+        #: The fleet sync thread (`fleet_uri`), started by `from_config`; None: no sync.
+        self.fleet: FleetLink | None = None
 
     @property
     def verifying(self) -> bool:
@@ -231,6 +237,7 @@ class PlaceRecognizer:
                 log(f'reset_map_on_start: removed {removed} keyframes')
             recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
                              provider, encoder=encoder)
+            recognizer.fleet = start_fleet_link(config, descriptor_map, log)
         except BaseException:
             descriptor_map.close()
             raise
@@ -320,7 +327,8 @@ class PlaceRecognizer:
         if epoch != self._epoch:
             self._epoch = epoch
             self._last_loop_stamp = None
-        loops = self.loop_candidates(query)
+        # LIO-SAM's [t_query, t_match] cannot name another robot: those go to their own topic
+        loops = [c for c in self.loop_candidates(query) if not c.cross_robot]
         if not loops:
             return None
         last = self._last_loop_stamp
@@ -398,6 +406,8 @@ class PlaceRecognizer:
         query_id = -1 if known is None else known
         candidates = self.selector.query(dmap, descriptor, frame.stamp, query_id=query_id,
                                          query_pose=frame.pose)
+        fleet = cross_robot_candidates(self.fleet, descriptor, frame.stamp, query_id,
+                                       self.selector.config)
         t2 = time.perf_counter()
         query = Query(stamp=frame.stamp, pose=frame.pose, frame_id=frame.frame_id,
                       descriptor=descriptor, kind=kind, candidates=list(candidates),
@@ -405,7 +415,8 @@ class PlaceRecognizer:
                       timings={'encode': t1 - t0, 'search': t2 - t1,
                                **({'depth': t0 - t_depth} if self.depth_provider is not None
                                   else {})},
-                      fallback=kind == 'teacher' and self.use_depth)
+                      fallback=kind == 'teacher' and self.use_depth,
+                      fleet_candidates=fleet)
         if self.verifier is not None:
             # the sensor's depth (frame.depth), never estimated depth: features need metres
             query.features, problem = self.verifier.features(frame)
@@ -431,6 +442,8 @@ class PlaceRecognizer:
                                                  frame_id=query.frame_id,
                                                  attachments=attachments or None)
         self.selector.observe(query.keyframe_id, query.pose)
+        if self.fleet is not None:
+            self.fleet.notify()  # returns at once: the sync thread uploads it
         query.timings['insert'] = time.perf_counter() - t0
         return query.keyframe_id
 
@@ -476,7 +489,10 @@ class PlaceRecognizer:
         return removed
 
     def close(self) -> None:
-        """Close the map (safe to call twice)."""
+        """Stop the fleet sync, then close the map (safe to call twice)."""
+        if self.fleet is not None:
+            self.fleet.stop()
+            self.fleet = None
         if self.map is not None:
             self.map.close()
             self.map = None

@@ -54,10 +54,12 @@ from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.mapping.backend import is_uri
+from dad_ros.pipeline.fleet import fleet_diagnostics
 from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages, static_tf, watchdog
+from dad_ros.ros.cross_robot import CrossRobotLoops
 from dad_ros.ros.services import LATCHED, NodeServices
 from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
@@ -336,6 +338,7 @@ class VprNode(LifecycleNode):
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
         self.pub_markers = self.create_publisher(MarkerArray, '~/markers', LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
+        self.cross_robot = CrossRobotLoops(self, reliable)
 
         self._group_inputs = MutuallyExclusiveCallbackGroup()
         self._group_services = MutuallyExclusiveCallbackGroup()
@@ -741,8 +744,11 @@ class VprNode(LifecycleNode):
                  frame_id: str, stamp_ns: int) -> None:
         if not query.candidates:
             recognizer.loop_closure(query, epoch)  # a new epoch still restarts the timeline
-            return
         try:
+            # inter-robot loops on their own topic (LIO-SAM's pair cannot name a robot)
+            self.cross_robot.publish(query, stamp_ns, self.config.base_frame)
+            if not query.candidates:
+                return
             self.pub_candidates.publish(messages.candidates_message(query.candidates))
             best = query.candidates[0]
             with self.stats.lock:
@@ -878,6 +884,7 @@ class VprNode(LifecycleNode):
             'verification': 'on' if self._verifying else 'off',
             **inputs,
             **{k: v for k, v in self.runtime.items() if k != 'encoder'},
+            **fleet_diagnostics(getattr(self.recognizer, 'fleet', None)),
         }
         no_camera = False
         if self._verifying and self.recognizer is not None \
