@@ -123,3 +123,22 @@ def test_fleet_sync_settings_that_cannot_work_are_refused(values, problem) -> No
     with pytest.raises(ConfigError, match=problem):
         NodeConfig(**values)
     assert NodeConfig(fleet_uri='postgresql:///fleet', fleet_robot='b').fleet_robot == 'b'
+
+
+def test_a_link_that_never_reaches_the_server_says_so(tmp_path) -> None:
+    with DescriptorMap.open(tmp_path / 'b', dim=DIM, fingerprint='m1') as b:
+        b.add_many(descriptors(3), np.arange(3.0))
+        cache_path(tmp_path / 'b').write_bytes(b'not an npz')  # damaged: ignored, not fatal
+        link = FleetLink(b, f'postgresql://postgres@/fleet?host={tmp_path}/nosocket', 'b',
+                         period=0.05)
+        assert link.codes is None
+        link.start()
+        try:
+            assert wait_for(lambda: link.state().since is not None, TIMEOUT)
+            state = link.state()
+            assert state.link.startswith('unreachable since ') and 'cannot reach' in state.error
+            assert state.backlog == -1 and state.uploaded == 0  # the fleet never answered
+        finally:
+            link.stop()
+    with pytest.raises(ValueError, match='robot name'):
+        FleetLink(b, 'postgresql:///fleet', '')

@@ -17,6 +17,7 @@ import bisect
 import contextlib
 import threading
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dad_ros.mapping.descriptor_map import DescriptorMap
-from dad_ros.mapping.errors import MapMismatchError
+from dad_ros.mapping.errors import MapError, MapMismatchError
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.postgres import PostgresMap, Projection
 from dad_ros.mapping.records import make_pose
@@ -165,8 +166,8 @@ def load_codes(path: Path) -> tuple[FleetCodes | None, int]:
                                     data['components'])
             rows = {name: data[name] for name in _ROW_FIELDS}
             return FleetCodes(projection, rows), int(data['uploaded_through'])
-    except (OSError, ValueError, KeyError):
-        return None, -1
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None, -1  # damaged or foreign: the first contact downloads the codes again
 
 
 class FleetLink:
@@ -188,6 +189,8 @@ class FleetLink:
         self._log = log or (lambda text: None)
         self._cache = cache_path(local.location) if cache is None else cache
         self._codes, self._uploaded_through = load_codes(self._cache)
+        if self._codes is not None and self._codes.projection.components.shape[1] != local.dim:
+            self._codes, self._uploaded_through = None, -1  # another model's codes
         #: Whether the upload mark is known (from the fleet, or saved by an earlier run).
         self._mark_known = self._codes is not None
         self._saved_at = -np.inf
@@ -238,7 +241,10 @@ class FleetLink:
             mark, known = self._uploaded_through, self._mark_known
             connected, since, error = self._connected, self._since, self._error
             uploaded, session = self._uploaded, self._session
-        backlog = self._backlog(mark) if known else -1
+        try:
+            backlog = self._backlog(mark) if known else -1
+        except MapError:  # the map was closed under a late /diagnostics call
+            backlog = -1
         codes = self._codes
         return LinkState(connected, since, error, backlog, uploaded,
                          0 if codes is None else len(codes), session)
