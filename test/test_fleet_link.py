@@ -142,3 +142,25 @@ def test_a_link_that_never_reaches_the_server_says_so(tmp_path) -> None:
             link.stop()
     with pytest.raises(ValueError, match='robot name'):
         FleetLink(b, 'postgresql:///fleet', '')
+
+
+def test_a_lower_id_committed_later_is_still_downloaded(tmp_path, fleet_uri) -> None:
+    """Ids are taken at insert, visible at commit: a slow writer's row appears below the top."""
+    x = descriptors(4, seed=5)
+    with DescriptorMap.open(tmp_path / 'b', dim=DIM, fingerprint='m1') as b, \
+            PostgresMap.open(fleet_uri, DIM, 'm1', robot='a') as a, \
+            PostgresMap.open(fleet_uri, DIM, 'm1', robot='c') as c:
+        link = FleetLink(b, fleet_uri, 'b', period=0.05)
+        link.start()
+        try:
+            # connected first: a writable open takes the projection lock an insert holds
+            assert wait_for(lambda: link.codes is not None, TIMEOUT)
+            with a._conn.transaction():  # robot a's add stays uncommitted for a while
+                low = a.add(x[0], 1.0)
+                high = c.add(x[1], 2.0)
+                assert high > low
+                assert wait_for(lambda: link.codes is not None
+                                and list(link.codes.rows['ids']) == [high], TIMEOUT)
+            assert wait_for(lambda: list(link.codes.rows['ids']) == [low, high], TIMEOUT)
+        finally:
+            link.stop()

@@ -36,6 +36,10 @@ __all__ = ['FleetCodes', 'FleetLink', 'LinkState']
 
 #: Keyframes per upload transaction (and between two looks at the stop flag).
 UPLOAD_BATCH = 32
+#: Ids below the highest one held that are asked for again: a writer's id is taken at insert
+#: but visible at commit, so a slower transaction's lower ids can appear after higher ones
+#: (each writer has at most one batch, UPLOAD_BATCH rows, in flight: this covers 32 writers).
+COMMIT_WINDOW = 1024
 #: Shortest interval between two rewrites of the codes file (it holds the projection, MBs).
 SAVE_PERIOD_S = 30.0
 
@@ -94,12 +98,13 @@ class FleetCodes:
         return int(self.rows['ids'].max()) if len(self) else -1
 
     def extended(self, rows: dict[str, np.ndarray]) -> FleetCodes:
-        """These codes plus newly downloaded rows of the same projection."""
+        """These codes plus newly downloaded rows of the same projection (kept in id order)."""
         if not len(rows['ids']):
             return self
         merged = {name: np.concatenate([self.rows[name], rows[name]])
                   for name in _ROW_FIELDS}
-        return FleetCodes(self.projection, merged)
+        order = np.argsort(merged['ids'], kind='stable')
+        return FleetCodes(self.projection, {name: v[order] for name, v in merged.items()})
 
     def search(self, descriptor: np.ndarray, k: int, min_score: float, *, query_id: int,
                query_stamp: float, query_robot: str, query_session: int) -> list[Candidate]:
@@ -301,10 +306,17 @@ class FleetLink:
     def _download(self, fleet: PostgresMap) -> None:
         """Fetch the other robots' rows after the last one held (all after a refit)."""
         codes = self._codes
-        if codes is not None and codes.projection.version != fleet.projection.version:
-            codes = None  # refitted since: every code changed
-        rows = fleet.codes(exclude_robot=self.robot, after=-1 if codes is None else codes.last_id)
-        if int(rows['projection_version']) != fleet.projection.version:
+        after, held = -1, np.empty(0, dtype=np.int64)
+        if codes is not None:  # re-ask a window below the top: later commits of lower ids
+            after = codes.last_id - COMMIT_WINDOW
+            held = codes.rows['ids'][codes.rows['ids'] > after]
+        rows = fleet.codes(exclude_robot=self.robot, after=after, held=held.tolist())
+        version = int(rows['projection_version'])
+        if codes is not None and codes.projection.version != version:
+            codes = None  # refitted since: every code changed, fetch them all
+            rows = fleet.codes(exclude_robot=self.robot)
+            version = int(rows['projection_version'])
+        if version != fleet.projection.version:
             return  # refitted between the two reads: the next cycle downloads everything
         fresh = codes is None
         updated = FleetCodes(fleet.projection, rows) if codes is None else codes.extended(rows)

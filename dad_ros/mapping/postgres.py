@@ -623,13 +623,23 @@ class PostgresMap:
         """The fleet code's projection as of the last insert or open (a robot codes offline)."""
         return self._projection
 
-    def codes(self, exclude_robot: str | None = None, after: int = -1) -> dict[str, np.ndarray]:
-        """Fleet codes and metadata of the readable keyframes with id > ``after`` (offline)."""
-        self._fresh_projection()  # projection_version names the projection these codes use
-        rows = self._conn.execute(
-            'SELECT id, robot, session, stamp, pose, code, local_id FROM keyframes '
-            'WHERE robot IS DISTINCT FROM %s AND id > %s ORDER BY id', (exclude_robot, after),
-            binary=True).fetchall()
+    def codes(self, exclude_robot: str | None = None, after: int = -1,
+              held: Sequence[int] = ()) -> dict[str, np.ndarray]:
+        """Fleet codes and metadata of the readable keyframes with id > ``after`` (offline).
+
+        ``held``: ids above ``after`` the caller has already (not sent again). Ids are taken
+        at insert but become visible at commit, so an incremental download re-asks a window
+        below its highest id, where a slower writer's rows may still appear.
+        """
+        # under the projection lock (shared), so no refit commits between the version and
+        # the codes: projection_version names the projection these codes were made with
+        with self._conn.transaction():
+            self._conn.execute('SELECT pg_advisory_xact_lock_shared(%s)', (PROJECTION_LOCK,))
+            self._fresh_projection()
+            rows = self._conn.execute(
+                'SELECT id, robot, session, stamp, pose, code, local_id FROM keyframes '
+                'WHERE robot IS DISTINCT FROM %s AND id > %s AND NOT id = ANY(%s) ORDER BY id',
+                (exclude_robot, after, [int(k) for k in held]), binary=True).fetchall()
         code_dim = int(self._projection.components.shape[0])
         poses = np.full((len(rows), 7), np.nan)
         for i, r in enumerate(rows):
