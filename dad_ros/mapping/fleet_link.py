@@ -82,12 +82,12 @@ class FleetCodes:
     the seeded projection a fresh fleet map uses before `dad_ros map compact URI`.
     """
 
-    def __init__(self, projection: Projection, rows: dict[str, np.ndarray]) -> None:
+    def __init__(self, projection: Projection, rows: dict[str, np.ndarray],
+                 unit: np.ndarray | None = None) -> None:
         self.projection = projection
         self.rows = rows
-        codes = rows['codes'].astype(np.float32)
-        norms = np.linalg.norm(codes, axis=1, keepdims=True)
-        self._unit = codes / np.maximum(norms, 1e-12)
+        #: The codes as float32 unit rows (what a query is scored against).
+        self._unit = _unit_rows(rows['codes']) if unit is None else unit
 
     def __len__(self) -> int:
         return int(len(self.rows['ids']))
@@ -103,8 +103,10 @@ class FleetCodes:
             return self
         merged = {name: np.concatenate([self.rows[name], rows[name]])
                   for name in _ROW_FIELDS}
+        unit = np.concatenate([self._unit, _unit_rows(rows['codes'])])
         order = np.argsort(merged['ids'], kind='stable')
-        return FleetCodes(self.projection, {name: v[order] for name, v in merged.items()})
+        return FleetCodes(self.projection, {name: v[order] for name, v in merged.items()},
+                          unit[order])
 
     def search(self, descriptor: np.ndarray, k: int, min_score: float, *, query_id: int,
                query_stamp: float, query_robot: str, query_session: int) -> list[Candidate]:
@@ -142,6 +144,12 @@ class FleetCodes:
                          match_pose=make_pose(pose) if np.all(np.isfinite(pose)) else None,
                          match_robot=str(rows['robots'][i]), query_robot=query_robot,
                          query_session=query_session)
+
+
+def _unit_rows(codes: np.ndarray) -> np.ndarray:
+    """Float32 unit rows of downloaded (float16) codes; an all-zero row stays zero."""
+    x = np.asarray(codes, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
 _ROW_FIELDS = ('ids', 'local_ids', 'robots', 'sessions', 'stamps', 'poses', 'codes')
