@@ -26,6 +26,7 @@ import numpy as np
 
 from dad_ros.mapping.descriptor_map import DescriptorMap
 from dad_ros.mapping.errors import MapError, MapMismatchError
+from dad_ros.mapping.index import row_dots
 from dad_ros.mapping.loop_closure import Candidate
 from dad_ros.mapping.postgres import PostgresMap, Projection
 from dad_ros.mapping.records import make_pose
@@ -118,11 +119,13 @@ class FleetCodes:
         """
         if not len(self) or k <= 0:
             return []
-        vec = np.asarray(descriptor, dtype=np.float32).reshape(1, -1)
+        vec = np.asarray(descriptor, dtype=np.float32).ravel()
         vec = vec / max(float(np.linalg.norm(vec)), 1e-12)
-        code = self.projection.codes(vec)[0]
+        # faiss' single-threaded kernel, not BLAS: measured here, a BLAS matrix-vector product
+        # on the loaded 2 cores cost 16-20 ms a keyframe in thread hand-offs (0.4 ms without)
+        code = row_dots(self.projection.components, vec - self.projection.mean)
         code = code / max(float(np.linalg.norm(code)), 1e-12)
-        scores = self._unit @ code
+        scores = row_dots(self._unit, code)
         order = np.argsort(-scores, kind='stable')[:k]
         out: list[Candidate] = []
         for i in order:
