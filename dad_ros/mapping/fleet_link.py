@@ -279,6 +279,9 @@ class FleetLink:
                     self._cycle()
                 except Exception as err:  # noqa: BLE001 - any failure is a lost link: retry
                     self._down(err)
+                    # retry every period, not at each insert: no reconnect churn while offline
+                    self._stop.wait(self.period)
+                    continue
                 self._wake.wait(self.period)
         finally:
             self._disconnect()
