@@ -145,7 +145,7 @@ class PlaceRecognizer:
             self.verifier = LoopVerifier(step_config(config))
         self._last_loop_stamp: float | None = None
         self._epoch = 0
-        #: The fleet sync thread (`fleet_uri`), started by `from_config`; None: no sync.
+        #: The fleet sync thread (`fleet_uri`), started by `start_fleet`; None: no sync.
         self.fleet: FleetLink | None = None
 
     @property
@@ -237,7 +237,6 @@ class PlaceRecognizer:
                 log(f'reset_map_on_start: removed {removed} keyframes')
             recognizer = cls(model, preprocessor, descriptor_map, config, device, use_depth,
                              provider, encoder=encoder)
-            recognizer.fleet = start_fleet_link(config, descriptor_map, log)
         except BaseException:
             descriptor_map.close()
             raise
@@ -247,6 +246,12 @@ class PlaceRecognizer:
         log(f'map {descriptor_map.location}: {len(descriptor_map)} keyframes, session '
             f'{descriptor_map.session}')
         return recognizer
+
+    def start_fleet(self, log: Log | None = None) -> None:
+        """Start the fleet sync thread when `fleet_uri` is set (once; `close` stops it)."""
+        if self.fleet is None:
+            self.fleet = start_fleet_link(self.config, self._open_map(),
+                                          log or (lambda text: None))
 
     def _make_selector(self, config: NodeConfig) -> CandidateSelector:
         from dad_ros.mapping.loop_closure import CandidateSelector

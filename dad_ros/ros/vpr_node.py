@@ -643,6 +643,9 @@ class VprNode(LifecycleNode):
         # what OpenMP reads when the recognizer imports torch (unless something did before)
         wait_policy = os.environ.get('OMP_WAIT_POLICY', '')
         self.recognizer = self._factory(self.config)
+        start_fleet = getattr(self.recognizer, 'start_fleet', None)  # fleet_uri: the sync thread
+        if start_fleet is not None:
+            start_fleet(self.get_logger().info)
         self.stats.map_size = self.recognizer.map_size
         self.runtime = self._describe_runtime(self.recognizer, wait_policy)
         for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
