@@ -59,7 +59,6 @@ from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import NODE_NAME, PARAMETERS, SPECS, NodeConfig, ParamSpec
 from dad_ros.pipeline.recognizer import PlaceRecognizer, Query
 from dad_ros.ros import messages, static_tf, watchdog
-from dad_ros.ros.cross_robot import CrossRobotLoops
 from dad_ros.ros.services import LATCHED, NodeServices
 from dad_ros.ros.watchdog import InputWatchdog
 from dad_ros.ros.worker import FrameBuffer, Worker
@@ -338,7 +337,9 @@ class VprNode(LifecycleNode):
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
         self.pub_markers = self.create_publisher(MarkerArray, '~/markers', LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
-        self.cross_robot = CrossRobotLoops(self, reliable)
+        from dad_ros.ros.cross_robot import CrossRobotLoops
+
+        self.cross_robot = CrossRobotLoops(self, reliable)  # inter-robot loops, typed
 
         self._group_inputs = MutuallyExclusiveCallbackGroup()
         self._group_services = MutuallyExclusiveCallbackGroup()
