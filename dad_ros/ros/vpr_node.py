@@ -58,6 +58,7 @@ from dad_ros.data.frame import Frame, Intrinsics, Pose
 from dad_ros.data.sync import ApproximateTimeSynchronizer
 from dad_ros.errors import ConfigError, DadRosError, ImageFormatError
 from dad_ros.mapping.backend import is_uri
+from dad_ros.pipeline.fleet import fleet_diagnostics
 from dad_ros.pipeline.gate import KeyframeGate, Offer
 from dad_ros.pipeline.node_config import (
     DEPRECATED_NAMES,
@@ -360,6 +361,9 @@ class VprNode(LifecycleNode):
         self.pub_poses = self.create_publisher(PoseArray, '~/candidate_poses', reliable)
         self.pub_markers = self.create_publisher(MarkerArray, '~/markers', LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
+        from dad_ros.ros.cross_robot import CrossRobotLoops
+
+        self.cross_robot = CrossRobotLoops(self, reliable)  # inter-robot loops, typed
 
         self._group_inputs = MutuallyExclusiveCallbackGroup()
         self._group_services = MutuallyExclusiveCallbackGroup()
@@ -687,6 +691,9 @@ class VprNode(LifecycleNode):
         # what OpenMP reads when the recognizer imports torch (unless something did before)
         wait_policy = os.environ.get('OMP_WAIT_POLICY', '')
         self.recognizer = self._factory(self.config)
+        start_fleet = getattr(self.recognizer, 'start_fleet', None)  # fleet_uri: the sync thread
+        if start_fleet is not None:
+            start_fleet(self.get_logger().info)
         self.stats.map_size = self.recognizer.map_size
         self.runtime = self._describe_runtime(self.recognizer, wait_policy)
         for note in self.recognizer.notes:  # e.g. a depth source the DAD record does not name
@@ -788,8 +795,11 @@ class VprNode(LifecycleNode):
                  frame_id: str, stamp_ns: int) -> None:
         if not query.candidates:
             recognizer.loop_closure(query, epoch)  # a new epoch still restarts the timeline
-            return
         try:
+            # inter-robot loops on their own topic (LIO-SAM's pair cannot name a robot)
+            self.cross_robot.publish(query, stamp_ns, self.config.base_frame)
+            if not query.candidates:
+                return
             self.pub_candidates.publish(messages.candidates_message(query.candidates))
             best = query.candidates[0]
             with self.stats.lock:
@@ -925,6 +935,7 @@ class VprNode(LifecycleNode):
             'verification': 'on' if self._verifying else 'off',
             **inputs,
             **{k: v for k, v in self.runtime.items() if k != 'encoder'},
+            **fleet_diagnostics(getattr(self.recognizer, 'fleet', None)),
         }
         no_camera = False
         if self._verifying and self.recognizer is not None \
