@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 IFACE_STAMP := $(VENV)/.interfaces-built
 # Exact versions of everything the development venv holds (pip constraints, `make lock`).
 LOCK := requirements/lock.txt
-EXTRAS := ros,dev,posegraph,openvino,onnx,interfaces,fleet
+EXTRAS := ros,dev,posegraph,openvino,int8,onnx,interfaces,fleet
 TORCH := torch==2.13.0
 
 .PHONY: install interfaces lock test test-fast test-random mutants typecheck bench demo lint params clean

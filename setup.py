@@ -41,6 +41,11 @@ setup(
         'openvino': [
             'openvino>=2025.0,<2027',
         ],
+        # INT8 post-training quantisation (dad_ros.model.quantize), over the openvino extra.
+        'int8': [
+            'openvino>=2025.0,<2027',
+            'nncf>=3.4,<4',
+        ],
         # ONNX export (dad_ros.model.onnx_export) and the onnxruntime backend; imported only
         # by `dad_ros export --format onnx` and `backend: onnxruntime`.
         'onnx': [

@@ -6,14 +6,16 @@ import pytest
 import torch
 
 from dad_ros.errors import ConfigError
-from dad_ros.model import runtime
+from dad_ros.model import policy, runtime
 from dad_ros.model.policy import (
     BUSY_LOAD_PER_CORE,
     CPU_KINDS,
+    INT8_MEASURED_WINS,
     OPENVINO_ENV,
     auto_cpu_plan,
     cpu_busy,
     cpu_kind,
+    int8_units,
     load_per_core,
     openvino_allowed,
 )
@@ -61,10 +63,55 @@ def test_without_openvino_the_plan_is_torch(flags) -> None:
         assert "pip install 'dad_ros[openvino]'" in plan.reason
 
 
-def test_int8_is_never_chosen() -> None:
+def test_int8_is_never_chosen_while_no_cpu_measured_a_win() -> None:
     """INT8 is not measured to win anywhere yet (slower than fp32 without VNNI)."""
-    assert all(auto_cpu_plan(f, load, True).precision in ('fp32', 'bf16')
+    assert not INT8_MEASURED_WINS
+    assert all(auto_cpu_plan(f, load, True, int8=True).precision in ('fp32', 'bf16')
                for f, *_ in TABLE for load in (FREE, BUSY))
+
+
+#: flags -> whether the CPU has int8 units (AMX-INT8, AVX-512 VNNI).
+INT8_UNITS = [(AMX, True), (AVX512_BF16, True), (VNNI, True), (AVX512, False), (AVX2, False),
+              (OLD, False), (AVX2 | {'amx_int8'}, True)]
+
+
+@pytest.mark.parametrize(('flags', 'units'), INT8_UNITS)
+def test_int8_only_where_units_and_a_measured_win(monkeypatch, flags, units) -> None:
+    kind = cpu_kind(flags)
+    assert int8_units(flags) == units
+    # Every kind marked as measured: the units alone decide.
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset(CPU_KINDS))
+    plan = auto_cpu_plan(flags, FREE, openvino=True, int8=True)
+    assert (plan.precision == 'int8') == units
+    if units:
+        assert plan.backend == 'openvino' and plan.reason.startswith(f'{kind} CPU')
+    # Without NNCF or OpenVINO the kind's own row, as without the measurement.
+    assert auto_cpu_plan(flags, FREE, True, int8=False) == auto_cpu_plan(flags, FREE, True)
+    assert auto_cpu_plan(flags, FREE, False, int8=True).precision != 'int8'
+    # Measured elsewhere only: this kind keeps its row.
+    others = frozenset(CPU_KINDS) - {kind}
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', others)
+    assert auto_cpu_plan(flags, BUSY, True, int8=True).precision != 'int8'
+
+
+def test_avx2_stays_fp32_even_if_int8_were_marked_measured(monkeypatch) -> None:
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset({'avx2'}))
+    assert auto_cpu_plan(AVX2, FREE, True, int8=True)[:2] == ('openvino', 'fp32')
+
+
+def test_resolve_runtime_applies_an_int8_plan(monkeypatch) -> None:
+    monkeypatch.setenv(OPENVINO_ENV, '1')
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime, 'nncf_available', lambda: True)
+    monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: VNNI)
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset({'avx512_vnni'}))
+    backend, choice, reason = resolve_runtime('auto', 'auto', CPU, VNNI, FREE)
+    assert (backend, choice.name, choice.dtype) == ('openvino', 'int8', torch.float32)
+    assert reason.startswith('auto chose openvino: avx512_vnni CPU')
+    # An explicit fp32 is kept (on torch: the plan runs int8, not fp32).
+    assert resolve_runtime('fp32', 'auto', CPU, VNNI, FREE)[1].name == 'fp32'
+    monkeypatch.setattr(runtime, 'nncf_available', lambda: False)
+    assert resolve_runtime('auto', 'auto', CPU, VNNI, FREE)[1].name == 'fp32'
 
 
 def test_busy_threshold() -> None:

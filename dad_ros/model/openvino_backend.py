@@ -5,7 +5,8 @@ OpenVINO (the `dad_ros[openvino]` extra) is imported only here, and this module 
 an IR file pair kept in a cache folder under a name derived from everything the graph
 depends on: the weights (hashed in full, see `weights_key`), the kind (teacher/student),
 the input size and the OpenVINO and torch versions. Different weights or another size never
-find a stale graph; a damaged entry is converted again.
+find a stale graph; a damaged entry is converted again. Which graph is compiled (the heads,
+the whole encoder or its INT8 form) follows the precision, see `openvino_graphs.py`.
 """
 
 from __future__ import annotations
@@ -26,16 +27,20 @@ import torch
 from torch import Tensor
 
 from dad_ros.errors import ConfigError
-from dad_ros.model.export import export_heads
+from dad_ros.model.openvino_graphs import convert_graph, graph_for
 
 if TYPE_CHECKING:
+    from dad_ros.model.calibration import CalibrationSpec
     from dad_ros.model.dad import DadModel
 
 LOG = logging.getLogger(__name__)
 #: Bump when the exported graph or the cache layout changes: old entries are then ignored.
-CACHE_FORMAT = 1
-#: OpenVINO's names for the precisions (INFERENCE_PRECISION_HINT).
-OV_PRECISION = {'fp32': 'f32', 'bf16': 'bf16', 'fp16': 'f16'}
+CACHE_FORMAT = 2
+#: OpenVINO's names for the precisions (INFERENCE_PRECISION_HINT). INT8 graphs compute the
+#: layers left unquantised (attention, norms, SALAD) in f32.
+OV_PRECISION = {'fp32': 'f32', 'bf16': 'bf16', 'fp16': 'f16', 'int8': 'f32'}
+#: Precision names of OpenVINO's element types (what a compiled graph reports).
+OV_NAMES = {'f32': 'fp32', 'bf16': 'bf16', 'f16': 'fp16'}
 XML, BIN, META = 'model.xml', 'model.bin', 'meta.json'
 Log = Callable[[str], None]
 
@@ -63,20 +68,33 @@ def weights_key(model: DadModel, kind: str) -> str:
     return fingerprint(state)
 
 
-def entry_meta(model: DadModel, kind: str, size: tuple[int, int]) -> dict[str, Any]:
-    """Everything a conversion depends on; its hash names the cache entry."""
+def entry_meta(model: DadModel, kind: str, size: tuple[int, int], graph: str = 'heads',
+               calibration: CalibrationSpec | None = None) -> dict[str, Any]:
+    """Everything a conversion depends on; its hash names the cache entry.
+
+    An INT8 entry also names NNCF's version and its calibration frames.
+    """
     import openvino
 
-    return {'format': CACHE_FORMAT, 'kind': kind, 'size': list(size),
-            'weights': weights_key(model, kind), 'openvino': openvino.__version__,
-            'torch': torch.__version__}
+    meta = {
+        'format': CACHE_FORMAT, 'kind': kind, 'size': list(size), 'graph': graph,
+        'weights': weights_key(model, kind), 'openvino': openvino.__version__,
+        'torch': torch.__version__}
+    if graph == 'int8':
+        from dad_ros.model.calibration import CalibrationSpec
+        from dad_ros.model.quantize import nncf_available, nncf_version
+
+        meta['nncf'] = nncf_version() if nncf_available() else None
+        meta['calibration'] = (calibration or CalibrationSpec()).meta()
+    return meta
 
 
 def entry_name(meta: dict[str, Any]) -> str:
     """Folder name of a cache entry: kind, size and a hash of the whole meta."""
     digest = hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:24]
     h, w = meta['size']
-    return f'{meta["kind"]}-{h}x{w}-{digest}'
+    graph = meta.get('graph', 'heads')
+    return f'{meta["kind"]}-{h}x{w}-{graph}-{digest}'
 
 
 def _entry_valid(folder: Path, meta: dict[str, Any]) -> bool:
@@ -85,18 +103,6 @@ def _entry_valid(folder: Path, meta: dict[str, Any]) -> bool:
     except (OSError, ValueError):
         return False
     return bool(stored == meta and (folder / XML).is_file() and (folder / BIN).is_file())
-
-
-def convert(model: DadModel, kind: str, size: tuple[int, int]) -> Any:
-    """Export the heads and convert them to an openvino.Model with input [?, C, H, W]."""
-    import openvino as ov
-
-    program = export_heads(model, kind, size)
-    ov_model = ov.convert_model(program)
-    shapes = {inp: ov.PartialShape([-1, 3 if i == 0 else 1, *size])
-              for i, inp in enumerate(ov_model.inputs)}
-    ov_model.reshape(shapes)
-    return ov_model
 
 
 def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
@@ -126,8 +132,9 @@ def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
 
 
 def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir: Path,
-                    log: Log) -> tuple[Any, Path, bool]:
-    """The openvino.Model for (weights, kind, size): from the cache, else converted and stored.
+                    log: Log, graph: str = 'heads', calibration: CalibrationSpec | None = None
+                    ) -> tuple[Any, Path, bool]:
+    """The openvino.Model for (weights, kind, size, graph): from the cache, else made and stored.
 
     Returns:
         (model, entry folder, whether it came from the cache).
@@ -135,7 +142,7 @@ def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir
     """
     import openvino as ov
 
-    meta = entry_meta(model, kind, size)
+    meta = entry_meta(model, kind, size, graph, calibration)
     folder = cache_dir / entry_name(meta)
     if _entry_valid(folder, meta):
         try:
@@ -144,34 +151,39 @@ def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir
             log(f'openvino cache entry {folder} is unreadable ({str(err).splitlines()[0]}); '
                 'converting again')
     start = time.perf_counter()
-    ov_model = convert(model, kind, size)
+    ov_model = convert_graph(model, kind, size, graph, calibration)
     try:
         _store(ov_model, folder, meta)
     except OSError as err:
         log(f'cannot store the openvino conversion in {cache_dir} ({err}); it will be '
             'converted again next start')
-    log(f'openvino: converted the {kind} for {size[0]}x{size[1]} in '
+    log(f'openvino: converted the {kind} ({graph} graph) for {size[0]}x{size[1]} in '
         f'{time.perf_counter() - start:.1f} s -> {folder}')
     return ov_model, folder, False
 
 
 class OpenVinoRunner:
-    """Compiled teacher/student graphs per input size, with the float32 transport in torch.
+    """Compiled teacher/student graphs per input size; the heads graph's transport in torch.
 
     Args:
         model: The fp32 CPU model (kept: new sizes are converted from it on demand, and its
-            aggregator runs the float32 `combine`).
-        precision: fp32, bf16 or fp16 (OpenVINO's inference precision hint).
+            aggregator runs the float32 `combine` after a heads graph).
+        precision: fp32, bf16, fp16 (OpenVINO's inference precision hint) or int8 (the
+            NNCF-quantised graph, the rest in f32).
         num_threads: OpenVINO inference threads; 0: every core of the affinity mask.
         cache_dir: Where conversions are kept (default `default_cache_dir()`).
         log: Receives one line per conversion or cache problem.
         properties: Extra compile_model properties (they override the defaults).
+        graph: heads, whole or int8 (default `graph_for(precision)`: the whole encoder for
+            fp32, its INT8 form for int8, the heads for bf16 / fp16).
+        calibration: The INT8 calibration frames (default `CalibrationSpec()`).
 
     """
 
     def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None,
-                 properties: dict[str, Any] | None = None) -> None:
+                 properties: dict[str, Any] | None = None, graph: str | None = None,
+                 calibration: CalibrationSpec | None = None) -> None:
         import openvino as ov
 
         if model.alpha.device.type != 'cpu':
@@ -182,6 +194,11 @@ class OpenVinoRunner:
             raise ConfigError(msg)
         self.model = model
         self.precision = precision
+        self.graph = graph or graph_for(precision)
+        if (self.graph == 'int8') != (precision == 'int8'):
+            msg = f'the int8 graph runs precision int8 only, got {precision} with {self.graph}'
+            raise ConfigError(msg)
+        self.calibration = calibration
         self.num_threads = num_threads
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.log = log or LOG.info
@@ -211,13 +228,15 @@ class OpenVinoRunner:
         request = self._compiled.get(key)
         if request is None:
             ov_model, folder, cached = load_or_convert(self.model, kind, (key[1], key[2]),
-                                                       self.cache_dir, self.log)
+                                                       self.cache_dir, self.log, self.graph,
+                                                       self.calibration)
             compiled = self._core.compile_model(ov_model, 'CPU', self.compile_config())
             request = compiled.create_infer_request()
             self._compiled[key] = request
             self.entries[key] = (folder, cached)
             ran = self.runtime_precision(kind, (key[1], key[2]))
-            if ran != self.precision:  # the CPU plugin falls back silently: say so
+            # The CPU plugin falls back silently: say so.
+            if ran != OV_NAMES[OV_PRECISION[self.precision]]:
                 self.log(f'openvino: {self.precision} was asked for, the CPU plugin compiled '
                          f'the {kind} for {key[1]}x{key[2]} as {ran} (no {self.precision} '
                          f'units on this CPU)')
@@ -230,8 +249,7 @@ class OpenVinoRunner:
         """
         compiled = self.prepare(kind, size).get_compiled_model()
         ran = compiled.get_property('INFERENCE_PRECISION_HINT').get_type_name()
-        names = {ov_name: name for name, ov_name in OV_PRECISION.items()}
-        return names.get(ran, ran)
+        return OV_NAMES.get(ran, ran)
 
     def __call__(self, kind: str, rgb: Tensor, depth: Tensor | None) -> Tensor:
         """Descriptors [B, D] float32 on the CPU."""
@@ -239,6 +257,8 @@ class OpenVinoRunner:
         inputs = [_host(rgb)] + ([_host(depth)] if kind == 'student' and depth is not None
                                  else [])
         request.infer(inputs)
+        if self.graph != 'heads':  # the descriptor itself
+            return torch.from_numpy(np.array(request.get_output_tensor(0).data, copy=True))
         outs = [torch.from_numpy(np.array(request.get_output_tensor(i).data, copy=True))
                 for i in range(3)]
         with torch.inference_mode():

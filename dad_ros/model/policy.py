@@ -15,8 +15,12 @@ bf16 where bf16 units exist (3.9x fp32 on an AMX CPU; there OpenVINO lost 1.9x o
 and torch kept its speed), INT8 nowhere yet (slower than fp32 without VNNI, not measured
 with it), fp32 otherwise, through OpenVINO on AVX2 (1.05x, 1.46x and 0.91x torch fp32 in
 three runs on oversubscribed cores, geometric mean 1.12x; 1.5x in issue 25's quieter probe).
-The load is part of the reason so a log shows what the choice met; no measured row depends
-on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its first conversion of
+INT8 (NNCF, the ViT's Linear layers) is chosen only on a CPU with int8 units (`amx_int8`,
+`avx512_vnni`) whose kind is in `INT8_MEASURED_WINS`, i.e. where bench/encoder.py measured it
+faster than that kind's row with retrieval kept; on AVX2 it ran slower than fp32 (1347 ms
+against 826 ms in issue 25's probe), and no CPU with int8 units was measured yet, so the set
+is empty. The load is part of the reason so a log shows what the choice met; no measured row
+depends on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its first conversion of
 ViT-B took 17 s to 56 s here; the test suite sets it).
 """
 
@@ -34,6 +38,11 @@ CPU_KINDS = ('amx', 'avx512_bf16', 'avx512_vnni', 'avx512', 'avx2', 'other')
 BUSY_LOAD_PER_CORE = 0.5
 #: Environment variable: 0 keeps `auto` off OpenVINO (explicit `backend: openvino` still works).
 OPENVINO_ENV = 'DAD_ROS_AUTO_OPENVINO'
+#: CPU flags of int8 matrix units: AMX tiles, AVX-512 VNNI dot products.
+INT8_CPU_FLAGS = ('amx_int8', 'avx512_vnni', 'avx512vnni')
+#: CPU kinds where INT8 measured faster than the kind's other row, retrieval kept (none yet:
+#: add a kind only with a bench/encoder.py table from such a CPU in docs/model.md).
+INT8_MEASURED_WINS: frozenset[str] = frozenset()
 
 
 class Plan(NamedTuple):
@@ -57,6 +66,11 @@ def cpu_kind(flags: frozenset[str]) -> str:
     if 'avx2' in flags:
         return 'avx2'
     return 'other'
+
+
+def int8_units(flags: frozenset[str]) -> bool:
+    """Whether the CPU multiplies int8 natively (`INT8_CPU_FLAGS`); AVX2 emulates it."""
+    return any(flag in flags for flag in INT8_CPU_FLAGS)
 
 
 def cpu_busy(load_per_core: float) -> bool:
@@ -88,13 +102,15 @@ def load_per_core() -> float:
     return load / max(1, cores or 1)
 
 
-def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool) -> Plan:
+def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool,
+                  int8: bool = False) -> Plan:
     """Backend and precision for `auto` on a CPU with `flags`, `load` per core.
 
     Args:
         flags: CPU feature flags (`dad_ros.model.precision.cpu_flags`).
         load: Load per core when the encoder starts (`load_per_core`).
         openvino: Whether auto may use OpenVINO (installed, `openvino_allowed`).
+        int8: Whether NNCF is installed (INT8 also needs `openvino`).
 
     Returns:
         The plan, its reason naming the CPU kind and the load that decided it.
@@ -103,6 +119,9 @@ def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool) -> Plan:
     kind = cpu_kind(flags)
     busy = cpu_busy(load)
     where = f'{kind} CPU, load {load:.2f} per core ({"busy" if busy else "free"})'
+    if openvino and int8 and int8_units(flags) and kind in INT8_MEASURED_WINS:
+        return Plan('openvino', 'int8', f'{where}: int8 units, INT8 measured faster here '
+                    'with retrieval kept')
     if kind in ('amx', 'avx512_bf16'):
         return Plan('torch', 'bf16', f'{where}: bf16 units, torch keeps its speed under load')
     if kind == 'avx2' and openvino:

@@ -141,6 +141,8 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
         ConfigError: see `resolve_backend`, `resolve_precision` and `onnx_precision`.
 
     """
+    if precision == 'int8':
+        return int8_runtime(backend, device, flags)
     name, reason = resolve_backend(backend, device)
     if name == 'onnxruntime':
         return name, onnx_precision(precision), reason
@@ -148,11 +150,52 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
     if backend != 'auto' or device.type != 'cpu':
         return name, choice, reason
     flags = precision_mod.cpu_flags() if flags is None else flags
-    plan = auto_cpu_plan(flags, load_per_core() if load is None else load,
-                         openvino_available() and openvino_allowed())
+    openvino = openvino_available() and openvino_allowed()
+    plan = auto_cpu_plan(flags, load_per_core() if load is None else load, openvino,
+                         openvino and nncf_available())
+    if plan.precision == 'int8' and precision == 'auto':
+        return 'openvino', PrecisionChoice(torch.float32, f'auto chose int8: {plan.reason}',
+                                           'int8'), f'auto chose openvino: {plan.reason}'
     if plan.precision != choice.name:
         return 'torch', choice, f'auto chose torch: {choice.name} was asked for ({plan.reason})'
     return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}'
+
+
+def nncf_available() -> bool:
+    """True when NNCF can be imported (`dad_ros[int8]`), which INT8 quantisation needs."""
+    return importlib.util.find_spec('nncf') is not None
+
+
+def int8_runtime(backend: str, device: torch.device, flags: frozenset[str] | None = None
+                 ) -> tuple[str, PrecisionChoice, str]:
+    """(openvino, int8 choice, reason) for an explicit int8: OpenVINO + NNCF on the CPU.
+
+    Runs anywhere OpenVINO does; the reason says whether the CPU has int8 units (without
+    them INT8 measured slower than fp32).
+
+    Raises:
+        ConfigError: a backend other than openvino / auto, a GPU, or a package missing.
+
+    """
+    from dad_ros.model.policy import INT8_CPU_FLAGS, int8_units
+
+    if backend not in ('openvino', 'auto'):
+        msg = f'precision int8 runs on the openvino backend, not {backend}; use openvino or auto'
+        raise ConfigError(msg)
+    name, _ = resolve_backend('openvino', device)
+    if not nncf_available():
+        msg = "precision int8 needs NNCF: pip install 'dad_ros[int8]' (or use fp32)"
+        raise ConfigError(msg)
+    flags = precision_mod.cpu_flags() if flags is None else flags
+    units = (f'CPU reports {", ".join(f for f in INT8_CPU_FLAGS if f in flags)}'
+             if int8_units(flags) else
+             f'CPU reports none of {", ".join(INT8_CPU_FLAGS)}: INT8 is emulated and slower '
+             'than fp32 here')
+    choice = PrecisionChoice(torch.float32, f'int8 was asked for ({units}; ViT Linear layers '
+                             'INT8, the rest fp32)', 'int8')
+    why = ('openvino was asked for' if backend == 'openvino'
+           else 'auto chose openvino: int8 runs there only')
+    return name, choice, why
 
 
 def reduced_copy(model: DadModel, dtype: torch.dtype) -> DadModel:
@@ -229,6 +272,8 @@ class Encoder:
         openvino_properties: Extra OpenVINO compile properties (e.g. ENABLE_CPU_PINNING).
         providers: onnxruntime execution providers in order, a sequence or one
             comma-separated string (empty: the best installed).
+        openvino_graph: heads | whole | int8 (default: the precision's, see
+            `dad_ros.model.openvino_graphs.graph_for`), for measuring one against another.
 
     Not thread-safe: one thread owns an encoder.
     """
@@ -238,7 +283,8 @@ class Encoder:
                  cache_dir: str | os.PathLike[str] | None = None,
                  log: Log | None = None,
                  openvino_properties: dict[str, Any] | None = None,
-                 providers: str | Sequence[str] = ()) -> None:
+                 providers: str | Sequence[str] = (),
+                 openvino_graph: str | None = None) -> None:
         self.log = log or LOG.info
         if device is not None:
             from dad_ros.util.device import resolve_device
@@ -260,7 +306,7 @@ class Encoder:
             from dad_ros.model.openvino_backend import OpenVinoRunner
 
             self._runner = OpenVinoRunner(model, self.precision, num_threads, cache_dir,
-                                          self.log, openvino_properties)
+                                          self.log, openvino_properties, openvino_graph)
         elif self.backend == 'onnxruntime':
             from dad_ros.model.onnx_backend import OnnxRuntimeRunner
 
