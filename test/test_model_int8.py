@@ -17,11 +17,15 @@ from dad_ros.model.calibration import CalibrationSpec, calibration_batches, rend
 from dad_ros.model.fidelity import compare
 from dad_ros.model.runtime import Encoder, resolve_runtime
 
-#: INT8 against fp32 on the tiny test model (random weights, 8 ViT Linears quantised):
-#: measured min cosine 0.9993 on `student_batch`; the bound leaves 10x that distance to 1.
-#: (ViT-B/14 at 322 px: see docs/model.md, bench/encoder.py.)
+#: INT8 against fp32 on the tiny test model (random weights, 8 ViT Linears quantised, 16
+#: calibration frames): measured min cosine 0.9996 on `student_batch` (AMD EPYC, AVX2); the
+#: bound leaves 17x that distance to 1, for CPUs whose int8 kernels round otherwise (VNNI,
+#: AMX). (ViT-B/14 at 322 px: docs/model.md, bench/encoder.py.)
 INT8_MIN_COSINE = 0.993
-#: Top-1 agreement of forest queries against a forest database, INT8 vs fp32, tiny model.
+#: The same over 16 forest frames of another seed: measured min 0.9940 (median 0.9989).
+INT8_MIN_COSINE_FOREST = 0.98
+#: Top-1 agreement of 8 forest queries against 8 database frames, INT8 vs fp32: measured 7 of
+#: 8 (the changed one a near-tie, 3.4e-4 apart in fp32); the bound allows two.
 INT8_MIN_TOP1 = 0.75
 CPU = torch.device('cpu')
 AVX2 = frozenset({'avx2', 'fma'})
@@ -140,7 +144,7 @@ def test_int8_fidelity_against_fp32(int8_encoder, model) -> None:
         ref = model.student(*frames).numpy()
     out = int8_encoder.student(*frames).numpy()
     fid = compare(ref[::2], ref[1::2], out[::2], out[1::2])
-    assert fid.min_cosine >= INT8_MIN_COSINE and fid.top1_agreement >= INT8_MIN_TOP1
+    assert fid.min_cosine >= INT8_MIN_COSINE_FOREST and fid.top1_agreement >= INT8_MIN_TOP1
 
 
 @pytest.mark.slow  # an OpenVINO conversion and an NNCF calibration (tens of seconds)

@@ -203,6 +203,22 @@ def test_openvino_agrees_with_torch_and_batch_is_dynamic(model, batch, ov_fp32) 
     one = ov_fp32.student(batch[0][1:2], batch[1][1:2])  # batch 1 through the same graph
     torch.testing.assert_close(one[0], ov_fp32.student(*batch)[1], atol=1e-5, rtol=0)
     assert len(ov_fp32._runner.entries) == 2
+    # fp32 compiles the whole encoder: one graph, the descriptor its only output.
+    assert all('-whole-' in folder.name for folder, _ in ov_fp32._runner.entries.values())
+    request = ov_fp32._runner.prepare('student', (126, 154))
+    assert len(request.get_compiled_model().outputs) == 1
+
+
+@pytest.mark.slow  # an OpenVINO conversion (seconds)
+def test_openvino_fp32_heads_graph_matches_the_whole_graph(model, batch, ov_cache,
+                                                           ov_fp32) -> None:
+    heads = Encoder(model, 'fp32', 'openvino', cache_dir=ov_cache, log=lambda _line: None,
+                    openvino_graph='heads')
+    got = heads.teacher(batch[0])
+    assert len(heads._runner.prepare('teacher', (126, 154)).get_compiled_model().outputs) == 3
+    assert cosine(got, ov_fp32.teacher(batch[0])).min() >= FP32_MIN_COSINE
+    with pytest.raises(ConfigError, match='int8'):
+        Encoder(model, 'fp32', 'openvino', cache_dir=ov_cache, openvino_graph='int8')
 
 
 @pytest.mark.slow  # an OpenVINO conversion (seconds)
@@ -213,8 +229,8 @@ def test_openvino_bf16_within_the_measured_bound(model, batch, ov_cache, ov_fp32
     assert cosine(got_t, teacher).min() >= BF16_MIN_COSINE
     assert cosine(got_s, student).min() >= BF16_MIN_COSINE
     torch.testing.assert_close(got_s.norm(dim=-1), torch.ones(3), atol=1e-6, rtol=0)
-    # Same weights and size as ov_fp32: both graphs came from the cache.
-    assert all(cached for _folder, cached in enc._runner.entries.values())
+    # bf16 compiles the heads (the transport stays fp32 torch): not fp32's whole graph.
+    assert all('-heads-' in folder.name for folder, _ in enc._runner.entries.values())
 
 
 def test_openvino_cache_key_follows_weights_kind_and_size(model) -> None:
