@@ -114,15 +114,24 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
                     return fn(x)
 
             fns[f'torch.compile {label}'] = run
-    ov_variants = [('openvino fp32', 'fp32', {}),
-                   # OpenVINO's own thread choice under the latency hint (the old setting)
-                   ('openvino fp32, its thread choice', 'fp32', {'INFERENCE_NUM_THREADS': '0'})]
+    ov_variants: list[tuple[str, str, dict[str, str], str | None]] = [
+        ('openvino fp32', 'fp32', {}, None),  # the whole encoder in one graph
+        ('openvino fp32 heads graph, torch transport', 'fp32', {}, 'heads'),
+        # OpenVINO's own thread choice under the latency hint (the old setting)
+        ('openvino fp32, its thread choice', 'fp32', {'INFERENCE_NUM_THREADS': '0'}, None),
+        # the default hint with OpenVINO's own stream and thread choice
+        ('openvino fp32, throughput hint', 'fp32', {'PERFORMANCE_HINT': 'THROUGHPUT',
+                                                    'NUM_STREAMS': '0'}, None)]
     if args.bf16:
-        ov_variants.append(('openvino bf16', 'bf16', {}))
-    for label, precision, props in ov_variants:
+        ov_variants.append(('openvino bf16', 'bf16', {}, None))
+    if args.int8:
+        ov_variants.append(('openvino int8', 'int8', {}, None))
+    for label, precision, props, graph in ov_variants:
+        if any(skip in label for skip in args.skip):
+            continue
         try:
             enc = Encoder(model, precision, 'openvino', num_threads=args.threads,
-                          openvino_properties=props, **quiet)
+                          openvino_properties=props, openvino_graph=graph, **quiet)
         except ConfigError as err:
             notes[label] = str(err)
             continue
@@ -130,6 +139,8 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
         enc.prepare(['teacher'], [args.image_size])
         notes[f'{label} start-up'] = f'{time.perf_counter() - start:.1f} s'
         fns[label] = enc.teacher
+    if any(skip in 'onnxruntime fp32' for skip in args.skip):
+        return _default(model, quiet, fns, notes)
     try:
         ort = Encoder(model, 'fp32', 'onnxruntime', num_threads=args.threads, **quiet)
         start = time.perf_counter()
@@ -138,6 +149,14 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
         fns['onnxruntime fp32'] = ort.teacher
     except ConfigError as err:
         notes['onnxruntime fp32'] = str(err)
+    return _default(model, quiet, fns, notes)
+
+
+def _default(model: Any, quiet: dict[str, Any], fns: dict[str, Callable[[Any], Any]],
+             notes: dict[str, str]) -> tuple[dict[str, Callable[[Any], Any]], dict[str, str]]:
+    """Note which row the default (auto/auto) encoder runs."""
+    from dad_ros.model.runtime import Encoder
+
     default = Encoder(model, 'auto', 'auto', **quiet)
     notes['default (auto/auto)'] = default.describe()
     row = f'{default.backend} {default.precision}'
@@ -183,6 +202,10 @@ def main() -> None:
     parser.add_argument('--compile', action='store_true', help='also time torch.compile')
     parser.add_argument('--bf16', action=argparse.BooleanOptionalAction, default=None,
                         help='time the bf16 rows (default: where the CPU has bf16 units)')
+    parser.add_argument('--int8', action=argparse.BooleanOptionalAction, default=True,
+                        help='time OpenVINO INT8 (NNCF, ViT Linear layers; needs nncf)')
+    parser.add_argument('--skip', nargs='*', default=[], metavar='TEXT',
+                        help='leave out OpenVINO / onnxruntime rows whose label has TEXT')
     parser.add_argument('--busy', type=int, default=0, metavar='N',
                         help='busy processes (one core each) running during the whole run')
     args = parser.parse_args()
