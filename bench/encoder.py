@@ -8,9 +8,13 @@ a database from another). The thread policy (`apply_thread_policy`) is applied b
 starts, as the CLI and node do. The header names the CPU model, its kind for the auto policy
 and the load average; `--busy N` adds N busy processes for the whole run. bf16 rows are
 left out on CPUs without bf16 units (emulated there, about 6x slower than fp32) unless
-`--bf16`. Targets: the default (auto/auto) path >= 3.5x faster than fp32 at batch 1 on AMX,
->= 2.5x on AVX2, with top-1 agreement >= 99%; the plain functional forward row checks the
-model adds no overhead over hand-written torch (teacher / plain <= 1.05).
+`--bf16`. OpenVINO rows: fp32 as the whole encoder in one graph (the default graph), as
+the heads graph with the transport in torch, with OpenVINO's own thread choice and with the
+throughput hint; INT8 (NNCF, the ViT blocks' Linear layers, 16 forest calibration frames;
+`--no-int8` leaves it out); `--skip TEXT` leaves out rows by label. Targets: the default
+(auto/auto) path >= 3.5x faster than fp32 at batch 1 on AMX, >= 2.5x on AVX2, with top-1
+agreement >= 99%; the plain functional forward row checks the model adds no overhead over
+hand-written torch (teacher / plain <= 1.05).
 """
 
 from __future__ import annotations
