@@ -77,6 +77,7 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
 
     from dad_ros.errors import ConfigError
     from dad_ros.model.runtime import Encoder
+    from dad_ros.sim.quantise_frames import ForestCalibration
 
     quiet = {'log': lambda _m: None, 'cache_dir': cache}
     fns: dict[str, Callable[[Any], Any]] = {}
@@ -135,7 +136,9 @@ def build_variants(model: Any, args: argparse.Namespace, cache: str
             continue
         try:
             enc = Encoder(model, precision, 'openvino', num_threads=args.threads,
-                          openvino_properties=props, openvino_graph=graph, **quiet)
+                          openvino_properties=props, openvino_graph=graph,
+                          calibration=ForestCalibration() if precision == 'int8' else None,
+                          **quiet)
         except ConfigError as err:
             notes[label] = str(err)
             continue

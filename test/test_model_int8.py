@@ -13,9 +13,10 @@ from model_support import SIZE, student_batch, tiny_student
 from dad_ros.errors import ConfigError
 from dad_ros.model import Preprocessor
 from dad_ros.model import runtime as runtime_mod
-from dad_ros.model.calibration import CalibrationSpec, calibration_batches, render_views
+from dad_ros.model.calibration import calibration_batches
 from dad_ros.model.fidelity import compare
 from dad_ros.model.runtime import Encoder, resolve_runtime
+from dad_ros.sim.quantise_frames import ForestCalibration
 
 #: INT8 against fp32 on the tiny test model (random weights, 8 ViT Linears quantised, 16
 #: calibration frames): measured min cosine 0.9996 on `student_batch` (AMD EPYC, AVX2); the
@@ -38,8 +39,8 @@ def model():
 
 
 def test_calibration_frames_are_seeded_forest_views() -> None:
-    spec = CalibrationSpec(count=5, seed=3)
-    first, again = render_views(spec, (42, 56)), render_views(spec, (42, 56))
+    spec = ForestCalibration(count=5, seed=3)
+    first, again = spec.views((42, 56)), spec.views((42, 56))
     assert len(first) == 5
     for (rgb, depth), (rgb2, depth2) in zip(first, again, strict=True):
         assert rgb.shape == (42, 56, 3) and rgb.dtype == np.uint8 and depth.shape == (42, 56)
@@ -47,14 +48,14 @@ def test_calibration_frames_are_seeded_forest_views() -> None:
         np.testing.assert_array_equal(depth, depth2)
         assert np.isfinite(depth).mean() > 0.2  # the view sees the forest, not only sky
     assert not np.array_equal(first[0][0], first[1][0])  # different places and looks
-    other = render_views(CalibrationSpec(count=5, seed=4), (42, 56))
+    other = ForestCalibration(count=5, seed=4).views((42, 56))
     assert not np.array_equal(first[0][0], other[0][0])
-    assert spec.meta() != CalibrationSpec(count=6, seed=3).meta()
+    assert spec.meta() != ForestCalibration(count=6, seed=3).meta()
 
 
 def test_calibration_batches_are_preprocessed_network_inputs() -> None:
     pre = Preprocessor(image_size=SIZE, num_clusters=16)
-    batches = calibration_batches(CalibrationSpec(count=3), pre, batch=2)
+    batches = calibration_batches(ForestCalibration(count=3), pre, batch=2)
     assert [tuple(rgb.shape) for rgb, _ in batches] == [(2, 3, *SIZE), (1, 3, *SIZE)]
     depth = torch.cat([d for _, d in batches])
     assert depth.shape == (3, 1, *SIZE) and 0 <= depth.min() and depth.max() <= 1
@@ -100,7 +101,8 @@ def int8_cache(tmp_path_factory) -> Path:
 @pytest.fixture(scope='module')
 def int8_encoder(model, int8_cache) -> Encoder:
     lines: list[str] = []
-    enc = Encoder(model, 'int8', 'openvino', cache_dir=int8_cache, log=lines.append)
+    enc = Encoder(model, 'int8', 'openvino', cache_dir=int8_cache, log=lines.append,
+                  calibration=ForestCalibration())
     enc.prepare(['student'], list(SIZE))
     assert any('int8 graph' in line for line in lines), lines
     return enc
@@ -139,7 +141,7 @@ def test_int8_fidelity_against_fp32(int8_encoder, model) -> None:
     torch.testing.assert_close(got.norm(dim=-1), torch.ones(3), atol=1e-5, rtol=0)
     # Retrieval: queries from one forest traversal against a database from another.
     pre = Preprocessor(image_size=SIZE, num_clusters=model.config.num_clusters)
-    frames = calibration_batches(CalibrationSpec(count=16, seed=9), pre, batch=16)[0]
+    frames = calibration_batches(ForestCalibration(count=16, seed=9), pre, batch=16)[0]
     with torch.inference_mode():
         ref = model.student(*frames).numpy()
     out = int8_encoder.student(*frames).numpy()
@@ -152,14 +154,17 @@ def test_int8_is_cached_per_weights_and_calibration(int8_encoder, model, int8_ca
     from dad_ros.model.openvino_backend import entry_meta, entry_name
 
     folder, _ = int8_encoder._runner.entries[('student', *SIZE)]
-    again = Encoder(model, 'int8', 'openvino', cache_dir=int8_cache, log=lambda _m: None)
+    again = Encoder(model, 'int8', 'openvino', cache_dir=int8_cache, log=lambda _m: None,
+                    calibration=ForestCalibration())
     again.prepare(['student'], list(SIZE))
     assert again._runner.entries[('student', *SIZE)] == (folder, True)
-    name = entry_name(entry_meta(model, 'student', SIZE, 'int8', CalibrationSpec()))
+    name = entry_name(entry_meta(model, 'student', SIZE, 'int8', ForestCalibration()))
     assert name == folder.name
-    assert entry_name(entry_meta(model, 'student', SIZE, 'int8', CalibrationSpec(8))) != name
+    assert entry_name(entry_meta(model, 'student', SIZE, 'int8', ForestCalibration(8))) != name
     assert entry_name(entry_meta(model, 'student', SIZE, 'whole')) != name
     tuned = copy.deepcopy(model)
     with torch.no_grad():
         tuned.depth_embed.weight.mul_(1.5)
-    assert entry_name(entry_meta(tuned, 'student', SIZE, 'int8', CalibrationSpec())) != name
+    assert entry_name(entry_meta(tuned, 'student', SIZE, 'int8', ForestCalibration())) != name
+    with pytest.raises(ConfigError, match='calibration frames'):
+        Encoder(model, 'int8', 'openvino', cache_dir=int8_cache)

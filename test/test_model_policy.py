@@ -105,13 +105,15 @@ def test_resolve_runtime_applies_an_int8_plan(monkeypatch) -> None:
     monkeypatch.setattr(runtime, 'nncf_available', lambda: True)
     monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: VNNI)
     monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset({'avx512_vnni'}))
-    backend, choice, reason = resolve_runtime('auto', 'auto', CPU, VNNI, FREE)
+    backend, choice, reason = resolve_runtime('auto', 'auto', CPU, VNNI, FREE, calibration=True)
     assert (backend, choice.name, choice.dtype) == ('openvino', 'int8', torch.float32)
     assert reason.startswith('auto chose openvino: avx512_vnni CPU')
-    # An explicit fp32 is kept (on torch: the plan runs int8, not fp32).
-    assert resolve_runtime('fp32', 'auto', CPU, VNNI, FREE)[1].name == 'fp32'
-    monkeypatch.setattr(runtime, 'nncf_available', lambda: False)
+    # Without calibration frames at hand auto does not quantise.
     assert resolve_runtime('auto', 'auto', CPU, VNNI, FREE)[1].name == 'fp32'
+    # An explicit fp32 is kept (on torch: the plan runs int8, not fp32).
+    assert resolve_runtime('fp32', 'auto', CPU, VNNI, FREE, calibration=True)[1].name == 'fp32'
+    monkeypatch.setattr(runtime, 'nncf_available', lambda: False)
+    assert resolve_runtime('auto', 'auto', CPU, VNNI, FREE, calibration=True)[1].name == 'fp32'
 
 
 def test_busy_threshold() -> None:

@@ -1,70 +1,36 @@
-"""Calibration frames for post-training quantisation: forest views the project renders itself.
+"""Calibration frames for post-training quantisation: what the quantiser reads, not who renders.
 
-INT8 quantisation needs the activation ranges of frames like the ones the robot will see.
-The simulated forest (`dad_ros.sim.forest`) gives RGB and depth of the same views, with each
-traversal in its own light and season, without a dataset to download; the frames are seeded,
-so a quantised graph is reproducible and its cache key can name them (`CALIBRATION_FORMAT`,
-count, seed). Views come from several traversals, round robin, so every look is sampled.
+INT8 needs the activation ranges of frames like the ones the robot will see. The model layer
+only defines what a source of such frames provides (`CalibrationSource`); the project's own
+source is the simulated forest, `dad_ros.sim.quantise_frames.ForestCalibration` (seeded views
+in several lights and seasons, RGB and depth, no dataset to download). A source names its
+frames in `meta()`, which goes into the INT8 cache key, so other frames never reuse a graph.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from torch import Tensor
 
 from dad_ros.model.preprocess import Preprocessor
 
-#: Bump when the frames for a given (count, seed, size) change: cached INT8 graphs then
-#: no longer match and are quantised again.
-CALIBRATION_FORMAT = 1
-#: Traversals the frames are drawn from (each its own appearance).
-TRAVERSALS = 4
-#: Metres between two calibration views along one traversal.
-SPACING_M = 15.0
+
+class CalibrationSource(Protocol):
+    """Frames to calibrate on, and what names them (for the cache key)."""
+
+    def meta(self) -> dict[str, int | str]:
+        """Everything that fixes the frames (format, count, seed...)."""
+
+    def views(self, size: tuple[int, int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(uint8 RGB [H, W, 3], depth in metres [H, W]) frames of about (H, W) = size."""
 
 
-@dataclass(frozen=True)
-class CalibrationSpec:
-    """Which calibration frames: how many, from which forest, at which network input size."""
-
-    count: int = 16
-    seed: int = 0
-
-    def meta(self) -> dict[str, int]:
-        """The part of a cache key that names these frames."""
-        return {'calibration_format': CALIBRATION_FORMAT, 'count': self.count, 'seed': self.seed}
-
-
-def render_views(spec: CalibrationSpec, camera_size: tuple[int, int]
-                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(uint8 RGB [H, W, 3], depth in metres [H, W]) of `spec.count` forest views.
-
-    `camera_size` is (height, width) of the rendered image.
-    """
-    from dad_ros.sim.forest import Camera, Forest, camera_pose, plan_traversal
-
-    per = -(-spec.count // TRAVERSALS)
-    forest = Forest(seed=spec.seed, path_length=SPACING_M * (per + 20) * 2)
-    cam = Camera(width=camera_size[1], height=camera_size[0])
-    travs = [plan_traversal(forest, i, SPACING_M * per, SPACING_M) for i in range(TRAVERSALS)]
-    views = []
-    for k in range(spec.count):
-        trav = travs[k % TRAVERSALS]
-        x, y, yaw = camera_pose(forest, trav, float(k // TRAVERSALS))
-        views.append(forest.render(x, y, yaw, cam, trav.appearance))
-    return views
-
-
-def calibration_batches(spec: CalibrationSpec, pre: Preprocessor, batch: int = 1
+def calibration_batches(source: CalibrationSource, pre: Preprocessor, batch: int = 1
                         ) -> list[tuple[Tensor, Tensor]]:
-    """Preprocessed (rgb [b, 3, h, w], depth [b, 1, h, w]) batches of the calibration views.
-
-    Rendered at the network's input size (4:3 views would be squeezed for a square input
-    anyway, as the Pillow resize does for camera frames).
-    """
-    views = render_views(spec, pre.image_size)
+    """Preprocessed (rgb [b, 3, h, w], depth [b, 1, h, w]) batches of the source's frames."""
+    views = source.views(pre.image_size)
     out = []
     for i in range(0, len(views), batch):
         chunk = views[i:i + batch]

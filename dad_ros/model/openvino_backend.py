@@ -30,7 +30,7 @@ from dad_ros.errors import ConfigError
 from dad_ros.model.openvino_graphs import convert_graph, graph_for
 
 if TYPE_CHECKING:
-    from dad_ros.model.calibration import CalibrationSpec
+    from dad_ros.model.calibration import CalibrationSource
     from dad_ros.model.dad import DadModel
 
 LOG = logging.getLogger(__name__)
@@ -69,7 +69,7 @@ def weights_key(model: DadModel, kind: str) -> str:
 
 
 def entry_meta(model: DadModel, kind: str, size: tuple[int, int], graph: str = 'heads',
-               calibration: CalibrationSpec | None = None) -> dict[str, Any]:
+               calibration: CalibrationSource | None = None) -> dict[str, Any]:
     """Everything a conversion depends on; its hash names the cache entry.
 
     An INT8 entry also names NNCF's version and its calibration frames.
@@ -81,11 +81,10 @@ def entry_meta(model: DadModel, kind: str, size: tuple[int, int], graph: str = '
         'weights': weights_key(model, kind), 'openvino': openvino.__version__,
         'torch': torch.__version__}
     if graph == 'int8':
-        from dad_ros.model.calibration import CalibrationSpec
         from dad_ros.model.quantize import nncf_available, nncf_version
 
         meta['nncf'] = nncf_version() if nncf_available() else None
-        meta['calibration'] = (calibration or CalibrationSpec()).meta()
+        meta['calibration'] = calibration.meta() if calibration is not None else None
     return meta
 
 
@@ -132,7 +131,8 @@ def _store(ov_model: Any, folder: Path, meta: dict[str, Any]) -> None:
 
 
 def load_or_convert(model: DadModel, kind: str, size: tuple[int, int], cache_dir: Path,
-                    log: Log, graph: str = 'heads', calibration: CalibrationSpec | None = None
+                    log: Log, graph: str = 'heads',
+                    calibration: CalibrationSource | None = None
                     ) -> tuple[Any, Path, bool]:
     """The openvino.Model for (weights, kind, size, graph): from the cache, else made and stored.
 
@@ -176,14 +176,15 @@ class OpenVinoRunner:
         properties: Extra compile_model properties (they override the defaults).
         graph: heads, whole or int8 (default `graph_for(precision)`: the whole encoder for
             fp32, its INT8 form for int8, the heads for bf16 / fp16).
-        calibration: The INT8 calibration frames (default `CalibrationSpec()`).
+        calibration: The INT8 calibration frames (needed for int8, e.g.
+            `dad_ros.sim.quantise_frames.ForestCalibration()`).
 
     """
 
     def __init__(self, model: DadModel, precision: str, num_threads: int = 0,
                  cache_dir: str | os.PathLike[str] | None = None, log: Log | None = None,
                  properties: dict[str, Any] | None = None, graph: str | None = None,
-                 calibration: CalibrationSpec | None = None) -> None:
+                 calibration: CalibrationSource | None = None) -> None:
         import openvino as ov
 
         if model.alpha.device.type != 'cpu':
@@ -197,6 +198,10 @@ class OpenVinoRunner:
         self.graph = graph or graph_for(precision)
         if (self.graph == 'int8') != (precision == 'int8'):
             msg = f'the int8 graph runs precision int8 only, got {precision} with {self.graph}'
+            raise ConfigError(msg)
+        if self.graph == 'int8' and calibration is None:
+            msg = ('precision int8 needs calibration frames: pass calibration='
+                   'dad_ros.sim.quantise_frames.ForestCalibration() (or another source)')
             raise ConfigError(msg)
         self.calibration = calibration
         self.num_threads = num_threads

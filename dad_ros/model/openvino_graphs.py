@@ -13,56 +13,20 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import torch
 
 from dad_ros.errors import ConfigError
 from dad_ros.model.export import MAX_BATCH, example_inputs, export_heads
+from dad_ros.model.ov_types import OvModel
 
 if TYPE_CHECKING:
-    from dad_ros.model.calibration import CalibrationSpec
+    from dad_ros.model.calibration import CalibrationSource
     from dad_ros.model.dad import DadModel
 
 #: Graph forms, see the module docstring.
 GRAPHS = ('heads', 'whole', 'int8')
-
-
-class OvOutput(Protocol):
-    """An op's output value (openvino.Output): who produced it."""
-
-    def get_node(self) -> OvNode:
-        """The op that produced the value."""
-
-
-class OvNode(Protocol):
-    """The part of an openvino.Node used here."""
-
-    def get_type_name(self) -> str:
-        """The op type, e.g. 'MatMul'."""
-
-    def get_friendly_name(self) -> str:
-        """The name the converter gave the op."""
-
-    def input_value(self, index: int) -> OvOutput:
-        """The value feeding input `index`."""
-
-    def input_values(self) -> list[OvOutput]:
-        """The values feeding every input."""
-
-
-class OvModel(Protocol):
-    """The part of openvino.Model used here (OpenVINO ships no type information)."""
-
-    @property
-    def inputs(self) -> list[object]:
-        """The model's input ports."""
-
-    def reshape(self, shapes: dict[object, object]) -> None:
-        """Set the input shapes."""
-
-    def get_ops(self) -> list[OvNode]:
-        """Every op of the graph."""
 
 
 def graph_for(precision: str) -> str:
@@ -88,11 +52,11 @@ def export_descriptor(model: DadModel, kind: str, size: tuple[int, int]
 
 
 def convert_graph(model: DadModel, kind: str, size: tuple[int, int], graph: str,
-                  calibration: CalibrationSpec | None = None) -> OvModel:
+                  calibration: CalibrationSource | None = None) -> OvModel:
     """The openvino.Model of one graph form, inputs [?, C, H, W].
 
     Raises:
-        ConfigError: an unknown graph form, or int8 without NNCF.
+        ConfigError: an unknown graph form, or int8 without NNCF or calibration frames.
 
     """
     import openvino as ov
@@ -108,9 +72,11 @@ def convert_graph(model: DadModel, kind: str, size: tuple[int, int], graph: str,
         for i, inp in enumerate(ov_model.inputs)}
     ov_model.reshape(shapes)
     if graph == 'int8':
-        from dad_ros.model.calibration import CalibrationSpec
         from dad_ros.model.quantize import block_linear_nodes, quantize_int8
 
-        return quantize_int8(ov_model, model, kind, size, calibration or CalibrationSpec(),
+        if calibration is None:
+            msg = 'the int8 graph needs calibration frames (a CalibrationSource)'
+            raise ConfigError(msg)
+        return quantize_int8(ov_model, model, kind, size, calibration,
                              block_linear_nodes(program))
     return ov_model

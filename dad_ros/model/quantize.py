@@ -6,7 +6,7 @@ attention itself, LayerNorm and all of SALAD (heads, transport, normalisations) 
 SALAD's heads held most of bf16's error (docs/model.md) and F_d is what DAD trains. Which
 nodes are the block Linears is read from torch.export's module stack, not guessed from
 names, so the choice holds for any architecture preset. NNCF (`nncf`, the `dad_ros[int8]`
-extra) is imported only here. Calibration uses forest frames (`calibration.py`).
+extra) is imported only here. Calibration frames come from a `CalibrationSource`.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ import torch
 from dad_ros.errors import ConfigError
 
 if TYPE_CHECKING:
-    from dad_ros.model.calibration import CalibrationSpec
+    from dad_ros.model.calibration import CalibrationSource
     from dad_ros.model.dad import DadModel
-    from dad_ros.model.openvino_graphs import OvModel, OvNode
+    from dad_ros.model.ov_types import OvModel, OvNode
 
 #: Module paths (as torch.export records them) whose Linear layers are quantised.
 BLOCK_LINEAR = re.compile(r'(^|\.)backbone\.blocks\.\d+\.')
@@ -74,15 +74,15 @@ def ignored_ops(ov_model: OvModel, keep: Iterable[str]) -> list[str]:
 
 
 def quantize_int8(ov_model: OvModel, model: DadModel, kind: str, size: tuple[int, int],
-                  spec: CalibrationSpec, keep: Iterable[str]) -> OvModel:
-    """The INT8 form of a whole-encoder graph, calibrated on `spec`'s forest frames.
+                  source: CalibrationSource, keep: Iterable[str]) -> OvModel:
+    """The INT8 form of a whole-encoder graph, calibrated on `source`'s frames.
 
     Args:
         ov_model: The fp32 whole-encoder openvino.Model (`openvino_graphs.convert_graph`).
         model: The model it came from (its preprocessing limits: clusters, patch size).
         kind: teacher or student (the student also gets the depth frames).
         size: Network input (H, W) the frames are preprocessed to.
-        spec: Which calibration frames.
+        source: The calibration frames (`dad_ros.sim.quantise_frames.ForestCalibration`).
         keep: FX names of the Linear nodes to quantise (`block_linear_nodes`).
 
     Raises:
@@ -105,7 +105,7 @@ def quantize_int8(ov_model: OvModel, model: DadModel, kind: str, size: tuple[int
                        num_clusters=model.config.num_clusters)
     items = [[np.ascontiguousarray(rgb.numpy())] + ([np.ascontiguousarray(depth.numpy())]
                                                       if kind == 'student' else [])
-             for rgb, depth in calibration_batches(spec, pre)]
+             for rgb, depth in calibration_batches(source, pre)]
     scope = nncf.IgnoredScope(names=ignored_ops(ov_model, keep), validate=False)
     logger = logging.getLogger('nncf')
     level = logger.level

@@ -32,7 +32,7 @@ import importlib.util
 import logging
 import os
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -43,6 +43,9 @@ from dad_ros.model.dad import DadModel
 from dad_ros.model.export import KINDS
 from dad_ros.model.policy import auto_cpu_plan, load_per_core, openvino_allowed
 from dad_ros.model.precision import PrecisionChoice, resolve_precision
+
+if TYPE_CHECKING:
+    from dad_ros.model.calibration import CalibrationSource
 
 LOG = logging.getLogger(__name__)
 #: Values of every `--backend` flag and `backend` parameter.
@@ -129,13 +132,13 @@ def onnx_precision(name: str) -> PrecisionChoice:
 
 
 def resolve_runtime(precision: str, backend: str, device: torch.device,
-                    flags: frozenset[str] | None = None, load: float | None = None
-                    ) -> tuple[str, PrecisionChoice, str]:
+                    flags: frozenset[str] | None = None, load: float | None = None,
+                    calibration: bool = False) -> tuple[str, PrecisionChoice, str]:
     """(backend, precision choice, backend reason) for the flags, with `auto` by policy.
 
     On a CPU `auto` follows `auto_cpu_plan` (CPU flags and load per core, read now unless
-    given); an explicit precision keeps the plan's backend only where the plan runs that
-    precision, else torch.
+    given; INT8 only with NNCF and `calibration` frames at hand); an explicit precision
+    keeps the plan's backend only where the plan runs that precision, else torch.
 
     Raises:
         ConfigError: see `resolve_backend`, `resolve_precision` and `onnx_precision`.
@@ -152,7 +155,7 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
     flags = precision_mod.cpu_flags() if flags is None else flags
     openvino = openvino_available() and openvino_allowed()
     plan = auto_cpu_plan(flags, load_per_core() if load is None else load, openvino,
-                         openvino and nncf_available())
+                         openvino and calibration and nncf_available())
     if plan.precision == 'int8' and precision == 'auto':
         return 'openvino', PrecisionChoice(torch.float32, f'auto chose int8: {plan.reason}',
                                            'int8'), f'auto chose openvino: {plan.reason}'
@@ -274,6 +277,8 @@ class Encoder:
             comma-separated string (empty: the best installed).
         openvino_graph: heads | whole | int8 (default: the precision's, see
             `dad_ros.model.openvino_graphs.graph_for`), for measuring one against another.
+        calibration: INT8 calibration frames (`dad_ros.sim.quantise_frames.ForestCalibration`):
+            precision int8 needs them, and `auto` considers INT8 only with them.
 
     Not thread-safe: one thread owns an encoder.
     """
@@ -284,7 +289,8 @@ class Encoder:
                  log: Log | None = None,
                  openvino_properties: dict[str, Any] | None = None,
                  providers: str | Sequence[str] = (),
-                 openvino_graph: str | None = None) -> None:
+                 openvino_graph: str | None = None,
+                 calibration: CalibrationSource | None = None) -> None:
         self.log = log or LOG.info
         if device is not None:
             from dad_ros.util.device import resolve_device
@@ -297,7 +303,8 @@ class Encoder:
         model.eval()
         self.device = model.alpha.device
         self.descriptor_dim = model.descriptor_dim
-        self.backend, choice, backend_reason = resolve_runtime(precision, backend, self.device)
+        self.backend, choice, backend_reason = resolve_runtime(
+            precision, backend, self.device, calibration=calibration is not None)
         self.dtype = choice.dtype
         self.precision = choice.name
         self.reasons = (choice.reason, backend_reason)
@@ -306,7 +313,8 @@ class Encoder:
             from dad_ros.model.openvino_backend import OpenVinoRunner
 
             self._runner = OpenVinoRunner(model, self.precision, num_threads, cache_dir,
-                                          self.log, openvino_properties, openvino_graph)
+                                          self.log, openvino_properties, openvino_graph,
+                                          calibration)
         elif self.backend == 'onnxruntime':
             from dad_ros.model.onnx_backend import OnnxRuntimeRunner
 
