@@ -14,6 +14,34 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+class OvOutput(Protocol):
+    """An op's output value (`openvino.Output`): who produced it."""
+
+    def get_node(self) -> OvNode:
+        """The op that produced the value."""
+        ...
+
+
+class OvNode(Protocol):
+    """An `openvino.Node`: one op of a graph."""
+
+    def get_type_name(self) -> str:
+        """The op type, e.g. 'MatMul'."""
+        ...
+
+    def get_friendly_name(self) -> str:
+        """The name the converter gave the op."""
+        ...
+
+    def input_value(self, index: int) -> OvOutput:
+        """The value feeding input `index`."""
+        ...
+
+    def input_values(self) -> list[OvOutput]:
+        """The values feeding every input."""
+        ...
+
+
 class OvModel(Protocol):
     """An `openvino.Model`: a converted or read graph, not yet compiled."""
 
@@ -24,6 +52,10 @@ class OvModel(Protocol):
 
     def reshape(self, shapes: Mapping[object, object]) -> None:
         """Give each input port (key) a new partial shape (value)."""
+        ...
+
+    def get_ops(self) -> list[OvNode]:
+        """Every op of the graph (INT8 quantisation picks the ViT's Linear layers from them)."""
         ...
 
 
@@ -72,15 +104,24 @@ class OvInferRequest(Protocol):
         ...
 
 
-class OvEntryMeta(TypedDict):
-    """What an OpenVINO cache entry was converted from; its hash names the entry."""
-
+class _OvEntryBase(TypedDict):
     format: int
     kind: str
     size: list[int]
+    graph: str
     weights: str
     openvino: str
     torch: str
+
+
+class OvEntryMeta(_OvEntryBase, total=False):
+    """What an OpenVINO cache entry was converted from; its hash names the entry.
+
+    An INT8 entry also names NNCF's version and its calibration frames.
+    """
+
+    nncf: str | None
+    calibration: dict[str, int | str] | None
 
 
 class OrtSessionOptions(Protocol):
