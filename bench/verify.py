@@ -272,16 +272,20 @@ def main() -> None:
     parser.add_argument('--features-cache', type=Path, default=None, metavar='FILE',
                         help='pickle of the extracted features: read when it exists (same '
                         'seeds and sizes are the caller\'s business), written otherwise')
+    parser.add_argument('--style', choices=tuple(gen.STYLES), default='default',
+                        help='pair generator style (`hard`: species, undergrowth, blur, '
+                        'exposure, sensor noise, depth sensor models; dad_ros.sim.pairs)')
     parser.add_argument('--calibrate', choices=('tail', 'median'), default='tail',
                         help='with --tune: the PnP covariance factor puts the 92nd percentile '
                         '(tail) or the median of the NEES on chi2(6)\'s')
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
     seeds = gen.TUNING_SEEDS if args.tune else gen.HELDOUT_SEEDS
-    specs = gen.plan_set(seeds, args.true_per_seed, args.false_per_seed, size=args.size)
+    specs = gen.plan_set(seeds, args.true_per_seed, args.false_per_seed, size=args.size,
+                         style=args.style)
     config = VerifyConfig()
     print(f'{"tuning" if args.tune else "held-out"} seeds {dict(seeds)}, {len(specs)} pairs, '
-          f'{args.size[0]}x{args.size[1]}', file=sys.stderr)
+          f'{args.size[0]}x{args.size[1]}, style {args.style}', file=sys.stderr)
     features = _features(specs, config, args.features_cache)
     if args.tune:
         chosen, pre = sweep(features, config)

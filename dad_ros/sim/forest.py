@@ -42,6 +42,7 @@ WORLD_COLUMNS = 100
 MAX_PATH_LENGTH = 10_000.0
 KINDS = ('forward', 'reverse', 'partial')
 LAYOUTS = ('forest', 'plantation')
+SPECIES = ('classic', 'varied')
 FRAME_ID = 'camera_color_optical_frame'
 
 
@@ -228,6 +229,12 @@ class Forest:
             detail, because the default tiles are smooth and shrubs and canopy use
             screen-locked texture coordinates. With detail, shrubs also keep their
             world-fixed outline (by default their top edge turns with the camera).
+        species: 'classic' (4 bark types, the default) or 'varied': three more bark species
+            (birch-like pale bark with dark lenticels, pine-like plates, smooth grey beech) and
+            moss and stone patches on the ground, drawn from their own random stream (the
+            classic forest of a seed is unchanged). A plantation stays one species.
+        undergrowth: density (0-1) of extra low ferns and saplings between the trees, from
+            their own random stream; 0 (the default) adds none.
 
     """
 
@@ -236,9 +243,14 @@ class Forest:
     far = 60.0
 
     def __init__(self, seed: int = 0, path_length: float = 200.0, tree_spacing: float = 4.0,
-                 max_range: float = 40.0, *, layout: str = 'forest', detail: float = 0.0) -> None:
+                 max_range: float = 40.0, *, layout: str = 'forest', detail: float = 0.0,
+                 species: str = 'classic', undergrowth: float = 0.0) -> None:
         if layout not in LAYOUTS:
             raise ConfigError(f'unknown forest layout {layout!r} (choose from {LAYOUTS})')
+        if species not in SPECIES:
+            raise ConfigError(f'unknown forest species {species!r} (choose from {SPECIES})')
+        if not 0.0 <= undergrowth <= 1.0:
+            raise ConfigError(f'undergrowth must be within 0-1, got {undergrowth}')
         if not 0.0 <= detail <= 1.5:
             raise ConfigError(f'detail must be within 0-1.5, got {detail}')
         if not 30 <= path_length <= MAX_PATH_LENGTH:
@@ -260,6 +272,12 @@ class Forest:
         else:
             self._make_trees(rng, tree_spacing)
         self._make_textures(rng)
+        self.species = species
+        self.undergrowth = float(undergrowth)
+        if species == 'varied':  # own streams: the classic forest's draws stay as they were
+            self._make_species(np.random.default_rng([self.seed, 15]))
+        if self.undergrowth > 0:
+            self._make_undergrowth(np.random.default_rng([self.seed, 13]))
         if self.detail > 0:  # its own stream: the default forest's random draws stay as they were
             self._make_detail(np.random.default_rng([self.seed, 9]))
         self._shadow_cache: dict[Appearance, _Raster] = {}
@@ -430,6 +448,58 @@ class Forest:
         self.ground_albedo = (mix * litter_col + (1 - mix) * grass_col).astype(np.float32)
         self.dirt_albedo = (np.array([0.5, 0.42, 0.32]) * (0.8 + 0.4 * grass[:, :, None])
                             ).astype(np.float32)
+
+    def _make_species(self, rng: np.random.Generator) -> None:
+        """Three more bark species and ground materials (`species='varied'`).
+
+        Why: every trunk of the classic forest wears one of four similar brown noise barks,
+        and the ground is grass and litter only; a real stand mixes pale, plated and smooth
+        barks, moss and stones, which changes what SIFT finds and how often it repeats.
+        """
+        birch = 0.85 + 0.3 * tileable_noise(rng, (64, 64), (4, 4), octaves=2)
+        lenticels = tileable_noise(rng, (64, 64), (32, 2), octaves=1) > 0.72  # dark dashes
+        birch[lenticels] *= 0.3
+        plates = tileable_noise(rng, (64, 64), (6, 4), octaves=2)
+        pine = 0.5 + 0.7 * (np.abs(plates - 0.5) > 0.06)  # plates with dark cracks
+        beech = 0.85 + 0.25 * tileable_noise(rng, (64, 64), (2, 2), octaves=3)
+        extra = np.stack([birch, pine * (0.8 + 0.4 * plates), beech]).astype(np.float32)
+        self.bark = np.concatenate([self.bark, extra]).astype(self.bark.dtype)
+        self.bark_colors = np.concatenate([self.bark_colors, np.array(
+            [[0.78, 0.76, 0.7], [0.5, 0.3, 0.2], [0.5, 0.5, 0.48]], dtype=np.float32)])
+        n = self.bark.shape[0]
+        t = self.trunks
+        if self.layout == 'plantation':
+            t['bark'] = np.full(t['bark'].shape, int(rng.integers(0, n)), dtype=np.int64)
+        else:
+            t['bark'] = rng.integers(0, n, t['bark'].size)
+        moss = tileable_noise(rng, (128, 128), (12, 12), octaves=3)
+        stones = tileable_noise(rng, (128, 128), (24, 24), octaves=2) > 0.7
+        albedo = self.ground_albedo.copy()
+        moss_col = np.array([0.2, 0.36, 0.1], dtype=np.float32) * (0.7 + 0.6 * moss[:, :, None])
+        wet = np.clip(moss * 2.0 - 0.9, 0, 1)[:, :, None]
+        albedo = wet * moss_col + (1 - wet) * albedo
+        albedo[stones] = np.array([0.52, 0.52, 0.5], dtype=np.float32) * (
+            0.8 + 0.4 * moss[stones][:, None])
+        self.ground_albedo = albedo.astype(np.float32)
+
+    def _make_undergrowth(self, rng: np.random.Generator) -> None:
+        """Low ferns and saplings scattered off the path (`undergrowth` > 0), as small shrubs."""
+        x0, y0, x1, y1 = self.bounds
+        count = int(self.undergrowth * (x1 - x0) * (y1 - y0) / 6.0)
+        x = rng.uniform(x0, x1, count)
+        y = rng.uniform(y0, y1, count)
+        r = rng.uniform(0.12, 0.4, count)
+        h = rng.uniform(0.15, 0.8, count)
+        keep = self.path_distance.sample(x, y) > self.path_half_width + r + 0.1
+        s = self.shrubs
+        self.shrubs = {
+            'x': np.concatenate([s['x'], x[keep].astype(np.float32)]),
+            'y': np.concatenate([s['y'], y[keep].astype(np.float32)]),
+            'r': np.concatenate([s['r'], r[keep].astype(np.float32)]),
+            'h': np.concatenate([s['h'], h[keep].astype(np.float32)]),
+            'phase': np.concatenate([s['phase'], rng.uniform(
+                0, 2 * math.pi, int(keep.sum())).astype(np.float32)]),
+        }
 
     # -- geometry queries -------------------------------------------------------------------------
 

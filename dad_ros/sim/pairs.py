@@ -8,8 +8,11 @@ fixed by a pair's spec, so a set is reproducible from its seeds, and tuning seed
 with held-out seeds.
 
 The renderer is `dad_ros.sim.forest.Forest` with `detail` texture (its default tiles are too
-smooth for local features, see docs/verify.md). Poses are the body frame (x forward, z up) at
-the camera's mount height; the camera's optical frame is `OPTICAL_IN_BODY` in it.
+smooth for local features, see docs/verify.md). A `Style` makes a set harder: the `hard`
+preset adds bark species, ground materials and undergrowth to the forest, and per image motion
+blur, exposure error, sensor noise and another depth sensor's model (`dad_ros.sim.sensor`);
+the `default` style renders what earlier versions did. Poses are the body frame (x forward,
+z up) at the camera's mount height; the camera's optical frame is `OPTICAL_IN_BODY` in it.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ if TYPE_CHECKING:
     from dad_ros.sim.forest import Forest
 
 #: Forests already built, by (seed, layout): planning and rendering share them.
-ForestCache = dict[tuple[int, str], 'Forest']
+ForestCache = dict[tuple[int, str, str], 'Forest']
 
 #: Forest seeds the defaults were tuned on, and seeds nothing was tuned on.
 TUNING_SEEDS = {'forest': (11, 12, 13), 'plantation': (21, 22, 23)}
@@ -38,6 +41,50 @@ HELDOUT_SEEDS = {'forest': (31, 32, 33), 'plantation': (41, 42, 43)}
 KINDS = ('true', 'far', 'alias')
 PLANTATION_SPACING = 3.0
 LOOKS = 6  # appearances drawn from Appearance.for_traversal(seed, 0..LOOKS-1)
+
+
+@dataclass(frozen=True)
+class Style:
+    """How hard a generated set is: forest variety and per-image camera defects.
+
+    Each pair draws its own defects (from its noise seed) within these bounds; both images of a
+    pair come from one depth sensor (a robot revisits with the camera it had).
+
+    Attributes:
+        species: the forest's bark and ground variety ('classic' or 'varied').
+        undergrowth: density of extra ferns and saplings (0-1).
+        blur_px: motion-blur length of an image is uniform in [0, blur_px] pixels (at 640 px
+            width; scaled with the image).
+        exposure_stops: an image's exposure error is uniform in +-exposure_stops stops.
+        read_noise_dn, shot_gain: sensor noise (`sensor.sensor_noise`), at most these; each
+            image draws a fraction of them.
+        depth_models: depth sensors a pair draws from (`sensor.DEPTH_MODELS`).
+
+    """
+
+    species: str = 'classic'
+    undergrowth: float = 0.0
+    blur_px: float = 0.0
+    exposure_stops: float = 0.0
+    read_noise_dn: float = 0.0
+    shot_gain: float = 0.0
+    depth_models: tuple[str, ...] = ('quadratic',)
+
+    def __post_init__(self) -> None:
+        from dad_ros.sim.sensor import DEPTH_MODELS
+
+        unknown = [m for m in self.depth_models if m not in DEPTH_MODELS]
+        if unknown or not self.depth_models:
+            raise ValueError(f'unknown depth models {unknown} (choose from {DEPTH_MODELS})')
+
+
+#: Named styles: `default` is the original generator, `hard` the harder, more varied one.
+STYLES = {
+    'default': Style(),
+    'hard': Style(species='varied', undergrowth=0.5, blur_px=6.0, exposure_stops=0.8,
+                  read_noise_dn=4.0, shot_gain=0.5,
+                  depth_models=('quadratic', 'active_stereo', 'passive_stereo', 'tof')),
+}
 
 
 @dataclass(frozen=True)
@@ -55,6 +102,7 @@ class PairSpec:
         match_look, query_look: traversal index of each image's appearance.
         noise_seed: seeds depth noise and holes.
         width, height: image size.
+        style: name of the `Style` it is rendered with (`STYLES`).
 
     """
 
@@ -69,6 +117,7 @@ class PairSpec:
     noise_seed: int
     width: int = 640
     height: int = 480
+    style: str = 'default'
 
     @property
     def is_true(self) -> bool:
@@ -129,14 +178,23 @@ def camera_pose(x: float, y: float, yaw: float, mount_height: float = 1.5) -> np
 # ----------------------------------------------------------------------------------- planning
 
 
-def _forest(seed: int, layout: str, cache: ForestCache | None = None) -> Forest:
+def _style(name: str) -> Style:
+    if name not in STYLES:
+        raise ValueError(f'unknown pair style {name!r} ({tuple(STYLES)})')
+    return STYLES[name]
+
+
+def _forest(seed: int, layout: str, cache: ForestCache | None = None,
+            style: str = 'default') -> Forest:
     from dad_ros.sim.forest import Forest
 
-    key = (seed, layout)
+    key = (seed, layout, style)
     if cache is not None and key in cache:
         return cache[key]
     spacing = PLANTATION_SPACING if layout == 'plantation' else 4.0
-    forest = Forest(seed, path_length=200.0, tree_spacing=spacing, layout=layout, detail=1.0)
+    look = _style(style)
+    forest = Forest(seed, path_length=200.0, tree_spacing=spacing, layout=layout, detail=1.0,
+                    species=look.species, undergrowth=look.undergrowth)
     if cache is not None:
         cache[key] = forest
     return forest
@@ -223,17 +281,19 @@ def _alias_query(forest: Forest, match: tuple[float, float, float],
 
 def plan_pairs(seed: int, layout: str, n_true: int, n_false: int, *,
                size: tuple[int, int] = (640, 480), max_distance: float = 4.0,
-               max_yaw_deg: float = 30.0) -> list[PairSpec]:
+               max_yaw_deg: float = 30.0, style: str = 'default') -> list[PairSpec]:
     """Specs of `n_true` revisits and `n_false` look-alike false pairs in one forest.
 
     In a plantation half the false pairs are lattice aliases, half far apart; in a forest all
-    are far apart. Deterministic in its arguments.
+    are far apart. Deterministic in its arguments. A non-default style's ids start with its
+    initial (`hf31-true-000`), so sets of two styles never share an id.
     """
     from dad_ros.sim.forest import LAYOUTS
 
     if layout not in LAYOUTS:
         raise ValueError(f'unknown layout {layout!r} ({LAYOUTS})')
-    forest = _forest(seed, layout)
+    forest = _forest(seed, layout, style=style)
+    prefix = '' if style == 'default' else style[0]
     rng = np.random.default_rng([seed, 77, len(layout)])
     specs: list[PairSpec] = []
     wanted = [('true', n_true)]
@@ -254,20 +314,20 @@ def plan_pairs(seed: int, layout: str, n_true: int, n_false: int, *,
             if query is None:
                 continue
             a, b = _looks(rng)
-            name = f'{layout[0]}{seed}-{kind}-{made:03d}'
+            name = f'{prefix}{layout[0]}{seed}-{kind}-{made:03d}'
             specs.append(PairSpec(id=name, seed=seed, layout=layout, kind=kind, match=match,
                                   query=query, match_look=a, query_look=b,
                                   noise_seed=int(rng.integers(0, 2**31)), width=size[0],
-                                  height=size[1]))
+                                  height=size[1], style=style))
             made += 1
     return specs
 
 
 def plan_set(seeds: Mapping[str, tuple[int, ...]], n_true: int, n_false: int,
-             size: tuple[int, int] = (640, 480)) -> list[PairSpec]:
+             size: tuple[int, int] = (640, 480), style: str = 'default') -> list[PairSpec]:
     """Specs of every seed of a set (e.g. TUNING_SEEDS)."""
     return [spec for layout, group in seeds.items() for seed in group
-            for spec in plan_pairs(seed, layout, n_true, n_false, size=size)]
+            for spec in plan_pairs(seed, layout, n_true, n_false, size=size, style=style)]
 
 
 # ---------------------------------------------------------------------------------- rendering
@@ -294,18 +354,50 @@ def render_pair(spec: PairSpec, cache: ForestCache | None = None,
     """Render both images of a pair (depth with noise sigma = depth_noise * Z^2 and holes)."""
     from dad_ros.sim.forest import Appearance, Camera
 
-    forest = _forest(spec.seed, spec.layout, cache)
+    forest = _forest(spec.seed, spec.layout, cache, spec.style)
     cam = Camera(width=spec.width, height=spec.height)
+    style = _style(spec.style)
+    sensor = sensor_of(spec)
     images = []
     for index, (pose, look) in enumerate(((spec.query, spec.query_look),
                                           (spec.match, spec.match_look))):
         rgb, depth = forest.render(*pose, cam, Appearance.for_traversal(spec.seed, look),
-                                   depth_noise=depth_noise,
+                                   depth_noise=depth_noise if sensor == 'quadratic' else 0.0,
                                    noise_seed=spec.noise_seed % 1_000_000 * 2 + index)
+        if style != Style():
+            rgb, depth = _defects(rgb, depth, cam.fx, style, sensor,
+                                  np.random.default_rng([spec.noise_seed, index, 5]))
         rng = np.random.default_rng([spec.noise_seed, index])
         images.append((rgb, _holes(depth, rng)))
     (qr, qd), (mr, md) = images
     return RenderedPair(spec, qr, qd, mr, md, cam.intrinsics())
+
+
+def sensor_of(spec: PairSpec) -> str:
+    """The depth sensor model a pair is rendered with (drawn from its style's models)."""
+    models = _style(spec.style).depth_models
+    # the style's draws use their own stream: the default style's images stay as they were
+    return models[int(np.random.default_rng([spec.noise_seed, 5]).integers(0, len(models)))]
+
+
+def _defects(rgb: np.ndarray, depth: np.ndarray, fx: float, style: Style, sensor: str,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One image's camera defects: depth sensor model, exposure, motion blur, noise."""
+    from dad_ros.sim import sensor as sim
+
+    if sensor == 'active_stereo':
+        depth = sim.active_stereo(depth, rng, fx)
+    elif sensor == 'passive_stereo':
+        depth = sim.passive_stereo(depth, rgb, rng, fx)
+    elif sensor == 'tof':
+        depth = sim.tof(depth, rgb, rng)
+    rgb = sim.exposure(rgb, float(rng.uniform(-style.exposure_stops, style.exposure_stops)))
+    blur = float(rng.uniform(0.0, style.blur_px)) * rgb.shape[1] / 640.0
+    # mostly sideways: a turning robot smears columns more than rows
+    rgb = sim.motion_blur(rgb, blur, float(rng.normal(0.0, 0.35)))
+    level = float(rng.uniform(0.25, 1.0))
+    rgb = sim.sensor_noise(rgb, rng, style.read_noise_dn * level, style.shot_gain * level)
+    return rgb, depth
 
 
 def render_all(specs: Iterable[PairSpec], progress: bool = False,
