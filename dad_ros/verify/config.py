@@ -47,6 +47,10 @@ class VerifyConfig:
             agree within this fraction of their median (no 3-D point on a silhouette).
         ratio: Lowe's ratio test (best distance < ratio x second best).
         mutual: also require the match to be the query feature's nearest neighbour.
+        root_sift: compare descriptors as RootSIFT (Arandjelovic and Zisserman 2012: L1
+            normalised, square-rooted, so Euclidean distance is the Hellinger kernel), at
+            matching time; stored descriptors stay plain SIFT. Measured on the hard tuning
+            pairs (docs/verify.md).
         pnp_method: 'magsac' (OpenCV USAC MAGSAC++, P3P samples) or 'sqpnp' (classic RANSAC
             with SQPnP); the same poses on the tuning pairs, MAGSAC 6x faster on rejections.
         reproj_px: PnP RANSAC inlier threshold, pixels.
@@ -109,6 +113,7 @@ class VerifyConfig:
     depth_edge_ratio: float = 0.05
     ratio: float = 0.85
     mutual: bool = True
+    root_sift: bool = False
     pnp_method: str = 'magsac'
     reproj_px: float = 3.0
     ransac_iterations: int = 1000

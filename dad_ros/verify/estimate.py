@@ -140,15 +140,18 @@ class Verification:
 # ------------------------------------------------------------------------------- matching
 
 
-def _float_descriptors(features: Features) -> tuple[np.ndarray, np.ndarray]:
+def _float_descriptors(features: Features, root: bool = False) -> tuple[np.ndarray, np.ndarray]:
     desc = features.descriptors.astype(np.float32)
+    if root:  # RootSIFT: sqrt of the L1-normalised descriptor (unit L2 norm)
+        desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-6))
     return desc, np.einsum('ij,ij->i', desc, desc)
 
 
-def descriptor_distances(query: Features, match: Features) -> np.ndarray:
-    """[query, match] squared SIFT distances (float32, one BLAS product)."""
-    dq, nq = _float_descriptors(query)
-    dm, nm = _float_descriptors(match)
+def descriptor_distances(query: Features, match: Features, root_sift: bool = False,
+                         ) -> np.ndarray:
+    """[query, match] squared SIFT (or RootSIFT) distances (float32, one BLAS product)."""
+    dq, nq = _float_descriptors(query, root_sift)
+    dm, nm = _float_descriptors(match, root_sift)
     dist = dq @ dm.T
     dist *= -2.0
     dist += nq[:, None]
@@ -399,7 +402,7 @@ class _Context:
         self.distances = distances
         if pairs is None and len(query) >= 2 and len(match) >= 2:
             if self.distances is None:
-                self.distances = descriptor_distances(query, match)
+                self.distances = descriptor_distances(query, match, cfg.root_sift)
             pairs = match_features(query, match, cfg.ratio, cfg.mutual, self.distances)
         if pairs is None:
             pairs = (np.zeros(0, np.int64), np.zeros(0, np.int64))
