@@ -83,7 +83,8 @@ def main() -> None:
     sets = [('tuning', _load(args.tuning))]
     if args.heldout is not None:
         sets.append(('held-out', _load(args.heldout)))
-    variants = [('defaults', {})] + [_variant(v) for v in args.variant]
+    variants: list[tuple[str, dict[str, float | int | bool]]] = [('defaults', {})]
+    variants += [_variant(v) for v in args.variant]
     print('| variant | recovered (0.2 m, 2 deg) | outside | wrong | false accepts | NEES median,'
           ' < 12.59 | verify p95 ms | true rejected by | recovered per depth sensor |')
     print('|---|---|---|---|---|---|---|---|---|')
