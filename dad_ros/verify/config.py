@@ -43,6 +43,10 @@ class VerifyConfig:
             depth lies within [min_depth_m, max_depth_m]. Depth noise grows with range squared.
         mask_dilate_px: the valid-depth detection mask is dilated by this many pixels, so
             keypoints on the rim of a trunk are kept.
+        detect_without_depth: detect SIFT in the whole image, not only where depth is valid;
+            keypoints without depth keep a NaN point and serve as the 2-D side of PnP (the
+            query's pixels need no depth, and `both_directions` lifts the other side). For
+            sparse depth (stereo on untextured areas, short-range time of flight).
         depth_edge_ratio: a keypoint is lifted only if the valid depths of its 3x3 window
             agree within this fraction of their median (no 3-D point on a silhouette).
         ratio: Lowe's ratio test (best distance < ratio x second best).
@@ -110,6 +114,7 @@ class VerifyConfig:
     min_depth_m: float = 0.2
     max_depth_m: float = 20.0
     mask_dilate_px: int = 2
+    detect_without_depth: bool = False
     depth_edge_ratio: float = 0.05
     ratio: float = 0.85
     mutual: bool = True

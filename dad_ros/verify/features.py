@@ -236,7 +236,8 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
         grid = (cfg.clahe_grid, cfg.clahe_grid)
         gray = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=grid).apply(gray)
     sift = cv2.SIFT.create(cfg.max_features, 3, cfg.contrast_threshold, 10.0, 1.6, cv2.CV_8U)
-    keypoints, descriptors = sift.detectAndCompute(gray, mask)
+    keypoints, descriptors = sift.detectAndCompute(
+        gray, None if cfg.detect_without_depth else mask)
     if descriptors is None or not keypoints:
         return Features(empty.keypoints, empty.descriptors, empty.points, camera, coverage)
     from dad_ros.verify.undistort import undistort_pixels
