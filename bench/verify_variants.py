@@ -48,6 +48,25 @@ def _variant(text: str) -> tuple[str, dict[str, float | int | bool]]:
     return name, changes
 
 
+#: depth_sigma_rel2 a user would configure for each generated sensor (`dad_ros.sim.sensor`):
+#: stereo 0.08 px / (f b) and 0.25 px / (f b) at f = 466 px (640 px, 69 deg); ToF's
+#: 2 mm + 0.2 % is about 0.001 Z^2 at 3 m, like the renderer's own.
+SENSOR_SIGMA = {'quadratic': 0.001, 'active_stereo': 0.0034, 'passive_stereo': 0.0045,
+                'tof': 0.001}
+
+
+def run(features: Sequence[PairFeatures], cfg: VerifyConfig,
+        per_sensor: bool) -> list[PairRecord]:
+    """Verify every pair; with `per_sensor`, under its sensor's configured depth noise."""
+    if not per_sensor:
+        return evaluate(features, cfg)
+    out: list[PairRecord] = []
+    for item in features:
+        sigma = SENSOR_SIGMA[sensor_of(item.spec)]
+        out += evaluate([item], cfg.replace(depth_sigma_rel2=sigma))
+    return out
+
+
 def line(name: str, records: Sequence[PairRecord]) -> str:
     """One summary line: recall, wrong, false accepts, NEES, p95 time, reasons, per sensor."""
     s = summarise(records)
@@ -78,6 +97,9 @@ def main() -> None:
                         help='a VerifyConfig variant (repeatable); "defaults" always runs')
     parser.add_argument('--calibrate', action='store_true', help='per variant, the PnP '
                         'covariance factor calibrated on the tuning records (tail)')
+    parser.add_argument('--sensor-sigma', action='store_true', help='each pair verified '
+                        'with its depth sensor\'s depth_sigma_rel2 (SENSOR_SIGMA), as a user '
+                        'configures it for the camera')
     args = parser.parse_args()
     cv2.setNumThreads(1)
     sets = [('tuning', _load(args.tuning))]
@@ -90,17 +112,17 @@ def main() -> None:
     print('|---|---|---|---|---|---|---|---|---|')
     for name, changes in variants:
         cfg = VerifyConfig().replace(**changes)
-        tuned = evaluate(sets[0][1], cfg)
+        tuned = run(sets[0][1], cfg, args.sensor_sigma)
         if args.calibrate:
             try:
                 cfg = cfg.replace(cov_inflation=round(calibrate_tail(tuned, cfg), 2))
-                tuned = evaluate(sets[0][1], cfg)
+                tuned = run(sets[0][1], cfg, args.sensor_sigma)
             except ValueError as err:
                 print(f'{name}: no calibration ({err})')
         factor = f' (k={cfg.cov_inflation:.2f})' if args.calibrate else ''
         print(line(f'{name}, tuning{factor}', tuned), flush=True)
         for label, features in sets[1:]:
-            print(line(f'{name}, {label}', evaluate(features, cfg)), flush=True)
+            print(line(f'{name}, {label}', run(features, cfg, args.sensor_sigma)), flush=True)
     print(f'(NEES bound {CHI2_6_P95:.2f}; times under the machine\'s load, one thread)')
 
 
