@@ -277,6 +277,8 @@ def main() -> None:
                         'exposure, sensor noise, depth sensor models; dad_ros.sim.pairs)')
     parser.add_argument('--detect-without-depth', action='store_true',
                         help='VerifyConfig(detect_without_depth=True): SIFT in the whole image')
+    parser.add_argument('--root-sift', action='store_true',
+                        help='VerifyConfig(root_sift=True): RootSIFT matching')
     parser.add_argument('--calibrate', choices=('tail', 'median'), default='tail',
                         help='with --tune: the PnP covariance factor puts the 92nd percentile '
                         '(tail) or the median of the NEES on chi2(6)\'s')
@@ -285,7 +287,8 @@ def main() -> None:
     seeds = gen.TUNING_SEEDS if args.tune else gen.HELDOUT_SEEDS
     specs = gen.plan_set(seeds, args.true_per_seed, args.false_per_seed, size=args.size,
                          style=args.style)
-    config = VerifyConfig(detect_without_depth=args.detect_without_depth)
+    config = VerifyConfig(detect_without_depth=args.detect_without_depth,
+                          root_sift=args.root_sift)
     print(f'{"tuning" if args.tune else "held-out"} seeds {dict(seeds)}, {len(specs)} pairs, '
           f'{args.size[0]}x{args.size[1]}, style {args.style}', file=sys.stderr)
     features = _features(specs, config, args.features_cache)
