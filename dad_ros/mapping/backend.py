@@ -14,6 +14,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError
@@ -72,7 +73,7 @@ class MapBackend(Protocol):
         """Store one keyframe and its attachments in one transaction; returns its id."""
         ...
 
-    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | npt.NDArray[np.float64],
                  poses: Sequence[PoseInput] | None = None,
                  frame_ids: Sequence[str] | None = None, *,
                  attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
@@ -94,7 +95,7 @@ class MapBackend(Protocol):
         """Unfiltered top-k for several descriptors."""
         ...
 
-    def descriptor(self, key: int) -> np.ndarray:
+    def descriptor(self, key: int) -> npt.NDArray[np.float32]:
         """The stored descriptor of keyframe ``key`` (KeyError when absent)."""
         ...
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
@@ -340,7 +341,7 @@ class DescriptorMap:
         return self.add_many(one_row(descriptor, self.dim, self.path), [stamp], [pose],
                              [frame_id], attachments=[attachments])[0]
 
-    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | npt.NDArray[np.float64],
                  poses: Sequence[PoseInput] | None = None,
                  frame_ids: Sequence[str] | None = None, *,
                  attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
@@ -508,7 +509,7 @@ class DescriptorMap:
         if int(key) not in self._rows:
             raise KeyError(f'no keyframe {key} in map {self.path}')
 
-    def descriptor(self, key: int) -> np.ndarray:
+    def descriptor(self, key: int) -> npt.NDArray[np.float32]:
         """Return the stored descriptor [dim] of keyframe ``key`` (KeyError when absent)."""
         with self._mutex:
             self._check_keyframe(key)

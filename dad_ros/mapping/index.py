@@ -25,6 +25,10 @@ from dad_ros.mapping.errors import MapCorruptError, MapError
 from dad_ros.util import atomic_path
 from dad_ros.util.jsontypes import JsonDict
 
+#: int64 [n] map ids, float32 [n, d] descriptors (or codes, scores).
+Ids = npt.NDArray[np.int64]
+Vectors = npt.NDArray[np.float32]
+
 INDEX_NAME = 'index.faiss'
 METHODS = ('pca-sq8', 'pca-flat', 'hnsw')
 
@@ -147,20 +151,20 @@ class ExactIndex:
     def __len__(self) -> int:
         return int(self.index.ntotal)
 
-    def add(self, ids: np.ndarray, vecs: np.ndarray) -> None:
+    def add(self, ids: Ids, vecs: Vectors) -> None:
         """Add float32 [n, dim] descriptors under int64 ids."""
         self.index.add_with_ids(np.ascontiguousarray(vecs, dtype=np.float32),
                                 np.ascontiguousarray(ids, dtype=np.int64))
 
-    def remove(self, ids: np.ndarray) -> None:
+    def remove(self, ids: Ids) -> None:
         """Forget these ids."""
         _remove_ids(self.index, np.ascontiguousarray(ids, dtype=np.int64))
 
-    def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, queries: Vectors, n: int) -> tuple[Vectors, Ids]:
         """Top-n (scores [q, n], ids [q, n]); missing slots have id -1."""
         return self.index.search(np.ascontiguousarray(queries, dtype=np.float32), n)
 
-    def ids(self) -> np.ndarray:
+    def ids(self) -> Ids:
         """Every id held."""
         return faiss.vector_to_array(self.index.id_map).astype(np.int64)
 
@@ -169,7 +173,7 @@ class ExactIndex:
         return len(self) * (4 * self.dim + 8)
 
 
-def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def fit_pca(sample: Vectors, out_dim: int, seed: int = 0) -> tuple[Vectors, Vectors]:
     """Principal axes of ``sample`` [n, d]: (components [out_dim, d], mean [d]).
 
     Uses a randomised range finder with one power iteration (Halko et al. 2011) when only a
@@ -241,7 +245,7 @@ class ApproximateIndex:
             self.kind = 'pca-flat'
 
     @classmethod
-    def train(cls, config: IndexConfig, dim: int, sample: np.ndarray) -> ApproximateIndex:
+    def train(cls, config: IndexConfig, dim: int, sample: Vectors) -> ApproximateIndex:
         """Fit the PCA (and the 8-bit ranges) on ``sample`` [n, dim]; return an empty index."""
         components, mean = fit_pca(sample, config.pca_dim)
         reduced = len(components)
@@ -274,7 +278,7 @@ class ApproximateIndex:
     def __len__(self) -> int:
         return int(self.index.ntotal)
 
-    def add(self, ids: np.ndarray, vecs: np.ndarray, shuffle: bool = False) -> None:
+    def add(self, ids: Ids, vecs: Vectors, shuffle: bool = False) -> None:
         """Add float32 [n, dim] descriptors under int64 ids (one batch: one graph insert).
 
         ``shuffle`` inserts a bulk build in random order: HNSW built from trajectory-ordered
@@ -282,7 +286,7 @@ class ApproximateIndex:
         """
         self.add_codes(ids, self.project(np.asarray(vecs, dtype=np.float32)), shuffle)
 
-    def add_codes(self, ids: np.ndarray, codes: np.ndarray, shuffle: bool = False) -> None:
+    def add_codes(self, ids: Ids, codes: Vectors, shuffle: bool = False) -> None:
         """Add already projected [n, reduced_dim] codes (see ``add``)."""
         ids = np.ascontiguousarray(ids, dtype=np.int64)
         codes = np.ascontiguousarray(codes, dtype=np.float32)
@@ -302,18 +306,18 @@ class ApproximateIndex:
         """HNSW graphs cannot drop entries; the map rebuilds them instead."""
         return self.kind != 'hnsw'
 
-    def remove(self, ids: np.ndarray) -> None:
+    def remove(self, ids: Ids) -> None:
         """Forget these ids (scanned codes only)."""
         _remove_ids(self.index, np.ascontiguousarray(ids, dtype=np.int64))
         self._ids = faiss.vector_to_array(self.index.id_map).astype(np.int64)
 
-    def project(self, queries: np.ndarray) -> np.ndarray:
+    def project(self, queries: Vectors) -> Vectors:
         """Reduce [q, dim] queries to [q, reduced_dim] codes."""
         if len(queries) == 1:
             return (row_dots(self._matrix, queries[0]) + self._offset)[None]
         return np.ascontiguousarray(queries @ self._matrix.T + self._offset, dtype=np.float32)
 
-    def shortlist(self, queries: np.ndarray, n: int, ef_search: int) -> np.ndarray:
+    def shortlist(self, queries: Vectors, n: int, ef_search: int) -> Ids:
         """Ids [q, n] of the approximate nearest neighbours (-1 where fewer exist)."""
         n = max(1, min(n, len(self)))
         if self._hnsw is not None:
@@ -321,7 +325,7 @@ class ApproximateIndex:
         _, positions = self._inner.search(self.project(queries), n)
         return np.where(positions >= 0, self._ids[np.maximum(positions, 0)], -1)
 
-    def ids(self) -> np.ndarray:
+    def ids(self) -> Ids:
         """Every id held."""
         return self._ids.copy()
 
@@ -368,7 +372,7 @@ class ApproximateIndex:
         return cls(index, dim, owner=raw)
 
 
-def row_dots(rows: np.ndarray, vector: np.ndarray) -> np.ndarray:
+def row_dots(rows: Vectors, vector: Vectors) -> Vectors:
     """``rows @ vector`` for one query with faiss' single-threaded SIMD kernel.
 
     A BLAS matrix-vector product spawns threads; on a busy 2-core robot computer their

@@ -10,10 +10,11 @@ from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 
-def positives_within(queries: np.ndarray, database: np.ndarray, radius: float,
-                     chunk: int = 1024) -> list[np.ndarray]:
+def positives_within(queries: npt.ArrayLike, database: npt.ArrayLike, radius: float,
+                     chunk: int = 1024) -> list[npt.NDArray[np.intp]]:
     """Find the database positions within ``radius`` metres of each query position.
 
     Args:
@@ -31,7 +32,7 @@ def positives_within(queries: np.ndarray, database: np.ndarray, radius: float,
     if q.ndim != 2 or db.ndim != 2 or q.shape[1] != db.shape[1]:
         msg = f'positions must be [Q, d] and [M, d], got {q.shape} and {db.shape}'
         raise ValueError(msg)
-    out: list[np.ndarray] = []
+    out: list[npt.NDArray[np.intp]] = []
     for start in range(0, len(q), chunk):
         block = q[start:start + chunk]
         dist = np.linalg.norm(block[:, None, :] - db[None, :, :], axis=2)
@@ -71,7 +72,7 @@ def recall_at_k(ranked: Sequence[Sequence[int]], positives: Sequence[Collection[
     return {k: hits[k] / answerable for k in ks}
 
 
-def revisit_queries(ids: Sequence[int], stamps: Sequence[float], positions: np.ndarray,
+def revisit_queries(ids: Sequence[int], stamps: Sequence[float], positions: npt.ArrayLike,
                     radius: float, exclude_recent_s: float,
                     sessions: Sequence[int] | None = None) -> set[int]:
     """Keyframes that truly revisit an earlier place: the ones a perfect detector would close.
@@ -108,7 +109,9 @@ class PrecisionRecall:
 
 
 def precision_recall_curve(scores: Sequence[float], correct: Sequence[bool],
-                           positives: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           positives: int) -> tuple[npt.NDArray[np.float64],
+                                              npt.NDArray[np.float64],
+                                              npt.NDArray[np.float64]]:
     """Precision and recall as the score threshold sweeps down over the candidates.
 
     Args:

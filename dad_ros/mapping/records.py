@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol, SupportsFloat, TypedDict
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError, MapMismatchError
@@ -44,7 +45,7 @@ class Record:
     session: int
     frame_id: str
     pose: Pose | None
-    descriptor: np.ndarray | None = None
+    descriptor: npt.NDArray[np.float32] | None = None
     robot: str = ''
 
 
@@ -73,7 +74,7 @@ class PoseLike(Protocol):
 
 
 #: What a keyframe's pose may be given as: a Pose-like object, 7 numbers, or nothing.
-PoseInput = PoseLike | Sequence[float] | np.ndarray | None
+PoseInput = PoseLike | Sequence[float] | npt.NDArray[np.float64] | None
 
 
 class AttachmentStats(TypedDict):
@@ -171,7 +172,7 @@ def attachment_values(attachments: Mapping[str, bytes] | None) -> dict[str, byte
     return clean
 
 
-def unit_rows(vecs: np.ndarray) -> np.ndarray:
+def unit_rows(vecs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
     """L2-normalise float rows [n, dim]; NaN, infinite or all-zero rows are refused."""
     if not np.all(np.isfinite(vecs)):
         msg = 'descriptor contains NaN or infinite values'
@@ -183,7 +184,7 @@ def unit_rows(vecs: np.ndarray) -> np.ndarray:
     return (vecs / norms).astype(np.float32)
 
 
-def descriptor_rows(descriptors: ArrayLike, dim: int, where: object) -> np.ndarray:
+def descriptor_rows(descriptors: ArrayLike, dim: int, where: object) -> npt.NDArray[np.float32]:
     """Unit float32 [n, dim] rows from a [n, dim] array-like; another width is a mismatch."""
     vecs = np.asarray(descriptors, dtype=np.float32)
     if vecs.ndim != 2 or vecs.shape[1] != dim:
@@ -192,7 +193,7 @@ def descriptor_rows(descriptors: ArrayLike, dim: int, where: object) -> np.ndarr
     return unit_rows(vecs)
 
 
-def one_row(descriptor: ArrayLike, dim: int, where: object) -> np.ndarray:
+def one_row(descriptor: ArrayLike, dim: int, where: object) -> npt.NDArray[np.float32]:
     """A float32 [1, dim] array (not normalised) from a [dim] or [1, dim] array-like."""
     vec = np.asarray(descriptor, dtype=np.float32)
     if vec.ndim == 1:
@@ -204,6 +205,6 @@ def one_row(descriptor: ArrayLike, dim: int, where: object) -> np.ndarray:
     return vec
 
 
-def query_vector(descriptor: ArrayLike, dim: int, where: object) -> np.ndarray:
+def query_vector(descriptor: ArrayLike, dim: int, where: object) -> npt.NDArray[np.float32]:
     """One unit float32 [dim] query from a [dim] or [1, dim] array-like."""
     return unit_rows(one_row(descriptor, dim, where))[0]

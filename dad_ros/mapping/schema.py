@@ -12,6 +12,7 @@ import struct
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.mapping.errors import MapCorruptError
 
@@ -170,11 +171,11 @@ def migrate(conn: psycopg.Connection[tuple[object, ...]], where: str) -> int:
     return SCHEMA_VERSION
 
 
-class Vector(np.ndarray):
+class Vector(np.ndarray[tuple[int], np.dtype[np.float32]]):
     """A float32 row sent as a pgvector ``vector`` (binary: dim, unused, big-endian float4)."""
 
 
-def as_vector(values: np.ndarray) -> Vector:
+def as_vector(values: npt.ArrayLike) -> Vector:
     """Mark a float array for the binary vector dumper."""
     return np.ascontiguousarray(values, dtype=np.float32).view(Vector)
 
@@ -202,12 +203,12 @@ def register_vector(conn: psycopg.Connection[tuple[object, ...]]) -> None:
     class VectorLoader(Loader):
         format = Format.BINARY
 
-        def load(self, data: Buffer) -> np.ndarray:
+        def load(self, data: Buffer) -> npt.NDArray[np.float32]:
             raw = bytes(data)
             return np.frombuffer(raw, dtype='>f4', offset=4).astype(np.float32)
 
     class VectorTextLoader(Loader):
-        def load(self, data: Buffer) -> np.ndarray:
+        def load(self, data: Buffer) -> npt.NDArray[np.float32]:
             text = bytes(data).decode('ascii').strip('[]')
             return np.array([float(v) for v in text.split(',')], dtype=np.float32)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.mapping.errors import MapCorruptError, MapError
 
@@ -88,7 +89,7 @@ class Row:
 class NewKeyframe:
     """One keyframe to insert: a unit descriptor, its metadata and its named blobs."""
 
-    vec: np.ndarray
+    vec: npt.NDArray[np.float32]
     stamp: float
     session: int
     frame_id: str
@@ -356,7 +357,7 @@ class KeyframeStore:
         found = self._query(f'SELECT {_META_COLUMNS} FROM keyframes WHERE id = ?', (int(key),))
         return _row(found[0]) if found else None
 
-    def vectors(self, ids: Sequence[int]) -> np.ndarray:
+    def vectors(self, ids: Sequence[int]) -> npt.NDArray[np.float32]:
         """Descriptors for ``ids`` in that order as float32 [len(ids), dim]."""
         out = np.empty((len(ids), self.dim), dtype=np.float32)
         position = {int(k): i for i, k in enumerate(ids)}
@@ -381,15 +382,15 @@ class KeyframeStore:
                 f'SELECT id FROM descriptors WHERE id IN ({marks})', chunk)]
         return found
 
-    def _decode(self, key: int, blob: bytes) -> np.ndarray:
+    def _decode(self, key: int, blob: bytes) -> npt.NDArray[np.float32]:
         if len(blob) != 4 * self.dim:
             msg = (f'map database {self.path}: descriptor {key} has {len(blob)} bytes, '
                    f'expected {4 * self.dim}')
             raise MapCorruptError(msg)
         return np.frombuffer(blob, dtype='<f4')
 
-    def iter_vectors(self, batch: int = 1024, after: int = 0) -> Iterator[tuple[np.ndarray,
-                                                                              np.ndarray]]:
+    def iter_vectors(self, batch: int = 1024, after: int = 0) -> Iterator[tuple[
+            npt.NDArray[np.int64], npt.NDArray[np.float32]]]:
         """Yield (ids [n], descriptors [n, dim]) in id order, a batch at a time."""
         last = after
         while True:

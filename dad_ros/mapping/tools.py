@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from dad_ros.mapping.errors import MapError
@@ -65,7 +66,7 @@ class _Importer(Protocol):
     @property
     def dim(self) -> int: ...  # noqa: D102
 
-    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,  # noqa: D102
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | npt.NDArray[np.float64],  # noqa: D102
                  poses: Sequence[PoseInput] | None = None,
                  frame_ids: Sequence[str] | None = None) -> list[int]: ...
 
