@@ -14,6 +14,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros import defaults
 from dad_ros.sim.pairs import PairSpec, RenderedPair
@@ -55,11 +56,12 @@ class PairRecord:
     nees: float
     raw_nees: float
     verify_ms: float
-    delta: np.ndarray | None = None
-    raw_covariance: np.ndarray | None = None
+    delta: npt.NDArray[np.float64] | None = None
+    raw_covariance: npt.NDArray[np.float64] | None = None
 
 
-def nees(estimate: np.ndarray, covariance: np.ndarray, truth: np.ndarray) -> float:
+def nees(estimate: npt.NDArray[np.float64], covariance: npt.NDArray[np.float64],
+         truth: npt.NDArray[np.float64]) -> float:
     """delta^T cov^-1 delta with truth = estimate @ Exp(delta)."""
     delta = se3_log(invert(estimate) @ truth)
     return float(delta @ np.linalg.solve(covariance, delta))

@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.util.se3 import make_transform, split_transform, to_gtsam_order
 
@@ -39,8 +40,8 @@ class LoopEdge:
     match_stamp: float
     query_id: int
     match_id: int
-    T_match_query: np.ndarray  # noqa: N815 (the frame names are the point)
-    covariance: np.ndarray
+    T_match_query: npt.NDArray[np.float64]  # noqa: N815 (the frame names are the point)
+    covariance: npt.NDArray[np.float64]
     inliers: int
     matches: int
     score: float
@@ -84,7 +85,7 @@ class LoopEdge:
         """Inverse of `to_dict`; a missing field raises KeyError naming it."""
         return cls.from_row([_number(data[name], name) for name in EDGE_FIELDS])
 
-    def gtsam_covariance(self) -> np.ndarray:
+    def gtsam_covariance(self) -> npt.NDArray[np.float64]:
         """The covariance reordered to GTSAM's Pose3 tangent (`util.se3.to_gtsam_order`)."""
         return to_gtsam_order(self.covariance)
 

@@ -14,12 +14,13 @@ unless the new matches agree with it.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.verify.features import Features
 
 
-def predicted_pixels(match: Features, t_qm: np.ndarray, k: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def predicted_pixels(match: Features, t_qm: npt.NDArray[np.float64], k: npt.NDArray[np.float64]
+                     ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.float64]]:
     """(indices of match keypoints with depth in front of the query camera, their query pixels)."""
     idx = np.nonzero(match.has_depth)[0]
     pts = match.points[idx].astype(np.float64) @ t_qm[:3, :3].T + t_qm[:3, 3]
@@ -30,9 +31,10 @@ def predicted_pixels(match: Features, t_qm: np.ndarray, k: np.ndarray
     return idx, uv  # off-image predictions find no keypoint within the window anyway
 
 
-def guided_matches(query: Features, match: Features, t_qm: np.ndarray, k: np.ndarray,
-                   window_px: float, ratio: float, distances: np.ndarray | None = None,
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def guided_matches(query: Features, match: Features, t_qm: npt.NDArray[np.float64],
+                   k: npt.NDArray[np.float64], window_px: float, ratio: float,
+                   distances: npt.NDArray[np.float32] | None = None,
+                   ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """Indices (query_idx, match_idx) of matches found within `window_px` of the prediction.
 
     For each match point: the nearest query descriptor among the query keypoints within the
@@ -80,8 +82,9 @@ def guided_matches(query: Features, match: Features, t_qm: np.ndarray, k: np.nda
     return q_sel[unique].astype(np.int64), m_sel[unique].astype(np.int64)
 
 
-def window_pairs(predicted: np.ndarray, keypoints: np.ndarray, window_px: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def window_pairs(predicted: npt.NDArray[np.float64],
+                 keypoints: npt.NDArray[np.float32] | npt.NDArray[np.float64], window_px: float
+                 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """(row into `predicted`, row into `keypoints`) of every pair closer than `window_px`.
 
     Keypoints are bucketed in square cells of the window's size, so each prediction compares

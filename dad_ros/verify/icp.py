@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.errors import DadRosError
@@ -37,15 +38,15 @@ class IcpResult:
 
     """
 
-    T_match_query: np.ndarray  # noqa: N815 (frame names are the point)
+    T_match_query: npt.NDArray[np.float64]  # noqa: N815 (frame names are the point)
     converged: bool
     overlap: float
     rms_m: float
     points: int
 
 
-def depth_cloud(depth: np.ndarray, intrinsics: Intrinsics, max_depth_m: float = 20.0,
-                stride: int = 2) -> np.ndarray:
+def depth_cloud(depth: npt.ArrayLike, intrinsics: Intrinsics, max_depth_m: float = 20.0,
+                stride: int = 2) -> npt.NDArray[np.float64]:
     """[N, 3] optical-frame points of every `stride`-th valid depth pixel within range."""
     d = np.asarray(depth, dtype=np.float64)[::stride, ::stride]
     v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]]
@@ -65,7 +66,7 @@ def _require() -> ModuleType:
     return small_gicp
 
 
-def register(query_cloud: np.ndarray, match_cloud: np.ndarray, t_match_query: np.ndarray,
+def register(query_cloud: npt.ArrayLike, match_cloud: npt.ArrayLike, t_match_query: npt.ArrayLike,
              voxel_m: float = 0.1, max_distance_m: float = 0.3,
              iterations: int = 30) -> IcpResult:
     """GICP of the query cloud onto the match cloud from the visual pose."""

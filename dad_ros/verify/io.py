@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.data.images import MM_DEPTH_SCALE, read_depth_file, read_rgb_file
@@ -36,10 +37,10 @@ class PairImages:
     """The loaded images of one pair (depth in metres) and the shared intrinsics."""
 
     id: object  # the line's own id, echoed into its result
-    query_rgb: np.ndarray
-    query_depth: np.ndarray
-    match_rgb: np.ndarray
-    match_depth: np.ndarray
+    query_rgb: npt.NDArray[np.uint8]
+    query_depth: npt.NDArray[np.float32]
+    match_rgb: npt.NDArray[np.uint8]
+    match_depth: npt.NDArray[np.float32]
     intrinsics: Intrinsics
 
 

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Generic, Protocol, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.errors import DadRosError, ImageFormatError
 from dad_ros.util.jsontypes import JsonObject
@@ -204,8 +205,8 @@ class _Link:
 
     edge: LoopEdge
     session: int
-    query_pose: np.ndarray | None
-    match_pose: np.ndarray | None
+    query_pose: npt.NDArray[np.float64] | None
+    match_pose: npt.NDArray[np.float64] | None
     streak: int
 
 
@@ -351,7 +352,7 @@ class LoopVerifier:
         return err_t <= cfg.consistency_m and err_r <= cfg.consistency_deg
 
 
-def _matrix(pose: Pose | None) -> np.ndarray | None:
+def _matrix(pose: Pose | None) -> npt.NDArray[np.float64] | None:
     """4x4 of a `dad_ros.data.Pose` (None when absent or not finite)."""
     if pose is None:
         return None
