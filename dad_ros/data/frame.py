@@ -34,8 +34,8 @@ class Pose:
 
     """
 
-    position: np.ndarray
-    orientation: np.ndarray
+    position: npt.NDArray[np.float64]
+    orientation: npt.NDArray[np.float64]
 
     def __post_init__(self) -> None:
         position = np.asarray(self.position, dtype=np.float64).reshape(-1)
@@ -160,7 +160,7 @@ class Intrinsics:
         return cls(plain.fx, plain.fy, plain.cx, plain.cy, plain.width, plain.height,
                    model, coefficients)
 
-    def matrix(self) -> np.ndarray:
+    def matrix(self) -> npt.NDArray[np.float64]:
         """3x3 K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
@@ -212,15 +212,16 @@ class Frame:
     """
 
     stamp: float
-    rgb: np.ndarray
-    depth: np.ndarray | None = None
+    rgb: npt.NDArray[np.uint8]
+    depth: npt.NDArray[np.float32] | None = None
     pose: Pose | None = None
     frame_id: str = ''
     index: int = 0
     intrinsics: Intrinsics | None = None
 
 
-def yaw_to_quaternion(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+def yaw_to_quaternion(yaw: float, pitch: float = 0.0, roll: float = 0.0,
+                      ) -> npt.NDArray[np.float64]:
     """Quaternion (x, y, z, w) of an intrinsic z-y-x (yaw, pitch, roll) rotation."""
     cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
     cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)

@@ -17,9 +17,8 @@ import array
 import os
 import struct
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, TypedDict, TypeVar, cast
+from typing import TYPE_CHECKING, Protocol, TypeAlias, TypedDict, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -108,6 +107,22 @@ class CompressedImageMessage(Protocol):
 #: The message class `fill_image` / `fill_compressed` fill in and hand back (rclpy's or rosbags').
 M = TypeVar('M')
 
+#: uint8 [H, W, 3] RGB.
+Rgb: TypeAlias = npt.NDArray[np.uint8]
+#: float32 [H, W] metres, NaN invalid.
+Depth: TypeAlias = npt.NDArray[np.float32]
+#: Pixels in an encoding's own layout: one of the ENCODINGS dtypes (uint8, uint16, float32).
+Pixels: TypeAlias = npt.NDArray[np.uint8 | np.uint16 | np.float32]
+#: An image file's array as read, before its dtype is checked (a .npy file may hold any).
+Loaded: TypeAlias = npt.NDArray[np.generic[object]]
+
+
+class ImageFactory(Protocol):
+    """A message class `rgb_to_image` / `depth_to_image` build from keyword fields."""
+
+    def __call__(self, *, header: object, height: int, width: int, encoding: str,  # noqa: D102
+                 is_bigendian: int, step: int, data: npt.NDArray[np.uint8]) -> object: ...
+
 
 #: What the decoders accept: either message, told apart by `is_compressed`.
 AnyImageMessage = ImageMessage | CompressedImageMessage
@@ -129,7 +144,7 @@ def _canonical(encoding: str) -> str | None:
     return None
 
 
-def _buffer(data: object) -> np.ndarray:
+def _buffer(data: object) -> npt.NDArray[np.uint8]:
     """View as flat uint8 the a message's data field (numpy, bytes, array.array or list)."""
     if isinstance(data, np.ndarray):
         return data.reshape(-1).view(np.uint8) if data.dtype != np.uint8 else data.reshape(-1)
@@ -144,7 +159,7 @@ def is_compressed(msg: AnyImageMessage) -> TypeIs[CompressedImageMessage]:
     return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
 
 
-def image_to_array(msg: ImageMessage, topic: str | None = None) -> np.ndarray:
+def image_to_array(msg: ImageMessage, topic: str | None = None) -> Pixels:
     """Pixels of a sensor_msgs/Image in its own encoding's layout, native byte order.
 
     Row padding (`step`) and `is_bigendian` are honoured; the result is a fresh contiguous array
@@ -200,7 +215,7 @@ def _parse_format(fmt: str) -> tuple[str, str, bool]:
     return original, codec, depth
 
 
-def _imdecode(payload: np.ndarray, what: str) -> np.ndarray:
+def _imdecode(payload: npt.NDArray[np.uint8], what: str) -> Pixels:
     import cv2
 
     if payload.size == 0:
@@ -208,16 +223,16 @@ def _imdecode(payload: np.ndarray, what: str) -> np.ndarray:
     image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageFormatError(f'could not decode compressed image: {what}')
-    return image
+    return cast(Pixels, image)  # PNG and JPEG decode to uint8 or uint16
 
 
-def _gray_to_rgb(gray: np.ndarray) -> np.ndarray:
+def _gray_to_rgb(gray: Pixels) -> Rgb:
     if gray.dtype == np.uint16:
-        gray = (gray >> 8).astype(np.uint8)
+        gray = np.right_shift(gray, 8).astype(np.uint8)
     return np.repeat(gray[:, :, None], 3, axis=2)
 
 
-def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
+def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> Rgb:
     """uint8 [H, W, 3] RGB from an Image or CompressedImage message.
 
     Raises:
@@ -234,13 +249,13 @@ def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
         if image.ndim == 2:
             return _gray_to_rgb(image)
         if image.dtype == np.uint16:
-            image = (image >> 8).astype(np.uint8)
+            image = np.right_shift(image, 8).astype(np.uint8)
         # OpenCV decodes to BGR(A); image_transport encodes colour as bgr8 whatever the source.
         return np.ascontiguousarray(image[:, :, 2::-1])
     pixels = image_to_array(msg, topic)
     encoding = _canonical(str(msg.encoding))
     if encoding == 'rgb8':
-        return pixels
+        return cast(Rgb, pixels)  # rgb8 pixels are uint8
     if encoding in ('bgr8', '8UC3'):
         return np.ascontiguousarray(pixels[:, :, ::-1])
     if encoding == 'rgba8':
@@ -254,7 +269,7 @@ def image_to_rgb(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
     raise ImageFormatError(msg_)
 
 
-def check_rgb(image: np.ndarray) -> None:
+def check_rgb(image: object) -> None:
     """Refuse anything but a non-empty uint8 [H, W, 3] numpy array (every RGB consumer).
 
     Raises:
@@ -270,7 +285,7 @@ def check_rgb(image: np.ndarray) -> None:
         raise ImageFormatError(msg)
 
 
-def metric_depth(depth: np.ndarray, depth_scale: float = MM_DEPTH_SCALE) -> np.ndarray:
+def metric_depth(depth: npt.ArrayLike, depth_scale: float = MM_DEPTH_SCALE) -> Depth:
     """float32 metres, NaN invalid, from a depth image in any common encoding.
 
     Integer images (16UC1) times `depth_scale` are metres (0.001: millimetres) with 0
@@ -298,7 +313,7 @@ def metric_depth(depth: np.ndarray, depth_scale: float = MM_DEPTH_SCALE) -> np.n
     return out
 
 
-def _load_image_file(path: Path, what: str, flags: int | None) -> np.ndarray:
+def _load_image_file(path: Path, what: str, flags: int | None) -> Loaded:
     """An image file through OpenCV (``flags``; None: unchanged) or a .npy array."""
     import cv2
 
@@ -315,7 +330,7 @@ def _load_image_file(path: Path, what: str, flags: int | None) -> np.ndarray:
     return image
 
 
-def read_rgb_file(path: str | os.PathLike[str]) -> np.ndarray:
+def read_rgb_file(path: str | os.PathLike[str]) -> Rgb:
     """uint8 [H, W, 3] RGB from an image file, or an RGB .npy array (grey is repeated).
 
     Files are decoded as ``cv2.imread`` decodes them by default (colour, EXIF orientation
@@ -332,7 +347,7 @@ def read_rgb_file(path: str | os.PathLike[str]) -> np.ndarray:
     path = Path(path)
     image = _load_image_file(path, 'image', cv2.IMREAD_COLOR)
     if path.suffix.lower() != '.npy':
-        return np.ascontiguousarray(image[:, :, ::-1])
+        return cast(Rgb, np.ascontiguousarray(image[:, :, ::-1]))  # IMREAD_COLOR: uint8
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
     if image.ndim == 3 and image.shape[2] == 4:
@@ -340,11 +355,11 @@ def read_rgb_file(path: str | os.PathLike[str]) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ImageFormatError(f'RGB array {path} must be uint8 HxWx3, got '
                                f'{image.dtype.name} with shape {list(image.shape)}')
-    return np.ascontiguousarray(image)
+    return cast(Rgb, np.ascontiguousarray(image))  # its dtype was checked just above
 
 
 def read_depth_file(path: str | os.PathLike[str],
-                    scale: float = MM_DEPTH_SCALE) -> np.ndarray:
+                    scale: float = MM_DEPTH_SCALE) -> Depth:
     """float32 [H, W] metres (NaN invalid) from a depth file; see `metric_depth`.
 
     16-bit integer images times `scale` are metres (0.001: millimetres), 0 invalid; float
@@ -367,7 +382,7 @@ def read_depth_file(path: str | os.PathLike[str],
     return metric_depth(image, scale)
 
 
-def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
+def read_depth_png(path: str | os.PathLike[str]) -> Depth:
     """float32 [H, W] metres (NaN invalid) from a uint16 millimetre PNG file (0 = invalid).
 
     The strict form of `read_depth_file` for folders that hold millimetre PNGs only (WildCross
@@ -388,7 +403,7 @@ def read_depth_png(path: str | os.PathLike[str]) -> np.ndarray:
     return metric_depth(image)
 
 
-def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray:
+def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> Depth:
     """float32 [H, W] metres, NaN invalid, from a depth Image or compressed depth message.
 
     Raises:
@@ -408,7 +423,7 @@ def image_to_depth(msg: AnyImageMessage, topic: str | None = None) -> np.ndarray
     raise ImageFormatError(msg_)
 
 
-def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> np.ndarray:
+def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> Depth:
     fmt = str(msg.format)
     original, codec, depth = _parse_format(fmt)
     what = f'format {fmt!r}{_where(topic)}'
@@ -442,7 +457,8 @@ def _compressed_to_depth(msg: CompressedImageMessage, topic: str | None) -> np.n
 # ----------------------------------------------------------------------------- numpy -> message
 
 
-def _check_array(array_: np.ndarray, encoding: str) -> tuple[np.dtype, int]:
+def _check_array(array_: Pixels, encoding: str
+                 ) -> tuple[np.dtype[np.uint8 | np.uint16 | np.float32], int]:
     dtype_str, channels = ENCODINGS[encoding]
     dtype = np.dtype(dtype_str).newbyteorder('=')
     expected = (2,) if channels == 1 else (3,)
@@ -456,7 +472,7 @@ def _check_array(array_: np.ndarray, encoding: str) -> tuple[np.dtype, int]:
     return dtype, channels
 
 
-def image_fields(pixels: np.ndarray, encoding: str, *, big_endian: bool | None = None,
+def image_fields(pixels: Pixels, encoding: str, *, big_endian: bool | None = None,
                  step: int | None = None) -> ImageFields:
     """sensor_msgs/Image fields (no header) for pixels already in `encoding`'s layout.
 
@@ -498,7 +514,7 @@ def image_fields(pixels: np.ndarray, encoding: str, *, big_endian: bool | None =
     }
 
 
-def rgb_to_pixels(rgb: np.ndarray, encoding: str = 'rgb8') -> np.ndarray:
+def rgb_to_pixels(rgb: Rgb, encoding: str = 'rgb8') -> Pixels:
     """Convert uint8 [H, W, 3] RGB to the pixel layout of a colour encoding."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         msg = f'RGB input must be a uint8 HxWx3 array, got {rgb.dtype.name} {rgb.shape}'
@@ -516,12 +532,12 @@ def rgb_to_pixels(rgb: np.ndarray, encoding: str = 'rgb8') -> np.ndarray:
     if canonical in ('mono8', '8UC1', 'mono16'):
         import cv2
 
-        gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+        gray = cast(Rgb, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY))
         return gray.astype(np.uint16) * 257 if canonical == 'mono16' else gray
     raise ImageFormatError(f'{encoding!r} is not a colour encoding ({", ".join(COLOR_ENCODINGS)})')
 
 
-def metres_to_mm(depth: np.ndarray) -> np.ndarray:
+def metres_to_mm(depth: npt.ArrayLike) -> npt.NDArray[np.uint16]:
     """uint16 millimetres from float metres: NaN, <= 0 and beyond 65.535 m become 0 (invalid)."""
     depth = np.asarray(depth, dtype=np.float32)
     with np.errstate(invalid='ignore'):
@@ -531,7 +547,7 @@ def metres_to_mm(depth: np.ndarray) -> np.ndarray:
     return mm
 
 
-def depth_to_pixels(depth: np.ndarray, encoding: str = '32FC1') -> np.ndarray:
+def depth_to_pixels(depth: Depth, encoding: str = '32FC1') -> Pixels:
     """Convert float32 metres (NaN invalid) to the pixel layout of a depth encoding."""
     if depth.ndim != 2:
         raise ImageFormatError(f'depth input must be an HxW array, got shape {depth.shape}')
@@ -543,7 +559,7 @@ def depth_to_pixels(depth: np.ndarray, encoding: str = '32FC1') -> np.ndarray:
     raise ImageFormatError(f'{encoding!r} is not a depth encoding ({", ".join(DEPTH_ENCODINGS)})')
 
 
-def _finish(fields: ImageFields, factory: Callable[..., object] | None,
+def _finish(fields: ImageFields, factory: ImageFactory | None,
             header: object) -> object:
     if factory is None:
         if header is not None:
@@ -552,8 +568,8 @@ def _finish(fields: ImageFields, factory: Callable[..., object] | None,
     return factory(header=header, **fields)
 
 
-def rgb_to_image(rgb: np.ndarray, encoding: str = 'rgb8', *,
-                 factory: Callable[..., object] | None = None, header: object = None,
+def rgb_to_image(rgb: Rgb, encoding: str = 'rgb8', *,
+                 factory: ImageFactory | None = None, header: object = None,
                  big_endian: bool | None = None, step: int | None = None) -> object:
     """Build an Image message (via `factory`, e.g. a rosbags class) or field dict from RGB."""
     fields = image_fields(rgb_to_pixels(rgb, encoding), encoding, big_endian=big_endian,
@@ -561,8 +577,8 @@ def rgb_to_image(rgb: np.ndarray, encoding: str = 'rgb8', *,
     return _finish(fields, factory, header)
 
 
-def depth_to_image(depth: np.ndarray, encoding: str = '32FC1', *,
-                   factory: Callable[..., object] | None = None, header: object = None,
+def depth_to_image(depth: Depth, encoding: str = '32FC1', *,
+                   factory: ImageFactory | None = None, header: object = None,
                    big_endian: bool | None = None, step: int | None = None) -> object:
     """Build an Image message (via `factory`) or field dict from metres, NaN invalid."""
     fields = image_fields(depth_to_pixels(depth, encoding), encoding, big_endian=big_endian,
@@ -570,7 +586,7 @@ def depth_to_image(depth: np.ndarray, encoding: str = '32FC1', *,
     return _finish(fields, factory, header)
 
 
-def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90,
+def compressed_fields(rgb: Rgb, codec: str = 'jpeg', *, quality: int = 90,
                       encoding: str = 'rgb8') -> CompressedFields:
     """CompressedImage fields (format, data) the way image_transport's `compressed` writes them.
 
@@ -582,6 +598,7 @@ def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90
     codec = codec.lower()
     if codec not in ('jpeg', 'png'):
         raise ImageFormatError(f'unsupported compression codec {codec!r} (jpeg, png)')
+    image: Pixels
     if rgb.ndim == 2 and rgb.dtype == np.uint8:
         image, pixfmt, encoding = rgb, 'mono8', 'mono8'
     else:
@@ -595,7 +612,7 @@ def compressed_fields(rgb: np.ndarray, codec: str = 'jpeg', *, quality: int = 90
     return {'format': f'{encoding}; {codec} compressed {pixfmt}', 'data': payload.reshape(-1)}
 
 
-def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
+def compressed_depth_fields(depth: Depth, encoding: str = '16UC1', *,
                             depth_max: float = DEPTH_MAX,
                             quantization: float = DEPTH_QUANTIZATION,
                             png_level: int = 3) -> CompressedFields:
@@ -632,7 +649,7 @@ def compressed_depth_fields(depth: np.ndarray, encoding: str = '16UC1', *,
     return {'format': f'{canonical}; compressedDepth png', 'data': data}
 
 
-def _set_data(msg: object, data: np.ndarray) -> None:
+def _set_data(msg: object, data: npt.NDArray[np.uint8]) -> None:
     value: object
     if isinstance(getattr(msg, 'data', None), np.ndarray):
         value = np.ascontiguousarray(data, dtype=np.uint8)
@@ -641,7 +658,7 @@ def _set_data(msg: object, data: np.ndarray) -> None:
     setattr(msg, 'data', value)  # noqa: B010 (any message class; rclpy's have no types)
 
 
-def fill_image(msg: M, pixels: np.ndarray, encoding: str, *, big_endian: bool | None = None,
+def fill_image(msg: M, pixels: Pixels, encoding: str, *, big_endian: bool | None = None,
                step: int | None = None) -> M:
     """Set the image fields of any Image-like message object in place and return it.
 

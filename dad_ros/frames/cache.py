@@ -26,6 +26,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, BinaryIO, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.data.frame import Frame
 from dad_ros.data.source import BAG_SUFFIXES
@@ -52,6 +53,8 @@ NPY_HEADER_BYTES = 192
 
 #: Wraps the frame iterator in a progress bar: (frames, description) -> the same frames.
 Progress = Callable[[Iterable[Frame], str], Iterable[Frame]]
+#: float32 depth [H, W] of one frame, as a `DepthSource` gives it.
+DepthImage = npt.NDArray[np.float32]
 Topics = dict[str, str | None]
 
 
@@ -64,7 +67,7 @@ class DepthSource(Protocol):
 
     key: str
 
-    def __call__(self, frame: Frame) -> np.ndarray | None:
+    def __call__(self, frame: Frame) -> DepthImage | None:
         """Depth [H, W] float32 for a frame (NaN or <= 0: no measurement), or None.
 
         Metres, or a relative model's inverse depth (normalised with depth_norm relative).
@@ -77,7 +80,7 @@ class SensorDepth:
 
     key = 'sensor'
 
-    def __call__(self, frame: Frame) -> np.ndarray | None:
+    def __call__(self, frame: Frame) -> DepthImage | None:
         """The frame's own depth, or None when the source recorded none."""
         return frame.depth
 
@@ -106,14 +109,14 @@ class CachedDepth:
         self.computed = 0
         self.reused = 0
 
-    def path(self, rgb: np.ndarray) -> Path:
+    def path(self, rgb: npt.NDArray[np.uint8]) -> Path:
         """File of an image's depth: named by the sha256 of its shape and pixels."""
         pixels = np.ascontiguousarray(rgb)
         digest = hashlib.sha256(f'{pixels.shape}{pixels.dtype.str}'.encode())
         digest.update(pixels.tobytes())
         return self.folder / f'{digest.hexdigest()[:32]}.npy'
 
-    def __call__(self, frame: Frame) -> np.ndarray | None:
+    def __call__(self, frame: Frame) -> DepthImage | None:
         """The stored depth of the frame's image, or the source's (then stored)."""
         path = self.path(frame.rgb)
         if path.is_file():
@@ -169,10 +172,10 @@ class Traversal:
 
     name: str
     path: str
-    rgb: np.ndarray  # [n, 3, h, w] float32 (memory-mapped)
-    depth: np.ndarray | None  # [n, 1, h, w] float32 or None
-    positions: np.ndarray  # [n, 3] float64
-    stamps: np.ndarray  # [n] float64
+    rgb: npt.NDArray[np.float32]  # [n, 3, h, w] (memory-mapped)
+    depth: npt.NDArray[np.float32] | None  # [n, 1, h, w] or None
+    positions: npt.NDArray[np.float64]  # [n, 3]
+    stamps: npt.NDArray[np.float64]  # [n]
     #: The frame cache's key (`traversal_key`): changes with the data and how it is read.
     key: str = ''
 
@@ -198,11 +201,12 @@ class FrameStore:
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
-    def indices_of(self, traversal: int) -> np.ndarray:
+    def indices_of(self, traversal: int) -> npt.NDArray[np.int64]:
         """Global indices of one traversal's frames."""
         return np.arange(self.offsets[traversal], self.offsets[traversal + 1])
 
-    def gather(self, indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray | None]:
+    def gather(self, indices: Iterable[int]
+               ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32] | None]:
         """RGB [B, 3, h, w] and depth [B, 1, h, w] (None without depth) of global indices."""
         idx = np.asarray(list(indices), dtype=np.int64)
         seq = np.searchsorted(self.offsets, idx, side='right') - 1
@@ -358,7 +362,7 @@ def _build_cache(path: str, frames: Iterable[Frame], folder: Path, preprocess: P
     """
     meta_path = folder / 'meta.npz'
     known = np.load(meta_path)['stamps'] if meta_path.is_file() else None
-    positions: list[np.ndarray] = []
+    positions: list[npt.NDArray[np.float64]] = []
     stamps: list[float] = []
     with contextlib.ExitStack() as stack:
         rgb_out = None if known is not None else stack.enter_context(
@@ -391,7 +395,7 @@ def _build_cache(path: str, frames: Iterable[Frame], folder: Path, preprocess: P
             np.savez(tmp, positions=np.stack(positions), stamps=np.asarray(stamps))
 
 
-def _check_known(path: str, frame: Frame, known: np.ndarray, i: int) -> None:
+def _check_known(path: str, frame: Frame, known: npt.NDArray[np.float64], i: int) -> None:
     if i >= len(known) or float(known[i]) != float(frame.stamp):
         msg = (f'{path}: frame {i} (t={frame.stamp:.3f}) is not the frame its cached RGB holds; '
                'the cache is stale (delete it to rebuild)')
@@ -413,7 +417,7 @@ class _RowWriter:
         self._stack = contextlib.ExitStack()
         self._file: BinaryIO | None = None
         self._shape: tuple[int, ...] | None = None
-        self._dtype: np.dtype[np.generic] | None = None
+        self._dtype: np.dtype[np.float32] | None = None
         self.rows = 0
 
     def __enter__(self) -> _RowWriter:
@@ -428,7 +432,7 @@ class _RowWriter:
             raise ValueError(msg)
         return self._file
 
-    def append(self, row: np.ndarray) -> None:
+    def append(self, row: npt.NDArray[np.float32]) -> None:
         """Write one row (every row must have the first one's shape and dtype)."""
         row = np.ascontiguousarray(row)
         if self._shape is None:
@@ -457,7 +461,7 @@ class _RowWriter:
         self._stack.close()  # closes, fsyncs and renames over the target
 
 
-def _npy_header(shape: tuple[int, ...], dtype: np.dtype[np.generic]) -> bytes:
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype[np.float32]) -> bytes:
     """NPY 1.0 magic, version and header dict, padded with spaces to NPY_HEADER_BYTES."""
     text = repr({'descr': np.lib.format.dtype_to_descr(dtype), 'fortran_order': False,
                  'shape': shape})
@@ -469,6 +473,6 @@ def _npy_header(shape: tuple[int, ...], dtype: np.dtype[np.generic]) -> bytes:
     return NPY_MAGIC + b'\x01\x00' + struct.pack('<H', len(body)) + body.encode('latin1')
 
 
-def _save(path: Path, array: np.ndarray) -> None:
+def _save(path: Path, array: npt.NDArray[np.float32] | npt.NDArray[np.float64]) -> None:
     with atomic_path(path) as tmp:
         np.save(tmp, array)
