@@ -18,7 +18,7 @@ ROOT = Path(dad_ros.__file__).parent
 #: seams (ROS message classes, rclpy, rosbags, faiss and psycopg types, JSON types from
 #: util/jsontypes.py, TypedDicts, Protocols for OpenVINO and onnxruntime objects, NDArray).
 #: Only ever lower this.
-CEILING = 9
+CEILING = 8
 
 
 def explicit_any(path: Path) -> int:

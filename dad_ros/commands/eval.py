@@ -227,8 +227,10 @@ def _loops(args: argparse.Namespace, sources: list[str], device: str,
                                                             leave=False))
     results = evaluate_loops(sources, config, out, radius_m=args.threshold, stride=args.stride,
                              topics=topics, graph=args.loop_graph, progress=bar)
+    counts = results['run']  # the run's counts (LoopRun.counts), a JSON object
+    verified = isinstance(counts, dict) and bool(counts['verifying'])
     print('## Loop closures (' + ('DAD student' if use_dad else 'baseline teacher')
-          + (', verified' if results['run']['verifying'] else ', verification off') + ')')
+          + (', verified' if verified else ', verification off') + ')')
     for line in summary_lines(results):
         print(line)
     names = [n for n in OUTPUTS if (out / n).is_file()]

@@ -23,9 +23,10 @@ import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from dad_ros.errors import ConfigError
 from dad_ros.eval.loops.trajectory import Trajectory, pose_matrix
@@ -58,7 +59,7 @@ class LoopRun:
     """
 
     stamps: list[float] = field(default_factory=list)
-    poses: list[np.ndarray] = field(default_factory=list)
+    poses: list[npt.NDArray[np.float64]] = field(default_factory=list)
     ids: list[int] = field(default_factory=list)
     candidates: list[Candidate] = field(default_factory=list)
     edges: list[LoopEdge] = field(default_factory=list)
@@ -181,7 +182,7 @@ def evaluate_loops(sources: Sequence[str | Path], config: NodeConfig, out: Path,
                    radius_m: float = 25.0, stride: int = 1,
                    topics: dict[str, str | None] | None = None, graph: bool = False,
                    progress: Progress | None = None,
-                   ) -> dict[str, Any]:  # Any: write_report's nested results document
+                   ) -> JsonObject:
     """Run the recognizer, then score with `loop_report.write_report` into `out`.
 
     Writes table.md, results.json, loops.jsonl, pr_curve.png (+ trajectories.png with
