@@ -114,7 +114,7 @@ Depth: TypeAlias = npt.NDArray[np.float32]
 #: Pixels in an encoding's own layout: one of the ENCODINGS dtypes (uint8, uint16, float32).
 Pixels: TypeAlias = npt.NDArray[np.uint8 | np.uint16 | np.float32]
 #: An image file's array as read, before its dtype is checked (a .npy file may hold any).
-Loaded: TypeAlias = npt.NDArray[np.generic[object]]
+Loaded: TypeAlias = 'npt.NDArray[np.generic[object]]'
 
 
 class ImageFactory(Protocol):
