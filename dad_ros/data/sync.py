@@ -29,6 +29,9 @@ from dad_ros.util.stamps import header_stamp_ns, sec_to_ns
 #: A set of messages, one per input, in input order (messages are opaque here: only their
 #: header stamp is read).
 MessageSet = tuple[object, ...]
+#: Callbacks stay Callable[..., object]: as with message_filters they take one message per
+#: input, of the types the caller subscribed to (ImageMessage, ...), then the registered *args;
+#: no ParamSpec or Protocol accepts such typed callbacks while the messages here are `object`.
 
 
 class MessageFilter(Protocol):
