@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -153,12 +153,18 @@ class PairSpec:
         unknown = sorted(set(data) - {f.name for f in fields(cls)})
         if unknown:
             raise TypeError(f'unknown pair spec fields: {", ".join(unknown)}')
-        size = {name: _int(data, name) for name in ('width', 'height') if name in data}
-        return cls(id=_str(data, 'id'), seed=_int(data, 'seed'), layout=_str(data, 'layout'),
+        spec = cls(id=_str(data, 'id'), seed=_int(data, 'seed'), layout=_str(data, 'layout'),
                    kind=_str(data, 'kind'), match=_place(data, 'match'),
                    query=_place(data, 'query'), match_look=_int(data, 'match_look'),
-                   query_look=_int(data, 'query_look'), noise_seed=_int(data, 'noise_seed'),
-                   **size)
+                   query_look=_int(data, 'query_look'), noise_seed=_int(data, 'noise_seed'))
+        # optional fields (older pair files have no size or style): the defaults stay
+        if 'width' in data:
+            spec = replace(spec, width=_int(data, 'width'))
+        if 'height' in data:
+            spec = replace(spec, height=_int(data, 'height'))
+        if 'style' in data:
+            spec = replace(spec, style=_str(data, 'style'))
+        return spec
 
 
 def _field(data: Mapping[str, object], name: str) -> object:
