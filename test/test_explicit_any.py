@@ -1,7 +1,7 @@
 """A cap on explicit `Any` in dad_ros, so the count only goes down.
 
-Modules without any are held there by mypy (the `disallow_any_explicit` list in
-pyproject.toml); the few left elsewhere each carry a `# Any: <reason>` comment saying why no
+mypy refuses explicit `Any` in dad_ros/ (`disallow_any_explicit` in pyproject.toml) but for a
+short allow-list there; the few left each carry a `# Any: <reason>` comment saying why no
 package type fits (issue 19 asked for under 40).
 Lower `CEILING` with every change that removes some; the test says by how much it may.
 """
