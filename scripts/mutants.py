@@ -15,6 +15,7 @@ not the whole suite. One worker, a wall-clock cap per scope: a bench run, not pa
 
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import re
@@ -28,7 +29,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / 'build' / 'mutants'
-#: test files every scope needs (fixtures and helpers the test files import)
+#: test files every scope needs besides test/*.py not named test_* (conftest.py, the
+#: *_support.py helpers: every scope gets those)
 SUPPORT = ('conftest.py', 'test_map_helpers.py', 'node_support.py', 'script_support.py',
            'depth_support.py', 'train_eval_data.py')
 
@@ -40,6 +42,30 @@ class Scope:
     name: str
     modules: tuple[str, ...]
     tests: tuple[str, ...]
+    #: functions whose mutants run, as mutmut names them: `<module>.x_<function>` or
+    #: `<module>.xǁ<Class>ǁ<method>` (fnmatch globs, `*` appended); empty: every function.
+    #: A scope names the functions whose failure a user cannot see, so a run fits its cap.
+    functions: tuple[str, ...] = ()
+    #: pytest -k expression of the scope's tests to leave out (too slow to run per mutant)
+    keep: str = ''
+
+    def patterns(self) -> list[str]:
+        """Name globs for mutmut: each matches a function's mangled name and its mutants."""
+        return [f'{name}*' for name in self.functions]
+
+    def selected(self, mutant: str) -> bool:
+        """Whether a mutant (`<mangled function>__mutmut_<n>`) belongs to this scope's run."""
+        return not self.functions or any(fnmatch.fnmatch(mutant, p) for p in self.patterns())
+
+
+def functions(module: str, *names: str) -> tuple[str, ...]:
+    """The mangled names mutmut gives `names` in `module` ('Class.method' for a method)."""
+    dotted = module.removesuffix('.py').replace('/', '.')
+    out = []
+    for name in names:
+        cls, _, fn = name.rpartition('.')
+        out.append(f'{dotted}.x\u01c1{cls}\u01c1{fn}' if cls else f'{dotted}.x_{fn}')
+    return tuple(out)
 
 
 SCOPES = (
@@ -48,18 +74,58 @@ SCOPES = (
     Scope('store', ('dad_ros/mapping/store.py',),
           ('test_map_store.py', 'test_map_pragmas.py', 'test_map_attachments.py',
            'test_map_open.py')),
+    # The covariance, its calibration and acceptance: the functions whose error a user cannot
+    # see (a pose graph trusting a covariance a few times too small). Matching and PnP
+    # RANSAC themselves show in the accept / reject tests and are left out of the run.
     Scope('verify', ('dad_ros/verify/estimate.py',),
-          ('test_verify_estimate.py', 'test_verify_noise.py', 'test_verify_edge.py')),
-    Scope('calibration', ('dad_ros/sim/evaluate.py',),
-          ('test_verify_calibration.py', 'test_verify_noise.py')),
+          ('test_verify_estimate.py', 'test_verify_edge.py', 'test_verify_covariance.py'),
+          functions('dad_ros/verify/estimate.py', 'calibrated_covariance', 'estimator',
+                    'accept', 'choose', 'reversed_estimate', '_point_covariance',
+                    '_covariance_from_information', '_PnPModel.covariance',
+                    'Verification.in_base', 'Verification.to_edge'),
+          # rendered pairs (test_verify_estimate) and the 150-pair NEES runs (test_verify_noise,
+          # a minute a mutant here) are left out: the kill rate is without them
+          keep='not rendered'),
+    # Calibration of the covariance factor and the NEES statistics it rests on, on the
+    # synthetic records of test_verify_covariance (a second a mutant); the rendered pairs of
+    # test_verify_calibration (half a minute a mutant) are left out of the run.
+    Scope('calibration', ('dad_ros/sim/evaluate.py', 'dad_ros/sim/calibration.py'),
+          ('test_verify_covariance.py',),
+          functions('dad_ros/sim/evaluate.py', 'nees', 'calibrate_inflation',
+                    'nees_tolerance', 'chi2_6_cdf', 'chi2_6_quantile')
+          + functions('dad_ros/sim/calibration.py', 'nees_values', '_usable',
+                      'calibrate_tail')),
     Scope('losses', ('dad_ros/train/losses.py',), ('test_train_losses.py',)),
     Scope('pairs', ('dad_ros/train/pairs.py',), ('test_train_pairs.py',)),
     Scope('wildcross', ('dad_ros/eval/retrieval/wildcross.py',), ('test_eval_wildcross.py',)),
     Scope('poses', ('dad_ros/data/poses.py',), ('test_data_poses.py',)),
     Scope('sync', ('dad_ros/data/sync.py',), ('test_data_sync.py',)),
-    Scope('precision', ('dad_ros/model/precision.py', 'dad_ros/train/precision.py'),
-          ('test_train_precision.py', 'test_model_runtime.py')),
-    Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',), ('test_eval_posegraph.py',)),
+    # Which backend and number format run: a wrong choice is silent (slower, or fp32 where
+    # bf16 was meant). The OpenVINO conversion tests (seconds each) are left out; the
+    # choice itself is pure functions of flags and load.
+    Scope('precision', ('dad_ros/model/policy.py', 'dad_ros/model/precision.py',
+                        'dad_ros/model/runtime.py', 'dad_ros/train/precision.py'),
+          ('test_model_policy.py', 'test_train_precision.py', 'test_model_runtime.py'),
+          functions('dad_ros/model/policy.py', 'cpu_kind', 'cpu_busy', 'openvino_allowed',
+                    'load_per_core', 'auto_cpu_plan')
+          + functions('dad_ros/model/precision.py', 'cpu_flags', '_torch_cpu_flags',
+                      'cpu_fast_dtype', 'cuda_fast_dtype', 'resolve_precision', 'dtype_name')
+          + functions('dad_ros/model/runtime.py', 'resolve_backend', '_onnxruntime_backend',
+                      'onnx_precision', 'resolve_runtime')
+          + functions('dad_ros/train/precision.py', 'resolve_step_precision', 'to_storage',
+                      'from_storage', 'StepPrecision.dtype', 'StepPrecision.autocast',
+                      'StepPrecision.storage_dtype'),
+          keep='not (agrees or measured_bound or never_reuses or damaged_cache '
+               'or execution_graph or compiled_fp32 or one_stream)'),
+    # The conventions a pose graph silently depends on (edge direction, covariance order,
+    # robust kernels, drift, alignment); the CLI's tables and plots are left out of the run.
+    Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',), ('test_eval_posegraph.py',),
+          functions('dad_ros/eval/loops/posegraph.py', 'reverse_measurement',
+                    'Odometry.integrate', 'true_increments', 'simulate_odometry',
+                    'edge_factors', 'check_covariance', 'nominal_covariance',
+                    'candidate_factors', 'kernel_weight', '_pose3', 'loop_noise',
+                    'loop_factor', 'optimise', '_log_gtsam', 'align_se3',
+                    'trajectory_error')),
 )
 
 
@@ -68,12 +134,13 @@ def _option(name: str, values: Sequence[str]) -> str:
     return f'{name} =\n' + ''.join(f'    {v}\n' for v in values)
 
 
-def _config(modules: Sequence[str], tests: Sequence[str]) -> str:
+def _config(modules: Sequence[str], tests: Sequence[str], keep: str = '') -> str:
     """The [mutmut] section of setup.cfg for one scope."""
+    args = ['-q', '-p', 'no:cacheprovider'] + (['-k', keep] if keep else [])
     return ('[mutmut]\nsource_paths = dad_ros\nprocess_isolation = forkserver\n'
             + _option('only_mutate', modules)
             + _option('pytest_add_cli_args_test_selection', tests)
-            + _option('pytest_add_cli_args', ['-q', '-p', 'no:cacheprovider']))
+            + _option('pytest_add_cli_args', args))
 
 
 def _prepare(scope: Scope) -> Path:
@@ -85,31 +152,25 @@ def _prepare(scope: Scope) -> Path:
                     ignore=shutil.ignore_patterns('__pycache__'))
     if (ROOT / 'test' / 'data').exists():
         shutil.copytree(ROOT / 'test' / 'data', work / 'test' / 'data')
-    for name in SUPPORT + scope.tests:
+    helpers = [p.name for p in (ROOT / 'test').glob('*.py') if not p.name.startswith('test_')]
+    for name in (*helpers, *SUPPORT, *scope.tests):
         if (ROOT / 'test' / name).exists():
             shutil.copy2(ROOT / 'test' / name, work / 'test' / name)
     tests = [f'test/{t}' for t in scope.tests if (ROOT / 'test' / t).exists()]
-    (work / 'setup.cfg').write_text(_config(scope.modules, tests))
+    (work / 'setup.cfg').write_text(_config(scope.modules, tests, scope.keep))
     return work
 
 
-def _counts(work: Path) -> Counter[str]:
-    """Mutant outcomes from `mutmut results --all true` (killed, survived, timeout, ...)."""
+def _outcomes(work: Path, scope: Scope) -> dict[str, str]:
+    """Mutant -> outcome (killed, survived, timeout, ...) of the scope's selected functions."""
     out = subprocess.run([sys.executable, '-m', 'mutmut', 'results', '--all', 'true'],
                          cwd=work, capture_output=True, text=True, check=False).stdout
-    counts: Counter[str] = Counter()
+    found = {}
     for line in out.splitlines():
-        match = re.match(r'\s*\S+:\s*(\w[\w ]*)$', line)
-        if match:
-            counts[match.group(1).strip()] += 1
-    return counts
-
-
-def _survivors(work: Path) -> list[str]:
-    out = subprocess.run([sys.executable, '-m', 'mutmut', 'results'], cwd=work,
-                         capture_output=True, text=True, check=False).stdout
-    return [line.split(':')[0].strip() for line in out.splitlines()
-            if line.strip().endswith('survived')]
+        match = re.match(r'\s*(\S+):\s*(\w[\w ]*)$', line)
+        if match and scope.selected(match.group(1)):
+            found[match.group(1)] = match.group(2).strip()
+    return found
 
 
 def run_scope(scope: Scope, timeout: int) -> dict[str, object]:
@@ -118,19 +179,22 @@ def run_scope(scope: Scope, timeout: int) -> dict[str, object]:
     if not (os.environ.get('MUTANTS_RESUME') and (work / 'mutants').exists()):
         work = _prepare(scope)  # else mutmut carries on with the mutants not checked yet
     env = {**os.environ, 'OMP_NUM_THREADS': '1', 'HYPOTHESIS_PROFILE': 'ci'}
+    rc: int | None = None
     try:
-        subprocess.run([sys.executable, '-m', 'mutmut', 'run', '--max-children', '1'],
-                       cwd=work, env=env, timeout=timeout, check=False,
-                       stdout=subprocess.DEVNULL)
-        finished = True
+        rc = subprocess.run([sys.executable, '-m', 'mutmut', 'run', '--max-children', '1',
+                             *scope.patterns()],
+                            cwd=work, env=env, timeout=timeout, check=False,
+                            stdout=subprocess.DEVNULL).returncode
     except subprocess.TimeoutExpired:
-        finished = False
-    counts = _counts(work)
+        pass  # capped: the results so far still count (MUTANTS_RESUME=1 goes on)
+    outcomes = _outcomes(work, scope)
+    counts = Counter(outcomes.values())
     killed = counts.get('killed', 0) + counts.get('timeout', 0)
     tried = killed + counts.get('survived', 0)
-    return {'scope': scope.name, 'modules': list(scope.modules), 'finished': finished,
+    return {'scope': scope.name, 'modules': list(scope.modules),
+            'functions': list(scope.functions), 'finished': rc == 0, 'mutmut_rc': rc,
             'counts': dict(counts), 'kill_rate': round(killed / tried, 3) if tried else None,
-            'survivors': _survivors(work)}
+            'survivors': sorted(m for m, what in outcomes.items() if what == 'survived')}
 
 
 def main(argv: list[str]) -> int:
