@@ -81,12 +81,32 @@ def test_unknown_message_type_is_a_clear_error() -> None:
     assert message_class('sensor_msgs/Image').__name__ == 'Image'
 
 
-def test_player_publishes_every_message_with_recorded_stamps_and_clock(tmp_path) -> None:
+class _VirtualClock:
+    """`time` for the player: its clock moves only by the sleeps the player asks for.
+
+    Each sleep also really sleeps (so ROS delivers in between), but time spent publishing
+    does not count, so the schedule is checked exactly, whatever the CPU's speed or load.
+    """
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+        self.now += seconds
+
+
+def test_player_publishes_every_message_with_recorded_stamps_and_clock(tmp_path,
+                                                                      monkeypatch) -> None:
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
 
+    from dad_ros.ros import play as play_module
     from dad_ros.ros.play import BagPlayer
 
     frames = revisit_frames(n_new=4, n_revisit=0, period=0.5)
@@ -111,7 +131,10 @@ def test_player_publishes_every_message_with_recorded_stamps_and_clock(tmp_path)
         with spinning(context, listener):
             assert player.wait_for_subscribers(10.0)
             time.sleep(0.3)
+            clock = _VirtualClock()
+            monkeypatch.setattr(play_module, 'time', clock)
             stats = player.play()
+            monkeypatch.undo()
             assert wait_for(lambda: len(got['odom']) == 4, 5.0)
     assert stats.messages == 12 and stats.loops == 1
     assert stats.per_topic == {'/camera/color/image_raw': 4, '/camera/depth/image_raw': 4,
@@ -120,13 +143,17 @@ def test_player_publishes_every_message_with_recorded_stamps_and_clock(tmp_path)
     np.testing.assert_allclose(rgb_stamps, [f.stamp for f in frames], atol=1e-9)
     received = np.array(got['rgb'][0][1].data, dtype=np.uint8).reshape(frames[0].rgb.shape)
     np.testing.assert_array_equal(received, frames[0].rgb)
-    # 1.5 s of recording at rate 3: never faster than 0.5 s, and well below the 1.5 s that
-    # ignoring the rate would take (loose: CI shares its two cores).
-    assert 0.49 <= stats.wall_s < 1.4
-    clock = [m.clock.sec + m.clock.nanosec * 1e-9 for _, m in got['clock']]
-    assert len(clock) >= 4
-    assert min(clock) >= frames[0].stamp - 1e-6 and max(clock) <= frames[-1].stamp + 0.5
-    assert all(b >= a - 1e-9 for a, b in zip(clock, clock[1:], strict=False))
+    # 1.5 s of recording at rate 3 is 0.5 s of the player's clock (ignoring the rate: 1.5 s,
+    # applying it twice: 0.17 s). On the virtual clock publishing takes no time, so this is
+    # exact on any CPU; a wall-clock bound would measure the machine's load instead.
+    assert stats.bag_s == pytest.approx(frames[-1].stamp - frames[0].stamp, abs=0.01)
+    assert stats.wall_s == pytest.approx(stats.bag_s / 3.0, abs=1e-9)
+    assert clock.now == pytest.approx(stats.wall_s, abs=1e-9)
+    stamps = [m.clock.sec + m.clock.nanosec * 1e-9 for _, m in got['clock']]
+    # /clock at 50 Hz of the player's clock: 25 ticks in 0.5 s, plus one per message
+    assert len(stamps) >= 25
+    assert min(stamps) >= frames[0].stamp - 1e-6 and max(stamps) <= frames[-1].stamp + 1e-6
+    assert all(b >= a - 1e-9 for a, b in zip(stamps, stamps[1:], strict=False))
 
 
 def test_player_topic_selection_and_missing_topic(tmp_path) -> None:
