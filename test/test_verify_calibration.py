@@ -89,3 +89,27 @@ def test_tail_calibration_puts_the_quantile_at_chi2_and_undoes_a_scale_error(rec
     assert 12 < calibrate_tail(shrunk, cfg, quantile=0.9) / k < 26
     with pytest.raises(ValueError, match='at least 10 accepted true pairs'):
         calibrate_tail(records[:3], cfg)
+
+
+def test_the_default_inflation_is_what_tail_calibration_gives_on_these_pairs(records) -> None:
+    """The shipped `cov_inflation` against `calibrate_tail` on the same accepted pairs.
+
+    If the default k0 is right, the NEES at k0 has its sample 92nd percentile inside
+    `nees_tolerance(n, 0.92)`; NEES scales as 1 / k (the floor aside), so the factor
+    calibration finds on these pairs, over k0, lies in that band over chi-square(6)'s 92nd
+    percentile. On this fixture's 14 pairs the band is 0.64x to 3.4x (its top clipped where the
+    92nd percentile of 14 draws is no longer bounded): calibration here gives 0.79x the
+    default, so a default 1.5x too large fails, one too small only beyond about 4x; a tighter
+    check needs the bench's hundreds of pairs (docs/testing.md).
+    """
+    from dad_ros.sim.calibration import TAIL_QUANTILE, calibrate_tail, nees_values
+
+    cfg = VerifyConfig()
+    n = len(nees_values(records, cfg))
+    k = calibrate_tail(records, cfg, quantile=TAIL_QUANTILE)
+    lo, hi = nees_tolerance(n, TAIL_QUANTILE, z=3.0)
+    target = chi2_6_quantile(TAIL_QUANTILE)
+    assert lo / target <= k / cfg.cov_inflation <= hi / target, (k, cfg.cov_inflation, n)
+    # the resolution claimed above: these wrong defaults leave the band
+    for wrong in (cfg.cov_inflation * 1.5, cfg.cov_inflation / 5.0):
+        assert not lo / target <= k / wrong <= hi / target
