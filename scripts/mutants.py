@@ -105,7 +105,8 @@ SCOPES = (
     # choice itself is pure functions of flags and load.
     Scope('precision', ('dad_ros/model/policy.py', 'dad_ros/model/precision.py',
                         'dad_ros/model/runtime.py', 'dad_ros/train/precision.py'),
-          ('test_model_policy.py', 'test_train_precision.py', 'test_model_runtime.py'),
+          ('test_model_policy.py', 'test_train_precision.py', 'test_model_runtime.py',
+           'test_model_precision_choice.py'),
           functions('dad_ros/model/policy.py', 'cpu_kind', 'cpu_busy', 'openvino_allowed',
                     'load_per_core', 'auto_cpu_plan')
           + functions('dad_ros/model/precision.py', 'cpu_flags', '_torch_cpu_flags',

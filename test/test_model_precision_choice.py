@@ -1,0 +1,164 @@
+"""The precision and backend choices no other test reaches without an export or a GPU.
+
+Which number format runs is invisible in the descriptors (bf16 is within 1e-5 cosine of
+fp32), so a wrong choice shows only as speed: these pin the flag parsing, the fallback when
+/proc/cpuinfo is unreadable, the onnxruntime refusals and the cached-descriptor format.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from dad_ros.errors import ConfigError
+from dad_ros.model import policy, runtime
+from dad_ros.model import precision as precision_mod
+from dad_ros.model.precision import cpu_fast_dtype, cpu_flags, dtype_name, resolve_precision
+from dad_ros.model.runtime import onnx_precision, resolve_backend, resolve_runtime
+from dad_ros.train.precision import (
+    StepPrecision,
+    from_storage,
+    resolve_step_precision,
+    to_storage,
+)
+
+CPU = torch.device('cpu')
+
+
+def _probes(monkeypatch: pytest.MonkeyPatch, **answers: bool) -> None:
+    """torch.cpu's private bf16 / AMX probes answering as given (absent when not named)."""
+    for name in ('_is_avx512_bf16_supported', '_is_amx_tile_supported',
+                 '_is_amx_fp16_supported'):
+        if name in answers:
+            monkeypatch.setattr(torch.cpu, name, lambda v=answers[name]: v, raising=False)
+        else:
+            monkeypatch.delattr(torch.cpu, name, raising=False)
+
+
+def test_without_cpuinfo_the_flags_come_from_torchs_probes(monkeypatch, tmp_path) -> None:
+    _probes(monkeypatch, _is_avx512_bf16_supported=True, _is_amx_tile_supported=False,
+            _is_amx_fp16_supported=True)
+    assert cpu_flags(tmp_path / 'missing') == frozenset({'avx512_bf16', 'amx_fp16'})
+    _probes(monkeypatch, _is_amx_tile_supported=True)  # the others absent in this torch
+    assert cpu_flags(tmp_path / 'missing') == frozenset({'amx_bf16'})
+    # a cpuinfo without a flags line (some containers) falls back too
+    info = tmp_path / 'cpuinfo'
+    info.write_text('processor\t: 0\nmodel name\t: x\n')
+    assert cpu_flags(info) == frozenset({'amx_bf16'})
+
+
+def test_cpuinfo_flags_of_the_first_cpu_and_arm_features(tmp_path) -> None:
+    info = tmp_path / 'cpuinfo'
+    info.write_text('processor\t: 0\nflags\t\t: fpu avx2 amx_bf16\n\n'
+                    'processor\t: 1\nflags\t\t: fpu\n')
+    assert cpu_flags(info) == frozenset({'fpu', 'avx2', 'amx_bf16'})
+    info.write_text('processor\t: 0\nFeatures\t: fp asimd bf16\n')
+    assert cpu_flags(info) == frozenset({'fp', 'asimd', 'bf16'})
+
+
+def test_fast_dtype_reasons_name_the_flags() -> None:
+    assert cpu_fast_dtype('bf16', frozenset({'avx512_bf16', 'amx_bf16'})) == (
+        True, 'CPU reports amx_bf16 and avx512_bf16')
+    assert cpu_fast_dtype('bf16', frozenset({'avx2'})) == (
+        False, 'CPU reports none of amx_bf16, avx512_bf16')
+    assert cpu_fast_dtype('fp16', frozenset({'amx_bf16', 'avx512_fp16'})) == (
+        False, 'CPU reports none of amx_fp16')
+    assert cpu_fast_dtype('fp16', frozenset({'amx_fp16'}))[0]
+
+
+def test_cuda_without_native_bf16_is_fp32_under_auto(monkeypatch) -> None:
+    asked: list[object] = []
+
+    def emulation_only(including_emulation: object = True) -> bool:
+        asked.append(including_emulation)
+        return including_emulation is not False
+
+    monkeypatch.setattr(torch.cuda, 'is_bf16_supported', emulation_only)
+    choice = resolve_precision('auto', torch.device('cuda', 0))
+    assert asked == [False]  # native support only: emulated bf16 is slower than fp32
+    assert (choice.name, choice.dtype) == ('fp32', torch.float32)
+    assert 'no native bf16 (compute capability < 8.0)' in choice.reason
+    explicit = resolve_precision('bf16', torch.device('cuda', 0))
+    assert explicit.dtype == torch.bfloat16 and 'emulated' in explicit.reason
+
+
+def test_dtype_names_round_trip_and_others_are_refused() -> None:
+    for name, dtype in (('fp32', torch.float32), ('bf16', torch.bfloat16),
+                        ('fp16', torch.float16)):
+        assert dtype_name(dtype) == name
+    with pytest.raises(ConfigError, match='no precision name for torch.float64'):
+        dtype_name(torch.float64)
+
+
+def test_onnxruntime_backend_choices_and_refusals(monkeypatch) -> None:
+    monkeypatch.setattr(runtime, 'onnxruntime_available', lambda: True)
+    assert resolve_backend('onnxruntime', CPU) == ('onnxruntime', 'onnxruntime was asked for')
+    backend, choice, _ = resolve_runtime('fp16', 'onnxruntime', CPU)
+    assert (backend, choice.name, choice.reason) == ('onnxruntime', 'fp16',
+                                                     'fp16 export was asked for')
+    assert onnx_precision('auto').reason == 'auto chose fp32 for onnxruntime'
+    assert onnx_precision('fp32').reason == 'fp32 was asked for'
+    with pytest.raises(ConfigError, match="runs fp32 or fp16 exports, not 'bf16'"):
+        onnx_precision('bf16')
+    with pytest.raises(ConfigError, match='exports from a model on the CPU, not on cuda'):
+        resolve_backend('onnxruntime', torch.device('cuda'))
+    monkeypatch.setattr(runtime, 'onnxruntime_available', lambda: False)
+    with pytest.raises(ConfigError, match=r"pip install 'dad_ros\[onnx\]'"):
+        resolve_backend('onnxruntime', CPU)
+
+
+def test_step_precision_follows_the_resolver_and_stores_bf16_bits(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'amx_bf16'}))
+    step = resolve_step_precision('auto', CPU)
+    assert step == StepPrecision('cpu', 'bf16', 'auto chose bf16: CPU reports amx_bf16')
+    assert step.dtype == torch.bfloat16 and step.storage_dtype == torch.bfloat16
+    z = torch.tensor([[1.0, -2.5, 3.140625]])
+    stored = to_storage(z, step)
+    assert stored.dtype == np.int16
+    # bf16 is the top half of the float32 bit pattern: exact for these values
+    expected = (z.numpy().view(np.uint32) >> 16).astype(np.uint16).view(np.int16)
+    np.testing.assert_array_equal(stored, expected)
+    back = from_storage(stored, step)
+    assert back.dtype == torch.bfloat16 and torch.equal(back.float(), z)
+    with pytest.raises(ValueError, match='cached descriptors are float32, expected int16'):
+        from_storage(z.numpy(), step)
+    fp32 = resolve_step_precision('fp32', CPU)
+    assert fp32.dtype is None and fp32.storage_dtype == torch.float32
+    assert to_storage(z, fp32).dtype == np.float32
+    with pytest.raises(ValueError, match='cached descriptors are int16, expected float32'):
+        from_storage(stored, fp32)
+
+
+def test_without_flags_the_cpus_own_are_read(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx2'}))
+    assert cpu_fast_dtype('bf16') == (False, 'CPU reports none of amx_bf16, avx512_bf16')
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx512_bf16'}))
+    assert cpu_fast_dtype('bf16') == (True, 'CPU reports avx512_bf16')
+
+
+def test_openvino_is_allowed_unless_the_variable_says_0(monkeypatch) -> None:
+    monkeypatch.delenv(policy.OPENVINO_ENV, raising=False)
+    assert policy.openvino_allowed()
+    for value, allowed in (('', True), (' 1 ', True), (' 0\n', False)):
+        monkeypatch.setenv(policy.OPENVINO_ENV, value)
+        assert policy.openvino_allowed() is allowed
+
+
+def test_load_per_core_is_the_one_minute_load_over_the_usable_cores(monkeypatch) -> None:
+    monkeypatch.setattr(os, 'getloadavg', lambda: (3.0, 2.0, 1.0))
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(os, 'cpu_count', lambda: 8)
+    assert policy.load_per_core() == 0.75  # the affinity mask, not every core of the host
+    monkeypatch.delattr(os, 'sched_getaffinity')
+    assert policy.load_per_core() == 3.0 / 8
+    monkeypatch.setattr(os, 'cpu_count', lambda: None)
+    assert policy.load_per_core() == 3.0
+
+    def unknown() -> tuple[float, float, float]:
+        raise OSError('no load average here')
+
+    monkeypatch.setattr(os, 'getloadavg', unknown)
+    assert policy.load_per_core() == 0.0
