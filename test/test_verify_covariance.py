@@ -152,6 +152,9 @@ def test_calibration_finds_the_scale_the_errors_were_drawn_with(records) -> None
     # it undoes a scale error of the raw covariance exactly
     shrunk = [replace(r, raw_covariance=r.raw_covariance / 8) for r in records]
     assert calibrate_inflation(shrunk, FLOORLESS) == pytest.approx(8 * k, rel=1e-6)
+    # and one the other way: a factor below 1 (a noise model that over-estimates)
+    grown = [replace(r, raw_covariance=r.raw_covariance * 10) for r in records]
+    assert calibrate_inflation(grown, FLOORLESS) == pytest.approx(k / 10, rel=1e-6)
 
 
 def test_calibration_uses_only_accepted_true_pairs_of_its_method(records) -> None:
@@ -200,6 +203,10 @@ def test_tail_calibration_puts_the_quantile_on_chi2s_and_finds_the_scale(records
         assert np.quantile(values, q) == pytest.approx(stats.chi2.ppf(q, 6), rel=1e-6)
         # the 92nd percentile of 150 draws: about 12 % relative error; 1.5x lies outside
         assert k == pytest.approx(SCALE, rel=0.3)
+    # factors below 1 are found as well
+    grown = [replace(r, raw_covariance=r.raw_covariance * 10) for r in records]
+    assert calibrate_tail(grown, FLOORLESS, quantile=0.5) == pytest.approx(
+        calibrate_tail(records, FLOORLESS, quantile=0.5) / 10, rel=1e-6)
     # the default quantile is 0.92
     assert calibrate_tail(records, FLOORLESS) == calibrate_tail(records, FLOORLESS,
                                                                 quantile=0.92)
