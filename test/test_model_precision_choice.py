@@ -162,3 +162,16 @@ def test_load_per_core_is_the_one_minute_load_over_the_usable_cores(monkeypatch)
 
     monkeypatch.setattr(os, 'getloadavg', unknown)
     assert policy.load_per_core() == 0.0
+
+
+def test_the_auto_plan_names_avx512_vnni_either_way_and_avx2_without_openvino_is_fp32() -> None:
+    avx512 = frozenset({'avx2', 'avx512f'})
+    for vnni in ('avx512_vnni', 'avx512vnni'):  # the kernel's name, and older kernels'
+        assert policy.cpu_kind(avx512 | {vnni}) == 'avx512_vnni'
+    avx2 = frozenset({'avx2'})
+    plan = policy.auto_cpu_plan(avx2, 0.0, openvino=False)
+    assert (plan.backend, plan.precision) == ('torch', 'fp32')
+    plan = policy.auto_cpu_plan(avx2, 0.0, openvino=True)
+    assert (plan.backend, plan.precision) == ('openvino', 'fp32')
+    assert plan.reason == ('avx2 CPU, load 0.00 per core (free): OpenVINO fp32 is the fastest '
+                           'fp32 path measured on AVX2')
