@@ -120,7 +120,8 @@ SCOPES = (
                'or execution_graph or compiled_fp32 or one_stream)'),
     # The conventions a pose graph silently depends on (edge direction, covariance order,
     # robust kernels, drift, alignment); the CLI's tables and plots are left out of the run.
-    Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',), ('test_eval_posegraph.py',),
+    Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',),
+          ('test_eval_posegraph.py', 'test_eval_posegraph_units.py'),
           functions('dad_ros/eval/loops/posegraph.py', 'reverse_measurement',
                     'Odometry.integrate', 'true_increments', 'simulate_odometry',
                     'edge_factors', 'check_covariance', 'nominal_covariance',
