@@ -57,6 +57,9 @@ def test_cpuinfo_flags_of_the_first_cpu_and_arm_features(tmp_path) -> None:
     assert cpu_flags(info) == frozenset({'fpu', 'avx2', 'amx_bf16'})
     info.write_text('processor\t: 0\nFeatures\t: fp asimd bf16\n')
     assert cpu_flags(info) == frozenset({'fp', 'asimd', 'bf16'})
+    # a model name that is not UTF-8 (seen on some virtual CPUs) does not hide the flags
+    info.write_bytes(b'model name\t: Virtual \xff CPU\nflags\t\t: fpu avx2\n')
+    assert cpu_flags(info) == frozenset({'fpu', 'avx2'})
 
 
 def test_fast_dtype_reasons_name_the_flags() -> None:
@@ -152,6 +155,8 @@ def test_load_per_core_is_the_one_minute_load_over_the_usable_cores(monkeypatch)
     monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(os, 'cpu_count', lambda: 8)
     assert policy.load_per_core() == 0.75  # the affinity mask, not every core of the host
+    monkeypatch.setattr(os, 'sched_getaffinity', lambda pid: {3})
+    assert policy.load_per_core() == 3.0  # pinned to one core
     monkeypatch.delattr(os, 'sched_getaffinity')
     assert policy.load_per_core() == 3.0 / 8
     monkeypatch.setattr(os, 'cpu_count', lambda: None)
