@@ -71,9 +71,20 @@ def functions(module: str, *names: str) -> tuple[str, ...]:
 SCOPES = (
     # test_map_durability (kill -9 writers in child processes, tens of seconds a run) is left
     # out to keep the scope within its time cap; test_map_pragmas covers the durability settings.
+    # Durability settings, the schema / dim refusal, deletes and reads over several 500-id
+    # statements, and what `map verify` reports; insert and the connection set-up reach every
+    # test (minutes a mutant) and show in every other test's failure, so they are left out.
     Scope('store', ('dad_ros/mapping/store.py',),
           ('test_map_store.py', 'test_map_pragmas.py', 'test_map_attachments.py',
-           'test_map_open.py')),
+           'test_map_open.py', 'test_map_integrity.py'),
+          functions('dad_ros/mapping/store.py', 'check_sqlite_file', 'KeyframeStore._check_meta',
+                    'KeyframeStore._migrate', 'KeyframeStore.delete',
+                    'KeyframeStore.checkpoint', 'KeyframeStore.durability',
+                    'KeyframeStore.next_id', 'KeyframeStore.vectors',
+                    'KeyframeStore._ids_with_vectors', 'KeyframeStore._decode',
+                    'KeyframeStore.iter_vectors', 'KeyframeStore.attachment',
+                    'KeyframeStore._attachment_problems', 'KeyframeStore.integrity_problems',
+                    '_blob_problem', '_chunks')),
     # The covariance, its calibration and acceptance: the functions whose error a user cannot
     # see (a pose graph trusting a covariance a few times too small). Matching and PnP
     # RANSAC themselves show in the accept / reject tests and are left out of the run.
@@ -101,8 +112,9 @@ SCOPES = (
     Scope('poses', ('dad_ros/data/poses.py',), ('test_data_poses.py',)),
     Scope('sync', ('dad_ros/data/sync.py',), ('test_data_sync.py',)),
     # Which backend and number format run: a wrong choice is silent (slower, or fp32 where
-    # bf16 was meant). The OpenVINO conversion tests (seconds each) are left out; the
-    # choice itself is pure functions of flags and load.
+    # bf16 was meant). The choice is pure functions of flags and load, so the tests that build
+    # a model, train a step or convert to OpenVINO (seconds each, a minute a mutant on shared
+    # cores) are left out of the run; they test what runs once the choice is made.
     Scope('precision', ('dad_ros/model/policy.py', 'dad_ros/model/precision.py',
                         'dad_ros/model/runtime.py', 'dad_ros/train/precision.py'),
           ('test_model_policy.py', 'test_train_precision.py', 'test_model_runtime.py',
@@ -116,8 +128,10 @@ SCOPES = (
           + functions('dad_ros/train/precision.py', 'resolve_step_precision', 'to_storage',
                       'from_storage', 'StepPrecision.dtype', 'StepPrecision.autocast',
                       'StepPrecision.storage_dtype'),
-          keep='not (agrees or measured_bound or never_reuses or damaged_cache '
-               'or execution_graph or compiled_fp32 or one_stream)'),
+          keep='not (encoder or bit_exact or bf16_torch or autocast_runs or student '
+               'or agrees or measured_bound or cache_key or never_reuses or damaged_cache '
+               'or execution_graph or compiled_fp32 or one_stream or bf16_step or fp32_runs '
+               'or storage_halves or resume_refuses or loss_scaled)'),
     # The conventions a pose graph silently depends on (edge direction, covariance order,
     # robust kernels, drift, alignment); the CLI's tables and plots are left out of the run.
     Scope('posegraph', ('dad_ros/eval/loops/posegraph.py',),
