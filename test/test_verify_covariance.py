@@ -327,3 +327,66 @@ def test_a_verification_in_the_base_frame_conjugates_pose_and_covariance() -> No
     assert no_rms.to_edge(2.0, 1.0, 7, 3, 0.9).rms == -1.0
     with pytest.raises(ValueError, match='no pose'):
         Verification(False, 'too few inliers').in_base()
+
+
+# --------------------------------------------------- the Kabsch and PnP covariance models
+
+
+def test_the_3d_point_covariance_matches_the_scatter_of_fitted_poses() -> None:
+    """Fit 300 noisy copies of one scene with Kabsch: the covariance `_point_covariance`
+    predicts (from each fit's own residuals) whitens the scatter of the fit errors to I.
+
+    test_verify_noise checks the same through `verify` on 150 pairs (a minute); this is the
+    model alone, in a second. 300 draws: each whitened variance within 0.75-1.33, each
+    correlation below 0.3 (five standard errors), so a 1.5x scale or a flipped lever-arm
+    term fails.
+    """
+    from dad_ros.verify.estimate import _kabsch, _point_covariance
+
+    rng = np.random.default_rng(9)
+    t_true = se3_exp(np.array([0.3, -0.1, 0.5, 0.05, -0.1, 0.02]))
+    xq = np.stack([rng.uniform(-4, 4, 60), rng.uniform(-2, 1.5, 60), rng.uniform(3, 10, 60)],
+                  1)
+    clean = xq @ t_true[:3, :3].T + t_true[:3, 3]
+    sigma = 0.02
+    errors, covs = [], []
+    for _ in range(300):
+        xm = clean + rng.normal(0, sigma, clean.shape)
+        est = _kabsch(xm, xq)
+        cov = _point_covariance(est, xq, xm)
+        assert cov is not None
+        errors.append(se3_log(invert(est) @ t_true))  # t_true = est Exp(delta)
+        covs.append(cov)
+    mean_cov = np.mean(covs, axis=0)
+    chol = np.linalg.cholesky(mean_cov)
+    white = np.linalg.solve(chol, np.array(errors).T)
+    scatter = white @ white.T / len(errors)
+    assert np.all((np.diag(scatter) > 0.75) & (np.diag(scatter) < 1.33)), np.diag(scatter)
+    off = scatter - np.diag(np.diag(scatter))
+    assert np.abs(off).max() < 0.3, off
+    # four points are enough for a covariance; three are not
+    assert _point_covariance(t_true, xq[:4], clean[:4]) is not None
+    assert _point_covariance(t_true, xq[:3], clean[:3]) is None
+
+
+def test_the_pnp_covariance_needs_four_points_in_front_of_the_camera() -> None:
+    from dad_ros.data.frame import Intrinsics
+    from dad_ros.verify.estimate import _PnPModel, _project, _transform
+
+    k = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240).matrix()
+    obj = np.array([[-1.0, -0.5, 4.0], [1.2, -0.4, 5.0], [0.8, 0.9, 6.0], [-0.9, 0.7, 7.0],
+                    [0.1, 0.2, 8.0]])
+    t_qm = np.eye(4)
+    img = _project(_transform(t_qm, obj), k)
+    cfg = VerifyConfig()
+    four = _PnPModel(obj[:4], img[:4], k, cfg).covariance(t_qm)
+    assert four is not None and np.all(np.linalg.eigvalsh(four) > 0)
+    assert _PnPModel(obj[:3], img[:3], k, cfg).covariance(t_qm) is None
+    behind = t_qm.copy()
+    behind[2, 3] = -6.5  # the nearest points end up behind the query camera
+    assert _PnPModel(obj, img, k, cfg).covariance(behind) is None
+
+
+def test_a_verification_without_a_covariance_has_no_pose_in_the_base_frame() -> None:
+    with pytest.raises(ValueError, match='no pose'):
+        Verification(True, None, np.eye(4), None).in_base()
