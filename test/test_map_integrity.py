@@ -120,3 +120,51 @@ def test_blob_problems_name_what_is_wrong() -> None:
     assert _blob_problem(5, zlib.crc32(data), data) == '4 bytes where 5 were written'
     assert _blob_problem(4, zlib.crc32(data) ^ 1, data) == (
         'CRC-32 mismatch (the bytes changed on disk)')
+
+
+def test_missing_descriptors_are_found_in_every_500_id_statement(tmp_path) -> None:
+    store, ids = _store(tmp_path, 1203)
+    gone = [ids[3], ids[1100]]  # in the first and the last statement
+    for key in gone:
+        _sql(store, 'DELETE FROM descriptors WHERE id = ?', (key,))
+    with pytest.raises(MapCorruptError, match=rf'lacks descriptors for ids \[{gone[0]}, '
+                                              rf'{gone[1]}\]$'):
+        store.vectors(ids)
+    store.close()
+
+
+class _FailingDb:
+    """A connection whose statements matching `word` fail as a damaged file's would."""
+
+    def __init__(self, db: sqlite3.Connection, word: str) -> None:
+        self.db, self.word = db, word
+
+    def execute(self, sql: str, params: tuple = ()) -> sqlite3.Cursor:
+        if self.word in sql:
+            raise sqlite3.DatabaseError('database disk image is malformed')
+        return self.db.execute(sql, params)
+
+
+@pytest.mark.parametrize('word', ['DELETE FROM keyframes', 'DELETE FROM descriptors'])
+def test_sqlite_errors_while_deleting_name_the_file_and_the_cause(tmp_path, word) -> None:
+    store, ids = _store(tmp_path, 5, attachments=True)
+    real = store._db
+    store._db = _FailingDb(real, word)  # type: ignore[assignment]
+    for which in (ids[:2], None):
+        with pytest.raises(MapCorruptError) as err:
+            store.delete(which)
+        assert str(err.value) == (f'map database {store.path} is corrupt or unreadable: '
+                                  'database disk image is malformed')
+    store._db = real
+    assert store.count() == 5  # rolled back: nothing went
+    store.close()
+
+
+def test_sqlite_errors_while_checking_attachments_name_the_file(tmp_path) -> None:
+    store, _ = _store(tmp_path, 3, attachments=True)
+    real = store._db
+    store._db = _FailingDb(real, 'crc32, data FROM attachments')  # type: ignore[assignment]
+    with pytest.raises(MapCorruptError, match='disk image is malformed'):
+        store.integrity_problems()
+    store._db = real
+    store.close()
