@@ -141,7 +141,9 @@ SCOPES = (
                     'edge_factors', 'check_covariance', 'nominal_covariance',
                     'candidate_factors', 'kernel_weight', '_pose3', 'loop_noise',
                     'loop_factor', 'optimise', '_log_gtsam', 'align_se3',
-                    'trajectory_error')),
+                    'trajectory_error'),
+          # the CLI test that draws the plots (18 s a run) is left out; the others optimise too
+          keep='not cli_writes_tables_curves_and_plots'),
 )
 
 
