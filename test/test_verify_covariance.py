@@ -390,3 +390,35 @@ def test_the_pnp_covariance_needs_four_points_in_front_of_the_camera() -> None:
 def test_a_verification_without_a_covariance_has_no_pose_in_the_base_frame() -> None:
     with pytest.raises(ValueError, match='no pose'):
         Verification(True, None, np.eye(4), None).in_base()
+
+
+def _information(eig: list[float]) -> np.ndarray:
+    q, _ = np.linalg.qr(np.random.default_rng(10).normal(size=(6, 6)))
+    return q @ np.diag(eig) @ q.T
+
+
+def test_degenerate_information_gives_no_covariance_at_any_scale() -> None:
+    from dad_ros.verify.estimate import _covariance_from_information
+
+    for scale in (1e-12, 1.0, 1e6):  # relative to the largest eigenvalue, whatever the units
+        good = _information([s * scale for s in (2e-6, 1, 1, 1, 1, 1000)])
+        cov = _covariance_from_information(good, 0.5)
+        assert cov is not None
+        np.testing.assert_allclose(cov, 0.5 * np.linalg.inv(good), rtol=1e-6)
+        np.testing.assert_array_equal(cov, cov.T)
+        # 1e-7 of the largest: degenerate, even though the second largest is 1000x smaller
+        assert _covariance_from_information(
+            _information([s * scale for s in (1e-7, 1, 1, 1, 1, 1000)]), 0.5) is None
+        # one flat direction is enough, however well the other five are measured
+        assert _covariance_from_information(
+            _information([s * scale for s in (0.0, 1, 1, 1, 1, 1)]), 0.5) is None
+    assert _covariance_from_information(np.full((6, 6), np.nan), 1.0) is None
+
+
+def test_choose_reports_the_first_plain_pnp_rejection() -> None:
+    """Both directions can report a plain 'pnp' (the reverse one's "too few matches"): the
+    forward one is shown."""
+    cfg = VerifyConfig()
+    forward, backward = _estimate(inliers=2), _estimate(inliers=3)
+    est, reason = choose([forward, _estimate(method='kabsch', inliers=1), backward], cfg)
+    assert est is forward and reason.startswith('too few inliers (2')
