@@ -180,3 +180,13 @@ def test_the_auto_plan_names_avx512_vnni_either_way_and_avx2_without_openvino_is
     assert (plan.backend, plan.precision) == ('openvino', 'fp32')
     assert plan.reason == ('avx2 CPU, load 0.00 per core (free): OpenVINO fp32 is the fastest '
                            'fp32 path measured on AVX2')
+
+
+def test_a_reduced_step_precision_computes_under_autocast_and_fp32_does_not() -> None:
+    a = torch.ones(2, 3)
+    with StepPrecision('cpu', 'bf16', 'x').autocast():
+        assert torch.is_autocast_enabled('cpu')
+        assert (a @ a.T).dtype == torch.bfloat16
+    with StepPrecision('cpu', 'fp32', 'x').autocast():
+        assert not torch.is_autocast_enabled('cpu')
+        assert (a @ a.T).dtype == torch.float32
