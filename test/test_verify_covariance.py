@@ -422,3 +422,40 @@ def test_choose_reports_the_first_plain_pnp_rejection() -> None:
     forward, backward = _estimate(inliers=2), _estimate(inliers=3)
     est, reason = choose([forward, _estimate(method='kabsch', inliers=1), backward], cfg)
     assert est is forward and reason.startswith('too few inliers (2')
+
+
+def test_the_pnp_covariance_matches_the_scatter_of_refined_poses() -> None:
+    """As the Kabsch test above, for the PnP noise model: 300 scenes drawn with exactly its
+    noise (both keypoints, the match depth), refined by `_PnPModel.refine`; its covariance
+    whitens the scatter of the pose errors to I (same bounds and reasons)."""
+    from dad_ros.data.frame import Intrinsics
+    from dad_ros.verify.estimate import _PnPModel, _project, _transform
+
+    intr = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
+    k = intr.matrix()
+    cfg = VerifyConfig()
+    rng = np.random.default_rng(11)
+    t_mq = se3_exp(np.array([0.3, -0.05, 0.4, 0.0, 0.1, 0.0]))  # X_match = t_mq @ X_query
+    t_qm = invert(t_mq)
+    n = 60
+    xm = np.stack([rng.uniform(-4, 4, n), rng.uniform(-2, 1.5, n), rng.uniform(3, 10, n)], 1)
+    xq = _transform(t_qm, xm)
+    errors, covs = [], []
+    for _ in range(300):
+        pm = _project(xm, k) + rng.normal(0, cfg.pixel_sigma, (n, 2))
+        depth = xm[:, 2] + rng.normal(0, 1, n) * cfg.depth_sigma_rel2 * xm[:, 2] ** 2
+        ray = np.stack([(pm[:, 0] - intr.cx) / intr.fx, (pm[:, 1] - intr.cy) / intr.fy,
+                        np.ones(n)], 1)
+        pq = _project(xq, k) + rng.normal(0, cfg.pixel_sigma, (n, 2))
+        model = _PnPModel(ray * depth[:, None], pq, k, cfg)
+        est = model.refine(t_qm)
+        cov = model.covariance(est)
+        assert cov is not None
+        errors.append(se3_log(est @ t_mq))  # T_match_query_true = inv(est) Exp(delta)
+        covs.append(cov)
+    chol = np.linalg.cholesky(np.mean(covs, axis=0))
+    white = np.linalg.solve(chol, np.array(errors).T)
+    scatter = white @ white.T / len(errors)
+    assert np.all((np.diag(scatter) > 0.75) & (np.diag(scatter) < 1.33)), np.diag(scatter)
+    off = scatter - np.diag(np.diag(scatter))
+    assert np.abs(off).max() < 0.3, off
