@@ -94,7 +94,7 @@ def test_integrity_problems_count_each_broken_invariant(tmp_path) -> None:
 def test_attachment_problems_count_every_row_and_list_five(tmp_path) -> None:
     store, ids = _store(tmp_path, 10, attachments=True)
     path = store.path
-    for key in (77, 75):
+    for key in (77, 0):  # ids start at 1: keyframe 0 never exists
         _sql(store, "INSERT INTO attachments VALUES (?, 'f', 1, ?, x'00')",
              (key, zlib.crc32(b'\x00')))
     _sql(store, 'UPDATE attachments SET size = 9 WHERE keyframe IN (?, ?, ?)', tuple(ids[:3]))
@@ -104,7 +104,7 @@ def test_attachment_problems_count_every_row_and_list_five(tmp_path) -> None:
     problems = store.integrity_problems()
     assert len(problems) == 2
     assert problems[0] == (f'{path}: 2 attachments point at keyframes that do not exist '
-                           '(first: keyframe 75)')
+                           '(first: keyframe 0)')
     listed = problems[1].split(' (', 1)[1].rstrip(')').split('; ')
     assert problems[1].startswith(f'{path}: 7 attachments are corrupt (')
     assert len(listed) == 5  # the count is of all 7, the list stops at 5
