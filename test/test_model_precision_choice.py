@@ -102,12 +102,17 @@ def test_onnxruntime_backend_choices_and_refusals(monkeypatch) -> None:
     backend, choice, _ = resolve_runtime('fp16', 'onnxruntime', CPU)
     assert (backend, choice.name, choice.reason) == ('onnxruntime', 'fp16',
                                                      'fp16 export was asked for')
-    assert onnx_precision('auto').reason == 'auto chose fp32 for onnxruntime'
-    assert onnx_precision('fp32').reason == 'fp32 was asked for'
-    with pytest.raises(ConfigError, match="runs fp32 or fp16 exports, not 'bf16'"):
+    assert onnx_precision('auto') == (torch.float32, 'auto chose fp32 for onnxruntime', 'fp32')
+    assert onnx_precision('fp32') == (torch.float32, 'fp32 was asked for', 'fp32')
+    assert onnx_precision('fp16') == (torch.float16, 'fp16 export was asked for', 'fp16')
+    with pytest.raises(ConfigError) as err:
         onnx_precision('bf16')
-    with pytest.raises(ConfigError, match='exports from a model on the CPU, not on cuda'):
+    assert str(err.value) == ("the onnxruntime backend runs fp32 or fp16 exports, not 'bf16'; "
+                              'use fp32, fp16 or auto')
+    with pytest.raises(ConfigError) as err:
         resolve_backend('onnxruntime', torch.device('cuda'))
+    assert str(err.value) == ('the onnxruntime backend exports from a model on the CPU, not on '
+                              'cuda (its execution providers choose the GPU); use device cpu')
     monkeypatch.setattr(runtime, 'onnxruntime_available', lambda: False)
     with pytest.raises(ConfigError, match=r"pip install 'dad_ros\[onnx\]'"):
         resolve_backend('onnxruntime', CPU)
