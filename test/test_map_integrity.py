@@ -168,3 +168,113 @@ def test_sqlite_errors_while_checking_attachments_name_the_file(tmp_path) -> Non
         store.integrity_problems()
     store._db = real
     store.close()
+
+
+def _closed_store(tmp_path: Path, n: int = 40) -> Path:
+    store, _ = _store(tmp_path, n)
+    store.checkpoint(truncate=True)  # every page in the main file, the WAL empty
+    store.close()
+    return store.path
+
+
+def _pages(path: Path) -> tuple[int, int]:
+    db = sqlite3.connect(path)
+    try:
+        return (db.execute('PRAGMA page_size').fetchone()[0],
+                db.execute('PRAGMA page_count').fetchone()[0])
+    finally:
+        db.close()
+
+
+def test_a_truncated_file_is_refused_with_both_sizes(tmp_path) -> None:
+    from dad_ros.mapping.store import check_sqlite_file
+
+    path = _closed_store(tmp_path)
+    page_size, pages = _pages(path)  # SQLite's own figures, not the header parse under test
+    check_sqlite_file(path)
+    whole = path.read_bytes()
+    path.write_bytes(whole[:-page_size])
+    with pytest.raises(MapCorruptError) as err:
+        check_sqlite_file(path)
+    assert str(err.value) == (f'map database {path} is truncated: {len(whole) - page_size} '
+                              f'bytes on disk, the header says {pages * page_size}')
+    # a header whose page count is stale (version-valid-for differs) is not trusted
+    stale = bytearray(whole[:-page_size])
+    stale[92:96] = (int.from_bytes(stale[24:28], 'big') + 1).to_bytes(4, 'big')
+    path.write_bytes(bytes(stale))
+    check_sqlite_file(path)
+
+
+def test_the_largest_page_size_is_read_from_its_header_code(tmp_path) -> None:
+    from dad_ros.mapping.store import check_sqlite_file
+
+    path = tmp_path / 'big.sqlite'
+    db = sqlite3.connect(path)
+    db.execute('PRAGMA page_size = 65536')  # stored as 1 in the header
+    db.execute('CREATE TABLE t (x BLOB)')
+    db.execute('INSERT INTO t VALUES (?)', (b'\x01' * 200000,))
+    db.commit()
+    db.close()
+    page_size, pages = _pages(path)
+    assert page_size == 65536 and path.read_bytes()[16:18] == b'\x00\x01'
+    whole = path.read_bytes()
+    path.write_bytes(whole[:-1000])
+    with pytest.raises(MapCorruptError, match=f'the header says {pages * 65536}$'):
+        check_sqlite_file(path)
+
+
+def test_foreign_short_and_unreadable_files_are_refused(tmp_path) -> None:
+    from dad_ros.mapping.store import check_sqlite_file
+
+    path = tmp_path / 'x.sqlite'
+    for content in (b'SQLite format 3\x00' + b'\x00' * 50, b'not a database' * 10):
+        path.write_bytes(content)
+        with pytest.raises(MapCorruptError) as err:
+            check_sqlite_file(path)
+        assert str(err.value) == (f'map database {path} is not an SQLite database (truncated '
+                                  'or overwritten)')
+    with pytest.raises(MapCorruptError, match=f'map database {tmp_path} is unreadable: .+'):
+        check_sqlite_file(tmp_path)  # a directory
+
+
+def test_a_store_refuses_another_dim_and_a_database_without_its_tables(tmp_path) -> None:
+    path = _closed_store(tmp_path)
+    with pytest.raises(MapCorruptError) as err:
+        KeyframeStore(path, 16)
+    assert str(err.value) == (f'map database {path} holds {DIM}-d descriptors but its '
+                              'manifest says 16-d')
+    other = tmp_path / 'other.sqlite'
+    db = sqlite3.connect(other)
+    db.execute('CREATE TABLE t (x)')
+    db.commit()
+    db.close()
+    with pytest.raises(MapCorruptError) as err:
+        KeyframeStore(other, DIM)
+    assert str(err.value) == (f'map database {other} lacks the dad_ros tables (no such '
+                              'table: meta)')
+
+
+def test_checkpoint_is_passive_unless_asked_to_truncate(tmp_path) -> None:
+    store, _ = _store(tmp_path, 30)
+    wal = Path(f'{store.path}-wal')
+    assert wal.stat().st_size > 0
+    store.checkpoint()
+    assert wal.stat().st_size > 0  # copied into the main file, the WAL kept for reuse
+    store.checkpoint(truncate=True)
+    assert wal.stat().st_size == 0
+    store.close()
+
+
+def test_iter_vectors_walks_every_row_in_id_order_a_batch_at_a_time(tmp_path) -> None:
+    store, ids = _store(tmp_path, 2100)
+    batches = list(store.iter_vectors())
+    assert [len(b[0]) for b in batches] == [1024, 1024, 52]
+    got_ids = np.concatenate([b[0] for b in batches])
+    assert got_ids.dtype == np.int64 and got_ids.tolist() == ids
+    vecs = np.concatenate([b[1] for b in batches])
+    assert vecs.dtype == np.float32
+    np.testing.assert_array_equal(vecs[[0, 1500, 2099]], np.stack([_vec(0), _vec(1500),
+                                                                   _vec(2099)]))
+    tail = list(store.iter_vectors(batch=7, after=ids[-10]))
+    assert [b[0].tolist() for b in tail] == [ids[-9:-2], ids[-2:]]
+    store.close()
