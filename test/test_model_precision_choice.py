@@ -195,3 +195,28 @@ def test_a_reduced_step_precision_computes_under_autocast_and_fp32_does_not() ->
     with StepPrecision('cpu', 'fp32', 'x').autocast():
         assert not torch.is_autocast_enabled('cpu')
         assert (a @ a.T).dtype == torch.float32
+
+
+def test_each_precision_resolves_to_its_dtype_and_is_logged_with_its_reason(
+        monkeypatch, caplog) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx2'}))
+    caplog.set_level('INFO', logger=precision_mod.LOG.name)
+    assert resolve_precision('fp32', CPU) == (torch.float32, 'fp32 was asked for', 'fp32')
+    assert resolve_precision('auto', CPU) == (
+        torch.float32, 'auto chose fp32: CPU reports none of amx_bf16, avx512_bf16', 'fp32')
+    assert resolve_precision('bf16', CPU) == (
+        torch.bfloat16, 'bf16 was asked for (CPU reports none of amx_bf16, avx512_bf16: bf16 '
+        'is emulated and slower than fp32 here)', 'bf16')
+    assert caplog.messages[0] == 'precision fp32 on cpu: fp32 was asked for'
+    with pytest.raises(ConfigError) as err:
+        resolve_precision('fp16', CPU)
+    assert str(err.value) == ('precision fp16 needs fast fp16 matrix units (CPU reports none '
+                              'of amx_fp16); use bf16, fp32 or auto')
+    with pytest.raises(ConfigError) as err:
+        resolve_precision('int8', CPU)
+    assert str(err.value) == "precision must be one of fp32, bf16, fp16, auto, got 'int8'"
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'amx_bf16', 'amx_fp16'}))
+    assert resolve_precision('auto', CPU) == (
+        torch.bfloat16, 'auto chose bf16: CPU reports amx_bf16', 'bf16')
+    assert resolve_precision('fp16', CPU) == (
+        torch.float16, 'fp16 was asked for (CPU reports amx_fp16)', 'fp16')
