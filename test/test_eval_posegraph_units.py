@@ -55,3 +55,69 @@ def test_edges_are_matched_to_nodes_within_the_tolerance_asked_for() -> None:
     (factor,) = pg.edge_factors([edge], truth, verdicts=[False], tolerance=0.3)
     assert (factor.match_row, factor.query_row, factor.correct) == (2, 7, False)
     np.testing.assert_array_equal(factor.T_match_query, t)
+
+
+def test_trajectory_error_is_the_rms_of_known_offsets() -> None:
+    truth = _line(6)
+    offsets = np.array([0.0, 0.1, -0.2, 0.3, 0.0, -0.4])  # along y, metres
+    est = truth.poses.copy()
+    est[:, 1, 3] += offsets
+    yaw = math.radians(2.0)
+    est[3, :3, :3] = est[3, :3, :3] @ make_transform([0, 0, 0], [0, 0, math.sin(yaw / 2),
+                                                                 math.cos(yaw / 2)])[:3, :3]
+    got = pg.trajectory_error(est, truth)
+    assert got.ate_rmse_m == pytest.approx(math.sqrt(np.mean(offsets ** 2)), rel=1e-12)
+    assert got.max_error_m == pytest.approx(0.4, rel=1e-12)
+    assert got.rotation_rmse_deg == pytest.approx(math.sqrt(4.0 / 6), rel=1e-9)
+    assert got.ate_aligned_rmse_m < got.ate_rmse_m  # the best rigid fit can only help
+    shifted = truth.poses.copy()
+    shifted[:, 1, 3] += 0.3
+    rigid = pg.trajectory_error(shifted, truth)
+    assert rigid.ate_rmse_m == pytest.approx(0.3) and rigid.ate_aligned_rmse_m < 1e-9
+    with pytest.raises(LoopDataError, match='5 estimated poses for 6 nodes'):
+        pg.trajectory_error(est[:5], truth)
+
+
+def test_alignment_recovers_a_rigid_motion_of_a_3d_cloud() -> None:
+    rng = np.random.default_rng(12)
+    pts = rng.normal(size=(30, 3)) * 5 + 10.0  # far from the origin: centring matters
+    motion = make_transform([3.0, -2.0, 1.0], [0.1, 0.2, 0.3, math.sqrt(1 - 0.14)])
+    moved = pts @ motion[:3, :3].T + motion[:3, 3]
+    np.testing.assert_allclose(pg.align_se3(pts, moved), motion, atol=1e-9)
+    # a mirror image is not a rotation: the best proper rotation is returned
+    mirrored = pts * np.array([1.0, 1.0, -1.0])
+    fit = pg.align_se3(pts, mirrored)
+    assert np.linalg.det(fit[:3, :3]) == pytest.approx(1.0)
+
+
+def test_loop_noise_defaults_to_cauchy_and_none_is_plain_gaussian() -> None:
+    import gtsam
+
+    cov = np.diag([0.01, 0.02, 0.03, 1e-4, 2e-4, 3e-4])
+    robust = pg.loop_noise(cov)
+    assert isinstance(robust, gtsam.noiseModel.Robust)
+    assert 'Cauchy' in str(robust) or 'cauchy' in str(robust).lower()
+    assert not isinstance(pg.loop_noise(cov, 'none'), gtsam.noiseModel.Robust)
+    assert isinstance(pg.loop_noise(cov, 'huber', 1.0), gtsam.noiseModel.Robust)
+    for bad in (0.0, -1.0):
+        with pytest.raises(LoopDataError, match=f'kernel width must be positive, got {bad}'):
+            pg.loop_noise(cov, 'cauchy', bad)
+    assert isinstance(pg.loop_noise(cov, 'cauchy', 0.5), gtsam.noiseModel.Robust)
+    with pytest.raises(LoopDataError, match="kernel must be one of cauchy, huber, none, not 'x'"):
+        pg.loop_noise(cov, 'x')
+
+
+def test_covariances_a_pose_graph_cannot_use_are_refused() -> None:
+    good = np.diag([1e-4] * 6)
+    pg.check_covariance(good, 'ok')
+    skew = good.copy()
+    skew[0, 1], skew[1, 0] = 1e-6, 5e-7  # differ by half of themselves: not within rtol 1e-6
+    with pytest.raises(LoopDataError, match='edge 1: the covariance is not symmetric positive '
+                                            'definite'):
+        pg.check_covariance(skew, 'edge 1')
+    tiny = np.diag([1e-10] * 6)
+    tiny[0, 1] = 2e-12  # positive definite, asymmetric by more than the 1e-12 tolerance
+    with pytest.raises(LoopDataError):
+        pg.check_covariance(tiny, 'edge 2')
+    with pytest.raises(LoopDataError):
+        pg.check_covariance(-good, 'edge 3')
