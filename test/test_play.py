@@ -166,7 +166,9 @@ def test_player_publishes_every_message_with_recorded_stamps_and_clock(tmp_path,
     stamps = [m.clock.sec + m.clock.nanosec * 1e-9 for _, m in got['clock']]
     # /clock at 50 Hz of the player's clock: 25 ticks in 0.5 s, plus one per message
     assert len(stamps) >= 25
-    assert min(stamps) >= frames[0].stamp - 1e-6 and max(stamps) <= frames[-1].stamp + 1e-6
+    # the bag's last message is the depth image, written 2 ms after its RGB (write_bag)
+    bag_end = frames[-1].stamp + 0.002
+    assert min(stamps) >= frames[0].stamp - 1e-6 and max(stamps) <= bag_end + 1e-6
     assert all(b >= a - 1e-9 for a, b in zip(stamps, stamps[1:], strict=False))
 
 
