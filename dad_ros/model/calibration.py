@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 from torch import Tensor
 
 from dad_ros.model.preprocess import Preprocessor
@@ -23,7 +24,7 @@ class CalibrationSource(Protocol):
     def meta(self) -> dict[str, int | str]:
         """Everything that fixes the frames (format, count, seed...)."""
 
-    def views(self, size: tuple[int, int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    def views(self, size: tuple[int, int]) -> list[tuple[NDArray[np.uint8], NDArray[np.float32]]]:
         """(uint8 RGB [H, W, 3], depth in metres [H, W]) frames of about (H, W) = size."""
 
 

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.data.frame import Frame, Intrinsics, Pose, yaw_to_quaternion
 from dad_ros.errors import ConfigError
@@ -50,7 +51,7 @@ FRAME_ID = 'camera_color_optical_frame'
 
 
 def tileable_noise(rng: np.random.Generator, shape: tuple[int, int], cells: tuple[int, int],
-                   octaves: int = 3) -> np.ndarray:
+                   octaves: int = 3) -> NDArray[np.float32]:
     """Smooth value noise in [0, 1] that wraps around both axes (float32 [h, w])."""
     import cv2
 
@@ -107,7 +108,7 @@ class Camera:
         """Principal point row."""
         return self.height / 2.0
 
-    def matrix(self) -> np.ndarray:
+    def matrix(self) -> NDArray[np.float64]:
         """3x3 intrinsic matrix K (principal point in the renderer's corner convention)."""
         return np.array([[self.fx, 0, self.cx], [0, self.fx, self.cy], [0, 0, 1.0]])
 
@@ -168,7 +169,7 @@ class Appearance:
         )
 
 
-def _rgb3(values: np.ndarray) -> tuple[float, float, float]:
+def _rgb3(values: NDArray[np.float64]) -> tuple[float, float, float]:
     r, g, b = (float(v) for v in values)
     return r, g, b
 
@@ -196,12 +197,13 @@ def world_origin(seed: int) -> tuple[float, float]:
 class _Raster:
     """A world-aligned grid: value at (x, y) is data[(y - y0) / res, (x - x0) / res]."""
 
-    data: np.ndarray
+    data: NDArray[np.float32]
     x0: float
     y0: float
     res: float
 
-    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def sample(self, x: NDArray[np.float32 | np.float64],
+               y: NDArray[np.float32 | np.float64]) -> NDArray[np.float32]:
         h, w = self.data.shape[:2]
         col = np.clip(((x - self.x0) / self.res).astype(np.int32), 0, w - 1)
         row = np.clip(((y - self.y0) / self.res).astype(np.int32), 0, h - 1)
@@ -398,7 +400,7 @@ class Forest:
         stones, lichen and knots are what local features lock on to in a real forest. The
         ground tiles are tens of metres wide, so no pattern repeats within a view.
         """
-        def spots(shape: tuple[int, int], cells: tuple[int, int]) -> np.ndarray:
+        def spots(shape: tuple[int, int], cells: tuple[int, int]) -> NDArray[np.float32]:
             noise = tileable_noise(rng, shape, cells, octaves=2)
             return np.clip((noise - 0.5) * 4.0, -1.0, 1.0).astype(np.float32)
 
@@ -414,8 +416,9 @@ class Forest:
         self.trunk_offset = rng.integers(0, 512, (n, 4))
         self.leaf_fine = spots((128, 128), (32, 32))
 
-    def _fine(self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, cell_m: float,
-              footprint: np.ndarray, strength: float) -> np.ndarray:
+    def _fine(self, tile: NDArray[np.float32], u: NDArray[np.float32], v: NDArray[np.float32],
+              cell_m: float, footprint: NDArray[np.float32], strength: float
+              ) -> NDArray[np.float32]:
         """Multiplicative detail factor of a tile, faded out where its cells shrink below 2 px.
 
         A poor man's mip-map: sampling a texture finer than the pixel grid aliases into noise
@@ -503,7 +506,8 @@ class Forest:
 
     # -- geometry queries -------------------------------------------------------------------------
 
-    def path_point(self, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def path_point(self, s: float | NDArray[np.float64]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Position [.., 2] and heading [..] (radians) of the path at arc length s (wraps)."""
         s = np.asarray(s, dtype=np.float64) % self.path_length
         f = s / self._path_step
@@ -554,8 +558,8 @@ class Forest:
         self._shadow_cache[look] = raster
         return raster
 
-    def _sunflecks(self, look: Appearance, wx: np.ndarray, wy: np.ndarray,
-                   height: np.ndarray) -> np.ndarray:
+    def _sunflecks(self, look: Appearance, wx: NDArray[np.float32], wy: NDArray[np.float32],
+                   height: NDArray[np.float32]) -> NDArray[np.float32]:
         """Direct-sun factor of points at `height`: the canopy cover their sun ray crosses."""
         reach = (self.canopy_height - height) / math.tan(max(look.sun_elevation, 0.1))
         reach = np.minimum(reach, 60.0)
@@ -567,7 +571,7 @@ class Forest:
 
     def render(self, x: float, y: float, yaw: float, camera: Camera | None = None,
                look: Appearance | None = None, depth_noise: float = 0.0,
-               noise_seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+               noise_seed: int = 0) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """Render the view from (x, y) at the camera's mount height, facing `yaw`.
 
         Args:
@@ -802,8 +806,9 @@ class Forest:
         return out, depth
 
 
-def _column_hits(a: np.ndarray, c: np.ndarray, r: np.ndarray, xn: np.ndarray,
-                 cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+def _column_hits(a: NDArray[np.float32], c: NDArray[np.float32], r: NDArray[np.float32],
+                 xn: NDArray[np.float32], cam: Camera
+                 ) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
     """Nearest circle hit per (band, column), testing each circle only on the columns it spans.
 
     Args:

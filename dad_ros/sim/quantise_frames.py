@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.sim.forest import Camera, Forest, camera_pose, plan_traversal
 
@@ -34,7 +35,7 @@ class ForestCalibration:
         return {'source': 'forest', 'format': CALIBRATION_FORMAT, 'count': self.count,
                 'seed': self.seed}
 
-    def views(self, size: tuple[int, int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    def views(self, size: tuple[int, int]) -> list[tuple[NDArray[np.uint8], NDArray[np.float32]]]:
         """(uint8 RGB [H, W, 3], depth in metres [H, W]) of the views, (H, W) = size.
 
         Rendered at the input size itself (a 4:3 view would be squeezed for a square input
