@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.mapping.descriptor_map import DescriptorMap
 from dad_ros.mapping.errors import MapError, MapMismatchError
@@ -83,8 +84,8 @@ class FleetCodes:
     the seeded projection a fresh fleet map uses before `dad_ros map compact URI`.
     """
 
-    def __init__(self, projection: Projection, rows: dict[str, np.ndarray],
-                 unit: np.ndarray | None = None) -> None:
+    def __init__(self, projection: Projection, rows: dict[str, NDArray[np.generic[object]]],
+                 unit: NDArray[np.float32] | None = None) -> None:
         self.projection = projection
         self.rows = rows
         #: The codes as float32 unit rows (what a query is scored against).
@@ -98,7 +99,7 @@ class FleetCodes:
         """The highest fleet id held (-1: none): where the next download resumes."""
         return int(self.rows['ids'].max()) if len(self) else -1
 
-    def extended(self, rows: dict[str, np.ndarray]) -> FleetCodes:
+    def extended(self, rows: dict[str, NDArray[np.generic[object]]]) -> FleetCodes:
         """These codes plus newly downloaded rows of the same projection (kept in id order)."""
         if not len(rows['ids']):
             return self
@@ -109,7 +110,7 @@ class FleetCodes:
         return FleetCodes(self.projection, {name: v[order] for name, v in merged.items()},
                           unit[order])
 
-    def search(self, descriptor: np.ndarray, k: int, min_score: float, *, query_id: int,
+    def search(self, descriptor: ArrayLike, k: int, min_score: float, *, query_id: int,
                query_stamp: float, query_robot: str, query_session: int) -> list[Candidate]:
         """The ``k`` best other-robot keyframes scoring at least ``min_score``, best first.
 
@@ -149,7 +150,7 @@ class FleetCodes:
                          query_session=query_session)
 
 
-def _unit_rows(codes: np.ndarray) -> np.ndarray:
+def _unit_rows(codes: ArrayLike) -> NDArray[np.float32]:
     """Float32 unit rows of downloaded (float16) codes; an all-zero row stays zero."""
     x = np.asarray(codes, dtype=np.float32)
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
@@ -323,7 +324,8 @@ class FleetLink:
         after, held = -1, np.empty(0, dtype=np.int64)
         if codes is not None:  # re-ask a window below the top: later commits of lower ids
             after = codes.last_id - COMMIT_WINDOW
-            held = codes.rows['ids'][codes.rows['ids'] > after]
+            ids = np.asarray(codes.rows['ids'], dtype=np.int64)  # int64 already (codes())
+            held = ids[ids > after]
         rows = fleet.codes(exclude_robot=self.robot, after=after, held=held.tolist())
         version = int(rows['projection_version'])
         if codes is not None and codes.projection.version != version:

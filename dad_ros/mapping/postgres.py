@@ -23,7 +23,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
 from dad_ros.mapping.manifest import (
@@ -85,7 +85,7 @@ _COLUMNS = 'k.id, k.stamp, k.session, k.pose, k.frame_id, k.robot'
 class FleetKeyframe:
     """One row to insert: what the map stores, plus where it came from (sync)."""
 
-    descriptor: np.ndarray
+    descriptor: NDArray[np.float32]
     stamp: float
     session: int
     pose: tuple[float, ...] | None = None
@@ -103,15 +103,15 @@ class Projection:
     """
 
     version: int
-    mean: np.ndarray
-    components: np.ndarray
+    mean: NDArray[np.float32]
+    components: NDArray[np.float32]
 
-    def codes(self, vecs: np.ndarray) -> np.ndarray:
+    def codes(self, vecs: NDArray[np.float32]) -> NDArray[np.float32]:
         """Codes [n, code_dim] of unit descriptors [n, dim]."""
         return ((vecs - self.mean) @ self.components.T).astype(np.float32)
 
 
-def random_projection(dim: int, code_dim: int, seed: int = 0) -> np.ndarray:
+def random_projection(dim: int, code_dim: int, seed: int = 0) -> NDArray[np.float32]:
     """A seeded orthonormal projection: the code before the fleet PCA is fitted.
 
     Descriptors narrower than the code are copied and zero-padded (the schema fixes the width).
@@ -123,7 +123,7 @@ def random_projection(dim: int, code_dim: int, seed: int = 0) -> np.ndarray:
     return basis.T.astype(np.float32)
 
 
-def top_components(vecs: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+def top_components(vecs: NDArray[np.float32], count: int, seed: int = 0) -> NDArray[np.float32]:
     """The ``count`` leading right singular vectors of ``vecs`` [n, dim], as rows.
 
     A randomised range finder with two power iterations: a full SVD of 20 000 x 8448 costs
@@ -313,7 +313,7 @@ class PostgresMap:
         return self.add_many(one_row(descriptor, self.dim, self._uri), [stamp], [pose],
                              [frame_id], attachments=[attachments])[0]
 
-    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | np.ndarray,
+    def add_many(self, descriptors: ArrayLike, stamps: Sequence[float] | NDArray[np.float64],
                  poses: Sequence[PoseInput] | None = None,
                  frame_ids: Sequence[str] | None = None, *,
                  attachments: Sequence[Mapping[str, bytes] | None] | None = None) -> list[int]:
@@ -486,7 +486,7 @@ class PostgresMap:
                 return found
             n *= 4
 
-    def _ranked(self, query: np.ndarray, n: int, sql: str,
+    def _ranked(self, query: NDArray[np.float32], n: int, sql: str,
                 params: list[object]) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
@@ -512,8 +512,9 @@ class PostgresMap:
                                  "AND relkind = 'r'").fetchone()
         return float(row[0]) if row and row[0] is not None else 0.0
 
-    def _shortlist(self, query: np.ndarray, code: np.ndarray, n: int, shortlist: int,
-                   sql: str, params: list[object], ef: int | None) -> tuple[list[Match], bool]:
+    def _shortlist(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
+                   shortlist: int, sql: str, params: list[object], ef: int | None
+                   ) -> tuple[list[Match], bool]:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
         ``ef`` None scans the filtered rows' codes exactly instead of walking the HNSW graph.
@@ -547,7 +548,7 @@ class PostgresMap:
 
     # -- reading --------------------------------------------------------------------------
 
-    def descriptor(self, key: int) -> np.ndarray:
+    def descriptor(self, key: int) -> NDArray[np.float32]:
         """The stored descriptor, exactly as added (KeyError when absent or not readable)."""
         row = self._conn.execute('SELECT descriptor FROM keyframes WHERE id = %s',
                                  (int(key),), binary=True).fetchone()
@@ -630,7 +631,7 @@ class PostgresMap:
         return self._projection
 
     def codes(self, exclude_robot: str | None = None, after: int = -1,
-              held: Sequence[int] = ()) -> dict[str, np.ndarray]:
+              held: Sequence[int] = ()) -> dict[str, NDArray[np.generic[object]]]:
         """Fleet codes and metadata of the readable keyframes with id > ``after`` (offline).
 
         ``held``: ids above ``after`` the caller has already (not sent again). Ids are taken

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.util.jsontypes import JsonObject
 from dad_ros.util.stamps import sec_to_ns
@@ -50,7 +51,7 @@ def start_fleet_link(config: NodeConfig, local: MapBackend,
     return link
 
 
-def cross_robot_candidates(link: FleetLink | None, descriptor: np.ndarray, stamp: float,
+def cross_robot_candidates(link: FleetLink | None, descriptor: NDArray[np.float32], stamp: float,
                            query_id: int, selector: SelectorConfig) -> list[Candidate]:
     """Other robots' keyframes like this one, from the codes held in memory (no network)."""
     codes = None if link is None else link.codes
