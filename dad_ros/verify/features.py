@@ -14,6 +14,7 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.errors import DadRosError, ImageFormatError
@@ -46,9 +47,9 @@ class Features:
 
     """
 
-    keypoints: np.ndarray
-    descriptors: np.ndarray
-    points: np.ndarray
+    keypoints: NDArray[np.float32]
+    descriptors: NDArray[np.uint8]
+    points: NDArray[np.float32]
     intrinsics: Intrinsics
     depth_coverage: float = 1.0
 
@@ -66,9 +67,9 @@ class Features:
         return int(self.keypoints.shape[0])
 
     @property
-    def has_depth(self) -> np.ndarray:
+    def has_depth(self) -> NDArray[np.bool_]:
         """Which keypoints have a 3-D point (bool [N])."""
-        return np.isfinite(self.points).all(axis=1)
+        return np.asarray(np.isfinite(self.points).all(axis=1), dtype=np.bool_)  # [N] already
 
     # -- serialisation ----------------------------------------------------------------------
 
@@ -120,7 +121,7 @@ class Features:
         return cls(kp.copy(), desc.copy(), pts.copy(), intrinsics, coverage)
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
+def _gray(rgb: ArrayLike) -> NDArray[np.uint8]:
     import cv2
 
     image = np.asarray(rgb)
@@ -140,7 +141,8 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(gray)
 
 
-def _lift_depths(depth: np.ndarray, keypoints: np.ndarray, edge_ratio: float) -> np.ndarray:
+def _lift_depths(depth: NDArray[np.float32], keypoints: NDArray[np.float32], edge_ratio: float
+                 ) -> NDArray[np.float32]:
     """Depth of each keypoint from its 3x3 window, NaN on silhouettes and holes.
 
     Where the valid window values agree within `edge_ratio` of their median: bilinear
@@ -185,7 +187,7 @@ def _lift_depths(depth: np.ndarray, keypoints: np.ndarray, edge_ratio: float) ->
     return out
 
 
-def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intrinsics,
+def extract_features(rgb: ArrayLike, depth: ArrayLike | None, intrinsics: Intrinsics,
                      config: VerifyConfig | None = None) -> Features:
     """SIFT keypoints where depth is valid, with their 3-D points.
 
@@ -214,8 +216,9 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
         camera = intrinsics.for_size(w, h)
     except ValueError as err:
         raise ImageFormatError(str(err)) from None
-    empty = Features(np.zeros((0, 2)), np.zeros((0, DESCRIPTOR_SIZE)), np.zeros((0, 3)), camera,
-                     0.0)
+    empty = Features(np.zeros((0, 2), dtype=np.float32),
+                     np.zeros((0, DESCRIPTOR_SIZE), dtype=np.uint8),
+                     np.zeros((0, 3), dtype=np.float32), camera, 0.0)
     if depth is None:
         return empty
     depth = np.asarray(depth, dtype=np.float32)
@@ -234,7 +237,8 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
         mask = cv2.dilate(mask, np.ones((size, size), np.uint8))
     if cfg.clahe_clip > 0:
         grid = (cfg.clahe_grid, cfg.clahe_grid)
-        gray = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=grid).apply(gray)
+        clahe = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=grid)
+        gray = np.asarray(clahe.apply(gray), dtype=np.uint8)  # uint8 in, uint8 out
     sift = cv2.SIFT.create(cfg.max_features, 3, cfg.contrast_threshold, 10.0, 1.6, cv2.CV_8U)
     keypoints, descriptors = sift.detectAndCompute(
         gray, None if cfg.detect_without_depth else mask)
@@ -248,4 +252,5 @@ def extract_features(rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intr
     camera = camera.pinhole()
     points = np.stack([(kp[:, 0] - camera.cx) / camera.fx * z,
                        (kp[:, 1] - camera.cy) / camera.fy * z, z], axis=1)
-    return Features(kp, descriptors, points, camera, coverage)
+    # uint8 already: the SIFT above is created with descriptorType CV_8U
+    return Features(kp, np.asarray(descriptors, dtype=np.uint8), points, camera, coverage)
