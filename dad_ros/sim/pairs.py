@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.util.jsontypes import JsonObject
@@ -130,7 +131,7 @@ class PairSpec:
         """Whether both images share lighting, season and fog."""
         return self.match_look == self.query_look
 
-    def truth(self) -> np.ndarray:
+    def truth(self) -> NDArray[np.float64]:
         """Ground-truth T_match_query in the optical frames (X_match = T @ X_query)."""
         return invert(camera_pose(*self.match)) @ camera_pose(*self.query)
 
@@ -203,14 +204,14 @@ class RenderedPair:
     """Images of one pair: RGB uint8, depth float32 metres (NaN invalid), shared intrinsics."""
 
     spec: PairSpec
-    query_rgb: np.ndarray
-    query_depth: np.ndarray
-    match_rgb: np.ndarray
-    match_depth: np.ndarray
+    query_rgb: NDArray[np.uint8]
+    query_depth: NDArray[np.float32]
+    match_rgb: NDArray[np.uint8]
+    match_depth: NDArray[np.float32]
     intrinsics: Intrinsics
 
 
-def camera_pose(x: float, y: float, yaw: float, mount_height: float = 1.5) -> np.ndarray:
+def camera_pose(x: float, y: float, yaw: float, mount_height: float = 1.5) -> NDArray[np.float64]:
     """T_world_optical of a level camera whose body is at (x, y, mount_height) facing yaw."""
     c, s = math.cos(yaw), math.sin(yaw)
     body = np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, mount_height],
@@ -376,7 +377,7 @@ def plan_set(seeds: Mapping[str, tuple[int, ...]], n_true: int, n_false: int,
 # ---------------------------------------------------------------------------------- rendering
 
 
-def _holes(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _holes(depth: NDArray[np.float32], rng: np.random.Generator) -> NDArray[np.float32]:
     """Sensor-like dropouts: a few elliptical holes and 1 % missing pixels."""
     import cv2
 
@@ -423,8 +424,9 @@ def sensor_of(spec: PairSpec) -> str:
     return models[int(np.random.default_rng([spec.noise_seed, 5]).integers(0, len(models)))]
 
 
-def _defects(rgb: np.ndarray, depth: np.ndarray, fx: float, style: Style, sensor: str,
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _defects(rgb: NDArray[np.uint8], depth: NDArray[np.float32], fx: float, style: Style,
+             sensor: str, rng: np.random.Generator
+             ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
     """One image's camera defects: depth sensor model, exposure, motion blur, noise."""
     from dad_ros.sim import sensor as sim
 

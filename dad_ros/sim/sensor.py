@@ -23,11 +23,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 DEPTH_MODELS = ('quadratic', 'active_stereo', 'passive_stereo', 'tof')
 
 
-def motion_blur(rgb: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
+def motion_blur(rgb: NDArray[np.uint8], length_px: float, angle_rad: float) -> NDArray[np.uint8]:
     """Linear motion blur of `length_px` pixels along `angle_rad` (0 = horizontal)."""
     import cv2
 
@@ -40,10 +41,12 @@ def motion_blur(rgb: np.ndarray, length_px: float, angle_rad: float) -> np.ndarr
     cv2.line(kernel, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1,
              cv2.LINE_AA)
     kernel /= kernel.sum()
-    return cv2.filter2D(rgb, -1, kernel, borderType=cv2.BORDER_REFLECT)
+    # ddepth -1: uint8 in, uint8 out
+    return np.asarray(cv2.filter2D(rgb, -1, kernel, borderType=cv2.BORDER_REFLECT),
+                      dtype=np.uint8)
 
 
-def exposure(rgb: np.ndarray, stops: float) -> np.ndarray:
+def exposure(rgb: NDArray[np.uint8], stops: float) -> NDArray[np.uint8]:
     """Scale the image by 2**stops, clipping what saturates (auto-exposure gets it wrong)."""
     if stops == 0.0:
         return rgb
@@ -51,8 +54,8 @@ def exposure(rgb: np.ndarray, stops: float) -> np.ndarray:
     return np.clip(scaled, 0, 255).astype(np.uint8)
 
 
-def sensor_noise(rgb: np.ndarray, rng: np.random.Generator, read_dn: float,
-                 shot_gain: float) -> np.ndarray:
+def sensor_noise(rgb: NDArray[np.uint8], rng: np.random.Generator, read_dn: float,
+                 shot_gain: float) -> NDArray[np.uint8]:
     """Poisson-Gaussian sensor noise: variance read_dn^2 + shot_gain * value (digital numbers)."""
     if read_dn <= 0 and shot_gain <= 0:
         return rgb
@@ -62,19 +65,20 @@ def sensor_noise(rgb: np.ndarray, rng: np.random.Generator, read_dn: float,
     return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
 
 
-def _edges(depth: np.ndarray, ratio: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _edges(depth: NDArray[np.float32], ratio: float = 0.05
+           ) -> tuple[NDArray[np.bool_], NDArray[np.float32], NDArray[np.float32]]:
     """Pixels at a depth discontinuity (3x3 spread over `ratio`), with the local min and max."""
     import cv2
 
     filled = np.where(np.isfinite(depth), depth, 1e3).astype(np.float32)
     kernel = np.ones((3, 3), np.uint8)
-    lo = cv2.erode(filled, kernel)
-    hi = cv2.dilate(filled, kernel)
+    lo = np.asarray(cv2.erode(filled, kernel), dtype=np.float32)  # float32 in, float32 out
+    hi = np.asarray(cv2.dilate(filled, kernel), dtype=np.float32)
     return (hi - lo) > ratio * lo, lo, hi
 
 
-def _stereo(depth: np.ndarray, rng: np.random.Generator, fx: float, baseline: float,
-            sigma_px: float, step_px: float, max_range: float) -> np.ndarray:
+def _stereo(depth: NDArray[np.float32], rng: np.random.Generator, fx: float, baseline: float,
+            sigma_px: float, step_px: float, max_range: float) -> NDArray[np.float32]:
     """Depth through noisy, quantised disparity (NaN where no match)."""
     out = depth.astype(np.float32, copy=True)
     fb = np.float32(fx * baseline)
@@ -87,7 +91,8 @@ def _stereo(depth: np.ndarray, rng: np.random.Generator, fx: float, baseline: fl
     return out
 
 
-def active_stereo(depth: np.ndarray, rng: np.random.Generator, fx: float) -> np.ndarray:
+def active_stereo(depth: NDArray[np.float32], rng: np.random.Generator, fx: float
+                  ) -> NDArray[np.float32]:
     """RealSense D435-like depth from clean depth (see the module docstring)."""
     edge, lo, hi = _edges(depth)
     out = _stereo(depth, rng, fx, 0.05, 0.08, 1.0 / 32.0, 10.0)
@@ -101,8 +106,8 @@ def active_stereo(depth: np.ndarray, rng: np.random.Generator, fx: float) -> np.
     return out
 
 
-def passive_stereo(depth: np.ndarray, rgb: np.ndarray, rng: np.random.Generator,
-                   fx: float) -> np.ndarray:
+def passive_stereo(depth: NDArray[np.float32], rgb: NDArray[np.uint8], rng: np.random.Generator,
+                   fx: float) -> NDArray[np.float32]:
     """ZED-like passive stereo depth: no depth on untextured image areas, fattened edges."""
     import cv2
 
@@ -120,7 +125,8 @@ def passive_stereo(depth: np.ndarray, rgb: np.ndarray, rng: np.random.Generator,
     return out
 
 
-def tof(depth: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def tof(depth: NDArray[np.float32], rgb: NDArray[np.uint8], rng: np.random.Generator
+        ) -> NDArray[np.float32]:
     """Azure-Kinect-like time-of-flight depth: short range, low-return dropouts, mixed pixels."""
     out = depth.astype(np.float32, copy=True)
     sigma = np.float32(0.002) + np.float32(0.002) * out
