@@ -24,6 +24,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert, se3_exp
 from dad_ros.verify.config import VerifyConfig
@@ -59,13 +60,13 @@ class Estimate:
 
     method: str = ''
     failure: str | None = None
-    T_match_query: np.ndarray | None = None  # noqa: N815 (frame names are the point)
-    raw_covariance: np.ndarray | None = None
+    T_match_query: NDArray[np.float64] | None = None  # noqa: N815 (frame names are the point)
+    raw_covariance: NDArray[np.float64] | None = None
     matches: int = 0
     matches_3d: int = 0
     inliers: int = 0
     spread: float = 0.0
-    pixels: np.ndarray | None = None
+    pixels: NDArray[np.float64] | None = None
     agree_checked: int = 0
     agree_fraction: float = 1.0
     rms_px: float = math.nan
@@ -90,8 +91,8 @@ class Verification:
 
     accepted: bool
     reason: str | None
-    T_match_query: np.ndarray | None = None  # noqa: N815
-    covariance: np.ndarray | None = None
+    T_match_query: NDArray[np.float64] | None = None  # noqa: N815
+    covariance: NDArray[np.float64] | None = None
     estimate: Estimate = field(default_factory=Estimate)
 
     @property
@@ -109,8 +110,8 @@ class Verification:
         """The reason without its figures ('' when accepted)."""
         return (self.reason or '').split(' (')[0]
 
-    def in_base(self, camera_to_base: np.ndarray = OPTICAL_IN_BODY,
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def in_base(self, camera_to_base: ArrayLike = OPTICAL_IN_BODY,
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(T_match_query, covariance) in the robot base frame.
 
         `camera_to_base` is the pose of the optical frame in the base frame (C). The loop
@@ -127,7 +128,7 @@ class Verification:
         return c @ self.T_match_query @ invert(c), ad @ self.covariance @ ad.T
 
     def to_edge(self, query_stamp: float, match_stamp: float, query_id: int, match_id: int,
-                score: float, camera_to_base: np.ndarray = OPTICAL_IN_BODY) -> LoopEdge:
+                score: float, camera_to_base: ArrayLike = OPTICAL_IN_BODY) -> LoopEdge:
         """The verified loop as a `LoopEdge` in the base frame."""
         t, cov = self.in_base(camera_to_base)
         rms = self.estimate.rms_m
@@ -140,7 +141,8 @@ class Verification:
 # ------------------------------------------------------------------------------- matching
 
 
-def _float_descriptors(features: Features, root: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _float_descriptors(features: Features, root: bool = False
+                       ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     desc = features.descriptors.astype(np.float32)
     if root:  # RootSIFT: sqrt of the L1-normalised descriptor (unit L2 norm)
         desc = np.sqrt(desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-6))
@@ -148,7 +150,7 @@ def _float_descriptors(features: Features, root: bool = False) -> tuple[np.ndarr
 
 
 def descriptor_distances(query: Features, match: Features, root_sift: bool = False,
-                         ) -> np.ndarray:
+                         ) -> NDArray[np.float32]:
     """[query, match] squared SIFT (or RootSIFT) distances (float32, one BLAS product)."""
     dq, nq = _float_descriptors(query, root_sift)
     dm, nm = _float_descriptors(match, root_sift)
@@ -161,7 +163,8 @@ def descriptor_distances(query: Features, match: Features, root_sift: bool = Fal
 
 def match_features(query: Features, match: Features, ratio: float = VerifyConfig.ratio,
                    mutual: bool = VerifyConfig.mutual,
-                   distances: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   distances: NDArray[np.float32] | None = None
+                   ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Indices (query_idx, match_idx) of putative matches: ratio test and mutual check.
 
     The defaults are `VerifyConfig`'s (what `verify` uses). `distances` (from
@@ -199,23 +202,24 @@ def match_features(query: Features, match: Features, ratio: float = VerifyConfig
 # ----------------------------------------------------------------------------- geometry
 
 
-def _project(points: np.ndarray, k: np.ndarray) -> np.ndarray:
+def _project(points: NDArray[np.float64], k: NDArray[np.float64]) -> NDArray[np.float64]:
     z = points[:, 2]
     safe = np.where(np.abs(z) > 1e-9, z, 1e-9)
     return np.stack([k[0, 0] * points[:, 0] / safe + k[0, 2],
                      k[1, 1] * points[:, 1] / safe + k[1, 2]], axis=1)
 
 
-def _transform(t: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _transform(t: NDArray[np.float64], points: NDArray[np.float64]) -> NDArray[np.float64]:
     return points @ t[:3, :3].T + t[:3, 3]
 
 
-def _smallest_eigenvalue(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+def _smallest_eigenvalue(a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64]
+                         ) -> NDArray[np.float64]:
     """Smaller eigenvalue of symmetric 2x2 matrices [[a, b], [b, c]] (arrays, closed form)."""
     return 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + b ** 2)
 
 
-def inlier_spread(pixels: np.ndarray, width: int, height: int, trim: int = 0) -> float:
+def inlier_spread(pixels: NDArray[np.float64], width: int, height: int, trim: int = 0) -> float:
     """Smaller std of the pixels (normalised by the image size) once `trim` are left out.
 
     The left-out pixels are the ones whose removal shrinks the spread most, one at a time
@@ -252,13 +256,15 @@ class _PnPModel:
     covariance below is this model's, not a uniform pixel noise's.
     """
 
-    def __init__(self, obj: np.ndarray, img: np.ndarray, k: np.ndarray, cfg: VerifyConfig):
+    def __init__(self, obj: NDArray[np.float64], img: NDArray[np.float64], k: NDArray[np.float64],
+                 cfg: VerifyConfig):
         self.obj, self.img, self.k = obj, img, k
         self.ray = obj / obj[:, 2:3]
         self.sigma_z = cfg.depth_sigma_rel2 * obj[:, 2] ** 2
         self.pixel2 = cfg.pixel_sigma ** 2
 
-    def linearise(self, t_qm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def linearise(self, t_qm: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
         """(residuals [n, 2], Jacobians [n, 2, 6] of a left update of T_qm, weights [n, 2, 2])."""
         xq = _transform(t_qm, self.obj)
         z = xq[:, 2]
@@ -287,7 +293,7 @@ class _PnPModel:
         weights[:, 0, 1] = weights[:, 1, 0] = -cov[:, 0, 1] / det
         return e, jac, weights
 
-    def refine(self, t_qm: np.ndarray, iterations: int = 5) -> np.ndarray:
+    def refine(self, t_qm: NDArray[np.float64], iterations: int = 5) -> NDArray[np.float64]:
         """Weighted Gauss-Newton from a RANSAC / LM pose (stops early when the step is tiny)."""
         for _ in range(iterations):
             lin = self.linearise(t_qm)
@@ -308,7 +314,7 @@ class _PnPModel:
                 break
         return t_qm
 
-    def covariance(self, t_qm: np.ndarray) -> np.ndarray | None:
+    def covariance(self, t_qm: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Covariance of the pose under the noise model (the same for T_match_query, right).
 
         A left update xi of T_qm is a right update -xi of T_match_query = T_qm^-1, so the
@@ -322,7 +328,7 @@ class _PnPModel:
         return _covariance_from_information(info, 1.0)
 
 
-def _skews(v: np.ndarray) -> np.ndarray:
+def _skews(v: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.zeros((len(v), 3, 3))
     out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
     out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
@@ -330,8 +336,8 @@ def _skews(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _point_covariance(t_match_query: np.ndarray, xq: np.ndarray,
-                      xm: np.ndarray) -> np.ndarray | None:
+def _point_covariance(t_match_query: NDArray[np.float64], xq: NDArray[np.float64],
+                      xm: NDArray[np.float64]) -> NDArray[np.float64] | None:
     """sigma^2 (J^T J)^-1 of the 3-D residuals R X_q + t - X_m, J = [R, -R [X_q]x]."""
     if len(xq) < 4:
         return None
@@ -345,7 +351,8 @@ def _point_covariance(t_match_query: np.ndarray, xq: np.ndarray,
     return _covariance_from_information(info, max(sigma2, 1e-8))
 
 
-def _covariance_from_information(info: np.ndarray, sigma2: float) -> np.ndarray | None:
+def _covariance_from_information(info: NDArray[np.float64], sigma2: float
+                                 ) -> NDArray[np.float64] | None:
     if not np.all(np.isfinite(info)):
         return None
     eig = np.linalg.eigvalsh(info)
@@ -355,7 +362,7 @@ def _covariance_from_information(info: np.ndarray, sigma2: float) -> np.ndarray 
     return 0.5 * (cov + cov.T)
 
 
-def _triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+def _triples(rng: np.random.Generator, n: int, count: int) -> NDArray[np.int64]:
     """[count, 3] uniformly drawn index triples of distinct values in [0, n), vectorised.
 
     The second index is drawn from n - 1 values and shifted past the first, the third from
@@ -372,7 +379,7 @@ def _triples(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
     return np.stack([a, b, c], axis=1)
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _kabsch(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """Batched least-squares rotation+translation with a_i ~ R b_i + t ([..., n, 3] each)."""
     ca, cb = a.mean(axis=-2, keepdims=True), b.mean(axis=-2, keepdims=True)
     h = np.swapaxes(b - cb, -1, -2) @ (a - ca)
@@ -396,8 +403,8 @@ class _Context:
     """The putative matches of one (query, match) pair and their geometry."""
 
     def __init__(self, query: Features, match: Features, cfg: VerifyConfig,
-                 pairs: tuple[np.ndarray, np.ndarray] | None = None,
-                 distances: np.ndarray | None = None) -> None:
+                 pairs: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+                 distances: NDArray[np.float32] | None = None) -> None:
         self.query, self.match, self.cfg = query, match, cfg
         self.distances = distances
         if pairs is None and len(query) >= 2 and len(match) >= 2:
@@ -406,14 +413,14 @@ class _Context:
             pairs = match_features(query, match, cfg.ratio, cfg.mutual, self.distances)
         if pairs is None:
             pairs = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-        self.q_idx: np.ndarray = pairs[0]
-        self.m_idx: np.ndarray = pairs[1]
+        self.q_idx: NDArray[np.int64] = pairs[0]
+        self.m_idx: NDArray[np.int64] = pairs[1]
         has_m = match.has_depth[self.m_idx]
         self.q3, self.m3 = self.q_idx[has_m], self.m_idx[has_m]
         self.k = query.intrinsics.matrix()
 
-    def finish(self, method: str, t_match_query: np.ndarray, inl: np.ndarray,
-               raw_cov: np.ndarray | None) -> Estimate:
+    def finish(self, method: str, t_match_query: NDArray[np.float64], inl: NDArray[np.int64],
+               raw_cov: NDArray[np.float64] | None) -> Estimate:
         """Measurements of a pose given inlier positions into (q3, m3)."""
         cfg, q, m = self.cfg, self.query, self.match
         qi, mi = self.q3[inl], self.m3[inl]
@@ -599,8 +606,8 @@ def estimator(method: str) -> str:
     return 'kabsch' if words[:1] == ['kabsch'] else 'pnp'
 
 
-def calibrated_covariance(raw: np.ndarray, cfg: VerifyConfig, method: str = 'pnp',
-                          ) -> np.ndarray:
+def calibrated_covariance(raw: ArrayLike, cfg: VerifyConfig, method: str = 'pnp',
+                          ) -> NDArray[np.float64]:
     """Inflated by the calibrated factor plus the floor: never zero, never singular."""
     k = cfg.kabsch_cov_inflation if estimator(method) == 'kabsch' else cfg.cov_inflation
     floor = np.array([cfg.cov_floor_t_m ** 2] * 3 + [cfg.cov_floor_r_rad ** 2] * 3)
