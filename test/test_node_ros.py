@@ -86,6 +86,9 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
                 assert wait_for(lambda: node.stats.keyframes == len(frames), 20.0), \
                     node.stats.snapshot()
                 assert wait_for(lambda: len(inbox['loop_closure']) == 3, 5.0)
+                # each topic is its own DDS stream: wait for every one, not just the first
+                assert wait_for(lambda: len(inbox['candidates']) == 3
+                                and len(inbox['candidate_poses']) == 3, 5.0)
                 assert wait_for(lambda: any(
                     kv.key == 'map_size' and kv.value == str(len(frames))
                     for d in inbox['diagnostics'] for kv in d.status[0].values), 5.0)
