@@ -24,29 +24,41 @@ POSE_TYPES = (
 )
 
 
-class _Point(Protocol):
+class Vector3Fields(Protocol):
+    """x, y, z: geometry_msgs Point and Vector3 (and a quaternion's vector part) alike."""
+
     @property
-    def x(self) -> float: ...
+    def x(self) -> float:
+        """First component."""
+        ...
     @property
-    def y(self) -> float: ...
+    def y(self) -> float:
+        """Second component."""
+        ...
     @property
-    def z(self) -> float: ...
+    def z(self) -> float:
+        """Third component."""
+        ...
 
 
-class _Quaternion(_Point, Protocol):
+class QuaternionFields(Vector3Fields, Protocol):
+    """geometry_msgs/Quaternion."""
+
     @property
-    def w(self) -> float: ...
+    def w(self) -> float:
+        """Scalar part."""
+        ...
 
 
 class PoseFields(Protocol):
     """geometry_msgs/Pose: what every pose message holds in the end."""
 
     @property
-    def position(self) -> _Point:
+    def position(self) -> Vector3Fields:
         """Metres."""
         ...
     @property
-    def orientation(self) -> _Quaternion:
+    def orientation(self) -> QuaternionFields:
         """Unit quaternion."""
         ...
 

@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 
 from dad_ros.data.frame import Pose
-from dad_ros.data.poses import interpolate
+from dad_ros.data.poses import QuaternionFields, Vector3Fields, interpolate
 from dad_ros.errors import BagDataError
 from dad_ros.util.se3 import invert, make_transform, split_transform
 from dad_ros.util.stamps import StampLike
@@ -27,25 +27,11 @@ TF_TOPIC = '/tf'
 TF_STATIC_TOPIC = '/tf_static'
 
 
-class _Vector(Protocol):
-    @property
-    def x(self) -> float: ...
-    @property
-    def y(self) -> float: ...
-    @property
-    def z(self) -> float: ...
-
-
-class _Rotation(_Vector, Protocol):
-    @property
-    def w(self) -> float: ...
-
-
 class _Transform(Protocol):
     @property
-    def translation(self) -> _Vector: ...
+    def translation(self) -> Vector3Fields: ...
     @property
-    def rotation(self) -> _Rotation: ...
+    def rotation(self) -> QuaternionFields: ...
 
 
 class _Stamp(StampLike, Protocol):

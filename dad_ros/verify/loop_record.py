@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Protocol, TypedDict, cast
 
 import numpy as np
 
+from dad_ros.data.poses import PoseFields, Vector3Fields
 from dad_ros.util.se3 import make_transform
 from dad_ros.util.stamps import NS_PER_S, ns_to_sec, sec_to_ns, stamp_to_ns
 from dad_ros.verify.edge import LoopEdge
@@ -35,30 +36,9 @@ class RecordEnds(TypedDict, total=False):
     match_session: int
 
 
-class _Vector(Protocol):
-    @property
-    def x(self) -> float: ...
-    @property
-    def y(self) -> float: ...
-    @property
-    def z(self) -> float: ...
-
-
-class _Quaternion(_Vector, Protocol):
-    @property
-    def w(self) -> float: ...
-
-
-class _Pose(Protocol):
-    @property
-    def position(self) -> _Vector: ...
-    @property
-    def orientation(self) -> _Quaternion: ...
-
-
 class _PoseWithCovariance(Protocol):
     @property
-    def pose(self) -> _Pose: ...
+    def pose(self) -> PoseFields: ...
     @property
     def covariance(self) -> Sequence[float]: ...
 
@@ -147,7 +127,7 @@ def decode_stamp(blob: bytes | None) -> int | None:
     return int.from_bytes(blob, 'little', signed=True)
 
 
-def _vector(xyz: _Vector) -> list[float]:
+def _vector(xyz: Vector3Fields) -> list[float]:
     return [float(xyz.x), float(xyz.y), float(xyz.z)]
 
 
