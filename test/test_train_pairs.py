@@ -176,3 +176,112 @@ def test_place_batches_are_places_times_views() -> None:
             assert set(frames[labels == lab]) <= set(places.members[lab].tolist())
     with pytest.raises(ConfigError, match='views'):
         place_batches(places, 8, 1, rng)
+
+
+def _line_tuples(n: int = 200, **kw: object):
+    return mine_tuples(straight(n), np.arange(float(n)), **kw)
+
+
+def test_negative_mask_is_strictly_beyond_the_negative_radius() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 100)[0])
+    x = np.arange(200.0)
+    np.testing.assert_array_equal(t.negative_mask(i), np.abs(x - 100) > 50)
+    assert not t.negative_mask(i)[50] and not t.negative_mask(i)[150]  # exactly 50 m
+    cand = np.array([0, 49, 50, 150, 151, 199])
+    np.testing.assert_array_equal(t.negative_mask(i, cand),
+                                  [True, True, False, False, True, True])
+
+
+def test_hard_negative_arguments_are_checked() -> None:
+    t = _line_tuples(anchor_every=50)
+    desc = np.ones((200, 2), np.float32)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ConfigError, match='need 1 <= negatives <= negative pool, got 0 and 3'):
+        hard_negatives(desc, t, 0, 3, rng)
+    with pytest.raises(ConfigError, match='got 4 and 3'):
+        hard_negatives(desc, t, 4, 3, rng)
+    assert hard_negatives(desc, t, 3, 3, rng).shape == (len(t), 3)
+
+
+def _similar_to_anchor_zero(order: list[int]) -> np.ndarray:
+    """Descriptors: frames in `order` are ever less like frame 0, the rest unlike it."""
+    desc = np.zeros((200, 3), np.float32)
+    desc[:, 2] = 1.0
+    desc[0] = [1.0, 0.0, 0.0]
+    for rank, frame in enumerate(order):
+        angle = 0.1 * (rank + 1)
+        desc[frame] = [np.cos(angle), 0.0, np.sin(angle)]
+    return desc
+
+
+def test_hard_negatives_sample_without_replacement_from_the_pool_hardest() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    # 50 is exactly the negative radius away (not a negative) though most similar
+    desc = _similar_to_anchor_zero([50, 120, 180, 60, 199])
+    seen = set()
+    for seed in range(30):
+        negs = hard_negatives(desc, t, count=2, pool=3, rng=np.random.default_rng(seed))
+        assert len(set(negs[i])) == 2  # no repeats while the pool has enough
+        assert set(negs[i]) <= {120, 180, 60}
+        seen |= set(negs[i].tolist())
+    assert seen == {120, 180, 60}
+    # the block only bounds memory: one anchor a block draws the same
+    a = hard_negatives(desc, t, 2, 3, np.random.default_rng(5))
+    b = hard_negatives(desc, t, 2, 3, np.random.default_rng(5), block=1)
+    np.testing.assert_array_equal(a, b)
+    # float64 descriptors are accepted
+    c = hard_negatives(desc.astype(np.float64), t, 2, 3, np.random.default_rng(5))
+    np.testing.assert_array_equal(a, c)
+
+
+def test_hard_negatives_keep_to_candidates_and_repeat_when_too_few() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    desc = _similar_to_anchor_zero([120, 180, 60])
+    cand = np.array([0, 10, 60, 199])  # negatives of frame 0 among them: 60, 199
+    negs = hard_negatives(desc, t, count=3, pool=5, rng=np.random.default_rng(1),
+                          candidates=cand)
+    assert set(negs[i]) == {60, 199} and len(negs[i]) == 3  # one repeats
+    for row, a in enumerate(t.anchors):
+        assert set(negs[row]) <= set(cand.tolist())
+        assert np.all(np.abs(negs[row] - a) > 50)
+
+
+def _places(n: int, pool: int = 6):
+    from dad_ros.train.pairs import Places
+
+    return Places(np.arange(n, dtype=np.int64),
+                  [np.arange(p * 100, p * 100 + pool, dtype=np.int64) for p in range(n)])
+
+
+def test_place_batches_cover_every_place_once_with_distinct_views() -> None:
+    places = _places(10)
+    batches = place_batches(places, 4, 3, np.random.default_rng(7))
+    assert [len(f) for f, _ in batches] == [12, 12, 6]
+    labels = np.concatenate([lab for _, lab in batches])
+    assert sorted(set(labels.tolist())) == list(range(10)) and len(labels) == 30
+    assert labels.dtype == np.int64
+    for frames, lab in batches:
+        for p in np.unique(lab):
+            got = frames[lab == p]
+            assert len(set(got.tolist())) == 3  # without replacement: the pool has 6
+            assert set(got.tolist()) <= set(places.members[p].tolist())
+    orders = {tuple(np.concatenate([lab for _, lab in place_batches(
+        places, 4, 3, np.random.default_rng(s))])[::3].tolist()) for s in range(5)}
+    assert len(orders) > 1  # places are shuffled
+    assert all(sorted(o) == list(range(10)) for o in orders)
+
+
+def test_place_batches_drop_a_last_single_place_and_repeat_small_pools() -> None:
+    batches = place_batches(_places(9), 4, 3, np.random.default_rng(0))
+    assert [len(f) for f, _ in batches] == [12, 12]  # the ninth place alone is dropped
+    small = place_batches(_places(2, pool=2), 2, 5, np.random.default_rng(0))
+    frames, lab = small[0]
+    assert len(frames) == 10 and set(frames[lab == 0].tolist()) <= {0, 1}
+    assert place_batches(_places(2), 2, 2, np.random.default_rng(0))[0][0].shape == (4,)
+    with pytest.raises(ConfigError, match='need >= 2 places per batch and >= 2 views, got 1, 4'):
+        place_batches(_places(4), 1, 4, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match='got 2, 1'):
+        place_batches(_places(4), 2, 1, np.random.default_rng(0))
