@@ -112,7 +112,7 @@ SCOPES = (
     # insert in one transaction, the corrupt-database error): the store scope leaves them out.
     Scope('storewrite', ('dad_ros/mapping/store.py',),
           ('test_map_store.py', 'test_map_pragmas.py', 'test_map_attachments.py',
-           'test_map_open.py', 'test_map_integrity.py'),
+           'test_map_open.py', 'test_map_integrity.py', 'test_map_store_writes.py'),
           functions('dad_ros/mapping/store.py', 'KeyframeStore.__init__',
                     'KeyframeStore.corrupt', 'KeyframeStore._transaction',
                     'KeyframeStore._execute_script', 'KeyframeStore._create',
