@@ -285,3 +285,18 @@ def test_place_batches_drop_a_last_single_place_and_repeat_small_pools() -> None
         place_batches(_places(4), 1, 4, np.random.default_rng(0))
     with pytest.raises(ConfigError, match='got 2, 1'):
         place_batches(_places(4), 2, 1, np.random.default_rng(0))
+
+
+def test_rule_boundaries() -> None:
+    TupleRule(positive_radius=50.0, negative_radius=50.0)  # equal radii are allowed
+    TupleRule(positive_heading_deg=180.0, exclude_radius=0.0)
+    with pytest.raises(ConfigError, match=r'^need 0 <= exclude_radius < positive_radius <= '
+                                          r'negative_radius, got 5.0, 5.0, 50.0$'):
+        TupleRule(exclude_radius=5.0)
+    with pytest.raises(ConfigError, match='got -0.1, 5.0, 50.0'):
+        TupleRule(exclude_radius=-0.1)
+    with pytest.raises(ConfigError, match=r'^positive_heading_deg must be in \(0, 180\] and '
+                                          r'exclude_adjacent_s >= 0, got 10.0 and -1.0$'):
+        TupleRule(exclude_adjacent_s=-1.0)
+    with pytest.raises(ConfigError, match='got 181.0 and 0.0'):
+        TupleRule(positive_heading_deg=181.0)
