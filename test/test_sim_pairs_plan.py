@@ -256,3 +256,22 @@ def test_forests_are_built_to_the_layout_and_cached() -> None:
     assert plantation.path_length == 200.0
     forest = gen._forest(5, 'forest')
     assert forest.layout == 'forest' and gen._forest(5, 'forest') is not forest
+
+
+def test_alias_queries_span_the_whole_band_and_all_four_headings() -> None:
+    forest = gen._forest(6, 'plantation')
+    match = _plan(6, 'plantation', 0, 2)[0].match
+    rng = np.random.default_rng(11)
+    found = [gen._alias_query(forest, match, rng) for _ in range(400)]
+    got = [q for q in found if q is not None]
+    assert len(got) >= 390  # an alias is almost always found (500 tries)
+    dist = np.array([math.hypot(q[0] - match[0], q[1] - match[1]) for q in got])
+    assert dist.min() == pytest.approx(45.0) and dist.max() == pytest.approx(75.0)  # inclusive
+    assert np.all((dist >= 45.0 - 1e-9) & (dist <= 75.0 + 1e-9))
+    turn = np.degrees(np.array([(q[2] - match[2]) % (2 * math.pi) for q in got]))
+    quarter = np.round(turn / 90.0) % 4
+    counts = np.bincount(quarter.astype(int), minlength=4)
+    assert np.all(np.abs(counts / len(got) - 0.25) < 0.07)  # each heading about a quarter
+    off = turn - 90.0 * np.round(turn / 90.0)
+    assert np.all(np.abs(off) <= 3.0 + 1e-9)
+    assert off.min() < -2.0 and off.max() > 2.0  # the wobble is +-3 degrees
