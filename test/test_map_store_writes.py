@@ -127,3 +127,25 @@ def test_an_insert_without_a_row_id_is_an_error() -> None:
 
     with pytest.raises(MapError, match='SQLite reported no row id for an insert'):
         _rowid(Cursor())  # type: ignore[arg-type]
+
+
+def test_stores_can_be_used_from_another_thread(tmp_path) -> None:
+    # callers serialise access with a lock but may call from any thread (the node's executor)
+    import threading
+
+    writer = _store(tmp_path)
+    writer.insert([_item([1, 0, 0, 0])])
+    reader = KeyframeStore(tmp_path / DB_NAME, DIM, readonly=True)
+    got: list[object] = []
+
+    def work() -> None:
+        try:
+            got.append(writer.insert([_item([0, 1, 0, 0])]))
+            got.append(reader.count())
+        except Exception as err:  # noqa: BLE001 - reported below
+            got.append(err)
+
+    thread = threading.Thread(target=work)
+    thread.start()
+    thread.join()
+    assert got == [[2], 2]
