@@ -300,3 +300,62 @@ def test_rule_boundaries() -> None:
         TupleRule(exclude_adjacent_s=-1.0)
     with pytest.raises(ConfigError, match='got 181.0 and 0.0'):
         TupleRule(positive_heading_deg=181.0)
+
+
+def test_every_frame_is_an_anchor_by_default_and_one_positive_is_enough() -> None:
+    t = mine_tuples(straight(100), np.arange(100.0))
+    # frame a has a negative when some frame is more than 50 m away: max(a, 99 - a) > 50
+    assert t.anchors.tolist() == [a for a in range(100) if max(a, 99 - a) > 50]
+    # frames 0 and 1 see only each other within 5 m (the rest start 60 m on)
+    pos = np.concatenate([straight(2), straight(5) + [60.0, 0, 0]])
+    t = mine_tuples(pos, np.arange(7.0), np.array([0, 0, 1, 1, 1, 1, 1]))
+    assert t.anchors.tolist()[:2] == [0, 1] and t.positives(0).tolist() == [1]
+
+
+def test_integer_positions_and_float_candidates_are_accepted() -> None:
+    pos = straight(100).astype(np.int64)
+    t = mine_tuples(pos, np.arange(100), candidates=np.arange(60, dtype=np.float64))
+    assert t.positions.dtype == np.float64 and t.anchors.max() < 60
+    # negatives come from the candidates too: frames 0-8 and 51-59 reach beyond 50 m
+    assert t.anchors.tolist() == [a for a in range(60) if max(a, 59 - a) > 50]
+
+
+def test_no_frames_give_no_tuples() -> None:
+    t = mine_tuples(np.zeros((0, 3)), np.zeros(0))
+    assert len(t) == 0 and t.pos_idx.dtype == np.int64 and t.pos_ptr.tolist() == [0]
+
+
+@pytest.mark.parametrize(('shape', 'stamps', 'seq', 'shown'), [
+    ((4, 2), 4, 4, '(4, 2), (4,), (4,)'),
+    ((4, 3), 3, 4, '(4, 3), (3,), (4,)'),
+    ((4, 3), 4, 5, '(4, 3), (4,), (5,)'),
+])
+def test_disagreeing_inputs_are_named(shape, stamps, seq, shown) -> None:
+    with pytest.raises(ConfigError, match=r'^positions, stamps and sequence ids disagree: '
+                       + shown.replace('(', r'\(').replace(')', r'\)') + '$'):
+        mine_tuples(np.zeros(shape), np.zeros(stamps), np.zeros(seq, np.int64))
+
+
+def test_bad_mining_options_are_named() -> None:
+    pos = straight(100)
+    with pytest.raises(ConfigError, match='^poses contain NaN or infinite positions$'):
+        mine_tuples(np.concatenate([pos, [[np.inf, 0, 0]]]), np.arange(101.0))
+    with pytest.raises(ConfigError, match='^anchor_every and min_positives must be >= 1, '
+                                          'got 0, 1$'):
+        mine_tuples(pos, np.arange(100.0), anchor_every=0)
+    with pytest.raises(ConfigError, match='got 1, 0$'):
+        mine_tuples(pos, np.arange(100.0), min_positives=0)
+
+
+def test_exclusion_radius_is_inclusive_and_180_degrees_takes_any_heading() -> None:
+    pos = straight(100)
+    t = mine_tuples(pos, np.arange(100.0), rule=TupleRule(exclude_radius=2.0))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert t.positives(i).tolist() == [15, 16, 17, 23, 24, 25]  # 2 m away is excluded
+    # the opposite traversal 1 m to the side counts once any heading is allowed
+    both = np.concatenate([pos, straight(100, y=1.0, reverse=True)])
+    seq = np.repeat([0, 1], 100)
+    t = mine_tuples(both, np.tile(np.arange(100.0), 2), seq,
+                    TupleRule(positive_heading_deg=180.0))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert 179 in set(t.positives(i).tolist())  # the opposite frame at x = 20
