@@ -275,3 +275,35 @@ def test_alias_queries_span_the_whole_band_and_all_four_headings() -> None:
     off = turn - 90.0 * np.round(turn / 90.0)
     assert np.all(np.abs(off) <= 3.0 + 1e-9)
     assert off.min() < -2.0 and off.max() > 2.0  # the wobble is +-3 degrees
+
+
+def test_far_queries_are_45_m_or_more_away_in_any_direction() -> None:
+    forest = gen._forest(5, 'forest')
+    match = _plan(5, 'forest', 0, 1)[0].match
+    rng = np.random.default_rng(4)
+    got = [q for q in (gen._far_query(forest, match, rng) for _ in range(150)) if q is not None]
+    assert len(got) >= 145
+    dx = np.array([q[0] - match[0] for q in got])
+    dy = np.array([q[1] - match[1] for q in got])
+    dist = np.hypot(dx, dy)
+    assert dist.min() >= 45.0
+    assert dist.min() < 47.0  # the bound is 45 m, not more
+    # diagonal: neither axis alone is 45 m, only the distance
+    assert np.any((np.abs(dx) < 45.0) & (np.abs(dy) < 45.0))
+
+
+def test_true_queries_surround_the_match_and_turn_both_ways() -> None:
+    forest = gen._forest(5, 'forest')
+    match = _plan(5, 'forest', 1, 0)[0].match
+    rng = np.random.default_rng(8)
+    got = [q for q in (gen._true_query(forest, match, rng, 4.0, 30.0) for _ in range(150))
+           if q is not None]
+    assert len(got) >= 100
+    bearing = np.array([math.atan2(q[1] - match[1], q[0] - match[0]) for q in got])
+    # every direction from the match where the path allows: both halves of the circle
+    relative = (bearing - match[2] + math.pi) % (2 * math.pi) - math.pi
+    assert np.any(relative > 0.5) and np.any(relative < -0.5)
+    assert np.any(np.abs(relative) < math.pi / 2) and np.any(np.abs(relative) > math.pi / 2)
+    turn = np.degrees([(q[2] - match[2] + math.pi) % (2 * math.pi) - math.pi for q in got])
+    assert np.all(np.abs(turn) <= 30.0 + 1e-9)
+    assert turn.min() < -20.0 and turn.max() > 20.0
