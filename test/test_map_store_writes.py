@@ -149,3 +149,11 @@ def test_stores_can_be_used_from_another_thread(tmp_path) -> None:
     thread.start()
     thread.join()
     assert got == [[2], 2]
+
+
+def test_an_unreadable_file_is_named_with_what_sqlite_said(tmp_path) -> None:
+    path = tmp_path / DB_NAME
+    path.write_bytes(b'not a database at all' * 300)
+    with pytest.raises(MapCorruptError, match=f'map database {path} is corrupt or unreadable: '
+                                              'file is not a database'):
+        KeyframeStore(path, DIM, create=True)

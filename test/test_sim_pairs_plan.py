@@ -287,7 +287,7 @@ def test_far_queries_are_45_m_or_more_away_in_any_direction() -> None:
     dy = np.array([q[1] - match[1] for q in got])
     dist = np.hypot(dx, dy)
     assert dist.min() >= 45.0
-    assert dist.min() < 47.0  # the bound is 45 m, not more
+    assert dist.min() < 45.5  # the bound is 45 m, not more
     # diagonal: neither axis alone is 45 m, only the distance
     assert np.any((np.abs(dx) < 45.0) & (np.abs(dy) < 45.0))
 
@@ -307,3 +307,40 @@ def test_true_queries_surround_the_match_and_turn_both_ways() -> None:
     turn = np.degrees([(q[2] - match[2] + math.pi) % (2 * math.pi) - math.pi for q in got])
     assert np.all(np.abs(turn) <= 30.0 + 1e-9)
     assert turn.min() < -20.0 and turn.max() > 20.0
+
+
+def test_clear_ground_keeps_away_from_trunks_shrubs_and_the_edge() -> None:
+    forest = gen._forest(5, 'forest')
+    t, s = forest.trunks, forest.shrubs
+    x0, y0, x1, y1 = forest.bounds
+    for k in range(len(t['x'])):  # a trunk well inside, with nothing else within 3 m
+        tx, ty, tr = float(t['x'][k]), float(t['y'][k]), float(t['r'][k])
+        others = np.hypot(t['x'] - tx, t['y'] - ty) - t['r']
+        bushes = np.hypot(s['x'] - tx, s['y'] - ty) - s['r']
+        if (np.sort(others)[1] > 3.0 and bushes.min() > 3.0 and _inside(forest, tx - 3, ty)
+                and _inside(forest, tx + 3, ty)):
+            break
+    else:
+        pytest.fail('no lone trunk')
+    assert gen._clear(forest, tx + tr + 0.6, ty) and gen._clear(forest, tx - tr - 0.6, ty)
+    assert not gen._clear(forest, tx + tr + 0.4, ty)
+    assert not gen._clear(forest, tx, ty - tr - 0.4)
+    for k in range(len(s['x'])):  # a shrub alone
+        sx, sy, sr = float(s['x'][k]), float(s['y'][k]), float(s['r'][k])
+        near = (np.hypot(t['x'] - sx, t['y'] - sy) - t['r']).min()
+        bushes = np.sort(np.hypot(s['x'] - sx, s['y'] - sy) - s['r'])
+        if (near > 2.0 and bushes[1] > 2.0 and _inside(forest, sx - 2, sy)
+                and _inside(forest, sx, sy + 2)):
+            break
+    else:
+        pytest.fail('no lone shrub')
+    assert gen._clear(forest, sx - sr - 0.4, sy)
+    assert not gen._clear(forest, sx - sr - 0.2, sy) and not gen._clear(forest, sx, sy + sr + 0.2)
+    # 5 m from every edge of the world
+    xs, ys = np.linspace(x0 + 6, x1 - 6, 40), np.linspace(y0 + 6, y1 - 6, 40)
+    grid = [(x, y) for x in xs for y in ys]
+    free = [(x, y) for x, y in grid if gen._clear(forest, x, y)]
+    assert free
+    fx, fy = free[len(free) // 2]
+    for x, y in ((x0 + 4.9, fy), (x1 - 4.9, fy), (fx, y0 + 4.9), (fx, y1 - 4.9)):
+        assert not gen._clear(forest, x, y)
