@@ -176,3 +176,186 @@ def test_place_batches_are_places_times_views() -> None:
             assert set(frames[labels == lab]) <= set(places.members[lab].tolist())
     with pytest.raises(ConfigError, match='views'):
         place_batches(places, 8, 1, rng)
+
+
+def _line_tuples(n: int = 200, **kw: object):
+    return mine_tuples(straight(n), np.arange(float(n)), **kw)
+
+
+def test_negative_mask_is_strictly_beyond_the_negative_radius() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 100)[0])
+    x = np.arange(200.0)
+    np.testing.assert_array_equal(t.negative_mask(i), np.abs(x - 100) > 50)
+    assert not t.negative_mask(i)[50] and not t.negative_mask(i)[150]  # exactly 50 m
+    cand = np.array([0, 49, 50, 150, 151, 199])
+    np.testing.assert_array_equal(t.negative_mask(i, cand),
+                                  [True, True, False, False, True, True])
+
+
+def test_hard_negative_arguments_are_checked() -> None:
+    t = _line_tuples(anchor_every=50)
+    desc = np.ones((200, 2), np.float32)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ConfigError, match='need 1 <= negatives <= negative pool, got 0 and 3'):
+        hard_negatives(desc, t, 0, 3, rng)
+    with pytest.raises(ConfigError, match='got 4 and 3'):
+        hard_negatives(desc, t, 4, 3, rng)
+    assert hard_negatives(desc, t, 3, 3, rng).shape == (len(t), 3)
+
+
+def _similar_to_anchor_zero(order: list[int]) -> np.ndarray:
+    """Descriptors: frames in `order` are ever less like frame 0, the rest unlike it."""
+    desc = np.zeros((200, 3), np.float32)
+    desc[:, 2] = 1.0
+    desc[0] = [1.0, 0.0, 0.0]
+    for rank, frame in enumerate(order):
+        angle = 0.1 * (rank + 1)
+        desc[frame] = [np.cos(angle), 0.0, np.sin(angle)]
+    return desc
+
+
+def test_hard_negatives_sample_without_replacement_from_the_pool_hardest() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    # 50 is exactly the negative radius away (not a negative) though most similar
+    desc = _similar_to_anchor_zero([50, 120, 180, 60, 199])
+    seen = set()
+    for seed in range(30):
+        negs = hard_negatives(desc, t, count=2, pool=3, rng=np.random.default_rng(seed))
+        assert len(set(negs[i])) == 2  # no repeats while the pool has enough
+        assert set(negs[i]) <= {120, 180, 60}
+        seen |= set(negs[i].tolist())
+    assert seen == {120, 180, 60}
+    # the block only bounds memory: one anchor a block draws the same
+    a = hard_negatives(desc, t, 2, 3, np.random.default_rng(5))
+    b = hard_negatives(desc, t, 2, 3, np.random.default_rng(5), block=1)
+    np.testing.assert_array_equal(a, b)
+    # float64 descriptors are accepted
+    c = hard_negatives(desc.astype(np.float64), t, 2, 3, np.random.default_rng(5))
+    np.testing.assert_array_equal(a, c)
+
+
+def test_hard_negatives_keep_to_candidates_and_repeat_when_too_few() -> None:
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    desc = _similar_to_anchor_zero([120, 180, 60])
+    cand = np.array([0, 10, 60, 199])  # negatives of frame 0 among them: 60, 199
+    negs = hard_negatives(desc, t, count=3, pool=5, rng=np.random.default_rng(1),
+                          candidates=cand)
+    assert set(negs[i]) == {60, 199} and len(negs[i]) == 3  # one repeats
+    for row, a in enumerate(t.anchors):
+        assert set(negs[row]) <= set(cand.tolist())
+        assert np.all(np.abs(negs[row] - a) > 50)
+
+
+def _places(n: int, pool: int = 6):
+    from dad_ros.train.pairs import Places
+
+    return Places(np.arange(n, dtype=np.int64),
+                  [np.arange(p * 100, p * 100 + pool, dtype=np.int64) for p in range(n)])
+
+
+def test_place_batches_cover_every_place_once_with_distinct_views() -> None:
+    places = _places(10)
+    batches = place_batches(places, 4, 3, np.random.default_rng(7))
+    assert [len(f) for f, _ in batches] == [12, 12, 6]
+    labels = np.concatenate([lab for _, lab in batches])
+    assert sorted(set(labels.tolist())) == list(range(10)) and len(labels) == 30
+    assert labels.dtype == np.int64
+    for frames, lab in batches:
+        for p in np.unique(lab):
+            got = frames[lab == p]
+            assert len(set(got.tolist())) == 3  # without replacement: the pool has 6
+            assert set(got.tolist()) <= set(places.members[p].tolist())
+    orders = {tuple(np.concatenate([lab for _, lab in place_batches(
+        places, 4, 3, np.random.default_rng(s))])[::3].tolist()) for s in range(5)}
+    assert len(orders) > 1  # places are shuffled
+    assert all(sorted(o) == list(range(10)) for o in orders)
+
+
+def test_place_batches_drop_a_last_single_place_and_repeat_small_pools() -> None:
+    batches = place_batches(_places(9), 4, 3, np.random.default_rng(0))
+    assert [len(f) for f, _ in batches] == [12, 12]  # the ninth place alone is dropped
+    small = place_batches(_places(2, pool=2), 2, 5, np.random.default_rng(0))
+    frames, lab = small[0]
+    assert len(frames) == 10 and set(frames[lab == 0].tolist()) <= {0, 1}
+    assert place_batches(_places(2), 2, 2, np.random.default_rng(0))[0][0].shape == (4,)
+    with pytest.raises(ConfigError, match='need >= 2 places per batch and >= 2 views, got 1, 4'):
+        place_batches(_places(4), 1, 4, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match='got 2, 1'):
+        place_batches(_places(4), 2, 1, np.random.default_rng(0))
+
+
+def test_rule_boundaries() -> None:
+    TupleRule(positive_radius=50.0, negative_radius=50.0)  # equal radii are allowed
+    TupleRule(positive_heading_deg=180.0, exclude_radius=0.0)
+    with pytest.raises(ConfigError, match=r'^need 0 <= exclude_radius < positive_radius <= '
+                                          r'negative_radius, got 5.0, 5.0, 50.0$'):
+        TupleRule(exclude_radius=5.0)
+    with pytest.raises(ConfigError, match='got -0.1, 5.0, 50.0'):
+        TupleRule(exclude_radius=-0.1)
+    with pytest.raises(ConfigError, match=r'^positive_heading_deg must be in \(0, 180\] and '
+                                          r'exclude_adjacent_s >= 0, got 10.0 and -1.0$'):
+        TupleRule(exclude_adjacent_s=-1.0)
+    with pytest.raises(ConfigError, match='got 181.0 and 0.0'):
+        TupleRule(positive_heading_deg=181.0)
+
+
+def test_every_frame_is_an_anchor_by_default_and_one_positive_is_enough() -> None:
+    t = mine_tuples(straight(100), np.arange(100.0))
+    # frame a has a negative when some frame is more than 50 m away: max(a, 99 - a) > 50
+    assert t.anchors.tolist() == [a for a in range(100) if max(a, 99 - a) > 50]
+    # frames 0 and 1 see only each other within 5 m (the rest start 60 m on)
+    pos = np.concatenate([straight(2), straight(5) + [60.0, 0, 0]])
+    t = mine_tuples(pos, np.arange(7.0), np.array([0, 0, 1, 1, 1, 1, 1]))
+    assert t.anchors.tolist()[:2] == [0, 1] and t.positives(0).tolist() == [1]
+
+
+def test_integer_positions_and_float_candidates_are_accepted() -> None:
+    pos = straight(100).astype(np.int64)
+    t = mine_tuples(pos, np.arange(100), candidates=np.arange(60, dtype=np.float64))
+    assert t.positions.dtype == np.float64 and t.anchors.max() < 60
+    # negatives come from the candidates too: frames 0-8 and 51-59 reach beyond 50 m
+    assert t.anchors.tolist() == [a for a in range(60) if max(a, 59 - a) > 50]
+
+
+def test_no_frames_give_no_tuples() -> None:
+    t = mine_tuples(np.zeros((0, 3)), np.zeros(0))
+    assert len(t) == 0 and t.pos_idx.dtype == np.int64 and t.pos_ptr.tolist() == [0]
+
+
+@pytest.mark.parametrize(('shape', 'stamps', 'seq', 'shown'), [
+    ((4, 2), 4, 4, '(4, 2), (4,), (4,)'),
+    ((4, 3), 3, 4, '(4, 3), (3,), (4,)'),
+    ((4, 3), 4, 5, '(4, 3), (4,), (5,)'),
+])
+def test_disagreeing_inputs_are_named(shape, stamps, seq, shown) -> None:
+    with pytest.raises(ConfigError, match=r'^positions, stamps and sequence ids disagree: '
+                       + shown.replace('(', r'\(').replace(')', r'\)') + '$'):
+        mine_tuples(np.zeros(shape), np.zeros(stamps), np.zeros(seq, np.int64))
+
+
+def test_bad_mining_options_are_named() -> None:
+    pos = straight(100)
+    with pytest.raises(ConfigError, match='^poses contain NaN or infinite positions$'):
+        mine_tuples(np.concatenate([pos, [[np.inf, 0, 0]]]), np.arange(101.0))
+    with pytest.raises(ConfigError, match='^anchor_every and min_positives must be >= 1, '
+                                          'got 0, 1$'):
+        mine_tuples(pos, np.arange(100.0), anchor_every=0)
+    with pytest.raises(ConfigError, match='got 1, 0$'):
+        mine_tuples(pos, np.arange(100.0), min_positives=0)
+
+
+def test_exclusion_radius_is_inclusive_and_180_degrees_takes_any_heading() -> None:
+    pos = straight(100)
+    t = mine_tuples(pos, np.arange(100.0), rule=TupleRule(exclude_radius=2.0))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert t.positives(i).tolist() == [15, 16, 17, 23, 24, 25]  # 2 m away is excluded
+    # the opposite traversal 1 m to the side counts once any heading is allowed
+    both = np.concatenate([pos, straight(100, y=1.0, reverse=True)])
+    seq = np.repeat([0, 1], 100)
+    t = mine_tuples(both, np.tile(np.arange(100.0), 2), seq,
+                    TupleRule(positive_heading_deg=180.0))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert 179 in set(t.positives(i).tolist())  # the opposite frame at x = 20
