@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.mapping.errors import MapCorruptError, MapError, MapMismatchError
+from dad_ros.mapping.index import row_dots
 from dad_ros.mapping.manifest import (
     Fingerprint,
     Manifest,
@@ -70,6 +71,8 @@ RERANK = 100
 #: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck
 #: (10k x 8448-d: top-1 agreement 99 % at 4x, 100 % at 10x, +2 ms a query).
 EF_FACTOR = 10
+#: Shortlist of the exact code scan a filter falls back to.
+FILTERED_RERANK = 100
 #: Below this many keyframes the codes are scanned exactly instead of walking the HNSW graph:
 #: at 10k x 8448-d the graph (ef_search 1000) agreed with exact top-1 on 98.5 % of queries, the
 #: code scan on 100 %, 2.5 ms slower (the embedded map is exact below 10k for the same reason).
@@ -77,6 +80,8 @@ EXACT_CODES_BELOW = 50_000
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
+#: Up to this many rows are coded with the single-threaded kernel (see Projection.codes).
+FEW_ROWS = 8
 
 _COLUMNS = 'k.id, k.stamp, k.session, k.pose, k.frame_id, k.robot'
 
@@ -107,7 +112,16 @@ class Projection:
     components: NDArray[np.float32]
 
     def codes(self, vecs: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Codes [n, code_dim] of unit descriptors [n, dim]."""
+        """Codes [n, code_dim] of unit descriptors [n, dim].
+
+        A few rows (a query, a node's add) go through faiss' single-threaded SIMD kernel, not
+        BLAS: on the loaded 2 cores a BLAS product of one 8448-d row with the 128 x 8448
+        projection cost about 5 ms in thread hand-offs (a profiled add), the kernel well
+        under 1 ms. Bulk loads keep BLAS.
+        """
+        if len(vecs) <= FEW_ROWS:
+            return np.stack([row_dots(self.components, v - self.mean) for v in vecs]
+                            ).reshape(len(vecs), -1).astype(np.float32)
         return ((vecs - self.mean) @ self.components.T).astype(np.float32)
 
 
@@ -180,6 +194,12 @@ class PostgresMap:
         self._closed = False
         #: Maps smaller than this (planner estimate) scan codes exactly, skipping the graph.
         self.exact_codes_below = EXACT_CODES_BELOW
+        #: Rows re-ranked exactly per query (at least), and hnsw.ef_search per re-ranked row.
+        self.rerank = RERANK
+        self.ef_factor = EF_FACTOR
+        #: Rows re-ranked when a filter forced the exact code scan (its code ranking is less
+        #: sure: the filtered rows' best is often a poorer match than the fleet's).
+        self.filtered_rerank = FILTERED_RERANK
 
     # -- opening --------------------------------------------------------------------------
 
@@ -345,30 +365,38 @@ class PostgresMap:
             return self._insert(items)
 
     def _insert(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
+        """One statement per keyframe: its row and its attachments (a data-modifying CTE).
+
+        Round trips are what a loaded machine makes slow (each one a wake-up of the client
+        and of the backend), so the lock and the projection check share one, and a keyframe
+        with its attachments takes one more; COMMIT is the transaction's one WAL flush.
+        """
         ids: list[int | None] = []
         with self._conn.transaction():
-            self._conn.execute('SELECT pg_advisory_xact_lock_shared(%s)', (PROJECTION_LOCK,))
-            self._fresh_projection()
+            row = self._conn.execute(
+                'SELECT projection_version FROM maps, pg_advisory_xact_lock_shared(%s)',
+                (PROJECTION_LOCK,)).fetchone()
+            if row is not None and int(row[0]) != self._projection.version:
+                self._projection = _projection(self._conn)
             vecs = np.stack([item.descriptor for item in items]).astype(np.float32)
             codes = self._projection.codes(vecs)
             with self._conn.cursor() as cur:
                 for item, vec, code in zip(items, vecs, codes, strict=True):
+                    names = list(item.attachments or {})
+                    blobs = [(item.attachments or {})[name] for name in names]
                     cur.execute(
-                        'INSERT INTO keyframes (robot, local_id, session, stamp, pose, '
-                        'frame_id, descriptor, code) VALUES (%s, %s, %s, %s, %s, %s, %b, %b) '
-                        'ON CONFLICT (robot, local_id) DO NOTHING RETURNING id',
+                        'WITH ins AS (INSERT INTO keyframes (robot, local_id, session, stamp, '
+                        'pose, frame_id, descriptor, code) VALUES (%s, %s, %s, %s, %s, %s, %b, '
+                        '%b) ON CONFLICT (robot, local_id) DO NOTHING RETURNING id), '
+                        'att AS (INSERT INTO attachments (keyframe, robot, name, data) '
+                        'SELECT ins.id, %s, a.name, a.data FROM ins, '
+                        'unnest(%s::text[], %b::bytea[]) AS a (name, data)) '
+                        'SELECT id FROM ins',
                         (self._robot, item.local_id, item.session, item.stamp,
                          None if item.pose is None else list(item.pose), item.frame_id,
-                         as_vector(vec), as_vector(code)))
-                    row = cur.fetchone()
-                    key = None if row is None else int(row[0])
-                    ids.append(key)
-                    if key is not None and item.attachments:
-                        cur.executemany(
-                            'INSERT INTO attachments (keyframe, robot, name, data) '
-                            'VALUES (%s, %s, %s, %s)',
-                            [(key, self._robot, name, data)
-                             for name, data in item.attachments.items()])
+                         as_vector(vec), as_vector(code), self._robot, names, blobs))
+                    got = cur.fetchone()
+                    ids.append(None if got is None else int(got[0]))
         return ids
 
     def remove(self, ids: Iterable[int]) -> int:
@@ -497,12 +525,13 @@ class PostgresMap:
         is cheap (128 floats a row, in the heap), and re-ranks that shortlist exactly.
         """
         code = self._projection.codes(query[None])[0]
-        shortlist = max(RERANK, 2 * n)
-        ef = EF_FACTOR * shortlist
+        shortlist = max(self.rerank, 2 * n)
+        ef = self.ef_factor * shortlist
         if ef <= MAX_EF_SEARCH and self._estimated_rows() >= self.exact_codes_below:
             rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
             if full:
                 return rows, False
+        shortlist = max(shortlist, self.filtered_rerank)
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
 
