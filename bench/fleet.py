@@ -28,7 +28,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from map import CHUNK, Generator  # noqa: E402
 
-from dad_ros.mapping.postgres import PostgresMap  # noqa: E402
+from dad_ros.mapping.postgres import (  # noqa: E402
+    EF_FACTOR,
+    FILTERED_RERANK,
+    RERANK,
+    PostgresMap,
+)
 from dad_ros.mapping.server import PgServer  # noqa: E402
 
 EVERY_B = 8
@@ -71,30 +76,47 @@ def exact_top1(gen: Generator, n: int, queries: np.ndarray, only_b: bool) -> np.
     return arg
 
 
-def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int) -> dict:
-    """Query p50/p95 and top-1 agreement, unfiltered and restricted to robot b."""
+def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
+                  configs: list[tuple[int, int, int]]) -> dict:
+    """Query p50/p95 and top-1 agreement, unfiltered and restricted to robot b.
+
+    Each config (re-rank rows, ef_search per row, filtered re-rank rows) runs over the same
+    map and queries, interleaved query by query, so their ratios share the machine's load.
+    """
     queries, _ = gen.queries(n, count)
     out = {}
     with PostgresMap.open(uri, gen.dim, robot='b', session=False) as fleet:
         for label, robots in (('all', None), ('robot b (12.5 %)', ['b'])):
             truth = exact_top1(gen, n, queries, robots is not None)
-            times, hits = [], 0
+            times: dict[tuple[int, int, int], list[float]] = {c: [] for c in configs}
+            hits = dict.fromkeys(configs, 0)
             for q, row in zip(queries, truth, strict=True):
-                t0 = time.perf_counter()
-                found = fleet.search(q, 1, robots=robots)
-                times.append(time.perf_counter() - t0)
-                hits += bool(found) and found[0].id == ids[int(row)]
-            times.sort()
-            out[label] = {'p50_ms': 1e3 * statistics.median(times),
-                          'p95_ms': 1e3 * times[int(0.95 * (len(times) - 1))],
-                          'top1_agreement': hits / len(queries)}
+                for config in configs:
+                    fleet.rerank, fleet.ef_factor, fleet.filtered_rerank = config
+                    t0 = time.perf_counter()
+                    found = fleet.search(q, 1, robots=robots)
+                    times[config].append(time.perf_counter() - t0)
+                    hits[config] += bool(found) and found[0].id == ids[int(row)]
+            for config in configs:
+                got = sorted(times[config])
+                out[label, config] = {'p50_ms': 1e3 * statistics.median(got),
+                                      'p95_ms': 1e3 * got[int(0.95 * (len(got) - 1))],
+                                      'top1_agreement': hits[config] / len(queries)}
     return out
 
 
 def _writer(uri: str, robot: str, dim: int, adds: int, feature_bytes: int,
-            start: multiprocessing.synchronize.Event, done: multiprocessing.Queue) -> None:
+            start: multiprocessing.synchronize.Event, done: multiprocessing.Queue,
+            tree: str | None = None) -> None:
     rng = np.random.default_rng(abs(hash(robot)) % 2**32)
-    with PostgresMap.open(uri, dim, robot=robot) as fleet:
+    opener = PostgresMap
+    if tree is not None:  # another checkout's dad_ros (a before/after in one run)
+        for name in [m for m in sys.modules if m == 'dad_ros' or m.startswith('dad_ros.')]:
+            del sys.modules[name]
+        sys.path.insert(0, tree)
+        import importlib
+        opener = importlib.import_module('dad_ros.mapping.postgres').PostgresMap
+    with opener.open(uri, dim, robot=robot) as fleet:
         vecs = rng.standard_normal((adds, dim)).astype(np.float32)
         blob = rng.bytes(feature_bytes)
         start.wait()
@@ -104,11 +126,13 @@ def _writer(uri: str, robot: str, dim: int, adds: int, feature_bytes: int,
         done.put(time.perf_counter() - t0)
 
 
-def writers_bench(uri: str, dim: int, adds: int, feature_bytes: int = 300_000) -> dict:
+def writers_bench(uri: str, dim: int, adds: int, feature_bytes: int = 300_000,
+                  tree: str | None = None, tag: str = '') -> dict:
     """Durable adds/s in total from 2 writer processes (features in the same transaction)."""
     ctx = multiprocessing.get_context('spawn')
     start, done = ctx.Event(), ctx.Queue()
-    procs = [ctx.Process(target=_writer, args=(uri, r, dim, adds, feature_bytes, start, done))
+    procs = [ctx.Process(target=_writer,
+                         args=(uri, r + tag, dim, adds, feature_bytes, start, done, tree))
              for r in ('w1', 'w2')]
     for p in procs:
         p.start()
@@ -137,6 +161,10 @@ def main() -> int:
     parser.add_argument('--dim', type=int, default=8448, help='descriptor dimension')
     parser.add_argument('--queries', type=int, default=200, help='queries timed per filter')
     parser.add_argument('--adds', type=int, default=100, help='durable adds per writer')
+    parser.add_argument('--configs', default=f'{RERANK}:{EF_FACTOR}:{FILTERED_RERANK}',
+                        help='search settings to compare, RERANK:EF_FACTOR:FILTERED_RERANK,...')
+    parser.add_argument('--baseline-tree', default=None,
+                        help="also time the writers with this checkout's dad_ros, alternating")
     parser.add_argument('--uri', default=None, help='an existing fleet map database (empty)')
     args = parser.parse_args()
     print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d')
@@ -152,12 +180,23 @@ def main() -> int:
         ids, load_s, index_s = load(uri, gen, args.size)
         print(f'load: {args.size / load_s:.0f} keyframes/s bulk ({load_s:.1f} s); fleet PCA + '
               f'HNSW build {index_s:.1f} s')
-        for label, row in queries_bench(uri, gen, args.size, ids, args.queries).items():
-            print(f'query {label}: p50 {row["p50_ms"]:.1f} ms, p95 {row["p95_ms"]:.1f} ms, '
+        configs = []
+        for text in args.configs.split(','):
+            rerank, ef_factor, filtered = (int(v) for v in text.split(':'))
+            configs.append((rerank, ef_factor, filtered))
+        rows = queries_bench(uri, gen, args.size, ids, args.queries, configs)
+        for (label, config), row in rows.items():
+            print(f'query {label} {":".join(map(str, config))}: p50 {row["p50_ms"]:.1f} ms, '
+                  f'p95 {row["p95_ms"]:.1f} ms, '
                   f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %')
-        w = writers_bench(uri, args.dim, args.adds)
-        print(f'2 writers, 300 KB features each add: {w["adds_per_s_total"]:.0f} durable adds/s '
-              'in total')
+        trees = [(None, 'this checkout')]
+        if args.baseline_tree:
+            trees.insert(0, (args.baseline_tree, args.baseline_tree))
+        for round_ in range(2 if args.baseline_tree else 1):
+            for tree, name in trees:
+                w = writers_bench(uri, args.dim, args.adds, tree=tree, tag=f'_{round_}')
+                print(f'2 writers, 300 KB features each add ({name}): '
+                      f'{w["adds_per_s_total"]:.0f} durable adds/s in total')
     finally:
         if root is not None:
             server.stop()

@@ -501,7 +501,8 @@ class PostgresMap:
         excluded = params[0] if params else []  # _filters puts the excluded id list first
         n = k * 4 + (len(excluded) if isinstance(excluded, list) else 0)
         while True:
-            ranked, exhausted = self._ranked(query, n, sql, params)
+            ranked, exhausted = self._ranked(query, n, sql, params,
+                                             robots is not None or session is not None)
             found: list[Match] = []
             for match in ranked:
                 if min_score is not None and match.score < min_score:
@@ -514,8 +515,8 @@ class PostgresMap:
                 return found
             n *= 4
 
-    def _ranked(self, query: NDArray[np.float32], n: int, sql: str,
-                params: list[object]) -> tuple[list[Match], bool]:
+    def _ranked(self, query: NDArray[np.float32], n: int, sql: str, params: list[object],
+                selective: bool = False) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
         The HNSW shortlist is trusted only when the filter left it full. A short one means
@@ -523,15 +524,19 @@ class PostgresMap:
         measured not to be enough (95 % top-1 agreement with a 12.5 % robot filter at 10k
         keyframes), so the fallback scans the filtered rows' codes exactly (no HNSW), which
         is cheap (128 floats a row, in the heap), and re-ranks that shortlist exactly.
+
+        A robot or session filter re-ranks ``filtered_rerank`` rows: among the filtered rows
+        the best is often a poorer match than the fleet's, where the code ranks less surely
+        (measured: 96.5 % top-1 agreement at 60k re-ranking 100 of the 7500 filtered rows).
         """
         code = self._projection.codes(query[None])[0]
-        shortlist = max(self.rerank, 2 * n)
-        ef = self.ef_factor * shortlist
+        base = max(self.rerank, 2 * n)
+        ef = self.ef_factor * base
+        shortlist = max(base, self.filtered_rerank) if selective else base
         if ef <= MAX_EF_SEARCH and self._estimated_rows() >= self.exact_codes_below:
             rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
             if full:
                 return rows, False
-        shortlist = max(shortlist, self.filtered_rerank)
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
 
@@ -553,7 +558,7 @@ class PostgresMap:
                 self._conn.execute('SET LOCAL enable_indexscan = off')
             else:
                 self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
-            window = shortlist if ef is None else ef
+            window = shortlist if ef is None else max(ef, shortlist)
             rows = self._conn.execute(
                 'WITH cand AS (SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
                 f'WHERE true {sql} ORDER BY code <#> %b LIMIT %s), '
@@ -567,7 +572,7 @@ class PostgresMap:
         # The graph's window is trusted only when the filter kept most of it: a selective
         # filter that still leaves a full shortlist is a biased one (measured: 89.5 % top-1
         # agreement with a 12.5 % filter at 60k when only the count was checked).
-        full = passed >= (shortlist if ef is None else max(shortlist, ef // 2))
+        full = passed >= (shortlist if ef is None else max(min(shortlist, ef), ef // 2))
         return [_match(r) for r in rows], full
 
     def search_batch(self, descriptors: ArrayLike, k: int = 1) -> list[list[Match]]:
