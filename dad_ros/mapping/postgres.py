@@ -65,14 +65,18 @@ if TYPE_CHECKING:
 
 __all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
 
-#: Shortlist re-ranked exactly per query (at least; grows with k and the filters).
-RERANK = 100
+#: Shortlist re-ranked exactly per query (at least; grows with k and the filters). At 100k x
+#: 8448-d (bench/fleet.py, one run, load 10 on 2 cores) re-ranking 30 with ef_search 300 took
+#: 2.7 ms p50 against 12.4 ms for 100 with ef_search 1000, at the same 98 % top-1 agreement:
+#: the graph walk, not the re-rank, was most of the time (EXPLAIN ANALYZE at 20k: 7.8 of 9.6 ms).
+RERANK = 30
 #: hnsw.ef_search per shortlisted row: a wider graph search than the shortlist finds the
 #: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck
 #: (10k x 8448-d: top-1 agreement 99 % at 4x, 100 % at 10x, +2 ms a query).
 EF_FACTOR = 10
-#: Shortlist of the exact code scan a filter falls back to.
-FILTERED_RERANK = 100
+#: Shortlist of a robot- or session-filtered query (the 12.5 % filter at 100k: 100 % top-1
+#: agreement re-ranking 100 to 300; 96.5 % at 60k re-ranking 100 through the graph's window).
+FILTERED_RERANK = 150
 #: Below this many keyframes the codes are scanned exactly instead of walking the HNSW graph:
 #: at 10k x 8448-d the graph (ef_search 1000) agreed with exact top-1 on 98.5 % of queries, the
 #: code scan on 100 %, 2.5 ms slower (the embedded map is exact below 10k for the same reason).
