@@ -60,8 +60,9 @@ def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
     return ids, t1 - t0, (t2 - t1) + (time.perf_counter() - t2)
 
 
-def exact_top1(gen: Generator, n: int, queries: np.ndarray, only_b: bool) -> np.ndarray:
-    """Ground-truth top-1 row per query (optionally among robot b's rows)."""
+def exact_top1(gen: Generator, n: int, queries: np.ndarray,
+               only_b: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth top-1 row and score per query (optionally among robot b's rows)."""
     best = np.full(len(queries), -np.inf)
     arg = np.zeros(len(queries), dtype=np.int64)
     for start in range(0, n, CHUNK):
@@ -73,7 +74,7 @@ def exact_top1(gen: Generator, n: int, queries: np.ndarray, only_b: bool) -> np.
         val = scores[np.arange(len(queries)), top]
         better = val > best
         best[better], arg[better] = val[better], top[better] + start
-    return arg
+    return arg, best
 
 
 def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
@@ -87,21 +88,26 @@ def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
     out = {}
     with PostgresMap.open(uri, gen.dim, robot='b', session=False) as fleet:
         for label, robots in (('all', None), ('robot b (12.5 %)', ['b'])):
-            truth = exact_top1(gen, n, queries, robots is not None)
+            truth, best = exact_top1(gen, n, queries, robots is not None)
             times: dict[tuple[int, int, int], list[float]] = {c: [] for c in configs}
             hits = dict.fromkeys(configs, 0)
-            for q, row in zip(queries, truth, strict=True):
+            gaps: dict[tuple[int, int, int], list[float]] = {c: [] for c in configs}
+            for q, row, score in zip(queries, truth, best, strict=True):
                 for config in configs:
                     fleet.rerank, fleet.ef_factor, fleet.filtered_rerank = config
                     t0 = time.perf_counter()
                     found = fleet.search(q, 1, robots=robots)
                     times[config].append(time.perf_counter() - t0)
-                    hits[config] += bool(found) and found[0].id == ids[int(row)]
+                    hit = bool(found) and found[0].id == ids[int(row)]
+                    hits[config] += hit
+                    if not hit:  # how far below exact search's top-1 the answer scored
+                        gaps[config].append(float(score) - (found[0].score if found else 0.0))
             for config in configs:
                 got = sorted(times[config])
                 out[label, config] = {'p50_ms': 1e3 * statistics.median(got),
                                       'p95_ms': 1e3 * got[int(0.95 * (len(got) - 1))],
-                                      'top1_agreement': hits[config] / len(queries)}
+                                      'top1_agreement': hits[config] / len(queries),
+                                      'miss_gaps': sorted(gaps[config])}
     return out
 
 
@@ -188,7 +194,9 @@ def main() -> int:
         for (label, config), row in rows.items():
             print(f'query {label} {":".join(map(str, config))}: p50 {row["p50_ms"]:.1f} ms, '
                   f'p95 {row["p95_ms"]:.1f} ms, '
-                  f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %')
+                  f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %'
+                  + (f'; misses score {", ".join(f"{g:.2g}" for g in row["miss_gaps"])} '
+                     'below exact top-1' if row['miss_gaps'] else ''))
         trees = [(None, 'this checkout')]
         if args.baseline_tree:
             trees.insert(0, (args.baseline_tree, args.baseline_tree))
