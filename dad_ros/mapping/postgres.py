@@ -66,9 +66,10 @@ if TYPE_CHECKING:
 __all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
 
 #: Shortlist re-ranked exactly per query (at least; grows with k and the filters). At 100k x
-#: 8448-d (bench/fleet.py, one run, load 10 on 2 cores) re-ranking 30 with ef_search 300 took
-#: 2.7 ms p50 against 12.4 ms for 100 with ef_search 1000, at the same 98 % top-1 agreement:
-#: the graph walk, not the re-rank, was most of the time (EXPLAIN ANALYZE at 20k: 7.8 of 9.6 ms).
+#: 8448-d (bench/fleet.py, two runs, 2 loaded cores) re-ranking 30 with ef_search 300 took
+#: 2.7-4.7 ms p50 against 11.9-12.4 ms for 100 with ef_search 1000, at 98-99 % top-1
+#: agreement against 98-99.5 %: the graph walk, not the re-rank, was most of the time
+#: (EXPLAIN ANALYZE at 20k: 7.8 of 9.6 ms).
 RERANK = 30
 #: hnsw.ef_search per shortlisted row: a wider graph search than the shortlist finds the
 #: true neighbours on route-like (chained) descriptors, where greedy descent gets stuck
