@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+from fleet import cpu_name  # noqa: E402
 from map import Generator  # noqa: E402
 
 from dad_ros.mapping.descriptor_map import DescriptorMap  # noqa: E402
@@ -73,14 +74,6 @@ def summary(label: str, times: dict[str, list[float]]) -> None:
     print(f'{label}: {len(times["B"])} keyframes each; local only p50 {p["L"][0]:.1f} ms, p99 '
           f'{p["L"][1]:.1f} ms; with the link p50 {p["B"][0]:.1f} ms, p99 {p["B"][1]:.1f} ms; '
           f'p99 ratio {p["B"][1] / p["L"][1]:.2f}')
-
-
-def cpu_name() -> str:
-    text = subprocess.run(['lscpu'], capture_output=True, text=True, check=False).stdout
-    for line in text.splitlines():
-        if line.startswith('Model name'):
-            return line.split(':', 1)[1].strip()
-    return 'unknown CPU'
 
 
 def main() -> int:

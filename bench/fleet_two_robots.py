@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+from fleet import cpu_name  # noqa: E402
 from map import CHUNK, Generator  # noqa: E402
 
 from dad_ros.mapping.descriptor_map import DescriptorMap  # noqa: E402
@@ -132,14 +133,6 @@ def local_ids_by_fleet_id(uri: str, robot: str) -> dict[int, int]:
         rows = fleet._conn.execute('SELECT id, local_id FROM keyframes WHERE robot = %s',
                                    (robot,)).fetchall()
     return {int(r[0]): int(r[1]) for r in rows}
-
-
-def cpu_name() -> str:
-    text = subprocess.run(['lscpu'], capture_output=True, text=True, check=False).stdout
-    for line in text.splitlines():
-        if line.startswith('Model name'):
-            return line.split(':', 1)[1].strip()
-    return 'unknown CPU'
 
 
 def report(label: str, row: dict[str, float]) -> None:
