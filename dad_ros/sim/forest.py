@@ -354,11 +354,16 @@ class Forest:
         sy = np.repeat(y, 2) + rng.normal(0, spacing / 2, 2 * y.size)
         sr = rng.uniform(0.25, 0.8, sx.size)
         sh = rng.uniform(0.3, 1.25, sx.size)
-        skeep = rng.random(sx.size) < 0.3
-        skeep &= self.path_distance.sample(sx, sy) > self.path_half_width + sr + 0.2
-        self.shrubs = {'x': sx[skeep].astype(np.float32), 'y': sy[skeep].astype(np.float32),
-                       'r': sr[skeep].astype(np.float32), 'h': sh[skeep].astype(np.float32),
-                       'phase': rng.uniform(0, 2 * math.pi, int(skeep.sum())).astype(np.float32)}
+        self.shrubs = self._shrubs(rng, sx, sy, sr, sh, rng.random(sx.size) < 0.3)
+
+    def _shrubs(self, rng: np.random.Generator, x: NDArray[np.float64], y: NDArray[np.float64],
+                r: NDArray[np.float64], h: NDArray[np.float64], keep: NDArray[np.bool_],
+                clearance: float = 0.2) -> dict[str, NDArray[np.float32]]:
+        """The drawn shrubs that `keep` selects and that stand clear of the path, with phases."""
+        keep = keep & (self.path_distance.sample(x, y) > self.path_half_width + r + clearance)
+        return {'x': x[keep].astype(np.float32), 'y': y[keep].astype(np.float32),
+                'r': r[keep].astype(np.float32), 'h': h[keep].astype(np.float32),
+                'phase': rng.uniform(0, 2 * math.pi, int(keep.sum())).astype(np.float32)}
 
     def _make_plantation(self, rng: np.random.Generator, spacing: float) -> None:
         """Trunks of one species on a square lattice (x0 + (i + 0.5) * spacing), few gaps."""
@@ -387,11 +392,7 @@ class Forest:
         sy = cy + 0.5 * spacing + rng.normal(0, spacing / 6, cy.size)
         sr = rng.uniform(0.2, 0.5, sx.size)
         sh = rng.uniform(0.2, 0.6, sx.size)
-        skeep = rng.random(sx.size) < 0.08
-        skeep &= self.path_distance.sample(sx, sy) > self.path_half_width + sr + 0.2
-        self.shrubs = {'x': sx[skeep].astype(np.float32), 'y': sy[skeep].astype(np.float32),
-                       'r': sr[skeep].astype(np.float32), 'h': sh[skeep].astype(np.float32),
-                       'phase': rng.uniform(0, 2 * math.pi, int(skeep.sum())).astype(np.float32)}
+        self.shrubs = self._shrubs(rng, sx, sy, sr, sh, rng.random(sx.size) < 0.08)
 
     def _make_detail(self, rng: np.random.Generator) -> None:
         """Fine texture tiles and per-trunk texture offsets (only when `detail` > 0).
@@ -493,16 +494,8 @@ class Forest:
         y = rng.uniform(y0, y1, count)
         r = rng.uniform(0.12, 0.4, count)
         h = rng.uniform(0.15, 0.8, count)
-        keep = self.path_distance.sample(x, y) > self.path_half_width + r + 0.1
-        s = self.shrubs
-        self.shrubs = {
-            'x': np.concatenate([s['x'], x[keep].astype(np.float32)]),
-            'y': np.concatenate([s['y'], y[keep].astype(np.float32)]),
-            'r': np.concatenate([s['r'], r[keep].astype(np.float32)]),
-            'h': np.concatenate([s['h'], h[keep].astype(np.float32)]),
-            'phase': np.concatenate([s['phase'], rng.uniform(
-                0, 2 * math.pi, int(keep.sum())).astype(np.float32)]),
-        }
+        low = self._shrubs(rng, x, y, r, h, np.ones(count, dtype=bool), clearance=0.1)
+        self.shrubs = {name: np.concatenate([self.shrubs[name], low[name]]) for name in low}
 
     # -- geometry queries -------------------------------------------------------------------------
 
