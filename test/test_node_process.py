@@ -34,7 +34,10 @@ def _params(checkpoints, tmp_path: Path, **extra) -> Path:
                   base_checkpoint=str(base), dad_checkpoint=str(dad),
                   map_path=str(tmp_path / 'map'), device='cpu', image_size=IMAGE_SIZE,
                   keyframe_min_interval_s=0.0, buffer_size=50, num_threads=1,
-                  min_score=0.997, exclude_recent_s=2.5)
+                  min_score=0.997, exclude_recent_s=2.5,
+                  # the player publishes reliably: a reliable subscription gets every frame,
+                  # where best effort may drop a large image on a loaded machine
+                  qos_reliability='reliable', qos_depth=50)
     values.update(extra)
     lines = ['vpr_node:', '  ros__parameters:']
     for key, value in values.items():
