@@ -278,3 +278,29 @@ def test_descriptors_come_back_as_float32_rows(tmp_path) -> None:
     assert all(g.dtype == np.float32 and g.shape == (8,) for g in got)
     for g, v in zip(got, vecs, strict=True):
         np.testing.assert_allclose(g, v / np.linalg.norm(v), atol=1e-6)
+
+
+def test_count_and_ids_after_a_mark_agree_with_the_sorted_ids(path) -> None:
+    """The sync backlog's indexed count is the old sort-and-bisect, holes and all."""
+    x = descriptors(60, seed=6)
+    rng = np.random.default_rng(6)
+    with DescriptorMap.open(path, dim=DIM) as m:
+        m.add_many(x[:40], np.arange(40.0))
+        m.remove(rng.choice(m.ids(), 15, replace=False).tolist())  # holes below every mark
+        m.remove([m.ids()[-1]])  # the highest id gone too: ids never come back
+        m.add_many(x[40:], np.arange(40.0, 60.0))
+        ids = m.ids()
+        for mark in (-1, 0, ids[0], ids[3] + 1, ids[len(ids) // 2], ids[-1] - 1, ids[-1], 999):
+            above = [k for k in ids if k > mark]
+            assert m.count_after(mark) == len(above)
+            assert m.ids_after(mark) == above
+            assert m.ids_after(mark, 4) == above[:4]
+            assert m.ids_after(mark, 0) == []
+        with DescriptorMap.open_readonly(path) as seen:
+            before = seen.ids()
+            added = m.add(x[0], 99.0)  # a running writer's row, after the reader opened
+            assert seen.ids_after(-1) == before  # record() of each works on this open
+            assert seen.count_after(before[-1]) == 1 and added > before[-1]
+    m.close()
+    with pytest.raises(MapError, match='closed'):
+        m.count_after(0)

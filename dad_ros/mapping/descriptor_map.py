@@ -563,6 +563,27 @@ class DescriptorMap:
         with self._mutex:
             return sorted(self._rows)
 
+    def count_after(self, after: int) -> int:
+        """How many keyframes have an id above ``after`` (a sync's backlog past its mark).
+
+        An indexed range count in the database: `ids` would sort every id under the lock.
+        A read-only open counts what the database holds now, which a running writer may have
+        grown since the open.
+        """
+        with self._mutex:
+            self._check_open()
+            return self._store.count_after(after)
+
+    def ids_after(self, after: int, limit: int | None = None) -> list[int]:
+        """The ids above ``after``, ascending, at most ``limit`` (indexed, as `count_after`).
+
+        Only ids this open knows (`record` reads them): a read-only open does not see a running
+        writer's later rows, which all lie above the ones it knows (ids only grow).
+        """
+        with self._mutex:
+            self._check_open()
+            return [k for k in self._store.ids_after(after, limit) if k in self._rows]
+
     def records(self, descriptors: bool = False, batch: int = 1024) -> Iterator[Record]:
         """Every keyframe in id order; descriptors are read a batch at a time when asked."""
         with self._mutex:

@@ -13,7 +13,6 @@ upload backlog (local keyframes the fleet does not hold yet).
 
 from __future__ import annotations
 
-import bisect
 import contextlib
 import threading
 import time
@@ -253,7 +252,7 @@ class FleetLink:
         return self._codes
 
     def state(self) -> LinkState:
-        """A snapshot for /diagnostics (reads the local map's ids: no network)."""
+        """A snapshot for /diagnostics (counts the local map's backlog: no network)."""
         with self._lock:
             mark, known = self._uploaded_through, self._mark_known
             connected, since, error = self._connected, self._since, self._error
@@ -269,8 +268,11 @@ class FleetLink:
     # -- the thread ----------------------------------------------------------------------
 
     def _backlog(self, mark: int) -> int:
-        ids = self.local.ids()
-        return len(ids) - bisect.bisect_right(ids, mark)
+        """Local keyframes above the upload mark: an indexed count, not a sort of every id.
+
+        Called on every /diagnostics tick and every upload round, beside the worker's inserts.
+        """
+        return self.local.count_after(mark)
 
     def _run(self) -> None:
         try:

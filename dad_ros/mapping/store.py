@@ -337,6 +337,20 @@ class KeyframeStore:
         """Count the keyframes."""
         return int(self._query('SELECT count(*) FROM keyframes')[0][0])
 
+    def count_after(self, after: int) -> int:
+        """Count the keyframes with an id above ``after``: a range of the rowid B-tree.
+
+        What a sync's backlog is (ids above the upload mark); costs the range, not the map.
+        """
+        return int(self._query('SELECT count(*) FROM keyframes WHERE id > ?',
+                               (int(after),))[0][0])
+
+    def ids_after(self, after: int, limit: int | None = None) -> list[int]:
+        """The keyframe ids above ``after``, ascending, at most ``limit`` (a sync's next batch)."""
+        return [int(r[0]) for r in self._query(
+            'SELECT id FROM keyframes WHERE id > ? ORDER BY id LIMIT ?',
+            (int(after), -1 if limit is None else int(limit)))]
+
     def next_id(self) -> int:
         """Return the id the next insert will get (AUTOINCREMENT never reuses ids)."""
         rows = self._query("SELECT seq FROM sqlite_sequence WHERE name = 'keyframes'")

@@ -63,9 +63,7 @@ def upload_keyframes(src: DescriptorMap, fleet: PostgresMap, batch: int,
                      limit: int | None) -> tuple[int, int]:
     """Send the keyframes after the last one the fleet holds; (new, already there)."""
     last = fleet.last_local_id()
-    todo = [k for k in src.ids() if k > last]
-    if limit is not None:
-        todo = todo[:limit]
+    todo = src.ids_after(last, limit)  # indexed: no sort of every id on each upload round
     sessions: dict[int, int] = {}
     uploaded = already = 0
     for start in range(0, len(todo), batch):
