@@ -220,3 +220,95 @@ def test_each_precision_resolves_to_its_dtype_and_is_logged_with_its_reason(
         torch.bfloat16, 'auto chose bf16: CPU reports amx_bf16', 'bf16')
     assert resolve_precision('fp16', CPU) == (
         torch.float16, 'fp16 was asked for (CPU reports amx_fp16)', 'fp16')
+
+
+def test_backend_reasons_and_refusals_name_the_choice_and_the_fix(monkeypatch) -> None:
+    """The start-up log says why a backend runs; a refusal names the device or the extra."""
+    cuda = torch.device('cuda', 0)
+    assert resolve_backend('torch', CPU) == ('torch', 'torch was asked for')
+    backend, why = resolve_backend('auto', CPU)
+    assert backend == 'torch' and why.startswith('auto chose torch: ')
+    assert 'shared CPU' in why and 'OpenVINO' in why  # the load-blind answer, and the option
+    assert resolve_backend('auto', cuda) == ('torch', 'auto chose torch: the device is cuda:0')
+    with pytest.raises(ConfigError) as err:
+        resolve_backend('tpu', CPU)
+    assert "torch, openvino, onnxruntime, auto, got 'tpu'" in str(err.value)
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    assert resolve_backend('openvino', CPU) == ('openvino', 'openvino was asked for')
+    with pytest.raises(ConfigError) as err:
+        resolve_backend('openvino', cuda)
+    assert 'the CPU, not on cuda:0' in str(err.value) and 'use backend torch' in str(err.value)
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: False)
+    with pytest.raises(ConfigError) as err:
+        resolve_backend('openvino', CPU)
+    assert "needs the openvino package: pip install 'dad_ros[openvino]'" in str(err.value)
+    assert 'use backend torch' in str(err.value)
+
+
+def test_auto_plan_reasons_say_which_units_decided() -> None:
+    """Each row's reason names the CPU kind, the load and what made the choice."""
+    amx = frozenset({'avx2', 'avx512f', 'avx512_bf16', 'amx_bf16'})
+    plan = policy.auto_cpu_plan(amx, 1.0, openvino=True)
+    assert plan.reason == ('amx CPU, load 1.00 per core (busy): bf16 units, torch keeps its '
+                           'speed under load')
+    old = policy.auto_cpu_plan(frozenset({'sse4_2'}), 0.25, openvino=True)
+    assert old.reason.startswith('other CPU, load 0.25 per core (free): no bf16 units, fp32')
+    assert 'INT8 is not measured to win' in old.reason
+    avx2 = policy.auto_cpu_plan(frozenset({'avx2'}), 0.0, openvino=False)
+    assert 'no bf16 units' in avx2.reason and f'{policy.OPENVINO_ENV}=0' in avx2.reason
+    assert 'not installed' in avx2.reason
+
+
+def test_int8_plan_reason_names_the_units_and_the_measurement(monkeypatch) -> None:
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset({'avx512_vnni'}))
+    plan = policy.auto_cpu_plan(frozenset({'avx512f', 'avx512_vnni'}), 0.0, True, int8=True)
+    assert plan[:2] == ('openvino', 'int8')
+    assert plan.reason == ('avx512_vnni CPU, load 0.00 per core (free): int8 units, INT8 '
+                           'measured faster here with retrieval kept')
+
+
+def test_explicit_bf16_on_a_bf16_cpu_is_not_called_emulated(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx512_bf16'}))
+    assert resolve_precision('bf16', CPU) == (
+        torch.bfloat16, 'bf16 was asked for (CPU reports avx512_bf16)', 'bf16')
+
+
+def test_cuda_reasons_name_the_device(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cuda, 'is_bf16_supported', lambda including_emulation=True: True)
+    gpu = torch.device('cuda', 1)
+    assert resolve_precision('fp16', gpu).reason == (
+        'fp16 was asked for (CUDA device cuda:1 has fp16 tensor cores or units)')
+    assert resolve_precision('bf16', gpu).reason == (
+        'bf16 was asked for (CUDA device cuda:1 supports bf16)')
+    assert resolve_precision('auto', gpu).reason == (
+        'auto chose bf16: CUDA device cuda:1 supports bf16')
+
+
+def test_without_flags_or_load_resolve_runtime_reads_the_cpus_own(monkeypatch) -> None:
+    """The node and the CLIs pass neither: the CPU's flags and load decide."""
+    monkeypatch.setenv(policy.OPENVINO_ENV, '1')
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime, 'load_per_core', lambda: 2.0)
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'amx_bf16'}))
+    backend, choice, why = resolve_runtime('auto', 'auto', CPU)
+    assert (backend, choice.name) == ('torch', 'bf16')
+    assert why.startswith('auto chose torch: amx CPU, load 2.00 per core (busy)')
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx2'}))
+    monkeypatch.setattr(runtime, 'load_per_core', lambda: 0.0)
+    backend, choice, why = resolve_runtime('auto', 'auto', CPU)
+    assert (backend, choice.name) == ('openvino', 'fp32')
+    assert why.startswith('auto chose openvino: avx2 CPU, load 0.00 per core (free)')
+
+
+def test_an_fp16_step_computes_in_fp16() -> None:
+    """CPU autocast defaults to bf16: fp16 runs only if the step passes its own dtype."""
+    a = torch.ones(2, 3)
+    with StepPrecision('cpu', 'fp16', 'x').autocast():
+        assert (a @ a.T).dtype == torch.float16
+
+
+def test_an_fp32_cache_reads_back_as_the_same_float32_descriptors() -> None:
+    fp32 = StepPrecision('cpu')
+    z = torch.tensor([[1.0, -2.5, 3.140625], [0.1, 0.2, 0.3]])
+    back = from_storage(to_storage(z, fp32), fp32)
+    assert back.dtype == torch.float32 and torch.equal(back, z)
