@@ -6,6 +6,7 @@ postmaster and backends by pid and starts it again (crash recovery), as the dura
 
 from __future__ import annotations
 
+import shutil
 import time
 
 import numpy as np
@@ -164,3 +165,26 @@ def test_a_lower_id_committed_later_is_still_downloaded(tmp_path, fleet_uri) -> 
             assert wait_for(lambda: list(link.codes.rows['ids']) == [low, high], TIMEOUT)
         finally:
             link.stop()
+
+
+def test_a_recreated_map_is_refused_on_diagnostics_and_keeps_mapping(tmp_path, fleet_uri) -> None:
+    """The link says why it does not upload; the new map's keyframes stay local, none lost."""
+    x = descriptors(12)
+    with DescriptorMap.open(tmp_path / 'b', dim=DIM, fingerprint='m1') as old:
+        old.add_many(x[:8], np.arange(8.0))
+    sync_map(tmp_path / 'b', fleet_uri, 'b', download=False)
+    shutil.rmtree(tmp_path / 'b')
+    with DescriptorMap.open(tmp_path / 'b', dim=DIM, fingerprint='m1') as b:
+        b.add_many(x[8:], np.arange(4.0) + 50.0)
+        link = FleetLink(b, fleet_uri, 'b', period=0.05)
+        link.start()
+        try:
+            assert wait_for(lambda: 'another embedded map' in link.state().error, TIMEOUT)
+            state = link.state()
+            assert not state.connected and state.error.startswith('refused: fleet map ')
+            assert state.uploaded == 0
+            b.add(x[0], 60.0)  # mapping goes on locally
+        finally:
+            link.stop()
+        assert len(b) == 5
+    assert _rows_per_local_id(fleet_uri, 'b') == dict.fromkeys(range(1, 9), 1)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
+import pytest
 from test_map_helpers import DIM, descriptors
 
 from dad_ros.cli import main
 from dad_ros.mapping import DescriptorMap
+from dad_ros.mapping.errors import MapMismatchError
 from dad_ros.mapping.postgres import FleetKeyframe, PostgresMap
 from dad_ros.mapping.sync import cache_path, sync_map
 
@@ -75,3 +78,52 @@ def test_sync_downloads_the_other_robots_codes(tmp_path, fleet_uri) -> None:
     cached = np.load(report.cache)
     assert set(cached['robots'].tolist()) == {'a'} and cached['codes'].shape == (12, 128)
     assert cached['stamps'].tolist() == list(np.arange(12.0))
+
+
+def test_a_recreated_embedded_map_is_refused_not_skipped(tmp_path, fleet_uri, capsys) -> None:
+    """A deleted map made anew counts from id 1: resuming at id 30 would lose its keyframes."""
+    local = tmp_path / 'robot_a'
+    _local(local, descriptors(30))
+    sync_map(local, fleet_uri, 'a')
+    shutil.rmtree(local)
+    fresh = _local(local, descriptors(5, seed=8), start=1000.0)
+    assert fresh == [1, 2, 3, 4, 5]
+    assert main(['map', 'sync', str(local), fleet_uri, '--robot', 'a']) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "keyframes of robot 'a' up to local id 30 from another embedded map" in err
+    assert 'keyframe 5 is stamped 1004.000000 here and 4.000000 there' in err
+    assert 'as a new robot name' in err
+    assert [r[0] for r in _fleet_rows(fleet_uri, 'a')] == list(range(1, 31))  # kept
+    with DescriptorMap.open_readonly(local) as src:
+        assert src.ids() == fresh  # and nothing local was touched
+    assert sync_map(local, fleet_uri, 'a2').uploaded == 5
+    assert [r[0] for r in _fleet_rows(fleet_uri, 'a2')] == fresh
+
+
+def test_a_map_sharing_no_keyframe_with_the_fleet_rows_is_refused(tmp_path, fleet_uri) -> None:
+    local = tmp_path / 'robot_a'
+    _local(local, descriptors(20))
+    sync_map(local, fleet_uri, 'a')
+    with PostgresMap.open(fleet_uri, DIM, robot='a', session=False) as fleet:
+        fleet.remove(fleet.ids()[:12])  # the fleet lost local ids 1..12 of the old map
+    shutil.rmtree(local)
+    _local(local, descriptors(6, seed=9))  # same stamps 0..5, ids 1..6: none in the fleet
+    with pytest.raises(MapMismatchError, match=r'none of its keyframes 1\.\.6 is there'):
+        sync_map(local, fleet_uri, 'a')
+
+
+def test_the_same_map_resumes_after_local_and_fleet_removals(tmp_path, fleet_uri) -> None:
+    """Its own rows still match: removing keyframes on either side is no new map."""
+    local = tmp_path / 'robot_a'
+    _local(local, descriptors(20))
+    sync_map(local, fleet_uri, 'a')
+    with DescriptorMap.open(local) as m:
+        m.remove([20, 19, 3])  # the newest local keyframes, the mark's own row among them
+    with PostgresMap.open(fleet_uri, DIM, robot='a', session=False) as fleet:
+        fleet.remove(fleet.ids()[15:17])  # local ids 16, 17
+    _local(local, descriptors(4, seed=5), start=50.0)
+    report = sync_map(local, fleet_uri, 'a')
+    assert (report.uploaded, report.already) == (4, 0)
+    assert [r[0] for r in _fleet_rows(fleet_uri, 'a')] == [
+        *range(1, 16), 18, 19, 20, 21, 22, 23, 24]

@@ -584,6 +584,12 @@ class DescriptorMap:
             self._check_open()
             return [k for k in self._store.ids_after(after, limit) if k in self._rows]
 
+    def ids_through(self, mark: int, limit: int) -> list[int]:
+        """The ``limit`` highest ids at or below ``mark``, descending (indexed, as `ids_after`)."""
+        with self._mutex:
+            self._check_open()
+            return [k for k in self._store.ids_through(mark, limit) if k in self._rows]
+
     def records(self, descriptors: bool = False, batch: int = 1024) -> Iterator[Record]:
         """Every keyframe in id order; descriptors are read a batch at a time when asked."""
         with self._mutex:

@@ -664,6 +664,13 @@ class PostgresMap:
                                  (self._robot,)).fetchone()
         return -1 if row is None or row[0] is None else int(row[0])
 
+    def local_stamps(self, local_ids: Sequence[int]) -> dict[int, float]:
+        """Stamps of this robot's uploaded keyframes by embedded-map id (the ones held)."""
+        rows = self._conn.execute(
+            'SELECT local_id, stamp FROM keyframes WHERE robot = %s AND local_id = ANY(%s)',
+            (self._robot, [int(k) for k in local_ids])).fetchall()
+        return {int(r[0]): float(r[1]) for r in rows}
+
     @property
     def projection(self) -> Projection:
         """The fleet code's projection as of the last insert or open (a robot codes offline)."""

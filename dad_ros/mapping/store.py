@@ -351,6 +351,12 @@ class KeyframeStore:
             'SELECT id FROM keyframes WHERE id > ? ORDER BY id LIMIT ?',
             (int(after), -1 if limit is None else int(limit)))]
 
+    def ids_through(self, mark: int, limit: int) -> list[int]:
+        """The ``limit`` highest keyframe ids at or below ``mark``, descending (a resume check)."""
+        return [int(r[0]) for r in self._query(
+            'SELECT id FROM keyframes WHERE id <= ? ORDER BY id DESC LIMIT ?',
+            (int(mark), int(limit)))]
+
     def next_id(self) -> int:
         """Return the id the next insert will get (AUTOINCREMENT never reuses ids)."""
         rows = self._query("SELECT seq FROM sqlite_sequence WHERE name = 'keyframes'")

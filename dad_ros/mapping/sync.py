@@ -13,15 +13,20 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
 from dad_ros.mapping.descriptor_map import DescriptorMap
+from dad_ros.mapping.errors import MapMismatchError
 from dad_ros.mapping.postgres import FleetKeyframe, PostgresMap
 from dad_ros.mapping.records import pose_values
 from dad_ros.util import atomic_path
 
-__all__ = ['SyncReport', 'cache_path', 'sync_map', 'upload_keyframes']
+__all__ = ['SyncReport', 'cache_path', 'resume_mark', 'sync_map', 'upload_keyframes']
+
+#: Local keyframes at or below the fleet's resume mark compared with the fleet's copies.
+RESUME_CHECK = 8
 
 
 @dataclass(frozen=True)
@@ -62,7 +67,7 @@ def sync_map(local: str | os.PathLike[str], uri: str, robot: str, *, batch: int 
 def upload_keyframes(src: DescriptorMap, fleet: PostgresMap, batch: int,
                      limit: int | None) -> tuple[int, int]:
     """Send the keyframes after the last one the fleet holds; (new, already there)."""
-    last = fleet.last_local_id()
+    last = resume_mark(src, fleet)
     todo = src.ids_after(last, limit)  # indexed: no sort of every id on each upload round
     sessions: dict[int, int] = {}
     uploaded = already = 0
@@ -81,6 +86,37 @@ def upload_keyframes(src: DescriptorMap, fleet: PostgresMap, batch: int,
         uploaded += sum(k is not None for k in ids)
         already += sum(k is None for k in ids)
     return uploaded, already
+
+
+def resume_mark(src: DescriptorMap, fleet: PostgresMap) -> int:
+    """The highest local id the fleet holds of this robot, once it is known to be ``src``'s.
+
+    A robot whose embedded map was deleted and made anew counts from id 1 again: resuming
+    after the old map's last id would skip the new keyframes for good, and ``ON CONFLICT``
+    would drop those sharing an old id. So the newest local keyframes at or below the mark
+    must be in the fleet with the same stamps; a map that shares none of them is refused too
+    (rows a robot removed from the fleet are not uploaded again either way).
+    """
+    last = fleet.last_local_id()
+    mine = src.ids_through(last, RESUME_CHECK) if last >= 0 else []
+    if not mine:
+        return last
+    theirs = fleet.local_stamps(mine)
+    for key in mine:
+        here, there = src.record(key).stamp, theirs.get(key)
+        if there is not None and there != here:
+            _refuse_resume(src, fleet, last, f'its keyframe {key} is stamped {here:.6f} here '
+                           f'and {there:.6f} there')
+    if not theirs:
+        _refuse_resume(src, fleet, last, f'none of its keyframes {mine[-1]}..{mine[0]} is there')
+    return last
+
+
+def _refuse_resume(src: DescriptorMap, fleet: PostgresMap, last: int, why: str) -> NoReturn:
+    msg = (f'fleet map {fleet.location} holds keyframes of robot {fleet.robot!r} up to local '
+           f'id {last} from another embedded map than {src.location} ({why}): sync this map '
+           'as a new robot name, or remove the old rows from the fleet map first')
+    raise MapMismatchError(msg)
 
 
 def _download(fleet: PostgresMap, cache: Path) -> int:
