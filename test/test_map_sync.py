@@ -88,7 +88,7 @@ def test_a_recreated_embedded_map_is_refused_not_skipped(tmp_path, fleet_uri, ca
     shutil.rmtree(local)
     fresh = _local(local, descriptors(5, seed=8), start=1000.0)
     assert fresh == [1, 2, 3, 4, 5]
-    assert main(['map', 'sync', str(local), fleet_uri, '--robot', 'a']) != 0
+    assert main(['map', 'sync', str(local), fleet_uri, '--robot', 'a']) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "keyframes of robot 'a' up to local id 30 from another embedded map" in err
