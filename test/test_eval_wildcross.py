@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 
+import faiss  # noqa: F401
 import numpy as np
 import pytest
+import torch  # noqa: F401
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -23,6 +25,10 @@ from dad_ros.eval.retrieval.wildcross import (
     round2,
     subsample,
 )
+
+# torch and faiss are imported here, not only inside intra_sequence / inter_sequence, so that
+# mutmut's fork server (which collects this module once) forks every mutant with them loaded:
+# importing torch afresh took 6 s a mutant on the shared development machine.
 
 SMALL = Protocol(stride=1, time_window=50.0, threshold=5.0, min_database=0, num_recalls=5)
 
@@ -71,6 +77,9 @@ def test_intra_queries_need_time_since_start() -> None:
     # t - t0 >= 50 for frames 5 (t=50) and 6 (t=60).
     assert res.query_index.tolist() == [5, 6]
     assert res.removed == 5
+    # the time since the *first* frame, not since 0: the same with Unix-time-like stamps
+    late = intra_sequence(pos, 1.7e9 + stamps, desc, SMALL)
+    assert late.query_index.tolist() == [5, 6] and late.removed == 5
 
 
 def test_intra_database_size_must_exceed_minimum() -> None:
@@ -304,3 +313,109 @@ def test_inter_names_bad_query_and_database_descriptors() -> None:
         inter_sequence(np.zeros((2, 3)), np.zeros((2, 4)), np.zeros((2, 3)), np.zeros((3, 4)))
     with pytest.raises(ConfigError, match=r'^query descriptors must be 2 x D'):
         inter_sequence(np.zeros((2, 3)), np.zeros((4,)), np.zeros((2, 3)), np.zeros((2, 4)))
+
+
+def test_protocol_accepts_its_boundaries_and_names_what_it_refuses() -> None:
+    """Stride 1, a zero window, a sub-metre radius, K = 5 and an empty minimum are valid."""
+    edge = Protocol(stride=1, time_window=0.0, threshold=0.5, min_database=0, num_recalls=5)
+    assert (edge.stride, edge.time_window, edge.threshold) == (1, 0.0, 0.5)
+    with pytest.raises(ConfigError, match=r'^stride must be >= 1, got 0$'):
+        Protocol(stride=0)
+    with pytest.raises(ConfigError,
+                       match=r'^time window \(-1\.0\) must be >= 0 and threshold \(25\.0\) > 0$'):
+        Protocol(time_window=-1.0)
+    with pytest.raises(ConfigError, match=r'^time window \(600\.0\) .* threshold \(0\.0\) > 0$'):
+        Protocol(threshold=0.0)
+    with pytest.raises(ConfigError,
+                       match=r'^num_recalls must be >= 5 and min_database >= 0, got 25 and -1$'):
+        Protocol(min_database=-1)
+    with pytest.raises(ConfigError, match=r'^num_recalls must be >= 5 .* got 4 and 25$'):
+        Protocol(num_recalls=4)
+
+
+def test_inter_with_no_query_near_the_database_counts_none() -> None:
+    """Every query removed (none within the radius): undefined recalls, K of them, all NaN."""
+    res = inter_sequence(far_line(3) + [0, 50.0, 0], scalar_desc([0, 1, 2]), far_line(4),
+                         scalar_desc([0, 1, 2, 3]), SMALL)
+    assert res.summary() == {'R@1': None, 'R@5': None, 'queries': 0}
+    assert res.removed == 3 and len(res.recalls) == SMALL.num_recalls
+    assert np.isnan(res.recalls).all()
+
+
+def test_a_database_frame_faiss_cannot_rank_is_never_retrieved() -> None:
+    """A NaN descriptor is left out of faiss's list (label -1), which must not count as a hit.
+
+    The query's only positive is the last database frame, the one a label of -1 would index.
+    """
+    db_pos = np.array([[300.0, 0, 0], [0.0, 0, 0]])
+    db_desc = scalar_desc([0.0, float('nan')])
+    res = inter_sequence(np.array([[1.0, 0, 0]]), scalar_desc([0.1]), db_pos, db_desc, SMALL)
+    assert res.queries == 1 and res.top1.tolist() == [0]
+    assert res.summary() == {'R@1': 0.0, 'R@5': 0.0, 'queries': 1}
+
+
+def test_intra_names_what_is_wrong_with_its_inputs() -> None:
+    """Each refusal names the input at fault; two frames out of order are refused too."""
+    good_pos, good_stamps, good_desc = np.zeros((3, 3)), np.arange(3.0), np.zeros((3, 2))
+    with pytest.raises(ConfigError,
+                       match=r'^positions must be N x 3 positions, got shape \(3, 2\)$'):
+        intra_sequence(np.zeros((3, 2)), good_stamps, good_desc)
+    with pytest.raises(ConfigError, match=r'^stamps must have 3 entries, got shape \(2,\)$'):
+        intra_sequence(good_pos, good_stamps[:2], good_desc)
+    with pytest.raises(ConfigError, match=r'^descriptors must be 3 x D, got shape \(2, 2\)$'):
+        intra_sequence(good_pos, good_stamps, good_desc[:2])
+    with pytest.raises(ConfigError,
+                       match=r'^stamps must be in time order for the intra-sequence protocol$'):
+        intra_sequence(good_pos[:2], np.array([1.0, 0.0]), good_desc[:2])
+
+
+def test_intra_accepts_repeated_stamps() -> None:
+    """Non-decreasing is enough: two frames with one stamp (a duplicated message) are valid."""
+    stamps = np.array([0.0, 0.0, 10.0, 20.0, 60.0, 60.0])
+    pos = np.zeros((6, 3))
+    res = intra_sequence(pos, stamps, scalar_desc([0, 1, 2, 3, 4, 5]), SMALL)
+    # t - t0 >= 50 for frames 4 and 5; each has database {0, ..., 3} (3: first frame newer
+    # than 60 - 50 = 10 s), whose closest descriptor is frame 3's
+    assert res.query_index.tolist() == [4, 5]
+    assert res.top1.tolist() == [3, 3] and res.at(1) == 100.0
+
+
+def test_intra_single_precision_stamps_are_compared_in_double() -> None:
+    """float32 stamps give what their exact float64 values give (the window in double).
+
+    600.1 s and 0.1 s in float32 are 599.99998 s apart: no query in double, one if the
+    difference were taken in float32 (it rounds to 600.0, exactly the window).
+    """
+    stamps32 = np.array([0.1, 300.0, 600.1], dtype=np.float32)
+    pos = np.zeros((3, 3))
+    desc = scalar_desc([0, 1, 2])
+    proto = Protocol(1, 600.0, 5.0, min_database=0, num_recalls=5)
+    single = intra_sequence(pos, stamps32, desc, proto)
+    double = intra_sequence(pos, stamps32.astype(np.float64), desc, proto)
+    assert double.queries == 0
+    assert single.queries == double.queries and single.removed == double.removed == 3
+
+
+def test_inter_results_index_and_mask_the_inputs() -> None:
+    """query_index / top1 are integer indices and top1_correct a boolean mask, as declared.
+
+    A caller picks the counted queries and their matches with them (float indices or a
+    float mask would raise); same setup as the inter known-answer test above.
+    """
+    db_pos = far_line(5)
+    q_pos = np.array([[0.0, 0, 0], [105.0, 0, 0], [50.0, 0, 0], [200.0, 5.0, 0]])
+    res = inter_sequence(q_pos, scalar_desc([0.1, 3.0, 2.0, 2.2]), db_pos,
+                         scalar_desc([0, 1, 2, 3, 4]), SMALL)
+    np.testing.assert_array_equal(q_pos[res.query_index], q_pos[[0, 1, 3]])
+    np.testing.assert_array_equal(db_pos[res.top1], db_pos[[0, 3, 2]])
+    assert res.query_index[res.top1_correct].tolist() == [0, 3]
+    assert res.query_index[~res.top1_correct].tolist() == [1]
+
+
+def test_intra_of_an_empty_or_one_frame_sequence_counts_no_query() -> None:
+    """No frame: nothing counted or removed; one frame: it is removed (no time since start)."""
+    empty = intra_sequence(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), SMALL)
+    assert empty.summary() == {'R@1': None, 'R@5': None, 'queries': 0} and empty.removed == 0
+    assert len(empty.recalls) == SMALL.num_recalls and np.isnan(empty.recalls).all()
+    one = intra_sequence(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), SMALL)
+    assert one.summary() == {'R@1': None, 'R@5': None, 'queries': 0} and one.removed == 1
