@@ -419,3 +419,17 @@ def test_intra_of_an_empty_or_one_frame_sequence_counts_no_query() -> None:
     assert len(empty.recalls) == SMALL.num_recalls and np.isnan(empty.recalls).all()
     one = intra_sequence(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), SMALL)
     assert one.summary() == {'R@1': None, 'R@5': None, 'queries': 0} and one.removed == 1
+
+
+def test_a_zero_window_makes_every_frame_a_query_the_first_included() -> None:
+    """Window 0: each frame's database ends at the first frame newer than itself."""
+    stamps = np.array([0.0, 10.0, 20.0])
+    res = intra_sequence(far_line(3), stamps, scalar_desc([0, 1, 2]),
+                         Protocol(1, 0.0, 5.0, min_database=0, num_recalls=5))
+    # frame 0: database {0, 1}; frame 1: {0, 1, 2}; frame 2: {0, 1, 2}; each finds itself
+    assert res.query_index.tolist() == [0, 1, 2] and res.removed == 0
+    assert res.top1.tolist() == [0, 1, 2] and res.at(1) == 100.0
+    # frame 2's database is the whole sequence, three frames, not more than three
+    res = intra_sequence(far_line(3), stamps, scalar_desc([0, 1, 2]),
+                         Protocol(1, 0.0, 5.0, min_database=3, num_recalls=5))
+    assert res.queries == 0 and res.removed == 3

@@ -176,7 +176,8 @@ def intra_sequence(positions: ArrayLike, stamps: ArrayLike, descriptors: ArrayLi
         fd = torch.cdist(feats[rows], feats[:width]).numpy()
         wd = torch.cdist(coords[rows], coords[:width]).numpy()
         for r, q in enumerate(rows):
-            end = int(ends[q]) + 1
+            # no frame newer than t_q - window (a zero window, the last frame): all of them
+            end = min(int(ends[q]) + 1, n)
             seen_world = wd[r, :end]
             if not (np.any(seen_world < p.threshold) and end > p.min_database):
                 continue
