@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import faiss  # noqa: F401
 import numpy as np
@@ -417,8 +418,25 @@ def test_intra_of_an_empty_or_one_frame_sequence_counts_no_query() -> None:
     empty = intra_sequence(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), SMALL)
     assert empty.summary() == {'R@1': None, 'R@5': None, 'queries': 0} and empty.removed == 0
     assert len(empty.recalls) == SMALL.num_recalls and np.isnan(empty.recalls).all()
-    one = intra_sequence(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), SMALL)
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')  # undefined recalls are NaN without a 0 / 0 warning
+        one = intra_sequence(np.zeros((1, 3)), np.zeros(1), np.zeros((1, 2)), SMALL)
     assert one.summary() == {'R@1': None, 'R@5': None, 'queries': 0} and one.removed == 1
+
+
+def test_intra_results_index_and_mask_the_inputs_even_when_empty() -> None:
+    """query_index / top1 stay integer indices and top1_correct a mask with no query too."""
+    stamps = np.arange(7) * 10.0
+    pos = far_line(7)
+    pos[2] = pos[6] + [1.0, 0, 0]  # the off-by-one setup above: query 6 matches frame 2
+    desc = scalar_desc([5, 6, 0.1, 7, 8, 9, 0.0])
+    res = intra_sequence(pos, stamps, desc, SMALL)
+    np.testing.assert_array_equal(pos[res.top1], pos[[2]])
+    assert res.query_index[res.top1_correct].tolist() == [6]
+    none = intra_sequence(far_line(7), stamps, desc, SMALL)  # nothing revisited
+    assert none.queries == 0
+    assert pos[none.query_index].shape == pos[none.top1].shape == (0, 3)
+    assert none.query_index[none.top1_correct].tolist() == []
 
 
 def test_a_zero_window_makes_every_frame_a_query_the_first_included() -> None:
@@ -433,3 +451,16 @@ def test_a_zero_window_makes_every_frame_a_query_the_first_included() -> None:
     res = intra_sequence(far_line(3), stamps, scalar_desc([0, 1, 2]),
                          Protocol(1, 0.0, 5.0, min_database=3, num_recalls=5))
     assert res.queries == 0 and res.removed == 3
+
+
+def test_integer_positions_and_descriptors_give_what_their_float_values_give() -> None:
+    """Whole metres and quantised descriptors as Python ints (cdist needs floats inside)."""
+    stamps = np.arange(7) * 10.0
+    pos = far_line(7)
+    pos[2] = pos[6] + [1.0, 0, 0]
+    desc = [[5], [6], [0], [7], [8], [9], [0]]
+    as_int = intra_sequence(pos.astype(int).tolist(), stamps, desc, SMALL)
+    as_float = intra_sequence(pos, stamps, np.asarray(desc, dtype=np.float32), SMALL)
+    assert as_int.query_index.tolist() == as_float.query_index.tolist() == [6]
+    assert as_int.top1.tolist() == as_float.top1.tolist() == [2]
+    assert as_int.summary() == as_float.summary() == {'R@1': 100.0, 'R@5': 100.0, 'queries': 1}
