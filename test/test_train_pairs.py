@@ -359,3 +359,125 @@ def test_exclusion_radius_is_inclusive_and_180_degrees_takes_any_heading() -> No
                     TupleRule(positive_heading_deg=180.0))
     i = int(np.flatnonzero(t.anchors == 20)[0])
     assert 179 in set(t.positives(i).tolist())  # the opposite frame at x = 20
+
+
+def test_headings_of_integer_positions_are_float_unit_vectors() -> None:
+    """Integer positions (a grid, a log in cm) are not truncated: a diagonal step stays 45 deg."""
+    pos = np.array([[0, 0, 0], [1, 1, 0], [2, 2, 0]], dtype=np.int64)
+    h = headings(pos)
+    assert h.dtype == np.float64
+    np.testing.assert_allclose(h, [[np.sqrt(0.5), np.sqrt(0.5), 0.0]] * 3)
+
+
+def test_headings_skip_single_frame_and_still_traversals_but_not_the_ones_after() -> None:
+    """A one-frame or never-moving traversal gets zeros; traversals after it still get headings,
+    and the jump between two traversals is nobody's heading."""
+    one = np.array([[5.0, 5.0, 0.0]])
+    still = np.array([[7.0, 7.0, 0.0], [7.0, 7.0, 0.0]])
+    up = np.array([[0.0, 10.0, 0.0], [0.0, 11.0, 0.0], [0.0, 12.0, 0.0]])
+    pos = np.concatenate([straight(3), one, still, up])
+    seq = np.array([0, 0, 0, 1, 2, 2, 3, 3, 3])
+    h = headings(pos, seq)
+    np.testing.assert_allclose(h[:3], [[1, 0, 0]] * 3)  # frame 2 does not point at frame 3
+    np.testing.assert_allclose(h[3:6], np.zeros((3, 3)))
+    np.testing.assert_allclose(h[6:], [[0, 1, 0]] * 3)
+    # the same with the short and still traversals first (lowest ids)
+    h = headings(pos, np.array([5, 5, 5, 0, 1, 1, 6, 6, 6]))
+    np.testing.assert_allclose(h[:3], [[1, 0, 0]] * 3)
+    np.testing.assert_allclose(h[6:], [[0, 1, 0]] * 3)
+
+
+def test_still_frames_take_the_nearest_moving_heading_and_1e_9_m_is_still() -> None:
+    """A robot that waits before it starts takes its first heading; one that stops keeps its last;
+    a step of 1e-9 m (the threshold) is jitter, not a turn."""
+    waits = np.array([[0, 0, 0], [0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 2, 0]], dtype=float)
+    np.testing.assert_allclose(headings(waits), [[1, 0, 0]] * 3 + [[0, 1, 0]] * 2)
+    stops = np.array([[0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0]], dtype=float)
+    np.testing.assert_allclose(headings(stops), [[0, 1, 0]] * 4)
+    jitter = np.array([[0, 0, 0], [1, 0, 0], [1, 1e-9, 0], [2, 1e-9, 0]], dtype=float)
+    np.testing.assert_allclose(headings(jitter), [[1, 0, 0]] * 4)
+
+
+def test_adjacent_exclusion_below_a_second_is_strict() -> None:
+    """exclude_adjacent_s = 0.5 drops same-traversal frames less than 0.5 s away, not 0.5 s."""
+    pos = straight(100)
+    stamps = np.arange(100) * 0.25  # exact in binary: frame 20 +- 2 is exactly 0.5 s away
+    t = mine_tuples(pos, stamps, rule=TupleRule(exclude_adjacent_s=0.5))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert t.positives(i).tolist() == [15, 16, 17, 18, 22, 23, 24, 25]
+
+
+def test_empty_tuples_have_integer_empty_indices() -> None:
+    """No anchor: every index array is an empty int64 array (they index positions)."""
+    for t in (mine_tuples(np.zeros((0, 3)), np.zeros(0)),
+              mine_tuples(straight(30), np.arange(30.0))):  # 29 m: no negatives
+        assert len(t) == 0
+        assert t.anchors.dtype == np.int64 and t.anchors.tolist() == []
+        assert t.pos_idx.dtype == np.int64 and t.pos_idx.tolist() == []
+        assert t.pos_ptr.tolist() == [0]
+        assert t.positions[t.anchors].shape == (0, 3)
+
+
+def test_hard_negatives_accept_integer_descriptors_and_float_candidates() -> None:
+    """Binary (0/1 integer) descriptors rank like their float copy; float candidate ids index."""
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    desc = np.zeros((200, 3), np.int64)
+    desc[:, 2] = 1
+    desc[[0, 120, 180]] = [1, 0, 0]
+    negs = hard_negatives(desc, t, count=2, pool=2, rng=np.random.default_rng(0))
+    assert set(negs[i].tolist()) == {120, 180}
+    cand = np.array([0.0, 60.0, 120.0, 199.0])
+    negs = hard_negatives(desc, t, count=1, pool=1, rng=np.random.default_rng(0),
+                          candidates=cand)
+    assert negs[i].tolist() == [120]
+
+
+def test_hard_negatives_draw_each_of_exactly_count_negatives_once() -> None:
+    """When the candidates hold exactly `count` negatives, each is drawn once (no repeats)."""
+    t = _line_tuples(anchor_every=50)
+    i = int(np.flatnonzero(t.anchors == 0)[0])
+    desc = _similar_to_anchor_zero([60, 199])
+    cand = np.array([0, 10, 60, 199])  # negatives of frame 0 among them: 60, 199
+    for seed in range(10):
+        negs = hard_negatives(desc, t, count=2, pool=4, rng=np.random.default_rng(seed),
+                              candidates=cand)
+        assert sorted(negs[i].tolist()) == [60, 199]
+
+
+def test_hard_negative_pool_is_the_most_similar_negatives_by_brute_force() -> None:
+    """With count == pool every pool member is drawn: it must be the pool most similar true
+    negatives, found here by sorting every negative's similarity (400 frames: more than
+    numpy sorts outright inside argpartition, so a wrong partition index shows)."""
+    n = 400
+    t = _line_tuples(n, anchor_every=40)
+    desc = np.random.default_rng(3).normal(size=(n, 8)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    x = np.arange(n)
+    for pool in (1, 5):
+        negs = hard_negatives(desc, t, count=pool, pool=pool, rng=np.random.default_rng(0))
+        for row, a in enumerate(t.anchors):
+            neg = x[np.abs(x - a) > 50]
+            sim = desc[neg] @ desc[a]
+            want = set(neg[np.argsort(-sim)[:pool]].tolist())
+            assert set(negs[row].tolist()) == want, (pool, a)
+
+
+def test_a_pool_of_exactly_views_frames_gives_each_frame_once() -> None:
+    """A place with as many frames as views shows each of them once (without replacement)."""
+    places = _places(3, pool=4)
+    for seed in range(5):
+        for frames, lab in place_batches(places, 3, 4, np.random.default_rng(seed)):
+            for p in np.unique(lab):
+                assert sorted(frames[lab == p].tolist()) == places.members[p].tolist()
+
+
+def test_headings_below_a_degree_are_allowed() -> None:
+    """A heading limit in (0, 1] degrees is valid and mines: only exactly parallel frames."""
+    assert TupleRule(positive_heading_deg=0.5).positive_heading_deg == 0.5
+    assert TupleRule(positive_heading_deg=1.0).positive_heading_deg == 1.0
+    pos = np.concatenate([straight(100), straight(100, y=1.0)])
+    seq = np.repeat([0, 1], 100)
+    t = mine_tuples(pos, np.tile(np.arange(100.0), 2), seq, TupleRule(positive_heading_deg=0.5))
+    i = int(np.flatnonzero(t.anchors == 20)[0])
+    assert 120 in set(t.positives(i).tolist())
