@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from dad_ros.mapping import MapCorruptError
-from dad_ros.mapping.store import KeyframeStore, NewKeyframe, _blob_problem
+from dad_ros.mapping.store import SCHEMA_VERSION, KeyframeStore, NewKeyframe, _blob_problem
 
 DIM = 8
 
@@ -277,4 +277,73 @@ def test_iter_vectors_walks_every_row_in_id_order_a_batch_at_a_time(tmp_path) ->
                                                                    _vec(2099)]))
     tail = list(store.iter_vectors(batch=7, after=ids[-10]))
     assert [b[0].tolist() for b in tail] == [ids[-9:-2], ids[-2:]]
+    store.close()
+
+
+def test_header_fields_of_16_m_or_more_are_read_with_their_top_byte(tmp_path) -> None:
+    """The page count, change counter and version-valid-for are 4-byte big-endian fields: a
+    value of 2**24 or more (a non-zero top byte) is not read as its low three bytes."""
+    from dad_ros.mapping.store import check_sqlite_file
+
+    path = _closed_store(tmp_path)
+    page_size, pages = _pages(path)
+    whole = path.read_bytes()
+    assert whole[24] == whole[28] == whole[92] == 0  # small map: every top byte is zero
+    # 2**24 more pages than the file holds
+    big = bytearray(whole)
+    big[28:32] = (pages + 2**24).to_bytes(4, 'big')
+    path.write_bytes(bytes(big))
+    with pytest.raises(MapCorruptError) as err:
+        check_sqlite_file(path)
+    assert str(err.value) == (f'map database {path} is truncated: {len(whole)} bytes on disk, '
+                              f'the header says {(pages + 2**24) * page_size}')
+    # a change counter equal to version-valid-for above 2**24: the page count is trusted
+    cut = bytearray(whole[:-page_size])
+    trusted = bytearray(cut)
+    counter = (int.from_bytes(cut[24:28], 'big') + 2**24).to_bytes(4, 'big')
+    trusted[24:28] = trusted[92:96] = counter
+    path.write_bytes(bytes(trusted))
+    with pytest.raises(MapCorruptError, match=f'the header says {pages * page_size}$'):
+        check_sqlite_file(path)
+    # counters that differ only in their top byte: the page count is stale, not trusted
+    for at in (24, 92):
+        stale = bytearray(cut)
+        stale[at] = 1
+        path.write_bytes(bytes(stale))
+        check_sqlite_file(path)
+
+
+def test_a_schema_below_one_is_refused(tmp_path) -> None:
+    """Schemas start at 1: a meta row saying 0 is not a map this dad_ros wrote."""
+    path = _closed_store(tmp_path)
+    db = sqlite3.connect(path, isolation_level=None)
+    db.execute("UPDATE meta SET value = '0' WHERE key = 'schema'")
+    db.close()
+    for readonly in (False, True):
+        with pytest.raises(MapCorruptError) as err:
+            KeyframeStore(path, DIM, readonly=readonly)
+        assert str(err.value) == (f"map database {path} has schema '0'; this dad_ros reads "
+                                  f'schemas 1 to {SCHEMA_VERSION}')
+
+
+def test_sqlite_errors_while_checkpointing_name_the_file_and_the_cause(tmp_path) -> None:
+    store, _ = _store(tmp_path, 3)
+    real = store._db
+    store._db = _FailingDb(real, 'wal_checkpoint')  # type: ignore[assignment]
+    for truncate in (False, True):
+        with pytest.raises(MapCorruptError) as err:
+            store.checkpoint(truncate=truncate)
+        assert str(err.value) == (f'map database {store.path} is corrupt or unreadable: '
+                                  'database disk image is malformed')
+    store._db = real
+    store.close()
+
+
+def test_iter_vectors_names_the_keyframe_of_a_short_descriptor(tmp_path) -> None:
+    store, ids = _store(tmp_path, 10)
+    _sql(store, 'UPDATE descriptors SET vec = ? WHERE id = ?', (b'\x00' * 4, ids[6]))
+    with pytest.raises(MapCorruptError) as err:
+        list(store.iter_vectors(batch=4))
+    assert str(err.value) == (f'map database {store.path}: descriptor {ids[6]} has 4 bytes, '
+                              f'expected {4 * DIM}')
     store.close()

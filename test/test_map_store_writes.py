@@ -125,7 +125,7 @@ def test_an_insert_without_a_row_id_is_an_error() -> None:
     class Cursor:
         lastrowid = None
 
-    with pytest.raises(MapError, match='SQLite reported no row id for an insert'):
+    with pytest.raises(MapError, match='^SQLite reported no row id for an insert$'):
         _rowid(Cursor())  # type: ignore[arg-type]
 
 
