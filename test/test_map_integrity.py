@@ -347,3 +347,19 @@ def test_iter_vectors_names_the_keyframe_of_a_short_descriptor(tmp_path) -> None
     assert str(err.value) == (f'map database {store.path}: descriptor {ids[6]} has 4 bytes, '
                               f'expected {4 * DIM}')
     store.close()
+
+
+def test_opening_a_current_map_for_writing_does_not_wait_for_another_writer(tmp_path) -> None:
+    """Only an older schema is migrated (a write transaction): a current map opens for
+    writing at once while another connection (the node) holds the write lock, instead of
+    waiting out the 10 s busy timeout and failing."""
+    path = _closed_store(tmp_path)
+    other = sqlite3.connect(path, isolation_level=None)
+    try:
+        other.execute('BEGIN IMMEDIATE')
+        store = KeyframeStore(path, DIM)
+        assert store.count() == 40 and store.schema == SCHEMA_VERSION
+        store.close()
+        other.execute('ROLLBACK')
+    finally:
+        other.close()
