@@ -112,12 +112,16 @@ def test_callbacks_run_outside_the_lock() -> None:
     sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.01)
     entered, release = threading.Event(), threading.Event()
     seen = []
+    running, most = [0], [0]  # callbacks running at once, and the most ever
 
     def slow(x, y):
+        running[0] += 1
+        most[0] = max(most[0], running[0])
         seen.append(x.t)
         if len(seen) == 1:
             entered.set()
             release.wait(5)
+        running[0] -= 1
 
     sync.registerCallback(slow)
     worker = threading.Thread(target=lambda: (sync.add(stamped(1.0), 0),
@@ -133,6 +137,7 @@ def test_callbacks_run_outside_the_lock() -> None:
     release.set()
     worker.join(5)
     assert seen == [1.0, 2.0]  # the second set was delivered by the busy thread, in order
+    assert most[0] == 1  # one set at a time: the second did not run beside the first
 
 
 @settings(max_examples=60, deadline=None)
@@ -279,3 +284,61 @@ def test_unmatched_counts_every_anchor_dropped_without_a_partner() -> None:
     sync.add(stamped(3.0), 1)  # 1.0 and 2.0 can never find a partner within 10 ms
     sync.flush()
     assert out == [(3.0, 3.0)] and sync.stats.unmatched == [2, 0]
+
+
+def test_a_later_message_only_replaces_the_anchor_when_strictly_closer() -> None:
+    # input 0 has 1.00 and 1.04; depth 1.02 is 20 ms from both: the tie keeps the earlier one
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.05)
+    out = collect(sync)
+    sync.add(stamped(1.00), 0)
+    sync.add(stamped(1.04), 0)
+    sync.add(stamped(1.02), 1)
+    assert out == [(1.00, 1.02)]
+    sync.flush()
+    assert out == [(1.00, 1.02)] and sync.stats.unmatched == [0, 0]
+
+
+def test_a_set_right_after_a_replaced_anchor_is_emitted_at_once() -> None:
+    # depth 1.02 arrives: 1.00 gives way to the closer 1.02 of its own input, and that set
+    # (equal stamps, final) is emitted by the same add, not held until the next message
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.05)
+    out = collect(sync)
+    sync.add(stamped(1.00), 0)
+    sync.add(stamped(1.02), 0)
+    sync.add(stamped(1.02), 1)
+    assert out == [(1.02, 1.02)] and sync.stats.unmatched == [1, 0]
+
+
+def test_a_callback_that_completes_a_set_re_entrantly_sees_the_sets_in_order() -> None:
+    # the nested add queues set 2.0; it is delivered after every callback of set 1.0 ran
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.01)
+    events: list[tuple[str, float]] = []
+
+    def first(a: SimpleNamespace, b: SimpleNamespace) -> None:
+        events.append(('first', a.t))
+        if a.t == 1.0:
+            sync.add(stamped(2.0), 0)
+            sync.add(stamped(2.0), 1)
+
+    sync.registerCallback(first)
+    sync.registerCallback(lambda a, b: events.append(('second', a.t)))
+    sync.add(stamped(1.0), 0)
+    sync.add(stamped(1.0), 1)
+    assert events == [('first', 1.0), ('second', 1.0), ('first', 2.0), ('second', 2.0)]
+
+
+def test_a_failing_callback_reaches_the_caller_and_later_sets_still_arrive() -> None:
+    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.01)
+
+    def fail(a: SimpleNamespace, b: SimpleNamespace) -> None:
+        if a.t == 1.0:
+            raise RuntimeError('callback failed')
+
+    sync.registerCallback(fail)
+    out = collect(sync)
+    sync.add(stamped(1.0), 0)
+    with pytest.raises(RuntimeError, match='callback failed'):
+        sync.add(stamped(1.0), 1)
+    sync.add(stamped(2.0), 0)
+    sync.add(stamped(2.0), 1)
+    assert out == [(2.0, 2.0)]
