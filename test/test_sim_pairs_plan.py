@@ -10,7 +10,9 @@ degrees.
 from __future__ import annotations
 
 import math
-from functools import cache
+from collections.abc import Callable
+from types import SimpleNamespace
+from typing import cast
 
 import numpy as np
 import pytest
@@ -19,8 +21,9 @@ from dad_ros.sim import pairs as gen
 from dad_ros.sim.forest import Forest
 
 
-@cache
 def _plan(seed: int, layout: str, n_true: int, n_false: int, **kw: object) -> list[gen.PairSpec]:
+    # Not cached across tests: a plan reused from an earlier test would hide from mutmut's
+    # per-test coverage that this test runs the planner (its mutants then skip the test).
     return gen.plan_pairs(seed, layout, n_true, n_false, size=(160, 120), **kw)
 
 
@@ -40,6 +43,36 @@ def _clear_of_trees(forest: Forest, x: float, y: float) -> bool:
 def _inside(forest: Forest, x: float, y: float) -> bool:
     x0, y0, x1, y1 = forest.bounds
     return x0 + 5 < x < x1 - 5 and y0 + 5 < y < y1 - 5
+
+
+class _Line:
+    """A straight path across open ground: only what the planner reads of a forest.
+
+    On it a planned pose is checked against exact geometry (the path point it was drawn at is
+    recorded), which a winding forest path with trees hides.
+    """
+
+    path_length = 200.0
+    path_half_width = 1.2
+
+    def __init__(self, heading: float = 0.6,
+                 bounds: tuple[float, float, float, float] = (-1e4, -1e4, 1e4, 1e4)) -> None:
+        self.heading = heading
+        self.bounds = bounds
+        empty = np.zeros(0, np.float32)
+        self.trunks = self.shrubs = {'x': empty, 'y': empty, 'r': empty}
+        self.path_distance = SimpleNamespace(sample=lambda x, y: np.zeros(len(x)))
+        self.arcs: list[float] = []
+
+    def direction(self) -> np.ndarray:
+        return np.array([math.cos(self.heading), math.sin(self.heading)])
+
+    def path_point(self, s: float) -> tuple[np.ndarray, np.float64]:
+        self.arcs.append(float(s))
+        return s * self.direction(), np.float64(self.heading)
+
+    def forest(self) -> Forest:
+        return cast(Forest, self)
 
 
 def test_camera_pose_is_a_level_camera_at_mount_height_looking_along_yaw() -> None:
@@ -131,6 +164,27 @@ def test_forest_plan_has_the_asked_counts_names_and_size() -> None:
     assert len({s.noise_seed for s in specs}) == len(specs)
     assert gen.plan_pairs(5, 'forest', 3, 2, size=(160, 120)) == specs  # deterministic
     assert gen.plan_pairs(5, 'forest', 0, 0) == []
+    many = _plan(5, 'forest', 30, 10)  # noise seeds: 31-bit draws, so 40 never repeat
+    assert len({s.noise_seed for s in many}) == 40 and max(s.noise_seed for s in many) >= 2**30
+
+
+def test_a_match_without_a_query_is_replaced_and_the_plan_keeps_its_counts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # every other query search fails (as it does for a match hemmed in by trees): the plan
+    # draws another match instead of stopping, and numbers the pairs it made without gaps
+    def flaky(find: Callable[..., object]) -> Callable[..., object]:
+        calls = [0]
+
+        def query(*args: object, **kw: object) -> object:
+            calls[0] += 1
+            return None if calls[0] % 2 else find(*args, **kw)
+        return query
+
+    for name in ('_true_query', '_far_query', '_alias_query'):
+        monkeypatch.setattr(gen, name, flaky(getattr(gen, name)))
+    specs = gen.plan_pairs(6, 'plantation', 2, 4, size=(160, 120))
+    assert [s.id for s in specs] == ['p6-true-000', 'p6-true-001', 'p6-alias-000',
+                                     'p6-alias-001', 'p6-far-000', 'p6-far-001']
 
 
 def test_plantation_false_pairs_are_half_aliases_half_far() -> None:
@@ -256,6 +310,10 @@ def test_forests_are_built_to_the_layout_and_cached() -> None:
     assert plantation.path_length == 200.0
     forest = gen._forest(5, 'forest')
     assert forest.layout == 'forest' and gen._forest(5, 'forest') is not forest
+    # a natural forest is planted 4 m apart (3 m is the plantation's lattice)
+    reference = Forest(5, path_length=200.0, tree_spacing=4.0, layout='forest', detail=1.0)
+    assert np.array_equal(forest.trunks['x'], reference.trunks['x'])
+    assert np.array_equal(forest.trunks['y'], reference.trunks['y'])
 
 
 def test_alias_queries_span_the_whole_band_and_all_four_headings() -> None:
@@ -344,3 +402,93 @@ def test_clear_ground_keeps_away_from_trunks_shrubs_and_the_edge() -> None:
     fx, fy = free[len(free) // 2]
     for x, y in ((x0 + 4.9, fy), (x1 - 4.9, fy), (fx, y0 + 4.9), (fx, y1 - 4.9)):
         assert not gen._clear(forest, x, y)
+
+
+def test_keyframes_sit_square_to_the_path_within_0_8_m_facing_along_it_30_percent_reversed(
+) -> None:
+    line = _Line()
+    rng = np.random.default_rng(5)
+    poses = np.array([gen._keyframe_pose(line.forest(), rng) for _ in range(3000)])
+    assert len(line.arcs) == len(poses)  # open ground: every first draw is kept
+    arcs = np.array(line.arcs)
+    # the whole path, from its start
+    assert arcs.min() < 1.0 and arcs.max() > line.path_length - 1.0
+    offset = poses[:, :2] - arcs[:, None] * line.direction()
+    left = np.array([-math.sin(line.heading), math.cos(line.heading)])
+    assert np.all(np.abs(offset @ line.direction()) < 1e-9)  # sideways only, not along
+    lateral = offset @ left
+    assert np.all(np.abs(lateral) <= 0.8) and lateral.min() < -0.75 and lateral.max() > 0.75
+    off = (poses[:, 2] - line.heading + math.pi) % (2 * math.pi) - math.pi
+    back = np.abs(off) > math.pi / 2
+    assert 0.27 < back.mean() < 0.33  # 30 % drive the other way
+    off[back] = (off[back] + 2 * math.pi) % (2 * math.pi) - math.pi
+    wobble = np.degrees(off)
+    assert np.all(np.abs(wobble) <= 8.0 + 1e-9) and wobble.min() < -7.0 and wobble.max() > 7.0
+    assert np.all((poses[:, 2] >= -math.pi) & (poses[:, 2] < math.pi))
+
+
+def test_a_path_without_free_ground_is_an_error_naming_it() -> None:
+    line = _Line(bounds=(0.0, 0.0, 8.0, 8.0))  # no point is 5 m inside every edge
+    with pytest.raises(RuntimeError, match='^no free camera position on the path$'):
+        gen._keyframe_pose(line.forest(), np.random.default_rng(0))
+
+
+def test_true_queries_on_open_ground_come_from_every_bearing() -> None:
+    line = _Line()
+    match = (50.0, 20.0, 0.3)
+    rng = np.random.default_rng(9)
+    got = [gen._true_query(line.forest(), match, rng, 4.0, 30.0) for _ in range(2000)]
+    assert all(q is not None for q in got)  # open ground: the first draw is kept
+    q = np.array(got)
+    dist = np.hypot(q[:, 0] - match[0], q[:, 1] - match[1])
+    assert np.all((dist >= 0.5) & (dist <= 4.0)) and dist.min() < 0.6 and dist.max() > 3.9
+    bearing = np.arctan2(q[:, 1] - match[1], q[:, 0] - match[0])
+    counts = np.histogram(bearing, bins=8, range=(-math.pi, math.pi))[0]
+    assert np.all(np.abs(counts / len(q) - 1 / 8) < 0.03)  # each eighth of the circle alike
+
+
+def test_hard_pairs_stand_clear_of_the_hard_forests_undergrowth() -> None:
+    # planned in the forest they are rendered in: the hard style's undergrowth adds shrubs
+    hard = gen._forest(5, 'forest', style='hard')
+    for spec in _plan(5, 'forest', 60, 20, style='hard'):
+        for x, y, _ in (spec.match, spec.query):
+            assert _inside(hard, x, y) and _clear_of_trees(hard, x, y)
+
+
+def test_clear_ground_starts_just_past_5_m_from_each_edge() -> None:
+    forest = gen._forest(5, 'forest')
+    x0, y0, x1, y1 = forest.bounds
+    along_x = np.linspace(x0 + 10, x1 - 10, 200)
+    along_y = np.linspace(y0 + 10, y1 - 10, 200)
+    # (the edge's coordinate, inward direction, whether it bounds x) for each edge
+    for edge, inward, is_x in ((x0, 1, True), (x1, -1, True), (y0, 1, False), (y1, -1, False)):
+        def point(depth: float, v: float, edge: float = edge, inward: int = inward,
+                  is_x: bool = is_x) -> tuple[float, float]:
+            c = edge + inward * depth
+            return (c, v) if is_x else (v, c)
+
+        v = next(v for v in (along_y if is_x else along_x)
+                 if _clear_of_trees(forest, *point(5, v))
+                 and _clear_of_trees(forest, *point(5.5, v)))  # tree-free ground at the edge
+        assert gen._clear(forest, *point(5.5, v))  # half a metre past the 5 m margin: free
+        assert not gen._clear(forest, *point(5, v))  # the margin itself is out
+
+
+def test_clear_ground_allows_exactly_the_clearance_from_bark_and_shrubs() -> None:
+    forest = gen._forest(5, 'forest')
+    t, s = forest.trunks, forest.shrubs
+    # a point on the x axis of a trunk (or shrub) whose clearance, as the forest's float32
+    # fields give it, is exactly 0.5 m (0.3 m) and nothing else is nearer than allowed
+    for fields, limit, other, other_limit in ((t, 0.5, s, 0.3), (s, 0.3, t, 0.5)):
+        for k in range(len(fields['x'])):
+            cx, cy, r = float(fields['x'][k]), float(fields['y'][k]), float(fields['r'][k])
+            x = cx + r + limit
+            gap = np.hypot(fields['x'] - x, fields['y'] - cy) - fields['r']
+            rest = np.hypot(other['x'] - x, other['y'] - cy) - other['r']
+            if (gap[k] == limit and np.sum(gap < limit + 0.2) == 1 and rest.min() > other_limit
+                    and _inside(forest, x, cy)):
+                break
+        else:
+            pytest.fail('no point exactly at the clearance')
+        assert gen._clear(forest, x, cy)  # exactly the clearance is enough
+        assert not gen._clear(forest, x - 0.05, cy)
