@@ -252,8 +252,8 @@ def test_auto_plan_reasons_say_which_units_decided() -> None:
     assert plan.reason == ('amx CPU, load 1.00 per core (busy): bf16 units, torch keeps its '
                            'speed under load')
     old = policy.auto_cpu_plan(frozenset({'sse4_2'}), 0.25, openvino=True)
-    assert old.reason.startswith('other CPU, load 0.25 per core (free): no bf16 units, fp32')
-    assert 'INT8 is not measured to win' in old.reason
+    assert old.reason == ('other CPU, load 0.25 per core (free): no bf16 units, fp32 (INT8 is '
+                          'not measured to win here)')
     avx2 = policy.auto_cpu_plan(frozenset({'avx2'}), 0.0, openvino=False)
     assert 'no bf16 units' in avx2.reason and f'{policy.OPENVINO_ENV}=0' in avx2.reason
     assert 'not installed' in avx2.reason
@@ -312,3 +312,28 @@ def test_an_fp32_cache_reads_back_as_the_same_float32_descriptors() -> None:
     z = torch.tensor([[1.0, -2.5, 3.140625], [0.1, 0.2, 0.3]])
     back = from_storage(to_storage(z, fp32), fp32)
     assert back.dtype == torch.float32 and torch.equal(back, z)
+
+
+def test_an_explicit_int8_goes_to_openvino_whatever_backend_the_rest_would_use() -> None:
+    """int8 is OpenVINO + NNCF only: asked for on torch, the refusal says so (not 'unknown')."""
+    with pytest.raises(ConfigError) as err:
+        resolve_runtime('int8', 'torch', CPU)
+    assert str(err.value) == ('precision int8 runs on the openvino backend, not torch; use '
+                              'openvino or auto')
+
+
+def test_int8_and_auto_plans_read_the_flags_they_are_given(monkeypatch) -> None:
+    """Flags passed in (a recorded CPU, a test) decide, not the flags of the CPU running this."""
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx2'}))
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime, 'nncf_available', lambda: True)
+    monkeypatch.setenv(policy.OPENVINO_ENV, '1')
+    vnni = frozenset({'avx2', 'avx512f', 'avx512_vnni'})
+    assert resolve_runtime('int8', 'openvino', CPU, vnni, 0.0) == (
+        'openvino', (torch.float32, 'int8 was asked for (CPU reports avx512_vnni; ViT Linear '
+                     'layers INT8, the rest fp32)', 'int8'), 'openvino was asked for')
+    assert resolve_runtime('int8', 'auto', CPU, vnni, 0.0)[2] == (
+        'auto chose openvino: int8 runs there only')
+    backend, choice, why = resolve_runtime('fp32', 'auto', CPU, frozenset({'sse4_2'}), 0.0)
+    assert (backend, choice.name) == ('torch', 'fp32')  # an old CPU: OpenVINO is for AVX2
+    assert why.startswith('auto chose torch: other CPU, load 0.00 per core (free)')
