@@ -226,9 +226,9 @@ def test_backend_reasons_and_refusals_name_the_choice_and_the_fix(monkeypatch) -
     """The start-up log says why a backend runs; a refusal names the device or the extra."""
     cuda = torch.device('cuda', 0)
     assert resolve_backend('torch', CPU) == ('torch', 'torch was asked for')
-    backend, why = resolve_backend('auto', CPU)
-    assert backend == 'torch' and why.startswith('auto chose torch: ')
-    assert 'shared CPU' in why and 'OpenVINO' in why  # the load-blind answer, and the option
+    assert resolve_backend('auto', CPU) == (  # the load-blind answer, and the option
+        'torch', 'auto chose torch: it keeps its speed on a shared CPU (OpenVINO is the explicit '
+        'alternative)')
     assert resolve_backend('auto', cuda) == ('torch', 'auto chose torch: the device is cuda:0')
     with pytest.raises(ConfigError) as err:
         resolve_backend('tpu', CPU)
@@ -334,6 +334,21 @@ def test_int8_and_auto_plans_read_the_flags_they_are_given(monkeypatch) -> None:
                      'layers INT8, the rest fp32)', 'int8'), 'openvino was asked for')
     assert resolve_runtime('int8', 'auto', CPU, vnni, 0.0)[2] == (
         'auto chose openvino: int8 runs there only')
+    monkeypatch.setattr(runtime, 'load_per_core', lambda: 5.0)  # the load given wins too
     backend, choice, why = resolve_runtime('fp32', 'auto', CPU, frozenset({'sse4_2'}), 0.0)
     assert (backend, choice.name) == ('torch', 'fp32')  # an old CPU: OpenVINO is for AVX2
     assert why.startswith('auto chose torch: other CPU, load 0.00 per core (free)')
+
+
+def test_an_int8_plan_says_why_in_the_precision_reason_too(monkeypatch) -> None:
+    monkeypatch.setattr(precision_mod, 'cpu_flags', lambda: frozenset({'avx2'}))
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    monkeypatch.setattr(runtime, 'nncf_available', lambda: True)
+    monkeypatch.setenv(policy.OPENVINO_ENV, '1')
+    monkeypatch.setattr(policy, 'INT8_MEASURED_WINS', frozenset({'avx512_vnni'}))
+    vnni = frozenset({'avx2', 'avx512f', 'avx512_vnni'})
+    plan = ('avx512_vnni CPU, load 0.00 per core (free): int8 units, INT8 measured faster here '
+            'with retrieval kept')
+    assert resolve_runtime('auto', 'auto', CPU, vnni, 0.0, calibration=True) == (
+        'openvino', (torch.float32, f'auto chose int8: {plan}', 'int8'),
+        f'auto chose openvino: {plan}')
