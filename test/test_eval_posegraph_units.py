@@ -261,6 +261,25 @@ def test_a_bare_optimise_is_the_default_settings_run_and_converged() -> None:
     assert capped.iterations == 1 and capped.final_error > bare.final_error
 
 
+def test_the_default_iteration_cap_is_what_the_solver_gets(monkeypatch) -> None:
+    """GraphSettings' cap reaches LM by default: no test graph needs 100 iterations to show it."""
+    import gtsam
+
+    made: list[gtsam.LevenbergMarquardtParams] = []
+
+    class Params(gtsam.LevenbergMarquardtParams):  # records each LM setting optimise builds
+        def __init__(self) -> None:
+            super().__init__()
+            made.append(self)
+
+    monkeypatch.setattr(gtsam, 'LevenbergMarquardtParams', Params)
+    odometry, loops, truth = _drifted_loop()
+    pg.optimise(odometry, loops, truth.poses[0])
+    pg.optimise(odometry, loops, truth.poses[0], max_iterations=7)
+    assert [p.getMaxIterations() for p in made] == [pg.GraphSettings().max_iterations, 7]
+    assert pg.GraphSettings().max_iterations == 100
+
+
 def test_the_kernel_width_asked_for_reaches_every_loop_factor() -> None:
     odometry, loops, truth = _drifted_loop()
     narrow = pg.optimise(odometry, loops, truth.poses[0], kernel_k=1.0)
