@@ -286,27 +286,21 @@ def test_unmatched_counts_every_anchor_dropped_without_a_partner() -> None:
     assert out == [(3.0, 3.0)] and sync.stats.unmatched == [2, 0]
 
 
-def test_a_later_message_only_replaces_the_anchor_when_strictly_closer() -> None:
-    # input 0 has 1.00 and 1.04; depth 1.02 is 20 ms from both: the tie keeps the earlier one
+@pytest.mark.parametrize(('later', 'emitted', 'unmatched'), [
+    (1.04, (1.00, 1.02), [0, 0]),  # 1.00 and 1.04 are 20 ms from depth 1.02: the tie keeps 1.00
+    (1.02, (1.02, 1.02), [1, 0]),  # 1.02 is closer: 1.00 is dropped, the exact set is final
+])
+def test_a_later_message_replaces_the_anchor_only_when_strictly_closer(
+        later: float, emitted: tuple[float, float], unmatched: list[int]) -> None:
+    """The set is emitted by the depth message's own add, not held until the next message."""
     sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.05)
     out = collect(sync)
     sync.add(stamped(1.00), 0)
-    sync.add(stamped(1.04), 0)
+    sync.add(stamped(later), 0)
     sync.add(stamped(1.02), 1)
-    assert out == [(1.00, 1.02)]
+    assert out == [emitted]
     sync.flush()
-    assert out == [(1.00, 1.02)] and sync.stats.unmatched == [0, 0]
-
-
-def test_a_set_right_after_a_replaced_anchor_is_emitted_at_once() -> None:
-    # depth 1.02 arrives: 1.00 gives way to the closer 1.02 of its own input, and that set
-    # (equal stamps, final) is emitted by the same add, not held until the next message
-    sync = ApproximateTimeSynchronizer(2, queue_size=10, slop=0.05)
-    out = collect(sync)
-    sync.add(stamped(1.00), 0)
-    sync.add(stamped(1.02), 0)
-    sync.add(stamped(1.02), 1)
-    assert out == [(1.02, 1.02)] and sync.stats.unmatched == [1, 0]
+    assert out == [emitted] and sync.stats.unmatched == unmatched
 
 
 def test_a_callback_that_completes_a_set_re_entrantly_sees_the_sets_in_order() -> None:
