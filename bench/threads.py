@@ -28,10 +28,16 @@ VARIANTS: dict[str, tuple[str, str, int, dict[str, str], bool]] = {
     'torch bf16 2 threads PASSIVE': ('torch', 'bf16', 2, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
     'openvino bf16 default threads': ('openvino', 'bf16', 0, {}, False),
     'openvino bf16 1 thread': ('openvino', 'bf16', 1, {}, False),
-    'openvino bf16 no pinning': ('openvino', 'bf16', 0, {'OV_PROPS': 'ENABLE_CPU_PINNING=NO'},
-                                 False),
+    'openvino bf16 pinned': ('openvino', 'bf16', 0, {'OV_PROPS': 'ENABLE_CPU_PINNING=YES'},
+                             False),
     'openvino bf16 TBB auto partitioner': ('openvino', 'bf16', 0,
                                            {'OV_PROPS': 'TBB_PARTITIONER=AUTO'}, False),
+    'torch fp32 1 thread PASSIVE': ('torch', 'fp32', 1, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
+    'torch fp32 2 threads PASSIVE': ('torch', 'fp32', 2, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
+    'openvino fp32 default threads': ('openvino', 'fp32', 0, {}, False),
+    'openvino fp32 1 thread': ('openvino', 'fp32', 1, {}, False),
+    'openvino fp32 pinned (before)': ('openvino', 'fp32', 0,
+                                      {'OV_PROPS': 'ENABLE_CPU_PINNING=YES'}, False),
     'policy (auto/auto)': ('auto', 'auto', 0, {}, True),
 }
 
@@ -126,6 +132,9 @@ def main() -> None:
     if args.child:
         child(args)
         return
+    from encoder import cpu_header  # bench/ is this script's own folder
+
+    header = cpu_header()
     tmp = None
     if args.cache_dir is None:
         tmp = tempfile.TemporaryDirectory()
@@ -154,6 +163,7 @@ def main() -> None:
             c.close()
     table = {name: {n: statistics.median(v) for n, v in row.items()}
              for name, row in cells.items()}
+    print(header)
     print(f'{args.preset} {args.image_size}x{args.image_size}, batch 1, median over '
           f'{args.rounds} interleaved rounds of {args.per_cell} encodes, {os.cpu_count()} cores')
     head = ' | '.join(f'{n} busy ms' for n in args.busy)

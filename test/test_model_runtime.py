@@ -347,3 +347,18 @@ def test_openvino_compiles_one_stream_on_every_usable_core(model) -> None:
     assert OpenVinoRunner(model, 'fp32', 1).compile_config()['INFERENCE_NUM_THREADS'] == '1'
     own = OpenVinoRunner(model, 'fp32', properties={'INFERENCE_NUM_THREADS': '0'})
     assert own.compile_config()['INFERENCE_NUM_THREADS'] == '0'  # properties win
+
+
+def test_openvino_threads_are_not_pinned_unless_asked(model, ov_cache, batch) -> None:
+    """A pinned thread waits on the core another process holds (docs/model.md, busy cores)."""
+    pytest.importorskip('openvino')
+    from dad_ros.model.openvino_backend import OpenVinoRunner
+
+    def pinned(runner: OpenVinoRunner) -> bool:
+        runner.prepare('teacher', (126, 154))
+        compiled = runner.prepare('teacher', (126, 154)).get_compiled_model()
+        return bool(compiled.get_property('ENABLE_CPU_PINNING'))
+
+    assert not pinned(OpenVinoRunner(model, 'fp32', cache_dir=ov_cache))
+    assert pinned(OpenVinoRunner(model, 'fp32', cache_dir=ov_cache,
+                                 properties={'ENABLE_CPU_PINNING': 'YES'}))

@@ -215,18 +215,22 @@ class OpenVinoRunner:
         self.entries: dict[tuple[str, int, int], tuple[Path, bool]] = {}
 
     def compile_config(self) -> dict[str, object]:
-        """Properties passed to compile_model: precision, latency, one stream, every core.
+        """Properties passed to compile_model: precision, latency, one stream, unpinned threads.
 
         One stream on every core the process may use, counted as torch's thread policy
         counts them, so both runtimes size themselves alike. On a 2-core AVX2 CPU with the
         cores 5x oversubscribed it was 1.05x / 1.09x / 0.86x OpenVINO's own thread choice in
         three runs (docs/model.md): no measurable difference at that load; issue 25's
-        quieter probe with these settings ran 1.5x its default. `properties` override these.
+        quieter probe with these settings ran 1.5x its default. Threads are not pinned: a
+        thread pinned to the core another process holds waits there while the other core
+        idles (quiet AVX2 EPYC, one busy process: 1191 against 1325 ms, equal when quiet;
+        bench/threads.py, docs/model.md). `properties` override these.
         """
         threads = self.num_threads if self.num_threads > 0 else usable_cores()
         config: dict[str, object] = {'INFERENCE_PRECISION_HINT': OV_PRECISION[self.precision],
                                   'PERFORMANCE_HINT': 'LATENCY', 'NUM_STREAMS': '1',
-                                  'INFERENCE_NUM_THREADS': str(threads)}
+                                  'INFERENCE_NUM_THREADS': str(threads),
+                                  'ENABLE_CPU_PINNING': 'NO'}
         return {**config, **self.properties}
 
     def prepare(self, kind: str, size: tuple[int, int]) -> OvInferRequest:
