@@ -144,6 +144,18 @@ def test_resolve_runtime_applies_the_plan(monkeypatch, flags, kind, free, busy) 
         assert reason.startswith(f'auto chose {backend}: {kind} CPU')
 
 
+@pytest.mark.parametrize(('flags', 'kind', 'free', 'busy'), TABLE)
+def test_given_flags_decide_the_precision_on_any_cpu(monkeypatch, flags, kind, free, busy) -> None:
+    """Flags handed in (a plan for another robot's CPU) win over the CPU running the call."""
+    monkeypatch.setenv(OPENVINO_ENV, '1')
+    monkeypatch.setattr(runtime, 'openvino_available', lambda: True)
+    for load, (backend, precision) in ((FREE, free), (BUSY, busy)):
+        got, choice, reason = resolve_runtime('auto', 'auto', CPU, flags, load)
+        assert (got, choice.name) == (backend, precision), kind
+        assert choice.dtype == {'bf16': torch.bfloat16, 'fp32': torch.float32}[precision]
+        assert f'{kind} CPU' in choice.reason
+
+
 def test_an_explicit_precision_keeps_torch_unless_the_plan_runs_it(monkeypatch) -> None:
     monkeypatch.setenv(OPENVINO_ENV, '1')
     monkeypatch.setattr(runtime, 'openvino_available', lambda: True)

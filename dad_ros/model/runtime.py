@@ -159,6 +159,10 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
     if plan.precision == 'int8' and precision == 'auto':
         return 'openvino', PrecisionChoice(torch.float32, f'auto chose int8: {plan.reason}',
                                            'int8'), f'auto chose openvino: {plan.reason}'
+    if precision == 'auto':  # the plan's flags decide, not the running CPU's (they may differ)
+        dtype = torch.bfloat16 if plan.precision == 'bf16' else torch.float32
+        choice = PrecisionChoice(dtype, f'auto chose {plan.precision}: {plan.reason}',
+                                 plan.precision)
     if plan.precision != choice.name:
         return 'torch', choice, f'auto chose torch: {choice.name} was asked for ({plan.reason})'
     return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}'
