@@ -140,6 +140,9 @@ def main() -> None:
     parser.add_argument('--skip-random', action='store_true', help='only the demo model')
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    from encoder import cpu_header  # bench/ is this script's own folder
+
+    print(cpu_header())
     frames = forest_frames(args.images, (320, 240), seed=7)
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
