@@ -13,7 +13,14 @@ from dad_ros.cli import main
 from dad_ros.mapping import MapCorruptError, MapError
 from dad_ros.mapping.backend import open_map
 from dad_ros.mapping.loop_closure import CandidateSelector, SelectorConfig
-from dad_ros.mapping.postgres import PostgresMap, _filters
+from dad_ros.mapping.postgres import (
+    PostgresMap,
+    _filters,
+    graph_settings,
+    robot_index_name,
+    shortlist_params,
+    shortlist_sql,
+)
 from dad_ros.mapping.schema import SCHEMA_VERSION
 
 
@@ -58,6 +65,73 @@ def test_top1_agrees_with_exact_search(fleet_uri) -> None:
         graph = [m.search(q, 1)[0].id for q in queries]  # the HNSW graph, as at scale
     assert np.mean(scanned == exact) == 1.0
     assert np.mean(graph == exact) >= 0.99
+
+
+def _exact_ids(x: np.ndarray, ids: list[int], q: np.ndarray, k: int) -> list[int]:
+    return np.array(ids)[np.argsort(-(x @ q))[:k]].tolist()
+
+
+def _index_scans(m: PostgresMap, name: str) -> int:
+    """How often the server has scanned index ``name`` (this backend's counts flushed first)."""
+    m._conn.execute('SELECT pg_stat_force_next_flush()')
+    row = m._conn.execute('SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = %s',
+                          (name,)).fetchone()
+    assert row is not None
+    return int(row[0])
+
+
+def test_a_robot_filter_walks_the_robots_own_graph(fleet_uri) -> None:
+    x, ids_a, ids_b = _two_robots(fleet_uri, 1000, 400)  # robot b: 29 % of the rows
+    xb = x[1000:]
+    with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
+        assert m.build_robot_indexes() == []  # 400 rows: the exact scan is fast enough
+        m.robot_index_min_rows = 300
+        assert m.build_robot_indexes() == ['b']  # a, 71 % of the map, keeps the fleet graph
+        assert m.stats()['index']['robot_indexes'] == ['b']
+        name = robot_index_name('b')
+        queries = noisy(x[1000::40], seed=11)
+        # the planner proves the partial index's predicate from the query's robot filter
+        sql, params = _filters((), None, None, None, ['b'])
+        code = m._projection.codes(queries[0][None])[0]
+        with m._conn.transaction():
+            m._conn.execute(graph_settings(300, robot_graph=True))
+            plan = m._conn.execute('EXPLAIN (FORMAT JSON) ' + shortlist_sql(sql),
+                                   shortlist_params(queries[0], code, params, 300, 150, 4),
+                                   prepare=False).fetchone()
+        assert plan is not None and f'"Index Name": "{name}"' in json.dumps(plan[0])
+        # and every search uses it, also past psycopg's and the server's plan-cache thresholds
+        before = _index_scans(m, name)
+        for q in [*queries, *queries]:
+            assert [r.id for r in m.search(q, 5, robots=['b'])] == _exact_ids(xb, ids_b, q, 5)
+        assert _index_scans(m, name) - before >= 2 * len(queries)
+        # another filter on top (the robot graph's window is cut only by it) and a large k
+        q = queries[3]
+        old = [r.id for r in m.search(q, 5, robots=['b'], max_stamp=199.0)]
+        assert old == _exact_ids(xb[:200], ids_b[:200], q, 5)
+        assert len(m.search(q, 10, robots=['b'])) == 10
+        assert sorted(r.id for r in m.search(q, 400, robots=['b'])) == ids_b
+
+
+def test_a_robot_added_after_the_robot_graphs_falls_back_to_exact(fleet_uri) -> None:
+    x, ids_a, ids_b = _two_robots(fleet_uri, 1000, 400)
+    with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
+        m.robot_index_min_rows = 300
+        m.build_robot_indexes()
+    extra = descriptors(180, seed=5)
+    with PostgresMap.open(fleet_uri, DIM, robot='c') as c:
+        ids_c = c.add_many(extra[:150], np.arange(150.0))  # after the build: no graph of its own
+    with PostgresMap.open(fleet_uri, DIM, robot='b') as b:
+        new_b = b.add_many(extra[150:], np.arange(1000.0, 1030.0))  # into b's graph on insert
+    with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
+        m.exact_codes_below = 0  # walk the fleet graph, as a large map does
+        assert m._graphs(['c']) == (True, False) and m._graphs(['b']) == (True, True)
+        assert m.stats()['index']['robot_indexes'] == ['b']
+        for q in noisy(extra[:150:20], seed=12):
+            assert [r.id for r in m.search(q, 5, robots=['c'])] == \
+                _exact_ids(extra[:150], ids_c, q, 5)
+        xb, every_b = np.concatenate([x[1000:], extra[150:]]), ids_b + new_b
+        for q in noisy(extra[150::5], seed=13):
+            assert [r.id for r in m.search(q, 5, robots=['b'])] == _exact_ids(xb, every_b, q, 5)
 
 
 def test_two_writers_get_distinct_server_ids(fleet_uri) -> None:
@@ -141,6 +215,10 @@ def test_map_tools_take_a_uri(fleet_uri, tmp_path, capsys) -> None:
     assert main(['map', 'import', fleet_uri, str(tmp_path / 'all.npz'), '--robot', 'a']) == 0
     assert main(['map', 'compact', fleet_uri]) == 0
     assert 'recoded 20 keyframes' in capsys.readouterr().out
+    assert main(['map', 'compact', fleet_uri, '--robot-indexes']) == 0
+    assert 'robots with their own index' in capsys.readouterr().out  # 20 rows: none needs one
+    assert main(['map', 'compact', str(tmp_path / 'local'), '--robot-indexes']) == 2
+    assert 'give a postgresql:// URI' in capsys.readouterr().err
     assert main(['map', 'info', fleet_uri]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info['count'] == 20 and info['keyframes_per_robot'] == {'a': 20}

@@ -58,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          'setting')
     compact.add_argument('--rerank', type=int, default=None,
                          help='shortlist size re-ranked exactly; None keeps the stored setting')
+    compact.add_argument('--robot-indexes', action='store_true',
+                         help='fleet map only: build the partial HNSW index of each robot '
+                         'holding a small share of the map (fast robot filters), no refit')
     _fleet_arguments(sub, fmt)
 
 
@@ -144,6 +147,7 @@ def _compact(args: argparse.Namespace) -> int:
 
     from dad_ros.mapping.backend import is_uri
     from dad_ros.mapping.descriptor_map import DescriptorMap
+    from dad_ros.mapping.errors import MapError
     from dad_ros.mapping.index import IndexConfig
     from dad_ros.mapping.manifest import MANIFEST_NAME, read_manifest
 
@@ -151,9 +155,20 @@ def _compact(args: argparse.Namespace) -> int:
         from dad_ros.mapping.postgres import PostgresMap
 
         with PostgresMap.open(args.path, session=False) as fleet:
+            if args.robot_indexes:
+                robots = fleet.build_robot_indexes()
+                print(f"robots with their own index in {args.path}: "
+                      f"{', '.join(robots) or 'none'}")
+                return 0
             recoded = fleet.refit_projection()
-        print(f'refitted the fleet PCA and recoded {recoded} keyframes in {args.path}')
+            robots = fleet.stats()['index'].get('robot_indexes', [])
+        print(f'refitted the fleet PCA and recoded {recoded} keyframes in {args.path}; robots '
+              f"with their own index: {', '.join(robots) or 'none'}")
         return 0
+    if args.robot_indexes:
+        msg = (f'--robot-indexes builds a fleet map\'s per-robot indexes; {args.path} is an '
+               'embedded map (give a postgresql:// URI)')
+        raise MapError(msg)
     stored = read_manifest(Path(args.path) / MANIFEST_NAME).index
     config = _config(args, IndexConfig.from_dict(stored))
     with DescriptorMap.rebuild(args.path, index=config) as dmap:

@@ -8,12 +8,14 @@ Search is two-stage, like the embedded map's approximate index: an HNSW scan ove
 PCA code (at most 128-d) gives a shortlist, re-ranked exactly on the full descriptors in SQL.
 pgvector 0.6.2 filters *after* its HNSW scan, so a selective filter can return a short
 shortlist; a short one is detected and replaced by an exact scan of the filtered rows' codes,
-re-ranked exactly. A filter therefore never hides a match.
+re-ranked exactly. A filter therefore never hides a match. A robot holding a small share of a
+large map gets its own partial HNSW graph, so a filter to that robot walks a graph too.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -50,6 +52,8 @@ from dad_ros.mapping.schema import (
     CODE_DIM,
     INDEX_SQL,
     PROJECTION_LOCK,
+    ROBOT_INDEX_PREFIX,
+    ROBOT_INDEX_SQL,
     as_vector,
     migrate,
     register_vector,
@@ -63,7 +67,7 @@ if TYPE_CHECKING:
 
     from dad_ros.data.frame import Pose
 
-__all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot']
+__all__ = ['CODE_DIM', 'FleetKeyframe', 'PostgresMap', 'grant_robot', 'robot_index_name']
 
 #: Shortlist re-ranked exactly per query (at least; grows with k and the filters). At 100k x
 #: 8448-d (bench/fleet.py, two runs, 2 loaded cores) re-ranking 30 with ef_search 300 took
@@ -82,6 +86,14 @@ FILTERED_RERANK = 150
 #: at 10k x 8448-d the graph (ef_search 1000) agreed with exact top-1 on 98.5 % of queries, the
 #: code scan on 100 %, 2.5 ms slower (the embedded map is exact below 10k for the same reason).
 EXACT_CODES_BELOW = 50_000
+#: A robot gets its own partial HNSW graph from this many keyframes: fewer are scanned
+#: exactly in a few ms (EXPLAIN ANALYZE at 20k: 7.9 ms for 2500 rows), while at 100k the
+#: exact scan of a 12.5 % robot's 12.5k rows took 21-24 ms p50 (bench/fleet.py).
+ROBOT_INDEX_MIN_ROWS = 5000
+#: ... when it holds at most this share of the map: a robot holding most of it keeps most of
+#: the fleet graph's window through its filter, which the half-window check trusts (the
+#: check needs half; 0.6 leaves a margin).
+ROBOT_INDEX_MAX_SHARE = 0.6
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
@@ -205,6 +217,8 @@ class PostgresMap:
         #: Rows re-ranked when a filter forced the exact code scan (its code ranking is less
         #: sure: the filtered rows' best is often a poorer match than the fleet's).
         self.filtered_rerank = FILTERED_RERANK
+        #: Robots with at least this many keyframes get a partial graph (build_robot_indexes).
+        self.robot_index_min_rows = ROBOT_INDEX_MIN_ROWS
 
     # -- opening --------------------------------------------------------------------------
 
@@ -426,11 +440,46 @@ class PostgresMap:
         owner (the operator); searches meanwhile scan exactly.
         """
         self._writable()
-        self._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+        self._drop_code_indexes()
         try:
             yield
         finally:
-            self._conn.execute(INDEX_SQL)
+            self._build_code_indexes()
+
+    def _drop_code_indexes(self) -> None:
+        """Drop the fleet graph and every robot's graph (a bulk load or a recode follows)."""
+        from psycopg import sql
+
+        names = [str(r[0]) for r in self._conn.execute(
+            "SELECT indexname FROM pg_indexes WHERE tablename = 'keyframes' AND "
+            'starts_with(indexname, %s)', (ROBOT_INDEX_PREFIX,))]
+        for name in ['keyframes_code', *names]:
+            self._conn.execute(sql.SQL('DROP INDEX IF EXISTS {}').format(sql.Identifier(name)))
+
+    def _build_code_indexes(self) -> None:
+        self._conn.execute(INDEX_SQL)
+        self.build_robot_indexes()
+
+    def build_robot_indexes(self) -> list[str]:
+        """Build the partial HNSW graph of each robot that needs one; the robots that have one.
+
+        A robot needs one when it holds at least ``robot_index_min_rows`` keyframes (fewer
+        scan exactly in a few ms) and at most ROBOT_INDEX_MAX_SHARE of the map. Existing
+        graphs are kept; a robot that grows later gets its own at the next build (until then
+        its filter takes the exact fallback). Needs the table owner (the operator).
+        """
+        from psycopg import sql
+
+        self._writable()
+        counts = self._conn.execute('SELECT robot, count(*) FROM keyframes GROUP BY robot '
+                                    'ORDER BY robot').fetchall()
+        total = sum(int(c) for _, c in counts)
+        wanted = [str(r) for r, c in counts if self.robot_index_min_rows <= int(c)
+                  <= ROBOT_INDEX_MAX_SHARE * total]
+        for robot in wanted:
+            self._conn.execute(sql.SQL(ROBOT_INDEX_SQL).format(
+                sql.Identifier(robot_index_name(robot)), sql.Literal(robot)))
+        return wanted
 
     def _fresh_projection(self) -> None:
         row = self._conn.execute('SELECT projection_version FROM maps').fetchone()
@@ -440,7 +489,7 @@ class PostgresMap:
     def refit_projection(self, sample: int = 20000, seed: int = 0) -> int:
         """Fit the fleet PCA on (a sample of) the stored descriptors and recode every row.
 
-        Exclusive against inserts (advisory lock). The HNSW index is dropped for the recode
+        Exclusive against inserts (advisory lock). The HNSW indexes are dropped for the recode
         (recoding through it would insert every row anew) and built after the commit and a
         VACUUM: built in the recoding transaction it also indexes the dead row versions and
         misses live ones (measured: top-1 agreement fell to 85 %). Returns the rows recoded.
@@ -464,10 +513,10 @@ class PostgresMap:
                 'UPDATE maps SET projection_version = %s, mean = %b, components = %s',
                 (version, as_vector(mean), components.astype('<f4').tobytes()))
             self._projection = Projection(version, mean.astype(np.float32), components)
-            self._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+            self._drop_code_indexes()
             done = self._recode()
         self._conn.execute('VACUUM keyframes')
-        self._conn.execute(INDEX_SQL)
+        self._build_code_indexes()
         return done
 
     def _recode(self, batch: int = 1000) -> int:
@@ -505,9 +554,11 @@ class PostgresMap:
             return []
         excluded = params[0] if params else []  # _filters puts the excluded id list first
         n = k * 4 + (len(excluded) if isinstance(excluded, list) else 0)
+        graph, robot_graph = self._graphs(robots)
         while True:
             ranked, exhausted = self._ranked(query, n, sql, params,
-                                             robots is not None or session is not None)
+                                             robots is not None or session is not None,
+                                             graph=graph, robot_graph=robot_graph)
             found: list[Match] = []
             for match in ranked:
                 if min_score is not None and match.score < min_score:
@@ -521,7 +572,8 @@ class PostgresMap:
             n *= 4
 
     def _ranked(self, query: NDArray[np.float32], n: int, sql: str, params: list[object],
-                selective: bool = False) -> tuple[list[Match], bool]:
+                selective: bool = False, *, graph: bool = True,
+                robot_graph: bool = False) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
         The HNSW shortlist is trusted only when the filter left it full. A short one means
@@ -533,50 +585,64 @@ class PostgresMap:
         A robot or session filter re-ranks ``filtered_rerank`` rows: among the filtered rows
         the best is often a poorer match than the fleet's, where the code ranks less surely
         (measured: 96.5 % top-1 agreement at 60k re-ranking 100 of the 7500 filtered rows).
+
+        ``graph``: walk an HNSW graph first; ``robot_graph``: the one robot filtered on has
+        its own partial graph, planned for this query's robot (see _shortlist).
         """
         code = self._projection.codes(query[None])[0]
         base = max(self.rerank, 2 * n)
         ef = self.ef_factor * base
         shortlist = max(base, self.filtered_rerank) if selective else base
-        if ef <= MAX_EF_SEARCH and self._estimated_rows() >= self.exact_codes_below:
-            rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
+        if ef <= MAX_EF_SEARCH and graph:
+            rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef,
+                                         robot_graph=robot_graph)
             if full:
                 return rows, False
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
 
-    def _estimated_rows(self) -> float:
-        """The planner's row estimate of keyframes (cheap: no count)."""
-        row = self._conn.execute("SELECT reltuples FROM pg_class WHERE relname = 'keyframes' "
-                                 "AND relkind = 'r'").fetchone()
-        return float(row[0]) if row and row[0] is not None else 0.0
+    def _graphs(self, robots: Sequence[str] | None) -> tuple[bool, bool]:
+        """(walk a graph first, the robot filtered on has its own graph): one round trip.
+
+        A large map (planner estimate, no count) walks the fleet graph; a filter to one
+        robot with a partial graph walks that one at any map size.
+        """
+        robot = robots[0] if robots is not None and len(set(robots)) == 1 else None
+        row = self._conn.execute(
+            "SELECT (SELECT reltuples FROM pg_class WHERE relname = 'keyframes' AND "
+            "relkind = 'r'), to_regclass(%s::text) IS NOT NULL",
+            (None if robot is None else robot_index_name(robot),)).fetchone()
+        rows = float(row[0]) if row and row[0] is not None else 0.0
+        own = bool(row and row[1])
+        return own or rows >= self.exact_codes_below, own
 
     def _shortlist(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
-                   shortlist: int, sql: str, params: list[object], ef: int | None
-                   ) -> tuple[list[Match], bool]:
+                   shortlist: int, sql: str, params: list[object], ef: int | None, *,
+                   robot_graph: bool = False) -> tuple[list[Match], bool]:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
         ``ef`` None scans the filtered rows' codes exactly instead of walking the HNSW graph.
+        ``robot_graph``: walk the filtered robot's partial graph. Never a prepared statement,
+        so the server plans each query with its robot and can prove the index's predicate
+        (psycopg prepares a query run 5 times, and the server may then reuse a generic plan,
+        which cannot use a partial index); sorting is disabled for the plan, because the
+        planner prices a sort of a few thousand rows' codes below pgvector's graph scan (on
+        a 1400-row map it chose the sort), while the graph is what keeps the filter fast.
         """
         with self._conn.transaction():
             if ef is None:
                 self._conn.execute('SET LOCAL enable_indexscan = off')
             else:
-                self._conn.execute(f'SET LOCAL hnsw.ef_search = {int(ef)}')
+                self._conn.execute(graph_settings(ef, robot_graph))
             window = shortlist if ef is None else max(ef, shortlist)
             rows = self._conn.execute(
-                'WITH cand AS (SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
-                f'WHERE true {sql} ORDER BY code <#> %b LIMIT %s), '
-                'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
-                f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
-                '(SELECT count(*) FROM cand) FROM short s JOIN keyframes k USING (id) '
-                'ORDER BY score DESC LIMIT %s',
-                [as_vector(code), *params, as_vector(code), window, shortlist,
-                 as_vector(query), n]).fetchall()
+                shortlist_sql(sql), shortlist_params(query, code, params, window, shortlist, n),
+                prepare=False if robot_graph else None).fetchall()
         passed = int(rows[0][-1]) if rows else 0
         # The graph's window is trusted only when the filter kept most of it: a selective
         # filter that still leaves a full shortlist is a biased one (measured: 89.5 % top-1
-        # agreement with a 12.5 % filter at 60k when only the count was checked).
+        # agreement with a 12.5 % filter at 60k when only the count was checked). A robot's
+        # partial graph holds only rows its filter passes: only the other filters cut it.
         full = passed >= (shortlist if ef is None else max(min(shortlist, ef), ef // 2))
         return [_match(r) for r in rows], full
 
@@ -732,6 +798,9 @@ class PostgresMap:
         usage = conn.execute('SELECT name, count(*), sum(length(data)) FROM attachments '
                              'GROUP BY name ORDER BY name').fetchall()
         version = conn.execute('SELECT max(version) FROM schema_version').fetchone()
+        graphs = {str(r[0]) for r in conn.execute(
+            "SELECT indexname FROM pg_indexes WHERE tablename = 'keyframes' AND "
+            'starts_with(indexname, %s)', (ROBOT_INDEX_PREFIX,))}
         return {
             'uri': self._uri,
             'count': sum(per_robot.values()),
@@ -745,7 +814,9 @@ class PostgresMap:
             'current_session': self.session,
             'schema_version': int(version[0]) if version and version[0] is not None else 0,
             'index': {'kind': 'hnsw-pca', 'code_dim': int(self._projection.components.shape[0]),
-                      'projection_version': self._projection.version},
+                      'projection_version': self._projection.version,
+                      'robot_indexes': sorted(str(r) for r in per_robot
+                                              if robot_index_name(str(r)) in graphs)},
             'attachments': {str(n): {'keyframes': int(c), 'bytes': int(b or 0)}
                             for n, c, b in usage},
         }
@@ -787,6 +858,38 @@ def _refused(what: str) -> Iterator[None]:
         msg = (f'{what}: {str(err).splitlines()[0]} (a robot role writes only as its own '
                'robot; dad_ros map grant registers it)')
         raise MapError(msg) from None
+
+
+def graph_settings(ef: int, robot_graph: bool) -> str:
+    """SET LOCAL statements of a graph walk (no sort, for a robot's graph: see _shortlist)."""
+    return f'SET LOCAL hnsw.ef_search = {int(ef)}' + (
+        '; SET LOCAL enable_sort = off' if robot_graph else '')
+
+
+def shortlist_sql(filters: str) -> str:
+    """The two-stage query: a window of rows by code, its best re-ranked on descriptors.
+
+    Parameters (shortlist_params): code, the filters', code, window, shortlist, query, n.
+    The last column counts the window's rows that passed the filters.
+    """
+    return ('WITH cand AS (SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
+            f'WHERE true {filters} ORDER BY code <#> %b LIMIT %s), '
+            'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
+            f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
+            '(SELECT count(*) FROM cand) FROM short s JOIN keyframes k USING (id) '
+            'ORDER BY score DESC LIMIT %s')
+
+
+def shortlist_params(query: NDArray[np.float32], code: NDArray[np.float32],
+                     filters: Sequence[object], window: int, shortlist: int,
+                     n: int) -> list[object]:
+    """The parameters of shortlist_sql, in order."""
+    return [as_vector(code), *filters, as_vector(code), window, shortlist, as_vector(query), n]
+
+
+def robot_index_name(robot: str) -> str:
+    """The name of one robot's partial graph (a hash: robot names are free text)."""
+    return ROBOT_INDEX_PREFIX + hashlib.blake2b(robot.encode(), digest_size=8).hexdigest()
 
 
 def _has_vector(conn: psycopg.Connection[TupleRow]) -> bool:

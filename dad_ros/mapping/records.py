@@ -95,6 +95,8 @@ class IndexStats(TypedDict, total=False):
     settings: JsonDict
     code_dim: int
     projection_version: int
+    #: The fleet map's robots with their own partial graph (fast robot filters).
+    robot_indexes: list[str]
 
 
 class MapStats(TypedDict, total=False):

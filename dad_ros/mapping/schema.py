@@ -114,6 +114,17 @@ _V3 = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw '
 INDEX_SQL = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw '
              '(code vector_ip_ops) WITH (m = 16, ef_construction = 200)')
 
+#: One robot's partial HNSW index (a name and a robot literal go in). pgvector 0.6.2 filters
+#: after its graph scan, so a robot filter over the fleet graph keeps too few rows and the
+#: map falls back to scanning that robot's codes exactly; a graph of only that robot's rows
+#: answers its filter with a full window. Built with the fleet index (bulk load, refit,
+#: ``dad_ros map compact --robot-indexes``), never by a migration: building graphs of a
+#: large map inside a robot's open would take minutes.
+ROBOT_INDEX_SQL = ('CREATE INDEX IF NOT EXISTS {} ON keyframes USING hnsw '
+                   '(code vector_ip_ops) WITH (m = 16, ef_construction = 200) WHERE robot = {}')
+#: Name prefix of the robots' partial indexes (the rest hashes the robot's name).
+ROBOT_INDEX_PREFIX = 'keyframes_code_robot_'
+
 # Full descriptors are float noise to pglz: stored out of line uncompressed, the re-rank reads
 # them without a decompression attempt each.
 _V4 = """
