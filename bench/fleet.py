@@ -5,17 +5,21 @@ as queries), not random vectors. Two robots share the map: one keyframe in eight
 robot b, so a query restricted to robot b is a 12.5 % filter, the case where pgvector 0.6.2's
 post-HNSW filtering loses matches unless the map falls back (it does: widened ef_search, then
 an exact scan of the filtered rows). Agreement is the fraction of queries whose top-1 equals
-exact search's over the same rows. The writer section times durable adds (one transaction
-and WAL fsync each) with ~300 KB of features from 2 processes at once.
+exact search's over the same rows. The queries run twice: before robot b has its own partial
+HNSW graph (the map as it was before robot graphs), then after it is built (timed apart).
+The writer section times durable adds (one transaction and WAL fsync each) with ~300 KB of
+features from 2 processes at once.
 
 Usage: python bench/fleet.py [--size 10000] [--dim 8448] [--queries 200] [--adds 100]
-       [--uri postgresql://...]  (default: a server started in a temp dir, removed after)
+       [--robot-index-min-rows N] [--uri postgresql://...]
+       (default: a server started in a temp dir, removed after)
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import statistics
 import subprocess
 import sys
@@ -32,7 +36,9 @@ from dad_ros.mapping.postgres import (  # noqa: E402
     EF_FACTOR,
     FILTERED_RERANK,
     RERANK,
+    ROBOT_INDEX_MIN_ROWS,
     PostgresMap,
+    robot_index_name,
 )
 from dad_ros.mapping.server import PgServer  # noqa: E402
 
@@ -40,11 +46,15 @@ EVERY_B = 8
 
 
 def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
-    """Bulk-load n keyframes (robot b every EVERY_B-th); row ids, load s, PCA + index s."""
+    """Bulk-load n keyframes (robot b every EVERY_B-th); row ids, load s, PCA + index s.
+
+    No robot graphs yet (robot_graphs builds them after the queries before them).
+    """
     ids = [0] * n
     t0 = time.perf_counter()
     with PostgresMap.open(uri, gen.dim, robot='a') as a, \
-            PostgresMap.open(uri, gen.dim, robot='b') as b, a.index_deferred():
+            PostgresMap.open(uri, gen.dim, robot='b') as b:
+        a._drop_code_indexes()  # bulk load unindexed: the refit below builds the graphs once
         for start in range(0, n, CHUNK):
             rows = gen.chunk(start, min(CHUNK, n - start))
             idx = np.arange(start, start + len(rows))
@@ -54,10 +64,20 @@ def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
                 for row, key in zip(idx[sel], got, strict=True):
                     ids[int(row)] = key
         t1 = time.perf_counter()
-    t2 = time.perf_counter()
     with PostgresMap.open(uri, gen.dim, robot='a', session=False) as a:
-        a.refit_projection(sample=5000)  # the fleet PCA, then the HNSW build
-    return ids, t1 - t0, (t2 - t1) + (time.perf_counter() - t2)
+        a.robot_index_min_rows = n + 1  # built after the queries without them
+        a.refit_projection(sample=5000)  # the fleet PCA, then the fleet HNSW build
+        a._conn.execute('ANALYZE keyframes')
+    return ids, t1 - t0, time.perf_counter() - t1
+
+
+def robot_graphs(uri: str, min_rows: int) -> tuple[list[str], float]:
+    """Build the robot graphs the map calls for: the robots given one, seconds."""
+    t0 = time.perf_counter()
+    with PostgresMap.open(uri, robot='a', session=False) as a:
+        a.robot_index_min_rows = min_rows
+        robots = a.build_robot_indexes()
+    return robots, time.perf_counter() - t0
 
 
 def exact_top1(gen: Generator, n: int, queries: np.ndarray,
@@ -77,38 +97,73 @@ def exact_top1(gen: Generator, n: int, queries: np.ndarray,
     return arg, best
 
 
+def index_scans(fleet: PostgresMap, name: str) -> int:
+    """How often the server scanned index ``name`` (0 when it does not exist)."""
+    fleet._conn.execute('SELECT pg_stat_force_next_flush()')
+    row = fleet._conn.execute('SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = '
+                              '%s', (name,)).fetchone()
+    return int(row[0]) if row else 0
+
+
 def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
-                  configs: list[tuple[int, int, int]]) -> dict:
+                  configs: list[tuple[int, int, int]], truths: dict) -> dict:
     """Query p50/p95 and top-1 agreement, unfiltered and restricted to robot b.
 
     Each config (re-rank rows, ef_search per row, filtered re-rank rows) runs over the same
     map and queries, interleaved query by query, so their ratios share the machine's load.
+    ``truths``: exact top-1 per filter, filled on the first call and reused.
     """
     queries, _ = gen.queries(n, count)
     out = {}
+    name = robot_index_name('b')
+    variants = configs
     with PostgresMap.open(uri, gen.dim, robot='b', session=False) as fleet:
         for label, robots in (('all', None), ('robot b (12.5 %)', ['b'])):
-            truth, best = exact_top1(gen, n, queries, robots is not None)
-            times: dict[tuple[int, int, int], list[float]] = {c: [] for c in configs}
-            hits = dict.fromkeys(configs, 0)
-            gaps: dict[tuple[int, int, int], list[float]] = {c: [] for c in configs}
+            if label not in truths:
+                truths[label] = exact_top1(gen, n, queries, robots is not None)
+            truth, best = truths[label]
+            times: dict[tuple[int, int, int], list[float]] = {v: [] for v in variants}
+            hits = dict.fromkeys(variants, 0)
+            gaps: dict[tuple[int, int, int], list[float]] = {v: [] for v in variants}
+            scans = index_scans(fleet, name)
             for q, row, score in zip(queries, truth, best, strict=True):
-                for config in configs:
-                    fleet.rerank, fleet.ef_factor, fleet.filtered_rerank = config
+                for variant in variants:
+                    fleet.rerank, fleet.ef_factor, fleet.filtered_rerank = variant
                     t0 = time.perf_counter()
                     found = fleet.search(q, 1, robots=robots)
-                    times[config].append(time.perf_counter() - t0)
+                    times[variant].append(time.perf_counter() - t0)
                     hit = bool(found) and found[0].id == ids[int(row)]
-                    hits[config] += hit
+                    hits[variant] += hit
                     if not hit:  # how far below exact search's top-1 the answer scored
-                        gaps[config].append(float(score) - (found[0].score if found else 0.0))
-            for config in configs:
-                got = sorted(times[config])
-                out[label, config] = {'p50_ms': 1e3 * statistics.median(got),
-                                      'p95_ms': 1e3 * got[int(0.95 * (len(got) - 1))],
-                                      'top1_agreement': hits[config] / len(queries),
-                                      'miss_gaps': sorted(gaps[config])}
+                        gaps[variant].append(float(score) - (found[0].score if found else 0.0))
+            print(f'{label}: robot b\'s graph scanned {index_scans(fleet, name) - scans} times '
+                  f'in {len(queries) * len(configs)} searches with it')
+            for variant in variants:
+                got = sorted(times[variant])
+                out[label, variant] = {'p50_ms': 1e3 * statistics.median(got),
+                                       'p95_ms': 1e3 * got[int(0.95 * (len(got) - 1))],
+                                       'top1_agreement': hits[variant] / len(queries),
+                                       'miss_gaps': sorted(gaps[variant])}
+        explain(fleet, queries[0])
     return out
+
+
+def explain(fleet: PostgresMap, q: np.ndarray) -> None:
+    """Print the scan nodes of one filtered query's plan, as PostgresMap sends it."""
+    from dad_ros.mapping.postgres import _filters, graph_settings, shortlist_params, shortlist_sql
+
+    sql, params = _filters((), None, None, None, ['b'])
+    code = fleet.projection.codes(q[None])[0]
+    window = fleet.ef_factor * max(fleet.rerank, 8)
+    with fleet._conn.transaction():  # the graph walk as search() plans it (exact: on a miss)
+        fleet._conn.execute(graph_settings(window, robot_graph=fleet._graphs(['b'])[1]))
+        rows = fleet._conn.execute(
+            'EXPLAIN (ANALYZE, BUFFERS) ' + shortlist_sql(sql),
+            shortlist_params(q, code, params, window, max(window, fleet.filtered_rerank), 4),
+            prepare=False).fetchall()
+    for (line,) in rows:
+        if 'Scan' in line or 'Execution Time' in line or 'Planning Time' in line:
+            print('plan:', line.strip()[:160])
 
 
 def _writer(uri: str, robot: str, dim: int, adds: int, feature_bytes: int,
@@ -152,6 +207,16 @@ def writers_bench(uri: str, dim: int, adds: int, feature_bytes: int = 300_000,
     return {'adds_per_s_total': 2 * adds / wall, 'per_writer_s': walls}
 
 
+def report(rows: dict, phase: str) -> None:
+    """One line per filter and setting."""
+    for (label, config), row in rows.items():
+        print(f'query {label} {":".join(map(str, config))} ({phase}): p50 {row["p50_ms"]:.1f} '
+              f'ms, p95 {row["p95_ms"]:.1f} ms, '
+              f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %'
+              + (f'; misses score {", ".join(f"{g:.2g}" for g in row["miss_gaps"])} '
+                 'below exact top-1' if row['miss_gaps'] else ''))
+
+
 def cpu_name() -> str:
     text = subprocess.run(['lscpu'], capture_output=True, text=True, check=False).stdout
     for line in text.splitlines():
@@ -171,9 +236,12 @@ def main() -> int:
                         help='search settings to compare, RERANK:EF_FACTOR:FILTERED_RERANK,...')
     parser.add_argument('--baseline-tree', default=None,
                         help="also time the writers with this checkout's dad_ros, alternating")
+    parser.add_argument('--robot-index-min-rows', type=int, default=ROBOT_INDEX_MIN_ROWS,
+                        help='robots with this many keyframes get their own graph')
     parser.add_argument('--uri', default=None, help='an existing fleet map database (empty)')
     args = parser.parse_args()
-    print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d')
+    print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d; '
+          f'{os.getloadavg()[0]:.1f} load average')
     root = None
     uri = args.uri
     if uri is None:
@@ -190,13 +258,14 @@ def main() -> int:
         for text in args.configs.split(','):
             rerank, ef_factor, filtered = (int(v) for v in text.split(':'))
             configs.append((rerank, ef_factor, filtered))
-        rows = queries_bench(uri, gen, args.size, ids, args.queries, configs)
-        for (label, config), row in rows.items():
-            print(f'query {label} {":".join(map(str, config))}: p50 {row["p50_ms"]:.1f} ms, '
-                  f'p95 {row["p95_ms"]:.1f} ms, '
-                  f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %'
-                  + (f'; misses score {", ".join(f"{g:.2g}" for g in row["miss_gaps"])} '
-                     'below exact top-1' if row['miss_gaps'] else ''))
+        truths: dict = {}
+        for phase in ('before robot graphs', 'with robot graphs'):
+            if phase != 'before robot graphs':
+                indexed, robot_s = robot_graphs(uri, args.robot_index_min_rows)
+                print(f'robot graphs ({", ".join(indexed) or "none"}) built in {robot_s:.1f} s')
+            print(f'{phase}: {os.getloadavg()[0]:.1f} load average')
+            report(queries_bench(uri, gen, args.size, ids, args.queries, configs, truths),
+                   phase)
         trees = [(None, 'this checkout')]
         if args.baseline_tree:
             trees.insert(0, (args.baseline_tree, args.baseline_tree))
