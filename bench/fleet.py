@@ -137,7 +137,7 @@ def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
                     if not hit:  # how far below exact search's top-1 the answer scored
                         gaps[variant].append(float(score) - (found[0].score if found else 0.0))
             print(f'{label}: robot b\'s graph scanned {index_scans(fleet, name) - scans} times '
-                  f'in {len(queries) * len(configs)} searches with it')
+                  f'in {len(queries) * len(configs)} searches')
             for variant in variants:
                 got = sorted(times[variant])
                 out[label, variant] = {'p50_ms': 1e3 * statistics.median(got),
