@@ -11,10 +11,14 @@ import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from dad_ros.mapping.server import PgServer
+
+if TYPE_CHECKING:
+    from dad_ros.mapping.postgres import PostgresMap
 
 _NAMES = itertools.count()
 
@@ -76,3 +80,12 @@ def fleet_uri(fleet_server: PgServer) -> str:
 def as_role(uri: str, role: str) -> str:
     """The same database URI, connecting as ``role``."""
     return uri.replace('postgresql://postgres@', f'postgresql://{role}@', 1)
+
+
+def index_scans(fleet: PostgresMap, name: str) -> int:
+    """How often the server has scanned index ``name`` (this backend's counts flushed first)."""
+    fleet._conn.execute('SELECT pg_stat_force_next_flush()')
+    row = fleet._conn.execute('SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = '
+                              '%s', (name,)).fetchone()
+    assert row is not None
+    return int(row[0])

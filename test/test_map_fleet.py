@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+from fleet_support import index_scans
 from test_map_helpers import DIM, descriptors, noisy
 
 from dad_ros.cli import main
@@ -71,15 +72,6 @@ def _exact_ids(x: np.ndarray, ids: list[int], q: np.ndarray, k: int) -> list[int
     return np.array(ids)[np.argsort(-(x @ q))[:k]].tolist()
 
 
-def _index_scans(m: PostgresMap, name: str) -> int:
-    """How often the server has scanned index ``name`` (this backend's counts flushed first)."""
-    m._conn.execute('SELECT pg_stat_force_next_flush()')
-    row = m._conn.execute('SELECT idx_scan FROM pg_stat_user_indexes WHERE indexrelname = %s',
-                          (name,)).fetchone()
-    assert row is not None
-    return int(row[0])
-
-
 def test_a_robot_filter_walks_the_robots_own_graph(fleet_uri) -> None:
     x, ids_a, ids_b = _two_robots(fleet_uri, 1000, 400)  # robot b: 29 % of the rows
     xb = x[1000:]
@@ -100,10 +92,10 @@ def test_a_robot_filter_walks_the_robots_own_graph(fleet_uri) -> None:
                                    prepare=False).fetchone()
         assert plan is not None and f'"Index Name": "{name}"' in json.dumps(plan[0])
         # and every search uses it, also past psycopg's and the server's plan-cache thresholds
-        before = _index_scans(m, name)
+        before = index_scans(m, name)
         for q in [*queries, *queries]:
             assert [r.id for r in m.search(q, 5, robots=['b'])] == _exact_ids(xb, ids_b, q, 5)
-        assert _index_scans(m, name) - before >= 2 * len(queries)
+        assert index_scans(m, name) - before >= 2 * len(queries)
         # another filter on top (the robot graph's window is cut only by it) and a large k
         q = queries[3]
         old = [r.id for r in m.search(q, 5, robots=['b'], max_stamp=199.0)]

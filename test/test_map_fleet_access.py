@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
-from fleet_support import as_role
-from test_map_helpers import DIM, descriptors
+from fleet_support import as_role, index_scans
+from test_map_helpers import DIM, descriptors, noisy
 
 from dad_ros.cli import main
 from dad_ros.mapping import MapError
-from dad_ros.mapping.postgres import PostgresMap
+from dad_ros.mapping.postgres import PostgresMap, robot_index_name
 
 
 @pytest.fixture
@@ -64,3 +65,21 @@ def test_a_robot_cannot_insert_or_delete_as_another(fleet) -> None:
 def test_an_unregistered_robot_role_is_told_to_run_grant(fleet) -> None:
     with pytest.raises(MapError, match='dad_ros map grant'):
         PostgresMap.open(as_role(fleet, 'robot_a1'), DIM, robot='nobody')
+
+
+def test_a_robot_role_walks_another_robots_graph(fleet) -> None:
+    x = descriptors(700, seed=4)
+    for robot, rows in (('a1', x[:400]), ('a2', x[400:])):  # a1 57 % of the map, a2 43 %
+        with PostgresMap.open(fleet, DIM, robot=robot) as m, m.index_deferred():
+            m.add_many(rows, np.arange(len(rows), dtype=float))
+    with PostgresMap.open(fleet, DIM, robot='operator', session=False) as operator:
+        operator.robot_index_min_rows = 300
+        assert operator.build_robot_indexes() == ['a1', 'a2']
+        ids_a1 = [r.id for r in operator.records() if r.robot == 'a1']
+    name = robot_index_name('a1')
+    with PostgresMap.open(as_role(fleet, 'robot_a2'), DIM, session=False) as a2:
+        before = index_scans(a2, name)
+        for q in noisy(x[:400:40], seed=6):  # under row-level security, as a robot's node
+            exact = np.array(ids_a1)[np.argsort(-(x[:400] @ q))[:5]].tolist()
+            assert [r.id for r in a2.search(q, 5, robots=['a1'])] == exact
+        assert index_scans(a2, name) - before >= 10
