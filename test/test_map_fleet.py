@@ -102,6 +102,13 @@ def test_a_robot_filter_walks_the_robots_own_graph(fleet_uri) -> None:
         assert old == _exact_ids(xb[:200], ids_b[:200], q, 5)
         assert len(m.search(q, 10, robots=['b'])) == 10
         assert sorted(r.id for r in m.search(q, 400, robots=['b'])) == ids_b
+        # what a failed concurrent build leaves: an invalid graph, not walked, then rebuilt
+        m._conn.execute('UPDATE pg_index SET indisvalid = false WHERE indexrelid = %s::regclass',
+                        (name,))
+        assert m._graphs(['b']) == (False, False)
+        assert any('invalid keyframe indexes' in p for p in m.verify())
+        assert m.build_robot_indexes(concurrently=True) == ['b']
+        assert m._graphs(['b']) == (True, True) and m.verify() == []
 
 
 def test_a_robot_added_after_the_robot_graphs_falls_back_to_exact(fleet_uri) -> None:

@@ -156,7 +156,7 @@ def _compact(args: argparse.Namespace) -> int:
 
         with PostgresMap.open(args.path, session=False) as fleet:
             if args.robot_indexes:
-                robots = fleet.build_robot_indexes()
+                robots = fleet.build_robot_indexes(concurrently=True)  # writers go on
                 print(f"robots with their own index in {args.path}: "
                       f"{', '.join(robots) or 'none'}")
                 return 0

@@ -460,17 +460,26 @@ class PostgresMap:
         self._conn.execute(INDEX_SQL)
         self.build_robot_indexes()
 
-    def build_robot_indexes(self) -> list[str]:
+    def build_robot_indexes(self, concurrently: bool = False) -> list[str]:
         """Build the partial HNSW graph of each robot that needs one; the robots that have one.
 
         A robot needs one when it holds at least ``robot_index_min_rows`` keyframes (fewer
         scan exactly in a few ms) and at most ROBOT_INDEX_MAX_SHARE of the map. Existing
         graphs are kept; a robot that grows later gets its own at the next build (until then
         its filter takes the exact fallback). Needs the table owner (the operator).
+        ``concurrently``: writers go on during the build (a live map); an invalid graph a
+        failed concurrent build left is dropped and built again.
         """
         from psycopg import sql
 
         self._writable()
+        if concurrently:
+            for (name,) in self._conn.execute(
+                    'SELECT c.relname FROM pg_index i JOIN pg_class c ON c.oid = i.indexrelid '
+                    "WHERE i.indrelid = 'keyframes'::regclass AND NOT i.indisvalid AND "
+                    'starts_with(c.relname, %s)', (ROBOT_INDEX_PREFIX,)).fetchall():
+                self._conn.execute(sql.SQL('DROP INDEX CONCURRENTLY IF EXISTS {}').format(
+                    sql.Identifier(str(name))))
         counts = self._conn.execute('SELECT robot, count(*) FROM keyframes GROUP BY robot '
                                     'ORDER BY robot').fetchall()
         total = sum(int(c) for _, c in counts)
@@ -478,7 +487,8 @@ class PostgresMap:
                   <= ROBOT_INDEX_MAX_SHARE * total]
         for robot in wanted:
             self._conn.execute(sql.SQL(ROBOT_INDEX_SQL).format(
-                sql.Identifier(robot_index_name(robot)), sql.Literal(robot)))
+                concurrently=sql.SQL('CONCURRENTLY' if concurrently else ''),
+                name=sql.Identifier(robot_index_name(robot)), robot=sql.Literal(robot)))
         return wanted
 
     def _fresh_projection(self) -> None:
@@ -610,7 +620,8 @@ class PostgresMap:
         robot = robots[0] if robots is not None and len(set(robots)) == 1 else None
         row = self._conn.execute(
             "SELECT (SELECT reltuples FROM pg_class WHERE relname = 'keyframes' AND "
-            "relkind = 'r'), to_regclass(%s::text) IS NOT NULL",
+            "relkind = 'r'), EXISTS (SELECT 1 FROM pg_index WHERE indexrelid = "
+            'to_regclass(%s::text) AND indisvalid)',
             (None if robot is None else robot_index_name(robot),)).fetchone()
         rows = float(row[0]) if row and row[0] is not None else 0.0
         own = bool(row and row[1])

@@ -120,8 +120,9 @@ INDEX_SQL = ('CREATE INDEX IF NOT EXISTS keyframes_code ON keyframes USING hnsw 
 #: answers its filter with a full window. Built with the fleet index (bulk load, refit,
 #: ``dad_ros map compact --robot-indexes``), never by a migration: building graphs of a
 #: large map inside a robot's open would take minutes.
-ROBOT_INDEX_SQL = ('CREATE INDEX IF NOT EXISTS {} ON keyframes USING hnsw '
-                   '(code vector_ip_ops) WITH (m = 16, ef_construction = 200) WHERE robot = {}')
+ROBOT_INDEX_SQL = ('CREATE INDEX {concurrently} IF NOT EXISTS {name} ON keyframes USING hnsw '
+                   '(code vector_ip_ops) WITH (m = 16, ef_construction = 200) '
+                   'WHERE robot = {robot}')
 #: Name prefix of the robots' partial indexes (the rest hashes the robot's name).
 ROBOT_INDEX_PREFIX = 'keyframes_code_robot_'
 
