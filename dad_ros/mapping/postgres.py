@@ -88,7 +88,8 @@ FILTERED_RERANK = 150
 EXACT_CODES_BELOW = 50_000
 #: A robot gets its own partial HNSW graph from this many keyframes: fewer are scanned
 #: exactly in a few ms (EXPLAIN ANALYZE at 20k: 7.9 ms for 2500 rows), while at 100k the
-#: exact scan of a 12.5 % robot's 12.5k rows took 21-24 ms p50 (bench/fleet.py).
+#: exact scan of a 12.5 % robot's 12.5k rows took 15-28 ms p50, its own graph 6-9 ms (four
+#: runs of bench/fleet.py; the graph's share is mostly the re-rank, so about constant).
 ROBOT_INDEX_MIN_ROWS = 5000
 #: ... when it holds at most this share of the map: a robot holding most of it keeps most of
 #: the fleet graph's window through its filter, which the half-window check trusts (the
