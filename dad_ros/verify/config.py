@@ -105,6 +105,21 @@ class VerifyConfig:
             (tuning pair f11-true-008).
         both_directions: when query -> match finds no acceptable pose, verify match -> query
             (the query's depth, the match's pixels) and invert the result.
+        two_sided: when every PnP and Kabsch estimate is rejected, re-match around each first
+            pose (that passes the `guided_*` gates) in both images and refine it over both
+            sides' 3-D matches at once (match depth into the query, query depth into the
+            match). Off until measured (docs/verify.md).
+        essential: when every PnP and Kabsch estimate is rejected, estimate the pose from all
+            ratio-test matches (essential matrix, `dad_ros.verify.essential`), its scale from
+            the matches with depth on either side, refined over both sides' 3-D matches. For
+            sparse depth; off until measured (docs/verify.md).
+        essential_iterations: its RANSAC iterations (upper bound): few of the matches of a
+            hard pair are right, and a 5-point sample needs all five right.
+        essential_px: the essential matrix RANSAC's inlier threshold (Sampson), pixels.
+        essential_min_depths: matches with depth (on either side, rays meeting at
+            `essential_parallax_deg` or more) needed to fix the metric scale.
+        essential_parallax_deg: a match whose rays meet at a smaller angle does not vote on
+            the scale (it triangulates to any depth).
 
     """
 
@@ -146,6 +161,12 @@ class VerifyConfig:
     guided_min_inliers: int = 8
     guided_min_spread: float = 0.03
     both_directions: bool = True
+    two_sided: bool = False
+    essential: bool = False
+    essential_iterations: int = 10000
+    essential_px: float = 1.5
+    essential_min_depths: int = 8
+    essential_parallax_deg: float = 1.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -178,6 +199,10 @@ class VerifyConfig:
             (0 < self.guided_ratio <= 1, 'guided_ratio must be within (0, 1]'),
             (self.guided_min_inliers >= 4, 'guided_min_inliers must be at least 4'),
             (self.guided_min_spread >= 0, 'guided_min_spread must be >= 0'),
+            (self.essential_px > 0, 'essential_px must be positive'),
+            (self.essential_iterations >= 10, 'essential_iterations must be at least 10'),
+            (self.essential_min_depths >= 1, 'essential_min_depths must be at least 1'),
+            (self.essential_parallax_deg >= 0, 'essential_parallax_deg must be >= 0'),
             (self.cov_floor_t_m > 0 and self.cov_floor_r_rad > 0,
              'cov_floor_t_m and cov_floor_r_rad must be positive (never a singular covariance)'),
         ]

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert, se3_exp
+from dad_ros.verify import essential as ess
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.edge import LoopEdge
 from dad_ros.verify.features import Features
@@ -504,6 +505,129 @@ class _Context:
         est = _Context(self.query, self.match, cfg, pairs).pnp()
         return dataclasses.replace(est, method=f'guided {first.method}')
 
+    def essential(self) -> list[Estimate]:
+        """Essential matrix on every match, scale from either side's depth, two-sided refinement.
+
+        With `cfg.two_sided`, also the re-matched estimate around that pose, when the essential
+        matrix' own inliers pass the `guided_*` gates (its 3-D inliers are often fewer).
+        """
+        cfg, q, m = self.cfg, self.query, self.match
+        if len(self.q_idx) < max(5, cfg.min_inliers):
+            return [self.failed('essential', f'too few matches ({len(self.q_idx)} < '
+                                             f'{max(5, cfg.min_inliers)})')]
+        k_m = m.intrinsics.matrix()
+        px_m = m.keypoints[self.m_idx].astype(np.float64)
+        px_q = q.keypoints[self.q_idx].astype(np.float64)
+        rel = ess.relative_pose(px_m, px_q, k_m, self.k, cfg.essential_px, cfg.confidence,
+                                cfg.essential_iterations)
+        if rel is None:
+            return [self.failed('essential', 'no essential matrix')]
+        t_qm, e_inl = rel
+        scale, votes = ess.metric_scale(
+            t_qm, ess.normalised(px_m[e_inl], k_m), ess.normalised(px_q[e_inl], self.k),
+            m.points[self.m_idx[e_inl], 2].astype(np.float64),
+            q.points[self.q_idx[e_inl], 2].astype(np.float64), cfg.essential_parallax_deg)
+        if votes < cfg.essential_min_depths:
+            return [self.failed('essential', f'too few depths for the scale ({votes} < '
+                                             f'{cfg.essential_min_depths})')]
+        t_qm[:3, 3] *= scale
+        out = [self.two_sided_from(t_qm, 'essential')]
+        spread = inlier_spread(px_q[e_inl], q.intrinsics.width, q.intrinsics.height,
+                               cfg.spread_trim)
+        if cfg.two_sided and e_inl.sum() >= cfg.guided_min_inliers \
+                and spread >= cfg.guided_min_spread:
+            seed = out[0].T_match_query if out[0].T_match_query is not None else invert(t_qm)
+            out.append(self.rematch_two_sided(seed, 'two-sided essential'))
+        return out
+
+    def two_sided_from(self, t_qm: NDArray[np.float64], method: str) -> Estimate:
+        """Inliers of both sides' 3-D matches at T_qm, refined, re-selected (wide first)."""
+        cfg = self.cfg
+        for factor in (3.0, 2.0, 1.0, 1.0):  # the essential scale is only a median
+            inl = self._two_sided_inliers(t_qm, factor * cfg.reproj_px)
+            if len(inl) < 4:
+                return self.failed(method, f'no pose ({method})')
+            t_qm = self._two_sided(inl).refine(t_qm)
+        inl = self._two_sided_inliers(t_qm, cfg.reproj_px)
+        if len(inl) < 4 or not np.all(np.isfinite(t_qm)):
+            return self.failed(method, f'no pose ({method})')
+        info = self._two_sided(inl).information(t_qm)
+        raw = None if info is None else _covariance_from_information(info, 1.0)
+        return self.finish_matches(method, invert(t_qm), inl, raw)
+
+    def guided_two_sided(self, first: Estimate) -> Estimate:
+        """Re-match around `first` in both images, then refine over both sides' 3-D matches.
+
+        Match points with depth are searched for around their projection into the query and
+        query points with depth around theirs into the match; with the first matches, each
+        query keypoint keeps its first match.
+        """
+        cfg = self.cfg
+        if (first.T_match_query is None or first.inliers < cfg.guided_min_inliers
+                or first.spread < cfg.guided_min_spread):
+            return self.failed('two-sided', 'no first pose to guide matching')
+        return self.rematch_two_sided(first.T_match_query, f'two-sided {first.method}')
+
+    def rematch_two_sided(self, t_match_query: NDArray[np.float64], method: str) -> Estimate:
+        """Guided matches in both images around a pose, then `two_sided_from` on them all."""
+        cfg, q, m = self.cfg, self.query, self.match
+        t_qm = invert(t_match_query)
+        fq, fm = guided_matches(q, m, t_qm, self.k, cfg.guided_window_px, cfg.guided_ratio,
+                                self.distances)
+        back = None if self.distances is None else self.distances.T
+        rm, rq = guided_matches(m, q, t_match_query, m.intrinsics.matrix(),
+                                cfg.guided_window_px, cfg.guided_ratio, back)
+        q_all = np.concatenate([fq, rq, self.q_idx])
+        m_all = np.concatenate([fm, rm, self.m_idx])
+        _, keep = np.unique(q_all, return_index=True)
+        ctx = _Context(q, m, cfg, (q_all[keep], m_all[keep]), self.distances)
+        return ctx.two_sided_from(t_qm, method)
+
+    def _two_sided_inliers(self, t_qm: NDArray[np.float64], px: float) -> NDArray[np.int64]:
+        err = ess.residual_px(t_qm, self.query, self.match, self.q_idx, self.m_idx)
+        return np.nonzero(np.nan_to_num(err, nan=np.inf) < px)[0]
+
+    def _two_sided(self, inl: NDArray[np.int64]) -> ess.TwoSided:
+        """The refinement model over matches `inl` (into q_idx / m_idx) of either side."""
+        q, m, cfg = self.query, self.match, self.cfg
+        qi, mi = self.q_idx[inl], self.m_idx[inl]
+        fwd = m.has_depth[mi]
+        forward = reverse = None
+        if fwd.any():
+            forward = _PnPModel(m.points[mi[fwd]].astype(np.float64),
+                                q.keypoints[qi[fwd]].astype(np.float64), self.k, cfg)
+        if (~fwd).any():
+            reverse = _PnPModel(q.points[qi[~fwd]].astype(np.float64),
+                                m.keypoints[mi[~fwd]].astype(np.float64),
+                                m.intrinsics.matrix(), cfg)
+        return ess.TwoSided(forward, reverse)
+
+    def finish_matches(self, method: str, t_match_query: NDArray[np.float64],
+                       inl: NDArray[np.int64], raw_cov: NDArray[np.float64] | None) -> Estimate:
+        """Measurements of a pose given inlier positions into (q_idx, m_idx), either side."""
+        cfg, q, m = self.cfg, self.query, self.match
+        qi, mi = self.q_idx[inl], self.m_idx[inl]
+        err = ess.residual_px(invert(t_match_query), q, m, qi, mi)
+        img = q.keypoints[qi].astype(np.float64)
+        both = q.has_depth[qi] & m.has_depth[mi]
+        checked = int(both.sum())
+        fraction, rms_m = 1.0, math.nan
+        if checked:
+            xm = m.points[mi[both]].astype(np.float64)
+            r = np.linalg.norm(_transform(t_match_query, q.points[qi[both]].astype(np.float64))
+                               - xm, axis=1)
+            agree = r < cfg.agree_dist_m + cfg.agree_dist_rel * xm[:, 2]
+            fraction = float(agree.mean())
+            if agree.any():
+                rms_m = float(math.sqrt(np.mean(r[agree] ** 2)))
+        with_depth = int((q.has_depth[self.q_idx] | m.has_depth[self.m_idx]).sum())
+        return Estimate(method=method, T_match_query=t_match_query, raw_covariance=raw_cov,
+                        matches=len(self.q_idx), matches_3d=with_depth, inliers=len(qi),
+                        spread=inlier_spread(img, q.intrinsics.width, q.intrinsics.height,
+                                             cfg.spread_trim), pixels=img,
+                        agree_checked=checked, agree_fraction=fraction,
+                        rms_px=float(math.sqrt(np.mean(err ** 2))), rms_m=rms_m)
+
     def kabsch(self, rng: np.random.Generator) -> Estimate:
         """3-point 3-D/3-D RANSAC on matches with depth on both sides, refined on inliers."""
         cfg = self.cfg
@@ -555,26 +679,41 @@ def hypotheses(query: Features, match: Features, cfg: VerifyConfig,
 
     Per direction (query -> match, then match -> query when `both_directions`): PnP and its
     guided re-estimate, then Kabsch and its guided re-estimate; of each two, the one with more
-    inliers first (the guided one on a tie), the other stays a candidate.
+    inliers first (the guided one on a tie), the other stays a candidate. With
+    `cfg.essential`, last, the essential-matrix pose of query -> match and its guided one.
     """
     directions = [(query, match, False)]
     if cfg.both_directions:
         directions.append((match, query, True))
     distances = None
+    first_context: _Context | None = None
+    firsts: list[Estimate] = []  # every first pose, as query -> match
     for q, m, backwards in directions:
         if distances is not None:  # the reverse direction: the same distances, transposed
             distances = np.ascontiguousarray(distances.T)
         ctx = _Context(q, m, cfg, distances=distances)
         distances = ctx.distances
+        first_context = first_context or ctx
         if len(ctx.q_idx) < 4:
             yield ctx.failed('pnp', f'too few matches ({len(ctx.q_idx)} < 4)')
             continue
         methods = ('pnp', 'kabsch') if cfg.kabsch_fallback else ('pnp',)
         for method in methods:
             first = ctx.pnp() if method == 'pnp' else ctx.kabsch(np.random.default_rng(seed))
+            firsts.append(reversed_estimate(first) if backwards else first)
             tries = [ctx.guided(first), first] if cfg.guided else [first]
             for est in sorted(tries, key=lambda e: -e.inliers):  # guided first on a tie
                 yield reversed_estimate(est) if backwards else est
+    if first_context is None:
+        return
+    if cfg.two_sided:  # both sides' depth at once, around every first pose, best first
+        for first in sorted(firsts, key=lambda e: -e.inliers):
+            yield first_context.guided_two_sided(first)
+    if cfg.essential:
+        tries = first_context.essential()
+        if cfg.guided:
+            tries.append(first_context.guided(tries[0]))
+        yield from sorted(tries, key=lambda e: -e.inliers)
 
 
 def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
