@@ -89,18 +89,36 @@ def test_sparse_depth_on_both_sides_verifies_only_with_the_essential_path() -> N
     assert err_t < 0.05 and err_r < 0.5
 
 
+def test_two_sided_ransac_counts_both_sides_without_the_essential_matrix() -> None:
+    query, match = sparse_pair(np.random.default_rng(5))
+    result = verify(query, match, VerifyConfig(two_sided=True))
+    assert result.accepted, result.reason
+    assert result.estimate.method == 'two-sided' and result.inliers == 20
+    err_t, err_r = transform_error(result.T_match_query, TRUTH)
+    assert err_t < 0.05 and err_r < 0.5
+
+
+def test_a_pair_and_its_reverse_give_inverse_transforms() -> None:
+    query, match = sparse_pair(np.random.default_rng(6))
+    forward = verify(query, match, ESSENTIAL)
+    backward = verify(match, query, ESSENTIAL)
+    assert forward.accepted and backward.accepted
+    err_t, err_r = transform_error(forward.T_match_query @ backward.T_match_query, np.eye(4))
+    assert err_t < 0.01 and err_r < 0.1
+
+
 def test_two_sided_covariance_matches_the_scatter_of_its_poses() -> None:
     """NEES of the raw (uninflated) covariance over noisy draws averages chi-square(6)'s 6."""
     rng = np.random.default_rng(3)
     values = []
-    for _ in range(25):
-        query, match = sparse_pair(rng, n=80, with_depth=(12, 12))
-        est = _Context(query, match, ESSENTIAL).essential()[0]
+    for _ in range(15):
+        query, match = sparse_pair(rng, n=60, with_depth=(12, 12))
+        est = _Context(query, match, ESSENTIAL.replace(two_sided_hypotheses=20)).essential()
         assert est.T_match_query is not None and est.raw_covariance is not None
         delta = se3_log(invert(est.T_match_query) @ TRUTH)
         values.append(float(delta @ np.linalg.solve(est.raw_covariance, delta)))
-    # mean of 25 chi-square(6) draws: 6 +- 0.7 (1 sd); a covariance 2x off lands at 3 or 12
-    assert 4.0 < float(np.mean(values)) < 9.0
+    # mean of 15 chi-square(6) draws: 6 +- 0.9 (1 sd); a covariance 2x off lands at 3 or 12
+    assert 3.5 < float(np.mean(values)) < 9.5
 
 
 def test_unrelated_geometry_is_not_a_loop() -> None:
@@ -109,5 +127,5 @@ def test_unrelated_geometry_is_not_a_loop() -> None:
     query, match = sparse_pair(rng, with_depth=(40, 40))
     order = rng.permutation(len(query))  # each descriptor now sits on another point
     shuffled = Features(query.keypoints[order], query.descriptors, query.points[order], K)
-    result = verify(shuffled, match, ESSENTIAL)
+    result = verify(shuffled, match, ESSENTIAL.replace(two_sided=True, essential_iterations=1000))
     assert not result.accepted

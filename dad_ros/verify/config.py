@@ -105,14 +105,17 @@ class VerifyConfig:
             (tuning pair f11-true-008).
         both_directions: when query -> match finds no acceptable pose, verify match -> query
             (the query's depth, the match's pixels) and invert the result.
-        two_sided: when every PnP and Kabsch estimate is rejected, re-match around each first
-            pose (that passes the `guided_*` gates) in both images and refine it over both
+        two_sided: when every PnP and Kabsch estimate is rejected, P3P RANSAC over both
             sides' 3-D matches at once (match depth into the query, query depth into the
-            match). Off until measured (docs/verify.md).
-        essential: when every PnP and Kabsch estimate is rejected, estimate the pose from all
-            ratio-test matches (essential matrix, `dad_ros.verify.essential`), its scale from
-            the matches with depth on either side, refined over both sides' 3-D matches. For
-            sparse depth; off until measured (docs/verify.md).
+            match), on the plain matches and after re-matching in both images around each
+            first pose that passes the `guided_*` gates. Off until measured (docs/verify.md).
+        two_sided_hypotheses: P3P samples of that re-estimate's RANSAC (from scratch, so a
+            wrong guiding pose does not carry over).
+        essential: when every other estimate is rejected, a pose from all ratio-test matches
+            (essential matrix, `dad_ros.verify.essential`), scaled by the matches with depth
+            on either side, guides re-matching in both images; the pose is then estimated
+            from scratch over both sides' 3-D matches. For sparse depth; off until measured
+            (docs/verify.md).
         essential_iterations: its RANSAC iterations (upper bound): few of the matches of a
             hard pair are right, and a 5-point sample needs all five right.
         essential_px: the essential matrix RANSAC's inlier threshold (Sampson), pixels.
@@ -162,11 +165,12 @@ class VerifyConfig:
     guided_min_spread: float = 0.03
     both_directions: bool = True
     two_sided: bool = False
+    two_sided_hypotheses: int = 200
     essential: bool = False
     essential_iterations: int = 10000
     essential_px: float = 1.5
-    essential_min_depths: int = 8
-    essential_parallax_deg: float = 1.0
+    essential_min_depths: int = 4
+    essential_parallax_deg: float = 0.5
 
     def __post_init__(self) -> None:
         checks = [
@@ -200,6 +204,7 @@ class VerifyConfig:
             (self.guided_min_inliers >= 4, 'guided_min_inliers must be at least 4'),
             (self.guided_min_spread >= 0, 'guided_min_spread must be >= 0'),
             (self.essential_px > 0, 'essential_px must be positive'),
+            (self.two_sided_hypotheses >= 1, 'two_sided_hypotheses must be at least 1'),
             (self.essential_iterations >= 10, 'essential_iterations must be at least 10'),
             (self.essential_min_depths >= 1, 'essential_min_depths must be at least 1'),
             (self.essential_parallax_deg >= 0, 'essential_parallax_deg must be >= 0'),

@@ -505,40 +505,40 @@ class _Context:
         est = _Context(self.query, self.match, cfg, pairs).pnp()
         return dataclasses.replace(est, method=f'guided {first.method}')
 
-    def essential(self) -> list[Estimate]:
-        """Essential matrix on every match, scale from either side's depth, two-sided refinement.
+    def essential(self) -> Estimate:
+        """A pose from the essential matrix of every match, scaled by either side's depth.
 
-        With `cfg.two_sided`, also the re-matched estimate around that pose, when the essential
-        matrix' own inliers pass the `guided_*` gates (its 3-D inliers are often fewer).
+        That pose only guides re-matching in both images (`rematch_two_sided`), when the
+        essential matrix' own inliers pass the `guided_*` gates; the estimate is the two-sided
+        RANSAC on the re-matched set.
         """
         cfg, q, m = self.cfg, self.query, self.match
         if len(self.q_idx) < max(5, cfg.min_inliers):
-            return [self.failed('essential', f'too few matches ({len(self.q_idx)} < '
-                                             f'{max(5, cfg.min_inliers)})')]
+            return self.failed('essential', f'too few matches ({len(self.q_idx)} < '
+                                            f'{max(5, cfg.min_inliers)})')
         k_m = m.intrinsics.matrix()
         px_m = m.keypoints[self.m_idx].astype(np.float64)
         px_q = q.keypoints[self.q_idx].astype(np.float64)
         rel = ess.relative_pose(px_m, px_q, k_m, self.k, cfg.essential_px, cfg.confidence,
                                 cfg.essential_iterations)
         if rel is None:
-            return [self.failed('essential', 'no essential matrix')]
+            return self.failed('essential', 'no essential matrix')
         t_qm, e_inl = rel
         scale, votes = ess.metric_scale(
             t_qm, ess.normalised(px_m[e_inl], k_m), ess.normalised(px_q[e_inl], self.k),
             m.points[self.m_idx[e_inl], 2].astype(np.float64),
             q.points[self.q_idx[e_inl], 2].astype(np.float64), cfg.essential_parallax_deg)
         if votes < cfg.essential_min_depths:
-            return [self.failed('essential', f'too few depths for the scale ({votes} < '
-                                             f'{cfg.essential_min_depths})')]
+            return self.failed('essential', f'too few depths for the scale ({votes} < '
+                                            f'{cfg.essential_min_depths})')
         t_qm[:3, 3] *= scale
-        out = [self.two_sided_from(t_qm, 'essential')]
         spread = inlier_spread(px_q[e_inl], q.intrinsics.width, q.intrinsics.height,
                                cfg.spread_trim)
-        if cfg.two_sided and e_inl.sum() >= cfg.guided_min_inliers \
-                and spread >= cfg.guided_min_spread:
-            seed = out[0].T_match_query if out[0].T_match_query is not None else invert(t_qm)
-            out.append(self.rematch_two_sided(seed, 'two-sided essential'))
-        return out
+        if e_inl.sum() < cfg.guided_min_inliers or spread < cfg.guided_min_spread:
+            return self.failed('essential', f'essential inliers clustered or few '
+                                            f'({int(e_inl.sum())}, spread {spread:.3f})')
+        # the scaled essential pose only guides: the pose is estimated again from scratch
+        return self.rematch_two_sided(invert(t_qm), 'essential')
 
     def two_sided_from(self, t_qm: NDArray[np.float64], method: str) -> Estimate:
         """Inliers of both sides' 3-D matches at T_qm, refined, re-selected (wide first)."""
@@ -581,7 +581,52 @@ class _Context:
         m_all = np.concatenate([fm, rm, self.m_idx])
         _, keep = np.unique(q_all, return_index=True)
         ctx = _Context(q, m, cfg, (q_all[keep], m_all[keep]), self.distances)
-        return ctx.two_sided_from(t_qm, method)
+        return ctx.two_sided_ransac(method, np.random.default_rng(0))  # deterministic
+
+    def two_sided_ransac(self, method: str, rng: np.random.Generator) -> Estimate:
+        """P3P RANSAC over both sides' 3-D matches (from scratch), then `two_sided_from`.
+
+        Samples come from one side at a time (match depth -> query pixels, or query depth ->
+        match pixels), scored on both; a wrong guiding pose does not carry over unless the
+        re-matched set agrees with it.
+        """
+        import cv2
+
+        cfg, q, m = self.cfg, self.query, self.match
+        fwd = np.nonzero(m.has_depth[self.m_idx])[0]
+        rev = np.nonzero(q.has_depth[self.q_idx] & ~m.has_depth[self.m_idx])[0]
+        if len(fwd) + len(rev) < max(4, cfg.min_inliers):
+            return self.failed(method, f'too few 3-D matches ({len(fwd) + len(rev)} < '
+                                       f'{max(4, cfg.min_inliers)})')
+        sides = [(s, pts, px, k, inverse) for s, pts, px, k, inverse in (
+            (fwd, m.points[self.m_idx], q.keypoints[self.q_idx], self.k, False),
+            (rev, q.points[self.q_idx], m.keypoints[self.m_idx], m.intrinsics.matrix(), True))
+            if len(s) >= 3]
+        if not sides:
+            return self.failed(method, 'too few 3-D matches (fewer than 3 on either side)')
+        weights = np.array([len(side[0]) for side in sides], dtype=np.float64)
+        weights /= weights.sum()
+        best, best_count = None, 0
+        for _ in range(cfg.two_sided_hypotheses):
+            sel, pts, px, k, inverse = sides[int(rng.choice(len(sides), p=weights))]
+            idx = rng.choice(sel, 3, replace=False)
+            try:
+                _, rvecs, tvecs = cv2.solveP3P(pts[idx].astype(np.float64),
+                                               px[idx].astype(np.float64), k, None,
+                                               flags=cv2.SOLVEPNP_P3P)
+            except cv2.error:
+                continue
+            for rvec, tvec in zip(rvecs, tvecs, strict=True):
+                pose = np.eye(4)
+                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                pose[:3, 3] = np.asarray(tvec, dtype=np.float64).ravel()
+                t_qm = invert(pose) if inverse else pose
+                count = len(self._two_sided_inliers(t_qm, cfg.reproj_px))
+                if count > best_count:
+                    best, best_count = t_qm, count
+        if best is None or best_count < 4:
+            return self.failed(method, f'no pose ({method})')
+        return self.two_sided_from(best, method)
 
     def _two_sided_inliers(self, t_qm: NDArray[np.float64], px: float) -> NDArray[np.int64]:
         err = ess.residual_px(t_qm, self.query, self.match, self.q_idx, self.m_idx)
@@ -679,8 +724,10 @@ def hypotheses(query: Features, match: Features, cfg: VerifyConfig,
 
     Per direction (query -> match, then match -> query when `both_directions`): PnP and its
     guided re-estimate, then Kabsch and its guided re-estimate; of each two, the one with more
-    inliers first (the guided one on a tie), the other stays a candidate. With
-    `cfg.essential`, last, the essential-matrix pose of query -> match and its guided one.
+    inliers first (the guided one on a tie), the other stays a candidate. Then, with
+    `cfg.two_sided`, P3P RANSAC over both sides' 3-D matches, and the same after re-matching
+    in both images around each first pose; with `cfg.essential`, last, the same around the
+    essential-matrix pose.
     """
     directions = [(query, match, False)]
     if cfg.both_directions:
@@ -706,14 +753,12 @@ def hypotheses(query: Features, match: Features, cfg: VerifyConfig,
                 yield reversed_estimate(est) if backwards else est
     if first_context is None:
         return
-    if cfg.two_sided:  # both sides' depth at once, around every first pose, best first
+    if cfg.two_sided:  # both sides' depth at once: the plain matches, then around each pose
+        yield first_context.two_sided_ransac('two-sided', np.random.default_rng(seed))
         for first in sorted(firsts, key=lambda e: -e.inliers):
             yield first_context.guided_two_sided(first)
     if cfg.essential:
-        tries = first_context.essential()
-        if cfg.guided:
-            tries.append(first_context.guided(tries[0]))
-        yield from sorted(tries, key=lambda e: -e.inliers)
+        yield first_context.essential()
 
 
 def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
