@@ -6,9 +6,11 @@ pixels) each see too few 3-D matches although the images match well. Every ratio
 constrains the relative pose through the epipolar geometry, though: the essential matrix
 (OpenCV's USAC MAGSAC, known intrinsics) gives the rotation and the translation's direction,
 the matches with depth on *either* side give the metric scale (median of measured over
-triangulated depth), and one weighted refinement over both sides' 3-D matches (each match point
-with depth reprojected into the query, each query point with depth into the match) gives the
-pose, its inliers and its covariance, which go through the same acceptance gates as PnP.
+triangulated depth). That pose guides re-matching in both images; the pose itself is then
+estimated again from scratch (`estimate._Context.two_sided_ransac`: P3P RANSAC and one
+weighted refinement over both sides' 3-D matches, each match point with depth reprojected into
+the query, each query point with depth into the match), with its inliers and covariance going
+through the same acceptance gates as PnP.
 """
 
 from __future__ import annotations
