@@ -14,7 +14,7 @@ from dad_ros.verify.estimate import _Context
 
 K = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
 TRUTH = make_transform([0.6, -0.05, 0.9], [0.0, math.sin(0.1), 0.0, math.cos(0.1)])
-ESSENTIAL = VerifyConfig(essential=True)
+ESSENTIAL = VerifyConfig(essential=True, two_sided_min_inliers=15)
 
 
 def _pixels(x: np.ndarray) -> np.ndarray:
@@ -91,7 +91,7 @@ def test_sparse_depth_on_both_sides_verifies_only_with_the_essential_path() -> N
 
 def test_two_sided_ransac_counts_both_sides_without_the_essential_matrix() -> None:
     query, match = sparse_pair(np.random.default_rng(5))
-    result = verify(query, match, VerifyConfig(two_sided=True))
+    result = verify(query, match, VerifyConfig(two_sided=True, two_sided_min_inliers=15))
     assert result.accepted, result.reason
     assert result.estimate.method == 'two-sided' and result.inliers == 20
     err_t, err_r = transform_error(result.T_match_query, TRUTH)
@@ -105,6 +105,14 @@ def test_a_pair_and_its_reverse_give_inverse_transforms() -> None:
     assert forward.accepted and backward.accepted
     err_t, err_r = transform_error(forward.T_match_query @ backward.T_match_query, np.eye(4))
     assert err_t < 0.01 and err_r < 0.1
+
+
+def test_the_sparse_paths_need_their_own_inlier_count() -> None:
+    """20 inliers from the two sides pass a gate of 20 and fail one of 21."""
+    query, match = sparse_pair(np.random.default_rng(2))
+    assert verify(query, match, ESSENTIAL.replace(two_sided_min_inliers=20)).accepted
+    result = verify(query, match, ESSENTIAL.replace(two_sided_min_inliers=21))
+    assert not result.accepted and result.reason_key == 'too few 3-D matches'
 
 
 def test_two_sided_covariance_matches_the_scatter_of_its_poses() -> None:

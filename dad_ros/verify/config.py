@@ -109,6 +109,9 @@ class VerifyConfig:
             sides' 3-D matches at once (match depth into the query, query depth into the
             match), on the plain matches and after re-matching in both images around each
             first pose that passes the `guided_*` gates. Off until measured (docs/verify.md).
+        two_sided_min_inliers: the inlier count the two-sided and essential estimates need
+            (their scale rests on few depths; every wrong or outside pose of theirs on the
+            hard pairs had 15-19 inliers).
         two_sided_hypotheses: P3P samples of that re-estimate's RANSAC (from scratch, so a
             wrong guiding pose does not carry over).
         essential: when every other estimate is rejected, a pose from all ratio-test matches
@@ -166,6 +169,7 @@ class VerifyConfig:
     both_directions: bool = True
     two_sided: bool = False
     two_sided_hypotheses: int = 200
+    two_sided_min_inliers: int = 20
     essential: bool = False
     essential_iterations: int = 10000
     essential_px: float = 1.5
@@ -205,6 +209,7 @@ class VerifyConfig:
             (self.guided_min_spread >= 0, 'guided_min_spread must be >= 0'),
             (self.essential_px > 0, 'essential_px must be positive'),
             (self.two_sided_hypotheses >= 1, 'two_sided_hypotheses must be at least 1'),
+            (self.two_sided_min_inliers >= 4, 'two_sided_min_inliers must be at least 4'),
             (self.essential_iterations >= 10, 'essential_iterations must be at least 10'),
             (self.essential_min_depths >= 1, 'essential_min_depths must be at least 1'),
             (self.essential_parallax_deg >= 0, 'essential_parallax_deg must be >= 0'),

@@ -767,6 +767,9 @@ def accept(est: Estimate, cfg: VerifyConfig) -> str | None:
         return est.failure or 'no pose'
     if est.inliers < cfg.min_inliers:
         return f'too few inliers ({est.inliers} < {cfg.min_inliers})'
+    sparse = est.method.startswith(('two-sided', 'essential'))
+    if sparse and est.inliers < cfg.two_sided_min_inliers:
+        return f'too few inliers ({est.inliers} < {cfg.two_sided_min_inliers}, two-sided)'
     if est.spread < cfg.min_spread:
         return f'inliers clustered (spread {est.spread:.3f} < {cfg.min_spread})'
     if est.agree_checked >= cfg.min_agree_checked and est.agree_fraction < cfg.min_agree_fraction:
