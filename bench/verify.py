@@ -51,6 +51,15 @@ from dad_ros.verify.estimate import (
 )
 
 
+def _seeds(text: str) -> dict[str, tuple[int, ...]]:
+    """`forest=51,52,53;plantation=61,62,63` -> {'forest': (51, 52, 53), ...}."""
+    out = {}
+    for item in filter(None, text.split(';')):
+        layout, _, values = item.partition('=')
+        out[layout.strip()] = tuple(int(v) for v in values.split(','))
+    return out
+
+
 def _size(text: str) -> tuple[int, int]:
     w, h = (int(v) for v in text.lower().split('x'))
     return w, h
@@ -265,6 +274,9 @@ def main() -> None:
     parser.add_argument('--true-per-seed', type=int, default=20, help='revisits per forest')
     parser.add_argument('--false-per-seed', type=int, default=10, help='false pairs per forest')
     parser.add_argument('--size', type=_size, default=(640, 480), help='image size WxH')
+    parser.add_argument('--seeds', type=_seeds, default=None, metavar='LAYOUT=S,S;..',
+                        help='other seeds than the held-out (or with --tune the tuning) ones, '
+                        'e.g. a fresh set: "forest=51,52,53;plantation=61,62,63"')
     parser.add_argument('--rounds', type=int, default=3, help='latency rounds (encoder and '
                         'every verification, interleaved)')
     parser.add_argument('--threads', type=int, default=1, help='torch and OpenCV threads')
@@ -284,7 +296,7 @@ def main() -> None:
                         '(tail) or the median of the NEES on chi2(6)\'s')
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
-    seeds = gen.TUNING_SEEDS if args.tune else gen.HELDOUT_SEEDS
+    seeds = args.seeds or (gen.TUNING_SEEDS if args.tune else gen.HELDOUT_SEEDS)
     specs = gen.plan_set(seeds, args.true_per_seed, args.false_per_seed, size=args.size,
                          style=args.style)
     config = VerifyConfig(detect_without_depth=args.detect_without_depth,
