@@ -33,7 +33,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -68,7 +68,8 @@ class BaseRecipe:
     hidden: int = 64
     seed: int = 0
     threads: int = 1
-    # stage 1: depth + patch-position pretraining
+    # stage 1: a dense target + patch-position pretraining
+    dense_target: str = 'depth'  # 'depth' (the bundled base), 'texture' (RGB only) or 'none'
     pretrain_steps: int = 1500
     pretrain_batch: int = 64
     pretrain_lr: float = 1e-3
@@ -155,6 +156,9 @@ def load_store(recipe: BaseRecipe, bags: Sequence[Path], cache: Path,
 
 # --------------------------------------------------------------------------- stage 1
 
+#: Stage 1's dense per-patch target: what the ViT is asked to predict besides its position.
+DENSE_TARGETS = ('depth', 'texture', 'none')
+
 
 def _cosine(steps: int, warmup: int, linear_from_zero: bool) -> Callable[[int], float]:
     """Learning-rate factor: linear warm-up, then a cosine to zero over the run."""
@@ -169,43 +173,84 @@ def _cosine(steps: int, warmup: int, linear_from_zero: bool) -> Callable[[int], 
     return factor
 
 
+def texture_target(rgb: torch.Tensor, patch: int) -> torch.Tensor:
+    """Each patch's luminance, normalised to zero mean and unit spread within the patch.
+
+    An RGB-only dense target: the un-augmented frame's local texture without its brightness
+    or contrast, so the augmented view's features must keep the texture and drop the light.
+    `rgb` is ImageNet-normalised [B, 3, H, W]; returns [B, 1, H, W].
+    """
+    import torch.nn.functional as F
+
+    from dad_ros.model.preprocess import IMAGENET_MEAN, IMAGENET_STD
+
+    mean = rgb.new_tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = rgb.new_tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    lum = (rgb * std + mean).mean(dim=1, keepdim=True)
+    b, _, h, w = lum.shape
+    tiles = F.unfold(lum, patch, stride=patch)  # [B, patch*patch, tokens]
+    tiles = (tiles - tiles.mean(1, keepdim=True)) / (tiles.std(1, keepdim=True) + 0.05)
+    return F.fold(tiles, (h, w), patch, stride=patch)
+
+
+def dense_loss(recipe: BaseRecipe, pred: torch.Tensor, rgb: torch.Tensor,
+               depth: torch.Tensor | None, patch: int) -> torch.Tensor:
+    """Stage 1's dense term: smooth-L1 on near-is-1 depth, or MSE on the patch texture."""
+    import torch
+    import torch.nn.functional as F
+
+    if recipe.dense_target == 'depth':
+        assert depth is not None
+        far = recipe.sensor_range_m / recipe.max_depth  # normalised depth of the sensor range
+        target = torch.where(depth > 0, 1.0 - depth / far, torch.zeros_like(depth))
+        return F.smooth_l1_loss(pred, target, beta=0.05)
+    return F.mse_loss(pred, texture_target(rgb, patch))
+
+
 def pretrain(model: DadModel, store: FrameStore, recipe: BaseRecipe,
              log: Callable[[dict[str, Any]], None]) -> None:
-    """Stage 1: the ViT learns depth and patch position from augmented RGB (heads dropped)."""
+    """Stage 1: the ViT learns a dense target and patch position from augmented RGB.
+
+    The heads are dropped afterwards. `dense_target` 'texture' and 'none' never read depth.
+    """
     import numpy as np
     import torch
     import torch.nn.functional as F
     from torch import nn
     from tqdm import tqdm
 
+    from dad_ros.errors import ConfigError
     from dad_ros.train.augment import augment
 
+    if recipe.dense_target not in DENSE_TARGETS:
+        raise ConfigError(f'dense_target {recipe.dense_target!r}: use one of {DENSE_TARGETS}')
     patch = model.backbone.patch_size
-    depth_head = nn.Linear(recipe.embed_dim, patch * patch)  # one depth tile per token
+    dense = recipe.dense_target != 'none'
+    heads = [nn.Linear(recipe.embed_dim, patch * patch)] if dense else []  # a tile per token
     position_head = nn.Linear(recipe.embed_dim, 2)
-    params = [*model.backbone.parameters(), *depth_head.parameters(),
+    params = [*model.backbone.parameters(), *(p for hd in heads for p in hd.parameters()),
               *position_head.parameters()]
     opt = torch.optim.AdamW(params, lr=recipe.pretrain_lr, weight_decay=recipe.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, _cosine(recipe.pretrain_steps, recipe.pretrain_warmup, True))
     rng = np.random.default_rng(recipe.seed)
     gen = torch.Generator().manual_seed(recipe.seed)
-    far = recipe.sensor_range_m / recipe.max_depth  # normalised depth of the sensor's range
     model.train()
     losses = []
     for step in tqdm(range(1, recipe.pretrain_steps + 1), desc='pretrain', unit='step'):
         idx = np.sort(rng.choice(len(store), recipe.pretrain_batch, replace=False))
         rgb, depth = store.gather(idx)
-        assert depth is not None
-        x = augment(torch.from_numpy(rgb), gen, recipe.augment, geometric=False)  # no zoom
-        d = torch.from_numpy(depth)
-        target = torch.where(d > 0, 1.0 - d / far, torch.zeros_like(d))  # near 1, far/none 0
+        clean = torch.from_numpy(rgb)
+        x = augment(clean, gen, recipe.augment, geometric=False)  # no zoom
+        d = None if depth is None else torch.from_numpy(depth)
         with torch.autocast('cpu', dtype=torch.bfloat16):
             feats, _ = model.backbone(x)  # [B, D, h, w]
             b, _, h, w = feats.shape
-            tiles = depth_head(feats.permute(0, 2, 3, 1)).reshape(b, h, w, patch, patch)
-            pred = tiles.permute(0, 1, 3, 2, 4).reshape(b, 1, h * patch, w * patch)
-        loss = F.smooth_l1_loss(pred.float(), target, beta=0.05)
+            if dense:
+                tiles = heads[0](feats.permute(0, 2, 3, 1)).reshape(b, h, w, patch, patch)
+                pred = tiles.permute(0, 1, 3, 2, 4).reshape(b, 1, h * patch, w * patch)
+        loss = dense_loss(recipe, pred.float(), clean, d, patch) if dense else \
+            torch.zeros(())
         ys, xs = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing='ij')
         where = torch.stack([xs, ys], -1).expand(b, h, w, 2)
         position_loss = F.mse_loss(position_head(feats.float().permute(0, 2, 3, 1)), where)
@@ -321,7 +366,8 @@ def make_base(out: Path, recipe: BaseRecipe = RECIPE) -> Path:
                              token_dim=recipe.token_dim, hidden=recipe.hidden, dropout=0.0)
         model = build_model(config, seed=recipe.seed)
         torch.manual_seed(recipe.seed)  # the pretraining heads' initialisation
-        pretrain(model, load_store(recipe, bags, out / 'cache', True), recipe, log)
+        need_depth = recipe.dense_target == 'depth'
+        pretrain(model, load_store(recipe, bags, out / 'cache', need_depth), recipe, log)
         save_salad(model, out / 'pretrain.ckpt')
         model = load_salad(out / 'pretrain.ckpt', dropout=0.0)
         train_places(model, load_store(recipe, bags, out / 'cache', False), recipe, log)
@@ -340,10 +386,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument('out', type=Path, help='working folder (forests, caches, checkpoints)')
     p.add_argument('--against', type=Path, default=ROOT / 'models' / 'dad_ros_demo_salad.ckpt',
                    help='checkpoint whose fingerprint the result must equal')
+    p.add_argument('--dense-target', choices=DENSE_TARGETS, default=RECIPE.dense_target,
+                   help="stage 1's dense target; not 'depth' is another base (no --against)")
     args = p.parse_args(argv)
-    made = load_salad(make_base(args.out.resolve())).base_fingerprint
+    recipe = replace(RECIPE, dense_target=args.dense_target)
+    made = load_salad(make_base(args.out.resolve(), recipe)).base_fingerprint
     print(f'trained:  {args.out / "salad.ckpt"}  fingerprint {made}')
-    if args.against.exists():
+    if args.against.exists() and recipe == RECIPE:
         bundled = load_salad(args.against).base_fingerprint
         same = 'identical' if made == bundled else 'DIFFERENT'
         print(f'bundled:  {args.against}  fingerprint {bundled}  ({same})')

@@ -57,3 +57,61 @@ def test_supcon_prefers_views_of_one_place(demo_base) -> None:
     good = demo_base.supcon_loss(together, labels, positions, 0.05, 50.0)
     bad = demo_base.supcon_loss(apart, labels, positions, 0.05, 50.0)
     assert float(good) < 0.01 < float(bad)
+
+
+def test_texture_target_is_per_patch_and_blind_to_a_brightness_offset(demo_base) -> None:
+    gen = torch.Generator().manual_seed(0)
+    rgb = torch.randn(2, 3, 28, 42, generator=gen)
+    target = demo_base.texture_target(rgb, 14)
+    assert target.shape == (2, 1, 28, 42)
+    tiles = target.unfold(2, 14, 14).unfold(3, 14, 14)  # [2, 1, 2, 3, 14, 14]
+    assert tiles.mean(dim=(-1, -2)).abs().max() < 1e-5  # zero mean in every patch
+    from dad_ros.model.preprocess import IMAGENET_STD
+
+    brighter = rgb + 0.1 / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)  # +0.1 in [0, 1] RGB
+    assert torch.allclose(demo_base.texture_target(brighter, 14), target, atol=1e-4)
+    assert not torch.allclose(demo_base.texture_target(rgb.flip(-1), 14), target, atol=1e-2)
+
+
+class _RgbOnlyStore:
+    """A frame store without depth (what `load_store(..., need_depth=False)` gives)."""
+
+    def __init__(self, n: int) -> None:
+        self.rgb = torch.randn(n, 3, 56, 56, generator=torch.Generator().manual_seed(1))
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+    def gather(self, idx):
+        return self.rgb[idx].numpy(), None
+
+
+def _pretrained(demo_base, target: str):
+    from dad_ros.model import ModelConfig, build_model
+
+    recipe = dataclasses.replace(demo_base.RECIPE, dense_target=target, pretrain_steps=1,
+                                 pretrain_batch=2, pretrain_warmup=1)
+    config = ModelConfig(embed_dim=recipe.embed_dim, depth=recipe.depth,
+                         num_clusters=recipe.num_clusters, cluster_dim=recipe.cluster_dim,
+                         token_dim=recipe.token_dim, hidden=recipe.hidden, dropout=0.0)
+    model = build_model(config, seed=0)
+    torch.manual_seed(0)
+    log: list[dict] = []
+    demo_base.pretrain(model, _RgbOnlyStore(8), recipe, log.append)
+    return model
+
+
+def test_the_rgb_only_targets_train_without_depth_and_differ(demo_base) -> None:
+    from dad_ros.model import build_model, fingerprint
+
+    models = {t: _pretrained(demo_base, t) for t in ('texture', 'none')}
+    fps = {t: fingerprint(m) for t, m in models.items()}
+    untrained = fingerprint(build_model(models['none'].config, seed=0))
+    assert len({*fps.values(), untrained}) == 3  # both trained, and the texture term counts
+    with pytest.raises(AssertionError):  # the depth target cannot run without depth
+        _pretrained(demo_base, 'depth')
+    from dad_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError, match='dense_target'):
+        _pretrained(demo_base, 'colour')
+    assert dataclasses.asdict(demo_base.RECIPE)['dense_target'] == 'depth'  # the bundled base
