@@ -49,6 +49,13 @@ def cpu_units() -> str:
     return ', '.join(have) or 'none of amx/avx512/avx2'
 
 
+def base_fingerprint(path: Path) -> str:
+    """The base checkpoint's weight fingerprint, so a results file names the base it measured."""
+    from dad_ros.model import load_salad
+
+    return str(load_salad(path).base_fingerprint)
+
+
 def cli(perturbation: str, args: Sequence[str]) -> list[str]:
     """The dad_ros CLI command under a perturbation (oneDNN off needs a flag set first)."""
     _, onednn = PERTURBATIONS[perturbation]
@@ -214,7 +221,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for seed in args.seeds:
             for pert in args.perturbations:
                 runs += run_one(runner, s, data, args.base.resolve(), seed, pert)
-        data_json = {'cpu': demo.cpu_model(), 'cpu_units': cpu_units(), 'seeds': args.seeds,
+        data_json = {'cpu': demo.cpu_model(), 'cpu_units': cpu_units(),
+                     'base': args.base.name, 'base_fingerprint': base_fingerprint(args.base),
+                     'seeds': args.seeds,
                      'perturbations': args.perturbations, 'epochs': args.epochs,
                      'elapsed_min': round((time.perf_counter() - t0) / 60, 1),
                      'runs': runs, 'summary': summary(runs)}
