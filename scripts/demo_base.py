@@ -20,8 +20,10 @@ a place). Two stages, both on the RGB of eight synthetic forests that the demo n
    1e-4 for the ViT, 900 steps, cosine, bf16 autocast (SALAD itself runs fp32).
 
 Both stages are deterministic on one CPU thread (every random draw comes from the recipe's
-seed). `scripts/demo.py --make-base DIR` runs `make_base` and compares the result's
-fingerprint with the bundled file; measured figures are in docs/demo.md.
+seed). `--dense-target texture|none` (issue 21) builds another base whose stage 1 never reads
+depth; `--fp32` drops the bf16 autocast, which on a CPU without bf16 units (AVX2 only) makes a
+step about 12 times slower. `scripts/demo.py --make-base DIR` runs `make_base` and compares the
+result's fingerprint with the bundled file; measured figures are in docs/demo.md.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class BaseRecipe:
     hidden: int = 64
     seed: int = 0
     threads: int = 1
+    bf16: bool = True  # autocast in both stages; about 12x slower than fp32 on an AVX2-only CPU
     # stage 1: a dense target + patch-position pretraining
     dense_target: str = 'depth'  # 'depth' (the bundled base), 'texture' (RGB only) or 'none'
     pretrain_steps: int = 1500
@@ -243,7 +246,7 @@ def pretrain(model: DadModel, store: FrameStore, recipe: BaseRecipe,
         clean = torch.from_numpy(rgb)
         x = augment(clean, gen, recipe.augment, geometric=False)  # no zoom
         d = None if depth is None else torch.from_numpy(depth)
-        with torch.autocast('cpu', dtype=torch.bfloat16):
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=recipe.bf16):
             feats, _ = model.backbone(x)  # [B, D, h, w]
             b, _, h, w = feats.shape
             if dense:
@@ -320,7 +323,7 @@ def train_places(model: DadModel, store: FrameStore, recipe: BaseRecipe,
         frames, labels = batches.pop()
         rgb, _ = store.gather(frames)
         x = augment(torch.from_numpy(rgb), gen, recipe.augment)
-        with torch.autocast('cpu', dtype=torch.bfloat16):
+        with torch.autocast('cpu', dtype=torch.bfloat16, enabled=recipe.bf16):
             z = model.teacher(x)
         loss = supcon_loss(z.float(), torch.from_numpy(labels),
                            torch.from_numpy(store.positions[frames]), recipe.temperature,
@@ -388,8 +391,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help='checkpoint whose fingerprint the result must equal')
     p.add_argument('--dense-target', choices=DENSE_TARGETS, default=RECIPE.dense_target,
                    help="stage 1's dense target; not 'depth' is another base (no --against)")
+    p.add_argument('--fp32', action='store_true',
+                   help='no bf16 autocast (another base; for CPUs without bf16 units)')
     args = p.parse_args(argv)
-    recipe = replace(RECIPE, dense_target=args.dense_target)
+    recipe = replace(RECIPE, dense_target=args.dense_target, bf16=not args.fp32)
     made = load_salad(make_base(args.out.resolve(), recipe)).base_fingerprint
     print(f'trained:  {args.out / "salad.ckpt"}  fingerprint {made}')
     if args.against.exists() and recipe == RECIPE:

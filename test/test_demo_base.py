@@ -114,4 +114,5 @@ def test_the_rgb_only_targets_train_without_depth_and_differ(demo_base) -> None:
 
     with pytest.raises(ConfigError, match='dense_target'):
         _pretrained(demo_base, 'colour')
-    assert dataclasses.asdict(demo_base.RECIPE)['dense_target'] == 'depth'  # the bundled base
+    bundled = dataclasses.asdict(demo_base.RECIPE)
+    assert (bundled['dense_target'], bundled['bf16']) == ('depth', True)  # the bundled base
