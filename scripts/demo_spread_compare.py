@@ -50,6 +50,13 @@ def target_met(inter: Mapping[str, float], intra: Mapping[str, float]) -> bool:
     return inter['mean'] >= 5 and inter['min'] > 0 and intra['mean'] >= 0
 
 
+def relation(delta: float) -> str:
+    """Whether the new base's mean gain is larger than the old one's, with the margin."""
+    if abs(delta) < 0.005:
+        return 'the same'
+    return f'{"larger" if delta > 0 else "smaller"} by {abs(delta):.2f}'
+
+
 def render(new: Mapping[str, Any], old: Mapping[str, Any], names: tuple[str, str]) -> str:
     """Per-run table, the spread of both bases and the computed checks, as Markdown."""
     a, b = by_key(new), by_key(old)
@@ -79,8 +86,13 @@ def render(new: Mapping[str, Any], old: Mapping[str, Any], names: tuple[str, str
                     for p in PROTOCOLS]
             met = 'met' if target_met(st['inter'], st['intra']) else 'not met'
             lines.append(f'| {name} | {ckpt} | {cols[0]} | {cols[1]} | {met} |')
-    floor = ' and '.join(f'{p} >= {v:g}' for p, v in FAIR_FLOOR.items())
     lines.append('')
+    for ckpt in sorted({k[2] for k in shared}):
+        means = [spread([gains(runs[k])['inter'] for k in shared if k[2] == ckpt])['mean']
+                 for runs in (a, b)]
+        lines.append(f'- {ckpt}, inter: DAD gains {means[0]:+.2f} on {n_new} vs '
+                     f'{means[1]:+.2f} on {n_old}: {relation(means[0] - means[1])}.')
+    floor = ' and '.join(f'{p} >= {v:g}' for p, v in FAIR_FLOOR.items())
     for name, runs in ((n_new, a), (n_old, b)):
         fair = all(is_fair(runs[k]['baseline']) for k in shared)
         lines.append(f'- {name}: fair SALAD stand-in ({floor}) in every run: '

@@ -27,6 +27,7 @@ def test_only_shared_runs_are_compared_and_the_checks_follow_the_numbers(compare
     assert '2 shared runs' in text and '(same CPU model)' in text
     assert '| rgb | best | +0.50 (+0.00..+1.00) | +6.50 (+6.00..+7.00) | met |' in text
     assert '| depth | best | +0.00 (-1.00..+1.00) | +0.00 (-1.00..+1.00) | not met |' in text
+    assert '- best, inter: DAD gains +6.50 on rgb vs +0.00 on depth: larger by 6.50.' in text
     assert '- rgb: fair SALAD stand-in (intra >= 40 and inter >= 30) in every run: yes.' in text
     new['runs'][1]['baseline']['inter'] = 29.9
     assert 'rgb: fair SALAD stand-in (intra >= 40 and inter >= 30) in every run: no.' in \
