@@ -142,3 +142,37 @@ def test_gtsam_order_swaps_the_blocks_and_is_its_own_inverse() -> None:
     np.testing.assert_array_equal(g[:3, :3], cov[3:, 3:])
     np.testing.assert_array_equal(g[:3, 3:], cov[3:, :3])
     np.testing.assert_array_equal(to_gtsam_order(g), cov)
+
+
+def test_gauss_newton_recovers_a_pose_from_point_residuals() -> None:
+    """Left updates with the point Jacobian [I, -[Tp]x] reach the pose that moved the points."""
+    from dad_ros.util.se3 import gauss_newton, se3_exp, skew, transform_error
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(20, 3))
+    truth = se3_exp(np.array([0.4, -0.2, 0.3, 0.2, -0.1, 0.25]))
+    targets = pts @ truth[:3, :3].T + truth[:3, 3]
+
+    def normal_equations(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        moved = pts @ t[:3, :3].T + t[:3, 3]
+        h, g = np.zeros((6, 6)), np.zeros(6)
+        for p, e in zip(moved, moved - targets, strict=True):
+            jac = np.hstack([np.eye(3), -skew(p)])
+            h += jac.T @ jac
+            g += jac.T @ e
+        return h, g
+
+    found = gauss_newton(np.eye(4), normal_equations, 20)
+    dt, dr = transform_error(found, truth)
+    assert dt < 1e-8 and dr < 1e-6
+    # one step is not enough from this far away: the iterations are what converge
+    assert transform_error(gauss_newton(np.eye(4), normal_equations, 1), truth)[0] > 1e-3
+
+
+def test_gauss_newton_keeps_the_pose_when_the_system_fails() -> None:
+    from dad_ros.util.se3 import gauss_newton, se3_exp
+
+    start = se3_exp(np.array([0.1, 0, 0, 0, 0, 0.1]))
+    assert np.array_equal(gauss_newton(start, lambda _t: None, 5), start)
+    singular = (np.zeros((6, 6)), np.ones(6))
+    assert np.array_equal(gauss_newton(start, lambda _t: singular, 5), start)

@@ -9,7 +9,7 @@ orders `PoseWithCovariance`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -203,3 +203,26 @@ def se3_log(t: Matrix) -> NDArray[np.float64]:
     phi = so3_log(m[:3, :3])
     rho = np.linalg.solve(_left_jacobian(phi), m[:3, 3])
     return np.concatenate([rho, phi])
+
+
+def gauss_newton(t: Matrix, normal_equations: Callable[[Matrix], tuple[Matrix, Matrix] | None],
+                 iterations: int) -> Matrix:
+    """Left-update Gauss-Newton on SE(3) from `normal_equations(t) -> (J^T W J, J^T W e)`.
+
+    Stops early, keeping the last good pose, when the system cannot be built or solved, the
+    step is not finite, or it is tiny.
+    """
+    for _ in range(iterations):
+        ne = normal_equations(t)
+        if ne is None:
+            break
+        try:
+            step = -np.linalg.solve(ne[0], ne[1])
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(step)):
+            break
+        t = se3_exp(step) @ t
+        if np.linalg.norm(step) < 1e-9:
+            break
+    return t

@@ -21,7 +21,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from dad_ros.util.se3 import adjoint, invert, se3_exp
+from dad_ros.util.se3 import adjoint, gauss_newton, invert
 from dad_ros.verify.features import Features
 
 
@@ -152,20 +152,7 @@ class TwoSided:
 
     def refine(self, t_qm: NDArray[np.float64], iterations: int = 8) -> NDArray[np.float64]:
         """Gauss-Newton on both sides (stops early when the step is tiny)."""
-        for _ in range(iterations):
-            ne = self.normal_equations(t_qm)
-            if ne is None:
-                break
-            try:
-                step = -np.linalg.solve(ne[0], ne[1])
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(step)):
-                break
-            t_qm = se3_exp(step) @ t_qm
-            if np.linalg.norm(step) < 1e-9:
-                break
-        return t_qm
+        return gauss_newton(t_qm, self.normal_equations, iterations)
 
     def information(self, t_qm: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """The information matrix at T_qm (its inverse is the pose covariance)."""

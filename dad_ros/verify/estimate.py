@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, invert, se3_exp
+from dad_ros.util.se3 import OPTICAL_IN_BODY, adjoint, gauss_newton, invert
 from dad_ros.verify import essential as ess
 from dad_ros.verify.config import VerifyConfig
 from dad_ros.verify.edge import LoopEdge
@@ -294,26 +294,19 @@ class _PnPModel:
         weights[:, 0, 1] = weights[:, 1, 0] = -cov[:, 0, 1] / det
         return e, jac, weights
 
+    def normal_equations(self, t_qm: NDArray[np.float64]
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(J^T W J, J^T W e) at T_qm, for a left update; None where it cannot be linearised."""
+        lin = self.linearise(t_qm)
+        if lin is None:
+            return None
+        e, jac, w = lin
+        jw = np.einsum('nij,nik->njk', jac, w)                     # J^T W per point
+        return np.einsum('njk,nkl->jl', jw, jac), np.einsum('njk,nk->j', jw, e)
+
     def refine(self, t_qm: NDArray[np.float64], iterations: int = 5) -> NDArray[np.float64]:
         """Weighted Gauss-Newton from a RANSAC / LM pose (stops early when the step is tiny)."""
-        for _ in range(iterations):
-            lin = self.linearise(t_qm)
-            if lin is None:
-                break
-            e, jac, w = lin
-            jw = np.einsum('nij,nik->njk', jac, w)                     # J^T W per point
-            h = np.einsum('njk,nkl->jl', jw, jac)
-            grad = np.einsum('njk,nk->j', jw, e)
-            try:
-                step = -np.linalg.solve(h, grad)
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(step)):
-                break
-            t_qm = se3_exp(step) @ t_qm
-            if np.linalg.norm(step) < 1e-9:
-                break
-        return t_qm
+        return gauss_newton(t_qm, self.normal_equations, iterations)
 
     def covariance(self, t_qm: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Covariance of the pose under the noise model (the same for T_match_query, right).
