@@ -73,6 +73,19 @@ def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.02
     return predicate()
 
 
+def wait_until_heard(node: Any, listener: Any, timeout: float = 10.0) -> bool:
+    """True once each of `node`'s publishers on a topic `listener` reads has matched it.
+
+    A reliable, volatile publisher drops what it sends before it has matched a reader, and
+    DDS matches each topic on its own: waiting only for the node to hear the player leaves
+    a loaded machine free to lose the first outputs of a topic matched late.
+    """
+    topics = {sub.topic_name for sub in listener.subscriptions}
+    pubs = [pub for pub in node.publishers if pub.topic_name in topics]
+    return bool(pubs) and wait_for(
+        lambda: all(pub.get_subscription_count() > 0 for pub in pubs), timeout)
+
+
 class Inbox:
     """Collects messages per topic from callbacks running on executor threads."""
 

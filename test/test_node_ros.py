@@ -18,6 +18,7 @@ from node_support import (
     spinning,
     tiny_model,
     wait_for,
+    wait_until_heard,
     write_bag,
 )
 
@@ -81,6 +82,7 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
         try:
             with spinning(context, node, listener):
                 assert player.wait_for_subscribers(10.0)
+                assert wait_until_heard(node, listener)
                 time.sleep(0.5)  # let the node's subscriptions match the publishers
                 player.play()
                 assert wait_for(lambda: node.stats.keyframes == len(frames), 20.0), \
@@ -88,7 +90,9 @@ def test_replayed_revisit_bag_gives_lio_sam_loop_closures(checkpoints, tmp_path)
                 assert wait_for(lambda: len(inbox['loop_closure']) == 3, 5.0)
                 # each topic is its own DDS stream: wait for every one, not just the first
                 assert wait_for(lambda: len(inbox['candidates']) == 3
-                                and len(inbox['candidate_poses']) == 3, 5.0)
+                                and len(inbox['candidate_poses']) == 3, 5.0), \
+                    {key: len(inbox[key]) for key in ('loop_closure', 'candidates',
+                                                      'candidate_poses')}
                 assert wait_for(lambda: any(
                     kv.key == 'map_size' and kv.value == str(len(frames))
                     for d in inbox['diagnostics'] for kv in d.status[0].values), 5.0)

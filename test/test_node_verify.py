@@ -21,6 +21,7 @@ from node_support import (
     textured_frames,
     tiny_checkpoints,
     wait_for,
+    wait_until_heard,
     write_bag,
 )
 
@@ -97,6 +98,7 @@ def _replay(checkpoints, tmp_path, bag, n_frames, inbox, log_path=None, after=No
         try:
             with spinning(context, *nodes):
                 assert player.wait_for_subscribers(10.0)
+                assert wait_until_heard(node, listener)
                 time.sleep(0.5)  # let the node's subscriptions match the publishers
                 player.play()
                 assert wait_for(lambda: node.stats.keyframes == n_frames, 30.0), \
