@@ -451,9 +451,7 @@ class PostgresMap:
         """Drop the fleet graph and every robot's graph (a bulk load or a recode follows)."""
         from psycopg import sql
 
-        names = [str(r[0]) for r in self._conn.execute(
-            "SELECT indexname FROM pg_indexes WHERE tablename = 'keyframes' AND "
-            'starts_with(indexname, %s)', (ROBOT_INDEX_PREFIX,))]
+        names = robot_index_names(self._conn)
         for name in ['keyframes_code', *names]:
             self._conn.execute(sql.SQL('DROP INDEX IF EXISTS {}').format(sql.Identifier(name)))
 
@@ -810,9 +808,7 @@ class PostgresMap:
         usage = conn.execute('SELECT name, count(*), sum(length(data)) FROM attachments '
                              'GROUP BY name ORDER BY name').fetchall()
         version = conn.execute('SELECT max(version) FROM schema_version').fetchone()
-        graphs = {str(r[0]) for r in conn.execute(
-            "SELECT indexname FROM pg_indexes WHERE tablename = 'keyframes' AND "
-            'starts_with(indexname, %s)', (ROBOT_INDEX_PREFIX,))}
+        graphs = set(robot_index_names(conn))
         return {
             'uri': self._uri,
             'count': sum(per_robot.values()),
@@ -897,6 +893,13 @@ def shortlist_params(query: NDArray[np.float32], code: NDArray[np.float32],
                      n: int) -> list[object]:
     """The parameters of shortlist_sql, in order."""
     return [as_vector(code), *filters, as_vector(code), window, shortlist, as_vector(query), n]
+
+
+def robot_index_names(conn: psycopg.Connection[TupleRow]) -> list[str]:
+    """The names of the robots' partial graphs that exist on the keyframes table."""
+    return [str(r[0]) for r in conn.execute(
+        "SELECT indexname FROM pg_indexes WHERE tablename = 'keyframes' AND "
+        'starts_with(indexname, %s)', (ROBOT_INDEX_PREFIX,))]
 
 
 def robot_index_name(robot: str) -> str:
