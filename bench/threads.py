@@ -7,6 +7,8 @@ from other processes on the machine spreads over all cells; the median over roun
 reported. Busy processes are plain Python loops, one per core they take. The table gives
 ms/frame per load level and the slowdown against no busy process; `policy` is what
 `apply_thread_policy(0)` + `Encoder(precision='auto', backend='auto')` do by default.
+The "started on free / busy cores" rows fix the load the policy reads at start (its plan), so
+each plan is timed at every load level.
 """
 
 from __future__ import annotations
@@ -38,7 +40,15 @@ VARIANTS: dict[str, tuple[str, str, int, dict[str, str], bool]] = {
     'openvino fp32 1 thread': ('openvino', 'fp32', 1, {}, False),
     'openvino fp32 pinned (before)': ('openvino', 'fp32', 0,
                                       {'OV_PROPS': 'ENABLE_CPU_PINNING=YES'}, False),
+    'openvino fp32 3 threads': ('openvino', 'fp32', 3, {}, False),
+    'openvino fp32 4 threads': ('openvino', 'fp32', 4, {}, False),
+    'torch fp32 3 threads PASSIVE': ('torch', 'fp32', 3, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
+    'torch fp32 4 threads PASSIVE': ('torch', 'fp32', 4, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
+    'torch fp32 6 threads PASSIVE': ('torch', 'fp32', 6, {'OMP_WAIT_POLICY': 'PASSIVE'}, False),
+    'torch fp32 4 threads': ('torch', 'fp32', 4, {}, False),
     'policy (auto/auto)': ('auto', 'auto', 0, {}, True),
+    'policy (auto/auto) started on free cores': ('auto', 'auto', 0, {'BENCH_LOAD': '0.0'}, True),
+    'policy (auto/auto) started on busy cores': ('auto', 'auto', 0, {'BENCH_LOAD': '1.0'}, True),
 }
 
 
@@ -49,6 +59,10 @@ def child(args: argparse.Namespace) -> None:
         from dad_ros.util.threads import apply_thread_policy
 
         apply_thread_policy(0)
+        if os.environ.get('BENCH_LOAD'):  # the load the policy sees at start, not this cell's
+            from dad_ros.model import runtime
+
+            runtime.load_per_core = lambda: float(os.environ['BENCH_LOAD'])
     import torch
 
     from dad_ros.model import build_model

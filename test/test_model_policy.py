@@ -9,6 +9,7 @@ from dad_ros.errors import ConfigError
 from dad_ros.model import policy, runtime
 from dad_ros.model.policy import (
     BUSY_LOAD_PER_CORE,
+    BUSY_THREADS_PER_CORE,
     CPU_KINDS,
     INT8_MEASURED_WINS,
     OPENVINO_ENV,
@@ -18,6 +19,7 @@ from dad_ros.model.policy import (
     int8_units,
     load_per_core,
     openvino_allowed,
+    torch_threads,
 )
 from dad_ros.model.runtime import resolve_runtime
 
@@ -36,7 +38,7 @@ TABLE = [
     (AVX512_BF16, 'avx512_bf16', ('torch', 'bf16'), ('torch', 'bf16')),
     (VNNI, 'avx512_vnni', ('torch', 'fp32'), ('torch', 'fp32')),
     (AVX512, 'avx512', ('torch', 'fp32'), ('torch', 'fp32')),
-    (AVX2, 'avx2', ('openvino', 'fp32'), ('openvino', 'fp32')),
+    (AVX2, 'avx2', ('openvino', 'fp32'), ('torch', 'fp32')),
     (OLD, 'other', ('torch', 'fp32'), ('torch', 'fp32')),
 ]
 
@@ -171,3 +173,46 @@ def test_auto_on_a_gpu_is_torch(monkeypatch) -> None:
     monkeypatch.setattr(torch.cuda, 'is_bf16_supported', lambda including_emulation=True: True)
     backend, choice, _ = resolve_runtime('auto', 'auto', torch.device('cuda'), AVX2, FREE)
     assert (backend, choice.name) == ('torch', 'bf16')
+
+
+def test_only_busy_avx2_cores_get_more_torch_threads_than_cores() -> None:
+    passive = {'OMP_WAIT_POLICY': 'PASSIVE'}
+    busy = auto_cpu_plan(AVX2, BUSY, openvino=True)
+    assert busy.threads_per_core == BUSY_THREADS_PER_CORE > 1
+    assert torch_threads(busy, 2, passive)[0] == 2 * BUSY_THREADS_PER_CORE
+    for flags, *_ in TABLE:
+        for load in (FREE, BUSY):
+            plan = auto_cpu_plan(flags, load, openvino=True)
+            if (cpu_kind(flags), load) != ('avx2', BUSY):
+                assert plan.threads_per_core == 1 and torch_threads(plan, 2, passive) == (0, '')
+
+
+def test_more_threads_than_cores_need_the_passive_wait_and_no_user_count() -> None:
+    busy = auto_cpu_plan(AVX2, BUSY, openvino=True)
+    threads, why = torch_threads(busy, 2, {'OMP_WAIT_POLICY': 'ACTIVE'})
+    assert threads == 0 and 'PASSIVE' in why
+    threads, why = torch_threads(busy, 2, {'OMP_WAIT_POLICY': 'passive', 'OMP_NUM_THREADS': '1'})
+    assert threads == 0 and 'OMP_NUM_THREADS=1 kept' in why
+
+
+def test_the_encoder_gives_torch_the_busy_plans_threads(monkeypatch) -> None:
+    from dad_ros.model import build_model
+    from dad_ros.model.runtime import Encoder
+    from dad_ros.util.threads import available_cores
+
+    monkeypatch.setattr(runtime.precision_mod, 'cpu_flags', lambda: AVX2)
+    monkeypatch.setattr(runtime, 'load_per_core', lambda: BUSY)
+    monkeypatch.delenv('OMP_NUM_THREADS', raising=False)
+    monkeypatch.setenv('OMP_WAIT_POLICY', 'PASSIVE')
+    before = torch.get_num_threads()
+    try:
+        enc = Encoder(build_model('tiny', seed=0), 'auto', 'auto', log=lambda _m: None)
+        assert (enc.backend, enc.precision) == ('torch', 'fp32')
+        assert torch.get_num_threads() == available_cores() * BUSY_THREADS_PER_CORE
+        assert 'per core: busy cores' in enc.describe()
+        torch.set_num_threads(before)
+        monkeypatch.setattr(runtime, 'load_per_core', lambda: FREE)
+        Encoder(build_model('tiny', seed=0), 'auto', 'auto', log=lambda _m: None)
+        assert torch.get_num_threads() == before
+    finally:
+        torch.set_num_threads(before)

@@ -8,7 +8,7 @@ cores, so the choice is made from those two facts alone, by a table that measure
 | --- | --- | --- |
 | AMX or AVX-512 BF16 | torch bf16 | torch bf16 |
 | AVX-512 VNNI / AVX-512 (no bf16) | torch fp32 | torch fp32 |
-| AVX2 | OpenVINO fp32 where installed | OpenVINO fp32 where installed |
+| AVX2 | OpenVINO fp32 where installed | torch fp32, 2 threads per core |
 | older | torch fp32 | torch fp32 |
 
 bf16 where bf16 units exist (3.9x fp32 on an AMX CPU; there OpenVINO lost 1.9x on a busy core
@@ -19,14 +19,18 @@ INT8 (NNCF, the ViT's Linear layers) is chosen only on a CPU with int8 units (`a
 `avx512_vnni`) whose kind is in `INT8_MEASURED_WINS`, i.e. where bench/encoder.py measured it
 faster than that kind's row with retrieval kept; on AVX2 it ran slower than fp32 (1347 ms
 against 826 ms in issue 25's probe), and no CPU with int8 units was measured yet, so the set
-is empty. The load is part of the reason so a log shows what the choice met; no measured row
-depends on it yet. `$DAD_ROS_AUTO_OPENVINO=0` keeps `auto` off OpenVINO (its first conversion of
-ViT-B took 17 s to 56 s here; the test suite sets it).
+is empty. The load decides one row: on busy AVX2 cores torch fp32 with twice as many threads as
+cores (passive wait) lost the least (1.31x with one busy process of two cores, against 1.79x
+for OpenVINO fp32; bench/threads.py), because the scheduler shares cores between runnable
+threads. The load is read once, when the encoder starts. `$DAD_ROS_AUTO_OPENVINO=0` keeps
+`auto` off OpenVINO (its first conversion of ViT-B took 17 s to 56 s here; the test suite
+sets it).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import NamedTuple
 
 from dad_ros.errors import ConfigError
@@ -45,12 +49,22 @@ INT8_CPU_FLAGS = ('amx_int8', 'avx512_vnni', 'avx512vnni')
 INT8_MEASURED_WINS: frozenset[str] = frozenset()
 
 
+#: torch threads per usable core where other processes hold cores of an AVX2 CPU: the
+#: scheduler shares the cores between runnable threads, so 4 encoder threads against one busy
+#: process get about 4/5 of 2 cores where 2 get 2/3 (bench/threads.py, docs/model.md).
+BUSY_THREADS_PER_CORE = 2
+
+
 class Plan(NamedTuple):
-    """What `auto` runs: backend, precision name, and why (for the start-up log)."""
+    """What `auto` runs: backend, precision, why (for the start-up log), threads per core.
+
+    More than one torch thread per usable core only under the passive wait (`torch_threads`).
+    """
 
     backend: str
     precision: str
     reason: str
+    threads_per_core: int = 1
 
 
 def cpu_kind(flags: frozenset[str]) -> str:
@@ -124,6 +138,10 @@ def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool,
                     'with retrieval kept')
     if kind in ('amx', 'avx512_bf16'):
         return Plan('torch', 'bf16', f'{where}: bf16 units, torch keeps its speed under load')
+    if kind == 'avx2' and busy:
+        return Plan('torch', 'fp32', f'{where}: torch fp32 with {BUSY_THREADS_PER_CORE} '
+                    'threads per core keeps the most of shared cores on AVX2',
+                    BUSY_THREADS_PER_CORE)
     if kind == 'avx2' and openvino:
         return Plan('openvino', 'fp32', f'{where}: OpenVINO fp32 is the fastest fp32 path '
                     'measured on AVX2')
@@ -132,3 +150,21 @@ def auto_cpu_plan(flags: frozenset[str], load: float, openvino: bool,
                     f"not installed or {OPENVINO_ENV}=0: pip install 'dad_ros[openvino]'")
     return Plan('torch', 'fp32', f'{where}: no bf16 units, fp32 (INT8 is not measured to win '
                 'here)')
+
+
+def torch_threads(plan: Plan, cores: int, environ: Mapping[str, str]) -> tuple[int, str]:
+    """Torch's thread count for `plan` (0: keep the thread policy's) and why.
+
+    More threads than cores only help under the passive OpenMP wait (spinning threads would
+    fight over the cores) and never override a count the user set (OMP_NUM_THREADS, which
+    `apply_thread_policy` sets for an explicit count).
+    """
+    if plan.backend != 'torch' or plan.threads_per_core <= 1:
+        return 0, ''
+    if environ.get('OMP_NUM_THREADS'):
+        given = environ['OMP_NUM_THREADS']
+        return 0, f'OMP_NUM_THREADS={given} kept over {plan.threads_per_core} threads per core'
+    if environ.get('OMP_WAIT_POLICY', '').upper() != 'PASSIVE':
+        return 0, 'one thread per core: more need OMP_WAIT_POLICY=PASSIVE'
+    threads = cores * plan.threads_per_core
+    return threads, f'{threads} torch threads ({plan.threads_per_core} per core: busy cores)'

@@ -41,7 +41,13 @@ from dad_ros.errors import ConfigError
 from dad_ros.model import precision as precision_mod
 from dad_ros.model.dad import DadModel
 from dad_ros.model.export import KINDS
-from dad_ros.model.policy import auto_cpu_plan, load_per_core, openvino_allowed
+from dad_ros.model.policy import (
+    Plan,
+    auto_cpu_plan,
+    load_per_core,
+    openvino_allowed,
+    torch_threads,
+)
 from dad_ros.model.precision import PrecisionChoice, resolve_precision
 
 if TYPE_CHECKING:
@@ -136,6 +142,19 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
                     calibration: bool = False) -> tuple[str, PrecisionChoice, str]:
     """(backend, precision choice, backend reason) for the flags, with `auto` by policy.
 
+    See `resolve_runtime_plan`, which also returns the plan behind an `auto` choice.
+    """
+    name, choice, reason, _plan = resolve_runtime_plan(precision, backend, device, flags, load,
+                                                       calibration)
+    return name, choice, reason
+
+
+def resolve_runtime_plan(precision: str, backend: str, device: torch.device,
+                         flags: frozenset[str] | None = None, load: float | None = None,
+                         calibration: bool = False
+                         ) -> tuple[str, PrecisionChoice, str, Plan | None]:
+    """(backend, precision choice, backend reason, the auto plan taken or None).
+
     On a CPU `auto` follows `auto_cpu_plan` (CPU flags and load per core, read now unless
     given; INT8 only with NNCF and `calibration` frames at hand); an explicit precision
     keeps the plan's backend only where the plan runs that precision, else torch.
@@ -145,27 +164,28 @@ def resolve_runtime(precision: str, backend: str, device: torch.device,
 
     """
     if precision == 'int8':
-        return int8_runtime(backend, device, flags)
+        return (*int8_runtime(backend, device, flags), None)
     name, reason = resolve_backend(backend, device)
     if name == 'onnxruntime':
-        return name, onnx_precision(precision), reason
+        return name, onnx_precision(precision), reason, None
     choice = resolve_precision(precision, device)
     if backend != 'auto' or device.type != 'cpu':
-        return name, choice, reason
+        return name, choice, reason, None
     flags = precision_mod.cpu_flags() if flags is None else flags
     openvino = openvino_available() and openvino_allowed()
     plan = auto_cpu_plan(flags, load_per_core() if load is None else load, openvino,
                          openvino and calibration and nncf_available())
     if plan.precision == 'int8' and precision == 'auto':
         return 'openvino', PrecisionChoice(torch.float32, f'auto chose int8: {plan.reason}',
-                                           'int8'), f'auto chose openvino: {plan.reason}'
+                                           'int8'), f'auto chose openvino: {plan.reason}', plan
     if precision == 'auto':  # the plan's flags decide, not the running CPU's (they may differ)
         dtype = torch.bfloat16 if plan.precision == 'bf16' else torch.float32
         choice = PrecisionChoice(dtype, f'auto chose {plan.precision}: {plan.reason}',
                                  plan.precision)
     if plan.precision != choice.name:
-        return 'torch', choice, f'auto chose torch: {choice.name} was asked for ({plan.reason})'
-    return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}'
+        return ('torch', choice, f'auto chose torch: {choice.name} was asked for '
+                f'({plan.reason})', None)
+    return plan.backend, choice, f'auto chose {plan.backend}: {plan.reason}', plan
 
 
 def nncf_available() -> bool:
@@ -307,11 +327,13 @@ class Encoder:
         model.eval()
         self.device = model.alpha.device
         self.descriptor_dim = model.descriptor_dim
-        self.backend, choice, backend_reason = resolve_runtime(
+        self.backend, choice, backend_reason, plan = resolve_runtime_plan(
             precision, backend, self.device, calibration=calibration is not None)
         self.dtype = choice.dtype
         self.precision = choice.name
-        self.reasons = (choice.reason, backend_reason)
+        self.reasons: tuple[str, ...] = (choice.reason, backend_reason)
+        if plan is not None:
+            self._apply_threads(plan)
         # Any: TorchRunner, OpenVinoRunner or OnnxRuntimeRunner; only the last two have
         # `prepare`, which is called when `self.backend` names one of them.
         self._runner: Any
@@ -334,6 +356,16 @@ class Encoder:
         self.holds_copy = (isinstance(self._runner, TorchRunner)
                            and self._runner.model is not model)
         self.log(self.describe())
+
+    def _apply_threads(self, plan: Plan) -> None:
+        """Give torch the plan's threads (busy AVX2 cores) unless the user chose a count."""
+        from dad_ros.util.threads import available_cores
+
+        threads, why = torch_threads(plan, available_cores(), os.environ)
+        if threads:
+            torch.set_num_threads(threads)
+        if why:
+            self.reasons = (*self.reasons, why)
 
     @property
     def tag(self) -> str:
