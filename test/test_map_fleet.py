@@ -105,10 +105,10 @@ def test_a_robot_filter_walks_the_robots_own_graph(fleet_uri) -> None:
         # what a failed concurrent build leaves: an invalid graph, not walked, then rebuilt
         m._conn.execute('UPDATE pg_index SET indisvalid = false WHERE indexrelid = %s::regclass',
                         (name,))
-        assert m._graphs(['b']) == (False, False)
+        assert m._graphs(['b']) == (False, ())
         assert any('invalid keyframe indexes' in p for p in m.verify())
         assert m.build_robot_indexes(concurrently=True) == ['b']
-        assert m._graphs(['b']) == (True, True) and m.verify() == []
+        assert m._graphs(['b']) == (True, ('b',)) and m.verify() == []
 
 
 def test_a_robot_added_after_the_robot_graphs_falls_back_to_exact(fleet_uri) -> None:
@@ -123,7 +123,7 @@ def test_a_robot_added_after_the_robot_graphs_falls_back_to_exact(fleet_uri) -> 
         new_b = b.add_many(extra[150:], np.arange(1000.0, 1030.0))  # into b's graph on insert
     with PostgresMap.open(fleet_uri, DIM, robot='b', session=False) as m:
         m.exact_codes_below = 0  # walk the fleet graph, as a large map does
-        assert m._graphs(['c']) == (True, False) and m._graphs(['b']) == (True, True)
+        assert m._graphs(['c']) == (True, ()) and m._graphs(['b']) == (True, ('b',))
         assert m.stats()['index']['robot_indexes'] == ['b']
         for q in noisy(extra[:150:20], seed=12):
             assert [r.id for r in m.search(q, 5, robots=['c'])] == \

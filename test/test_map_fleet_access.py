@@ -83,3 +83,27 @@ def test_a_robot_role_walks_another_robots_graph(fleet) -> None:
             exact = np.array(ids_a1)[np.argsort(-(x[:400] @ q))[:5]].tolist()
             assert [r.id for r in a2.search(q, 5, robots=['a1'])] == exact
         assert index_scans(a2, name) - before >= 10
+
+
+def test_a_robot_role_merges_its_teams_graphs_and_reads_no_other_team(fleet) -> None:
+    x = descriptors(1000, seed=8)
+    parts = {'a1': x[:400], 'a2': x[400:700], 'b1': x[700:]}  # 40 %, 30 %, 30 %
+    for robot, rows in parts.items():
+        with PostgresMap.open(fleet, DIM, robot=robot) as m, m.index_deferred():
+            m.add_many(rows, np.arange(len(rows), dtype=float))
+    with PostgresMap.open(fleet, DIM, robot='operator', session=False) as operator:
+        operator.robot_index_min_rows = 250
+        assert operator.build_robot_indexes() == ['a1', 'a2', 'b1']
+        ids = {r: [k.id for k in operator.records() if k.robot == r] for r in parts}
+    team = np.concatenate([parts['a1'], parts['a2']])
+    team_ids = np.array(ids['a1'] + ids['a2'])
+    with PostgresMap.open(as_role(fleet, 'robot_a2'), DIM, session=False) as a2:
+        before = {r: index_scans(a2, robot_index_name(r)) for r in ('a1', 'a2')}
+        for q in noisy(x[:700:70], seed=9):  # the team's two graphs, under row-level security
+            exact = team_ids[np.argsort(-(team @ q))[:5]].tolist()
+            assert [r.id for r in a2.search(q, 5, robots=['a1', 'a2'])] == exact
+            mixed = a2.search(q, 5, robots=['a1', 'b1'])  # b1 is team T2's: none of its rows
+            own = np.array(ids['a1'])[np.argsort(-(parts['a1'] @ q))[:5]].tolist()
+            assert [r.id for r in mixed] == own
+        for robot in ('a1', 'a2'):
+            assert index_scans(a2, robot_index_name(robot)) - before[robot] >= 10

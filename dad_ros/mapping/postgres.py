@@ -117,6 +117,28 @@ class FleetKeyframe:
     local_id: int | None = None
 
 
+@dataclass(frozen=True)
+class _Branch:
+    """One part of a merged robot-filtered shortlist (merged_sql).
+
+    ``own``: one robot's partial graph; ``fleet``: the fleet graph filtered to the robots;
+    ``exact``: the robots' codes scanned exactly (an ordering no index provides).
+    """
+
+    kind: str
+    robots: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _GraphWalk:
+    """A robot filter served by the robots' own graphs: who has one, who not, the rest of it."""
+
+    robots: tuple[str, ...]
+    filters: str
+    params: list[object]
+    rest: tuple[str, ...] = ()
+
+
 @dataclass
 class Projection:
     """The fleet code ``components @ (x - mean)`` (version-stamped).
@@ -220,6 +242,9 @@ class PostgresMap:
         self.filtered_rerank = FILTERED_RERANK
         #: Robots with at least this many keyframes get a partial graph (build_robot_indexes).
         self.robot_index_min_rows = ROBOT_INDEX_MIN_ROWS
+        #: A filter to several robots walks each one's own graph and merges (see _merged).
+        self.merge_robot_graphs = True
+        self._large = False  # the last search's map was past exact_codes_below (_graphs)
 
     # -- opening --------------------------------------------------------------------------
 
@@ -563,11 +588,17 @@ class PostgresMap:
             return []
         excluded = params[0] if params else []  # _filters puts the excluded id list first
         n = k * 4 + (len(excluded) if isinstance(excluded, list) else 0)
-        graph, robot_graph = self._graphs(robots)
+        graph, graphed = self._graphs(robots)
+        own = None
+        if graphed:  # one robot's graph, or several robots' merged: the robot clause per branch
+            rest = tuple(r for r in dict.fromkeys(robots or ()) if r not in graphed)
+            other_sql, other_params = _filters(exclude_ids, max_stamp, session,
+                                               exclude_session, None)
+            own = _GraphWalk(graphed, other_sql, other_params, rest)
         while True:
             ranked, exhausted = self._ranked(query, n, sql, params,
                                              robots is not None or session is not None,
-                                             graph=graph, robot_graph=robot_graph)
+                                             graph=graph, walk=own)
             found: list[Match] = []
             for match in ranked:
                 if min_score is not None and match.score < min_score:
@@ -582,7 +613,7 @@ class PostgresMap:
 
     def _ranked(self, query: NDArray[np.float32], n: int, sql: str, params: list[object],
                 selective: bool = False, *, graph: bool = True,
-                robot_graph: bool = False) -> tuple[list[Match], bool]:
+                walk: _GraphWalk | None = None) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
         The HNSW shortlist is trusted only when the filter left it full. A short one means
@@ -595,64 +626,105 @@ class PostgresMap:
         the best is often a poorer match than the fleet's, where the code ranks less surely
         (measured: 96.5 % top-1 agreement at 60k re-ranking 100 of the 7500 filtered rows).
 
-        ``graph``: walk an HNSW graph first; ``robot_graph``: the one robot filtered on has
-        its own partial graph, planned for this query's robot (see _shortlist).
+        ``graph``: walk an HNSW graph first; ``walk``: the robots filtered on that have their
+        own partial graphs, walked branch by branch and merged (see _merged).
         """
         code = self._projection.codes(query[None])[0]
         base = max(self.rerank, 2 * n)
         ef = self.ef_factor * base
         shortlist = max(base, self.filtered_rerank) if selective else base
         if ef <= MAX_EF_SEARCH and graph:
-            rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef,
-                                         robot_graph=robot_graph)
+            if walk is not None and walk.robots:
+                rows, full = self._merged(query, code, n, shortlist, ef, walk)
+            else:
+                rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
             if full:
                 return rows, False
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
 
-    def _graphs(self, robots: Sequence[str] | None) -> tuple[bool, bool]:
-        """(walk a graph first, the robot filtered on has its own graph): one round trip.
+    def _graphs(self, robots: Sequence[str] | None) -> tuple[bool, tuple[str, ...]]:
+        """(walk a graph first, the robots filtered on that have their own graph): one trip.
 
-        A large map (planner estimate, no count) walks the fleet graph; a filter to one
-        robot with a partial graph walks that one at any map size.
+        A large map (planner estimate, no count) walks the fleet graph; a filter to robots
+        with partial graphs walks those at any map size (unless ``merge_robot_graphs`` is off
+        and several robots are named: the fleet graph or the exact scan, as before merging).
         """
-        robot = robots[0] if robots is not None and len(set(robots)) == 1 else None
+        named = list(dict.fromkeys(robots or ()))
+        if len(named) > 1 and not self.merge_robot_graphs:
+            named = []
         row = self._conn.execute(
             "SELECT (SELECT reltuples FROM pg_class WHERE relname = 'keyframes' AND "
-            "relkind = 'r'), EXISTS (SELECT 1 FROM pg_index WHERE indexrelid = "
-            'to_regclass(%s::text) AND indisvalid)',
-            (None if robot is None else robot_index_name(robot),)).fetchone()
+            "relkind = 'r'), ARRAY(SELECT u.robot FROM unnest(%s::text[], %s::text[]) "
+            'WITH ORDINALITY AS u (robot, name, i) WHERE EXISTS (SELECT 1 FROM pg_index '
+            'WHERE indexrelid = to_regclass(u.name) AND indisvalid) ORDER BY u.i)',
+            (named, [robot_index_name(r) for r in named])).fetchone()
         rows = float(row[0]) if row and row[0] is not None else 0.0
-        own = bool(row and row[1])
-        return own or rows >= self.exact_codes_below, own
+        graphed = tuple(str(r) for r in row[1]) if row and row[1] else ()
+        self._large = rows >= self.exact_codes_below
+        return bool(graphed) or self._large, graphed
+
+    def _merged(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
+                shortlist: int, ef: int, walk: _GraphWalk) -> tuple[list[Match], bool]:
+        """The shortlist from each filtered robot's own graph, merged: (top n, was full).
+
+        Robots named without a graph of their own join the merge through the fleet graph
+        (a large map: a robot too big for its own graph keeps most of that window) or, when
+        that window fails the half-window check or the map is small, by an exact scan of
+        their codes. Each graph's window must pass the check, else the caller scans exactly.
+        """
+        rows: list[Match] = []
+        full = False
+        for rest_graph in ((True, False) if walk.rest and self._large else (False,)):
+            branches = [*(_Branch('own', (r,)) for r in walk.robots),
+                        *([_Branch('fleet' if rest_graph else 'exact', tuple(walk.rest))]
+                          if walk.rest else [])]
+            rows, full = self._shortlist_merged(query, code, n, shortlist, ef, walk, branches)
+            if full:
+                break
+        return rows, full
+
+    def _shortlist_merged(self, query: NDArray[np.float32], code: NDArray[np.float32],
+                          n: int, shortlist: int, ef: int, walk: _GraphWalk,
+                          branches: Sequence[_Branch]) -> tuple[list[Match], bool]:
+        """One merged two-stage query (merged_sql): (top n, every graph's window full).
+
+        Unprepared and with sorting off, as the one-robot walk was: each branch names its
+        robot, so the server plans it with that robot and proves the partial index's
+        predicate (a prepared, generic plan cannot).
+        """
+        window = max(ef, shortlist)
+        with self._conn.transaction():
+            self._conn.execute(graph_settings(ef, robot_graph=True))
+            rows = self._conn.execute(
+                merged_sql(walk.filters, branches),
+                merged_params(query, code, walk.params, branches, window, shortlist, n),
+                prepare=False).fetchall()
+        passed = int(rows[0][-1]) if rows else 0
+        needed = max(min(shortlist, ef), ef // 2)
+        return [_match(r) for r in rows], passed >= needed
 
     def _shortlist(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
-                   shortlist: int, sql: str, params: list[object], ef: int | None, *,
-                   robot_graph: bool = False) -> tuple[list[Match], bool]:
+                   shortlist: int, sql: str, params: list[object],
+                   ef: int | None) -> tuple[list[Match], bool]:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
-        ``ef`` None scans the filtered rows' codes exactly instead of walking the HNSW graph.
-        ``robot_graph``: walk the filtered robot's partial graph. Never a prepared statement,
-        so the server plans each query with its robot and can prove the index's predicate
-        (psycopg prepares a query run 5 times, and the server may then reuse a generic plan,
-        which cannot use a partial index); sorting is disabled for the plan, because the
-        planner prices a sort of a few thousand rows' codes below pgvector's graph scan (on
-        a 1400-row map it chose the sort), while the graph is what keeps the filter fast.
+        ``ef`` None scans the filtered rows' codes exactly instead of walking the fleet graph
+        (the robots' own graphs: _shortlist_merged).
         """
         with self._conn.transaction():
             if ef is None:
                 self._conn.execute('SET LOCAL enable_indexscan = off')
             else:
-                self._conn.execute(graph_settings(ef, robot_graph))
+                self._conn.execute(graph_settings(ef, robot_graph=False))
             window = shortlist if ef is None else max(ef, shortlist)
             rows = self._conn.execute(
-                shortlist_sql(sql), shortlist_params(query, code, params, window, shortlist, n),
-                prepare=False if robot_graph else None).fetchall()
+                shortlist_sql(sql),
+                shortlist_params(query, code, params, window, shortlist, n)).fetchall()
         passed = int(rows[0][-1]) if rows else 0
         # The graph's window is trusted only when the filter kept most of it: a selective
         # filter that still leaves a full shortlist is a biased one (measured: 89.5 % top-1
-        # agreement with a 12.5 % filter at 60k when only the count was checked). A robot's
-        # partial graph holds only rows its filter passes: only the other filters cut it.
+        # agreement with a 12.5 % filter at 60k when only the count was checked).
         full = passed >= (shortlist if ef is None else max(min(shortlist, ef), ef // 2))
         return [_match(r) for r in rows], full
 
@@ -893,6 +965,45 @@ def shortlist_params(query: NDArray[np.float32], code: NDArray[np.float32],
                      n: int) -> list[object]:
     """The parameters of shortlist_sql, in order."""
     return [as_vector(code), *filters, as_vector(code), window, shortlist, as_vector(query), n]
+
+
+def merged_sql(filters: str, branches: Sequence[_Branch]) -> str:
+    """shortlist_sql over a UNION ALL of branches, each with its own robot clause and LIMIT.
+
+    A branch walking a graph orders by ``code <#> q`` (the graph's order); the exact branch
+    by ``-inner_product`` (the same value, which no index provides, so the fleet graph cannot
+    stand in for the scan). The last column is the smallest count a graph branch returned.
+    """
+    parts = []
+    for i, branch in enumerate(branches):
+        robot = 'k.robot = %s' if branch.kind == 'own' else 'k.robot = ANY(%s)'
+        if branch.kind == 'exact':
+            parts.append(f'(SELECT id, descriptor, -inner_product(code, %b) AS d, {i} AS src '
+                         f'FROM keyframes k WHERE {robot} {filters} ORDER BY d LIMIT %s)')
+        else:
+            parts.append(f'(SELECT id, descriptor, code <#> %b AS d, {i} AS src FROM keyframes '
+                         f'k WHERE {robot} {filters} ORDER BY code <#> %b LIMIT %s)')
+    counts = ', '.join(f'count(*) FILTER (WHERE src = {i})' for i, b in enumerate(branches)
+                       if b.kind != 'exact')
+    return (f'WITH cand AS ({" UNION ALL ".join(parts)}), '
+            'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
+            f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
+            f'(SELECT least({counts}) FROM cand) FROM short s JOIN keyframes k USING (id) '
+            'ORDER BY score DESC LIMIT %s')
+
+
+def merged_params(query: NDArray[np.float32], code: NDArray[np.float32],
+                  filters: Sequence[object], branches: Sequence[_Branch], window: int,
+                  shortlist: int, n: int) -> list[object]:
+    """The parameters of merged_sql, in order (a graph's window, the exact scan's shortlist)."""
+    out: list[object] = []
+    for branch in branches:
+        who: object = branch.robots[0] if branch.kind == 'own' else list(branch.robots)
+        if branch.kind == 'exact':
+            out += [as_vector(code), who, *filters, shortlist]
+        else:
+            out += [as_vector(code), who, *filters, as_vector(code), window]
+    return [*out, shortlist, as_vector(query), n]
 
 
 def robot_index_names(conn: psycopg.Connection[TupleRow]) -> list[str]:
