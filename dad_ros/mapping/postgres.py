@@ -95,6 +95,9 @@ ROBOT_INDEX_MIN_ROWS = 5000
 #: the fleet graph's window through its filter, which the half-window check trusts (the
 #: check needs half; 0.6 leaves a margin).
 ROBOT_INDEX_MAX_SHARE = 0.6
+#: Several robots are merged from their own graphs only while those hold less than this share
+#: of a large map: above it the fleet graph's window keeps half its rows through the filter.
+MERGE_BELOW_SHARE = 0.5
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
@@ -121,8 +124,8 @@ class FleetKeyframe:
 class _Branch:
     """One part of a merged robot-filtered shortlist (merged_sql).
 
-    ``own``: one robot's partial graph; ``fleet``: the fleet graph filtered to the robots;
-    ``exact``: the robots' codes scanned exactly (an ordering no index provides).
+    ``own``: one robot's partial graph; ``exact``: the robots' codes scanned exactly (an
+    ordering no index provides).
     """
 
     kind: str
@@ -244,7 +247,10 @@ class PostgresMap:
         self.robot_index_min_rows = ROBOT_INDEX_MIN_ROWS
         #: A filter to several robots walks each one's own graph and merges (see _merged).
         self.merge_robot_graphs = True
+        #: A single keyframe is added in one statement, one round trip (see _insert_one).
+        self.one_statement_adds = True
         self._large = False  # the last search's map was past exact_codes_below (_graphs)
+        self._graphed_share = 0.0  # and the share of its rows in the named robots' graphs
 
     # -- opening --------------------------------------------------------------------------
 
@@ -416,6 +422,8 @@ class PostgresMap:
         and of the backend), so the lock and the projection check share one, and a keyframe
         with its attachments takes one more; COMMIT is the transaction's one WAL flush.
         """
+        if len(items) == 1 and self.one_statement_adds:
+            return [self._insert_one(items[0])]
         ids: list[int | None] = []
         with self._conn.transaction():
             row = self._conn.execute(
@@ -443,6 +451,41 @@ class PostgresMap:
                     got = cur.fetchone()
                     ids.append(None if got is None else int(got[0]))
         return ids
+
+    def _insert_one(self, item: FleetKeyframe) -> int | None:
+        """One keyframe in one round trip: a single statement, its own (durable) transaction.
+
+        The lock, the projection check, the row and its attachments are one data-modifying
+        CTE sent outside a transaction block, so the server commits (and flushes) it before
+        it answers; a projection refitted meanwhile inserts nothing and the add is recoded.
+        """
+        names = list(item.attachments or {})
+        blobs = [(item.attachments or {})[name] for name in names]
+        for _ in range(3):
+            code = self._projection.codes(item.descriptor[None].astype(np.float32))[0]
+            row = self._conn.execute(
+                'WITH v AS MATERIALIZED (SELECT projection_version AS version FROM maps, '
+                'pg_advisory_xact_lock_shared(%s)), '
+                'ins AS (INSERT INTO keyframes (robot, local_id, session, stamp, pose, '
+                'frame_id, descriptor, code) SELECT %s::text, %s::bigint, %s::bigint, '
+                '%s::float8, %s::float8[], %s::text, %b, %b FROM v WHERE v.version = %s '
+                'ON CONFLICT (robot, local_id) DO NOTHING RETURNING id), '
+                'att AS (INSERT INTO attachments (keyframe, robot, name, data) '
+                'SELECT ins.id, %s::text, a.name, a.data FROM ins, '
+                'unnest(%s::text[], %b::bytea[]) AS a (name, data)) '
+                'SELECT v.version, (SELECT id FROM ins) FROM v',
+                (PROJECTION_LOCK, self._robot, item.local_id, item.session, item.stamp,
+                 None if item.pose is None else list(item.pose), item.frame_id,
+                 as_vector(item.descriptor), as_vector(code), self._projection.version,
+                 self._robot, names, blobs)).fetchone()
+            if row is None:
+                msg = f'fleet map {self._uri} has no maps row; its schema is incomplete'
+                raise MapCorruptError(msg)
+            if int(row[0]) == self._projection.version:
+                return None if row[1] is None else int(row[1])
+            self._projection = _projection(self._conn)  # refitted: code it again
+        msg = f'fleet map {self._uri}: the projection kept changing during an add; retry'
+        raise MapError(msg)
 
     def remove(self, ids: Iterable[int]) -> int:
         """Delete this robot's keyframes by id; how many existed."""
@@ -590,7 +633,9 @@ class PostgresMap:
         n = k * 4 + (len(excluded) if isinstance(excluded, list) else 0)
         graph, graphed = self._graphs(robots)
         own = None
-        if graphed:  # one robot's graph, or several robots' merged: the robot clause per branch
+        if graphed and not (self._large and len(set(robots or ())) > 1
+                            and self._graphed_share >= MERGE_BELOW_SHARE):
+            # one robot's graph, or several robots' merged: the robot clause per branch
             rest = tuple(r for r in dict.fromkeys(robots or ()) if r not in graphed)
             other_sql, other_params = _filters(exclude_ids, max_stamp, session,
                                                exclude_session, None)
@@ -634,12 +679,17 @@ class PostgresMap:
         ef = self.ef_factor * base
         shortlist = max(base, self.filtered_rerank) if selective else base
         if ef <= MAX_EF_SEARCH and graph:
-            if walk is not None and walk.robots:
-                rows, full = self._merged(query, code, n, shortlist, ef, walk)
-            else:
+            # robots without a graph beside ones with: the fleet graph first when the map is
+            # large (one of them may be too big for a graph of its own, and keep its window)
+            fleet_first = walk is None or (bool(walk.rest) and self._large)
+            if fleet_first:
                 rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
-            if full:
-                return rows, False
+                if full:
+                    return rows, False
+            if walk is not None:
+                rows, full = self._merged(query, code, n, shortlist, ef, walk)
+                if full:
+                    return rows, False
         rows, full = self._shortlist(query, code, n, shortlist, sql, params, None)
         return rows, not full and len(rows) < n
 
@@ -657,32 +707,28 @@ class PostgresMap:
             "SELECT (SELECT reltuples FROM pg_class WHERE relname = 'keyframes' AND "
             "relkind = 'r'), ARRAY(SELECT u.robot FROM unnest(%s::text[], %s::text[]) "
             'WITH ORDINALITY AS u (robot, name, i) WHERE EXISTS (SELECT 1 FROM pg_index '
-            'WHERE indexrelid = to_regclass(u.name) AND indisvalid) ORDER BY u.i)',
-            (named, [robot_index_name(r) for r in named])).fetchone()
+            'WHERE indexrelid = to_regclass(u.name) AND indisvalid) ORDER BY u.i), '
+            '(SELECT sum(reltuples) FROM pg_class WHERE oid = ANY(ARRAY(SELECT to_regclass(u) '
+            'FROM unnest(%s::text[]) AS u)))',
+            (named, [robot_index_name(r) for r in named],
+             [robot_index_name(r) for r in named])).fetchone()
         rows = float(row[0]) if row and row[0] is not None else 0.0
         graphed = tuple(str(r) for r in row[1]) if row and row[1] else ()
         self._large = rows >= self.exact_codes_below
+        self._graphed_share = float(row[2]) / rows if row and row[2] and rows > 0 else 0.0
         return bool(graphed) or self._large, graphed
 
     def _merged(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
                 shortlist: int, ef: int, walk: _GraphWalk) -> tuple[list[Match], bool]:
-        """The shortlist from each filtered robot's own graph, merged: (top n, was full).
+        """Each filtered robot's own graph walked, the windows merged: (top n, was full).
 
-        Robots named without a graph of their own join the merge through the fleet graph
-        (a large map: a robot too big for its own graph keeps most of that window) or, when
-        that window fails the half-window check or the map is small, by an exact scan of
-        their codes. Each graph's window must pass the check, else the caller scans exactly.
+        Robots named without a graph of their own join the merge by an exact scan of their
+        codes. Each graph's window must pass the half-window check, else the caller scans
+        exactly.
         """
-        rows: list[Match] = []
-        full = False
-        for rest_graph in ((True, False) if walk.rest and self._large else (False,)):
-            branches = [*(_Branch('own', (r,)) for r in walk.robots),
-                        *([_Branch('fleet' if rest_graph else 'exact', tuple(walk.rest))]
-                          if walk.rest else [])]
-            rows, full = self._shortlist_merged(query, code, n, shortlist, ef, walk, branches)
-            if full:
-                break
-        return rows, full
+        branches = [*(_Branch('own', (r,)) for r in walk.robots),
+                    *([_Branch('exact', walk.rest)] if walk.rest else [])]
+        return self._shortlist_merged(query, code, n, shortlist, ef, walk, branches)
 
     def _shortlist_merged(self, query: NDArray[np.float32], code: NDArray[np.float32],
                           n: int, shortlist: int, ef: int, walk: _GraphWalk,
