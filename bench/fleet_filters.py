@@ -4,7 +4,8 @@ bench/map.py's structured descriptors, four robots sharing the map by row: b and
 eight each (12.5 %, each with its own partial HNSW graph), d one in 64 (1.6 %, too few rows
 for a graph at 100k), a the rest (73 %, too large for one: it keeps the fleet graph). Robot
 a's last 2 % of rows are a new session, its current one. Every query runs each filter, and
-for the several-robot filters both paths, interleaved query by query so they share the load:
+for the several-robot filters both paths, interleaved query by query so they share the load
+(and which runs first alternates: the first reads the re-ranked rows cold):
 ``merged`` (each robot's own graph walked, the branches merged, robots without a graph through
 the fleet graph or an exact scan) and ``before`` (``merge_robot_graphs`` off: the fleet graph,
 then the exact scan of the filtered rows' codes). Agreement is top-1 equal to exact search's
@@ -124,6 +125,36 @@ def plan(fleet: PostgresMap, q: np.ndarray, session: int | None, exclude: int | 
             print('  plan:', line.strip()[:150])
 
 
+def recency(fleet: PostgresMap, gen: Generator, n: int, who: np.ndarray, ids: np.ndarray,
+            sessions: np.ndarray, last: int, count: int) -> None:
+    """The recency rule where it bites: queries revisiting a's current session, that session
+    excluded, in SQL (``exclude_session``) and as the node's selector does (``where``)."""
+    start = n - n // 50
+    rows = gen.chunk(start, n - start)
+    mine = np.flatnonzero(who[start:] == 'a')[:: max(1, (n - start) // 8 // count)][:count]
+    rng = np.random.default_rng(5)
+    q = rows[mine] + rng.standard_normal((len(mine), gen.dim)).astype(np.float32) * (
+        0.6 / np.sqrt(gen.dim))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    truth = truths(gen, n, q, [sessions != last])[0]
+    kinds: dict[str, dict[str, object]] = {
+        'exclude_session': {'exclude_session': last},
+        'where (the selector)': {'where': lambda m: m.session != last},
+    }
+    for label, kwargs in kinds.items():
+        got, hits = [], 0
+        for query, row in zip(q, truth, strict=True):
+            t0 = time.perf_counter()
+            found = fleet.search(query, 1, **kwargs)
+            got.append(time.perf_counter() - t0)
+            hits += bool(found) and found[0].id == ids[int(row)]
+        got.sort()
+        print(f'recency, {len(q)} queries from the current session, {label}: p50 '
+              f'{1e3 * statistics.median(got):.1f} ms, p95 '
+              f'{1e3 * got[int(0.95 * (len(got) - 1))]:.1f} ms, top-1 agreement '
+              f'{100 * hits / len(q):.1f} %')
+
+
 def bench(uri: str, gen: Generator, n: int, count: int, min_rows: int) -> None:
     """Time every filter (both several-robot paths interleaved) against exact search."""
     ids, sessions, last, load_s = load(uri, gen, n, min_rows)
@@ -147,8 +178,9 @@ def bench(uri: str, gen: Generator, n: int, count: int, min_rows: int) -> None:
         for f, (label, kwargs, _, both) in enumerate(filters):
             times: dict[bool, list[float]] = {True: [], False: []} if both else {True: []}
             hits = dict.fromkeys(times, 0)
-            for q, row in zip(queries, truth[f], strict=True):
-                for merged in times:
+            for i, (q, row) in enumerate(zip(queries, truth[f], strict=True)):
+                # the first path a query runs reads its rows cold: alternate which goes first
+                for merged in list(times)[::1 if i % 2 else -1]:
                     fleet.merge_robot_graphs = merged
                     t0 = time.perf_counter()
                     found = fleet.search(q, 1, **kwargs)
@@ -160,6 +192,7 @@ def bench(uri: str, gen: Generator, n: int, count: int, min_rows: int) -> None:
                       f'{1e3 * statistics.median(got):.1f} ms, p95 '
                       f'{1e3 * got[int(0.95 * (len(got) - 1))]:.1f} ms, top-1 agreement '
                       f'{100 * hits[merged] / len(queries):.1f} %')
+        recency(fleet, gen, n, who, ids, sessions, last, max(10, count // 5))
         print('session current (2 %), exact fallback:')
         plan(fleet, queries[0], last, None)
         print('exclude_session current (98 %), exact fallback:')

@@ -95,3 +95,35 @@ def test_robots_with_and_without_graphs_merge_exactly(fleet, large: bool) -> Non
         q = noisy(rows['d'][:1], seed=24)[0]
         assert [r.id for r in m.search(q, 5, robots=['b', 'd'])] == \
             _exact(rows, ids, ['b', 'd'], q, 5)
+
+
+def test_excluding_the_current_session_walks_the_graph(fleet_uri, monkeypatch) -> None:
+    x = descriptors(1000, seed=25)
+    with PostgresMap.open(fleet_uri, DIM, robot='a') as a:
+        ids_a = a.add_many(x, np.arange(1000.0))
+    with PostgresMap.open(fleet_uri, DIM, robot='r') as r:  # revisits x[470:530] just now
+        r.add_many(noisy(np.repeat(x[470:530], 5, axis=0), scale=0.01, seed=26),
+                   np.arange(300.0))
+        current = r.session
+    q = noisy(x[500:501], seed=27)[0]
+    with PostgresMap.open(fleet_uri, DIM, robot='r', session=False) as m:
+        m._conn.execute('ANALYZE keyframes')  # the planner's row count, which _graphs reads
+        m.exact_codes_below = 0  # the fleet graph, as at scale (a sort would not window)
+        m._conn.execute('SET enable_sort = off')
+        exact_scans = []
+        shortlist = m._shortlist
+
+        def spy(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - counts exact scans
+            exact_scans.append(args[-1] is None)
+            return shortlist(*args, **kwargs)
+
+        monkeypatch.setattr(m, '_shortlist', spy)
+        found = m.search(q, 5, exclude_session=current)  # r's 300 rows fill its window first
+        assert [f.id for f in found] == np.array(ids_a)[np.argsort(-(x @ q))[:5]].tolist()
+        assert exact_scans == [False]  # the graph's window served it, no exact scan
+        # that window (ef_search 400) fails the half-window check a selecting filter gets
+        sql, params = _filters((), None, None, current, None)
+        code = m.projection.codes(q[None])[0]
+        rows, full = shortlist(q, code, 20, 40, sql, params, 400)
+        assert not full and len(rows) == 20 and rows[0].id == found[0].id
+        assert shortlist(q, code, 20, 40, sql, params, 400, excluding=True)[1]

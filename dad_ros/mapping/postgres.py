@@ -640,10 +640,13 @@ class PostgresMap:
             other_sql, other_params = _filters(exclude_ids, max_stamp, session,
                                                exclude_session, None)
             own = _GraphWalk(graphed, other_sql, other_params, rest)
+        # the recency rule (a session excluded, nothing selected): a count check suffices
+        excluding = exclude_session is not None and robots is None and session is None \
+            and max_stamp is None
         while True:
             ranked, exhausted = self._ranked(query, n, sql, params,
                                              robots is not None or session is not None,
-                                             graph=graph, walk=own)
+                                             graph=graph, walk=own, excluding=excluding)
             found: list[Match] = []
             for match in ranked:
                 if min_score is not None and match.score < min_score:
@@ -658,7 +661,8 @@ class PostgresMap:
 
     def _ranked(self, query: NDArray[np.float32], n: int, sql: str, params: list[object],
                 selective: bool = False, *, graph: bool = True,
-                walk: _GraphWalk | None = None) -> tuple[list[Match], bool]:
+                walk: _GraphWalk | None = None,
+                excluding: bool = False) -> tuple[list[Match], bool]:
         """Up to ``n`` best filtered rows by exact score; True when no more rows pass.
 
         The HNSW shortlist is trusted only when the filter left it full. A short one means
@@ -672,7 +676,9 @@ class PostgresMap:
         (measured: 96.5 % top-1 agreement at 60k re-ranking 100 of the 7500 filtered rows).
 
         ``graph``: walk an HNSW graph first; ``walk``: the robots filtered on that have their
-        own partial graphs, walked branch by branch and merged (see _merged).
+        own partial graphs, walked branch by branch and merged (see _merged); ``excluding``:
+        the only filter excludes a session, and a window holding a full shortlist of other
+        rows is trusted (see _shortlist).
         """
         code = self._projection.codes(query[None])[0]
         base = max(self.rerank, 2 * n)
@@ -683,7 +689,8 @@ class PostgresMap:
             # large (one of them may be too big for a graph of its own, and keep its window)
             fleet_first = walk is None or (bool(walk.rest) and self._large)
             if fleet_first:
-                rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef)
+                rows, full = self._shortlist(query, code, n, shortlist, sql, params, ef,
+                                             excluding=excluding)
                 if full:
                     return rows, False
             if walk is not None:
@@ -752,7 +759,7 @@ class PostgresMap:
 
     def _shortlist(self, query: NDArray[np.float32], code: NDArray[np.float32], n: int,
                    shortlist: int, sql: str, params: list[object],
-                   ef: int | None) -> tuple[list[Match], bool]:
+                   ef: int | None, *, excluding: bool = False) -> tuple[list[Match], bool]:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
         ``ef`` None scans the filtered rows' codes exactly instead of walking the fleet graph
@@ -770,7 +777,13 @@ class PostgresMap:
         passed = int(rows[0][-1]) if rows else 0
         # The graph's window is trusted only when the filter kept most of it: a selective
         # filter that still leaves a full shortlist is a biased one (measured: 89.5 % top-1
-        # agreement with a 12.5 % filter at 60k when only the count was checked).
+        # agreement with a 12.5 % filter at 60k when only the count was checked). Excluding
+        # a session is not selecting: a query from the current session finds its own recent
+        # rows first, the half-window check then failed and the exact scan of all other rows
+        # took 105 ms p50 at 100k, where the count check (what a ``where`` filter gets)
+        # agreed as often (bench/fleet_filters.py, recency).
+        if excluding and ef is not None:
+            return [_match(r) for r in rows], passed >= shortlist
         full = passed >= (shortlist if ef is None else max(min(shortlist, ef), ef // 2))
         return [_match(r) for r in rows], full
 
