@@ -8,7 +8,7 @@ ALTER SYSTEM and a reload between runs). Every add is its own durable commit thr
 ``commit_delay`` only makes a committing backend wait for others to join its WAL flush.
 
 Usage: python bench/fleet_writers.py [--size 5000] [--dim 8448] [--adds 100] [--rounds 3]
-       [--commit-delays 0,1000] [--commit-siblings 1] [--baseline-tree DIR]
+       [--commit-delays 0,1000] [--commit-siblings 1] [--profile N] [--baseline-tree DIR]
 """
 
 from __future__ import annotations
@@ -45,6 +45,63 @@ def preload(uri: str, gen: Generator, n: int) -> float:
     return time.perf_counter() - t0
 
 
+def profile(uri: str, dim: int, adds: int, feature_bytes: int = 300_000) -> None:
+    """Where one add's time goes: the four statements of a transactional add, timed apart.
+
+    One writer, the main checkout's sequence (BEGIN; lock + projection version; the row and
+    its attachments; COMMIT), then the same with no attachment and with the flush not waited
+    for (synchronous_commit off, for this measurement only), then this checkout's one
+    statement. Medians in ms.
+    """
+    from dad_ros.mapping.postgres import PROJECTION_LOCK
+    from dad_ros.mapping.schema import as_vector
+
+    rng = np.random.default_rng(0)
+    blob = rng.bytes(feature_bytes)
+    vec = rng.standard_normal(dim).astype(np.float32)
+    vec /= np.linalg.norm(vec)
+    with PostgresMap.open(uri, dim, robot='profile') as m:
+        conn = m._conn
+        for label, names, sync in (('with 300 KB features', ['f'], 'on'),
+                                   ('no attachment', [], 'on'),
+                                   ('synchronous_commit off', ['f'], 'off')):
+            conn.execute(f'SET synchronous_commit = {sync}')
+            parts: dict[str, list[float]] = {'BEGIN': [], 'lock': [], 'insert': [],
+                                             'COMMIT': [], 'all': []}
+            for i in range(adds):
+                code = m.projection.codes(vec[None])[0]
+                marks = [time.perf_counter()]
+                conn.execute('BEGIN')
+                marks.append(time.perf_counter())
+                conn.execute('SELECT projection_version FROM maps, '
+                             'pg_advisory_xact_lock_shared(%s)', (PROJECTION_LOCK,)).fetchone()
+                marks.append(time.perf_counter())
+                conn.execute(
+                    'WITH ins AS (INSERT INTO keyframes (robot, session, stamp, descriptor, '
+                    'code) VALUES (%s, %s, %s, %b, %b) RETURNING id), att AS (INSERT INTO '
+                    'attachments (keyframe, robot, name, data) SELECT ins.id, %s, a.name, '
+                    'a.data FROM ins, unnest(%s::text[], %b::bytea[]) AS a (name, data)) '
+                    'SELECT id FROM ins', ('profile', m.session, float(i), as_vector(vec),
+                                           as_vector(code), 'profile', names,
+                                           [blob] * len(names))).fetchone()
+                marks.append(time.perf_counter())
+                conn.execute('COMMIT')
+                marks.append(time.perf_counter())
+                for key, t0, t1 in zip(parts, marks, marks[1:], strict=False):
+                    parts[key].append(1e3 * (t1 - t0))
+                parts['all'].append(1e3 * (marks[-1] - marks[0]))
+            print(f'profile, {label}: ' + ', '.join(
+                f'{k} {statistics.median(v):.2f}' for k, v in parts.items()) + ' ms (p50)')
+        conn.execute('SET synchronous_commit = on')
+        got = []
+        for i in range(adds):
+            t0 = time.perf_counter()
+            m.add(vec, float(i), attachments={'f': blob})
+            got.append(1e3 * (time.perf_counter() - t0))
+        print(f'profile, one statement (this checkout\'s add, coding included): '
+              f'{statistics.median(got):.2f} ms (p50)')
+
+
 def group_commit(uri: str, delay: int, siblings: int) -> None:
     """Set commit_delay and commit_siblings server-wide (ALTER SYSTEM, reload)."""
     with PostgresMap.open(uri, robot='a', session=False) as op:
@@ -64,6 +121,8 @@ def main() -> int:
     parser.add_argument('--commit-delays', default='0,1000', help='commit_delay values (us)')
     parser.add_argument('--commit-siblings', type=int, default=1,
                         help='commit_siblings while commit_delay > 0')
+    parser.add_argument('--profile', type=int, default=0,
+                        help='first time this many single-writer adds statement by statement')
     parser.add_argument('--baseline-tree', default=None,
                         help="also time the writers with this checkout's dad_ros")
     args = parser.parse_args()
@@ -75,6 +134,8 @@ def main() -> int:
     try:
         uri = server.start()
         print(f'preload: {preload(uri, Generator(args.dim), args.size):.1f} s')
+        if args.profile:
+            profile(uri, args.dim, args.profile)
         trees = [*([args.baseline_tree] if args.baseline_tree else []), None]
         delays = [int(v) for v in args.commit_delays.split(',')]
         rates: dict[tuple[str | None, int], list[float]] = {}
