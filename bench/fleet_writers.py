@@ -2,7 +2,8 @@
 
 The map is preloaded with bench/map.py's structured descriptors (one robot, the fleet graph
 built), then bench/fleet.py's writers_bench runs round after round, every variant once per
-round so the variants share the machine's load: each checkout given (``--baseline-tree``,
+round (the order reversed every other round) so the variants share the machine's load: each
+checkout given (``--baseline-tree``,
 then this one) under each ``commit_delay`` (microseconds, with ``commit_siblings``; set with
 ALTER SYSTEM and a reload between runs). Every add is its own durable commit throughout:
 ``commit_delay`` only makes a committing backend wait for others to join its WAL flush.
@@ -48,10 +49,9 @@ def preload(uri: str, gen: Generator, n: int) -> float:
 def profile(uri: str, dim: int, adds: int, feature_bytes: int = 300_000) -> None:
     """Where one add's time goes: the four statements of a transactional add, timed apart.
 
-    One writer, the main checkout's sequence (BEGIN; lock + projection version; the row and
-    its attachments; COMMIT), then the same with no attachment and with the flush not waited
-    for (synchronous_commit off, for this measurement only), then this checkout's one
-    statement. Medians in ms.
+    One writer, PostgresMap's sequence (BEGIN; lock + projection version; the row and its
+    attachments; COMMIT), then the same with no attachment and with the flush not waited for
+    (synchronous_commit off, for this measurement only). Medians in ms.
     """
     from dad_ros.mapping.postgres import PROJECTION_LOCK
     from dad_ros.mapping.schema import as_vector
@@ -93,13 +93,6 @@ def profile(uri: str, dim: int, adds: int, feature_bytes: int = 300_000) -> None
             print(f'profile, {label}: ' + ', '.join(
                 f'{k} {statistics.median(v):.2f}' for k, v in parts.items()) + ' ms (p50)')
         conn.execute('SET synchronous_commit = on')
-        got = []
-        for i in range(adds):
-            t0 = time.perf_counter()
-            m.add(vec, float(i), attachments={'f': blob})
-            got.append(1e3 * (time.perf_counter() - t0))
-        print(f'profile, one statement (this checkout\'s add, coding included): '
-              f'{statistics.median(got):.2f} ms (p50)')
 
 
 def group_commit(uri: str, delay: int, siblings: int) -> None:
@@ -140,7 +133,8 @@ def main() -> int:
         delays = [int(v) for v in args.commit_delays.split(',')]
         rates: dict[tuple[str | None, int], list[float]] = {}
         for round_ in range(args.rounds):
-            for tree, delay in itertools.product(trees, delays):
+            variants = list(itertools.product(trees, delays))
+            for tree, delay in variants[::-1 if round_ % 2 else 1]:  # alternate who goes first
                 group_commit(uri, delay, args.commit_siblings if delay else 5)
                 got = writers_bench(uri, args.dim, args.adds, tree=tree,
                                     tag=f'_{round_}_{delay}_{trees.index(tree)}')

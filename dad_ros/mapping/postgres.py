@@ -247,8 +247,6 @@ class PostgresMap:
         self.robot_index_min_rows = ROBOT_INDEX_MIN_ROWS
         #: A filter to several robots walks each one's own graph and merges (see _merged).
         self.merge_robot_graphs = True
-        #: A single keyframe is added in one statement, one round trip (see _insert_one).
-        self.one_statement_adds = True
         self._large = False  # the last search's map was past exact_codes_below (_graphs)
         self._graphed_share = 0.0  # and the share of its rows in the named robots' graphs
 
@@ -422,8 +420,6 @@ class PostgresMap:
         and of the backend), so the lock and the projection check share one, and a keyframe
         with its attachments takes one more; COMMIT is the transaction's one WAL flush.
         """
-        if len(items) == 1 and self.one_statement_adds:
-            return [self._insert_one(items[0])]
         ids: list[int | None] = []
         with self._conn.transaction():
             row = self._conn.execute(
@@ -451,41 +447,6 @@ class PostgresMap:
                     got = cur.fetchone()
                     ids.append(None if got is None else int(got[0]))
         return ids
-
-    def _insert_one(self, item: FleetKeyframe) -> int | None:
-        """One keyframe in one round trip: a single statement, its own (durable) transaction.
-
-        The lock, the projection check, the row and its attachments are one data-modifying
-        CTE sent outside a transaction block, so the server commits (and flushes) it before
-        it answers; a projection refitted meanwhile inserts nothing and the add is recoded.
-        """
-        names = list(item.attachments or {})
-        blobs = [(item.attachments or {})[name] for name in names]
-        for _ in range(3):
-            code = self._projection.codes(item.descriptor[None].astype(np.float32))[0]
-            row = self._conn.execute(
-                'WITH v AS MATERIALIZED (SELECT projection_version AS version FROM maps, '
-                'pg_advisory_xact_lock_shared(%s)), '
-                'ins AS (INSERT INTO keyframes (robot, local_id, session, stamp, pose, '
-                'frame_id, descriptor, code) SELECT %s::text, %s::bigint, %s::bigint, '
-                '%s::float8, %s::float8[], %s::text, %b, %b FROM v WHERE v.version = %s '
-                'ON CONFLICT (robot, local_id) DO NOTHING RETURNING id), '
-                'att AS (INSERT INTO attachments (keyframe, robot, name, data) '
-                'SELECT ins.id, %s::text, a.name, a.data FROM ins, '
-                'unnest(%s::text[], %b::bytea[]) AS a (name, data)) '
-                'SELECT v.version, (SELECT id FROM ins) FROM v',
-                (PROJECTION_LOCK, self._robot, item.local_id, item.session, item.stamp,
-                 None if item.pose is None else list(item.pose), item.frame_id,
-                 as_vector(item.descriptor), as_vector(code), self._projection.version,
-                 self._robot, names, blobs)).fetchone()
-            if row is None:
-                msg = f'fleet map {self._uri} has no maps row; its schema is incomplete'
-                raise MapCorruptError(msg)
-            if int(row[0]) == self._projection.version:
-                return None if row[1] is None else int(row[1])
-            self._projection = _projection(self._conn)  # refitted: code it again
-        msg = f'fleet map {self._uri}: the projection kept changing during an add; retry'
-        raise MapError(msg)
 
     def remove(self, ids: Iterable[int]) -> int:
         """Delete this robot's keyframes by id; how many existed."""
