@@ -120,6 +120,10 @@ class FleetKeyframe:
     local_id: int | None = None
 
 
+class _StaleProjectionError(Exception):
+    """A refit committed while an insert waited for the projection lock (rolls it back)."""
+
+
 @dataclass(frozen=True)
 class _Branch:
     """One part of a merged robot-filtered shortlist (merged_sql).
@@ -414,11 +418,24 @@ class PostgresMap:
             return self._insert(items)
 
     def _insert(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
+        """_insert_once, again with the fresh projection when a refit committed meanwhile."""
+        for _ in range(3):
+            try:
+                return self._insert_once(items)
+            except _StaleProjectionError:
+                self._projection = _projection(self._conn)
+        msg = f'fleet map {self._uri}: the projection kept changing during an add; retry'
+        raise MapError(msg)
+
+    def _insert_once(self, items: Sequence[FleetKeyframe]) -> list[int | None]:
         """One statement per keyframe: its row and its attachments (a data-modifying CTE).
 
         Round trips are what a loaded machine makes slow (each one a wake-up of the client
         and of the backend), so the lock and the projection check share one, and a keyframe
         with its attachments takes one more; COMMIT is the transaction's one WAL flush.
+        The version the lock's statement reads can be stale (its snapshot predates the wait
+        for a refit's lock), so the first row's statement, planned after the lock, reads it
+        again; a mismatch rolls the transaction back (_insert codes the rows anew).
         """
         ids: list[int | None] = []
         with self._conn.transaction():
@@ -440,12 +457,14 @@ class PostgresMap:
                         'att AS (INSERT INTO attachments (keyframe, robot, name, data) '
                         'SELECT ins.id, %s, a.name, a.data FROM ins, '
                         'unnest(%s::text[], %b::bytea[]) AS a (name, data)) '
-                        'SELECT id FROM ins',
+                        'SELECT (SELECT id FROM ins), (SELECT projection_version FROM maps)',
                         (self._robot, item.local_id, item.session, item.stamp,
                          None if item.pose is None else list(item.pose), item.frame_id,
                          as_vector(vec), as_vector(code), self._robot, names, blobs))
                     got = cur.fetchone()
-                    ids.append(None if got is None else int(got[0]))
+                    if got is not None and int(got[1]) != self._projection.version:
+                        raise _StaleProjectionError
+                    ids.append(None if got is None or got[0] is None else int(got[0]))
         return ids
 
     def remove(self, ids: Iterable[int]) -> int:
