@@ -9,6 +9,7 @@ import pytest
 from fleet_support import index_scans, new_database
 from test_map_helpers import DIM, descriptors, noisy
 
+from dad_ros.mapping import postgres
 from dad_ros.mapping.postgres import (
     PostgresMap,
     _Branch,
@@ -56,6 +57,7 @@ def test_a_filter_to_two_robots_walks_both_graphs(fleet) -> None:
     queries = noisy(np.concatenate([rows['b'][::60], rows['c'][::60]]), seed=22)
     with PostgresMap.open(uri, DIM, robot='b', session=False) as m:
         assert m._graphs(['b', 'c', 'b']) == (True, ('b', 'c'))
+        assert abs(m._graphed_share - 600 / 1760) < 0.01  # their graphs' rows: merged
         sql, params = _filters((), None, None, None, None)
         branches = [_Branch('own', ('b',)), _Branch('own', ('c',))]
         code = m.projection.codes(queries[0][None])[0]
@@ -127,3 +129,17 @@ def test_excluding_the_current_session_walks_the_graph(fleet_uri, monkeypatch) -
         rows, full = shortlist(q, code, 20, 40, sql, params, 400)
         assert not full and len(rows) == 20 and rows[0].id == found[0].id
         assert shortlist(q, code, 20, 40, sql, params, 400, excluding=True)[1]
+
+
+def test_robots_holding_half_a_large_map_keep_the_fleet_graph(fleet, monkeypatch) -> None:
+    uri, rows, ids = fleet
+    monkeypatch.setattr(postgres, 'MERGE_BELOW_SHARE', 0.3)  # b and c hold 34 % of the map
+    with PostgresMap.open(uri, DIM, robot='b', session=False) as m:
+        m.exact_codes_below = 0  # a large map: the fleet graph's window keeps half
+        before = index_scans(m, robot_index_name('b'))
+        for q in noisy(rows['b'][::100], seed=28):
+            assert [r.id for r in m.search(q, 5, robots=['b', 'c'])] == \
+                _exact(rows, ids, ['b', 'c'], q, 5)
+        assert index_scans(m, robot_index_name('b')) == before  # not merged
+        assert [r.id for r in m.search(q, 5, robots=['b'])] == _exact(rows, ids, ['b'], q, 5)
+        assert index_scans(m, robot_index_name('b')) > before  # one robot: its own graph
