@@ -11,8 +11,12 @@ The writer section times durable adds (one transaction and WAL fsync each) with 
 features from 2 processes at once.
 
 Usage: python bench/fleet.py [--size 10000] [--dim 8448] [--queries 200] [--adds 100]
-       [--robot-index-min-rows N] [--uri postgresql://...]
-       (default: a server started in a temp dir, removed after)
+       [--robot-index-min-rows N] [--compare-builds server,0,1] [--keep]
+       [--uri postgresql://... [--no-load]]
+       (default: a server started in a temp dir, removed after unless --keep)
+
+The index build is timed by phase: the fleet PCA fit, the recode of every row, VACUUM, the
+fleet graph build, and the robot graphs (built later, timed on their own).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from map import CHUNK, Generator  # noqa: E402
@@ -38,24 +43,37 @@ from dad_ros.mapping.postgres import (  # noqa: E402
     RERANK,
     ROBOT_INDEX_MIN_ROWS,
     PostgresMap,
+    graph_build_settings,
     robot_index_name,
 )
+from dad_ros.mapping.schema import INDEX_SQL  # noqa: E402
 from dad_ros.mapping.server import PgServer  # noqa: E402
 
 EVERY_B = 8
+#: The filters timed: none, and robot b only (the 12.5 % filter; last: exact_top1 masks).
+FILTERS: dict[str, list[str] | None] = {'all': None, 'robot b (12.5 %)': ['b']}
 
 
-def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
-    """Bulk-load n keyframes (robot b every EVERY_B-th); row ids, load s, PCA + index s.
+def load(uri: str, gen: Generator, n: int, fit_first: int = 0
+         ) -> tuple[list[int], float, dict[str, float]]:
+    """Bulk-load n keyframes (robot b every EVERY_B-th), unindexed; row ids, seconds, fit.
 
-    No robot graphs yet (robot_graphs builds them after the queries before them).
+    ``fit_first``: after that many rows (a multiple of CHUNK), fit the fleet PCA on them and
+    recode them; the rest are coded by it as they go in (the fit's phases come back).
     """
     ids = [0] * n
+    fit: dict[str, float] = {}
     t0 = time.perf_counter()
     with PostgresMap.open(uri, gen.dim, robot='a') as a, \
             PostgresMap.open(uri, gen.dim, robot='b') as b:
         a._drop_code_indexes()  # bulk load unindexed: the refit below builds the graphs once
-        for start in range(0, n, CHUNK):
+        for start in tqdm(range(0, n, CHUNK), desc='load', unit='chunk', mininterval=30):
+            if fit_first and start == fit_first:
+                t1 = time.perf_counter()
+                index(uri, gen.dim, n, fit)
+                a._drop_code_indexes()  # the rest goes in unindexed too
+                fit['total'] = time.perf_counter() - t1
+                t0 += fit['total']
             rows = gen.chunk(start, min(CHUNK, n - start))
             idx = np.arange(start, start + len(rows))
             mine = idx % EVERY_B == 0
@@ -63,12 +81,111 @@ def load(uri: str, gen: Generator, n: int) -> tuple[list[int], float, float]:
                 got = who.add_many(rows[sel], idx[sel].astype(float))
                 for row, key in zip(idx[sel], got, strict=True):
                     ids[int(row)] = key
-        t1 = time.perf_counter()
-    with PostgresMap.open(uri, gen.dim, robot='a', session=False) as a:
-        a.robot_index_min_rows = n + 1  # built after the queries without them
-        a.refit_projection(sample=5000)  # the fleet PCA, then the fleet HNSW build
+    return ids, time.perf_counter() - t0, fit
+
+
+def index(uri: str, dim: int, n: int, phases: dict[str, float] | None = None
+          ) -> dict[str, float]:
+    """The fleet PCA, the recode and the fleet graph (no robot graphs yet); seconds of each.
+
+    Robot graphs come after the queries without them (robot_graphs).
+    """
+    phases = {} if phases is None else phases
+    with PostgresMap.open(uri, dim, robot='a', session=False) as a:
+        a.robot_index_min_rows = n + 1
+        a.refit_projection(sample=5000, phases=phases)
+        t0 = time.perf_counter()
         a._conn.execute('ANALYZE keyframes')
-    return ids, t1 - t0, time.perf_counter() - t1
+        phases['analyze'] = time.perf_counter() - t0
+    return phases
+
+
+def graph_only(uri: str, n: int) -> dict[str, float]:
+    """The fleet graph of rows already coded (--fit-first), then ANALYZE; seconds of each."""
+    phases = {}
+    with PostgresMap.open(uri, robot='a', session=False) as a:
+        a.robot_index_min_rows = n + 1
+        for name, step in (('graphs', a._build_code_indexes),
+                           ('analyze', lambda: a._conn.execute('ANALYZE keyframes'))):
+            t0 = time.perf_counter()
+            step()
+            phases[name] = time.perf_counter() - t0
+    return phases
+
+
+def ids_from_map(uri: str, n: int) -> list[int]:
+    """Row ids of a kept bench map (the stamps are the generator's row numbers).
+
+    The writer section's rows (random vectors, other robots) are deleted first: exact search
+    here covers robots a and b only.
+    """
+    with PostgresMap.open(uri, robot='a', session=False) as a:
+        a._conn.execute("DELETE FROM keyframes WHERE robot NOT IN ('a', 'b')")
+        rows = a._conn.execute("SELECT id, stamp FROM keyframes WHERE robot IN ('a', 'b')"
+                               ).fetchall()
+    ids = [0] * n
+    for key, stamp in rows:
+        ids[int(stamp)] = int(key)
+    if len(rows) != n:
+        raise SystemExit(f'the kept map holds {len(rows)} bench keyframes, not --size {n}')
+    return ids
+
+
+def compare_builds(uri: str, n: int, variants: list[str]) -> None:
+    """Time the fleet graph build alone under each variant, then keep the map's own build.
+
+    A variant is ``server`` (the server's settings) or a worker count with the memory
+    graph_build_settings gives. pgvector's NOTICEs (graph outgrew memory) are printed.
+    """
+    with PostgresMap.open(uri, robot='a', session=False) as a:
+        notes: list[str] = []
+        a._conn.add_notice_handler(lambda d: notes.append(str(d.message_primary)))
+        for variant in [*variants, 'map']:
+            a._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+            notes.clear()
+            t0 = time.perf_counter()
+            if variant == 'server':
+                a._conn.execute(INDEX_SQL)
+            else:
+                workers = None if variant == 'map' else int(variant)
+                have = a._conn.execute("SELECT setting::bigint * 1024 FROM pg_settings "
+                                       "WHERE name = 'maintenance_work_mem'").fetchone()[0]
+                settings = graph_build_settings(n, int(have), workers=workers)
+                with a._conn.transaction():
+                    for stmt in settings:
+                        a._conn.execute(stmt.replace('SET ', 'SET LOCAL ', 1))
+                    a._conn.execute(INDEX_SQL)
+            took = time.perf_counter() - t0
+            shown = 'the map\'s own settings' if variant == 'map' else (
+                'the server\'s settings' if variant == 'server' else f'{variant} workers')
+            print(f'fleet graph build ({shown}): {took:.1f} s; '
+                  f'{"; ".join(notes) or "no NOTICE"}; {os.getloadavg()[0]:.1f} load average')
+            if variant != 'server':
+                print('  with ' + '; '.join(settings))
+
+
+def save_truths(path: str, gen: Generator, n: int, count: int) -> None:
+    """The queries and their exact top-1 (both filters) into ``path`` (.npz), for a later run.
+
+    At 1M the two generator passes take about 20 minutes: done beside the load, not after it.
+    """
+    queries = gen.queries(n, count)[0]
+    found = exact_top1(gen, n, queries)
+    np.savez(path, n=n, queries=queries,
+             **{f'{i}_{part}': found[label][j] for i, label in enumerate(FILTERS)
+                for j, part in enumerate(('row', 'score'))})
+
+
+def load_truths(path: str, n: int, count: int) -> dict:
+    """What save_truths wrote, checked against this run's --size and --queries."""
+    with np.load(path) as got:
+        if int(got['n']) != n or len(got['queries']) != count:
+            raise SystemExit(f'{path} holds {len(got["queries"])} queries over {int(got["n"])} '
+                             f'keyframes, not --queries {count} over --size {n}')
+        truths: dict = {'queries': got['queries']}
+        for i, label in enumerate(FILTERS):
+            truths[label] = (got[f'{i}_row'], got[f'{i}_score'])
+    return truths
 
 
 def robot_graphs(uri: str, min_rows: int) -> tuple[list[str], float]:
@@ -80,21 +197,26 @@ def robot_graphs(uri: str, min_rows: int) -> tuple[list[str], float]:
     return robots, time.perf_counter() - t0
 
 
-def exact_top1(gen: Generator, n: int, queries: np.ndarray,
-               only_b: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Ground-truth top-1 row and score per query (optionally among robot b's rows)."""
-    best = np.full(len(queries), -np.inf)
-    arg = np.zeros(len(queries), dtype=np.int64)
-    for start in range(0, n, CHUNK):
+def exact_top1(gen: Generator, n: int, queries: np.ndarray) -> dict[str, tuple]:
+    """Ground-truth top-1 row and score per query, over all rows and among robot b's.
+
+    One pass over the generated rows for both filters (at 1M a pass is minutes).
+    """
+    found = {}
+    for label in FILTERS:
+        found[label] = (np.zeros(len(queries), dtype=np.int64), np.full(len(queries), -np.inf))
+    for start in tqdm(range(0, n, CHUNK), desc='exact search', unit='chunk', mininterval=30):
         block = gen.chunk(start, min(CHUNK, n - start))
         scores = queries @ block.T
-        if only_b:
-            scores[:, (np.arange(start, start + len(block)) % EVERY_B) != 0] = -np.inf
-        top = scores.argmax(axis=1)
-        val = scores[np.arange(len(queries)), top]
-        better = val > best
-        best[better], arg[better] = val[better], top[better] + start
-    return arg, best
+        for label, robots in FILTERS.items():
+            if robots is not None:
+                scores[:, (np.arange(start, start + len(block)) % EVERY_B) != 0] = -np.inf
+            arg, best = found[label]
+            top = scores.argmax(axis=1)
+            val = scores[np.arange(len(queries)), top]
+            better = val > best
+            best[better], arg[better] = val[better], top[better] + start
+    return found
 
 
 def index_scans(fleet: PostgresMap, name: str) -> int:
@@ -113,14 +235,16 @@ def queries_bench(uri: str, gen: Generator, n: int, ids: list[int], count: int,
     map and queries, interleaved query by query, so their ratios share the machine's load.
     ``truths``: exact top-1 per filter, filled on the first call and reused.
     """
-    queries, _ = gen.queries(n, count)
+    if 'queries' not in truths:
+        truths['queries'] = gen.queries(n, count)[0]
+    queries = truths['queries']
     out = {}
     name = robot_index_name('b')
     variants = configs
+    if not set(FILTERS) <= set(truths):
+        truths.update(exact_top1(gen, n, queries))
     with PostgresMap.open(uri, gen.dim, robot='b', session=False) as fleet:
-        for label, robots in (('all', None), ('robot b (12.5 %)', ['b'])):
-            if label not in truths:
-                truths[label] = exact_top1(gen, n, queries, robots is not None)
+        for label, robots in FILTERS.items():
             truth, best = truths[label]
             times: dict[tuple[int, int, int], list[float]] = {v: [] for v in variants}
             hits = dict.fromkeys(variants, 0)
@@ -239,9 +363,29 @@ def main() -> int:
     parser.add_argument('--robot-index-min-rows', type=int, default=ROBOT_INDEX_MIN_ROWS,
                         help='robots with this many keyframes get their own graph')
     parser.add_argument('--uri', default=None, help='an existing fleet map database (empty)')
+    parser.add_argument('--keep', action='store_true',
+                        help='keep the temp server (and its map) for a second query run')
+    parser.add_argument('--no-load', action='store_true',
+                        help="query a map --keep kept (--uri; --size as it was loaded)")
+    parser.add_argument('--compare-builds', default='',
+                        help="also time the fleet graph build alone with these settings, "
+                             "'server' or worker counts, e.g. server,0,1,2")
+    parser.add_argument('--truth-only', default=None, metavar='NPZ',
+                        help='only compute the queries and their exact top-1 into NPZ, exit')
+    parser.add_argument('--truth-file', default=None, metavar='NPZ',
+                        help='take the queries and exact top-1 from a --truth-only NPZ')
+    parser.add_argument('--fit-first', type=int, default=0, metavar='N',
+                        help='fit the fleet PCA on the first N rows loaded, then load the '
+                             'rest coded by it (no recode of the whole map; a sample of the '
+                             'first routes, not of all)')
     args = parser.parse_args()
+    if args.truth_only:
+        save_truths(args.truth_only, Generator(args.dim), args.size, args.queries)
+        return 0
     print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d; '
           f'{os.getloadavg()[0]:.1f} load average')
+    if args.no_load and args.uri is None:
+        parser.error('--no-load queries a kept map: give its --uri')
     root = None
     uri = args.uri
     if uri is None:
@@ -249,17 +393,36 @@ def main() -> int:
         server = PgServer(root)
         server.init()
         uri = server.start()
+        if args.keep:
+            print(f'server dir {root} (kept), map {uri}')
     try:
         gen = Generator(args.dim)
-        ids, load_s, index_s = load(uri, gen, args.size)
-        print(f'load: {args.size / load_s:.0f} keyframes/s bulk ({load_s:.1f} s); fleet PCA + '
-              f'HNSW build {index_s:.1f} s')
+        if args.no_load:
+            ids = ids_from_map(uri, args.size)
+        else:
+            if args.fit_first % CHUNK or args.fit_first >= args.size:
+                parser.error(f'--fit-first: a multiple of {CHUNK} below --size')
+            ids, load_s, fit = load(uri, gen, args.size, args.fit_first)
+            print(f'load: {args.size / load_s:.0f} keyframes/s bulk ({load_s:.1f} s); '
+                  f'{os.getloadavg()[0]:.1f} load average')
+            if fit:
+                print(f'fleet PCA on the first {args.fit_first} rows, during the load: '
+                      + ', '.join(f'{k} {v:.1f} s' for k, v in fit.items()))
+            phases = (graph_only(uri, args.size) if fit else index(uri, gen.dim, args.size))
+            print('index: ' + ', '.join(f'{k} {v:.1f} s' for k, v in phases.items())
+                  + f' (fleet graph build alone: {phases["graphs"]:.1f} s; all phases '
+                  f'{sum(phases.values()):.1f} s); {os.getloadavg()[0]:.1f} load average')
+            if args.compare_builds:
+                compare_builds(uri, args.size, args.compare_builds.split(','))
         configs = []
         for text in args.configs.split(','):
             rerank, ef_factor, filtered = (int(v) for v in text.split(':'))
             configs.append((rerank, ef_factor, filtered))
         truths: dict = {}
-        for phase in ('before robot graphs', 'with robot graphs'):
+        if args.truth_file:
+            truths = load_truths(args.truth_file, args.size, args.queries)
+        kept = ('with robot graphs',)  # a kept map has its robot graphs already
+        for phase in kept if args.no_load else ('before robot graphs', *kept):
             if phase != 'before robot graphs':
                 indexed, robot_s = robot_graphs(uri, args.robot_index_min_rows)
                 print(f'robot graphs ({", ".join(indexed) or "none"}) built in {robot_s:.1f} s')
@@ -269,15 +432,17 @@ def main() -> int:
         trees = [(None, 'this checkout')]
         if args.baseline_tree:
             trees.insert(0, (args.baseline_tree, args.baseline_tree))
-        for round_ in range(2 if args.baseline_tree else 1):
+        for round_ in range(2 if args.baseline_tree else 1 if args.adds else 0):
             for tree, name in trees:
                 w = writers_bench(uri, args.dim, args.adds, tree=tree, tag=f'_{round_}')
                 print(f'2 writers, 300 KB features each add ({name}): '
                       f'{w["adds_per_s_total"]:.0f} durable adds/s in total')
     finally:
-        if root is not None:
+        if root is not None and not args.keep:
             server.stop()
             subprocess.run(['rm', '-rf', str(root)], check=False)
+        elif root is not None:
+            print(f'kept: {root} (dad_ros map server stop {root}; then rm -rf it)')
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -16,13 +17,16 @@ from dad_ros.mapping.backend import open_map
 from dad_ros.mapping.loop_closure import CandidateSelector, SelectorConfig
 from dad_ros.mapping.postgres import (
     PostgresMap,
+    GRAPH_BYTES_PER_ROW,
+    GRAPH_MEMORY_MAX,
     _filters,
+    graph_build_settings,
     graph_settings,
     robot_index_name,
     shortlist_params,
     shortlist_sql,
 )
-from dad_ros.mapping.schema import SCHEMA_VERSION
+from dad_ros.mapping.schema import INDEX_SQL, SCHEMA_VERSION
 
 
 def _two_robots(uri: str, n_a: int, n_b: int) -> tuple[np.ndarray, list[int], list[int]]:
@@ -66,6 +70,46 @@ def test_top1_agrees_with_exact_search(fleet_uri) -> None:
         graph = [m.search(q, 1)[0].id for q in queries]  # the HNSW graph, as at scale
     assert np.mean(scanned == exact) == 1.0
     assert np.mean(graph == exact) >= 0.99
+
+
+def _graph_notices(m: PostgresMap, build: Callable[[], object]) -> list[str]:
+    """pgvector's NOTICEs while ``build`` runs, with maintenance_work_mem at 1 MB before it."""
+    notes: list[str] = []
+    m._conn.add_notice_handler(lambda d: notes.append(str(d.message_primary)))
+    m._conn.execute("SET maintenance_work_mem = '1MB'")
+    m._conn.execute('DROP INDEX IF EXISTS keyframes_code')
+    build()
+    return [n for n in notes if 'maintenance_work_mem' in n]
+
+
+def test_graph_builds_get_the_memory_their_graph_needs(fleet_uri) -> None:
+    x, ids_a, ids_b = _two_robots(fleet_uri, 600, 300)
+    with PostgresMap.open(fleet_uri, DIM, robot='a', session=False) as m:
+        # 900 codes outgrow 1 MB: pgvector says so when the build keeps the session's setting
+        assert _graph_notices(m, lambda: m._conn.execute(INDEX_SQL))
+        # the map's own builds size the setting to the graph, and put the session's back after
+        assert _graph_notices(m, m._build_code_indexes) == []
+        assert m._conn.execute("SELECT current_setting('maintenance_work_mem')").fetchone() \
+            == ('1MB',)
+        m.robot_index_min_rows = 200
+        m._conn.execute("SELECT set_config('max_parallel_maintenance_workers', '0', false)")
+        assert m.build_robot_indexes(concurrently=True) == ['b']
+        assert m._conn.execute("SELECT current_setting('max_parallel_maintenance_workers')"
+                               ).fetchone() == ('0',)
+        assert m._graphs(['b']) == (True, True) and m.verify() == []
+
+
+def test_graph_build_memory_is_capped_and_never_lowered() -> None:
+    mb = 1 << 20
+    def size(settings: list[str]) -> int:  # bytes of the maintenance_work_mem statement
+        return 1024 * int(settings[0].split("'")[1].removesuffix('kB'))
+    want = size(graph_build_settings(1_000_000, 0, ram=64 << 30))
+    assert want >= 1_000_000 * GRAPH_BYTES_PER_ROW  # 1M rows in memory on a 64 GB machine
+    assert size(graph_build_settings(1_000_000, 0, ram=4 << 30)) == 1 << 30  # a quarter of 4 GB
+    assert size(graph_build_settings(10**9, 0, ram=1 << 40)) == GRAPH_MEMORY_MAX
+    assert size(graph_build_settings(100, 512 * mb, ram=64 << 30)) == 512 * mb  # not lowered
+    assert size(graph_build_settings(0, 0, ram=0)) == mb  # the server's smallest
+    assert graph_build_settings(10, workers=0)[1] == 'SET max_parallel_maintenance_workers = 0'
 
 
 def _exact_ids(x: np.ndarray, ids: list[int], q: np.ndarray, k: int) -> list[int]:

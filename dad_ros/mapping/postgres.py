@@ -18,6 +18,7 @@ import contextlib
 import hashlib
 import json
 import os
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +96,19 @@ ROBOT_INDEX_MIN_ROWS = 5000
 #: the fleet graph's window through its filter, which the half-window check trusts (the
 #: check needs half; 0.6 leaves a margin).
 ROBOT_INDEX_MAX_SHARE = 0.6
+#: maintenance_work_mem per row of a 128-d code graph (m 16) while pgvector 0.6.2 builds it in
+#: memory (measured, see docs/map.md "Index build"): MEASURED_BELOW.
+GRAPH_BYTES_PER_ROW = 2600
+#: Headroom over that estimate (the allocator's share varies with the graph's levels).
+GRAPH_MEMORY_MARGIN = 1.25
+#: A build never asks for more than this share of the machine's RAM (shared_buffers, the
+#: re-rank's descriptor reads and other backends need the rest; a parallel build's graph is
+#: shared memory of this size) ...
+GRAPH_MEMORY_SHARE = 0.25
+#: ... nor more than this (8 GB: about 2.5M rows in memory; larger maps build on disk).
+GRAPH_MEMORY_MAX = 8 << 30
+#: max_parallel_maintenance_workers of a graph build: MEASURED_WORKERS.
+GRAPH_BUILD_WORKERS = 1
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
@@ -456,8 +470,28 @@ class PostgresMap:
             self._conn.execute(sql.SQL('DROP INDEX IF EXISTS {}').format(sql.Identifier(name)))
 
     def _build_code_indexes(self) -> None:
-        self._conn.execute(INDEX_SQL)
+        rows = self._conn.execute('SELECT count(*) FROM keyframes').fetchone()
+        with self.graph_build(int(rows[0]) if rows else 0):
+            self._conn.execute(INDEX_SQL)
         self.build_robot_indexes()
+
+    @contextlib.contextmanager
+    def graph_build(self, rows: int) -> Iterator[None]:
+        """Graph builds of ``rows`` rows run with graph_build_settings, then the old values.
+
+        Session settings, not SET LOCAL: CREATE INDEX CONCURRENTLY runs outside a transaction.
+        """
+        names = ('maintenance_work_mem', 'max_parallel_maintenance_workers')
+        old = [self._conn.execute('SELECT current_setting(%s)', (n,)).fetchone() for n in names]
+        have = self._conn.execute("SELECT setting::bigint * 1024 FROM pg_settings "
+                                  "WHERE name = 'maintenance_work_mem'").fetchone()
+        self._conn.execute('; '.join(graph_build_settings(rows, int(have[0]) if have else 0)))
+        try:
+            yield
+        finally:
+            for name, value in zip(names, old, strict=True):
+                if value is not None:
+                    self._conn.execute('SELECT set_config(%s, %s, false)', (name, value[0]))
 
     def build_robot_indexes(self, concurrently: bool = False) -> list[str]:
         """Build the partial HNSW graph of each robot that needs one; the robots that have one.
@@ -484,10 +518,14 @@ class PostgresMap:
         total = sum(int(c) for _, c in counts)
         wanted = [str(r) for r, c in counts if self.robot_index_min_rows <= int(c)
                   <= ROBOT_INDEX_MAX_SHARE * total]
-        for robot in wanted:
-            self._conn.execute(sql.SQL(ROBOT_INDEX_SQL).format(
-                concurrently=sql.SQL('CONCURRENTLY' if concurrently else ''),
-                name=sql.Identifier(robot_index_name(robot)), robot=sql.Literal(robot)))
+        for robot, rows in counts:
+            if robot not in wanted:
+                continue
+            with self.graph_build(int(rows)):
+                self._conn.execute(sql.SQL(ROBOT_INDEX_SQL).format(
+                    concurrently=sql.SQL('CONCURRENTLY' if concurrently else ''),
+                    name=sql.Identifier(robot_index_name(str(robot))),
+                    robot=sql.Literal(str(robot))))
         return wanted
 
     def _fresh_projection(self) -> None:
@@ -495,15 +533,18 @@ class PostgresMap:
         if row is not None and int(row[0]) != self._projection.version:
             self._projection = _projection(self._conn)
 
-    def refit_projection(self, sample: int = 20000, seed: int = 0) -> int:
+    def refit_projection(self, sample: int = 20000, seed: int = 0,
+                         phases: dict[str, float] | None = None) -> int:
         """Fit the fleet PCA on (a sample of) the stored descriptors and recode every row.
 
         Exclusive against inserts (advisory lock). The HNSW indexes are dropped for the recode
         (recoding through it would insert every row anew) and built after the commit and a
         VACUUM: built in the recoding transaction it also indexes the dead row versions and
-        misses live ones (measured: top-1 agreement fell to 85 %). Returns the rows recoded.
+        misses live ones (measured: top-1 agreement fell to 85 %). Returns the rows recoded;
+        ``phases`` (when given) gets each phase's seconds (fit, recode, vacuum, graphs).
         """
         self._writable()
+        clock = _Phases(phases)
         with self._conn.transaction():
             self._conn.execute('SELECT pg_advisory_xact_lock(%s)', (PROJECTION_LOCK,))
             rows = self._conn.execute(
@@ -523,9 +564,13 @@ class PostgresMap:
                 (version, as_vector(mean), components.astype('<f4').tobytes()))
             self._projection = Projection(version, mean.astype(np.float32), components)
             self._drop_code_indexes()
+            clock.lap('fit')
             done = self._recode()
+        clock.lap('recode')  # the commit included
         self._conn.execute('VACUUM keyframes')
+        clock.lap('vacuum')
         self._build_code_indexes()
+        clock.lap('graphs')
         return done
 
     def _recode(self, batch: int = 1000) -> int:
@@ -855,6 +900,19 @@ class PostgresMap:
         return problems
 
 
+class _Phases:
+    """Seconds between laps, into a caller's dict (nothing when it gives none)."""
+
+    def __init__(self, into: dict[str, float] | None) -> None:
+        self._into, self._t = into, time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        if self._into is not None:
+            self._into[name] = now - self._t
+        self._t = now
+
+
 @contextlib.contextmanager
 def _refused(what: str) -> Iterator[None]:
     """Row-level security and missing grants become one actionable line."""
@@ -866,6 +924,32 @@ def _refused(what: str) -> Iterator[None]:
         msg = (f'{what}: {str(err).splitlines()[0]} (a robot role writes only as its own '
                'robot; dad_ros map grant registers it)')
         raise MapError(msg) from None
+
+
+def graph_build_settings(rows: int, have: int = 0, ram: int | None = None,
+                         workers: int | None = None) -> list[str]:
+    """SET statements for an HNSW build of ``rows`` codes: the graph in memory, if it can be.
+
+    pgvector builds in memory only while the graph fits in maintenance_work_mem and goes on
+    far slower on disk after. ``have``: the server's own setting (bytes), never lowered;
+    ``ram``: this machine's memory (the bundled server runs here; a base station's server
+    usually does too), of which a build takes at most GRAPH_MEMORY_SHARE.
+    """
+    ram = _ram_bytes() if ram is None else ram
+    want = int(GRAPH_MEMORY_MARGIN * GRAPH_BYTES_PER_ROW * rows)
+    cap = min(GRAPH_MEMORY_MAX, int(GRAPH_MEMORY_SHARE * ram)) if ram else GRAPH_MEMORY_MAX
+    size = max(have, min(want, cap))
+    workers = GRAPH_BUILD_WORKERS if workers is None else workers
+    return [f"SET maintenance_work_mem = '{max(size // 1024, 1024)}kB'",
+            f'SET max_parallel_maintenance_workers = {int(workers)}']
+
+
+def _ram_bytes() -> int:
+    """This machine's physical memory in bytes (0 where the OS does not say)."""
+    try:
+        return int(os.sysconf('SC_PAGE_SIZE')) * int(os.sysconf('SC_PHYS_PAGES'))
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def graph_settings(ef: int, robot_graph: bool) -> str:
