@@ -97,8 +97,9 @@ ROBOT_INDEX_MIN_ROWS = 5000
 #: check needs half; 0.6 leaves a margin).
 ROBOT_INDEX_MAX_SHARE = 0.6
 #: maintenance_work_mem per row of a 128-d code graph (m 16) while pgvector 0.6.2 builds it in
-#: memory (measured, see docs/map.md "Index build"): MEASURED_BELOW.
-GRAPH_BYTES_PER_ROW = 2600
+#: memory: its NOTICE said the graph outgrew 64 MB after 52,700 of 100k rows (1273 B a row)
+#: and 16 MB after 13,669 of 20k (1227 B; 0, 1 or 2 workers alike). See docs/map.md.
+GRAPH_BYTES_PER_ROW = 1300
 #: Headroom over that estimate (the allocator's share varies with the graph's levels).
 GRAPH_MEMORY_MARGIN = 1.25
 #: A build never asks for more than this share of the machine's RAM (shared_buffers, the
@@ -107,8 +108,11 @@ GRAPH_MEMORY_MARGIN = 1.25
 GRAPH_MEMORY_SHARE = 0.25
 #: ... nor more than this (8 GB: about 2.5M rows in memory; larger maps build on disk).
 GRAPH_MEMORY_MAX = 8 << 30
-#: max_parallel_maintenance_workers of a graph build: MEASURED_WORKERS.
-GRAPH_BUILD_WORKERS = 1
+#: max_parallel_maintenance_workers of a graph build (PostgreSQL's default, set explicitly):
+#: the 100k fleet graph on 2 loaded cores took 55.0 s serial, 46-55 s with 1 worker (three
+#: builds), 42.7 s with 2 (the leader builds too; a loaded machine gives more processes more
+#: of its cores, so the margin on a quiet one may be smaller).
+GRAPH_BUILD_WORKERS = 2
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
 DEFAULT_TEAM = 'default'
