@@ -16,9 +16,9 @@ from dad_ros.mapping import MapCorruptError, MapError
 from dad_ros.mapping.backend import open_map
 from dad_ros.mapping.loop_closure import CandidateSelector, SelectorConfig
 from dad_ros.mapping.postgres import (
-    PostgresMap,
     GRAPH_BYTES_PER_ROW,
     GRAPH_MEMORY_MAX,
+    PostgresMap,
     _filters,
     graph_build_settings,
     graph_settings,

@@ -100,6 +100,9 @@ ROBOT_INDEX_MAX_SHARE = 0.6
 #: memory: its NOTICE said the graph outgrew 64 MB after 52,700 of 100k rows (1273 B a row)
 #: and 16 MB after 13,669 of 20k (1227 B; 0, 1 or 2 workers alike). See docs/map.md.
 GRAPH_BYTES_PER_ROW = 1300
+#: ... plus this much whatever the size (a 900-row graph outgrew 1.46 MB after 852 rows, 1716
+#: B a row: the build's first blocks).
+GRAPH_MEMORY_BASE = 1 << 20
 #: Headroom over that estimate (the allocator's share varies with the graph's levels).
 GRAPH_MEMORY_MARGIN = 1.25
 #: A build never asks for more than this share of the machine's RAM (shared_buffers, the
@@ -940,7 +943,7 @@ def graph_build_settings(rows: int, have: int = 0, ram: int | None = None,
     usually does too), of which a build takes at most GRAPH_MEMORY_SHARE.
     """
     ram = _ram_bytes() if ram is None else ram
-    want = int(GRAPH_MEMORY_MARGIN * GRAPH_BYTES_PER_ROW * rows)
+    want = GRAPH_MEMORY_BASE + int(GRAPH_MEMORY_MARGIN * GRAPH_BYTES_PER_ROW * rows)
     cap = min(GRAPH_MEMORY_MAX, int(GRAPH_MEMORY_SHARE * ram)) if ram else GRAPH_MEMORY_MAX
     size = max(have, min(want, cap))
     workers = GRAPH_BUILD_WORKERS if workers is None else workers
