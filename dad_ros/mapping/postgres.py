@@ -109,7 +109,7 @@ GRAPH_MEMORY_MARGIN = 1.25
 #: re-rank's descriptor reads and other backends need the rest; a parallel build's graph is
 #: shared memory of this size) ...
 GRAPH_MEMORY_SHARE = 0.25
-#: ... nor more than this (8 GB: about 2.5M rows in memory; larger maps build on disk).
+#: ... nor more than this (8 GB: about 5M rows in memory; larger maps build on disk).
 GRAPH_MEMORY_MAX = 8 << 30
 #: max_parallel_maintenance_workers of a graph build (PostgreSQL's default, set explicitly):
 #: the 100k fleet graph on 2 loaded cores took 55.0 s serial, 46-55 s with 1 worker (three
