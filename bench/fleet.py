@@ -92,6 +92,7 @@ def index(uri: str, dim: int, n: int, phases: dict[str, float] | None = None
     """
     phases = {} if phases is None else phases
     with PostgresMap.open(uri, dim, robot='a', session=False) as a:
+        a._conn.add_notice_handler(lambda d: print(f'NOTICE: {d.message_primary}'))
         a.robot_index_min_rows = n + 1
         a.refit_projection(sample=5000, phases=phases)
         t0 = time.perf_counter()
@@ -101,10 +102,14 @@ def index(uri: str, dim: int, n: int, phases: dict[str, float] | None = None
 
 
 def graph_only(uri: str, n: int) -> dict[str, float]:
-    """The fleet graph of rows already coded (--fit-first), then ANALYZE; seconds of each."""
+    """The fleet graph of rows already coded (--fit-first), then ANALYZE; seconds of each.
+
+    pgvector's NOTICEs (a graph outgrowing its memory) are printed: the server logs none.
+    """
     phases = {}
     with PostgresMap.open(uri, robot='a', session=False) as a:
         a.robot_index_min_rows = n + 1
+        a._conn.add_notice_handler(lambda d: print(f'NOTICE: {d.message_primary}'))
         for name, step in (('graphs', a._build_code_indexes),
                            ('analyze', lambda: a._conn.execute('ANALYZE keyframes'))):
             t0 = time.perf_counter()
