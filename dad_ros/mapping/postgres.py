@@ -106,8 +106,8 @@ GRAPH_MEMORY_BASE = 1 << 20
 #: Headroom over that estimate (the allocator's share varies with the graph's levels).
 GRAPH_MEMORY_MARGIN = 1.25
 #: A build never asks for more than this share of the machine's RAM (shared_buffers, the
-#: re-rank's descriptor reads and other backends need the rest; a parallel build's graph is
-#: shared memory of this size) ...
+#: re-rank's descriptor reads and other backends need the rest; a parallel build keeps its
+#: graph in shared memory, /dev/shm on Linux) ...
 GRAPH_MEMORY_SHARE = 0.25
 #: ... nor more than this (8 GB: about 5M rows in memory; larger maps build on disk).
 GRAPH_MEMORY_MAX = 8 << 30
