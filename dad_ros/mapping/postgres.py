@@ -113,8 +113,8 @@ GRAPH_MEMORY_SHARE = 0.25
 GRAPH_MEMORY_MAX = 8 << 30
 #: max_parallel_maintenance_workers of a graph build (PostgreSQL's default, set explicitly):
 #: the 100k fleet graph on 2 loaded cores took 55.0 s serial, 46-55 s with 1 worker (three
-#: builds), 42.7 s with 2 (the leader builds too; a loaded machine gives more processes more
-#: of its cores, so the margin on a quiet one may be smaller).
+#: builds), 42.7 s with 2 (a loaded machine gives more processes more of its cores); at load 3,
+#: 26.6, 26.6 and 26.2 s: no different.
 GRAPH_BUILD_WORKERS = 2
 #: pgvector's largest hnsw.ef_search.
 MAX_EF_SEARCH = 1000
