@@ -169,6 +169,24 @@ def test_best_f1_threshold() -> None:
         lp.best_f1_threshold([], [], 1)
 
 
+def test_keep_correct_threshold_accepts_that_fraction_of_the_right_matches() -> None:
+    scores = [0.99, 0.98, 0.97, 0.96, 0.95, 0.94, 0.90]
+    correct = [True, False, True, True, False, False, True]
+    # correct scores 0.99, 0.97, 0.96, 0.90: all four -> 0.90, three -> 0.96, one -> 0.99
+    assert lp.keep_correct_threshold(scores, correct, 1.0) == pytest.approx(0.90)
+    assert lp.keep_correct_threshold(scores, correct, 0.75) == pytest.approx(0.96)
+    assert lp.keep_correct_threshold(scores, correct, 0.7) == pytest.approx(0.96)
+    assert lp.keep_correct_threshold(scores, correct, 0.25) == pytest.approx(0.99)
+    for keep in (1.0, 0.75, 0.5, 0.25):  # the promise: at least `keep` of them accepted
+        t = lp.keep_correct_threshold(scores, correct, keep)
+        kept = sum(c and s >= t for s, c in zip(scores, correct, strict=True))
+        assert kept >= keep * 4 and kept - 1 < keep * 4
+    with pytest.raises(LoopDataError, match='no correct best match'):
+        lp.keep_correct_threshold([0.5, 0.4], [False, False], 1.0)
+    with pytest.raises(LoopDataError, match='keep must be'):
+        lp.keep_correct_threshold(scores, correct, 0.0)
+
+
 def _unit(angle_deg: float) -> np.ndarray:
     a = math.radians(angle_deg)
     return np.array([math.cos(a), math.sin(a)])
@@ -195,6 +213,13 @@ def test_min_score_calibration_matches_each_frame_as_the_node_would(line) -> Non
     wide = lp.calibrate_min_score(desc, line.stamps, line.positions,
                                   lp.ScoringConfig(radius_m=8.0, exclude_recent_s=3.5))
     assert wide.revisits == 2 and wide.correct == 1
+    # for a verifying node: keep every correct best match (10 at 3 deg, 12 at 1 deg), so the
+    # threshold goes down to cos 3 deg's right match, not to the wrong 10 deg one
+    keep = lp.calibrate_min_score(desc, line.stamps, line.positions, config, keep_correct=1.0)
+    assert keep.min_score == pytest.approx(math.cos(math.radians(3)))
+    half = lp.calibrate_min_score(desc, line.stamps, line.positions, config, keep_correct=0.5)
+    assert half.min_score == pytest.approx(math.cos(math.radians(1)))
+    assert (half.accepted, half.correct) == (1, 1)
 
 
 def test_min_score_calibration_in_chunks_scores_like_the_whole_matrix(monkeypatch) -> None:

@@ -430,12 +430,42 @@ def best_f1_threshold(scores: Sequence[float], correct: Sequence[bool], revisits
     return float(s[order[best]])
 
 
+def keep_correct_threshold(scores: Sequence[float], correct: Sequence[bool],
+                           keep: float) -> float:
+    """The highest score threshold that still accepts `keep` of the correct best matches.
+
+    For a node that verifies its candidates: verification supplies the precision, so the
+    retrieval threshold should hand it (nearly) every match retrieval got right, not trade
+    recall for precision as `best_f1_threshold` does.
+
+    Args:
+        scores: each query frame's best-match score.
+        correct: whether that best match lies within the true-positive distance.
+        keep: fraction of the correct best matches to accept, in (0, 1].
+
+    Raises:
+        LoopDataError: no correct best match, or `keep` outside (0, 1].
+
+    """
+    if not 0 < keep <= 1:
+        raise LoopDataError(f'keep must be within (0, 1], got {keep}')
+    s = np.asarray(scores, dtype=np.float64)
+    c = np.asarray(correct, dtype=bool)
+    if s.shape != c.shape:
+        raise LoopDataError(f'{s.size} scores but {c.size} correctness flags')
+    right = np.sort(s[c])[::-1]
+    if len(right) == 0:
+        raise LoopDataError('no correct best match to calibrate on')
+    return float(right[math.ceil(keep * len(right)) - 1])
+
+
 @dataclass(frozen=True)
 class Calibration:
     """A `min_score` chosen on a traversal of known poses, and what it accepts there.
 
     Attributes:
-        min_score: the score threshold with the best F1 (see `calibrate_min_score`).
+        min_score: the score threshold with the best F1, or keeping a fraction of the correct
+            best matches (see `calibrate_min_score`).
         frames_scored: frames that had an eligible older frame to match.
         revisits: frames with a true match among those (the recall denominator).
         accepted: best matches at or above `min_score`.
@@ -465,21 +495,25 @@ CALIBRATION_CHUNK = 1024
 
 
 def calibrate_min_score(descriptors: ArrayLike, stamps: Sequence[float],
-                        positions: ArrayLike, config: ScoringConfig) -> Calibration:
+                        positions: ArrayLike, config: ScoringConfig,
+                        keep_correct: float | None = None) -> Calibration:
     """Choose the node's `min_score` on one traversal with ground truth, as the node would match.
 
     Every frame is a query against the frames before it that lie outside the recency window
     (at least `exclude_recent_s` older, the node's rule); its best match is correct when the two
     lie within `radius_m`. The threshold with the best F1 of the accepted best matches
     (`best_f1_threshold`; recall over the frames with a true match, the revisits of
-    `revisit_queries`) is the calibrated `min_score`. Use a traversal the node will not be judged
-    on (the demo takes a training traversal).
+    `revisit_queries`) is the calibrated `min_score`; with `keep_correct`, the highest threshold
+    that accepts that fraction of the correct best matches (`keep_correct_threshold`, for a
+    verifying node). Use a traversal the node will not be judged on (the demo takes a training
+    traversal).
 
     Args:
         descriptors: [N, D] unit descriptors, in time order.
         stamps: their stamps [N] (seconds, ascending).
         positions: their ground-truth positions [N, 3].
         config: radius_m and exclude_recent_s.
+        keep_correct: None for the best F1; else the fraction of correct best matches kept.
 
     Raises:
         LoopDataError: shapes disagree, stamps descend, or no frame has an eligible older
@@ -513,7 +547,9 @@ def calibrate_min_score(descriptors: ArrayLike, stamps: Sequence[float],
     correct = np.linalg.norm(xyz[best] - xyz[queries], axis=1) <= config.radius_m
     hits = revisit_queries(list(range(len(t))), t.tolist(), xyz, config.radius_m,
                            config.exclude_recent_s)
-    threshold = best_f1_threshold(scores.tolist(), correct.tolist(), len(hits))
+    threshold = best_f1_threshold(scores.tolist(), correct.tolist(), len(hits)) \
+        if keep_correct is None else keep_correct_threshold(scores.tolist(), correct.tolist(),
+                                                            keep_correct)
     accepted = scores >= threshold
     tp = int(np.sum(correct & accepted))
     return Calibration(threshold, len(queries), len(hits), int(accepted.sum()), tp,
