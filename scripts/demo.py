@@ -87,6 +87,9 @@ class Settings:
     rate: float = 10.0
     exclude_recent_s: float = 60.0
     min_score: float = 0.0  # 0: calibrated on a training traversal of forest A (see calibrate)
+    # the calibrated min_score keeps this fraction of the correct best matches there (None: best
+    # F1): the node verifies, so verification, not the threshold, supplies the precision
+    keep_correct: float | None = 1.0
     top_k: int = NodeConfig.top_k
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -348,8 +351,11 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
 
     Embeds every frame with the DAD student; `dad_ros.eval.loops.scoring.calibrate_min_score` takes
     each frame's best match among frames at least `exclude_recent_s` older and keeps the
-    threshold with the best F1 of those matches (correct = within `threshold_m`; recall over
-    the frames that have a true match).
+    highest threshold that accepts `keep_correct` of the correct ones (correct = within
+    `threshold_m`), or with `keep_correct` None the one with the best F1. The node verifies its
+    candidates, so a threshold that trades recall for precision only hides revisits from
+    verification: at the best-F1 threshold 12 of the 27 revisits the replay missed had no
+    candidate at all (docs/demo.md, "Live loop closures, verified").
     """
     import numpy as np
     import torch
@@ -377,8 +383,11 @@ def calibrate(s: Settings, data_a: Path, base: Path, dad: Path) -> tuple[float, 
             z.append(model.student(rgb, depth).numpy())
     cal = calibrate_min_score(np.concatenate(z), [f.stamp for f in frames], np.array(xyz),
                               ScoringConfig(radius_m=s.threshold_m,
-                                            exclude_recent_s=s.exclude_recent_s))
-    return cal.min_score, {'traversal': traversal, **cal.as_dict()}
+                                            exclude_recent_s=s.exclude_recent_s),
+                              keep_correct=s.keep_correct)
+    rule = 'best F1' if s.keep_correct is None else \
+        f'keeps {100 * s.keep_correct:g}% of the correct best matches'
+    return cal.min_score, {'traversal': traversal, 'rule': rule, **cal.as_dict()}
 
 
 def replay(runner: Runner, s: Settings, data_b: Path, base: Path, dad: Path,
@@ -747,7 +756,8 @@ def loop_lines(s: Settings, calib: Mapping[str, Any], scored: Mapping[str, Any])
         f'{_num(diag.get("verify_ms_p95"))} ms p50 / p95). '
         f'Verification accepted {diag.get("verified_loops", "?")} candidates and rejected '
         f'{diag.get("rejected_candidates", "?")}. '
-        f'min_score {calib["min_score"]:.4f} (best F1 on training traversal '
+        f'min_score {calib["min_score"]:.4f} ({calib.get("rule", "best F1")} on training '
+        'traversal '
         f'{calib["traversal"]}: {calib["accepted"]} best matches accepted, '
         f'{_pct(calib["precision"])} of them correct, recall {_pct(calib["recall"])} of '
         f'{calib["revisits"]} revisits), exclude_recent_s {s.exclude_recent_s:g}, top_k '
@@ -826,7 +836,8 @@ def run_demo(out: Path, s: Settings, base: Path, domain_id: int, skip_node: bool
     _stage('3/5 WildCross evaluation on held-out traversals of A and on forest B')
     runner.run('eval', runner.dad_ros(eval_args(s, data_a, data_b, base, dad, ft,
                                                 out / 'eval')))
-    calib: dict[str, Any] = {'min_score': s.min_score, 'traversal': '(fixed)', 'accepted': 0,
+    calib: dict[str, Any] = {'min_score': s.min_score, 'traversal': '(fixed)',
+                             'rule': 'set in Settings', 'accepted': 0,
                              'frames_scored': 0, 'revisits': 0, 'precision': math.nan,
                              'recall': math.nan}
     if s.min_score <= 0:

@@ -148,13 +148,14 @@ def test_the_summary_shows_both_tables_and_the_targets(demo, tmp_path) -> None:
               'plot': tmp_path / 'node' / 'loop_closures.png',
               'diagnostics': {'frames': 390, 'dropped_keyframes': 0, 'latency_ms': 120.0}}
     calib = {'min_score': 0.9, 'traversal': 'A-01', 'accepted': 5, 'precision': 0.8,
-             'recall': 0.5, 'revisits': 8}
+             'recall': 0.5, 'revisits': 8, 'rule': 'keeps 100% of the correct best matches'}
     path = demo.write_summary(tmp_path, demo.Settings(), calib, {}, scored, {'play': 40.0},
                               41.0)
     text = path.read_text()
     assert '### Loop closures' in text and '### Pose graph (GTSAM)' in text
     assert '10 of 10 verified loops correct' in text and '0.20x: **met**' in text
     assert '388 keyframes stored' in text and 'node/posegraph/trajectories.png' in text
+    assert 'min_score 0.9000 (keeps 100% of the correct best matches on training' in text
     saved = json.loads((tmp_path / 'summary.json').read_text())['loop_closures']
     assert saved['targets']['ate_met'] is True
     assert all('curve' not in row for row in saved['loops'])  # curves stay in results.json
