@@ -10,7 +10,7 @@ import pytest
 
 from dad_ros.data.frame import Intrinsics
 from dad_ros.data.images import metric_depth
-from dad_ros.errors import ImageFormatError
+from dad_ros.errors import ConfigError, ImageFormatError
 from dad_ros.verify import FeatureFormatError, Features, VerifyConfig, extract_features
 
 
@@ -114,3 +114,25 @@ def test_serialisation_round_trip_and_corrupt_blobs() -> None:
     newer[7] = ord('2')
     with pytest.raises(FeatureFormatError, match='version 2'):
         Features.from_bytes(bytes(newer))
+
+
+def test_more_sift_scale_levels_detect_more_and_still_give_the_true_pose() -> None:
+    """`sift_octave_layers` / `sift_precise_upscale` (issue 20): other keypoints, same geometry."""
+    from dad_ros.sim.pairs import plan_pairs, render_all
+    from dad_ros.util.se3 import transform_error
+    from dad_ros.verify import verify
+
+    spec_list = plan_pairs(3, 'forest', n_true=1, n_false=0, size=(320, 240), max_distance=1.0,
+                           max_yaw_deg=10)
+    finer = VerifyConfig(sift_octave_layers=5, sift_precise_upscale=True)
+    for pair in render_all(spec_list):
+        plain = extract_features(pair.query_rgb, pair.query_depth, pair.intrinsics)
+        query = extract_features(pair.query_rgb, pair.query_depth, pair.intrinsics, finer)
+        match = extract_features(pair.match_rgb, pair.match_depth, pair.intrinsics, finer)
+        assert query.descriptors.dtype == np.uint8 and len(query) > len(plain)
+        result = verify(query, match, finer)
+        assert result.accepted, (pair.spec.id, result.reason)
+        err_t, err_r = transform_error(result.T_match_query, pair.spec.truth())
+        assert err_t <= 0.2 and err_r <= 2.0, (pair.spec.id, err_t, err_r)
+    with pytest.raises(ConfigError, match='sift_octave_layers'):
+        VerifyConfig(sift_octave_layers=0)

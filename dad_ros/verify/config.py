@@ -36,6 +36,11 @@ class VerifyConfig:
         max_features: SIFT keypoints per frame (strongest first).
         contrast_threshold: SIFT's detection threshold; low, because forest frames under fog
             have little contrast and CLAHE has already equalised them.
+        sift_octave_layers: SIFT scale levels per octave (Lowe: 3). More levels sample scale
+            more finely (more keypoints survive blur and a change of distance); OpenCV divides
+            `contrast_threshold` by this number, so more levels also detect weaker features.
+        sift_precise_upscale: OpenCV's precise 2x upscaling of the first octave (no half-pixel
+            localisation bias); off, as OpenCV's default.
         clahe_clip: CLAHE clip limit applied to the grey image before SIFT (0: off). Fog,
             gamma and exposure changes between visits otherwise cost half the matches.
         clahe_grid: CLAHE tiles per image side.
@@ -131,6 +136,8 @@ class VerifyConfig:
 
     max_features: int = 2000
     contrast_threshold: float = 0.01
+    sift_octave_layers: int = 3
+    sift_precise_upscale: bool = False
     clahe_clip: float = 3.0
     clahe_grid: int = 8
     min_depth_m: float = 0.2
@@ -180,6 +187,7 @@ class VerifyConfig:
         checks = [
             (self.max_features >= 8, 'max_features must be at least 8'),
             (self.contrast_threshold > 0, 'contrast_threshold must be positive'),
+            (1 <= self.sift_octave_layers <= 10, 'sift_octave_layers must be within 1..10'),
             (self.clahe_clip >= 0, 'clahe_clip must be >= 0 (0 = off)'),
             (self.clahe_grid >= 1, 'clahe_grid must be >= 1'),
             (0 <= self.min_depth_m < self.max_depth_m, 'need 0 <= min_depth_m < max_depth_m'),

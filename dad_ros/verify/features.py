@@ -239,7 +239,10 @@ def extract_features(rgb: ArrayLike, depth: ArrayLike | None, intrinsics: Intrin
         grid = (cfg.clahe_grid, cfg.clahe_grid)
         clahe = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=grid)
         gray = np.asarray(clahe.apply(gray), dtype=np.uint8)  # uint8 in, uint8 out
-    sift = cv2.SIFT.create(cfg.max_features, 3, cfg.contrast_threshold, 10.0, 1.6, cv2.CV_8U)
+    # all seven arguments: with six, OpenCV's other overload reads CV_8U (0) as
+    # enable_precise_upscale and returns float32 descriptors (the same whole numbers)
+    sift = cv2.SIFT.create(cfg.max_features, cfg.sift_octave_layers, cfg.contrast_threshold,
+                           10.0, 1.6, cv2.CV_8U, cfg.sift_precise_upscale)
     keypoints, descriptors = sift.detectAndCompute(
         gray, None if cfg.detect_without_depth else mask)
     if descriptors is None or not keypoints:
