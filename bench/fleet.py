@@ -22,6 +22,7 @@ fleet graph build, and the robot graphs (built later, timed on their own).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
 import os
 import statistics
@@ -29,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -344,6 +346,19 @@ def report(rows: dict, phase: str) -> None:
               f'top-1 agreement with exact {100 * row["top1_agreement"]:.1f} %'
               + (f'; misses score {", ".join(f"{g:.2g}" for g in row["miss_gaps"])} '
                  'below exact top-1' if row['miss_gaps'] else ''))
+
+
+@contextlib.contextmanager
+def scratch_server(prefix: str) -> Iterator[str]:
+    """A server in a temp dir for one bench run: its URI; stopped and removed after."""
+    root = Path(tempfile.mkdtemp(prefix=prefix))
+    server = PgServer(root)
+    server.init()
+    try:
+        yield server.start()
+    finally:
+        server.stop()
+        subprocess.run(['rm', '-rf', str(root)], check=False)
 
 
 def cpu_name() -> str:

@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fleet import cpu_name  # noqa: E402
+from fleet import cpu_name, scratch_server  # noqa: E402
 from map import CHUNK, Generator  # noqa: E402
 
 from dad_ros.mapping.postgres import (  # noqa: E402
@@ -39,7 +37,6 @@ from dad_ros.mapping.postgres import (  # noqa: E402
     shortlist_params,
     shortlist_sql,
 )
-from dad_ros.mapping.server import PgServer  # noqa: E402
 
 #: A filter's name, its search keywords, its rows (owner array, session array -> mask), and
 #: whether both several-robot paths are timed.
@@ -211,15 +208,8 @@ def main() -> int:
     args = parser.parse_args()
     print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d; '
           f'{os.getloadavg()[0]:.1f} load average')
-    root = Path(tempfile.mkdtemp(prefix='dad_ros_fleet_filters_'))
-    server = PgServer(root)
-    server.init()
-    try:
-        bench(server.start(), Generator(args.dim), args.size, args.queries,
-              args.robot_index_min_rows)
-    finally:
-        server.stop()
-        subprocess.run(['rm', '-rf', str(root)], check=False)
+    with scratch_server('dad_ros_fleet_filters_') as uri:
+        bench(uri, Generator(args.dim), args.size, args.queries, args.robot_index_min_rows)
     return 0
 
 

@@ -18,20 +18,17 @@ import argparse
 import itertools
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fleet import cpu_name, writers_bench  # noqa: E402
+from fleet import cpu_name, scratch_server, writers_bench  # noqa: E402
 from map import CHUNK, Generator  # noqa: E402
 
 from dad_ros.mapping.postgres import PostgresMap  # noqa: E402
-from dad_ros.mapping.server import PgServer  # noqa: E402
 
 
 def preload(uri: str, gen: Generator, n: int) -> float:
@@ -121,11 +118,7 @@ def main() -> int:
     args = parser.parse_args()
     print(f'CPU: {cpu_name()}; {args.size} keyframes x {args.dim}-d preloaded; '
           f'{os.getloadavg()[0]:.1f} load average')
-    root = Path(tempfile.mkdtemp(prefix='dad_ros_fleet_writers_'))
-    server = PgServer(root)
-    server.init()
-    try:
-        uri = server.start()
+    with scratch_server('dad_ros_fleet_writers_') as uri:
         print(f'preload: {preload(uri, Generator(args.dim), args.size):.1f} s')
         if args.profile:
             profile(uri, args.dim, args.profile)
@@ -146,9 +139,6 @@ def main() -> int:
             print(f'{tree or "this checkout"}, commit_delay {delay} us: median '
                   f'{statistics.median(got):.0f} adds/s (' + ', '.join(f'{v:.0f}' for v in got)
                   + ')')
-    finally:
-        server.stop()
-        subprocess.run(['rm', '-rf', str(root)], check=False)
     return 0
 
 

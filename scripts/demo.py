@@ -567,13 +567,19 @@ def score_replay(s: Settings, info: Mapping[str, Any]) -> dict[str, Any]:
             'report': report}
 
 
+#: Issue 20's demo targets: this share of the revisits verified, ATE at most this ratio.
+REVISITS_VERIFIED_TARGET = 0.8
+ATE_RATIO_TARGET = 0.15
+
+
 def loop_targets(results: Mapping[str, Any]) -> dict[str, Any]:
-    """Issue 10's demo targets, read off a `write_report` result.
+    """Issue 10's and issue 20's demo targets, read off a `write_report` result.
 
     No wrong loop published: the verified edges' precision by pose (within 0.5 m and 5 deg)
     at least 99 %; and the pose graph: ATE with the verified edges at most half of odometry
     only, SE(3)-aligned (the usual ATE, as evo and the TUM tools report it; the anchored
-    figure is in the table too).
+    figure is in the table too). Issue 20 asks more: at least 80 % of the revisits with a
+    correct verified loop, and the ATE ratio at most 0.15.
     """
     by_pose = [r for r in results['loops'] if r['name'] == 'verified edges'
                and r['criterion'].startswith('pose')]
@@ -584,10 +590,14 @@ def loop_targets(results: Mapping[str, Any]) -> dict[str, Any]:
     if odometry and verified and odometry['ate_aligned_rmse_m'] > 0:
         ratio = verified['ate_aligned_rmse_m'] / odometry['ate_aligned_rmse_m']
     precision = None if edges is None else edges['precision']
+    recall = None if edges is None else edges.get('recall')
     return {'verified_edges': 0 if edges is None else edges['published'],
             'verified_edges_correct': 0 if edges is None else edges['correct'],
             'precision': precision, 'precision_met': precision is not None and precision >= 0.99,
-            'ate_ratio_aligned': ratio, 'ate_met': ratio is not None and ratio <= 0.5}
+            'ate_ratio_aligned': ratio, 'ate_met': ratio is not None and ratio <= 0.5,
+            'revisits_verified': recall,
+            'revisits_met': recall is not None and recall >= REVISITS_VERIFIED_TARGET,
+            'ate_tight_met': ratio is not None and ratio <= ATE_RATIO_TARGET}
 
 
 def _plot_loops(track: Any, nodes: Any, judged: Any, radius: float, out: Path) -> None:
@@ -768,7 +778,11 @@ def loop_lines(s: Settings, calib: Mapping[str, Any], scored: Mapping[str, Any])
         f'**{"met" if goal["precision_met"] else "not met"}**.',
         f'- ATE with the verified edges at most half of odometry only (SE(3)-aligned ATE RMSE): '
         f'{"n/a" if ratio is None else f"{ratio:.2f}x"}: '
-        f'**{"met" if goal["ate_met"] else "not met"}**.', '',
+        f'**{"met" if goal["ate_met"] else "not met"}**.',
+        f'- Revisits ending as a correct verified loop (issue 20: at least '
+        f'{REVISITS_VERIFIED_TARGET:.0%}): {_pct(goal["revisits_verified"])}: '
+        f'**{"met" if goal["revisits_met"] else "not met"}**; ATE ratio at most '
+        f'{ATE_RATIO_TARGET:.2f}x: **{"met" if goal["ate_tight_met"] else "not met"}**.', '',
         f'### {tables}', '',
     ]
 

@@ -111,11 +111,13 @@ def test_the_replay_gets_a_shared_memory_segment_larger_than_an_rgbd_pair(demo) 
     assert demo.replay_env(cyclone) == cyclone
 
 
-def _results(edges_correct: int, edges: int, ate: tuple[float, float]) -> dict:
+def _results(edges_correct: int, edges: int, ate: tuple[float, float],
+             revisits: int = 100) -> dict:
     """A `write_report` result with the rows loop_targets reads."""
     row = {'name': 'verified edges', 'criterion': 'pose within 0.5 m, 5 deg',
            'published': edges, 'correct': edges_correct,
-           'precision': edges_correct / edges if edges else None, 'curve': {'recall': [1.0]}}
+           'precision': edges_correct / edges if edges else None, 'curve': {'recall': [1.0]},
+           'recall': min(1.0, edges_correct / revisits)}
     place = {**row, 'criterion': 'place within 25 m', 'correct': edges,
              'precision': 1.0 if edges else None}
     runs = [{'name': 'odometry only', 'ate_aligned_rmse_m': ate[0]},
@@ -135,6 +137,15 @@ def test_loop_targets_read_the_pose_verdict_and_the_aligned_ate(demo) -> None:
     none = demo.loop_targets(_results(0, 0, (6.0, 6.0)))
     assert none['precision'] is None and not none['precision_met']
     assert demo.loop_targets({'loops': []})['ate_ratio_aligned'] is None
+
+
+def test_issue_20s_targets_need_80_percent_of_revisits_and_a_015_ate_ratio(demo) -> None:
+    met = demo.loop_targets(_results(80, 80, (10.0, 1.5), revisits=100))
+    assert met['revisits_verified'] == pytest.approx(0.8) and met['revisits_met']
+    assert met['ate_tight_met'] and met['ate_met']
+    missed = demo.loop_targets(_results(79, 79, (10.0, 1.6), revisits=100))
+    assert not missed['revisits_met'] and not missed['ate_tight_met'] and missed['ate_met']
+    assert not demo.loop_targets({'loops': []})['revisits_met']
 
 
 def test_the_summary_shows_both_tables_and_the_targets(demo, tmp_path) -> None:
