@@ -571,17 +571,14 @@ class PostgresMap:
         counts = self._conn.execute('SELECT robot, count(*) FROM keyframes GROUP BY robot '
                                     'ORDER BY robot').fetchall()
         total = sum(int(c) for _, c in counts)
-        wanted = [str(r) for r, c in counts if self.robot_index_min_rows <= int(c)
-                  <= ROBOT_INDEX_MAX_SHARE * total]
-        for robot, rows in counts:
-            if robot not in wanted:
-                continue
-            with self.graph_build(int(rows)):
+        wanted = [(str(r), int(c)) for r, c in counts
+                  if self.robot_index_min_rows <= int(c) <= ROBOT_INDEX_MAX_SHARE * total]
+        for robot, rows in wanted:
+            with self.graph_build(rows):
                 self._conn.execute(sql.SQL(ROBOT_INDEX_SQL).format(
                     concurrently=sql.SQL('CONCURRENTLY' if concurrently else ''),
-                    name=sql.Identifier(robot_index_name(str(robot))),
-                    robot=sql.Literal(str(robot))))
-        return wanted
+                    name=sql.Identifier(robot_index_name(robot)), robot=sql.Literal(robot)))
+        return [robot for robot, _ in wanted]
 
     def _fresh_projection(self) -> None:
         row = self._conn.execute('SELECT projection_version FROM maps').fetchone()
@@ -742,6 +739,7 @@ class PostgresMap:
         named = list(dict.fromkeys(robots or ()))
         if len(named) > 1 and not self.merge_robot_graphs:
             named = []
+        names = [robot_index_name(r) for r in named]
         row = self._conn.execute(
             "SELECT (SELECT reltuples FROM pg_class WHERE relname = 'keyframes' AND "
             "relkind = 'r'), ARRAY(SELECT u.robot FROM unnest(%s::text[], %s::text[]) "
@@ -749,8 +747,7 @@ class PostgresMap:
             'WHERE indexrelid = to_regclass(u.name) AND indisvalid) ORDER BY u.i), '
             '(SELECT sum(reltuples) FROM pg_class WHERE oid = ANY(ARRAY(SELECT to_regclass(u) '
             'FROM unnest(%s::text[]) AS u)))',
-            (named, [robot_index_name(r) for r in named],
-             [robot_index_name(r) for r in named])).fetchone()
+            (named, names, names)).fetchone()
         rows = float(row[0]) if row and row[0] is not None else 0.0
         graphed = tuple(str(r) for r in row[1]) if row and row[1] else ()
         self._large = rows >= self.exact_codes_below
@@ -763,21 +760,12 @@ class PostgresMap:
 
         Robots named without a graph of their own join the merge by an exact scan of their
         codes. Each graph's window must pass the half-window check, else the caller scans
-        exactly.
+        exactly. The query (merged_sql) is sent unprepared and with sorting off: each branch
+        names its robot, so the server plans it with that robot and proves the partial
+        index's predicate (a prepared, generic plan cannot).
         """
         branches = [*(_Branch('own', (r,)) for r in walk.robots),
                     *([_Branch('exact', walk.rest)] if walk.rest else [])]
-        return self._shortlist_merged(query, code, n, shortlist, ef, walk, branches)
-
-    def _shortlist_merged(self, query: NDArray[np.float32], code: NDArray[np.float32],
-                          n: int, shortlist: int, ef: int, walk: _GraphWalk,
-                          branches: Sequence[_Branch]) -> tuple[list[Match], bool]:
-        """One merged two-stage query (merged_sql): (top n, every graph's window full).
-
-        Unprepared and with sorting off, as the one-robot walk was: each branch names its
-        robot, so the server plans it with that robot and proves the partial index's
-        predicate (a prepared, generic plan cannot).
-        """
         window = max(ef, shortlist)
         with self._conn.transaction():
             self._conn.execute(graph_settings(ef, robot_graph=True))
@@ -795,7 +783,7 @@ class PostgresMap:
         """The best ``shortlist`` filtered rows by code, re-ranked exactly: (top n, was full).
 
         ``ef`` None scans the filtered rows' codes exactly instead of walking the fleet graph
-        (the robots' own graphs: _shortlist_merged).
+        (the robots' own graphs: _merged).
         """
         with self._conn.transaction():
             if ef is None:
@@ -1082,11 +1070,20 @@ def shortlist_sql(filters: str) -> str:
     Parameters (shortlist_params): code, the filters', code, window, shortlist, query, n.
     The last column counts the window's rows that passed the filters.
     """
-    return ('WITH cand AS (SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
-            f'WHERE true {filters} ORDER BY code <#> %b LIMIT %s), '
+    return _reranked('SELECT id, descriptor, code <#> %b AS d FROM keyframes k '
+                     f'WHERE true {filters} ORDER BY code <#> %b LIMIT %s', 'count(*)')
+
+
+def _reranked(candidates: str, passed: str) -> str:
+    """The second stage of both queries: the window's best by code, re-ranked exactly.
+
+    Parameters after the candidates': shortlist, query, n. The last column is ``passed``
+    over the window (how many rows the filters kept).
+    """
+    return (f'WITH cand AS ({candidates}), '
             'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
             f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
-            '(SELECT count(*) FROM cand) FROM short s JOIN keyframes k USING (id) '
+            f'(SELECT {passed} FROM cand) FROM short s JOIN keyframes k USING (id) '
             'ORDER BY score DESC LIMIT %s')
 
 
@@ -1115,11 +1112,7 @@ def merged_sql(filters: str, branches: Sequence[_Branch]) -> str:
                          f'k WHERE {robot} {filters} ORDER BY code <#> %b LIMIT %s)')
     counts = ', '.join(f'count(*) FILTER (WHERE src = {i})' for i, b in enumerate(branches)
                        if b.kind != 'exact')
-    return (f'WITH cand AS ({" UNION ALL ".join(parts)}), '
-            'short AS (SELECT id, descriptor FROM cand ORDER BY d LIMIT %s) '
-            f'SELECT {_COLUMNS}, -(s.descriptor <#> %b) AS score, '
-            f'(SELECT least({counts}) FROM cand) FROM short s JOIN keyframes k USING (id) '
-            'ORDER BY score DESC LIMIT %s')
+    return _reranked(' UNION ALL '.join(parts), f'least({counts})')
 
 
 def merged_params(query: NDArray[np.float32], code: NDArray[np.float32],
